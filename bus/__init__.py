@@ -1,0 +1,1 @@
+"""Everything that crosses Zenoh: key expressions, message schemas, sessions, traces."""

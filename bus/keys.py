@@ -1,0 +1,121 @@
+"""Key expressions for every topic, all under ``roombots/<robot>``.
+
+Call sites build keys only through these functions; ``parse_key`` reverses them.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ID_PATTERN = re.compile(r"[A-Za-z0-9_-]{1,64}")
+"""Robot names, module ids and process idents (matched with ``fullmatch``)."""
+
+ROLES = ("world", "module", "reward")
+"""Process roles that declare a liveliness token."""
+
+_ROOT = "roombots"
+
+
+def check_id(what: str, value: object) -> str:
+    """Return ``value`` if it is a valid id, else raise ValueError naming ``what``."""
+    if not isinstance(value, str) or not ID_PATTERN.fullmatch(value):
+        raise ValueError(f"{what} must match {ID_PATTERN.pattern}, got {value!r}")
+    return value
+
+
+def _key(robot: str, *parts: str) -> str:
+    return "/".join((_ROOT, check_id("robot", robot), *parts))
+
+
+def _role(role: str) -> str:
+    if role not in ROLES:
+        raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+    return role
+
+
+def tick_key(robot: str) -> str:
+    """World -> everyone: start of each control tick."""
+    return _key(robot, "world", "tick")
+
+
+def setpoints_key(robot: str, module: str) -> str:
+    """Module -> world: the module's joint set-points."""
+    return _key(robot, "module", check_id("module", module), "setpoints")
+
+
+def clock_link_key(robot: str, sender: str, receiver: str) -> str:
+    """Module -> one physical neighbour: clock oscillator state."""
+    return _key(robot, "link", check_id("sender", sender), check_id("receiver", receiver), "clock")
+
+
+def clock_links_into(robot: str, receiver: str) -> str:
+    """Wildcard matching every clock link into ``receiver``."""
+    return _key(robot, "link", "*", check_id("receiver", receiver), "clock")
+
+
+def reward_key(robot: str) -> str:
+    """Reward broadcaster -> modules: the shared reward of each window."""
+    return _key(robot, "reward")
+
+
+def control_key(robot: str) -> str:
+    """Launcher/world -> all: control commands such as stop."""
+    return _key(robot, "control")
+
+
+def neighbours_key(robot: str, module: str) -> str:
+    """Queryable of the world answering which module sits on each connector of ``module``."""
+    return _key(robot, "world", "neighbours", check_id("module", module))
+
+
+def liveliness_key(robot: str, role: str, ident: str) -> str:
+    """Liveliness token of one process."""
+    return _key(robot, "alive", _role(role), check_id("ident", ident))
+
+
+def liveliness_prefix(robot: str, role: str) -> str:
+    """Wildcard matching the liveliness tokens of every process of ``role``."""
+    return _key(robot, "alive", _role(role), "*")
+
+
+def robot_wildcard(robot: str) -> str:
+    """Wildcard matching every key of ``robot``."""
+    return _key(robot, "**")
+
+
+@dataclass(frozen=True)
+class ParsedKey:
+    """The parts of a concrete key; fields that the kind does not have are None."""
+
+    robot: str
+    kind: str
+    sender: str | None = None
+    receiver: str | None = None
+    module: str | None = None
+    role: str | None = None
+    ident: str | None = None
+
+
+def parse_key(key: str) -> ParsedKey:
+    """Split a concrete (wildcard-free) key built by this module; ValueError otherwise."""
+    parts = key.split("/") if isinstance(key, str) else []
+    if len(parts) < 3 or parts[0] != _ROOT or not all(ID_PATTERN.fullmatch(p) for p in parts[1:]):
+        raise ValueError(f"not a roombots key: {key!r}")
+    robot, rest = parts[1], parts[2:]
+    match rest:
+        case ["world", "tick"]:
+            return ParsedKey(robot, "tick")
+        case ["module", module, "setpoints"]:
+            return ParsedKey(robot, "setpoints", module=module)
+        case ["link", sender, receiver, "clock"]:
+            return ParsedKey(robot, "clock", sender=sender, receiver=receiver)
+        case ["reward"]:
+            return ParsedKey(robot, "reward")
+        case ["control"]:
+            return ParsedKey(robot, "control")
+        case ["world", "neighbours", module]:
+            return ParsedKey(robot, "neighbours", module=module)
+        case ["alive", role, ident] if role in ROLES:
+            return ParsedKey(robot, "alive", role=role, ident=ident)
+    raise ValueError(f"not a roombots key: {key!r}")

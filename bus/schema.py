@@ -1,0 +1,262 @@
+"""Every message that crosses Zenoh, as frozen dataclasses with versioned msgpack encoding.
+
+A payload is a msgpack map ``{"v": SCHEMA_VERSION, "type": <tag>, <short field keys>...}``.
+Floats travel as float64 and round-trip bit-exactly. ``decode`` raises MessageError for any
+bad payload; constructors validate the same way, so an invalid message can never be sent.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import operator
+import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+
+from bus.keys import ID_PATTERN, parse_key
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 64 * 1024
+CONNECTOR_PATTERN = r"[ab]\.(end|left|right|front|back)"
+STOP = "stop"
+COMMANDS = (STOP,)
+
+
+class MessageError(ValueError):
+    """A payload or field value that is not a valid message."""
+
+
+def _show(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+class _Invalid(Exception):
+    """Raised by field checks; turned into MessageError naming type and field."""
+
+
+def _count(value: object) -> int:
+    """Tick and window indices: ints that fit msgpack's uint64."""
+    try:
+        if isinstance(value, bool):
+            raise TypeError
+        number = operator.index(value)
+    except TypeError:
+        raise _Invalid("an int") from None
+    if not 0 <= number < 2**64:
+        raise _Invalid("an int in [0, 2**64)")
+    return number
+
+
+def _finite(value: object) -> float:
+    if not isinstance(value, float) or not math.isfinite(value):
+        raise _Invalid("a finite float")
+    return float(value)
+
+
+def _time(value: object) -> float:
+    """Simulation times in s."""
+    seconds = _finite(value)
+    if seconds < 0:
+        raise _Invalid("a finite float >= 0")
+    return seconds
+
+
+def _floats(length: int) -> Callable[[object], tuple[float, ...]]:
+    def check(value: object) -> tuple[float, ...]:
+        try:
+            if isinstance(value, (str, bytes, dict)):
+                raise TypeError
+            items = tuple(_finite(item) for item in value)
+        except (TypeError, _Invalid):
+            items = ()
+        if len(items) != length:
+            raise _Invalid(f"a sequence of {length} finite floats")
+        return items
+
+    return check
+
+
+def _matching(pattern: str) -> Callable[[object], str]:
+    regex = re.compile(pattern)
+
+    def check(value: object) -> str:
+        if not isinstance(value, str) or not regex.fullmatch(value):
+            raise _Invalid(f"a string matching {pattern}")
+        return value
+
+    return check
+
+
+_module_id = _matching(ID_PATTERN.pattern)
+_connector = _matching(CONNECTOR_PATTERN)
+
+
+def _connectors(value: object) -> dict[str, str]:
+    if not isinstance(value, dict):
+        raise _Invalid("a map of connector -> module id")
+    try:
+        return dict(sorted((_connector(k), _module_id(v)) for k, v in value.items()))
+    except _Invalid:
+        raise _Invalid(f"a map of {CONNECTOR_PATTERN} -> module id") from None
+
+
+def _command(value: object) -> str:
+    if value not in COMMANDS:
+        raise _Invalid(f"one of {COMMANDS}")
+    return value
+
+
+def _field(wire: str, check: Callable[[object], Any]) -> Any:
+    """Declare a message field with its wire key and its check-and-normalise function."""
+    return dataclasses.field(metadata={"wire": wire, "check": check})
+
+
+M = TypeVar("M", bound="Message")
+
+
+@dataclass(frozen=True)
+class Message:
+    """Base of all messages: validation on construction, encode and decode."""
+
+    TYPE: ClassVar[str]
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            try:
+                object.__setattr__(self, f.name, f.metadata["check"](value))
+            except _Invalid as bad:
+                raise MessageError(
+                    f"{type(self).__name__}.{f.name} must be {bad}, got {_show(value)}"
+                ) from None
+
+    def encode(self) -> bytes:
+        """msgpack bytes of this message."""
+        body = {"v": SCHEMA_VERSION, "type": self.TYPE}
+        body.update((f.metadata["wire"], getattr(self, f.name)) for f in dataclasses.fields(self))
+        return msgpack.packb(body, use_bin_type=True, use_single_float=False)
+
+    @classmethod
+    def decode(cls: type[M], payload: bytes) -> M:
+        """Message from msgpack bytes; MessageError for anything but a valid ``cls``."""
+        name = cls.__name__
+        body = _unpack(name, payload)
+        if body.get("type") != cls.TYPE:
+            raise MessageError(f"{name}: type must be {cls.TYPE!r}, got {_show(body.get('type'))}")
+        wire = {f.metadata["wire"]: f.name for f in dataclasses.fields(cls)}
+        expected = set(wire) | {"v", "type"}
+        if body.keys() != expected:
+            missing = sorted(expected - body.keys())
+            extra = sorted(map(str, body.keys() - expected))
+            raise MessageError(f"{name}: missing fields {missing}, unexpected fields {extra}")
+        return cls(**{field: body[key] for key, field in wire.items()})
+
+
+def _unpack(name: str, payload: bytes) -> dict:
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise MessageError(f"{name}: payload must be bytes, got {type(payload).__name__}")
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise MessageError(f"{name}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+    try:
+        body = msgpack.unpackb(payload, raw=False, use_list=False, strict_map_key=True)
+    except (ValueError, TypeError) as bad:
+        raise MessageError(f"{name}: payload is not msgpack: {bad}") from None
+    if not isinstance(body, dict):
+        raise MessageError(f"{name}: payload must be a msgpack map, got {_show(body)}")
+    version = body.get("v")
+    if type(version) is not int or version != SCHEMA_VERSION:
+        raise MessageError(
+            f"{name}: schema version v must be {SCHEMA_VERSION}, got {_show(version)}"
+        )
+    return body
+
+
+@dataclass(frozen=True)
+class Tick(Message):
+    """World -> everyone: start of control tick ``tick`` at ``sim_time_s``.
+
+    ``com_xy`` is the robot's centre of mass in m, unwrapped (terrain-period shifts included).
+    """
+
+    TYPE: ClassVar[str] = "tick"
+    tick: int = _field("k", _count)
+    sim_time_s: float = _field("t", _time)
+    com_xy: tuple[float, float] = _field("c", _floats(2))
+
+
+@dataclass(frozen=True)
+class ClockState(Message):
+    """Module ``sender`` -> physical neighbour ``receiver``: clock oscillator state at ``tick``."""
+
+    TYPE: ClassVar[str] = "clock"
+    sender: str = _field("s", _module_id)
+    receiver: str = _field("r", _module_id)
+    tick: int = _field("k", _count)
+    x: float = _field("x", _finite)
+    y: float = _field("y", _finite)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.sender == self.receiver:
+            raise MessageError(
+                f"ClockState.receiver must differ from sender, got {self.receiver!r}"
+            )
+
+
+@dataclass(frozen=True)
+class SetPoints(Message):
+    """Module -> world: the three joint angle set-points in rad for ``tick``."""
+
+    TYPE: ClassVar[str] = "setpoints"
+    module: str = _field("m", _module_id)
+    tick: int = _field("k", _count)
+    angles_rad: tuple[float, float, float] = _field("a", _floats(3))
+
+
+@dataclass(frozen=True)
+class Reward(Message):
+    """Broadcaster -> modules: reward of window ``window`` (ended at sim time ``t_end_s``)."""
+
+    TYPE: ClassVar[str] = "reward"
+    window: int = _field("w", _count)
+    t_end_s: float = _field("t", _time)
+    reward_m_s: float = _field("r", _finite)
+
+
+@dataclass(frozen=True)
+class Neighbours(Message):
+    """World's reply to a neighbour query: connector (``a.end``, ``b.left``...) -> module id."""
+
+    TYPE: ClassVar[str] = "neighbours"
+    module: str = _field("m", _module_id)
+    connectors: dict[str, str] = _field("n", _connectors)
+
+
+@dataclass(frozen=True)
+class Control(Message):
+    """Launcher/world -> all: a command from COMMANDS."""
+
+    TYPE: ClassVar[str] = "control"
+    command: str = _field("c", _command)
+
+
+MESSAGE_TYPES: dict[str, type[Message]] = {
+    cls.TYPE: cls for cls in (Tick, ClockState, SetPoints, Reward, Neighbours, Control)
+}
+"""Message class per key kind (see ``bus.keys.parse_key``)."""
+
+
+def decode_any(key: str, payload: bytes) -> Message:
+    """Decode ``payload`` as the message type that travels on ``key``; MessageError otherwise."""
+    try:
+        kind = parse_key(key).kind
+    except ValueError as bad:
+        raise MessageError(str(bad)) from None
+    if kind not in MESSAGE_TYPES:
+        raise MessageError(f"no message type travels on {kind!r} key {key!r}")
+    return MESSAGE_TYPES[kind].decode(payload)

@@ -1,0 +1,111 @@
+"""Zenoh session configuration shared by every process: CLI flags, config, loopback helpers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import socket
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+logger = logging.getLogger(__name__)
+
+MODES = ("peer", "client")
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the Zenoh flags (--connect, --listen, --zenoh-config, --mode, --[no-]scouting)."""
+    group = parser.add_argument_group(
+        "zenoh",
+        "--mode and --[no-]scouting always override --zenoh-config; "
+        "--connect and --listen replace its endpoints when given.",
+    )
+    group.add_argument(
+        "--connect",
+        metavar="ENDPOINT",
+        action="append",
+        default=[],
+        help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        default=[],
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        metavar="FILE",
+        type=Path,
+        default=None,
+        help="Zenoh JSON5 configuration file to start from",
+    )
+    group.add_argument(
+        "--mode", choices=MODES, default="peer", help="Zenoh session mode (default: peer)"
+    )
+    group.add_argument(
+        "--scouting",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="discover peers by UDP multicast on the local network. Off by default so a "
+        "process talks only to the endpoints given and separate runs cannot discover each other",
+    )
+
+
+def zenoh_config(
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: Path | str | None = None,
+    mode: str = "peer",
+    multicast_scouting: bool = False,
+) -> zenoh.Config:
+    """Config from ``config_file`` (or Zenoh's defaults) with the given overrides applied.
+
+    Empty ``connect``/``listen`` keep the file's (or default) endpoints. Gossip scouting keeps
+    its default, so peers connected to a common peer still find each other.
+    """
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    try:
+        config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
+    except zenoh.ZError as bad:
+        raise ValueError(f"cannot load Zenoh config file {str(config_file)!r}: {bad}") from None
+    overrides = {"mode": mode, "scouting/multicast/enabled": bool(multicast_scouting)}
+    if connect:
+        overrides["connect/endpoints"] = list(connect)
+    if listen:
+        overrides["listen/endpoints"] = list(listen)
+    for key, value in overrides.items():
+        config.insert_json5(key, json.dumps(value))
+    return config
+
+
+def open_session(args: argparse.Namespace) -> zenoh.Session:
+    """Open a session from flags added by ``add_zenoh_arguments``."""
+    config = zenoh_config(args.connect, args.listen, args.zenoh_config, args.mode, args.scouting)
+    session = zenoh.open(config)
+    logger.info(
+        "zenoh session %s open: mode=%s connect=%s listen=%s scouting=%s",
+        session.zid(),
+        args.mode,
+        args.connect,
+        args.listen,
+        args.scouting,
+    )
+    return session
+
+
+def free_tcp_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def loopback_endpoint(port: int) -> str:
+    """Zenoh TCP endpoint on 127.0.0.1 at ``port``."""
+    return f"tcp/127.0.0.1:{port}"

@@ -1,0 +1,298 @@
+"""MCAP traces of bus traffic: recording, a per-key summary and the neighbour-only check.
+
+A trace holds one JSON message per received payload (topic = key) and, as metadata named
+``roombots``, the robot name, schema version and physical neighbour graph. Every record is
+flushed as it is written, so a run killed mid-way leaves a readable prefix.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import struct
+import sys
+import threading
+import typing
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.exceptions import EndOfFile, McapError
+from mcap.records import Channel, Header, Message, Metadata
+from mcap.stream_reader import StreamReader
+from mcap.writer import Writer
+
+from bus.keys import check_id, parse_key
+from bus.schema import MESSAGE_TYPES, SCHEMA_VERSION, MessageError, decode_any
+
+logger = logging.getLogger(__name__)
+
+METADATA_NAME = "roombots"
+
+_JSON_TYPES = {int: "integer", float: "number", str: "string", tuple: "array", dict: "object"}
+
+
+class TraceError(Exception):
+    """A trace file that cannot be read."""
+
+
+def _check_graph(neighbours: Mapping[str, Sequence[str]]) -> dict[str, list[str]]:
+    graph = {
+        check_id("module", module): sorted({check_id("neighbour", n) for n in linked})
+        for module, linked in neighbours.items()
+    }
+    for module, linked in graph.items():
+        if module in linked:
+            raise ValueError(f"neighbour graph lists {module!r} as its own neighbour")
+        for other in linked:
+            if module not in graph.get(other, ()):
+                raise ValueError(
+                    f"neighbour graph not symmetric: {module!r} lists {other!r}, not vice versa"
+                )
+    return graph
+
+
+def _json_schema(cls: type) -> bytes:
+    hints = typing.get_type_hints(cls)
+    properties = {
+        f.name: {"type": _JSON_TYPES[typing.get_origin(hints[f.name]) or hints[f.name]]}
+        for f in dataclasses.fields(cls)
+    }
+    properties["wire_bytes"] = {"type": "integer"}
+    return json.dumps({"title": cls.__name__, "type": "object", "properties": properties}).encode()
+
+
+class TraceWriter:
+    """Write received bus payloads to an MCAP file; ``record`` may be called from any thread."""
+
+    def __init__(self, path: str | Path, robot: str, neighbours: Mapping[str, Sequence[str]]):
+        graph = _check_graph(neighbours)
+        check_id("robot", robot)
+        self._file = open(path, "wb")
+        self._writer = Writer(self._file, use_chunking=False)
+        self._writer.start(profile="roombots", library="roombots bus.trace")
+        self._writer.add_metadata(
+            METADATA_NAME,
+            {
+                "robot": robot,
+                "schema_version": str(SCHEMA_VERSION),
+                "neighbours": json.dumps(graph),
+            },
+        )
+        self._file.flush()
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def __enter__(self) -> TraceWriter:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def _channel(self, key: str) -> int:
+        """Channel of ``key``, with the JSON schema of the message type that travels on it."""
+        if key not in self._channels:
+            try:
+                cls = MESSAGE_TYPES.get(parse_key(key).kind)
+            except ValueError:
+                cls = None
+            if cls is not None and cls.TYPE not in self._schemas:
+                self._schemas[cls.TYPE] = self._writer.register_schema(
+                    cls.__name__, "jsonschema", _json_schema(cls)
+                )
+            schema_id = 0 if cls is None else self._schemas[cls.TYPE]
+            self._channels[key] = self._writer.register_channel(key, "json", schema_id)
+        return self._channels[key]
+
+    def record(self, key: str, log_time_ns: int, payload: bytes) -> None:
+        """Record ``payload`` received on ``key`` at ``log_time_ns`` (ns since the Unix epoch)."""
+        try:
+            data = {**dataclasses.asdict(decode_any(key, payload)), "wire_bytes": len(payload)}
+        except MessageError as bad:
+            data = {"undecodable": True, "wire_bytes": len(payload), "error": str(bad)}
+        encoded = json.dumps(data).encode()
+        with self._lock:
+            if self._closed:
+                logger.debug("trace closed, dropped a message on %s", key)
+                return
+            self._writer.add_message(self._channel(key), log_time_ns, encoded, log_time_ns)
+            self._file.flush()
+
+    def close(self) -> None:
+        """Write the MCAP summary and close the file; later records are dropped."""
+        with self._lock:
+            if not self._closed:
+                self._closed = True
+                self._writer.finish()
+                self._file.close()
+
+
+def _scan(
+    path: str | Path, on_message: Callable[[str, int, dict], None]
+) -> dict[str, list[str]] | None:
+    """Call ``on_message(key, log_time_ns, data)`` per message in file order; return the graph.
+
+    The neighbour graph is None if the trace has no ``roombots`` metadata. A file that ends
+    mid-record (a killed run) is read up to that record.
+    """
+    topics: dict[int, str] = {}
+    metadata: dict[str, str] | None = None
+    started = False
+    try:
+        with open(path, "rb") as stream:
+            try:
+                for record in StreamReader(stream).records:
+                    started = started or isinstance(record, Header)
+                    if isinstance(record, Channel):
+                        topics[record.id] = record.topic
+                    elif isinstance(record, Metadata) and record.name == METADATA_NAME:
+                        metadata = record.metadata
+                    elif isinstance(record, Message):
+                        on_message(
+                            topics[record.channel_id], record.log_time, json.loads(record.data)
+                        )
+            except EndOfFile:
+                if not started:
+                    raise
+                logger.warning(
+                    "trace %s ends mid-record (run killed?); read what precedes it", path
+                )
+        return None if metadata is None else _check_graph(json.loads(metadata["neighbours"]))
+    except (OSError, McapError, struct.error, KeyError, ValueError) as bad:
+        raise TraceError(f"cannot read trace {path}: {type(bad).__name__}: {bad}") from None
+
+
+@dataclass(frozen=True)
+class KeyStats:
+    """Traffic on one key: ``rate_hz`` over the whole trace's log-time span, wire bytes."""
+
+    key: str
+    count: int
+    rate_hz: float
+    total_bytes: int
+
+    @property
+    def mean_bytes(self) -> float:
+        """Mean wire bytes per message."""
+        return self.total_bytes / self.count if self.count else 0.0
+
+
+def summarize(path: str | Path) -> list[KeyStats]:
+    """Per-key statistics, sorted by key; rates are 0 when the trace spans no time."""
+    counts: Counter[str] = Counter()
+    sizes: Counter[str] = Counter()
+    first_ns = last_ns = None
+
+    def tally(key: str, log_time_ns: int, data: dict) -> None:
+        nonlocal first_ns, last_ns
+        counts[key] += 1
+        sizes[key] += data["wire_bytes"]
+        first_ns = log_time_ns if first_ns is None else min(first_ns, log_time_ns)
+        last_ns = log_time_ns if last_ns is None else max(last_ns, log_time_ns)
+
+    _scan(path, tally)
+    span_s = (last_ns - first_ns) / 1e9 if counts else 0.0
+    return [
+        KeyStats(key, counts[key], counts[key] / span_s if span_s else 0.0, sizes[key])
+        for key in sorted(counts)
+    ]
+
+
+def format_summary(stats: Sequence[KeyStats]) -> str:
+    """Aligned text table of ``stats`` with a total row."""
+    total = KeyStats(
+        "total",
+        sum(s.count for s in stats),
+        sum(s.rate_hz for s in stats),
+        sum(s.total_bytes for s in stats),
+    )
+    header = ("key", "messages", "rate_hz", "total_B", "mean_B")
+    rows = [
+        (s.key, str(s.count), f"{s.rate_hz:.2f}", str(s.total_bytes), f"{s.mean_bytes:.1f}")
+        for s in (*stats, total)
+    ]
+    width = [max(len(row[i]) for row in (header, *rows)) for i in range(len(header))]
+
+    def line(row: Sequence[str]) -> str:
+        return "  ".join(
+            [row[0].ljust(width[0])] + [c.rjust(w) for c, w in zip(row[1:], width[1:], strict=True)]
+        )
+
+    rule = "-" * len(line(header))
+    return "\n".join([line(header), rule, *map(line, rows[:-1]), rule, line(rows[-1])])
+
+
+def check(path: str | Path) -> list[str]:
+    """Problems with the neighbour-only rule in the trace (empty list: the trace passes).
+
+    Every clock message must travel between physical neighbours with a key that names the
+    payload's sender and receiver, and every neighbour link must carry at least one message.
+    Undecodable payloads on any key are problems too.
+    """
+    links: Counter[tuple[str, str]] = Counter()
+    mismatched: Counter[tuple[str, str, str]] = Counter()
+    undecodable: Counter[str] = Counter()
+    first_error: dict[str, str] = {}
+
+    def visit(key: str, log_time_ns: int, data: dict) -> None:
+        if data.get("undecodable"):
+            undecodable[key] += 1
+            first_error.setdefault(key, data.get("error", "?"))
+            return
+        parsed = parse_key(key)
+        if parsed.kind == "clock":
+            links[parsed.sender, parsed.receiver] += 1
+            if (data["sender"], data["receiver"]) != (parsed.sender, parsed.receiver):
+                mismatched[key, data["sender"], data["receiver"]] += 1
+
+    graph = _scan(path, visit)
+    if graph is None:
+        return [f"trace has no {METADATA_NAME!r} metadata with the neighbour graph"]
+    problems = [
+        f"{count} undecodable messages on {key} (first: {first_error[key]})"
+        for key, count in sorted(undecodable.items())
+    ]
+    problems += [
+        f"clock message from {sender} to {receiver}, which are not neighbours ({count} messages)"
+        for (sender, receiver), count in sorted(links.items())
+        if receiver not in graph.get(sender, ())
+    ]
+    problems += [
+        f"clock key {key} carries a payload from {sender} to {receiver} ({count} messages)"
+        for (key, sender, receiver), count in sorted(mismatched.items())
+    ]
+    problems += [
+        f"no clock message from {module} to its neighbour {other}"
+        for module, linked in sorted(graph.items())
+        for other in linked
+        if (module, other) not in links
+    ]
+    return problems
+
+
+def summary_main(path: str | Path) -> int:
+    """Print the summary table of a trace; exit code 0, or 2 if the file is unreadable."""
+    try:
+        stats = summarize(path)
+    except TraceError as bad:
+        print(bad, file=sys.stderr)
+        return 2
+    print(format_summary(stats))
+    return 0
+
+
+def check_main(path: str | Path) -> int:
+    """Print the check result of a trace; exit code 0 (pass), 1 (problems) or 2 (unreadable)."""
+    try:
+        problems = check(path)
+    except TraceError as bad:
+        print(bad, file=sys.stderr)
+        return 2
+    for problem in problems:
+        print(problem)
+    print(f"{path}: {len(problems)} problem(s)" if problems else f"{path}: ok")
+    return 1 if problems else 0

@@ -1,0 +1,162 @@
+"""Session flags and config; two real sessions on loopback exchange messages and liveliness."""
+
+import argparse
+import json
+import queue
+import time
+
+import pytest
+import zenoh
+
+from bus import keys
+from bus.schema import Neighbours, Tick
+from bus.session import (
+    add_zenoh_arguments,
+    free_tcp_port,
+    loopback_endpoint,
+    open_session,
+    zenoh_config,
+)
+
+TIMEOUT_S = 5.0
+
+
+def eventually(attempt, what):
+    """Retry ``attempt()`` until it returns non-None: declarations take a moment to propagate."""
+    deadline = time.monotonic() + TIMEOUT_S
+    while time.monotonic() < deadline:
+        result = attempt()
+        if result is not None:
+            return result
+        time.sleep(0.02)
+    pytest.fail(f"{what} within {TIMEOUT_S} s")
+
+
+def parse(*argv):
+    parser = argparse.ArgumentParser()
+    add_zenoh_arguments(parser)
+    return parser.parse_args(argv)
+
+
+def test_flag_defaults_are_peer_without_multicast():
+    args = parse()
+    assert (args.connect, args.listen, args.zenoh_config, args.mode, args.scouting) == (
+        [],
+        [],
+        None,
+        "peer",
+        False,
+    )
+
+
+def test_flags_repeat_and_toggle():
+    args = parse(
+        "--connect",
+        "tcp/127.0.0.1:1",
+        "--connect",
+        "tcp/127.0.0.1:2",
+        "--mode",
+        "client",
+        "--scouting",
+    )
+    assert args.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
+    assert (args.mode, args.scouting) == ("client", True)
+    assert parse("--no-scouting").scouting is False
+
+
+def get(config, key):
+    return json.loads(config.get_json(key))
+
+
+def test_zenoh_config_applies_overrides():
+    config = zenoh_config(["tcp/127.0.0.1:1"], ["tcp/127.0.0.1:2"], None, "client", False)
+    assert get(config, "mode") == "client"
+    assert get(config, "connect/endpoints") == ["tcp/127.0.0.1:1"]
+    assert get(config, "listen/endpoints") == ["tcp/127.0.0.1:2"]
+    assert get(config, "scouting/multicast/enabled") is False
+
+
+def test_flags_override_the_config_file_and_empty_lists_keep_it(tmp_path):
+    path = tmp_path / "zenoh.json5"
+    path.write_text("{ mode: 'client', connect: { endpoints: ['tcp/127.0.0.1:9'] } }")
+    config = zenoh_config([], [], path, "peer", True)
+    assert get(config, "mode") == "peer"
+    assert get(config, "connect/endpoints") == ["tcp/127.0.0.1:9"]
+    assert get(config, "scouting/multicast/enabled") is True
+
+
+def test_bad_config_file_and_mode_raise_value_error(tmp_path):
+    with pytest.raises(ValueError, match=r"missing\.json5"):
+        zenoh_config(config_file=tmp_path / "missing.json5")
+    with pytest.raises(ValueError, match="'router'"):
+        zenoh_config(mode="router")
+
+
+def test_free_tcp_port_and_loopback_endpoint():
+    port = free_tcp_port()
+    assert 0 < port < 65536
+    assert loopback_endpoint(port) == f"tcp/127.0.0.1:{port}"
+
+
+@pytest.fixture
+def peers():
+    """Two peer sessions on loopback: the first listens on a free port, the second connects."""
+    endpoint = loopback_endpoint(free_tcp_port())
+    listener = open_session(parse("--listen", endpoint))
+    try:
+        connector = open_session(parse("--connect", endpoint))
+        try:
+            yield listener, connector
+        finally:
+            connector.close()
+    finally:
+        listener.close()
+
+
+def test_published_tick_arrives_decoded(peers):
+    listener, connector = peers
+    received = queue.Queue()
+    key = keys.tick_key("r1")
+    subscriber = listener.declare_subscriber(
+        key, lambda s: received.put((str(s.key_expr), s.payload.to_bytes()))
+    )
+    tick = Tick(3, 0.15, (0.25, -0.5))
+    publisher = connector.declare_publisher(key)
+
+    def attempt():
+        publisher.put(tick.encode())
+        return None if received.empty() else received.get()
+
+    got_key, payload = eventually(attempt, "no tick arrived")
+    subscriber.undeclare()
+    assert got_key == key
+    assert Tick.decode(payload) == tick
+
+
+def test_liveliness_token_disappearance_is_observed(peers):
+    listener, connector = peers
+    events = queue.Queue()
+    subscriber = listener.liveliness().declare_subscriber(
+        keys.liveliness_prefix("r1", "module"), lambda s: events.put((str(s.key_expr), s.kind))
+    )
+    key = keys.liveliness_key("r1", "module", "leg_fl")
+    token = connector.liveliness().declare_token(key)
+    assert events.get(timeout=TIMEOUT_S) == (key, zenoh.SampleKind.PUT)
+    token.undeclare()
+    assert events.get(timeout=TIMEOUT_S) == (key, zenoh.SampleKind.DELETE)
+    subscriber.undeclare()
+
+
+def test_neighbour_query_gets_the_world_reply(peers):
+    world, module = peers
+    key = keys.neighbours_key("r1", "leg_fl")
+    answer = Neighbours("leg_fl", {"a.end": "hip_l"})
+    queryable = world.declare_queryable(key, lambda query: query.reply(key, answer.encode()))
+
+    def attempt():
+        replies = [reply.ok for reply in module.get(key, timeout=1.0) if reply.ok is not None]
+        return replies[0] if replies else None
+
+    sample = eventually(attempt, "no reply to the neighbour query")
+    queryable.undeclare()
+    assert Neighbours.decode(sample.payload.to_bytes()) == answer

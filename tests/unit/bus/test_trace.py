@@ -1,0 +1,200 @@
+"""Traces record bus traffic, summarise it, and check the neighbour-only rule."""
+
+import json
+import shutil
+import threading
+
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from bus import keys
+from bus.schema import ClockState, SetPoints, Tick
+from bus.trace import (
+    METADATA_NAME,
+    TraceError,
+    TraceWriter,
+    check,
+    check_main,
+    format_summary,
+    summarize,
+    summary_main,
+)
+
+ROBOT = "r1"
+CHAIN = {"a": ["b"], "b": ["c", "a"], "c": ["b"]}
+LINKS = [("a", "b"), ("b", "a"), ("b", "c"), ("c", "b")]
+S = 1_000_000_000
+
+
+def record_clock(trace, sender, receiver, tick, key_sender=None):
+    key = keys.clock_link_key(ROBOT, key_sender or sender, receiver)
+    trace.record(key, tick * S, ClockState(sender, receiver, tick, 0.5, -0.5).encode())
+
+
+def write(path, links=LINKS, ticks=2, graph=CHAIN):
+    with TraceWriter(path, ROBOT, graph) as trace:
+        for tick in range(ticks):
+            trace.record(
+                keys.tick_key(ROBOT), tick * S, Tick(tick, tick * 0.05, (0.0, 0.0)).encode()
+            )
+            for sender, receiver in links:
+                record_clock(trace, sender, receiver, tick)
+        return trace
+
+
+def test_trace_is_valid_mcap_with_graph_metadata_and_json_messages(tmp_path):
+    path = tmp_path / "run.mcap"
+    write(path, ticks=1)
+    with open(path, "rb") as stream:
+        reader = make_reader(stream)
+        (metadata,) = list(reader.iter_metadata())
+        messages = [(c.topic, json.loads(m.data)) for _, c, m in reader.iter_messages()]
+    assert metadata.name == METADATA_NAME
+    assert metadata.metadata["robot"] == ROBOT
+    assert metadata.metadata["schema_version"] == "1"
+    assert json.loads(metadata.metadata["neighbours"]) == {"a": ["b"], "b": ["a", "c"], "c": ["b"]}
+    payload = Tick(0, 0.0, (0.0, 0.0)).encode()
+    assert messages[0] == (
+        keys.tick_key(ROBOT),
+        {"tick": 0, "sim_time_s": 0.0, "com_xy": [0.0, 0.0], "wire_bytes": len(payload)},
+    )
+    assert [topic for topic, _ in messages[1:]] == [
+        keys.clock_link_key(ROBOT, s, r) for s, r in LINKS
+    ]
+
+
+def test_valid_neighbour_exchange_passes(tmp_path, capsys):
+    path = tmp_path / "run.mcap"
+    write(path)
+    assert check(path) == []
+    assert check_main(path) == 0
+    assert "ok" in capsys.readouterr().out
+
+
+def test_clock_message_between_non_neighbours_is_reported(tmp_path, capsys):
+    path = tmp_path / "run.mcap"
+    write(path, links=[*LINKS, ("a", "c")], ticks=3)
+    assert check(path) == ["clock message from a to c, which are not neighbours (3 messages)"]
+    assert check_main(path) == 1
+    assert "a to c" in capsys.readouterr().out
+
+
+def test_missing_exchange_is_reported(tmp_path):
+    path = tmp_path / "run.mcap"
+    write(path, links=[("a", "b"), ("b", "a"), ("b", "c")])
+    assert check(path) == ["no clock message from c to its neighbour b"]
+
+
+def test_key_payload_mismatch_and_undecodable_payloads_are_reported(tmp_path):
+    path = tmp_path / "run.mcap"
+    with TraceWriter(path, ROBOT, CHAIN) as trace:
+        for sender, receiver in LINKS:
+            record_clock(trace, sender, receiver, 0)
+        record_clock(trace, "c", "b", 1, key_sender="a")
+        trace.record(keys.setpoints_key(ROBOT, "a"), 2 * S, b"\xc1")
+    problems = check(path)
+    assert len(problems) == 2
+    assert problems[0].startswith("1 undecodable messages on roombots/r1/module/a/setpoints")
+    assert (
+        problems[1]
+        == "clock key roombots/r1/link/a/b/clock carries a payload from c to b (1 messages)"
+    )
+
+
+def test_summary_counts_rates_and_bytes(tmp_path, capsys):
+    path = tmp_path / "run.mcap"
+    write(path, ticks=3)  # log times 0, 1, 2 s: a 2 s span
+    stats = {s.key: s for s in summarize(path)}
+    tick = stats[keys.tick_key(ROBOT)]
+    size = len(Tick(0, 0.0, (0.0, 0.0)).encode())
+    assert (tick.count, tick.rate_hz, tick.total_bytes, tick.mean_bytes) == (3, 1.5, 3 * size, size)
+    assert len(stats) == 5
+    table = format_summary(list(stats.values()))
+    lines = table.splitlines()
+    assert len({len(line) for line in lines}) == 1  # aligned
+    assert lines[-1].split()[:3] == ["total", "15", "7.50"]
+    assert summary_main(path) == 0
+    assert capsys.readouterr().out.strip() == table
+
+
+def test_undecodable_payload_is_recorded_with_its_size(tmp_path):
+    path = tmp_path / "run.mcap"
+    with TraceWriter(path, ROBOT, CHAIN) as trace:
+        trace.record("not/a/roombots/key", 0, b"abc")
+    with open(path, "rb") as stream:
+        ((_, channel, message),) = list(make_reader(stream).iter_messages())
+    data = json.loads(message.data)
+    assert channel.topic == "not/a/roombots/key"
+    assert (data["undecodable"], data["wire_bytes"]) == (True, 3)
+
+
+def test_unclosed_and_truncated_traces_are_readable(tmp_path):
+    path = tmp_path / "run.mcap"
+    trace = TraceWriter(path, ROBOT, CHAIN)
+    try:
+        for tick in range(4):
+            trace.record(
+                keys.setpoints_key(ROBOT, "a"), tick * S, SetPoints("a", tick, (0.0,) * 3).encode()
+            )
+        assert summarize(path)[0].count == 4  # as a killed run leaves it
+        cut = tmp_path / "cut.mcap"
+        shutil.copy(path, cut)
+        with open(cut, "r+b") as stream:
+            stream.truncate(cut.stat().st_size - 3)
+        assert summarize(cut)[0].count == 3
+    finally:
+        trace.close()
+    assert summarize(path)[0].count == 4
+    trace.record(keys.tick_key(ROBOT), 0, b"")  # after close: dropped, not an error
+
+
+def test_record_is_thread_safe(tmp_path):
+    path = tmp_path / "run.mcap"
+    with TraceWriter(path, ROBOT, CHAIN) as trace:
+
+        def burst(module):
+            for tick in range(200):
+                trace.record(
+                    keys.setpoints_key(ROBOT, module),
+                    tick,
+                    SetPoints(module, tick, (0.0,) * 3).encode(),
+                )
+
+        threads = [threading.Thread(target=burst, args=(m,)) for m in CHAIN]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+    assert [s.count for s in summarize(path)] == [200, 200, 200]
+
+
+def test_trace_without_graph_metadata_fails_the_check(tmp_path):
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        writer.finish()
+    assert check(path) == ["trace has no 'roombots' metadata with the neighbour graph"]
+
+
+@pytest.mark.parametrize("content", [None, b"", b"MCAP", b"not an mcap file at all"])
+def test_unreadable_files_exit_2_with_a_message(tmp_path, capsys, content):
+    path = tmp_path / "bad.mcap"
+    if content is not None:
+        path.write_bytes(content)
+    with pytest.raises(TraceError, match="cannot read trace"):
+        summarize(path)
+    assert summary_main(path) == 2
+    assert check_main(path) == 2
+    assert "cannot read trace" in capsys.readouterr().err
+
+
+def test_writer_rejects_bad_graphs_and_robot_names(tmp_path):
+    with pytest.raises(ValueError, match="not symmetric"):
+        TraceWriter(tmp_path / "x.mcap", ROBOT, {"a": ["b"], "b": []})
+    with pytest.raises(ValueError, match="'a' as its own neighbour"):
+        TraceWriter(tmp_path / "x.mcap", ROBOT, {"a": ["a"]})
+    with pytest.raises(ValueError, match="'bad/robot'"):
+        TraceWriter(tmp_path / "x.mcap", "bad/robot", CHAIN)
+    assert not (tmp_path / "x.mcap").exists()
