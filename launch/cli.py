@@ -1,0 +1,213 @@
+"""The `roombots` command line (also `python -m launch`)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import time
+from pathlib import Path
+
+from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, RunConfig, default_perturbation_c
+from launch.recorder import RunRecorder
+from module_agent.cpg import CpgConfig
+from module_agent.learners import SpsaConfig
+from reward_broadcaster.core import RewardConfig
+from world_sim.model_builder import PhysicsConfig
+from world_sim.morphology import Morphology, MorphologyError, load_morphology
+from world_sim.terrain import Terrain
+from world_sim.world import WorldConfig
+
+log = logging.getLogger(__name__)
+
+RUN_EPILOG = """\
+output files in DIR:
+  config.json    every resolved setting, the seed, package versions
+  rewards.csv    window,t_end_s,reward_m_s,kind (kind: plus, minus, random, frozen)
+  theta.csv      scaled parameters of every module after every iteration
+  events.jsonl   failures and other events with their sim time
+  summary.json   online_velocity_cm_s (mean of the last 100 iterations), best_velocity_cm_s,
+                 duration_s, iterations, realtime_factor, ...
+
+examples:
+  roombots run                                     # Type 1 learns to walk for 2000 s (SPSA)
+  roombots run --robot type2 --duration 4000
+  roombots run --learner random --seed 3 --out runs/random3
+  roombots run --fail spine@2000 --duration 4000 --freeze-on-fail
+"""
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def _non_negative_float(text: str) -> float:
+    value = float(text)
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of `roombots run` (shared with the experiment commands)."""
+    parser.add_argument("--robot", default="type1", help="type1, type2 or a morphology JSON file (default: type1)")
+    parser.add_argument("--learner", default="spsa", choices=LEARNERS, help="learning strategy (default: spsa)")
+    parser.add_argument("--duration", type=_positive_float, default=2000.0, metavar="SECONDS",
+                        help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 500 iterations)")
+    parser.add_argument("--terrain", type=_non_negative_float, default=0.0, metavar="A",
+                        help="terrain amplitude a in metres of height a·cos(2.5y)·sin(2.5x); 0 is flat (default: 0)")
+    parser.add_argument("--fail", action="append", default=[], metavar="MODULE@SECONDS",
+                        help="lock MODULE's joints at their initial angles from SECONDS on (repeatable)")
+    parser.add_argument("--freeze-on-fail", action="store_true",
+                        help="freeze every learner at its current estimate from the first window after a failure")
+    parser.add_argument("--seed", type=_non_negative_int, default=0, help="root random seed (default: 0)")
+    parser.add_argument("--engine", default="inproc", choices=ENGINES,
+                        help="inproc: one process; zenoh: one process per module over Zenoh (default: inproc)")
+    learning = parser.add_argument_group("learning (paper Table 1)")
+    learning.add_argument("--spsa-a", type=_positive_float, default=SpsaConfig.gain_a,
+                          help="SPSA gain a for a reward in m/s (default: %(default)s, the paper's 0.00015 for mm/s)")
+    learning.add_argument("--spsa-c", type=_positive_float, default=None,
+                          help="SPSA perturbation c, scaled units (default: 0.025 up to 5 modules, else 0.05)")
+    learning.add_argument("--spsa-epsilon", type=_positive_float, default=SpsaConfig.max_step,
+                          help="largest parameter step per iteration, scaled units (default: %(default)s)")
+    learning.add_argument("--window", type=_positive_float, default=RewardConfig.window_s, metavar="SECONDS",
+                          help="reward window T; an iteration is two windows (default: %(default)s)")
+    learning.add_argument("--settle", type=_non_negative_float, default=RewardConfig.settle_s, metavar="SECONDS",
+                          help="unmeasured time at the start of each window (default: %(default)s)")
+    sim = parser.add_argument_group("simulation")
+    sim.add_argument("--control-period", type=_positive_float, default=WorldConfig.control_period_s, metavar="SECONDS",
+                     help="time between set-point updates (default: %(default)s)")
+    sim.add_argument("--physics-step", type=_positive_float, default=PhysicsConfig.timestep_s, metavar="SECONDS",
+                     help="MuJoCo time step (default: %(default)s)")
+
+
+def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
+    """Resolve and validate the options; ValueError/MorphologyError name the bad value."""
+    morphology = load_morphology(args.robot)
+    failures = tuple(Failure.parse(text) for text in args.fail)
+    for failure in failures:
+        if failure.module not in morphology.module_ids:
+            raise ValueError(
+                f"--fail names module {failure.module!r}, which {args.robot} does not have "
+                f"(modules: {', '.join(morphology.module_ids)})"
+            )
+    c = args.spsa_c if args.spsa_c is not None else default_perturbation_c(len(morphology.modules))
+    physics = PhysicsConfig(timestep_s=args.physics_step)
+    config = RunConfig(
+        robot=args.robot,
+        learner=args.learner,
+        duration_s=args.duration,
+        seed=args.seed,
+        engine=args.engine,
+        failures=failures,
+        freeze_on_fail=args.freeze_on_fail,
+        cpg=CpgConfig(),
+        spsa=SpsaConfig(gain_a=args.spsa_a, perturbation_c=c, max_step=args.spsa_epsilon),
+        world=WorldConfig(control_period_s=args.control_period, physics=physics, terrain=Terrain(amplitude_m=args.terrain)),
+        reward=RewardConfig(window_s=args.window, settle_s=args.settle),
+    )
+    return config, morphology
+
+
+class ProgressBar:
+    """tqdm bar over simulated seconds with the learner's figures."""
+
+    def __init__(self, total_s: float, enabled: bool):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=round(total_s), unit="s", desc="sim", disable=not enabled, dynamic_ncols=True,
+                        bar_format="{desc} {n_fmt}/{total_fmt} s |{bar}| {elapsed}<{remaining} {postfix}")
+        self.best = float("-inf")
+
+    def __call__(self, recorder: RunRecorder) -> None:
+        latest = recorder.rewards[-1]
+        self.best = max(self.best, latest)
+        self.bar.set_postfix_str(
+            f"it {recorder.iterations} latest {latest * 100:5.1f} cm/s best {self.best * 100:5.1f} cm/s "
+            f"RTF {recorder.realtime_factor:5.1f}x", refresh=False)
+        self.bar.update(round(recorder.sim_time_s) - self.bar.n)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def default_out_dir(config: RunConfig) -> Path:
+    robot = Path(config.robot).stem
+    return Path("runs") / f"{robot}-{config.learner}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool) -> dict:
+    """Run one experiment into out_dir and return its summary (also on Ctrl-C)."""
+    recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.name},
+                           WINDOWS_PER_ITERATION, config.reward.window_s)
+    progress = ProgressBar(config.n_windows * config.reward.window_s, show_progress)
+    status = "completed"
+    try:
+        if config.engine == "inproc":
+            from launch.inproc import run_inproc
+
+            run_inproc(config, morphology, recorder, progress)
+        else:
+            from launch.distributed import run_distributed
+
+            run_distributed(config, morphology, recorder, progress)
+    except KeyboardInterrupt:
+        status = "interrupted"
+        raise
+    finally:
+        progress.close()
+        summary = recorder.close(status=status, engine=config.engine)
+    return summary
+
+
+def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    try:
+        config, morphology = config_from_args(args)
+    except (ValueError, MorphologyError) as err:
+        parser.error(str(err))
+    out_dir = Path(args.out) if args.out else default_out_dir(config)
+    try:
+        summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
+        return 130
+    print(
+        f"{out_dir}: online velocity {summary['online_velocity_cm_s']:.1f} cm/s, best {summary['best_velocity_cm_s']:.1f} cm/s, "
+        f"{summary['iterations']} iterations, {summary['realtime_factor']:.1f}x real time"
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="roombots",
+        description="Distributed online CPG gait learning for Roombots modular robots "
+                    "(Christensen, Sproewitz, Ijspeert, SAB 2010).",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    run = commands.add_parser("run", help="let a robot learn to walk", description="Let a robot learn to walk and record the run.",
+                              epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_run_arguments(run)
+    run.add_argument("--out", metavar="DIR", help="output directory (default: runs/ROBOT-LEARNER-sSEED-TIME)")
+    run.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    run.set_defaults(handler=cmd_run, parser=run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(levelname)s launcher %(name)s: %(message)s")
+    return args.handler(args, args.parser)

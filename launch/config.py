@@ -1,0 +1,110 @@
+"""A run's resolved settings: everything needed to reproduce it, with units in the names."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+
+from module_agent.cpg import CpgConfig
+from module_agent.learners import SpsaConfig
+from module_agent.settings import ControllerSettings
+from reward_broadcaster.core import RewardConfig, ticks_in
+from world_sim.world import WorldConfig
+
+LEARNERS = ("spsa", "random", "frozen")
+ENGINES = ("inproc", "zenoh")
+WINDOWS_PER_ITERATION = 2
+"""One SPSA iteration is a θ + cΔ window and a θ − cΔ window; random search and frozen
+runs are counted in the same iterations so the time axes agree."""
+
+
+@dataclass(frozen=True)
+class Failure:
+    """Module ``module`` fails (joints locked at their initial angles) at ``time_s``."""
+
+    module: str
+    time_s: float
+
+    @classmethod
+    def parse(cls, text: str) -> Failure:
+        match = re.fullmatch(r"([A-Za-z0-9_-]+)@([0-9.eE+-]+)", text)
+        if not match:
+            raise ValueError(f"--fail must look like MODULE@SECONDS, got {text!r}")
+        time_s = float(match.group(2))
+        if not (math.isfinite(time_s) and time_s >= 0):
+            raise ValueError(f"--fail time must be >= 0 seconds, got {match.group(2)}")
+        return cls(match.group(1), time_s)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    robot: str = "type1"
+    learner: str = "spsa"
+    duration_s: float = 2000.0
+    seed: int = 0
+    engine: str = "inproc"
+    failures: tuple[Failure, ...] = ()
+    freeze_on_fail: bool = False
+    cpg: CpgConfig = field(default_factory=CpgConfig)
+    spsa: SpsaConfig = field(default_factory=SpsaConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+
+    def __post_init__(self) -> None:
+        if self.learner not in LEARNERS:
+            raise ValueError(f"learner must be one of {', '.join(LEARNERS)}, got {self.learner!r}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
+        if not (isinstance(self.seed, int) and self.seed >= 0):
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed}")
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
+        ticks_in(self.reward.window_s, self.control_period_s, "window_s")
+        if self.n_windows < 1:
+            raise ValueError(f"duration_s must hold at least one {self.reward.window_s} s window, got {self.duration_s}")
+
+    @property
+    def control_period_s(self) -> float:
+        return self.world.control_period_s
+
+    @property
+    def ticks_per_window(self) -> int:
+        return ticks_in(self.reward.window_s, self.control_period_s, "window_s")
+
+    @property
+    def n_windows(self) -> int:
+        """Whole reward windows in the run (the duration is rounded down to a window)."""
+        return int(math.floor(self.duration_s / self.reward.window_s + 1e-9))
+
+    @property
+    def n_ticks(self) -> int:
+        return self.n_windows * self.ticks_per_window
+
+    def failure_tick(self, failure: Failure) -> int:
+        return math.ceil(failure.time_s / self.control_period_s - 1e-9)
+
+    @property
+    def freeze_at_window(self) -> int | None:
+        """First window run frozen when --freeze-on-fail: the one starting at or after the first failure."""
+        if not (self.freeze_on_fail and self.failures):
+            return None
+        first = min(f.time_s for f in self.failures)
+        return math.ceil(first / self.reward.window_s - 1e-9)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def controller_settings(self) -> ControllerSettings:
+        return ControllerSettings(
+            learner=self.learner, seed=self.seed, ticks_per_window=self.ticks_per_window,
+            control_period_s=self.control_period_s, cpg=self.cpg, spsa=self.spsa,
+            freeze_at_window=self.freeze_at_window,
+        )
+
+
+def default_perturbation_c(n_modules: int) -> float:
+    """The paper's c: 0.025 suits Type 1 (5 modules); Type 2 (6 modules) needs 0.05."""
+    return 0.025 if n_modules <= 5 else 0.05
+

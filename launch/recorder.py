@@ -1,0 +1,120 @@
+"""A run directory: config.json, rewards.csv, theta.csv, events.jsonl, summary.json.
+
+Rows are written and flushed as they happen, so a crash or Ctrl-C leaves every file
+complete and valid for what ran; summary.json is written at the end in any case.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import platform
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from module_agent.cpg import N_MOTORS
+
+REWARD_COLUMNS = ("window", "t_end_s", "reward_m_s", "kind")
+THETA_COLUMNS = ("iteration", "t_s", "module") + tuple(
+    f"{name}_m{m + 1}" for m in range(N_MOTORS) for name in ("amplitude", "phase", "offset")
+)
+ONLINE_ITERATIONS = 100
+"""summary.json's online velocity is the mean reward over this many final iterations."""
+
+
+def package_versions() -> dict[str, str]:
+    versions = {"python": platform.python_version()}
+    for dist in ("roombots-gait", "mujoco", "eclipse-zenoh", "numpy", "msgpack"):
+        try:
+            versions[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            versions[dist] = "not installed"
+    return versions
+
+
+def write_json_atomic(path: Path, data: object) -> None:
+    """Write JSON to a temporary file and rename it over path (never a half-written file)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp, path)
+
+
+class RunRecorder:
+    """Writes one run's output files into ``out_dir`` as the run proceeds."""
+
+    def __init__(self, out_dir: Path, config: dict, windows_per_iteration: int, window_s: float):
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.windows_per_iteration = windows_per_iteration
+        self.window_s = window_s
+        write_json_atomic(
+            self.out_dir / "config.json",
+            {**config, "versions": package_versions(), "command": sys.argv, "started_unix_s": time.time()},
+        )
+        self._rewards_file = open(self.out_dir / "rewards.csv", "w", newline="")
+        self._rewards = csv.writer(self._rewards_file, lineterminator="\n")
+        self._rewards.writerow(REWARD_COLUMNS)
+        self._theta_file = open(self.out_dir / "theta.csv", "w", newline="")
+        self._theta = csv.writer(self._theta_file, lineterminator="\n")
+        self._theta.writerow(THETA_COLUMNS)
+        self._events_file = open(self.out_dir / "events.jsonl", "w")
+        self.rewards: list[float] = []
+        self.kinds: list[str] = []
+        self.started = time.perf_counter()
+        self.sim_time_s = 0.0
+        self.closed = False
+
+    def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
+        self._rewards.writerow((window, repr(float(t_end_s)), repr(float(reward_m_s)), kind))
+        self._rewards_file.flush()
+        self.rewards.append(float(reward_m_s))
+        self.kinds.append(kind)
+        self.sim_time_s = t_end_s
+
+    def theta(self, iteration: int, t_s: float, thetas: dict[str, np.ndarray]) -> None:
+        """The learners' estimates θ (scaled) after an iteration, one row per module."""
+        for module_id in sorted(thetas):
+            self._theta.writerow((iteration, repr(float(t_s)), module_id, *(repr(float(v)) for v in thetas[module_id])))
+        self._theta_file.flush()
+
+    def event(self, t_s: float, event: str, **fields) -> None:
+        self._events_file.write(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
+        self._events_file.flush()
+
+    @property
+    def iterations(self) -> int:
+        return len(self.rewards) // self.windows_per_iteration
+
+    @property
+    def realtime_factor(self) -> float:
+        wall = time.perf_counter() - self.started
+        return self.sim_time_s / wall if wall > 0 else math.nan
+
+    def summary(self) -> dict:
+        rewards = np.array(self.rewards)
+        online = rewards[-ONLINE_ITERATIONS * self.windows_per_iteration:]
+        return {
+            "online_velocity_cm_s": float(online.mean() * 100) if online.size else None,
+            "best_velocity_cm_s": float(rewards.max() * 100) if rewards.size else None,
+            "duration_s": self.sim_time_s,
+            "windows": int(rewards.size),
+            "iterations": self.iterations,
+            "wall_time_s": time.perf_counter() - self.started,
+            "realtime_factor": self.realtime_factor,
+        }
+
+    def close(self, **extra) -> dict:
+        """Write summary.json (with any extra fields) and close the files; idempotent."""
+        summary = {**self.summary(), **extra}
+        if not self.closed:
+            write_json_atomic(self.out_dir / "summary.json", summary)
+            for f in (self._rewards_file, self._theta_file, self._events_file):
+                f.close()
+            self.closed = True
+        return summary

@@ -1,0 +1,93 @@
+"""One module's controller: its CPG and its learner, driven tick by tick (no IO).
+
+At tick k the controller (1) at a window boundary hands the reward of the window that
+just ended to its learner and switches to the next window's parameters, (2) outputs the
+servo set-points of its current oscillator state, (3) integrates its oscillators over one
+control period with the neighbours' clock states received in their tick k − 1 messages,
+and (4) outputs its own new clock state, which the neighbours use at tick k + 1.
+The same object runs inside a module process and inside the in-process engine.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from module_agent.cpg import CpgConfig, ModuleCpg, unscale
+from module_agent.learners import Learner, freeze
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    setpoints_rad: tuple[float, float, float]
+    clock: tuple[float, float]
+
+
+@dataclass(frozen=True)
+class WindowStart:
+    """Reported when a reward window begins: its index, kind and the scaled parameters run."""
+
+    window: int
+    kind: str
+    theta_run: np.ndarray
+    theta_estimate: np.ndarray
+    iteration: int
+
+
+class ModuleController:
+    """neighbours: ids of the modules physically plugged into this one. Coupling terms are
+    summed in sorted id order so that every engine computes the same bits."""
+
+    def __init__(
+        self,
+        module_id: str,
+        neighbours: list[str],
+        cpg_config: CpgConfig,
+        learner: Learner,
+        ticks_per_window: int,
+        control_period_s: float,
+        freeze_at_window: int | None = None,
+    ):
+        if ticks_per_window < 1:
+            raise ValueError(f"ticks_per_window must be >= 1, got {ticks_per_window}")
+        self.module_id = module_id
+        self.neighbours = sorted(neighbours)
+        self.learner = learner
+        self.ticks_per_window = ticks_per_window
+        self.control_period_s = control_period_s
+        self.freeze_at_window = freeze_at_window
+        self.window = -1
+        self.kind = ""
+        self.cpg = ModuleCpg(cpg_config, unscale(learner.theta))
+        self.last_window: WindowStart | None = None
+
+    def is_window_boundary(self, tick: int) -> bool:
+        return tick % self.ticks_per_window == 0
+
+    def begin_window(self, tick: int, reward_m_s: float | None) -> WindowStart:
+        """Close the previous window with its reward (None: no reward arrived, no update)
+        and start the window that begins at this tick."""
+        if tick > 0 and reward_m_s is not None:
+            self.learner.observe(reward_m_s)
+        self.window = tick // self.ticks_per_window
+        if self.freeze_at_window is not None and self.window >= self.freeze_at_window and self.learner.name != "frozen":
+            self.learner = freeze(self.learner)
+        theta_run, self.kind = self.learner.window_params()
+        self.cpg.set_params(unscale(theta_run))
+        self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
+        return self.last_window
+
+    def finish(self, reward_m_s: float | None) -> None:
+        """Deliver the reward of the final window so the last iteration completes."""
+        if reward_m_s is not None:
+            self.learner.observe(reward_m_s)
+
+    def on_tick(self, tick: int, neighbour_clocks: dict[str, tuple[float, float]], reward_m_s: float | None = None) -> TickOutput:
+        """One control tick; reward_m_s is the reward of the window ending at this tick."""
+        if self.is_window_boundary(tick):
+            self.begin_window(tick, reward_m_s)
+        setpoints = self.cpg.setpoints()
+        clocks = [neighbour_clocks[n] for n in self.neighbours if n in neighbour_clocks]
+        self.cpg.step(self.control_period_s, clocks)
+        return TickOutput(setpoints, self.cpg.clock_state)

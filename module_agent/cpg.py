@@ -1,0 +1,185 @@
+"""The module's central pattern generator: four coupled Hopf oscillators (paper §3.1–3.2).
+
+Oscillator 0 is the clock, oscillators 1–3 drive the module's three servos. Each
+oscillator follows eqs. 1–3 in Cartesian form:
+
+    ẋ = γ(μ − r²)x − ω̄y,   ẏ = γ(μ − r²)y + ω̄x,
+    ω̄ = ω + Σ_j (w_ij / r_i)[(x_i y_j − x_j y_i) cos φ_ij − (x_i x_j + y_i y_j) sin φ_ij]
+
+With x = r cos θ the coupling term equals w_ij r_j sin(θ_j − θ_i − φ_ij), so oscillator i
+settles at θ_i = θ_j − φ_ij. μ is the square of the limit-cycle radius, and the radius
+is the motor's amplitude parameter (Table 2), so the servo set-point x + offset swings
+±amplitude radians about the offset.
+
+The integrator uses only +, −, ×, / and sqrt on Python floats, in a fixed order, so that
+every process that runs the same oscillators gets the same bits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+N_MOTORS = 3
+N_PARAMS = 3 * N_MOTORS
+"""Open parameters per module: (amplitude, phase, offset) for each of the three motors."""
+
+AMPLITUDE_RANGE_RAD = (0.0, 0.7 * math.pi)
+PHASE_RANGE_RAD = (-math.pi, math.pi)
+OFFSET_RANGE_RAD = (-0.2 * math.pi, 0.2 * math.pi)
+PARAM_RANGES_RAD = (AMPLITUDE_RANGE_RAD, PHASE_RANGE_RAD, OFFSET_RANGE_RAD)
+"""Table 2 ranges, in the order the nine parameters are laid out for each motor."""
+
+R_MIN = 1e-9
+"""Radius below which 1/r of eq. 3 is taken at this value (amplitude 0 is legal)."""
+
+
+@dataclass(frozen=True)
+class CpgConfig:
+    """Fixed oscillator parameters (Table 1) and the integrator's step.
+
+    frequency_hz: ω/2π of every oscillator. gamma: amplitude contraction γ (1/s·rad²).
+    clock_radius: limit-cycle radius of the clock oscillator (dimensionless).
+    w_*: coupling strengths (1/s). substeps: RK4 steps per control period.
+    """
+
+    frequency_hz: float = 0.8
+    gamma: float = 1.0
+    clock_radius: float = 1.0
+    w_clock_clock: float = 5.0
+    w_clock_motor: float = 5.0
+    w_motor_clock: float = 1.5
+    phase_clock_clock_rad: float = 0.0
+    substeps: int = 1
+
+    def __post_init__(self) -> None:
+        for name in ("frequency_hz", "gamma", "clock_radius"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("w_clock_clock", "w_clock_motor", "w_motor_clock"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            raise ValueError(f"substeps must be an integer >= 1, got {self.substeps}")
+
+
+@dataclass(frozen=True)
+class MotorParams:
+    """Open parameters of the three motors in radians (Table 2)."""
+
+    amplitude_rad: tuple[float, float, float]
+    phase_rad: tuple[float, float, float]
+    offset_rad: tuple[float, float, float]
+
+
+def unscale(theta: np.ndarray) -> MotorParams:
+    """Map nine scaled parameters in [0, 1] (per motor: amplitude, phase, offset) to radians."""
+    theta = np.asarray(theta, dtype=float)
+    if theta.shape != (N_PARAMS,):
+        raise ValueError(f"theta must have shape ({N_PARAMS},), got {theta.shape}")
+    columns = []
+    for kind, (low, high) in enumerate(PARAM_RANGES_RAD):
+        columns.append(tuple(float(low + (high - low) * theta[3 * m + kind]) for m in range(N_MOTORS)))
+    return MotorParams(*columns)
+
+
+class ModuleCpg:
+    """The four oscillators of one module, integrated one control period at a time.
+
+    State: x[i], y[i] for i = 0 (clock), 1..3 (motors). Neighbour clocks are held
+    constant over a period (they arrive once per control tick).
+    """
+
+    def __init__(self, config: CpgConfig, params: MotorParams, initial_phase_rad: float = 0.0):
+        self.config = config
+        self.omega = 2.0 * math.pi * config.frequency_hz
+        self.x = [config.clock_radius * math.cos(initial_phase_rad)] + [0.0] * N_MOTORS
+        self.y = [config.clock_radius * math.sin(initial_phase_rad)] + [0.0] * N_MOTORS
+        # Motors start a little off the origin so that they are not stuck on the
+        # unstable equilibrium; the clock coupling pulls them to their phase at once.
+        for i in range(1, N_MOTORS + 1):
+            self.x[i] = 1e-3 * self.x[0]
+            self.y[i] = 1e-3 * self.y[0]
+        self.set_params(params)
+
+    def set_params(self, params: MotorParams) -> None:
+        """Switch to new open parameters; the state carries over (no jump in set-points)."""
+        self.params = params
+        self.mu = [self.config.clock_radius**2] + [a * a for a in params.amplitude_rad]
+        # clock -> motor m: phi = theta_cm; motor m -> clock: phi = 2π − theta_cm.
+        self._cos_cm = [math.cos(p) for p in params.phase_rad]
+        self._sin_cm = [math.sin(p) for p in params.phase_rad]
+        self._cos_mc = [math.cos(2.0 * math.pi - p) for p in params.phase_rad]
+        self._sin_mc = [math.sin(2.0 * math.pi - p) for p in params.phase_rad]
+        phi = self.config.phase_clock_clock_rad
+        self._cos_cc, self._sin_cc = math.cos(phi), math.sin(phi)
+
+    @property
+    def clock_state(self) -> tuple[float, float]:
+        """Clock oscillator (x, y), the only state shared with neighbours."""
+        return self.x[0], self.y[0]
+
+    def setpoints(self) -> tuple[float, float, float]:
+        """Servo set-points x_m + offset_m, radians."""
+        off = self.params.offset_rad
+        return (self.x[1] + off[0], self.x[2] + off[1], self.x[3] + off[2])
+
+    def _derivatives(self, x: list[float], y: list[float], neighbours: list[tuple[float, float]]):
+        cfg = self.config
+        gamma, omega, mu = cfg.gamma, self.omega, self.mu
+        xc, yc = x[0], y[0]
+        rc = max(math.sqrt(xc * xc + yc * yc), R_MIN)
+
+        coupling_c = 0.0
+        for xn, yn in neighbours:
+            coupling_c += cfg.w_clock_clock * (
+                (xc * yn - xn * yc) * self._cos_cc - (xc * xn + yc * yn) * self._sin_cc
+            )
+        dx = [0.0] * (N_MOTORS + 1)
+        dy = [0.0] * (N_MOTORS + 1)
+        for m in range(N_MOTORS):
+            xm, ym = x[m + 1], y[m + 1]
+            coupling_c += cfg.w_motor_clock * (
+                (xc * ym - xm * yc) * self._cos_mc[m] - (xc * xm + yc * ym) * self._sin_mc[m]
+            )
+            rm = max(math.sqrt(xm * xm + ym * ym), R_MIN)
+            w_bar = omega + cfg.w_clock_motor * (
+                (xm * yc - xc * ym) * self._cos_cm[m] - (xm * xc + ym * yc) * self._sin_cm[m]
+            ) / rm
+            radial = gamma * (mu[m + 1] - (xm * xm + ym * ym))
+            dx[m + 1] = radial * xm - w_bar * ym
+            dy[m + 1] = radial * ym + w_bar * xm
+        w_bar_c = omega + coupling_c / rc
+        radial_c = gamma * (mu[0] - (xc * xc + yc * yc))
+        dx[0] = radial_c * xc - w_bar_c * yc
+        dy[0] = radial_c * yc + w_bar_c * xc
+        return dx, dy
+
+    def step(self, dt_s: float, neighbour_clocks: list[tuple[float, float]]) -> None:
+        """Advance all four oscillators by dt_s seconds (RK4), neighbours held fixed."""
+        h = dt_s / self.config.substeps
+        n = N_MOTORS + 1
+        for _ in range(self.config.substeps):
+            x0, y0 = self.x, self.y
+            k1x, k1y = self._derivatives(x0, y0, neighbour_clocks)
+            x1 = [x0[i] + 0.5 * h * k1x[i] for i in range(n)]
+            y1 = [y0[i] + 0.5 * h * k1y[i] for i in range(n)]
+            k2x, k2y = self._derivatives(x1, y1, neighbour_clocks)
+            x2 = [x0[i] + 0.5 * h * k2x[i] for i in range(n)]
+            y2 = [y0[i] + 0.5 * h * k2y[i] for i in range(n)]
+            k3x, k3y = self._derivatives(x2, y2, neighbour_clocks)
+            x3 = [x0[i] + h * k3x[i] for i in range(n)]
+            y3 = [y0[i] + h * k3y[i] for i in range(n)]
+            k4x, k4y = self._derivatives(x3, y3, neighbour_clocks)
+            self.x = [x0[i] + h / 6.0 * (k1x[i] + 2.0 * k2x[i] + 2.0 * k3x[i] + k4x[i]) for i in range(n)]
+            self.y = [y0[i] + h / 6.0 * (k1y[i] + 2.0 * k2y[i] + 2.0 * k3y[i] + k4y[i]) for i in range(n)]
+
+    def snapshot(self) -> dict:
+        """Oscillator state as plain floats (for checkpoints)."""
+        return {"x": list(self.x), "y": list(self.y)}
+
+    def restore(self, snapshot: dict) -> None:
+        self.x = [float(v) for v in snapshot["x"]]
+        self.y = [float(v) for v in snapshot["y"]]

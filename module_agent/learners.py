@@ -1,0 +1,170 @@
+"""Learners over a module's nine scaled open parameters (paper §3.3).
+
+A learner is driven one reward window at a time: ``window_params()`` gives the scaled
+parameters to run during the coming window and what kind of measurement it is;
+``observe(reward)`` reports the reward (m/s) measured for it. All learners work on θ in
+[0, 1]^9 and keep their own random generator, so that nothing but the reward is shared.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from module_agent.cpg import N_PARAMS
+
+KINDS = ("plus", "minus", "random", "frozen")
+"""Kinds of reward window, as written to rewards.csv."""
+
+
+@dataclass(frozen=True)
+class SpsaConfig:
+    """SPSA gains (eqs. 4–6) for a reward in m/s.
+
+    gain_a: a, step per unit of gradient (scaled units per (m/s)). The paper's a = 0.00015
+    corresponds to a reward in mm/s, i.e. gain_a = 0.15 for a reward in m/s.
+    perturbation_c: c, perturbation size in scaled units (paper: 0.025 Type 1, 0.05 Type 2).
+    max_step: ε, largest change of one parameter per iteration, scaled units (5 % of range).
+    """
+
+    gain_a: float = 0.15
+    perturbation_c: float = 0.025
+    max_step: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("gain_a", "perturbation_c", "max_step"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if self.perturbation_c >= 0.5:
+            raise ValueError(f"perturbation_c must be < 0.5, got {self.perturbation_c}")
+
+
+def _check_theta(theta: np.ndarray) -> np.ndarray:
+    theta = np.array(theta, dtype=float)
+    if theta.shape != (N_PARAMS,):
+        raise ValueError(f"theta must have shape ({N_PARAMS},), got {theta.shape}")
+    if not np.all((theta >= 0.0) & (theta <= 1.0)):
+        raise ValueError(f"theta must lie in [0, 1], got {theta.tolist()}")
+    return theta
+
+
+class Learner:
+    """Common interface; ``theta`` is the current estimate, ``iteration`` counts updates."""
+
+    name = "learner"
+
+    def __init__(self, theta: np.ndarray, rng: np.random.Generator):
+        self.theta = _check_theta(theta)
+        self.rng = rng
+        self.iteration = 0
+
+    def window_params(self) -> tuple[np.ndarray, str]:
+        raise NotImplementedError
+
+    def observe(self, reward_m_s: float) -> None:
+        raise NotImplementedError
+
+    def state(self) -> dict:
+        """Everything needed to resume this learner (plain JSON-able values)."""
+        return {
+            "name": self.name,
+            "theta": self.theta.tolist(),
+            "iteration": self.iteration,
+            "rng": self.rng.bit_generator.state,
+        }
+
+
+class FrozenLearner(Learner):
+    """Runs θ unchanged, no perturbation ("no adaptation")."""
+
+    name = "frozen"
+
+    def window_params(self) -> tuple[np.ndarray, str]:
+        return self.theta.copy(), "frozen"
+
+    def observe(self, reward_m_s: float) -> None:
+        self.iteration += 1
+
+
+class SpsaLearner(Learner):
+    """SPSA climbing the reward: one iteration = a θ + cΔ window, then a θ − cΔ window.
+
+    ĝ = (y⁺ − y⁻) / (2c) · Δ⁻¹,  Δθ = +a ĝ (the reward is maximised),
+    θ ← clip(θ + sign(Δθ) · min(|Δθ|, ε), 0, 1).  Perturbed θ are clipped to [0, 1].
+    """
+
+    name = "spsa"
+
+    def __init__(self, theta: np.ndarray, rng: np.random.Generator, config: SpsaConfig):
+        super().__init__(theta, rng)
+        self.config = config
+        self.delta = self._draw_delta()
+        self.reward_plus: float | None = None
+
+    def _draw_delta(self) -> np.ndarray:
+        return self.rng.integers(0, 2, size=N_PARAMS).astype(float) * 2.0 - 1.0
+
+    def window_params(self) -> tuple[np.ndarray, str]:
+        c = self.config.perturbation_c
+        if self.reward_plus is None:
+            return np.clip(self.theta + c * self.delta, 0.0, 1.0), "plus"
+        return np.clip(self.theta - c * self.delta, 0.0, 1.0), "minus"
+
+    def observe(self, reward_m_s: float) -> None:
+        if self.reward_plus is None:
+            self.reward_plus = float(reward_m_s)
+            return
+        c, eps = self.config.perturbation_c, self.config.max_step
+        gradient = (self.reward_plus - float(reward_m_s)) / (2.0 * c) / self.delta
+        step = self.config.gain_a * gradient
+        self.theta = np.clip(self.theta + np.sign(step) * np.minimum(np.abs(step), eps), 0.0, 1.0)
+        self.iteration += 1
+        self.reward_plus = None
+        self.delta = self._draw_delta()
+
+    def state(self) -> dict:
+        return {**super().state(), "delta": self.delta.tolist(), "reward_plus": self.reward_plus}
+
+
+class RandomSearchLearner(Learner):
+    """Fresh uniform θ every window; the estimate θ is the best one seen so far."""
+
+    name = "random"
+
+    def __init__(self, theta: np.ndarray, rng: np.random.Generator):
+        super().__init__(theta, rng)
+        self.best_reward = -np.inf
+        self._current = self.theta.copy()
+
+    def window_params(self) -> tuple[np.ndarray, str]:
+        self._current = self.rng.random(N_PARAMS)
+        return self._current.copy(), "random"
+
+    def observe(self, reward_m_s: float) -> None:
+        if reward_m_s > self.best_reward:
+            self.best_reward = float(reward_m_s)
+            self.theta = self._current.copy()
+        self.iteration += 1
+
+    def state(self) -> dict:
+        return {**super().state(), "best_reward": self.best_reward}
+
+
+def make_learner(name: str, rng: np.random.Generator, spsa: SpsaConfig, theta: np.ndarray | None = None) -> Learner:
+    """Build a learner by name ("spsa", "random" or "frozen"), starting at θ = 0.5."""
+    theta = np.full(N_PARAMS, 0.5) if theta is None else theta
+    if name == "spsa":
+        return SpsaLearner(theta, rng, spsa)
+    if name == "random":
+        return RandomSearchLearner(theta, rng)
+    if name == "frozen":
+        return FrozenLearner(theta, rng)
+    raise ValueError(f"learner must be one of spsa, random, frozen, got {name!r}")
+
+
+def freeze(learner: Learner) -> FrozenLearner:
+    """A frozen learner at the current estimate θ_k (any pending perturbation is dropped)."""
+    frozen = FrozenLearner(learner.theta, learner.rng)
+    frozen.iteration = learner.iteration
+    return frozen

@@ -1,0 +1,50 @@
+"""What a module needs to know to run, besides its id and its neighbours."""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from module_agent.controller import ModuleController
+from module_agent.cpg import CpgConfig
+from module_agent.learners import SpsaConfig, make_learner
+
+
+def module_rng(seed: int, module_id: str) -> np.random.Generator:
+    """The module's own random stream, derived from the run's root seed and its id only,
+    so it does not depend on which other modules exist or on where the module runs."""
+    sequence = np.random.SeedSequence(entropy=seed, spawn_key=(zlib.crc32(module_id.encode()),))
+    return np.random.default_rng(sequence)
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """learner: "spsa", "random" or "frozen". seed: the run's root seed.
+    ticks_per_window: control ticks per reward window. control_period_s: tick length (s).
+    freeze_at_window: first window run with the learner frozen (None: never)."""
+
+    learner: str
+    seed: int
+    ticks_per_window: int
+    control_period_s: float
+    cpg: CpgConfig = field(default_factory=CpgConfig)
+    spsa: SpsaConfig = field(default_factory=SpsaConfig)
+    freeze_at_window: int | None = None
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ControllerSettings:
+        return cls(**{**data, "cpg": CpgConfig(**data["cpg"]), "spsa": SpsaConfig(**data["spsa"])})
+
+
+def build_controller(module_id: str, neighbours: list[str], settings: ControllerSettings) -> ModuleController:
+    learner = make_learner(settings.learner, module_rng(settings.seed, module_id), settings.spsa)
+    return ModuleController(
+        module_id, neighbours, settings.cpg, learner, settings.ticks_per_window,
+        settings.control_period_s, settings.freeze_at_window,
+    )

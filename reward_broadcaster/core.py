@@ -1,0 +1,61 @@
+"""The shared reward (paper §4): y = √(Δx² + Δy²) / T of the robot's centre of mass per window."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """window_s: reward window T (s). settle_s: time at the start of each window that is
+    not measured, so the gait can settle after a parameter switch (s)."""
+
+    window_s: float = 2.0
+    settle_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not self.window_s > 0:
+            raise ValueError(f"window_s must be > 0, got {self.window_s}")
+        if not 0 <= self.settle_s < self.window_s:
+            raise ValueError(f"settle_s must be in [0, window_s), got {self.settle_s}")
+
+
+def ticks_in(seconds: float, control_period_s: float, name: str) -> int:
+    """A duration as a whole number of control ticks; ValueError if it is not one."""
+    ticks = round(seconds / control_period_s)
+    if abs(ticks * control_period_s - seconds) > 1e-9 * max(1.0, seconds):
+        raise ValueError(f"{name} must be a multiple of the control period {control_period_s} s, got {seconds}")
+    return ticks
+
+
+@dataclass(frozen=True)
+class WindowReward:
+    window: int
+    t_end_s: float
+    reward_m_s: float
+
+
+class RewardMeter:
+    """Turns the centre-of-mass track, one sample per tick, into one reward per window."""
+
+    def __init__(self, config: RewardConfig, control_period_s: float):
+        self.config = config
+        self.control_period_s = control_period_s
+        self.ticks_per_window = ticks_in(config.window_s, control_period_s, "window_s")
+        self.settle_ticks = ticks_in(config.settle_s, control_period_s, "settle_s")
+        self.measured_s = (self.ticks_per_window - self.settle_ticks) * control_period_s
+        self._start: dict[int, tuple[float, float]] = {}
+
+    def on_tick(self, tick: int, com_xy: tuple[float, float]) -> WindowReward | None:
+        """Feed the centre of mass (m) at the start of a tick; returns the reward of the
+        window that ends at this tick, if one does."""
+        window, phase = divmod(tick, self.ticks_per_window)
+        result = None
+        if phase == 0 and window > 0 and (window - 1) in self._start:
+            x0, y0 = self._start.pop(window - 1)
+            distance = math.sqrt((com_xy[0] - x0) ** 2 + (com_xy[1] - y0) ** 2)
+            result = WindowReward(window - 1, tick * self.control_period_s, distance / self.measured_s)
+        if phase == self.settle_ticks:
+            self._start[window] = (float(com_xy[0]), float(com_xy[1]))
+        return result

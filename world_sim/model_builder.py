@@ -1,0 +1,295 @@
+"""Build the MuJoCo model (MJCF) of a robot from its morphology.
+
+Every module contributes four hemisphere bodies joined by its three hinge joints. The
+attached module hangs off the parent hemisphere that carries the connector, so the
+kinematic tree follows the physical connections. Collision: each half-module's sphere is
+carried by its outer hemisphere (the inner one is visual only); parts of one module and
+of two connected modules do not collide with each other, all other pairs do.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from world_sim import module_geometry as geo
+from world_sim.morphology import Morphology, MorphologyError
+from world_sim.terrain import Terrain
+
+ROBOT_GROUP = 1
+
+
+@dataclass(frozen=True)
+class PhysicsConfig:
+    """Physical constants of the simulation (SI units).
+
+    timestep_s: MuJoCo step. torque_limit_nm / max_speed_rad_s: servo limits (paper §4).
+    position_gain_1_s: servo's position loop, commanded speed per radian of error (1/s).
+    velocity_gain_nm_s: servo's velocity loop (N·m per rad/s). friction: sliding friction
+    coefficient. restitution: ratio of rebound to impact speed, realised by the contact
+    damping ratio. armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
+    friction of each servo.
+    """
+
+    timestep_s: float = 0.002
+    torque_limit_nm: float = 5.0
+    max_speed_rad_s: float = 2.62
+    position_gain_1_s: float = 20.0
+    velocity_gain_nm_s: float = 2.0
+    friction: float = 1.0
+    restitution: float = 0.5
+    contact_timeconst_s: float = 0.01
+    armature_kg_m2: float = 0.002
+    damping_nm_s: float = 0.02
+    module_mass_kg: float = geo.MODULE_MASS_KG
+
+    def __post_init__(self) -> None:
+        for name in ("timestep_s", "torque_limit_nm", "max_speed_rad_s", "position_gain_1_s",
+                     "velocity_gain_nm_s", "contact_timeconst_s", "module_mass_kg"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("friction", "armature_kg_m2", "damping_nm_s"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if not 0 < self.restitution < 1:
+            raise ValueError(f"restitution must be in (0, 1), got {self.restitution}")
+        if self.contact_timeconst_s < 2 * self.timestep_s:
+            raise ValueError(f"contact_timeconst_s must be >= 2 * timestep_s, got {self.contact_timeconst_s}")
+
+    @property
+    def contact_dampratio(self) -> float:
+        """Damping ratio ζ of the contact spring giving the restitution e = exp(−ζπ/√(1−ζ²))."""
+        log_e = math.log(self.restitution)
+        return -log_e / math.sqrt(math.pi**2 + log_e**2)
+
+
+@dataclass
+class Placement:
+    """Zero-posture pose of each hemisphere body in the robot's root frame."""
+
+    world: dict[tuple[str, str], tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    parent: dict[tuple[str, str], tuple[str, str] | None] = field(default_factory=dict)
+    order: list[tuple[str, str]] = field(default_factory=list)
+
+
+def _frame(normal: np.ndarray, tangent: np.ndarray) -> np.ndarray:
+    return np.column_stack([normal, tangent, np.cross(normal, tangent)])
+
+
+def place_bodies(morphology: Morphology) -> Placement:
+    """Lay the modules out face to face in their zero posture (no physics)."""
+    placement = Placement()
+    module_frames: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for module_id, connection in morphology.tree():
+        local = geo.body_transforms(morphology.module(module_id).pose)
+        if connection is None:
+            module_frames[module_id] = (np.eye(3), np.zeros(3))
+            anchor, parent_body = "inner_a", None
+        else:
+            mine, theirs = (connection.second, connection.first)
+            sign = 1
+            if mine[0] != module_id:
+                mine, theirs, sign = connection.first, connection.second, -1
+            parent_id, parent_conn = theirs
+            parent_body = (parent_id, geo.connector_body(parent_conn))
+            rp, pp = placement.world[parent_body]
+            n_p = rp @ geo.connector_normal(parent_conn)
+            t_p = geo.rotation(n_p, sign * connection.rotation * math.pi / 2) @ (rp @ geo.connector_tangent(parent_conn))
+            c_p = rp @ geo.connector_position(parent_conn) + pp
+            anchor = geo.connector_body(mine[1])
+            n_c, t_c = geo.connector_normal(mine[1]), geo.connector_tangent(mine[1])
+            r_body = _frame(-n_p, t_p) @ _frame(n_c, t_c).T
+            p_body = c_p - r_body @ geo.connector_position(mine[1])
+            r_local, p_local = local[anchor]
+            r_module = r_body @ r_local.T
+            module_frames[module_id] = (r_module, p_body - r_module @ p_local)
+        r_m, p_m = module_frames[module_id]
+        for body in geo.BODIES:
+            r_b, p_b = local[body]
+            placement.world[(module_id, body)] = (r_m @ r_b, r_m @ p_b + p_m)
+        # Hemispheres of this module hang off the anchor along the chain.
+        placement.parent[(module_id, anchor)] = parent_body
+        placement.order.append((module_id, anchor))
+        index = geo.BODIES.index(anchor)
+        for step in (-1, 1):
+            previous, i = anchor, index + step
+            while 0 <= i < len(geo.BODIES):
+                placement.parent[(module_id, geo.BODIES[i])] = (module_id, previous)
+                placement.order.append((module_id, geo.BODIES[i]))
+                previous, i = geo.BODIES[i], i + step
+    return placement
+
+
+def sphere_centres(placement: Placement) -> dict[tuple[str, str], np.ndarray]:
+    """(module, half) -> sphere centre in the root frame at zero posture."""
+    return {
+        (module_id, body[-1]): placement.world[(module_id, body)][0] @ geo.CENTRE[body[-1]] + placement.world[(module_id, body)][1]
+        for module_id, body in placement.world
+        if body.startswith("outer")
+    }
+
+
+def check_overlaps(morphology: Morphology, placement: Placement) -> None:
+    """MorphologyError if two half-module spheres interpenetrate in the zero posture."""
+    centres = sorted(sphere_centres(placement).items())
+    limit = 2 * geo.SPHERE_RADIUS_M - 1e-6
+    for i, (key_i, c_i) in enumerate(centres):
+        for key_j, c_j in centres[i + 1:]:
+            if float(np.linalg.norm(c_i - c_j)) < limit:
+                raise MorphologyError(
+                    f"{morphology.source}: modules: {key_i[0]} (half {key_i[1]}) and {key_j[0]} "
+                    f"(half {key_j[1]}) overlap in the zero posture"
+                )
+
+
+def _vec(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in v)
+
+
+def _quat(r: np.ndarray) -> str:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r).flatten())
+    return _vec(q)
+
+
+def joint_name(module_id: str, joint: str) -> str:
+    return f"{module_id}/{joint}"
+
+
+def body_name(module_id: str, body: str) -> str:
+    return f"{module_id}/{body}"
+
+
+def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict) -> str:
+    module_id, body = key
+    parent = placement.parent[key]
+    r_w, p_w = placement.world[key]
+    if parent is None:
+        r_rel, p_rel = r_w, p_w
+    else:
+        r_pw, p_pw = placement.world[parent]
+        r_rel, p_rel = r_pw.T @ r_w, r_pw.T @ (p_w - p_pw)
+    half = body[-1]
+    mass = physics.module_mass_kg / 4
+    inertia = 0.26 * mass * geo.SPHERE_RADIUS_M**2
+    lines = [f'<body name="{body_name(module_id, body)}" pos="{_vec(p_rel)}" quat="{_quat(r_rel)}">']
+    if parent is None:
+        lines.append('<freejoint name="root"/>')
+    elif parent[0] == module_id:
+        canonical = (parent[1], body) if (parent[1], body) in geo.JOINT_BETWEEN else (body, parent[1])
+        joint = geo.JOINT_BETWEEN[canonical]
+        axis = geo.JOINT_AXIS[joint] * (1.0 if canonical == (parent[1], body) else -1.0)
+        lines.append(
+            f'<joint name="{joint_name(module_id, joint)}" type="hinge" pos="{_vec(geo.JOINT_CENTRE[joint])}" '
+            f'axis="{_vec(axis)}" armature="{physics.armature_kg_m2}" damping="{physics.damping_nm_s}"/>'
+        )
+    lines.append(
+        f'<inertial pos="{_vec(geo.hemisphere_com(body))}" mass="{mass:.9g}" diaginertia="{_vec([inertia] * 3)}"/>'
+    )
+    centre = _vec(geo.CENTRE[half])
+    if body.startswith("outer"):
+        lines.append(f'<geom name="{module_id}/sphere_{half}" class="collide" pos="{centre}" size="{geo.SPHERE_RADIUS_M}"/>')
+    else:
+        lines.append(f'<geom class="visual" pos="{centre}" size="{geo.SPHERE_RADIUS_M * 0.98:.6g}"/>')
+    for child in children.get(key, []):
+        lines.append(_body_xml(child, placement, physics, children))
+    lines.append("</body>")
+    return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """A compiled robot: the MJCF text and the names needed to drive it."""
+
+    morphology: Morphology
+    terrain: Terrain
+    xml: str
+    joints: dict[str, tuple[str, str, str]]
+    spawn_height_m: float
+
+    def compile(self) -> mujoco.MjModel:
+        model = mujoco.MjModel.from_xml_string(self.xml)
+        if not self.terrain.flat:
+            model.hfield_data[:] = self.terrain.elevation()
+        return model
+
+
+def build_robot(morphology: Morphology, terrain: Terrain, physics: PhysicsConfig = PhysicsConfig()) -> RobotModel:
+    """MJCF for the robot standing in its zero posture just above the terrain at the origin."""
+    placement = place_bodies(morphology)
+    check_overlaps(morphology, placement)
+    children: dict = {}
+    for key in placement.order:
+        children.setdefault(placement.parent[key], []).append(key)
+    root_key = children[None][0]
+
+    centres = sphere_centres(placement)
+    clearance = 0.005
+    lift = max(terrain.max_height_near(c[0], c[1], geo.SPHERE_RADIUS_M) + geo.SPHERE_RADIUS_M - c[2] for c in centres.values())
+    spawn = lift + clearance
+    up = np.array([0.0, 0.0, spawn])
+    placement.world = {key: (r, p + up) for key, (r, p) in placement.world.items()}
+    robot_xml = _body_xml(root_key, placement, physics, children)
+
+    excludes = []
+    modules = morphology.module_ids
+    neighbours = morphology.neighbours()
+    for i, a in enumerate(modules):
+        for b in modules[i:]:
+            if a == b or b in neighbours[a]:
+                for x in geo.BODIES:
+                    for y in geo.BODIES:
+                        if (a, x) < (b, y) and placement.parent.get((b, y)) != (a, x) and placement.parent.get((a, x)) != (b, y):
+                            excludes.append(f'<exclude body1="{body_name(a, x)}" body2="{body_name(b, y)}"/>')
+    joints = {m: tuple(joint_name(m, j) for j in geo.JOINTS) for m in modules}
+    actuators = []
+    equalities = []
+    for m in modules:
+        for j in joints[m]:
+            actuators.append(
+                f'<velocity name="{j}" joint="{j}" kv="{physics.velocity_gain_nm_s}" forcelimited="true" '
+                f'forcerange="{-physics.torque_limit_nm} {physics.torque_limit_nm}" ctrllimited="true" '
+                f'ctrlrange="{-physics.max_speed_rad_s} {physics.max_speed_rad_s}"/>'
+            )
+            # The lock must hold rigidly under load: the stiffest stable constraint
+            # (time constant 2 physics steps) instead of MuJoCo's default 0.02 s.
+            equalities.append(
+                f'<joint name="lock:{j}" joint1="{j}" polycoef="0 0 0 0 0" '
+                f'solref="{2 * physics.timestep_s:.9g} 1" active="false"/>'
+            )
+
+    xml = f"""<mujoco model="{morphology.name}">
+  <compiler angle="radian" autolimits="true"/>
+  <option timestep="{physics.timestep_s}" integrator="implicitfast"/>
+  <size memory="20M"/>
+  <visual><global offwidth="1280" offheight="720"/></visual>
+  <asset>
+    {terrain.asset_xml()}
+    <texture name="grid" type="2d" builtin="checker" rgb1=".2 .3 .4" rgb2=".3 .4 .5" width="300" height="300"/>
+    <material name="grid" texture="grid" texrepeat="8 8" reflectance="0.1"/>
+  </asset>
+  <default>
+    <geom friction="{physics.friction} 0.005 0.0001" solref="{physics.contact_timeconst_s} {physics.contact_dampratio:.6g}"/>
+    <default class="collide"><geom type="sphere" rgba=".85 .55 .2 1" group="{ROBOT_GROUP}"/></default>
+    <default class="visual"><geom type="sphere" contype="0" conaffinity="0" rgba=".95 .95 .9 1" group="{ROBOT_GROUP + 1}"/></default>
+  </default>
+  <worldbody>
+    <light pos="0 0 4" dir="0 0 -1" directional="true"/>
+    {terrain.geom_xml()}
+    {robot_xml}
+  </worldbody>
+  <contact>
+    {chr(10).join(excludes)}
+  </contact>
+  <equality>
+    {chr(10).join(equalities)}
+  </equality>
+  <actuator>
+    {chr(10).join(actuators)}
+  </actuator>
+</mujoco>
+"""
+    return RobotModel(morphology=morphology, terrain=terrain, xml=xml, joints=joints, spawn_height_m=spawn)

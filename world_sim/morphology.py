@@ -1,0 +1,214 @@
+"""Robot morphologies as data: which connector of which module is attached to which.
+
+A morphology file is JSON::
+
+    {
+      "name": "type1",
+      "description": "...",
+      "root": "spine",                       # the module whose frame anchors the robot
+      "modules": [{"id": "spine", "pose": [0, 0, 0]}, ...],
+      "connections": [{"connectors": ["spine.b.end", "front.a.end"], "rotation": 0}, ...]
+    }
+
+``pose`` gives each module's zero posture in lattice steps of its joints (outer joints:
+120°, central joint: 90°); the servos' zero angle is that posture. A connection joins two
+connector faces face to face; ``rotation`` (0–3) turns the second module about the first
+connector's normal in 90° steps. Connections must form a tree (one piece, no loops).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections import deque
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from world_sim.module_geometry import parse_connector
+
+ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+SHIPPED = ("type1", "type2")
+
+
+class MorphologyError(ValueError):
+    """A morphology file that cannot describe a robot; the message names file, entry and problem."""
+
+
+@dataclass(frozen=True)
+class ModuleSpec:
+    id: str
+    pose: tuple[int, int, int] = (0, 0, 0)
+
+
+@dataclass(frozen=True)
+class Connection:
+    """Connector ``first`` (module, connector) attached face to face to ``second``."""
+
+    first: tuple[str, str]
+    second: tuple[str, str]
+    rotation: int = 0
+
+
+@dataclass(frozen=True)
+class Morphology:
+    name: str
+    root: str
+    modules: tuple[ModuleSpec, ...]
+    connections: tuple[Connection, ...]
+    description: str = ""
+    source: str = "<memory>"
+
+    @property
+    def module_ids(self) -> tuple[str, ...]:
+        return tuple(m.id for m in self.modules)
+
+    def module(self, module_id: str) -> ModuleSpec:
+        for m in self.modules:
+            if m.id == module_id:
+                return m
+        raise KeyError(module_id)
+
+    def connectors_of(self, module_id: str) -> dict[str, str]:
+        """Connector name -> id of the module plugged into it (the connector handshake)."""
+        plugged: dict[str, str] = {}
+        for c in self.connections:
+            for (mod, conn), (other, _) in ((c.first, c.second), (c.second, c.first)):
+                if mod == module_id:
+                    plugged[conn] = other
+        return dict(sorted(plugged.items()))
+
+    def neighbours(self) -> dict[str, list[str]]:
+        """Module -> sorted ids of physically connected modules."""
+        graph: dict[str, set[str]] = {m: set() for m in self.module_ids}
+        for c in self.connections:
+            graph[c.first[0]].add(c.second[0])
+            graph[c.second[0]].add(c.first[0])
+        return {m: sorted(n) for m, n in graph.items()}
+
+    def tree(self) -> list[tuple[str, Connection | None]]:
+        """Modules in breadth-first order from the root, each with the connection to its parent."""
+        order: list[tuple[str, Connection | None]] = [(self.root, None)]
+        seen = {self.root}
+        queue = deque([self.root])
+        while queue:
+            current = queue.popleft()
+            for c in self.connections:
+                for mine, theirs in ((c.first, c.second), (c.second, c.first)):
+                    if mine[0] == current and theirs[0] not in seen:
+                        seen.add(theirs[0])
+                        order.append((theirs[0], c))
+                        queue.append(theirs[0])
+        return order
+
+
+def _fail(source: str, where: str, problem: str) -> MorphologyError:
+    return MorphologyError(f"{source}: {where}: {problem}")
+
+
+def _parse_ref(source: str, where: str, ref: object, ids: set[str]) -> tuple[str, str]:
+    if not isinstance(ref, str) or ref.count(".") != 2:
+        raise _fail(source, where, f"connector reference must look like 'module.a.end', got {ref!r}")
+    module_id, connector = ref.split(".", 1)
+    if module_id not in ids:
+        raise _fail(source, where, f"unknown module {module_id!r}")
+    try:
+        parse_connector(connector)
+    except ValueError as err:
+        raise _fail(source, where, str(err)) from None
+    return module_id, connector
+
+
+def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
+    """Validate a decoded morphology document (see the module docstring)."""
+    if not isinstance(data, dict):
+        raise _fail(source, "top level", "must be a JSON object")
+    unknown = set(data) - {"name", "description", "root", "modules", "connections"}
+    if unknown:
+        raise _fail(source, "top level", f"unknown field(s) {sorted(unknown)}")
+    name = data.get("name", Path(source).stem)
+    modules_raw = data.get("modules")
+    if not isinstance(modules_raw, list) or not modules_raw:
+        raise _fail(source, "modules", "must be a non-empty list")
+    modules: list[ModuleSpec] = []
+    for i, entry in enumerate(modules_raw):
+        where = f"modules[{i}]"
+        if not isinstance(entry, dict) or "id" not in entry:
+            raise _fail(source, where, "must be an object with an 'id'")
+        module_id = entry["id"]
+        if not isinstance(module_id, str) or not ID_PATTERN.match(module_id):
+            raise _fail(source, where, f"id must match {ID_PATTERN.pattern}, got {module_id!r}")
+        if module_id in {m.id for m in modules}:
+            raise _fail(source, where, f"duplicate module id {module_id!r}")
+        pose = entry.get("pose", [0, 0, 0])
+        if not (isinstance(pose, list) and len(pose) == 3 and all(isinstance(p, int) and -3 <= p <= 3 for p in pose)):
+            raise _fail(source, f"{where} ({module_id})", f"pose must be three integers in [-3, 3], got {pose!r}")
+        modules.append(ModuleSpec(module_id, tuple(pose)))
+    ids = {m.id for m in modules}
+
+    root = data.get("root", modules[0].id)
+    if root not in ids:
+        raise _fail(source, "root", f"unknown module {root!r}")
+
+    connections: list[Connection] = []
+    used: dict[tuple[str, str], str] = {}
+    pairs: set[frozenset[str]] = set()
+    component = {module_id: module_id for module_id in ids}  # union-find over attached modules
+
+    def find(module_id: str) -> str:
+        while component[module_id] != module_id:
+            module_id = component[module_id]
+        return module_id
+
+    for i, entry in enumerate(data.get("connections", [])):
+        where = f"connections[{i}]"
+        if not isinstance(entry, dict) or not isinstance(entry.get("connectors"), list) or len(entry["connectors"]) != 2:
+            raise _fail(source, where, "must be an object with 'connectors': [two connector references]")
+        first = _parse_ref(source, where, entry["connectors"][0], ids)
+        second = _parse_ref(source, where, entry["connectors"][1], ids)
+        rotation = entry.get("rotation", 0)
+        if not isinstance(rotation, int) or not 0 <= rotation <= 3:
+            raise _fail(source, where, f"rotation must be an integer 0-3, got {rotation!r}")
+        if first[0] == second[0]:
+            raise _fail(source, where, f"module {first[0]!r} is attached to itself")
+        for ref in (first, second):
+            if ref in used:
+                raise _fail(source, where, f"connector {'.'.join(ref)} is already used by {used[ref]}")
+            used[ref] = where
+        pair = frozenset((first[0], second[0]))
+        if pair in pairs:
+            raise _fail(source, where, f"modules {first[0]!r} and {second[0]!r} are attached twice (loops are not supported)")
+        pairs.add(pair)
+        if find(first[0]) == find(second[0]):
+            raise _fail(source, where, f"attaching {first[0]!r} to {second[0]!r} closes a loop (loops are not supported)")
+        component[find(first[0])] = find(second[0])
+        connections.append(Connection(first, second, rotation))
+
+    morphology = Morphology(
+        name=str(name), root=root, modules=tuple(modules), connections=tuple(connections),
+        description=str(data.get("description", "")), source=source,
+    )
+    reached = {m for m, _ in morphology.tree()}
+    if reached != ids:
+        raise _fail(source, "connections", f"modules {sorted(ids - reached)} are not connected to root {root!r}")
+    if len(connections) != len(ids) - 1:
+        raise _fail(source, "connections", "connections form a loop (loops are not supported)")
+    return morphology
+
+
+def load_morphology(spec: str) -> Morphology:
+    """A shipped morphology by name ("type1", "type2") or a file path."""
+    if spec in SHIPPED:
+        text = resources.files("world_sim.morphologies").joinpath(f"{spec}.json").read_text()
+        source = f"{spec}.json"
+    else:
+        path = Path(spec)
+        if not path.is_file():
+            raise MorphologyError(f"{spec}: no such morphology file (shipped: {', '.join(SHIPPED)})")
+        text, source = path.read_text(), str(path)
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise MorphologyError(f"{source}: not valid JSON: {err}") from None
+    return parse_morphology(data, source)
+

@@ -1,0 +1,174 @@
+"""The simulated world: MuJoCo physics, servos, terrain recentring and module failures.
+
+The world is stepped one control period at a time. During a period the servos chase the
+set-points last given: each physics step commands the speed
+clip(k_p·(target − q), ±v_max), which a velocity loop limited to the torque limit realises.
+A failed module's joints are locked by equality constraints whose reference moves to the
+lock angle at no more than v_max.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+
+from world_sim.model_builder import PhysicsConfig, RobotModel, body_name, build_robot
+from world_sim.morphology import Morphology
+from world_sim.terrain import Terrain
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """control_period_s: time between two set-point updates (s). settle_s: time the robot
+    stands with zero set-points after being dropped, before tick 0 (s)."""
+
+    control_period_s: float = 0.02
+    settle_s: float = 1.0
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    terrain: Terrain = field(default_factory=Terrain)
+
+    def __post_init__(self) -> None:
+        if not self.control_period_s > 0:
+            raise ValueError(f"control_period_s must be > 0, got {self.control_period_s}")
+        if not self.settle_s >= 0:
+            raise ValueError(f"settle_s must be >= 0, got {self.settle_s}")
+        ratio = self.control_period_s / self.physics.timestep_s
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ValueError(
+                f"control_period_s must be a whole number of physics steps "
+                f"({self.physics.timestep_s} s), got {self.control_period_s}"
+            )
+
+    @property
+    def physics_steps_per_tick(self) -> int:
+        return round(self.control_period_s / self.physics.timestep_s)
+
+
+class World:
+    """One robot in MuJoCo. Joint and set-point order is the morphology's module order,
+    then (outer_a, central, outer_b) within each module."""
+
+    def __init__(self, morphology: Morphology, config: WorldConfig = WorldConfig()):
+        self.config = config
+        self.morphology = morphology
+        self.robot: RobotModel = build_robot(morphology, config.terrain, config.physics)
+        self.model = self.robot.compile()
+        self.data = mujoco.MjData(self.model)
+        self.module_ids = morphology.module_ids
+        names = [j for m in self.module_ids for j in self.robot.joints[m]]
+        joint_ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names]
+        self._qadr = np.array([self.model.jnt_qposadr[j] for j in joint_ids])
+        self._dadr = np.array([self.model.jnt_dofadr[j] for j in joint_ids])
+        self._actuator = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names])
+        self._lock_eq = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_EQUALITY, f"lock:{n}") for n in names])
+        self._slot = {m: slice(3 * i, 3 * i + 3) for i, m in enumerate(self.module_ids)}
+        self._root_body = mujoco.mj_name2id(
+            self.model, mujoco.mjtObj.mjOBJ_BODY, body_name(morphology.root, "inner_a")
+        )
+        n = len(names)
+        self.targets = np.zeros(n)
+        self.locked = np.zeros(n, dtype=bool)
+        self._lock_target = np.zeros(n)
+        self._lock_ref = np.zeros(n)
+        self.offset_xy = np.zeros(2)
+        self.tick = 0
+        self._settle()
+
+    @property
+    def sim_time_s(self) -> float:
+        """Time since tick 0 (s)."""
+        return self.tick * self.config.control_period_s
+
+    def _physics_step(self) -> None:
+        p = self.config.physics
+        q = self.data.qpos[self._qadr]
+        speed = np.clip(p.position_gain_1_s * (self.targets - q), -p.max_speed_rad_s, p.max_speed_rad_s)
+        speed[self.locked] = 0.0
+        self.data.ctrl[self._actuator] = speed
+        mujoco.mj_step(self.model, self.data)
+
+    def _settle(self) -> None:
+        for _ in range(round(self.config.settle_s / self.config.physics.timestep_s)):
+            self._physics_step()
+        self._update_com()
+
+    def set_targets(self, module_id: str, angles_rad) -> None:
+        """Servo set-points of one module (rad, relative to its zero posture)."""
+        self.targets[self._slot[module_id]] = angles_rad
+
+    def step(self) -> None:
+        """Advance one control period."""
+        if self.locked.any():
+            max_move = self.config.physics.max_speed_rad_s * self.config.control_period_s
+            self._lock_ref += np.clip(self._lock_target - self._lock_ref, -max_move, max_move)
+            for i in np.flatnonzero(self.locked):
+                self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
+        for _ in range(self.config.physics_steps_per_tick):
+            self._physics_step()
+        self.tick += 1
+        self._recentre()
+        self._update_com()
+
+    def _update_com(self) -> None:
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_comPos(self.model, self.data)
+        self._com = self.data.subtree_com[self._root_body].copy()
+
+    def _recentre(self) -> None:
+        x, y = self.data.qpos[0], self.data.qpos[1]
+        shift_x, shift_y = self.config.terrain.recentre_shift(x, y)
+        if shift_x or shift_y:
+            self.data.qpos[0] += shift_x
+            self.data.qpos[1] += shift_y
+            self.offset_xy -= (shift_x, shift_y)
+
+    def com_xy(self) -> tuple[float, float]:
+        """Robot centre of mass in the xy-plane, including all recentring shifts (m)."""
+        return float(self._com[0] + self.offset_xy[0]), float(self._com[1] + self.offset_xy[1])
+
+    def com(self) -> np.ndarray:
+        """Centre of mass in the simulation frame (m)."""
+        return self._com.copy()
+
+    def joint_angles(self, module_id: str) -> np.ndarray:
+        return self.data.qpos[self._qadr[self._slot[module_id]]].copy()
+
+    def joint_speeds(self, module_id: str) -> np.ndarray:
+        return self.data.qvel[self._dadr[self._slot[module_id]]].copy()
+
+    def lock_module(self, module_id: str, angles_rad=None) -> None:
+        """Lock a module's joints; they move to angles_rad (default: the initial angles, 0)
+        at no more than the servo speed and are then held rigidly."""
+        s = self._slot[module_id]
+        self._lock_target[s] = 0.0 if angles_rad is None else angles_rad
+        self._lock_ref[s] = self.data.qpos[self._qadr[s]]
+        self.locked[s] = True
+        for i in range(s.start, s.stop):
+            self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
+            self.data.eq_active[self._lock_eq[i]] = 1
+
+    def unlock_module(self, module_id: str) -> None:
+        s = self._slot[module_id]
+        self.locked[s] = False
+        for i in range(s.start, s.stop):
+            self.data.eq_active[self._lock_eq[i]] = 0
+
+    def warnings(self) -> dict[str, int]:
+        """MuJoCo warnings raised so far, by name (empty when the simulation is healthy)."""
+        return {
+            mujoco.mjtWarning(i).name: int(w.number)
+            for i, w in enumerate(self.data.warning)
+            if w.number > 0
+        }
+
+    def is_finite(self) -> bool:
+        return bool(np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel)))
+
+
+def total_mass_kg(world: World) -> float:
+    return float(sum(world.model.body_mass))
+
+
