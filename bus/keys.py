@@ -44,6 +44,31 @@ def setpoints_key(robot: str, module: str) -> str:
     return _key(robot, "module", check_id("module", module), "setpoints")
 
 
+def all_setpoints(robot: str) -> str:
+    """Wildcard matching every module's set-points."""
+    return _key(robot, "module", "*", "setpoints")
+
+
+def all_status(robot: str) -> str:
+    """Wildcard matching every module's status reports."""
+    return _key(robot, "module", "*", "status")
+
+
+def event_key(robot: str) -> str:
+    """World -> launcher: events such as module failures."""
+    return _key(robot, "world", "event")
+
+
+def status_key(robot: str, module: str) -> str:
+    """Module -> launcher: what the module runs in each reward window and its estimate θ."""
+    return _key(robot, "module", check_id("module", module), "status")
+
+
+def settings_key(robot: str) -> str:
+    """Queryable of the world answering with the run's controller settings."""
+    return _key(robot, "world", "settings")
+
+
 def clock_link_key(robot: str, sender: str, receiver: str) -> str:
     """Module -> one physical neighbour: clock oscillator state."""
     return _key(robot, "link", check_id("sender", sender), check_id("receiver", receiver), "clock")
@@ -108,6 +133,12 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(robot, "tick")
         case ["module", module, "setpoints"]:
             return ParsedKey(robot, "setpoints", module=module)
+        case ["module", module, "status"]:
+            return ParsedKey(robot, "status", module=module)
+        case ["world", "settings"]:
+            return ParsedKey(robot, "settings")
+        case ["world", "event"]:
+            return ParsedKey(robot, "event")
         case ["link", sender, receiver, "clock"]:
             return ParsedKey(robot, "clock", sender=sender, receiver=receiver)
         case ["reward"]:

@@ -8,6 +8,7 @@ bad payload; constructors validate the same way, so an invalid message can never
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import operator
 import re
@@ -103,6 +104,25 @@ def _connectors(value: object) -> dict[str, str]:
         return dict(sorted((_connector(k), _module_id(v)) for k, v in value.items()))
     except _Invalid:
         raise _Invalid(f"a map of {CONNECTOR_PATTERN} -> module id") from None
+
+
+def _flag(value: object) -> bool:
+    if not isinstance(value, bool):
+        raise _Invalid("a bool")
+    return value
+
+
+_kind = _matching(r"plus|minus|random|frozen")
+
+
+def _json_object(value: object) -> str:
+    if isinstance(value, str):
+        try:
+            if isinstance(json.loads(value), dict):
+                return value
+        except ValueError:
+            pass
+    raise _Invalid("a JSON object as text")
 
 
 def _command(value: object) -> str:
@@ -245,8 +265,42 @@ class Control(Message):
     command: str = _field("c", _command)
 
 
+@dataclass(frozen=True)
+class Status(Message):
+    """Module -> launcher, at the start of each reward window: the window's kind, the scaled
+    parameters run in it, and the learner's estimate θ after ``iteration`` updates.
+    ``final`` marks the last report, sent once the final window's reward has been used."""
+
+    TYPE: ClassVar[str] = "status"
+    module: str = _field("m", _module_id)
+    window: int = _field("w", _count)
+    kind: str = _field("d", _kind)
+    iteration: int = _field("i", _count)
+    theta: tuple[float, ...] = _field("th", _floats(9))
+    theta_run: tuple[float, ...] = _field("tr", _floats(9))
+    final: bool = _field("f", _flag)
+
+
+@dataclass(frozen=True)
+class Settings(Message):
+    """World's reply to a settings query: the run's controller settings as JSON text."""
+
+    TYPE: ClassVar[str] = "settings"
+    json_text: str = _field("j", _json_object)
+
+
+@dataclass(frozen=True)
+class Event(Message):
+    """World -> launcher: something that happened at ``sim_time_s`` (``fields_json``: a JSON object)."""
+
+    TYPE: ClassVar[str] = "event"
+    sim_time_s: float = _field("t", _time)
+    event: str = _field("e", _matching(r"[a-z_]{1,64}"))
+    fields_json: str = _field("f", _json_object)
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls for cls in (Tick, ClockState, SetPoints, Reward, Neighbours, Control)
+    cls.TYPE: cls for cls in (Tick, ClockState, SetPoints, Reward, Neighbours, Control, Status, Settings, Event)
 }
 """Message class per key kind (see ``bus.keys.parse_key``)."""
 

@@ -191,8 +191,6 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
     reached = {m for m, _ in morphology.tree()}
     if reached != ids:
         raise _fail(source, "connections", f"modules {sorted(ids - reached)} are not connected to root {root!r}")
-    if len(connections) != len(ids) - 1:
-        raise _fail(source, "connections", "connections form a loop (loops are not supported)")
     return morphology
 
 

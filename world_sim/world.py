@@ -2,7 +2,8 @@
 
 The world is stepped one control period at a time. During a period the servos chase the
 set-points last given: each physics step commands the speed
-clip(k_p·(target − q), ±v_max), which a velocity loop limited to the torque limit realises.
+clip(k_p·(target − q), ±v_max), which a velocity loop limited to the torque limit realises;
+joint speeds are clipped to ±v_max after every step (the gearbox's top speed).
 A failed module's joints are locked by equality constraints whose reference moves to the
 lock angle at no more than v_max.
 """
@@ -45,6 +46,10 @@ class WorldConfig:
     @property
     def physics_steps_per_tick(self) -> int:
         return round(self.control_period_s / self.physics.timestep_s)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> WorldConfig:
+        return cls(**{**data, "physics": PhysicsConfig(**data["physics"]), "terrain": Terrain(**data["terrain"])})
 
 
 class World:
@@ -89,6 +94,9 @@ class World:
         speed[self.locked] = 0.0
         self.data.ctrl[self._actuator] = speed
         mujoco.mj_step(self.model, self.data)
+        # The gearbox cannot turn faster than the servo's top speed, even when the load
+        # drives it: the velocity loop alone overshoots on the light hemispheres.
+        self.data.qvel[self._dadr] = np.clip(self.data.qvel[self._dadr], -p.max_speed_rad_s, p.max_speed_rad_s)
 
     def _settle(self) -> None:
         for _ in range(round(self.config.settle_s / self.config.physics.timestep_s)):

@@ -1,6 +1,7 @@
 """Messages round-trip bit-exactly and every malformed payload raises MessageError only."""
 
 import contextlib
+import json
 import math
 import struct
 
@@ -19,7 +20,10 @@ from bus.schema import (
     MessageError,
     Neighbours,
     Reward,
+    Event,
     SetPoints,
+    Settings,
+    Status,
     Tick,
     decode_any,
 )
@@ -37,6 +41,10 @@ messages = st.one_of(
     st.builds(Reward, counts, times, finite),
     st.builds(Neighbours, ids, st.dictionaries(connectors, ids, max_size=10)),
     st.builds(Control, st.just("stop")),
+    st.builds(Status, ids, counts, st.sampled_from(["plus", "minus", "random", "frozen"]), counts,
+              st.tuples(*[finite] * 9), st.tuples(*[finite] * 9), st.booleans()),
+    st.builds(Settings, st.dictionaries(ids, finite, max_size=4).map(json.dumps)),
+    st.builds(Event, times, st.just("module_failed"), st.dictionaries(ids, ids, max_size=3).map(json.dumps)),
 )
 
 SAMPLES = {
@@ -46,6 +54,9 @@ SAMPLES = {
     Reward: Reward(2, 30.0, 0.0125),
     Neighbours: Neighbours("leg_fl", {"a.end": "hip_l", "b.left": "leg_hl"}),
     Control: Control("stop"),
+    Status: Status("leg_fl", 4, "plus", 2, (0.5,) * 9, (0.525,) * 9, False),
+    Settings: Settings('{"learner": "spsa"}'),
+    Event: Event(12.5, "module_failed", '{"module": "leg_fl"}'),
 }
 KEYS = {
     Tick: keys.tick_key("r"),
@@ -54,6 +65,9 @@ KEYS = {
     Reward: keys.reward_key("r"),
     Neighbours: keys.neighbours_key("r", "leg_fl"),
     Control: keys.control_key("r"),
+    Status: keys.status_key("r", "leg_fl"),
+    Settings: keys.settings_key("r"),
+    Event: keys.event_key("r"),
 }
 
 

@@ -1,0 +1,103 @@
+"""What every process shell needs around its Zenoh session: logging, an inbox, queries,
+signals and leaving when the launcher dies."""
+
+from __future__ import annotations
+
+import ctypes
+import logging
+import os
+import queue
+import signal
+import sys
+import time
+from collections.abc import Callable
+from typing import TypeVar
+
+import zenoh
+
+from bus.schema import Message, MessageError
+
+logger = logging.getLogger(__name__)
+M = TypeVar("M", bound=Message)
+DROP_LOG_INTERVAL_S = 5.0
+
+
+def configure_logging(role: str, ident: str = "", verbose: bool = False) -> None:
+    """Log lines carry the process's role and id, e.g. ``module[leg_fl]``."""
+    name = f"{role}[{ident}]" if ident else role
+    logging.basicConfig(
+        level=logging.DEBUG if verbose else logging.INFO,
+        format=f"%(asctime)s %(levelname)s {name} %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def exit_with_parent() -> None:
+    """Ask Linux to send SIGTERM to this process when its parent (the launcher) dies,
+    so that no process outlives a launcher killed with SIGKILL."""
+    if sys.platform.startswith("linux"):
+        pr_set_pdeathsig = 1
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(pr_set_pdeathsig, signal.SIGTERM)
+    parent = os.environ.get("ROOMBOTS_LAUNCHER_PID")
+    if parent and os.getppid() != int(parent):
+        sys.exit("launcher is gone")
+
+
+class Stop(Exception):
+    """Raised in the main thread by SIGTERM/SIGINT so that shells leave through finally."""
+
+
+def raise_stop_on_signals() -> None:
+    def handler(signum, _frame):
+        raise Stop(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+
+
+class Inbox:
+    """Samples from any number of subscriptions, handed to the main thread in arrival order."""
+
+    def __init__(self) -> None:
+        self._queue: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        self._subscribers: list = []
+        self.dropped = 0
+        self._last_drop_log = 0.0
+
+    def subscribe(self, session: zenoh.Session, key: str) -> None:
+        put = self._queue.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((str(sample.key_expr), sample.payload.to_bytes()))
+
+        self._subscribers.append(session.declare_subscriber(key, on_sample))
+
+    def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+        try:
+            return self._queue.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def drop(self, key: str, error: Exception) -> None:
+        """Count a message that failed to decode or validate; log at most every few seconds."""
+        self.dropped += 1
+        now = time.monotonic()
+        if now - self._last_drop_log >= DROP_LOG_INTERVAL_S:
+            self._last_drop_log = now
+            logger.warning("dropped message on %s (%d dropped so far): %s", key, self.dropped, error)
+
+
+def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: float, stop: Callable[[], bool] = lambda: False) -> M:
+    """Ask a queryable until it answers with a valid ``message_type`` or timeout_s passes."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop():
+        for reply in session.get(key, timeout=1.0):
+            if reply.ok is None:
+                continue
+            try:
+                return message_type.decode(reply.ok.payload.to_bytes())
+            except MessageError as err:
+                logger.warning("bad reply on %s: %s", key, err)
+        time.sleep(0.1)
+    raise TimeoutError(f"no answer on {key} within {timeout_s} s")

@@ -1,0 +1,187 @@
+"""One Roombots module as its own process: ``python -m module_agent --robot R --module ID``.
+
+The module asks the world for the run's settings and for who is plugged into each of its
+connectors, then exchanges clock states with those neighbours only, sends its set-points
+to the world every tick and learns from the shared reward.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+
+from bus import keys
+from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, query, raise_stop_on_signals
+from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
+from bus.session import add_zenoh_arguments, open_session
+from module_agent.settings import ControllerSettings, build_controller
+
+log = logging.getLogger("module_agent")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m module_agent",
+        description="Run one Roombots module: four coupled Hopf oscillators and a learner. The module "
+                    "discovers its neighbours by asking the world (connector handshake) and talks only to them.",
+    )
+    parser.add_argument("--robot", default="robot", help="robot name, the key prefix shared by all its processes (default: robot)")
+    parser.add_argument("--module", required=True, help="this module's id, as the world's morphology names it")
+    parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep: wait for neighbours' clocks and the reward every tick (deterministic); "
+                             "realtime: use whatever has arrived (default: lockstep)")
+    parser.add_argument("--deadline", type=float, default=2.0, metavar="SECONDS",
+                        help="longest wall time to wait for a neighbour's clock or the reward before going on without it (default: 2)")
+    parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
+                        help="how long to wait for the world to answer (default: 60)")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+class ModuleProcess:
+    """The module's bus shell around its ModuleController."""
+
+    def __init__(self, args: argparse.Namespace, session):
+        self.args = args
+        self.session = session
+        self.robot, self.me = args.robot, args.module
+        self.inbox = Inbox()
+        for key in (keys.tick_key(self.robot), keys.reward_key(self.robot), keys.control_key(self.robot),
+                    keys.clock_links_into(self.robot, self.me)):
+            self.inbox.subscribe(session, key)
+        self.stopped = False
+        settings_msg = query(session, keys.settings_key(self.robot), Settings, args.startup_timeout)
+        settings = json.loads(settings_msg.json_text)
+        self.settings = ControllerSettings.from_dict(settings["controller"])
+        self.n_ticks = settings["n_ticks"]
+        plugged = query(session, keys.neighbours_key(self.robot, self.me), Neighbours, args.startup_timeout)
+        self.neighbours = sorted(set(plugged.connectors.values()))
+        log.info("connectors %s -> neighbours %s", plugged.connectors, self.neighbours)
+        self.controller = build_controller(self.me, self.neighbours, self.settings)
+        self.pub_setpoints = session.declare_publisher(keys.setpoints_key(self.robot, self.me))
+        self.pub_status = session.declare_publisher(keys.status_key(self.robot, self.me))
+        self.pub_clock = {n: session.declare_publisher(keys.clock_link_key(self.robot, self.me, n)) for n in self.neighbours}
+        self.ticks: list[Tick] = []
+        self.clocks: dict[tuple[str, int], tuple[float, float]] = {}
+        self.latest_clock: dict[str, tuple[int, tuple[float, float]]] = {}
+        self.rewards: dict[int, float] = {}
+        self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "module", self.me))
+
+    def _dispatch(self, key: str, payload: bytes) -> None:
+        try:
+            kind = keys.parse_key(key).kind
+            if kind == "tick":
+                self.ticks.append(Tick.decode(payload))
+            elif kind == "reward":
+                reward = Reward.decode(payload)
+                self.rewards[reward.window] = reward.reward_m_s
+            elif kind == "clock":
+                clock = ClockState.decode(payload)
+                if clock.receiver != self.me or clock.sender not in self.neighbours or keys.clock_link_key(self.robot, clock.sender, self.me) != key:
+                    raise MessageError(f"clock message from {clock.sender} to {clock.receiver} on {key} is not from a neighbour of {self.me}")
+                self.clocks[(clock.sender, clock.tick)] = (clock.x, clock.y)
+                if clock.tick >= self.latest_clock.get(clock.sender, (-1, None))[0]:
+                    self.latest_clock[clock.sender] = (clock.tick, (clock.x, clock.y))
+            elif kind == "control":
+                if Control.decode(payload).command == "stop":
+                    self.stopped = True
+        except (MessageError, ValueError) as err:
+            self.inbox.drop(key, err)
+
+    def _pump(self, timeout_s: float) -> None:
+        item = self.inbox.get(timeout_s)
+        while item is not None:
+            self._dispatch(*item)
+            item = self.inbox.get(0.0)
+
+    def _wait_for(self, ready, what: str) -> bool:
+        deadline = time.monotonic() + self.args.deadline
+        while not ready():
+            if self.stopped or time.monotonic() > deadline:
+                if not self.stopped:
+                    log.warning("gave up waiting for %s after %.1f s", what, self.args.deadline)
+                return False
+            self._pump(0.05)
+        return True
+
+    def _reward_for(self, tick: int) -> float | None:
+        if tick == 0 or not self.controller.is_window_boundary(tick):
+            return None
+        window = tick // self.settings.ticks_per_window - 1
+        if self.args.sync == "lockstep" or window not in self.rewards:
+            self._wait_for(lambda: window in self.rewards, f"the reward of window {window}")
+        return self.rewards.pop(window, None)
+
+    def _neighbour_clocks(self, tick: int) -> dict[str, tuple[float, float]]:
+        if tick == 0:
+            return {}
+        if self.args.sync == "lockstep":
+            self._wait_for(lambda: all((n, tick - 1) in self.clocks for n in self.neighbours), f"clocks of tick {tick - 1}")
+            inputs = {n: self.clocks.pop((n, tick - 1)) for n in self.neighbours if (n, tick - 1) in self.clocks}
+            for stale in [k for k in self.clocks if k[1] < tick - 1]:
+                del self.clocks[stale]
+            return inputs
+        self.clocks.clear()
+        return {n: state for n, (_, state) in self.latest_clock.items()}
+
+    def _status(self, final: bool) -> None:
+        start = self.controller.last_window
+        learner = self.controller.learner
+        self.pub_status.put(Status(self.me, start.window if not final else start.window + 1, start.kind,
+                                   learner.iteration, tuple(learner.theta.tolist()) if final else tuple(start.theta_estimate.tolist()),
+                                   tuple(start.theta_run.tolist()), final).encode())
+
+    def step(self, tick: Tick) -> None:
+        k = tick.tick
+        reward = self._reward_for(k)
+        if k >= self.n_ticks:
+            self.controller.finish(reward)
+            self._status(final=True)
+            self.stopped = True
+            return
+        out = self.controller.on_tick(k, self._neighbour_clocks(k), reward)
+        self.pub_setpoints.put(SetPoints(self.me, k, out.setpoints_rad).encode())
+        for n, pub in self.pub_clock.items():
+            pub.put(ClockState(self.me, n, k, *out.clock).encode())
+        if self.controller.is_window_boundary(k):
+            self._status(final=False)
+
+    def run(self) -> None:
+        while not self.stopped:
+            self._pump(0.5)
+            pending, self.ticks = self.ticks, []
+            for tick in pending:
+                if not self.stopped:
+                    self.step(tick)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging("module", args.module, args.verbose)
+    try:
+        keys.check_id("--module", args.module)
+        keys.check_id("--robot", args.robot)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    exit_with_parent()
+    raise_stop_on_signals()
+    session = open_session(args)
+    try:
+        ModuleProcess(args, session).run()
+    except Stop as sig:
+        log.info("stopping on %s", sig)
+    except TimeoutError as err:
+        log.error("%s", err)
+        return 1
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

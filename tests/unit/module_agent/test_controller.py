@@ -1,0 +1,125 @@
+"""ModuleController: windows, freezing, set-points; and the controller settings."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from module_agent.controller import ModuleController
+from module_agent.cpg import N_PARAMS, CpgConfig, ModuleCpg, unscale
+from module_agent.learners import FrozenLearner, SpsaConfig, SpsaLearner
+from module_agent.settings import ControllerSettings, build_controller, module_rng
+
+TICKS = 5
+DT = 0.02
+START = np.array([0.5, 0.3, 0.9, 0.6, 0.7, 0.1, 0.4, 0.5, 0.8])  # offsets far from 0
+
+
+def reward_for(window: int) -> float:
+    return 0.05 + 0.01 * ((window * 7) % 5)
+
+
+def test_freeze_at_window_and_setpoints_are_x_plus_offset():
+    controller = ModuleController(
+        "m", [], CpgConfig(), SpsaLearner(START, np.random.default_rng(1), SpsaConfig()),
+        ticks_per_window=TICKS, control_period_s=DT, freeze_at_window=4,
+    )
+    twin = SpsaLearner(START, np.random.default_rng(1), SpsaConfig())  # the same learner, by hand
+    kinds, estimates = [], []
+    for tick in range(10 * TICKS):
+        boundary = tick % TICKS == 0
+        reward = reward_for(tick // TICKS - 1) if boundary and tick > 0 else None
+        x_before = list(controller.cpg.x)
+        out = controller.on_tick(tick, {}, reward)
+        window = controller.last_window
+        if boundary:
+            assert window.window == tick // TICKS
+            kinds.append(window.kind)
+            estimates.append(window.theta_estimate.copy())
+            if window.window < 4:
+                if tick > 0:
+                    twin.observe(reward)
+                expected_run, expected_kind = twin.window_params()
+                assert window.kind == expected_kind
+                np.testing.assert_array_equal(window.theta_run, expected_run)
+        offsets = unscale(window.theta_run).offset_rad
+        expected = tuple(x_before[m + 1] + offsets[m] for m in range(3))
+        assert out.setpoints_rad == expected
+        assert out.clock == controller.cpg.clock_state
+
+    assert kinds == ["plus", "minus", "plus", "minus"] + ["frozen"] * 6
+    assert isinstance(controller.learner, FrozenLearner)
+    # Frozen at θ after the two completed iterations (the reward of window 3 was used).
+    twin.observe(reward_for(3))
+    assert twin.iteration == 2
+    for estimate in estimates[4:]:
+        np.testing.assert_array_equal(estimate, twin.theta)
+    assert not np.array_equal(twin.theta, START)
+    np.testing.assert_array_equal(controller.last_window.theta_run, twin.theta)
+
+
+def test_setpoints_follow_cpg_with_offset():
+    """The controller's set-points equal a bare ModuleCpg's x + offset, tick by tick."""
+    learner = FrozenLearner(START, np.random.default_rng(0))
+    controller = ModuleController("m", ["z", "b"], CpgConfig(), learner, TICKS, DT)
+    reference = ModuleCpg(CpgConfig(), unscale(START))
+    neighbours = {"b": (0.6, -0.8), "z": (-1.0, 0.0), "not-a-neighbour": (0.0, 1.0)}
+    offsets = unscale(START).offset_rad
+    for tick in range(200):
+        out = controller.on_tick(tick, neighbours, None)
+        expected = tuple(reference.x[m + 1] + offsets[m] for m in range(3))
+        assert out.setpoints_rad == pytest.approx(expected, abs=1e-12)
+        reference.step(DT, [neighbours["b"], neighbours["z"]])
+    assert max(abs(s) for s in out.setpoints_rad) > 0.5  # it does oscillate
+
+
+def test_missing_reward_means_no_update():
+    learner = SpsaLearner(START, np.random.default_rng(2), SpsaConfig())
+    controller = ModuleController("m", [], CpgConfig(), learner, TICKS, DT)
+    for tick in range(6 * TICKS):
+        controller.on_tick(tick, {}, None)
+    assert learner.iteration == 0
+    assert controller.last_window.kind == "plus"
+    np.testing.assert_array_equal(learner.theta, START)
+
+
+def test_finish_completes_last_iteration():
+    learner = SpsaLearner(START, np.random.default_rng(2), SpsaConfig())
+    controller = ModuleController("m", [], CpgConfig(), learner, TICKS, DT)
+    for tick in range(2 * TICKS):
+        controller.on_tick(tick, {}, 0.2 if tick == TICKS else None)
+    controller.finish(0.1)
+    assert learner.iteration == 1
+    assert not np.array_equal(learner.theta, START)
+
+
+def test_controller_rejects_empty_window():
+    with pytest.raises(ValueError):
+        ModuleController("m", [], CpgConfig(), FrozenLearner(START, np.random.default_rng(0)), 0, DT)
+
+
+def test_module_rng_depends_on_seed_and_id_only():
+    a1 = module_rng(7, "spine").random(5)
+    a2 = module_rng(7, "spine").random(5)
+    b = module_rng(7, "front").random(5)
+    c = module_rng(8, "spine").random(5)
+    np.testing.assert_array_equal(a1, a2)
+    assert not np.array_equal(a1, b)
+    assert not np.array_equal(a1, c)
+
+
+def test_settings_round_trip_and_build_controller():
+    settings = ControllerSettings(
+        learner="spsa", seed=3, ticks_per_window=100, control_period_s=0.02,
+        cpg=CpgConfig(frequency_hz=0.9), spsa=SpsaConfig(perturbation_c=0.05), freeze_at_window=7,
+    )
+    assert ControllerSettings.from_dict(settings.to_dict()) == settings
+    controller = build_controller("left", ["spine"], settings)
+    assert isinstance(controller.learner, SpsaLearner)
+    assert controller.learner.config.perturbation_c == 0.05
+    assert controller.cpg.config.frequency_hz == 0.9
+    assert controller.freeze_at_window == 7
+    np.testing.assert_array_equal(controller.learner.theta, np.full(N_PARAMS, 0.5))
+    # The module's perturbations come from its own stream.
+    twin = SpsaLearner(np.full(N_PARAMS, 0.5), module_rng(3, "left"), SpsaConfig())
+    np.testing.assert_array_equal(controller.learner.delta, twin.delta)

@@ -1,0 +1,219 @@
+"""Learners over the nine scaled parameters: SPSA (eqs. 4-6), random search, frozen."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from module_agent.cpg import N_PARAMS
+from module_agent.learners import (
+    FrozenLearner,
+    RandomSearchLearner,
+    SpsaConfig,
+    SpsaLearner,
+    freeze,
+    make_learner,
+)
+
+MID = np.full(N_PARAMS, 0.5)
+
+
+def objective(theta, target):
+    return 1.0 - float(np.sum((np.asarray(theta) - target) ** 2))
+
+
+def run_spsa(learner: SpsaLearner, target, iterations: int, noise: float, noise_seed: int = 99):
+    """Drive a learner on the noisy concave objective; return the estimates after every
+    iteration (starting with the initial one), the window kinds and the window params."""
+    noise_rng = np.random.default_rng(noise_seed)
+    thetas, kinds, windows = [learner.theta.copy()], [], []
+    for _ in range(2 * iterations):
+        params, kind = learner.window_params()
+        kinds.append(kind)
+        windows.append(params)
+        learner.observe(objective(params, target) + noise * noise_rng.standard_normal())
+        if kind == "minus":
+            thetas.append(learner.theta.copy())
+    return np.array(thetas), kinds, np.array(windows)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_spsa_climbs_noisy_concave_function(seed):
+    target = np.random.default_rng(seed + 50).uniform(0.1, 0.9, N_PARAMS)
+    config = SpsaConfig(gain_a=0.05, perturbation_c=0.05, max_step=0.05)
+    learner = SpsaLearner(MID, np.random.default_rng(seed), config)
+    thetas, _, _ = run_spsa(learner, target, iterations=300, noise=0.005)
+    start_error = np.abs(MID - target).max()
+    final = thetas[-20:].mean(axis=0)
+    assert np.abs(final - target).max() < 0.05, (final, target)
+    assert np.abs(final - target).max() < 0.5 * start_error
+    assert objective(final, target) > objective(MID, target)
+
+
+@pytest.mark.parametrize(
+    "target",
+    [
+        np.array([0.0, 1.0, 0.0, 1.0, 0.3, 0.7, 0.0, 1.0, 0.5]),  # several optima on the boundary
+        np.array([-0.5, 1.5, 0.2, 0.8, -1.0, 2.0, 0.5, 0.5, 1.2]),  # optimum outside [0, 1]
+    ],
+)
+def test_spsa_steps_bounded_and_stays_in_unit_box(target):
+    config = SpsaConfig()  # paper's c = 0.025, ε = 0.05
+    learner = SpsaLearner(MID, np.random.default_rng(3), config)
+    thetas, kinds, windows = run_spsa(learner, target, iterations=200, noise=0.01)
+    steps = np.abs(np.diff(thetas, axis=0))
+    assert steps.max() <= config.max_step + 1e-12
+    assert steps.max() > 0.9 * config.max_step  # the clip is actually exercised
+    assert thetas.min() >= 0.0 and thetas.max() <= 1.0
+    assert windows.min() >= 0.0 and windows.max() <= 1.0
+    # θ is pushed onto the boundary (and clipped there) where the optimum is at or beyond it.
+    on_low, on_high = target <= 0.0, target >= 1.0
+    assert np.all((thetas[:, on_low] == 0.0).any(axis=0))
+    assert np.all((thetas[:, on_high] == 1.0).any(axis=0))
+    assert np.all(thetas[-20:, on_low].mean(axis=0) < 0.1)
+    assert np.all(thetas[-20:, on_high].mean(axis=0) > 0.8)
+    assert kinds == ["plus", "minus"] * 200
+
+
+def test_spsa_window_params_are_theta_plus_and_minus_c_delta():
+    config = SpsaConfig(perturbation_c=0.05)
+    learner = SpsaLearner(np.linspace(0.2, 0.8, N_PARAMS), np.random.default_rng(7), config)
+    theta, delta = learner.theta.copy(), learner.delta.copy()
+    assert set(np.unique(delta)) <= {-1.0, 1.0}
+    plus, kind_plus = learner.window_params()
+    learner.observe(0.3)
+    minus, kind_minus = learner.window_params()
+    assert (kind_plus, kind_minus) == ("plus", "minus")
+    np.testing.assert_allclose(plus, theta + 0.05 * delta, atol=1e-15)
+    np.testing.assert_allclose(minus, theta - 0.05 * delta, atol=1e-15)
+    np.testing.assert_array_equal(learner.theta, theta)  # no update halfway through
+    learner.observe(0.1)
+    # Δθ = a (y+ − y−) / (2c) / Δ, clipped to ε: here 0.15 · 0.2 / 0.1 = 0.3 → ε.
+    np.testing.assert_allclose(learner.theta, theta + 0.05 * delta, atol=1e-12)
+    assert learner.iteration == 1
+
+
+def test_spsa_small_gradient_step_is_not_clipped():
+    config = SpsaConfig(gain_a=0.15, perturbation_c=0.025, max_step=0.05)
+    learner = SpsaLearner(MID, np.random.default_rng(8), config)
+    theta, delta = learner.theta.copy(), learner.delta.copy()
+    learner.observe(0.101)
+    learner.observe(0.100)
+    expected = 0.15 * 0.001 / 0.05 / delta  # a · ĝ, below ε
+    np.testing.assert_allclose(learner.theta - theta, expected, rtol=1e-9)
+
+
+def test_spsa_perturbed_params_clipped_at_boundary():
+    theta = np.array([0.0, 1.0, 0.01, 0.99, 0.5, 0.0, 1.0, 0.0, 1.0])
+    learner = SpsaLearner(theta, np.random.default_rng(4), SpsaConfig(perturbation_c=0.05))
+    for _ in range(20):
+        params, _ = learner.window_params()
+        assert params.min() >= 0.0 and params.max() <= 1.0
+        learner.observe(0.0)  # equal rewards: no update
+    np.testing.assert_array_equal(learner.theta, theta)
+
+
+def test_spsa_same_seed_same_sequence_different_seed_different_delta():
+    target = np.full(N_PARAMS, 0.3)
+
+    def sequence(seed):
+        learner = SpsaLearner(MID, np.random.default_rng(seed), SpsaConfig())
+        deltas = []
+        for _ in range(5):
+            deltas.append(learner.delta.copy())
+            learner.observe(objective(learner.window_params()[0], target))
+            learner.observe(objective(learner.window_params()[0], target))
+        return np.array(deltas), learner.theta.copy()
+
+    deltas_a, theta_a = sequence(11)
+    deltas_b, theta_b = sequence(11)
+    deltas_c, theta_c = sequence(12)
+    np.testing.assert_array_equal(deltas_a, deltas_b)
+    np.testing.assert_array_equal(theta_a, theta_b)
+    assert not np.array_equal(deltas_a, deltas_c)
+    assert not np.array_equal(theta_a, theta_c)
+    # Δ is redrawn every iteration.
+    assert len({tuple(d) for d in deltas_a}) > 1
+
+
+def test_spsa_config_rejects_bad_values():
+    for kwargs in ({"gain_a": 0.0}, {"perturbation_c": -0.1}, {"max_step": 0.0}, {"perturbation_c": 0.5}):
+        with pytest.raises(ValueError):
+            SpsaConfig(**kwargs)
+
+
+def test_learner_rejects_theta_outside_unit_box_or_wrong_shape():
+    with pytest.raises(ValueError):
+        SpsaLearner(np.full(N_PARAMS, 1.2), np.random.default_rng(0), SpsaConfig())
+    with pytest.raises(ValueError):
+        RandomSearchLearner(np.full(N_PARAMS - 1, 0.5), np.random.default_rng(0))
+
+
+def test_random_search_best_so_far_and_fresh_windows():
+    learner = RandomSearchLearner(MID, np.random.default_rng(5))
+    np.testing.assert_array_equal(learner.theta, MID)
+    target = np.full(N_PARAMS, 0.8)
+    best_reward, best_theta, previous = -np.inf, None, None
+    rewards = []
+    for _ in range(60):
+        params, kind = learner.window_params()
+        assert kind == "random"
+        assert params.shape == (N_PARAMS,)
+        assert params.min() >= 0.0 and params.max() <= 1.0
+        if previous is not None:
+            assert not np.allclose(params, previous)
+        previous = params.copy()
+        reward = objective(params, target)
+        rewards.append(reward)
+        learner.observe(reward)
+        if reward > best_reward:
+            best_reward, best_theta = reward, params.copy()
+        np.testing.assert_array_equal(learner.theta, best_theta)
+        assert learner.best_reward == best_reward
+    assert learner.iteration == 60
+    # The estimate did change several times (the best-so-far track is not trivial).
+    assert sum(r == max(rewards[: i + 1]) for i, r in enumerate(rewards)) >= 3
+
+
+def test_random_search_estimate_not_aliased_to_returned_params():
+    learner = RandomSearchLearner(MID, np.random.default_rng(6))
+    params, _ = learner.window_params()
+    learner.observe(1.0)
+    params[:] = -1.0
+    assert learner.theta.min() >= 0.0
+
+
+def test_freeze_keeps_theta_and_runs_it_unchanged():
+    learner = SpsaLearner(MID, np.random.default_rng(9), SpsaConfig())
+    target = np.full(N_PARAMS, 0.2)
+    for _ in range(6):
+        learner.observe(objective(learner.window_params()[0], target))
+    learner.observe(objective(learner.window_params()[0], target))  # a pending "plus" window
+    theta = learner.theta.copy()
+    assert not np.array_equal(theta, MID)
+    frozen = freeze(learner)
+    assert isinstance(frozen, FrozenLearner)
+    assert frozen.iteration == learner.iteration
+    for reward in (0.0, 5.0, -3.0, 100.0):
+        params, kind = frozen.window_params()
+        assert kind == "frozen"
+        np.testing.assert_array_equal(params, theta)
+        frozen.observe(reward)
+        np.testing.assert_array_equal(frozen.theta, theta)
+    # What it returns is a copy: mutating it does not change the learner.
+    params[:] = 0.0
+    np.testing.assert_array_equal(frozen.window_params()[0], theta)
+
+
+def test_make_learner():
+    rng = np.random.default_rng(0)
+    config = SpsaConfig(perturbation_c=0.05)
+    spsa = make_learner("spsa", rng, config)
+    assert isinstance(spsa, SpsaLearner) and spsa.config is config
+    np.testing.assert_array_equal(spsa.theta, MID)
+    assert isinstance(make_learner("random", rng, config), RandomSearchLearner)
+    frozen = make_learner("frozen", rng, config, theta=np.full(N_PARAMS, 0.25))
+    assert isinstance(frozen, FrozenLearner)
+    np.testing.assert_array_equal(frozen.window_params()[0], np.full(N_PARAMS, 0.25))
+    with pytest.raises(ValueError):
+        make_learner("adam", rng, config)

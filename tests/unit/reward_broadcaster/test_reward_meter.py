@@ -1,0 +1,86 @@
+"""RewardMeter (paper §4): y = √(Δx² + Δy²) / T of the COM per window."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from reward_broadcaster.core import RewardConfig, RewardMeter, ticks_in
+
+DT = 0.02
+
+
+def feed(meter: RewardMeter, track, ticks: int):
+    """Feed com_xy = track(t) at the start of each tick; return the rewards produced,
+    with the tick at which each came."""
+    out = []
+    for tick in range(ticks):
+        result = meter.on_tick(tick, track(tick * DT))
+        if result is not None:
+            out.append((tick, result))
+    return out
+
+
+@pytest.mark.parametrize("v", [(0.03, 0.04), (-0.2, 0.2), (0.0123, -0.0456)])
+def test_constant_velocity_reward_is_speed(v):
+    meter = RewardMeter(RewardConfig(window_s=2.0), DT)
+    x0, y0 = 1.7, -3.2
+    rewards = feed(meter, lambda t: (x0 + v[0] * t, y0 + v[1] * t), 5 * 100 + 1)
+    assert [r.window for _, r in rewards] == [0, 1, 2, 3, 4]
+    for tick, r in rewards:
+        assert tick == (r.window + 1) * 100
+        assert r.t_end_s == pytest.approx((r.window + 1) * 2.0, abs=1e-12)
+        assert r.reward_m_s == pytest.approx(math.hypot(*v), abs=1e-12)
+
+
+def test_settle_excludes_start_of_window():
+    """In the first 0.5 s of every window the COM races off at 3 m/s, then moves at v: with
+    settle_s = 0.5 the reward is exactly |v| (the distance over the 1.5 s measured)."""
+    v, wild = (0.06, -0.08), (3.0, -1.0)
+    ticks_per_window, settle_ticks = 100, 25
+    positions = [(0.4, 0.9)]  # COM at the start of each tick, piecewise constant velocity
+    for tick in range(3 * ticks_per_window):
+        u = wild if tick % ticks_per_window < settle_ticks else v
+        x, y = positions[-1]
+        positions.append((x + u[0] * DT, y + u[1] * DT))
+
+    meter = RewardMeter(RewardConfig(window_s=2.0, settle_s=0.5), DT)
+    assert meter.measured_s == pytest.approx(1.5)
+    rewards = feed(meter, lambda t: positions[round(t / DT)], len(positions))
+    assert [r.window for _, r in rewards] == [0, 1, 2]
+    for _, r in rewards:
+        assert r.reward_m_s == pytest.approx(math.hypot(*v), abs=1e-12)
+        assert r.t_end_s == pytest.approx((r.window + 1) * 2.0, abs=1e-12)
+
+    # Without the settling time the same track gives a very different reward.
+    unsettled = feed(RewardMeter(RewardConfig(window_s=2.0), DT), lambda t: positions[round(t / DT)], len(positions))
+    assert all(abs(r.reward_m_s - math.hypot(*v)) > 0.1 for _, r in unsettled)
+
+
+def test_no_reward_before_first_window_ends_and_none_between():
+    meter = RewardMeter(RewardConfig(window_s=1.0), DT)
+    results = [meter.on_tick(tick, (0.01 * tick, 0.0)) for tick in range(50)]
+    assert all(r is None for r in results)
+    r = meter.on_tick(50, (0.5, 0.0))
+    assert r is not None and r.window == 0 and r.t_end_s == pytest.approx(1.0)
+    assert r.reward_m_s == pytest.approx(0.5, abs=1e-12)
+
+
+def test_starting_mid_run_skips_the_partial_window():
+    """A meter that first sees tick 130 (windows of 100 ticks) reports from window 2 on."""
+    meter = RewardMeter(RewardConfig(window_s=2.0), DT)
+    out = [(t, meter.on_tick(t, (0.1 * t * DT, 0.0))) for t in range(130, 401)]
+    rewards = [r for _, r in out if r is not None]
+    assert [r.window for r in rewards] == [2, 3]
+    assert all(r.reward_m_s == pytest.approx(0.1, abs=1e-12) for r in rewards)
+
+
+def test_config_validation():
+    with pytest.raises(ValueError):
+        RewardConfig(window_s=0.0)
+    with pytest.raises(ValueError):
+        RewardConfig(window_s=2.0, settle_s=2.0)
+    with pytest.raises(ValueError):
+        RewardMeter(RewardConfig(window_s=2.01), DT)  # not a whole number of ticks
+    assert ticks_in(2.0, 0.02, "window_s") == 100

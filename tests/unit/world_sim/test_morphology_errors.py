@@ -1,0 +1,156 @@
+"""Morphology files: every kind of broken file raises MorphologyError naming file and entry."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from world_sim.model_builder import build_robot
+from world_sim.morphology import MorphologyError, load_morphology, parse_morphology
+from world_sim.terrain import Terrain
+from world_sim.world import World
+
+
+def spine_with_legs(*connections, extra_modules=()):
+    ids = ["spine", "l1", "l2", "l3", *extra_modules]
+    return {
+        "name": "test",
+        "root": "spine",
+        "modules": [{"id": i, "pose": [0, 0, 0]} for i in ids],
+        "connections": [{"connectors": list(c), "rotation": 0} for c in connections],
+    }
+
+
+GOOD = [("spine.a.end", "l1.a.end"), ("spine.b.end", "l2.a.end"), ("spine.b.left", "l3.a.end")]
+
+BROKEN = {
+    "unknown_connector": (
+        spine_with_legs(GOOD[0], GOOD[1], ("spine.b.top", "l3.a.end")),
+        ["connections[2]", "'b.top'"],
+    ),
+    "unknown_module": (
+        spine_with_legs(GOOD[0], ("spine.b.end", "nobody.a.end"), GOOD[2]),
+        ["connections[1]", "'nobody'"],
+    ),
+    "connector_used_twice": (
+        spine_with_legs(GOOD[0], ("spine.b.end", "l2.a.end"), ("spine.b.end", "l3.a.end")),
+        ["connections[2]", "spine.b.end", "connections[1]"],
+    ),
+    "module_attached_twice": (
+        spine_with_legs(GOOD[0], GOOD[1], GOOD[2], ("spine.a.left", "l1.b.end")),
+        ["connections[3]", "'spine'", "'l1'", "twice"],
+    ),
+    "disconnected": (
+        spine_with_legs(GOOD[0], GOOD[1]),
+        ["connections", "l3", "not connected"],
+    ),
+    "loop": (
+        spine_with_legs(GOOD[0], GOOD[1], GOOD[2], ("l1.b.end", "l2.b.end")),
+        ["connections[3]", "loop"],
+    ),
+    "attached_to_itself": (
+        spine_with_legs(GOOD[0], GOOD[1], GOOD[2], ("spine.a.left", "spine.b.right")),
+        ["connections[3]", "'spine'", "itself"],
+    ),
+    "duplicate_module_id": (
+        {"modules": [{"id": "a"}, {"id": "b"}, {"id": "a"}], "connections": []},
+        ["modules[2]", "'a'"],
+    ),
+    "bad_pose": (
+        {"modules": [{"id": "a"}, {"id": "b", "pose": [0, 7, 0]}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
+        ["modules[1]", "pose"],
+    ),
+    "bad_rotation": (
+        spine_with_legs(*GOOD) | {
+            "connections": [
+                {"connectors": list(GOOD[0])},
+                {"connectors": list(GOOD[1]), "rotation": 5},
+                {"connectors": list(GOOD[2])},
+            ]
+        },
+        ["connections[1]", "rotation"],
+    ),
+    "unknown_root": (
+        spine_with_legs(*GOOD) | {"root": "tail"},
+        ["root", "'tail'"],
+    ),
+    "unknown_field": (
+        spine_with_legs(*GOOD) | {"colour": "red"},
+        ["top level", "colour"],
+    ),
+    "no_modules": ({"modules": [], "connections": []}, ["modules"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BROKEN))
+def test_broken_file_names_file_and_entry(tmp_path, case):
+    document, expected = BROKEN[case]
+    path = tmp_path / f"{case}.json"
+    path.write_text(json.dumps(document))
+    with pytest.raises(MorphologyError) as caught:
+        load_morphology(str(path))
+    message = str(caught.value)
+    assert message.startswith(f"{path}: "), message
+    for fragment in expected:
+        assert fragment in message, f"{fragment!r} not in {message!r}"
+
+
+def test_good_document_parses():
+    morphology = parse_morphology(spine_with_legs(*GOOD), "good.json")
+    assert morphology.module_ids == ("spine", "l1", "l2", "l3")
+    assert morphology.neighbours()["spine"] == ["l1", "l2", "l3"]
+    build_robot(morphology, Terrain())  # no overlap either
+
+
+OVERLAPPING = {
+    "name": "overlap",
+    "modules": [{"id": "spine"}, {"id": "l1"}, {"id": "l2"}],
+    "connections": [
+        # l1 hangs off the spine's end by its side connector, lying across the spine's
+        # left side, where l2 (on the spine's left connector) sticks out.
+        {"connectors": ["spine.a.end", "l1.a.right"]},
+        {"connectors": ["spine.a.left", "l2.a.left"]},
+    ],
+}
+
+
+def test_overlapping_modules(tmp_path):
+    path = tmp_path / "overlap.json"
+    path.write_text(json.dumps(OVERLAPPING))
+    morphology = load_morphology(str(path))  # the graph itself is fine
+    for build in (lambda: build_robot(morphology, Terrain()), lambda: World(morphology)):
+        with pytest.raises(MorphologyError) as caught:
+            build()
+        message = str(caught.value)
+        assert message.startswith(f"{path}: ")
+        assert "l1" in message and "l2" in message and "overlap" in message
+
+
+def test_invalid_json(tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text('{"modules": [{"id": "a"},]\n')
+    with pytest.raises(MorphologyError) as caught:
+        load_morphology(str(path))
+    message = str(caught.value)
+    assert message.startswith(f"{path}: ")
+    assert "JSON" in message and "line 1" in message
+
+
+def test_missing_file(tmp_path):
+    path = tmp_path / "nowhere.json"
+    with pytest.raises(MorphologyError) as caught:
+        load_morphology(str(path))
+    assert str(path) in str(caught.value)
+    assert "type1" in str(caught.value)  # lists what is shipped
+
+
+def test_top_level_not_an_object(tmp_path):
+    path = tmp_path / "list.json"
+    path.write_text("[1, 2]")
+    with pytest.raises(MorphologyError, match="top level"):
+        load_morphology(str(path))
+
+
+def test_morphology_error_is_value_error():
+    assert issubclass(MorphologyError, ValueError)

@@ -1,0 +1,85 @@
+"""Servo limits (paper §4: 5 N·m, 2.62 rad/s) and locked (failed) modules."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from world_sim.morphology import load_morphology
+from world_sim.world import World
+
+MAX_SPEED = 2.62
+
+
+@pytest.fixture(scope="module")
+def type1():
+    return load_morphology("type1")
+
+
+@pytest.mark.parametrize("module, target", [("front", 1.5), ("front", -1.5), ("left", 1.5)])
+def test_servo_never_exceeds_max_speed(type1, module, target):
+    world = World(type1)
+    world.set_targets(module, [target] * 3)
+    speeds = []
+    for _ in range(100):  # 2 s
+        world.step()
+        speeds.append(np.abs(world.joint_speeds(module)))
+    speeds = np.array(speeds)
+    # The step was actually followed (the servo moved at about its top speed).
+    np.testing.assert_allclose(world.joint_angles(module), [target] * 3, atol=0.05)
+    assert speeds.max() > 0.9 * MAX_SPEED
+    peak = float(speeds.max())
+    assert peak <= MAX_SPEED, f"max joint speed {peak:.4f} rad/s on {module} (limit {MAX_SPEED})"
+
+
+def test_servo_step_reaches_target_at_max_speed_not_faster(type1):
+    """A 1.5 rad step takes at least 1.5 / 2.62 s to complete."""
+    world = World(type1)
+    world.set_targets("front", [1.5, 1.5, 1.5])
+    ticks = 0
+    while np.abs(world.joint_angles("front")).min() < 1.5 * 0.95 and ticks < 200:
+        world.step()
+        ticks += 1
+    assert ticks * world.config.control_period_s >= 0.95 * 1.5 / MAX_SPEED
+    assert ticks < 200
+
+
+def test_locked_module_holds_under_load(type1):
+    world = World(type1)
+    world.set_targets("front", [0.6, -0.6, 0.6])
+    for _ in range(50):
+        world.step()
+    assert np.abs(world.joint_angles("front")).min() > 0.5
+    world.lock_module("front")  # back to its initial angles, 0
+    angles = []
+    for k in range(300):  # 6 s of a vigorous gait on the other four modules
+        t = k * world.config.control_period_s
+        for i, module in enumerate(("spine", "hind", "left", "right")):
+            world.set_targets(module, [1.3 * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
+        world.set_targets("front", [1.3 * math.sin(2 * math.pi * 0.8 * t + j) for j in range(3)])  # ignored
+        world.step()
+        angles.append(world.joint_angles("front"))
+    angles = np.abs(np.array(angles))
+    # Ramp to 0 at no more than the servo speed: 0.6 rad take ≥ 0.23 s (12 ticks);
+    # after 6 ticks the reference is still 0.6 − 6 · 0.0524 = 0.29 rad away.
+    assert angles[5].max() > 0.2
+    after_ramp = angles[25:]
+    assert after_ramp.max() < 0.01, f"locked joints moved by {after_ramp.max():.4f} rad"
+    # The rest of the robot did move (the lock was under load).
+    assert np.abs(world.joint_angles("spine")).max() > 0.3
+    assert world.warnings() == {}
+
+
+def test_lock_at_given_angles_and_unlock(type1):
+    world = World(type1)
+    world.lock_module("hind", [0.3, -0.2, 0.1])
+    for _ in range(50):
+        world.step()
+    np.testing.assert_allclose(world.joint_angles("hind"), [0.3, -0.2, 0.1], atol=0.01)
+    world.unlock_module("hind")
+    world.set_targets("hind", [-0.5, -0.5, -0.5])
+    for _ in range(50):
+        world.step()
+    np.testing.assert_allclose(world.joint_angles("hind"), [-0.5, -0.5, -0.5], atol=0.05)

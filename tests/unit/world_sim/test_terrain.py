@@ -1,0 +1,128 @@
+"""Rough terrain (paper §5.2): the formula, the MuJoCo height field and recentring."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from world_sim.morphology import load_morphology
+from world_sim.world import World, WorldConfig
+from world_sim.terrain import Terrain
+
+GROUND_GROUP_ONLY = np.array([1, 0, 0, 0, 0, 0], dtype=np.uint8)  # robot geoms are groups 1-2
+
+
+def ground_height(world: World, x: float, y: float) -> float:
+    """Height of the ground geom under (x, y), found by a ray cast straight down."""
+    geom = np.zeros(1, dtype=np.int32)
+    top = 1.0
+    distance = mujoco.mj_ray(
+        world.model, world.data, np.array([x, y, top]), np.array([0.0, 0.0, -1.0]), GROUND_GROUP_ONLY, 1, -1, geom
+    )
+    assert distance >= 0, f"ray at ({x}, {y}) hit nothing"
+    assert mujoco.mj_id2name(world.model, mujoco.mjtObj.mjOBJ_GEOM, int(geom[0])) == "ground"
+    return top - distance
+
+
+@pytest.fixture(scope="module")
+def rough_world():
+    return World(load_morphology("type1"), WorldConfig(terrain=Terrain(amplitude_m=0.15), settle_s=0.2))
+
+
+def test_height_formula():
+    terrain = Terrain(amplitude_m=0.15)
+    a, b = 0.15, 2.5
+    points = [(0.0, 0.0), (math.pi / 5, 0.0), (-math.pi / 5, 0.0), (0.3, 0.7), (-1.1, 2.4), (2.0, -0.4)]
+    for x, y in points:
+        assert terrain.height(x, y) == pytest.approx(a * math.cos(b * y) * math.sin(b * x), abs=1e-15)
+    assert terrain.height(math.pi / 5, 0.0) == pytest.approx(0.15)  # the crest: sin(π/2)
+    xs, ys = np.meshgrid(np.linspace(-2, 2, 7), np.linspace(-1, 3, 5))
+    np.testing.assert_allclose(terrain.height(xs, ys), a * np.cos(b * ys) * np.sin(b * xs), atol=1e-15)
+    assert Terrain().flat and np.all(Terrain().height(xs, ys) == 0.0)
+
+
+def test_height_field_matches_formula(rough_world):
+    terrain = rough_world.config.terrain
+    rng = np.random.default_rng(0)
+    limit = 0.95 * terrain.half_width_m
+    errors = []
+    for x, y in rng.uniform(-limit, limit, size=(100, 2)):
+        errors.append(ground_height(rough_world, x, y) - float(terrain.height(x, y)))
+    # Crests and troughs as well.
+    p = terrain.period_m
+    for x, y in ((p / 4, 0.0), (-p / 4, 0.0), (p / 4, p / 2), (0.0, 0.0)):
+        errors.append(ground_height(rough_world, x, y) - float(terrain.height(x, y)))
+    assert np.abs(errors).max() < 0.003, f"max height-field error {np.abs(errors).max() * 1000:.2f} mm"
+
+
+def test_recentre_shift_is_whole_periods_and_keeps_the_ground(rough_world):
+    terrain = rough_world.config.terrain
+    p = terrain.period_m
+    limit = terrain.half_width_m - p
+    rng = np.random.default_rng(1)
+    for x, y in rng.uniform(-1.9 * p, 1.9 * p, size=(200, 2)):
+        sx, sy = terrain.recentre_shift(x, y)
+        for s, v in ((sx, x), (sy, y)):
+            assert s / p == pytest.approx(round(s / p), abs=1e-12)
+            assert (s != 0) == (abs(v) > limit)
+            assert abs(v + s) <= limit
+        assert terrain.height(x + sx, y + sy) == pytest.approx(float(terrain.height(x, y)), abs=1e-12)
+        if abs(x + sx) < terrain.half_width_m - 0.05 and abs(x) < terrain.half_width_m - 0.05:
+            assert ground_height(rough_world, x + sx, y + sy) == pytest.approx(ground_height(rough_world, x, y), abs=1e-3)
+    assert Terrain().recentre_shift(100.0, -100.0) == (0.0, 0.0)
+
+
+def test_com_xy_continuous_across_recentre():
+    """Twin worlds, one of them moved by exactly one period beyond the recentring limit:
+    after a tick that world has been shifted back, and its unwrapped com_xy is the other's
+    plus the period (the recentre itself adds no jump), the ground under both the same."""
+    config = WorldConfig(terrain=Terrain(amplitude_m=0.075), settle_s=0.2)
+    morphology = load_morphology("type1")
+    reference, moved = World(morphology, config), World(morphology, config)
+    p = config.terrain.period_m
+    x0 = float(moved.data.qpos[0])
+    assert abs(x0) > 1e-4
+    sign = 1.0 if x0 > 0 else -1.0
+    moved.data.qpos[0] += sign * p  # now beyond half_width − period
+    assert abs(moved.data.qpos[0]) > config.terrain.half_width_m - p
+    before = np.array(reference.com_xy())
+    reference.step()
+    moved.step()
+    assert moved.data.qpos[0] == pytest.approx(reference.data.qpos[0], abs=1e-6)  # shifted back
+    np.testing.assert_allclose(moved.offset_xy, [sign * p, 0.0], atol=1e-12)
+    np.testing.assert_allclose(np.array(moved.com_xy()), np.array(reference.com_xy()) + [sign * p, 0.0], atol=1e-6)
+    # Across the recentre the moved world's track continues smoothly.
+    track = [np.array(moved.com_xy())]
+    for _ in range(20):
+        reference.step()
+        moved.step()
+        track.append(np.array(moved.com_xy()))
+    steps = np.linalg.norm(np.diff(track, axis=0), axis=1)
+    assert steps.max() < 0.02
+    np.testing.assert_allclose(np.array(moved.com_xy()), np.array(reference.com_xy()) + [sign * p, 0.0], atol=1e-4)
+    assert np.linalg.norm(np.array(reference.com_xy()) - before) < 0.2
+    assert moved.warnings() == {}
+
+
+def test_flat_terrain_never_recentres():
+    world = World(load_morphology("type1"), WorldConfig(settle_s=0.1))
+    world.data.qpos[0] += 50.0
+    world.step()
+    assert world.data.qpos[0] > 49.0
+    np.testing.assert_array_equal(world.offset_xy, [0.0, 0.0])
+    assert world.com_xy()[0] > 49.0
+
+
+def test_robot_spawns_above_rough_ground(rough_world):
+    assert rough_world.warnings() == {}
+    com = rough_world.com()
+    assert com[2] > float(rough_world.config.terrain.height(com[0], com[1])) + 0.05
+
+
+def test_terrain_rejects_bad_values():
+    for kwargs in ({"amplitude_m": -0.1}, {"periods": 3}, {"wavenumber_rad_m": 0.0}, {"samples_per_period": 4}):
+        with pytest.raises(ValueError):
+            Terrain(**kwargs)

@@ -1,0 +1,192 @@
+"""The simulator process: ``python -m world_sim --robot R --run-config FILE``.
+
+Owns the MuJoCo world and the morphology. Answers each module's connector handshake and
+the settings query, publishes one tick per control period, applies the modules' set-points
+and locks failed modules. In lockstep it waits for every module's set-points before it
+steps; in realtime it is paced to the wall clock and waits for nobody.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import zenoh
+
+from bus import keys
+from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, raise_stop_on_signals
+from bus.schema import Control, Event, MessageError, Neighbours, SetPoints, Settings, Tick
+from bus.session import add_zenoh_arguments, open_session
+from world_sim.morphology import MorphologyError, load_morphology
+from world_sim.world import World, WorldConfig
+
+log = logging.getLogger("world_sim")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m world_sim",
+        description="Simulate a Roombots robot in MuJoCo and serve it to module processes over Zenoh. "
+                    "The run config is the JSON file `roombots run --engine zenoh` writes as DIR/world.json.",
+    )
+    parser.add_argument("--robot", default="robot", help="robot name, the key prefix shared by all its processes (default: robot)")
+    parser.add_argument("--run-config", required=True, type=Path, metavar="FILE",
+                        help="world settings: morphology, world config, failures, n_ticks, settings served to modules")
+    parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
+                        help="lockstep: step when every module's set-points arrived; realtime: paced to the wall clock (default: lockstep)")
+    parser.add_argument("--deadline", type=float, default=2.0, metavar="SECONDS",
+                        help="lockstep: longest wall time to wait for a module's set-points (default: 2)")
+    parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
+                        help="how long to wait for all modules and the reward broadcaster to come up (default: 60)")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def alive(session: zenoh.Session, robot: str, role: str) -> set[str]:
+    """Idents of the processes of ``role`` whose liveliness token is up now."""
+    found = set()
+    for reply in session.liveliness().get(keys.liveliness_prefix(robot, role), timeout=1.0):
+        if reply.ok is not None:
+            found.add(keys.parse_key(str(reply.ok.key_expr)).ident)
+    return found
+
+
+class WorldProcess:
+    def __init__(self, args: argparse.Namespace, session: zenoh.Session, spec: dict):
+        self.args, self.session, self.robot = args, session, args.robot
+        self.morphology = load_morphology(spec["morphology"])
+        self.config = WorldConfig.from_dict(spec["world"])
+        self.n_ticks = int(spec["n_ticks"])
+        self.failures = sorted((int(f["tick"]), f["module"]) for f in spec.get("failures", []))
+        self.world = World(self.morphology, self.config)
+        self.modules = self.morphology.module_ids
+        settings_json = json.dumps(spec["serve"])
+        self.inbox = Inbox()
+        self.inbox.subscribe(session, keys.all_setpoints(self.robot))
+        self.inbox.subscribe(session, keys.control_key(self.robot))
+        self.queryables = [
+            session.declare_queryable(keys.settings_key(self.robot),
+                                      lambda q: q.reply(keys.settings_key(self.robot), Settings(settings_json).encode())),
+        ]
+        for module_id in self.modules:
+            reply = Neighbours(module_id, self.morphology.connectors_of(module_id)).encode()
+            key = keys.neighbours_key(self.robot, module_id)
+            self.queryables.append(session.declare_queryable(key, lambda q, key=key, reply=reply: q.reply(key, reply)))
+        self.pub_tick = session.declare_publisher(keys.tick_key(self.robot))
+        self.pub_event = session.declare_publisher(keys.event_key(self.robot))
+        self.pending: dict[str, SetPoints] = {}
+        self.stopped = False
+        self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "world", "world"))
+
+    def _pump(self, timeout_s: float) -> None:
+        item = self.inbox.get(timeout_s)
+        while item is not None:
+            key, payload = item
+            try:
+                if keys.parse_key(key).kind == "control":
+                    self.stopped = Control.decode(payload).command == "stop"
+                else:
+                    message = SetPoints.decode(payload)
+                    if keys.setpoints_key(self.robot, message.module) != key or message.module not in self.modules:
+                        raise MessageError(f"set-points for {message.module!r} on {key}")
+                    self.pending[message.module] = message
+            except (MessageError, ValueError) as err:
+                self.inbox.drop(key, err)
+            item = self.inbox.get(0.0)
+
+    def wait_for_processes(self) -> None:
+        deadline = time.monotonic() + self.args.startup_timeout
+        while True:
+            missing = set(self.modules) - alive(self.session, self.robot, "module")
+            if not alive(self.session, self.robot, "reward"):
+                missing.add("reward broadcaster")
+            if not missing:
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"not up after {self.args.startup_timeout} s: {', '.join(sorted(missing))}")
+            if self.stopped:
+                raise Stop("stop command")
+            self._pump(0.2)
+
+    def _event(self, event: str, **fields) -> None:
+        self.pub_event.put(Event(self.world.sim_time_s, event, json.dumps(fields, sort_keys=True)).encode())
+
+    def _apply(self, tick: int, require_all: bool) -> None:
+        if require_all:
+            deadline = time.monotonic() + self.args.deadline
+            while not self.stopped and not all(
+                m in self.pending and self.pending[m].tick >= tick for m in self.modules
+            ):
+                if time.monotonic() > deadline:
+                    late = [m for m in self.modules if m not in self.pending or self.pending[m].tick < tick]
+                    log.warning("tick %d: no set-points from %s within %.1f s", tick, late, self.args.deadline)
+                    break
+                self._pump(0.05)
+        for module_id, message in self.pending.items():
+            self.world.set_targets(module_id, message.angles_rad)
+
+    def run(self) -> None:
+        lockstep = self.args.sync == "lockstep"
+        started = time.monotonic()
+        for tick in range(self.n_ticks + 1):
+            if self.stopped:
+                return
+            self.pub_tick.put(Tick(tick, self.world.sim_time_s, self.world.com_xy()).encode())
+            if tick == self.n_ticks:
+                return
+            for at_tick, module_id in self.failures:
+                if at_tick == tick:
+                    self.world.lock_module(module_id)
+                    self._event("module_failed", module=module_id, locked_at="initial")
+            if lockstep:
+                self._apply(tick, require_all=True)
+            else:
+                wake = started + (tick + 1) * self.config.control_period_s
+                while time.monotonic() < wake:
+                    self._pump(max(0.0, min(0.005, wake - time.monotonic())))
+                self._apply(tick, require_all=False)
+            self.world.step()
+
+    def wait_for_modules_to_leave(self, timeout_s: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and alive(self.session, self.robot, "module"):
+            time.sleep(0.1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    configure_logging("world", "", args.verbose)
+    try:
+        keys.check_id("--robot", args.robot)
+        spec = json.loads(args.run_config.read_text())
+        load_morphology(spec["morphology"])
+    except (OSError, ValueError, KeyError, MorphologyError) as err:
+        print(f"error: {args.run_config}: {err}", file=sys.stderr)
+        return 2
+    exit_with_parent()
+    raise_stop_on_signals()
+    session = open_session(args)
+    try:
+        process = WorldProcess(args, session, spec)
+        process.wait_for_processes()
+        log.info("all processes up; running %d ticks (%s)", process.n_ticks, args.sync)
+        process.run()
+        process.wait_for_modules_to_leave()
+    except Stop as sig:
+        log.info("stopping on %s", sig)
+    except TimeoutError as err:
+        log.error("%s", err)
+        return 1
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
