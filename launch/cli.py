@@ -146,7 +146,8 @@ def default_out_dir(config: RunConfig) -> Path:
     return Path("runs") / f"{robot}-{config.learner}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool) -> dict:
+def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
+                sync: str = "lockstep", trace: bool = False) -> dict:
     """Run one experiment into out_dir and return its summary (also on Ctrl-C)."""
     recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.name},
                            WINDOWS_PER_ITERATION, config.reward.window_s)
@@ -160,7 +161,7 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
         else:
             from launch.distributed import run_distributed
 
-            run_distributed(config, morphology, recorder, progress)
+            run_distributed(config, morphology, recorder, progress, sync=sync, trace=trace)
     except KeyboardInterrupt:
         status = "interrupted"
         raise
@@ -177,7 +178,8 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error(str(err))
     out_dir = Path(args.out) if args.out else default_out_dir(config)
     try:
-        summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress)
+        summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress,
+                              sync=args.sync, trace=args.trace)
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
         return 130
@@ -201,6 +203,10 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_arguments(run)
     run.add_argument("--out", metavar="DIR", help="output directory (default: runs/ROBOT-LEARNER-sSEED-TIME)")
     run.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    run.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
+                     help="zenoh engine: lockstep is deterministic and as fast as the machine allows; "
+                          "realtime paces the world to the wall clock and waits for nobody (default: lockstep)")
+    run.add_argument("--trace", action="store_true", help="zenoh engine: record every message to DIR/trace.mcap")
     run.set_defaults(handler=cmd_run, parser=run)
     return parser
 

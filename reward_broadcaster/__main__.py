@@ -1,0 +1,93 @@
+"""The reward broadcaster: ``python -m reward_broadcaster --robot R``.
+
+Follows the robot's centre of mass in the world's ticks and publishes the shared reward,
+y = distance / T, at the end of every window. This is the only global signal.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+
+from bus import keys
+from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, query, raise_stop_on_signals
+from bus.schema import Control, MessageError, Reward, Settings, Tick
+from bus.session import add_zenoh_arguments, open_session
+from reward_broadcaster.core import RewardConfig, RewardMeter
+
+log = logging.getLogger("reward_broadcaster")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m reward_broadcaster",
+        description="Publish the robot's shared reward (centre-of-mass speed over each window) to every module.",
+    )
+    parser.add_argument("--robot", default="robot", help="robot name, the key prefix shared by all its processes (default: robot)")
+    parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
+                        help="how long to wait for the world to answer (default: 60)")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    add_zenoh_arguments(parser)
+    return parser
+
+
+def run(args: argparse.Namespace, session) -> None:
+    inbox = Inbox()
+    inbox.subscribe(session, keys.tick_key(args.robot))
+    inbox.subscribe(session, keys.control_key(args.robot))
+    spec = json.loads(query(session, keys.settings_key(args.robot), Settings, args.startup_timeout).json_text)
+    meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
+    n_ticks = spec["n_ticks"]
+    publisher = session.declare_publisher(keys.reward_key(args.robot))
+    token = session.liveliness().declare_token(keys.liveliness_key(args.robot, "reward", "reward"))
+    try:
+        while True:
+            item = inbox.get(0.5)
+            if item is None:
+                continue
+            key, payload = item
+            try:
+                if keys.parse_key(key).kind == "control":
+                    if Control.decode(payload).command == "stop":
+                        return
+                    continue
+                tick = Tick.decode(payload)
+            except (MessageError, ValueError) as err:
+                inbox.drop(key, err)
+                continue
+            measured = meter.on_tick(tick.tick, tick.com_xy)
+            if measured is not None:
+                publisher.put(Reward(measured.window, measured.t_end_s, measured.reward_m_s).encode())
+            if tick.tick >= n_ticks:
+                return
+    finally:
+        token.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    configure_logging("reward", "", args.verbose)
+    try:
+        keys.check_id("--robot", args.robot)
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    exit_with_parent()
+    raise_stop_on_signals()
+    session = open_session(args)
+    try:
+        run(args, session)
+    except Stop as sig:
+        log.info("stopping on %s", sig)
+    except TimeoutError as err:
+        log.error("%s", err)
+        return 1
+    finally:
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
