@@ -109,3 +109,14 @@ def free_tcp_port() -> int:
 def loopback_endpoint(port: int) -> str:
     """Zenoh TCP endpoint on 127.0.0.1 at ``port``."""
     return f"tcp/127.0.0.1:{port}"
+
+
+def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for the control loop: sent at once (express, no batching delay) and
+    never dropped under congestion, since lockstep waits for every message."""
+    return session.declare_publisher(
+        key,
+        express=True,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        reliability=zenoh.Reliability.RELIABLE,
+    )

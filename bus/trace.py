@@ -31,7 +31,7 @@ logger = logging.getLogger(__name__)
 
 METADATA_NAME = "roombots"
 
-_JSON_TYPES = {int: "integer", float: "number", str: "string", tuple: "array", dict: "object"}
+_JSON_TYPES = {bool: "boolean", int: "integer", float: "number", str: "string", tuple: "array", dict: "object"}
 
 
 class TraceError(Exception):

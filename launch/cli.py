@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 import time
 from pathlib import Path
@@ -71,8 +72,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--freeze-on-fail", action="store_true",
                         help="freeze every learner at its current estimate from the first window after a failure")
     parser.add_argument("--seed", type=_non_negative_int, default=0, help="root random seed (default: 0)")
-    parser.add_argument("--engine", default="inproc", choices=ENGINES,
-                        help="inproc: one process; zenoh: one process per module over Zenoh (default: inproc)")
+    parser.add_argument("--engine", default="zenoh", choices=ENGINES,
+                        help="zenoh: one process per module over Zenoh; inproc: everything in one process, same results (default: zenoh)")
     learning = parser.add_argument_group("learning (paper Table 1)")
     learning.add_argument("--spsa-a", type=_positive_float, default=SpsaConfig.gain_a,
                           help="SPSA gain a for a reward in m/s (default: %(default)s, the paper's 0.00015 for mm/s)")
@@ -190,6 +191,19 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return 0
 
 
+def cmd_trace(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from bus.trace import check_main, summary_main
+
+    return summary_main(args.file) if args.action == "summary" else check_main(args.file)
+
+
+def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from launch.bench import run_bench
+
+    print(run_bench(robots=args.robots, duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out)))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="roombots",
@@ -208,10 +222,36 @@ def build_parser() -> argparse.ArgumentParser:
                           "realtime paces the world to the wall clock and waits for nobody (default: lockstep)")
     run.add_argument("--trace", action="store_true", help="zenoh engine: record every message to DIR/trace.mcap")
     run.set_defaults(handler=cmd_run, parser=run)
+
+    trace = commands.add_parser("trace", help="inspect a trace.mcap written by `run --trace`",
+                                description="Inspect a trace written by `roombots run --engine zenoh --trace`.")
+    trace.add_argument("action", choices=("summary", "check"),
+                       help="summary: per-key message counts, rates and bytes; check: exit 1 unless every clock "
+                            "message went to a physical neighbour and every module exchanged clocks with all its neighbours")
+    trace.add_argument("file", type=Path, help="the trace.mcap file")
+    trace.set_defaults(handler=cmd_trace, parser=trace)
+
+    bench = commands.add_parser("bench", help="measure in-process against Zenoh lockstep speed",
+                                description="Run each robot with --engine inproc and --engine zenoh --sync lockstep "
+                                            "and print real-time factors, their ratio, messages and bytes per tick "
+                                            "and tick times. Figures are measured, never asserted.")
+    bench.add_argument("--robots", nargs="+", default=["type1", "type2"], help="robots to measure (default: type1 type2)")
+    bench.add_argument("--duration", type=_positive_float, default=60.0, metavar="SECONDS",
+                       help="simulated seconds per timed run (default: %(default)s)")
+    bench.add_argument("--trace-duration", type=_positive_float, default=10.0, metavar="SECONDS",
+                       help="simulated seconds of the traced run that counts messages (default: %(default)s)")
+    bench.add_argument("--out", default="runs/bench", metavar="DIR", help="where the runs go (default: runs/bench)")
+    bench.set_defaults(handler=cmd_bench, parser=bench)
     return parser
 
 
+def _interrupt(signum, _frame):
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 def main(argv: list[str] | None = None) -> int:
+    # SIGTERM takes the same path as Ctrl-C: results flushed, children stopped.
+    signal.signal(signal.SIGTERM, _interrupt)
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,

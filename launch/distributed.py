@@ -103,9 +103,18 @@ class Collector:
         self.rewards: list[Reward] = []
         self.statuses: dict[int, dict[str, Status]] = {}
         self.final: dict[str, Status] = {}
+        self.timing_seen = False
 
     def done(self) -> bool:
-        return len(self.final) == len(self.modules) and not self.rewards
+        return len(self.final) == len(self.modules) and not self.rewards and self.timing_seen
+
+    def on_event(self, event: Event) -> None:
+        fields = json.loads(event.fields_json)
+        if event.event == "timing":
+            self.recorder.extra_summary.update(fields)
+            self.timing_seen = True
+        else:
+            self.recorder.event(event.sim_time_s, event.event, **fields)
 
     def on_status(self, status: Status) -> None:
         if status.module not in self.modules:
@@ -192,8 +201,7 @@ def run_distributed(
                     elif kind == "status":
                         collector.on_status(Status.decode(payload))
                     elif kind == "event":
-                        event = Event.decode(payload)
-                        recorder.event(event.sim_time_s, event.event, **json.loads(event.fields_json))
+                        collector.on_event(Event.decode(payload))
                 except (MessageError, ValueError) as err:
                     inbox.drop(key, err)
                 continue

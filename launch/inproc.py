@@ -6,7 +6,10 @@ lockstep protocol of DESIGN.md §2 defines, so both engines compute the same bit
 
 from __future__ import annotations
 
+import time
 from typing import Callable
+
+import numpy as np
 
 from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.recorder import RunRecorder
@@ -14,7 +17,7 @@ from module_agent.controller import WindowStart
 from module_agent.settings import build_controller
 from reward_broadcaster.core import RewardMeter
 from world_sim.morphology import Morphology
-from world_sim.world import World
+from world_sim.world import World, tick_timing
 
 Progress = Callable[[RunRecorder], None]
 
@@ -48,7 +51,13 @@ def run_inproc(
     meter = RewardMeter(config.reward, config.control_period_s)
     kinds: dict[int, str] = {}
     clocks: dict[str, tuple[float, float]] = {}
+    tick_wall_s = np.zeros(config.n_ticks)
+    previous = time.perf_counter()
     for tick in range(config.n_ticks + 1):
+        now = time.perf_counter()
+        if tick > 0:
+            tick_wall_s[tick - 1] = now - previous
+        previous = now
         measured = meter.on_tick(tick, world.com_xy())
         reward = None
         if measured is not None:
@@ -61,6 +70,7 @@ def run_inproc(
                 controller.finish(reward)
             recorder.theta(config.n_windows // WINDOWS_PER_ITERATION, world.sim_time_s,
                            {m: c.learner.theta for m, c in controllers.items()})
+            recorder.extra_summary.update(tick_timing(tick_wall_s))
             break
         apply_failures(config, world, tick, recorder)
         new_clocks = {}

@@ -68,6 +68,7 @@ class RunRecorder:
         self.kinds: list[str] = []
         self.started = time.perf_counter()
         self.sim_time_s = 0.0
+        self.extra_summary: dict = {}
         self.closed = False
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
@@ -111,7 +112,7 @@ class RunRecorder:
 
     def close(self, **extra) -> dict:
         """Write summary.json (with any extra fields) and close the files; idempotent."""
-        summary = {**self.summary(), **extra}
+        summary = {**self.summary(), **self.extra_summary, **extra}
         if not self.closed:
             write_json_atomic(self.out_dir / "summary.json", summary)
             for f in (self._rewards_file, self._theta_file, self._events_file):

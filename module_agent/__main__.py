@@ -16,7 +16,7 @@ import time
 from bus import keys
 from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, query, raise_stop_on_signals
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
-from bus.session import add_zenoh_arguments, open_session
+from bus.session import add_zenoh_arguments, declare_publisher, open_session
 from module_agent.settings import ControllerSettings, build_controller
 
 log = logging.getLogger("module_agent")
@@ -62,9 +62,9 @@ class ModuleProcess:
         self.neighbours = sorted(set(plugged.connectors.values()))
         log.info("connectors %s -> neighbours %s", plugged.connectors, self.neighbours)
         self.controller = build_controller(self.me, self.neighbours, self.settings)
-        self.pub_setpoints = session.declare_publisher(keys.setpoints_key(self.robot, self.me))
-        self.pub_status = session.declare_publisher(keys.status_key(self.robot, self.me))
-        self.pub_clock = {n: session.declare_publisher(keys.clock_link_key(self.robot, self.me, n)) for n in self.neighbours}
+        self.pub_setpoints = declare_publisher(session, keys.setpoints_key(self.robot, self.me))
+        self.pub_status = declare_publisher(session, keys.status_key(self.robot, self.me))
+        self.pub_clock = {n: declare_publisher(session, keys.clock_link_key(self.robot, self.me, n)) for n in self.neighbours}
         self.ticks: list[Tick] = []
         self.clocks: dict[tuple[str, int], tuple[float, float]] = {}
         self.latest_clock: dict[str, tuple[int, tuple[float, float]]] = {}

@@ -14,7 +14,7 @@ import sys
 from bus import keys
 from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, query, raise_stop_on_signals
 from bus.schema import Control, MessageError, Reward, Settings, Tick
-from bus.session import add_zenoh_arguments, open_session
+from bus.session import add_zenoh_arguments, declare_publisher, open_session
 from reward_broadcaster.core import RewardConfig, RewardMeter
 
 log = logging.getLogger("reward_broadcaster")
@@ -40,7 +40,7 @@ def run(args: argparse.Namespace, session) -> None:
     spec = json.loads(query(session, keys.settings_key(args.robot), Settings, args.startup_timeout).json_text)
     meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
     n_ticks = spec["n_ticks"]
-    publisher = session.declare_publisher(keys.reward_key(args.robot))
+    publisher = declare_publisher(session, keys.reward_key(args.robot))
     token = session.liveliness().declare_token(keys.liveliness_key(args.robot, "reward", "reward"))
     try:
         while True:

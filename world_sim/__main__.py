@@ -15,14 +15,15 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from bus import keys
 from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, raise_stop_on_signals
 from bus.schema import Control, Event, MessageError, Neighbours, SetPoints, Settings, Tick
-from bus.session import add_zenoh_arguments, open_session
+from bus.session import add_zenoh_arguments, declare_publisher, open_session
 from world_sim.morphology import MorphologyError, load_morphology
-from world_sim.world import World, WorldConfig
+from world_sim.world import World, WorldConfig, tick_timing
 
 log = logging.getLogger("world_sim")
 
@@ -77,8 +78,8 @@ class WorldProcess:
             reply = Neighbours(module_id, self.morphology.connectors_of(module_id)).encode()
             key = keys.neighbours_key(self.robot, module_id)
             self.queryables.append(session.declare_queryable(key, lambda q, key=key, reply=reply: q.reply(key, reply)))
-        self.pub_tick = session.declare_publisher(keys.tick_key(self.robot))
-        self.pub_event = session.declare_publisher(keys.event_key(self.robot))
+        self.pub_tick = declare_publisher(session, keys.tick_key(self.robot))
+        self.pub_event = declare_publisher(session, keys.event_key(self.robot))
         self.pending: dict[str, SetPoints] = {}
         self.stopped = False
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "world", "world"))
@@ -133,11 +134,17 @@ class WorldProcess:
     def run(self) -> None:
         lockstep = self.args.sync == "lockstep"
         started = time.monotonic()
+        tick_wall_s = np.zeros(self.n_ticks)
         for tick in range(self.n_ticks + 1):
             if self.stopped:
                 return
+            now = time.perf_counter()
+            if tick > 0:
+                tick_wall_s[tick - 1] = now - previous
+            previous = now
             self.pub_tick.put(Tick(tick, self.world.sim_time_s, self.world.com_xy()).encode())
             if tick == self.n_ticks:
+                self._event("timing", **tick_timing(tick_wall_s))
                 return
             for at_tick, module_id in self.failures:
                 if at_tick == tick:

@@ -180,3 +180,9 @@ def total_mass_kg(world: World) -> float:
     return float(sum(world.model.body_mass))
 
 
+
+
+def tick_timing(tick_wall_s: np.ndarray) -> dict:
+    """Median and 99th percentile of the wall time per control tick (ms)."""
+    return {"tick_p50_ms": float(np.percentile(tick_wall_s, 50) * 1e3),
+            "tick_p99_ms": float(np.percentile(tick_wall_s, 99) * 1e3)}

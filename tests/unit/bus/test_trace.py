@@ -198,3 +198,17 @@ def test_writer_rejects_bad_graphs_and_robot_names(tmp_path):
     with pytest.raises(ValueError, match="'bad/robot'"):
         TraceWriter(tmp_path / "x.mcap", "bad/robot", CHAIN)
     assert not (tmp_path / "x.mcap").exists()
+
+
+def test_every_message_type_records_with_a_json_schema(tmp_path):
+    """A trace must accept every message that travels on a robot key."""
+    from tests.unit.bus.test_schema import KEYS, SAMPLES
+
+    path = tmp_path / "all.mcap"
+    with TraceWriter(path, ROBOT, CHAIN) as trace:
+        for cls, sample in SAMPLES.items():
+            trace.record(KEYS[cls], S, sample.encode())
+    with open(path, "rb") as stream:
+        decoded = [json.loads(m.data) for _, _, m in make_reader(stream).iter_messages()]
+    assert len(decoded) == len(SAMPLES)
+    assert not any(d.get("undecodable") for d in decoded)

@@ -1,0 +1,78 @@
+"""Integration tests start the real processes over real Zenoh on loopback, and always
+clean up after themselves: every process a test's launcher started is killed at teardown."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+
+def launched_by(launcher_pid: int) -> list[int]:
+    """PIDs of live processes that a launcher started (they carry its pid in their environment)."""
+    marker = f"ROOMBOTS_LAUNCHER_PID={launcher_pid}".encode()
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            if marker in (entry / "environ").read_bytes().split(b"\0"):
+                state = (entry / "stat").read_text().split(")")[-1].split()[0]
+                if state != "Z":
+                    found.append(int(entry.name))
+        except OSError:
+            continue
+    return found
+
+
+def wait_until_gone(launcher_pid: int, timeout_s: float) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        left = launched_by(launcher_pid)
+        if not left:
+            return []
+        time.sleep(0.1)
+    return launched_by(launcher_pid)
+
+
+class Roombots:
+    """Starts `roombots` commands and kills whatever they leave behind."""
+
+    def __init__(self) -> None:
+        self.launchers: list[subprocess.Popen] = []
+
+    def start(self, *args: str, **kwargs) -> subprocess.Popen:
+        proc = subprocess.Popen([sys.executable, "-m", "launch", *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, **kwargs)
+        self.launchers.append(proc)
+        return proc
+
+    def run(self, *args: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
+        proc = self.start(*args)
+        out, err = proc.communicate(timeout=timeout_s)
+        return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
+
+    def cleanup(self) -> None:
+        for proc in self.launchers:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            for pid in launched_by(proc.pid):
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except ProcessLookupError:
+                    pass
+
+
+@pytest.fixture
+def roombots():
+    runner = Roombots()
+    try:
+        yield runner
+    finally:
+        runner.cleanup()

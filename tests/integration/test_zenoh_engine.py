@@ -1,0 +1,122 @@
+"""The distributed engine: same bits as in-process, neighbour-only traffic, clean shutdown."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import time
+
+import pytest
+
+from bus import keys
+from bus.schema import ClockState
+from bus.trace import TraceWriter
+from tests.integration.conftest import launched_by, wait_until_gone
+
+
+def read_rows(path):
+    with open(path) as f:
+        return list(csv.reader(f))
+
+
+def assert_valid_run(out):
+    """Every output file is complete: CSVs parse with whole rows, JSON loads."""
+    for name, width in (("rewards.csv", 4), ("theta.csv", 12)):
+        rows = read_rows(out / name)
+        assert rows and all(len(r) == width for r in rows), name
+    json.loads((out / "config.json").read_text())
+    summary = json.loads((out / "summary.json").read_text())
+    for line in (out / "events.jsonl").read_text().splitlines():
+        json.loads(line)
+    return summary
+
+
+@pytest.mark.slow
+def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
+    runs = {}
+    for engine in ("inproc", "zenoh"):
+        out = tmp_path / engine
+        done = roombots.run("run", "--robot", "type1", "--duration", "60", "--seed", "7", "--engine", engine,
+                            "--out", str(out), "--no-progress")
+        assert done.returncode == 0, done.stderr
+        runs[engine] = out
+    for name in ("rewards.csv", "theta.csv"):
+        assert (runs["inproc"] / name).read_bytes() == (runs["zenoh"] / name).read_bytes(), name
+    assert len(read_rows(runs["zenoh"] / "rewards.csv")) == 31
+    assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + 15 * 5
+
+
+def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, tmp_path):
+    out = tmp_path / "traced"
+    done = roombots.run("run", "--engine", "zenoh", "--duration", "6", "--trace", "--out", str(out), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    check = roombots.run("trace", "check", str(out / "trace.mcap"))
+    assert check.returncode == 0, check.stdout + check.stderr
+    summary = roombots.run("trace", "summary", str(out / "trace.mcap"))
+    assert summary.returncode == 0
+    ticks = 6 / 0.02
+    assert f"{keys.clock_link_key('robot', 'spine', 'front')} " in summary.stdout
+    assert f"{int(ticks)}" in summary.stdout
+    assert keys.clock_link_key("robot", "front", "hind") not in summary.stdout
+
+
+def test_trace_check_fails_on_a_clock_message_between_non_neighbours(roombots, tmp_path):
+    path = tmp_path / "bad.mcap"
+    graph = {"spine": ["front", "hind"], "front": ["spine"], "hind": ["spine"]}
+    with TraceWriter(path, "robot", graph) as trace:
+        for sender, receiver in (("spine", "front"), ("front", "spine"), ("spine", "hind"), ("hind", "spine"),
+                                 ("front", "hind")):
+            trace.record(keys.clock_link_key("robot", sender, receiver), 1,
+                         ClockState(sender, receiver, 0, 1.0, 0.0).encode())
+    check = roombots.run("trace", "check", str(path))
+    assert check.returncode == 1
+    assert "front" in check.stdout + check.stderr and "hind" in check.stdout + check.stderr
+
+
+def wait_for_rewards(out, rows, timeout_s=120):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if (out / "rewards.csv").exists() and len(read_rows(out / "rewards.csv")) > rows:
+            return
+        time.sleep(0.2)
+    raise AssertionError("the run produced no rewards")
+
+
+def test_sigterm_stops_every_process_and_leaves_valid_files(roombots, tmp_path):
+    out = tmp_path / "term"
+    launcher = roombots.start("run", "--engine", "zenoh", "--duration", "2000", "--out", str(out), "--no-progress")
+    wait_for_rewards(out, 3)
+    assert len(launched_by(launcher.pid)) == 7
+    launcher.send_signal(signal.SIGTERM)
+    launcher.communicate(timeout=10)
+    assert launcher.returncode != 0
+    assert wait_until_gone(launcher.pid, 5) == []
+    summary = assert_valid_run(out)
+    assert summary["status"] == "interrupted"
+    assert summary["windows"] >= 3
+
+
+def test_children_exit_on_their_own_when_the_launcher_is_killed(roombots, tmp_path):
+    out = tmp_path / "kill"
+    launcher = roombots.start("run", "--engine", "zenoh", "--duration", "2000", "--out", str(out), "--no-progress")
+    wait_for_rewards(out, 2)
+    children = launched_by(launcher.pid)
+    assert len(children) == 7
+    launcher.send_signal(signal.SIGKILL)
+    launcher.wait()
+    assert wait_until_gone(launcher.pid, 10) == []
+
+
+def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
+    out = tmp_path / "realtime"
+    started = time.monotonic()
+    done = roombots.run("run", "--engine", "zenoh", "--sync", "realtime", "--duration", "20", "--out", str(out),
+                        "--no-progress")
+    wall = time.monotonic() - started
+    assert done.returncode == 0, done.stderr
+    summary = assert_valid_run(out)
+    assert summary["windows"] == 10
+    assert 0.8 < summary["realtime_factor"] < 1.1
+    assert wall < 40
+    assert summary["best_velocity_cm_s"] > 0.5
