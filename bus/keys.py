@@ -39,6 +39,11 @@ def tick_key(robot: str) -> str:
     return _key(robot, "world", "tick")
 
 
+def pose_key(robot: str) -> str:
+    """World -> reward broadcaster: the robot's centre of mass each tick."""
+    return _key(robot, "world", "pose")
+
+
 def setpoints_key(robot: str, module: str) -> str:
     """Module -> world: the module's joint set-points."""
     return _key(robot, "module", check_id("module", module), "setpoints")
@@ -131,6 +136,8 @@ def parse_key(key: str) -> ParsedKey:
     match rest:
         case ["world", "tick"]:
             return ParsedKey(robot, "tick")
+        case ["world", "pose"]:
+            return ParsedKey(robot, "pose")
         case ["module", module, "setpoints"]:
             return ParsedKey(robot, "setpoints", module=module)
         case ["module", module, "status"]:

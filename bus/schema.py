@@ -8,6 +8,7 @@ bad payload; constructors validate the same way, so an invalid message can never
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import operator
@@ -145,20 +146,26 @@ class Message:
 
     TYPE: ClassVar[str]
 
+    @classmethod
+    @functools.cache
+    def _fields(cls) -> tuple[tuple[str, str, Callable[[object], Any]], ...]:
+        """(field name, wire key, check) per field, looked up once per class (hot path)."""
+        return tuple((f.name, f.metadata["wire"], f.metadata["check"]) for f in dataclasses.fields(cls))
+
     def __post_init__(self) -> None:
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
+        for name, _, check in self._fields():
+            value = getattr(self, name)
             try:
-                object.__setattr__(self, f.name, f.metadata["check"](value))
+                object.__setattr__(self, name, check(value))
             except _Invalid as bad:
                 raise MessageError(
-                    f"{type(self).__name__}.{f.name} must be {bad}, got {_show(value)}"
+                    f"{type(self).__name__}.{name} must be {bad}, got {_show(value)}"
                 ) from None
 
     def encode(self) -> bytes:
         """msgpack bytes of this message."""
         body = {"v": SCHEMA_VERSION, "type": self.TYPE}
-        body.update((f.metadata["wire"], getattr(self, f.name)) for f in dataclasses.fields(self))
+        body.update((wire, getattr(self, name)) for name, wire, _ in self._fields())
         return msgpack.packb(body, use_bin_type=True, use_single_float=False)
 
     @classmethod
@@ -168,13 +175,13 @@ class Message:
         body = _unpack(name, payload)
         if body.get("type") != cls.TYPE:
             raise MessageError(f"{name}: type must be {cls.TYPE!r}, got {_show(body.get('type'))}")
-        wire = {f.metadata["wire"]: f.name for f in dataclasses.fields(cls)}
-        expected = set(wire) | {"v", "type"}
-        if body.keys() != expected:
+        fields = cls._fields()
+        if len(body) != len(fields) + 2 or not all(wire in body for _, wire, _ in fields):
+            expected = {wire for _, wire, _ in fields} | {"v", "type"}
             missing = sorted(expected - body.keys())
             extra = sorted(map(str, body.keys() - expected))
             raise MessageError(f"{name}: missing fields {missing}, unexpected fields {extra}")
-        return cls(**{field: body[key] for key, field in wire.items()})
+        return cls(**{field: body[wire] for field, wire, _ in fields})
 
 
 def _unpack(name: str, payload: bytes) -> dict:
@@ -198,12 +205,25 @@ def _unpack(name: str, payload: bytes) -> dict:
 
 @dataclass(frozen=True)
 class Tick(Message):
-    """World -> everyone: start of control tick ``tick`` at ``sim_time_s``.
+    """World -> everyone: modules may compute control tick ``tick`` (at ``sim_time_s``).
 
-    ``com_xy`` is the robot's centre of mass in m, unwrapped (terrain-period shifts included).
+    Published as soon as the world has every set-point of the previous tick, before it steps
+    the physics, so that the modules compute while the world simulates.
     """
 
     TYPE: ClassVar[str] = "tick"
+    tick: int = _field("k", _count)
+    sim_time_s: float = _field("t", _time)
+
+
+@dataclass(frozen=True)
+class Pose(Message):
+    """World -> reward broadcaster: the robot's centre of mass at the start of ``tick``.
+
+    ``com_xy`` is in m, unwrapped (terrain-period shifts included).
+    """
+
+    TYPE: ClassVar[str] = "pose"
     tick: int = _field("k", _count)
     sim_time_s: float = _field("t", _time)
     com_xy: tuple[float, float] = _field("c", _floats(2))
@@ -300,7 +320,7 @@ class Event(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls for cls in (Tick, ClockState, SetPoints, Reward, Neighbours, Control, Status, Settings, Event)
+    cls.TYPE: cls for cls in (Tick, Pose, ClockState, SetPoints, Reward, Neighbours, Control, Status, Settings, Event)
 }
 """Message class per key kind (see ``bus.keys.parse_key``)."""
 

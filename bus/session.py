@@ -112,11 +112,11 @@ def loopback_endpoint(port: int) -> str:
 
 
 def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for the control loop: sent at once (express, no batching delay) and
-    never dropped under congestion, since lockstep waits for every message."""
+    """A publisher for the control loop: never dropped under congestion, since lockstep
+    waits for every message. Not ``express``: on loopback an express put writes to every
+    peer's socket in the caller and costs ~10x more than handing it to Zenoh's sender."""
     return session.declare_publisher(
         key,
-        express=True,
         congestion_control=zenoh.CongestionControl.BLOCK,
         reliability=zenoh.Reliability.RELIABLE,
     )

@@ -51,6 +51,8 @@ class RunConfig:
     spsa: SpsaConfig = field(default_factory=SpsaConfig)
     world: WorldConfig = field(default_factory=WorldConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
+    initial_theta: dict[str, tuple[float, ...]] | None = None
+    """Scaled θ to start each named module's learner at (default: 0.5 everywhere)."""
 
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
@@ -100,7 +102,7 @@ class RunConfig:
         return ControllerSettings(
             learner=self.learner, seed=self.seed, ticks_per_window=self.ticks_per_window,
             control_period_s=self.control_period_s, cpg=self.cpg, spsa=self.spsa,
-            freeze_at_window=self.freeze_at_window,
+            freeze_at_window=self.freeze_at_window, initial_theta=self.initial_theta,
         )
 
 

@@ -24,7 +24,9 @@ def module_rng(seed: int, module_id: str) -> np.random.Generator:
 class ControllerSettings:
     """learner: "spsa", "random" or "frozen". seed: the run's root seed.
     ticks_per_window: control ticks per reward window. control_period_s: tick length (s).
-    freeze_at_window: first window run with the learner frozen (None: never)."""
+    freeze_at_window: first window run with the learner frozen (None: never).
+    initial_theta: scaled θ ∈ [0, 1]⁹ to start a module's learner at, by module id
+    (None, or a module not named: θ = 0.5), e.g. to re-evaluate a learned gait."""
 
     learner: str
     seed: int
@@ -33,6 +35,7 @@ class ControllerSettings:
     cpg: CpgConfig = field(default_factory=CpgConfig)
     spsa: SpsaConfig = field(default_factory=SpsaConfig)
     freeze_at_window: int | None = None
+    initial_theta: dict[str, tuple[float, ...]] | None = None
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -43,7 +46,9 @@ class ControllerSettings:
 
 
 def build_controller(module_id: str, neighbours: list[str], settings: ControllerSettings) -> ModuleController:
-    learner = make_learner(settings.learner, module_rng(settings.seed, module_id), settings.spsa)
+    theta = (settings.initial_theta or {}).get(module_id)
+    learner = make_learner(settings.learner, module_rng(settings.seed, module_id), settings.spsa,
+                           theta=None if theta is None else np.array(theta, dtype=float))
     return ModuleController(
         module_id, neighbours, settings.cpg, learner, settings.ticks_per_window,
         settings.control_period_s, settings.freeze_at_window,

@@ -1,6 +1,6 @@
 """The reward broadcaster: ``python -m reward_broadcaster --robot R``.
 
-Follows the robot's centre of mass in the world's ticks and publishes the shared reward,
+Follows the robot's centre of mass in the world's pose messages and publishes the shared reward,
 y = distance / T, at the end of every window. This is the only global signal.
 """
 
@@ -13,7 +13,7 @@ import sys
 
 from bus import keys
 from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, query, raise_stop_on_signals
-from bus.schema import Control, MessageError, Reward, Settings, Tick
+from bus.schema import Control, MessageError, Pose, Reward, Settings
 from bus.session import add_zenoh_arguments, declare_publisher, open_session
 from reward_broadcaster.core import RewardConfig, RewardMeter
 
@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace, session) -> None:
     inbox = Inbox()
-    inbox.subscribe(session, keys.tick_key(args.robot))
+    inbox.subscribe(session, keys.pose_key(args.robot))
     inbox.subscribe(session, keys.control_key(args.robot))
     spec = json.loads(query(session, keys.settings_key(args.robot), Settings, args.startup_timeout).json_text)
     meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
@@ -53,14 +53,14 @@ def run(args: argparse.Namespace, session) -> None:
                     if Control.decode(payload).command == "stop":
                         return
                     continue
-                tick = Tick.decode(payload)
+                pose = Pose.decode(payload)
             except (MessageError, ValueError) as err:
                 inbox.drop(key, err)
                 continue
-            measured = meter.on_tick(tick.tick, tick.com_xy)
+            measured = meter.on_tick(pose.tick, pose.com_xy)
             if measured is not None:
                 publisher.put(Reward(measured.window, measured.t_end_s, measured.reward_m_s).encode())
-            if tick.tick >= n_ticks:
+            if pose.tick >= n_ticks:
                 return
     finally:
         token.undeclare()

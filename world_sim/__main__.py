@@ -20,7 +20,7 @@ import zenoh
 
 from bus import keys
 from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, raise_stop_on_signals
-from bus.schema import Control, Event, MessageError, Neighbours, SetPoints, Settings, Tick
+from bus.schema import Control, Event, MessageError, Neighbours, Pose, SetPoints, Settings, Tick
 from bus.session import add_zenoh_arguments, declare_publisher, open_session
 from world_sim.morphology import MorphologyError, load_morphology
 from world_sim.world import World, WorldConfig, tick_timing
@@ -79,6 +79,7 @@ class WorldProcess:
             key = keys.neighbours_key(self.robot, module_id)
             self.queryables.append(session.declare_queryable(key, lambda q, key=key, reply=reply: q.reply(key, reply)))
         self.pub_tick = declare_publisher(session, keys.tick_key(self.robot))
+        self.pub_pose = declare_publisher(session, keys.pose_key(self.robot))
         self.pub_event = declare_publisher(session, keys.event_key(self.robot))
         self.pending: dict[str, SetPoints] = {}
         self.stopped = False
@@ -132,19 +133,17 @@ class WorldProcess:
             self.world.set_targets(module_id, message.angles_rad)
 
     def run(self) -> None:
+        """Tick k+1 is released as soon as the set-points of tick k are in, and the physics
+        of tick k runs while the modules compute (their set-points never depend on it)."""
         lockstep = self.args.sync == "lockstep"
         started = time.monotonic()
         tick_wall_s = np.zeros(self.n_ticks)
-        for tick in range(self.n_ticks + 1):
+        previous = time.perf_counter()
+        dt = self.config.control_period_s
+        self.pub_tick.put(Tick(0, 0.0).encode())
+        self.pub_pose.put(Pose(0, 0.0, self.world.com_xy()).encode())
+        for tick in range(self.n_ticks):
             if self.stopped:
-                return
-            now = time.perf_counter()
-            if tick > 0:
-                tick_wall_s[tick - 1] = now - previous
-            previous = now
-            self.pub_tick.put(Tick(tick, self.world.sim_time_s, self.world.com_xy()).encode())
-            if tick == self.n_ticks:
-                self._event("timing", **tick_timing(tick_wall_s))
                 return
             for at_tick, module_id in self.failures:
                 if at_tick == tick:
@@ -153,11 +152,17 @@ class WorldProcess:
             if lockstep:
                 self._apply(tick, require_all=True)
             else:
-                wake = started + (tick + 1) * self.config.control_period_s
+                wake = started + (tick + 1) * dt
                 while time.monotonic() < wake:
                     self._pump(max(0.0, min(0.005, wake - time.monotonic())))
                 self._apply(tick, require_all=False)
+            self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
             self.world.step()
+            self.pub_pose.put(Pose(self.world.tick, self.world.sim_time_s, self.world.com_xy()).encode())
+            now = time.perf_counter()
+            tick_wall_s[tick] = now - previous
+            previous = now
+        self._event("timing", **tick_timing(tick_wall_s))
 
     def wait_for_modules_to_leave(self, timeout_s: float = 10.0) -> None:
         deadline = time.monotonic() + timeout_s

@@ -21,6 +21,7 @@ from bus.schema import (
     Neighbours,
     Reward,
     Event,
+    Pose,
     SetPoints,
     Settings,
     Status,
@@ -35,7 +36,8 @@ counts = st.integers(min_value=0, max_value=2**64 - 1)
 connectors = st.from_regex(r"[ab]\.(end|left|right|front|back)", fullmatch=True)
 
 messages = st.one_of(
-    st.builds(Tick, counts, times, st.tuples(finite, finite)),
+    st.builds(Tick, counts, times),
+    st.builds(Pose, counts, times, st.tuples(finite, finite)),
     st.builds(ClockState, st.just("m1"), st.just("m2"), counts, finite, finite),
     st.builds(SetPoints, ids, counts, st.tuples(finite, finite, finite)),
     st.builds(Reward, counts, times, finite),
@@ -48,7 +50,8 @@ messages = st.one_of(
 )
 
 SAMPLES = {
-    Tick: Tick(7, 0.35, (0.125, -1.5)),
+    Tick: Tick(7, 0.35),
+    Pose: Pose(7, 0.35, (0.125, -1.5)),
     ClockState: ClockState("leg_fl", "hip_l", 7, 0.5, -0.25),
     SetPoints: SetPoints("leg_fl", 7, (0.1, 0.2, -0.3)),
     Reward: Reward(2, 30.0, 0.0125),
@@ -60,6 +63,7 @@ SAMPLES = {
 }
 KEYS = {
     Tick: keys.tick_key("r"),
+    Pose: keys.pose_key("r"),
     ClockState: keys.clock_link_key("r", "leg_fl", "hip_l"),
     SetPoints: keys.setpoints_key("r", "leg_fl"),
     Reward: keys.reward_key("r"),
@@ -108,13 +112,13 @@ def test_decode_any_picks_the_type_from_the_key(cls):
 
 
 def test_encoding_is_a_versioned_tagged_map():
-    body = wire(SAMPLES[Tick])
-    assert body == {"v": SCHEMA_VERSION, "type": "tick", "k": 7, "t": 0.35, "c": [0.125, -1.5]}
+    body = wire(SAMPLES[Pose])
+    assert body == {"v": SCHEMA_VERSION, "type": "pose", "k": 7, "t": 0.35, "c": [0.125, -1.5]}
 
 
 def test_special_floats_survive():
-    tiny = Tick(0, 5e-324, (-0.0, 1.7976931348623157e308))
-    assert fields(Tick.decode(tiny.encode())) == fields(tiny)
+    tiny = Pose(0, 5e-324, (-0.0, 1.7976931348623157e308))
+    assert fields(Pose.decode(tiny.encode())) == fields(tiny)
 
 
 def test_constructor_normalises_sequences_to_tuples():
@@ -150,10 +154,10 @@ def patched(cls, **changes):
         (Tick, patched(Tick, k=True), "Tick.tick must be an int"),
         (Tick, patched(Tick, t=1), "Tick.sim_time_s must be a finite float, got 1"),
         (Tick, patched(Tick, t=-0.5), "Tick.sim_time_s must be a finite float >= 0"),
-        (Tick, patched(Tick, c=[0.0]), "Tick.com_xy must be a sequence of 2"),
-        (Tick, patched(Tick, c=[0.0, 1.0, 2.0]), "Tick.com_xy must be a sequence of 2"),
-        (Tick, patched(Tick, c="ab"), "Tick.com_xy"),
-        (Tick, patched(Tick, c=[0.0, math.nan]), "got (0.0, nan)"),
+        (Pose, patched(Pose, c=[0.0]), "Pose.com_xy must be a sequence of 2"),
+        (Pose, patched(Pose, c=[0.0, 1.0, 2.0]), "Pose.com_xy must be a sequence of 2"),
+        (Pose, patched(Pose, c="ab"), "Pose.com_xy"),
+        (Pose, patched(Pose, c=[0.0, math.nan]), "got (0.0, nan)"),
         (Reward, patched(Reward, r=math.inf), "Reward.reward_m_s must be a finite float, got inf"),
         (Reward, patched(Reward, w=-3), "Reward.window must be an int in [0, 2**64), got -3"),
         (SetPoints, patched(SetPoints, m="a/b"), "SetPoints.module must be a string matching"),
@@ -181,15 +185,15 @@ def test_bad_payloads_raise_message_error_naming_the_problem(cls, payload, expec
 
 def test_constructors_validate_like_decode():
     with pytest.raises(MessageError, match=r"Tick\.tick must be an int in \[0, 2\*\*64\), got -1"):
-        Tick(-1, 0.0, (0.0, 0.0))
+        Tick(-1, 0.0)
     with pytest.raises(MessageError, match=r"SetPoints\.angles_rad"):
         SetPoints("m", 0, (0.0, 0.0))
 
 
 def test_counts_must_fit_uint64():
-    assert Tick(2**64 - 1, 0.0, (0.0, 0.0)).encode()
+    assert Tick(2**64 - 1, 0.0).encode()
     with pytest.raises(MessageError, match=r"in \[0, 2\*\*64\), got 18446744073709551616"):
-        Tick(2**64, 0.0, (0.0, 0.0))
+        Tick(2**64, 0.0)
 
 
 def test_non_bytes_payload_is_a_message_error():

@@ -120,7 +120,7 @@ def test_published_tick_arrives_decoded(peers):
     subscriber = listener.declare_subscriber(
         key, lambda s: received.put((str(s.key_expr), s.payload.to_bytes()))
     )
-    tick = Tick(3, 0.15, (0.25, -0.5))
+    tick = Tick(3, 0.15)
     publisher = connector.declare_publisher(key)
 
     def attempt():

@@ -36,7 +36,7 @@ def write(path, links=LINKS, ticks=2, graph=CHAIN):
     with TraceWriter(path, ROBOT, graph) as trace:
         for tick in range(ticks):
             trace.record(
-                keys.tick_key(ROBOT), tick * S, Tick(tick, tick * 0.05, (0.0, 0.0)).encode()
+                keys.tick_key(ROBOT), tick * S, Tick(tick, tick * 0.05).encode()
             )
             for sender, receiver in links:
                 record_clock(trace, sender, receiver, tick)
@@ -54,10 +54,10 @@ def test_trace_is_valid_mcap_with_graph_metadata_and_json_messages(tmp_path):
     assert metadata.metadata["robot"] == ROBOT
     assert metadata.metadata["schema_version"] == "1"
     assert json.loads(metadata.metadata["neighbours"]) == {"a": ["b"], "b": ["a", "c"], "c": ["b"]}
-    payload = Tick(0, 0.0, (0.0, 0.0)).encode()
+    payload = Tick(0, 0.0).encode()
     assert messages[0] == (
         keys.tick_key(ROBOT),
-        {"tick": 0, "sim_time_s": 0.0, "com_xy": [0.0, 0.0], "wire_bytes": len(payload)},
+        {"tick": 0, "sim_time_s": 0.0, "wire_bytes": len(payload)},
     )
     assert [topic for topic, _ in messages[1:]] == [
         keys.clock_link_key(ROBOT, s, r) for s, r in LINKS
@@ -107,7 +107,7 @@ def test_summary_counts_rates_and_bytes(tmp_path, capsys):
     write(path, ticks=3)  # log times 0, 1, 2 s: a 2 s span
     stats = {s.key: s for s in summarize(path)}
     tick = stats[keys.tick_key(ROBOT)]
-    size = len(Tick(0, 0.0, (0.0, 0.0)).encode())
+    size = len(Tick(0, 0.0).encode())
     assert (tick.count, tick.rate_hz, tick.total_bytes, tick.mean_bytes) == (3, 1.5, 3 * size, size)
     assert len(stats) == 5
     table = format_summary(list(stats.values()))
