@@ -101,3 +101,24 @@ def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: fl
                 logger.warning("bad reply on %s: %s", key, err)
         time.sleep(0.1)
     raise TimeoutError(f"no answer on {key} within {timeout_s} s")
+
+
+def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
+    """The common life of a process shell: leave with the launcher, turn SIGTERM/SIGINT into
+    Stop, open the session, run ``body`` and always close the session. Exit code 0 on a
+    normal end or a stop, 1 when something it waited for never came."""
+    from bus.session import open_session
+
+    exit_with_parent()
+    raise_stop_on_signals()
+    session = open_session(args)
+    try:
+        body(session)
+    except Stop as sig:
+        logger.info("stopping on %s", sig)
+    except TimeoutError as err:
+        logger.error("%s", err)
+        return 1
+    finally:
+        session.close()
+    return 0

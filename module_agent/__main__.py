@@ -14,9 +14,9 @@ import sys
 import time
 
 from bus import keys
-from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, query, raise_stop_on_signals
+from bus.runtime import Inbox, configure_logging, query, run_process
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
-from bus.session import add_zenoh_arguments, declare_publisher, open_session
+from bus.session import add_zenoh_arguments, declare_publisher
 from module_agent.settings import ControllerSettings, build_controller
 
 log = logging.getLogger("module_agent")
@@ -168,19 +168,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    exit_with_parent()
-    raise_stop_on_signals()
-    session = open_session(args)
-    try:
-        ModuleProcess(args, session).run()
-    except Stop as sig:
-        log.info("stopping on %s", sig)
-    except TimeoutError as err:
-        log.error("%s", err)
-        return 1
-    finally:
-        session.close()
-    return 0
+    return run_process(args, lambda session: ModuleProcess(args, session).run())
 
 
 if __name__ == "__main__":

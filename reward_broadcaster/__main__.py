@@ -8,16 +8,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 
 from bus import keys
-from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, query, raise_stop_on_signals
+from bus.runtime import Inbox, configure_logging, query, run_process
 from bus.schema import Control, MessageError, Pose, Reward, Settings
-from bus.session import add_zenoh_arguments, declare_publisher, open_session
+from bus.session import add_zenoh_arguments, declare_publisher
 from reward_broadcaster.core import RewardConfig, RewardMeter
 
-log = logging.getLogger("reward_broadcaster")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -74,19 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    exit_with_parent()
-    raise_stop_on_signals()
-    session = open_session(args)
-    try:
-        run(args, session)
-    except Stop as sig:
-        log.info("stopping on %s", sig)
-    except TimeoutError as err:
-        log.error("%s", err)
-        return 1
-    finally:
-        session.close()
-    return 0
+    return run_process(args, lambda session: run(args, session))
 
 
 if __name__ == "__main__":

@@ -19,9 +19,9 @@ import numpy as np
 import zenoh
 
 from bus import keys
-from bus.runtime import Inbox, Stop, configure_logging, exit_with_parent, raise_stop_on_signals
+from bus.runtime import Inbox, Stop, configure_logging, run_process
 from bus.schema import Control, Event, MessageError, Neighbours, Pose, SetPoints, Settings, Tick
-from bus.session import add_zenoh_arguments, declare_publisher, open_session
+from bus.session import add_zenoh_arguments, declare_publisher
 from world_sim.morphology import MorphologyError, load_morphology
 from world_sim.world import World, WorldConfig, tick_timing
 
@@ -181,23 +181,15 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, KeyError, MorphologyError) as err:
         print(f"error: {args.run_config}: {err}", file=sys.stderr)
         return 2
-    exit_with_parent()
-    raise_stop_on_signals()
-    session = open_session(args)
-    try:
+
+    def body(session: zenoh.Session) -> None:
         process = WorldProcess(args, session, spec)
         process.wait_for_processes()
         log.info("all processes up; running %d ticks (%s)", process.n_ticks, args.sync)
         process.run()
         process.wait_for_modules_to_leave()
-    except Stop as sig:
-        log.info("stopping on %s", sig)
-    except TimeoutError as err:
-        log.error("%s", err)
-        return 1
-    finally:
-        session.close()
-    return 0
+
+    return run_process(args, body)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ lock angle at no more than v_max.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import mujoco
