@@ -4,6 +4,7 @@ signals and leaving when the launcher dies."""
 from __future__ import annotations
 
 import ctypes
+import json
 import logging
 import os
 import queue
@@ -11,6 +12,7 @@ import signal
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import TypeVar
 
 import zenoh
@@ -20,6 +22,8 @@ from bus.schema import Message, MessageError
 logger = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
 DROP_LOG_INTERVAL_S = 5.0
+ALIVE, GONE = b"+", b"-"
+"""Inbox payloads of liveliness samples."""
 
 
 def configure_logging(role: str, ident: str = "", verbose: bool = False) -> None:
@@ -73,6 +77,16 @@ class Inbox:
 
         self._subscribers.append(session.declare_subscriber(key, on_sample))
 
+    def subscribe_liveliness(self, session: zenoh.Session, key: str) -> None:
+        """Liveliness tokens appearing (payload ALIVE) and disappearing (payload GONE),
+        including those already up when subscribing."""
+        put = self._queue.put
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            put((str(sample.key_expr), GONE if sample.kind == zenoh.SampleKind.DELETE else ALIVE))
+
+        self._subscribers.append(session.liveliness().declare_subscriber(key, on_sample, history=True))
+
     def get(self, timeout_s: float) -> tuple[str, bytes] | None:
         try:
             return self._queue.get(timeout=timeout_s)
@@ -122,3 +136,10 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     finally:
         session.close()
     return 0
+
+
+def write_json_atomic(path: Path, data: object) -> None:
+    """Write JSON to a temporary file and rename it over path: never a half-written file."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    os.replace(tmp, path)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import time
@@ -20,6 +21,10 @@ from world_sim.terrain import Terrain
 from world_sim.world import WorldConfig
 
 log = logging.getLogger(__name__)
+
+
+class EngineError(RuntimeError):
+    """A process of the distributed engine failed; the message says which and how."""
 
 RUN_EPILOG = """\
 output files in DIR:
@@ -49,6 +54,13 @@ def _non_negative_float(text: str) -> float:
     value = float(text)
     if not value >= 0:
         raise argparse.ArgumentTypeError(f"must be >= 0, got {text}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
     return value
 
 
@@ -148,7 +160,7 @@ def default_out_dir(config: RunConfig) -> Path:
 
 
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
-                sync: str = "lockstep", trace: bool = False) -> dict:
+                sync: str = "lockstep", trace: bool = False, restart_failed: bool = False) -> dict:
     """Run one experiment into out_dir and return its summary (also on Ctrl-C)."""
     recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.name},
                            WINDOWS_PER_ITERATION, config.reward.window_s)
@@ -162,9 +174,13 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
         else:
             from launch.distributed import run_distributed
 
-            run_distributed(config, morphology, recorder, progress, sync=sync, trace=trace)
+            run_distributed(config, morphology, recorder, progress, sync=sync, trace=trace,
+                            restart_failed=restart_failed)
     except KeyboardInterrupt:
         status = "interrupted"
+        raise
+    except Exception:
+        status = "failed"
         raise
     finally:
         progress.close()
@@ -180,10 +196,13 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     out_dir = Path(args.out) if args.out else default_out_dir(config)
     try:
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress,
-                              sync=args.sync, trace=args.trace)
+                              sync=args.sync, trace=args.trace, restart_failed=args.restart_failed)
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
         return 130
+    except EngineError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
     print(
         f"{out_dir}: online velocity {summary['online_velocity_cm_s']:.1f} cm/s, best {summary['best_velocity_cm_s']:.1f} cm/s, "
         f"{summary['iterations']} iterations, {summary['realtime_factor']:.1f}x real time"
@@ -204,6 +223,61 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     return 0
 
 
+EXPERIMENT_EPILOG = """\
+experiments (paper section 5; seeds 0..N-1 per condition):
+  morphology  Type 1 for 2000 s and Type 2 for 4000 s, SPSA and random search (Fig. 3a, 3b)
+  failure     Type 1, SPSA for 4000 s; the left leg or the spine module fails at 2000 s;
+              with adaptation and with learning frozen at the failure (Fig. 3c)
+  terrain     Type 1, SPSA for 2000 s on a = 0, 0.075, 0.15 m; final gaits re-evaluated
+              frozen for 200 s (+4 s warm-up) on their own terrain, flat gaits on both
+              rough terrains (Fig. 3d); a = 0 reuses the morphology Type 1 SPSA trials
+  all         the three above
+
+DIR/<experiment>/<condition>/seed<N>/ is an ordinary run directory; re-running the same
+command skips completed trials. DIR also gets report.md (the paper's numbers next to ours),
+results.csv (per-trial numbers) and one PNG per experiment. Learning settings are the
+defaults of `roombots run`.
+
+examples:
+  roombots experiment all --trials 10 --out runs/paper
+  roombots experiment morphology --trials 2 --duration-scale 0.05 --out runs/quick
+"""
+
+
+def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from launch.experiments import ExperimentError, run_experiment
+
+    started = time.perf_counter()
+    try:
+        result, report = run_experiment(args.name, args.trials, args.jobs, args.engine, Path(args.out),
+                                        args.duration_scale, show_progress=not args.no_progress,
+                                        report_only=args.report_only)
+    except ExperimentError as err:
+        print(f"roombots experiment: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"interrupted; finished trials are kept in {args.out}, re-run the command to continue", file=sys.stderr)
+        return 130
+    print(f"{len(result.completed)} trials run, {len(result.skipped)} already done, {len(result.failed)} failed "
+          f"in {time.perf_counter() - started:.0f} s; report: {report}")
+    for rel_dir, why in result.failed.items():
+        print(f"  failed: {rel_dir}: {why}", file=sys.stderr)
+    return 1 if result.failed else 0
+
+
+def cmd_render(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from launch.render import RenderError, render_run
+
+    try:
+        info = render_run(Path(args.run_dir), Path(args.out), at_s=args.at, seconds=args.seconds, fps=args.fps,
+                          width=args.width, height=args.height)
+    except RenderError as err:
+        parser.error(str(err))
+    print(f"{info['video']}: {info['frames']} frames at {info['fps']} fps of θ after iteration {info['iteration']}; "
+          f"stills: {info['stills']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="roombots",
@@ -221,6 +295,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="zenoh engine: lockstep is deterministic and as fast as the machine allows; "
                           "realtime paces the world to the wall clock and waits for nobody (default: lockstep)")
     run.add_argument("--trace", action="store_true", help="zenoh engine: record every message to DIR/trace.mcap")
+    run.add_argument("--restart-failed", action="store_true",
+                     help="zenoh engine: restart a module or broadcaster process that dies; a module resumes "
+                          "from its last checkpoint (DIR/checkpoints) and the world unlocks its joints")
     run.set_defaults(handler=cmd_run, parser=run)
 
     trace = commands.add_parser("trace", help="inspect a trace.mcap written by `run --trace`",
@@ -242,6 +319,42 @@ def build_parser() -> argparse.ArgumentParser:
                        help="simulated seconds of the traced run that counts messages (default: %(default)s)")
     bench.add_argument("--out", default="runs/bench", metavar="DIR", help="where the runs go (default: runs/bench)")
     bench.set_defaults(handler=cmd_bench, parser=bench)
+
+    experiment = commands.add_parser("experiment", help="run the paper's experiments: figures, numbers, statistics",
+                                     description="Run (or resume) an experiment of the paper's section 5 and write "
+                                                 "its figures, report.md and results.csv.",
+                                     epilog=EXPERIMENT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    experiment.add_argument("name", choices=("morphology", "failure", "terrain", "all"), help="which experiment")
+    experiment.add_argument("--trials", type=_positive_int, default=10, metavar="N",
+                            help="independent trials per condition, seeds 0..N-1 (default: %(default)s)")
+    experiment.add_argument("--jobs", type=_positive_int, default=os.cpu_count() or 1, metavar="J",
+                            help="trials run in parallel (default: the number of CPUs, %(default)s)")
+    experiment.add_argument("--engine", default="inproc", choices=ENGINES,
+                            help="engine of every trial; both give the same results (default: inproc)")
+    experiment.add_argument("--out", default="runs/experiments", metavar="DIR",
+                            help="where the trials, figures and report go (default: %(default)s)")
+    experiment.add_argument("--duration-scale", type=_positive_float, default=1.0, metavar="X",
+                            help="multiply every duration, failure time and averaging interval by X, rounded to "
+                                 "whole iterations (at least one), e.g. 0.01 for a quick look; a DIR holds one "
+                                 "scale only (default: 1, the paper's protocol)")
+    experiment.add_argument("--report-only", action="store_true",
+                            help="run nothing; write the report of the trials completed so far")
+    experiment.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
+    experiment.set_defaults(handler=cmd_experiment, parser=experiment)
+
+    render = commands.add_parser("render", help="render a run's learned gait to MP4 and a strip of stills",
+                                 description="Replay a run's learned gait (learners frozen) in a fresh world and "
+                                             "render it headless with MuJoCo to FILE.mp4 and FILE.png (stills).")
+    render.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (config.json, theta.csv)")
+    render.add_argument("--out", required=True, metavar="FILE.mp4", help="the video to write; stills go to FILE.png")
+    render.add_argument("--at", type=_non_negative_float, default=None, metavar="SECONDS",
+                        help="use θ of the last iteration ending at or before this run time, and the modules failed "
+                             "by then (default: the final θ)")
+    render.add_argument("--seconds", type=_positive_float, default=10.0, help="length of the clip (default: %(default)s)")
+    render.add_argument("--fps", type=_positive_int, default=30, help="frames per second (default: %(default)s)")
+    render.add_argument("--width", type=_positive_int, default=640, help="frame width, at most 1280 (default: %(default)s)")
+    render.add_argument("--height", type=_positive_int, default=480, help="frame height, at most 720 (default: %(default)s)")
+    render.set_defaults(handler=cmd_render, parser=render)
     return parser
 
 

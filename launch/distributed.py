@@ -25,16 +25,13 @@ from bus import keys
 from bus.runtime import Inbox
 from bus.schema import Control, Event, MessageError, Reward, Status
 from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
+from launch.cli import EngineError
 from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.recorder import RunRecorder
 from world_sim.morphology import SHIPPED, Morphology
 
 log = logging.getLogger(__name__)
 STOP_GRACE_S = 3.0
-
-
-class EngineError(RuntimeError):
-    """A child process failed; the message says which and how."""
 
 
 def world_spec(config: RunConfig, morphology_source: str) -> dict:
@@ -58,16 +55,30 @@ class Children:
     """The processes the launcher started, stopped together."""
 
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
+    argv: dict[str, list[str]] = field(default_factory=dict)
+    resume_flags: dict[str, str] = field(default_factory=dict)
 
-    def start(self, name: str, argv: list[str], log_dir: Path) -> None:
+    def start(self, name: str, argv: list[str], log_dir: Path, resume_flag: str | None = None) -> None:
         env = {**os.environ, "ROOMBOTS_LAUNCHER_PID": str(os.getpid()), "PYTHONUNBUFFERED": "1"}
-        stream = open(log_dir / f"{name}.log", "w")
-        self.procs[name] = subprocess.Popen([sys.executable, "-m", *argv], stdout=stream, stderr=subprocess.STDOUT,
-                                            env=env, start_new_session=True)
-        stream.close()
+        with open(log_dir / f"{name}.log", "a") as stream:
+            self.procs[name] = subprocess.Popen([sys.executable, "-m", *argv], stdout=stream,
+                                                stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        self.argv.setdefault(name, argv)
+        if resume_flag:
+            self.resume_flags[name] = resume_flag
 
-    def failed(self) -> list[str]:
-        return [f"{name} (exit code {p.returncode})" for name, p in self.procs.items() if p.poll() not in (None, 0)]
+    def restart(self, name: str, log_dir: Path) -> None:
+        """Start a process again, resuming from its checkpoint if it has one."""
+        resume = [self.resume_flags[name]] if name in self.resume_flags else []
+        self.start(name, self.argv[name] + resume, log_dir)
+
+    def exited_early(self) -> list[str]:
+        """Processes that ended with an error (or a signal) before being told to stop."""
+        return [name for name, p in self.procs.items() if p.poll() not in (None, 0)]
+
+    def running_modules(self) -> set[str]:
+        return {name.removeprefix("module-") for name, p in self.procs.items()
+                if name.startswith("module-") and p.poll() is None}
 
     def stop(self) -> None:
         for p in self.procs.values():
@@ -95,24 +106,26 @@ def _wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 30.0) -
 
 
 class Collector:
-    """Turns the processes' reports into rows of the run's files."""
+    """Turns the processes' reports into rows of the run's files.
+
+    The θ rows of an iteration are written once every module has reported it, or, if a
+    module is dead or late, as soon as reports of a later iteration arrive (or at the end).
+    """
 
     def __init__(self, config: RunConfig, modules: tuple[str, ...], recorder: RunRecorder, progress):
         self.config, self.modules, self.recorder, self.progress = config, modules, recorder, progress
         self.kinds: dict[int, str] = {}
         self.rewards: list[Reward] = []
-        self.statuses: dict[int, dict[str, Status]] = {}
+        self.estimates: dict[tuple[int, int], dict[str, tuple[float, ...]]] = {}
         self.final: dict[str, Status] = {}
-        self.timing_seen = False
-
-    def done(self) -> bool:
-        return len(self.final) == len(self.modules) and not self.rewards and self.timing_seen
+        self.finished_at: float | None = None
+        """Wall time at which the world reported the end of the run."""
 
     def on_event(self, event: Event) -> None:
         fields = json.loads(event.fields_json)
         if event.event == "timing":
             self.recorder.extra_summary.update(fields)
-            self.timing_seen = True
+            self.finished_at = time.monotonic()
         else:
             self.recorder.event(event.sim_time_s, event.event, **fields)
 
@@ -121,20 +134,28 @@ class Collector:
             return
         if status.final:
             self.final[status.module] = status
-            if len(self.final) == len(self.modules):
-                t = self.config.n_ticks * self.config.control_period_s
-                self.recorder.theta(self.config.n_windows // WINDOWS_PER_ITERATION, t,
-                                    {m: s.theta for m, s in self.final.items()})
-            return
-        self.kinds.setdefault(status.window, status.kind)
-        if status.window > 0 and status.window % WINDOWS_PER_ITERATION == 0:
-            reports = self.statuses.setdefault(status.window, {})
-            reports[status.module] = status
-            if len(reports) == len(self.modules):
-                t = status.window * self.config.ticks_per_window * self.config.control_period_s
-                self.recorder.theta(status.window // WINDOWS_PER_ITERATION, t, {m: s.theta for m, s in reports.items()})
-                del self.statuses[status.window]
+            report = (self.config.n_ticks, self.config.n_windows // WINDOWS_PER_ITERATION)
+        elif status.window > 0 and status.window % WINDOWS_PER_ITERATION == 0:
+            report = (status.window * self.config.ticks_per_window, status.window // WINDOWS_PER_ITERATION)
+        else:
+            report = None
+        if not status.final:
+            self.kinds.setdefault(status.window, status.kind)
+        if report is not None:
+            self.estimates.setdefault(report, {})[status.module] = status.theta
+            self._flush_estimates(complete_only=True)
         self._flush_rewards()
+
+    def _flush_estimates(self, complete_only: bool) -> None:
+        """Write the θ rows of each (tick, iteration) report in order."""
+        for report in sorted(self.estimates):
+            reports = self.estimates[report]
+            later = any(other > report for other in self.estimates)
+            if complete_only and len(reports) < len(self.modules) and not later:
+                return
+            tick, iteration = report
+            self.recorder.theta(iteration, tick * self.config.control_period_s, reports)
+            del self.estimates[report]
 
     def on_reward(self, reward: Reward) -> None:
         self.rewards.append(reward)
@@ -147,6 +168,17 @@ class Collector:
             if self.progress:
                 self.progress(self.recorder)
 
+    def done(self, running_modules: set[str]) -> bool:
+        """The world has finished, and every module still running has sent its final report
+        (a hung one is given 10 s)."""
+        if self.finished_at is None:
+            return False
+        waiting = running_modules - set(self.final)
+        return not waiting or time.monotonic() - self.finished_at > 10.0
+
+    def close(self) -> None:
+        self._flush_estimates(complete_only=False)
+
 
 def run_distributed(
     config: RunConfig,
@@ -156,6 +188,7 @@ def run_distributed(
     sync: str = "lockstep",
     trace: bool = False,
     robot_name: str = "robot",
+    restart_failed: bool = False,
 ) -> None:
     """Run the experiment as separate processes; raises EngineError if a process fails."""
     out_dir = recorder.out_dir
@@ -186,11 +219,15 @@ def run_distributed(
             session.declare_subscriber(keys.robot_wildcard(robot_name),
                                        lambda s: tracer.record(str(s.key_expr), time.time_ns(), s.payload.to_bytes()))
         children.start("reward", ["reward_broadcaster", "--robot", robot_name, "--connect", endpoint, *own], log_dir)
+        checkpoints = out_dir / "checkpoints"
+        checkpoints.mkdir(exist_ok=True)
         for module_id in morphology.module_ids:
             children.start(f"module-{module_id}", ["module_agent", "--robot", robot_name, "--module", module_id,
-                                                   "--sync", sync, "--connect", endpoint, *own], log_dir)
+                                                   "--sync", sync, "--connect", endpoint, *own,
+                                                   "--checkpoint-dir", str(checkpoints)], log_dir,
+                           resume_flag="--resume")
         world_gone_at = None
-        while not collector.done():
+        while not collector.done(children.running_modules()):
             item = inbox.get(0.2)
             if item is not None:
                 key, payload = item
@@ -205,13 +242,18 @@ def run_distributed(
                 except (MessageError, ValueError) as err:
                     inbox.drop(key, err)
                 continue
-            failed = children.failed()
-            if failed:
-                raise EngineError(f"process failed: {', '.join(failed)}; see {log_dir}")
-            if children.procs["world"].poll() is not None:
+            world = children.procs["world"]
+            if world.poll() is not None and collector.finished_at is None:
                 world_gone_at = world_gone_at or time.monotonic()
                 if time.monotonic() - world_gone_at > 2.0:
-                    raise EngineError(f"the world exited before the run completed; see {log_dir / 'world.log'}")
+                    raise EngineError(f"the world process exited with code {world.returncode} before the run "
+                                      f"completed; results up to then are kept; see {log_dir / 'world.log'}")
+            for name in children.exited_early():
+                if name != "world" and restart_failed:
+                    log.warning("%s exited with code %s; restarting it", name, children.procs[name].returncode)
+                    children.restart(name, log_dir)
+                    recorder.event(recorder.sim_time_s, "process_restarted", process=name)
+        collector.close()
         for p in children.procs.values():
             try:
                 p.wait(10.0)

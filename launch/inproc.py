@@ -79,7 +79,7 @@ def run_inproc(
             out = controller.on_tick(tick, inputs, reward)
             world.set_targets(module_id, out.setpoints_rad)
             new_clocks[module_id] = out.clock
-        if controller.is_window_boundary(tick):
+        if tick % config.ticks_per_window == 0:
             start = controller.last_window
             kinds[start.window] = start.kind
             iteration = completed_iteration(start)

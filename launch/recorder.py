@@ -9,7 +9,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import os
 import platform
 import sys
 import time
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bus.runtime import write_json_atomic
 from module_agent.cpg import N_MOTORS
 
 REWARD_COLUMNS = ("window", "t_end_s", "reward_m_s", "kind")
@@ -36,13 +36,6 @@ def package_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             versions[dist] = "not installed"
     return versions
-
-
-def write_json_atomic(path: Path, data: object) -> None:
-    """Write JSON to a temporary file and rename it over path (never a half-written file)."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
 
 
 class RunRecorder:

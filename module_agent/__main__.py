@@ -12,9 +12,10 @@ import json
 import logging
 import sys
 import time
+from pathlib import Path
 
 from bus import keys
-from bus.runtime import Inbox, configure_logging, query, run_process
+from bus.runtime import GONE, Inbox, configure_logging, query, run_process, write_json_atomic
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import add_zenoh_arguments, declare_publisher
 from module_agent.settings import ControllerSettings, build_controller
@@ -33,8 +34,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: wait for neighbours' clocks and the reward every tick (deterministic); "
                              "realtime: use whatever has arrived (default: lockstep)")
-    parser.add_argument("--deadline", type=float, default=2.0, metavar="SECONDS",
-                        help="longest wall time to wait for a neighbour's clock or the reward before going on without it (default: 2)")
+    parser.add_argument("--deadline", type=float, default=1.0, metavar="SECONDS",
+                        help="longest wall time to wait for a neighbour's clock before going on without it; keep it "
+                             "below the world's deadline (default: 1)")
+    parser.add_argument("--reward-wait", type=float, default=0.5, metavar="SECONDS",
+                        help="longest wall time to wait for a window's reward; without it the module keeps its "
+                             "parameters and skips that update (default: 0.5)")
+    parser.add_argument("--checkpoint-dir", type=Path, default=None, metavar="DIR",
+                        help="write this module's learner state to DIR/<module>.json after every iteration (atomically)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue from the checkpoint in --checkpoint-dir instead of starting at θ = 0.5")
     parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
                         help="how long to wait for the world to answer (default: 60)")
     parser.add_argument("-v", "--verbose", action="store_true")
@@ -53,6 +62,7 @@ class ModuleProcess:
         for key in (keys.tick_key(self.robot), keys.reward_key(self.robot), keys.control_key(self.robot),
                     keys.clock_links_into(self.robot, self.me)):
             self.inbox.subscribe(session, key)
+        self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "module"))
         self.stopped = False
         settings_msg = query(session, keys.settings_key(self.robot), Settings, args.startup_timeout)
         settings = json.loads(settings_msg.json_text)
@@ -62,12 +72,20 @@ class ModuleProcess:
         self.neighbours = sorted(set(plugged.connectors.values()))
         log.info("connectors %s -> neighbours %s", plugged.connectors, self.neighbours)
         self.controller = build_controller(self.me, self.neighbours, self.settings)
+        self.checkpoint_path = args.checkpoint_dir / f"{self.me}.json" if args.checkpoint_dir else None
+        if args.resume:
+            if self.checkpoint_path is None or not self.checkpoint_path.exists():
+                raise TimeoutError(f"--resume needs a checkpoint, found none at {self.checkpoint_path}")
+            self.controller.restore(json.loads(self.checkpoint_path.read_text()), self.settings.spsa)
+            log.info("resumed from %s at window %d", self.checkpoint_path, self.controller.window)
         self.pub_setpoints = declare_publisher(session, keys.setpoints_key(self.robot, self.me))
         self.pub_status = declare_publisher(session, keys.status_key(self.robot, self.me))
         self.pub_clock = {n: declare_publisher(session, keys.clock_link_key(self.robot, self.me, n)) for n in self.neighbours}
         self.ticks: list[Tick] = []
         self.clocks: dict[tuple[str, int], tuple[float, float]] = {}
-        self.latest_clock: dict[str, tuple[int, tuple[float, float]]] = {}
+        self.latest_clock: dict[str, tuple[int, tuple[float, float]]] = {n: (-1, None) for n in self.neighbours}
+        self.live = set(self.neighbours)
+        """Neighbours whose process is up; a neighbour that goes away counts as unplugged."""
         self.rewards: dict[int, float] = {}
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "module", self.me))
 
@@ -84,8 +102,12 @@ class ModuleProcess:
                 if clock.receiver != self.me or clock.sender not in self.neighbours or keys.clock_link_key(self.robot, clock.sender, self.me) != key:
                     raise MessageError(f"clock message from {clock.sender} to {clock.receiver} on {key} is not from a neighbour of {self.me}")
                 self.clocks[(clock.sender, clock.tick)] = (clock.x, clock.y)
-                if clock.tick >= self.latest_clock.get(clock.sender, (-1, None))[0]:
+                if clock.tick >= self.latest_clock[clock.sender][0]:
                     self.latest_clock[clock.sender] = (clock.tick, (clock.x, clock.y))
+            elif kind == "alive":
+                ident = keys.parse_key(key).ident
+                if ident in self.neighbours:
+                    (self.live.discard if payload == GONE else self.live.add)(ident)
             elif kind == "control":
                 if Control.decode(payload).command == "stop":
                     self.stopped = True
@@ -98,35 +120,38 @@ class ModuleProcess:
             self._dispatch(*item)
             item = self.inbox.get(0.0)
 
-    def _wait_for(self, ready, what: str) -> bool:
-        deadline = time.monotonic() + self.args.deadline
+    def _wait_for(self, ready, what: str, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
         while not ready():
             if self.stopped or time.monotonic() > deadline:
                 if not self.stopped:
-                    log.warning("gave up waiting for %s after %.1f s", what, self.args.deadline)
+                    log.warning("gave up waiting for %s after %.1f s", what, timeout_s)
                 return False
             self._pump(0.05)
         return True
 
     def _reward_for(self, tick: int) -> float | None:
-        if tick == 0 or not self.controller.is_window_boundary(tick):
+        if tick == 0 or not self.controller.starts_window(tick):
             return None
         window = tick // self.settings.ticks_per_window - 1
         if self.args.sync == "lockstep" or window not in self.rewards:
-            self._wait_for(lambda: window in self.rewards, f"the reward of window {window}")
+            self._wait_for(lambda: window in self.rewards, f"the reward of window {window}", self.args.reward_wait)
         return self.rewards.pop(window, None)
 
     def _neighbour_clocks(self, tick: int) -> dict[str, tuple[float, float]]:
         if tick == 0:
             return {}
         if self.args.sync == "lockstep":
-            self._wait_for(lambda: all((n, tick - 1) in self.clocks for n in self.neighbours), f"clocks of tick {tick - 1}")
-            inputs = {n: self.clocks.pop((n, tick - 1)) for n in self.neighbours if (n, tick - 1) in self.clocks}
-            for stale in [k for k in self.clocks if k[1] < tick - 1]:
-                del self.clocks[stale]
+            # Wait for live neighbours heard from lately; one that hangs is waited for once
+            # (the deadline) and then not until it speaks again.
+            expected = [n for n in self.neighbours if n in self.live and self.latest_clock[n][0] >= tick - 2]
+            self._wait_for(lambda: all((n, tick - 1) in self.clocks for n in expected), f"clocks of tick {tick - 1}",
+                           self.args.deadline)
+            inputs = {n: self.clocks[(n, tick - 1)] for n in self.neighbours if (n, tick - 1) in self.clocks}
+            self.clocks = {k: v for k, v in self.clocks.items() if k[1] >= tick}
             return inputs
         self.clocks.clear()
-        return {n: state for n, (_, state) in self.latest_clock.items()}
+        return {n: state for n, (t, state) in self.latest_clock.items() if t >= 0 and n in self.live}
 
     def _status(self, final: bool) -> None:
         start = self.controller.last_window
@@ -143,20 +168,25 @@ class ModuleProcess:
             self._status(final=True)
             self.stopped = True
             return
+        new_window = self.controller.starts_window(k)
         out = self.controller.on_tick(k, self._neighbour_clocks(k), reward)
         self.pub_setpoints.put(SetPoints(self.me, k, out.setpoints_rad).encode())
         for n, pub in self.pub_clock.items():
             pub.put(ClockState(self.me, n, k, *out.clock).encode())
-        if self.controller.is_window_boundary(k):
+        if new_window:
             self._status(final=False)
+            if self.checkpoint_path is not None and self.controller.window % 2 == 0:
+                write_json_atomic(self.checkpoint_path, self.controller.checkpoint())
 
     def run(self) -> None:
         while not self.stopped:
             self._pump(0.5)
-            pending, self.ticks = self.ticks, []
-            for tick in pending:
-                if not self.stopped:
-                    self.step(tick)
+            if self.ticks:
+                # In lockstep there is never more than one tick pending, unless this module was
+                # stopped or slow: then it catches up at once with the newest.
+                newest = max(self.ticks, key=lambda t: t.tick)
+                self.ticks = []
+                self.step(newest)
 
 
 def main(argv: list[str] | None = None) -> int:

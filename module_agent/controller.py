@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from module_agent.cpg import CpgConfig, ModuleCpg, unscale
-from module_agent.learners import Learner, freeze
+from module_agent.learners import Learner, SpsaConfig, freeze, restore_learner
 
 
 @dataclass(frozen=True)
@@ -62,13 +62,17 @@ class ModuleController:
         self.cpg = ModuleCpg(cpg_config, unscale(learner.theta))
         self.last_window: WindowStart | None = None
 
-    def is_window_boundary(self, tick: int) -> bool:
-        return tick % self.ticks_per_window == 0
+    def starts_window(self, tick: int) -> bool:
+        """True if ``tick`` is the first tick this controller sees of a new reward window
+        (normally the window's first tick; later if the module missed ticks)."""
+        return tick // self.ticks_per_window != self.window
 
     def begin_window(self, tick: int, reward_m_s: float | None) -> WindowStart:
         """Close the previous window with its reward (None: no reward arrived, no update)
-        and start the window that begins at this tick."""
-        if tick > 0 and reward_m_s is not None:
+        and start the window that this tick belongs to. A reward is only learnt from if
+        this controller ran the whole of the window it measures."""
+        ran_previous = self.window == tick // self.ticks_per_window - 1 and tick % self.ticks_per_window == 0
+        if tick > 0 and reward_m_s is not None and ran_previous:
             self.learner.observe(reward_m_s)
         self.window = tick // self.ticks_per_window
         if self.freeze_at_window is not None and self.window >= self.freeze_at_window and self.learner.name != "frozen":
@@ -78,6 +82,20 @@ class ModuleController:
         self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
         return self.last_window
 
+    def checkpoint(self) -> dict:
+        """The controller's state as plain JSON-able values (see ``restore``)."""
+        return {"window": self.window, "kind": self.kind, "theta_run": self.last_window.theta_run.tolist(),
+                "learner": self.learner.state(), "cpg": self.cpg.snapshot()}
+
+    def restore(self, checkpoint: dict, spsa: SpsaConfig) -> None:
+        """Continue from a checkpoint: learner estimate, iteration, random stream and oscillator state."""
+        self.learner = restore_learner(checkpoint["learner"], spsa)
+        self.window, self.kind = int(checkpoint["window"]), checkpoint["kind"]
+        theta_run = np.array(checkpoint["theta_run"], dtype=float)
+        self.cpg.set_params(unscale(theta_run))
+        self.cpg.restore(checkpoint["cpg"])
+        self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
+
     def finish(self, reward_m_s: float | None) -> None:
         """Deliver the reward of the final window so the last iteration completes."""
         if reward_m_s is not None:
@@ -85,7 +103,7 @@ class ModuleController:
 
     def on_tick(self, tick: int, neighbour_clocks: dict[str, tuple[float, float]], reward_m_s: float | None = None) -> TickOutput:
         """One control tick; reward_m_s is the reward of the window ending at this tick."""
-        if self.is_window_boundary(tick):
+        if self.starts_window(tick):
             self.begin_window(tick, reward_m_s)
         setpoints = self.cpg.setpoints()
         clocks = [neighbour_clocks[n] for n in self.neighbours if n in neighbour_clocks]

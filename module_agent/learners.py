@@ -163,6 +163,19 @@ def make_learner(name: str, rng: np.random.Generator, spsa: SpsaConfig, theta: n
     raise ValueError(f"learner must be one of spsa, random, frozen, got {name!r}")
 
 
+def restore_learner(state: dict, spsa: SpsaConfig) -> Learner:
+    """The learner that ``Learner.state()`` described, random stream included."""
+    learner = make_learner(state["name"], np.random.default_rng(), spsa, np.array(state["theta"], dtype=float))
+    learner.rng.bit_generator.state = state["rng"]
+    learner.iteration = int(state["iteration"])
+    if isinstance(learner, SpsaLearner):
+        learner.delta = np.array(state["delta"], dtype=float)
+        learner.reward_plus = state["reward_plus"]
+    elif isinstance(learner, RandomSearchLearner):
+        learner.best_reward = float(state["best_reward"])
+    return learner
+
+
 def freeze(learner: Learner) -> FrozenLearner:
     """A frozen learner at the current estimate θ_k (any pending perturbation is dropped)."""
     frozen = FrozenLearner(learner.theta, learner.rng)

@@ -19,7 +19,7 @@ import numpy as np
 import zenoh
 
 from bus import keys
-from bus.runtime import Inbox, Stop, configure_logging, run_process
+from bus.runtime import GONE, Inbox, Stop, configure_logging, run_process
 from bus.schema import Control, Event, MessageError, Neighbours, Pose, SetPoints, Settings, Tick
 from bus.session import add_zenoh_arguments, declare_publisher
 from world_sim.morphology import MorphologyError, load_morphology
@@ -70,6 +70,11 @@ class WorldProcess:
         self.inbox = Inbox()
         self.inbox.subscribe(session, keys.all_setpoints(self.robot))
         self.inbox.subscribe(session, keys.control_key(self.robot))
+        self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "module"))
+        self.failed: set[str] = set()
+        """Modules whose process died or stopped answering; their joints are locked where they were."""
+        self.scheduled: set[str] = set()
+        """Modules failed by the run's --fail schedule (locked at their initial angles)."""
         self.queryables = [
             session.declare_queryable(keys.settings_key(self.robot),
                                       lambda q: q.reply(keys.settings_key(self.robot), Settings(settings_json).encode())),
@@ -90,8 +95,13 @@ class WorldProcess:
         while item is not None:
             key, payload = item
             try:
-                if keys.parse_key(key).kind == "control":
+                kind = keys.parse_key(key).kind
+                if kind == "control":
                     self.stopped = Control.decode(payload).command == "stop"
+                elif kind == "alive":
+                    module_id = keys.parse_key(key).ident
+                    if payload == GONE and module_id in self.modules:
+                        self._fail(module_id, "module_lost")
                 else:
                     message = SetPoints.decode(payload)
                     if keys.setpoints_key(self.robot, message.module) != key or message.module not in self.modules:
@@ -100,6 +110,27 @@ class WorldProcess:
             except (MessageError, ValueError) as err:
                 self.inbox.drop(key, err)
             item = self.inbox.get(0.0)
+
+    def _fail(self, module_id: str, event: str) -> None:
+        """A module that died or hangs: lock its joints where they are and stop waiting for it."""
+        if module_id in self.failed:
+            return
+        self.failed.add(module_id)
+        if module_id not in self.scheduled:
+            self.world.lock_module(module_id, self.world.joint_angles(module_id))
+        log.warning("%s: %s; joints locked", module_id, event.replace("_", " "))
+        self._event(event, module=module_id, locked_at="current")
+
+    def _rejoin(self, tick: int) -> None:
+        """Failed modules whose set-points are current again take part once more."""
+        for module_id in sorted(self.failed):
+            message = self.pending.get(module_id)
+            if message is not None and message.tick >= tick:
+                self.failed.discard(module_id)
+                if module_id not in self.scheduled:
+                    self.world.unlock_module(module_id)
+                log.info("%s rejoined", module_id)
+                self._event("module_rejoined", module=module_id)
 
     def wait_for_processes(self) -> None:
         deadline = time.monotonic() + self.args.startup_timeout
@@ -119,18 +150,22 @@ class WorldProcess:
         self.pub_event.put(Event(self.world.sim_time_s, event, json.dumps(fields, sort_keys=True)).encode())
 
     def _apply(self, tick: int, require_all: bool) -> None:
+        def late() -> list[str]:
+            return [m for m in self.modules
+                    if m not in self.failed and (m not in self.pending or self.pending[m].tick < tick)]
+
         if require_all:
             deadline = time.monotonic() + self.args.deadline
-            while not self.stopped and not all(
-                m in self.pending and self.pending[m].tick >= tick for m in self.modules
-            ):
+            while not self.stopped and late():
                 if time.monotonic() > deadline:
-                    late = [m for m in self.modules if m not in self.pending or self.pending[m].tick < tick]
-                    log.warning("tick %d: no set-points from %s within %.1f s", tick, late, self.args.deadline)
+                    for module_id in late():
+                        self._fail(module_id, "module_unresponsive")
                     break
-                self._pump(0.05)
+                self._pump(0.01)
+        self._rejoin(tick)
         for module_id, message in self.pending.items():
-            self.world.set_targets(module_id, message.angles_rad)
+            if module_id not in self.failed:
+                self.world.set_targets(module_id, message.angles_rad)
 
     def run(self) -> None:
         """Tick k+1 is released as soon as the set-points of tick k are in, and the physics
@@ -147,6 +182,7 @@ class WorldProcess:
                 return
             for at_tick, module_id in self.failures:
                 if at_tick == tick:
+                    self.scheduled.add(module_id)
                     self.world.lock_module(module_id)
                     self._event("module_failed", module=module_id, locked_at="initial")
             if lockstep:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -123,3 +125,17 @@ def test_settings_round_trip_and_build_controller():
     # The module's perturbations come from its own stream.
     twin = SpsaLearner(np.full(N_PARAMS, 0.5), module_rng(3, "left"), SpsaConfig())
     np.testing.assert_array_equal(controller.learner.delta, twin.delta)
+
+
+@pytest.mark.parametrize("learner", ["spsa", "random", "frozen"])
+def test_a_restored_checkpoint_continues_exactly_where_the_original_goes(learner):
+    settings = ControllerSettings(learner, 1, 10, 0.02)
+    original = build_controller("m", [], settings)
+    for tick in range(55):
+        original.on_tick(tick, {}, 0.1 * tick if tick % 10 == 0 else None)
+    resumed = build_controller("m", [], settings)
+    resumed.restore(json.loads(json.dumps(original.checkpoint())), settings.spsa)
+    for tick in range(55, 200):
+        reward = 0.01 * tick if tick % 10 == 0 else None
+        assert original.on_tick(tick, {}, reward) == resumed.on_tick(tick, {}, reward)
+    assert original.learner.theta.tolist() == resumed.learner.theta.tolist()

@@ -1,0 +1,117 @@
+"""A module that dies, hangs or restarts, a broadcaster that restarts, a world that dies:
+the run goes on (or stops cleanly) and nothing measured is lost."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import time
+from pathlib import Path
+
+from tests.integration.conftest import launched_by, wait_until_gone
+from tests.integration.test_zenoh_engine import assert_valid_run, read_rows, wait_for_rewards
+
+
+def process_of(launcher_pid: int, needle: str) -> int:
+    """PID of the launched process whose command line contains ``needle``."""
+    for pid in launched_by(launcher_pid):
+        cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+        if needle in cmdline:
+            return pid
+    raise AssertionError(f"no process with {needle!r}")
+
+
+def events(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+
+
+def thetas(out: Path, module: str) -> list[list[float]]:
+    with open(out / "theta.csv") as f:
+        return [[float(v) for v in row[3:]] for row in csv.reader(f) if row[2] == module]
+
+
+def start(roombots, out: Path, duration: str, *extra: str):
+    return roombots.start("run", "--engine", "zenoh", "--duration", duration, "--out", str(out), "--no-progress",
+                          "--trace", *extra)
+
+
+def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_path):
+    out = tmp_path / "killed"
+    launcher = start(roombots, out, "60")
+    wait_for_rewards(out, 4)
+    os.kill(process_of(launcher.pid, "--module left"), signal.SIGKILL)
+    _, err = launcher.communicate(timeout=180)
+    assert launcher.returncode == 0, err
+    summary = assert_valid_run(out)
+    assert summary["windows"] == 30
+    lost = [e for e in events(out) if e["event"] == "module_lost"]
+    assert [e["module"] for e in lost] == ["left"]
+    spine = thetas(out, "spine")
+    after = [row for row, (_, t) in zip(spine, [(r[0], float(r[1])) for r in read_rows(out / "theta.csv")[1:]
+                                                   if r[2] == "spine"]) if t > lost[0]["t_s"] + 4]
+    assert len({tuple(row) for row in after}) > 1, "the living modules' θ must keep changing"
+    check = roombots.run("trace", "check", str(out / "trace.mcap"))
+    assert check.returncode == 0, check.stdout
+    assert wait_until_gone(launcher.pid, 5) == []
+
+
+def test_a_hung_module_fails_and_rejoins_when_continued(roombots, tmp_path):
+    out = tmp_path / "hung"
+    launcher = start(roombots, out, "60", "--no-progress")
+    wait_for_rewards(out, 4)
+    pid = process_of(launcher.pid, "--module front")
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(4)
+    os.kill(pid, signal.SIGCONT)
+    _, err = launcher.communicate(timeout=180)
+    assert launcher.returncode == 0, err
+    assert_valid_run(out)
+    names = [(e["event"], e["module"]) for e in events(out)]
+    assert ("module_unresponsive", "front") in names
+    assert ("module_rejoined", "front") in names
+    assert names.index(("module_unresponsive", "front")) < names.index(("module_rejoined", "front"))
+
+
+def test_a_restarted_module_resumes_from_its_checkpoint(roombots, tmp_path):
+    out = tmp_path / "resumed"
+    launcher = start(roombots, out, "80", "--restart-failed")
+    wait_for_rewards(out, 12)
+    checkpoint = json.loads((out / "checkpoints" / "hind.json").read_text())
+    os.kill(process_of(launcher.pid, "--module hind"), signal.SIGKILL)
+    _, err = launcher.communicate(timeout=240)
+    assert launcher.returncode == 0, err
+    assert_valid_run(out)
+    names = [e["event"] for e in events(out) if e.get("module") == "hind" or e.get("process") == "module-hind"]
+    assert "module_lost" in names and "process_restarted" in names and "module_rejoined" in names
+    log = (out / "logs" / "module-hind.log").read_text()
+    assert "resumed from" in log
+    final = thetas(out, "hind")[-1]
+    assert final != [0.5] * 9
+    assert checkpoint["learner"]["iteration"] >= 2
+
+
+def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
+    out = tmp_path / "reward"
+    launcher = start(roombots, out, "60", "--restart-failed")
+    wait_for_rewards(out, 4)
+    os.kill(process_of(launcher.pid, "reward_broadcaster"), signal.SIGKILL)
+    _, err = launcher.communicate(timeout=240)
+    assert launcher.returncode == 0, err
+    summary = assert_valid_run(out)
+    assert any(e["event"] == "process_restarted" and e["process"] == "reward" for e in events(out))
+    assert summary["windows"] >= 20
+
+
+def test_a_dead_world_stops_the_run_with_an_error_and_keeps_the_results(roombots, tmp_path):
+    out = tmp_path / "world"
+    launcher = start(roombots, out, "2000")
+    wait_for_rewards(out, 3)
+    os.kill(process_of(launcher.pid, "world_sim"), signal.SIGKILL)
+    _, err = launcher.communicate(timeout=60)
+    assert launcher.returncode == 1
+    assert "world process exited" in err
+    summary = assert_valid_run(out)
+    assert summary["status"] == "failed" and summary["windows"] >= 3
+    assert wait_until_gone(launcher.pid, 10) == []
