@@ -289,7 +289,8 @@ class Control(Message):
 class Status(Message):
     """Module -> launcher, at the start of each reward window: the window's kind, the scaled
     parameters run in it, and the learner's estimate θ after ``iteration`` updates.
-    ``final`` marks the last report, sent once the final window's reward has been used."""
+    ``final`` marks the last report, sent once the final window's reward has been used.
+    ``dropped`` counts the malformed or unexpected messages the module has dropped so far."""
 
     TYPE: ClassVar[str] = "status"
     module: str = _field("m", _module_id)
@@ -299,6 +300,7 @@ class Status(Message):
     theta: tuple[float, ...] = _field("th", _floats(9))
     theta_run: tuple[float, ...] = _field("tr", _floats(9))
     final: bool = _field("f", _flag)
+    dropped: int = _field("x", _count)
 
 
 @dataclass(frozen=True)

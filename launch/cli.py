@@ -15,7 +15,7 @@ from launch.recorder import RunRecorder
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
 from reward_broadcaster.core import RewardConfig
-from world_sim.model_builder import PhysicsConfig
+from world_sim.model_builder import PhysicsConfig, check_overlaps, place_bodies
 from world_sim.morphology import Morphology, MorphologyError, load_morphology
 from world_sim.terrain import Terrain
 from world_sim.world import WorldConfig
@@ -107,6 +107,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     """Resolve and validate the options; ValueError/MorphologyError name the bad value."""
     morphology = load_morphology(args.robot)
+    check_overlaps(morphology, place_bodies(morphology))
     failures = tuple(Failure.parse(text) for text in args.fail)
     for failure in failures:
         if failure.module not in morphology.module_ids:
@@ -160,7 +161,8 @@ def default_out_dir(config: RunConfig) -> Path:
 
 
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
-                sync: str = "lockstep", trace: bool = False, restart_failed: bool = False) -> dict:
+                sync: str = "lockstep", trace: bool = False, restart_failed: bool = False,
+                zenoh_port: int | None = None) -> dict:
     """Run one experiment into out_dir and return its summary (also on Ctrl-C)."""
     recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.name},
                            WINDOWS_PER_ITERATION, config.reward.window_s)
@@ -175,7 +177,7 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
             from launch.distributed import run_distributed
 
             run_distributed(config, morphology, recorder, progress, sync=sync, trace=trace,
-                            restart_failed=restart_failed)
+                            restart_failed=restart_failed, port=zenoh_port)
     except KeyboardInterrupt:
         status = "interrupted"
         raise
@@ -196,7 +198,8 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     out_dir = Path(args.out) if args.out else default_out_dir(config)
     try:
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress,
-                              sync=args.sync, trace=args.trace, restart_failed=args.restart_failed)
+                              sync=args.sync, trace=args.trace, restart_failed=args.restart_failed,
+                              zenoh_port=args.zenoh_port)
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
         return 130
@@ -295,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="zenoh engine: lockstep is deterministic and as fast as the machine allows; "
                           "realtime paces the world to the wall clock and waits for nobody (default: lockstep)")
     run.add_argument("--trace", action="store_true", help="zenoh engine: record every message to DIR/trace.mcap")
+    run.add_argument("--zenoh-port", type=int, default=None, metavar="PORT",
+                     help="zenoh engine: loopback TCP port the world listens on, for attaching tools (default: a free port)")
     run.add_argument("--restart-failed", action="store_true",
                      help="zenoh engine: restart a module or broadcaster process that dies; a module resumes "
                           "from its last checkpoint (DIR/checkpoints) and the world unlocks its joints")

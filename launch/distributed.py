@@ -178,6 +178,7 @@ class Collector:
 
     def close(self) -> None:
         self._flush_estimates(complete_only=False)
+        self.recorder.extra_summary["module_dropped_messages"] = {m: s.dropped for m, s in sorted(self.final.items())}
 
 
 def run_distributed(
@@ -189,6 +190,7 @@ def run_distributed(
     trace: bool = False,
     robot_name: str = "robot",
     restart_failed: bool = False,
+    port: int | None = None,
 ) -> None:
     """Run the experiment as separate processes; raises EngineError if a process fails."""
     out_dir = recorder.out_dir
@@ -197,7 +199,7 @@ def run_distributed(
     spec_path = out_dir / "world.json"
     source = config.robot if config.robot in SHIPPED else str(Path(config.robot).resolve())
     spec_path.write_text(json.dumps(world_spec(config, source), indent=2))
-    port = free_tcp_port()
+    port = port or free_tcp_port()
     endpoint = loopback_endpoint(port)
     own = ["--listen", "tcp/127.0.0.1:0", "--no-scouting"]
     children = Children()
@@ -254,6 +256,7 @@ def run_distributed(
                     children.restart(name, log_dir)
                     recorder.event(recorder.sim_time_s, "process_restarted", process=name)
         collector.close()
+        recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
         for p in children.procs.values():
             try:
                 p.wait(10.0)

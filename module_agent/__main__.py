@@ -158,7 +158,7 @@ class ModuleProcess:
         learner = self.controller.learner
         self.pub_status.put(Status(self.me, start.window if not final else start.window + 1, start.kind,
                                    learner.iteration, tuple(learner.theta.tolist()) if final else tuple(start.theta_estimate.tolist()),
-                                   tuple(start.theta_run.tolist()), final).encode())
+                                   tuple(start.theta_run.tolist()), final, self.inbox.dropped).encode())
 
     def step(self, tick: Tick) -> None:
         k = tick.tick

@@ -198,7 +198,7 @@ class WorldProcess:
             now = time.perf_counter()
             tick_wall_s[tick] = now - previous
             previous = now
-        self._event("timing", **tick_timing(tick_wall_s))
+        self._event("timing", **tick_timing(tick_wall_s), world_dropped_messages=self.inbox.dropped)
 
     def wait_for_modules_to_leave(self, timeout_s: float = 10.0) -> None:
         deadline = time.monotonic() + timeout_s

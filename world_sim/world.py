@@ -51,6 +51,10 @@ class WorldConfig:
         return cls(**{**data, "physics": PhysicsConfig(**data["physics"]), "terrain": Terrain(**data["terrain"])})
 
 
+class SimulationDiverged(RuntimeError):
+    """MuJoCo found a NaN or infinite acceleration and reset the simulation."""
+
+
 class World:
     """One robot in MuJoCo. Joint and set-point order is the morphology's module order,
     then (outer_a, central, outer_b) within each module."""
@@ -115,6 +119,9 @@ class World:
                 self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
         for _ in range(self.config.physics_steps_per_tick):
             self._physics_step()
+        if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+            # MuJoCo has reset the state to the start pose: any reward from here on would be wrong.
+            raise SimulationDiverged(f"the physics diverged (NaN/Inf acceleration) at t = {self.sim_time_s:.2f} s")
         self.tick += 1
         self._recentre()
         self._update_com()

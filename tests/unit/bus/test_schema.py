@@ -44,7 +44,7 @@ messages = st.one_of(
     st.builds(Neighbours, ids, st.dictionaries(connectors, ids, max_size=10)),
     st.builds(Control, st.just("stop")),
     st.builds(Status, ids, counts, st.sampled_from(["plus", "minus", "random", "frozen"]), counts,
-              st.tuples(*[finite] * 9), st.tuples(*[finite] * 9), st.booleans()),
+              st.tuples(*[finite] * 9), st.tuples(*[finite] * 9), st.booleans(), counts),
     st.builds(Settings, st.dictionaries(ids, finite, max_size=4).map(json.dumps)),
     st.builds(Event, times, st.just("module_failed"), st.dictionaries(ids, ids, max_size=3).map(json.dumps)),
 )
@@ -57,7 +57,7 @@ SAMPLES = {
     Reward: Reward(2, 30.0, 0.0125),
     Neighbours: Neighbours("leg_fl", {"a.end": "hip_l", "b.left": "leg_hl"}),
     Control: Control("stop"),
-    Status: Status("leg_fl", 4, "plus", 2, (0.5,) * 9, (0.525,) * 9, False),
+    Status: Status("leg_fl", 4, "plus", 2, (0.5,) * 9, (0.525,) * 9, False, 0),
     Settings: Settings('{"learner": "spsa"}'),
     Event: Event(12.5, "module_failed", '{"module": "leg_fl"}'),
 }

@@ -1,0 +1,73 @@
+"""Bad files and options stop `roombots run` before any process starts: exit code 2 and
+one message naming the file, field and value."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+SPINE_AND_LEG = {"root": "spine", "modules": [{"id": "spine"}, {"id": "leg", "pose": [-1, 0, 0]}],
+                 "connections": [{"connectors": ["spine.b.end", "leg.a.end"]}]}
+
+
+def variant(**changes):
+    return {**json.loads(json.dumps(SPINE_AND_LEG)), **changes}
+
+
+BAD_FILES = {
+    "unknown connector": (variant(connections=[{"connectors": ["spine.b.top", "leg.a.end"]}]), "unknown connector"),
+    "module attached twice": (variant(connections=[{"connectors": ["spine.b.end", "leg.a.end"]},
+                                                   {"connectors": ["spine.a.end", "leg.b.end"]}]), "attached twice"),
+    "connector used twice": (variant(modules=[{"id": "spine"}, {"id": "leg"}, {"id": "leg2"}],
+                                     connections=[{"connectors": ["spine.b.end", "leg.a.end"]},
+                                                  {"connectors": ["spine.b.end", "leg2.a.end"]}]), "already used"),
+    "disconnected graph": (variant(modules=[{"id": "spine"}, {"id": "leg"}, {"id": "lonely"}]), "not connected"),
+    "overlapping modules": (variant(modules=[{"id": "spine"}, {"id": "l1"}, {"id": "l2"}],
+                                    connections=[{"connectors": ["spine.a.end", "l1.a.right"]},
+                                                 {"connectors": ["spine.a.left", "l2.a.left"]}]), "overlap"),
+    "bad pose value": (variant(modules=[{"id": "spine"}, {"id": "leg", "pose": [9, 0, 0]}]), "pose"),
+}
+
+
+def roombots(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "launch", *args], capture_output=True, text=True, timeout=60)
+
+
+@pytest.mark.parametrize("case", BAD_FILES)
+def test_a_bad_morphology_file_stops_the_run_with_exit_code_2(case, tmp_path):
+    data, problem = BAD_FILES[case]
+    path = tmp_path / "robot.json"
+    path.write_text(json.dumps(data))
+    out = tmp_path / "out"
+    done = roombots("run", "--robot", str(path), "--duration", "4", "--out", str(out))
+    assert done.returncode == 2
+    assert str(path) in done.stderr and problem in done.stderr
+    assert not out.exists(), "no run may start"
+
+
+def test_invalid_json_is_named(tmp_path):
+    path = tmp_path / "broken.json"
+    path.write_text("{ not json")
+    done = roombots("run", "--robot", str(path), "--out", str(tmp_path / "out"))
+    assert done.returncode == 2 and "broken.json" in done.stderr and "not valid JSON" in done.stderr
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--duration", "-5"], "--duration"),
+    (["--window", "0.03"], "window_s must be a multiple of the control period"),
+    (["--fail", "ghost@10"], "ghost"),
+    (["--fail", "spine"], "MODULE@SECONDS"),
+    (["--terrain", "-0.1"], "--terrain"),
+    (["--no-such-option"], "unrecognized arguments"),
+    (["--robot", "type3"], "no such morphology file"),
+    (["--learner", "genetic"], "invalid choice"),
+])
+def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path):
+    out = tmp_path / "out"
+    done = roombots("run", "--duration", "4", *options, "--out", str(out))  # a later --duration wins
+    assert done.returncode == 2, done.stderr
+    assert message in done.stderr
+    assert not out.exists()
