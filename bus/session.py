@@ -6,6 +6,7 @@ import argparse
 import json
 import logging
 import socket
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -68,8 +69,8 @@ def zenoh_config(
     Empty ``connect``/``listen`` keep the file's (or default) endpoints. Gossip scouting keeps
     its default, so peers connected to a common peer still find each other.
     """
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if mode not in (*MODES, "router"):
+        raise ValueError(f"mode must be one of {MODES} or 'router', got {mode!r}")
     try:
         config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     except zenoh.ZError as bad:
@@ -84,10 +85,21 @@ def zenoh_config(
     return config
 
 
-def open_session(args: argparse.Namespace) -> zenoh.Session:
-    """Open a session from flags added by ``add_zenoh_arguments``."""
+def open_session(args: argparse.Namespace, retry_s: float = 30.0) -> zenoh.Session:
+    """Open a session from flags added by ``add_zenoh_arguments``. An endpoint to connect to
+    that is not up yet (a router or world started a moment later) is retried for retry_s."""
     config = zenoh_config(args.connect, args.listen, args.zenoh_config, args.mode, args.scouting)
-    session = zenoh.open(config)
+    deadline = time.monotonic() + retry_s
+    while True:
+        try:
+            session = zenoh.open(config)
+            break
+        except zenoh.ZError as err:
+            if time.monotonic() > deadline:
+                raise
+            logger.info("cannot open the Zenoh session yet (%s); retrying", err)
+            time.sleep(0.5)
+            config = zenoh_config(args.connect, args.listen, args.zenoh_config, args.mode, args.scouting)
     logger.info(
         "zenoh session %s open: mode=%s connect=%s listen=%s scouting=%s",
         session.zid(),

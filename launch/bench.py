@@ -7,12 +7,14 @@ from pathlib import Path
 from bus.trace import summarize
 from launch.cli import execute_run
 from launch.config import RunConfig
+from launch.distributed import DistributedOptions
 from world_sim.morphology import load_morphology
 
 
 def _run(robot: str, engine: str, duration_s: float, out_dir: Path, trace: bool = False) -> dict:
     config = RunConfig(robot=robot, duration_s=duration_s, engine=engine)
-    return execute_run(config, load_morphology(robot), out_dir, show_progress=False, trace=trace)
+    return execute_run(config, load_morphology(robot), out_dir, show_progress=False,
+                       options=DistributedOptions(trace=trace))
 
 
 def run_bench(robots: list[str], duration_s: float, trace_duration_s: float, out_root: Path) -> str:

@@ -161,9 +161,9 @@ def default_out_dir(config: RunConfig) -> Path:
 
 
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
-                sync: str = "lockstep", trace: bool = False, restart_failed: bool = False,
-                zenoh_port: int | None = None) -> dict:
-    """Run one experiment into out_dir and return its summary (also on Ctrl-C)."""
+                options=None) -> dict:
+    """Run one experiment into out_dir and return its summary (also on Ctrl-C).
+    options: the zenoh engine's DistributedOptions (default ones if None)."""
     recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.name},
                            WINDOWS_PER_ITERATION, config.reward.window_s)
     progress = ProgressBar(config.n_windows * config.reward.window_s, show_progress)
@@ -174,10 +174,9 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
 
             run_inproc(config, morphology, recorder, progress)
         else:
-            from launch.distributed import run_distributed
+            from launch.distributed import DistributedOptions, run_distributed
 
-            run_distributed(config, morphology, recorder, progress, sync=sync, trace=trace,
-                            restart_failed=restart_failed, port=zenoh_port)
+            run_distributed(config, morphology, recorder, progress, options or DistributedOptions())
     except KeyboardInterrupt:
         status = "interrupted"
         raise
@@ -197,9 +196,11 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error(str(err))
     out_dir = Path(args.out) if args.out else default_out_dir(config)
     try:
-        summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress,
-                              sync=args.sync, trace=args.trace, restart_failed=args.restart_failed,
-                              zenoh_port=args.zenoh_port)
+        from launch.distributed import DistributedOptions
+
+        options = DistributedOptions(sync=args.sync, trace=args.trace, restart_failed=args.restart_failed,
+                                     port=args.zenoh_port, router=args.router, external_modules=args.external_modules)
+        summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options)
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
         return 130
@@ -210,6 +211,22 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         f"{out_dir}: online velocity {summary['online_velocity_cm_s']:.1f} cm/s, best {summary['best_velocity_cm_s']:.1f} cm/s, "
         f"{summary['iterations']} iterations, {summary['realtime_factor']:.1f}x real time"
     )
+    return 0
+
+
+def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    import zenoh
+
+    from bus.session import zenoh_config
+
+    session = zenoh.open(zenoh_config(listen=args.listen, mode="router"))
+    print(f"Zenoh router {session.zid()} listening on {', '.join(args.listen)}; Ctrl-C stops it", file=sys.stderr)
+    try:
+        signal.pause()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        session.close()
     return 0
 
 
@@ -300,10 +317,22 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--trace", action="store_true", help="zenoh engine: record every message to DIR/trace.mcap")
     run.add_argument("--zenoh-port", type=int, default=None, metavar="PORT",
                      help="zenoh engine: loopback TCP port the world listens on, for attaching tools (default: a free port)")
+    run.add_argument("--router", metavar="ENDPOINT", default=None,
+                     help="zenoh engine: connect every process to this Zenoh router (see `roombots router`) in client mode")
+    run.add_argument("--external-modules", action="store_true",
+                     help="zenoh engine: start no module processes; start them yourself, e.g. on other hosts, "
+                          "with `python -m module_agent --robot robot --module ID --connect ENDPOINT`")
     run.add_argument("--restart-failed", action="store_true",
                      help="zenoh engine: restart a module or broadcaster process that dies; a module resumes "
                           "from its last checkpoint (DIR/checkpoints) and the world unlocks its joints")
     run.set_defaults(handler=cmd_run, parser=run)
+
+    router = commands.add_parser("router", help="run a Zenoh router for robots spread over several hosts",
+                                 description="Run a Zenoh router; processes on other hosts connect to it with "
+                                             "--connect ENDPOINT (and `roombots run --router ENDPOINT`).")
+    router.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
+                        help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    router.set_defaults(handler=cmd_router, parser=router)
 
     trace = commands.add_parser("trace", help="inspect a trace.mcap written by `run --trace`",
                                 description="Inspect a trace written by `roombots run --engine zenoh --trace`.")

@@ -181,53 +181,79 @@ class Collector:
         self.recorder.extra_summary["module_dropped_messages"] = {m: s.dropped for m, s in sorted(self.final.items())}
 
 
+@dataclass(frozen=True)
+class DistributedOptions:
+    """How the Zenoh engine runs. sync: "lockstep" or "realtime". trace: record every message
+    to DIR/trace.mcap. robot_name: the key prefix. restart_failed: restart processes that die.
+    port: loopback port the world listens on (default: a free one). router: endpoint of a Zenoh
+    router to connect every process to, in client mode, instead. external_modules: start no
+    module processes; they are started by hand, e.g. on other hosts."""
+
+    sync: str = "lockstep"
+    trace: bool = False
+    robot_name: str = "robot"
+    restart_failed: bool = False
+    port: int | None = None
+    router: str | None = None
+    external_modules: bool = False
+
+
 def run_distributed(
     config: RunConfig,
     morphology: Morphology,
     recorder: RunRecorder,
     progress=None,
-    sync: str = "lockstep",
-    trace: bool = False,
-    robot_name: str = "robot",
-    restart_failed: bool = False,
-    port: int | None = None,
+    options: DistributedOptions = DistributedOptions(),
 ) -> None:
     """Run the experiment as separate processes; raises EngineError if a process fails."""
+    robot_name, sync = options.robot_name, options.sync
     out_dir = recorder.out_dir
     log_dir = out_dir / "logs"
     log_dir.mkdir(exist_ok=True)
     spec_path = out_dir / "world.json"
     source = config.robot if config.robot in SHIPPED else str(Path(config.robot).resolve())
     spec_path.write_text(json.dumps(world_spec(config, source), indent=2))
-    port = port or free_tcp_port()
-    endpoint = loopback_endpoint(port)
-    own = ["--listen", "tcp/127.0.0.1:0", "--no-scouting"]
+    if options.router:
+        endpoint = options.router
+        world_link = own = ["--connect", endpoint, "--mode", "client", "--no-scouting"]
+    else:
+        port = options.port or free_tcp_port()
+        endpoint = loopback_endpoint(port)
+        world_link = ["--listen", endpoint, "--no-scouting"]
+        own = ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-scouting"]
+    startup = ["--startup-timeout", "600"] if options.external_modules else []
     children = Children()
     collector = Collector(config, morphology.module_ids, recorder, progress)
     session = None
     tracer = None
     try:
         children.start("world", ["world_sim", "--robot", robot_name, "--run-config", str(spec_path), "--sync", sync,
-                                 "--listen", endpoint, "--no-scouting"], log_dir)
-        _wait_for_port(port, children.procs["world"])
-        session = zenoh.open(zenoh_config(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
+                                 *world_link, *startup], log_dir)
+        if options.router:
+            session = zenoh.open(zenoh_config(connect=[endpoint], mode="client"))
+        else:
+            _wait_for_port(port, children.procs["world"])
+            session = zenoh.open(zenoh_config(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
         inbox = Inbox()
         for key in (keys.reward_key(robot_name), keys.all_status(robot_name), keys.event_key(robot_name)):
             inbox.subscribe(session, key)
-        if trace:
+        if options.trace:
             from bus.trace import TraceWriter
 
             tracer = TraceWriter(out_dir / "trace.mcap", robot_name, morphology.neighbours())
             session.declare_subscriber(keys.robot_wildcard(robot_name),
                                        lambda s: tracer.record(str(s.key_expr), time.time_ns(), s.payload.to_bytes()))
-        children.start("reward", ["reward_broadcaster", "--robot", robot_name, "--connect", endpoint, *own], log_dir)
+        children.start("reward", ["reward_broadcaster", "--robot", robot_name, *own], log_dir)
         checkpoints = out_dir / "checkpoints"
         checkpoints.mkdir(exist_ok=True)
         for module_id in morphology.module_ids:
+            if options.external_modules:
+                log.warning("waiting for module %s: python -m module_agent --robot %s --module %s --connect %s",
+                            module_id, robot_name, module_id, endpoint)
+                continue
             children.start(f"module-{module_id}", ["module_agent", "--robot", robot_name, "--module", module_id,
-                                                   "--sync", sync, "--connect", endpoint, *own,
-                                                   "--checkpoint-dir", str(checkpoints)], log_dir,
-                           resume_flag="--resume")
+                                                   "--sync", sync, *own, "--checkpoint-dir", str(checkpoints)],
+                           log_dir, resume_flag="--resume")
         world_gone_at = None
         while not collector.done(children.running_modules()):
             item = inbox.get(0.2)
@@ -251,7 +277,7 @@ def run_distributed(
                     raise EngineError(f"the world process exited with code {world.returncode} before the run "
                                       f"completed; results up to then are kept; see {log_dir / 'world.log'}")
             for name in children.exited_early():
-                if name != "world" and restart_failed:
+                if name != "world" and options.restart_failed:
                     log.warning("%s exited with code %s; restarting it", name, children.procs[name].returncode)
                     children.restart(name, log_dir)
                     recorder.event(recorder.sim_time_s, "process_restarted", process=name)
