@@ -123,12 +123,17 @@ def loopback_endpoint(port: int) -> str:
     return f"tcp/127.0.0.1:{port}"
 
 
-def declare_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for the control loop: never dropped under congestion, since lockstep
-    waits for every message. Not ``express``: on loopback an express put writes to every
-    peer's socket in the caller and costs ~10x more than handing it to Zenoh's sender."""
-    return session.declare_publisher(
-        key,
-        congestion_control=zenoh.CongestionControl.BLOCK,
-        reliability=zenoh.Reliability.RELIABLE,
-    )
+class Sender:
+    """Puts on one key for the control loop: never dropped under congestion, since lockstep
+    waits for every message. Built on a declared key expression rather than a declared
+    publisher: it is as fast, and a router's access control lets its puts through (with
+    zenoh 1.10 it drops those of declared publishers)."""
+
+    def __init__(self, session: zenoh.Session, key: str):
+        self._session = session
+        self._key = session.declare_keyexpr(key)
+
+    def put(self, payload: bytes) -> None:
+        self._session.put(self._key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
+
+

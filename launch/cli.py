@@ -199,7 +199,8 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         from launch.distributed import DistributedOptions
 
         options = DistributedOptions(sync=args.sync, trace=args.trace, restart_failed=args.restart_failed,
-                                     port=args.zenoh_port, router=args.router, external_modules=args.external_modules)
+                                     port=args.zenoh_port, router=args.router, external_modules=args.external_modules,
+                                     secure=args.secure)
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options)
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
@@ -219,8 +220,10 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
     from bus.session import zenoh_config
 
-    session = zenoh.open(zenoh_config(listen=args.listen, mode="router"))
-    print(f"Zenoh router {session.zid()} listening on {', '.join(args.listen)}; Ctrl-C stops it", file=sys.stderr)
+    if not args.listen and not args.zenoh_config:
+        parser.error("give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints")
+    session = zenoh.open(zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config))
+    print(f"Zenoh router {session.zid()} up; Ctrl-C stops it", file=sys.stderr)
     try:
         signal.pause()
     except KeyboardInterrupt:
@@ -322,6 +325,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--external-modules", action="store_true",
                      help="zenoh engine: start no module processes; start them yourself, e.g. on other hosts, "
                           "with `python -m module_agent --robot robot --module ID --connect ENDPOINT`")
+    run.add_argument("--secure", action="store_true",
+                     help="zenoh engine: put the robot behind a router with user/password authentication and access "
+                          "control: each module may publish only its own set-points and outgoing clock links")
     run.add_argument("--restart-failed", action="store_true",
                      help="zenoh engine: restart a module or broadcaster process that dies; a module resumes "
                           "from its last checkpoint (DIR/checkpoints) and the world unlocks its joints")
@@ -330,8 +336,10 @@ def build_parser() -> argparse.ArgumentParser:
     router = commands.add_parser("router", help="run a Zenoh router for robots spread over several hosts",
                                  description="Run a Zenoh router; processes on other hosts connect to it with "
                                              "--connect ENDPOINT (and `roombots run --router ENDPOINT`).")
-    router.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
+    router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                         help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
+    router.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+                        help="Zenoh JSON5 configuration to start from (authentication, access control, ...)")
     router.set_defaults(handler=cmd_router, parser=router)
 
     trace = commands.add_parser("trace", help="inspect a trace.mcap written by `run --trace`",

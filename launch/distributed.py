@@ -28,6 +28,7 @@ from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
 from launch.cli import EngineError
 from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.recorder import RunRecorder
+from launch.secure import write_secure_configs
 from world_sim.morphology import SHIPPED, Morphology
 
 log = logging.getLogger(__name__)
@@ -187,7 +188,9 @@ class DistributedOptions:
     to DIR/trace.mcap. robot_name: the key prefix. restart_failed: restart processes that die.
     port: loopback port the world listens on (default: a free one). router: endpoint of a Zenoh
     router to connect every process to, in client mode, instead. external_modules: start no
-    module processes; they are started by hand, e.g. on other hosts."""
+    module processes; they are started by hand, e.g. on other hosts. secure: start a router
+    with user/password authentication and access control (see launch.secure) and connect
+    every process to it with its own credentials."""
 
     sync: str = "lockstep"
     trace: bool = False
@@ -196,6 +199,7 @@ class DistributedOptions:
     port: int | None = None
     router: str | None = None
     external_modules: bool = False
+    secure: bool = False
 
 
 def run_distributed(
@@ -213,7 +217,14 @@ def run_distributed(
     spec_path = out_dir / "world.json"
     source = config.robot if config.robot in SHIPPED else str(Path(config.robot).resolve())
     spec_path.write_text(json.dumps(world_spec(config, source), indent=2))
-    if options.router:
+    credentials: dict[str, list[str]] = {}
+    if options.secure:
+        port = options.port or free_tcp_port()
+        endpoint = loopback_endpoint(port)
+        secure = write_secure_configs(out_dir / "secure", robot_name, morphology.neighbours(), endpoint)
+        credentials = {name: ["--zenoh-config", str(path)] for name, path in secure.clients.items()}
+        world_link = own = ["--connect", endpoint, "--mode", "client", "--no-scouting"]
+    elif options.router:
         endpoint = options.router
         world_link = own = ["--connect", endpoint, "--mode", "client", "--no-scouting"]
     else:
@@ -227,10 +238,14 @@ def run_distributed(
     session = None
     tracer = None
     try:
+        if options.secure:
+            children.start("router", ["launch", "router", "--zenoh-config", str(secure.router)], log_dir)
+            _wait_for_port(port, children.procs["router"])
         children.start("world", ["world_sim", "--robot", robot_name, "--run-config", str(spec_path), "--sync", sync,
-                                 *world_link, *startup], log_dir)
-        if options.router:
-            session = zenoh.open(zenoh_config(connect=[endpoint], mode="client"))
+                                 *world_link, *startup, *credentials.get("world", [])], log_dir)
+        if options.secure or options.router:
+            session = zenoh.open(zenoh_config(connect=[endpoint], mode="client",
+                                              config_file=secure.clients["launcher"] if options.secure else None))
         else:
             _wait_for_port(port, children.procs["world"])
             session = zenoh.open(zenoh_config(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
@@ -243,7 +258,8 @@ def run_distributed(
             tracer = TraceWriter(out_dir / "trace.mcap", robot_name, morphology.neighbours())
             session.declare_subscriber(keys.robot_wildcard(robot_name),
                                        lambda s: tracer.record(str(s.key_expr), time.time_ns(), s.payload.to_bytes()))
-        children.start("reward", ["reward_broadcaster", "--robot", robot_name, *own], log_dir)
+        children.start("reward", ["reward_broadcaster", "--robot", robot_name, *own, *credentials.get("reward", [])],
+                       log_dir)
         checkpoints = out_dir / "checkpoints"
         checkpoints.mkdir(exist_ok=True)
         for module_id in morphology.module_ids:
@@ -252,7 +268,8 @@ def run_distributed(
                             module_id, robot_name, module_id, endpoint)
                 continue
             children.start(f"module-{module_id}", ["module_agent", "--robot", robot_name, "--module", module_id,
-                                                   "--sync", sync, *own, "--checkpoint-dir", str(checkpoints)],
+                                                   "--sync", sync, *own, "--checkpoint-dir", str(checkpoints),
+                                                   *credentials.get(f"module-{module_id}", [])],
                            log_dir, resume_flag="--resume")
         world_gone_at = None
         while not collector.done(children.running_modules()):
@@ -271,13 +288,16 @@ def run_distributed(
                     inbox.drop(key, err)
                 continue
             world = children.procs["world"]
+            if "router" in children.procs and children.procs["router"].poll() is not None:
+                raise EngineError(f"the secure router exited with code {children.procs['router'].returncode}; "
+                                  f"see {log_dir / 'router.log'}")
             if world.poll() is not None and collector.finished_at is None:
                 world_gone_at = world_gone_at or time.monotonic()
                 if time.monotonic() - world_gone_at > 2.0:
                     raise EngineError(f"the world process exited with code {world.returncode} before the run "
                                       f"completed; results up to then are kept; see {log_dir / 'world.log'}")
             for name in children.exited_early():
-                if name != "world" and options.restart_failed:
+                if name not in ("world", "router") and options.restart_failed:
                     log.warning("%s exited with code %s; restarting it", name, children.procs[name].returncode)
                     children.restart(name, log_dir)
                     recorder.event(recorder.sim_time_s, "process_restarted", process=name)

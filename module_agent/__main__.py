@@ -17,7 +17,7 @@ from pathlib import Path
 from bus import keys
 from bus.runtime import GONE, Inbox, configure_logging, query, run_process, write_json_atomic
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
-from bus.session import add_zenoh_arguments, declare_publisher
+from bus.session import Sender, add_zenoh_arguments
 from module_agent.settings import ControllerSettings, build_controller
 
 log = logging.getLogger("module_agent")
@@ -78,9 +78,9 @@ class ModuleProcess:
                 raise TimeoutError(f"--resume needs a checkpoint, found none at {self.checkpoint_path}")
             self.controller.restore(json.loads(self.checkpoint_path.read_text()), self.settings.spsa)
             log.info("resumed from %s at window %d", self.checkpoint_path, self.controller.window)
-        self.pub_setpoints = declare_publisher(session, keys.setpoints_key(self.robot, self.me))
-        self.pub_status = declare_publisher(session, keys.status_key(self.robot, self.me))
-        self.pub_clock = {n: declare_publisher(session, keys.clock_link_key(self.robot, self.me, n)) for n in self.neighbours}
+        self.pub_setpoints = Sender(session, keys.setpoints_key(self.robot, self.me))
+        self.pub_status = Sender(session, keys.status_key(self.robot, self.me))
+        self.pub_clock = {n: Sender(session, keys.clock_link_key(self.robot, self.me, n)) for n in self.neighbours}
         self.ticks: list[Tick] = []
         self.clocks: dict[tuple[str, int], tuple[float, float]] = {}
         self.latest_clock: dict[str, tuple[int, tuple[float, float]]] = {n: (-1, None) for n in self.neighbours}

@@ -13,7 +13,7 @@ import sys
 from bus import keys
 from bus.runtime import Inbox, configure_logging, query, run_process
 from bus.schema import Control, MessageError, Pose, Reward, Settings
-from bus.session import add_zenoh_arguments, declare_publisher
+from bus.session import Sender, add_zenoh_arguments
 from reward_broadcaster.core import RewardConfig, RewardMeter
 
 
@@ -38,7 +38,7 @@ def run(args: argparse.Namespace, session) -> None:
     spec = json.loads(query(session, keys.settings_key(args.robot), Settings, args.startup_timeout).json_text)
     meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
     n_ticks = spec["n_ticks"]
-    publisher = declare_publisher(session, keys.reward_key(args.robot))
+    publisher = Sender(session, keys.reward_key(args.robot))
     token = session.liveliness().declare_token(keys.liveliness_key(args.robot, "reward", "reward"))
     try:
         while True:

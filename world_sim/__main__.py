@@ -21,7 +21,7 @@ import zenoh
 from bus import keys
 from bus.runtime import GONE, Inbox, Stop, configure_logging, run_process
 from bus.schema import Control, Event, MessageError, Neighbours, Pose, SetPoints, Settings, Tick
-from bus.session import add_zenoh_arguments, declare_publisher
+from bus.session import Sender, add_zenoh_arguments
 from world_sim.morphology import MorphologyError, load_morphology
 from world_sim.world import World, WorldConfig, tick_timing
 
@@ -83,9 +83,9 @@ class WorldProcess:
             reply = Neighbours(module_id, self.morphology.connectors_of(module_id)).encode()
             key = keys.neighbours_key(self.robot, module_id)
             self.queryables.append(session.declare_queryable(key, lambda q, key=key, reply=reply: q.reply(key, reply)))
-        self.pub_tick = declare_publisher(session, keys.tick_key(self.robot))
-        self.pub_pose = declare_publisher(session, keys.pose_key(self.robot))
-        self.pub_event = declare_publisher(session, keys.event_key(self.robot))
+        self.pub_tick = Sender(session, keys.tick_key(self.robot))
+        self.pub_pose = Sender(session, keys.pose_key(self.robot))
+        self.pub_event = Sender(session, keys.event_key(self.robot))
         self.pending: dict[str, SetPoints] = {}
         self.stopped = False
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "world", "world"))

@@ -89,7 +89,7 @@ def test_bad_config_file_and_mode_raise_value_error(tmp_path):
     with pytest.raises(ValueError, match=r"missing\.json5"):
         zenoh_config(config_file=tmp_path / "missing.json5")
     with pytest.raises(ValueError, match="'router'"):
-        zenoh_config(mode="router")
+        zenoh_config(mode="server")
 
 
 def test_free_tcp_port_and_loopback_endpoint():

@@ -1,0 +1,444 @@
+"""`roombots experiment`: the paper's section 5 as sweeps of ordinary runs.
+
+Every trial is a run directory ``DIR/<experiment>/<condition>/seed<N>`` written by
+``launch.cli.execute_run``, so it can be inspected, rendered and re-run like any other.
+A trial whose directory holds a ``summary.json`` with status "completed" is skipped, so an
+interrupted sweep continues where it stopped. Trials run in parallel in a process pool.
+
+The protocol (paper §5, 10 trials per condition, seeds 0..N-1):
+
+- morphology: Type 1 for 2000 s (500 iterations) and Type 2 for 4000 s, SPSA and random search.
+- failure: Type 1, SPSA for 4000 s; at 2000 s a leg module (``left``) or the back module
+  (``spine``) fails; with adaptation, and with every learner frozen at the failure.
+- terrain: Type 1, SPSA for 2000 s on a = 0, 0.075, 0.15 m; then every final gait is
+  re-evaluated with its learners frozen on its own terrain, and the flat-terrain gaits on both
+  rough terrains. The flat-terrain learning trials are the morphology experiment's Type 1
+  SPSA trials (the same runs, run once).
+
+Learning settings are the defaults of `roombots run`; nothing here is tuned.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import logging
+import math
+import multiprocessing
+import signal
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+from launch.config import WINDOWS_PER_ITERATION, Failure, RunConfig
+from module_agent.cpg import CpgConfig
+from module_agent.learners import SpsaConfig
+from reward_broadcaster.core import RewardConfig
+from world_sim.world import WorldConfig
+
+log = logging.getLogger(__name__)
+
+EXPERIMENTS = ("morphology", "failure", "terrain")
+NAMES = (*EXPERIMENTS, "all")
+
+# The paper's protocol, in seconds of robot time (one iteration = two 2 s windows = 4 s).
+MORPHOLOGY_S = {"type1": 2000.0, "type2": 4000.0}
+LEARNERS = ("spsa", "random")
+FAILURE_AT_S = 2000.0
+FAILURE_RUN_S = 4000.0
+FAILED_MODULES = {"leg": "left", "back": "spine"}
+"""The paper's leg and back module of Type 1."""
+TERRAIN_RUN_S = 2000.0
+TERRAINS_M = (0.0, 0.075, 0.15)
+REEVAL_S = 200.0
+"""Length of a re-evaluation that counts, after its warm-up."""
+REEVAL_WARMUP_S = 4.0
+"""Re-evaluation time not counted: the oscillators and the robot start from rest (not scaled)."""
+MANIFEST = "experiment.json"
+
+
+class ExperimentError(RuntimeError):
+    """A sweep that cannot go on as asked; the message says why and what to do."""
+
+
+def run_config_from_dict(data: dict) -> RunConfig:
+    """The RunConfig that ``RunConfig.to_dict()`` (config.json's "run") describes."""
+    theta = data.get("initial_theta")
+    return RunConfig(**{
+        **data,
+        "failures": tuple(Failure(**f) for f in data["failures"]),
+        "cpg": CpgConfig(**data["cpg"]),
+        "spsa": SpsaConfig(**data["spsa"]),
+        "world": WorldConfig.from_dict(data["world"]),
+        "reward": RewardConfig(**data["reward"]),
+        "initial_theta": None if theta is None else {m: tuple(v) for m, v in theta.items()},
+    })
+
+
+def default_run_args() -> argparse.Namespace:
+    """The options of `roombots run` at their defaults (so the sweep uses the code's defaults)."""
+    from launch.cli import add_run_arguments
+
+    parser = argparse.ArgumentParser(add_help=False)
+    add_run_arguments(parser)
+    return parser.parse_args([])
+
+
+def make_config(engine: str, **options) -> RunConfig:
+    """A run's config from `roombots run` options (robot, learner, duration, terrain, fail,
+    freeze_on_fail, seed); everything else at the command's defaults."""
+    from launch.cli import config_from_args
+
+    args = default_run_args()
+    for name, value in options.items():
+        if not hasattr(args, name):
+            raise AttributeError(f"`roombots run` has no option {name!r}")
+        setattr(args, name, value)
+    args.engine = engine
+    config, _ = config_from_args(args)
+    return config
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Shrinks the protocol: every duration, failure time and averaging interval is
+    multiplied by ``factor`` and rounded to whole iterations (at least one)."""
+
+    factor: float = 1.0
+    iteration_s: float = WINDOWS_PER_ITERATION * RewardConfig.window_s
+
+    def seconds(self, protocol_s: float) -> float:
+        return max(1, round(protocol_s * self.factor / self.iteration_s)) * self.iteration_s
+
+    def iterations(self, protocol_iterations: int) -> int:
+        return max(1, round(protocol_iterations * self.factor))
+
+    @classmethod
+    def for_defaults(cls, factor: float) -> Scale:
+        args = default_run_args()
+        return cls(factor, WINDOWS_PER_ITERATION * args.window)
+
+    @property
+    def window_s(self) -> float:
+        return self.iteration_s / WINDOWS_PER_ITERATION
+
+    def reeval_warmup_s(self) -> float:
+        """Re-evaluation time not counted, in whole windows."""
+        return math.ceil(REEVAL_WARMUP_S / self.window_s - 1e-9) * self.window_s
+
+    def reeval_s(self) -> float:
+        """Re-evaluation run length: warm-up plus the counted part (at least two windows)."""
+        return self.reeval_warmup_s() + max(2, round(REEVAL_S * self.factor / self.window_s)) * self.window_s
+
+
+def amplitude_label(a: float) -> str:
+    return f"a{a:g}"
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One run of a sweep. ``source``: the trial whose final θ this one starts from, frozen
+    (re-evaluations); its config gets ``initial_theta`` once the source has finished."""
+
+    experiment: str
+    condition: str
+    seed: int
+    config: RunConfig
+    source: str | None = None
+
+    @property
+    def rel_dir(self) -> str:
+        return f"{self.experiment}/{self.condition}/seed{self.seed}"
+
+
+def morphology_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
+    return [
+        Trial("morphology", f"{robot}-{learner}", seed,
+              make_config(engine, robot=robot, learner=learner, duration=scale.seconds(duration_s), seed=seed))
+        for robot, duration_s in MORPHOLOGY_S.items() for learner in LEARNERS for seed in range(n)
+    ]
+
+
+def failure_condition(kind: str, adapt: bool) -> str:
+    return f"{FAILED_MODULES[kind]}-{'adapt' if adapt else 'noadapt'}"
+
+
+def failure_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
+    at = scale.seconds(FAILURE_AT_S)
+    return [
+        Trial("failure", failure_condition(kind, adapt), seed,
+              make_config(engine, duration=scale.seconds(FAILURE_RUN_S), fail=[f"{module}@{at!r}"],
+                          freeze_on_fail=not adapt, seed=seed))
+        for kind, module in FAILED_MODULES.items() for adapt in (True, False) for seed in range(n)
+    ]
+
+
+def terrain_learning_trial(a: float, seed: int, scale: Scale, engine: str) -> Trial:
+    if a == 0.0:  # the same runs as the morphology experiment's Type 1 SPSA trials
+        return Trial("morphology", "type1-spsa", seed,
+                     make_config(engine, duration=scale.seconds(MORPHOLOGY_S["type1"]), seed=seed))
+    return Trial("terrain", amplitude_label(a), seed,
+                 make_config(engine, duration=scale.seconds(TERRAIN_RUN_S), terrain=a, seed=seed))
+
+
+def reeval_condition(learned_on: float, evaluated_on: float) -> str:
+    return f"reeval-{amplitude_label(learned_on)}-on-{amplitude_label(evaluated_on)}"
+
+
+REEVALUATIONS = tuple((a, a) for a in TERRAINS_M) + tuple((0.0, a) for a in TERRAINS_M if a != 0.0)
+"""(learned on, evaluated on): every gait on its own terrain, the flat gaits on the rough ones."""
+
+
+def terrain_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
+    trials = [terrain_learning_trial(a, seed, scale, engine) for a in TERRAINS_M for seed in range(n)]
+    for learned_on, evaluated_on in REEVALUATIONS:
+        for seed in range(n):
+            source = terrain_learning_trial(learned_on, seed, scale, engine)
+            config = make_config(engine, learner="frozen", duration=scale.reeval_s(), terrain=evaluated_on, seed=seed)
+            trials.append(Trial("terrain", reeval_condition(learned_on, evaluated_on), seed, config, source.rel_dir))
+    return trials
+
+
+PLANS = {"morphology": morphology_trials, "failure": failure_trials, "terrain": terrain_trials}
+
+
+def experiments_of(name: str) -> tuple[str, ...]:
+    return EXPERIMENTS if name == "all" else (name,)
+
+
+def plan(name: str, n: int, scale: Scale, engine: str) -> list[Trial]:
+    """Every trial of experiment ``name`` ("all": of every experiment), each once."""
+    trials: dict[str, Trial] = {}
+    for experiment in experiments_of(name):
+        for trial in PLANS[experiment](n, scale, engine):
+            trials.setdefault(trial.rel_dir, trial)
+    return list(trials.values())
+
+
+# ----------------------------------------------------------------------------- run directories
+
+
+def final_theta(run_dir: Path) -> dict[str, tuple[float, ...]]:
+    """The learners' last estimate θ (scaled) per module, from theta.csv."""
+    rows: dict[str, tuple[float, ...]] = {}
+    last = -1
+    with open(run_dir / "theta.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            iteration = int(row["iteration"])
+            if iteration > last:
+                rows, last = {}, iteration
+            if iteration == last:
+                rows[row["module"]] = tuple(float(v) for k, v in row.items() if k not in ("iteration", "t_s", "module"))
+    if not rows:
+        raise ExperimentError(f"{run_dir / 'theta.csv'} holds no estimate")
+    return rows
+
+
+def is_completed(run_dir: Path) -> bool:
+    try:
+        return json.loads((run_dir / "summary.json").read_text()).get("status") == "completed"
+    except (OSError, ValueError):
+        return False
+
+
+def _comparable(run: dict) -> dict:
+    """A config without what does not change the results (both engines give the same bits)."""
+    return {k: v for k, v in json.loads(json.dumps(run)).items() if k != "engine"}
+
+
+def check_same_settings(run_dir: Path, config: RunConfig) -> None:
+    """ExperimentError unless the finished run in run_dir was made with config's settings."""
+    recorded = _comparable(json.loads((run_dir / "config.json").read_text())["run"])
+    wanted = _comparable(config.to_dict())
+    if recorded != wanted:
+        differing = sorted(k for k in set(recorded) | set(wanted) if recorded.get(k) != wanted.get(k))
+        raise ExperimentError(
+            f"{run_dir} was run with other settings ({', '.join(differing)} differ) than this sweep would use; "
+            f"remove it or choose another --out"
+        )
+
+
+def resolve(trial: Trial, out_dir: Path) -> Trial:
+    """The trial with its initial θ filled in from its finished source."""
+    if trial.source is None:
+        return trial
+    theta = final_theta(out_dir / trial.source)
+    return dataclasses.replace(trial, config=dataclasses.replace(trial.config, initial_theta=theta))
+
+
+def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = ()) -> None:
+    """DIR/experiment.json: the scale of every trial in DIR (a DIR holds one scale only) and
+    the experiments run into it so far (the report covers them all)."""
+    from launch.recorder import write_json_atomic
+
+    path = out_dir / MANIFEST
+    data = {"duration_scale": scale.factor, "iteration_s": scale.iteration_s, "experiments": [],
+            "created_unix_s": time.time(), "command": sys.argv}
+    if path.exists():
+        data = json.loads(path.read_text())
+        if data.get("duration_scale") != scale.factor:
+            raise ExperimentError(
+                f"{out_dir} holds trials at --duration-scale {data.get('duration_scale')}, not {scale.factor}; "
+                f"choose another --out"
+            )
+    known = set(data.get("experiments", [])) | set(experiments)
+    data["experiments"] = [e for e in EXPERIMENTS if e in known]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path, data)
+
+
+def recorded_experiments(out_dir: Path) -> tuple[str, ...]:
+    return tuple(json.loads((out_dir / MANIFEST).read_text()).get("experiments", ()))
+
+
+def read_scale(out_dir: Path) -> Scale:
+    data = json.loads((out_dir / MANIFEST).read_text())
+    return Scale(data["duration_scale"], data["iteration_s"])
+
+
+# ----------------------------------------------------------------------------- the pool
+
+_job_running = False
+_stopping = False
+
+
+def _on_sigterm(signum, _frame):
+    global _stopping
+    _stopping = True
+    if _job_running:
+        raise KeyboardInterrupt("SIGTERM")
+    sys.exit(0)
+
+
+def _worker_init() -> None:
+    # Ctrl-C reaches the whole process group: the launcher alone handles it and stops the
+    # workers with SIGTERM, which ends a running trial through execute_run's finally.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, _on_sigterm)
+
+
+def run_trial(config: RunConfig, run_dir: str) -> dict:
+    """One trial in a worker process; returns its summary (status "interrupted" on SIGTERM)."""
+    global _job_running
+    from launch.cli import execute_run
+    from world_sim.morphology import load_morphology
+
+    if _stopping:  # queued before the sweep was stopped
+        return {"status": "interrupted"}
+    _job_running = True
+    try:
+        return execute_run(config, load_morphology(config.robot), Path(run_dir), show_progress=False)
+    except KeyboardInterrupt:
+        return {"status": "interrupted"}
+    finally:
+        _job_running = False
+
+
+@dataclass
+class SweepResult:
+    completed: list[str]
+    skipped: list[str]
+    failed: dict[str, str]
+    interrupted: bool = False
+
+
+def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: bool = True) -> SweepResult:
+    """Run every trial not yet completed, ``jobs`` at a time; a re-evaluation starts once its
+    source has finished. A failing trial is reported and the others go on."""
+    from tqdm import tqdm
+
+    result = SweepResult([], [], {})
+    by_dir = {t.rel_dir: t for t in trials}
+    finished: set[str] = set()
+    waiting: list[Trial] = []
+    for trial in trials:
+        run_dir = out_dir / trial.rel_dir
+        if trial.source is None and is_completed(run_dir):
+            check_same_settings(run_dir, trial.config)
+            finished.add(trial.rel_dir)
+            result.skipped.append(trial.rel_dir)
+        else:
+            waiting.append(trial)
+    for trial in waiting:  # sources outside this plan must already be there
+        if trial.source is not None and trial.source not in by_dir and is_completed(out_dir / trial.source):
+            finished.add(trial.source)
+
+    bar = tqdm(total=len(trials), initial=len(result.skipped), unit="trial", desc="trials",
+               disable=not show_progress, dynamic_ncols=True)
+    context = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=context, initializer=_worker_init)
+    running: dict[Future, Trial] = {}
+    try:
+        while waiting or running:
+            for trial in list(waiting):
+                if trial.source is not None and trial.source not in finished:
+                    if trial.source in result.failed or (trial.source not in by_dir and not is_completed(out_dir / trial.source)):
+                        waiting.remove(trial)
+                        result.failed[trial.rel_dir] = f"its source {trial.source} did not complete"
+                        bar.update(1)
+                    continue
+                waiting.remove(trial)
+                trial = resolve(trial, out_dir)
+                run_dir = out_dir / trial.rel_dir
+                if is_completed(run_dir):
+                    check_same_settings(run_dir, trial.config)
+                    finished.add(trial.rel_dir)
+                    result.skipped.append(trial.rel_dir)
+                    bar.update(1)
+                    continue
+                running[pool.submit(run_trial, trial.config, str(run_dir))] = trial
+            if not running:
+                continue
+            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in done:
+                trial = running.pop(future)
+                try:
+                    summary = future.result()
+                except Exception as err:  # noqa: BLE001 - one broken trial must not stop the sweep
+                    log.error("trial %s failed: %s", trial.rel_dir, err)
+                    result.failed[trial.rel_dir] = f"{type(err).__name__}: {err}"
+                else:
+                    if summary.get("status") == "completed":
+                        finished.add(trial.rel_dir)
+                        result.completed.append(trial.rel_dir)
+                    else:
+                        result.failed[trial.rel_dir] = f"status {summary.get('status')}"
+                bar.update(1)
+                bar.set_postfix_str(f"running {min(jobs, len(running))}, queued {max(0, len(running) - jobs)}, "
+                                    f"failed {len(result.failed)}", refresh=False)
+    except KeyboardInterrupt:
+        result.interrupted = True
+        for future in running:
+            future.cancel()
+        for process in list((getattr(pool, "_processes", None) or {}).values()):
+            if process.is_alive():
+                process.terminate()  # SIGTERM: the trial closes its files with status "interrupted"
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    finally:
+        bar.close()
+        pool.shutdown(wait=True, cancel_futures=True)
+    return result
+
+
+def run_experiment(name: str, n: int, jobs: int, engine: str, out_dir: Path, scale_factor: float = 1.0,
+                   show_progress: bool = True, report_only: bool = False) -> tuple[SweepResult, Path]:
+    """Run (or resume) experiment ``name`` into out_dir and write its report; returns the
+    sweep's outcome and the path of report.md."""
+    from launch.report import write_report
+
+    if name not in NAMES:
+        raise ExperimentError(f"experiment must be one of {', '.join(NAMES)}, got {name!r}")
+    out_dir = Path(out_dir)
+    scale = Scale.for_defaults(scale_factor)
+    write_manifest(out_dir, scale, experiments_of(name))
+    if report_only:
+        result = SweepResult([], [], {})
+    else:
+        result = run_trials(plan(name, n, scale, engine), out_dir, jobs, show_progress)
+    report = write_report(out_dir, experiments_of(name))
+    return result, report

@@ -1,0 +1,176 @@
+"""`roombots render`: replay a run's learned gait headless and write an MP4 and a strip of stills.
+
+The gait is θ of every module from the run's theta.csv (the final estimate, or the last one
+at or before a given time), run with frozen learners in a fresh in-process world with the
+run's robot, terrain and physics. Modules that had failed by then are locked from the start.
+Frames come from MuJoCo's offscreen renderer (EGL unless MUJOCO_GL says otherwise), the
+camera following the robot's centre of mass; the MP4 is encoded by imageio's ffmpeg.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+STILLS = 6
+
+
+class RenderError(RuntimeError):
+    """The run cannot be rendered as asked; the message says why."""
+
+
+def headless_gl() -> None:
+    """Use EGL for offscreen rendering unless MUJOCO_GL chose a backend. MuJoCo picks its GL
+    backend when it is imported, so when it was imported without MUJOCO_GL (its default, GLFW,
+    needs a display) the EGL context class is put in place here."""
+    chosen = os.environ.get("MUJOCO_GL")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        from mujoco.rendering.classic import gl_context  # newer mujoco
+    except ImportError:
+        from mujoco import gl_context
+
+    if chosen is None and getattr(gl_context, "_MUJOCO_GL", "egl") == "":
+        from mujoco.egl import GLContext
+
+        gl_context.GLContext = GLContext
+
+
+@dataclass(frozen=True)
+class Gait:
+    iteration: int
+    t_s: float
+    theta: dict[str, tuple[float, ...]]
+
+
+def gait_at(run_dir: Path, at_s: float | None) -> Gait:
+    """θ per module after the last iteration ending at or before at_s (None: the final one);
+    iteration 0 (θ = the run's initial θ) when none ended by then."""
+    best: dict[int, tuple[float, dict]] = {}
+    with open(run_dir / "theta.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            t = float(row["t_s"])
+            if at_s is not None and t > at_s + 1e-9:
+                continue
+            it = int(row["iteration"])
+            entry = best.setdefault(it, (t, {}))
+            entry[1][row["module"]] = tuple(float(v) for k, v in row.items() if k not in ("iteration", "t_s", "module"))
+    if not best:
+        return Gait(0, 0.0, {})
+    iteration = max(best)
+    t, theta = best[iteration]
+    return Gait(iteration, t, theta)
+
+
+def replay_config(run_dir: Path, at_s: float | None, seconds: float):
+    """(RunConfig of the replay, morphology, gait, failed modules) from the run's config.json."""
+    from launch.experiments import run_config_from_dict
+    from world_sim.morphology import load_morphology
+
+    try:
+        recorded = json.loads((run_dir / "config.json").read_text())["run"]
+    except (OSError, ValueError, KeyError) as err:
+        raise RenderError(f"{run_dir} is not a run directory (config.json: {err})") from None
+    config = run_config_from_dict(recorded)
+    gait = gait_at(run_dir, at_s)
+    when = config.duration_s if at_s is None else at_s
+    failed = tuple(f.module for f in config.failures if f.time_s <= when)
+    theta = {**(config.initial_theta or {}), **gait.theta}
+    window_s = config.reward.window_s
+    duration = max(window_s, math.ceil(seconds / window_s) * window_s)
+    replay = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
+                                 initial_theta=theta or None, engine="inproc")
+    return replay, load_morphology(config.robot), gait, failed
+
+
+def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: float = 10.0, fps: int = 30,
+               width: int = 640, height: int = 480) -> dict:
+    """Write out (MP4) and out with .png (a strip of still frames); returns what was rendered."""
+    run_dir, out = Path(run_dir), Path(out)
+    if not (seconds > 0 and fps > 0):
+        raise RenderError(f"seconds and fps must be > 0, got {seconds} and {fps}")
+    headless_gl()
+    import imageio.v2 as imageio
+    import mujoco
+
+    from module_agent.settings import build_controller
+    from world_sim.world import World
+
+    config, morphology, gait, failed = replay_config(run_dir, at_s, seconds)
+    world = World(morphology, config.world)
+    if width > world.model.vis.global_.offwidth or height > world.model.vis.global_.offheight:
+        raise RenderError(f"frame size {width}×{height} exceeds the model's offscreen buffer "
+                          f"{world.model.vis.global_.offwidth}×{world.model.vis.global_.offheight}")
+    for module_id in failed:
+        world.lock_module(module_id)
+    neighbours = morphology.neighbours()
+    settings = config.controller_settings()
+    controllers = {m: build_controller(m, neighbours[m], settings) for m in morphology.module_ids}
+
+    renderer = mujoco.Renderer(world.model, height, width)
+    # Shadows and reflections cost ~20x the frame time in a software (llvmpipe) GL context.
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+    camera = mujoco.MjvCamera()
+    camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+    camera.distance, camera.azimuth, camera.elevation = 1.0, 135.0, -25.0
+    n_frames = max(1, round(seconds * fps))
+    frame_times = np.arange(n_frames) / fps
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stills_at = set(np.linspace(0, n_frames - 1, min(STILLS, n_frames)).round().astype(int).tolist())
+    stills: list[tuple[float, np.ndarray]] = []
+    clocks: dict[str, tuple[float, float]] = {}
+    frame = 0
+    writer = imageio.get_writer(out, fps=fps, codec="libx264", quality=8, macro_block_size=8, format="FFMPEG")
+    try:
+        for tick in range(config.n_ticks + 1):
+            while frame < n_frames and world.sim_time_s >= frame_times[frame] - 1e-9:
+                camera.lookat[:] = world.com()
+                renderer.update_scene(world.data, camera=camera)
+                image = renderer.render()
+                writer.append_data(image)
+                if frame in stills_at:
+                    stills.append((world.sim_time_s, image.copy()))
+                frame += 1
+            if frame >= n_frames or tick == config.n_ticks:
+                break
+            new_clocks = {}
+            for module_id, controller in controllers.items():
+                inputs = {n: clocks[n] for n in controller.neighbours if n in clocks}
+                output = controller.on_tick(tick, inputs)
+                world.set_targets(module_id, output.setpoints_rad)
+                new_clocks[module_id] = output.clock
+            clocks = new_clocks
+            world.step()
+    finally:
+        writer.close()
+        renderer.close()
+    strip = out.with_suffix(".png")
+    write_strip(strip, stills, f"{run_dir.name}: θ after iteration {gait.iteration} (t = {gait.t_s:g} s)"
+                + (f", {', '.join(failed)} failed" if failed else ""))
+    return {"video": str(out), "stills": str(strip), "frames": frame, "fps": fps, "iteration": gait.iteration,
+            "theta_t_s": gait.t_s, "failed": list(failed)}
+
+
+def write_strip(path: Path, stills: list[tuple[float, np.ndarray]], title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(stills), figsize=(3 * len(stills), 2.6), squeeze=False)
+    for ax, (t, image) in zip(axes[0], stills):
+        ax.imshow(image)
+        ax.set_title(f"t = {t:.2f} s", fontsize=9)
+        ax.axis("off")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

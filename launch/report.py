@@ -1,0 +1,752 @@
+"""The experiments' figures, report.md and results.csv, computed from their run directories.
+
+Everything here reads only files that runs write (config.json, rewards.csv, theta.csv,
+summary.json) and uses only completed trials, so a report can be made at any time, also of
+a sweep that is still running or was interrupted.
+"""
+
+from __future__ import annotations
+
+import csv
+import functools
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from launch import experiments as ex
+from launch.config import WINDOWS_PER_ITERATION
+from module_agent.cpg import PHASE_RANGE_RAD
+
+CONVERGENCE_MA_ITERATIONS = 100
+CONVERGENCE_FRACTION = 0.9
+SMOOTHING_ITERATIONS = 10
+ONLINE_S = 400.0
+"""Online velocity: the mean reward of the last 100 iterations (400 s), e.g. iterations 400–500."""
+AFTER_FAILURE_S = 1000.0
+"""After a failure: the paper's interval 3000–4000 s, the last 1000 s of the run."""
+GAIT_TOLERANCE_RAD = math.pi / 4
+SIGNIFICANCE = 0.05
+VELOCITY_TOLERANCE = 0.10
+TIME_TOLERANCE = 0.50
+
+CORNERS = (("FR", -math.pi / 4), ("FL", math.pi / 4), ("HL", 3 * math.pi / 4), ("HR", -3 * math.pi / 4))
+"""The legs of a rectangular quadruped, counter-clockwise seen from above, x forward, y left."""
+
+GAIT_PAIRS = {
+    "trot": (("FL", "HR"), ("FR", "HL")),
+    "pace": (("FL", "HL"), ("FR", "HR")),
+    "bound": (("FL", "FR"), ("HL", "HR")),
+}
+"""A gait: both pairs in phase, the two pairs in antiphase."""
+HIP_PHASE_INDEX = 1
+"""θ index of phase_m1, the phase of motor 1 (outer joint A). Every leg of the shipped robots
+is attached by its half A's end connector, so motor 1 swings the whole leg."""
+
+
+# ----------------------------------------------------------------------------- runs
+
+
+@dataclass
+class Run:
+    rel_dir: str
+    config: dict
+    t_end_s: np.ndarray
+    reward_m_s: np.ndarray
+    theta: dict[str, np.ndarray]
+
+    @property
+    def robot(self) -> str:
+        return Path(self.config["robot"]).stem
+
+    @property
+    def iterations(self) -> int:
+        return len(self.reward_m_s) // WINDOWS_PER_ITERATION
+
+
+def load_run(out_dir: Path, rel_dir: str) -> Run | None:
+    """A completed run, or None (missing, unfinished or interrupted)."""
+    path = out_dir / rel_dir
+    if not ex.is_completed(path):
+        return None
+    config = json.loads((path / "config.json").read_text())["run"]
+    t, r = [], []
+    with open(path / "rewards.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            t.append(float(row["t_end_s"]))
+            r.append(float(row["reward_m_s"]))
+    theta = {m: np.array(v) for m, v in ex.final_theta(path).items()}
+    return Run(rel_dir, config, np.array(t), np.array(r), theta)
+
+
+def per_iteration(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """(end time s, velocity m/s) per iteration: the mean reward of its two windows."""
+    n = run.iterations * WINDOWS_PER_ITERATION
+    v = run.reward_m_s[:n].reshape(-1, WINDOWS_PER_ITERATION).mean(axis=1)
+    return run.t_end_s[WINDOWS_PER_ITERATION - 1:n:WINDOWS_PER_ITERATION], v
+
+
+def best_so_far(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """(end time s, best window reward so far m/s) per iteration: the "Max" curve."""
+    n = run.iterations * WINDOWS_PER_ITERATION
+    best = np.maximum.accumulate(run.reward_m_s[:n])
+    return run.t_end_s[WINDOWS_PER_ITERATION - 1:n:WINDOWS_PER_ITERATION], best[WINDOWS_PER_ITERATION - 1::WINDOWS_PER_ITERATION]
+
+
+def interval_mean(run: Run, start_s: float, end_s: float) -> float:
+    """Mean reward (m/s) of the windows ending in (start_s, end_s]."""
+    eps = 1e-6
+    mask = (run.t_end_s > start_s + eps) & (run.t_end_s <= end_s + eps)
+    return float(run.reward_m_s[mask].mean()) if mask.any() else math.nan
+
+
+def moving_average(x: np.ndarray, n: int) -> np.ndarray:
+    """Trailing mean over up to n samples (fewer at the start)."""
+    x = np.asarray(x, dtype=float)
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    i = np.arange(1, len(x) + 1)
+    lo = np.maximum(0, i - n)
+    return (c[i] - c[lo]) / (i - lo)
+
+
+def convergence_time(t: np.ndarray, v: np.ndarray, window: int, fraction: float = CONVERGENCE_FRACTION) -> float:
+    """First time the trailing ``window``-sample moving average (full windows only) reaches
+    ``fraction`` of its final value (the mean of the last ``window`` samples); nan if the
+    series is shorter than one window."""
+    v = np.asarray(v, dtype=float)
+    if window < 1 or len(v) < window:
+        return math.nan
+    ma = np.convolve(v, np.ones(window) / window, mode="valid")
+    reached = np.flatnonzero(ma >= fraction * ma[-1])
+    return float(np.asarray(t)[reached[0] + window - 1])
+
+
+# ----------------------------------------------------------------------------- gaits
+
+
+def wrap(angle: float) -> float:
+    """Angle in [−π, π)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def hip_phase_rad(theta: np.ndarray) -> float:
+    """Phase of a leg's swing relative to its module's clock (rad). The clock→motor coupling
+    settles motor 1 at the clock phase − θ_cm, θ_cm = −π + 2π·phase_m1 (scaled). All clocks
+    are coupled in phase (φ = 0), so these phases compare across legs."""
+    low, high = PHASE_RANGE_RAD
+    return wrap(-(low + (high - low) * float(theta[HIP_PHASE_INDEX])))
+
+
+def _circular_mean(a: float, b: float) -> float:
+    return math.atan2(math.sin(a) + math.sin(b), math.cos(a) + math.cos(b))
+
+
+def classify_gait(phases: dict[str, float], tolerance_rad: float = GAIT_TOLERANCE_RAD) -> str:
+    """trot, pace, bound or other from the hip phases of the legs FL, FR, HL, HR (rad): the
+    gait whose two pairs each swing in phase (within tolerance) and against each other in
+    antiphase (within tolerance); "other" when none does."""
+    for gait, (first, second) in GAIT_PAIRS.items():
+        in_phase = all(abs(wrap(phases[a] - phases[b])) <= tolerance_rad for a, b in (first, second))
+        between = wrap(_circular_mean(*(phases[x] for x in first)) - _circular_mean(*(phases[x] for x in second)))
+        if in_phase and abs(between) >= math.pi - tolerance_rad:
+            return gait
+    return "other"
+
+
+@functools.lru_cache(maxsize=None)
+def leg_places(robot: str) -> dict[str, str] | None:
+    """FL, FR, HL, HR -> leg module of a robot (type1, type2 or a morphology file), or None
+    unless it has exactly four legs (modules with one neighbour). Each leg's place is read off
+    its spheres' zero-posture position around the robot's centre, in the root module's frame
+    (x along the spine, front = +x): the legs in counter-clockwise order go to FR, FL, HL, HR
+    in the rotation with the smallest summed angular error (ties: the first of the order)."""
+    from world_sim.model_builder import place_bodies, sphere_centres
+    from world_sim.morphology import MorphologyError, load_morphology
+
+    try:
+        morphology = load_morphology(robot)
+    except (MorphologyError, OSError):
+        return None
+    neighbours = morphology.neighbours()
+    legs = [m for m in morphology.module_ids if len(neighbours[m]) == 1]
+    if len(legs) != 4:
+        return None
+    centres = sphere_centres(place_bodies(morphology))
+    middle = np.mean(list(centres.values()), axis=0)
+    angle = {}
+    for leg in legs:
+        position = np.mean([c for (m, _), c in centres.items() if m == leg], axis=0) - middle
+        angle[leg] = math.atan2(position[1], position[0])
+    ccw = sorted(legs, key=lambda m: angle[m])
+    start = min(range(4), key=lambda shift: sum(abs(wrap(angle[ccw[(i + shift) % 4]] - a))
+                                                 for i, (_, a) in enumerate(_ccw_corners())))
+    return {place: ccw[(i + start) % 4] for i, (place, _) in enumerate(_ccw_corners())}
+
+
+def _ccw_corners() -> list[tuple[str, float]]:
+    return sorted(CORNERS, key=lambda c: c[1])
+
+
+def gait_of(run: Run) -> tuple[str, dict[str, float]]:
+    """The final gait's class and its hip phases relative to FL ("n/a" for robots without
+    four legs)."""
+    legs = leg_places(run.config["robot"])
+    if legs is None or not all(m in run.theta for m in legs.values()):
+        return "n/a", {}
+    phases = {place: hip_phase_rad(run.theta[module]) for place, module in legs.items()}
+    relative = {place: wrap(p - phases["FL"]) for place, p in phases.items()}
+    return classify_gait(phases), relative
+
+
+# ----------------------------------------------------------------------------- statistics
+
+
+def mean_std(values: list[float]) -> tuple[float, float, int]:
+    """Mean, sample standard deviation (ddof 1; nan below 2 values) and count, ignoring nan."""
+    x = np.array([v for v in values if not math.isnan(v)], dtype=float)
+    if x.size == 0:
+        return math.nan, math.nan, 0
+    return float(x.mean()), float(x.std(ddof=1)) if x.size > 1 else math.nan, int(x.size)
+
+
+def welch_p(a: list[float], b: list[float]) -> float:
+    """Two-sided p-value of Welch's t-test; nan with fewer than 2 values in a group."""
+    from scipy import stats
+
+    a = [v for v in a if not math.isnan(v)]
+    b = [v for v in b if not math.isnan(v)]
+    if len(a) < 2 or len(b) < 2:
+        return math.nan
+    return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+
+
+# ----------------------------------------------------------------------------- per-trial numbers
+
+CSV_COLUMNS = (
+    "experiment", "condition", "seed", "run_dir", "robot", "learner", "terrain_m", "failed_module", "adapt",
+    "learned_on_m", "iterations", "online_cm_s", "max_cm_s", "before_cm_s", "after_cm_s", "reeval_cm_s",
+    "reeval_sd_cm_s", "snr", "convergence_s", "gait", "hip_phase_fl_rad", "hip_phase_fr_rad",
+    "hip_phase_hl_rad", "hip_phase_hr_rad",
+)
+
+
+@dataclass
+class Condition:
+    """Completed trials of one condition and their per-trial numbers."""
+
+    experiment: str
+    name: str
+    runs: list[Run] = field(default_factory=list)
+    rows: list[dict] = field(default_factory=list)
+
+    def values(self, column: str) -> list[float]:
+        return [float(r[column]) for r in self.rows if r.get(column) not in (None, "")]
+
+    def gaits(self) -> list[str]:
+        return [r["gait"] for r in self.rows]
+
+
+def _base_row(experiment: str, condition: str, run: Run) -> dict:
+    seed = run.config["seed"]
+    failures = run.config["failures"]
+    return {
+        "experiment": experiment, "condition": condition, "seed": seed, "run_dir": run.rel_dir,
+        "robot": run.robot, "learner": run.config["learner"],
+        "terrain_m": run.config["world"]["terrain"]["amplitude_m"],
+        "failed_module": failures[0]["module"] if failures else "",
+        "adapt": "" if not failures else str(not run.config["freeze_on_fail"]).lower(),
+        "iterations": run.iterations,
+    }
+
+
+def _gait_columns(run: Run) -> dict:
+    gait, relative = gait_of(run)
+    return {"gait": gait, **{f"hip_phase_{p.lower()}_rad": round(v, 4) for p, v in relative.items()}}
+
+
+def _learning_row(experiment: str, condition: str, run: Run, scale: ex.Scale, duration_s: float) -> dict:
+    t, v = per_iteration(run)
+    tb, best = best_so_far(run)
+    curve = best if run.config["learner"] == "random" else v
+    window = scale.iterations(CONVERGENCE_MA_ITERATIONS)
+    return {
+        **_base_row(experiment, condition, run),
+        "online_cm_s": 100 * interval_mean(run, duration_s - scale.seconds(ONLINE_S), duration_s),
+        "max_cm_s": 100 * float(run.reward_m_s.max()),
+        "convergence_s": convergence_time(t, curve, window),
+        **_gait_columns(run),
+    }
+
+
+def _failure_row(condition: str, run: Run, scale: ex.Scale) -> dict:
+    at, end = scale.seconds(ex.FAILURE_AT_S), scale.seconds(ex.FAILURE_RUN_S)
+    t, v = per_iteration(run)
+    after = t > at + 1e-6
+    window = scale.iterations(CONVERGENCE_MA_ITERATIONS)
+    return {
+        **_base_row("failure", condition, run),
+        "max_cm_s": 100 * float(run.reward_m_s.max()),
+        "before_cm_s": 100 * interval_mean(run, at - scale.seconds(ONLINE_S), at),
+        "after_cm_s": 100 * interval_mean(run, end - scale.seconds(AFTER_FAILURE_S), end),
+        "convergence_s": convergence_time(t[after] - at, v[after], window),
+        **_gait_columns(run),
+    }
+
+
+def _reeval_row(condition: str, run: Run, learned_on: float, scale: ex.Scale) -> dict:
+    warmup = scale.reeval_warmup_s()
+    counted = run.reward_m_s[run.t_end_s > warmup + 1e-6]
+    mean = float(counted.mean()) if counted.size else math.nan
+    sd = float(counted.std(ddof=1)) if counted.size > 1 else math.nan
+    return {
+        **_base_row("terrain", condition, run),
+        "learned_on_m": learned_on,
+        "reeval_cm_s": 100 * mean,
+        "reeval_sd_cm_s": 100 * sd,
+        "snr": mean / sd if sd > 0 else math.nan,
+        **_gait_columns(run),
+    }
+
+
+def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dict[tuple[str, str], Condition]:
+    """Every condition of the named experiments with its completed trials (any seed in DIR)."""
+    conditions: dict[tuple[str, str], Condition] = {}
+
+    def seeds(rel: str) -> list[str]:
+        folder = out_dir / rel
+        if not folder.is_dir():
+            return []
+        found = [p.name for p in folder.iterdir() if p.name.startswith("seed") and p.name[4:].isdigit()]
+        return [f"{rel}/{name}" for name in sorted(found, key=lambda s: int(s[4:]))]
+
+    def add(experiment: str, name: str, rel: str, make_row) -> None:
+        condition = conditions.setdefault((experiment, name), Condition(experiment, name))
+        for rel_dir in seeds(rel):
+            run = load_run(out_dir, rel_dir)
+            if run is not None:
+                condition.runs.append(run)
+                condition.rows.append(make_row(run))
+
+    if "morphology" in experiments:
+        for robot, duration_s in ex.MORPHOLOGY_S.items():
+            for learner in ex.LEARNERS:
+                name = f"{robot}-{learner}"
+                add("morphology", name, f"morphology/{name}",
+                    lambda run, name=name, d=scale.seconds(duration_s): _learning_row("morphology", name, run, scale, d))
+    if "failure" in experiments:
+        for kind in ex.FAILED_MODULES:
+            for adapt in (True, False):
+                name = ex.failure_condition(kind, adapt)
+                add("failure", name, f"failure/{name}", lambda run, name=name: _failure_row(name, run, scale))
+    if "terrain" in experiments:
+        for a in ex.TERRAINS_M:
+            source = ex.terrain_learning_trial(a, 0, scale, "inproc")
+            rel = source.rel_dir.rsplit("/", 1)[0]
+            name = ex.amplitude_label(a)
+            d = scale.seconds(ex.MORPHOLOGY_S["type1"] if a == 0.0 else ex.TERRAIN_RUN_S)
+            add("terrain", name, rel, lambda run, name=name, d=d: _learning_row("terrain", name, run, scale, d))
+        for learned_on, evaluated_on in ex.REEVALUATIONS:
+            name = ex.reeval_condition(learned_on, evaluated_on)
+            add("terrain", name, f"terrain/{name}", lambda run, name=name, a=learned_on: _reeval_row(name, run, a, scale))
+    return conditions
+
+
+def write_results_csv(path: Path, conditions: dict[tuple[str, str], Condition]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, CSV_COLUMNS, lineterminator="\n")
+        writer.writeheader()
+        for condition in conditions.values():
+            for row in condition.rows:
+                writer.writerow({k: _csv_value(row.get(k, "")) for k in CSV_COLUMNS})
+
+
+def _csv_value(value):
+    if isinstance(value, float):
+        return "" if math.isnan(value) else repr(value)
+    return value
+
+
+# ----------------------------------------------------------------------------- the table
+
+
+@dataclass
+class Row:
+    """One number the paper's text reports, next to ours. kind: velocity (cm/s), snr, time (s),
+    p (Welch p-value; ``values`` holds the one p) or gait (``values`` holds class names)."""
+
+    section: str
+    quantity: str
+    paper: float | None
+    paper_text: str
+    kind: str
+    values: list
+    n: int | None = None
+
+    def ours(self) -> str:
+        if self.kind == "p":
+            return "n/a" if math.isnan(self.values[0]) else f"{self.values[0]:.3g}"
+        if self.kind == "gait":
+            return f"{sum(g == 'trot' for g in self.values)}/{len(self.values)} trot" if self.values else "n/a"
+        mean, std, n = mean_std(self.values)
+        digits = 0 if self.kind == "time" else 2
+        if n == 0:
+            return "n/a"
+        return f"{mean:.{digits}f}" if n == 1 else f"{mean:.{digits}f} ± {std:.{digits}f}"
+
+    def count(self) -> str:
+        if self.n is not None:
+            return str(self.n)
+        if self.kind == "gait":
+            return str(len(self.values))
+        return str(mean_std(self.values)[2])
+
+    def verdict(self) -> str:
+        if self.kind == "p":
+            p = self.values[0]
+            if math.isnan(p):
+                return "n/a"
+            if self.paper is None:
+                return "—"
+            ours, paper = p < SIGNIFICANCE, self.paper < SIGNIFICANCE
+            if ours == paper:
+                return "agrees (significant)" if ours else "agrees (not significant)"
+            return "differs: significant here" if ours else "differs: not significant here"
+        if self.kind == "gait":
+            if not self.values:
+                return "n/a"
+            return "agrees" if all(g == "trot" for g in self.values) else "differs"
+        mean, std, n = mean_std(self.values)
+        if n == 0:
+            return "n/a"
+        if self.paper is None:
+            return "—"
+        tolerance = (TIME_TOLERANCE if self.kind == "time" else VELOCITY_TOLERANCE) * abs(self.paper)
+        if n > 1:
+            tolerance = max(tolerance, 2 * std / math.sqrt(n))
+        if abs(mean - self.paper) <= tolerance:
+            return "agrees"
+        return "lower" if mean < self.paper else "higher"
+
+
+def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
+    def cond(experiment: str, name: str) -> Condition:
+        return conditions.get((experiment, name), Condition(experiment, name))
+
+    def p_row(section, quantity, paper, paper_text, a: list[float], b: list[float]) -> Row:
+        return Row(section, quantity, paper, paper_text, "p", [welch_p(a, b)], n=min(len(a), len(b)))
+
+    rows: list[Row] = []
+    if any(e == "morphology" for e, _ in conditions):
+        for robot, label, section, online, rmax, p, conv in (
+            ("type1", "Type 1", "5.1 Fig. 3a", 30.7, 20.4, 4.88e-7, 600.0),
+            ("type2", "Type 2", "5.1 Fig. 3b", 27.6, 20.5, 1.64e-6, 1800.0),
+        ):
+            spsa, rand = cond("morphology", f"{robot}-spsa"), cond("morphology", f"{robot}-random")
+            period = "it. 400–500" if robot == "type1" else "last 100 it."
+            rows += [
+                Row(section, f"{label} SPSA online velocity, {period} (cm/s)", online, f"{online}", "velocity",
+                    spsa.values("online_cm_s")),
+                Row(section, f"{label} random search maximum velocity (cm/s)", rmax, f"{rmax}", "velocity",
+                    rand.values("max_cm_s")),
+                p_row(section, f"{label} P, SPSA online vs random search maximum", p, f"{p:.3g}",
+                      spsa.values("online_cm_s"), rand.values("max_cm_s")),
+                Row(section, f"{label} SPSA convergence time (s)", conv, f"≈ {conv:.0f} (≈ {conv / 60:.0f} min)", "time",
+                    spsa.values("convergence_s")),
+                Row(section, f"{label} random search convergence time, Max curve (s)", 600.0 if robot == "type1" else None,
+                    "≈ 600 (≈ 10 min)" if robot == "type1" else "—", "time", rand.values("convergence_s")),
+                Row(section, f"{label} SPSA gaits that are trots", None, "all trot-like", "gait", spsa.gaits()),
+                Row(section, f"{label} random search gaits that are trots", None, "all trot variations", "gait",
+                    rand.gaits()),
+            ]
+    if any(e == "failure" for e, _ in conditions):
+        for kind, label, before, after_adapt, after_frozen, p in (
+            ("leg", "Leg (left)", 31.4, 27.6, 27.1, 0.33),
+            ("back", "Back (spine)", None, 20.9, 13.2, 0.00063),
+        ):
+            adapt, frozen = cond("failure", ex.failure_condition(kind, True)), cond("failure", ex.failure_condition(kind, False))
+            rows += [
+                Row("5.2 Fig. 3c", f"{label} failure: before, 1600–2000 s (cm/s)", before,
+                    "—" if before is None else f"{before}", "velocity", adapt.values("before_cm_s")),
+                Row("5.2 Fig. 3c", f"{label} failure: after, 3000–4000 s, adaptation (cm/s)", after_adapt,
+                    f"{after_adapt}", "velocity", adapt.values("after_cm_s")),
+                Row("5.2 Fig. 3c", f"{label} failure: after, 3000–4000 s, no adaptation (cm/s)", after_frozen,
+                    f"{after_frozen}", "velocity", frozen.values("after_cm_s")),
+                p_row("5.2 Fig. 3c", f"{label} failure: P, adaptation vs no adaptation", p, f"{p:.3g}",
+                      adapt.values("after_cm_s"), frozen.values("after_cm_s")),
+            ]
+    if any(e == "terrain" for e, _ in conditions):
+        own = {0.0: (32.8, 2.59, 23.1), 0.075: (23.2, 3.67, 10.5), 0.15: (15.1, 2.31, 4.00)}
+        flat = {0.075: (30.6, 2.51), 0.15: (24.7, 4.36)}
+        for a, (v, sigma, _) in own.items():
+            c = cond("terrain", ex.reeval_condition(a, a))
+            rows.append(Row("5.2 Fig. 3d", f"a = {a:g} m: final gait re-evaluated on its terrain (cm/s)", v,
+                            f"{v} ± {sigma}", "velocity", c.values("reeval_cm_s")))
+        for a, (v, sigma) in flat.items():
+            c = cond("terrain", ex.reeval_condition(0.0, a))
+            rows.append(Row("5.2", f"a = {a:g} m: flat-terrain gait re-evaluated (cm/s)", v, f"{v} ± {sigma}",
+                            "velocity", c.values("reeval_cm_s")))
+        for a, (_, _, snr) in own.items():
+            c = cond("terrain", ex.reeval_condition(a, a))
+            rows.append(Row("5.2", f"a = {a:g} m: SNR y/σ of the re-evaluated gaits", snr, f"{snr:.3g}", "snr",
+                            c.values("snr")))
+        for a in flat:
+            mine, others = cond("terrain", ex.reeval_condition(a, a)), cond("terrain", ex.reeval_condition(0.0, a))
+            rows.append(Row("5.2", f"a = {a:g} m: P, flat-terrain gaits vs own gaits (not tested in the paper)", None,
+                            "— (flat gaits faster)", "p", [welch_p(others.values("reeval_cm_s"), mine.values("reeval_cm_s"))],
+                            n=min(len(mine.rows), len(others.rows))))
+        for a in ex.TERRAINS_M:
+            c = cond("terrain", ex.amplitude_label(a))
+            rows.append(Row("5.2", f"a = {a:g} m: SPSA gaits that are trots", None, "all trot-like", "gait", c.gaits()))
+    return rows
+
+
+# ----------------------------------------------------------------------------- figures
+
+
+def _curves(runs: list[Run], which: str, smoothing: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(time s, mean cm/s, std cm/s) across runs of the smoothed velocity ("online") or the
+    best-so-far ("max") per iteration."""
+    if not runs:
+        return None
+    series = [best_so_far(r) if which == "max" else per_iteration(r) for r in runs]
+    n = min(len(v) for _, v in series)
+    if n == 0:
+        return None
+    t = series[0][0][:n]
+    values = np.array([v[:n] if which == "max" else moving_average(v[:n], smoothing) for _, v in series]) * 100
+    std = values.std(axis=0, ddof=1) if len(values) > 1 else np.zeros(n)
+    return t, values.mean(axis=0), std
+
+
+def _plot(ax, curve, label: str, color: str, dashed: bool = False) -> None:
+    if curve is None:
+        return
+    t, mean, std = curve
+    ax.plot(t, mean, color=color, linestyle="--" if dashed else "-", label=label, linewidth=1.4)
+    ax.fill_between(t, mean - std, mean + std, color=color, alpha=0.15 if dashed else 0.25, linewidth=0)
+
+
+def _finish(ax, title: str) -> None:
+    ax.set_title(title)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("velocity (cm/s)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc="best")
+
+
+def _figure(ncols: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4.2), squeeze=False)
+    return plt, fig, axes[0]
+
+
+def _caption_n(conditions: list[Condition]) -> str:
+    counts = sorted({len(c.runs) for c in conditions})
+    return "n = " + "/".join(str(c) for c in counts)
+
+
+def plot_morphology(path: Path, conditions, scale: ex.Scale) -> None:
+    smoothing = scale.iterations(SMOOTHING_ITERATIONS)
+    plt, fig, axes = _figure(2)
+    for ax, (robot, title) in zip(axes, (("type1", "(a) Type 1"), ("type2", "(b) Type 2"))):
+        group = [conditions.get(("morphology", f"{robot}-{learner}"), Condition("", "")) for learner in ex.LEARNERS]
+        spsa, rand = group
+        _plot(ax, _curves(spsa.runs, "online", smoothing), "SPSA", "tab:blue")
+        _plot(ax, _curves(spsa.runs, "max", smoothing), "SPSA Max", "tab:blue", dashed=True)
+        _plot(ax, _curves(rand.runs, "online", smoothing), "Random search", "tab:red")
+        _plot(ax, _curves(rand.runs, "max", smoothing), "Random search Max", "tab:red", dashed=True)
+        _finish(ax, f"{title}, {_caption_n(group)} trials")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_failure(path: Path, conditions, scale: ex.Scale) -> None:
+    smoothing = scale.iterations(SMOOTHING_ITERATIONS)
+    at = scale.seconds(ex.FAILURE_AT_S)
+    plt, fig, axes = _figure(2)
+    for ax, (kind, title) in zip(axes, (("leg", "leg module (left) fails"), ("back", "(c) back module (spine) fails"))):
+        group = [conditions.get(("failure", ex.failure_condition(kind, adapt)), Condition("", "")) for adapt in (True, False)]
+        _plot(ax, _curves(group[0].runs, "online", smoothing), "adaptation", "tab:blue")
+        _plot(ax, _curves(group[1].runs, "online", smoothing), "no adaptation", "tab:orange")
+        ax.axvline(at, color="k", linestyle=":", linewidth=1.2, label=f"failure at {at:g} s")
+        _finish(ax, f"{title}, {_caption_n(group)} trials")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
+    smoothing = scale.iterations(SMOOTHING_ITERATIONS)
+    plt, fig, axes = _figure(2)
+    colors = dict(zip(ex.TERRAINS_M, ("tab:blue", "tab:green", "tab:brown")))
+    group = [conditions.get(("terrain", ex.amplitude_label(a)), Condition("", "")) for a in ex.TERRAINS_M]
+    for a, c in zip(ex.TERRAINS_M, group):
+        _plot(axes[0], _curves(c.runs, "online", smoothing), f"a = {a:g} m", colors[a])
+    _finish(axes[0], f"(d) SPSA in three terrains, {_caption_n(group)} trials")
+    ax = axes[1]
+    width = 0.38
+    for i, a in enumerate(ex.TERRAINS_M):
+        for offset, learned_on, label, color in ((-width / 2, a, "own gait", "tab:gray"),
+                                                  (width / 2, 0.0, "flat-terrain gait", "tab:olive")):
+            if learned_on == a and offset > 0:
+                continue
+            c = conditions.get(("terrain", ex.reeval_condition(learned_on, a)))
+            if c is None or not c.rows:
+                continue
+            mean, std, _ = mean_std(c.values("reeval_cm_s"))
+            snr = mean_std(c.values("snr"))[0]
+            ax.bar(i + offset, mean, width, yerr=0 if math.isnan(std) else std, color=color, capsize=3,
+                   label=label if i == 1 else None)
+            ax.text(i + offset, mean / 2, f"SNR\n{snr:.1f}", ha="center", va="center", fontsize=7)
+    ax.set_xticks(range(len(ex.TERRAINS_M)), [f"a = {a:g} m" for a in ex.TERRAINS_M])
+    ax.set_ylabel("re-evaluated velocity (cm/s)")
+    ax.set_title("final gaits re-evaluated without adaptation")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+PLOTS = {"morphology": plot_morphology, "failure": plot_failure, "terrain": plot_terrain}
+
+
+# ----------------------------------------------------------------------------- report.md
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
+    return lines
+
+
+def _settings_line(conditions) -> str:
+    for condition in conditions.values():
+        for run in condition.runs:
+            if run.config["learner"] == "spsa":
+                s, w = run.config["spsa"], run.config["reward"]
+                return (f"SPSA gain a = {s['gain_a']:g} per (m/s), c = {s['perturbation_c']:g} (Type 1; Type 2 see its "
+                        f"config.json), ε = {s['max_step']:g}; reward window T = {w['window_s']:g} s, settle "
+                        f"{w['settle_s']:g} s; engine results are engine-independent.")
+    return "no completed SPSA trial yet."
+
+
+def _leg_text(conditions) -> str:
+    robots = sorted({run.config["robot"] for c in conditions.values() for run in c.runs})
+    parts = []
+    for robot in robots:
+        places = leg_places(robot)
+        if places:
+            parts.append(f"{Path(robot).stem}: " + ", ".join(f"{places[p]} = {p}" for p in ("FL", "FR", "HL", "HR")))
+    return ("Here " + "; ".join(parts) + ".") if parts else ""
+
+
+def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple[str, ...]) -> str:
+    rows = paper_rows(conditions)
+    lines = [
+        "# Experiments of section 5, reproduced",
+        "",
+        f"Trials per condition: completed runs found under `{out_dir.name}/` (every seed there). "
+        f"Duration scale {scale.factor:g} (1 = the paper's protocol); one iteration = {scale.iteration_s:g} s. "
+        + _settings_line(conditions),
+        "",
+        "## The paper's numbers and ours",
+        "",
+        "Ours: mean ± sample standard deviation over trials. Verdict: *agrees* when our mean is within "
+        f"{VELOCITY_TOLERANCE:.0%} of the paper's value (convergence times: {TIME_TOLERANCE:.0%}, the paper's are "
+        "approximate) or within two standard errors of our mean; otherwise *lower* or *higher*. "
+        f"P-values (Welch's t-test, two-sided) agree when both are or both are not below {SIGNIFICANCE}. "
+        "Gait rows agree when every trial is classified as a trot.",
+        "",
+    ]
+    lines += _md_table(["§", "quantity", "paper", "ours", "n", "verdict"],
+                       [[r.section, r.quantity, r.paper_text, r.ours(), r.count(), r.verdict()] for r in rows])
+    disagreements = [r for r in rows if r.verdict() in ("lower", "higher", "differs") or r.verdict().startswith("differs")]
+    lines += ["", "### Where we disagree with the paper", ""]
+    if disagreements:
+        lines += [f"- {r.quantity}: paper {r.paper_text}, ours {r.ours()} ({r.verdict()})." for r in disagreements]
+    else:
+        lines.append("- nowhere, within the tolerances above (or no trials yet).")
+    lines += ["", "## Figures", ""]
+    for experiment in experiments:
+        lines.append(f"![{experiment}]({experiment}.png)")
+    lines += ["", "## Convergence time per condition", "",
+              f"First time the trailing {scale.iterations(CONVERGENCE_MA_ITERATIONS)}-iteration moving average of the "
+              f"velocity per iteration (random search: of the best-so-far Max curve) reaches "
+              f"{CONVERGENCE_FRACTION:.0%} of its final value (the mean of the last "
+              f"{scale.iterations(CONVERGENCE_MA_ITERATIONS)} iterations), as the end time of that window. A trailing "
+              f"window cannot end before iteration {scale.iterations(CONVERGENCE_MA_ITERATIONS)}. Failure runs: "
+              "measured from the failure, over the iterations after it.", ""]
+    conv_rows = []
+    for condition in conditions.values():
+        values = condition.values("convergence_s")
+        if condition.rows and values:
+            mean, std, n = mean_std(values)
+            conv_rows.append([condition.experiment, condition.name,
+                              "n/a" if n == 0 else (f"{mean:.0f}" if n == 1 else f"{mean:.0f} ± {std:.0f}"), n])
+    lines += _md_table(["experiment", "condition", "convergence time (s)", "n"], conv_rows)
+    lines += ["", "## Gaits", "",
+              "Each final gait is classified from the phases of the legs' hip motors (motor 1, outer joint A, which "
+              "swings the whole leg: every leg of the shipped robots is attached by its half A's end connector). The learned phase θ_cm = −π + 2π·phase_m1 puts motor 1 at the module's clock phase − θ_cm; "
+              "all clocks are coupled in phase, so the legs' hip phases ψ = −θ_cm compare directly. With a tolerance of "
+              "π/4: **trot** = the diagonal pairs (FL, HR) and (FR, HL) each in phase and the two pairs in antiphase; "
+              "**pace** = the lateral pairs (FL, HL) and (FR, HR); **bound** = the front pair (FL, FR) and the hind "
+              "pair (HL, HR); anything else is **other**. A leg's place (FL, FR, HL, HR) is read off its position "
+              "around the robot's centre in the zero posture, in the spine's frame (x along the spine, front = +x): "
+              "the four legs in counter-clockwise order take the places FR, FL, HL, HR in the rotation with the "
+              "smallest angular error. "
+              + _leg_text(conditions)
+              + " These are controller phases, not measured foot motion, and the robot may walk in any direction "
+              "of the plane, so pace and bound name the two adjacent-pair gaits in the robot's frame (for a "
+              "diamond-shaped robot such as Type 1 they are mirror images of each other).", ""]
+    gait_rows = []
+    for condition in conditions.values():
+        for row in condition.rows:
+            if row.get("gait") and row["gait"] != "n/a" and row["learner"] != "frozen":
+                gait_rows.append([condition.experiment, condition.name, row["seed"], row["gait"],
+                                  *(f"{row.get(f'hip_phase_{p}_rad', math.nan):+.2f}" for p in ("fr", "hl", "hr"))])
+    lines += _md_table(["experiment", "condition", "seed", "gait", "ψ_FR − ψ_FL", "ψ_HL − ψ_FL", "ψ_HR − ψ_FL"], gait_rows)
+    lines += ["", "## Definitions", "",
+              f"- Velocity per iteration: the mean reward of its two {scale.iteration_s / WINDOWS_PER_ITERATION:g} s "
+              "windows; figures show its trailing "
+              f"{scale.iterations(SMOOTHING_ITERATIONS)}-iteration moving average, mean ± std over trials; Max "
+              "curves the best window reward so far, mean ± std over trials.",
+              f"- Online velocity: mean reward of the last {scale.seconds(ONLINE_S):g} s of the run (Type 1: "
+              "iterations 400–500). Random search maximum: the best window reward of the run.",
+              f"- Failure at {scale.seconds(ex.FAILURE_AT_S):g} s; before = the {scale.seconds(ONLINE_S):g} s before "
+              f"it, after = the last {scale.seconds(AFTER_FAILURE_S):g} s (the paper's 3000–4000 s, also used for the "
+              "leg failure, for which the paper names no interval). No adaptation: every learner frozen at θ_k from "
+              "the first window after the failure.",
+              f"- Re-evaluation: the final θ of every module, learners frozen, in a fresh world; "
+              f"{scale.reeval_s():g} s of which the first {scale.reeval_warmup_s():g} s (oscillators and robot "
+              "starting from rest) are not counted. Re-evaluated velocity = mean window reward; SNR = that mean "
+              "divided by the sample standard deviation of the window rewards; the table gives their means over "
+              "trials (the paper's σ is the spread over trials).",
+              "- Per-trial numbers: `results.csv`.",
+              ""]
+    return "\n".join(lines)
+
+
+def write_report(out_dir: Path, experiments: tuple[str, ...]) -> Path:
+    """report.md, results.csv and one PNG per experiment in out_dir, for the named experiments
+    and every other experiment run into out_dir before (experiment.json)."""
+    out_dir = Path(out_dir)
+    scale = ex.read_scale(out_dir)
+    recorded = ex.recorded_experiments(out_dir)
+    present = tuple(e for e in ex.EXPERIMENTS if e in experiments or e in recorded)
+    conditions = collect(out_dir, present, scale)
+    for experiment in present:
+        PLOTS[experiment](out_dir / f"{experiment}.png", conditions, scale)
+    write_results_csv(out_dir / "results.csv", conditions)
+    path = out_dir / "report.md"
+    path.write_text(render_report(out_dir, conditions, scale, present))
+    return path

@@ -1,0 +1,216 @@
+"""`roombots experiment all` with tiny settings: every trial, figure, table and CSV is made,
+the report's numbers are those of the run directories (recomputed here from rewards.csv),
+and a second invocation runs nothing."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+from scipy import stats
+
+SCALE = "0.004"  # Type 1: 8 s (2 iterations), Type 2 and failure runs: 16 s, failure at 8 s
+TRIALS = 2
+WINDOW_S = 2.0
+
+CONDITIONS = {
+    "morphology": ("type1-spsa", "type1-random", "type2-spsa", "type2-random"),
+    "failure": ("left-adapt", "left-noadapt", "spine-adapt", "spine-noadapt"),
+    "terrain": ("a0.075", "a0.15", "reeval-a0-on-a0", "reeval-a0.075-on-a0.075", "reeval-a0.15-on-a0.15",
+                "reeval-a0-on-a0.075", "reeval-a0-on-a0.15"),
+}
+
+
+def rewards(run_dir) -> list[tuple[float, float]]:
+    with open(run_dir / "rewards.csv") as f:
+        return [(float(r["t_end_s"]), float(r["reward_m_s"])) for r in csv.DictReader(f)]
+
+
+def cm(values) -> list[float]:
+    return [100 * v for v in values]
+
+
+def fmt(values: list[float]) -> str:
+    return f"{np.mean(values):.2f} ± {np.std(values, ddof=1):.2f}"
+
+
+def table(report: str) -> dict[str, dict[str, str]]:
+    rows = {}
+    for line in report.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) == 6 and cells[0] not in ("§", "---"):
+            rows[cells[1]] = dict(zip(("section", "quantity", "paper", "ours", "n", "verdict"), cells))
+    return rows
+
+
+@pytest.fixture(scope="module")
+def sweep(tmp_path_factory):
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("experiments") / "all"
+    args = [sys.executable, "-m", "launch", "experiment", "all", "--trials", str(TRIALS), "--jobs", "2",
+            "--engine", "inproc", "--duration-scale", SCALE, "--no-progress", "--out", str(out)]
+    first = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert first.returncode == 0, first.stdout + first.stderr
+    return out, first, args
+
+
+@pytest.mark.slow
+def test_every_trial_and_output_is_written(sweep):
+    out, first, _ = sweep
+    assert "30 trials run, 0 already done, 0 failed" in first.stdout
+    for experiment, names in CONDITIONS.items():
+        for name in names:
+            for seed in range(TRIALS):
+                summary = json.loads((out / experiment / name / f"seed{seed}" / "summary.json").read_text())
+                assert summary["status"] == "completed", (experiment, name, seed)
+    for png in ("morphology.png", "failure.png", "terrain.png"):
+        data = (out / png).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, png
+    report = (out / "report.md").read_text()
+    assert "## Gaits" in report and "trot" in report
+    with open(out / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    # one row per trial and condition: 4 morphology + 4 failure + 3 terrain learning + 5 re-evaluations
+    assert len(rows) == TRIALS * (4 + 4 + 3 + 5)
+    assert {r["gait"] for r in rows if r["learner"] != "frozen"} <= {"trot", "pace", "bound", "other"}
+
+
+@pytest.mark.slow
+def test_protocol_durations_are_scaled(sweep):
+    out, _, _ = sweep
+    assert [t for t, _ in rewards(out / "morphology/type1-spsa/seed0")] == [2.0, 4.0, 6.0, 8.0]
+    assert len(rewards(out / "morphology/type2-random/seed1")) == 8
+    config = json.loads((out / "failure/spine-noadapt/seed1/config.json").read_text())["run"]
+    assert config["failures"] == [{"module": "spine", "time_s": 8.0}] and config["freeze_on_fail"]
+    assert config["duration_s"] == 16.0 and config["engine"] == "inproc"
+    events = [json.loads(line) for line in (out / "failure/spine-noadapt/seed1/events.jsonl").read_text().splitlines()]
+    assert [(e["event"], e["module"], e["t_s"]) for e in events] == [("module_failed", "spine", 8.0)]
+    kinds = [r["kind"] for r in csv.DictReader(open(out / "failure/spine-noadapt/seed1/rewards.csv"))]
+    assert kinds[:4] == ["plus", "minus"] * 2 and set(kinds[4:]) == {"frozen"}
+
+
+@pytest.mark.slow
+def test_reevaluations_start_from_the_sources_final_theta(sweep):
+    out, _, _ = sweep
+    for source, reeval in (("morphology/type1-spsa/seed1", "terrain/reeval-a0-on-a0.15/seed1"),
+                           ("terrain/a0.075/seed0", "terrain/reeval-a0.075-on-a0.075/seed0")):
+        with open(out / source / "theta.csv") as f:
+            rows = list(csv.DictReader(f))
+        last = max(int(r["iteration"]) for r in rows)
+        final = {r["module"]: [float(v) for k, v in r.items() if k not in ("iteration", "t_s", "module")]
+                 for r in rows if int(r["iteration"]) == last}
+        config = json.loads((out / reeval / "config.json").read_text())["run"]
+        assert config["learner"] == "frozen" and config["initial_theta"] == final
+        with open(out / reeval / "theta.csv") as f:  # frozen: the estimate never moves
+            for r in csv.DictReader(f):
+                assert [float(v) for k, v in r.items() if k not in ("iteration", "t_s", "module")] == final[r["module"]]
+
+
+@pytest.mark.slow
+def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
+    out, _, _ = sweep
+    rows = table((out / "report.md").read_text())
+
+    def trials(rel):
+        return [rewards(out / rel / f"seed{s}") for s in range(TRIALS)]
+
+    def mean_in(series, lo, hi):
+        return float(np.mean([r for t, r in series if lo < t <= hi]))
+
+    def check(quantity, values):
+        assert rows[quantity]["ours"] == fmt(values), quantity
+        assert rows[quantity]["n"] == str(TRIALS)
+
+    for robot, label, end in (("type1", "Type 1", 8.0), ("type2", "Type 2", 16.0)):
+        online = cm(mean_in(s, end - 4.0, end) for s in trials(f"morphology/{robot}-spsa"))
+        best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
+        period = "it. 400–500" if robot == "type1" else "last 100 it."
+        check(f"{label} SPSA online velocity, {period} (cm/s)", online)
+        check(f"{label} random search maximum velocity (cm/s)", best)
+        p = stats.ttest_ind(online, best, equal_var=False).pvalue
+        assert rows[f"{label} P, SPSA online vs random search maximum"]["ours"] == f"{p:.3g}"
+
+    for module, label in (("left", "Leg (left)"), ("spine", "Back (spine)")):
+        adapt, frozen = trials(f"failure/{module}-adapt"), trials(f"failure/{module}-noadapt")
+        check(f"{label} failure: before, 1600–2000 s (cm/s)", cm(mean_in(s, 4.0, 8.0) for s in adapt))
+        after_adapt = cm(mean_in(s, 12.0, 16.0) for s in adapt)
+        after_frozen = cm(mean_in(s, 12.0, 16.0) for s in frozen)
+        check(f"{label} failure: after, 3000–4000 s, adaptation (cm/s)", after_adapt)
+        check(f"{label} failure: after, 3000–4000 s, no adaptation (cm/s)", after_frozen)
+        p = stats.ttest_ind(after_adapt, after_frozen, equal_var=False).pvalue
+        assert rows[f"{label} failure: P, adaptation vs no adaptation"]["ours"] == f"{p:.3g}"
+
+    def reeval(learned, evaluated):
+        counted = [[r for t, r in s if t > 4.0] for s in trials(f"terrain/reeval-a{learned}-on-a{evaluated}")]
+        assert all(len(c) == 2 for c in counted)  # 8 s: 4 s warm-up, then two counted windows
+        return cm(np.mean(c) for c in counted), [np.mean(c) / np.std(c, ddof=1) for c in counted]
+
+    for a in ("0", "0.075", "0.15"):
+        velocity, snr = reeval(a, a)
+        check(f"a = {a} m: final gait re-evaluated on its terrain (cm/s)", velocity)
+        check(f"a = {a} m: SNR y/σ of the re-evaluated gaits", snr)
+    for a in ("0.075", "0.15"):
+        check(f"a = {a} m: flat-terrain gait re-evaluated (cm/s)", reeval("0", a)[0])
+
+    with open(out / "results.csv") as f:
+        results = {(r["condition"], r["seed"]): r for r in csv.DictReader(f)}
+    for seed, series in enumerate(trials("morphology/type2-random")):
+        row = results[("type2-random", str(seed))]
+        assert math.isclose(float(row["max_cm_s"]), 100 * max(r for _, r in series), rel_tol=1e-12)
+        assert math.isclose(float(row["online_cm_s"]), 100 * mean_in(series, 12.0, 16.0), rel_tol=1e-12)
+
+
+@pytest.mark.slow
+def test_verdicts_say_plainly_where_we_disagree(sweep):
+    out, _, _ = sweep
+    report = (out / "report.md").read_text()
+    rows = table(report)
+    assert rows["Type 1 SPSA online velocity, it. 400–500 (cm/s)"]["paper"] == "30.7"
+    assert rows["Back (spine) failure: P, adaptation vs no adaptation"]["paper"] == "0.00063"
+    for row in rows.values():
+        assert re.fullmatch(r"agrees.*|lower|higher|differs.*|n/a|—", row["verdict"]), row
+    disagreeing = [r["quantity"] for r in rows.values() if r["verdict"] in ("lower", "higher")]
+    section = report.split("### Where we disagree with the paper")[1].split("## Figures")[0]
+    for quantity in disagreeing:
+        assert quantity in section
+
+
+@pytest.mark.slow
+def test_a_second_invocation_skips_every_finished_trial(sweep):
+    import subprocess
+
+    out, _, args = sweep
+    before = {p: p.stat().st_mtime_ns for p in out.glob("*/*/seed*/summary.json")}
+    again = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert "0 trials run, 30 already done, 0 failed" in again.stdout
+    assert {p: p.stat().st_mtime_ns for p in out.glob("*/*/seed*/summary.json")} == before
+    other_scale = [("0.01" if a == SCALE else a) for a in args]
+    refused = subprocess.run([*other_scale, "--report-only"], capture_output=True, text=True, timeout=120)
+    assert refused.returncode == 2 and "--duration-scale 0.004, not 0.01" in refused.stderr
+
+
+def test_both_engines_start_a_trial_from_the_same_initial_theta(tmp_path):
+    """Re-evaluations pass θ through RunConfig.initial_theta; the zenoh engine serves it to the
+    module processes and gives the same bits as in-process."""
+    from launch.cli import execute_run
+    from launch.config import RunConfig
+    from world_sim.morphology import load_morphology
+
+    theta = {m: tuple(float(v) for v in np.linspace(0.2, 0.8, 9)[::k]) for k, m in
+             zip((1, -1, 1, -1, 1), ("spine", "front", "hind", "left", "right"))}
+    for engine in ("inproc", "zenoh"):
+        config = RunConfig(learner="frozen", duration_s=4.0, engine=engine, initial_theta=theta)
+        summary = execute_run(config, load_morphology("type1"), tmp_path / engine, show_progress=False)
+        assert summary["status"] == "completed"
+    for name in ("rewards.csv", "theta.csv"):
+        assert (tmp_path / "inproc" / name).read_bytes() == (tmp_path / "zenoh" / name).read_bytes(), name
+    with open(tmp_path / "zenoh" / "theta.csv") as f:
+        for row in csv.DictReader(f):
+            assert tuple(float(v) for k, v in row.items() if k not in ("iteration", "t_s", "module")) == theta[row["module"]]

@@ -1,0 +1,55 @@
+"""`roombots render`: a learned gait replayed headless to an MP4 and a strip of stills."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import imageio.v2 as imageio
+import numpy as np
+import pytest
+
+from launch.render import gait_at, replay_config
+
+
+def roombots(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "launch", *args], capture_output=True, text=True, timeout=timeout_s)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("render") / "run"
+    done = roombots("run", "--engine", "inproc", "--duration", "8", "--fail", "left@6", "--out", str(out), "--no-progress")
+    assert done.returncode == 0, done.stderr
+    return out
+
+
+def test_clip_has_its_frames_and_they_move(run_dir, tmp_path):
+    video = tmp_path / "clip.mp4"
+    done = roombots("render", str(run_dir), "--out", str(video), "--seconds", "1", "--fps", "10",
+                    "--width", "320", "--height", "240")
+    assert done.returncode == 0, done.stderr
+    assert "θ after iteration 2" in done.stdout
+    frames = [np.asarray(f, dtype=np.int16) for f in imageio.get_reader(video)]
+    assert len(frames) == 10
+    assert frames[0].shape == (240, 320, 3)
+    assert all(np.abs(a - b).mean() > 0 for a, b in zip(frames, frames[1:]))
+    strip = video.with_suffix(".png")
+    assert strip.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_theta_and_failures_at_a_given_time(run_dir):
+    assert gait_at(run_dir, 3.9).iteration == 0 and gait_at(run_dir, 3.9).theta == {}
+    assert gait_at(run_dir, 4.0).iteration == 1
+    final = gait_at(run_dir, None)
+    assert final.iteration == 2 and set(final.theta) == {"spine", "front", "hind", "left", "right"}
+    config, morphology, gait, failed = replay_config(run_dir, 5.0, seconds=1.0)
+    assert failed == () and config.learner == "frozen" and config.initial_theta == gait.theta
+    assert config.world.terrain.amplitude_m == 0.0 and config.failures == ()
+    _, _, _, failed = replay_config(run_dir, None, seconds=1.0)
+    assert failed == ("left",)
+
+
+def test_a_directory_without_a_run_is_refused(tmp_path):
+    done = roombots("render", str(tmp_path), "--out", str(tmp_path / "x.mp4"))
+    assert done.returncode == 2 and "is not a run directory" in done.stderr

@@ -1,0 +1,73 @@
+"""Secure mode: a router with user/password authentication and access control."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+import zenoh
+
+from bus import keys
+from bus.schema import SetPoints
+from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
+from tests.integration.test_zenoh_engine import wait_for_rewards
+
+
+def client(endpoint: str, user: str, password: str) -> zenoh.Session:
+    config = zenoh_config(connect=[endpoint], mode="client")
+    config.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
+    return zenoh.open(config)
+
+
+def credentials(out, name: str) -> tuple[str, str]:
+    usrpwd = json.loads((out / "secure" / f"{name}.json5").read_text())["transport"]["auth"]["usrpwd"]
+    return usrpwd["user"], usrpwd["password"]
+
+
+@pytest.mark.slow
+def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(roombots, tmp_path):
+    reference = tmp_path / "reference"
+    done = roombots.run("run", "--engine", "inproc", "--duration", "12", "--seed", "2", "--out", str(reference),
+                        "--no-progress")
+    assert done.returncode == 0, done.stderr
+
+    out, port = tmp_path / "secure", free_tcp_port()
+    endpoint = loopback_endpoint(port)
+    launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "12", "--seed", "2",
+                              "--out", str(out), "--no-progress", "--zenoh-port", str(port))
+    wait_for_rewards(out, 0)
+    with pytest.raises(zenoh.ZError):
+        client(endpoint, "module-left", "not-the-password")
+    with pytest.raises(zenoh.ZError):
+        client(endpoint, "intruder", "intruder")
+
+    left = client(endpoint, *credentials(out, "module-left"))
+    watcher = client(endpoint, *credentials(out, "launcher"))
+    forged_seen = []
+    watcher.declare_subscriber(keys.setpoints_key("robot", "front"),
+                               lambda s: forged_seen.append(SetPoints.decode(s.payload.to_bytes()).angles_rad))
+    stop = threading.Event()
+
+    def forge():
+        key = left.declare_keyexpr(keys.setpoints_key("robot", "front"))
+        while not stop.is_set():
+            left.put(key, SetPoints("front", 10**6, (3.0, 3.0, 3.0)).encode())
+            stop.wait(0.01)
+
+    forger = threading.Thread(target=forge)
+    forger.start()
+    try:
+        _, err = launcher.communicate(timeout=300)
+    finally:
+        stop.set()
+        forger.join()
+        time.sleep(0.2)
+        left.close()
+        watcher.close()
+    assert launcher.returncode == 0, err
+    assert forged_seen, "the watcher must see front's real set-points"
+    assert (3.0, 3.0, 3.0) not in forged_seen, "a module must not publish on another module's key"
+    assert (out / "rewards.csv").read_bytes() == (reference / "rewards.csv").read_bytes()
+    assert (out / "theta.csv").read_bytes() == (reference / "theta.csv").read_bytes()

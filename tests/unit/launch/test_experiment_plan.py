@@ -1,0 +1,110 @@
+"""The experiments' protocol, its scaling, resuming, and the initial-θ hook re-evaluations use."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from launch import experiments as ex
+from launch.cli import execute_run
+from launch.config import RunConfig
+from module_agent.learners import SpsaConfig
+from module_agent.settings import ControllerSettings, build_controller
+from world_sim.morphology import load_morphology
+
+
+def test_scale_rounds_to_whole_iterations():
+    full = ex.Scale(1.0, 4.0)
+    assert full.seconds(2000) == 2000 and full.iterations(100) == 100
+    assert full.reeval_warmup_s() == 4.0 and full.reeval_s() == 204.0
+    tiny = ex.Scale(0.004, 4.0)
+    assert tiny.seconds(2000) == 8.0 and tiny.seconds(400) == 4.0 and tiny.seconds(1) == 4.0
+    assert tiny.iterations(100) == 1 and tiny.reeval_s() == 8.0
+    assert ex.Scale(0.01, 4.0).seconds(4000) == 40.0
+
+
+def test_the_protocol_of_each_experiment():
+    scale = ex.Scale(1.0, 4.0)
+    morphology = ex.plan("morphology", 10, scale, "inproc")
+    assert len(morphology) == 40
+    by = {(t.condition, t.seed): t.config for t in morphology}
+    assert by[("type1-spsa", 3)].duration_s == 2000 and by[("type2-random", 9)].duration_s == 4000
+    assert by[("type2-spsa", 0)].spsa.perturbation_c == 0.05 and by[("type1-spsa", 0)].spsa.perturbation_c == 0.025
+    assert by[("type1-random", 4)].learner == "random" and by[("type1-random", 4)].seed == 4
+    failure = {(t.condition, t.seed): t.config for t in ex.plan("failure", 2, scale, "zenoh")}
+    assert sorted({c for c, _ in failure}) == ["left-adapt", "left-noadapt", "spine-adapt", "spine-noadapt"]
+    back = failure[("spine-noadapt", 1)]
+    assert back.duration_s == 4000 and back.freeze_on_fail and back.engine == "zenoh"
+    assert [(f.module, f.time_s) for f in back.failures] == [("spine", 2000.0)]
+    assert not failure[("left-adapt", 0)].freeze_on_fail
+    terrain = ex.plan("terrain", 2, scale, "inproc")
+    learning = [t for t in terrain if t.source is None]
+    assert sorted(t.rel_dir for t in learning) == sorted(
+        ["morphology/type1-spsa/seed0", "morphology/type1-spsa/seed1", "terrain/a0.075/seed0",
+         "terrain/a0.075/seed1", "terrain/a0.15/seed0", "terrain/a0.15/seed1"])
+    reevals = {t.rel_dir: t for t in terrain if t.source is not None}
+    assert len(reevals) == 10
+    flat_on_rough = reevals["terrain/reeval-a0-on-a0.15/seed1"]
+    assert flat_on_rough.source == "morphology/type1-spsa/seed1"
+    assert flat_on_rough.config.learner == "frozen" and flat_on_rough.config.world.terrain.amplitude_m == 0.15
+    assert flat_on_rough.config.duration_s == 204.0
+    assert len(ex.plan("all", 2, scale, "inproc")) == 8 + 8 + 4 + 10  # the a = 0 runs are the morphology ones
+
+
+def test_learning_settings_are_the_run_commands_defaults():
+    config = ex.make_config("inproc", seed=2)
+    assert config.spsa.gain_a == SpsaConfig().gain_a and config.spsa.max_step == SpsaConfig().max_step
+    assert config.reward == RunConfig().reward and config.world == RunConfig().world
+    with pytest.raises(AttributeError, match="no option 'nonsense'"):
+        ex.make_config("inproc", nonsense=1)
+
+
+def test_config_round_trips_through_config_json():
+    config = dataclasses.replace(ex.failure_trials(1, ex.Scale(0.01, 4.0), "inproc")[0].config,
+                                 initial_theta={"spine": (0.1,) * 9})
+    assert ex.run_config_from_dict(json.loads(json.dumps(config.to_dict()))) == config
+
+
+def test_a_finished_trial_with_other_settings_is_refused(tmp_path):
+    config = RunConfig(duration_s=4.0)
+    execute_run(config, load_morphology("type1"), tmp_path / "run", show_progress=False)
+    assert ex.is_completed(tmp_path / "run")
+    ex.check_same_settings(tmp_path / "run", dataclasses.replace(config, engine="zenoh"))  # same bits
+    with pytest.raises(ex.ExperimentError, match="duration_s differ"):
+        ex.check_same_settings(tmp_path / "run", dataclasses.replace(config, duration_s=8.0))
+    assert not ex.is_completed(tmp_path / "missing")
+
+
+def test_manifest_keeps_one_scale_per_directory(tmp_path):
+    ex.write_manifest(tmp_path, ex.Scale(0.5, 4.0))
+    ex.write_manifest(tmp_path, ex.Scale(0.5, 4.0))
+    assert ex.read_scale(tmp_path) == ex.Scale(0.5, 4.0)
+    with pytest.raises(ex.ExperimentError, match="--duration-scale 0.5, not 1.0"):
+        ex.write_manifest(tmp_path, ex.Scale(1.0, 4.0))
+
+
+def test_initial_theta_starts_each_named_learner_there():
+    theta = tuple(np.linspace(0.1, 0.9, 9))
+    settings = ControllerSettings("spsa", 0, 100, 0.02, initial_theta={"front": theta})
+    assert build_controller("front", ["spine"], settings).learner.theta.tolist() == list(theta)
+    assert build_controller("hind", ["spine"], settings).learner.theta.tolist() == [0.5] * 9
+    # the zenoh engine serves the settings as JSON
+    served = ControllerSettings.from_dict(json.loads(json.dumps(settings.to_dict())))
+    assert build_controller("front", ["spine"], served).learner.theta.tolist() == list(theta)
+    with pytest.raises(ValueError, match="theta must"):
+        build_controller("front", [], ControllerSettings("frozen", 0, 100, 0.02, initial_theta={"front": (2.0,) * 9}))
+
+
+def test_a_frozen_run_from_a_final_theta_keeps_it(tmp_path):
+    learned = tmp_path / "learned"
+    execute_run(RunConfig(duration_s=8.0), load_morphology("type1"), learned, show_progress=False)
+    theta = ex.final_theta(learned)
+    assert set(theta) == {"spine", "front", "hind", "left", "right"}
+    trial = ex.Trial("terrain", "reeval", 0, RunConfig(learner="frozen", duration_s=4.0), source="learned")
+    resolved = ex.resolve(trial, tmp_path)
+    assert resolved.config.initial_theta == theta
+    execute_run(resolved.config, load_morphology("type1"), tmp_path / "reeval", show_progress=False)
+    assert ex.final_theta(tmp_path / "reeval") == theta

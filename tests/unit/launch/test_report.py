@@ -1,0 +1,142 @@
+"""The report's definitions: gait classes, hip phases, convergence time, statistics, verdicts."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from launch.report import (
+    Row,
+    Run,
+    classify_gait,
+    convergence_time,
+    gait_of,
+    hip_phase_rad,
+    leg_places,
+    mean_std,
+    moving_average,
+    welch_p,
+)
+
+PI = math.pi
+
+
+def phases(fl, fr, hl, hr):
+    return {"FL": fl, "FR": fr, "HL": hl, "HR": hr}
+
+
+@pytest.mark.parametrize("legs, gait", [
+    (phases(0, PI, PI, 0), "trot"),           # diagonals (FL, HR), (FR, HL) together, pairs opposite
+    (phases(1.0, 1.0 + PI, 1.0 + PI, 1.0), "trot"),
+    (phases(0, PI, 0, PI), "pace"),           # lateral pairs
+    (phases(0, 0, PI, PI), "bound"),          # front pair, hind pair
+    (phases(0, 0, 0, 0), "other"),            # pronk: all in phase
+    (phases(0, PI / 2, PI, 3 * PI / 2), "other"),  # a walk-like sequence
+    (phases(-3.0, 0.1, 0.3, 3.1), "trot"),    # wrapping: −3.0 and 3.1 are 0.18 rad apart
+])
+def test_gait_classes(legs, gait):
+    assert classify_gait(legs) == gait
+
+
+def test_gait_tolerance_is_a_quarter_period():
+    assert classify_gait(phases(0, PI, PI - 0.7, 0.7)) == "trot"
+    assert classify_gait(phases(0, PI, PI - 0.8, 0.8)) == "other"  # the pairs drift apart by > π/4
+    assert classify_gait(phases(0, PI, PI - 0.7, 0.7), tolerance_rad=0.5) == "other"
+
+
+def test_hip_phase_is_minus_theta_cm_of_motor_one():
+    theta = np.full(9, 0.5)
+    assert hip_phase_rad(theta) == 0.0
+    theta[1] = 0.75  # θ_cm = −π + 2π·0.75 = π/2: the motor lags the clock by π/2
+    assert hip_phase_rad(theta) == pytest.approx(-PI / 2)
+    theta[4] = 0.0  # other motors do not count
+    assert hip_phase_rad(theta) == pytest.approx(-PI / 2)
+    theta[1] = 0.0  # θ_cm = −π ≡ π
+    assert abs(hip_phase_rad(theta)) == pytest.approx(PI)
+
+
+def test_leg_places_come_from_the_morphology():
+    assert leg_places("type2") == {"FL": "fl", "FR": "fr", "HL": "hl", "HR": "hr"}
+    type1 = leg_places("type1")
+    assert sorted(type1.values()) == ["front", "hind", "left", "right"]
+    # whatever the rotation, opposite legs of the diamond are a trot's diagonal pairs
+    assert {frozenset((type1["FL"], type1["HR"])), frozenset((type1["FR"], type1["HL"]))} == {
+        frozenset(("front", "hind")), frozenset(("left", "right"))}
+    assert type1 == {"FL": "left", "FR": "front", "HL": "hind", "HR": "right"}  # left sits at the front half
+    assert leg_places("no-such-robot.json") is None
+
+
+def run_with_phases(robot, scaled: dict[str, float]) -> Run:
+    theta = {m: np.full(9, 0.5) for m in (*leg_places(robot).values(), "spine")}
+    for module, value in scaled.items():
+        theta[module][1] = value
+    return Run("x", {"robot": robot}, np.array([]), np.array([]), theta)
+
+
+def test_type1_diamond_trot_moves_front_with_hind_and_left_with_right():
+    run = run_with_phases("type1", {"front": 0.5, "hind": 0.5, "left": 0.0, "right": 0.0})
+    gait, relative = gait_of(run)
+    assert gait == "trot"
+    assert relative["FL"] == 0.0 and relative["HR"] == pytest.approx(0.0)  # left, right
+    assert abs(relative["FR"]) == pytest.approx(PI)  # front
+    assert gait_of(run_with_phases("type1", {"front": 0.5, "left": 0.5, "hind": 0.0, "right": 0.0}))[0] == "bound"
+    assert gait_of(run_with_phases("type1", {"left": 0.5, "hind": 0.5, "front": 0.0, "right": 0.0}))[0] == "pace"
+
+
+def test_type2_legs_and_unknown_robots():
+    assert gait_of(run_with_phases("type2", {"fl": 0.5, "hr": 0.5, "fr": 0.0, "hl": 0.0}))[0] == "trot"
+    assert gait_of(Run("x", {"robot": "my_robot.json"}, np.array([]), np.array([]), {}))[0] == "n/a"
+
+
+def test_convergence_time_is_the_first_full_window_reaching_ninety_percent_of_the_final_average():
+    t = np.arange(1, 11) * 4.0
+    v = np.array([0, 0, 0, 10, 10, 10, 10, 10, 10, 10], dtype=float)
+    # window 2: averages 0, 0, 5, 10, ...; final 10; first ≥ 9 is the window ending at sample 5
+    assert convergence_time(t, v, 2) == 20.0
+    assert convergence_time(t, v, 1) == 16.0
+    assert convergence_time(t, v, 4) == 28.0  # windows ending at 4..: 2.5, 5, 7.5, 10
+    assert convergence_time(t, np.linspace(0, 1, 10), 1) == 40.0  # 0.889 < 0.9: only the last sample
+    assert math.isnan(convergence_time(t[:3], v[:3], 4))
+
+
+def test_convergence_time_with_noise_and_a_flat_series():
+    t = np.arange(1, 301) * 4.0
+    v = np.ones(300)
+    assert convergence_time(t, v, 100) == t[99]  # a flat series has converged once the window is full
+    rng = np.random.default_rng(0)
+    ramp = np.minimum(np.arange(300) / 100, 1.0) + rng.normal(0, 0.01, 300)
+    assert 4.0 * 150 <= convergence_time(t, ramp, 100) <= 4.0 * 200
+
+
+def test_moving_average_is_trailing_with_a_short_start():
+    assert moving_average(np.array([1.0, 3.0, 5.0, 7.0]), 2).tolist() == [1.0, 2.0, 4.0, 6.0]
+    assert moving_average(np.array([2.0, 4.0]), 10).tolist() == [2.0, 3.0]
+
+
+def test_statistics_need_two_trials():
+    assert mean_std([1.0, 3.0]) == (2.0, pytest.approx(math.sqrt(2)), 2)
+    mean, std, n = mean_std([5.0])
+    assert (mean, n) == (5.0, 1) and math.isnan(std)
+    assert mean_std([])[2] == 0
+    assert math.isnan(welch_p([1.0], [2.0, 3.0]))
+    assert welch_p([1.0, 1.1, 0.9], [5.0, 5.2, 4.8]) < 0.001
+
+
+def test_rows_format_ours_and_say_plainly_how_they_compare():
+    assert Row("s", "q", 30.7, "30.7", "velocity", [30.0, 31.0]).verdict() == "agrees"
+    low = Row("s", "q", 30.7, "30.7", "velocity", [10.0, 11.0])
+    assert low.ours() == "10.50 ± 0.71" and low.verdict() == "lower"
+    assert Row("s", "q", 20.0, "20", "velocity", [30.0, 31.0, 29.0]).verdict() == "higher"
+    assert Row("s", "q", 30.7, "30.7", "velocity", [12.0]).ours() == "12.00"
+    assert Row("s", "q", 30.7, "30.7", "velocity", []).verdict() == "n/a"
+    assert Row("s", "q", None, "—", "velocity", [3.0, 4.0]).verdict() == "—"
+    assert Row("s", "q", 600.0, "≈ 600", "time", [850.0, 880.0]).verdict() == "agrees"  # 50 % for times
+    assert Row("s", "q", 4.88e-7, "4.88e-07", "p", [1e-5]).verdict() == "agrees (significant)"
+    assert Row("s", "q", 0.33, "0.33", "p", [0.01]).verdict() == "differs: significant here"
+    assert Row("s", "q", 0.00063, "0.00063", "p", [0.2]).verdict() == "differs: not significant here"
+    assert Row("s", "q", 0.33, "0.33", "p", [math.nan]).ours() == "n/a"
+    assert Row("s", "q", 0.33, "0.33", "p", [math.nan]).verdict() == "n/a"
+    gaits = Row("s", "q", None, "all trot-like", "gait", ["trot", "pace"])
+    assert gaits.ours() == "1/2 trot" and gaits.verdict() == "differs"
