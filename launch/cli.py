@@ -76,7 +76,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="type1", help="type1, type2 or a morphology JSON file (default: type1)")
     parser.add_argument("--learner", default="spsa", choices=LEARNERS, help="learning strategy (default: spsa)")
     parser.add_argument("--duration", type=_positive_float, default=2000.0, metavar="SECONDS",
-                        help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 500 iterations)")
+                        help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 400 iterations of 5 s)")
     parser.add_argument("--terrain", type=_non_negative_float, default=0.0, metavar="A",
                         help="terrain amplitude a in metres of height a·cos(2.5y)·sin(2.5x); 0 is flat (default: 0)")
     parser.add_argument("--fail", action="append", default=[], metavar="MODULE@SECONDS",
@@ -88,13 +88,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="zenoh: one process per module over Zenoh; inproc: everything in one process, same results (default: zenoh)")
     learning = parser.add_argument_group("learning (paper Table 1)")
     learning.add_argument("--spsa-a", type=_positive_float, default=SpsaConfig.gain_a,
-                          help="SPSA gain a for a reward in m/s (default: %(default)s, the paper's 0.00015 for mm/s)")
+                          help="SPSA gain a for a reward in m/s (default: %(default)s, the paper's 0.00015 for a reward in cm/s)")
     learning.add_argument("--spsa-c", type=_positive_float, default=None,
                           help="SPSA perturbation c, scaled units (default: 0.025 up to 5 modules, else 0.05)")
     learning.add_argument("--spsa-epsilon", type=_positive_float, default=SpsaConfig.max_step,
                           help="largest parameter step per iteration, scaled units (default: %(default)s)")
     learning.add_argument("--window", type=_positive_float, default=RewardConfig.window_s, metavar="SECONDS",
-                          help="reward window T; an iteration is two windows (default: %(default)s)")
+                          help="reward window T; an iteration is two windows (default: %(default)s = two gait periods; the paper: 2)")
     learning.add_argument("--settle", type=_non_negative_float, default=RewardConfig.settle_s, metavar="SECONDS",
                           help="unmeasured time at the start of each window (default: %(default)s)")
     sim = parser.add_argument_group("simulation")

@@ -76,7 +76,7 @@ def test_spsa_steps_bounded_and_stays_in_unit_box(target):
 
 
 def test_spsa_window_params_are_theta_plus_and_minus_c_delta():
-    config = SpsaConfig(perturbation_c=0.05)
+    config = SpsaConfig(gain_a=0.15, perturbation_c=0.05)
     learner = SpsaLearner(np.linspace(0.2, 0.8, N_PARAMS), np.random.default_rng(7), config)
     theta, delta = learner.theta.copy(), learner.delta.copy()
     assert set(np.unique(delta)) <= {-1.0, 1.0}
