@@ -3,6 +3,7 @@ signals and leaving when the launcher dies."""
 
 from __future__ import annotations
 
+import argparse
 import ctypes
 import json
 import logging
@@ -17,6 +18,7 @@ from typing import TypeVar
 
 import zenoh
 
+from bus import keys
 from bus.schema import Message, MessageError
 
 logger = logging.getLogger(__name__)
@@ -24,6 +26,33 @@ M = TypeVar("M", bound=Message)
 DROP_LOG_INTERVAL_S = 5.0
 ALIVE, GONE = b"+", b"-"
 """Inbox payloads of liveliness samples."""
+
+
+def _id_argument(what: str):
+    def parse(text: str) -> str:
+        try:
+            return keys.check_id(what, text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    return parse
+
+
+module_id = _id_argument("module id")
+"""argparse type of a module id option."""
+_robot_name = _id_argument("robot name")
+
+
+def add_process_arguments(parser: argparse.ArgumentParser, waits_for: str) -> None:
+    """Options every process shell has: --robot, --startup-timeout, -v and the Zenoh flags."""
+    from bus.session import add_zenoh_arguments
+
+    parser.add_argument("--robot", default="robot", type=_robot_name,
+                        help="robot name, the key prefix shared by all its processes (default: robot)")
+    parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
+                        help=f"how long to wait for {waits_for} (default: 60)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_zenoh_arguments(parser)
 
 
 def configure_logging(role: str, ident: str = "", verbose: bool = False) -> None:

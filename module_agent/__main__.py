@@ -15,9 +15,9 @@ import time
 from pathlib import Path
 
 from bus import keys
-from bus.runtime import GONE, Inbox, configure_logging, query, run_process, write_json_atomic
+from bus.runtime import add_process_arguments, module_id, GONE, Inbox, configure_logging, query, run_process, write_json_atomic
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
-from bus.session import Sender, add_zenoh_arguments
+from bus.session import Sender
 from module_agent.settings import ControllerSettings, build_controller
 
 log = logging.getLogger("module_agent")
@@ -29,8 +29,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Run one Roombots module: four coupled Hopf oscillators and a learner. The module "
                     "discovers its neighbours by asking the world (connector handshake) and talks only to them.",
     )
-    parser.add_argument("--robot", default="robot", help="robot name, the key prefix shared by all its processes (default: robot)")
-    parser.add_argument("--module", required=True, help="this module's id, as the world's morphology names it")
+    parser.add_argument("--module", required=True, type=module_id,
+                        help="this module's id, as the world's morphology names it")
     parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: wait for neighbours' clocks and the reward every tick (deterministic); "
                              "realtime: use whatever has arrived (default: lockstep)")
@@ -44,10 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="write this module's learner state to DIR/<module>.json after every iteration (atomically)")
     parser.add_argument("--resume", action="store_true",
                         help="continue from the checkpoint in --checkpoint-dir instead of starting at θ = 0.5")
-    parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
-                        help="how long to wait for the world to answer (default: 60)")
-    parser.add_argument("-v", "--verbose", action="store_true")
-    add_zenoh_arguments(parser)
+    add_process_arguments(parser, waits_for="the world to answer")
     return parser
 
 
@@ -192,12 +189,6 @@ class ModuleProcess:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging("module", args.module, args.verbose)
-    try:
-        keys.check_id("--module", args.module)
-        keys.check_id("--robot", args.robot)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     return run_process(args, lambda session: ModuleProcess(args, session).run())
 
 

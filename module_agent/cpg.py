@@ -22,6 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus.validate import non_negative, positive, require
+
 N_MOTORS = 3
 N_PARAMS = 3 * N_MOTORS
 """Open parameters per module: (amplitude, phase, offset) for each of the three motors."""
@@ -55,12 +57,8 @@ class CpgConfig:
     substeps: int = 1
 
     def __post_init__(self) -> None:
-        for name in ("frequency_hz", "gamma", "clock_radius"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("w_clock_clock", "w_clock_motor", "w_motor_clock"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        require(self, ("frequency_hz", "gamma", "clock_radius"), positive, "> 0")
+        require(self, ("w_clock_clock", "w_clock_motor", "w_motor_clock"), non_negative, ">= 0")
         if not (isinstance(self.substeps, int) and self.substeps >= 1):
             raise ValueError(f"substeps must be an integer >= 1, got {self.substeps}")
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus.validate import positive, require
 from module_agent.cpg import N_PARAMS
 
 KINDS = ("plus", "minus", "random", "frozen")
@@ -35,9 +36,7 @@ class SpsaConfig:
     max_step: float = 0.05
 
     def __post_init__(self) -> None:
-        for name in ("gain_a", "perturbation_c", "max_step"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        require(self, ("gain_a", "perturbation_c", "max_step"), positive, "> 0")
         if self.perturbation_c >= 0.5:
             raise ValueError(f"perturbation_c must be < 0.5, got {self.perturbation_c}")
 

@@ -11,9 +11,9 @@ import json
 import sys
 
 from bus import keys
-from bus.runtime import Inbox, configure_logging, query, run_process
+from bus.runtime import add_process_arguments, Inbox, configure_logging, query, run_process
 from bus.schema import Control, MessageError, Pose, Reward, Settings
-from bus.session import Sender, add_zenoh_arguments
+from bus.session import Sender
 from reward_broadcaster.core import RewardConfig, RewardMeter
 
 
@@ -23,11 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m reward_broadcaster",
         description="Publish the robot's shared reward (centre-of-mass speed over each window) to every module.",
     )
-    parser.add_argument("--robot", default="robot", help="robot name, the key prefix shared by all its processes (default: robot)")
-    parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
-                        help="how long to wait for the world to answer (default: 60)")
-    parser.add_argument("-v", "--verbose", action="store_true")
-    add_zenoh_arguments(parser)
+    add_process_arguments(parser, waits_for="the world to answer")
     return parser
 
 
@@ -67,11 +63,6 @@ def run(args: argparse.Namespace, session) -> None:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     configure_logging("reward", "", args.verbose)
-    try:
-        keys.check_id("--robot", args.robot)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
     return run_process(args, lambda session: run(args, session))
 
 

@@ -19,9 +19,9 @@ import numpy as np
 import zenoh
 
 from bus import keys
-from bus.runtime import GONE, Inbox, Stop, configure_logging, run_process
+from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, run_process
 from bus.schema import Control, Event, MessageError, Neighbours, Pose, SetPoints, Settings, Tick
-from bus.session import Sender, add_zenoh_arguments
+from bus.session import Sender
 from world_sim.morphology import MorphologyError, load_morphology
 from world_sim.world import World, WorldConfig, tick_timing
 
@@ -34,17 +34,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate a Roombots robot in MuJoCo and serve it to module processes over Zenoh. "
                     "The run config is the JSON file `roombots run --engine zenoh` writes as DIR/world.json.",
     )
-    parser.add_argument("--robot", default="robot", help="robot name, the key prefix shared by all its processes (default: robot)")
     parser.add_argument("--run-config", required=True, type=Path, metavar="FILE",
                         help="world settings: morphology, world config, failures, n_ticks, settings served to modules")
     parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: step when every module's set-points arrived; realtime: paced to the wall clock (default: lockstep)")
     parser.add_argument("--deadline", type=float, default=2.0, metavar="SECONDS",
                         help="lockstep: longest wall time to wait for a module's set-points (default: 2)")
-    parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
-                        help="how long to wait for all modules and the reward broadcaster to come up (default: 60)")
-    parser.add_argument("-v", "--verbose", action="store_true")
-    add_zenoh_arguments(parser)
+    add_process_arguments(parser, waits_for="all modules and the reward broadcaster to come up")
     return parser
 
 
@@ -211,7 +207,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     configure_logging("world", "", args.verbose)
     try:
-        keys.check_id("--robot", args.robot)
         spec = json.loads(args.run_config.read_text())
         load_morphology(spec["morphology"])
     except (OSError, ValueError, KeyError, MorphologyError) as err:

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from bus.validate import non_negative, positive, require
 from world_sim import module_geometry as geo
 from world_sim.morphology import Morphology, MorphologyError
 from world_sim.terrain import Terrain
@@ -47,13 +48,9 @@ class PhysicsConfig:
     module_mass_kg: float = geo.MODULE_MASS_KG
 
     def __post_init__(self) -> None:
-        for name in ("timestep_s", "torque_limit_nm", "max_speed_rad_s", "position_gain_1_s",
-                     "velocity_gain_nm_s", "contact_timeconst_s", "module_mass_kg"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        for name in ("friction", "armature_kg_m2", "damping_nm_s"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        require(self, ("timestep_s", "torque_limit_nm", "max_speed_rad_s", "position_gain_1_s",
+                       "velocity_gain_nm_s", "contact_timeconst_s", "module_mass_kg"), positive, "> 0")
+        require(self, ("friction", "armature_kg_m2", "damping_nm_s"), non_negative, ">= 0")
         if not 0 < self.restitution < 1:
             raise ValueError(f"restitution must be in (0, 1), got {self.restitution}")
         if self.contact_timeconst_s < 2 * self.timestep_s:
