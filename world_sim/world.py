@@ -92,14 +92,16 @@ class World:
 
     def _physics_step(self) -> None:
         p = self.config.physics
+        v_max = p.max_speed_rad_s
         q = self.data.qpos[self._qadr]
-        speed = np.clip(p.position_gain_1_s * (self.targets - q), -p.max_speed_rad_s, p.max_speed_rad_s)
+        # np.minimum/np.maximum rather than np.clip: a tenth of the overhead on short arrays.
+        speed = np.minimum(np.maximum(p.position_gain_1_s * (self.targets - q), -v_max), v_max)
         speed[self.locked] = 0.0
         self.data.ctrl[self._actuator] = speed
         mujoco.mj_step(self.model, self.data)
         # The gearbox cannot turn faster than the servo's top speed, even when the load
         # drives it: the velocity loop alone overshoots on the light hemispheres.
-        self.data.qvel[self._dadr] = np.clip(self.data.qvel[self._dadr], -p.max_speed_rad_s, p.max_speed_rad_s)
+        self.data.qvel[self._dadr] = np.minimum(np.maximum(self.data.qvel[self._dadr], -v_max), v_max)
 
     def _settle(self) -> None:
         for _ in range(round(self.config.settle_s / self.config.physics.timestep_s)):

@@ -10,8 +10,13 @@ import signal
 import time
 from pathlib import Path
 
+from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import launched_by, wait_until_gone
-from tests.integration.test_zenoh_engine import assert_valid_run, read_rows, wait_for_rewards
+from tests.integration.test_zenoh_engine import (
+    assert_valid_run,
+    read_rows,
+    wait_for_rewards,
+)
 
 
 def process_of(launcher_pid: int, needle: str) -> int:
@@ -45,7 +50,7 @@ def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_pa
     _, err = launcher.communicate(timeout=180)
     assert launcher.returncode == 0, err
     summary = assert_valid_run(out)
-    assert summary["windows"] == 30
+    assert summary["windows"] == int(60 / RewardConfig.window_s)
     lost = [e for e in events(out) if e["event"] == "module_lost"]
     assert [e["module"] for e in lost] == ["left"]
     spine = thetas(out, "spine")
@@ -101,7 +106,7 @@ def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
     assert launcher.returncode == 0, err
     summary = assert_valid_run(out)
     assert any(e["event"] == "process_restarted" and e["process"] == "reward" for e in events(out))
-    assert summary["windows"] >= 20
+    assert summary["windows"] >= int(60 / RewardConfig.window_s) - 4
 
 
 def test_a_dead_world_stops_the_run_with_an_error_and_keeps_the_results(roombots, tmp_path):

@@ -12,6 +12,9 @@ import pytest
 from bus import keys
 from bus.schema import ClockState
 from bus.trace import TraceWriter
+from reward_broadcaster.core import RewardConfig
+
+WINDOW_S = RewardConfig.window_s
 from tests.integration.conftest import launched_by, wait_until_gone
 
 
@@ -43,8 +46,9 @@ def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
         runs[engine] = out
     for name in ("rewards.csv", "theta.csv"):
         assert (runs["inproc"] / name).read_bytes() == (runs["zenoh"] / name).read_bytes(), name
-    assert len(read_rows(runs["zenoh"] / "rewards.csv")) == 31
-    assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + 15 * 5
+    windows = int(60 / WINDOW_S)
+    assert len(read_rows(runs["zenoh"] / "rewards.csv")) == 1 + windows
+    assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // 2) * 5
 
 
 def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, tmp_path):
@@ -116,7 +120,7 @@ def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     wall = time.monotonic() - started
     assert done.returncode == 0, done.stderr
     summary = assert_valid_run(out)
-    assert summary["windows"] == 10
+    assert summary["windows"] == int(20 / WINDOW_S)
     assert 0.8 < summary["realtime_factor"] < 1.1
     assert wall < 40
     assert summary["best_velocity_cm_s"] > 0.5
