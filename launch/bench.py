@@ -1,4 +1,5 @@
-"""`roombots bench`: the in-process engine against Zenoh lockstep, in one invocation."""
+"""`roombots bench`: the in-process engine against Zenoh lockstep, in one invocation, and how
+the Zenoh engine scales with the number of modules."""
 
 from __future__ import annotations
 
@@ -10,11 +11,26 @@ from launch.config import RunConfig
 from launch.distributed import DistributedOptions
 from world_sim.morphology import load_morphology
 
+SCALING_CHAINS = (2, 5, 10, 20, 30)
+
 
 def _run(robot: str, engine: str, duration_s: float, out_dir: Path, trace: bool = False) -> dict:
     config = RunConfig(robot=robot, duration_s=duration_s, engine=engine)
     return execute_run(config, load_morphology(robot), out_dir, show_progress=False,
                        options=DistributedOptions(trace=trace))
+
+
+def _traffic(robot: str, duration_s: float, out_dir: Path) -> tuple[float, float]:
+    """Messages and bytes per tick on all the robot's keys, from a traced run."""
+    traced = _run(robot, "zenoh", duration_s, out_dir, trace=True)
+    stats = summarize(out_dir / "trace.mcap")
+    ticks = traced["duration_s"] / RunConfig().control_period_s
+    return sum(s.count for s in stats) / ticks, sum(s.total_bytes for s in stats) / ticks
+
+
+def _table(header: tuple[str, ...], rows: list[tuple]) -> str:
+    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
+    return "\n".join("  ".join(str(c).rjust(w) for c, w in zip(row, widths)) for row in [header, *rows])
 
 
 def run_bench(robots: list[str], duration_s: float, trace_duration_s: float, out_root: Path) -> str:
@@ -24,17 +40,24 @@ def run_bench(robots: list[str], duration_s: float, trace_duration_s: float, out
     for robot in robots:
         inproc = _run(robot, "inproc", duration_s, out_root / f"{robot}-inproc")
         zenoh = _run(robot, "zenoh", duration_s, out_root / f"{robot}-zenoh")
-        traced_dir = out_root / f"{robot}-zenoh-traced"
-        traced = _run(robot, "zenoh", trace_duration_s, traced_dir, trace=True)
-        stats = summarize(traced_dir / "trace.mcap")
-        ticks = traced["duration_s"] / RunConfig().control_period_s
-        messages = sum(s.count for s in stats) / ticks
-        payload = sum(s.total_bytes for s in stats) / ticks
+        messages, payload = _traffic(robot, trace_duration_s, out_root / f"{robot}-zenoh-traced")
         ratio = zenoh["realtime_factor"] / inproc["realtime_factor"]
         rows.append((robot, "inproc", f"{inproc['realtime_factor']:.1f}", "", "0", "0",
                      f"{inproc['tick_p50_ms']:.3f}", f"{inproc['tick_p99_ms']:.3f}"))
         rows.append((robot, "zenoh lockstep", f"{zenoh['realtime_factor']:.1f}", f"{ratio:.2f}", f"{messages:.1f}",
                      f"{payload:.0f}", f"{zenoh['tick_p50_ms']:.3f}", f"{zenoh['tick_p99_ms']:.3f}"))
-    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
-    lines = ["  ".join(str(c).rjust(w) for c, w in zip(row, widths)) for row in [header, *rows]]
-    return "\n".join(lines)
+    return _table(header, rows)
+
+
+def run_scaling(duration_s: float, trace_duration_s: float, out_root: Path, sizes=SCALING_CHAINS) -> str:
+    """Chains of growing length in Zenoh lockstep: speed and traffic, in total and per module."""
+    header = ("modules", "RTF", "msgs/tick", "msgs/tick/module", "bytes/tick", "bytes/tick/module",
+              "tick p50 ms", "tick p99 ms")
+    rows = []
+    for n in sizes:
+        robot = f"chain:{n}"
+        timed = _run(robot, "zenoh", duration_s, out_root / f"chain{n}")
+        messages, payload = _traffic(robot, trace_duration_s, out_root / f"chain{n}-traced")
+        rows.append((n, f"{timed['realtime_factor']:.2f}", f"{messages:.1f}", f"{messages / n:.2f}", f"{payload:.0f}",
+                     f"{payload / n:.0f}", f"{timed['tick_p50_ms']:.3f}", f"{timed['tick_p99_ms']:.3f}"))
+    return _table(header, rows)

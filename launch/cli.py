@@ -73,7 +73,8 @@ def _non_negative_int(text: str) -> int:
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of `roombots run` (shared with the experiment commands)."""
-    parser.add_argument("--robot", default="type1", help="type1, type2 or a morphology JSON file (default: type1)")
+    parser.add_argument("--robot", default="type1",
+                        help="type1, type2, chain:N, legged:S or a morphology JSON file (default: type1)")
     parser.add_argument("--learner", default="spsa", choices=LEARNERS, help="learning strategy (default: spsa)")
     parser.add_argument("--duration", type=_positive_float, default=2000.0, metavar="SECONDS",
                         help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 400 iterations of 5 s)")
@@ -240,9 +241,13 @@ def cmd_trace(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from launch.bench import run_bench
+    from launch.bench import run_bench, run_scaling
 
-    print(run_bench(robots=args.robots, duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out)))
+    if args.scaling:
+        print(run_scaling(duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out)))
+    else:
+        print(run_bench(robots=args.robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
+                        out_root=Path(args.out)))
     return 0
 
 
@@ -359,6 +364,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="simulated seconds per timed run (default: %(default)s)")
     bench.add_argument("--trace-duration", type=_positive_float, default=10.0, metavar="SECONDS",
                        help="simulated seconds of the traced run that counts messages (default: %(default)s)")
+    bench.add_argument("--scaling", action="store_true",
+                       help="instead: Zenoh lockstep chains of 2, 5, 10, 20 and 30 modules, with traffic per module")
     bench.add_argument("--out", default="runs/bench", metavar="DIR", help="where the runs go (default: runs/bench)")
     bench.set_defaults(handler=cmd_bench, parser=bench)
 

@@ -29,7 +29,7 @@ from launch.cli import EngineError
 from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.recorder import RunRecorder
 from launch.secure import write_secure_configs
-from world_sim.morphology import SHIPPED, Morphology
+from world_sim.morphology import Morphology
 
 log = logging.getLogger(__name__)
 STOP_GRACE_S = 3.0
@@ -202,6 +202,54 @@ class DistributedOptions:
     secure: bool = False
 
 
+@dataclass(frozen=True)
+class Network:
+    """How the processes reach each other: the endpoint, the Zenoh flags of the world and of
+    every other child, and each process's credentials (secure mode)."""
+
+    endpoint: str
+    port: int | None
+    world_flags: list[str]
+    child_flags: list[str]
+    credentials: dict[str, list[str]] = field(default_factory=dict)
+    router_config: Path | None = None
+    launcher_config: Path | None = None
+
+    def launcher_session(self) -> zenoh.Session:
+        if self.router_config is None and self.world_flags[0] == "--listen":
+            return zenoh.open(zenoh_config(connect=[self.endpoint], listen=["tcp/127.0.0.1:0"]))
+        return zenoh.open(zenoh_config(connect=[self.endpoint], mode="client", config_file=self.launcher_config))
+
+
+def plan_network(options: DistributedOptions, out_dir: Path, morphology: Morphology) -> Network:
+    client = ["--mode", "client", "--no-scouting"]
+    if options.router:
+        flags = ["--connect", options.router, *client]
+        return Network(options.router, None, flags, flags)
+    port = options.port or free_tcp_port()
+    endpoint = loopback_endpoint(port)
+    if options.secure:
+        secure = write_secure_configs(out_dir / "secure", options.robot_name, morphology.neighbours(), endpoint)
+        flags = ["--connect", endpoint, *client]
+        credentials = {name: ["--zenoh-config", str(path)] for name, path in secure.clients.items()}
+        return Network(endpoint, port, flags, flags, credentials, secure.router, secure.clients["launcher"])
+    return Network(endpoint, port, ["--listen", endpoint, "--no-scouting"],
+                   ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-scouting"])
+
+
+def _dispatch(collector: Collector, inbox: Inbox, key: str, payload: bytes) -> None:
+    try:
+        kind = keys.parse_key(key).kind
+        if kind == "reward":
+            collector.on_reward(Reward.decode(payload))
+        elif kind == "status":
+            collector.on_status(Status.decode(payload))
+        elif kind == "event":
+            collector.on_event(Event.decode(payload))
+    except (MessageError, ValueError) as err:
+        inbox.drop(key, err)
+
+
 def run_distributed(
     config: RunConfig,
     morphology: Morphology,
@@ -210,97 +258,52 @@ def run_distributed(
     options: DistributedOptions = DistributedOptions(),
 ) -> None:
     """Run the experiment as separate processes; raises EngineError if a process fails."""
-    robot_name, sync = options.robot_name, options.sync
+    robot = options.robot_name
     out_dir = recorder.out_dir
     log_dir = out_dir / "logs"
     log_dir.mkdir(exist_ok=True)
     spec_path = out_dir / "world.json"
-    source = config.robot if config.robot in SHIPPED else str(Path(config.robot).resolve())
+    # The world loads the robot itself: a shipped or generated name as it is, a file by its full path.
+    source = str(Path(config.robot).resolve()) if Path(config.robot).is_file() else config.robot
     spec_path.write_text(json.dumps(world_spec(config, source), indent=2))
-    credentials: dict[str, list[str]] = {}
-    if options.secure:
-        port = options.port or free_tcp_port()
-        endpoint = loopback_endpoint(port)
-        secure = write_secure_configs(out_dir / "secure", robot_name, morphology.neighbours(), endpoint)
-        credentials = {name: ["--zenoh-config", str(path)] for name, path in secure.clients.items()}
-        world_link = own = ["--connect", endpoint, "--mode", "client", "--no-scouting"]
-    elif options.router:
-        endpoint = options.router
-        world_link = own = ["--connect", endpoint, "--mode", "client", "--no-scouting"]
-    else:
-        port = options.port or free_tcp_port()
-        endpoint = loopback_endpoint(port)
-        world_link = ["--listen", endpoint, "--no-scouting"]
-        own = ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-scouting"]
+    net = plan_network(options, out_dir, morphology)
     startup = ["--startup-timeout", "600"] if options.external_modules else []
     children = Children()
     collector = Collector(config, morphology.module_ids, recorder, progress)
-    session = None
-    tracer = None
+    session = tracer = None
     try:
-        if options.secure:
-            children.start("router", ["launch", "router", "--zenoh-config", str(secure.router)], log_dir)
-            _wait_for_port(port, children.procs["router"])
-        children.start("world", ["world_sim", "--robot", robot_name, "--run-config", str(spec_path), "--sync", sync,
-                                 *world_link, *startup, *credentials.get("world", [])], log_dir)
-        if options.secure or options.router:
-            session = zenoh.open(zenoh_config(connect=[endpoint], mode="client",
-                                              config_file=secure.clients["launcher"] if options.secure else None))
-        else:
-            _wait_for_port(port, children.procs["world"])
-            session = zenoh.open(zenoh_config(connect=[endpoint], listen=["tcp/127.0.0.1:0"]))
+        if net.router_config is not None:
+            children.start("router", ["launch", "router", "--zenoh-config", str(net.router_config)], log_dir)
+            _wait_for_port(net.port, children.procs["router"])
+        children.start("world", ["world_sim", "--robot", robot, "--run-config", str(spec_path), "--sync", options.sync,
+                                 *net.world_flags, *startup, *net.credentials.get("world", [])], log_dir)
+        if net.world_flags[0] == "--listen":
+            _wait_for_port(net.port, children.procs["world"])
+        session = net.launcher_session()
         inbox = Inbox()
-        for key in (keys.reward_key(robot_name), keys.all_status(robot_name), keys.event_key(robot_name)):
+        for key in (keys.reward_key(robot), keys.all_status(robot), keys.event_key(robot)):
             inbox.subscribe(session, key)
         if options.trace:
             from bus.trace import TraceWriter
 
-            tracer = TraceWriter(out_dir / "trace.mcap", robot_name, morphology.neighbours())
-            session.declare_subscriber(keys.robot_wildcard(robot_name),
+            tracer = TraceWriter(out_dir / "trace.mcap", robot, morphology.neighbours())
+            session.declare_subscriber(keys.robot_wildcard(robot),
                                        lambda s: tracer.record(str(s.key_expr), time.time_ns(), s.payload.to_bytes()))
-        children.start("reward", ["reward_broadcaster", "--robot", robot_name, *own, *credentials.get("reward", [])],
-                       log_dir)
+        children.start("reward", ["reward_broadcaster", "--robot", robot, *net.child_flags,
+                                  *net.credentials.get("reward", [])], log_dir)
         checkpoints = out_dir / "checkpoints"
         checkpoints.mkdir(exist_ok=True)
         for module_id in morphology.module_ids:
             if options.external_modules:
                 log.warning("waiting for module %s: python -m module_agent --robot %s --module %s --connect %s",
-                            module_id, robot_name, module_id, endpoint)
+                            module_id, robot, module_id, net.endpoint)
                 continue
-            children.start(f"module-{module_id}", ["module_agent", "--robot", robot_name, "--module", module_id,
-                                                   "--sync", sync, *own, "--checkpoint-dir", str(checkpoints),
-                                                   *credentials.get(f"module-{module_id}", [])],
+            children.start(f"module-{module_id}", ["module_agent", "--robot", robot, "--module", module_id,
+                                                   "--sync", options.sync, *net.child_flags,
+                                                   "--checkpoint-dir", str(checkpoints),
+                                                   *net.credentials.get(f"module-{module_id}", [])],
                            log_dir, resume_flag="--resume")
-        world_gone_at = None
-        while not collector.done(children.running_modules()):
-            item = inbox.get(0.2)
-            if item is not None:
-                key, payload = item
-                try:
-                    kind = keys.parse_key(key).kind
-                    if kind == "reward":
-                        collector.on_reward(Reward.decode(payload))
-                    elif kind == "status":
-                        collector.on_status(Status.decode(payload))
-                    elif kind == "event":
-                        collector.on_event(Event.decode(payload))
-                except (MessageError, ValueError) as err:
-                    inbox.drop(key, err)
-                continue
-            world = children.procs["world"]
-            if "router" in children.procs and children.procs["router"].poll() is not None:
-                raise EngineError(f"the secure router exited with code {children.procs['router'].returncode}; "
-                                  f"see {log_dir / 'router.log'}")
-            if world.poll() is not None and collector.finished_at is None:
-                world_gone_at = world_gone_at or time.monotonic()
-                if time.monotonic() - world_gone_at > 2.0:
-                    raise EngineError(f"the world process exited with code {world.returncode} before the run "
-                                      f"completed; results up to then are kept; see {log_dir / 'world.log'}")
-            for name in children.exited_early():
-                if name not in ("world", "router") and options.restart_failed:
-                    log.warning("%s exited with code %s; restarting it", name, children.procs[name].returncode)
-                    children.restart(name, log_dir)
-                    recorder.event(recorder.sim_time_s, "process_restarted", process=name)
+        supervise(children, collector, inbox, recorder, options.restart_failed, log_dir)
         collector.close()
         recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
         for p in children.procs.values():
@@ -311,7 +314,7 @@ def run_distributed(
     finally:
         if session is not None:
             try:
-                session.put(keys.control_key(robot_name), Control("stop").encode())
+                session.put(keys.control_key(robot), Control("stop").encode())
             except zenoh.ZError:
                 pass
         children.stop()
@@ -319,3 +322,28 @@ def run_distributed(
             tracer.close()
         if session is not None:
             session.close()
+
+
+def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: RunRecorder,
+              restart_failed: bool, log_dir: Path) -> None:
+    """Record what the processes report until the run is over; restart or give up on those that die."""
+    world_gone_at = None
+    while not collector.done(children.running_modules()):
+        item = inbox.get(0.2)
+        if item is not None:
+            _dispatch(collector, inbox, *item)
+            continue
+        router = children.procs.get("router")
+        if router is not None and router.poll() is not None:
+            raise EngineError(f"the secure router exited with code {router.returncode}; see {log_dir / 'router.log'}")
+        world = children.procs["world"]
+        if world.poll() is not None and collector.finished_at is None:
+            world_gone_at = world_gone_at or time.monotonic()
+            if time.monotonic() - world_gone_at > 2.0:
+                raise EngineError(f"the world process exited with code {world.returncode} before the run "
+                                  f"completed; results up to then are kept; see {log_dir / 'world.log'}")
+        for name in children.exited_early():
+            if name not in ("world", "router") and restart_failed:
+                log.warning("%s exited with code %s; restarting it", name, children.procs[name].returncode)
+                children.restart(name, log_dir)
+                recorder.event(recorder.sim_time_s, "process_restarted", process=name)

@@ -1,0 +1,58 @@
+"""Generated morphologies: chains and legged robots of any size."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from launch.cli import build_parser, config_from_args
+from launch.inproc import run_inproc
+from launch.recorder import RunRecorder
+from world_sim.morphology import MorphologyError, load_morphology
+from world_sim.world import World
+
+SPECS = {"chain:2": 2, "chain:5": 5, "chain:12": 12, "legged:1": 5, "legged:2": 8, "legged:3": 11}
+
+
+@pytest.mark.parametrize("spec", SPECS)
+def test_generated_robots_compile_and_settle(spec):
+    morphology = load_morphology(spec)
+    assert len(morphology.modules) == SPECS[spec]
+    world = World(morphology)
+    for _ in range(100):
+        world.step()
+    assert world.warnings() == {} and world.is_finite()
+    assert 0.05 < world.com()[2] < 0.08, "lying flat on its spheres"
+    graph = morphology.neighbours()
+    assert sum(len(n) for n in graph.values()) == 2 * (len(graph) - 1), "a tree"
+
+
+def test_legged_1_is_type_1s_layout():
+    def layout(m):
+        return sorted(sorted((c.first[1], c.second[1])) for c in m.connections)
+
+    assert layout(load_morphology("legged:1")) == layout(load_morphology("type1"))
+
+
+def test_a_chain_is_a_line_of_neighbours():
+    graph = load_morphology("chain:4").neighbours()
+    assert graph == {"m0": ["m1"], "m1": ["m0", "m2"], "m2": ["m1", "m3"], "m3": ["m2"]}
+
+
+@pytest.mark.parametrize("spec", ["chain:0", "chain:-1", "legged:two", "chain:65", "snake:3"])
+def test_bad_generator_specs_are_named(spec):
+    with pytest.raises(MorphologyError, match=spec.split(":")[0]):
+        load_morphology(spec)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("spec", ["chain:2", "chain:5", "legged:1", "legged:2"])
+def test_every_generated_robot_learns_with_the_default_settings(spec, tmp_path):
+    args = build_parser().parse_args(["run", "--robot", spec, "--duration", "400", "--seed", "1"])
+    config, _ = config_from_args(args)  # the command's default learner settings
+    recorder = RunRecorder(tmp_path, config.to_dict(), 2, config.reward.window_s)
+    run_inproc(config, load_morphology(spec), recorder)
+    recorder.close()
+    rewards = np.array(recorder.rewards)
+    quarter = len(rewards) // 4
+    assert rewards[-quarter:].mean() > rewards[:quarter].mean()
