@@ -59,7 +59,7 @@ def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, t
     assert check.returncode == 0, check.stdout + check.stderr
     summary = roombots.run("trace", "summary", str(out / "trace.mcap"))
     assert summary.returncode == 0
-    ticks = 6 / 0.02
+    ticks = int(6 / WINDOW_S) * WINDOW_S / 0.02  # the run is rounded down to whole windows
     assert f"{keys.clock_link_key('robot', 'spine', 'front')} " in summary.stdout
     assert f"{int(ticks)}" in summary.stdout
     assert keys.clock_link_key("robot", "front", "hind") not in summary.stdout
