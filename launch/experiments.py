@@ -343,7 +343,6 @@ class SweepResult:
     completed: list[str]
     skipped: list[str]
     failed: dict[str, str]
-    interrupted: bool = False
 
 
 def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: bool = True) -> SweepResult:
@@ -411,7 +410,6 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                 bar.set_postfix_str(f"running {min(jobs, len(running))}, queued {max(0, len(running) - jobs)}, "
                                     f"failed {len(result.failed)}", refresh=False)
     except KeyboardInterrupt:
-        result.interrupted = True
         for future in running:
             future.cancel()
         for process in list((getattr(pool, "_processes", None) or {}).values()):

@@ -268,7 +268,7 @@ def _gait_columns(run: Run) -> dict:
 
 def _learning_row(experiment: str, condition: str, run: Run, scale: ex.Scale, duration_s: float) -> dict:
     t, v = per_iteration(run)
-    tb, best = best_so_far(run)
+    _, best = best_so_far(run)
     curve = best if run.config["learner"] == "random" else v
     window = scale.iterations(CONVERGENCE_MA_ITERATIONS)
     return {

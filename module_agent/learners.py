@@ -15,9 +15,6 @@ import numpy as np
 from bus.validate import positive, require
 from module_agent.cpg import N_PARAMS
 
-KINDS = ("plus", "minus", "random", "frozen")
-"""Kinds of reward window, as written to rewards.csv."""
-
 
 @dataclass(frozen=True)
 class SpsaConfig:

@@ -197,9 +197,9 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
 def load_morphology(spec: str) -> Morphology:
     """A shipped morphology by name ("type1", "type2"), a generated one ("chain:N",
     "legged:S", see world_sim.generators) or a file path."""
-    if spec.split(":")[0] in ("chain", "legged") and not Path(spec).exists():
-        from world_sim.generators import generate
+    from world_sim.generators import GENERATORS, generate
 
+    if spec.split(":")[0] in GENERATORS and not Path(spec).exists():
         return generate(spec)
     if spec in SHIPPED:
         text = resources.files("world_sim.morphologies").joinpath(f"{spec}.json").read_text()
