@@ -99,9 +99,26 @@ class World:
         speed[self.locked] = 0.0
         self.data.ctrl[self._actuator] = speed
         mujoco.mj_step(self.model, self.data)
-        # The gearbox cannot turn faster than the servo's top speed, even when the load
-        # drives it: the velocity loop alone overshoots on the light hemispheres.
-        self.data.qvel[self._dadr] = np.minimum(np.maximum(self.data.qvel[self._dadr], -v_max), v_max)
+        self._limit_joint_speeds(v_max)
+
+    def _limit_joint_speeds(self, v_max: float) -> None:
+        """The gearbox cannot turn faster than the servo's top speed, even when the load
+        drives it (the velocity loop alone overshoots on the light hemispheres). Joints over
+        the limit are braked by internal impulses: through the inverse mass matrix they change
+        every velocity consistently, so the robot's momentum is kept and energy only lost.
+        (Overwriting the joint speeds instead pumped energy into a robot in the air.)"""
+        speeds = self.data.qvel[self._dadr]
+        over = np.flatnonzero(np.abs(speeds) > v_max)
+        if over.size == 0:
+            return
+        dofs = self._dadr[over]
+        unit = np.zeros((over.size, self.model.nv))
+        unit[np.arange(over.size), dofs] = 1.0
+        response = np.zeros_like(unit)
+        mujoco.mj_solveM(self.model, self.data, response, unit)  # rows: M⁻¹ e_i
+        wanted = np.sign(speeds[over]) * v_max - speeds[over]
+        impulses = np.linalg.solve(response[:, dofs], wanted)
+        self.data.qvel[:] += impulses @ response
 
     def _settle(self) -> None:
         for _ in range(round(self.config.settle_s / self.config.physics.timestep_s)):
