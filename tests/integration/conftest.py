@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -38,6 +39,25 @@ def wait_until_gone(launcher_pid: int, timeout_s: float) -> list[int]:
             return []
         time.sleep(0.1)
     return launched_by(launcher_pid)
+
+
+def repeat_while_running(launcher: subprocess.Popen, action, period_s: float, timeout_s: float = 300) -> str:
+    """Call ``action()`` every period_s in a thread until the launcher exits; its stderr."""
+    stop = threading.Event()
+
+    def loop():
+        while not stop.is_set():
+            action()
+            stop.wait(period_s)
+
+    worker = threading.Thread(target=loop)
+    worker.start()
+    try:
+        _, err = launcher.communicate(timeout=timeout_s)
+    finally:
+        stop.set()
+        worker.join()
+    return err
 
 
 class Roombots:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import threading
 
 import msgpack
 import zenoh
@@ -11,6 +10,7 @@ import zenoh
 from bus import keys
 from bus.schema import SCHEMA_VERSION, ClockState, SetPoints
 from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
+from tests.integration.conftest import repeat_while_running
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
 
 ROBOT = "robot"
@@ -52,25 +52,18 @@ def test_garbage_on_every_key_changes_nothing(roombots, tmp_path):
     launcher = roombots.start("run", "--engine", "zenoh", "--duration", "30", "--seed", "4", "--out", str(out),
                               "--no-progress", "--zenoh-port", str(port))
     wait_for_rewards(out, 0)
-    stop = threading.Event()
     session = zenoh.open(zenoh_config(connect=[loopback_endpoint(port)]))
     sent = 0
 
     def attack():
         nonlocal sent
-        while not stop.is_set():
-            for key, payload in garbage():
-                session.put(key, payload)
-                sent += 1
-            stop.wait(0.05)
+        for key, payload in garbage():
+            session.put(key, payload)
+            sent += 1
 
-    attacker = threading.Thread(target=attack)
-    attacker.start()
     try:
-        _, err = launcher.communicate(timeout=240)
+        err = repeat_while_running(launcher, attack, period_s=0.05, timeout_s=240)
     finally:
-        stop.set()
-        attacker.join()
         session.close()
     assert launcher.returncode == 0, err
     assert sent > 1000

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import threading
 import time
 
 import pytest
@@ -12,6 +11,7 @@ import zenoh
 from bus import keys
 from bus.schema import SetPoints
 from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
+from tests.integration.conftest import repeat_while_running
 from tests.integration.test_zenoh_engine import wait_for_rewards
 
 
@@ -48,21 +48,14 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
     forged_seen = []
     watcher.declare_subscriber(keys.setpoints_key("robot", "front"),
                                lambda s: forged_seen.append(SetPoints.decode(s.payload.to_bytes()).angles_rad))
-    stop = threading.Event()
+    forged_key = left.declare_keyexpr(keys.setpoints_key("robot", "front"))
 
     def forge():
-        key = left.declare_keyexpr(keys.setpoints_key("robot", "front"))
-        while not stop.is_set():
-            left.put(key, SetPoints("front", 10**6, (3.0, 3.0, 3.0)).encode())
-            stop.wait(0.01)
+        left.put(forged_key, SetPoints("front", 10**6, (3.0, 3.0, 3.0)).encode())
 
-    forger = threading.Thread(target=forge)
-    forger.start()
     try:
-        _, err = launcher.communicate(timeout=300)
+        err = repeat_while_running(launcher, forge, period_s=0.01)
     finally:
-        stop.set()
-        forger.join()
         time.sleep(0.2)
         left.close()
         watcher.close()
