@@ -45,8 +45,10 @@ def module_rules(robot: str, module: str, neighbours: list[str]) -> list[dict]:
         _rule(f"{r}-ask", "ingress", ["query"], [keys.settings_key(robot), keys.neighbours_key(robot, module)]),
         _rule(f"{r}-answers", "egress", ["reply"], [keys.settings_key(robot), keys.neighbours_key(robot, module)]),
         _rule(f"{r}-token", "ingress", ["liveliness_token"], [keys.liveliness_key(robot, "module", module)]),
-        _rule(f"{r}-watch", "ingress", ["declare_liveliness_subscriber"], [keys.liveliness_prefix(robot, "module")]),
-        _rule(f"{r}-tokens", "egress", ["liveliness_token"], [keys.liveliness_prefix(robot, "module")]),
+        _rule(f"{r}-watch", "ingress", ["declare_liveliness_subscriber"],
+              [keys.liveliness_prefix(robot, "module"), keys.liveliness_prefix(robot, "reward")]),
+        _rule(f"{r}-tokens", "egress", ["liveliness_token"],
+              [keys.liveliness_prefix(robot, "module"), keys.liveliness_prefix(robot, "reward")]),
     ]
 
 

@@ -37,9 +37,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--deadline", type=float, default=1.0, metavar="SECONDS",
                         help="longest wall time to wait for a neighbour's clock before going on without it; keep it "
                              "below the world's deadline (default: 1)")
-    parser.add_argument("--reward-wait", type=float, default=0.5, metavar="SECONDS",
-                        help="longest wall time to wait for a window's reward; without it the module keeps its "
-                             "parameters and skips that update (default: 0.5)")
+    parser.add_argument("--reward-wait", type=float, default=1.5, metavar="SECONDS",
+                        help="longest wall time to wait for a window's reward while the broadcaster is up (none when "
+                             "it is gone); without it the module keeps its parameters and skips that update. Keep it "
+                             "below the world's deadline (default: 1.5)")
     parser.add_argument("--checkpoint-dir", type=Path, default=None, metavar="DIR",
                         help="write this module's learner state to DIR/<module>.json after every iteration (atomically)")
     parser.add_argument("--resume", action="store_true",
@@ -60,6 +61,9 @@ class ModuleProcess:
                     keys.clock_links_into(self.robot, self.me)):
             self.inbox.subscribe(session, key)
         self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "module"))
+        self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "reward"))
+        self.broadcaster_up = True
+        """False while the reward broadcaster's token is gone: then no reward is waited for."""
         self.stopped = False
         settings_msg = query(session, keys.settings_key(self.robot), Settings, args.startup_timeout)
         settings = json.loads(settings_msg.json_text)
@@ -102,8 +106,11 @@ class ModuleProcess:
                 if clock.tick >= self.latest_clock[clock.sender][0]:
                     self.latest_clock[clock.sender] = (clock.tick, (clock.x, clock.y))
             elif kind == "alive":
-                ident = keys.parse_key(key).ident
-                if ident in self.neighbours:
+                parsed = keys.parse_key(key)
+                ident = parsed.ident
+                if parsed.role == "reward":
+                    self.broadcaster_up = payload != GONE
+                elif ident in self.neighbours:
                     (self.live.discard if payload == GONE else self.live.add)(ident)
             elif kind == "control":
                 if Control.decode(payload).command == "stop":
@@ -131,8 +138,11 @@ class ModuleProcess:
         if tick == 0 or not self.controller.starts_window(tick):
             return None
         window = tick // self.settings.ticks_per_window - 1
-        if self.args.sync == "lockstep" or window not in self.rewards:
-            self._wait_for(lambda: window in self.rewards, f"the reward of window {window}", self.args.reward_wait)
+        if self.broadcaster_up:
+            # Realtime waits for nobody: at most half a control period.
+            timeout_s = self.args.reward_wait if self.args.sync == "lockstep" else self.settings.control_period_s / 2
+            self._wait_for(lambda: window in self.rewards or not self.broadcaster_up,
+                           f"the reward of window {window}", timeout_s)
         return self.rewards.pop(window, None)
 
     def _neighbour_clocks(self, tick: int) -> dict[str, tuple[float, float]]:

@@ -13,9 +13,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-SCALE = "0.004"  # Type 1: 8 s (2 iterations), Type 2 and failure runs: 16 s, failure at 8 s
+SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 and failure runs 15 s (3), failure at 10 s
 TRIALS = 2
-WINDOW_S = 2.0
 
 CONDITIONS = {
     "morphology": ("type1-spsa", "type1-random", "type2-spsa", "type2-random"),
@@ -84,13 +83,13 @@ def test_every_trial_and_output_is_written(sweep):
 @pytest.mark.slow
 def test_protocol_durations_are_scaled(sweep):
     out, _, _ = sweep
-    assert [t for t, _ in rewards(out / "morphology/type1-spsa/seed0")] == [2.0, 4.0, 6.0, 8.0]
-    assert len(rewards(out / "morphology/type2-random/seed1")) == 8
+    assert [t for t, _ in rewards(out / "morphology/type1-spsa/seed0")] == [2.5, 5.0, 7.5, 10.0]
+    assert len(rewards(out / "morphology/type2-random/seed1")) == 6
     config = json.loads((out / "failure/spine-noadapt/seed1/config.json").read_text())["run"]
-    assert config["failures"] == [{"module": "spine", "time_s": 8.0}] and config["freeze_on_fail"]
-    assert config["duration_s"] == 16.0 and config["engine"] == "inproc"
+    assert config["failures"] == [{"module": "spine", "time_s": 10.0}] and config["freeze_on_fail"]
+    assert config["duration_s"] == 15.0 and config["engine"] == "inproc"
     events = [json.loads(line) for line in (out / "failure/spine-noadapt/seed1/events.jsonl").read_text().splitlines()]
-    assert [(e["event"], e["module"], e["t_s"]) for e in events] == [("module_failed", "spine", 8.0)]
+    assert [(e["event"], e["module"], e["t_s"]) for e in events] == [("module_failed", "spine", 10.0)]
     kinds = [r["kind"] for r in csv.DictReader(open(out / "failure/spine-noadapt/seed1/rewards.csv"))]
     assert kinds[:4] == ["plus", "minus"] * 2 and set(kinds[4:]) == {"frozen"}
 
@@ -127,8 +126,8 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
         assert rows[quantity]["ours"] == fmt(values), quantity
         assert rows[quantity]["n"] == str(TRIALS)
 
-    for robot, label, end in (("type1", "Type 1", 8.0), ("type2", "Type 2", 16.0)):
-        online = cm(mean_in(s, end - 4.0, end) for s in trials(f"morphology/{robot}-spsa"))
+    for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 15.0)):
+        online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
         best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
         period = "it. 400–500" if robot == "type1" else "last 100 it."
         check(f"{label} SPSA online velocity, {period} (cm/s)", online)
@@ -138,16 +137,16 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
 
     for module, label in (("left", "Leg (left)"), ("spine", "Back (spine)")):
         adapt, frozen = trials(f"failure/{module}-adapt"), trials(f"failure/{module}-noadapt")
-        check(f"{label} failure: before, 1600–2000 s (cm/s)", cm(mean_in(s, 4.0, 8.0) for s in adapt))
-        after_adapt = cm(mean_in(s, 12.0, 16.0) for s in adapt)
-        after_frozen = cm(mean_in(s, 12.0, 16.0) for s in frozen)
+        check(f"{label} failure: before, 1600–2000 s (cm/s)", cm(mean_in(s, 5.0, 10.0) for s in adapt))
+        after_adapt = cm(mean_in(s, 10.0, 15.0) for s in adapt)
+        after_frozen = cm(mean_in(s, 10.0, 15.0) for s in frozen)
         check(f"{label} failure: after, 3000–4000 s, adaptation (cm/s)", after_adapt)
         check(f"{label} failure: after, 3000–4000 s, no adaptation (cm/s)", after_frozen)
         p = stats.ttest_ind(after_adapt, after_frozen, equal_var=False).pvalue
         assert rows[f"{label} failure: P, adaptation vs no adaptation"]["ours"] == f"{p:.3g}"
 
     def reeval(learned, evaluated):
-        counted = [[r for t, r in s if t > 4.0] for s in trials(f"terrain/reeval-a{learned}-on-a{evaluated}")]
+        counted = [[r for t, r in s if t > 5.0] for s in trials(f"terrain/reeval-a{learned}-on-a{evaluated}")]
         assert all(len(c) == 2 for c in counted)  # 8 s: 4 s warm-up, then two counted windows
         return cm(np.mean(c) for c in counted), [np.mean(c) / np.std(c, ddof=1) for c in counted]
 
@@ -163,7 +162,7 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
     for seed, series in enumerate(trials("morphology/type2-random")):
         row = results[("type2-random", str(seed))]
         assert math.isclose(float(row["max_cm_s"]), 100 * max(r for _, r in series), rel_tol=1e-12)
-        assert math.isclose(float(row["online_cm_s"]), 100 * mean_in(series, 12.0, 16.0), rel_tol=1e-12)
+        assert math.isclose(float(row["online_cm_s"]), 100 * mean_in(series, 10.0, 15.0), rel_tol=1e-12)
 
 
 @pytest.mark.slow

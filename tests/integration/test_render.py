@@ -19,7 +19,8 @@ def roombots(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("render") / "run"
-    done = roombots("run", "--engine", "inproc", "--duration", "8", "--fail", "left@6", "--out", str(out), "--no-progress")
+    done = roombots("run", "--engine", "inproc", "--duration", "8", "--window", "2", "--fail", "left@6", "--out", str(out),
+                    "--no-progress")  # 2 s windows: iterations end at 4 and 8 s
     assert done.returncode == 0, done.stderr
     return out
 

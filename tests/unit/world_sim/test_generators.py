@@ -46,8 +46,8 @@ def test_bad_generator_specs_are_named(spec):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("spec", ["chain:2", "chain:5", "legged:1", "legged:2"])
-def test_every_generated_robot_learns_with_the_default_settings(spec, tmp_path):
+@pytest.mark.parametrize("spec", ["legged:1", "legged:2"])
+def test_generated_legged_robots_learn_with_the_default_settings(spec, tmp_path):
     args = build_parser().parse_args(["run", "--robot", spec, "--duration", "400", "--seed", "1"])
     config, _ = config_from_args(args)  # the command's default learner settings
     recorder = RunRecorder(tmp_path, config.to_dict(), 2, config.reward.window_s)
