@@ -303,7 +303,8 @@ def run_distributed(
                                                    "--checkpoint-dir", str(checkpoints),
                                                    *net.credentials.get(f"module-{module_id}", [])],
                            log_dir, resume_flag="--resume")
-        supervise(children, collector, inbox, recorder, options.restart_failed, log_dir)
+        supervise(children, collector, inbox, recorder, options.restart_failed, log_dir,
+                  external_modules=set(morphology.module_ids) if options.external_modules else set())
         collector.close()
         recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
         for p in children.procs.values():
@@ -325,10 +326,11 @@ def run_distributed(
 
 
 def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: RunRecorder,
-              restart_failed: bool, log_dir: Path) -> None:
-    """Record what the processes report until the run is over; restart or give up on those that die."""
+              restart_failed: bool, log_dir: Path, external_modules: set[str]) -> None:
+    """Record what the processes report until the run is over; restart or give up on those that die.
+    Modules started elsewhere (external_modules) are waited for as if they were running here."""
     world_gone_at = None
-    while not collector.done(children.running_modules()):
+    while not collector.done(children.running_modules() | external_modules):
         item = inbox.get(0.2)
         if item is not None:
             _dispatch(collector, inbox, *item)
