@@ -11,7 +11,7 @@ import json
 import sys
 
 from bus import keys
-from bus.runtime import add_process_arguments, Inbox, configure_logging, query, run_process
+from bus.runtime import GONE, add_process_arguments, Inbox, configure_logging, query, run_process
 from bus.schema import Control, MessageError, Pose, Reward, Settings
 from bus.session import Sender
 from reward_broadcaster.core import RewardConfig, RewardMeter
@@ -33,9 +33,11 @@ def run(args: argparse.Namespace, session) -> None:
     inbox.subscribe(session, keys.control_key(args.robot))
     spec = json.loads(query(session, keys.settings_key(args.robot), Settings, args.startup_timeout).json_text)
     meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
-    n_ticks = spec["n_ticks"]
     publisher = Sender(session, keys.reward_key(args.robot))
+    inbox.subscribe_liveliness(session, keys.liveliness_prefix(args.robot, "world"))
     token = session.liveliness().declare_token(keys.liveliness_key(args.robot, "reward", "reward"))
+    # After the last reward the broadcaster stays up until the world leaves: modules that see
+    # its token vanish stop waiting for rewards, and the last one may still be on its way.
     try:
         while True:
             item = inbox.get(0.5)
@@ -43,7 +45,12 @@ def run(args: argparse.Namespace, session) -> None:
                 continue
             key, payload = item
             try:
-                if keys.parse_key(key).kind == "control":
+                kind = keys.parse_key(key).kind
+                if kind == "alive":
+                    if payload == GONE:
+                        return
+                    continue
+                if kind == "control":
                     if Control.decode(payload).command == "stop":
                         return
                     continue
@@ -54,8 +61,6 @@ def run(args: argparse.Namespace, session) -> None:
             measured = meter.on_tick(pose.tick, pose.com_xy)
             if measured is not None:
                 publisher.put(Reward(measured.window, measured.t_end_s, measured.reward_m_s).encode())
-            if pose.tick >= n_ticks:
-                return
     finally:
         token.undeclare()
 
