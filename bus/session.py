@@ -7,7 +7,7 @@ import json
 import logging
 import socket
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import zenoh
@@ -85,21 +85,24 @@ def zenoh_config(
     return config
 
 
-def open_session(args: argparse.Namespace, retry_s: float = 30.0) -> zenoh.Session:
-    """Open a session from flags added by ``add_zenoh_arguments``. An endpoint to connect to
-    that is not up yet (a router or world started a moment later) is retried for retry_s."""
-    config = zenoh_config(args.connect, args.listen, args.zenoh_config, args.mode, args.scouting)
+def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0) -> zenoh.Session:
+    """Open a session; an endpoint to connect to that is not up yet (a router or world
+    started a moment later) is retried for retry_s."""
     deadline = time.monotonic() + retry_s
     while True:
         try:
-            session = zenoh.open(config)
-            break
+            return zenoh.open(make_config())
         except zenoh.ZError as err:
             if time.monotonic() > deadline:
                 raise
             logger.info("cannot open the Zenoh session yet (%s); retrying", err)
             time.sleep(0.5)
-            config = zenoh_config(args.connect, args.listen, args.zenoh_config, args.mode, args.scouting)
+
+
+def open_session(args: argparse.Namespace, retry_s: float = 30.0) -> zenoh.Session:
+    """Open a session from flags added by ``add_zenoh_arguments`` (see ``open_retrying``)."""
+    session = open_retrying(
+        lambda: zenoh_config(args.connect, args.listen, args.zenoh_config, args.mode, args.scouting), retry_s)
     logger.info(
         "zenoh session %s open: mode=%s connect=%s listen=%s scouting=%s",
         session.zid(),

@@ -24,7 +24,7 @@ import zenoh
 from bus import keys
 from bus.runtime import Inbox
 from bus.schema import Control, Event, MessageError, Reward, Status
-from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
+from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_config
 from launch.cli import EngineError
 from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.recorder import RunRecorder
@@ -217,8 +217,9 @@ class Network:
 
     def launcher_session(self) -> zenoh.Session:
         if self.router_config is None and self.world_flags[0] == "--listen":
-            return zenoh.open(zenoh_config(connect=[self.endpoint], listen=["tcp/127.0.0.1:0"]))
-        return zenoh.open(zenoh_config(connect=[self.endpoint], mode="client", config_file=self.launcher_config))
+            return open_retrying(lambda: zenoh_config(connect=[self.endpoint], listen=["tcp/127.0.0.1:0"]))
+        return open_retrying(lambda: zenoh_config(connect=[self.endpoint], mode="client",
+                                                  config_file=self.launcher_config))
 
 
 def plan_network(options: DistributedOptions, out_dir: Path, morphology: Morphology) -> Network:
