@@ -162,18 +162,25 @@ def default_out_dir(config: RunConfig) -> Path:
 
 
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
-                options=None) -> dict:
+                options=None, branch_from: Path | None = None, save_state: bool = False) -> dict:
     """Run one experiment into out_dir and return its summary (also on Ctrl-C).
-    options: the zenoh engine's DistributedOptions (default ones if None)."""
-    recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.name},
+    options: the zenoh engine's DistributedOptions (default ones if None).
+    In-process only: branch_from, a run directory whose saved state this run continues;
+    save_state, save this run's state at its end into out_dir (see ``launch.inproc``)."""
+    if config.engine != "inproc" and (branch_from is not None or save_state):
+        raise ValueError("only the inproc engine saves and continues run states")
+    extra = {"branch_of": str(branch_from)} if branch_from is not None else {}
+    recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.name, **extra},
                            WINDOWS_PER_ITERATION, config.reward.window_s)
     progress = ProgressBar(config.n_windows * config.reward.window_s, show_progress)
     status = "completed"
     try:
         if config.engine == "inproc":
-            from launch.inproc import run_inproc
+            from launch.inproc import STATE_FILE, run_inproc
 
-            run_inproc(config, morphology, recorder, progress)
+            run_inproc(config, morphology, recorder, progress,
+                       branch_from=None if branch_from is None else Path(branch_from) / STATE_FILE,
+                       save_state_to=Path(out_dir) / STATE_FILE if save_state else None)
         else:
             from launch.distributed import DistributedOptions, run_distributed
 

@@ -9,7 +9,10 @@ The protocol (paper §5, 10 trials per condition, seeds 0..N-1):
 
 - morphology: Type 1 for 2000 s (500 iterations) and Type 2 for 4000 s, SPSA and random search.
 - failure: Type 1, SPSA for 4000 s; at 2000 s a leg module (``left``) or the back module
-  (``spine``) fails; with adaptation, and with every learner frozen at the failure.
+  (``spine``) fails; with adaptation, and with every learner frozen at the failure. With the
+  inproc engine each trial continues from the saved end state of the morphology experiment's
+  Type 1 SPSA trial of its seed (the same bits as running its first 2000 s again, see
+  ``launch.inproc``), so the four failure conditions share their pre-failure runs.
 - terrain: Type 1, SPSA for 2000 s on a = 0, 0.075, 0.15 m; then every final gait is
   re-evaluated with its learners frozen on its own terrain, and the flat-terrain gaits on both
   rough terrains. The flat-terrain learning trials are the morphology experiment's Type 1
@@ -35,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from launch.config import WINDOWS_PER_ITERATION, Failure, RunConfig
+from launch.inproc import STATE_FILE
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
 from reward_broadcaster.core import RewardConfig
@@ -142,25 +146,33 @@ def amplitude_label(a: float) -> str:
 @dataclass(frozen=True)
 class Trial:
     """One run of a sweep. ``source``: the trial whose final θ this one starts from, frozen
-    (re-evaluations); its config gets ``initial_theta`` once the source has finished."""
+    (re-evaluations); its config gets ``initial_theta`` once the source has finished.
+    ``branch_of``: the trial whose saved end state this one continues (if it saved one).
+    ``save_state``: save the end state for branches."""
 
     experiment: str
     condition: str
     seed: int
     config: RunConfig
     source: str | None = None
+    branch_of: str | None = None
+    save_state: bool = False
 
     @property
     def rel_dir(self) -> str:
         return f"{self.experiment}/{self.condition}/seed{self.seed}"
 
 
+def morphology_trial(robot: str, learner: str, seed: int, scale: Scale, engine: str) -> Trial:
+    """Type 1 SPSA trials save their end state: the failure trials continue from it."""
+    config = make_config(engine, robot=robot, learner=learner, duration=scale.seconds(MORPHOLOGY_S[robot]), seed=seed)
+    branched = robot == "type1" and learner == "spsa" and engine == "inproc"
+    return Trial("morphology", f"{robot}-{learner}", seed, config, save_state=branched)
+
+
 def morphology_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
-    return [
-        Trial("morphology", f"{robot}-{learner}", seed,
-              make_config(engine, robot=robot, learner=learner, duration=scale.seconds(duration_s), seed=seed))
-        for robot, duration_s in MORPHOLOGY_S.items() for learner in LEARNERS for seed in range(n)
-    ]
+    return [morphology_trial(robot, learner, seed, scale, engine)
+            for robot in MORPHOLOGY_S for learner in LEARNERS for seed in range(n)]
 
 
 def failure_condition(kind: str, adapt: bool) -> str:
@@ -169,18 +181,19 @@ def failure_condition(kind: str, adapt: bool) -> str:
 
 def failure_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
     at = scale.seconds(FAILURE_AT_S)
+    assert at == scale.seconds(MORPHOLOGY_S["type1"]), "failure branches start where the Type 1 trials end"
     return [
         Trial("failure", failure_condition(kind, adapt), seed,
               make_config(engine, duration=scale.seconds(FAILURE_RUN_S), fail=[f"{module}@{at!r}"],
-                          freeze_on_fail=not adapt, seed=seed))
+                          freeze_on_fail=not adapt, seed=seed),
+              branch_of=morphology_trial("type1", "spsa", seed, scale, engine).rel_dir if engine == "inproc" else None)
         for kind, module in FAILED_MODULES.items() for adapt in (True, False) for seed in range(n)
     ]
 
 
 def terrain_learning_trial(a: float, seed: int, scale: Scale, engine: str) -> Trial:
     if a == 0.0:  # the same runs as the morphology experiment's Type 1 SPSA trials
-        return Trial("morphology", "type1-spsa", seed,
-                     make_config(engine, duration=scale.seconds(MORPHOLOGY_S["type1"]), seed=seed))
+        return morphology_trial("type1", "spsa", seed, scale, engine)
     return Trial("terrain", amplitude_label(a), seed,
                  make_config(engine, duration=scale.seconds(TERRAIN_RUN_S), terrain=a, seed=seed))
 
@@ -321,7 +334,7 @@ def _worker_init() -> None:
     signal.signal(signal.SIGTERM, _on_sigterm)
 
 
-def run_trial(config: RunConfig, run_dir: str) -> dict:
+def run_trial(config: RunConfig, run_dir: str, branch_from: str | None = None, save_state: bool = False) -> dict:
     """One trial in a worker process; returns its summary (status "interrupted" on SIGTERM)."""
     global _job_running
     from launch.cli import execute_run
@@ -331,7 +344,8 @@ def run_trial(config: RunConfig, run_dir: str) -> dict:
         return {"status": "interrupted"}
     _job_running = True
     try:
-        return execute_run(config, load_morphology(config.robot), Path(run_dir), show_progress=False)
+        return execute_run(config, load_morphology(config.robot), Path(run_dir), show_progress=False,
+                           branch_from=branch_from, save_state=save_state)
     except KeyboardInterrupt:
         return {"status": "interrupted"}
     finally:
@@ -374,6 +388,9 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
     try:
         while waiting or running:
             for trial in list(waiting):
+                if trial.branch_of is not None and trial.branch_of not in finished and trial.branch_of in by_dir \
+                        and trial.branch_of not in result.failed:
+                    continue  # its branch point is still being run
                 if trial.source is not None and trial.source not in finished:
                     if trial.source in result.failed or (trial.source not in by_dir and not is_completed(out_dir / trial.source)):
                         waiting.remove(trial)
@@ -389,7 +406,12 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                     result.skipped.append(trial.rel_dir)
                     bar.update(1)
                     continue
-                running[pool.submit(run_trial, trial.config, str(run_dir))] = trial
+                branch_from = None
+                if trial.branch_of is not None and (out_dir / trial.branch_of / STATE_FILE).exists():
+                    branch_from = str(out_dir / trial.branch_of)
+                elif trial.branch_of is not None:
+                    log.info("%s runs from the start: %s saved no state", trial.rel_dir, trial.branch_of)
+                running[pool.submit(run_trial, trial.config, str(run_dir), branch_from, trial.save_state)] = trial
             if not running:
                 continue
             done, _ = wait(running, return_when=FIRST_COMPLETED)

@@ -2,24 +2,40 @@
 
 It runs the very objects the processes of the distributed engine run, in the order the
 lockstep protocol of DESIGN.md §2 defines, so both engines compute the same bits.
+
+A run can save its whole state at its end (``STATE_FILE``) and another run can continue
+from it (a *branch*): the branch computes the same bits as one run straight through, which
+lets the failure experiment share its first 2000 s with the Type 1 learning trials.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import pickle
 import time
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.recorder import RunRecorder
-from module_agent.controller import WindowStart
+from module_agent.controller import ModuleController, WindowStart
 from module_agent.settings import build_controller
 from reward_broadcaster.core import RewardMeter
 from world_sim.morphology import Morphology
 from world_sim.world import World, tick_timing
 
 Progress = Callable[[RunRecorder], None]
+STATE_FILE = "state.pkl"
+"""A run's whole in-process state at its end, before the last window's reward is used (pickle)."""
+STATE_VERSION = 1
+BRANCH_MAY_CHANGE = frozenset({"duration_s", "failures", "freeze_on_fail", "engine"})
+"""RunConfig fields a branch may set differently from the run it continues."""
+
+
+class BranchError(ValueError):
+    """A run cannot continue from the saved state it was given; the message says why."""
 
 
 def completed_iteration(start: WindowStart) -> int | None:
@@ -36,28 +52,94 @@ def apply_failures(config: RunConfig, world: World, tick: int, recorder: RunReco
             recorder.event(world.sim_time_s, "module_failed", module=failure.module, locked_at="initial")
 
 
+@dataclasses.dataclass
+class EngineState:
+    """Everything the loop carries from one tick to the next (at the top of ``tick``)."""
+
+    tick: int
+    world: World
+    controllers: dict[str, ModuleController]
+    meter: RewardMeter
+    kinds: dict[int, str]
+    clocks: dict[str, tuple[float, float]]
+
+
+def fresh_state(config: RunConfig, morphology: Morphology, world: World | None = None) -> EngineState:
+    world = world or World(morphology, config.world)
+    neighbours = morphology.neighbours()
+    settings = config.controller_settings()
+    controllers = {m: build_controller(m, neighbours[m], settings) for m in morphology.module_ids}
+    return EngineState(0, world, controllers, RewardMeter(config.reward, config.control_period_s), {}, {})
+
+
+RECORDED_FILES = ("rewards.csv", "theta.csv", "events.jsonl")
+
+
+def save_state(path: Path, state: EngineState, config: RunConfig, run_dir: Path) -> None:
+    """Pickle the engine state with the config and the run's files written so far."""
+    files = {name: (run_dir / name).read_text() for name in RECORDED_FILES}
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        pickle.dump({"version": STATE_VERSION, "config": config.to_dict(), "state": state, "files": files}, f)
+    tmp.replace(path)
+
+
+def _differing(a: dict, b: dict) -> list[str]:
+    return sorted(k for k in set(a) | set(b) if k not in BRANCH_MAY_CHANGE and a.get(k) != b.get(k))
+
+
+def load_branch(path: Path, config: RunConfig, recorder: RunRecorder) -> EngineState:
+    """The saved state of ``path``, set up to continue as ``config``; the recorder gets
+    the saved run's files up to the branch point. Only unpickle files you made yourself."""
+    try:
+        with open(path, "rb") as f:
+            saved = pickle.load(f)
+    except (OSError, pickle.UnpicklingError, EOFError) as err:
+        raise BranchError(f"cannot read the saved state {path}: {err}") from err
+    if saved.get("version") != STATE_VERSION:
+        raise BranchError(f"{path} holds state version {saved.get('version')}, this code reads {STATE_VERSION}")
+    differing = _differing(saved["config"], config.to_dict())
+    if differing:
+        raise BranchError(f"{path} was run with other settings ({', '.join(differing)} differ); a branch may only "
+                          f"change {', '.join(sorted(BRANCH_MAY_CHANGE))}")
+    state: EngineState = saved["state"]
+    if state.tick > config.n_ticks:
+        raise BranchError(f"{path} ends at tick {state.tick}, after this run's last tick {config.n_ticks}")
+    early = [f for f in config.failures if config.failure_tick(f) < state.tick]
+    if early:
+        raise BranchError(f"failure {early[0].module}@{early[0].time_s} lies before the saved state's end "
+                          f"({state.tick * config.control_period_s} s)")
+    for controller in state.controllers.values():
+        controller.freeze_at_window = config.freeze_at_window
+    recorder.restore_files(saved["files"])
+    return state
+
+
 def run_inproc(
     config: RunConfig,
     morphology: Morphology,
     recorder: RunRecorder,
     progress: Progress | None = None,
     world: World | None = None,
+    branch_from: Path | None = None,
+    save_state_to: Path | None = None,
 ) -> World:
-    """Run the whole experiment; returns the world in its final state."""
-    world = world or World(morphology, config.world)
-    neighbours = morphology.neighbours()
-    settings = config.controller_settings()
-    controllers = {m: build_controller(m, neighbours[m], settings) for m in morphology.module_ids}
-    meter = RewardMeter(config.reward, config.control_period_s)
-    kinds: dict[int, str] = {}
-    clocks: dict[str, tuple[float, float]] = {}
-    tick_wall_s = np.zeros(config.n_ticks)
+    """Run the whole experiment (or its rest, continuing from ``branch_from``'s saved state);
+    returns the world in its final state. ``save_state_to``: where to save the state at the end."""
+    if branch_from is not None:
+        state = load_branch(branch_from, config, recorder)
+    else:
+        state = fresh_state(config, morphology, world)
+    world, controllers, meter, kinds = state.world, state.controllers, state.meter, state.kinds
+    tick_wall_s = np.zeros(config.n_ticks - state.tick)
     previous = time.perf_counter()
-    for tick in range(config.n_ticks + 1):
+    for tick in range(state.tick, config.n_ticks + 1):
         now = time.perf_counter()
-        if tick > 0:
-            tick_wall_s[tick - 1] = now - previous
+        if tick > state.tick:
+            tick_wall_s[tick - state.tick - 1] = now - previous
         previous = now
+        if tick == config.n_ticks and save_state_to is not None:
+            save_state(save_state_to, dataclasses.replace(state, tick=tick), config, recorder.out_dir)
         measured = meter.on_tick(tick, world.com_xy())
         reward = None
         if measured is not None:
@@ -75,7 +157,7 @@ def run_inproc(
         apply_failures(config, world, tick, recorder)
         new_clocks = {}
         for module_id, controller in controllers.items():
-            inputs = {n: clocks[n] for n in controller.neighbours if n in clocks}
+            inputs = {n: state.clocks[n] for n in controller.neighbours if n in state.clocks}
             out = controller.on_tick(tick, inputs, reward)
             world.set_targets(module_id, out.setpoints_rad)
             new_clocks[module_id] = out.clock
@@ -85,6 +167,6 @@ def run_inproc(
             iteration = completed_iteration(start)
             if iteration is not None:
                 recorder.theta(iteration, world.sim_time_s, {m: c.last_window.theta_estimate for m, c in controllers.items()})
-        clocks = new_clocks
+        state.clocks = new_clocks
         world.step()
     return world

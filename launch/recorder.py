@@ -7,6 +7,7 @@ complete and valid for what ran; summary.json is written at the end in any case.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import platform
@@ -61,8 +62,24 @@ class RunRecorder:
         self.kinds: list[str] = []
         self.started = time.perf_counter()
         self.sim_time_s = 0.0
+        self.sim_time_at_start_s = 0.0  # robot time of the run this one continues: not in the real-time factor
         self.extra_summary: dict = {}
         self.closed = False
+
+    def restore_files(self, files: dict[str, str]) -> None:
+        """Start from another run's rewards.csv, theta.csv and events.jsonl (whole texts, with
+        headers): the rows of the run this one continues."""
+        for handle, name in ((self._rewards_file, "rewards.csv"), (self._theta_file, "theta.csv"),
+                             (self._events_file, "events.jsonl")):
+            handle.seek(0)
+            handle.truncate()
+            handle.write(files[name])
+            handle.flush()
+        rows = list(csv.DictReader(io.StringIO(files["rewards.csv"])))
+        self.rewards = [float(r["reward_m_s"]) for r in rows]
+        self.kinds = [r["kind"] for r in rows]
+        self.sim_time_s = float(rows[-1]["t_end_s"]) if rows else 0.0
+        self.sim_time_at_start_s = self.sim_time_s
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
         self._rewards.writerow((window, repr(float(t_end_s)), repr(float(reward_m_s)), kind))
@@ -88,7 +105,7 @@ class RunRecorder:
     @property
     def realtime_factor(self) -> float:
         wall = time.perf_counter() - self.started
-        return self.sim_time_s / wall if wall > 0 else math.nan
+        return (self.sim_time_s - self.sim_time_at_start_s) / wall if wall > 0 else math.nan
 
     def summary(self) -> dict:
         rewards = np.array(self.rewards)

@@ -95,6 +95,16 @@ def test_protocol_durations_are_scaled(sweep):
 
 
 @pytest.mark.slow
+def test_failure_trials_continue_the_type1_learning_trials(sweep):
+    out, _, _ = sweep
+    learning = out / "morphology/type1-spsa/seed1"
+    for condition in CONDITIONS["failure"]:
+        trial = out / "failure" / condition / "seed1"
+        assert json.loads((trial / "config.json").read_text())["branch_of"] == str(learning)
+        assert rewards(trial)[:4] == rewards(learning)
+
+
+@pytest.mark.slow
 def test_reevaluations_start_from_the_sources_final_theta(sweep):
     out, _, _ = sweep
     for source, reeval in (("morphology/type1-spsa/seed1", "terrain/reeval-a0-on-a0.15/seed1"),

@@ -54,6 +54,14 @@ def test_the_protocol_of_each_experiment():
     assert len(ex.plan("all", 2, scale, "inproc")) == 8 + 8 + 4 + 10  # the a = 0 runs are the morphology ones
 
 
+def test_inproc_failure_trials_continue_from_the_type1_learning_trials():
+    scale = ex.Scale(1.0, 4.0)
+    trials = {t.rel_dir: t for t in ex.plan("all", 2, scale, "inproc")}
+    assert {d for d, t in trials.items() if t.save_state} == {"morphology/type1-spsa/seed0", "morphology/type1-spsa/seed1"}
+    assert trials["failure/spine-noadapt/seed1"].branch_of == "morphology/type1-spsa/seed1"
+    assert all(t.branch_of is None and not t.save_state for t in ex.plan("all", 2, scale, "zenoh"))
+
+
 def test_learning_settings_are_the_run_commands_defaults():
     config = ex.make_config("inproc", seed=2)
     assert config.spsa.gain_a == SpsaConfig().gain_a and config.spsa.max_step == SpsaConfig().max_step

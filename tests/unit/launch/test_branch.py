@@ -1,0 +1,65 @@
+"""A run continued from another run's saved end state computes the same bits as one run straight through."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from launch.cli import execute_run
+from launch.config import Failure, RunConfig
+from launch.inproc import STATE_FILE, BranchError
+from world_sim.morphology import load_morphology
+
+PREFIX = RunConfig(robot="type1", learner="spsa", duration_s=10.0, seed=3)
+RECORDED = ("rewards.csv", "theta.csv", "events.jsonl")
+
+
+def run(config: RunConfig, out, **options) -> dict:
+    return execute_run(config, load_morphology(config.robot), out, show_progress=False, **options)
+
+
+@pytest.fixture(scope="module")
+def prefix(tmp_path_factory):
+    out = tmp_path_factory.mktemp("prefix")
+    run(PREFIX, out, save_state=True)
+    assert (out / STATE_FILE).exists()
+    return out
+
+
+@pytest.mark.parametrize("freeze", [False, True])
+def test_a_branch_equals_the_run_straight_through(prefix, tmp_path, freeze):
+    longer = dataclasses.replace(PREFIX, duration_s=20.0, failures=(Failure("left", 10.0),), freeze_on_fail=freeze)
+    run(longer, tmp_path / "straight")
+    summary = run(longer, tmp_path / "branch", branch_from=prefix)
+    for name in RECORDED:
+        assert (tmp_path / "branch" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name
+    straight = json.loads((tmp_path / "straight" / "summary.json").read_text())
+    assert summary["online_velocity_cm_s"] == straight["online_velocity_cm_s"]
+    assert summary["windows"] == straight["windows"] == 8
+    assert json.loads((tmp_path / "branch" / "config.json").read_text())["branch_of"] == str(prefix)
+
+
+def test_the_prefix_rows_are_the_saved_runs_rows(prefix, tmp_path):
+    run(dataclasses.replace(PREFIX, duration_s=15.0), tmp_path / "branch", branch_from=prefix)
+    saved = (prefix / "rewards.csv").read_text().splitlines()
+    branch = (tmp_path / "branch" / "rewards.csv").read_text().splitlines()
+    assert len(branch) > len(saved) and branch[:len(saved)] == saved
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"seed": 4}, "seed differ"),
+    ({"learner": "random"}, "learner differ"),
+    ({"failures": (Failure("left", 5.0),)}, "lies before the saved state's end"),
+    ({"duration_s": 5.0}, "after this run's last tick"),
+])
+def test_a_branch_that_cannot_continue_the_saved_run_is_refused(prefix, tmp_path, change, message):
+    config = dataclasses.replace(PREFIX, **{"duration_s": 20.0, **change})
+    with pytest.raises(BranchError, match=message):
+        run(config, tmp_path / "branch", branch_from=prefix)
+
+
+def test_only_the_inproc_engine_branches(prefix, tmp_path):
+    with pytest.raises(ValueError, match="only the inproc engine"):
+        run(dataclasses.replace(PREFIX, engine="zenoh"), tmp_path / "z", branch_from=prefix)
