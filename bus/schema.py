@@ -132,9 +132,10 @@ def _command(value: object) -> str:
     return value
 
 
-def _field(wire: str, check: Callable[[object], Any]) -> Any:
-    """Declare a message field with its wire key and its check-and-normalise function."""
-    return dataclasses.field(metadata={"wire": wire, "check": check})
+def _field(wire: str, check: Callable[[object], Any], **default) -> Any:
+    """Declare a message field with its wire key and its check-and-normalise function
+    (and optionally ``default=``: the value when constructed without it; it is always sent)."""
+    return dataclasses.field(metadata={"wire": wire, "check": check}, **default)
 
 
 M = TypeVar("M", bound="Message")
@@ -270,11 +271,15 @@ class Reward(Message):
 
 @dataclass(frozen=True)
 class Neighbours(Message):
-    """World's reply to a neighbour query: connector (``a.end``, ``b.left``...) -> module id."""
+    """World -> module: connector (``a.end``, ``b.left``...) -> module id plugged into it.
+    The reply to a module's neighbour query, and put on the same key when a module is
+    attached or detached while the robot runs. ``attached`` False: this module has been
+    detached from the robot (its process ends)."""
 
     TYPE: ClassVar[str] = "neighbours"
     module: str = _field("m", _module_id)
     connectors: dict[str, str] = _field("n", _connectors)
+    attached: bool = _field("a", _flag, default=True)
 
 
 @dataclass(frozen=True)

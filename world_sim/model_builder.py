@@ -160,7 +160,19 @@ def body_name(module_id: str, body: str) -> str:
     return f"{module_id}/{body}"
 
 
-def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict) -> str:
+def lock_name(module_id: str, joint: str) -> str:
+    """The equality constraint that locks a joint of a failed module."""
+    return f"{module_id}/lock:{joint}"
+
+
+def bare_name(_module_id: str, name: str) -> str:
+    """Names inside one module's own MJCF fragment: MuJoCo adds the "module/" prefix when
+    the fragment is attached to a robot (see ``module_fragment``)."""
+    return name
+
+
+def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict, name=body_name) -> str:
+    """A body and its subtree; ``name(module, element)`` names every element."""
     module_id, body = key
     parent = placement.parent[key]
     r_w, p_w = placement.world[key]
@@ -172,7 +184,7 @@ def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict)
     half = body[-1]
     mass = physics.module_mass_kg / 4
     inertia = 0.26 * mass * geo.SPHERE_RADIUS_M**2
-    lines = [f'<body name="{body_name(module_id, body)}" pos="{_vec(p_rel)}" quat="{_quat(r_rel)}">']
+    lines = [f'<body name="{name(module_id, body)}" pos="{_vec(p_rel)}" quat="{_quat(r_rel)}">']
     if parent is None:
         lines.append('<freejoint name="root"/>')
     elif parent[0] == module_id:
@@ -180,7 +192,7 @@ def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict)
         joint = geo.JOINT_BETWEEN[canonical]
         axis = geo.JOINT_AXIS[joint] * (1.0 if canonical == (parent[1], body) else -1.0)
         lines.append(
-            f'<joint name="{joint_name(module_id, joint)}" type="hinge" pos="{_vec(geo.JOINT_CENTRE[joint])}" '
+            f'<joint name="{name(module_id, joint)}" type="hinge" pos="{_vec(geo.JOINT_CENTRE[joint])}" '
             f'axis="{_vec(axis)}" armature="{physics.armature_kg_m2}" damping="{physics.damping_nm_s}"/>'
         )
     lines.append(
@@ -188,13 +200,74 @@ def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict)
     )
     centre = _vec(geo.CENTRE[half])
     if body.startswith("outer"):
-        lines.append(f'<geom name="{module_id}/sphere_{half}" class="collide" pos="{centre}" size="{geo.SPHERE_RADIUS_M}"/>')
+        lines.append(f'<geom name="{name(module_id, f"sphere_{half}")}" class="collide" pos="{centre}" size="{geo.SPHERE_RADIUS_M}"/>')
     else:
         lines.append(f'<geom class="visual" pos="{centre}" size="{geo.SPHERE_RADIUS_M * 0.98:.6g}"/>')
     for child in children.get(key, []):
-        lines.append(_body_xml(child, placement, physics, children))
+        lines.append(_body_xml(child, placement, physics, children, name))
     lines.append("</body>")
     return "\n".join(lines)
+
+
+def _servo_xml(module_id: str, physics: PhysicsConfig, name=body_name) -> tuple[list[str], list[str]]:
+    """The module's three servos (velocity actuators) and their lock constraints."""
+    actuators, equalities = [], []
+    for joint in geo.JOINTS:
+        j = name(module_id, joint)
+        actuators.append(
+            f'<velocity name="{j}" joint="{j}" kv="{physics.velocity_gain_nm_s}" forcelimited="true" '
+            f'forcerange="{-physics.torque_limit_nm} {physics.torque_limit_nm}" ctrllimited="true" '
+            f'ctrlrange="{-physics.max_speed_rad_s} {physics.max_speed_rad_s}"/>'
+        )
+        # The lock must hold rigidly under load: the stiffest stable constraint
+        # (time constant 2 physics steps) instead of MuJoCo's default 0.02 s.
+        equalities.append(
+            f'<joint name="{name(module_id, "lock:" + joint)}" joint1="{j}" polycoef="0 0 0 0 0" '
+            f'solref="{2 * physics.timestep_s:.9g} 1" active="false"/>'
+        )
+    return actuators, equalities
+
+
+def excluded_pairs(a: str, b: str, placement: Placement) -> list[tuple[tuple[str, str], tuple[str, str]]]:
+    """Body pairs of modules a and b (the same module, or two plugged together) that must not
+    collide; a body and its parent body never collide in MuJoCo anyway."""
+    pairs = []
+    for x in geo.BODIES:
+        for y in geo.BODIES:
+            if (a, x) < (b, y) and placement.parent.get((b, y)) != (a, x) and placement.parent.get((a, x)) != (b, y):
+                pairs.append(((a, x), (b, y)))
+    return pairs
+
+
+def _defaults_xml(physics: PhysicsConfig) -> str:
+    return f"""<default>
+    <geom friction="{physics.friction} 0.005 0.0001" solref="{physics.contact_timeconst_s} {physics.contact_dampratio:.6g}"/>
+    <default class="collide"><geom type="sphere" rgba=".85 .55 .2 1" group="{ROBOT_GROUP}"/></default>
+    <default class="visual"><geom type="sphere" contype="0" conaffinity="0" rgba=".95 .95 .9 1" group="{ROBOT_GROUP + 1}"/></default>
+  </default>"""
+
+
+def module_fragment(morphology: Morphology, module_id: str, physics: PhysicsConfig = PhysicsConfig()) -> mujoco.MjSpec:
+    """One module of ``morphology`` (plugged in by one connector, nothing plugged into it) as
+    its own MjSpec, with bare names: its four bodies posed relative to the parent hemisphere
+    it plugs into, its servos, locks and internal collision exclusions. Attaching it to the
+    robot's spec with the prefix "module/" gives the elements the names build_robot gives them."""
+    placement = place_bodies(morphology)
+    check_overlaps(morphology, placement)
+    children: dict = {}
+    for key in placement.order:
+        children.setdefault(placement.parent[key], []).append(key)
+    anchor = next(key for key in placement.order if key[0] == module_id and placement.parent[key][0] != module_id)
+    actuators, equalities = _servo_xml(module_id, physics, bare_name)
+    excludes = [f'<exclude body1="{x[1]}" body2="{y[1]}"/>' for x, y in excluded_pairs(module_id, module_id, placement)]
+    return mujoco.MjSpec.from_string(f"""<mujoco>
+  <compiler angle="radian" autolimits="true"/>
+  {_defaults_xml(physics)}
+  <worldbody>{_body_xml(anchor, placement, physics, children, bare_name)}</worldbody>
+  <contact>{"".join(excludes)}</contact>
+  <equality>{"".join(equalities)}</equality>
+  <actuator>{"".join(actuators)}</actuator>
+</mujoco>""")
 
 
 @dataclass(frozen=True)
@@ -207,8 +280,15 @@ class RobotModel:
     joints: dict[str, tuple[str, str, str]]
     spawn_height_m: float
 
-    def compile(self) -> mujoco.MjModel:
-        model = mujoco.MjModel.from_xml_string(self.xml)
+    def spec(self) -> mujoco.MjSpec:
+        """The model as an editable MjSpec (compiles to the same model as the XML)."""
+        return mujoco.MjSpec.from_string(self.xml)
+
+    def compile(self, spec: mujoco.MjSpec | None = None) -> mujoco.MjModel:
+        return self.with_terrain((spec or self.spec()).compile())
+
+    def with_terrain(self, model: mujoco.MjModel) -> mujoco.MjModel:
+        """The model with the terrain's heights filled in (MJCF only sizes the height field)."""
         if not self.terrain.flat:
             model.hfield_data[:] = self.terrain.elevation()
         return model
@@ -237,26 +317,15 @@ def build_robot(morphology: Morphology, terrain: Terrain, physics: PhysicsConfig
     for i, a in enumerate(modules):
         for b in modules[i:]:
             if a == b or b in neighbours[a]:
-                for x in geo.BODIES:
-                    for y in geo.BODIES:
-                        if (a, x) < (b, y) and placement.parent.get((b, y)) != (a, x) and placement.parent.get((a, x)) != (b, y):
-                            excludes.append(f'<exclude body1="{body_name(a, x)}" body2="{body_name(b, y)}"/>')
+                excludes += [f'<exclude body1="{body_name(*x)}" body2="{body_name(*y)}"/>'
+                             for x, y in excluded_pairs(a, b, placement)]
     joints = {m: tuple(joint_name(m, j) for j in geo.JOINTS) for m in modules}
     actuators = []
     equalities = []
     for m in modules:
-        for j in joints[m]:
-            actuators.append(
-                f'<velocity name="{j}" joint="{j}" kv="{physics.velocity_gain_nm_s}" forcelimited="true" '
-                f'forcerange="{-physics.torque_limit_nm} {physics.torque_limit_nm}" ctrllimited="true" '
-                f'ctrlrange="{-physics.max_speed_rad_s} {physics.max_speed_rad_s}"/>'
-            )
-            # The lock must hold rigidly under load: the stiffest stable constraint
-            # (time constant 2 physics steps) instead of MuJoCo's default 0.02 s.
-            equalities.append(
-                f'<joint name="lock:{j}" joint1="{j}" polycoef="0 0 0 0 0" '
-                f'solref="{2 * physics.timestep_s:.9g} 1" active="false"/>'
-            )
+        servos, locks = _servo_xml(m, physics)
+        actuators += servos
+        equalities += locks
 
     xml = f"""<mujoco model="{morphology.name}">
   <compiler angle="radian" autolimits="true"/>
@@ -268,11 +337,7 @@ def build_robot(morphology: Morphology, terrain: Terrain, physics: PhysicsConfig
     <texture name="grid" type="2d" builtin="checker" rgb1=".2 .3 .4" rgb2=".3 .4 .5" width="300" height="300"/>
     <material name="grid" texture="grid" texrepeat="8 8" reflectance="0.1"/>
   </asset>
-  <default>
-    <geom friction="{physics.friction} 0.005 0.0001" solref="{physics.contact_timeconst_s} {physics.contact_dampratio:.6g}"/>
-    <default class="collide"><geom type="sphere" rgba=".85 .55 .2 1" group="{ROBOT_GROUP}"/></default>
-    <default class="visual"><geom type="sphere" contype="0" conaffinity="0" rgba=".95 .95 .9 1" group="{ROBOT_GROUP + 1}"/></default>
-  </default>
+  {_defaults_xml(physics)}
   <worldbody>
     <light pos="0 0 4" dir="0 0 -1" directional="true"/>
     {terrain.geom_xml()}

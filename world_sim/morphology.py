@@ -86,6 +86,40 @@ class Morphology:
             graph[c.second[0]].add(c.first[0])
         return {m: sorted(n) for m, n in graph.items()}
 
+    def to_dict(self) -> dict:
+        """The morphology as the JSON document ``parse_morphology`` reads."""
+        return {
+            "name": self.name, "description": self.description, "root": self.root,
+            "modules": [{"id": m.id, "pose": list(m.pose)} for m in self.modules],
+            "connections": [{"connectors": [".".join(c.first), ".".join(c.second)], "rotation": c.rotation}
+                            for c in self.connections],
+        }
+
+    def with_attached(self, module_id: str, parent: str, connector: str = "a.end", rotation: int = 0) -> Morphology:
+        """This robot with a new module plugged by its ``connector`` into ``parent``
+        ("module.a.end"); MorphologyError (naming the attachment) if it cannot be."""
+        data = self.to_dict()
+        data["modules"].append({"id": module_id, "pose": [0, 0, 0]})
+        data["connections"].append({"connectors": [parent, f"{module_id}.{connector}"], "rotation": rotation})
+        return parse_morphology(data, f"{self.source}, attaching {module_id} to {parent}")
+
+    def without(self, module_id: str) -> Morphology:
+        """This robot with a module unplugged and taken away; only a module on the outside
+        (one connection, not the root) can be, so that the robot stays in one piece."""
+        where = f"{self.source}, detaching {module_id}"
+        if module_id not in self.module_ids:
+            raise MorphologyError(f"{where}: no such module")
+        if module_id == self.root:
+            raise MorphologyError(f"{where}: the root module carries the robot and cannot be detached")
+        if len(self.connectors_of(module_id)) != 1:
+            raise MorphologyError(f"{where}: only a module with one connection can be detached, "
+                                  f"it has {len(self.connectors_of(module_id))}")
+        data = self.to_dict()
+        data["modules"] = [m for m in data["modules"] if m["id"] != module_id]
+        data["connections"] = [c for c in data["connections"]
+                               if module_id not in (c["connectors"][0].split(".")[0], c["connectors"][1].split(".")[0])]
+        return parse_morphology(data, where)
+
     def tree(self) -> list[tuple[str, Connection | None]]:
         """Modules in breadth-first order from the root, each with the connection to its parent."""
         order: list[tuple[str, Connection | None]] = [(self.root, None)]

@@ -5,7 +5,8 @@ set-points last given: each physics step commands the speed
 clip(k_p·(target − q), ±v_max), which a velocity loop limited to the torque limit realises;
 joint speeds are clipped to ±v_max after every step (the gearbox's top speed).
 A failed module's joints are locked by equality constraints whose reference moves to the
-lock angle at no more than v_max.
+lock angle at no more than v_max. Modules can be attached and detached while the robot
+runs: the model is edited as an MjSpec and the state carried over by element name.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
-from world_sim.model_builder import PhysicsConfig, RobotModel, body_name, build_robot
+from world_sim import module_geometry as geo
+from world_sim.model_builder import (PhysicsConfig, RobotModel, body_name, build_robot, excluded_pairs, joint_name,
+                                     lock_name, module_fragment, place_bodies)
 from world_sim.morphology import Morphology
 from world_sim.terrain import Terrain
 
@@ -63,27 +66,33 @@ class World:
         self.config = config
         self.morphology = morphology
         self.robot: RobotModel = build_robot(morphology, config.terrain, config.physics)
+        self.model_xml = self.robot.xml
+        """MJCF of the robot as it is now (attachments included)."""
         self.model = self.robot.compile()
         self.data = mujoco.MjData(self.model)
-        self.module_ids = morphology.module_ids
-        names = [j for m in self.module_ids for j in self.robot.joints[m]]
-        joint_ids = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n) for n in names]
-        self._qadr = np.array([self.model.jnt_qposadr[j] for j in joint_ids])
-        self._dadr = np.array([self.model.jnt_dofadr[j] for j in joint_ids])
-        self._actuator = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_ACTUATOR, n) for n in names])
-        self._lock_eq = np.array([mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_EQUALITY, f"lock:{n}") for n in names])
-        self._slot = {m: slice(3 * i, 3 * i + 3) for i, m in enumerate(self.module_ids)}
-        self._root_body = mujoco.mj_name2id(
-            self.model, mujoco.mjtObj.mjOBJ_BODY, body_name(morphology.root, "inner_a")
-        )
-        n = len(names)
+        n = 3 * len(morphology.module_ids)
         self.targets = np.zeros(n)
         self.locked = np.zeros(n, dtype=bool)
         self._lock_target = np.zeros(n)
         self._lock_ref = np.zeros(n)
+        self._index(morphology)
         self.offset_xy = np.zeros(2)
         self.tick = 0
         self._settle()
+
+    def _index(self, morphology: Morphology) -> None:
+        """Look up the model's addresses of every module's joints, servos and locks."""
+        self.morphology = morphology
+        self.module_ids = morphology.module_ids
+        model, find = self.model, mujoco.mj_name2id
+        names = [(m, j) for m in self.module_ids for j in geo.JOINTS]
+        joint_ids = [find(model, mujoco.mjtObj.mjOBJ_JOINT, joint_name(m, j)) for m, j in names]
+        self._qadr = np.array([model.jnt_qposadr[j] for j in joint_ids])
+        self._dadr = np.array([model.jnt_dofadr[j] for j in joint_ids])
+        self._actuator = np.array([find(model, mujoco.mjtObj.mjOBJ_ACTUATOR, joint_name(m, j)) for m, j in names])
+        self._lock_eq = np.array([find(model, mujoco.mjtObj.mjOBJ_EQUALITY, lock_name(m, j)) for m, j in names])
+        self._slot = {m: slice(3 * i, 3 * i + 3) for i, m in enumerate(self.module_ids)}
+        self._root_body = find(model, mujoco.mjtObj.mjOBJ_BODY, body_name(morphology.root, "inner_a"))
 
     @property
     def sim_time_s(self) -> float:
@@ -189,6 +198,57 @@ class World:
         for i in range(s.start, s.stop):
             self.data.eq_active[self._lock_eq[i]] = 0
 
+    def attach(self, morphology: Morphology, module_id: str) -> None:
+        """Plug in ``module_id``, the one module that ``morphology`` has and this robot lacks,
+        in its zero posture on its parent's connector, without restarting the simulation.
+        Its servos start at zero set-points; the reported centre of mass does not jump."""
+        if set(morphology.module_ids) != set(self.module_ids) | {module_id} or module_id in self.module_ids:
+            raise ValueError(f"{morphology.source} must be this robot plus {module_id!r}")
+        placement = place_bodies(morphology)
+        anchor = next(k for k in placement.order if k[0] == module_id and placement.parent[k][0] != module_id)
+        parent = placement.parent[anchor]
+        spec = mujoco.MjSpec.from_string(self.model_xml)
+        fragment = module_fragment(morphology, module_id, self.config.physics)
+        spec.body(body_name(*parent)).add_frame().attach_body(fragment.body(anchor[1]), f"{module_id}/", "")
+        for x, y in excluded_pairs(parent[0], module_id, placement):  # in module order, as build_robot does
+            spec.add_exclude(bodyname1=body_name(*x), bodyname2=body_name(*y))
+        self._rebuild(spec, morphology)
+
+    def detach(self, morphology: Morphology, module_id: str) -> None:
+        """Unplug ``module_id`` (``morphology`` is this robot without it) and take it away."""
+        if set(morphology.module_ids) != set(self.module_ids) - {module_id} or module_id not in self.module_ids:
+            raise ValueError(f"{morphology.source} must be this robot without {module_id!r}")
+        placement = place_bodies(self.morphology)
+        anchor = next(k for k in placement.order if k[0] == module_id and placement.parent[k][0] != module_id)
+        spec = mujoco.MjSpec.from_string(self.model_xml)
+        spec.delete(spec.body(body_name(*anchor)))  # with its subtree, servos, locks and exclusions
+        self._rebuild(spec, morphology)
+
+    def _rebuild(self, spec: mujoco.MjSpec, morphology: Morphology) -> None:
+        """Compile the edited model and carry the state over: joints by name, time, the
+        servos' set-points and locks of the modules that stay."""
+        com_before = np.array(self.com_xy())
+        old_model, old_data, old_slot = self.model, self.data, self._slot
+        old = {m: (self.targets[s].copy(), self.locked[s].copy(), self._lock_target[s].copy(), self._lock_ref[s].copy())
+               for m, s in old_slot.items()}
+        self.model = self.robot.with_terrain(spec.compile())
+        self.model_xml = spec.to_xml()
+        self.data = mujoco.MjData(self.model)
+        carry_state(old_model, old_data, self.model, self.data)
+        n = 3 * len(morphology.module_ids)
+        self.targets, self.locked = np.zeros(n), np.zeros(n, dtype=bool)
+        self._lock_target, self._lock_ref = np.zeros(n), np.zeros(n)
+        self._index(morphology)
+        for module_id, (targets, locked, lock_target, lock_ref) in old.items():
+            if module_id in self._slot:
+                s = self._slot[module_id]
+                self.targets[s], self.locked[s], self._lock_target[s], self._lock_ref[s] = targets, locked, lock_target, lock_ref
+        for i in np.flatnonzero(self.locked):
+            self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
+            self.data.eq_active[self._lock_eq[i]] = 1
+        self._update_com()
+        self.offset_xy += com_before - np.array(self.com_xy())
+
     def warnings(self) -> dict[str, int]:
         """MuJoCo warnings raised so far, by name (empty when the simulation is healthy)."""
         return {
@@ -199,6 +259,22 @@ class World:
 
     def is_finite(self) -> bool:
         return bool(np.all(np.isfinite(self.data.qpos)) and np.all(np.isfinite(self.data.qvel)))
+
+
+def carry_state(old_model: mujoco.MjModel, old_data: mujoco.MjData, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    """Copy time, and position, velocity and solver warm start of every joint the new model
+    shares (by name) with the old one; new joints stay at their reference position, at rest."""
+    data.time = old_data.time
+    for j in range(model.njnt):
+        old = mujoco.mj_name2id(old_model, mujoco.mjtObj.mjOBJ_JOINT, model.joint(j).name)
+        if old < 0:
+            continue
+        nq, nv = (7, 6) if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE else (1, 1)
+        q, oq = model.jnt_qposadr[j], old_model.jnt_qposadr[old]
+        v, ov = model.jnt_dofadr[j], old_model.jnt_dofadr[old]
+        data.qpos[q:q + nq] = old_data.qpos[oq:oq + nq]
+        data.qvel[v:v + nv] = old_data.qvel[ov:ov + nv]
+        data.qacc_warmstart[v:v + nv] = old_data.qacc_warmstart[ov:ov + nv]
 
 
 def total_mass_kg(world: World) -> float:

@@ -1,0 +1,122 @@
+"""Modules attached to and detached from a running robot: the edited model is the model of
+the new morphology, the state is carried over, the reported centre of mass does not jump."""
+
+from __future__ import annotations
+
+import pickle
+
+import mujoco
+import numpy as np
+import pytest
+
+from world_sim.morphology import MorphologyError, load_morphology
+from world_sim.world import World
+
+TYPE1 = load_morphology("type1")
+PLUS = TYPE1.with_attached("extra", "spine.a.left")
+
+
+def walk(world: World, ticks: int, start: int = 0) -> dict[str, float]:
+    """Swing every servo; returns each module's largest joint angle (rad)."""
+    largest = dict.fromkeys(world.module_ids, 0.0)
+    for k in range(start, start + ticks):
+        for i, m in enumerate(world.module_ids):
+            world.set_targets(m, (0.6 * np.sin(0.15 * k + i),) * 3)
+        world.step()
+        for m in world.module_ids:
+            largest[m] = max(largest[m], float(np.abs(world.joint_angles(m)).max()))
+    return largest
+
+
+def by_name(model: mujoco.MjModel) -> dict:
+    """Every element's physical parameters, keyed by name (element order may differ)."""
+    def names(obj, n):
+        return [mujoco.mj_id2name(model, obj, i) for i in range(n)]
+
+    bodies = names(mujoco.mjtObj.mjOBJ_BODY, model.nbody)
+    return {
+        "bodies": {b: (model.body_mass[i], tuple(model.body_inertia[i]), tuple(model.body_ipos[i]),
+                       bodies[model.body_parentid[i]]) for i, b in enumerate(bodies) if i > 0},
+        "body_frames": {b: np.round(np.r_[model.body_pos[i], model.body_quat[i]], 9).tolist()
+                        for i, b in enumerate(bodies) if i > 0 and model.body_parentid[i] > 0},
+        "geoms": {g: (model.geom_size[i][0], tuple(model.geom_friction[i]), tuple(model.geom_solref[i]),
+                      model.geom_contype[i], model.geom_conaffinity[i])
+                  for i, g in enumerate(names(mujoco.mjtObj.mjOBJ_GEOM, model.ngeom)) if g},
+        "joints": {j: (tuple(np.round(model.jnt_axis[i], 12)), model.dof_armature[model.jnt_dofadr[i]])
+                   for i, j in enumerate(names(mujoco.mjtObj.mjOBJ_JOINT, model.njnt))},
+        "actuators": {a: (tuple(model.actuator_gainprm[i][:3]), tuple(model.actuator_forcerange[i]))
+                      for i, a in enumerate(names(mujoco.mjtObj.mjOBJ_ACTUATOR, model.nu))},
+        "locks": set(names(mujoco.mjtObj.mjOBJ_EQUALITY, model.neq)),
+        "excludes": {frozenset((bodies[s >> 16], bodies[s & 0xFFFF])) for s in model.exclude_signature},
+    }
+
+
+@pytest.fixture(scope="module")
+def attached():
+    world = World(TYPE1)
+    walk(world, 60)
+    before = {"com": world.com_xy(), "angles": {m: world.joint_angles(m) for m in world.module_ids},
+              "root": world.data.qpos[:7].copy(), "time": world.data.time}
+    world.attach(PLUS, "extra")
+    return world, before
+
+
+def test_the_edited_model_is_the_model_of_the_new_morphology(attached):
+    world, _ = attached
+    assert by_name(world.model) == by_name(World(PLUS).model)
+    assert world.module_ids == PLUS.module_ids and len(world.targets) == 18
+
+
+def test_attaching_keeps_the_state_and_the_centre_of_mass(attached):
+    world, before = attached
+    assert world.com_xy() == pytest.approx(before["com"], abs=1e-12)
+    assert np.array_equal(world.data.qpos[:7], before["root"]) and world.data.time == before["time"]
+    for m, angles in before["angles"].items():
+        assert np.array_equal(world.joint_angles(m), angles), m
+    assert np.array_equal(world.joint_angles("extra"), np.zeros(3))
+
+
+def test_the_attached_module_is_driven_and_the_robot_stays_healthy(attached):
+    world, _ = attached
+    clone = pickle.loads(pickle.dumps(world))  # a run's saved state may hold an edited robot
+    largest = walk(clone, 100, start=60)
+    assert clone.warnings() == {} and clone.is_finite()
+    assert largest["extra"] > 0.4
+    assert np.abs(clone.joint_speeds("extra")).max() <= clone.config.physics.max_speed_rad_s + 1e-9
+
+
+def test_detaching_takes_the_module_away_and_keeps_the_rest():
+    world = World(PLUS)
+    walk(world, 60)
+    com, spine = world.com_xy(), world.joint_angles("spine")
+    world.lock_module("right")
+    smaller = PLUS.without("left")
+    world.detach(smaller, "left")
+    assert by_name(world.model) == by_name(World(smaller).model)
+    assert world.com_xy() == pytest.approx(com, abs=1e-12)
+    assert np.array_equal(world.joint_angles("spine"), spine)
+    assert world.locked[world._slot["right"]].all() and not world.locked[world._slot["extra"]].any()
+    walk(world, 100, start=60)
+    assert world.warnings() == {} and world.is_finite()
+    assert np.abs(world.joint_angles("right")).max() < 0.02  # still locked, at its initial angles
+
+
+def test_a_morphology_that_is_not_one_module_more_or_less_is_refused():
+    world = World(TYPE1)
+    with pytest.raises(ValueError, match="must be this robot plus 'other'"):
+        world.attach(PLUS, "other")
+    with pytest.raises(ValueError, match="must be this robot without 'left'"):
+        world.detach(PLUS, "left")
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda: TYPE1.with_attached("left", "spine.a.left"), "duplicate module id 'left'"),
+    (lambda: TYPE1.with_attached("extra", "spine.b.left"), "connector spine.b.left is already used"),
+    (lambda: TYPE1.with_attached("extra", "spine.a.top"), "attaching extra to spine.a.top"),
+    (lambda: TYPE1.without("spine"), "the root module carries the robot"),
+    (lambda: TYPE1.without("ghost"), "detaching ghost: no such module"),
+    (lambda: load_morphology("chain:3").without("m1"), "only a module with one connection"),
+])
+def test_impossible_edits_say_why(edit, message):
+    with pytest.raises(MorphologyError, match=message):
+        edit()
