@@ -10,7 +10,7 @@ import sys
 import time
 from pathlib import Path
 
-from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, RunConfig, default_perturbation_c
+from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
 from launch.recorder import RunRecorder
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
@@ -40,6 +40,7 @@ examples:
   roombots run --robot type2 --duration 4000
   roombots run --learner random --seed 3 --out runs/random3
   roombots run --fail spine@2000 --duration 4000 --freeze-on-fail
+  roombots run --attach extra:spine.a.left@400 --detach left@800 --duration 1200
 """
 
 
@@ -84,6 +85,13 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="lock MODULE's joints at their initial angles from SECONDS on (repeatable)")
     parser.add_argument("--freeze-on-fail", action="store_true",
                         help="freeze every learner at its current estimate from the first window after a failure")
+    parser.add_argument("--attach", action="append", default=[], metavar="MODULE:PARENT.HALF.FACE@SECONDS",
+                        help="plug a new module by its a.end connector into a free connector while the robot runs, "
+                             "e.g. extra:spine.a.left@40; takes effect at the first iteration start at or after "
+                             "SECONDS; the zenoh engine starts its process then (repeatable)")
+    parser.add_argument("--detach", action="append", default=[], metavar="MODULE@SECONDS",
+                        help="unplug a module with one connection (not the root) and take it away, like --attach "
+                             "(repeatable)")
     parser.add_argument("--seed", type=_non_negative_int, default=0, help="root random seed (default: 0)")
     parser.add_argument("--engine", default="zenoh", choices=ENGINES,
                         help="zenoh: one process per module over Zenoh; inproc: everything in one process, same results (default: zenoh)")
@@ -110,12 +118,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     morphology = load_morphology(args.robot)
     check_overlaps(morphology, place_bodies(morphology))
     failures = tuple(Failure.parse(text) for text in args.fail)
-    for failure in failures:
-        if failure.module not in morphology.module_ids:
-            raise ValueError(
-                f"--fail names module {failure.module!r}, which {args.robot} does not have "
-                f"(modules: {', '.join(morphology.module_ids)})"
-            )
+    morphosis = tuple(sorted((*map(Morphosis.parse_attach, args.attach), *map(Morphosis.parse_detach, args.detach)),
+                             key=lambda change: change.time_s))
     c = args.spsa_c if args.spsa_c is not None else default_perturbation_c(len(morphology.modules))
     physics = PhysicsConfig(timestep_s=args.physics_step)
     config = RunConfig(
@@ -130,7 +134,17 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
         spsa=SpsaConfig(gain_a=args.spsa_a, perturbation_c=c, max_step=args.spsa_epsilon),
         world=WorldConfig(control_period_s=args.control_period, physics=physics, terrain=Terrain(amplitude_m=args.terrain)),
         reward=RewardConfig(window_s=args.window, settle_s=args.settle),
+        morphosis=morphosis,
     )
+    shapes = [(0, morphology)] + [(tick, shape) for tick, _, shape in config.morphologies(morphology)]
+    for failure in failures:
+        tick = config.failure_tick(failure)
+        present = [shape for start, shape in shapes if start <= tick][-1].module_ids
+        if failure.module not in present:
+            raise ValueError(
+                f"--fail names module {failure.module!r}, which {args.robot} does not have at {failure.time_s} s "
+                f"(modules: {', '.join(present)})"
+            )
     return config, morphology
 
 

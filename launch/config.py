@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 from dataclasses import dataclass, field
@@ -11,6 +12,7 @@ from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
 from module_agent.settings import ControllerSettings
 from reward_broadcaster.core import RewardConfig, ticks_in
+from world_sim.morphology import Morphology
 from world_sim.world import WorldConfig
 
 LEARNERS = ("spsa", "random", "frozen")
@@ -39,6 +41,48 @@ class Failure:
 
 
 @dataclass(frozen=True)
+class Morphosis:
+    """At ``time_s`` module ``module`` is attached by its ``a.end`` connector to ``parent``
+    ("module.half.face", kind "attach") or detached and taken away (kind "detach", parent None).
+    It takes effect at the first iteration start at or after ``time_s`` (see RunConfig.morphosis_tick)."""
+
+    kind: str
+    module: str
+    time_s: float
+    parent: str | None = None
+
+    ATTACH = re.compile(r"([A-Za-z0-9_-]+):([A-Za-z0-9_-]+\.[ab]\.[a-z]+)@([0-9.eE+-]+)")
+    DETACH = re.compile(r"([A-Za-z0-9_-]+)@([0-9.eE+-]+)")
+
+    @classmethod
+    def parse_attach(cls, text: str) -> Morphosis:
+        match = cls.ATTACH.fullmatch(text)
+        if not match:
+            raise ValueError(f"--attach must look like MODULE:PARENT.HALF.FACE@SECONDS (e.g. extra:spine.a.left@40), got {text!r}")
+        return cls("attach", match.group(1), _event_time("--attach", match.group(3)), match.group(2))
+
+    @classmethod
+    def parse_detach(cls, text: str) -> Morphosis:
+        match = cls.DETACH.fullmatch(text)
+        if not match:
+            raise ValueError(f"--detach must look like MODULE@SECONDS, got {text!r}")
+        return cls("detach", match.group(1), _event_time("--detach", match.group(2)))
+
+    def apply(self, morphology: Morphology) -> Morphology:
+        """The morphology after this change (MorphologyError if it cannot be made)."""
+        if self.kind == "attach":
+            return morphology.with_attached(self.module, self.parent)
+        return morphology.without(self.module)
+
+
+def _event_time(option: str, text: str) -> float:
+    time_s = float(text)
+    if not (math.isfinite(time_s) and time_s > 0):
+        raise ValueError(f"{option} time must be > 0 seconds, got {text}")
+    return time_s
+
+
+@dataclass(frozen=True)
 class RunConfig:
     robot: str = "type1"
     learner: str = "spsa"
@@ -53,6 +97,8 @@ class RunConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     initial_theta: dict[str, tuple[float, ...]] | None = None
     """Scaled θ to start each named module's learner at (default: 0.5 everywhere)."""
+    morphosis: tuple[Morphosis, ...] = ()
+    """Modules attached and detached while the robot runs, in time order."""
 
     def __post_init__(self) -> None:
         if self.learner not in LEARNERS:
@@ -86,6 +132,36 @@ class RunConfig:
 
     def failure_tick(self, failure: Failure) -> int:
         return math.ceil(failure.time_s / self.control_period_s - 1e-9)
+
+    def morphosis_tick(self, change: Morphosis) -> int:
+        """The tick of the first iteration start at or after the change's time: a module
+        joins or leaves between two SPSA iterations, so all modules' perturbations stay in step."""
+        per_iteration = WINDOWS_PER_ITERATION * self.ticks_per_window
+        return math.ceil(change.time_s / self.control_period_s / per_iteration - 1e-9) * per_iteration
+
+    def morphologies(self, morphology: Morphology) -> list[tuple[int, Morphosis, Morphology]]:
+        """(tick, change, morphology after it) for every change, in order; ValueError or
+        MorphologyError if one cannot be made or falls after the run's end."""
+        shapes = []
+        for change in self.morphosis:
+            tick = self.morphosis_tick(change)
+            if tick >= self.n_ticks:
+                raise ValueError(f"{change.kind} of {change.module} at {change.time_s} s takes effect at "
+                                 f"{tick * self.control_period_s} s, not before the run ends")
+            morphology = change.apply(morphology)
+            shapes.append((tick, change, morphology))
+        return shapes
+
+    def differences(self, recorded: dict, ignore: frozenset[str] = frozenset()) -> list[str]:
+        """Settings in which a recorded config (``to_dict()`` of another run, maybe written by
+        an older version without some settings) differs from this one, except ``ignore``."""
+        mine = json.loads(json.dumps(self.to_dict()))
+        recorded = json.loads(json.dumps(recorded))
+        defaults = json.loads(json.dumps(RunConfig().to_dict()))
+        return sorted(
+            k for k in set(mine) | set(recorded)
+            if k not in ignore and recorded.get(k, defaults.get(k)) != mine.get(k, defaults.get(k))
+        )
 
     @property
     def freeze_at_window(self) -> int | None:

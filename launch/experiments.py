@@ -37,7 +37,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from dataclasses import dataclass
 from pathlib import Path
 
-from launch.config import WINDOWS_PER_ITERATION, Failure, RunConfig
+from launch.config import WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig
 from launch.inproc import STATE_FILE
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
@@ -80,6 +80,7 @@ def run_config_from_dict(data: dict) -> RunConfig:
         "world": WorldConfig.from_dict(data["world"]),
         "reward": RewardConfig(**data["reward"]),
         "initial_theta": None if theta is None else {m: tuple(v) for m, v in theta.items()},
+        "morphosis": tuple(Morphosis(**change) for change in data.get("morphosis", ())),
     })
 
 
@@ -258,17 +259,11 @@ def is_completed(run_dir: Path) -> bool:
         return False
 
 
-def _comparable(run: dict) -> dict:
-    """A config without what does not change the results (both engines give the same bits)."""
-    return {k: v for k, v in json.loads(json.dumps(run)).items() if k != "engine"}
-
-
 def check_same_settings(run_dir: Path, config: RunConfig) -> None:
-    """ExperimentError unless the finished run in run_dir was made with config's settings."""
-    recorded = _comparable(json.loads((run_dir / "config.json").read_text())["run"])
-    wanted = _comparable(config.to_dict())
-    if recorded != wanted:
-        differing = sorted(k for k in set(recorded) | set(wanted) if recorded.get(k) != wanted.get(k))
+    """ExperimentError unless the finished run in run_dir was made with config's settings
+    (the engine aside: both give the same bits)."""
+    differing = config.differences(json.loads((run_dir / "config.json").read_text())["run"], frozenset({"engine"}))
+    if differing:
         raise ExperimentError(
             f"{run_dir} was run with other settings ({', '.join(differing)} differ) than this sweep would use; "
             f"remove it or choose another --out"

@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from launch.config import WINDOWS_PER_ITERATION, RunConfig
+from launch.config import WINDOWS_PER_ITERATION, Morphosis, RunConfig
 from launch.recorder import RunRecorder
 from module_agent.controller import ModuleController, WindowStart
 from module_agent.settings import build_controller
@@ -45,6 +45,12 @@ def completed_iteration(start: WindowStart) -> int | None:
     return None
 
 
+def change_event(change: Morphosis, tick: int, morphology: Morphology) -> dict:
+    """The fields of a module_attached / module_detached event (both engines record the same)."""
+    fields = {"module": change.module, "tick": tick, "neighbours": morphology.neighbours()}
+    return {**fields, "parent": change.parent} if change.kind == "attach" else fields
+
+
 def apply_failures(config: RunConfig, world: World, tick: int, recorder: RunRecorder) -> None:
     for failure in config.failures:
         if config.failure_tick(failure) == tick:
@@ -62,6 +68,23 @@ class EngineState:
     meter: RewardMeter
     kinds: dict[int, str]
     clocks: dict[str, tuple[float, float]]
+    new_links: set[tuple[str, str]] = dataclasses.field(default_factory=set)
+    """(sender, receiver) links plugged in at this tick: they carry clock states from this tick on."""
+
+    def change(self, change: Morphosis, tick: int, morphology: Morphology, settings, recorder: RunRecorder) -> None:
+        """Attach or detach a module at ``tick``, after the reward meter has seen the robot's
+        centre of mass and before the modules compute their set-points."""
+        neighbours = morphology.neighbours()
+        if change.kind == "attach":
+            self.world.attach(morphology, change.module)
+            self.controllers[change.module] = build_controller(change.module, neighbours[change.module], settings)
+            self.new_links = {pair for n in neighbours[change.module] for pair in ((n, change.module), (change.module, n))}
+        else:
+            self.world.detach(morphology, change.module)
+            del self.controllers[change.module]
+        for module_id, controller in self.controllers.items():
+            controller.set_neighbours(neighbours[module_id])
+        recorder.event(self.world.sim_time_s, f"module_{change.kind}ed", **change_event(change, tick, morphology))
 
 
 def fresh_state(config: RunConfig, morphology: Morphology, world: World | None = None) -> EngineState:
@@ -84,10 +107,6 @@ def save_state(path: Path, state: EngineState, config: RunConfig, run_dir: Path)
     tmp.replace(path)
 
 
-def _differing(a: dict, b: dict) -> list[str]:
-    return sorted(k for k in set(a) | set(b) if k not in BRANCH_MAY_CHANGE and a.get(k) != b.get(k))
-
-
 def load_branch(path: Path, config: RunConfig, recorder: RunRecorder) -> EngineState:
     """The saved state of ``path``, set up to continue as ``config``; the recorder gets
     the saved run's files up to the branch point. Only unpickle files you made yourself."""
@@ -98,7 +117,7 @@ def load_branch(path: Path, config: RunConfig, recorder: RunRecorder) -> EngineS
         raise BranchError(f"cannot read the saved state {path}: {err}") from err
     if saved.get("version") != STATE_VERSION:
         raise BranchError(f"{path} holds state version {saved.get('version')}, this code reads {STATE_VERSION}")
-    differing = _differing(saved["config"], config.to_dict())
+    differing = config.differences(saved["config"], BRANCH_MAY_CHANGE)
     if differing:
         raise BranchError(f"{path} was run with other settings ({', '.join(differing)} differ); a branch may only "
                           f"change {', '.join(sorted(BRANCH_MAY_CHANGE))}")
@@ -131,6 +150,8 @@ def run_inproc(
     else:
         state = fresh_state(config, morphology, world)
     world, controllers, meter, kinds = state.world, state.controllers, state.meter, state.kinds
+    changes = {tick: (change, shape) for tick, change, shape in config.morphologies(morphology)}
+    settings = config.controller_settings()
     tick_wall_s = np.zeros(config.n_ticks - state.tick)
     previous = time.perf_counter()
     for tick in range(state.tick, config.n_ticks + 1):
@@ -154,19 +175,23 @@ def run_inproc(
                            {m: c.learner.theta for m, c in controllers.items()})
             recorder.extra_summary.update(tick_timing(tick_wall_s))
             break
+        if tick in changes:
+            change, shape = changes[tick]
+            state.change(change, tick, shape, settings, recorder)
         apply_failures(config, world, tick, recorder)
         new_clocks = {}
         for module_id, controller in controllers.items():
-            inputs = {n: state.clocks[n] for n in controller.neighbours if n in state.clocks}
+            inputs = {n: state.clocks[n] for n in controller.neighbours
+                      if n in state.clocks and (n, module_id) not in state.new_links}
             out = controller.on_tick(tick, inputs, reward)
             world.set_targets(module_id, out.setpoints_rad)
             new_clocks[module_id] = out.clock
         if tick % config.ticks_per_window == 0:
-            start = controller.last_window
+            start = controllers[world.morphology.root].last_window
             kinds[start.window] = start.kind
             iteration = completed_iteration(start)
             if iteration is not None:
                 recorder.theta(iteration, world.sim_time_s, {m: c.last_window.theta_estimate for m, c in controllers.items()})
-        state.clocks = new_clocks
+        state.clocks, state.new_links = new_clocks, set()
         world.step()
     return world

@@ -85,9 +85,13 @@ def replay_config(run_dir: Path, at_s: float | None, seconds: float):
     theta = {**(config.initial_theta or {}), **gait.theta}
     window_s = config.reward.window_s
     duration = max(window_s, math.ceil(seconds / window_s) * window_s)
+    morphology = load_morphology(config.robot)
+    for tick, _, shape in config.morphologies(morphology):  # the robot as it was then
+        if tick * config.control_period_s <= when:
+            morphology = shape
     replay = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
-                                 initial_theta=theta or None, engine="inproc")
-    return replay, load_morphology(config.robot), gait, failed
+                                 initial_theta=theta or None, engine="inproc", morphosis=())
+    return replay, morphology, gait, tuple(m for m in failed if m in morphology.module_ids)
 
 
 def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: float = 10.0, fps: int = 30,

@@ -62,6 +62,10 @@ class ModuleController:
         self.cpg = ModuleCpg(cpg_config, unscale(learner.theta))
         self.last_window: WindowStart | None = None
 
+    def set_neighbours(self, neighbours: list[str]) -> None:
+        """A module was plugged into or unplugged from this one."""
+        self.neighbours = sorted(neighbours)
+
     def starts_window(self, tick: int) -> bool:
         """True if ``tick`` is the first tick this controller sees of a new reward window
         (normally the window's first tick; later if the module missed ticks)."""
