@@ -54,6 +54,11 @@ def all_setpoints(robot: str) -> str:
     return _key(robot, "module", "*", "setpoints")
 
 
+def all_neighbours(robot: str) -> str:
+    """Wildcard matching every module's neighbour key (the world's one queryable for all)."""
+    return _key(robot, "world", "neighbours", "*")
+
+
 def all_status(robot: str) -> str:
     """Wildcard matching every module's status reports."""
     return _key(robot, "module", "*", "status")

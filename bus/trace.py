@@ -7,6 +7,7 @@ flushed as it is written, so a run killed mid-way leaves a readable prefix.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import json
 import logging
@@ -226,17 +227,40 @@ def format_summary(stats: Sequence[KeyStats]) -> str:
     return "\n".join([line(header), rule, *map(line, rows[:-1]), rule, line(rows[-1])])
 
 
+MORPHOSIS_EVENTS = ("module_attached", "module_detached")
+
+
+def _changes(path: str | Path) -> list[tuple[int, dict[str, list[str]]]]:
+    """(tick, neighbour graph from that tick on) of every attachment and detachment in the
+    trace, from the world's events, in tick order."""
+    changes = []
+
+    def visit(key: str, log_time_ns: int, data: dict) -> None:
+        if parse_key(key).kind == "event" and data.get("event") in MORPHOSIS_EVENTS:
+            fields = json.loads(data["fields_json"])
+            changes.append((int(fields["tick"]), _check_graph(fields["neighbours"])))
+
+    _scan(path, visit)
+    return sorted(changes, key=lambda change: change[0])
+
+
 def check(path: str | Path) -> list[str]:
     """Problems with the neighbour-only rule in the trace (empty list: the trace passes).
 
-    Every clock message must travel between physical neighbours with a key that names the
-    payload's sender and receiver, and every neighbour link must carry at least one message.
-    Undecodable payloads on any key are problems too.
+    Every clock message must travel between modules that are physical neighbours at the
+    message's tick (the graph of the metadata, changed by the world's attach and detach
+    events from their tick on), with a key that names the payload's sender and receiver,
+    and every link must carry at least one message while it exists. Undecodable payloads on
+    any key are problems too.
     """
-    links: Counter[tuple[str, str]] = Counter()
+    changes = _changes(path)
+    starts = [tick for tick, _ in changes]
+    links: Counter[tuple[str, str, int]] = Counter()  # (sender, receiver, epoch)
+    strays: Counter[tuple[str, str]] = Counter()
     mismatched: Counter[tuple[str, str, str]] = Counter()
     undecodable: Counter[str] = Counter()
     first_error: dict[str, str] = {}
+    epochs: list[dict[str, list[str]]] = []
 
     def visit(key: str, log_time_ns: int, data: dict) -> None:
         if data.get("undecodable"):
@@ -245,31 +269,37 @@ def check(path: str | Path) -> list[str]:
             return
         parsed = parse_key(key)
         if parsed.kind == "clock":
-            links[parsed.sender, parsed.receiver] += 1
+            epoch = bisect.bisect_right(starts, data["tick"])
+            if parsed.receiver in epochs[epoch].get(parsed.sender, ()):
+                links[parsed.sender, parsed.receiver, epoch] += 1
+            else:
+                strays[parsed.sender, parsed.receiver] += 1
             if (data["sender"], data["receiver"]) != (parsed.sender, parsed.receiver):
                 mismatched[key, data["sender"], data["receiver"]] += 1
 
-    graph = _scan(path, visit)
+    graph = _scan(path, lambda *_: None)
     if graph is None:
         return [f"trace has no {METADATA_NAME!r} metadata with the neighbour graph"]
+    epochs += [graph, *(g for _, g in changes)]
+    _scan(path, visit)
     problems = [
         f"{count} undecodable messages on {key} (first: {first_error[key]})"
         for key, count in sorted(undecodable.items())
     ]
     problems += [
         f"clock message from {sender} to {receiver}, which are not neighbours ({count} messages)"
-        for (sender, receiver), count in sorted(links.items())
-        if receiver not in graph.get(sender, ())
+        for (sender, receiver), count in sorted(strays.items())
     ]
     problems += [
         f"clock key {key} carries a payload from {sender} to {receiver} ({count} messages)"
         for (key, sender, receiver), count in sorted(mismatched.items())
     ]
     problems += [
-        f"no clock message from {module} to its neighbour {other}"
-        for module, linked in sorted(graph.items())
+        f"no clock message from {module} to its neighbour {other}" + (f" after tick {starts[epoch - 1]}" if epoch else "")
+        for epoch, graph_then in enumerate(epochs)
+        for module, linked in sorted(graph_then.items())
         for other in linked
-        if (module, other) not in links
+        if (module, other, epoch) not in links
     ]
     return problems
 

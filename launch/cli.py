@@ -136,7 +136,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
         reward=RewardConfig(window_s=args.window, settle_s=args.settle),
         morphosis=morphosis,
     )
-    shapes = [(0, morphology)] + [(tick, shape) for tick, _, shape in config.morphologies(morphology)]
+    shapes = [(0, morphology)] + [(change.tick, shape) for change, shape in config.changes(morphology)]
     for failure in failures:
         tick = config.failure_tick(failure)
         present = [shape for start, shape in shapes if start <= tick][-1].module_ids

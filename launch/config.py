@@ -13,6 +13,7 @@ from module_agent.learners import SpsaConfig
 from module_agent.settings import ControllerSettings
 from reward_broadcaster.core import RewardConfig, ticks_in
 from world_sim.morphology import Morphology
+from world_sim.morphosis import Change, morphologies
 from world_sim.world import WorldConfig
 
 LEARNERS = ("spsa", "random", "frozen")
@@ -68,11 +69,6 @@ class Morphosis:
             raise ValueError(f"--detach must look like MODULE@SECONDS, got {text!r}")
         return cls("detach", match.group(1), _event_time("--detach", match.group(2)))
 
-    def apply(self, morphology: Morphology) -> Morphology:
-        """The morphology after this change (MorphologyError if it cannot be made)."""
-        if self.kind == "attach":
-            return morphology.with_attached(self.module, self.parent)
-        return morphology.without(self.module)
 
 
 def _event_time(option: str, text: str) -> float:
@@ -139,18 +135,15 @@ class RunConfig:
         per_iteration = WINDOWS_PER_ITERATION * self.ticks_per_window
         return math.ceil(change.time_s / self.control_period_s / per_iteration - 1e-9) * per_iteration
 
-    def morphologies(self, morphology: Morphology) -> list[tuple[int, Morphosis, Morphology]]:
-        """(tick, change, morphology after it) for every change, in order; ValueError or
+    def changes(self, morphology: Morphology) -> list[tuple[Change, Morphology]]:
+        """Every change at its tick with the morphology after it, in order; ValueError or
         MorphologyError if one cannot be made or falls after the run's end."""
-        shapes = []
-        for change in self.morphosis:
-            tick = self.morphosis_tick(change)
-            if tick >= self.n_ticks:
-                raise ValueError(f"{change.kind} of {change.module} at {change.time_s} s takes effect at "
-                                 f"{tick * self.control_period_s} s, not before the run ends")
-            morphology = change.apply(morphology)
-            shapes.append((tick, change, morphology))
-        return shapes
+        changes = [Change(c.kind, c.module, self.morphosis_tick(c), c.parent) for c in self.morphosis]
+        for change in changes:
+            if change.tick >= self.n_ticks:
+                raise ValueError(f"{change.kind} of {change.module} takes effect at "
+                                 f"{change.tick * self.control_period_s} s, not before the run ends")
+        return list(zip(changes, morphologies(morphology, changes)))
 
     def differences(self, recorded: dict, ignore: frozenset[str] = frozenset()) -> list[str]:
         """Settings in which a recorded config (``to_dict()`` of another run, maybe written by

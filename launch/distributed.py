@@ -8,6 +8,7 @@ when the launcher itself is killed.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import os
@@ -29,7 +30,7 @@ from launch.cli import EngineError
 from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.recorder import RunRecorder
 from launch.secure import write_secure_configs
-from world_sim.morphology import Morphology
+from world_sim.morphology import Morphology, load_morphology
 
 log = logging.getLogger(__name__)
 STOP_GRACE_S = 3.0
@@ -43,6 +44,7 @@ def world_spec(config: RunConfig, morphology_source: str) -> dict:
         "world": config.to_dict()["world"],
         "n_ticks": config.n_ticks,
         "failures": [{"module": f.module, "tick": config.failure_tick(f)} for f in config.failures],
+        "morphosis": [dataclasses.asdict(change) for change, _ in config.changes(load_morphology(morphology_source))],
         "serve": {
             "controller": config.controller_settings().to_dict(),
             "reward": config.to_dict()["reward"],
@@ -111,10 +113,14 @@ class Collector:
 
     The θ rows of an iteration are written once every module has reported it, or, if a
     module is dead or late, as soon as reports of a later iteration arrive (or at the end).
+    The modules are those of the robot at the time: attached ones join, detached ones leave.
     """
 
     def __init__(self, config: RunConfig, modules: tuple[str, ...], recorder: RunRecorder, progress):
-        self.config, self.modules, self.recorder, self.progress = config, modules, recorder, progress
+        self.config, self.recorder, self.progress = config, recorder, progress
+        self.modules = set(modules)
+        self.attached: list[str] = []
+        """Modules attached whose process the launcher has still to start."""
         self.kinds: dict[int, str] = {}
         self.rewards: list[Reward] = []
         self.estimates: dict[tuple[int, int], dict[str, tuple[float, ...]]] = {}
@@ -127,8 +133,13 @@ class Collector:
         if event.event == "timing":
             self.recorder.extra_summary.update(fields)
             self.finished_at = time.monotonic()
-        else:
-            self.recorder.event(event.sim_time_s, event.event, **fields)
+            return
+        if event.event == "module_attached":
+            self.modules.add(fields["module"])
+            self.attached.append(fields["module"])
+        elif event.event == "module_detached":
+            self.modules.discard(fields["module"])
+        self.recorder.event(event.sim_time_s, event.event, **fields)
 
     def on_status(self, status: Status) -> None:
         if status.module not in self.modules:
@@ -259,6 +270,9 @@ def run_distributed(
     options: DistributedOptions = DistributedOptions(),
 ) -> None:
     """Run the experiment as separate processes; raises EngineError if a process fails."""
+    if options.secure and config.morphosis:
+        raise EngineError("--secure cannot be combined with --attach/--detach: the router's access rules "
+                          "are written for the robot's links at the start")
     robot = options.robot_name
     out_dir = recorder.out_dir
     log_dir = out_dir / "logs"
@@ -294,18 +308,22 @@ def run_distributed(
                                   *net.credentials.get("reward", [])], log_dir)
         checkpoints = out_dir / "checkpoints"
         checkpoints.mkdir(exist_ok=True)
-        for module_id in morphology.module_ids:
+
+        def start_module(module_id: str) -> None:
             if options.external_modules:
                 log.warning("waiting for module %s: python -m module_agent --robot %s --module %s --connect %s",
                             module_id, robot, module_id, net.endpoint)
-                continue
+                return
             children.start(f"module-{module_id}", ["module_agent", "--robot", robot, "--module", module_id,
                                                    "--sync", options.sync, *net.child_flags,
                                                    "--checkpoint-dir", str(checkpoints),
                                                    *net.credentials.get(f"module-{module_id}", [])],
                            log_dir, resume_flag="--resume")
-        supervise(children, collector, inbox, recorder, options.restart_failed, log_dir,
-                  external_modules=set(morphology.module_ids) if options.external_modules else set())
+
+        for module_id in morphology.module_ids:
+            start_module(module_id)
+        supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
+                  external_modules=options.external_modules)
         collector.close()
         recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
         for p in children.procs.values():
@@ -327,14 +345,17 @@ def run_distributed(
 
 
 def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: RunRecorder,
-              restart_failed: bool, log_dir: Path, external_modules: set[str]) -> None:
-    """Record what the processes report until the run is over; restart or give up on those that die.
-    Modules started elsewhere (external_modules) are waited for as if they were running here."""
+              restart_failed: bool, log_dir: Path, start_module, external_modules: bool) -> None:
+    """Record what the processes report until the run is over; start attached modules
+    (``start_module(id)``); restart or give up on processes that die. Modules started
+    elsewhere (external_modules) are waited for as if they were running here."""
     world_gone_at = None
-    while not collector.done(children.running_modules() | external_modules):
+    while not collector.done(children.running_modules() | (collector.modules if external_modules else set())):
         item = inbox.get(0.2)
         if item is not None:
             _dispatch(collector, inbox, *item)
+            while collector.attached:
+                start_module(collector.attached.pop(0))
             continue
         router = children.procs.get("router")
         if router is not None and router.poll() is not None:

@@ -18,12 +18,13 @@ from typing import Callable
 
 import numpy as np
 
-from launch.config import WINDOWS_PER_ITERATION, Morphosis, RunConfig
+from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.recorder import RunRecorder
 from module_agent.controller import ModuleController, WindowStart
 from module_agent.settings import build_controller
 from reward_broadcaster.core import RewardMeter
 from world_sim.morphology import Morphology
+from world_sim.morphosis import Change, change_event
 from world_sim.world import World, tick_timing
 
 Progress = Callable[[RunRecorder], None]
@@ -43,12 +44,6 @@ def completed_iteration(start: WindowStart) -> int | None:
     if start.window > 0 and start.window % WINDOWS_PER_ITERATION == 0:
         return start.window // WINDOWS_PER_ITERATION
     return None
-
-
-def change_event(change: Morphosis, tick: int, morphology: Morphology) -> dict:
-    """The fields of a module_attached / module_detached event (both engines record the same)."""
-    fields = {"module": change.module, "tick": tick, "neighbours": morphology.neighbours()}
-    return {**fields, "parent": change.parent} if change.kind == "attach" else fields
 
 
 def apply_failures(config: RunConfig, world: World, tick: int, recorder: RunRecorder) -> None:
@@ -71,8 +66,8 @@ class EngineState:
     new_links: set[tuple[str, str]] = dataclasses.field(default_factory=set)
     """(sender, receiver) links plugged in at this tick: they carry clock states from this tick on."""
 
-    def change(self, change: Morphosis, tick: int, morphology: Morphology, settings, recorder: RunRecorder) -> None:
-        """Attach or detach a module at ``tick``, after the reward meter has seen the robot's
+    def change(self, change: Change, morphology: Morphology, settings, recorder: RunRecorder) -> None:
+        """Attach or detach a module at its tick, after the reward meter has seen the robot's
         centre of mass and before the modules compute their set-points."""
         neighbours = morphology.neighbours()
         if change.kind == "attach":
@@ -84,7 +79,7 @@ class EngineState:
             del self.controllers[change.module]
         for module_id, controller in self.controllers.items():
             controller.set_neighbours(neighbours[module_id])
-        recorder.event(self.world.sim_time_s, f"module_{change.kind}ed", **change_event(change, tick, morphology))
+        recorder.event(self.world.sim_time_s, change.event, **change_event(change, morphology))
 
 
 def fresh_state(config: RunConfig, morphology: Morphology, world: World | None = None) -> EngineState:
@@ -150,7 +145,7 @@ def run_inproc(
     else:
         state = fresh_state(config, morphology, world)
     world, controllers, meter, kinds = state.world, state.controllers, state.meter, state.kinds
-    changes = {tick: (change, shape) for tick, change, shape in config.morphologies(morphology)}
+    changes = {change.tick: (change, shape) for change, shape in config.changes(morphology)}
     settings = config.controller_settings()
     tick_wall_s = np.zeros(config.n_ticks - state.tick)
     previous = time.perf_counter()
@@ -176,8 +171,7 @@ def run_inproc(
             recorder.extra_summary.update(tick_timing(tick_wall_s))
             break
         if tick in changes:
-            change, shape = changes[tick]
-            state.change(change, tick, shape, settings, recorder)
+            state.change(*changes[tick], settings, recorder)
         apply_failures(config, world, tick, recorder)
         new_clocks = {}
         for module_id, controller in controllers.items():

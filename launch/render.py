@@ -86,8 +86,8 @@ def replay_config(run_dir: Path, at_s: float | None, seconds: float):
     window_s = config.reward.window_s
     duration = max(window_s, math.ceil(seconds / window_s) * window_s)
     morphology = load_morphology(config.robot)
-    for tick, _, shape in config.morphologies(morphology):  # the robot as it was then
-        if tick * config.control_period_s <= when:
+    for change, shape in config.changes(morphology):  # the robot as it was then
+        if change.tick * config.control_period_s <= when:
             morphology = shape
     replay = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
                                  initial_theta=theta or None, engine="inproc", morphosis=())

@@ -2,7 +2,9 @@
 
 The module asks the world for the run's settings and for who is plugged into each of its
 connectors, then exchanges clock states with those neighbours only, sends its set-points
-to the world every tick and learns from the shared reward.
+to the world every tick and learns from the shared reward. When a module is plugged into
+or unplugged from it, the world tells it its new neighbours; when it is itself detached,
+it ends.
 """
 
 from __future__ import annotations
@@ -58,7 +60,7 @@ class ModuleProcess:
         self.robot, self.me = args.robot, args.module
         self.inbox = Inbox()
         for key in (keys.tick_key(self.robot), keys.reward_key(self.robot), keys.control_key(self.robot),
-                    keys.clock_links_into(self.robot, self.me)):
+                    keys.clock_links_into(self.robot, self.me), keys.neighbours_key(self.robot, self.me)):
             self.inbox.subscribe(session, key)
         self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "module"))
         self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "reward"))
@@ -81,7 +83,7 @@ class ModuleProcess:
             log.info("resumed from %s at window %d", self.checkpoint_path, self.controller.window)
         self.pub_setpoints = Sender(session, keys.setpoints_key(self.robot, self.me))
         self.pub_status = Sender(session, keys.status_key(self.robot, self.me))
-        self.pub_clock = {n: Sender(session, keys.clock_link_key(self.robot, self.me, n)) for n in self.neighbours}
+        self.pub_clock = {n: self._link(n) for n in self.neighbours}
         self.ticks: list[Tick] = []
         self.clocks: dict[tuple[str, int], tuple[float, float]] = {}
         self.latest_clock: dict[str, tuple[int, tuple[float, float]]] = {n: (-1, None) for n in self.neighbours}
@@ -89,6 +91,27 @@ class ModuleProcess:
         """Neighbours whose process is up; a neighbour that goes away counts as unplugged."""
         self.rewards: dict[int, float] = {}
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "module", self.me))
+
+    def _link(self, neighbour: str) -> Sender:
+        return Sender(self.session, keys.clock_link_key(self.robot, self.me, neighbour))
+
+    def _rewire(self, plugged: Neighbours) -> None:
+        """A module was plugged into or unplugged from this one, or this one was detached."""
+        if not plugged.attached:
+            log.info("detached from the robot; stopping")
+            self.stopped = True
+            return
+        neighbours = sorted(set(plugged.connectors.values()))
+        for n in set(neighbours) - set(self.neighbours):
+            self.pub_clock[n] = self._link(n)
+            self.latest_clock[n] = (-1, None)
+            self.live.add(n)
+        for n in set(self.neighbours) - set(neighbours):
+            del self.pub_clock[n], self.latest_clock[n]
+            self.live.discard(n)
+        log.info("connectors %s -> neighbours %s", plugged.connectors, neighbours)
+        self.neighbours = neighbours
+        self.controller.set_neighbours(neighbours)
 
     def _dispatch(self, key: str, payload: bytes) -> None:
         try:
@@ -115,6 +138,11 @@ class ModuleProcess:
             elif kind == "control":
                 if Control.decode(payload).command == "stop":
                     self.stopped = True
+            elif kind == "neighbours":
+                plugged = Neighbours.decode(payload)
+                if plugged.module != self.me:
+                    raise MessageError(f"neighbours of {plugged.module} on {key}")
+                self._rewire(plugged)
         except (MessageError, ValueError) as err:
             self.inbox.drop(key, err)
 
@@ -135,9 +163,9 @@ class ModuleProcess:
         return True
 
     def _reward_for(self, tick: int) -> float | None:
-        if tick == 0 or not self.controller.starts_window(tick):
-            return None
         window = tick // self.settings.ticks_per_window - 1
+        if tick == 0 or not self.controller.starts_window(tick) or self.controller.window != window:
+            return None  # no window ends here, or this module did not run it (it just joined)
         if self.broadcaster_up:
             # Realtime waits for nobody: at most half a control period.
             timeout_s = self.args.reward_wait if self.args.sync == "lockstep" else self.settings.control_period_s / 2

@@ -4,6 +4,12 @@ Owns the MuJoCo world and the morphology. Answers each module's connector handsh
 the settings query, publishes one tick per control period, applies the modules' set-points
 and locks failed modules. In lockstep it waits for every module's set-points before it
 steps; in realtime it is paced to the wall clock and waits for nobody.
+
+When a module is attached or detached (the run config's "morphosis"), the world edits its
+model between two physics steps, tells the modules plugged into it their new neighbours
+(a Neighbours message on their neighbour key), records the event (the launcher starts an
+attached module's process when it sees it) and, for an attachment, waits for the new
+module to come up before it releases the next tick.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logg
 from bus.schema import Control, Event, MessageError, Neighbours, Pose, SetPoints, Settings, Tick
 from bus.session import Sender
 from world_sim.morphology import MorphologyError, load_morphology
+from world_sim.morphosis import Change, change_event, morphologies
 from world_sim.world import World, WorldConfig, tick_timing
 
 log = logging.getLogger("world_sim")
@@ -60,6 +67,8 @@ class WorldProcess:
         self.config = WorldConfig.from_dict(spec["world"])
         self.n_ticks = int(spec["n_ticks"])
         self.failures = sorted((int(f["tick"]), f["module"]) for f in spec.get("failures", []))
+        changes = [Change(**c) for c in spec.get("morphosis", [])]
+        self.changes = {change.tick: (change, shape) for change, shape in zip(changes, morphologies(self.morphology, changes))}
         self.world = World(self.morphology, self.config)
         self.modules = self.morphology.module_ids
         settings_json = json.dumps(spec["serve"])
@@ -74,17 +83,62 @@ class WorldProcess:
         self.queryables = [
             session.declare_queryable(keys.settings_key(self.robot),
                                       lambda q: q.reply(keys.settings_key(self.robot), Settings(settings_json).encode())),
+            session.declare_queryable(keys.all_neighbours(self.robot), self._answer_neighbours),
         ]
-        for module_id in self.modules:
-            reply = Neighbours(module_id, self.morphology.connectors_of(module_id)).encode()
-            key = keys.neighbours_key(self.robot, module_id)
-            self.queryables.append(session.declare_queryable(key, lambda q, key=key, reply=reply: q.reply(key, reply)))
         self.pub_tick = Sender(session, keys.tick_key(self.robot))
         self.pub_pose = Sender(session, keys.pose_key(self.robot))
         self.pub_event = Sender(session, keys.event_key(self.robot))
         self.pending: dict[str, SetPoints] = {}
         self.stopped = False
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "world", "world"))
+
+    def _answer_neighbours(self, query: zenoh.Query) -> None:
+        """The connector handshake: who is plugged into each connector of the asking module
+        (no answer for a module that is not part of the robot, or not yet)."""
+        try:
+            module_id = keys.parse_key(str(query.key_expr)).module
+        except ValueError:
+            return
+        morphology = self.world.morphology  # swapped whole on a change, so consistent here
+        if module_id in morphology.module_ids:
+            key = keys.neighbours_key(self.robot, module_id)
+            query.reply(key, Neighbours(module_id, morphology.connectors_of(module_id)).encode())
+
+    def _change(self, tick: int) -> None:
+        """Attach or detach a module at ``tick`` (between the physics and the release of the tick)."""
+        change, shape = self.changes[tick]
+        before = self.world.morphology.neighbours()
+        if change.kind == "attach":
+            self.world.attach(shape, change.module)
+        else:
+            self.world.detach(shape, change.module)
+            self.pending.pop(change.module, None)
+            self.failed.discard(change.module)
+            self.pub_neighbours(change.module, {}, attached=False)
+        self.modules = shape.module_ids
+        after = shape.neighbours()
+        for module_id in sorted(m for m in self.modules if m != change.module and before.get(m) != after[m]):
+            self.pub_neighbours(module_id, shape.connectors_of(module_id))
+        self._event(change.event, **change_event(change, shape))
+        log.info("%s %sed at tick %d", change.module, change.kind, tick)
+        if change.kind == "attach":
+            self._wait_for_module(change.module)
+
+    def pub_neighbours(self, module_id: str, connectors: dict[str, str], attached: bool = True) -> None:
+        self.session.put(keys.neighbours_key(self.robot, module_id), Neighbours(module_id, connectors, attached).encode(),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
+
+    def _wait_for_module(self, module_id: str) -> None:
+        """Wait for an attached module's process (the launcher starts it on the event); one
+        that does not come up in time is treated as lost until it sends set-points."""
+        deadline = time.monotonic() + self.args.startup_timeout
+        while module_id not in alive(self.session, self.robot, "module"):
+            if self.stopped:
+                return
+            if time.monotonic() > deadline:
+                self._fail(module_id, "module_lost")
+                return
+            self._pump(0.05)
 
     def _pump(self, timeout_s: float) -> None:
         item = self.inbox.get(timeout_s)
@@ -188,9 +242,15 @@ class WorldProcess:
                 while time.monotonic() < wake:
                     self._pump(max(0.0, min(0.005, wake - time.monotonic())))
                 self._apply(tick, require_all=False)
-            self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
-            self.world.step()
-            self.pub_pose.put(Pose(self.world.tick, self.world.sim_time_s, self.world.com_xy()).encode())
+            if tick + 1 in self.changes:  # the change needs the physics done: no pipelining this tick
+                self.world.step()
+                self.pub_pose.put(Pose(self.world.tick, self.world.sim_time_s, self.world.com_xy()).encode())
+                self._change(tick + 1)
+                self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
+            else:
+                self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
+                self.world.step()
+                self.pub_pose.put(Pose(self.world.tick, self.world.sim_time_s, self.world.com_xy()).encode())
             now = time.perf_counter()
             tick_wall_s[tick] = now - previous
             previous = now

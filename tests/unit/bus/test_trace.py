@@ -9,7 +9,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from bus import keys
-from bus.schema import ClockState, SetPoints, Tick
+from bus.schema import ClockState, Event, SetPoints, Tick
 from bus.trace import (
     METADATA_NAME,
     TraceError,
@@ -212,3 +212,43 @@ def test_every_message_type_records_with_a_json_schema(tmp_path):
         decoded = [json.loads(m.data) for _, _, m in make_reader(stream).iter_messages()]
     assert len(decoded) == len(SAMPLES)
     assert not any(d.get("undecodable") for d in decoded)
+
+
+def record_change(trace, event, module, tick, graph):
+    fields = json.dumps({"module": module, "tick": tick, "neighbours": graph})
+    trace.record(keys.event_key(ROBOT), tick * S, Event(tick * 0.05, event, fields).encode())
+
+
+GROWN = {**CHAIN, "c": ["b", "d"], "d": ["c"]}
+"""CHAIN with module d plugged into c."""
+
+
+def test_links_follow_the_attach_and_detach_events(tmp_path):
+    path = tmp_path / "run.mcap"
+    with TraceWriter(path, ROBOT, CHAIN) as trace:
+        for tick in range(2):
+            for sender, receiver in LINKS:
+                record_clock(trace, sender, receiver, tick)
+        for tick in range(2, 4):  # d attached at tick 2; the event may be recorded after its first clocks
+            for sender, receiver in [*LINKS, ("c", "d"), ("d", "c")]:
+                record_clock(trace, sender, receiver, tick)
+        record_change(trace, "module_attached", "d", 2, GROWN)
+        record_change(trace, "module_detached", "a", 4, {"b": ["c"], "c": ["b", "d"], "d": ["c"]})
+        for tick in range(4, 6):
+            for sender, receiver in [("b", "c"), ("c", "b"), ("c", "d"), ("d", "c")]:
+                record_clock(trace, sender, receiver, tick)
+        record_clock(trace, "a", "b", 3)  # a's last clock, late but before the detachment: fine
+    assert check(path) == []
+
+
+def test_a_link_used_outside_its_lifetime_is_reported(tmp_path):
+    path = tmp_path / "run.mcap"
+    with TraceWriter(path, ROBOT, CHAIN) as trace:
+        for tick in range(4):
+            for sender, receiver in LINKS:
+                record_clock(trace, sender, receiver, tick)
+        record_clock(trace, "d", "c", 1)  # before d was attached
+        record_change(trace, "module_attached", "d", 2, GROWN)
+    assert check(path) == ["clock message from d to c, which are not neighbours (1 messages)",
+                           "no clock message from c to its neighbour d after tick 2",
+                           "no clock message from d to its neighbour c after tick 2"]
