@@ -69,6 +69,12 @@ def event_key(robot: str) -> str:
     return _key(robot, "world", "event")
 
 
+def rewire_key(robot: str, module: str) -> str:
+    """Queryable of a module: the world tells it its new neighbours (Neighbours as the query's
+    payload) when a module is plugged into or unplugged from it; the reply acknowledges."""
+    return _key(robot, "module", check_id("module", module), "rewire")
+
+
 def status_key(robot: str, module: str) -> str:
     """Module -> launcher: what the module runs in each reward window and its estimate θ."""
     return _key(robot, "module", check_id("module", module), "status")
@@ -147,6 +153,8 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(robot, "setpoints", module=module)
         case ["module", module, "status"]:
             return ParsedKey(robot, "status", module=module)
+        case ["module", module, "rewire"]:
+            return ParsedKey(robot, "rewire", module=module)
         case ["world", "settings"]:
             return ParsedKey(robot, "settings")
         case ["world", "event"]:

@@ -116,6 +116,19 @@ class Inbox:
 
         self._subscribers.append(session.liveliness().declare_subscriber(key, on_sample, history=True))
 
+    def serve(self, session: zenoh.Session, key: str) -> None:
+        """A queryable whose queries' payloads join the inbox like samples; each query is
+        answered (with its own payload) once its payload is queued, so the asker knows the
+        main thread will see it before anything the asker sends afterwards."""
+        put = self._queue.put
+
+        def on_query(query: zenoh.Query) -> None:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            put((key, payload))
+            query.reply(key, payload)
+
+        self._subscribers.append(session.declare_queryable(key, on_query))
+
     def get(self, timeout_s: float) -> tuple[str, bytes] | None:
         try:
             return self._queue.get(timeout=timeout_s)

@@ -60,8 +60,9 @@ class ModuleProcess:
         self.robot, self.me = args.robot, args.module
         self.inbox = Inbox()
         for key in (keys.tick_key(self.robot), keys.reward_key(self.robot), keys.control_key(self.robot),
-                    keys.clock_links_into(self.robot, self.me), keys.neighbours_key(self.robot, self.me)):
+                    keys.clock_links_into(self.robot, self.me)):
             self.inbox.subscribe(session, key)
+        self.inbox.serve(session, keys.rewire_key(self.robot, self.me))
         self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "module"))
         self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "reward"))
         self.broadcaster_up = True
@@ -87,6 +88,10 @@ class ModuleProcess:
         self.ticks: list[Tick] = []
         self.clocks: dict[tuple[str, int], tuple[float, float]] = {}
         self.latest_clock: dict[str, tuple[int, tuple[float, float]]] = {n: (-1, None) for n in self.neighbours}
+        self.link_since: dict[str, int | None] = dict.fromkeys(self.neighbours)
+        """First tick whose clock state travels on each link: the first tick this module runs,
+        or the tick after which a neighbour was plugged in (None: not known yet)."""
+        self.next_tick: int | None = None
         self.live = set(self.neighbours)
         """Neighbours whose process is up; a neighbour that goes away counts as unplugged."""
         self.rewards: dict[int, float] = {}
@@ -105,9 +110,10 @@ class ModuleProcess:
         for n in set(neighbours) - set(self.neighbours):
             self.pub_clock[n] = self._link(n)
             self.latest_clock[n] = (-1, None)
+            self.link_since[n] = self.next_tick
             self.live.add(n)
         for n in set(self.neighbours) - set(neighbours):
-            del self.pub_clock[n], self.latest_clock[n]
+            del self.pub_clock[n], self.latest_clock[n], self.link_since[n]
             self.live.discard(n)
         log.info("connectors %s -> neighbours %s", plugged.connectors, neighbours)
         self.neighbours = neighbours
@@ -138,7 +144,7 @@ class ModuleProcess:
             elif kind == "control":
                 if Control.decode(payload).command == "stop":
                     self.stopped = True
-            elif kind == "neighbours":
+            elif kind == "rewire":
                 plugged = Neighbours.decode(payload)
                 if plugged.module != self.me:
                     raise MessageError(f"neighbours of {plugged.module} on {key}")
@@ -177,9 +183,10 @@ class ModuleProcess:
         if tick == 0:
             return {}
         if self.args.sync == "lockstep":
-            # Wait for live neighbours heard from lately; one that hangs is waited for once
-            # (the deadline) and then not until it speaks again.
-            expected = [n for n in self.neighbours if n in self.live and self.latest_clock[n][0] >= tick - 2]
+            # Wait for live neighbours heard from lately, or whose first message on the link is
+            # due; one that hangs is waited for once (the deadline) and then not until it speaks again.
+            expected = [n for n in self.neighbours if n in self.live and tick - 1 >= self.link_since[n]
+                        and (self.latest_clock[n][0] >= tick - 2 or self.link_since[n] == tick - 1)]
             self._wait_for(lambda: all((n, tick - 1) in self.clocks for n in expected), f"clocks of tick {tick - 1}",
                            self.args.deadline)
             inputs = {n: self.clocks[(n, tick - 1)] for n in self.neighbours if (n, tick - 1) in self.clocks}
@@ -197,6 +204,10 @@ class ModuleProcess:
 
     def step(self, tick: Tick) -> None:
         k = tick.tick
+        self.next_tick = k + 1
+        for n, since in self.link_since.items():
+            if since is None:
+                self.link_since[n] = k
         reward = self._reward_for(k)
         if k >= self.n_ticks:
             self.controller.finish(reward)
@@ -216,7 +227,7 @@ class ModuleProcess:
     def run(self) -> None:
         while not self.stopped:
             self._pump(0.5)
-            if self.ticks:
+            if self.ticks and not self.stopped:  # stopped: also when detached, with the next tick already in
                 # In lockstep there is never more than one tick pending, unless this module was
                 # stopped or slow: then it catches up at once with the newest.
                 newest = max(self.ticks, key=lambda t: t.tick)

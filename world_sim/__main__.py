@@ -7,7 +7,7 @@ steps; in realtime it is paced to the wall clock and waits for nobody.
 
 When a module is attached or detached (the run config's "morphosis"), the world edits its
 model between two physics steps, tells the modules plugged into it their new neighbours
-(a Neighbours message on their neighbour key), records the event (the launcher starts an
+(a query on their rewire key, answered once they have it), records the event (the launcher starts an
 attached module's process when it sees it) and, for an attachment, waits for the new
 module to come up before it releases the next tick.
 """
@@ -125,8 +125,14 @@ class WorldProcess:
             self._wait_for_module(change.module)
 
     def pub_neighbours(self, module_id: str, connectors: dict[str, str], attached: bool = True) -> None:
-        self.session.put(keys.neighbours_key(self.robot, module_id), Neighbours(module_id, connectors, attached).encode(),
-                         congestion_control=zenoh.CongestionControl.BLOCK)
+        """Tell a module its neighbours and wait for its acknowledgement, so that it has them
+        before the next tick (a put could overtake or be overtaken by the tick)."""
+        key = keys.rewire_key(self.robot, module_id)
+        for reply in self.session.get(key, payload=Neighbours(module_id, connectors, attached).encode(),
+                                      timeout=self.args.deadline):
+            if reply.ok is not None:
+                return
+        log.warning("%s did not acknowledge its new neighbours within %.1f s", module_id, self.args.deadline)
 
     def _wait_for_module(self, module_id: str) -> None:
         """Wait for an attached module's process (the launcher starts it on the event); one

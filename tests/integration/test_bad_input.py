@@ -64,6 +64,14 @@ def test_invalid_json_is_named(tmp_path):
     (["--no-such-option"], "unrecognized arguments"),
     (["--robot", "type3"], "no such morphology file"),
     (["--learner", "genetic"], "invalid choice"),
+    (["--attach", "extra@10"], "MODULE:PARENT.HALF.FACE@SECONDS"),
+    (["--duration", "20", "--attach", "extra:spine.b.left@1"], "connector spine.b.left is already used"),
+    (["--duration", "20", "--attach", "front:spine.a.left@1"], "duplicate module id 'front'"),
+    (["--attach", "extra:spine.a.left@0"], "--attach time must be > 0"),
+    (["--attach", "extra:spine.a.left@9"], "not before the run ends"),
+    (["--duration", "20", "--detach", "spine@1"], "the root module carries the robot"),
+    (["--duration", "20", "--detach", "ghost@1"], "detaching ghost: no such module"),
+    (["--duration", "20", "--fail", "extra@1", "--attach", "extra:spine.a.left@2"], "does not have at 1.0 s"),
 ])
 def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path):
     out = tmp_path / "out"
