@@ -725,7 +725,9 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
               f"- Failure at {scale.seconds(ex.FAILURE_AT_S):g} s; before = the {scale.seconds(ONLINE_S):g} s before "
               f"it, after = the last {scale.seconds(AFTER_FAILURE_S):g} s (the paper's 3000–4000 s, also used for the "
               "leg failure, for which the paper names no interval). No adaptation: every learner frozen at θ_k from "
-              "the first window after the failure.",
+              "the first window after the failure. With the inproc engine each failure trial continues the Type 1 SPSA "
+              "trial of its seed from its saved state at the failure time (`branch_of` in its config.json; the "
+              "same bits as running it again), so a seed's four failure conditions share their pre-failure run.",
               f"- Re-evaluation: the final θ of every module, learners frozen, in a fresh world; "
               f"{scale.reeval_s():g} s of which the first {scale.reeval_warmup_s():g} s (oscillators and robot "
               "starting from rest) are not counted. Re-evaluated velocity = mean window reward; SNR = that mean "
