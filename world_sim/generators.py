@@ -1,7 +1,11 @@
 """Morphologies made by rule rather than read from a file: ``chain:N`` and ``legged:S``.
 
-- ``chain:N``: a snake of N modules lying flat, each module's b end attached to the next
-  module's a end.
+- ``chain:N``: a snake of N modules lying flat in a staircase: module i's b half carries
+  module i + 1 by its a end, on its left face for even i and its right face for odd i, so the
+  snake turns left and right by turns. A straight line of modules end to end is a row of
+  spheres that rolls about its long axis: at a fixed gait its window rewards ranged from
+  0.2 to 18 cm/s and SPSA got worse over 400 s on three seeds out of three; the staircase
+  cannot roll and learns.
 - ``legged:S``: a spine of S modules end to end with a pair of legs at each of the spine's
   S + 1 ends and joints, all lying flat. At the hind end the legs sit on the first spine
   module's a end and a right face, at the front end on the last one's b end and b left face,
@@ -27,10 +31,11 @@ def chain(n: int) -> dict:
     modules = [f"m{i}" for i in range(n)]
     return {
         "name": f"chain:{n}",
-        "description": f"a chain of {n} modules lying flat, end to end",
+        "description": f"a chain of {n} modules lying flat, turning left and right by turns",
         "root": modules[0],
         "modules": [{"id": m} for m in modules],
-        "connections": [_connection(f"{a}.b.end", f"{b}.a.end") for a, b in zip(modules, modules[1:])],
+        "connections": [_connection(f"{a}.b.{'left' if i % 2 == 0 else 'right'}", f"{b}.a.end")
+                        for i, (a, b) in enumerate(zip(modules, modules[1:]))],
     }
 
 

@@ -45,9 +45,17 @@ def test_bad_generator_specs_are_named(spec):
         load_morphology(spec)
 
 
+def test_a_chain_lies_flat_in_a_staircase():
+    from world_sim.model_builder import place_bodies, sphere_centres
+
+    centres = np.array(list(sphere_centres(place_bodies(load_morphology("chain:6"))).values()))
+    assert np.ptp(centres[:, 2]) < 1e-9, "every sphere on the ground"
+    assert np.ptp(centres[:, 0]) > 0.3 and np.ptp(centres[:, 1]) > 0.3, "not a straight line (it would roll)"
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("spec", ["legged:1", "legged:2"])
-def test_generated_legged_robots_learn_with_the_default_settings(spec, tmp_path):
+@pytest.mark.parametrize("spec", ["chain:2", "chain:5", "legged:1", "legged:2"])
+def test_generated_robots_learn_with_the_default_settings(spec, tmp_path):
     args = build_parser().parse_args(["run", "--robot", spec, "--duration", "400", "--seed", "1"])
     config, _ = config_from_args(args)  # the command's default learner settings
     recorder = RunRecorder(tmp_path, config.to_dict(), 2, config.reward.window_s)
