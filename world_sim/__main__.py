@@ -114,17 +114,17 @@ class WorldProcess:
             self.world.detach(shape, change.module)
             self.pending.pop(change.module, None)
             self.failed.discard(change.module)
-            self.pub_neighbours(change.module, {}, attached=False)
+            self._tell_neighbours(change.module, {}, attached=False)
         self.modules = shape.module_ids
         after = shape.neighbours()
         for module_id in sorted(m for m in self.modules if m != change.module and before.get(m) != after[m]):
-            self.pub_neighbours(module_id, shape.connectors_of(module_id))
+            self._tell_neighbours(module_id, shape.connectors_of(module_id))
         self._event(change.event, **change_event(change, shape))
         log.info("%s %sed at tick %d", change.module, change.kind, tick)
         if change.kind == "attach":
             self._wait_for_module(change.module)
 
-    def pub_neighbours(self, module_id: str, connectors: dict[str, str], attached: bool = True) -> None:
+    def _tell_neighbours(self, module_id: str, connectors: dict[str, str], attached: bool = True) -> None:
         """Tell a module its neighbours and wait for its acknowledgement, so that it has them
         before the next tick (a put could overtake or be overtaken by the tick)."""
         key = keys.rewire_key(self.robot, module_id)
@@ -249,18 +249,21 @@ class WorldProcess:
                     self._pump(max(0.0, min(0.005, wake - time.monotonic())))
                 self._apply(tick, require_all=False)
             if tick + 1 in self.changes:  # the change needs the physics done: no pipelining this tick
-                self.world.step()
-                self.pub_pose.put(Pose(self.world.tick, self.world.sim_time_s, self.world.com_xy()).encode())
+                self._step_physics()
                 self._change(tick + 1)
                 self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
             else:
                 self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
-                self.world.step()
-                self.pub_pose.put(Pose(self.world.tick, self.world.sim_time_s, self.world.com_xy()).encode())
+                self._step_physics()
             now = time.perf_counter()
             tick_wall_s[tick] = now - previous
             previous = now
         self._event("timing", **tick_timing(tick_wall_s), world_dropped_messages=self.inbox.dropped)
+
+    def _step_physics(self) -> None:
+        """One control period of physics, then the centre of mass to the broadcaster."""
+        self.world.step()
+        self.pub_pose.put(Pose(self.world.tick, self.world.sim_time_s, self.world.com_xy()).encode())
 
     def wait_for_modules_to_leave(self, timeout_s: float = 10.0) -> None:
         deadline = time.monotonic() + timeout_s

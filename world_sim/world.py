@@ -284,6 +284,8 @@ def total_mass_kg(world: World) -> float:
 
 
 def tick_timing(tick_wall_s: np.ndarray) -> dict:
-    """Median and 99th percentile of the wall time per control tick (ms)."""
+    """Median and 99th percentile of the wall time per control tick (ms); none for no ticks."""
+    if tick_wall_s.size == 0:
+        return {}
     return {"tick_p50_ms": float(np.percentile(tick_wall_s, 50) * 1e3),
             "tick_p99_ms": float(np.percentile(tick_wall_s, 99) * 1e3)}
