@@ -120,6 +120,12 @@ def place_bodies(morphology: Morphology) -> Placement:
     return placement
 
 
+def anchor_body(placement: Placement, module_id: str) -> tuple[str, str]:
+    """The (module, hemisphere) body by which a module (not the root) hangs off its parent module."""
+    return next(k for k in placement.order if k[0] == module_id and placement.parent[k] is not None
+                and placement.parent[k][0] != module_id)
+
+
 def sphere_centres(placement: Placement) -> dict[tuple[str, str], np.ndarray]:
     """(module, half) -> sphere centre in the root frame at zero posture."""
     return {
@@ -257,7 +263,7 @@ def module_fragment(morphology: Morphology, module_id: str, physics: PhysicsConf
     children: dict = {}
     for key in placement.order:
         children.setdefault(placement.parent[key], []).append(key)
-    anchor = next(key for key in placement.order if key[0] == module_id and placement.parent[key][0] != module_id)
+    anchor = anchor_body(placement, module_id)
     actuators, equalities = _servo_xml(module_id, physics, bare_name)
     excludes = [f'<exclude body1="{x[1]}" body2="{y[1]}"/>' for x, y in excluded_pairs(module_id, module_id, placement)]
     return mujoco.MjSpec.from_string(f"""<mujoco>

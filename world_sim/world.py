@@ -17,8 +17,8 @@ import mujoco
 import numpy as np
 
 from world_sim import module_geometry as geo
-from world_sim.model_builder import (PhysicsConfig, RobotModel, body_name, build_robot, excluded_pairs, joint_name,
-                                     lock_name, module_fragment, place_bodies)
+from world_sim.model_builder import (PhysicsConfig, RobotModel, anchor_body, body_name, build_robot, excluded_pairs,
+                                     joint_name, lock_name, module_fragment, place_bodies)
 from world_sim.morphology import Morphology
 from world_sim.terrain import Terrain
 
@@ -205,7 +205,7 @@ class World:
         if set(morphology.module_ids) != set(self.module_ids) | {module_id} or module_id in self.module_ids:
             raise ValueError(f"{morphology.source} must be this robot plus {module_id!r}")
         placement = place_bodies(morphology)
-        anchor = next(k for k in placement.order if k[0] == module_id and placement.parent[k][0] != module_id)
+        anchor = anchor_body(placement, module_id)
         parent = placement.parent[anchor]
         spec = mujoco.MjSpec.from_string(self.model_xml)
         fragment = module_fragment(morphology, module_id, self.config.physics)
@@ -219,7 +219,7 @@ class World:
         if set(morphology.module_ids) != set(self.module_ids) - {module_id} or module_id not in self.module_ids:
             raise ValueError(f"{morphology.source} must be this robot without {module_id!r}")
         placement = place_bodies(self.morphology)
-        anchor = next(k for k in placement.order if k[0] == module_id and placement.parent[k][0] != module_id)
+        anchor = anchor_body(placement, module_id)
         spec = mujoco.MjSpec.from_string(self.model_xml)
         spec.delete(spec.body(body_name(*anchor)))  # with its subtree, servos, locks and exclusions
         self._rebuild(spec, morphology)

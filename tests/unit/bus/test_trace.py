@@ -223,20 +223,21 @@ GROWN = {**CHAIN, "c": ["b", "d"], "d": ["c"]}
 """CHAIN with module d plugged into c."""
 
 
+def record_links(trace, links, ticks):
+    for tick in ticks:
+        for sender, receiver in links:
+            record_clock(trace, sender, receiver, tick)
+
+
 def test_links_follow_the_attach_and_detach_events(tmp_path):
     path = tmp_path / "run.mcap"
     with TraceWriter(path, ROBOT, CHAIN) as trace:
-        for tick in range(2):
-            for sender, receiver in LINKS:
-                record_clock(trace, sender, receiver, tick)
-        for tick in range(2, 4):  # d attached at tick 2; the event may be recorded after its first clocks
-            for sender, receiver in [*LINKS, ("c", "d"), ("d", "c")]:
-                record_clock(trace, sender, receiver, tick)
+        record_links(trace, LINKS, range(2))
+        # d attached at tick 2; the event may be recorded after its first clocks
+        record_links(trace, [*LINKS, ("c", "d"), ("d", "c")], range(2, 4))
         record_change(trace, "module_attached", "d", 2, GROWN)
         record_change(trace, "module_detached", "a", 4, {"b": ["c"], "c": ["b", "d"], "d": ["c"]})
-        for tick in range(4, 6):
-            for sender, receiver in [("b", "c"), ("c", "b"), ("c", "d"), ("d", "c")]:
-                record_clock(trace, sender, receiver, tick)
+        record_links(trace, [("b", "c"), ("c", "b"), ("c", "d"), ("d", "c")], range(4, 6))
         record_clock(trace, "a", "b", 3)  # a's last clock, late but before the detachment: fine
     assert check(path) == []
 
@@ -244,9 +245,7 @@ def test_links_follow_the_attach_and_detach_events(tmp_path):
 def test_a_link_used_outside_its_lifetime_is_reported(tmp_path):
     path = tmp_path / "run.mcap"
     with TraceWriter(path, ROBOT, CHAIN) as trace:
-        for tick in range(4):
-            for sender, receiver in LINKS:
-                record_clock(trace, sender, receiver, tick)
+        record_links(trace, LINKS, range(4))
         record_clock(trace, "d", "c", 1)  # before d was attached
         record_change(trace, "module_attached", "d", 2, GROWN)
     assert check(path) == ["clock message from d to c, which are not neighbours (1 messages)",
