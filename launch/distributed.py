@@ -30,13 +30,13 @@ from launch.cli import EngineError
 from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.recorder import RunRecorder
 from launch.secure import write_secure_configs
-from world_sim.morphology import Morphology, load_morphology
+from world_sim.morphology import Morphology
 
 log = logging.getLogger(__name__)
 STOP_GRACE_S = 3.0
 
 
-def world_spec(config: RunConfig, morphology_source: str) -> dict:
+def world_spec(config: RunConfig, morphology_source: str, morphology: Morphology) -> dict:
     """The world's run config (DIR/world.json): everything the world process needs, and
     the settings it serves to the modules and the broadcaster."""
     return {
@@ -44,7 +44,7 @@ def world_spec(config: RunConfig, morphology_source: str) -> dict:
         "world": config.to_dict()["world"],
         "n_ticks": config.n_ticks,
         "failures": [{"module": f.module, "tick": config.failure_tick(f)} for f in config.failures],
-        "morphosis": [dataclasses.asdict(change) for change, _ in config.changes(load_morphology(morphology_source))],
+        "morphosis": [dataclasses.asdict(change) for change, _ in config.changes(morphology)],
         "serve": {
             "controller": config.controller_settings().to_dict(),
             "reward": config.to_dict()["reward"],
@@ -280,7 +280,7 @@ def run_distributed(
     spec_path = out_dir / "world.json"
     # The world loads the robot itself: a shipped or generated name as it is, a file by its full path.
     source = str(Path(config.robot).resolve()) if Path(config.robot).is_file() else config.robot
-    spec_path.write_text(json.dumps(world_spec(config, source), indent=2))
+    spec_path.write_text(json.dumps(world_spec(config, source, morphology), indent=2))
     net = plan_network(options, out_dir, morphology)
     startup = ["--startup-timeout", "600"] if options.external_modules else []
     children = Children()
