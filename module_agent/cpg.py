@@ -127,25 +127,24 @@ class ModuleCpg:
     def _derivatives(self, x: list[float], y: list[float], neighbours: list[tuple[float, float]]):
         cfg = self.config
         gamma, omega, mu = cfg.gamma, self.omega, self.mu
+        w_cc, w_mc, w_cm = cfg.w_clock_clock, cfg.w_motor_clock, cfg.w_clock_motor
+        cos_cc, sin_cc = self._cos_cc, self._sin_cc
+        cos_mc, sin_mc, cos_cm, sin_cm = self._cos_mc, self._sin_mc, self._cos_cm, self._sin_cm
         xc, yc = x[0], y[0]
-        rc = max(math.sqrt(xc * xc + yc * yc), R_MIN)
+        rc = math.sqrt(xc * xc + yc * yc)
+        rc = rc if rc > R_MIN else R_MIN
 
         coupling_c = 0.0
         for xn, yn in neighbours:
-            coupling_c += cfg.w_clock_clock * (
-                (xc * yn - xn * yc) * self._cos_cc - (xc * xn + yc * yn) * self._sin_cc
-            )
+            coupling_c += w_cc * ((xc * yn - xn * yc) * cos_cc - (xc * xn + yc * yn) * sin_cc)
         dx = [0.0] * (N_MOTORS + 1)
         dy = [0.0] * (N_MOTORS + 1)
         for m in range(N_MOTORS):
             xm, ym = x[m + 1], y[m + 1]
-            coupling_c += cfg.w_motor_clock * (
-                (xc * ym - xm * yc) * self._cos_mc[m] - (xc * xm + yc * ym) * self._sin_mc[m]
-            )
-            rm = max(math.sqrt(xm * xm + ym * ym), R_MIN)
-            w_bar = omega + cfg.w_clock_motor * (
-                (xm * yc - xc * ym) * self._cos_cm[m] - (xm * xc + ym * yc) * self._sin_cm[m]
-            ) / rm
+            coupling_c += w_mc * ((xc * ym - xm * yc) * cos_mc[m] - (xc * xm + yc * ym) * sin_mc[m])
+            rm = math.sqrt(xm * xm + ym * ym)
+            rm = rm if rm > R_MIN else R_MIN
+            w_bar = omega + w_cm * ((xm * yc - xc * ym) * cos_cm[m] - (xm * xc + ym * yc) * sin_cm[m]) / rm
             radial = gamma * (mu[m + 1] - (xm * xm + ym * ym))
             dx[m + 1] = radial * xm - w_bar * ym
             dy[m + 1] = radial * ym + w_bar * xm

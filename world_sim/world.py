@@ -89,6 +89,8 @@ class World:
         joint_ids = [find(model, mujoco.mjtObj.mjOBJ_JOINT, joint_name(m, j)) for m, j in names]
         self._qadr = np.array([model.jnt_qposadr[j] for j in joint_ids])
         self._dadr = np.array([model.jnt_dofadr[j] for j in joint_ids])
+        self._dof_rows = np.eye(model.nv)[self._dadr]
+        """Unit vector e_i of each servo joint's degree of freedom, one per row."""
         self._actuator = np.array([find(model, mujoco.mjtObj.mjOBJ_ACTUATOR, joint_name(m, j)) for m, j in names])
         self._lock_eq = np.array([find(model, mujoco.mjtObj.mjOBJ_EQUALITY, lock_name(m, j)) for m, j in names])
         self._slot = {m: slice(3 * i, 3 * i + 3) for i, m in enumerate(self.module_ids)}
@@ -116,18 +118,19 @@ class World:
         the limit are braked by internal impulses: through the inverse mass matrix they change
         every velocity consistently, so the robot's momentum is kept and energy only lost.
         (Overwriting the joint speeds instead pumped energy into a robot in the air.)"""
-        speeds = self.data.qvel[self._dadr]
-        over = np.flatnonzero(np.abs(speeds) > v_max)
+        qvel = self.data.qvel
+        speeds = qvel[self._dadr]
+        over = (np.abs(speeds) > v_max).nonzero()[0]
         if over.size == 0:
             return
         dofs = self._dadr[over]
-        unit = np.zeros((over.size, self.model.nv))
-        unit[np.arange(over.size), dofs] = 1.0
-        response = np.zeros_like(unit)
-        mujoco.mj_solveM(self.model, self.data, response, unit)  # rows: M⁻¹ e_i
+        response = np.empty((over.size, self.model.nv))
+        mujoco.mj_solveM(self.model, self.data, response, self._dof_rows[over])  # rows: M⁻¹ e_i
         wanted = np.sign(speeds[over]) * v_max - speeds[over]
-        impulses = np.linalg.solve(response[:, dofs], wanted)
-        self.data.qvel[:] += impulses @ response
+        if over.size == 1:  # the same bits as the solve below, without its overhead
+            qvel += (wanted[0] / response[0, dofs[0]]) * response[0]
+        else:
+            qvel += np.linalg.solve(response[:, dofs], wanted) @ response
 
     def _settle(self) -> None:
         for _ in range(round(self.config.settle_s / self.config.physics.timestep_s)):
