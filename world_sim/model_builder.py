@@ -3,8 +3,9 @@
 Every module contributes four hemisphere bodies joined by its three hinge joints. The
 attached module hangs off the parent hemisphere that carries the connector, so the
 kinematic tree follows the physical connections. Collision: each half-module's sphere is
-carried by its outer hemisphere (the inner one is visual only); parts of one module and
-of two connected modules do not collide with each other, all other pairs do.
+carried by its outer hemisphere (the inner one is visual only); parts of one module do not
+collide with each other, nor do the two spheres that touch where two modules are plugged
+together; all other pairs do, so a leg can hit the module it hangs on.
 """
 
 from __future__ import annotations
@@ -235,12 +236,20 @@ def _servo_xml(module_id: str, physics: PhysicsConfig, name=body_name) -> tuple[
 
 
 def excluded_pairs(a: str, b: str, placement: Placement) -> list[tuple[tuple[str, str], tuple[str, str]]]:
-    """Body pairs of modules a and b (the same module, or two plugged together) that must not
-    collide; a body and its parent body never collide in MuJoCo anyway."""
+    """Body pairs that must not collide, each once: within one module (a == b) every pair;
+    across two plugged-together modules, the two collision spheres that touch at the
+    connection (rigidly, so they would always be in contact). A body and its parent body
+    never collide in MuJoCo anyway."""
+    centres = sphere_centres(placement) if a != b else {}
     pairs = []
     for x in geo.BODIES:
         for y in geo.BODIES:
-            if (a, x) < (b, y) and placement.parent.get((b, y)) != (a, x) and placement.parent.get((a, x)) != (b, y):
+            if a == b:
+                wanted = x < y
+            else:
+                wanted = (x.startswith("outer") and y.startswith("outer")
+                          and float(np.linalg.norm(centres[(a, x[-1])] - centres[(b, y[-1])])) < 2 * geo.SPHERE_RADIUS_M + 1e-6)
+            if wanted and placement.parent.get((b, y)) != (a, x) and placement.parent.get((a, x)) != (b, y):
                 pairs.append(((a, x), (b, y)))
     return pairs
 

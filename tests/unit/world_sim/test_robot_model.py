@@ -106,3 +106,34 @@ def test_physics_config_rejects_bad_values():
             PhysicsConfig(**kwargs)
     with pytest.raises(ValueError):
         WorldConfig(control_period_s=0.003)  # not a whole number of 2 ms steps
+
+
+def _sphere_pairs(model: mujoco.MjModel, excluded: bool) -> set[frozenset[str]]:
+    """Cross-module pairs of collision-sphere bodies, excluded from collision or not."""
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    excludes = {frozenset((s >> 16, s & 0xFFFF)) for s in model.exclude_signature}
+    geoms = [g for g in range(model.ngeom) if model.geom_contype[g] and model.geom_bodyid[g]]
+    pairs = set()
+    for i, g in enumerate(geoms):
+        for h in geoms[i + 1:]:
+            b, c = model.geom_bodyid[g], model.geom_bodyid[h]
+            names = frozenset((model.body(b).name, model.body(c).name))
+            if len({name.split("/")[0] for name in names}) == 1:
+                continue
+            gap = np.linalg.norm(data.geom_xpos[g] - data.geom_xpos[h]) - model.geom_size[g][0] - model.geom_size[h][0]
+            is_excluded = frozenset((b, c)) in excludes or model.body_parentid[b] == c or model.body_parentid[c] == b
+            if is_excluded == excluded:
+                pairs.add((names, bool(gap < 1e-6)))
+    return pairs
+
+
+@pytest.mark.parametrize("name", ["type1", "type2", "chain:5", "legged:2"])
+def test_only_touching_spheres_of_connected_modules_do_not_collide(name):
+    """Where two modules plug together their spheres touch for good: that pair must not
+    collide (whatever the modules' ids, which once decided it); every other pair of parts
+    of different modules collides, so a leg can hit its spine."""
+    model = World(load_morphology(name)).model
+    assert {names for names, touching in _sphere_pairs(model, excluded=False) if touching} == set()
+    assert all(touching for _, touching in _sphere_pairs(model, excluded=True))
+    assert len(_sphere_pairs(model, excluded=False)) > 0
