@@ -24,7 +24,7 @@ CONVERGENCE_MA_ITERATIONS = 100
 CONVERGENCE_FRACTION = 0.9
 SMOOTHING_ITERATIONS = 10
 ONLINE_S = 400.0
-"""Online velocity: the mean reward of the last 100 iterations (400 s), e.g. iterations 400–500."""
+"""Online velocity: the mean reward of the last 400 s, the paper's last 100 iterations of 4 s (e.g. 400–500)."""
 AFTER_FAILURE_S = 1000.0
 """After a failure: the paper's interval 3000–4000 s, the last 1000 s of the run."""
 GAIT_TOLERANCE_RAD = math.pi / 4
@@ -444,7 +444,7 @@ def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
             ("type2", "Type 2", "5.1 Fig. 3b", 27.6, 20.5, 1.64e-6, 1800.0),
         ):
             spsa, rand = cond("morphology", f"{robot}-spsa"), cond("morphology", f"{robot}-random")
-            period = "it. 400–500" if robot == "type1" else "last 100 it."
+            period = "1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 400 s"
             rows += [
                 Row(section, f"{label} SPSA online velocity, {period} (cm/s)", online, f"{online}", "velocity",
                     spsa.values("online_cm_s")),
@@ -720,8 +720,9 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
               "windows; figures show its trailing "
               f"{scale.iterations(SMOOTHING_ITERATIONS)}-iteration moving average, mean ± std over trials; Max "
               "curves the best window reward so far, mean ± std over trials.",
-              f"- Online velocity: mean reward of the last {scale.seconds(ONLINE_S):g} s of the run (Type 1: "
-              "iterations 400–500). Random search maximum: the best window reward of the run.",
+              f"- Online velocity: mean reward of the last {scale.seconds(ONLINE_S):g} s of the run (the paper's "
+              "last 100 iterations of 4 s; Type 1: its iterations 400–500). Random search maximum: the best window "
+              "reward of the run.",
               f"- Failure at {scale.seconds(ex.FAILURE_AT_S):g} s; before = the {scale.seconds(ONLINE_S):g} s before "
               f"it, after = the last {scale.seconds(AFTER_FAILURE_S):g} s (the paper's 3000–4000 s, also used for the "
               "leg failure, for which the paper names no interval). No adaptation: every learner frozen at θ_k from "

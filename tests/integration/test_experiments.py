@@ -139,7 +139,7 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
     for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 15.0)):
         online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
         best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
-        period = "it. 400–500" if robot == "type1" else "last 100 it."
+        period = "1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 400 s"
         check(f"{label} SPSA online velocity, {period} (cm/s)", online)
         check(f"{label} random search maximum velocity (cm/s)", best)
         p = stats.ttest_ind(online, best, equal_var=False).pvalue
@@ -180,7 +180,7 @@ def test_verdicts_say_plainly_where_we_disagree(sweep):
     out, _, _ = sweep
     report = (out / "report.md").read_text()
     rows = table(report)
-    assert rows["Type 1 SPSA online velocity, it. 400–500 (cm/s)"]["paper"] == "30.7"
+    assert rows["Type 1 SPSA online velocity, 1600–2000 s, the paper's it. 400–500 (cm/s)"]["paper"] == "30.7"
     assert rows["Back (spine) failure: P, adaptation vs no adaptation"]["paper"] == "0.00063"
     for row in rows.values():
         assert re.fullmatch(r"agrees.*|lower|higher|differs.*|n/a|—", row["verdict"]), row
