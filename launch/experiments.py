@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from launch.config import WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig
-from launch.inproc import STATE_FILE
+from launch.inproc import STATE_FILE, BranchError
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
 from reward_broadcaster.core import RewardConfig
@@ -338,9 +338,14 @@ def run_trial(config: RunConfig, run_dir: str, branch_from: str | None = None, s
     if _stopping:  # queued before the sweep was stopped
         return {"status": "interrupted"}
     _job_running = True
+    morphology = load_morphology(config.robot)
     try:
-        return execute_run(config, load_morphology(config.robot), Path(run_dir), show_progress=False,
-                           branch_from=branch_from, save_state=save_state)
+        try:
+            return execute_run(config, morphology, Path(run_dir), show_progress=False,
+                               branch_from=branch_from, save_state=save_state)
+        except BranchError as err:  # e.g. saved by an older version of the code
+            log.warning("%s runs from the start: %s", run_dir, err)
+            return execute_run(config, morphology, Path(run_dir), show_progress=False, save_state=save_state)
     except KeyboardInterrupt:
         return {"status": "interrupted"}
     finally:

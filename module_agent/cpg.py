@@ -113,6 +113,7 @@ class ModuleCpg:
         self._sin_mc = [math.sin(2.0 * math.pi - p) for p in params.phase_rad]
         phi = self.config.phase_clock_clock_rad
         self._cos_cc, self._sin_cc = math.cos(phi), math.sin(phi)
+        self._motor_terms = tuple(zip(self.mu[1:], self._cos_mc, self._sin_mc, self._cos_cm, self._sin_cm))
 
     @property
     def clock_state(self) -> tuple[float, float]:
@@ -126,10 +127,9 @@ class ModuleCpg:
 
     def _derivatives(self, x: list[float], y: list[float], neighbours: list[tuple[float, float]]):
         cfg = self.config
-        gamma, omega, mu = cfg.gamma, self.omega, self.mu
+        gamma, omega = cfg.gamma, self.omega
         w_cc, w_mc, w_cm = cfg.w_clock_clock, cfg.w_motor_clock, cfg.w_clock_motor
         cos_cc, sin_cc = self._cos_cc, self._sin_cc
-        cos_mc, sin_mc, cos_cm, sin_cm = self._cos_mc, self._sin_mc, self._cos_cm, self._sin_cm
         xc, yc = x[0], y[0]
         rc = math.sqrt(xc * xc + yc * yc)
         rc = rc if rc > R_MIN else R_MIN
@@ -137,19 +137,18 @@ class ModuleCpg:
         coupling_c = 0.0
         for xn, yn in neighbours:
             coupling_c += w_cc * ((xc * yn - xn * yc) * cos_cc - (xc * xn + yc * yn) * sin_cc)
-        dx = [0.0] * (N_MOTORS + 1)
-        dy = [0.0] * (N_MOTORS + 1)
-        for m in range(N_MOTORS):
-            xm, ym = x[m + 1], y[m + 1]
-            coupling_c += w_mc * ((xc * ym - xm * yc) * cos_mc[m] - (xc * xm + yc * ym) * sin_mc[m])
+        dx = [0.0]
+        dy = [0.0]
+        for xm, ym, (mu_m, cos_mc, sin_mc, cos_cm, sin_cm) in zip(x[1:], y[1:], self._motor_terms):
+            coupling_c += w_mc * ((xc * ym - xm * yc) * cos_mc - (xc * xm + yc * ym) * sin_mc)
             rm = math.sqrt(xm * xm + ym * ym)
             rm = rm if rm > R_MIN else R_MIN
-            w_bar = omega + w_cm * ((xm * yc - xc * ym) * cos_cm[m] - (xm * xc + ym * yc) * sin_cm[m]) / rm
-            radial = gamma * (mu[m + 1] - (xm * xm + ym * ym))
-            dx[m + 1] = radial * xm - w_bar * ym
-            dy[m + 1] = radial * ym + w_bar * xm
+            w_bar = omega + w_cm * ((xm * yc - xc * ym) * cos_cm - (xm * xc + ym * yc) * sin_cm) / rm
+            radial = gamma * (mu_m - (xm * xm + ym * ym))
+            dx.append(radial * xm - w_bar * ym)
+            dy.append(radial * ym + w_bar * xm)
         w_bar_c = omega + coupling_c / rc
-        radial_c = gamma * (mu[0] - (xc * xc + yc * yc))
+        radial_c = gamma * (self.mu[0] - (xc * xc + yc * yc))
         dx[0] = radial_c * xc - w_bar_c * yc
         dy[0] = radial_c * yc + w_bar_c * xc
         return dx, dy
@@ -157,21 +156,18 @@ class ModuleCpg:
     def step(self, dt_s: float, neighbour_clocks: list[tuple[float, float]]) -> None:
         """Advance all four oscillators by dt_s seconds (RK4), neighbours held fixed."""
         h = dt_s / self.config.substeps
-        n = N_MOTORS + 1
+        half_h, sixth_h = 0.5 * h, h / 6.0  # hoisted: the products below associate the same way
         for _ in range(self.config.substeps):
             x0, y0 = self.x, self.y
             k1x, k1y = self._derivatives(x0, y0, neighbour_clocks)
-            x1 = [x0[i] + 0.5 * h * k1x[i] for i in range(n)]
-            y1 = [y0[i] + 0.5 * h * k1y[i] for i in range(n)]
-            k2x, k2y = self._derivatives(x1, y1, neighbour_clocks)
-            x2 = [x0[i] + 0.5 * h * k2x[i] for i in range(n)]
-            y2 = [y0[i] + 0.5 * h * k2y[i] for i in range(n)]
-            k3x, k3y = self._derivatives(x2, y2, neighbour_clocks)
-            x3 = [x0[i] + h * k3x[i] for i in range(n)]
-            y3 = [y0[i] + h * k3y[i] for i in range(n)]
-            k4x, k4y = self._derivatives(x3, y3, neighbour_clocks)
-            self.x = [x0[i] + h / 6.0 * (k1x[i] + 2.0 * k2x[i] + 2.0 * k3x[i] + k4x[i]) for i in range(n)]
-            self.y = [y0[i] + h / 6.0 * (k1y[i] + 2.0 * k2y[i] + 2.0 * k3y[i] + k4y[i]) for i in range(n)]
+            k2x, k2y = self._derivatives([a + half_h * k for a, k in zip(x0, k1x)],
+                                         [a + half_h * k for a, k in zip(y0, k1y)], neighbour_clocks)
+            k3x, k3y = self._derivatives([a + half_h * k for a, k in zip(x0, k2x)],
+                                         [a + half_h * k for a, k in zip(y0, k2y)], neighbour_clocks)
+            k4x, k4y = self._derivatives([a + h * k for a, k in zip(x0, k3x)],
+                                         [a + h * k for a, k in zip(y0, k3y)], neighbour_clocks)
+            self.x = [a + sixth_h * (p + 2.0 * q + 2.0 * r + s) for a, p, q, r, s in zip(x0, k1x, k2x, k3x, k4x)]
+            self.y = [a + sixth_h * (p + 2.0 * q + 2.0 * r + s) for a, p, q, r, s in zip(y0, k1y, k2y, k3y, k4y)]
 
     def snapshot(self) -> dict:
         """Oscillator state as plain floats (for checkpoints)."""

@@ -4,11 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import pickle
+import shutil
 
 import pytest
 
 from launch.cli import execute_run
 from launch.config import Failure, RunConfig
+from launch.experiments import run_trial
 from launch.inproc import STATE_FILE, BranchError
 from world_sim.morphology import load_morphology
 
@@ -63,3 +66,21 @@ def test_a_branch_that_cannot_continue_the_saved_run_is_refused(prefix, tmp_path
 def test_only_the_inproc_engine_branches(prefix, tmp_path):
     with pytest.raises(ValueError, match="only the inproc engine"):
         run(dataclasses.replace(PREFIX, engine="zenoh"), tmp_path / "z", branch_from=prefix)
+
+
+def test_a_sweep_trial_whose_saved_state_is_stale_runs_from_the_start(prefix, tmp_path):
+    """A state saved by another version of the code is refused with its version, and a sweep
+    trial then runs straight through instead of failing."""
+    stale = tmp_path / "stale"
+    shutil.copytree(prefix, stale)
+    saved = pickle.loads((stale / STATE_FILE).read_bytes())
+    (stale / STATE_FILE).write_bytes(pickle.dumps({**saved, "version": -1}))
+    longer = dataclasses.replace(PREFIX, duration_s=20.0)
+    with pytest.raises(BranchError, match="state version -1"):
+        run(longer, tmp_path / "refused", branch_from=stale)
+    summary = run_trial(longer, str(tmp_path / "trial"), branch_from=str(stale))
+    run(longer, tmp_path / "straight")
+    assert summary["status"] == "completed"
+    for name in RECORDED:
+        assert (tmp_path / "trial" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name
+    assert "branch_of" not in json.loads((tmp_path / "trial" / "config.json").read_text())
