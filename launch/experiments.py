@@ -171,9 +171,25 @@ def morphology_trial(robot: str, learner: str, seed: int, scale: Scale, engine: 
     return Trial("morphology", f"{robot}-{learner}", seed, config, save_state=branched)
 
 
+def reeval_trial(experiment: str, condition: str, source: Trial, scale: Scale, engine: str, terrain: float = 0.0) -> Trial:
+    """``source``'s final gait run frozen (its seed, ``terrain``) for the re-evaluation time."""
+    config = make_config(engine, robot=source.config.robot, learner="frozen", duration=scale.reeval_s(),
+                         terrain=terrain, seed=source.seed)
+    return Trial(experiment, condition, source.seed, config, source.rel_dir)
+
+
+def random_reeval_condition(robot: str) -> str:
+    return f"reeval-{robot}-random"
+
+
 def morphology_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
-    return [morphology_trial(robot, learner, seed, scale, engine)
-            for robot in MORPHOLOGY_S for learner in LEARNERS for seed in range(n)]
+    """Both robots with both learners, and random search's best gaits re-evaluated (its
+    maximum is one window's reward, which a transient between two random gaits can make)."""
+    learning = [morphology_trial(robot, learner, seed, scale, engine)
+                for robot in MORPHOLOGY_S for learner in LEARNERS for seed in range(n)]
+    return learning + [reeval_trial("morphology", random_reeval_condition(robot),
+                                    morphology_trial(robot, "random", seed, scale, engine), scale, engine)
+                       for robot in MORPHOLOGY_S for seed in range(n)]
 
 
 def failure_condition(kind: str, adapt: bool) -> str:
@@ -211,9 +227,8 @@ def terrain_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
     trials = [terrain_learning_trial(a, seed, scale, engine) for a in TERRAINS_M for seed in range(n)]
     for learned_on, evaluated_on in REEVALUATIONS:
         for seed in range(n):
-            source = terrain_learning_trial(learned_on, seed, scale, engine)
-            config = make_config(engine, learner="frozen", duration=scale.reeval_s(), terrain=evaluated_on, seed=seed)
-            trials.append(Trial("terrain", reeval_condition(learned_on, evaluated_on), seed, config, source.rel_dir))
+            trials.append(reeval_trial("terrain", reeval_condition(learned_on, evaluated_on),
+                                       terrain_learning_trial(learned_on, seed, scale, engine), scale, engine, evaluated_on))
     return trials
 
 

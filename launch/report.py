@@ -295,13 +295,13 @@ def _failure_row(condition: str, run: Run, scale: ex.Scale) -> dict:
     }
 
 
-def _reeval_row(condition: str, run: Run, learned_on: float, scale: ex.Scale) -> dict:
+def _reeval_row(experiment: str, condition: str, run: Run, learned_on: float, scale: ex.Scale) -> dict:
     warmup = scale.reeval_warmup_s()
     counted = run.reward_m_s[run.t_end_s > warmup + 1e-6]
     mean = float(counted.mean()) if counted.size else math.nan
     sd = float(counted.std(ddof=1)) if counted.size > 1 else math.nan
     return {
-        **_base_row("terrain", condition, run),
+        **_base_row(experiment, condition, run),
         "learned_on_m": learned_on,
         "reeval_cm_s": 100 * mean,
         "reeval_sd_cm_s": 100 * sd,
@@ -335,6 +335,9 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
                 name = f"{robot}-{learner}"
                 add("morphology", name, f"morphology/{name}",
                     lambda run, name=name, d=scale.seconds(duration_s): _learning_row("morphology", name, run, scale, d))
+            name = ex.random_reeval_condition(robot)
+            add("morphology", name, f"morphology/{name}",
+                lambda run, name=name: _reeval_row("morphology", name, run, 0.0, scale))
     if "failure" in experiments:
         for kind in ex.FAILED_MODULES:
             for adapt in (True, False):
@@ -349,7 +352,8 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
             add("terrain", name, rel, lambda run, name=name, d=d: _learning_row("terrain", name, run, scale, d))
         for learned_on, evaluated_on in ex.REEVALUATIONS:
             name = ex.reeval_condition(learned_on, evaluated_on)
-            add("terrain", name, f"terrain/{name}", lambda run, name=name, a=learned_on: _reeval_row(name, run, a, scale))
+            add("terrain", name, f"terrain/{name}",
+                lambda run, name=name, a=learned_on: _reeval_row("terrain", name, run, a, scale))
     return conditions
 
 
@@ -444,6 +448,7 @@ def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
             ("type2", "Type 2", "5.1 Fig. 3b", 27.6, 20.5, 1.64e-6, 1800.0),
         ):
             spsa, rand = cond("morphology", f"{robot}-spsa"), cond("morphology", f"{robot}-random")
+            rand_reeval = cond("morphology", ex.random_reeval_condition(robot))
             period = "1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 400 s"
             rows += [
                 Row(section, f"{label} SPSA online velocity, {period} (cm/s)", online, f"{online}", "velocity",
@@ -452,6 +457,10 @@ def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
                     rand.values("max_cm_s")),
                 p_row(section, f"{label} P, SPSA online vs random search maximum", p, f"{p:.3g}",
                       spsa.values("online_cm_s"), rand.values("max_cm_s")),
+                Row(section, f"{label} random search best gait re-evaluated (cm/s; not in the paper)", None, "—",
+                    "velocity", rand_reeval.values("reeval_cm_s")),
+                p_row(section, f"{label} P, SPSA online vs random search best gait re-evaluated (not in the paper)",
+                      None, "—", spsa.values("online_cm_s"), rand_reeval.values("reeval_cm_s")),
                 Row(section, f"{label} SPSA convergence time (s)", conv, f"≈ {conv:.0f} (≈ {conv / 60:.0f} min)", "time",
                     spsa.values("convergence_s")),
                 Row(section, f"{label} random search convergence time, Max curve (s)", 600.0 if robot == "type1" else None,
@@ -722,7 +731,9 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
               "curves the best window reward so far, mean ± std over trials.",
               f"- Online velocity: mean reward of the last {scale.seconds(ONLINE_S):g} s of the run (the paper's "
               "last 100 iterations of 4 s; Type 1: its iterations 400–500). Random search maximum: the best window "
-              "reward of the run.",
+              "reward of the run; its best gait re-evaluated (not in the paper): the θ of that window, run frozen "
+              "as below. A window's reward also holds the robot's transient from the previous window's gait, and "
+              "random search changes the whole gait every window.",
               f"- Failure at {scale.seconds(ex.FAILURE_AT_S):g} s; before = the {scale.seconds(ONLINE_S):g} s before "
               f"it, after = the last {scale.seconds(AFTER_FAILURE_S):g} s (the paper's 3000–4000 s, also used for the "
               "leg failure, for which the paper names no interval). No adaptation: every learner frozen at θ_k from "

@@ -17,7 +17,8 @@ SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 and failure runs 1
 TRIALS = 2
 
 CONDITIONS = {
-    "morphology": ("type1-spsa", "type1-random", "type2-spsa", "type2-random"),
+    "morphology": ("type1-spsa", "type1-random", "type2-spsa", "type2-random", "reeval-type1-random",
+                   "reeval-type2-random"),
     "failure": ("left-adapt", "left-noadapt", "spine-adapt", "spine-noadapt"),
     "terrain": ("a0.075", "a0.15", "reeval-a0-on-a0", "reeval-a0.075-on-a0.075", "reeval-a0.15-on-a0.15",
                 "reeval-a0-on-a0.075", "reeval-a0-on-a0.15"),
@@ -62,7 +63,7 @@ def sweep(tmp_path_factory):
 @pytest.mark.slow
 def test_every_trial_and_output_is_written(sweep):
     out, first, _ = sweep
-    assert "30 trials run, 0 already done, 0 failed" in first.stdout
+    assert "34 trials run, 0 already done, 0 failed" in first.stdout
     for experiment, names in CONDITIONS.items():
         for name in names:
             for seed in range(TRIALS):
@@ -75,8 +76,9 @@ def test_every_trial_and_output_is_written(sweep):
     assert "## Gaits" in report and "trot" in report
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
-    # one row per trial and condition: 4 morphology + 4 failure + 3 terrain learning + 5 re-evaluations
-    assert len(rows) == TRIALS * (4 + 4 + 3 + 5)
+    # one row per trial and condition: 4 morphology + 2 of their re-evaluations + 4 failure
+    # + 3 terrain learning + 5 re-evaluations
+    assert len(rows) == TRIALS * (4 + 2 + 4 + 3 + 5)
     assert {r["gait"] for r in rows if r["learner"] != "frozen"} <= {"trot", "pace", "bound", "other"}
 
 
@@ -108,7 +110,8 @@ def test_failure_trials_continue_the_type1_learning_trials(sweep):
 def test_reevaluations_start_from_the_sources_final_theta(sweep):
     out, _, _ = sweep
     for source, reeval in (("morphology/type1-spsa/seed1", "terrain/reeval-a0-on-a0.15/seed1"),
-                           ("terrain/a0.075/seed0", "terrain/reeval-a0.075-on-a0.075/seed0")):
+                           ("terrain/a0.075/seed0", "terrain/reeval-a0.075-on-a0.075/seed0"),
+                           ("morphology/type2-random/seed0", "morphology/reeval-type2-random/seed0")):
         with open(out / source / "theta.csv") as f:
             rows = list(csv.DictReader(f))
         last = max(int(r["iteration"]) for r in rows)
@@ -116,6 +119,7 @@ def test_reevaluations_start_from_the_sources_final_theta(sweep):
                  for r in rows if int(r["iteration"]) == last}
         config = json.loads((out / reeval / "config.json").read_text())["run"]
         assert config["learner"] == "frozen" and config["initial_theta"] == final
+        assert config["robot"] == json.loads((out / source / "config.json").read_text())["run"]["robot"]
         with open(out / reeval / "theta.csv") as f:  # frozen: the estimate never moves
             for r in csv.DictReader(f):
                 assert [float(v) for k, v in r.items() if k not in ("iteration", "t_s", "module")] == final[r["module"]]
@@ -155,10 +159,20 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
         p = stats.ttest_ind(after_adapt, after_frozen, equal_var=False).pvalue
         assert rows[f"{label} failure: P, adaptation vs no adaptation"]["ours"] == f"{p:.3g}"
 
-    def reeval(learned, evaluated):
-        counted = [[r for t, r in s if t > 5.0] for s in trials(f"terrain/reeval-a{learned}-on-a{evaluated}")]
+    def reevaluated(rel):
+        counted = [[r for t, r in s if t > 5.0] for s in trials(rel)]
         assert all(len(c) == 2 for c in counted)  # 8 s: 4 s warm-up, then two counted windows
         return cm(np.mean(c) for c in counted), [np.mean(c) / np.std(c, ddof=1) for c in counted]
+
+    def reeval(learned, evaluated):
+        return reevaluated(f"terrain/reeval-a{learned}-on-a{evaluated}")
+
+    for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 15.0)):
+        online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
+        best_gait = reevaluated(f"morphology/reeval-{robot}-random")[0]
+        check(f"{label} random search best gait re-evaluated (cm/s; not in the paper)", best_gait)
+        p = stats.ttest_ind(online, best_gait, equal_var=False).pvalue
+        assert rows[f"{label} P, SPSA online vs random search best gait re-evaluated (not in the paper)"]["ours"] == f"{p:.3g}"
 
     for a in ("0", "0.075", "0.15"):
         velocity, snr = reeval(a, a)
@@ -198,7 +212,7 @@ def test_a_second_invocation_skips_every_finished_trial(sweep):
     before = {p: p.stat().st_mtime_ns for p in out.glob("*/*/seed*/summary.json")}
     again = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
-    assert "0 trials run, 30 already done, 0 failed" in again.stdout
+    assert "0 trials run, 34 already done, 0 failed" in again.stdout
     assert {p: p.stat().st_mtime_ns for p in out.glob("*/*/seed*/summary.json")} == before
     other_scale = [("0.01" if a == SCALE else a) for a in args]
     refused = subprocess.run([*other_scale, "--report-only"], capture_output=True, text=True, timeout=120)

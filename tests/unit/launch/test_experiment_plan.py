@@ -29,8 +29,11 @@ def test_scale_rounds_to_whole_iterations():
 def test_the_protocol_of_each_experiment():
     scale = ex.Scale(1.0, 4.0)
     morphology = ex.plan("morphology", 10, scale, "inproc")
-    assert len(morphology) == 40
+    assert len(morphology) == 40 + 20  # and random search's best gaits re-evaluated
     by = {(t.condition, t.seed): t.config for t in morphology}
+    best_gait = next(t for t in morphology if t.rel_dir == "morphology/reeval-type2-random/seed7")
+    assert best_gait.source == "morphology/type2-random/seed7" and best_gait.config.robot == "type2"
+    assert best_gait.config.learner == "frozen" and best_gait.config.duration_s == 204.0
     assert by[("type1-spsa", 3)].duration_s == 2000 and by[("type2-random", 9)].duration_s == 4000
     assert by[("type2-spsa", 0)].spsa.perturbation_c == 0.05 and by[("type1-spsa", 0)].spsa.perturbation_c == 0.025
     assert by[("type1-random", 4)].learner == "random" and by[("type1-random", 4)].seed == 4
@@ -51,7 +54,7 @@ def test_the_protocol_of_each_experiment():
     assert flat_on_rough.source == "morphology/type1-spsa/seed1"
     assert flat_on_rough.config.learner == "frozen" and flat_on_rough.config.world.terrain.amplitude_m == 0.15
     assert flat_on_rough.config.duration_s == 204.0
-    assert len(ex.plan("all", 2, scale, "inproc")) == 8 + 8 + 4 + 10  # the a = 0 runs are the morphology ones
+    assert len(ex.plan("all", 2, scale, "inproc")) == 8 + 4 + 8 + 4 + 10  # the a = 0 runs are the morphology ones
 
 
 def test_inproc_failure_trials_continue_from_the_type1_learning_trials():
