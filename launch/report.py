@@ -8,7 +8,6 @@ a sweep that is still running or was interrupted.
 from __future__ import annotations
 
 import csv
-import functools
 import json
 import math
 from dataclasses import dataclass, field
@@ -18,7 +17,7 @@ import numpy as np
 
 from launch import experiments as ex
 from launch.config import WINDOWS_PER_ITERATION
-from module_agent.cpg import PHASE_RANGE_RAD
+from launch.gaits import gait_of, leg_places
 
 CONVERGENCE_MA_ITERATIONS = 100
 CONVERGENCE_FRACTION = 0.9
@@ -27,24 +26,9 @@ ONLINE_S = 400.0
 """Online velocity: the mean reward of the last 400 s, the paper's last 100 iterations of 4 s (e.g. 400–500)."""
 AFTER_FAILURE_S = 1000.0
 """After a failure: the paper's interval 3000–4000 s, the last 1000 s of the run."""
-GAIT_TOLERANCE_RAD = math.pi / 4
 SIGNIFICANCE = 0.05
 VELOCITY_TOLERANCE = 0.10
 TIME_TOLERANCE = 0.50
-
-CORNERS = (("FR", -math.pi / 4), ("FL", math.pi / 4), ("HL", 3 * math.pi / 4), ("HR", -3 * math.pi / 4))
-"""The legs of a rectangular quadruped, counter-clockwise seen from above, x forward, y left."""
-
-GAIT_PAIRS = {
-    "trot": (("FL", "HR"), ("FR", "HL")),
-    "pace": (("FL", "HL"), ("FR", "HR")),
-    "bound": (("FL", "FR"), ("HL", "HR")),
-}
-"""A gait: both pairs in phase, the two pairs in antiphase."""
-HIP_PHASE_INDEX = 1
-"""θ index of phase_m1, the phase of motor 1 (outer joint A). Every leg of the shipped robots
-is attached by its half A's end connector, so motor 1 swings the whole leg."""
-
 
 # ----------------------------------------------------------------------------- runs
 
@@ -123,83 +107,6 @@ def convergence_time(t: np.ndarray, v: np.ndarray, window: int, fraction: float 
     return float(np.asarray(t)[reached[0] + window - 1])
 
 
-# ----------------------------------------------------------------------------- gaits
-
-
-def wrap(angle: float) -> float:
-    """Angle in [−π, π)."""
-    return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
-def hip_phase_rad(theta: np.ndarray) -> float:
-    """Phase of a leg's swing relative to its module's clock (rad). The clock→motor coupling
-    settles motor 1 at the clock phase − θ_cm, θ_cm = −π + 2π·phase_m1 (scaled). All clocks
-    are coupled in phase (φ = 0), so these phases compare across legs."""
-    low, high = PHASE_RANGE_RAD
-    return wrap(-(low + (high - low) * float(theta[HIP_PHASE_INDEX])))
-
-
-def _circular_mean(a: float, b: float) -> float:
-    return math.atan2(math.sin(a) + math.sin(b), math.cos(a) + math.cos(b))
-
-
-def classify_gait(phases: dict[str, float], tolerance_rad: float = GAIT_TOLERANCE_RAD) -> str:
-    """trot, pace, bound or other from the hip phases of the legs FL, FR, HL, HR (rad): the
-    gait whose two pairs each swing in phase (within tolerance) and against each other in
-    antiphase (within tolerance); "other" when none does."""
-    for gait, (first, second) in GAIT_PAIRS.items():
-        in_phase = all(abs(wrap(phases[a] - phases[b])) <= tolerance_rad for a, b in (first, second))
-        between = wrap(_circular_mean(*(phases[x] for x in first)) - _circular_mean(*(phases[x] for x in second)))
-        if in_phase and abs(between) >= math.pi - tolerance_rad:
-            return gait
-    return "other"
-
-
-@functools.lru_cache(maxsize=None)
-def leg_places(robot: str) -> dict[str, str] | None:
-    """FL, FR, HL, HR -> leg module of a robot (type1, type2 or a morphology file), or None
-    unless it has exactly four legs (modules with one neighbour). Each leg's place is read off
-    its spheres' zero-posture position around the robot's centre, in the root module's frame
-    (x along the spine, front = +x): the legs in counter-clockwise order go to FR, FL, HL, HR
-    in the rotation with the smallest summed angular error (ties: the first of the order)."""
-    from world_sim.model_builder import place_bodies, sphere_centres
-    from world_sim.morphology import MorphologyError, load_morphology
-
-    try:
-        morphology = load_morphology(robot)
-    except (MorphologyError, OSError):
-        return None
-    neighbours = morphology.neighbours()
-    legs = [m for m in morphology.module_ids if len(neighbours[m]) == 1]
-    if len(legs) != 4:
-        return None
-    centres = sphere_centres(place_bodies(morphology))
-    middle = np.mean(list(centres.values()), axis=0)
-    angle = {}
-    for leg in legs:
-        position = np.mean([c for (m, _), c in centres.items() if m == leg], axis=0) - middle
-        angle[leg] = math.atan2(position[1], position[0])
-    ccw = sorted(legs, key=lambda m: angle[m])
-    start = min(range(4), key=lambda shift: sum(abs(wrap(angle[ccw[(i + shift) % 4]] - a))
-                                                 for i, (_, a) in enumerate(_ccw_corners())))
-    return {place: ccw[(i + start) % 4] for i, (place, _) in enumerate(_ccw_corners())}
-
-
-def _ccw_corners() -> list[tuple[str, float]]:
-    return sorted(CORNERS, key=lambda c: c[1])
-
-
-def gait_of(run: Run) -> tuple[str, dict[str, float]]:
-    """The final gait's class and its hip phases relative to FL ("n/a" for robots without
-    four legs)."""
-    legs = leg_places(run.config["robot"])
-    if legs is None or not all(m in run.theta for m in legs.values()):
-        return "n/a", {}
-    phases = {place: hip_phase_rad(run.theta[module]) for place, module in legs.items()}
-    relative = {place: wrap(p - phases["FL"]) for place, p in phases.items()}
-    return classify_gait(phases), relative
-
-
 # ----------------------------------------------------------------------------- statistics
 
 
@@ -262,7 +169,7 @@ def _base_row(experiment: str, condition: str, run: Run) -> dict:
 
 
 def _gait_columns(run: Run) -> dict:
-    gait, relative = gait_of(run)
+    gait, relative = gait_of(run.config["robot"], run.theta)
     return {"gait": gait, **{f"hip_phase_{p.lower()}_rad": round(v, 4) for p, v in relative.items()}}
 
 

@@ -7,18 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from launch.report import (
-    Row,
-    Run,
-    classify_gait,
-    convergence_time,
-    gait_of,
-    hip_phase_rad,
-    leg_places,
-    mean_std,
-    moving_average,
-    welch_p,
-)
+from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
+from launch.report import Row, convergence_time, mean_std, moving_average, welch_p
 
 PI = math.pi
 
@@ -68,26 +58,25 @@ def test_leg_places_come_from_the_morphology():
     assert leg_places("no-such-robot.json") is None
 
 
-def run_with_phases(robot, scaled: dict[str, float]) -> Run:
+def gait_with_phases(robot, scaled: dict[str, float]) -> tuple[str, dict[str, float]]:
     theta = {m: np.full(9, 0.5) for m in (*leg_places(robot).values(), "spine")}
     for module, value in scaled.items():
         theta[module][1] = value
-    return Run("x", {"robot": robot}, np.array([]), np.array([]), theta)
+    return gait_of(robot, theta)
 
 
 def test_type1_diamond_trot_moves_front_with_hind_and_left_with_right():
-    run = run_with_phases("type1", {"front": 0.5, "hind": 0.5, "left": 0.0, "right": 0.0})
-    gait, relative = gait_of(run)
+    gait, relative = gait_with_phases("type1", {"front": 0.5, "hind": 0.5, "left": 0.0, "right": 0.0})
     assert gait == "trot"
     assert relative["FL"] == 0.0 and relative["HR"] == pytest.approx(0.0)  # left, right
     assert abs(relative["FR"]) == pytest.approx(PI)  # front
-    assert gait_of(run_with_phases("type1", {"front": 0.5, "left": 0.5, "hind": 0.0, "right": 0.0}))[0] == "bound"
-    assert gait_of(run_with_phases("type1", {"left": 0.5, "hind": 0.5, "front": 0.0, "right": 0.0}))[0] == "pace"
+    assert gait_with_phases("type1", {"front": 0.5, "left": 0.5, "hind": 0.0, "right": 0.0})[0] == "bound"
+    assert gait_with_phases("type1", {"left": 0.5, "hind": 0.5, "front": 0.0, "right": 0.0})[0] == "pace"
 
 
 def test_type2_legs_and_unknown_robots():
-    assert gait_of(run_with_phases("type2", {"fl": 0.5, "hr": 0.5, "fr": 0.0, "hl": 0.0}))[0] == "trot"
-    assert gait_of(Run("x", {"robot": "my_robot.json"}, np.array([]), np.array([]), {}))[0] == "n/a"
+    assert gait_with_phases("type2", {"fl": 0.5, "hr": 0.5, "fr": 0.0, "hl": 0.0})[0] == "trot"
+    assert gait_of("my_robot.json", {})[0] == "n/a"
 
 
 def test_convergence_time_is_the_first_full_window_reaching_ninety_percent_of_the_final_average():
