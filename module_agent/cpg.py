@@ -106,14 +106,12 @@ class ModuleCpg:
         """Switch to new open parameters; the state carries over (no jump in set-points)."""
         self.params = params
         self.mu = [self.config.clock_radius**2] + [a * a for a in params.amplitude_rad]
-        # clock -> motor m: phi = theta_cm; motor m -> clock: phi = 2π − theta_cm.
-        self._cos_cm = [math.cos(p) for p in params.phase_rad]
-        self._sin_cm = [math.sin(p) for p in params.phase_rad]
-        self._cos_mc = [math.cos(2.0 * math.pi - p) for p in params.phase_rad]
-        self._sin_mc = [math.sin(2.0 * math.pi - p) for p in params.phase_rad]
+        # Per motor: μ, then cos/sin of φ for motor -> clock (2π − θ_cm) and clock -> motor (θ_cm).
+        self._motor_terms = tuple(
+            (mu, math.cos(2.0 * math.pi - p), math.sin(2.0 * math.pi - p), math.cos(p), math.sin(p))
+            for mu, p in zip(self.mu[1:], params.phase_rad))
         phi = self.config.phase_clock_clock_rad
         self._cos_cc, self._sin_cc = math.cos(phi), math.sin(phi)
-        self._motor_terms = tuple(zip(self.mu[1:], self._cos_mc, self._sin_mc, self._cos_cm, self._sin_cm))
 
     @property
     def clock_state(self) -> tuple[float, float]:

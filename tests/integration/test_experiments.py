@@ -140,25 +140,6 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
         assert rows[quantity]["ours"] == fmt(values), quantity
         assert rows[quantity]["n"] == str(TRIALS)
 
-    for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 15.0)):
-        online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
-        best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
-        period = "1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 400 s"
-        check(f"{label} SPSA online velocity, {period} (cm/s)", online)
-        check(f"{label} random search maximum velocity (cm/s)", best)
-        p = stats.ttest_ind(online, best, equal_var=False).pvalue
-        assert rows[f"{label} P, SPSA online vs random search maximum"]["ours"] == f"{p:.3g}"
-
-    for module, label in (("left", "Leg (left)"), ("spine", "Back (spine)")):
-        adapt, frozen = trials(f"failure/{module}-adapt"), trials(f"failure/{module}-noadapt")
-        check(f"{label} failure: before, 1600–2000 s (cm/s)", cm(mean_in(s, 5.0, 10.0) for s in adapt))
-        after_adapt = cm(mean_in(s, 10.0, 15.0) for s in adapt)
-        after_frozen = cm(mean_in(s, 10.0, 15.0) for s in frozen)
-        check(f"{label} failure: after, 3000–4000 s, adaptation (cm/s)", after_adapt)
-        check(f"{label} failure: after, 3000–4000 s, no adaptation (cm/s)", after_frozen)
-        p = stats.ttest_ind(after_adapt, after_frozen, equal_var=False).pvalue
-        assert rows[f"{label} failure: P, adaptation vs no adaptation"]["ours"] == f"{p:.3g}"
-
     def reevaluated(rel):
         counted = [[r for t, r in s if t > 5.0] for s in trials(rel)]
         assert all(len(c) == 2 for c in counted)  # 8 s: 4 s warm-up, then two counted windows
@@ -169,10 +150,26 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
 
     for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 15.0)):
         online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
+        best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
+        period = "1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 400 s"
+        check(f"{label} SPSA online velocity, {period} (cm/s)", online)
+        check(f"{label} random search maximum velocity (cm/s)", best)
+        p = stats.ttest_ind(online, best, equal_var=False).pvalue
+        assert rows[f"{label} P, SPSA online vs random search maximum"]["ours"] == f"{p:.3g}"
         best_gait = reevaluated(f"morphology/reeval-{robot}-random")[0]
         check(f"{label} random search best gait re-evaluated (cm/s; not in the paper)", best_gait)
         p = stats.ttest_ind(online, best_gait, equal_var=False).pvalue
         assert rows[f"{label} P, SPSA online vs random search best gait re-evaluated (not in the paper)"]["ours"] == f"{p:.3g}"
+
+    for module, label in (("left", "Leg (left)"), ("spine", "Back (spine)")):
+        adapt, frozen = trials(f"failure/{module}-adapt"), trials(f"failure/{module}-noadapt")
+        check(f"{label} failure: before, 1600–2000 s (cm/s)", cm(mean_in(s, 5.0, 10.0) for s in adapt))
+        after_adapt = cm(mean_in(s, 10.0, 15.0) for s in adapt)
+        after_frozen = cm(mean_in(s, 10.0, 15.0) for s in frozen)
+        check(f"{label} failure: after, 3000–4000 s, adaptation (cm/s)", after_adapt)
+        check(f"{label} failure: after, 3000–4000 s, no adaptation (cm/s)", after_frozen)
+        p = stats.ttest_ind(after_adapt, after_frozen, equal_var=False).pvalue
+        assert rows[f"{label} failure: P, adaptation vs no adaptation"]["ours"] == f"{p:.3g}"
 
     for a in ("0", "0.075", "0.15"):
         velocity, snr = reeval(a, a)
