@@ -11,8 +11,10 @@ settles at θ_i = θ_j − φ_ij. μ is the square of the limit-cycle radius, an
 is the motor's amplitude parameter (Table 2), so the servo set-point x + offset swings
 ±amplitude radians about the offset.
 
-The integrator uses only +, −, ×, / and sqrt on Python floats, in a fixed order, so that
-every process that runs the same oscillators gets the same bits.
+The integrator uses only +, −, ×, / and sqrt, in a fixed order, so that every process
+that runs the same oscillators gets the same bits. It is compiled with Numba (a tenth of
+the pure-Python time; no fast-math, so no reordering or fused multiply-adds): the compiled
+kernel gives the bits of its own Python source run on Python floats (tested).
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from bus.validate import non_negative, positive, require
@@ -83,94 +86,114 @@ def unscale(theta: np.ndarray) -> MotorParams:
     return MotorParams(*columns)
 
 
+@numba.njit(cache=True)
+def _derivatives(s, consts, motor_terms, neighbours, out):
+    """Write (ẋ_0..ẋ_3, ẏ_0..ẏ_3) at state s = (x_0..x_3, y_0..y_3) into out (see ``ModuleCpg``)."""
+    gamma, omega, w_cc, w_mc, w_cm = consts[0], consts[1], consts[2], consts[3], consts[4]
+    cos_cc, sin_cc, mu_c = consts[5], consts[6], consts[7]
+    xc, yc = s[0], s[N_MOTORS + 1]
+    rc = math.sqrt(xc * xc + yc * yc)
+    rc = rc if rc > R_MIN else R_MIN
+    coupling_c = 0.0
+    for j in range(neighbours.shape[0]):
+        xn, yn = neighbours[j, 0], neighbours[j, 1]
+        coupling_c += w_cc * ((xc * yn - xn * yc) * cos_cc - (xc * xn + yc * yn) * sin_cc)
+    for m in range(N_MOTORS):
+        xm, ym = s[1 + m], s[N_MOTORS + 2 + m]
+        mu_m, cos_mc, sin_mc = motor_terms[m, 0], motor_terms[m, 1], motor_terms[m, 2]
+        cos_cm, sin_cm = motor_terms[m, 3], motor_terms[m, 4]
+        coupling_c += w_mc * ((xc * ym - xm * yc) * cos_mc - (xc * xm + yc * ym) * sin_mc)
+        rm = math.sqrt(xm * xm + ym * ym)
+        rm = rm if rm > R_MIN else R_MIN
+        w_bar = omega + w_cm * ((xm * yc - xc * ym) * cos_cm - (xm * xc + ym * yc) * sin_cm) / rm
+        radial = gamma * (mu_m - (xm * xm + ym * ym))
+        out[1 + m] = radial * xm - w_bar * ym
+        out[N_MOTORS + 2 + m] = radial * ym + w_bar * xm
+    w_bar_c = omega + coupling_c / rc
+    radial_c = gamma * (mu_c - (xc * xc + yc * yc))
+    out[0] = radial_c * xc - w_bar_c * yc
+    out[N_MOTORS + 1] = radial_c * yc + w_bar_c * xc
+
+
+@numba.njit(cache=True)
+def rk4_steps(s, consts, motor_terms, neighbours, h, substeps):
+    """Advance state s in place by ``substeps`` RK4 steps of h seconds, neighbours held fixed."""
+    half_h, sixth_h = 0.5 * h, h / 6.0
+    n = s.shape[0]
+    k1, k2, k3, k4, stage = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    for _ in range(substeps):
+        _derivatives(s, consts, motor_terms, neighbours, k1)
+        for i in range(n):
+            stage[i] = s[i] + half_h * k1[i]
+        _derivatives(stage, consts, motor_terms, neighbours, k2)
+        for i in range(n):
+            stage[i] = s[i] + half_h * k2[i]
+        _derivatives(stage, consts, motor_terms, neighbours, k3)
+        for i in range(n):
+            stage[i] = s[i] + h * k3[i]
+        _derivatives(stage, consts, motor_terms, neighbours, k4)
+        for i in range(n):
+            s[i] = s[i] + sixth_h * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
 class ModuleCpg:
     """The four oscillators of one module, integrated one control period at a time.
 
-    State: x[i], y[i] for i = 0 (clock), 1..3 (motors). Neighbour clocks are held
-    constant over a period (they arrive once per control tick).
+    State: x[i], y[i] for i = 0 (clock), 1..3 (motors), kept as one array
+    (x_0..x_3, y_0..y_3). Neighbour clocks are held constant over a period (they
+    arrive once per control tick).
     """
 
     def __init__(self, config: CpgConfig, params: MotorParams, initial_phase_rad: float = 0.0):
         self.config = config
         self.omega = 2.0 * math.pi * config.frequency_hz
-        self.x = [config.clock_radius * math.cos(initial_phase_rad)] + [0.0] * N_MOTORS
-        self.y = [config.clock_radius * math.sin(initial_phase_rad)] + [0.0] * N_MOTORS
+        xc = config.clock_radius * math.cos(initial_phase_rad)
+        yc = config.clock_radius * math.sin(initial_phase_rad)
         # Motors start a little off the origin so that they are not stuck on the
         # unstable equilibrium; the clock coupling pulls them to their phase at once.
-        for i in range(1, N_MOTORS + 1):
-            self.x[i] = 1e-3 * self.x[0]
-            self.y[i] = 1e-3 * self.y[0]
+        self.state = np.array([xc] + [1e-3 * xc] * N_MOTORS + [yc] + [1e-3 * yc] * N_MOTORS)
         self.set_params(params)
+
+    @property
+    def x(self) -> list[float]:
+        return self.state[:N_MOTORS + 1].tolist()
+
+    @property
+    def y(self) -> list[float]:
+        return self.state[N_MOTORS + 1:].tolist()
 
     def set_params(self, params: MotorParams) -> None:
         """Switch to new open parameters; the state carries over (no jump in set-points)."""
+        cfg = self.config
         self.params = params
-        self.mu = [self.config.clock_radius**2] + [a * a for a in params.amplitude_rad]
+        self.mu = [cfg.clock_radius**2] + [a * a for a in params.amplitude_rad]
         # Per motor: μ, then cos/sin of φ for motor -> clock (2π − θ_cm) and clock -> motor (θ_cm).
-        self._motor_terms = tuple(
+        self._motor_terms = np.array([
             (mu, math.cos(2.0 * math.pi - p), math.sin(2.0 * math.pi - p), math.cos(p), math.sin(p))
-            for mu, p in zip(self.mu[1:], params.phase_rad))
-        phi = self.config.phase_clock_clock_rad
-        self._cos_cc, self._sin_cc = math.cos(phi), math.sin(phi)
+            for mu, p in zip(self.mu[1:], params.phase_rad)])
+        phi = cfg.phase_clock_clock_rad
+        self._consts = np.array([cfg.gamma, self.omega, cfg.w_clock_clock, cfg.w_motor_clock, cfg.w_clock_motor,
+                                 math.cos(phi), math.sin(phi), self.mu[0]])
 
     @property
     def clock_state(self) -> tuple[float, float]:
         """Clock oscillator (x, y), the only state shared with neighbours."""
-        return self.x[0], self.y[0]
+        return float(self.state[0]), float(self.state[N_MOTORS + 1])
 
     def setpoints(self) -> tuple[float, float, float]:
         """Servo set-points x_m + offset_m, radians."""
-        off = self.params.offset_rad
-        return (self.x[1] + off[0], self.x[2] + off[1], self.x[3] + off[2])
-
-    def _derivatives(self, x: list[float], y: list[float], neighbours: list[tuple[float, float]]):
-        cfg = self.config
-        gamma, omega = cfg.gamma, self.omega
-        w_cc, w_mc, w_cm = cfg.w_clock_clock, cfg.w_motor_clock, cfg.w_clock_motor
-        cos_cc, sin_cc = self._cos_cc, self._sin_cc
-        xc, yc = x[0], y[0]
-        rc = math.sqrt(xc * xc + yc * yc)
-        rc = rc if rc > R_MIN else R_MIN
-
-        coupling_c = 0.0
-        for xn, yn in neighbours:
-            coupling_c += w_cc * ((xc * yn - xn * yc) * cos_cc - (xc * xn + yc * yn) * sin_cc)
-        dx = [0.0]
-        dy = [0.0]
-        for xm, ym, (mu_m, cos_mc, sin_mc, cos_cm, sin_cm) in zip(x[1:], y[1:], self._motor_terms):
-            coupling_c += w_mc * ((xc * ym - xm * yc) * cos_mc - (xc * xm + yc * ym) * sin_mc)
-            rm = math.sqrt(xm * xm + ym * ym)
-            rm = rm if rm > R_MIN else R_MIN
-            w_bar = omega + w_cm * ((xm * yc - xc * ym) * cos_cm - (xm * xc + ym * yc) * sin_cm) / rm
-            radial = gamma * (mu_m - (xm * xm + ym * ym))
-            dx.append(radial * xm - w_bar * ym)
-            dy.append(radial * ym + w_bar * xm)
-        w_bar_c = omega + coupling_c / rc
-        radial_c = gamma * (self.mu[0] - (xc * xc + yc * yc))
-        dx[0] = radial_c * xc - w_bar_c * yc
-        dy[0] = radial_c * yc + w_bar_c * xc
-        return dx, dy
+        x, off = self.state, self.params.offset_rad
+        return (float(x[1]) + off[0], float(x[2]) + off[1], float(x[3]) + off[2])
 
     def step(self, dt_s: float, neighbour_clocks: list[tuple[float, float]]) -> None:
         """Advance all four oscillators by dt_s seconds (RK4), neighbours held fixed."""
-        h = dt_s / self.config.substeps
-        half_h, sixth_h = 0.5 * h, h / 6.0  # hoisted: the products below associate the same way
-        for _ in range(self.config.substeps):
-            x0, y0 = self.x, self.y
-            k1x, k1y = self._derivatives(x0, y0, neighbour_clocks)
-            k2x, k2y = self._derivatives([a + half_h * k for a, k in zip(x0, k1x)],
-                                         [a + half_h * k for a, k in zip(y0, k1y)], neighbour_clocks)
-            k3x, k3y = self._derivatives([a + half_h * k for a, k in zip(x0, k2x)],
-                                         [a + half_h * k for a, k in zip(y0, k2y)], neighbour_clocks)
-            k4x, k4y = self._derivatives([a + h * k for a, k in zip(x0, k3x)],
-                                         [a + h * k for a, k in zip(y0, k3y)], neighbour_clocks)
-            self.x = [a + sixth_h * (p + 2.0 * q + 2.0 * r + s) for a, p, q, r, s in zip(x0, k1x, k2x, k3x, k4x)]
-            self.y = [a + sixth_h * (p + 2.0 * q + 2.0 * r + s) for a, p, q, r, s in zip(y0, k1y, k2y, k3y, k4y)]
+        neighbours = np.array(neighbour_clocks, dtype=float).reshape(-1, 2)
+        rk4_steps(self.state, self._consts, self._motor_terms, neighbours,
+                  dt_s / self.config.substeps, self.config.substeps)
 
     def snapshot(self) -> dict:
         """Oscillator state as plain floats (for checkpoints)."""
-        return {"x": list(self.x), "y": list(self.y)}
+        return {"x": self.x, "y": self.y}
 
     def restore(self, snapshot: dict) -> None:
-        self.x = [float(v) for v in snapshot["x"]]
-        self.y = [float(v) for v in snapshot["y"]]
+        self.state = np.array([float(v) for v in snapshot["x"]] + [float(v) for v in snapshot["y"]])

@@ -14,7 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import mujoco
+import numba
 import numpy as np
+from numpy.linalg._umath_linalg import solve1 as _lapack_solve
 
 from world_sim import module_geometry as geo
 from world_sim.model_builder import (PhysicsConfig, RobotModel, anchor_body, body_name, build_robot, excluded_pairs,
@@ -58,6 +60,46 @@ class SimulationDiverged(RuntimeError):
     """MuJoCo found a NaN or infinite acceleration and reset the simulation."""
 
 
+# The per-physics-step loops over the joints, compiled (Numba, no fast-math): as numpy calls on
+# 15-element arrays they cost as much as MuJoCo's step itself. The arithmetic is the numpy
+# formulas' (clip(k_p·(target − q), ±v_max), sign(v)·v_max − v, ...) element by element, so
+# the bits are the same.
+@numba.njit(cache=True)
+def _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator):
+    """Write each servo's speed command clip(k_p·(target − q), ±v_max) (rad/s, 0 if locked) into ctrl."""
+    for i in range(targets.shape[0]):
+        speed = gain_1_s * (targets[i] - qpos[qadr[i]])
+        speed = max(speed, -v_max)
+        speed = min(speed, v_max)
+        ctrl[actuator[i]] = 0.0 if locked[i] else speed
+
+
+@numba.njit(cache=True)
+def _over_speed_joints(qvel, dadr, v_max, over_dof, unit_rows, wanted):
+    """Find the joints turning faster than v_max; for the k-th of them write its degree of
+    freedom into over_dof[k], the unit vector of that DOF into unit_rows[k] and the speed
+    change that brings it back to ±v_max into wanted[k] (rad/s). Returns how many there are."""
+    n = 0
+    for i in range(dadr.shape[0]):
+        speed = qvel[dadr[i]]
+        if abs(speed) > v_max:
+            over_dof[n] = dadr[i]
+            unit_rows[n, :] = 0.0
+            unit_rows[n, dadr[i]] = 1.0
+            wanted[n] = (1.0 if speed > 0.0 else -1.0) * v_max - speed
+            n += 1
+    return n
+
+
+@numba.njit(cache=True)
+def _brake_one_joint(qvel, response, dof, wanted):
+    """qvel += (wanted / response[dof]) · response: the impulse on one DOF that changes its
+    speed by ``wanted``, given the velocity response M⁻¹ e_dof."""
+    impulse = wanted / response[dof]
+    for j in range(qvel.shape[0]):
+        qvel[j] += impulse * response[j]
+
+
 class World:
     """One robot in MuJoCo. Joint and set-point order is the morphology's module order,
     then (outer_a, central, outer_b) within each module."""
@@ -89,9 +131,12 @@ class World:
         joint_ids = [find(model, mujoco.mjtObj.mjOBJ_JOINT, joint_name(m, j)) for m, j in names]
         self._qadr = np.array([model.jnt_qposadr[j] for j in joint_ids])
         self._dadr = np.array([model.jnt_dofadr[j] for j in joint_ids])
-        self._dof_rows = np.eye(model.nv)[self._dadr]
-        """Unit vector e_i of each servo joint's degree of freedom, one per row."""
         self._actuator = np.array([find(model, mujoco.mjtObj.mjOBJ_ACTUATOR, joint_name(m, j)) for m, j in names])
+        # Work space of the speed limiter, one row per joint (the first ones used at each step).
+        self._over_dof = np.zeros(len(names), dtype=np.int64)
+        self._unit_rows = np.zeros((len(names), model.nv))
+        self._response = np.zeros((len(names), model.nv))
+        self._wanted = np.zeros(len(names))
         self._lock_eq = np.array([find(model, mujoco.mjtObj.mjOBJ_EQUALITY, lock_name(m, j)) for m, j in names])
         self._slot = {m: slice(3 * i, 3 * i + 3) for i, m in enumerate(self.module_ids)}
         self._root_body = find(model, mujoco.mjtObj.mjOBJ_BODY, body_name(morphology.root, "inner_a"))
@@ -104,12 +149,10 @@ class World:
     def _physics_step(self) -> None:
         p = self.config.physics
         v_max = p.max_speed_rad_s
-        q = self.data.qpos[self._qadr]
-        # np.minimum/np.maximum rather than np.clip: a tenth of the overhead on short arrays.
-        speed = np.minimum(np.maximum(p.position_gain_1_s * (self.targets - q), -v_max), v_max)
-        speed[self.locked] = 0.0
-        self.data.ctrl[self._actuator] = speed
-        mujoco.mj_step(self.model, self.data)
+        data = self.data
+        _command_speeds(self.targets, data.qpos, self._qadr, self.locked, p.position_gain_1_s, v_max,
+                        data.ctrl, self._actuator)
+        mujoco.mj_step(self.model, data)
         self._limit_joint_speeds(v_max)
 
     def _limit_joint_speeds(self, v_max: float) -> None:
@@ -119,18 +162,18 @@ class World:
         every velocity consistently, so the robot's momentum is kept and energy only lost.
         (Overwriting the joint speeds instead pumped energy into a robot in the air.)"""
         qvel = self.data.qvel
-        speeds = qvel[self._dadr]
-        over = (np.abs(speeds) > v_max).nonzero()[0]
-        if over.size == 0:
+        n_over = _over_speed_joints(qvel, self._dadr, v_max, self._over_dof, self._unit_rows, self._wanted)
+        if n_over == 0:
             return
-        dofs = self._dadr[over]
-        response = np.empty((over.size, self.model.nv))
-        mujoco.mj_solveM(self.model, self.data, response, self._dof_rows[over])  # rows: M⁻¹ e_i
-        wanted = np.sign(speeds[over]) * v_max - speeds[over]
-        if over.size == 1:  # the same bits as the solve below, without its overhead
-            qvel += (wanted[0] / response[0, dofs[0]]) * response[0]
+        response = self._response[:n_over]
+        mujoco.mj_solveM(self.model, self.data, response, self._unit_rows[:n_over])  # rows: M⁻¹ e_i
+        if n_over == 1:
+            _brake_one_joint(qvel, response[0], self._over_dof[0], self._wanted[0])
         else:
-            qvel += np.linalg.solve(response[:, dofs], wanted) @ response
+            dofs = self._over_dof[:n_over]
+            # np.linalg.solve's own LAPACK kernel, called without its checks and conversions (a quarter
+            # of the time, the same bits): the matrix is a block of M⁻¹, never singular, already float64.
+            qvel += _lapack_solve(response[:, dofs], self._wanted[:n_over], signature="dd->d") @ response
 
     def _settle(self) -> None:
         for _ in range(round(self.config.settle_s / self.config.physics.timestep_s)):
