@@ -86,7 +86,9 @@ def unscale(theta: np.ndarray) -> MotorParams:
     return MotorParams(*columns)
 
 
-@numba.njit(cache=True)
+# Signatures given, so that Numba compiles (or loads from its cache) at import time: a module
+# process is then ready before its first tick, which the world's step deadline covers.
+@numba.njit("void(float64[:], float64[:], float64[:, :], float64[:, :], float64[:])", cache=True)
 def _derivatives(s, consts, motor_terms, neighbours, out):
     """Write (ẋ_0..ẋ_3, ẏ_0..ẏ_3) at state s = (x_0..x_3, y_0..y_3) into out (see ``ModuleCpg``)."""
     gamma, omega, w_cc, w_mc, w_cm = consts[0], consts[1], consts[2], consts[3], consts[4]
@@ -115,7 +117,7 @@ def _derivatives(s, consts, motor_terms, neighbours, out):
     out[N_MOTORS + 1] = radial_c * yc + w_bar_c * xc
 
 
-@numba.njit(cache=True)
+@numba.njit("void(float64[:], float64[:], float64[:, :], float64[:, :], float64, int64)", cache=True)
 def rk4_steps(s, consts, motor_terms, neighbours, h, substeps):
     """Advance state s in place by ``substeps`` RK4 steps of h seconds, neighbours held fixed."""
     half_h, sixth_h = 0.5 * h, h / 6.0

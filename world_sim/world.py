@@ -63,8 +63,8 @@ class SimulationDiverged(RuntimeError):
 # The per-physics-step loops over the joints, compiled (Numba, no fast-math): as numpy calls on
 # 15-element arrays they cost as much as MuJoCo's step itself. The arithmetic is the numpy
 # formulas' (clip(k_p·(target − q), ±v_max), sign(v)·v_max − v, ...) element by element, so
-# the bits are the same.
-@numba.njit(cache=True)
+# the bits are the same. Signatures given: compiled (or loaded from Numba's cache) at import time.
+@numba.njit("void(float64[:], float64[:], int64[:], boolean[:], float64, float64, float64[:], int64[:])", cache=True)
 def _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator):
     """Write each servo's speed command clip(k_p·(target − q), ±v_max) (rad/s, 0 if locked) into ctrl."""
     for i in range(targets.shape[0]):
@@ -74,7 +74,7 @@ def _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator
         ctrl[actuator[i]] = 0.0 if locked[i] else speed
 
 
-@numba.njit(cache=True)
+@numba.njit("int64(float64[:], int64[:], float64, int64[:], float64[:, :], float64[:])", cache=True)
 def _over_speed_joints(qvel, dadr, v_max, over_dof, unit_rows, wanted):
     """Find the joints turning faster than v_max; for the k-th of them write its degree of
     freedom into over_dof[k], the unit vector of that DOF into unit_rows[k] and the speed
@@ -91,10 +91,11 @@ def _over_speed_joints(qvel, dadr, v_max, over_dof, unit_rows, wanted):
     return n
 
 
-@numba.njit(cache=True)
+@numba.njit("void(float64[:], float64[:], int64, float64)", cache=True)
 def _brake_one_joint(qvel, response, dof, wanted):
     """qvel += (wanted / response[dof]) · response: the impulse on one DOF that changes its
-    speed by ``wanted``, given the velocity response M⁻¹ e_dof."""
+    speed by ``wanted``, given the velocity response M⁻¹ e_dof (the bits of LAPACK's solve of
+    that 1 × 1 system, without its overhead)."""
     impulse = wanted / response[dof]
     for j in range(qvel.shape[0]):
         qvel[j] += impulse * response[j]
@@ -129,9 +130,10 @@ class World:
         model, find = self.model, mujoco.mj_name2id
         names = [(m, j) for m in self.module_ids for j in geo.JOINTS]
         joint_ids = [find(model, mujoco.mjtObj.mjOBJ_JOINT, joint_name(m, j)) for m, j in names]
-        self._qadr = np.array([model.jnt_qposadr[j] for j in joint_ids])
-        self._dadr = np.array([model.jnt_dofadr[j] for j in joint_ids])
-        self._actuator = np.array([find(model, mujoco.mjtObj.mjOBJ_ACTUATOR, joint_name(m, j)) for m, j in names])
+        self._qadr = np.array([model.jnt_qposadr[j] for j in joint_ids], dtype=np.int64)
+        self._dadr = np.array([model.jnt_dofadr[j] for j in joint_ids], dtype=np.int64)
+        self._actuator = np.array([find(model, mujoco.mjtObj.mjOBJ_ACTUATOR, joint_name(m, j)) for m, j in names],
+                                  dtype=np.int64)
         # Work space of the speed limiter, one row per joint (the first ones used at each step).
         self._over_dof = np.zeros(len(names), dtype=np.int64)
         self._unit_rows = np.zeros((len(names), model.nv))
