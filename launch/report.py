@@ -1,27 +1,24 @@
-"""The experiments' figures, report.md and results.csv, computed from their run directories.
+"""The experiments' report.md, results.csv and figures, computed from their run directories.
 
-Everything here reads only files that runs write (config.json, rewards.csv, theta.csv,
-summary.json) and uses only completed trials, so a report can be made at any time, also of
-a sweep that is still running or was interrupted.
+Only completed trials are used (see ``launch.run_stats``), so a report can be made at any
+time, also of a sweep that is still running or was interrupted.
 """
 
 from __future__ import annotations
 
 import csv
-import json
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
 
 from launch import experiments as ex
 from launch.config import WINDOWS_PER_ITERATION
+from launch.figures import PLOTS, SMOOTHING_ITERATIONS
 from launch.gaits import gait_of, leg_places
+from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, convergence_time, interval_mean,
+                              load_run, mean_std, per_iteration, welch_p)
 
 CONVERGENCE_MA_ITERATIONS = 100
-CONVERGENCE_FRACTION = 0.9
-SMOOTHING_ITERATIONS = 10
 ONLINE_S = 400.0
 """Online velocity: the mean reward of the last 400 s, the paper's last 100 iterations of 4 s (e.g. 400–500)."""
 AFTER_FAILURE_S = 1000.0
@@ -29,105 +26,6 @@ AFTER_FAILURE_S = 1000.0
 SIGNIFICANCE = 0.05
 VELOCITY_TOLERANCE = 0.10
 TIME_TOLERANCE = 0.50
-
-# ----------------------------------------------------------------------------- runs
-
-
-@dataclass
-class Run:
-    rel_dir: str
-    config: dict
-    t_end_s: np.ndarray
-    reward_m_s: np.ndarray
-    theta: dict[str, np.ndarray]
-
-    @property
-    def robot(self) -> str:
-        return Path(self.config["robot"]).stem
-
-    @property
-    def iterations(self) -> int:
-        return len(self.reward_m_s) // WINDOWS_PER_ITERATION
-
-
-def load_run(out_dir: Path, rel_dir: str) -> Run | None:
-    """A completed run, or None (missing, unfinished or interrupted)."""
-    path = out_dir / rel_dir
-    if not ex.is_completed(path):
-        return None
-    config = json.loads((path / "config.json").read_text())["run"]
-    t, r = [], []
-    with open(path / "rewards.csv", newline="") as f:
-        for row in csv.DictReader(f):
-            t.append(float(row["t_end_s"]))
-            r.append(float(row["reward_m_s"]))
-    theta = {m: np.array(v) for m, v in ex.final_theta(path).items()}
-    return Run(rel_dir, config, np.array(t), np.array(r), theta)
-
-
-def per_iteration(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    """(end time s, velocity m/s) per iteration: the mean reward of its two windows."""
-    n = run.iterations * WINDOWS_PER_ITERATION
-    v = run.reward_m_s[:n].reshape(-1, WINDOWS_PER_ITERATION).mean(axis=1)
-    return run.t_end_s[WINDOWS_PER_ITERATION - 1:n:WINDOWS_PER_ITERATION], v
-
-
-def best_so_far(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    """(end time s, best window reward so far m/s) per iteration: the "Max" curve."""
-    n = run.iterations * WINDOWS_PER_ITERATION
-    best = np.maximum.accumulate(run.reward_m_s[:n])
-    return run.t_end_s[WINDOWS_PER_ITERATION - 1:n:WINDOWS_PER_ITERATION], best[WINDOWS_PER_ITERATION - 1::WINDOWS_PER_ITERATION]
-
-
-def interval_mean(run: Run, start_s: float, end_s: float) -> float:
-    """Mean reward (m/s) of the windows ending in (start_s, end_s]."""
-    eps = 1e-6
-    mask = (run.t_end_s > start_s + eps) & (run.t_end_s <= end_s + eps)
-    return float(run.reward_m_s[mask].mean()) if mask.any() else math.nan
-
-
-def moving_average(x: np.ndarray, n: int) -> np.ndarray:
-    """Trailing mean over up to n samples (fewer at the start)."""
-    x = np.asarray(x, dtype=float)
-    c = np.cumsum(np.insert(x, 0, 0.0))
-    i = np.arange(1, len(x) + 1)
-    lo = np.maximum(0, i - n)
-    return (c[i] - c[lo]) / (i - lo)
-
-
-def convergence_time(t: np.ndarray, v: np.ndarray, window: int, fraction: float = CONVERGENCE_FRACTION) -> float:
-    """First time the trailing ``window``-sample moving average (full windows only) reaches
-    ``fraction`` of its final value (the mean of the last ``window`` samples); nan if the
-    series is shorter than one window."""
-    v = np.asarray(v, dtype=float)
-    if window < 1 or len(v) < window:
-        return math.nan
-    ma = np.convolve(v, np.ones(window) / window, mode="valid")
-    reached = np.flatnonzero(ma >= fraction * ma[-1])
-    return float(np.asarray(t)[reached[0] + window - 1])
-
-
-# ----------------------------------------------------------------------------- statistics
-
-
-def mean_std(values: list[float]) -> tuple[float, float, int]:
-    """Mean, sample standard deviation (ddof 1; nan below 2 values) and count, ignoring nan."""
-    x = np.array([v for v in values if not math.isnan(v)], dtype=float)
-    if x.size == 0:
-        return math.nan, math.nan, 0
-    return float(x.mean()), float(x.std(ddof=1)) if x.size > 1 else math.nan, int(x.size)
-
-
-def welch_p(a: list[float], b: list[float]) -> float:
-    """Two-sided p-value of Welch's t-test; nan with fewer than 2 values in a group."""
-    from scipy import stats
-
-    a = [v for v in a if not math.isnan(v)]
-    b = [v for v in b if not math.isnan(v)]
-    if len(a) < 2 or len(b) < 2:
-        return math.nan
-    return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
-
 
 # ----------------------------------------------------------------------------- per-trial numbers
 
@@ -137,22 +35,6 @@ CSV_COLUMNS = (
     "reeval_sd_cm_s", "snr", "convergence_s", "gait", "hip_phase_fl_rad", "hip_phase_fr_rad",
     "hip_phase_hl_rad", "hip_phase_hr_rad",
 )
-
-
-@dataclass
-class Condition:
-    """Completed trials of one condition and their per-trial numbers."""
-
-    experiment: str
-    name: str
-    runs: list[Run] = field(default_factory=list)
-    rows: list[dict] = field(default_factory=list)
-
-    def values(self, column: str) -> list[float]:
-        return [float(r[column]) for r in self.rows if r.get(column) not in (None, "")]
-
-    def gaits(self) -> list[str]:
-        return [r["gait"] for r in self.rows]
 
 
 def _base_row(experiment: str, condition: str, run: Run) -> dict:
@@ -416,124 +298,6 @@ def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
             c = cond("terrain", ex.amplitude_label(a))
             rows.append(Row("5.2", f"a = {a:g} m: SPSA gaits that are trots", None, "all trot-like", "gait", c.gaits()))
     return rows
-
-
-# ----------------------------------------------------------------------------- figures
-
-
-def _curves(runs: list[Run], which: str, smoothing: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """(time s, mean cm/s, std cm/s) across runs of the smoothed velocity ("online") or the
-    best-so-far ("max") per iteration."""
-    if not runs:
-        return None
-    series = [best_so_far(r) if which == "max" else per_iteration(r) for r in runs]
-    n = min(len(v) for _, v in series)
-    if n == 0:
-        return None
-    t = series[0][0][:n]
-    values = np.array([v[:n] if which == "max" else moving_average(v[:n], smoothing) for _, v in series]) * 100
-    std = values.std(axis=0, ddof=1) if len(values) > 1 else np.zeros(n)
-    return t, values.mean(axis=0), std
-
-
-def _plot(ax, curve, label: str, color: str, dashed: bool = False) -> None:
-    if curve is None:
-        return
-    t, mean, std = curve
-    ax.plot(t, mean, color=color, linestyle="--" if dashed else "-", label=label, linewidth=1.4)
-    ax.fill_between(t, mean - std, mean + std, color=color, alpha=0.15 if dashed else 0.25, linewidth=0)
-
-
-def _finish(ax, title: str) -> None:
-    ax.set_title(title)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("velocity (cm/s)")
-    ax.set_ylim(bottom=0)
-    ax.grid(alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=8, loc="best")
-
-
-def _figure(ncols: int):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4.2), squeeze=False)
-    return plt, fig, axes[0]
-
-
-def _caption_n(conditions: list[Condition]) -> str:
-    counts = sorted({len(c.runs) for c in conditions})
-    return "n = " + "/".join(str(c) for c in counts)
-
-
-def plot_morphology(path: Path, conditions, scale: ex.Scale) -> None:
-    smoothing = scale.iterations(SMOOTHING_ITERATIONS)
-    plt, fig, axes = _figure(2)
-    for ax, (robot, title) in zip(axes, (("type1", "(a) Type 1"), ("type2", "(b) Type 2"))):
-        group = [conditions.get(("morphology", f"{robot}-{learner}"), Condition("", "")) for learner in ex.LEARNERS]
-        spsa, rand = group
-        _plot(ax, _curves(spsa.runs, "online", smoothing), "SPSA", "tab:blue")
-        _plot(ax, _curves(spsa.runs, "max", smoothing), "SPSA Max", "tab:blue", dashed=True)
-        _plot(ax, _curves(rand.runs, "online", smoothing), "Random search", "tab:red")
-        _plot(ax, _curves(rand.runs, "max", smoothing), "Random search Max", "tab:red", dashed=True)
-        _finish(ax, f"{title}, {_caption_n(group)} trials")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_failure(path: Path, conditions, scale: ex.Scale) -> None:
-    smoothing = scale.iterations(SMOOTHING_ITERATIONS)
-    at = scale.seconds(ex.FAILURE_AT_S)
-    plt, fig, axes = _figure(2)
-    for ax, (kind, title) in zip(axes, (("leg", "leg module (left) fails"), ("back", "(c) back module (spine) fails"))):
-        group = [conditions.get(("failure", ex.failure_condition(kind, adapt)), Condition("", "")) for adapt in (True, False)]
-        _plot(ax, _curves(group[0].runs, "online", smoothing), "adaptation", "tab:blue")
-        _plot(ax, _curves(group[1].runs, "online", smoothing), "no adaptation", "tab:orange")
-        ax.axvline(at, color="k", linestyle=":", linewidth=1.2, label=f"failure at {at:g} s")
-        _finish(ax, f"{title}, {_caption_n(group)} trials")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
-    smoothing = scale.iterations(SMOOTHING_ITERATIONS)
-    plt, fig, axes = _figure(2)
-    colors = dict(zip(ex.TERRAINS_M, ("tab:blue", "tab:green", "tab:brown")))
-    group = [conditions.get(("terrain", ex.amplitude_label(a)), Condition("", "")) for a in ex.TERRAINS_M]
-    for a, c in zip(ex.TERRAINS_M, group):
-        _plot(axes[0], _curves(c.runs, "online", smoothing), f"a = {a:g} m", colors[a])
-    _finish(axes[0], f"(d) SPSA in three terrains, {_caption_n(group)} trials")
-    ax = axes[1]
-    width = 0.38
-    for i, a in enumerate(ex.TERRAINS_M):
-        for offset, learned_on, label, color in ((-width / 2, a, "own gait", "tab:gray"),
-                                                  (width / 2, 0.0, "flat-terrain gait", "tab:olive")):
-            if learned_on == a and offset > 0:
-                continue
-            c = conditions.get(("terrain", ex.reeval_condition(learned_on, a)))
-            if c is None or not c.rows:
-                continue
-            mean, std, _ = mean_std(c.values("reeval_cm_s"))
-            snr = mean_std(c.values("snr"))[0]
-            ax.bar(i + offset, mean, width, yerr=0 if math.isnan(std) else std, color=color, capsize=3,
-                   label=label if i == 1 else None)
-            ax.text(i + offset, mean / 2, f"SNR\n{snr:.1f}", ha="center", va="center", fontsize=7)
-    ax.set_xticks(range(len(ex.TERRAINS_M)), [f"a = {a:g} m" for a in ex.TERRAINS_M])
-    ax.set_ylabel("re-evaluated velocity (cm/s)")
-    ax.set_title("final gaits re-evaluated without adaptation")
-    ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-PLOTS = {"morphology": plot_morphology, "failure": plot_failure, "terrain": plot_terrain}
 
 
 # ----------------------------------------------------------------------------- report.md

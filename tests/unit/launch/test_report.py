@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
-from launch.report import Row, convergence_time, mean_std, moving_average, welch_p
+from launch.report import Row
+from launch.run_stats import convergence_time, mean_std, moving_average, welch_p
 
 PI = math.pi
 

@@ -1,0 +1,130 @@
+"""The experiments' figures in the style of the paper's Fig. 3: mean velocity against time
+with standard-deviation bands, Max (best-so-far) curves, the failure time marked."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from launch import experiments as ex
+from launch.run_stats import Condition, Run, best_so_far, mean_std, moving_average, per_iteration
+
+SMOOTHING_ITERATIONS = 10
+"""Figures show the trailing moving average of the velocity per iteration over this many iterations."""
+
+
+def _curves(runs: list[Run], which: str, smoothing: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """(time s, mean cm/s, std cm/s) across runs of the smoothed velocity ("online") or the
+    best-so-far ("max") per iteration."""
+    if not runs:
+        return None
+    series = [best_so_far(r) if which == "max" else per_iteration(r) for r in runs]
+    n = min(len(v) for _, v in series)
+    if n == 0:
+        return None
+    t = series[0][0][:n]
+    values = np.array([v[:n] if which == "max" else moving_average(v[:n], smoothing) for _, v in series]) * 100
+    std = values.std(axis=0, ddof=1) if len(values) > 1 else np.zeros(n)
+    return t, values.mean(axis=0), std
+
+
+def _plot(ax, curve, label: str, color: str, dashed: bool = False) -> None:
+    if curve is None:
+        return
+    t, mean, std = curve
+    ax.plot(t, mean, color=color, linestyle="--" if dashed else "-", label=label, linewidth=1.4)
+    ax.fill_between(t, mean - std, mean + std, color=color, alpha=0.15 if dashed else 0.25, linewidth=0)
+
+
+def _finish(ax, title: str) -> None:
+    ax.set_title(title)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("velocity (cm/s)")
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8, loc="best")
+
+
+def _figure(ncols: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, ncols, figsize=(6 * ncols, 4.2), squeeze=False)
+    return plt, fig, axes[0]
+
+
+def _save(plt, fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _caption_n(conditions: list[Condition]) -> str:
+    counts = sorted({len(c.runs) for c in conditions})
+    return "n = " + "/".join(str(c) for c in counts)
+
+
+def plot_morphology(path: Path, conditions, scale: ex.Scale) -> None:
+    smoothing = scale.iterations(SMOOTHING_ITERATIONS)
+    plt, fig, axes = _figure(2)
+    for ax, (robot, title) in zip(axes, (("type1", "(a) Type 1"), ("type2", "(b) Type 2"))):
+        group = [conditions.get(("morphology", f"{robot}-{learner}"), Condition("", "")) for learner in ex.LEARNERS]
+        spsa, rand = group
+        _plot(ax, _curves(spsa.runs, "online", smoothing), "SPSA", "tab:blue")
+        _plot(ax, _curves(spsa.runs, "max", smoothing), "SPSA Max", "tab:blue", dashed=True)
+        _plot(ax, _curves(rand.runs, "online", smoothing), "Random search", "tab:red")
+        _plot(ax, _curves(rand.runs, "max", smoothing), "Random search Max", "tab:red", dashed=True)
+        _finish(ax, f"{title}, {_caption_n(group)} trials")
+    _save(plt, fig, path)
+
+
+def plot_failure(path: Path, conditions, scale: ex.Scale) -> None:
+    smoothing = scale.iterations(SMOOTHING_ITERATIONS)
+    at = scale.seconds(ex.FAILURE_AT_S)
+    plt, fig, axes = _figure(2)
+    for ax, (kind, title) in zip(axes, (("leg", "leg module (left) fails"), ("back", "(c) back module (spine) fails"))):
+        group = [conditions.get(("failure", ex.failure_condition(kind, adapt)), Condition("", "")) for adapt in (True, False)]
+        _plot(ax, _curves(group[0].runs, "online", smoothing), "adaptation", "tab:blue")
+        _plot(ax, _curves(group[1].runs, "online", smoothing), "no adaptation", "tab:orange")
+        ax.axvline(at, color="k", linestyle=":", linewidth=1.2, label=f"failure at {at:g} s")
+        _finish(ax, f"{title}, {_caption_n(group)} trials")
+    _save(plt, fig, path)
+
+
+def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
+    smoothing = scale.iterations(SMOOTHING_ITERATIONS)
+    plt, fig, axes = _figure(2)
+    colors = dict(zip(ex.TERRAINS_M, ("tab:blue", "tab:green", "tab:brown")))
+    group = [conditions.get(("terrain", ex.amplitude_label(a)), Condition("", "")) for a in ex.TERRAINS_M]
+    for a, c in zip(ex.TERRAINS_M, group):
+        _plot(axes[0], _curves(c.runs, "online", smoothing), f"a = {a:g} m", colors[a])
+    _finish(axes[0], f"(d) SPSA in three terrains, {_caption_n(group)} trials")
+    ax = axes[1]
+    width = 0.38
+    for i, a in enumerate(ex.TERRAINS_M):
+        for offset, learned_on, label, color in ((-width / 2, a, "own gait", "tab:gray"),
+                                                  (width / 2, 0.0, "flat-terrain gait", "tab:olive")):
+            if learned_on == a and offset > 0:
+                continue
+            c = conditions.get(("terrain", ex.reeval_condition(learned_on, a)))
+            if c is None or not c.rows:
+                continue
+            mean, std, _ = mean_std(c.values("reeval_cm_s"))
+            snr = mean_std(c.values("snr"))[0]
+            ax.bar(i + offset, mean, width, yerr=0 if math.isnan(std) else std, color=color, capsize=3,
+                   label=label if i == 1 else None)
+            ax.text(i + offset, mean / 2, f"SNR\n{snr:.1f}", ha="center", va="center", fontsize=7)
+    ax.set_xticks(range(len(ex.TERRAINS_M)), [f"a = {a:g} m" for a in ex.TERRAINS_M])
+    ax.set_ylabel("re-evaluated velocity (cm/s)")
+    ax.set_title("final gaits re-evaluated without adaptation")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(fontsize=8)
+    _save(plt, fig, path)
+
+
+PLOTS = {"morphology": plot_morphology, "failure": plot_failure, "terrain": plot_terrain}

@@ -1,0 +1,127 @@
+"""Completed runs read back from their directories, and the statistics the report and the
+figures compute over them. Only files that runs write are read (config.json, rewards.csv,
+theta.csv, summary.json), and only completed runs are used."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from launch import experiments as ex
+from launch.config import WINDOWS_PER_ITERATION
+
+CONVERGENCE_FRACTION = 0.9
+
+
+@dataclass
+class Run:
+    rel_dir: str
+    config: dict
+    t_end_s: np.ndarray
+    reward_m_s: np.ndarray
+    theta: dict[str, np.ndarray]
+
+    @property
+    def robot(self) -> str:
+        return Path(self.config["robot"]).stem
+
+    @property
+    def iterations(self) -> int:
+        return len(self.reward_m_s) // WINDOWS_PER_ITERATION
+
+
+def load_run(out_dir: Path, rel_dir: str) -> Run | None:
+    """A completed run, or None (missing, unfinished or interrupted)."""
+    path = out_dir / rel_dir
+    if not ex.is_completed(path):
+        return None
+    config = json.loads((path / "config.json").read_text())["run"]
+    t, r = [], []
+    with open(path / "rewards.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            t.append(float(row["t_end_s"]))
+            r.append(float(row["reward_m_s"]))
+    theta = {m: np.array(v) for m, v in ex.final_theta(path).items()}
+    return Run(rel_dir, config, np.array(t), np.array(r), theta)
+
+
+def per_iteration(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """(end time s, velocity m/s) per iteration: the mean reward of its two windows."""
+    n = run.iterations * WINDOWS_PER_ITERATION
+    v = run.reward_m_s[:n].reshape(-1, WINDOWS_PER_ITERATION).mean(axis=1)
+    return run.t_end_s[WINDOWS_PER_ITERATION - 1:n:WINDOWS_PER_ITERATION], v
+
+
+def best_so_far(run: Run) -> tuple[np.ndarray, np.ndarray]:
+    """(end time s, best window reward so far m/s) per iteration: the "Max" curve."""
+    n = run.iterations * WINDOWS_PER_ITERATION
+    best = np.maximum.accumulate(run.reward_m_s[:n])
+    return run.t_end_s[WINDOWS_PER_ITERATION - 1:n:WINDOWS_PER_ITERATION], best[WINDOWS_PER_ITERATION - 1::WINDOWS_PER_ITERATION]
+
+
+def interval_mean(run: Run, start_s: float, end_s: float) -> float:
+    """Mean reward (m/s) of the windows ending in (start_s, end_s]."""
+    eps = 1e-6
+    mask = (run.t_end_s > start_s + eps) & (run.t_end_s <= end_s + eps)
+    return float(run.reward_m_s[mask].mean()) if mask.any() else math.nan
+
+
+def moving_average(x: np.ndarray, n: int) -> np.ndarray:
+    """Trailing mean over up to n samples (fewer at the start)."""
+    x = np.asarray(x, dtype=float)
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    i = np.arange(1, len(x) + 1)
+    lo = np.maximum(0, i - n)
+    return (c[i] - c[lo]) / (i - lo)
+
+
+def convergence_time(t: np.ndarray, v: np.ndarray, window: int, fraction: float = CONVERGENCE_FRACTION) -> float:
+    """First time the trailing ``window``-sample moving average (full windows only) reaches
+    ``fraction`` of its final value (the mean of the last ``window`` samples); nan if the
+    series is shorter than one window."""
+    v = np.asarray(v, dtype=float)
+    if window < 1 or len(v) < window:
+        return math.nan
+    ma = np.convolve(v, np.ones(window) / window, mode="valid")
+    reached = np.flatnonzero(ma >= fraction * ma[-1])
+    return float(np.asarray(t)[reached[0] + window - 1])
+
+
+def mean_std(values: list[float]) -> tuple[float, float, int]:
+    """Mean, sample standard deviation (ddof 1; nan below 2 values) and count, ignoring nan."""
+    x = np.array([v for v in values if not math.isnan(v)], dtype=float)
+    if x.size == 0:
+        return math.nan, math.nan, 0
+    return float(x.mean()), float(x.std(ddof=1)) if x.size > 1 else math.nan, int(x.size)
+
+
+def welch_p(a: list[float], b: list[float]) -> float:
+    """Two-sided p-value of Welch's t-test; nan with fewer than 2 values in a group."""
+    from scipy import stats
+
+    a = [v for v in a if not math.isnan(v)]
+    b = [v for v in b if not math.isnan(v)]
+    if len(a) < 2 or len(b) < 2:
+        return math.nan
+    return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
+
+
+@dataclass
+class Condition:
+    """Completed trials of one condition and their per-trial numbers."""
+
+    experiment: str
+    name: str
+    runs: list[Run] = field(default_factory=list)
+    rows: list[dict] = field(default_factory=list)
+
+    def values(self, column: str) -> list[float]:
+        return [float(r[column]) for r in self.rows if r.get(column) not in (None, "")]
+
+    def gaits(self) -> list[str]:
+        return [r["gait"] for r in self.rows]
