@@ -13,8 +13,10 @@ from bus import keys
 from bus.schema import ClockState
 from bus.trace import TraceWriter
 from reward_broadcaster.core import RewardConfig
+from world_sim.world import WorldConfig
 
 WINDOW_S = RewardConfig.window_s
+CONTROL_PERIOD_S = WorldConfig.control_period_s
 from tests.integration.conftest import launched_by, wait_until_gone
 
 
@@ -121,6 +123,7 @@ def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     assert done.returncode == 0, done.stderr
     summary = assert_valid_run(out)
     assert summary["windows"] == int(20 / WINDOW_S)
-    assert 0.8 < summary["realtime_factor"] < 1.1
+    assert summary["realtime_factor"] < 1.1  # from the launch on: never ahead of the wall clock
+    assert summary["tick_p50_ms"] == pytest.approx(1000 * CONTROL_PERIOD_S, rel=0.1)  # ticks paced at 20 ms
     assert wall < 40
     assert summary["best_velocity_cm_s"] > 0.5
