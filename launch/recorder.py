@@ -31,7 +31,7 @@ ONLINE_ITERATIONS = 100
 
 def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
-    for dist in ("roombots-gait", "mujoco", "eclipse-zenoh", "numpy", "msgpack"):
+    for dist in ("roombots-gait", "mujoco", "eclipse-zenoh", "numpy", "numba", "msgpack"):
         try:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
@@ -104,20 +104,30 @@ class RunRecorder:
 
     @property
     def realtime_factor(self) -> float:
+        """Robot time over wall time since the recorder was made (start-up included)."""
         wall = time.perf_counter() - self.started
         return (self.sim_time_s - self.sim_time_at_start_s) / wall if wall > 0 else math.nan
 
     def summary(self) -> dict:
+        """The run's figures. realtime_factor: robot time over the wall time of the ticks, from
+        tick 0 on, once the engine has reported it (``ticking_wall_s``, see tick_timing); then
+        startup_s is the rest of the wall time (processes, model, Numba's kernels). Before that
+        (a run stopped early) the factor counts from the recorder's start."""
         rewards = np.array(self.rewards)
         online = rewards[-ONLINE_ITERATIONS * self.windows_per_iteration:]
+        wall_s = time.perf_counter() - self.started
+        ticking_s = self.extra_summary.get("ticking_wall_s")
+        timing = {"wall_time_s": wall_s, "realtime_factor": self.realtime_factor}
+        if ticking_s:
+            timing.update(realtime_factor=(self.sim_time_s - self.sim_time_at_start_s) / ticking_s,
+                          startup_s=max(0.0, wall_s - ticking_s))
         return {
             "online_velocity_cm_s": float(online.mean() * 100) if online.size else None,
             "best_velocity_cm_s": float(rewards.max() * 100) if rewards.size else None,
             "duration_s": self.sim_time_s,
             "windows": int(rewards.size),
             "iterations": self.iterations,
-            "wall_time_s": time.perf_counter() - self.started,
-            "realtime_factor": self.realtime_factor,
+            **timing,
         }
 
     def close(self, **extra) -> dict:

@@ -329,11 +329,11 @@ def total_mass_kg(world: World) -> float:
     return float(sum(world.model.body_mass))
 
 
-
-
 def tick_timing(tick_wall_s: np.ndarray) -> dict:
-    """Median and 99th percentile of the wall time per control tick (ms); none for no ticks."""
+    """Median and 99th percentile of the wall time per control tick (ms), and the wall time of
+    all the ticks (s: the run from tick 0 on, start-up excluded); none for no ticks."""
     if tick_wall_s.size == 0:
         return {}
     return {"tick_p50_ms": float(np.percentile(tick_wall_s, 50) * 1e3),
-            "tick_p99_ms": float(np.percentile(tick_wall_s, 99) * 1e3)}
+            "tick_p99_ms": float(np.percentile(tick_wall_s, 99) * 1e3),
+            "ticking_wall_s": float(tick_wall_s.sum())}

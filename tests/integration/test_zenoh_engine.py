@@ -123,7 +123,8 @@ def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     assert done.returncode == 0, done.stderr
     summary = assert_valid_run(out)
     assert summary["windows"] == int(20 / WINDOW_S)
-    assert summary["realtime_factor"] < 1.1  # from the launch on: never ahead of the wall clock
+    assert summary["realtime_factor"] < 1.001  # from tick 0 on: never ahead of the wall clock
+    assert summary["startup_s"] > 0  # the processes' start, not in the factor
     assert summary["tick_p50_ms"] == pytest.approx(1000 * CONTROL_PERIOD_S, rel=0.1)  # ticks paced at 20 ms
     assert wall < 40
     assert summary["best_velocity_cm_s"] > 0.5

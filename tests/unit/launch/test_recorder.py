@@ -1,0 +1,49 @@
+"""summary.json's timing: the real-time factor counts from tick 0, start-up apart."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+from launch.recorder import RunRecorder
+from world_sim.world import tick_timing
+
+
+def recorder_with_rewards(tmp_path, robot_s: float, wall_s: float) -> RunRecorder:
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, window_s=2.5)
+    for window in range(int(robot_s / 2.5)):
+        recorder.reward(window, 2.5 * (window + 1), 0.1, "plus")
+    recorder.started = time.perf_counter() - wall_s  # as if the run had started wall_s ago
+    return recorder
+
+
+def test_tick_timing_reports_the_wall_time_of_all_ticks():
+    timing = tick_timing(np.array([0.001, 0.002, 0.003, 0.010]))
+    assert timing["ticking_wall_s"] == pytest.approx(0.016)
+    assert timing["tick_p50_ms"] == pytest.approx(2.5)
+    assert tick_timing(np.zeros(0)) == {}
+
+
+def test_the_realtime_factor_counts_from_tick_0_and_start_up_is_reported_apart(tmp_path):
+    recorder = recorder_with_rewards(tmp_path, robot_s=100.0, wall_s=12.0)
+    recorder.extra_summary.update(tick_timing(np.full(5000, 0.002)))  # 5000 ticks in 10 s
+    summary = recorder.close()
+    assert summary["realtime_factor"] == pytest.approx(100.0 / 10.0)
+    assert summary["startup_s"] == pytest.approx(2.0, abs=0.1)
+    assert summary["wall_time_s"] == pytest.approx(12.0, abs=0.1)
+    assert json.loads((tmp_path / "summary.json").read_text())["realtime_factor"] == summary["realtime_factor"]
+
+
+def test_a_run_stopped_before_its_timing_counts_from_the_start(tmp_path):
+    recorder = recorder_with_rewards(tmp_path, robot_s=100.0, wall_s=20.0)
+    summary = recorder.close(status="interrupted")
+    assert summary["realtime_factor"] == pytest.approx(100.0 / 20.0, rel=0.01)
+    assert "startup_s" not in summary
+
+
+def test_config_json_records_the_versions_that_decide_the_bits(tmp_path):
+    RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, window_s=2.5)
+    versions = json.loads((tmp_path / "config.json").read_text())["versions"]
+    assert {"mujoco", "numpy", "numba", "python"} <= set(versions)
+    assert versions["numba"] != "not installed"
