@@ -274,7 +274,7 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 EXPERIMENT_EPILOG = """\
 experiments (paper section 5; seeds 0..N-1 per condition):
-  morphology  Type 1 for 2000 s and Type 2 for 4000 s, SPSA and random search (Fig. 3a, 3b);
+  morphology  Type 1 for 2000 s and Type 2 for 8000 s, SPSA and random search (Fig. 3a, 3b);
               random search's best gaits re-evaluated frozen (not in the paper)
   failure     Type 1, SPSA for 4000 s; the left leg or the spine module fails at 2000 s;
               with adaptation and with learning frozen at the failure (Fig. 3c)

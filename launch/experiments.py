@@ -7,7 +7,8 @@ interrupted sweep continues where it stopped. Trials run in parallel in a proces
 
 The protocol (paper §5, 10 trials per condition, seeds 0..N-1):
 
-- morphology: Type 1 for 2000 s (500 iterations) and Type 2 for 4000 s, SPSA and random search.
+- morphology: Type 1 for 2000 s (500 iterations) and Type 2 for 8000 s, SPSA and random search
+  (Type 2 until it has converged: at 4000 s its SPSA curve is still rising).
 - failure: Type 1, SPSA for 4000 s; at 2000 s a leg module (``left``) or the back module
   (``spine``) fails; with adaptation, and with every learner frozen at the failure. With the
   inproc engine each trial continues from the saved end state of the morphology experiment's
@@ -50,7 +51,9 @@ EXPERIMENTS = ("morphology", "failure", "terrain")
 NAMES = (*EXPERIMENTS, "all")
 
 # The paper's protocol, in seconds of robot time (one iteration = two 2 s windows = 4 s).
-MORPHOLOGY_S = {"type1": 2000.0, "type2": 4000.0}
+MORPHOLOGY_S = {"type1": 2000.0, "type2": 8000.0}
+"""Type 2: "as long as it needs to converge" (the paper's took ≈ 30 min; ours levels off between
+5000 and 7000 s, see README "Our full run"); both learners get the same time."""
 LEARNERS = ("spsa", "random")
 FAILURE_AT_S = 2000.0
 FAILURE_RUN_S = 4000.0

@@ -34,7 +34,7 @@ def test_the_protocol_of_each_experiment():
     best_gait = next(t for t in morphology if t.rel_dir == "morphology/reeval-type2-random/seed7")
     assert best_gait.source == "morphology/type2-random/seed7" and best_gait.config.robot == "type2"
     assert best_gait.config.learner == "frozen" and best_gait.config.duration_s == 204.0
-    assert by[("type1-spsa", 3)].duration_s == 2000 and by[("type2-random", 9)].duration_s == 4000
+    assert by[("type1-spsa", 3)].duration_s == 2000 and by[("type2-random", 9)].duration_s == 8000
     assert by[("type2-spsa", 0)].spsa.perturbation_c == 0.05 and by[("type1-spsa", 0)].spsa.perturbation_c == 0.025
     assert by[("type1-random", 4)].learner == "random" and by[("type1-random", 4)].seed == 4
     failure = {(t.condition, t.seed): t.config for t in ex.plan("failure", 2, scale, "zenoh")}
