@@ -11,12 +11,14 @@ runs: the model is edited as an MjSpec and the state carried over by element nam
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass, field
+from pathlib import Path
 
+import llvmlite.binding as llvm
 import mujoco
 import numba
 import numpy as np
-from numpy.linalg._umath_linalg import solve1 as _lapack_solve
 
 from world_sim import module_geometry as geo
 from world_sim.model_builder import (PhysicsConfig, RobotModel, anchor_body, body_name, build_robot, excluded_pairs,
@@ -60,10 +62,33 @@ class SimulationDiverged(RuntimeError):
     """MuJoCo found a NaN or infinite acceleration and reset the simulation."""
 
 
-# The per-physics-step loops over the joints, compiled (Numba, no fast-math): as numpy calls on
-# 15-element arrays they cost as much as MuJoCo's step itself. The arithmetic is the numpy
-# formulas' (clip(k_p·(target − q), ±v_max), sign(v)·v_max − v, ...) element by element, so
-# the bits are the same. Signatures given: compiled (or loaded from Numba's cache) at import time.
+def _mujoco_library() -> str:
+    """Path of the MuJoCo C library that the Python bindings load (it ships inside the package)."""
+    folder = Path(mujoco.__file__).parent
+    for pattern in ("libmujoco.so.*", "libmujoco.*.dylib", "mujoco.dll"):
+        for path in sorted(folder.glob(pattern)):
+            return str(path)
+    raise ImportError(f"MuJoCo's C library is not in {folder}")
+
+
+# The compiled physics loop calls MuJoCo's C functions itself: through the bindings, one call per
+# physics step (with the servo and limiter loops between) cost as much as the step. Pointers
+# (MjModel._address, MjData._address, array data) are passed as 64-bit integers, which have their ABI.
+# A MuJoCo error inside (mju_error: e.g. its arena exhausted) cannot unwind through the compiled
+# frames and aborts the process instead of raising mujoco.FatalError; the rows written so far stay.
+if numba.config.DISABLE_JIT:  # the kernels run as plain Python (see tests/unit/test_compiled_kernels.py)
+    _libmujoco = ctypes.CDLL(_mujoco_library())
+    _mj_step, _mj_solveM = _libmujoco.mj_step, _libmujoco.mj_solveM
+    _mj_step.argtypes, _mj_solveM.argtypes = (ctypes.c_uint64,) * 2, (ctypes.c_uint64,) * 4 + (ctypes.c_int32,)
+else:
+    llvm.load_library_permanently(_mujoco_library())
+    _ADDRESS = numba.types.uint64
+    _mj_step = numba.types.ExternalFunction("mj_step", numba.types.void(_ADDRESS, _ADDRESS))
+    _mj_solveM = numba.types.ExternalFunction("mj_solveM", numba.types.void(_ADDRESS, _ADDRESS, _ADDRESS, _ADDRESS,
+                                                                              numba.types.int32))
+
+# The loops over the joints are compiled (Numba, no fast-math) with explicit signatures: compiled
+# (or loaded from Numba's cache) at import time. Compiled and run as Python they give the same bits.
 @numba.njit("void(float64[:], float64[:], int64[:], boolean[:], float64, float64, float64[:], int64[:])", cache=True)
 def _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator):
     """Write each servo's speed command clip(k_p·(target − q), ±v_max) (rad/s, 0 if locked) into ctrl."""
@@ -91,14 +116,51 @@ def _over_speed_joints(qvel, dadr, v_max, over_dof, unit_rows, wanted):
     return n
 
 
-@numba.njit("void(float64[:], float64[:], int64, float64)", cache=True)
-def _brake_one_joint(qvel, response, dof, wanted):
-    """qvel += (wanted / response[dof]) · response: the impulse on one DOF that changes its
-    speed by ``wanted``, given the velocity response M⁻¹ e_dof (the bits of LAPACK's solve of
-    that 1 × 1 system, without its overhead)."""
-    impulse = wanted / response[dof]
+@numba.njit("void(float64[:], float64[:, :], int64[:], float64[:], int64, float64[:, :])", cache=True)
+def _brake(qvel, response, over_dof, wanted, n, block):
+    """qvel += Σ_k λ_k · response[k] with the impulses λ that change the speeds of the n joints
+    over_dof[:n] by wanted[:n] (rad/s), given the velocity responses response[k] = M⁻¹ e_k.
+    λ solves A λ = wanted with A = M⁻¹ restricted to those DOFs: symmetric positive definite, so
+    Gaussian elimination without pivoting (one joint: λ = wanted / A). Overwrites wanted and block."""
+    a = block[:n, :n]
+    for i in range(n):
+        for j in range(n):
+            a[i, j] = response[i, over_dof[j]]
+    impulse = wanted[:n]
+    for k in range(n):
+        for i in range(k + 1, n):
+            factor = a[i, k] / a[k, k]
+            for j in range(k + 1, n):
+                a[i, j] -= factor * a[k, j]
+            impulse[i] -= factor * impulse[k]
+    for k in range(n - 1, -1, -1):
+        rest = impulse[k]
+        for j in range(k + 1, n):
+            rest -= a[k, j] * impulse[j]
+        impulse[k] = rest / a[k, k]
     for j in range(qvel.shape[0]):
-        qvel[j] += impulse * response[j]
+        change = 0.0
+        for k in range(n):
+            change += impulse[k] * response[k, j]
+        qvel[j] += change
+
+
+@numba.njit("void(uint64, uint64, int64, float64[:], float64[:], float64[:], float64[:], int64[:], int64[:], int64[:], "
+            "boolean[:], float64, float64, int64[:], float64[:, :], float64[:, :], float64[:], float64[:, :], int64[:])",
+            cache=True)
+def _physics_steps(model, data, n_steps, targets, qpos, qvel, ctrl, qadr, dadr, actuator, locked, gain_1_s, v_max,
+                   over_dof, unit_rows, response, wanted, block, brake_counts):
+    """n_steps MuJoCo steps of the robot at ``model``/``data`` (addresses), each with the servos'
+    speed commands before it and the speed limiter after it. brake_counts[k] counts the steps
+    after which 0, 1, or 2 and more joints had to be braked."""
+    for _ in range(n_steps):
+        _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator)
+        _mj_step(model, data)
+        n = _over_speed_joints(qvel, dadr, v_max, over_dof, unit_rows, wanted)
+        brake_counts[min(n, 2)] += 1
+        if n > 0:
+            _mj_solveM(model, data, response.ctypes.data, unit_rows.ctypes.data, n)  # rows: M⁻¹ e_k
+            _brake(qvel, response, over_dof, wanted, n, block)
 
 
 class World:
@@ -121,6 +183,8 @@ class World:
         self._index(morphology)
         self.offset_xy = np.zeros(2)
         self.tick = 0
+        self.brake_counts = np.zeros(3, dtype=np.int64)
+        """Physics steps after which the speed limiter braked 0, 1, or 2 and more joints."""
         self._settle()
 
     def _index(self, morphology: Morphology) -> None:
@@ -139,6 +203,7 @@ class World:
         self._unit_rows = np.zeros((len(names), model.nv))
         self._response = np.zeros((len(names), model.nv))
         self._wanted = np.zeros(len(names))
+        self._block = np.zeros((len(names), len(names)))
         self._lock_eq = np.array([find(model, mujoco.mjtObj.mjOBJ_EQUALITY, lock_name(m, j)) for m, j in names])
         self._slot = {m: slice(3 * i, 3 * i + 3) for i, m in enumerate(self.module_ids)}
         self._root_body = find(model, mujoco.mjtObj.mjOBJ_BODY, body_name(morphology.root, "inner_a"))
@@ -148,38 +213,20 @@ class World:
         """Time since tick 0 (s)."""
         return self.tick * self.config.control_period_s
 
-    def _physics_step(self) -> None:
-        p = self.config.physics
-        v_max = p.max_speed_rad_s
-        data = self.data
-        _command_speeds(self.targets, data.qpos, self._qadr, self.locked, p.position_gain_1_s, v_max,
-                        data.ctrl, self._actuator)
-        mujoco.mj_step(self.model, data)
-        self._limit_joint_speeds(v_max)
-
-    def _limit_joint_speeds(self, v_max: float) -> None:
-        """The gearbox cannot turn faster than the servo's top speed, even when the load
-        drives it (the velocity loop alone overshoots on the light hemispheres). Joints over
-        the limit are braked by internal impulses: through the inverse mass matrix they change
-        every velocity consistently, so the robot's momentum is kept and energy only lost.
-        (Overwriting the joint speeds instead pumped energy into a robot in the air.)"""
-        qvel = self.data.qvel
-        n_over = _over_speed_joints(qvel, self._dadr, v_max, self._over_dof, self._unit_rows, self._wanted)
-        if n_over == 0:
-            return
-        response = self._response[:n_over]
-        mujoco.mj_solveM(self.model, self.data, response, self._unit_rows[:n_over])  # rows: M⁻¹ e_i
-        if n_over == 1:
-            _brake_one_joint(qvel, response[0], self._over_dof[0], self._wanted[0])
-        else:
-            dofs = self._over_dof[:n_over]
-            # np.linalg.solve's own LAPACK kernel, called without its checks and conversions (a quarter
-            # of the time, the same bits): the matrix is a block of M⁻¹, never singular, already float64.
-            qvel += _lapack_solve(response[:, dofs], self._wanted[:n_over], signature="dd->d") @ response
+    def _run_physics(self, n_steps: int) -> None:
+        """n_steps physics steps: each servo chases its set-point, then the gearbox's top speed
+        is enforced. The gearbox cannot turn faster than v_max even when the load drives it (the
+        velocity loop alone overshoots on the light hemispheres): joints over it are braked by
+        internal impulses which, through the inverse mass matrix, change every velocity
+        consistently, so the robot's momentum is kept and energy only lost. (Overwriting the
+        joint speeds instead pumped energy into a robot in the air.)"""
+        p, data = self.config.physics, self.data
+        _physics_steps(self.model._address, data._address, n_steps, self.targets, data.qpos, data.qvel, data.ctrl,
+                       self._qadr, self._dadr, self._actuator, self.locked, p.position_gain_1_s, p.max_speed_rad_s,
+                       self._over_dof, self._unit_rows, self._response, self._wanted, self._block, self.brake_counts)
 
     def _settle(self) -> None:
-        for _ in range(round(self.config.settle_s / self.config.physics.timestep_s)):
-            self._physics_step()
+        self._run_physics(round(self.config.settle_s / self.config.physics.timestep_s))
         self._update_com()
 
     def set_targets(self, module_id: str, angles_rad) -> None:
@@ -193,8 +240,7 @@ class World:
             self._lock_ref += np.clip(self._lock_target - self._lock_ref, -max_move, max_move)
             for i in np.flatnonzero(self.locked):
                 self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
-        for _ in range(self.config.physics_steps_per_tick):
-            self._physics_step()
+        self._run_physics(self.config.physics_steps_per_tick)
         if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
             # MuJoCo has reset the state to the start pose: any reward from here on would be wrong.
             raise SimulationDiverged(f"the physics diverged (NaN/Inf acceleration) at t = {self.sim_time_s:.2f} s")

@@ -36,9 +36,9 @@ def oscillator_bits() -> list[str]:
     return bits
 
 
-def world_bits() -> list[str]:
-    """Joint state of Type 1 after large, fast set-point swings (the speed limiter brakes one
-    and several joints at once) with one module locked half-way."""
+def run_world_scenario():
+    """Type 1 after large, fast set-point swings (the speed limiter brakes one and several
+    joints at once) with one module locked half-way."""
     from world_sim.morphology import load_morphology
     from world_sim.world import World
 
@@ -49,6 +49,12 @@ def world_bits() -> list[str]:
         for i, module_id in enumerate(world.module_ids):
             world.set_targets(module_id, [1.2 * math.sin(0.4 * tick + 3 * i + j) for j in range(3)])
         world.step()
+    return world
+
+
+def world_bits() -> list[str]:
+    """The scenario's final joint state."""
+    world = run_world_scenario()
     return [float(v).hex() for v in np.concatenate([world.data.qpos, world.data.qvel])]
 
 
@@ -65,18 +71,7 @@ def test_compiled_kernels_compute_the_bits_of_their_python_source():
     assert json.loads(interpreted.stdout) == compiled
 
 
-def test_the_world_scenario_brakes_one_and_several_joints(monkeypatch):
+def test_the_world_scenario_brakes_one_and_several_joints():
     """Guard for the test above: its world scenario goes through every branch of the limiter."""
-    import world_sim.world as world_module
-
-    counts: dict[int, int] = {}
-    kernel = world_module._over_speed_joints
-
-    def counting(*args):
-        n_over = kernel(*args)
-        counts[n_over] = counts.get(n_over, 0) + 1
-        return n_over
-
-    monkeypatch.setattr(world_module, "_over_speed_joints", counting)
-    world_bits()
-    assert counts.get(0) and counts.get(1) and sum(c for k, c in counts.items() if k >= 2) > 0
+    no_brake, one_joint, several_joints = run_world_scenario().brake_counts
+    assert no_brake > 0 and one_joint > 0 and several_joints > 0

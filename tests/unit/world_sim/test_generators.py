@@ -53,14 +53,21 @@ def test_a_chain_lies_flat_in_a_staircase():
     assert np.ptp(centres[:, 0]) > 0.3 and np.ptp(centres[:, 1]) > 0.3, "not a straight line (it would roll)"
 
 
+def rewards_of_run(spec: str, learner: str, out_dir) -> np.ndarray:
+    """Rewards (m/s) of a 400 s run of ``spec`` with the command's default settings."""
+    args = build_parser().parse_args(["run", "--robot", spec, "--duration", "400", "--seed", "1", "--learner", learner])
+    config, _ = config_from_args(args)
+    recorder = RunRecorder(out_dir, config.to_dict(), 2, config.reward.window_s)
+    run_inproc(config, load_morphology(spec), recorder)
+    recorder.close()
+    return np.array(recorder.rewards)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("spec", ["chain:2", "chain:5", "legged:1", "legged:2"])
 def test_generated_robots_learn_with_the_default_settings(spec, tmp_path):
-    args = build_parser().parse_args(["run", "--robot", spec, "--duration", "400", "--seed", "1"])
-    config, _ = config_from_args(args)  # the command's default learner settings
-    recorder = RunRecorder(tmp_path, config.to_dict(), 2, config.reward.window_s)
-    run_inproc(config, load_morphology(spec), recorder)
-    recorder.close()
-    rewards = np.array(recorder.rewards)
-    quarter = len(rewards) // 4
-    assert rewards[-quarter:].mean() > rewards[:quarter].mean()
+    """After 400 s of SPSA the robot walks faster than with its initial gait (θ = 0.5) kept."""
+    learned = rewards_of_run(spec, "spsa", tmp_path / "spsa")
+    initial = rewards_of_run(spec, "frozen", tmp_path / "frozen")
+    quarter = len(learned) // 4
+    assert learned[-quarter:].mean() > initial[-quarter:].mean()

@@ -18,7 +18,7 @@ def drop(height_m: float) -> tuple[float, float]:
     assert data.ncon == 0
     vz, contacts = [], []
     for _ in range(round(0.6 / model.opt.timestep)):
-        world._physics_step()
+        world._run_physics(1)
         mujoco.mj_subtreeVel(model, data)
         vz.append(float(data.subtree_linvel[1][2]))  # body 1: the root hemisphere, whole robot
         contacts.append(data.ncon)
