@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 and failure runs 15 s (3), failure at 10 s
+SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 30 s (6), failure runs 15 s (3), failure at 10 s
 TRIALS = 2
 
 CONDITIONS = {
@@ -86,7 +86,7 @@ def test_every_trial_and_output_is_written(sweep):
 def test_protocol_durations_are_scaled(sweep):
     out, _, _ = sweep
     assert [t for t, _ in rewards(out / "morphology/type1-spsa/seed0")] == [2.5, 5.0, 7.5, 10.0]
-    assert len(rewards(out / "morphology/type2-random/seed1")) == 6
+    assert len(rewards(out / "morphology/type2-random/seed1")) == 12  # 8000 s, twice Type 1
     config = json.loads((out / "failure/spine-noadapt/seed1/config.json").read_text())["run"]
     assert config["failures"] == [{"module": "spine", "time_s": 10.0}] and config["freeze_on_fail"]
     assert config["duration_s"] == 15.0 and config["engine"] == "inproc"
@@ -148,7 +148,7 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
     def reeval(learned, evaluated):
         return reevaluated(f"terrain/reeval-a{learned}-on-a{evaluated}")
 
-    for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 15.0)):
+    for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 30.0)):
         online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
         best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
         period = "1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 400 s"
@@ -183,7 +183,7 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
     for seed, series in enumerate(trials("morphology/type2-random")):
         row = results[("type2-random", str(seed))]
         assert math.isclose(float(row["max_cm_s"]), 100 * max(r for _, r in series), rel_tol=1e-12)
-        assert math.isclose(float(row["online_cm_s"]), 100 * mean_in(series, 10.0, 15.0), rel_tol=1e-12)
+        assert math.isclose(float(row["online_cm_s"]), 100 * mean_in(series, 25.0, 30.0), rel_tol=1e-12)
 
 
 @pytest.mark.slow
