@@ -52,8 +52,9 @@ NAMES = (*EXPERIMENTS, "all")
 
 # The paper's protocol, in seconds of robot time (one iteration = two 2 s windows = 4 s).
 MORPHOLOGY_S = {"type1": 2000.0, "type2": 8000.0}
-"""Type 2: "as long as it needs to converge" (the paper's took ≈ 30 min; ours levels off between
-5000 and 7000 s, see README "Our full run"); both learners get the same time."""
+"""Type 2: "as long as it needs to converge" (the paper's took ≈ 30 min; at 4000 s ours was still
+rising, from about 4000 s to 8000 s its mean gains 1 cm/s, see README "Our full run"); both
+learners get the same time."""
 LEARNERS = ("spsa", "random")
 FAILURE_AT_S = 2000.0
 FAILURE_RUN_S = 4000.0
