@@ -181,12 +181,15 @@ class Collector:
                 self.progress(self.recorder)
 
     def done(self, running_modules: set[str]) -> bool:
-        """The world has finished, and every module still running has sent its final report
-        (a hung one is given 10 s)."""
+        """The world has finished, every module still running has sent its final report and
+        the last window's reward is in (a hung module or a lost reward is given 10 s). The
+        modules send their final report once they have the last reward, but the launcher's
+        copy of that reward comes from another process and may arrive after it."""
         if self.finished_at is None:
             return False
         waiting = running_modules - set(self.final)
-        return not waiting or time.monotonic() - self.finished_at > 10.0
+        all_rewards = len(self.recorder.rewards) >= self.config.n_windows
+        return (not waiting and all_rewards) or time.monotonic() - self.finished_at > 10.0
 
     def close(self) -> None:
         self._flush_estimates(complete_only=False)
