@@ -87,6 +87,7 @@ else:
     _mj_solveM = numba.types.ExternalFunction("mj_solveM", numba.types.void(_ADDRESS, _ADDRESS, _ADDRESS, _ADDRESS,
                                                                               numba.types.int32))
 
+
 # The loops over the joints are compiled (Numba, no fast-math) with explicit signatures: compiled
 # (or loaded from Numba's cache) at import time. Compiled and run as Python they give the same bits.
 @numba.njit("void(float64[:], float64[:], int64[:], boolean[:], float64, float64, float64[:], int64[:])", cache=True)
