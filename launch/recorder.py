@@ -105,8 +105,10 @@ class RunRecorder:
     @property
     def realtime_factor(self) -> float:
         """Robot time over wall time since the recorder was made (start-up included)."""
-        wall = time.perf_counter() - self.started
-        return (self.sim_time_s - self.sim_time_at_start_s) / wall if wall > 0 else math.nan
+        return self._robot_time_over(time.perf_counter() - self.started)
+
+    def _robot_time_over(self, wall_s: float) -> float:
+        return (self.sim_time_s - self.sim_time_at_start_s) / wall_s if wall_s > 0 else math.nan
 
     def summary(self) -> dict:
         """The run's figures. realtime_factor: robot time over the wall time of the ticks, from
@@ -117,10 +119,9 @@ class RunRecorder:
         online = rewards[-ONLINE_ITERATIONS * self.windows_per_iteration:]
         wall_s = time.perf_counter() - self.started
         ticking_s = self.extra_summary.get("ticking_wall_s")
-        timing = {"wall_time_s": wall_s, "realtime_factor": self.realtime_factor}
+        timing = {"wall_time_s": wall_s, "realtime_factor": self._robot_time_over(ticking_s or wall_s)}
         if ticking_s:
-            timing.update(realtime_factor=(self.sim_time_s - self.sim_time_at_start_s) / ticking_s,
-                          startup_s=max(0.0, wall_s - ticking_s))
+            timing["startup_s"] = max(0.0, wall_s - ticking_s)
         return {
             "online_velocity_cm_s": float(online.mean() * 100) if online.size else None,
             "best_velocity_cm_s": float(rewards.max() * 100) if rewards.size else None,
