@@ -105,6 +105,13 @@ def control_key(robot: str) -> str:
     return _key(robot, "control")
 
 
+def receipt_key(robot: str) -> str:
+    """Queryable of the launcher, answered at once. Closing a Zenoh session drops what a slow
+    reader has not read yet, so a process asks it before closing: the answer comes after
+    everything the process sent before the question."""
+    return _key(robot, "launcher", "receipt")
+
+
 def neighbours_key(robot: str, module: str) -> str:
     """Queryable of the world answering which module sits on each connector of ``module``."""
     return _key(robot, "world", "neighbours", check_id("module", module))
@@ -157,6 +164,8 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(robot, "rewire", module=module)
         case ["world", "settings"]:
             return ParsedKey(robot, "settings")
+        case ["launcher", "receipt"]:
+            return ParsedKey(robot, "receipt")
         case ["world", "event"]:
             return ParsedKey(robot, "event")
         case ["link", sender, receiver, "clock"]:

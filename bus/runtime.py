@@ -24,6 +24,8 @@ from bus.schema import Message, MessageError
 logger = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
 DROP_LOG_INTERVAL_S = 5.0
+RECEIPT_TIMEOUT_S = 30.0
+"""How long a process waits, before leaving, for the launcher to read what it sent (s)."""
 ALIVE, GONE = b"+", b"-"
 """Inbox payloads of liveliness samples."""
 
@@ -159,10 +161,24 @@ def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: fl
     raise TimeoutError(f"no answer on {key} within {timeout_s} s")
 
 
+def serve_receipts(session: zenoh.Session, robot: str) -> zenoh.Queryable:
+    """The launcher's side of ``wait_until_read``: answer every question on the receipt key,
+    for as long as the session is open."""
+    key = keys.receipt_key(robot)
+    return session.declare_queryable(key, lambda question: question.reply(key, b""))
+
+
+def wait_until_read(session: zenoh.Session, robot: str, timeout_s: float = RECEIPT_TIMEOUT_S) -> bool:
+    """Wait until the launcher has read everything this process sent (see ``keys.receipt_key``),
+    at most timeout_s; False if no launcher answered (none is up: it returns at once)."""
+    return any(reply.ok is not None for reply in session.get(keys.receipt_key(robot), timeout=timeout_s))
+
+
 def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     """The common life of a process shell: leave with the launcher, turn SIGTERM/SIGINT into
-    Stop, open the session, run ``body`` and always close the session. Exit code 0 on a
-    normal end or a stop, 1 when something it waited for never came."""
+    Stop, open the session, run ``body``, wait until the launcher has read what it sent, and
+    always close the session. Exit code 0 on a normal end or a stop, 1 when something it
+    waited for never came."""
     from bus.session import open_session
 
     exit_with_parent()
@@ -170,6 +186,8 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     session = open_session(args)
     try:
         body(session)
+        if not wait_until_read(session, args.robot):
+            logger.info("no launcher confirmed it read this process's last messages")
     except Stop as sig:
         logger.info("stopping on %s", sig)
     except TimeoutError as err:

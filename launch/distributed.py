@@ -23,7 +23,7 @@ from pathlib import Path
 import zenoh
 
 from bus import keys
-from bus.runtime import Inbox
+from bus.runtime import Inbox, serve_receipts
 from bus.schema import Control, Event, MessageError, Reward, Status
 from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_config
 from launch.cli import EngineError
@@ -298,6 +298,7 @@ def run_distributed(
         if net.world_flags[0] == "--listen":
             _wait_for_port(net.port, children.procs["world"])
         session = net.launcher_session()
+        serve_receipts(session, robot)
         inbox = Inbox()
         for key in (keys.reward_key(robot), keys.all_status(robot), keys.event_key(robot)):
             inbox.subscribe(session, key)

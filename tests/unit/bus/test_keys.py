@@ -17,6 +17,7 @@ def test_builders_produce_documented_keys():
     assert keys.reward_key("r1") == "roombots/r1/reward"
     assert keys.control_key("r1") == "roombots/r1/control"
     assert keys.neighbours_key("r1", "m") == "roombots/r1/world/neighbours/m"
+    assert keys.receipt_key("r1") == "roombots/r1/launcher/receipt"
     assert keys.liveliness_key("r1", "module", "m") == "roombots/r1/alive/module/m"
     assert keys.liveliness_prefix("r1", "world") == "roombots/r1/alive/world/*"
     assert keys.robot_wildcard("r1") == "roombots/r1/**"
@@ -51,6 +52,7 @@ def test_parse_key_inverts_every_builder(robot, a, b, role):
     assert keys.parse_key(keys.reward_key(robot)) == P(robot, "reward")
     assert keys.parse_key(keys.control_key(robot)) == P(robot, "control")
     assert keys.parse_key(keys.neighbours_key(robot, a)) == P(robot, "neighbours", module=a)
+    assert keys.parse_key(keys.receipt_key(robot)) == P(robot, "receipt")
     assert keys.parse_key(keys.liveliness_key(robot, role, a)) == P(
         robot, "alive", role=role, ident=a
     )

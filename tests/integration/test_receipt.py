@@ -1,0 +1,66 @@
+"""A process shell that ends right after a burst of messages loses none of them at a slow
+reader: closing a Zenoh session drops what the reader has not read yet, so every shell asks
+the launcher's receipt queryable first (bus.runtime.wait_until_read)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import zenoh
+
+from bus import keys
+from bus.runtime import serve_receipts
+from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
+
+ROBOT = "receipt"
+BURST = 5000
+READ_S = 0.0005
+"""What the reader spends on each message (s): the burst takes it ≥ 2.5 s to read, the
+writer well under that to send."""
+
+WRITER = f"""
+import argparse, sys, time
+from bus import keys
+from bus.runtime import add_process_arguments, run_process
+from bus.session import Sender
+
+def burst(session):
+    time.sleep(1.0)  # until the reader's subscription has reached this session
+    sender = Sender(session, keys.status_key("{ROBOT}", "writer"))
+    for i in range({BURST}):
+        sender.put(i.to_bytes(4, "big") + bytes(60))
+
+parser = argparse.ArgumentParser()
+add_process_arguments(parser, "nothing")
+sys.exit(run_process(parser.parse_args(), burst))
+"""
+
+
+def test_a_process_that_ends_after_a_burst_loses_none_of_it_at_a_slow_launcher():
+    endpoint = loopback_endpoint(free_tcp_port())
+    session = zenoh.open(zenoh_config(listen=[endpoint]))
+    received: list[int] = []
+
+    def read_slowly(sample: zenoh.Sample) -> None:
+        received.append(int.from_bytes(sample.payload.to_bytes()[:4], "big"))
+        time.sleep(READ_S)
+
+    writer = None
+    try:
+        session.declare_subscriber(keys.all_status(ROBOT), read_slowly)
+        serve_receipts(session, ROBOT)
+        writer = subprocess.Popen([sys.executable, "-c", WRITER, "--robot", ROBOT, "--connect", endpoint],
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        out, _ = writer.communicate(timeout=120)
+        assert writer.returncode == 0, out
+        deadline = time.monotonic() + 10.0
+        while len(received) < BURST and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert received == list(range(BURST))
+    finally:
+        if writer is not None and writer.poll() is None:
+            writer.kill()
+            writer.wait()
+        session.close()
