@@ -97,7 +97,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="zenoh: one process per module over Zenoh; inproc: everything in one process, same results (default: zenoh)")
     learning = parser.add_argument_group("learning (paper Table 1)")
     learning.add_argument("--spsa-a", type=_positive_float, default=SpsaConfig.gain_a,
-                          help="SPSA gain a for a reward in m/s (default: %(default)s, the paper's 0.00015 for a reward in cm/s)")
+                          help="SPSA gain a for a reward in m/s (default: %(default)s, twice the paper's 0.00015 read for a reward in cm/s)")
     learning.add_argument("--spsa-c", type=_positive_float, default=None,
                           help="SPSA perturbation c, scaled units (default: 0.025 up to 5 modules, else 0.05)")
     learning.add_argument("--spsa-epsilon", type=_positive_float, default=SpsaConfig.max_step,

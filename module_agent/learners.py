@@ -21,14 +21,14 @@ class SpsaConfig:
     """SPSA gains (eqs. 4–6) for a reward in m/s.
 
     gain_a: a, step per unit of gradient (scaled units per (m/s)). The paper's a = 0.00015
-    corresponds to a reward in cm/s, i.e. gain_a = 0.015 for a reward in m/s: with it our
-    robots learn at the paper's pace, while 0.15 (mm/s) turns learning into a random walk
-    at the ε cap.
+    names no unit. Read in cm/s it is 0.015 here, and Type 1 was still rising at 2000 s
+    (the paper's converged in about 600 s); read in mm/s (0.15) learning is a random walk at
+    the ε cap. 0.03 (twice the cm/s reading) learned fastest of 0.015, 0.03 and 0.05.
     perturbation_c: c, perturbation size in scaled units (paper: 0.025 Type 1, 0.05 Type 2).
     max_step: ε, largest change of one parameter per iteration, scaled units (5 % of range).
     """
 
-    gain_a: float = 0.015
+    gain_a: float = 0.03
     perturbation_c: float = 0.025
     max_step: float = 0.05
 
