@@ -11,6 +11,7 @@ import pytest
 
 from bus import keys
 from bus.schema import ClockState
+from launch.config import WINDOWS_PER_ITERATION
 from bus.trace import TraceWriter
 from reward_broadcaster.core import RewardConfig
 from world_sim.world import WorldConfig
@@ -50,7 +51,7 @@ def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
         assert (runs["inproc"] / name).read_bytes() == (runs["zenoh"] / name).read_bytes(), name
     windows = int(60 / WINDOW_S)
     assert len(read_rows(runs["zenoh"] / "rewards.csv")) == 1 + windows
-    assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // 2) * 5
+    assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // WINDOWS_PER_ITERATION) * 5
 
 
 def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, tmp_path):

@@ -3,7 +3,7 @@
 import json
 
 from bus.schema import Event, Reward, Status
-from launch.config import RunConfig
+from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from launch.distributed import Collector
 from launch.recorder import RunRecorder
 
@@ -13,11 +13,12 @@ THETA = (0.5,) * 9
 def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
     config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows of 2.5 s
     modules = ("front", "hind")
-    recorder = RunRecorder(tmp_path, config.to_dict(), 2, config.reward.window_s)
+    recorder = RunRecorder(tmp_path, config.to_dict(), WINDOWS_PER_ITERATION, config.reward.window_s)
     collector = Collector(config, modules, recorder, progress=None)
     for window in range(config.n_windows):
         for module in modules:
-            collector.on_status(Status(module, window, "plus" if window % 2 == 0 else "minus", window // 2,
+            collector.on_status(Status(module, window, "plus" if window % 2 == 0 else "minus",
+                                       window // WINDOWS_PER_ITERATION,
                                        THETA, THETA, False, 0))
     for window in range(config.n_windows - 1):
         collector.on_reward(Reward(window, 2.5 * (window + 1), 0.1))

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from launch.cli import build_parser, config_from_args
+from launch.config import WINDOWS_PER_ITERATION
 from launch.inproc import run_inproc
 from launch.recorder import RunRecorder
 from world_sim.morphology import MorphologyError, load_morphology
@@ -57,7 +58,7 @@ def rewards_of_run(spec: str, learner: str, out_dir) -> np.ndarray:
     """Rewards (m/s) of a 400 s run of ``spec`` with the command's default settings."""
     args = build_parser().parse_args(["run", "--robot", spec, "--duration", "400", "--seed", "1", "--learner", learner])
     config, _ = config_from_args(args)
-    recorder = RunRecorder(out_dir, config.to_dict(), 2, config.reward.window_s)
+    recorder = RunRecorder(out_dir, config.to_dict(), WINDOWS_PER_ITERATION, config.reward.window_s)
     run_inproc(config, load_morphology(spec), recorder)
     recorder.close()
     return np.array(recorder.rewards)
