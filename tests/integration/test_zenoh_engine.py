@@ -11,8 +11,8 @@ import pytest
 
 from bus import keys
 from bus.schema import ClockState
-from launch.config import WINDOWS_PER_ITERATION
 from bus.trace import TraceWriter
+from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
 from world_sim.world import WorldConfig
 

@@ -24,7 +24,8 @@ def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
         collector.on_reward(Reward(window, 2.5 * (window + 1), 0.1))
     collector.on_event(Event(10.0, "timing", json.dumps({"ticking_wall_s": 1.0})))
     for module in modules:  # sent once the modules had the last reward, which the launcher has not yet
-        collector.on_status(Status(module, config.n_windows, "plus", 2, THETA, THETA, True, 0))
+        collector.on_status(Status(module, config.n_windows, "plus", config.n_windows // WINDOWS_PER_ITERATION,
+                                   THETA, THETA, True, 0))
     assert not collector.done(set(modules))
     collector.on_reward(Reward(config.n_windows - 1, 10.0, 0.1))
     assert collector.done(set(modules))
