@@ -100,20 +100,21 @@ def _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator
         ctrl[actuator[i]] = 0.0 if locked[i] else speed
 
 
-@numba.njit("int64(float64[:], int64[:], float64, int64[:], float64[:, :], float64[:])", cache=True)
-def _over_speed_joints(qvel, dadr, v_max, over_dof, unit_rows, wanted):
-    """Find the joints turning faster than v_max; for the k-th of them write its degree of
-    freedom into over_dof[k], the unit vector of that DOF into unit_rows[k] and the speed
-    change that brings it back to ±v_max into wanted[k] (rad/s). Returns how many there are."""
-    n = 0
+@numba.njit("int64(float64[:], int64[:], float64, int64[:], float64[:], int64)", cache=True)
+def _add_over_speed_joints(qvel, dadr, v_max, over_dof, direction, n):
+    """Append to over_dof[n:] the degree of freedom of every joint turning faster than v_max
+    that is not among over_dof[:n] yet, and its direction of turning (±1) to direction.
+    Returns the new count."""
     for i in range(dadr.shape[0]):
         speed = qvel[dadr[i]]
         if abs(speed) > v_max:
-            over_dof[n] = dadr[i]
-            unit_rows[n, :] = 0.0
-            unit_rows[n, dadr[i]] = 1.0
-            wanted[n] = (1.0 if speed > 0.0 else -1.0) * v_max - speed
-            n += 1
+            known = False
+            for k in range(n):
+                known = known or over_dof[k] == dadr[i]
+            if not known:
+                over_dof[n] = dadr[i]
+                direction[n] = 1.0 if speed > 0.0 else -1.0
+                n += 1
     return n
 
 
@@ -146,22 +147,60 @@ def _brake(qvel, response, over_dof, wanted, n, block):
         qvel[j] += change
 
 
+@numba.njit("int64(uint64, uint64, float64[:], int64[:], float64, int64[:], float64[:], float64[:, :], float64[:, :], "
+            "float64[:], float64[:, :], float64[:])", cache=True)
+def _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows, response, wanted, block, qvel_free):
+    """Brake the joints so that none turns faster than v_max; returns how many were braked.
+
+    Braking some joints changes the speeds of the others, and can push one over v_max: the set
+    of braked joints grows until none is over, each time solved afresh from the unbraked
+    speeds ``qvel_free`` with every braked joint held at ±v_max. A joint whose impulse would
+    drive it forward leaves the set (a gearbox holds back, never pushes). At most a few passes
+    per joint; in the rare case of a cycle the last pass stands."""
+    n = _add_over_speed_joints(qvel, dadr, v_max, over_dof, direction, 0)
+    if n == 0:
+        return 0
+    qvel_free[:] = qvel
+    for _ in range(3 * dadr.shape[0]):
+        while n > 0:
+            for k in range(n):
+                unit_rows[k, :] = 0.0
+                unit_rows[k, over_dof[k]] = 1.0
+            _mj_solveM(model, data, response.ctypes.data, unit_rows.ctypes.data, n)  # rows: M⁻¹ e_k
+            for k in range(n):
+                wanted[k] = direction[k] * v_max - qvel_free[over_dof[k]]
+            qvel[:] = qvel_free
+            _brake(qvel, response, over_dof, wanted, n, block)  # wanted now holds the impulses
+            kept = 0
+            for k in range(n):
+                if wanted[k] * direction[k] <= 0.0:
+                    over_dof[kept], direction[kept] = over_dof[k], direction[k]
+                    kept += 1
+            if kept == n:
+                break
+            n = kept
+            qvel[:] = qvel_free
+        grown = _add_over_speed_joints(qvel, dadr, v_max, over_dof, direction, n)
+        if grown == n:
+            break
+        n = grown
+    return n
+
+
 @numba.njit("void(uint64, uint64, int64, float64[:], float64[:], float64[:], float64[:], int64[:], int64[:], int64[:], "
-            "boolean[:], float64, float64, int64[:], float64[:, :], float64[:, :], float64[:], float64[:, :], int64[:])",
-            cache=True)
+            "boolean[:], float64, float64, int64[:], float64[:], float64[:, :], float64[:, :], float64[:], float64[:, :], "
+            "float64[:], int64[:])", cache=True)
 def _physics_steps(model, data, n_steps, targets, qpos, qvel, ctrl, qadr, dadr, actuator, locked, gain_1_s, v_max,
-                   over_dof, unit_rows, response, wanted, block, brake_counts):
+                   over_dof, direction, unit_rows, response, wanted, block, qvel_free, brake_counts):
     """n_steps MuJoCo steps of the robot at ``model``/``data`` (addresses), each with the servos'
     speed commands before it and the speed limiter after it. brake_counts[k] counts the steps
     after which 0, 1, or 2 and more joints had to be braked."""
     for _ in range(n_steps):
         _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator)
         _mj_step(model, data)
-        n = _over_speed_joints(qvel, dadr, v_max, over_dof, unit_rows, wanted)
-        brake_counts[min(n, 2)] += 1
-        if n > 0:
-            _mj_solveM(model, data, response.ctypes.data, unit_rows.ctypes.data, n)  # rows: M⁻¹ e_k
-            _brake(qvel, response, over_dof, wanted, n, block)
+        braked = _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows, response, wanted,
+                               block, qvel_free)
+        brake_counts[min(braked, 2)] += 1
 
 
 class World:
@@ -201,6 +240,8 @@ class World:
                                   dtype=np.int64)
         # Work space of the speed limiter, one row per joint (the first ones used at each step).
         self._over_dof = np.zeros(len(names), dtype=np.int64)
+        self._direction = np.zeros(len(names))
+        self._qvel_free = np.zeros(model.nv)
         self._unit_rows = np.zeros((len(names), model.nv))
         self._response = np.zeros((len(names), model.nv))
         self._wanted = np.zeros(len(names))
@@ -224,7 +265,8 @@ class World:
         p, data = self.config.physics, self.data
         _physics_steps(self.model._address, data._address, n_steps, self.targets, data.qpos, data.qvel, data.ctrl,
                        self._qadr, self._dadr, self._actuator, self.locked, p.position_gain_1_s, p.max_speed_rad_s,
-                       self._over_dof, self._unit_rows, self._response, self._wanted, self._block, self.brake_counts)
+                       self._over_dof, self._direction, self._unit_rows, self._response, self._wanted, self._block,
+                       self._qvel_free, self.brake_counts)
 
     def _settle(self) -> None:
         self._run_physics(round(self.config.settle_s / self.config.physics.timestep_s))

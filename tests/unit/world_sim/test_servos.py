@@ -34,6 +34,21 @@ def test_servo_never_exceeds_max_speed(type1, module, target):
     assert peak <= MAX_SPEED, f"max joint speed {peak:.4f} rad/s on {module} (limit {MAX_SPEED})"
 
 
+def test_no_joint_exceeds_max_speed_while_every_joint_swings(type1):
+    """Braking some joints changes the speeds of the others: none may end a tick over the limit."""
+    world = World(type1)
+    peak = 0.0
+    for k in range(250):  # 5 s of fast, large swings on all 15 joints
+        t = k * world.config.control_period_s
+        for i, module in enumerate(world.module_ids):
+            world.set_targets(module, [1.3 * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
+        world.step()
+        peak = max(peak, max(float(np.abs(world.joint_speeds(m)).max()) for m in world.module_ids))
+    assert world.brake_counts[2] > 0, "the scenario never braked several joints at once"
+    assert peak <= MAX_SPEED, f"a joint reached {peak:.4f} rad/s (limit {MAX_SPEED})"
+    assert world.warnings() == {}
+
+
 def test_servo_step_reaches_target_at_max_speed_not_faster(type1):
     """A 1.5 rad step takes at least 1.5 / 2.62 s to complete."""
     world = World(type1)
