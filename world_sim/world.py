@@ -155,8 +155,9 @@ def _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows
     Braking some joints changes the speeds of the others, and can push one over v_max: the set
     of braked joints grows until none is over, each time solved afresh from the unbraked
     speeds ``qvel_free`` with every braked joint held at ±v_max. A joint whose impulse would
-    drive it forward leaves the set (a gearbox holds back, never pushes). At most a few passes
-    per joint; in the rare case of a cycle the last pass stands."""
+    drive it forward leaves the set (a gearbox holds back, never pushes). In the compiled-kernel
+    test's scenario the set grew at most twice in one step; the passes are capped at three per
+    joint in case joints leaving and rejoining the set cycle (the last pass then stands)."""
     n = _add_over_speed_joints(qvel, dadr, v_max, over_dof, direction, 0)
     if n == 0:
         return 0
