@@ -34,6 +34,10 @@ from world_sim.morphology import Morphology
 
 log = logging.getLogger(__name__)
 STOP_GRACE_S = 3.0
+# How often (wall seconds) the supervisor looks at its children, and how long the world
+# may be gone before an unfinished run is given up.
+CHECK_INTERVAL_S = 0.2
+WORLD_EXIT_GRACE_S = 2.0
 
 
 def world_spec(config: RunConfig, morphology_source: str, morphology: Morphology) -> dict:
@@ -108,66 +112,79 @@ def _wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 30.0) -
     raise EngineError(f"the world did not listen on port {port} within {timeout_s} s")
 
 
+LATE_REPORT_S = 10.0
+"""Wall seconds an iteration's θ rows wait for a module that has not reported it: longer than
+any live module's report lags behind the others', so only a dead or hung module's is given up on."""
+
+
 class Collector:
     """Turns the processes' reports into rows of the run's files.
 
-    The θ rows of an iteration are written once every module has reported it, or, if a
-    module is dead or late, as soon as reports of a later iteration arrive (or at the end).
-    The modules are those of the robot at the time: attached ones join, detached ones leave.
+    The θ rows of an iteration are written in iteration order, once every module of the robot
+    at that iteration (the run's attachments and detachments applied) has reported it. Reports
+    arrive in any order, and a live module's may lag the others' by several iterations, so an
+    incomplete iteration is written only when it has waited LATE_REPORT_S (its module is dead,
+    or hung through it) or at the end.
     """
 
-    def __init__(self, config: RunConfig, modules: tuple[str, ...], recorder: RunRecorder, progress):
-        self.config, self.recorder, self.progress = config, recorder, progress
-        self.modules = set(modules)
+    def __init__(self, config: RunConfig, morphology: Morphology, recorder: RunRecorder, progress,
+                 clock=time.monotonic):
+        self.config, self.recorder, self.progress, self.clock = config, recorder, progress, clock
+        self.shapes = [(frozenset(morphology.module_ids), 0)] + [
+            (frozenset(shape.module_ids), change.tick) for change, shape in config.changes(morphology)]
         self.attached: list[str] = []
         """Modules attached whose process the launcher has still to start."""
         self.kinds: dict[int, str] = {}
         self.rewards: list[Reward] = []
         self.estimates: dict[tuple[int, int], dict[str, tuple[float, ...]]] = {}
+        self.first_reported_at: dict[tuple[int, int], float] = {}
         self.final: dict[str, Status] = {}
         self.finished_at: float | None = None
         """Wall time at which the world reported the end of the run."""
+
+    def modules_at(self, tick: int) -> frozenset[str]:
+        """The robot's modules at a control tick (a change at a tick counts from that tick on)."""
+        return next(modules for modules, since in reversed(self.shapes) if since <= tick)
 
     def on_event(self, event: Event) -> None:
         fields = json.loads(event.fields_json)
         if event.event == "timing":
             self.recorder.extra_summary.update(fields)
-            self.finished_at = time.monotonic()
+            self.finished_at = self.clock()
             return
         if event.event == "module_attached":
-            self.modules.add(fields["module"])
             self.attached.append(fields["module"])
-        elif event.event == "module_detached":
-            self.modules.discard(fields["module"])
         self.recorder.event(event.sim_time_s, event.event, **fields)
 
     def on_status(self, status: Status) -> None:
-        if status.module not in self.modules:
+        tick = self.config.n_ticks if status.final else status.window * self.config.ticks_per_window
+        if status.module not in self.modules_at(tick):
             return
         if status.final:
             self.final[status.module] = status
-            report = (self.config.n_ticks, self.config.n_windows // WINDOWS_PER_ITERATION)
+            report = (tick, self.config.n_windows // WINDOWS_PER_ITERATION)
         elif status.window > 0 and status.window % WINDOWS_PER_ITERATION == 0:
-            report = (status.window * self.config.ticks_per_window, status.window // WINDOWS_PER_ITERATION)
+            report = (tick, status.window // WINDOWS_PER_ITERATION)
         else:
             report = None
         if not status.final:
             self.kinds.setdefault(status.window, status.kind)
         if report is not None:
             self.estimates.setdefault(report, {})[status.module] = status.theta
-            self._flush_estimates(complete_only=True)
+            self.first_reported_at.setdefault(report, self.clock())
+            self.flush_estimates()
         self._flush_rewards()
 
-    def _flush_estimates(self, complete_only: bool) -> None:
-        """Write the θ rows of each (tick, iteration) report in order."""
+    def flush_estimates(self, everything: bool = False) -> None:
+        """Write the θ rows of the (tick, iteration) reports that are ready, in order (see the class)."""
+        now = self.clock()
         for report in sorted(self.estimates):
-            reports = self.estimates[report]
-            later = any(other > report for other in self.estimates)
-            if complete_only and len(reports) < len(self.modules) and not later:
+            complete = len(self.estimates[report]) >= len(self.modules_at(report[0]))
+            if not (everything or complete or now - self.first_reported_at[report] > LATE_REPORT_S):
                 return
             tick, iteration = report
-            self.recorder.theta(iteration, tick * self.config.control_period_s, reports)
-            del self.estimates[report]
+            self.recorder.theta(iteration, tick * self.config.control_period_s, self.estimates.pop(report))
+            del self.first_reported_at[report]
 
     def on_reward(self, reward: Reward) -> None:
         self.rewards.append(reward)
@@ -189,10 +206,10 @@ class Collector:
             return False
         waiting = running_modules - set(self.final)
         all_rewards = len(self.recorder.rewards) >= self.config.n_windows
-        return (not waiting and all_rewards) or time.monotonic() - self.finished_at > 10.0
+        return (not waiting and all_rewards) or self.clock() - self.finished_at > 10.0
 
     def close(self) -> None:
-        self._flush_estimates(complete_only=False)
+        self.flush_estimates(everything=True)
         self.recorder.extra_summary["module_dropped_messages"] = {m: s.dropped for m, s in sorted(self.final.items())}
 
 
@@ -287,7 +304,7 @@ def run_distributed(
     net = plan_network(options, out_dir, morphology)
     startup = ["--startup-timeout", "600"] if options.external_modules else []
     children = Children()
-    collector = Collector(config, morphology.module_ids, recorder, progress)
+    collector = Collector(config, morphology, recorder, progress)
     session = tracer = None
     try:
         if net.router_config is not None:
@@ -349,25 +366,34 @@ def run_distributed(
 
 
 def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: RunRecorder,
-              restart_failed: bool, log_dir: Path, start_module, external_modules: bool) -> None:
+              restart_failed: bool, log_dir: Path, start_module, external_modules: bool,
+              clock=time.monotonic) -> None:
     """Record what the processes report until the run is over; start attached modules
     (``start_module(id)``); restart or give up on processes that die. Modules started
-    elsewhere (external_modules) are waited for as if they were running here."""
+    elsewhere (external_modules) are waited for as if they were running here. The
+    processes are checked every CHECK_INTERVAL_S of wall time (``clock``), however busy
+    the inbox is."""
     world_gone_at = None
-    while not collector.done(children.running_modules() | (collector.modules if external_modules else set())):
-        item = inbox.get(0.2)
+    next_check = clock()
+    elsewhere = collector.modules_at(collector.config.n_ticks) if external_modules else frozenset()
+    while not collector.done(children.running_modules() | elsewhere):
+        item = inbox.get(CHECK_INTERVAL_S)
         if item is not None:
             _dispatch(collector, inbox, *item)
             while collector.attached:
                 start_module(collector.attached.pop(0))
+        now = clock()
+        if now < next_check:
             continue
+        next_check = now + CHECK_INTERVAL_S
+        collector.flush_estimates()
         router = children.procs.get("router")
         if router is not None and router.poll() is not None:
             raise EngineError(f"the secure router exited with code {router.returncode}; see {log_dir / 'router.log'}")
         world = children.procs["world"]
         if world.poll() is not None and collector.finished_at is None:
-            world_gone_at = world_gone_at or time.monotonic()
-            if time.monotonic() - world_gone_at > 2.0:
+            world_gone_at = world_gone_at or now
+            if now - world_gone_at > WORLD_EXIT_GRACE_S:
                 raise EngineError(f"the world process exited with code {world.returncode} before the run "
                                   f"completed; results up to then are kept; see {log_dir / 'world.log'}")
         for name in children.exited_early():

@@ -1,20 +1,46 @@
-"""The Zenoh engine's launcher ends a run only when the last window's reward is recorded."""
+"""The Zenoh engine's launcher: it ends a run only when the last window's reward is recorded,
+and it writes θ rows in iteration order whatever order the modules' reports arrive in."""
 
 import json
 
 from bus.schema import Event, Reward, Status
-from launch.config import WINDOWS_PER_ITERATION, RunConfig
-from launch.distributed import Collector
+from launch.config import WINDOWS_PER_ITERATION, Morphosis, RunConfig
+from launch.distributed import LATE_REPORT_S, Collector
 from launch.recorder import RunRecorder
+from world_sim.morphology import load_morphology
 
 THETA = (0.5,) * 9
+TYPE1 = load_morphology("type1")
+
+
+class FakeClock:
+    def __init__(self):
+        self.now_s = 0.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def collector_for(tmp_path, config, clock=None):
+    recorder = RunRecorder(tmp_path, config.to_dict(), WINDOWS_PER_ITERATION, config.reward.window_s)
+    return Collector(config, TYPE1, recorder, progress=None, clock=clock or FakeClock())
+
+
+def report(module: str, iteration: int) -> Status:
+    """A module's status at the start of the window that follows ``iteration``, its θ tagged."""
+    window = iteration * WINDOWS_PER_ITERATION
+    return Status(module, window, "plus", iteration, (iteration / 100,) * 9, THETA, False, 0)
+
+
+def theta_rows(tmp_path) -> list[tuple[int, str]]:
+    lines = (tmp_path / "theta.csv").read_text().splitlines()[1:]
+    return [(int(line.split(",")[0]), line.split(",")[2]) for line in lines]
 
 
 def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
     config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows of 2.5 s
-    modules = ("front", "hind")
-    recorder = RunRecorder(tmp_path, config.to_dict(), WINDOWS_PER_ITERATION, config.reward.window_s)
-    collector = Collector(config, modules, recorder, progress=None)
+    collector = collector_for(tmp_path, config)
+    modules = TYPE1.module_ids
     for window in range(config.n_windows):
         for module in modules:
             collector.on_status(Status(module, window, "plus" if window % 2 == 0 else "minus",
@@ -29,4 +55,66 @@ def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
     assert not collector.done(set(modules))
     collector.on_reward(Reward(config.n_windows - 1, 10.0, 0.1))
     assert collector.done(set(modules))
-    assert len(recorder.rewards) == config.n_windows
+    assert len(collector.recorder.rewards) == config.n_windows
+
+
+def test_a_module_whose_reports_lag_two_iterations_still_gets_its_rows_in_order(tmp_path):
+    config = RunConfig(robot="type1", duration_s=50.0)
+    collector = collector_for(tmp_path, config)
+    late = "spine"
+    for iteration in range(1, 5):
+        for module in TYPE1.module_ids:
+            if module != late:
+                collector.on_status(report(module, iteration))
+        if iteration >= 3:
+            collector.on_status(report(late, iteration - 2))
+    for iteration in (3, 4):
+        collector.on_status(report(late, iteration))
+    expected = [(i, m) for i in range(1, 5) for m in sorted(TYPE1.module_ids)]
+    assert theta_rows(tmp_path) == expected
+
+
+def test_an_attached_module_is_waited_for_from_its_iteration_on_even_before_its_event(tmp_path):
+    config = RunConfig(robot="type1", duration_s=50.0,
+                       morphosis=(Morphosis("attach", "extra", 10.0, "spine.a.left"), Morphosis("detach", "left", 20.0)))
+    collector = collector_for(tmp_path, config)
+    for iteration in range(1, 5):
+        present = [m for m in (*TYPE1.module_ids, "extra") if (m != "extra" or iteration >= 2)
+                   and (m != "left" or iteration < 4)]
+        for module in sorted(present, key=lambda m: m == "extra"):  # the new module last
+            collector.on_status(report(module, iteration))
+    collector.on_status(report("left", 4))  # a detached module's straggler is not the robot's
+    rows = theta_rows(tmp_path)
+    assert [m for i, m in rows if i == 2] == sorted([*TYPE1.module_ids, "extra"])
+    assert [m for i, m in rows if i == 4] == sorted([*set(TYPE1.module_ids) - {"left"}, "extra"])
+    assert rows == sorted(rows)
+
+
+def test_a_report_that_overtakes_an_earlier_one_of_its_module_changes_no_order(tmp_path):
+    config = RunConfig(robot="type1", duration_s=50.0)
+    collector = collector_for(tmp_path, config)
+    for iteration in (1, 2):
+        for module in TYPE1.module_ids:
+            if (module, iteration) != ("front", 1):
+                collector.on_status(report(module, iteration))
+    assert theta_rows(tmp_path) == []  # iteration 2 is complete, but waits for iteration 1
+    collector.on_status(report("front", 1))
+    assert theta_rows(tmp_path) == [(i, m) for i in (1, 2) for m in sorted(TYPE1.module_ids)]
+
+
+def test_a_dead_modules_iterations_are_written_after_waiting_and_at_the_end(tmp_path):
+    clock = FakeClock()
+    config = RunConfig(robot="type1", duration_s=50.0)
+    collector = collector_for(tmp_path, config, clock)
+    alive = [m for m in TYPE1.module_ids if m != "left"]
+    for iteration, at_s in ((1, 0.0), (2, 0.9 * LATE_REPORT_S)):
+        clock.now_s = at_s
+        for module in alive:
+            collector.on_status(report(module, iteration))
+    collector.flush_estimates()
+    assert theta_rows(tmp_path) == []
+    clock.now_s = 1.05 * LATE_REPORT_S
+    collector.flush_estimates()
+    assert [i for i, _ in theta_rows(tmp_path)] == [1] * 4
+    collector.close()
+    assert [i for i, _ in theta_rows(tmp_path)] == [1] * 4 + [2] * 4

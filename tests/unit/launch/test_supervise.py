@@ -1,0 +1,86 @@
+"""The Zenoh launcher's supervisor notices a dead process on time even while reports keep
+arriving without a pause."""
+
+from launch.distributed import CHECK_INTERVAL_S, supervise
+from tests.unit.launch.test_collector import FakeClock
+
+
+class FakeProcess:
+    def __init__(self, returncode=None):
+        self.returncode = returncode
+
+    def poll(self):
+        return self.returncode
+
+
+class FakeChildren:
+    def __init__(self):
+        self.procs = {"world": FakeProcess(), "reward": FakeProcess(returncode=-9)}
+
+    def running_modules(self) -> set[str]:
+        return set()
+
+    def exited_early(self) -> list[str]:
+        return [name for name, p in self.procs.items() if p.poll() not in (None, 0)]
+
+    def restart(self, name, log_dir) -> None:
+        self.procs[name] = FakeProcess()
+
+
+class BusyInbox:
+    """A report (undecodable, so dropped) every 10 ms of the fake clock, never a pause."""
+
+    def __init__(self, clock: FakeClock):
+        self.clock = clock
+        self.dropped = 0
+
+    def get(self, timeout_s):
+        self.clock.now_s += 0.01
+        return "roombots/robot/reward", b"\xc1"
+
+    def drop(self, key, error) -> None:
+        self.dropped += 1
+
+
+class FakeCollector:
+    """A run that ends after a given wall time."""
+
+    attached: list[str] = []
+    finished_at = None
+
+    def __init__(self, clock: FakeClock, ends_at_s: float):
+        self.clock = clock
+        self.ends_at_s = ends_at_s
+        self.flushes = 0
+
+    def done(self, modules) -> bool:
+        return self.clock.now_s >= self.ends_at_s
+
+    def flush_estimates(self) -> None:
+        self.flushes += 1
+
+    def on_reward(self, reward) -> None:
+        raise AssertionError("the inbox's reports do not decode")
+
+
+class FakeRecorder:
+    sim_time_s = 12.5
+
+    def __init__(self, clock: FakeClock):
+        self.clock = clock
+        self.events: list[tuple[float, str, dict]] = []
+
+    def event(self, t_s, name, **fields) -> None:
+        self.events.append((self.clock.now_s, name, fields))
+
+
+def test_a_dead_broadcaster_is_restarted_while_reports_stream_in(tmp_path):
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    collector, recorder = FakeCollector(clock, ends_at_s=5.0), FakeRecorder(clock)
+    supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+              start_module=lambda module: None, external_modules=False, clock=clock)
+    assert [(name, fields) for _, name, fields in recorder.events] == [("process_restarted", {"process": "reward"})]
+    assert recorder.events[0][0] <= CHECK_INTERVAL_S + 0.01
+    assert inbox.dropped > 400
+    assert collector.flushes >= 5.0 / CHECK_INTERVAL_S - 1
