@@ -61,6 +61,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--fail", "ghost@10"], "ghost"),
     (["--fail", "spine"], "MODULE@SECONDS"),
     (["--terrain", "-0.1"], "--terrain"),
+    (["--servo-velocity-gain", "0"], "--servo-velocity-gain"),
     (["--no-such-option"], "unrecognized arguments"),
     (["--robot", "type3"], "no such morphology file"),
     (["--learner", "genetic"], "invalid choice"),
