@@ -264,6 +264,9 @@ class WorldProcess:
         """One control period of physics, then the centre of mass to the broadcaster."""
         self.world.step()
         self.pub_pose.put(Pose(self.world.tick, self.world.sim_time_s, self.world.com_xy()).encode())
+        posture = self.world.posture_change()
+        if posture is not None:
+            self._event(posture[0], **posture[1])
 
     def wait_for_modules_to_leave(self, timeout_s: float = 10.0) -> None:
         deadline = time.monotonic() + timeout_s

@@ -147,61 +147,94 @@ def _brake(qvel, response, over_dof, wanted, n, block):
         qvel[j] += change
 
 
+@numba.njit("int64(uint64, uint64, float64[:], float64, int64[:], float64[:], int64, int64, float64[:, :], float64[:, :], "
+            "float64[:], float64[:, :], float64[:], int64[:])", cache=True)
+def _hold_at_limit(model, data, qvel, v_max, over_dof, direction, n, solved, unit_rows, response, wanted, block,
+                   qvel_free, set_changes):
+    """Set qvel to the unbraked speeds qvel_free plus the impulses that hold the n joints over_dof[:n]
+    at direction·v_max; returns how many joints stay in that set. A joint whose impulse would drive
+    it forward leaves the set (a gearbox holds back, never pushes) and the rest are solved again.
+    response[:solved] already hold the velocity responses M⁻¹ e_k of the first ``solved`` joints:
+    within one physics step M does not change, so only the joints new to the set are solved for.
+    Counts in set_changes[1] each time joints leave the set."""
+    while n > 0:
+        for k in range(solved, n):
+            unit_rows[k, :] = 0.0
+            unit_rows[k, over_dof[k]] = 1.0
+        if n > solved:  # rows solved..n-1: M⁻¹ e_k
+            _mj_solveM(model, data, response.ctypes.data + solved * response.strides[0],
+                       unit_rows.ctypes.data + solved * unit_rows.strides[0], n - solved)
+        for k in range(n):
+            wanted[k] = direction[k] * v_max - qvel_free[over_dof[k]]
+        qvel[:] = qvel_free
+        _brake(qvel, response, over_dof, wanted, n, block)  # wanted now holds the impulses
+        kept = 0
+        for k in range(n):
+            if wanted[k] * direction[k] <= 0.0:
+                over_dof[kept], direction[kept] = over_dof[k], direction[k]
+                response[kept, :] = response[k, :]
+                kept += 1
+        if kept == n:
+            return n
+        n = solved = kept
+        set_changes[1] += 1
+    qvel[:] = qvel_free  # every joint left the set
+    return 0
+
+
 @numba.njit("int64(uint64, uint64, float64[:], int64[:], float64, int64[:], float64[:], float64[:, :], float64[:, :], "
-            "float64[:], float64[:, :], float64[:])", cache=True)
-def _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows, response, wanted, block, qvel_free):
+            "float64[:], float64[:, :], float64[:], int64[:])", cache=True)
+def _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows, response, wanted, block, qvel_free,
+                  set_changes):
     """Brake the joints so that none turns faster than v_max; returns how many were braked.
 
     Braking some joints changes the speeds of the others, and can push one over v_max: the set
     of braked joints grows until none is over, each time solved afresh from the unbraked
-    speeds ``qvel_free`` with every braked joint held at ±v_max. A joint whose impulse would
-    drive it forward leaves the set (a gearbox holds back, never pushes). In the compiled-kernel
-    test's scenario the set grew at most twice in one step; the passes are capped at three per
-    joint in case joints leaving and rejoining the set cycle (the last pass then stands)."""
+    speeds ``qvel_free`` with every braked joint held at ±v_max (``_hold_at_limit``). In the
+    compiled-kernel test's scenario the set grew at most twice in one step; the passes are
+    capped at three per joint in case joints leaving and rejoining the set cycle (the last
+    pass then stands). Counts in set_changes[0] each time the set grows."""
     n = _add_over_speed_joints(qvel, dadr, v_max, over_dof, direction, 0)
     if n == 0:
         return 0
     qvel_free[:] = qvel
+    solved = 0
     for _ in range(3 * dadr.shape[0]):
-        while n > 0:
-            for k in range(n):
-                unit_rows[k, :] = 0.0
-                unit_rows[k, over_dof[k]] = 1.0
-            _mj_solveM(model, data, response.ctypes.data, unit_rows.ctypes.data, n)  # rows: M⁻¹ e_k
-            for k in range(n):
-                wanted[k] = direction[k] * v_max - qvel_free[over_dof[k]]
-            qvel[:] = qvel_free
-            _brake(qvel, response, over_dof, wanted, n, block)  # wanted now holds the impulses
-            kept = 0
-            for k in range(n):
-                if wanted[k] * direction[k] <= 0.0:
-                    over_dof[kept], direction[kept] = over_dof[k], direction[k]
-                    kept += 1
-            if kept == n:
-                break
-            n = kept
-            qvel[:] = qvel_free
+        n = solved = _hold_at_limit(model, data, qvel, v_max, over_dof, direction, n, solved, unit_rows, response,
+                                    wanted, block, qvel_free, set_changes)
         grown = _add_over_speed_joints(qvel, dadr, v_max, over_dof, direction, n)
         if grown == n:
             break
         n = grown
+        set_changes[0] += 1
     return n
 
 
 @numba.njit("void(uint64, uint64, int64, float64[:], float64[:], float64[:], float64[:], int64[:], int64[:], int64[:], "
             "boolean[:], float64, float64, int64[:], float64[:], float64[:, :], float64[:, :], float64[:], float64[:, :], "
-            "float64[:], int64[:])", cache=True)
+            "float64[:], int64[:], int64[:])", cache=True)
 def _physics_steps(model, data, n_steps, targets, qpos, qvel, ctrl, qadr, dadr, actuator, locked, gain_1_s, v_max,
-                   over_dof, direction, unit_rows, response, wanted, block, qvel_free, brake_counts):
+                   over_dof, direction, unit_rows, response, wanted, block, qvel_free, brake_counts, set_changes):
     """n_steps MuJoCo steps of the robot at ``model``/``data`` (addresses), each with the servos'
     speed commands before it and the speed limiter after it. brake_counts[k] counts the steps
-    after which 0, 1, or 2 and more joints had to be braked."""
+    after which 0, 1, or 2 and more joints had to be braked; set_changes counts the times the
+    limiter's set of braked joints grew, and the times joints left it."""
     for _ in range(n_steps):
         _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator)
         _mj_step(model, data)
         braked = _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows, response, wanted,
-                               block, qvel_free)
+                               block, qvel_free, set_changes)
         brake_counts[min(braked, 2)] += 1
+
+
+TURNED_OVER_BELOW = -0.9
+RIGHTED_ABOVE = 0.9
+"""The robot counts as turned over once the up axis of its root module's start pose points
+below this z component (a cosine), and as righted again once it points above RIGHTED_ABOVE.
+The root body is one hemisphere, which the module's own joints tilt: a turn about the
+outer joint's cube diagonal keeps a third of the vertical, and a Type 2 gait swung it
+past -0.5 and back within 0.3 s without falling. The wide band also keeps a robot lying on
+its side from flapping between the two."""
 
 
 class World:
@@ -226,7 +259,12 @@ class World:
         self.tick = 0
         self.brake_counts = np.zeros(3, dtype=np.int64)
         """Physics steps after which the speed limiter braked 0, 1, or 2 and more joints."""
+        self.braked_set_changes = np.zeros(2, dtype=np.int64)
+        """Times the speed limiter's set of braked joints grew within a step, and times joints left it."""
         self._settle()
+        self._root_up_local = self.data.xmat[self._root_body].reshape(3, 3)[2].copy()
+        """The root body's axis (in its own frame) that points up once the robot has settled."""
+        self.upside_down = False
 
     def _index(self, morphology: Morphology) -> None:
         """Look up the model's addresses of every module's joints, servos and locks."""
@@ -267,7 +305,7 @@ class World:
         _physics_steps(self.model._address, data._address, n_steps, self.targets, data.qpos, data.qvel, data.ctrl,
                        self._qadr, self._dadr, self._actuator, self.locked, p.position_gain_1_s, p.max_speed_rad_s,
                        self._over_dof, self._direction, self._unit_rows, self._response, self._wanted, self._block,
-                       self._qvel_free, self.brake_counts)
+                       self._qvel_free, self.brake_counts, self.braked_set_changes)
 
     def _settle(self) -> None:
         self._run_physics(round(self.config.settle_s / self.config.physics.timestep_s))
@@ -291,6 +329,24 @@ class World:
         self.tick += 1
         self._recentre()
         self._update_com()
+
+    def root_up_z(self) -> float:
+        """z component (world) of the root module's start-pose up axis: 1 upright, -1 upside down."""
+        return float(self.data.xmat[self._root_body].reshape(3, 3)[2] @ self._root_up_local)
+
+    def posture_change(self) -> tuple[str, dict] | None:
+        """("turned_over" or "righted", the event's fields) if the robot has just done so, else
+        None; call after each step. Both engines record what it returns, so their events agree.
+        A turned-over robot's window can score as fast as a gait: the fall moves its centre of
+        mass."""
+        up_z = self.root_up_z()
+        if not self.upside_down and up_z < TURNED_OVER_BELOW:
+            self.upside_down = True
+            return "turned_over", {"up_z": round(up_z, 3)}
+        if self.upside_down and up_z > RIGHTED_ABOVE:
+            self.upside_down = False
+            return "righted", {"up_z": round(up_z, 3)}
+        return None
 
     def _update_com(self) -> None:
         mujoco.mj_kinematics(self.model, self.data)

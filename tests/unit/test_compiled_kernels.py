@@ -71,7 +71,11 @@ def test_compiled_kernels_compute_the_bits_of_their_python_source():
     assert json.loads(interpreted.stdout) == compiled
 
 
-def test_the_world_scenario_brakes_one_and_several_joints():
-    """Guard for the test above: its world scenario goes through every branch of the limiter."""
-    no_brake, one_joint, several_joints = run_world_scenario().brake_counts
+def test_the_world_scenario_goes_through_every_branch_of_the_limiter():
+    """Guard for the test above: its world scenario brakes no, one and several joints, grows the
+    set of braked joints within a step, and has joints leave it."""
+    world = run_world_scenario()
+    no_brake, one_joint, several_joints = world.brake_counts
     assert no_brake > 0 and one_joint > 0 and several_joints > 0
+    grown, left = world.braked_set_changes
+    assert grown > 0 and left > 0
