@@ -64,6 +64,7 @@ class RunRecorder:
         self.sim_time_s = 0.0
         self.sim_time_at_start_s = 0.0  # robot time of the run this one continues: not in the real-time factor
         self.extra_summary: dict = {}
+        self.times_turned_over = 0
         self.closed = False
 
     def restore_files(self, files: dict[str, str]) -> None:
@@ -80,6 +81,8 @@ class RunRecorder:
         self.kinds = [r["kind"] for r in rows]
         self.sim_time_s = float(rows[-1]["t_end_s"]) if rows else 0.0
         self.sim_time_at_start_s = self.sim_time_s
+        self.times_turned_over = sum(json.loads(line)["event"] == "turned_over"
+                                     for line in files["events.jsonl"].splitlines() if line.strip())
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
         self._rewards.writerow((window, repr(float(t_end_s)), repr(float(reward_m_s)), kind))
@@ -97,6 +100,8 @@ class RunRecorder:
     def event(self, t_s: float, event: str, **fields) -> None:
         self._events_file.write(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
         self._events_file.flush()
+        if event == "turned_over":
+            self.times_turned_over += 1
 
     @property
     def iterations(self) -> int:
@@ -128,6 +133,7 @@ class RunRecorder:
             "duration_s": self.sim_time_s,
             "windows": int(rewards.size),
             "iterations": self.iterations,
+            "times_turned_over": self.times_turned_over,
             **timing,
         }
 

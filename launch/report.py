@@ -15,8 +15,8 @@ from launch import experiments as ex
 from launch.config import WINDOWS_PER_ITERATION
 from launch.figures import PLOTS, SMOOTHING_ITERATIONS
 from launch.gaits import gait_of, leg_places
-from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, convergence_time, interval_mean,
-                              load_run, mean_std, per_iteration, welch_p)
+from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, best_window_turned, convergence_time,
+                              interval_mean, load_run, mean_std, per_iteration, welch_p)
 
 CONVERGENCE_MA_ITERATIONS = 100
 ONLINE_S = 400.0
@@ -31,8 +31,8 @@ TIME_TOLERANCE = 0.50
 
 CSV_COLUMNS = (
     "experiment", "condition", "seed", "run_dir", "robot", "learner", "terrain_m", "failed_module", "adapt",
-    "learned_on_m", "iterations", "online_cm_s", "max_cm_s", "before_cm_s", "after_cm_s", "reeval_cm_s",
-    "reeval_sd_cm_s", "snr", "convergence_s", "gait", "hip_phase_fl_rad", "hip_phase_fr_rad",
+    "learned_on_m", "iterations", "online_cm_s", "max_cm_s", "max_window_turned", "before_cm_s", "after_cm_s",
+    "reeval_cm_s", "reeval_sd_cm_s", "snr", "convergence_s", "gait", "hip_phase_fl_rad", "hip_phase_fr_rad",
     "hip_phase_hl_rad", "hip_phase_hr_rad",
 )
 
@@ -64,6 +64,7 @@ def _learning_row(experiment: str, condition: str, run: Run, scale: ex.Scale, du
         **_base_row(experiment, condition, run),
         "online_cm_s": 100 * interval_mean(run, duration_s - scale.seconds(ONLINE_S), duration_s),
         "max_cm_s": 100 * float(run.reward_m_s.max()),
+        "max_window_turned": {True: "true", False: "false", None: ""}[best_window_turned(run)],
         "convergence_s": convergence_time(t, curve, window),
         **_gait_columns(run),
     }
@@ -167,7 +168,8 @@ def _csv_value(value):
 @dataclass
 class Row:
     """One number the paper's text reports, next to ours. kind: velocity (cm/s), snr, time (s),
-    p (Welch p-value; ``values`` holds the one p) or gait (``values`` holds class names)."""
+    p (Welch p-value; ``values`` holds the one p), gait (``values`` holds class names) or share
+    (``values`` holds one bool per trial)."""
 
     section: str
     quantity: str
@@ -182,6 +184,8 @@ class Row:
             return "n/a" if math.isnan(self.values[0]) else f"{self.values[0]:.3g}"
         if self.kind == "gait":
             return f"{sum(g == 'trot' for g in self.values)}/{len(self.values)} trot" if self.values else "n/a"
+        if self.kind == "share":
+            return f"{sum(self.values)}/{len(self.values)}" if self.values else "n/a"
         mean, std, n = mean_std(self.values)
         digits = 0 if self.kind == "time" else 2
         if n == 0:
@@ -191,7 +195,7 @@ class Row:
     def count(self) -> str:
         if self.n is not None:
             return str(self.n)
-        if self.kind == "gait":
+        if self.kind in ("gait", "share"):
             return str(len(self.values))
         return str(mean_std(self.values)[2])
 
@@ -210,6 +214,8 @@ class Row:
             if not self.values:
                 return "n/a"
             return "agrees" if all(g == "trot" for g in self.values) else "differs"
+        if self.kind == "share":
+            return "n/a" if not self.values else "—"
         mean, std, n = mean_std(self.values)
         if n == 0:
             return "n/a"
@@ -246,6 +252,8 @@ def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
                     rand.values("max_cm_s")),
                 p_row(section, f"{label} P, SPSA online vs random search maximum", p, f"{p:.3g}",
                       spsa.values("online_cm_s"), rand.values("max_cm_s")),
+                Row(section, f"{label} random search maxima scored while the robot turned over (not in the paper)",
+                    None, "—", "share", rand.flags("max_window_turned")),
                 Row(section, f"{label} random search best gait re-evaluated (cm/s; not in the paper)", None, "—",
                     "velocity", rand_reeval.values("reeval_cm_s")),
                 p_row(section, f"{label} P, SPSA online vs random search best gait re-evaluated (not in the paper)",

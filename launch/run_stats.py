@@ -1,6 +1,6 @@
 """Completed runs read back from their directories, and the statistics the report and the
 figures compute over them. Only files that runs write are read (config.json, rewards.csv,
-theta.csv, summary.json), and only completed runs are used."""
+theta.csv, events.jsonl, summary.json), and only completed runs are used."""
 
 from __future__ import annotations
 
@@ -16,6 +16,10 @@ from launch import experiments as ex
 from launch.config import WINDOWS_PER_ITERATION
 
 CONVERGENCE_FRACTION = 0.9
+POSTURE_EVENTS = ("turned_over", "righted")
+FALL_SPILL_S = 1.0
+"""A fall is recorded when it is nearly over (the root's up axis passes -0.9), so one that
+scored in a window may be recorded up to about this long (s) after the window's end."""
 
 
 @dataclass
@@ -25,6 +29,9 @@ class Run:
     t_end_s: np.ndarray
     reward_m_s: np.ndarray
     theta: dict[str, np.ndarray]
+    posture_change_s: np.ndarray | None = None
+    """Simulated times (s) at which the robot turned over or righted itself; None for a run
+    recorded before runs recorded them (no ``times_turned_over`` in its summary)."""
 
     @property
     def robot(self) -> str:
@@ -47,7 +54,11 @@ def load_run(out_dir: Path, rel_dir: str) -> Run | None:
             t.append(float(row["t_end_s"]))
             r.append(float(row["reward_m_s"]))
     theta = {m: np.array(v) for m, v in ex.final_theta(path).items()}
-    return Run(rel_dir, config, np.array(t), np.array(r), theta)
+    turns = None
+    if "times_turned_over" in json.loads((path / "summary.json").read_text()):
+        events = [json.loads(line) for line in (path / "events.jsonl").read_text().splitlines() if line.strip()]
+        turns = np.array([e["t_s"] for e in events if e["event"] in POSTURE_EVENTS])
+    return Run(rel_dir, config, np.array(t), np.array(r), theta, turns)
 
 
 def per_iteration(run: Run) -> tuple[np.ndarray, np.ndarray]:
@@ -62,6 +73,18 @@ def best_so_far(run: Run) -> tuple[np.ndarray, np.ndarray]:
     n = run.iterations * WINDOWS_PER_ITERATION
     best = np.maximum.accumulate(run.reward_m_s[:n])
     return run.t_end_s[WINDOWS_PER_ITERATION - 1:n:WINDOWS_PER_ITERATION], best[WINDOWS_PER_ITERATION - 1::WINDOWS_PER_ITERATION]
+
+
+def best_window_turned(run: Run) -> bool | None:
+    """Whether the robot turned over or righted itself during the window with the best reward
+    (such a window scores the fall, not a gait), or within FALL_SPILL_S after it; None if the
+    run did not record it."""
+    if run.posture_change_s is None:
+        return None
+    best = int(np.argmax(run.reward_m_s))
+    end_s = run.t_end_s[best]
+    start_s = end_s - run.config["reward"]["window_s"]
+    return bool(np.any((run.posture_change_s > start_s) & (run.posture_change_s <= end_s + FALL_SPILL_S)))
 
 
 def interval_mean(run: Run, start_s: float, end_s: float) -> float:
@@ -122,6 +145,10 @@ class Condition:
 
     def values(self, column: str) -> list[float]:
         return [float(r[column]) for r in self.rows if r.get(column) not in (None, "")]
+
+    def flags(self, column: str) -> list[bool]:
+        """A true/false column, over the trials that have it."""
+        return [r[column] == "true" for r in self.rows if r.get(column) in ("true", "false")]
 
     def gaits(self) -> list[str]:
         return [r["gait"] for r in self.rows]

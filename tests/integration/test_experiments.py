@@ -13,6 +13,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from launch.run_stats import FALL_SPILL_S
+from reward_broadcaster.core import RewardConfig
+
 SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 30 s (6), failure runs 15 s (3), failure at 10 s
 TRIALS = 2
 
@@ -184,6 +187,12 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
         row = results[("type2-random", str(seed))]
         assert math.isclose(float(row["max_cm_s"]), 100 * max(r for _, r in series), rel_tol=1e-12)
         assert math.isclose(float(row["online_cm_s"]), 100 * mean_in(series, 25.0, 30.0), rel_tol=1e-12)
+        best_end_s = max(series, key=lambda window: window[1])[0]
+        turned = [e for e in map(json.loads, (out / row["run_dir"] / "events.jsonl").read_text().splitlines())
+                  if e["event"] in ("turned_over", "righted")
+                  and best_end_s - RewardConfig.window_s < e["t_s"] <= best_end_s + FALL_SPILL_S]
+        assert row["max_window_turned"] == str(bool(turned)).lower()
+    assert rows["Type 2 random search maxima scored while the robot turned over (not in the paper)"]["n"] == str(TRIALS)
 
 
 @pytest.mark.slow

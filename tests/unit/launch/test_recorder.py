@@ -47,3 +47,16 @@ def test_config_json_records_the_versions_that_decide_the_bits(tmp_path):
     versions = json.loads((tmp_path / "config.json").read_text())["versions"]
     assert {"mujoco", "numpy", "numba", "python"} <= set(versions)
     assert versions["numba"] != "not installed"
+
+
+def test_the_summary_counts_the_falls_also_of_the_run_a_branch_continues(tmp_path):
+    first = RunRecorder(tmp_path / "a", {"run": {}}, windows_per_iteration=2, window_s=2.5)
+    first.event(1.0, "turned_over", up_z=-0.6)
+    first.event(2.0, "righted", up_z=0.6)
+    first.event(3.0, "turned_over", up_z=-0.7)
+    assert first.close()["times_turned_over"] == 2
+    branch = RunRecorder(tmp_path / "b", {"run": {}}, windows_per_iteration=2, window_s=2.5)
+    branch.restore_files({name: (tmp_path / "a" / name).read_text()
+                          for name in ("rewards.csv", "theta.csv", "events.jsonl")})
+    branch.event(4.0, "module_failed", module="spine")
+    assert branch.close()["times_turned_over"] == 2

@@ -9,7 +9,7 @@ import pytest
 
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.report import Row
-from launch.run_stats import convergence_time, mean_std, moving_average, welch_p
+from launch.run_stats import FALL_SPILL_S, Run, best_window_turned, convergence_time, mean_std, moving_average, welch_p
 
 PI = math.pi
 
@@ -130,3 +130,21 @@ def test_rows_format_ours_and_say_plainly_how_they_compare():
     assert Row("s", "q", 0.33, "0.33", "p", [math.nan]).verdict() == "n/a"
     gaits = Row("s", "q", None, "all trot-like", "gait", ["trot", "pace"])
     assert gaits.ours() == "1/2 trot" and gaits.verdict() == "differs"
+    assert Row("s", "q", None, "—", "share", [True, False, True]).ours() == "2/3"
+    assert Row("s", "q", None, "—", "share", [True, False, True]).count() == "3"
+    assert Row("s", "q", None, "—", "share", []).verdict() == "n/a"
+
+
+def run_with_turns(turns_s):
+    rewards = np.array([0.05, 0.20, 0.10, 0.08])  # the best window is window 1: (2.5 s, 5 s]
+    return Run("r", {"reward": {"window_s": 2.5}}, 2.5 * np.arange(1, 5), rewards, {},
+               None if turns_s is None else np.array(turns_s))
+
+
+def test_a_best_window_is_flagged_when_the_robot_turned_over_in_it():
+    assert best_window_turned(run_with_turns([4.0])) is True
+    assert best_window_turned(run_with_turns([5.0])) is True  # the window's last tick
+    assert best_window_turned(run_with_turns([5.0 + FALL_SPILL_S])) is True  # a fall recorded as it ends
+    assert best_window_turned(run_with_turns([2.5, 6.5])) is False  # the windows before and after
+    assert best_window_turned(run_with_turns([])) is False
+    assert best_window_turned(run_with_turns(None)) is None  # recorded before runs recorded turns
