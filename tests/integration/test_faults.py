@@ -10,6 +10,7 @@ import signal
 import time
 from pathlib import Path
 
+from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import (
@@ -97,16 +98,56 @@ def test_a_restarted_module_resumes_from_its_checkpoint(roombots, tmp_path):
     assert checkpoint["learner"]["iteration"] >= 2
 
 
+def reward_windows(out: Path) -> list[int]:
+    return [int(row[0]) for row in read_rows(out / "rewards.csv")[1:]]
+
+
+def windows_after_the_gap(windows: list[int]) -> list[int] | None:
+    """The windows recorded after the first missing one, or None while none is missing."""
+    for i in range(1, len(windows)):
+        if windows[i] != windows[i - 1] + 1:
+            return windows[i:]
+    return None
+
+
+def iterations_with_an_update(rewards: list[list[str]]) -> set[int]:
+    """The θ.csv iterations whose estimate differs from the one before, by the rewards recorded.
+
+    SPSA updates θ when it receives the reward of a minus window. Without a reward a module
+    keeps its pending half of the pair and runs that window's kind again, so after an outage
+    the plus/minus pairs need not start at even windows. Row i of theta.csv is the estimate at
+    the start of window 2i, so a minus window w shows in row w // 2 + 1."""
+    return {int(row[0]) // WINDOWS_PER_ITERATION + 1 for row in rewards if row[3] == "minus"}
+
+
 def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
+    """Windows without a reward are skipped and keep θ; rewards and learning resume. How many
+    windows the outage costs depends on the machine's speed, so the run is stopped once
+    three iterations have been rewarded after it."""
     out = tmp_path / "reward"
-    launcher = start(roombots, out, "60", "--restart-failed")
+    launcher = start(roombots, out, "2000", "--restart-failed")
     wait_for_rewards(out, 4)
     os.kill(process_of(launcher.pid, "reward_broadcaster"), signal.SIGKILL)
-    _, err = launcher.communicate(timeout=240)
-    assert launcher.returncode == 0, err
-    summary = assert_valid_run(out)
+    deadline = time.monotonic() + 120
+    while len(windows_after_the_gap(reward_windows(out)) or []) < 3 * WINDOWS_PER_ITERATION + 1:
+        assert time.monotonic() < deadline, "the rewards did not come back"
+        time.sleep(0.2)
+    launcher.send_signal(signal.SIGTERM)
+    launcher.communicate(timeout=10)
+    assert wait_until_gone(launcher.pid, 5) == []
+    assert_valid_run(out)
     assert any(e["event"] == "process_restarted" and e["process"] == "reward" for e in events(out))
-    assert summary["windows"] >= int(60 / RewardConfig.window_s) - 4
+    windows = reward_windows(out)
+    after = windows_after_the_gap(windows)
+    assert after == list(range(after[0], after[0] + len(after))), "only the outage may lose rewards"
+    updated = iterations_with_an_update(read_rows(out / "rewards.csv")[1:])
+    assert set(range(1, max(updated) + 1)) - updated, "the outage must cost an update"
+    for module in ("front", "hind", "left", "right", "spine"):
+        rows = {int(row[0]): row[3:] for row in read_rows(out / "theta.csv")[1:] if row[2] == module}
+        for iteration in sorted(rows):
+            if iteration - 1 in rows:
+                changed = rows[iteration] != rows[iteration - 1]
+                assert changed == (iteration in updated), (module, iteration, "θ changed" if changed else "θ kept")
 
 
 def test_a_dead_world_stops_the_run_with_an_error_and_keeps_the_results(roombots, tmp_path):
