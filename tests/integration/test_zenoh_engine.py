@@ -38,20 +38,34 @@ def assert_valid_run(out):
     return summary
 
 
-@pytest.mark.slow
-def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
+def run_both_engines(roombots, tmp_path, *args: str) -> dict:
+    """Run ``roombots run ARGS`` in process and over Zenoh; their run files must be identical."""
     runs = {}
     for engine in ("inproc", "zenoh"):
         out = tmp_path / engine
-        done = roombots.run("run", "--robot", "type1", "--duration", "60", "--seed", "7", "--engine", engine,
-                            "--out", str(out), "--no-progress")
+        done = roombots.run("run", *args, "--engine", engine, "--out", str(out), "--no-progress")
         assert done.returncode == 0, done.stderr
         runs[engine] = out
-    for name in ("rewards.csv", "theta.csv"):
+    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
         assert (runs["inproc"] / name).read_bytes() == (runs["zenoh"] / name).read_bytes(), name
+    return runs
+
+
+@pytest.mark.slow
+def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
+    runs = run_both_engines(roombots, tmp_path, "--robot", "type1", "--duration", "60", "--seed", "7")
     windows = int(60 / WINDOW_S)
     assert len(read_rows(runs["zenoh"] / "rewards.csv")) == 1 + windows
     assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // WINDOWS_PER_ITERATION) * 5
+
+
+def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
+    """Random search turns Type 2 over at 33 s with seed 2 (and rights it at 39.44 s)."""
+    runs = run_both_engines(roombots, tmp_path, "--robot", "type2", "--learner", "random", "--duration", "40",
+                            "--seed", "2")
+    names = [json.loads(line)["event"] for line in (runs["zenoh"] / "events.jsonl").read_text().splitlines()]
+    assert "turned_over" in names
+    assert json.loads((runs["zenoh"] / "summary.json").read_text())["times_turned_over"] == names.count("turned_over")
 
 
 def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, tmp_path):
