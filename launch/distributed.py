@@ -115,6 +115,9 @@ def _wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 30.0) -
 LATE_REPORT_S = 10.0
 """Wall seconds an iteration's θ rows wait for a module that has not reported it: longer than
 any live module's report lags behind the others', so only a dead or hung module's is given up on."""
+FINAL_REPORT_WAIT_S = 10.0
+"""Wall seconds after the world's end that the launcher waits for the modules' final reports
+and the last reward before it closes the run without them."""
 
 
 class Collector:
@@ -199,14 +202,14 @@ class Collector:
 
     def done(self, running_modules: set[str]) -> bool:
         """The world has finished, every module still running has sent its final report and
-        the last window's reward is in (a hung module or a lost reward is given 10 s). The
+        the last window's reward is in (a hung module or a lost reward is given FINAL_REPORT_WAIT_S). The
         modules send their final report once they have the last reward, but the launcher's
         copy of that reward comes from another process and may arrive after it."""
         if self.finished_at is None:
             return False
         waiting = running_modules - set(self.final)
         all_rewards = len(self.recorder.rewards) >= self.config.n_windows
-        return (not waiting and all_rewards) or self.clock() - self.finished_at > 10.0
+        return (not waiting and all_rewards) or self.clock() - self.finished_at > FINAL_REPORT_WAIT_S
 
     def close(self) -> None:
         self.flush_estimates(everything=True)

@@ -5,7 +5,7 @@ import json
 
 from bus.schema import Event, Reward, Status
 from launch.config import WINDOWS_PER_ITERATION, Morphosis, RunConfig
-from launch.distributed import LATE_REPORT_S, Collector
+from launch.distributed import FINAL_REPORT_WAIT_S, LATE_REPORT_S, Collector
 from launch.recorder import RunRecorder
 from world_sim.morphology import load_morphology
 
@@ -56,6 +56,17 @@ def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
     collector.on_reward(Reward(config.n_windows - 1, 10.0, 0.1))
     assert collector.done(set(modules))
     assert len(collector.recorder.rewards) == config.n_windows
+
+
+def test_a_module_silent_at_the_end_is_given_up_on_after_the_final_wait(tmp_path):
+    clock = FakeClock()
+    config = RunConfig(robot="type1", duration_s=10.0)
+    collector = collector_for(tmp_path, config, clock)
+    collector.on_event(Event(10.0, "timing", json.dumps({"ticking_wall_s": 1.0})))
+    clock.now_s = 0.9 * FINAL_REPORT_WAIT_S
+    assert not collector.done({"spine"})
+    clock.now_s = 1.1 * FINAL_REPORT_WAIT_S
+    assert collector.done({"spine"})
 
 
 def test_a_module_whose_reports_lag_two_iterations_still_gets_its_rows_in_order(tmp_path):
