@@ -111,7 +111,7 @@ def windows_after_the_gap(windows: list[int]) -> list[int] | None:
 
 
 def iterations_with_an_update(rewards: list[list[str]]) -> set[int]:
-    """The θ.csv iterations whose estimate differs from the one before, by the rewards recorded.
+    """The theta.csv iterations whose estimate differs from the one before, by the rewards recorded.
 
     SPSA updates θ when it receives the reward of a minus window. Without a reward a module
     keeps its pending half of the pair and runs that window's kind again, so after an outage
