@@ -132,7 +132,7 @@ class TraceWriter:
                 self._file.close()
 
 
-def _scan(
+def scan(
     path: str | Path, on_message: Callable[[str, int, dict], None]
 ) -> dict[str, list[str]] | None:
     """Call ``on_message(key, log_time_ns, data)`` per message in file order; return the graph.
@@ -195,7 +195,7 @@ def summarize(path: str | Path) -> list[KeyStats]:
         first_ns = log_time_ns if first_ns is None else min(first_ns, log_time_ns)
         last_ns = log_time_ns if last_ns is None else max(last_ns, log_time_ns)
 
-    _scan(path, tally)
+    scan(path, tally)
     span_s = (last_ns - first_ns) / 1e9 if counts else 0.0
     return [
         KeyStats(key, counts[key], counts[key] / span_s if span_s else 0.0, sizes[key])
@@ -240,7 +240,7 @@ def _changes(path: str | Path) -> list[tuple[int, dict[str, list[str]]]]:
             fields = json.loads(data["fields_json"])
             changes.append((int(fields["tick"]), _check_graph(fields["neighbours"])))
 
-    _scan(path, visit)
+    scan(path, visit)
     return sorted(changes, key=lambda change: change[0])
 
 
@@ -277,11 +277,11 @@ def check(path: str | Path) -> list[str]:
             if (data["sender"], data["receiver"]) != (parsed.sender, parsed.receiver):
                 mismatched[key, data["sender"], data["receiver"]] += 1
 
-    graph = _scan(path, lambda *_: None)
+    graph = scan(path, lambda *_: None)
     if graph is None:
         return [f"trace has no {METADATA_NAME!r} metadata with the neighbour graph"]
     epochs += [graph, *(g for _, g in changes)]
-    _scan(path, visit)
+    scan(path, visit)
     problems = [
         f"{count} undecodable messages on {key} (first: {first_error[key]})"
         for key, count in sorted(undecodable.items())

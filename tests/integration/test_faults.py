@@ -10,6 +10,8 @@ import signal
 import time
 from pathlib import Path
 
+from bus import keys
+from bus.trace import scan
 from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import launched_by, wait_until_gone
@@ -110,14 +112,24 @@ def windows_after_the_gap(windows: list[int]) -> list[int] | None:
     return None
 
 
-def iterations_with_an_update(rewards: list[list[str]]) -> set[int]:
-    """The theta.csv iterations whose estimate differs from the one before, by the rewards recorded.
+def kinds_run_by_each_module(trace: Path) -> dict[str, dict[int, str]]:
+    """module -> window -> the kind of window it ran ("plus"/"minus"), from its status reports."""
+    kinds: dict[str, dict[int, str]] = {}
 
-    SPSA updates θ when it receives the reward of a minus window. Without a reward a module
-    keeps its pending half of the pair and runs that window's kind again, so after an outage
-    the plus/minus pairs need not start at even windows. Row i of theta.csv is the estimate at
-    the start of window 2i, so a minus window w shows in row w // 2 + 1."""
-    return {int(row[0]) // WINDOWS_PER_ITERATION + 1 for row in rewards if row[3] == "minus"}
+    def visit(key: str, _log_time_ns: int, data: dict) -> None:
+        if keys.parse_key(key).kind == "status" and not data["final"]:
+            kinds.setdefault(data["module"], {})[data["window"]] = data["kind"]
+
+    scan(trace, visit)
+    return kinds
+
+
+def rewards_used(kinds: dict[int, str]) -> set[int]:
+    """The windows whose reward a module learnt from, read from the kinds it ran next.
+
+    A module that gets a window's reward moves on to the other half of its SPSA pair (plus
+    then minus, or after the update minus then plus); without it, it runs the same kind again."""
+    return {w for w, kind in kinds.items() if w + 1 in kinds and kinds[w + 1] != kind}
 
 
 def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
@@ -137,15 +149,26 @@ def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
     assert wait_until_gone(launcher.pid, 5) == []
     assert_valid_run(out)
     assert any(e["event"] == "process_restarted" and e["process"] == "reward" for e in events(out))
-    windows = reward_windows(out)
-    after = windows_after_the_gap(windows)
+    recorded = reward_windows(out)
+    after = windows_after_the_gap(recorded)
     assert after == list(range(after[0], after[0] + len(after))), "only the outage may lose rewards"
-    updated = iterations_with_an_update(read_rows(out / "rewards.csv")[1:])
-    assert set(range(1, max(updated) + 1)) - updated, "the outage must cost an update"
-    for module in ("front", "hind", "left", "right", "spine"):
+    # A reward on its way when the broadcaster was killed, or the first one of the new
+    # broadcaster before a module has seen it come up, may reach the launcher and not a module.
+    edges = {recorded[len(recorded) - len(after) - 1], after[0]}
+    kinds = kinds_run_by_each_module(out / "trace.mcap")
+    assert sorted(kinds) == ["front", "hind", "left", "right", "spine"]
+    for module, run in kinds.items():
+        used = rewards_used(run)
+        assert used <= set(recorded), (module, "learnt from a reward never sent", sorted(used - set(recorded)))
+        unused = {w for w in recorded if w + 1 in run} - used
+        assert unused <= edges, (module, "ignored rewards", sorted(unused))
+        # Row i of theta.csv is the estimate at the start of window 2i: a minus reward of
+        # window w updates θ by then if w < 2i, and after row i - 1 if w >= 2i - 2.
+        updated = {w // WINDOWS_PER_ITERATION + 1 for w in used if run[w] == "minus"}
+        assert set(range(1, max(updated) + 1)) - updated, (module, "the outage must cost an update")
         rows = {int(row[0]): row[3:] for row in read_rows(out / "theta.csv")[1:] if row[2] == module}
         for iteration in sorted(rows):
-            if iteration - 1 in rows:
+            if iteration - 1 in rows and 2 * iteration in run:
                 changed = rows[iteration] != rows[iteration - 1]
                 assert changed == (iteration in updated), (module, iteration, "θ changed" if changed else "θ kept")
 
