@@ -9,7 +9,7 @@ import re
 from dataclasses import dataclass, field
 
 from module_agent.cpg import CpgConfig
-from module_agent.learners import SpsaConfig
+from module_agent.learners import WINDOWS_PER_ITERATION, SpsaConfig
 from module_agent.settings import ControllerSettings
 from reward_broadcaster.core import RewardConfig, ticks_in
 from world_sim.morphology import Morphology
@@ -18,9 +18,7 @@ from world_sim.world import WorldConfig
 
 LEARNERS = ("spsa", "random", "frozen")
 ENGINES = ("inproc", "zenoh")
-WINDOWS_PER_ITERATION = 2
-"""One SPSA iteration is a θ + cΔ window and a θ − cΔ window; random search and frozen
-runs are counted in the same iterations so the time axes agree."""
+# Random search and frozen runs are counted in SPSA's iterations so the time axes agree.
 
 
 @dataclass(frozen=True)

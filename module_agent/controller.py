@@ -81,6 +81,7 @@ class ModuleController:
         self.window = tick // self.ticks_per_window
         if self.freeze_at_window is not None and self.window >= self.freeze_at_window and self.learner.name != "frozen":
             self.learner = freeze(self.learner)
+        self.learner.align(self.window)
         theta_run, self.kind = self.learner.window_params()
         self.cpg.set_params(unscale(theta_run))
         self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)

@@ -2,7 +2,8 @@
 
 A learner is driven one reward window at a time: ``window_params()`` gives the scaled
 parameters to run during the coming window and what kind of measurement it is;
-``observe(reward)`` reports the reward (m/s) measured for it. All learners work on θ in
+``observe(reward)`` reports the reward (m/s) measured for it. In a robot, the controller
+first tells it the window's index (``align``). All learners work on θ in
 [0, 1]^9 and keep their own random generator, so that nothing but the reward is shared.
 """
 
@@ -14,6 +15,9 @@ import numpy as np
 
 from bus.validate import positive, require
 from module_agent.cpg import N_PARAMS
+
+WINDOWS_PER_ITERATION = 2
+"""One SPSA iteration is a θ + cΔ window and a θ − cΔ window."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +62,9 @@ class Learner:
         self.rng = rng
         self.iteration = 0
 
+    def align(self, window: int) -> None:
+        """Called by the controller before ``window_params`` with the robot's window index."""
+
     def window_params(self) -> tuple[np.ndarray, str]:
         raise NotImplementedError
 
@@ -91,6 +98,10 @@ class SpsaLearner(Learner):
 
     ĝ = (y⁺ − y⁻) / (2c) · Δ⁻¹,  Δθ = +a ĝ (the reward is maximised),
     θ ← clip(θ + sign(Δθ) · min(|Δθ|, ε), 0, 1).  Perturbed θ are clipped to [0, 1].
+
+    On its own, a window without a reward (``observe`` not called) is run again. In a robot
+    (``align``) the pairs are the robot's windows 2k (plus) and 2k + 1 (minus), so that modules
+    which miss different rewards stay in step: a pair that lacks a reward is not learnt from.
     """
 
     name = "spsa"
@@ -100,20 +111,31 @@ class SpsaLearner(Learner):
         self.config = config
         self.delta = self._draw_delta()
         self.reward_plus: float | None = None
+        self.kind = "plus"
+        """The kind of the coming (or running) window."""
 
     def _draw_delta(self) -> np.ndarray:
         return self.rng.integers(0, 2, size=N_PARAMS).astype(float) * 2.0 - 1.0
 
+    def align(self, window: int) -> None:
+        kind = "plus" if window % WINDOWS_PER_ITERATION == 0 else "minus"
+        if kind != self.kind:
+            self.reward_plus = None  # half a pair: its reward is of no use without the other's
+            self.kind = kind
+
     def window_params(self) -> tuple[np.ndarray, str]:
         c = self.config.perturbation_c
-        if self.reward_plus is None:
-            return np.clip(self.theta + c * self.delta, 0.0, 1.0), "plus"
-        return np.clip(self.theta - c * self.delta, 0.0, 1.0), "minus"
+        sign = 1.0 if self.kind == "plus" else -1.0
+        return np.clip(self.theta + sign * c * self.delta, 0.0, 1.0), self.kind
 
     def observe(self, reward_m_s: float) -> None:
-        if self.reward_plus is None:
+        if self.kind == "plus":
             self.reward_plus = float(reward_m_s)
+            self.kind = "minus"
             return
+        self.kind = "plus"
+        if self.reward_plus is None:
+            return  # a minus window whose plus reward never came
         c, eps = self.config.perturbation_c, self.config.max_step
         gradient = (self.reward_plus - float(reward_m_s)) / (2.0 * c) / self.delta
         step = self.config.gain_a * gradient
@@ -123,7 +145,7 @@ class SpsaLearner(Learner):
         self.delta = self._draw_delta()
 
     def state(self) -> dict:
-        return {**super().state(), "delta": self.delta.tolist(), "reward_plus": self.reward_plus}
+        return {**super().state(), "delta": self.delta.tolist(), "reward_plus": self.reward_plus, "kind": self.kind}
 
 
 class RandomSearchLearner(Learner):
@@ -170,6 +192,7 @@ def restore_learner(state: dict, spsa: SpsaConfig) -> Learner:
     if isinstance(learner, SpsaLearner):
         learner.delta = np.array(state["delta"], dtype=float)
         learner.reward_plus = state["reward_plus"]
+        learner.kind = state["kind"]
     elif isinstance(learner, RandomSearchLearner):
         learner.best_reward = float(state["best_reward"])
     return learner

@@ -112,30 +112,22 @@ def windows_after_the_gap(windows: list[int]) -> list[int] | None:
     return None
 
 
-def kinds_run_by_each_module(trace: Path) -> dict[str, dict[int, str]]:
-    """module -> window -> the kind of window it ran ("plus"/"minus"), from its status reports."""
-    kinds: dict[str, dict[int, str]] = {}
+def status_reports(trace: Path) -> dict[str, dict[int, dict]]:
+    """module -> window -> the status report it sent at the window's start, from the trace."""
+    reports: dict[str, dict[int, dict]] = {}
 
     def visit(key: str, _log_time_ns: int, data: dict) -> None:
         if keys.parse_key(key).kind == "status" and not data["final"]:
-            kinds.setdefault(data["module"], {})[data["window"]] = data["kind"]
+            reports.setdefault(data["module"], {})[data["window"]] = data
 
     scan(trace, visit)
-    return kinds
-
-
-def rewards_used(kinds: dict[int, str]) -> set[int]:
-    """The windows whose reward a module learnt from, read from the kinds it ran next.
-
-    A module that gets a window's reward moves on to the other half of its SPSA pair (plus
-    then minus, or after the update minus then plus); without it, it runs the same kind again."""
-    return {w for w, kind in kinds.items() if w + 1 in kinds and kinds[w + 1] != kind}
+    return reports
 
 
 def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
-    """Windows without a reward are skipped and keep θ; rewards and learning resume. How many
-    windows the outage costs depends on the machine's speed, so the run is stopped once
-    three iterations have been rewarded after it."""
+    """Windows without a reward are skipped and keep θ; rewards and learning resume, and the
+    modules' SPSA pairs stay in step. How many windows the outage costs depends on the
+    machine's speed, so the run is stopped once three iterations have been rewarded after it."""
     out = tmp_path / "reward"
     launcher = start(roombots, out, "2000", "--restart-failed")
     wait_for_rewards(out, 4)
@@ -155,22 +147,24 @@ def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
     # A reward on its way when the broadcaster was killed, or the first one of the new
     # broadcaster before a module has seen it come up, may reach the launcher and not a module.
     edges = {recorded[len(recorded) - len(after) - 1], after[0]}
-    kinds = kinds_run_by_each_module(out / "trace.mcap")
-    assert sorted(kinds) == ["front", "hind", "left", "right", "spine"]
-    for module, run in kinds.items():
-        used = rewards_used(run)
-        assert used <= set(recorded), (module, "learnt from a reward never sent", sorted(used - set(recorded)))
-        unused = {w for w in recorded if w + 1 in run} - used
-        assert unused <= edges, (module, "ignored rewards", sorted(unused))
-        # Row i of theta.csv is the estimate at the start of window 2i: a minus reward of
-        # window w updates θ by then if w < 2i, and after row i - 1 if w >= 2i - 2.
-        updated = {w // WINDOWS_PER_ITERATION + 1 for w in used if run[w] == "minus"}
-        assert set(range(1, max(updated) + 1)) - updated, (module, "the outage must cost an update")
+    rewarded_pairs = {w for w in recorded if w % WINDOWS_PER_ITERATION == 0 and w + 1 in recorded}
+    reports = status_reports(out / "trace.mcap")
+    assert sorted(reports) == ["front", "hind", "left", "right", "spine"]
+    for module, at in reports.items():
+        assert all(r["kind"] == ("plus" if w % 2 == 0 else "minus") for w, r in at.items()), (module, "out of step")
+        # The pair of windows w, w + 1 was learnt from if the module's update count rose by window w + 2.
+        pairs = [w for w in sorted(at) if w % WINDOWS_PER_ITERATION == 0 and w + WINDOWS_PER_ITERATION in at]
+        learnt = {w for w in pairs if at[w + WINDOWS_PER_ITERATION]["iteration"] > at[w]["iteration"]}
+        assert learnt <= rewarded_pairs, (module, "learnt from a reward never sent", sorted(learnt - rewarded_pairs))
+        missed = {w for w in pairs if w in rewarded_pairs} - learnt
+        assert all({w, w + 1} & edges for w in missed), (module, "ignored rewards", sorted(missed))
+        assert set(pairs) - learnt, (module, "the outage must cost an update")
         rows = {int(row[0]): row[3:] for row in read_rows(out / "theta.csv")[1:] if row[2] == module}
         for iteration in sorted(rows):
-            if iteration - 1 in rows and 2 * iteration in run:
+            pair = (iteration - 1) * WINDOWS_PER_ITERATION
+            if iteration - 1 in rows and pair in pairs:
                 changed = rows[iteration] != rows[iteration - 1]
-                assert changed == (iteration in updated), (module, iteration, "θ changed" if changed else "θ kept")
+                assert changed == (pair in learnt), (module, iteration, "θ changed" if changed else "θ kept")
 
 
 def test_a_dead_world_stops_the_run_with_an_error_and_keeps_the_results(roombots, tmp_path):

@@ -81,7 +81,7 @@ def test_missing_reward_means_no_update():
     for tick in range(6 * TICKS):
         controller.on_tick(tick, {}, None)
     assert learner.iteration == 0
-    assert controller.last_window.kind == "plus"
+    assert controller.last_window.window == 5 and controller.last_window.kind == "minus"  # pairs follow the windows
     np.testing.assert_array_equal(learner.theta, START)
 
 

@@ -13,6 +13,7 @@ from module_agent.learners import (
     SpsaLearner,
     freeze,
     make_learner,
+    restore_learner,
 )
 
 MID = np.full(N_PARAMS, 0.5)
@@ -173,6 +174,47 @@ def test_random_search_best_so_far_and_fresh_windows():
     assert learner.iteration == 60
     # The estimate did change several times (the best-so-far track is not trivial).
     assert sum(r == max(rewards[: i + 1]) for i, r in enumerate(rewards)) >= 3
+
+
+def aligned_window(learner: SpsaLearner, window: int, reward: float | None) -> str:
+    """Run one robot window as a controller does; reward None: it never arrived."""
+    learner.align(window)
+    _, kind = learner.window_params()
+    if reward is not None:
+        learner.observe(reward)
+    return kind
+
+
+def test_in_a_robot_spsa_pairs_are_the_even_and_odd_windows_whatever_rewards_are_missing():
+    learner = SpsaLearner(MID, np.random.default_rng(2), SpsaConfig())
+    kinds = [aligned_window(learner, 0, 0.3), aligned_window(learner, 1, None),  # the minus reward is lost
+             aligned_window(learner, 2, None), aligned_window(learner, 3, 0.1)]  # and then the plus one
+    assert kinds == ["plus", "minus", "plus", "minus"]
+    np.testing.assert_array_equal(learner.theta, MID)  # neither pair is learnt from
+    assert learner.iteration == 0 and learner.reward_plus is None
+    kinds = [aligned_window(learner, 4, 0.3), aligned_window(learner, 5, 0.1)]
+    assert kinds == ["plus", "minus"] and learner.iteration == 1
+    assert not np.array_equal(learner.theta, MID)
+
+
+def test_aligned_spsa_with_every_reward_computes_what_it_computes_on_its_own():
+    on_its_own, aligned = (SpsaLearner(MID, np.random.default_rng(4), SpsaConfig()) for _ in range(2))
+    for window in range(40):
+        reward = 0.01 * (window % 7)
+        on_its_own.window_params()
+        on_its_own.observe(reward)
+        aligned_window(aligned, window, reward)
+    np.testing.assert_array_equal(on_its_own.theta, aligned.theta)
+    assert on_its_own.iteration == aligned.iteration == 20
+
+
+def test_a_restored_spsa_learner_keeps_the_kind_of_its_coming_window():
+    learner = SpsaLearner(MID, np.random.default_rng(5), SpsaConfig())
+    aligned_window(learner, 0, None)
+    learner.align(1)  # a minus window whose plus reward never came
+    restored = restore_learner(learner.state(), SpsaConfig())
+    restored.observe(0.2)
+    assert restored.iteration == 0 and restored.window_params()[1] == "plus"
 
 
 def test_random_search_estimate_not_aliased_to_returned_params():
