@@ -17,6 +17,7 @@ from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import (
     assert_valid_run,
+    events,
     read_rows,
     wait_for_rewards,
 )
@@ -29,10 +30,6 @@ def process_of(launcher_pid: int, needle: str) -> int:
         if needle in cmdline:
             return pid
     raise AssertionError(f"no process with {needle!r}")
-
-
-def events(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
 
 
 def thetas(out: Path, module: str) -> list[list[float]]:

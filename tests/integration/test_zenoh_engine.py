@@ -26,6 +26,10 @@ def read_rows(path):
         return list(csv.reader(f))
 
 
+def events(out) -> list[dict]:
+    return [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+
+
 def assert_valid_run(out):
     """Every output file is complete: CSVs parse with whole rows, JSON loads."""
     for name, width in (("rewards.csv", 4), ("theta.csv", 12)):
@@ -63,7 +67,7 @@ def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
     """Random search turns Type 2 over at 33 s with seed 2 (and rights it at 39.44 s)."""
     runs = run_both_engines(roombots, tmp_path, "--robot", "type2", "--learner", "random", "--duration", "40",
                             "--seed", "2")
-    names = [json.loads(line)["event"] for line in (runs["zenoh"] / "events.jsonl").read_text().splitlines()]
+    names = [e["event"] for e in events(runs["zenoh"])]
     assert "turned_over" in names
     assert json.loads((runs["zenoh"] / "summary.json").read_text())["times_turned_over"] == names.count("turned_over")
 
