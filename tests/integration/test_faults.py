@@ -62,39 +62,54 @@ def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_pa
     assert wait_until_gone(launcher.pid, 5) == []
 
 
-def test_a_hung_module_fails_and_rejoins_when_continued(roombots, tmp_path):
-    out = tmp_path / "hung"
-    launcher = start(roombots, out, "60", "--no-progress")
-    wait_for_rewards(out, 4)
-    pid = process_of(launcher.pid, "--module front")
-    os.kill(pid, signal.SIGSTOP)
-    time.sleep(4)
-    os.kill(pid, signal.SIGCONT)
-    _, err = launcher.communicate(timeout=180)
-    assert launcher.returncode == 0, err
-    assert_valid_run(out)
-    names = [(e["event"], e["module"]) for e in events(out)]
-    assert ("module_unresponsive", "front") in names
-    assert ("module_rejoined", "front") in names
-    assert names.index(("module_unresponsive", "front")) < names.index(("module_rejoined", "front"))
+def wait_for_event(out: Path, event: str, module: str, timeout_s: float = 120) -> float:
+    """Sim time (s) of the first ``event`` of ``module`` in the run's events.jsonl, once it is there."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        found = [e["t_s"] for e in events(out) if e["event"] == event and e.get("module") == module]
+        if found:
+            return found[0]
+        time.sleep(0.2)
+    raise AssertionError(f"no {event} of {module} within {timeout_s} s")
 
 
 def test_a_restarted_module_resumes_from_its_checkpoint(roombots, tmp_path):
+    """How much sim time the restart takes depends on the machine's speed, so the run is
+    stopped once the module has been back for two iterations."""
     out = tmp_path / "resumed"
-    launcher = start(roombots, out, "80", "--restart-failed")
+    launcher = start(roombots, out, "2000", "--restart-failed")
     wait_for_rewards(out, 12)
     checkpoint = json.loads((out / "checkpoints" / "hind.json").read_text())
     os.kill(process_of(launcher.pid, "--module hind"), signal.SIGKILL)
-    _, err = launcher.communicate(timeout=240)
-    assert launcher.returncode == 0, err
+    rejoined_s = wait_for_event(out, "module_rejoined", "hind")
+    wait_for_rewards(out, int(rejoined_s / RewardConfig.window_s) + 2 * WINDOWS_PER_ITERATION)
+    launcher.send_signal(signal.SIGTERM)
+    launcher.communicate(timeout=10)
+    assert wait_until_gone(launcher.pid, 5) == []
     assert_valid_run(out)
     names = [e["event"] for e in events(out) if e.get("module") == "hind" or e.get("process") == "module-hind"]
-    assert "module_lost" in names and "process_restarted" in names and "module_rejoined" in names
+    assert {"module_lost", "process_restarted"} <= set(names[:names.index("module_rejoined")])
     log = (out / "logs" / "module-hind.log").read_text()
     assert "resumed from" in log
-    final = thetas(out, "hind")[-1]
-    assert final != [0.5] * 9
     assert checkpoint["learner"]["iteration"] >= 2
+    # Started afresh, its update count would fall back to 0; resumed, it goes on from there.
+    iterations = [report["iteration"] for _, report in sorted(status_reports(out / "trace.mcap")["hind"].items())]
+    assert iterations == sorted(iterations) and iterations[-1] > checkpoint["learner"]["iteration"]
+
+
+def test_a_hung_module_fails_and_rejoins_when_continued(roombots, tmp_path):
+    out = tmp_path / "hung"
+    launcher = start(roombots, out, "2000")
+    wait_for_rewards(out, 4)
+    pid = process_of(launcher.pid, "--module front")
+    os.kill(pid, signal.SIGSTOP)
+    unresponsive_s = wait_for_event(out, "module_unresponsive", "front")
+    os.kill(pid, signal.SIGCONT)
+    assert wait_for_event(out, "module_rejoined", "front") > unresponsive_s
+    launcher.send_signal(signal.SIGTERM)
+    launcher.communicate(timeout=10)
+    assert wait_until_gone(launcher.pid, 5) == []
+    assert_valid_run(out)
 
 
 def reward_windows(out: Path) -> list[int]:
