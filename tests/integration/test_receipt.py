@@ -27,8 +27,11 @@ from bus.runtime import add_process_arguments, run_process
 from bus.session import Sender
 
 def burst(session):
-    time.sleep(1.0)  # until the reader's subscription has reached this session
-    sender = Sender(session, keys.status_key("{ROBOT}", "writer"))
+    key = keys.status_key("{ROBOT}", "writer")
+    probe = session.declare_publisher(key)
+    while not probe.matching_status.matching:  # until the reader's subscription has reached this session
+        time.sleep(0.01)
+    sender = Sender(session, key)
     for i in range({BURST}):
         sender.put(i.to_bytes(4, "big") + bytes(60))
 
