@@ -29,13 +29,13 @@ def credentials(out, name: str) -> tuple[str, str]:
 @pytest.mark.slow
 def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(roombots, tmp_path):
     reference = tmp_path / "reference"
-    done = roombots.run("run", "--engine", "inproc", "--duration", "12", "--seed", "2", "--out", str(reference),
+    done = roombots.run("run", "--engine", "inproc", "--duration", "30", "--seed", "2", "--out", str(reference),
                         "--no-progress")
     assert done.returncode == 0, done.stderr
 
     out, port = tmp_path / "secure", free_tcp_port()
     endpoint = loopback_endpoint(port)
-    launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "12", "--seed", "2",
+    launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "30", "--seed", "2",
                               "--out", str(out), "--no-progress", "--zenoh-port", str(port))
     wait_for_rewards(out, 0)
     with pytest.raises(zenoh.ZError):
