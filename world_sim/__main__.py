@@ -28,6 +28,7 @@ from bus import keys
 from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, run_process
 from bus.schema import Control, Event, MessageError, Neighbours, Pose, SetPoints, Settings, Tick
 from bus.session import Sender
+from world_sim.attendance import Attendance
 from world_sim.morphology import MorphologyError, load_morphology
 from world_sim.morphosis import Change, change_event, morphologies
 from world_sim.world import World, WorldConfig, tick_timing
@@ -76,8 +77,9 @@ class WorldProcess:
         self.inbox.subscribe(session, keys.all_setpoints(self.robot))
         self.inbox.subscribe(session, keys.control_key(self.robot))
         self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "module"))
-        self.failed: set[str] = set()
-        """Modules whose process died or stopped answering; their joints are locked where they were."""
+        self.attendance = Attendance()
+        """The latest set-points, and the modules whose process died or stopped answering
+        (their joints are locked where they were)."""
         self.scheduled: set[str] = set()
         """Modules failed by the run's --fail schedule (locked at their initial angles)."""
         self.queryables = [
@@ -88,7 +90,6 @@ class WorldProcess:
         self.pub_tick = Sender(session, keys.tick_key(self.robot))
         self.pub_pose = Sender(session, keys.pose_key(self.robot))
         self.pub_event = Sender(session, keys.event_key(self.robot))
-        self.pending: dict[str, SetPoints] = {}
         self.stopped = False
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "world", "world"))
 
@@ -112,8 +113,7 @@ class WorldProcess:
             self.world.attach(shape, change.module)
         else:
             self.world.detach(shape, change.module)
-            self.pending.pop(change.module, None)
-            self.failed.discard(change.module)
+            self.attendance.forget(change.module)
             self._tell_neighbours(change.module, {}, attached=False)
         self.modules = shape.module_ids
         after = shape.neighbours()
@@ -162,16 +162,15 @@ class WorldProcess:
                     message = SetPoints.decode(payload)
                     if keys.setpoints_key(self.robot, message.module) != key or message.module not in self.modules:
                         raise MessageError(f"set-points for {message.module!r} on {key}")
-                    self.pending[message.module] = message
+                    self.attendance.receive(message)
             except (MessageError, ValueError) as err:
                 self.inbox.drop(key, err)
             item = self.inbox.get(0.0)
 
     def _fail(self, module_id: str, event: str) -> None:
         """A module that died or hangs: lock its joints where they are and stop waiting for it."""
-        if module_id in self.failed:
+        if not self.attendance.fail(module_id):
             return
-        self.failed.add(module_id)
         if module_id not in self.scheduled:
             self.world.lock_module(module_id, self.world.joint_angles(module_id))
         log.warning("%s: %s; joints locked", module_id, event.replace("_", " "))
@@ -179,14 +178,11 @@ class WorldProcess:
 
     def _rejoin(self, tick: int) -> None:
         """Failed modules whose set-points are current again take part once more."""
-        for module_id in sorted(self.failed):
-            message = self.pending.get(module_id)
-            if message is not None and message.tick >= tick:
-                self.failed.discard(module_id)
-                if module_id not in self.scheduled:
-                    self.world.unlock_module(module_id)
-                log.info("%s rejoined", module_id)
-                self._event("module_rejoined", module=module_id)
+        for module_id in self.attendance.rejoining(tick):
+            if module_id not in self.scheduled:
+                self.world.unlock_module(module_id)
+            log.info("%s rejoined", module_id)
+            self._event("module_rejoined", module=module_id)
 
     def wait_for_processes(self) -> None:
         deadline = time.monotonic() + self.args.startup_timeout
@@ -206,22 +202,17 @@ class WorldProcess:
         self.pub_event.put(Event(self.world.sim_time_s, event, json.dumps(fields, sort_keys=True)).encode())
 
     def _apply(self, tick: int, require_all: bool) -> None:
-        def late() -> list[str]:
-            return [m for m in self.modules
-                    if m not in self.failed and (m not in self.pending or self.pending[m].tick < tick)]
-
         if require_all:
             deadline = time.monotonic() + self.args.deadline
-            while not self.stopped and late():
+            while not self.stopped and self.attendance.late(self.modules, tick):
                 if time.monotonic() > deadline:
-                    for module_id in late():
+                    for module_id in self.attendance.late(self.modules, tick):
                         self._fail(module_id, "module_unresponsive")
                     break
                 self._pump(0.01)
         self._rejoin(tick)
-        for module_id, message in self.pending.items():
-            if module_id not in self.failed:
-                self.world.set_targets(module_id, message.angles_rad)
+        for module_id, angles_rad in self.attendance.targets().items():
+            self.world.set_targets(module_id, angles_rad)
 
     def run(self) -> None:
         """Tick k+1 is released as soon as the set-points of tick k are in, and the physics

@@ -1,0 +1,60 @@
+"""Whose set-points the world waits for, and when a failed module takes part again."""
+
+from __future__ import annotations
+
+from bus.schema import SetPoints
+from world_sim.attendance import Attendance
+
+MODULES = ("front", "hind", "spine")
+
+
+def set_points(module: str, tick: int, angle_rad: float = 0.1) -> SetPoints:
+    return SetPoints(module, tick, (angle_rad, 0.0, 0.0))
+
+
+def test_modules_without_set_points_for_the_tick_are_late():
+    attendance = Attendance()
+    attendance.receive(set_points("front", 4))
+    attendance.receive(set_points("hind", 3))
+    assert attendance.late(MODULES, 4) == ["hind", "spine"]
+    assert attendance.late(MODULES, 3) == ["spine"]
+
+
+def test_a_failed_module_is_not_waited_for_and_gets_no_targets():
+    attendance = Attendance()
+    for module in MODULES:
+        attendance.receive(set_points(module, 4))
+    assert attendance.fail("hind")
+    assert not attendance.fail("hind"), "failing twice is reported once"
+    assert attendance.late(MODULES, 5) == ["front", "spine"]
+    assert sorted(attendance.targets()) == ["front", "spine"]
+
+
+def test_set_points_sent_before_the_failure_do_not_bring_a_module_back():
+    """A module killed after it had answered tick 7 must not rejoin at tick 7 on that answer."""
+    attendance = Attendance()
+    attendance.receive(set_points("hind", 7))
+    attendance.fail("hind")
+    assert attendance.rejoining(7) == []
+    assert "hind" in attendance.failed
+
+
+def test_a_failed_module_rejoins_on_current_set_points_only():
+    attendance = Attendance()
+    attendance.fail("front")
+    attendance.receive(set_points("front", 5))  # a hung module catching up on old ticks
+    assert attendance.rejoining(9) == []
+    attendance.receive(set_points("front", 9, angle_rad=0.3))
+    assert attendance.rejoining(9) == ["front"]
+    assert attendance.failed == set()
+    assert attendance.targets() == {"front": (0.3, 0.0, 0.0)}
+
+
+def test_a_detached_module_is_forgotten():
+    attendance = Attendance()
+    attendance.receive(set_points("front", 2))
+    attendance.fail("hind")
+    attendance.forget("front")
+    attendance.forget("hind")
+    assert attendance.targets() == {} and attendance.failed == set()
+    assert attendance.late(("front",), 2) == ["front"]
