@@ -166,8 +166,11 @@ def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
     assert sorted(reports) == ["front", "hind", "left", "right", "spine"]
     for module, at in reports.items():
         assert all(r["kind"] == ("plus" if w % 2 == 0 else "minus") for w, r in at.items()), (module, "out of step")
-        # The pair of windows w, w + 1 was learnt from if the module's update count rose by window w + 2.
-        pairs = [w for w in sorted(at) if w % WINDOWS_PER_ITERATION == 0 and w + WINDOWS_PER_ITERATION in at]
+        # The pair of windows w, w + 1 was learnt from if the module's update count rose by window
+        # w + 2. Pairs that end after the last recorded window are not judged: the modules may
+        # get rewards that the launcher, stopping, no longer records.
+        pairs = [w for w in sorted(at) if w % WINDOWS_PER_ITERATION == 0 and w + WINDOWS_PER_ITERATION in at
+                 and w + 1 <= recorded[-1]]
         learnt = {w for w in pairs if at[w + WINDOWS_PER_ITERATION]["iteration"] > at[w]["iteration"]}
         unsent = {w for w in learnt - rewarded_pairs if not {w, w + 1} & late}
         assert not unsent, (module, "learnt from a reward never sent", sorted(unsent))
