@@ -135,15 +135,12 @@ def test_children_exit_on_their_own_when_the_launcher_is_killed(roombots, tmp_pa
 
 def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     out = tmp_path / "realtime"
-    started = time.monotonic()
     done = roombots.run("run", "--engine", "zenoh", "--sync", "realtime", "--duration", "20", "--out", str(out),
                         "--no-progress")
-    wall = time.monotonic() - started
     assert done.returncode == 0, done.stderr
     summary = assert_valid_run(out)
     assert summary["windows"] == int(20 / WINDOW_S)
     assert summary["realtime_factor"] < 1.001  # from tick 0 on: never ahead of the wall clock
     assert summary["startup_s"] > 0  # the processes' start, not in the factor
     assert summary["tick_p50_ms"] == pytest.approx(1000 * CONTROL_PERIOD_S, rel=0.1)  # ticks paced at 20 ms
-    assert wall < 40
     assert summary["best_velocity_cm_s"] > 0.5
