@@ -18,7 +18,6 @@ from world_sim.world import WorldConfig
 
 LEARNERS = ("spsa", "random", "frozen")
 ENGINES = ("inproc", "zenoh")
-# Random search and frozen runs are counted in SPSA's iterations so the time axes agree.
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,8 @@ from bus.validate import positive, require
 from module_agent.cpg import N_PARAMS
 
 WINDOWS_PER_ITERATION = 2
-"""One SPSA iteration is a θ + cΔ window and a θ − cΔ window."""
+"""One SPSA iteration is a θ + cΔ window and a θ − cΔ window; random search and frozen runs
+are counted in the same iterations so that the time axes agree."""
 
 
 @dataclass(frozen=True)
