@@ -272,11 +272,17 @@ def final_theta(run_dir: Path) -> dict[str, tuple[float, ...]]:
     return rows
 
 
-def is_completed(run_dir: Path) -> bool:
+def completed_summary(run_dir: Path) -> dict | None:
+    """The run's summary.json if the run completed, else None (missing, unfinished or interrupted)."""
     try:
-        return json.loads((run_dir / "summary.json").read_text()).get("status") == "completed"
+        summary = json.loads((run_dir / "summary.json").read_text())
     except (OSError, ValueError):
-        return False
+        return None
+    return summary if summary.get("status") == "completed" else None
+
+
+def is_completed(run_dir: Path) -> bool:
+    return completed_summary(run_dir) is not None
 
 
 def check_same_settings(run_dir: Path, config: RunConfig) -> None:

@@ -45,7 +45,8 @@ class Run:
 def load_run(out_dir: Path, rel_dir: str) -> Run | None:
     """A completed run, or None (missing, unfinished or interrupted)."""
     path = out_dir / rel_dir
-    if not ex.is_completed(path):
+    summary = ex.completed_summary(path)
+    if summary is None:
         return None
     config = json.loads((path / "config.json").read_text())["run"]
     t, r = [], []
@@ -55,7 +56,7 @@ def load_run(out_dir: Path, rel_dir: str) -> Run | None:
             r.append(float(row["reward_m_s"]))
     theta = {m: np.array(v) for m, v in ex.final_theta(path).items()}
     turns = None
-    if "times_turned_over" in json.loads((path / "summary.json").read_text()):
+    if "times_turned_over" in summary:
         events = [json.loads(line) for line in (path / "events.jsonl").read_text().splitlines() if line.strip()]
         turns = np.array([e["t_s"] for e in events if e["event"] in POSTURE_EVENTS])
     return Run(rel_dir, config, np.array(t), np.array(r), theta, turns)
