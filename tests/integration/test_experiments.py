@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from launch.run_stats import FALL_SPILL_S
+from launch.run_stats import FALL_SPILL_S, POSTURE_EVENTS
 from reward_broadcaster.core import RewardConfig
+from tests.integration.test_zenoh_engine import events
 
 SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 30 s (6), failure runs 15 s (3), failure at 10 s
 TRIALS = 2
@@ -93,8 +94,7 @@ def test_protocol_durations_are_scaled(sweep):
     config = json.loads((out / "failure/spine-noadapt/seed1/config.json").read_text())["run"]
     assert config["failures"] == [{"module": "spine", "time_s": 10.0}] and config["freeze_on_fail"]
     assert config["duration_s"] == 15.0 and config["engine"] == "inproc"
-    events = [json.loads(line) for line in (out / "failure/spine-noadapt/seed1/events.jsonl").read_text().splitlines()]
-    assert [(e["event"], e["module"], e["t_s"]) for e in events] == [("module_failed", "spine", 10.0)]
+    assert [(e["event"], e["module"], e["t_s"]) for e in events(out / "failure/spine-noadapt/seed1")] == [("module_failed", "spine", 10.0)]
     kinds = [r["kind"] for r in csv.DictReader(open(out / "failure/spine-noadapt/seed1/rewards.csv"))]
     assert kinds[:4] == ["plus", "minus"] * 2 and set(kinds[4:]) == {"frozen"}
 
@@ -188,9 +188,8 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
         assert math.isclose(float(row["max_cm_s"]), 100 * max(r for _, r in series), rel_tol=1e-12)
         assert math.isclose(float(row["online_cm_s"]), 100 * mean_in(series, 25.0, 30.0), rel_tol=1e-12)
         best_end_s = max(series, key=lambda window: window[1])[0]
-        turned = [e for e in map(json.loads, (out / row["run_dir"] / "events.jsonl").read_text().splitlines())
-                  if e["event"] in ("turned_over", "righted")
-                  and best_end_s - RewardConfig.window_s < e["t_s"] <= best_end_s + FALL_SPILL_S]
+        turned = [e for e in events(out / row["run_dir"])
+                  if e["event"] in POSTURE_EVENTS and best_end_s - RewardConfig.window_s < e["t_s"] <= best_end_s + FALL_SPILL_S]
         assert row["max_window_turned"] == str(bool(turned)).lower()
     assert rows["Type 2 random search maxima scored while the robot turned over (not in the paper)"]["n"] == str(TRIALS)
 
