@@ -42,6 +42,14 @@ def start(roombots, out: Path, duration: str, *extra: str):
                           "--trace", *extra)
 
 
+def stop_and_check(launcher, out: Path) -> None:
+    """Stop a run with SIGTERM: every process must be gone and the run's files whole."""
+    launcher.send_signal(signal.SIGTERM)
+    launcher.communicate(timeout=10)
+    assert wait_until_gone(launcher.pid, 5) == []
+    assert_valid_run(out)
+
+
 def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_path):
     out = tmp_path / "killed"
     launcher = start(roombots, out, "60")
@@ -83,10 +91,7 @@ def test_a_restarted_module_resumes_from_its_checkpoint(roombots, tmp_path):
     os.kill(process_of(launcher.pid, "--module hind"), signal.SIGKILL)
     rejoined_s = wait_for_event(out, "module_rejoined", "hind")
     wait_for_rewards(out, int(rejoined_s / RewardConfig.window_s) + 2 * WINDOWS_PER_ITERATION)
-    launcher.send_signal(signal.SIGTERM)
-    launcher.communicate(timeout=10)
-    assert wait_until_gone(launcher.pid, 5) == []
-    assert_valid_run(out)
+    stop_and_check(launcher, out)
     names = [e["event"] for e in events(out) if e.get("module") == "hind" or e.get("process") == "module-hind"]
     assert {"module_lost", "process_restarted"} <= set(names[:names.index("module_rejoined")])
     log = (out / "logs" / "module-hind.log").read_text()
@@ -106,10 +111,7 @@ def test_a_hung_module_fails_and_rejoins_when_continued(roombots, tmp_path):
     unresponsive_s = wait_for_event(out, "module_unresponsive", "front")
     os.kill(pid, signal.SIGCONT)
     assert wait_for_event(out, "module_rejoined", "front") > unresponsive_s
-    launcher.send_signal(signal.SIGTERM)
-    launcher.communicate(timeout=10)
-    assert wait_until_gone(launcher.pid, 5) == []
-    assert_valid_run(out)
+    stop_and_check(launcher, out)
 
 
 def reward_windows(out: Path) -> list[int]:
@@ -148,10 +150,7 @@ def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
     while len(windows_after_the_gap(reward_windows(out)) or []) < 3 * WINDOWS_PER_ITERATION + 1:
         assert time.monotonic() < deadline, "the rewards did not come back"
         time.sleep(0.2)
-    launcher.send_signal(signal.SIGTERM)
-    launcher.communicate(timeout=10)
-    assert wait_until_gone(launcher.pid, 5) == []
-    assert_valid_run(out)
+    stop_and_check(launcher, out)
     assert any(e["event"] == "process_restarted" and e["process"] == "reward" for e in events(out))
     recorded = reward_windows(out)
     after = windows_after_the_gap(recorded)
