@@ -33,7 +33,8 @@ output files in DIR:
   theta.csv      scaled parameters of every module after every iteration
   events.jsonl   failures and other events with their sim time
   summary.json   online_velocity_cm_s (mean of the last 100 iterations), best_velocity_cm_s,
-                 duration_s, iterations, realtime_factor (from tick 0), startup_s, ...
+                 best_upright_velocity_cm_s (the best window without a fall), duration_s,
+                 iterations, times_turned_over, realtime_factor (from tick 0), startup_s, ...
 
 examples:
   roombots run                                     # Type 1 learns to walk for 2000 s (SPSA)

@@ -27,6 +27,18 @@ THETA_COLUMNS = ("iteration", "t_s", "module") + tuple(
 )
 ONLINE_ITERATIONS = 100
 """summary.json's online velocity is the mean reward over this many final iterations."""
+POSTURE_EVENTS = ("turned_over", "righted")
+FALL_SPILL_S = 1.0
+"""A fall is recorded when it is nearly over (the root's up axis passes -0.9), so one that
+scored in a window may be recorded up to about this long (s) after the window's end."""
+
+
+def windows_with_posture_change(t_end_s, window_s: float, posture_change_s) -> np.ndarray:
+    """Per window (end times t_end_s, s): whether the robot turned over or righted itself in
+    it, or within FALL_SPILL_S after its end. Such a window scores the fall, not a gait."""
+    t_end_s = np.asarray(t_end_s, dtype=float)[:, None]
+    changes = np.asarray(posture_change_s, dtype=float)[None, :]
+    return np.any((changes > t_end_s - window_s) & (changes <= t_end_s + FALL_SPILL_S), axis=1)
 
 
 def package_versions() -> dict[str, str]:
@@ -59,12 +71,14 @@ class RunRecorder:
         self._theta.writerow(THETA_COLUMNS)
         self._events_file = open(self.out_dir / "events.jsonl", "w")
         self.rewards: list[float] = []
+        self.reward_end_s: list[float] = []
         self.kinds: list[str] = []
         self.started = time.perf_counter()
         self.sim_time_s = 0.0
         self.sim_time_at_start_s = 0.0  # robot time of the run this one continues: not in the real-time factor
         self.extra_summary: dict = {}
         self.times_turned_over = 0
+        self.posture_change_s: list[float] = []
         self.closed = False
 
     def restore_files(self, files: dict[str, str]) -> None:
@@ -78,16 +92,19 @@ class RunRecorder:
             handle.flush()
         rows = list(csv.DictReader(io.StringIO(files["rewards.csv"])))
         self.rewards = [float(r["reward_m_s"]) for r in rows]
+        self.reward_end_s = [float(r["t_end_s"]) for r in rows]
         self.kinds = [r["kind"] for r in rows]
         self.sim_time_s = float(rows[-1]["t_end_s"]) if rows else 0.0
         self.sim_time_at_start_s = self.sim_time_s
-        self.times_turned_over = sum(json.loads(line)["event"] == "turned_over"
-                                     for line in files["events.jsonl"].splitlines() if line.strip())
+        events = [json.loads(line) for line in files["events.jsonl"].splitlines() if line.strip()]
+        self.times_turned_over = sum(e["event"] == "turned_over" for e in events)
+        self.posture_change_s = [e["t_s"] for e in events if e["event"] in POSTURE_EVENTS]
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
         self._rewards.writerow((window, repr(float(t_end_s)), repr(float(reward_m_s)), kind))
         self._rewards_file.flush()
         self.rewards.append(float(reward_m_s))
+        self.reward_end_s.append(float(t_end_s))
         self.kinds.append(kind)
         self.sim_time_s = t_end_s
 
@@ -102,6 +119,8 @@ class RunRecorder:
         self._events_file.flush()
         if event == "turned_over":
             self.times_turned_over += 1
+        if event in POSTURE_EVENTS:
+            self.posture_change_s.append(t_s)
 
     @property
     def iterations(self) -> int:
@@ -119,8 +138,11 @@ class RunRecorder:
         """The run's figures. realtime_factor: robot time over the wall time of the ticks, from
         tick 0 on, once the engine has reported it (``ticking_wall_s``, see tick_timing); then
         startup_s is the rest of the wall time (processes, model, Numba's kernels). Before that
-        (a run stopped early) the factor counts from the recorder's start."""
+        (a run stopped early) the factor counts from the recorder's start.
+        best_upright_velocity_cm_s: the best window in which the robot neither turned over nor
+        righted itself (see windows_with_posture_change)."""
         rewards = np.array(self.rewards)
+        upright = rewards[~windows_with_posture_change(self.reward_end_s, self.window_s, self.posture_change_s)]
         online = rewards[-ONLINE_ITERATIONS * self.windows_per_iteration:]
         wall_s = time.perf_counter() - self.started
         ticking_s = self.extra_summary.get("ticking_wall_s")
@@ -130,6 +152,7 @@ class RunRecorder:
         return {
             "online_velocity_cm_s": float(online.mean() * 100) if online.size else None,
             "best_velocity_cm_s": float(rewards.max() * 100) if rewards.size else None,
+            "best_upright_velocity_cm_s": float(upright.max() * 100) if upright.size else None,
             "duration_s": self.sim_time_s,
             "windows": int(rewards.size),
             "iterations": self.iterations,

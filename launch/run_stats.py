@@ -14,12 +14,9 @@ import numpy as np
 
 from launch import experiments as ex
 from launch.config import WINDOWS_PER_ITERATION
+from launch.recorder import POSTURE_EVENTS, windows_with_posture_change
 
 CONVERGENCE_FRACTION = 0.9
-POSTURE_EVENTS = ("turned_over", "righted")
-FALL_SPILL_S = 1.0
-"""A fall is recorded when it is nearly over (the root's up axis passes -0.9), so one that
-scored in a window may be recorded up to about this long (s) after the window's end."""
 
 
 @dataclass
@@ -83,9 +80,8 @@ def best_window_turned(run: Run) -> bool | None:
     if run.posture_change_s is None:
         return None
     best = int(np.argmax(run.reward_m_s))
-    end_s = run.t_end_s[best]
-    start_s = end_s - run.config["reward"]["window_s"]
-    return bool(np.any((run.posture_change_s > start_s) & (run.posture_change_s <= end_s + FALL_SPILL_S)))
+    return bool(windows_with_posture_change(run.t_end_s[best:best + 1], run.config["reward"]["window_s"],
+                                            run.posture_change_s)[0])
 
 
 def interval_mean(run: Run, start_s: float, end_s: float) -> float:

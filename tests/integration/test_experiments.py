@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from launch.run_stats import FALL_SPILL_S, POSTURE_EVENTS
+from launch.recorder import FALL_SPILL_S, POSTURE_EVENTS
 from reward_broadcaster.core import RewardConfig
 from tests.integration.test_zenoh_engine import events
 

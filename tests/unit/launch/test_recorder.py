@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from launch.recorder import RunRecorder
+from launch.recorder import FALL_SPILL_S, RunRecorder
 from world_sim.world import tick_timing
 
 
@@ -60,3 +60,26 @@ def test_the_summary_counts_the_falls_also_of_the_run_a_branch_continues(tmp_pat
                           for name in ("rewards.csv", "theta.csv", "events.jsonl")})
     branch.event(4.0, "module_failed", module="spine")
     assert branch.close()["times_turned_over"] == 2
+
+
+def test_the_best_upright_window_leaves_out_windows_that_score_a_fall(tmp_path):
+    first = RunRecorder(tmp_path / "a", {"run": {}}, windows_per_iteration=2, window_s=2.5)
+    for window, reward in enumerate((0.10, 0.30, 0.12, 0.25)):  # windows end at 2.5, 5, 7.5, 10 s
+        first.reward(window, 2.5 * (window + 1), reward, "random")
+    first.event(4.0, "turned_over", up_z=-0.95)  # in window 1
+    first.event(10.0 + FALL_SPILL_S, "righted", up_z=0.95)  # recorded just after window 3
+    summary = first.close()
+    assert summary["best_velocity_cm_s"] == pytest.approx(30.0)
+    assert summary["best_upright_velocity_cm_s"] == pytest.approx(12.0)
+    branch = RunRecorder(tmp_path / "b", {"run": {}}, windows_per_iteration=2, window_s=2.5)
+    branch.restore_files({name: (tmp_path / "a" / name).read_text()
+                          for name in ("rewards.csv", "theta.csv", "events.jsonl")})
+    branch.reward(4, 12.5, 0.2, "random")
+    assert branch.close()["best_upright_velocity_cm_s"] == pytest.approx(12.0)  # window 4 holds the righting
+
+
+def test_a_run_without_upright_windows_has_no_best_upright_velocity(tmp_path):
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, window_s=2.5)
+    recorder.reward(0, 2.5, 0.3, "plus")
+    recorder.event(2.0, "turned_over", up_z=-0.95)
+    assert recorder.close()["best_upright_velocity_cm_s"] is None
