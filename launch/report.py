@@ -15,8 +15,8 @@ from launch import experiments as ex
 from launch.config import WINDOWS_PER_ITERATION
 from launch.figures import PLOTS, SMOOTHING_ITERATIONS
 from launch.gaits import gait_of, leg_places
-from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, best_window_turned, convergence_time,
-                              interval_mean, load_run, mean_std, per_iteration, welch_p)
+from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, best_upright_reward, best_window_turned,
+                              convergence_time, interval_mean, load_run, mean_std, per_iteration, welch_p)
 
 CONVERGENCE_MA_ITERATIONS = 100
 ONLINE_S = 400.0
@@ -31,7 +31,7 @@ TIME_TOLERANCE = 0.50
 
 CSV_COLUMNS = (
     "experiment", "condition", "seed", "run_dir", "robot", "learner", "terrain_m", "failed_module", "adapt",
-    "learned_on_m", "iterations", "online_cm_s", "max_cm_s", "max_window_turned", "before_cm_s", "after_cm_s",
+    "learned_on_m", "iterations", "online_cm_s", "max_cm_s", "max_window_turned", "max_upright_cm_s", "before_cm_s", "after_cm_s",
     "reeval_cm_s", "reeval_sd_cm_s", "snr", "convergence_s", "gait", "hip_phase_fl_rad", "hip_phase_fr_rad",
     "hip_phase_hl_rad", "hip_phase_hr_rad",
 )
@@ -55,6 +55,15 @@ def _gait_columns(run: Run) -> dict:
     return {"gait": gait, **{f"hip_phase_{p.lower()}_rad": round(v, 4) for p, v in relative.items()}}
 
 
+def _max_columns(run: Run) -> dict:
+    """The best window's reward, whether it scored a fall, and the best that did not."""
+    return {
+        "max_cm_s": 100 * float(run.reward_m_s.max()),
+        "max_window_turned": {True: "true", False: "false", None: ""}[best_window_turned(run)],
+        "max_upright_cm_s": 100 * best_upright_reward(run),
+    }
+
+
 def _learning_row(experiment: str, condition: str, run: Run, scale: ex.Scale, duration_s: float) -> dict:
     t, v = per_iteration(run)
     _, best = best_so_far(run)
@@ -63,8 +72,7 @@ def _learning_row(experiment: str, condition: str, run: Run, scale: ex.Scale, du
     return {
         **_base_row(experiment, condition, run),
         "online_cm_s": 100 * interval_mean(run, duration_s - scale.seconds(ONLINE_S), duration_s),
-        "max_cm_s": 100 * float(run.reward_m_s.max()),
-        "max_window_turned": {True: "true", False: "false", None: ""}[best_window_turned(run)],
+        **_max_columns(run),
         "convergence_s": convergence_time(t, curve, window),
         **_gait_columns(run),
     }
@@ -77,7 +85,7 @@ def _failure_row(condition: str, run: Run, scale: ex.Scale) -> dict:
     window = scale.iterations(CONVERGENCE_MA_ITERATIONS)
     return {
         **_base_row("failure", condition, run),
-        "max_cm_s": 100 * float(run.reward_m_s.max()),
+        **_max_columns(run),
         "before_cm_s": 100 * interval_mean(run, at - scale.seconds(ONLINE_S), at),
         "after_cm_s": 100 * interval_mean(run, end - scale.seconds(AFTER_FAILURE_S), end),
         "convergence_s": convergence_time(t[after] - at, v[after], window),
@@ -254,6 +262,10 @@ def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
                       spsa.values("online_cm_s"), rand.values("max_cm_s")),
                 Row(section, f"{label} random search maxima scored while the robot turned over (not in the paper)",
                     None, "—", "share", rand.flags("max_window_turned")),
+                Row(section, f"{label} random search maximum velocity without a fall (cm/s; not in the paper)", None,
+                    "—", "velocity", rand.values("max_upright_cm_s")),
+                p_row(section, f"{label} P, SPSA online vs random search maximum without a fall (not in the paper)",
+                      None, "—", spsa.values("online_cm_s"), rand.values("max_upright_cm_s")),
                 Row(section, f"{label} random search best gait re-evaluated (cm/s; not in the paper)", None, "—",
                     "velocity", rand_reeval.values("reeval_cm_s")),
                 p_row(section, f"{label} P, SPSA online vs random search best gait re-evaluated (not in the paper)",

@@ -84,6 +84,16 @@ def best_window_turned(run: Run) -> bool | None:
                                             run.posture_change_s)[0])
 
 
+def best_upright_reward(run: Run) -> float:
+    """The best reward (m/s) of a window that does not score a fall (see
+    ``windows_with_posture_change``); nan if the run did not record falls or has no such window."""
+    if run.posture_change_s is None:
+        return math.nan
+    upright = run.reward_m_s[~windows_with_posture_change(run.t_end_s, run.config["reward"]["window_s"],
+                                                          run.posture_change_s)]
+    return float(upright.max()) if upright.size else math.nan
+
+
 def interval_mean(run: Run, start_s: float, end_s: float) -> float:
     """Mean reward (m/s) of the windows ending in (start_s, end_s]."""
     eps = 1e-6

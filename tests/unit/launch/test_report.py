@@ -10,7 +10,7 @@ import pytest
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.recorder import FALL_SPILL_S
 from launch.report import Row
-from launch.run_stats import Run, best_window_turned, convergence_time, mean_std, moving_average, welch_p
+from launch.run_stats import Run, best_upright_reward, best_window_turned, convergence_time, mean_std, moving_average, welch_p
 
 PI = math.pi
 
@@ -149,3 +149,11 @@ def test_a_best_window_is_flagged_when_the_robot_turned_over_in_it():
     assert best_window_turned(run_with_turns([2.5, 6.5])) is False  # the windows before and after
     assert best_window_turned(run_with_turns([])) is False
     assert best_window_turned(run_with_turns(None)) is None  # recorded before runs recorded turns
+
+
+def test_the_best_upright_reward_skips_the_windows_that_score_a_fall():
+    assert best_upright_reward(run_with_turns([4.0])) == 0.10  # window 1 scored a fall
+    assert best_upright_reward(run_with_turns([4.0, 6.0])) == 0.08  # and window 2
+    assert best_upright_reward(run_with_turns([])) == 0.20
+    assert math.isnan(best_upright_reward(run_with_turns(None)))  # recorded before runs recorded turns
+    assert math.isnan(best_upright_reward(run_with_turns([1.0, 4.0, 6.0, 9.0])))  # no window without one
