@@ -36,9 +36,11 @@ scored in a window may be recorded up to about this long (s) after the window's 
 def windows_with_posture_change(t_end_s, window_s: float, posture_change_s) -> np.ndarray:
     """Per window (end times t_end_s, s): whether the robot turned over or righted itself in
     it, or within FALL_SPILL_S after its end. Such a window scores the fall, not a gait."""
-    t_end_s = np.asarray(t_end_s, dtype=float)[:, None]
-    changes = np.asarray(posture_change_s, dtype=float)[None, :]
-    return np.any((changes > t_end_s - window_s) & (changes <= t_end_s + FALL_SPILL_S), axis=1)
+    t_end_s = np.asarray(t_end_s, dtype=float)
+    changes = np.sort(np.asarray(posture_change_s, dtype=float))
+    after_start = np.searchsorted(changes, t_end_s - window_s, side="right")
+    until_spill = np.searchsorted(changes, t_end_s + FALL_SPILL_S, side="right")
+    return until_spill > after_start
 
 
 def package_versions() -> dict[str, str]:

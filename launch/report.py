@@ -31,9 +31,9 @@ TIME_TOLERANCE = 0.50
 
 CSV_COLUMNS = (
     "experiment", "condition", "seed", "run_dir", "robot", "learner", "terrain_m", "failed_module", "adapt",
-    "learned_on_m", "iterations", "online_cm_s", "max_cm_s", "max_window_turned", "max_upright_cm_s", "before_cm_s", "after_cm_s",
-    "reeval_cm_s", "reeval_sd_cm_s", "snr", "convergence_s", "gait", "hip_phase_fl_rad", "hip_phase_fr_rad",
-    "hip_phase_hl_rad", "hip_phase_hr_rad",
+    "learned_on_m", "iterations", "online_cm_s", "max_cm_s", "max_window_turned", "max_upright_cm_s", "before_cm_s",
+    "after_cm_s", "reeval_cm_s", "reeval_sd_cm_s", "snr", "convergence_s", "gait", "hip_phase_fl_rad",
+    "hip_phase_fr_rad", "hip_phase_hl_rad", "hip_phase_hr_rad",
 )
 
 
