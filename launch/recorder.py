@@ -43,6 +43,14 @@ def windows_with_posture_change(t_end_s, window_s: float, posture_change_s) -> n
     return until_spill > after_start
 
 
+def best_upright_reward(rewards, t_end_s, window_s: float, posture_change_s) -> float:
+    """The best of the rewards (of the windows ending at t_end_s) whose window does not score
+    a fall (see windows_with_posture_change); nan if every window does, or there is none."""
+    rewards = np.asarray(rewards, dtype=float)
+    upright = rewards[~windows_with_posture_change(t_end_s, window_s, posture_change_s)]
+    return float(upright.max()) if upright.size else math.nan
+
+
 def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
     for dist in ("roombots-gait", "mujoco", "eclipse-zenoh", "numpy", "numba", "msgpack"):
@@ -144,7 +152,7 @@ class RunRecorder:
         best_upright_velocity_cm_s: the best window in which the robot neither turned over nor
         righted itself (see windows_with_posture_change)."""
         rewards = np.array(self.rewards)
-        upright = rewards[~windows_with_posture_change(self.reward_end_s, self.window_s, self.posture_change_s)]
+        upright = best_upright_reward(rewards, self.reward_end_s, self.window_s, self.posture_change_s)
         online = rewards[-ONLINE_ITERATIONS * self.windows_per_iteration:]
         wall_s = time.perf_counter() - self.started
         ticking_s = self.extra_summary.get("ticking_wall_s")
@@ -154,7 +162,7 @@ class RunRecorder:
         return {
             "online_velocity_cm_s": float(online.mean() * 100) if online.size else None,
             "best_velocity_cm_s": float(rewards.max() * 100) if rewards.size else None,
-            "best_upright_velocity_cm_s": float(upright.max() * 100) if upright.size else None,
+            "best_upright_velocity_cm_s": None if math.isnan(upright) else upright * 100,
             "duration_s": self.sim_time_s,
             "windows": int(rewards.size),
             "iterations": self.iterations,

@@ -15,8 +15,9 @@ from launch import experiments as ex
 from launch.config import WINDOWS_PER_ITERATION
 from launch.figures import PLOTS, SMOOTHING_ITERATIONS
 from launch.gaits import gait_of, leg_places
-from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, best_upright_reward, best_window_turned,
-                              convergence_time, interval_mean, load_run, mean_std, per_iteration, welch_p)
+from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, best_upright_reward,
+                              best_window_turned, convergence_time, interval_mean, load_run, mean_std, per_iteration,
+                              welch_p)
 
 CONVERGENCE_MA_ITERATIONS = 100
 ONLINE_S = 400.0

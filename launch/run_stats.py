@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from launch import experiments as ex
+from launch import recorder
 from launch.config import WINDOWS_PER_ITERATION
 from launch.recorder import POSTURE_EVENTS, windows_with_posture_change
 
@@ -89,9 +90,8 @@ def best_upright_reward(run: Run) -> float:
     ``windows_with_posture_change``); nan if the run did not record falls or has no such window."""
     if run.posture_change_s is None:
         return math.nan
-    upright = run.reward_m_s[~windows_with_posture_change(run.t_end_s, run.config["reward"]["window_s"],
-                                                          run.posture_change_s)]
-    return float(upright.max()) if upright.size else math.nan
+    return recorder.best_upright_reward(run.reward_m_s, run.t_end_s, run.config["reward"]["window_s"],
+                                        run.posture_change_s)
 
 
 def interval_mean(run: Run, start_s: float, end_s: float) -> float:

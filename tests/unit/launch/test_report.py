@@ -10,7 +10,8 @@ import pytest
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.recorder import FALL_SPILL_S
 from launch.report import Row
-from launch.run_stats import Run, best_upright_reward, best_window_turned, convergence_time, mean_std, moving_average, welch_p
+from launch.run_stats import (Run, best_upright_reward, best_window_turned, convergence_time, mean_std,
+                              moving_average, welch_p)
 
 PI = math.pi
 
