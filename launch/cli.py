@@ -112,6 +112,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                      help="time between set-point updates (default: %(default)s)")
     sim.add_argument("--physics-step", type=_positive_float, default=PhysicsConfig.timestep_s, metavar="SECONDS",
                      help="MuJoCo time step (default: %(default)s)")
+    sim.add_argument("--servo-position-gain", type=_positive_float, default=PhysicsConfig.position_gain_1_s,
+                     metavar="PER_S", help="speed each servo's position loop commands per radian of set-point error, "
+                     "rad/s per rad, up to the 2.62 rad/s limit (default: %(default)s)")
     sim.add_argument("--servo-velocity-gain", type=_positive_float, default=PhysicsConfig.velocity_gain_nm_s,
                      metavar="NM_S", help="torque per unit of speed error of each servo's velocity loop, N·m per "
                      "rad/s, up to the 5 N·m limit (default: %(default)s; 100 makes the torque limit, not the gain, "
@@ -126,7 +129,8 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     morphosis = tuple(sorted((*map(Morphosis.parse_attach, args.attach), *map(Morphosis.parse_detach, args.detach)),
                              key=lambda change: change.time_s))
     c = args.spsa_c if args.spsa_c is not None else default_perturbation_c(len(morphology.modules))
-    physics = PhysicsConfig(timestep_s=args.physics_step, velocity_gain_nm_s=args.servo_velocity_gain)
+    physics = PhysicsConfig(timestep_s=args.physics_step, position_gain_1_s=args.servo_position_gain,
+                            velocity_gain_nm_s=args.servo_velocity_gain)
     config = RunConfig(
         robot=args.robot,
         learner=args.learner,

@@ -62,6 +62,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--fail", "spine"], "MODULE@SECONDS"),
     (["--terrain", "-0.1"], "--terrain"),
     (["--servo-velocity-gain", "0"], "--servo-velocity-gain"),
+    (["--servo-position-gain", "-1"], "--servo-position-gain"),
     (["--no-such-option"], "unrecognized arguments"),
     (["--robot", "type3"], "no such morphology file"),
     (["--learner", "genetic"], "invalid choice"),

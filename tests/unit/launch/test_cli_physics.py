@@ -1,9 +1,11 @@
 """The simulation options reach the physics of the compiled model."""
 
 import mujoco
+import numpy as np
 
 from launch.cli import build_parser, config_from_args
-from world_sim.model_builder import PhysicsConfig
+from world_sim.model_builder import PhysicsConfig, joint_name
+from world_sim.module_geometry import JOINTS
 from world_sim.world import World
 
 
@@ -18,3 +20,21 @@ def velocity_gains(args: list[str]) -> set[float]:
 def test_the_servo_velocity_gain_reaches_every_actuator():
     assert velocity_gains([]) == {PhysicsConfig.velocity_gain_nm_s}
     assert velocity_gains(["--servo-velocity-gain", "100"]) == {100.0}
+
+
+def commanded_speeds(gain_args: list[str], error_rad: float) -> np.ndarray:
+    """The servos' speed commands (rad/s) after one physics step in which every set-point of
+    module `front` leads its joint angle by error_rad."""
+    args = ["run", "--control-period", "0.002", "--physics-step", "0.002", *gain_args]
+    config, morphology = config_from_args(build_parser().parse_args(args))
+    world = World(morphology, config.world)
+    world.set_targets("front", world.joint_angles("front") + error_rad)
+    world.step()
+    servos = [mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_ACTUATOR, joint_name("front", j)) for j in JOINTS]
+    return world.data.ctrl[servos]
+
+
+def test_the_servo_position_gain_sets_the_commanded_speed_per_radian_of_error():
+    np.testing.assert_allclose(commanded_speeds([], 0.01), PhysicsConfig.position_gain_1_s * 0.01, rtol=1e-9)
+    np.testing.assert_allclose(commanded_speeds(["--servo-position-gain", "7"], 0.01), 0.07, rtol=1e-9)
+    np.testing.assert_allclose(commanded_speeds(["--servo-position-gain", "7"], 1.0), PhysicsConfig.max_speed_rad_s)
