@@ -9,12 +9,17 @@ from world_sim.module_geometry import JOINTS
 from world_sim.world import World
 
 
-def velocity_gains(args: list[str]) -> set[float]:
+def world_from_cli(args: list[str]) -> World:
     config, morphology = config_from_args(build_parser().parse_args(["run", *args]))
-    model = World(morphology, config.world).model
+    return World(morphology, config.world)
+
+
+def velocity_gains(args: list[str]) -> set[float]:
+    world = world_from_cli(args)
+    model = world.model
     velocity = [i for i in range(model.nu) if model.actuator_biastype[i] == mujoco.mjtBias.mjBIAS_AFFINE]
     assert len(velocity) == model.nu == 15
-    return {float(model.actuator_gainprm[i][0]) for i in velocity} | {config.world.physics.velocity_gain_nm_s}
+    return {float(model.actuator_gainprm[i][0]) for i in velocity} | {world.config.physics.velocity_gain_nm_s}
 
 
 def test_the_servo_velocity_gain_reaches_every_actuator():
@@ -25,9 +30,7 @@ def test_the_servo_velocity_gain_reaches_every_actuator():
 def commanded_speeds(gain_args: list[str], error_rad: float) -> np.ndarray:
     """The servos' speed commands (rad/s) after one physics step in which every set-point of
     module `front` leads its joint angle by error_rad."""
-    args = ["run", "--control-period", "0.002", "--physics-step", "0.002", *gain_args]
-    config, morphology = config_from_args(build_parser().parse_args(args))
-    world = World(morphology, config.world)
+    world = world_from_cli(["--control-period", "0.002", "--physics-step", "0.002", *gain_args])
     world.set_targets("front", world.joint_angles("front") + error_rad)
     world.step()
     servos = [mujoco.mj_name2id(world.model, mujoco.mjtObj.mjOBJ_ACTUATOR, joint_name("front", j)) for j in JOINTS]
