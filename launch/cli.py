@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import signal
@@ -73,6 +74,27 @@ def _non_negative_int(text: str) -> int:
     return value
 
 
+PHYSICS_FIELDS_WITH_OWN_OPTION = {"timestep_s": "--physics-step", "position_gain_1_s": "--servo-position-gain",
+                                  "velocity_gain_nm_s": "--servo-velocity-gain"}
+PHYSICS_FIELDS = tuple(f.name for f in dataclasses.fields(PhysicsConfig) if f.name not in PHYSICS_FIELDS_WITH_OWN_OPTION)
+"""The PhysicsConfig fields that --physics FIELD=VALUE sets."""
+
+
+def _physics_setting(text: str) -> tuple[str, float]:
+    """FIELD=VALUE of --physics, checked against PhysicsConfig's fields."""
+    name, equals, value = text.partition("=")
+    if not equals:
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, got {text!r}")
+    if name in PHYSICS_FIELDS_WITH_OWN_OPTION:
+        raise argparse.ArgumentTypeError(f"{name} has its own option, {PHYSICS_FIELDS_WITH_OWN_OPTION[name]}")
+    if name not in PHYSICS_FIELDS:
+        raise argparse.ArgumentTypeError(f"no physics field {name!r} (fields: {', '.join(PHYSICS_FIELDS)})")
+    try:
+        return name, float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{name} needs a number, got {value!r}") from None
+
+
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of `roombots run` (shared with the experiment commands)."""
     parser.add_argument("--robot", default="type1",
@@ -119,6 +141,11 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                      metavar="NM_S", help="torque per unit of speed error of each servo's velocity loop, N·m per "
                      "rad/s, up to the 5 N·m limit (default: %(default)s; 100 makes the torque limit, not the gain, "
                      "bound the servo, see README)")
+    defaults = PhysicsConfig()
+    sim.add_argument("--physics", type=_physics_setting, action="append", default=[], metavar="FIELD=VALUE",
+                     help="set another physical constant of world_sim.model_builder.PhysicsConfig, SI units "
+                     "(repeatable; defaults: " + ", ".join(f"{name}={getattr(defaults, name):g}" for name in PHYSICS_FIELDS)
+                     + "), e.g. --physics restitution=0.2 --physics armature_kg_m2=0.02")
 
 
 def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
@@ -130,7 +157,7 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
                              key=lambda change: change.time_s))
     c = args.spsa_c if args.spsa_c is not None else default_perturbation_c(len(morphology.modules))
     physics = PhysicsConfig(timestep_s=args.physics_step, position_gain_1_s=args.servo_position_gain,
-                            velocity_gain_nm_s=args.servo_velocity_gain)
+                            velocity_gain_nm_s=args.servo_velocity_gain, **dict(args.physics))
     config = RunConfig(
         robot=args.robot,
         learner=args.learner,

@@ -2,6 +2,7 @@
 
 import mujoco
 import numpy as np
+import pytest
 
 from launch.cli import build_parser, config_from_args
 from world_sim.model_builder import PhysicsConfig, joint_name
@@ -41,3 +42,19 @@ def test_the_servo_position_gain_sets_the_commanded_speed_per_radian_of_error():
     np.testing.assert_allclose(commanded_speeds([], 0.01), PhysicsConfig.position_gain_1_s * 0.01, rtol=1e-9)
     np.testing.assert_allclose(commanded_speeds(["--servo-position-gain", "7"], 0.01), 0.07, rtol=1e-9)
     np.testing.assert_allclose(commanded_speeds(["--servo-position-gain", "7"], 1.0), PhysicsConfig.max_speed_rad_s)
+
+
+def test_the_physics_option_sets_any_other_physical_constant():
+    default = world_from_cli([]).model
+    model = world_from_cli(["--physics", "restitution=0.2", "--physics", "armature_kg_m2=0.05",
+                            "--physics", "module_mass_kg=1.5", "--physics", "torque_limit_nm=3"]).model
+    wanted = PhysicsConfig(restitution=0.2)
+    robot_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] != 0]
+    np.testing.assert_allclose(model.geom_solref[robot_geoms, 1], wanted.contact_dampratio, rtol=1e-5)
+    assert wanted.contact_dampratio != PhysicsConfig().contact_dampratio
+    np.testing.assert_allclose(default.geom_solref[robot_geoms, 1], PhysicsConfig().contact_dampratio, rtol=1e-5)
+    servo_dofs = model.jnt_dofadr[model.actuator_trnid[:, 0]]
+    np.testing.assert_array_equal(model.dof_armature[servo_dofs], 0.05)
+    np.testing.assert_array_equal(model.actuator_forcerange, [[-3.0, 3.0]] * model.nu)
+    assert model.body_mass.sum() == pytest.approx(5 * 1.5)
+    assert default.body_mass.sum() == pytest.approx(5 * PhysicsConfig.module_mass_kg)
