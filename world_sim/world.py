@@ -59,7 +59,12 @@ class WorldConfig:
 
 
 class SimulationDiverged(RuntimeError):
-    """MuJoCo found a NaN or infinite acceleration and reset the simulation."""
+    """MuJoCo found a NaN or infinite position, speed or acceleration and reset the simulation."""
+
+
+_RESETTING_WARNINGS = (("position", mujoco.mjtWarning.mjWARN_BADQPOS), ("speed", mujoco.mjtWarning.mjWARN_BADQVEL),
+                       ("acceleration", mujoco.mjtWarning.mjWARN_BADQACC))
+"""The warnings with which mj_step resets the state to the model's start (mj_checkPos/Vel/Acc)."""
 
 
 def _mujoco_library() -> str:
@@ -323,9 +328,10 @@ class World:
             for i in np.flatnonzero(self.locked):
                 self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
         self._run_physics(self.config.physics_steps_per_tick)
-        if self.data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number:
+        bad = [what for what, warning in _RESETTING_WARNINGS if self.data.warning[warning].number]
+        if bad:
             # MuJoCo has reset the state to the start pose: any reward from here on would be wrong.
-            raise SimulationDiverged(f"the physics diverged (NaN/Inf acceleration) at t = {self.sim_time_s:.2f} s")
+            raise SimulationDiverged(f"the physics diverged (NaN/Inf {' and '.join(bad)}) at t = {self.sim_time_s:.2f} s")
         self.tick += 1
         self._recentre()
         self._update_com()
