@@ -19,7 +19,7 @@ from reward_broadcaster.core import RewardConfig
 from world_sim.model_builder import PhysicsConfig, check_overlaps, place_bodies
 from world_sim.morphology import Morphology, MorphologyError, load_morphology
 from world_sim.terrain import Terrain
-from world_sim.world import WorldConfig
+from world_sim.world import SimulationDiverged, WorldConfig
 
 log = logging.getLogger(__name__)
 
@@ -265,6 +265,9 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 130
     except EngineError as err:
         print(f"error: {err}", file=sys.stderr)
+        return 1
+    except SimulationDiverged as err:
+        print(f"error: {err}; results up to then are kept in {out_dir}", file=sys.stderr)
         return 1
     print(
         f"{out_dir}: online velocity {summary['online_velocity_cm_s']:.1f} cm/s, best {summary['best_velocity_cm_s']:.1f} cm/s, "

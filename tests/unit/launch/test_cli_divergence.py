@@ -1,0 +1,34 @@
+"""`roombots run` on a simulation that blows up: one line of error, exit code 1, and the
+files of what ran before, not a traceback."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from launch.cli import main
+from world_sim.world import World
+
+BLOW_UP_AT_TICK = 200
+"""4 s into the run: one whole 2.5 s reward window is recorded before it."""
+
+
+def test_a_diverged_inproc_run_ends_with_an_error_and_keeps_its_files(tmp_path, monkeypatch, capsys):
+    healthy_step = World.step
+
+    def step(world: World) -> None:
+        if world.tick == BLOW_UP_AT_TICK:
+            world.data.qvel[7] = np.nan
+        healthy_step(world)
+
+    monkeypatch.setattr(World, "step", step)
+    out = tmp_path / "run"
+    code = main(["run", "--engine", "inproc", "--no-progress", "--duration", "10", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1
+    assert "error: the physics diverged (NaN/Inf speed) at t = 4.00 s" in err and str(out) in err
+    assert "Traceback" not in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["windows"] == 1
+    assert (out / "rewards.csv").read_text().count("\n") == 2  # header and the window before the blow-up
