@@ -105,6 +105,23 @@ def _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator
         ctrl[actuator[i]] = 0.0 if locked[i] else speed
 
 
+@numba.njit("void(float64[:], int64[:], int64[:], float64, float64, float64, float64[:, :])", cache=True)
+def _limit_drive_torques(qvel, dadr, actuator, torque_limit, torque_at_v_max, v_max, forcerange):
+    """Set each servo's torque range for the coming step: braking up to torque_limit, driving
+    (in the joint's direction of turning) up to a limit that falls linearly with the speed
+    from torque_limit at rest to torque_at_v_max at v_max (N·m), and to none beyond."""
+    for i in range(dadr.shape[0]):
+        speed = qvel[dadr[i]]
+        drive = max(0.0, torque_limit - (torque_limit - torque_at_v_max) * abs(speed) / v_max)
+        row = actuator[i]
+        if speed >= 0:
+            forcerange[row, 0] = -torque_limit
+            forcerange[row, 1] = drive
+        else:
+            forcerange[row, 0] = -drive
+            forcerange[row, 1] = torque_limit
+
+
 @numba.njit("int64(float64[:], int64[:], float64, int64[:], float64[:], int64)", cache=True)
 def _add_over_speed_joints(qvel, dadr, v_max, over_dof, direction, n):
     """Append to over_dof[n:] the degree of freedom of every joint turning faster than v_max
@@ -217,15 +234,18 @@ def _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows
 
 @numba.njit("void(uint64, uint64, int64, float64[:], float64[:], float64[:], float64[:], int64[:], int64[:], int64[:], "
             "boolean[:], float64, float64, int64[:], float64[:], float64[:, :], float64[:, :], float64[:], float64[:, :], "
-            "float64[:], int64[:], int64[:])", cache=True)
+            "float64[:], int64[:], int64[:], float64, float64, float64[:, :])", cache=True)
 def _physics_steps(model, data, n_steps, targets, qpos, qvel, ctrl, qadr, dadr, actuator, locked, gain_1_s, v_max,
-                   over_dof, direction, unit_rows, response, wanted, block, qvel_free, brake_counts, set_changes):
+                   over_dof, direction, unit_rows, response, wanted, block, qvel_free, brake_counts, set_changes,
+                   torque_limit, torque_at_v_max, forcerange):
     """n_steps MuJoCo steps of the robot at ``model``/``data`` (addresses), each with the servos'
-    speed commands before it and the speed limiter after it. brake_counts[k] counts the steps
+    speed commands and torque ranges (``forcerange``: the model's actuator_forcerange) before it
+    and the speed limiter after it. brake_counts[k] counts the steps
     after which 0, 1, or 2 and more joints had to be braked; set_changes counts the times the
     limiter's set of braked joints grew, and the times joints left it."""
     for _ in range(n_steps):
         _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator)
+        _limit_drive_torques(qvel, dadr, actuator, torque_limit, torque_at_v_max, v_max, forcerange)
         _mj_step(model, data)
         braked = _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows, response, wanted,
                                block, qvel_free, set_changes)
@@ -310,7 +330,8 @@ class World:
         _physics_steps(self.model._address, data._address, n_steps, self.targets, data.qpos, data.qvel, data.ctrl,
                        self._qadr, self._dadr, self._actuator, self.locked, p.position_gain_1_s, p.max_speed_rad_s,
                        self._over_dof, self._direction, self._unit_rows, self._response, self._wanted, self._block,
-                       self._qvel_free, self.brake_counts, self.braked_set_changes)
+                       self._qvel_free, self.brake_counts, self.braked_set_changes, p.torque_limit_nm,
+                       p.torque_at_max_speed_nm, self.model.actuator_forcerange)
 
     def _settle(self) -> None:
         self._run_physics(round(self.config.settle_s / self.config.physics.timestep_s))
