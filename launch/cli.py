@@ -95,10 +95,15 @@ def _physics_setting(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"{name} needs a number, got {value!r}") from None
 
 
+def _physics_default(defaults: PhysicsConfig, name: str) -> str:
+    value = getattr(defaults, name)
+    return "torque_limit_nm" if value is None else f"{value:g}"
+
+
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of `roombots run` (shared with the experiment commands)."""
     parser.add_argument("--robot", default="type1",
-                        help="type1, type2, chain:N, legged:S or a morphology JSON file (default: type1)")
+                        help="type1, type2, type2star, chain:N, legged:S or a morphology JSON file (default: type1)")
     parser.add_argument("--learner", default="spsa", choices=LEARNERS, help="learning strategy (default: spsa)")
     parser.add_argument("--duration", type=_positive_float, default=2000.0, metavar="SECONDS",
                         help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 400 iterations of 5 s)")
@@ -144,7 +149,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = PhysicsConfig()
     sim.add_argument("--physics", type=_physics_setting, action="append", default=[], metavar="FIELD=VALUE",
                      help="set another physical constant of world_sim.model_builder.PhysicsConfig, SI units "
-                     "(repeatable; defaults: " + ", ".join(f"{name}={getattr(defaults, name):g}" for name in PHYSICS_FIELDS)
+                     "(repeatable; defaults: " + ", ".join(f"{name}={_physics_default(defaults, name)}" for name in PHYSICS_FIELDS)
                      + "), e.g. --physics restitution=0.2 --physics armature_kg_m2=0.02")
 
 

@@ -31,7 +31,7 @@ class PhysicsConfig:
     timestep_s: MuJoCo step. torque_limit_nm / max_speed_rad_s: servo limits (paper §4).
     torque_at_max_speed_nm: the torque a servo can still drive with at max_speed_rad_s; the
     limit falls linearly from torque_limit_nm at rest to it, like a DC motor's torque–speed
-    line (equal to torque_limit_nm: the full torque at any speed). Braking torque is not reduced.
+    line (None: torque_limit_nm, the full torque at any speed). Braking torque is not reduced.
     position_gain_1_s: servo's position loop, commanded speed per radian of error (1/s).
     velocity_gain_nm_s: servo's velocity loop (N·m per rad/s). friction: sliding friction
     coefficient. restitution: ratio of rebound to impact speed, realised by the contact
@@ -42,7 +42,7 @@ class PhysicsConfig:
     timestep_s: float = 0.002
     torque_limit_nm: float = 5.0
     max_speed_rad_s: float = 2.62
-    torque_at_max_speed_nm: float = 5.0
+    torque_at_max_speed_nm: float | None = None
     position_gain_1_s: float = 20.0
     velocity_gain_nm_s: float = 2.0
     friction: float = 1.0
@@ -55,14 +55,19 @@ class PhysicsConfig:
     def __post_init__(self) -> None:
         require(self, ("timestep_s", "torque_limit_nm", "max_speed_rad_s", "position_gain_1_s",
                        "velocity_gain_nm_s", "contact_timeconst_s", "module_mass_kg"), positive, "> 0")
-        require(self, ("friction", "armature_kg_m2", "damping_nm_s", "torque_at_max_speed_nm"), non_negative, ">= 0")
-        if self.torque_at_max_speed_nm > self.torque_limit_nm:
-            raise ValueError(f"torque_at_max_speed_nm must be <= torque_limit_nm ({self.torque_limit_nm}), "
+        require(self, ("friction", "armature_kg_m2", "damping_nm_s"), non_negative, ">= 0")
+        if self.torque_at_max_speed_nm is not None and not 0 <= self.torque_at_max_speed_nm <= self.torque_limit_nm:
+            raise ValueError(f"torque_at_max_speed_nm must be in [0, torque_limit_nm = {self.torque_limit_nm}], "
                              f"got {self.torque_at_max_speed_nm}")
         if not 0 < self.restitution < 1:
             raise ValueError(f"restitution must be in (0, 1), got {self.restitution}")
         if self.contact_timeconst_s < 2 * self.timestep_s:
             raise ValueError(f"contact_timeconst_s must be >= 2 * timestep_s, got {self.contact_timeconst_s}")
+
+    @property
+    def drive_torque_at_max_speed_nm(self) -> float:
+        """The torque a servo can drive with at max_speed_rad_s (N·m)."""
+        return self.torque_limit_nm if self.torque_at_max_speed_nm is None else self.torque_at_max_speed_nm
 
     @property
     def contact_dampratio(self) -> float:

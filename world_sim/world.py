@@ -331,7 +331,7 @@ class World:
                        self._qadr, self._dadr, self._actuator, self.locked, p.position_gain_1_s, p.max_speed_rad_s,
                        self._over_dof, self._direction, self._unit_rows, self._response, self._wanted, self._block,
                        self._qvel_free, self.brake_counts, self.braked_set_changes, p.torque_limit_nm,
-                       p.torque_at_max_speed_nm, self.model.actuator_forcerange)
+                       p.drive_torque_at_max_speed_nm, self.model.actuator_forcerange)
 
     def _settle(self) -> None:
         self._run_physics(round(self.config.settle_s / self.config.physics.timestep_s))

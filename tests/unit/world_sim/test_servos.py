@@ -101,14 +101,14 @@ def test_lock_at_given_angles_and_unlock(type1):
     np.testing.assert_allclose(world.joint_angles("hind"), [-0.5, -0.5, -0.5], atol=0.05)
 
 
-@pytest.mark.parametrize("torque_at_max_speed", [PhysicsConfig.torque_at_max_speed_nm, 2.5, 0.0])
+@pytest.mark.parametrize("torque_at_max_speed", [None, 2.5, 0.0])
 def test_the_driving_torque_falls_with_the_speed_down_to_its_value_at_max_speed(type1, torque_at_max_speed):
     """With one physics step per tick, each servo's torque in its joint's direction of turning
     stays within the line from 5 N·m at rest to torque_at_max_speed at 2.62 rad/s, evaluated at
     the speed the step started with; braking torque stays up to the full 5 N·m."""
     physics = PhysicsConfig(velocity_gain_nm_s=100.0, torque_at_max_speed_nm=torque_at_max_speed)
     world = World(type1, WorldConfig(control_period_s=physics.timestep_s, physics=physics))
-    limit = physics.torque_limit_nm
+    limit, at_max_speed = physics.torque_limit_nm, physics.drive_torque_at_max_speed_nm
     servos, dofs = world._actuator, world._dadr
     driving_peak, braking_peak, fast = 0.0, 0.0, 0.0
     for k in range(1000):  # 2 s of fast, large swings on all 15 joints
@@ -118,7 +118,7 @@ def test_the_driving_torque_falls_with_the_speed_down_to_its_value_at_max_speed(
         speed = world.data.qvel[dofs].copy()
         world.step()
         torque = world.data.actuator_force[servos]
-        drive = np.maximum(0.0, limit - (limit - torque_at_max_speed) * np.abs(speed) / MAX_SPEED)
+        drive = np.maximum(0.0, limit - (limit - at_max_speed) * np.abs(speed) / MAX_SPEED)
         driving = torque * np.sign(speed) > 0
         assert np.all(np.abs(torque[driving]) <= drive[driving] + 1e-9)
         assert np.all(np.abs(torque) <= limit + 1e-9)
@@ -131,5 +131,6 @@ def test_the_driving_torque_falls_with_the_speed_down_to_its_value_at_max_speed(
 
 
 def test_the_torque_at_max_speed_cannot_exceed_the_torque_limit():
-    with pytest.raises(ValueError, match="torque_at_max_speed_nm must be <= torque_limit_nm"):
+    with pytest.raises(ValueError, match="torque_at_max_speed_nm must be in"):
         PhysicsConfig(torque_limit_nm=3.0, torque_at_max_speed_nm=4.0)
+    assert PhysicsConfig(torque_limit_nm=3.0).drive_torque_at_max_speed_nm == 3.0
