@@ -28,7 +28,7 @@ from pathlib import Path
 from world_sim.module_geometry import parse_connector
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-SHIPPED = ("type1", "type2")
+SHIPPED = ("type1", "type2", "type2star")
 
 
 class MorphologyError(ValueError):

@@ -14,7 +14,7 @@ from world_sim.module_geometry import MODULE_MASS_KG
 from world_sim.morphology import load_morphology
 from world_sim.world import World, WorldConfig, total_mass_kg
 
-SHIPPED = {"type1": 5, "type2": 6}
+SHIPPED = {"type1": 5, "type2": 6, "type2star": 6}
 
 
 @pytest.fixture(scope="module", params=sorted(SHIPPED))
