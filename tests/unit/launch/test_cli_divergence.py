@@ -8,10 +8,12 @@ import json
 import numpy as np
 
 from launch.cli import main
-from world_sim.world import World
+from reward_broadcaster.core import RewardConfig
+from world_sim.world import World, WorldConfig
 
-BLOW_UP_AT_TICK = 200
-"""4 s into the run: one whole 2.5 s reward window is recorded before it."""
+BLOW_UP_AT_S = 1.6 * RewardConfig.window_s
+"""One whole reward window is recorded before it."""
+BLOW_UP_AT_TICK = round(BLOW_UP_AT_S / WorldConfig.control_period_s)
 
 
 def test_a_diverged_inproc_run_ends_with_an_error_and_keeps_its_files(tmp_path, monkeypatch, capsys):
@@ -24,10 +26,11 @@ def test_a_diverged_inproc_run_ends_with_an_error_and_keeps_its_files(tmp_path, 
 
     monkeypatch.setattr(World, "step", step)
     out = tmp_path / "run"
-    code = main(["run", "--engine", "inproc", "--no-progress", "--duration", "10", "--out", str(out)])
+    code = main(["run", "--engine", "inproc", "--no-progress", "--duration", str(4 * RewardConfig.window_s),
+                 "--out", str(out)])
     err = capsys.readouterr().err
     assert code == 1
-    assert "error: the physics diverged (NaN/Inf speed) at t = 4.00 s" in err and str(out) in err
+    assert f"error: the physics diverged (NaN/Inf speed) at t = {BLOW_UP_AT_S:.2f} s" in err and str(out) in err
     assert "Traceback" not in err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed" and summary["windows"] == 1
