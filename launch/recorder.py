@@ -80,6 +80,10 @@ class RunRecorder:
         self._theta = csv.writer(self._theta_file, lineterminator="\n")
         self._theta.writerow(THETA_COLUMNS)
         self._events_file = open(self.out_dir / "events.jsonl", "w")
+        # The headers go to disk now: a run that stops, or is saved, before its first row
+        # must leave valid files.
+        self._rewards_file.flush()
+        self._theta_file.flush()
         self.rewards: list[float] = []
         self.reward_end_s: list[float] = []
         self.kinds: list[str] = []

@@ -13,6 +13,7 @@ from launch.cli import execute_run
 from launch.config import Failure, RunConfig
 from launch.experiments import run_trial
 from launch.inproc import STATE_FILE, BranchError
+from reward_broadcaster.core import RewardConfig
 from world_sim.morphology import load_morphology
 
 PREFIX = RunConfig(robot="type1", learner="spsa", duration_s=10.0, seed=3)
@@ -84,3 +85,15 @@ def test_a_sweep_trial_whose_saved_state_is_stale_runs_from_the_start(prefix, tm
     for name in RECORDED:
         assert (tmp_path / "trial" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name
     assert "branch_of" not in json.loads((tmp_path / "trial" / "config.json").read_text())
+
+
+def test_a_branch_of_a_run_saved_before_its_first_estimate_keeps_the_theta_header(tmp_path):
+    """A one-iteration run is saved before its last window's reward is used, so no θ row had
+    been written; the branch's theta.csv must still start with the header."""
+    one_iteration = dataclasses.replace(PREFIX, duration_s=2 * RewardConfig.window_s)
+    run(one_iteration, tmp_path / "prefix", save_state=True)
+    longer = dataclasses.replace(PREFIX, duration_s=4 * RewardConfig.window_s)
+    run(longer, tmp_path / "straight")
+    run(longer, tmp_path / "branch", branch_from=tmp_path / "prefix")
+    for name in RECORDED:
+        assert (tmp_path / "branch" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name

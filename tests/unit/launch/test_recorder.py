@@ -1,4 +1,4 @@
-"""summary.json's timing: the real-time factor counts from tick 0, start-up apart."""
+"""RunRecorder: summary.json's timing (the real-time factor counts from tick 0, start-up apart) and its files."""
 
 import json
 import time
@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from launch.recorder import FALL_SPILL_S, RunRecorder
+from launch.recorder import FALL_SPILL_S, REWARD_COLUMNS, THETA_COLUMNS, RunRecorder
 from world_sim.world import tick_timing
 
 
@@ -83,3 +83,11 @@ def test_a_run_without_upright_windows_has_no_best_upright_velocity(tmp_path):
     recorder.reward(0, 2.5, 0.3, "plus")
     recorder.event(2.0, "turned_over", up_z=-0.95)
     assert recorder.close()["best_upright_velocity_cm_s"] is None
+
+
+def test_the_headers_are_on_disk_before_the_first_row(tmp_path):
+    """A run that stops (or is saved) before its first reward or estimate leaves valid CSVs."""
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, window_s=2.5)  # open, not closed
+    assert (tmp_path / "rewards.csv").read_text() == ",".join(REWARD_COLUMNS) + "\n"
+    assert (tmp_path / "theta.csv").read_text() == ",".join(THETA_COLUMNS) + "\n"
+    recorder.close(status="completed")
