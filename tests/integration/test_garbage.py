@@ -51,7 +51,7 @@ def test_garbage_on_every_key_changes_nothing(roombots, tmp_path):
     out, port = tmp_path / "attacked", free_tcp_port()
     launcher = roombots.start("run", "--engine", "zenoh", "--duration", "30", "--seed", "4", "--out", str(out),
                               "--no-progress", "--zenoh-port", str(port))
-    wait_for_rewards(out, 0)
+    wait_for_rewards(out, 1)
     session = zenoh.open(zenoh_config(connect=[loopback_endpoint(port)]))
     sent = 0
 

@@ -37,7 +37,7 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
     endpoint = loopback_endpoint(port)
     launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "30", "--seed", "2",
                               "--out", str(out), "--no-progress", "--zenoh-port", str(port))
-    wait_for_rewards(out, 0)
+    wait_for_rewards(out, 1)
     with pytest.raises(zenoh.ZError):
         client(endpoint, "module-left", "not-the-password")
     with pytest.raises(zenoh.ZError):

@@ -99,10 +99,11 @@ def test_trace_check_fails_on_a_clock_message_between_non_neighbours(roombots, t
     assert "front" in check.stdout + check.stderr and "hind" in check.stdout + check.stderr
 
 
-def wait_for_rewards(out, rows, timeout_s=120):
+def wait_for_rewards(out, at_least, timeout_s=120):
+    """Wait until the run's rewards.csv holds at least ``at_least`` rewards (rows after its header)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if (out / "rewards.csv").exists() and len(read_rows(out / "rewards.csv")) > rows:
+        if (out / "rewards.csv").exists() and len(read_rows(out / "rewards.csv")) - 1 >= at_least:
             return
         time.sleep(0.2)
     raise AssertionError("the run produced no rewards")
