@@ -14,6 +14,13 @@ from world_sim.world import World, WorldConfig
 MAX_SPEED = 2.62
 
 
+def swing(world: World, modules, t: float) -> None:
+    """Fast, large set-points for ``modules`` at time t (s): 1.3 rad at 0.8 Hz, each module and
+    joint shifted in phase by its index."""
+    for i, module in enumerate(modules):
+        world.set_targets(module, [1.3 * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
+
+
 @pytest.fixture(scope="module")
 def type1():
     return load_morphology("type1")
@@ -41,8 +48,7 @@ def test_no_joint_exceeds_max_speed_while_every_joint_swings(type1):
     peak = 0.0
     for k in range(250):  # 5 s of fast, large swings on all 15 joints
         t = k * world.config.control_period_s
-        for i, module in enumerate(world.module_ids):
-            world.set_targets(module, [1.3 * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
+        swing(world, world.module_ids, t)
         world.step()
         peak = max(peak, max(float(np.abs(world.joint_speeds(m)).max()) for m in world.module_ids))
     assert world.brake_counts[2] > 0, "the scenario never braked several joints at once"
@@ -72,9 +78,8 @@ def test_locked_module_holds_under_load(type1):
     angles = []
     for k in range(300):  # 6 s of a vigorous gait on the other four modules
         t = k * world.config.control_period_s
-        for i, module in enumerate(("spine", "hind", "left", "right")):
-            world.set_targets(module, [1.3 * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
-        world.set_targets("front", [1.3 * math.sin(2 * math.pi * 0.8 * t + j) for j in range(3)])  # ignored
+        swing(world, ("spine", "hind", "left", "right"), t)
+        swing(world, ("front",), t)  # ignored
         world.step()
         angles.append(world.joint_angles("front"))
     angles = np.abs(np.array(angles))
@@ -113,8 +118,7 @@ def test_the_driving_torque_falls_with_the_speed_down_to_its_value_at_max_speed(
     driving_peak, braking_peak, fast = 0.0, 0.0, 0.0
     for k in range(1000):  # 2 s of fast, large swings on all 15 joints
         t = k * physics.timestep_s
-        for i, module in enumerate(world.module_ids):
-            world.set_targets(module, [1.3 * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
+        swing(world, world.module_ids, t)
         speed = world.data.qvel[dofs].copy()
         world.step()
         torque = world.data.actuator_force[servos]
