@@ -85,12 +85,16 @@ if numba.config.DISABLE_JIT:  # the kernels run as plain Python (see tests/unit/
     _libmujoco = ctypes.CDLL(_mujoco_library())
     _mj_step, _mj_solveM = _libmujoco.mj_step, _libmujoco.mj_solveM
     _mj_step.argtypes, _mj_solveM.argtypes = (ctypes.c_uint64,) * 2, (ctypes.c_uint64,) * 4 + (ctypes.c_int32,)
+    _mj_integratePos = _libmujoco.mj_integratePos
+    _mj_integratePos.argtypes = (ctypes.c_uint64,) * 3 + (ctypes.c_double,)
 else:
     llvm.load_library_permanently(_mujoco_library())
     _ADDRESS = numba.types.uint64
     _mj_step = numba.types.ExternalFunction("mj_step", numba.types.void(_ADDRESS, _ADDRESS))
     _mj_solveM = numba.types.ExternalFunction("mj_solveM", numba.types.void(_ADDRESS, _ADDRESS, _ADDRESS, _ADDRESS,
                                                                               numba.types.int32))
+    _mj_integratePos = numba.types.ExternalFunction("mj_integratePos", numba.types.void(_ADDRESS, _ADDRESS, _ADDRESS,
+                                                                                          numba.types.float64))
 
 
 # The loops over the joints are compiled (Numba, no fast-math) with explicit signatures: compiled
@@ -234,21 +238,26 @@ def _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows
 
 @numba.njit("void(uint64, uint64, int64, float64[:], float64[:], float64[:], float64[:], int64[:], int64[:], int64[:], "
             "boolean[:], float64, float64, int64[:], float64[:], float64[:, :], float64[:, :], float64[:], float64[:, :], "
-            "float64[:], int64[:], int64[:], float64, float64, float64[:, :])", cache=True)
+            "float64[:], int64[:], int64[:], float64, float64, float64[:, :], float64[:], float64)", cache=True)
 def _physics_steps(model, data, n_steps, targets, qpos, qvel, ctrl, qadr, dadr, actuator, locked, gain_1_s, v_max,
                    over_dof, direction, unit_rows, response, wanted, block, qvel_free, brake_counts, set_changes,
-                   torque_limit, torque_at_v_max, forcerange):
+                   torque_limit, torque_at_v_max, forcerange, qpos_start, timestep_s):
     """n_steps MuJoCo steps of the robot at ``model``/``data`` (addresses), each with the servos'
     speed commands and torque ranges (``forcerange``: the model's actuator_forcerange) before it
-    and the speed limiter after it. brake_counts[k] counts the steps
+    and the speed limiter after it; after braking, the step's positions are integrated again
+    from ``qpos_start`` with the braked speeds (timestep_s). brake_counts[k] counts the steps
     after which 0, 1, or 2 and more joints had to be braked; set_changes counts the times the
     limiter's set of braked joints grew, and the times joints left it."""
     for _ in range(n_steps):
         _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator)
         _limit_drive_torques(qvel, dadr, actuator, torque_limit, torque_at_v_max, v_max, forcerange)
+        qpos_start[:] = qpos
         _mj_step(model, data)
         braked = _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows, response, wanted,
                                block, qvel_free, set_changes)
+        if braked:
+            qpos[:] = qpos_start
+            _mj_integratePos(model, qpos.ctypes.data, qvel.ctypes.data, timestep_s)
         brake_counts[min(braked, 2)] += 1
 
 
@@ -306,6 +315,7 @@ class World:
         self._over_dof = np.zeros(len(names), dtype=np.int64)
         self._direction = np.zeros(len(names))
         self._qvel_free = np.zeros(model.nv)
+        self._qpos_start = np.zeros(model.nq)
         self._unit_rows = np.zeros((len(names), model.nv))
         self._response = np.zeros((len(names), model.nv))
         self._wanted = np.zeros(len(names))
@@ -325,13 +335,16 @@ class World:
         velocity loop alone overshoots on the light hemispheres): joints over it are braked by
         internal impulses which, through the inverse mass matrix, change every velocity
         consistently, so the robot's momentum is kept and energy only lost. (Overwriting the
-        joint speeds instead pumped energy into a robot in the air.)"""
+        joint speeds instead pumped energy into a robot in the air.) mj_step has already moved
+        the positions with the unbraked speeds, so after braking they are integrated again from
+        the step's start with the braked ones: otherwise joints turned up to 3.6 times faster
+        than v_max, and a robot in the air gained momentum until the stiff servo's diverged."""
         p, data = self.config.physics, self.data
         _physics_steps(self.model._address, data._address, n_steps, self.targets, data.qpos, data.qvel, data.ctrl,
                        self._qadr, self._dadr, self._actuator, self.locked, p.position_gain_1_s, p.max_speed_rad_s,
                        self._over_dof, self._direction, self._unit_rows, self._response, self._wanted, self._block,
                        self._qvel_free, self.brake_counts, self.braked_set_changes, p.torque_limit_nm,
-                       p.drive_torque_at_max_speed_nm, self.model.actuator_forcerange)
+                       p.drive_torque_at_max_speed_nm, self.model.actuator_forcerange, self._qpos_start, p.timestep_s)
 
     def _settle(self) -> None:
         self._run_physics(round(self.config.settle_s / self.config.physics.timestep_s))

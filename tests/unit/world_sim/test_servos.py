@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -138,3 +139,57 @@ def test_the_torque_at_max_speed_cannot_exceed_the_torque_limit():
     with pytest.raises(ValueError, match="torque_at_max_speed_nm must be in"):
         PhysicsConfig(torque_limit_nm=3.0, torque_at_max_speed_nm=4.0)
     assert PhysicsConfig(torque_limit_nm=3.0).drive_torque_at_max_speed_nm == 3.0
+
+
+SERVOS = {"compliant servo": 2.0, "stiff servo": 100.0}
+"""Velocity-loop gains (N·m per rad/s) that the limiter tests run with."""
+
+
+@pytest.mark.parametrize("velocity_gain", SERVOS.values(), ids=SERVOS.keys())
+def test_no_joint_turns_further_in_one_physics_step_than_max_speed_allows(type1, velocity_gain):
+    """Braked joints also move no further than their braked speed: the step's positions are
+    integrated again from the braked velocities. Integrated with the unbraked ones, they had turned
+    at up to 4.7 rad/s with the compliant servo and 9.5 rad/s with the stiff one."""
+    physics = PhysicsConfig(velocity_gain_nm_s=velocity_gain)
+    world = World(type1, WorldConfig(control_period_s=physics.timestep_s, physics=physics))
+    largest_turn = 0.0
+    for k in range(1000):  # 2 s of fast, large swings on all 15 joints
+        swing(world, world.module_ids, k * physics.timestep_s)
+        before = world.data.qpos[world._qadr].copy()
+        world.step()
+        largest_turn = max(largest_turn, float(np.abs(world.data.qpos[world._qadr] - before).max()))
+    assert world.brake_counts[1:].sum() > 100, "the limiter hardly braked"
+    assert largest_turn <= MAX_SPEED * physics.timestep_s * (1 + 1e-9), (
+        f"a joint turned {largest_turn / physics.timestep_s:.3f} rad/s in one step (limit {MAX_SPEED})")
+
+
+def momentum(world: World) -> tuple[float, float]:
+    """Magnitudes of the robot's linear momentum (kg·m/s) and of its angular momentum about its
+    centre of mass (N·m·s), from a copy of its state."""
+    data = mujoco.MjData(world.model)
+    data.qpos[:], data.qvel[:] = world.data.qpos, world.data.qvel
+    mujoco.mj_forward(world.model, data)
+    mujoco.mj_subtreeVel(world.model, data)
+    root = world.model.body_rootid[world._root_body]
+    linear = data.subtree_linvel[root] * world.model.body_subtreemass[root]
+    return float(np.linalg.norm(linear)), float(np.linalg.norm(data.subtree_angmom[root]))
+
+
+@pytest.mark.parametrize("velocity_gain", SERVOS.values(), ids=SERVOS.keys())
+def test_a_robot_in_the_air_keeps_its_momentum_while_the_limiter_brakes(type1, velocity_gain):
+    """Servo torques and braking impulses are internal: a robot at rest in the air, with no
+    gravity, swinging every joint as fast as it can, has almost no momentum 3 s later (0.004
+    kg·m/s and 0.0002 N·m·s with the stiff servo: the integrator's error). Integrating the
+    positions with the unbraked speeds had given it 0.44 and 0.23, and the compliant one's
+    robot 0.016 and 0.007."""
+    world = World(type1, WorldConfig(physics=PhysicsConfig(velocity_gain_nm_s=velocity_gain)))
+    world.model.opt.gravity[:] = 0.0
+    world.data.qpos[2] += 5.0
+    world.data.qvel[:] = 0.0
+    for tick in range(150):
+        for i, module in enumerate(world.module_ids):
+            world.set_targets(module, [1.2 * math.sin(0.4 * tick + 3 * i + j) for j in range(3)])
+        world.step()
+    assert world.brake_counts[2] > 500 and world.data.ncon == 0
+    linear, angular = momentum(world)
+    assert linear < 0.01 and angular < 0.002, f"momentum {linear:.4f} kg·m/s, {angular:.4f} N·m·s"
