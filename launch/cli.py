@@ -144,8 +144,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                      "rad/s per rad, up to the 2.62 rad/s limit (default: %(default)s)")
     sim.add_argument("--servo-velocity-gain", type=_positive_float, default=PhysicsConfig.velocity_gain_nm_s,
                      metavar="NM_S", help="torque per unit of speed error of each servo's velocity loop, N·m per "
-                     "rad/s, up to the 5 N·m limit (default: %(default)s; 100 makes the torque limit, not the gain, "
-                     "bound the servo, see README)")
+                     "rad/s, up to the 5 N·m limit (default: %(default)s; above about 4, at the 2 ms physics step, the "
+                     "clamped loop chatters: see README, Servos)")
     defaults = PhysicsConfig()
     sim.add_argument("--physics", type=_physics_setting, action="append", default=[], metavar="FIELD=VALUE",
                      help="set another physical constant of world_sim.model_builder.PhysicsConfig, SI units "

@@ -193,3 +193,34 @@ def test_a_robot_in_the_air_keeps_its_momentum_while_the_limiter_brakes(type1, v
     assert world.brake_counts[2] > 500 and world.data.ncon == 0
     linear, angular = momentum(world)
     assert linear < 0.01 and angular < 0.002, f"momentum {linear:.4f} kg·m/s, {angular:.4f} N·m·s"
+
+
+def chatter_share(velocity_gain: float) -> float:
+    """Share of joint-steps, over 6 s of Type 1 tracking a 0.5 rad sine on every joint with one
+    physics step per tick, at which a joint's speed changed by more than 1 rad/s and then by
+    more than 1 rad/s back: a velocity loop oscillating at the step rate."""
+    physics = PhysicsConfig(velocity_gain_nm_s=velocity_gain)
+    world = World(load_morphology("type1"), WorldConfig(control_period_s=physics.timestep_s, physics=physics))
+    speeds = []
+    for k in range(3000):
+        t = k * physics.timestep_s
+        for i, module in enumerate(world.module_ids):
+            world.set_targets(module, [0.5 * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
+        world.step()
+        speeds.append(world.data.qvel[world._dadr].copy())
+    change = np.diff(np.array(speeds), axis=0)
+    reversals = (change[1:] * change[:-1] < 0) & (np.abs(change[1:]) > 1.0) & (np.abs(change[:-1]) > 1.0)
+    return float(reversals.mean())
+
+
+def test_the_default_servo_does_not_chatter():
+    """A velocity loop far stiffer than the light joints' inertia over one physics step
+    (about 1 N·m·s/rad at 2 ms) turns its clamped torque into a ±5 N·m bang-bang at the step
+    rate; the default gain must stay clear of it (0 reversals; 0.1 % at 4 N·m per rad/s)."""
+    assert chatter_share(PhysicsConfig().velocity_gain_nm_s) == 0.0
+
+
+def test_a_stiff_velocity_loop_chatters():
+    """Guard for the test above: its measure sees the chatter of a 100 N·m per rad/s loop (45 %
+    of joint-steps), which drove joints back and forth at ±2.3 rad/s while holding a set-point."""
+    assert chatter_share(100.0) > 0.2
