@@ -337,8 +337,8 @@ class World:
         consistently, so the robot's momentum is kept and energy only lost. (Overwriting the
         joint speeds instead pumped energy into a robot in the air.) mj_step has already moved
         the positions with the unbraked speeds, so after braking they are integrated again from
-        the step's start with the braked ones: otherwise joints turned up to 3.6 times faster
-        than v_max, and a robot in the air gained momentum until the stiff servo's diverged."""
+        the step's start with the braked ones: otherwise joints turned up to 1.8 times faster
+        than v_max (3.6 times with a stiff velocity loop), and a robot in the air gained momentum."""
         p, data = self.config.physics, self.data
         _physics_steps(self.model._address, data._address, n_steps, self.targets, data.qpos, data.qvel, data.ctrl,
                        self._qadr, self._dadr, self._actuator, self.locked, p.position_gain_1_s, p.max_speed_rad_s,
