@@ -15,11 +15,11 @@ from world_sim.world import World, WorldConfig
 MAX_SPEED = 2.62
 
 
-def swing(world: World, modules, t: float) -> None:
-    """Fast, large set-points for ``modules`` at time t (s): 1.3 rad at 0.8 Hz, each module and
-    joint shifted in phase by its index."""
+def swing(world: World, modules, t: float, amplitude_rad: float = 1.3) -> None:
+    """Set-points for ``modules`` at time t (s): a sine of amplitude_rad (fast and large by
+    default) at 0.8 Hz, each module and joint shifted in phase by its index."""
     for i, module in enumerate(modules):
-        world.set_targets(module, [1.3 * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
+        world.set_targets(module, [amplitude_rad * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
 
 
 @pytest.fixture(scope="module")
@@ -203,9 +203,7 @@ def chatter_share(velocity_gain: float) -> float:
     world = World(load_morphology("type1"), WorldConfig(control_period_s=physics.timestep_s, physics=physics))
     speeds = []
     for k in range(3000):
-        t = k * physics.timestep_s
-        for i, module in enumerate(world.module_ids):
-            world.set_targets(module, [0.5 * math.sin(2 * math.pi * 0.8 * t + i + j) for j in range(3)])
+        swing(world, world.module_ids, k * physics.timestep_s, amplitude_rad=0.5)
         world.step()
         speeds.append(world.data.qvel[world._dadr].copy())
     change = np.diff(np.array(speeds), axis=0)
