@@ -435,7 +435,8 @@ class World:
     def attach(self, morphology: Morphology, module_id: str) -> None:
         """Plug in ``module_id``, the one module that ``morphology`` has and this robot lacks,
         in its zero posture on its parent's connector, without restarting the simulation.
-        Its servos start at zero set-points; the reported centre of mass does not jump."""
+        Its servos start at zero set-points; the reported centre of mass does not jump in the
+        plane. If the new module would reach into the ground, the robot is lifted out first."""
         if set(morphology.module_ids) != set(self.module_ids) | {module_id} or module_id in self.module_ids:
             raise ValueError(f"{morphology.source} must be this robot plus {module_id!r}")
         placement = place_bodies(morphology)
@@ -447,6 +448,29 @@ class World:
         for x, y in excluded_pairs(parent[0], module_id, placement):  # in module order, as build_robot does
             spec.add_exclude(bodyname1=body_name(*x), bodyname2=body_name(*y))
         self._rebuild(spec, morphology)
+        self._lift_out_of_the_ground(module_id)
+
+    def ground_penetration_m(self, module_id: str) -> float:
+        """How deep ``module_id``'s spheres reach into the ground now (m; 0 if not at all)."""
+        mujoco.mj_forward(self.model, self.data)
+        ground = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "ground")
+        prefix = f"{module_id}/"
+        depth = 0.0
+        for contact in self.data.contact[:self.data.ncon]:
+            if ground in (contact.geom1, contact.geom2):
+                other = contact.geom2 if contact.geom1 == ground else contact.geom1
+                if self.model.body(self.model.geom_bodyid[other]).name.startswith(prefix):
+                    depth = max(depth, -float(contact.dist))
+        return depth
+
+    def _lift_out_of_the_ground(self, module_id: str) -> None:
+        """A module plugged in while the parent's hemisphere is tilted can reach into the
+        ground; the contact would then fling the robot. Lift the robot so that it does not
+        (as a person plugging it in would), and let it drop from there."""
+        depth = self.ground_penetration_m(module_id)
+        if depth > 0:
+            self.data.qpos[2] += depth
+            self._update_com()
 
     def detach(self, morphology: Morphology, module_id: str) -> None:
         """Unplug ``module_id`` (``morphology`` is this robot without it) and take it away."""

@@ -70,7 +70,9 @@ def test_the_edited_model_is_the_model_of_the_new_morphology(attached):
 def test_attaching_keeps_the_state_and_the_centre_of_mass(attached):
     world, before = attached
     assert world.com_xy() == pytest.approx(before["com"], abs=1e-12)
-    assert np.array_equal(world.data.qpos[:7], before["root"]) and world.data.time == before["time"]
+    level = [0, 1, 3, 4, 5, 6]  # the root's pose but its height: the new module would reach into the ground
+    assert np.array_equal(world.data.qpos[level], before["root"][level]) and world.data.time == before["time"]
+    assert world.data.qpos[2] > before["root"][2]
     for m, angles in before["angles"].items():
         assert np.array_equal(world.joint_angles(m), angles), m
     assert np.array_equal(world.joint_angles("extra"), np.zeros(3))
@@ -83,6 +85,24 @@ def test_the_attached_module_is_driven_and_the_robot_stays_healthy(attached):
     assert clone.warnings() == {} and clone.is_finite()
     assert largest["extra"] > 0.4
     assert np.abs(clone.joint_speeds("extra")).max() <= clone.config.physics.max_speed_rad_s + 1e-9
+
+
+def test_a_module_plugged_in_towards_the_ground_lifts_the_robot_instead_of_flinging_it():
+    """With the spine's central joint at 0.8 rad its a-half's left face points down: the new
+    module would reach about 15 cm into the ground. The robot is lifted out and drops."""
+    world = World(TYPE1)
+    for _ in range(100):
+        world.set_targets("spine", (0.0, 0.8, 0.0))
+        world.step()
+    height = world.data.qpos[2]
+    world.attach(PLUS, "extra")
+    assert world.data.qpos[2] - height > 0.1
+    assert world.ground_penetration_m("extra") < 1e-9
+    for _ in range(100):
+        world.set_targets("spine", (0.0, 0.8, 0.0))
+        world.step()
+        assert world.root_up_z() > 0.5 and world.posture_change() is None
+    assert world.warnings() == {} and world.is_finite()
 
 
 def test_detaching_takes_the_module_away_and_keeps_the_rest():
