@@ -38,7 +38,7 @@ def theta_rows(tmp_path) -> list[tuple[int, str]]:
 
 
 def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
-    config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows of 2.5 s
+    config = RunConfig(robot="type1", duration_s=16.0)  # 4 windows of 4 s
     collector = collector_for(tmp_path, config)
     modules = TYPE1.module_ids
     for window in range(config.n_windows):
@@ -47,7 +47,7 @@ def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
                                        window // WINDOWS_PER_ITERATION,
                                        THETA, THETA, False, 0))
     for window in range(config.n_windows - 1):
-        collector.on_reward(Reward(window, 2.5 * (window + 1), 0.1))
+        collector.on_reward(Reward(window, config.reward.window_s * (window + 1), 0.1))
     collector.on_event(Event(10.0, "timing", json.dumps({"ticking_wall_s": 1.0})))
     for module in modules:  # sent once the modules had the last reward, which the launcher has not yet
         collector.on_status(Status(module, config.n_windows, "plus", config.n_windows // WINDOWS_PER_ITERATION,
