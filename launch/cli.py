@@ -106,7 +106,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                         help="type1, type2, type2star, chain:N, legged:S or a morphology JSON file (default: type1)")
     parser.add_argument("--learner", default="spsa", choices=LEARNERS, help="learning strategy (default: spsa)")
     parser.add_argument("--duration", type=_positive_float, default=2000.0, metavar="SECONDS",
-                        help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 250 iterations of 8 s)")
+                        help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 400 iterations of 5 s)")
     parser.add_argument("--terrain", type=_non_negative_float, default=0.0, metavar="A",
                         help="terrain amplitude a in metres of height a·cos(2.5y)·sin(2.5x); 0 is flat (default: 0)")
     parser.add_argument("--fail", action="append", default=[], metavar="MODULE@SECONDS",
@@ -131,9 +131,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     learning.add_argument("--spsa-epsilon", type=_positive_float, default=SpsaConfig.max_step,
                           help="largest parameter step per iteration, scaled units (default: %(default)s)")
     learning.add_argument("--window", type=_positive_float, default=RewardConfig.window_s, metavar="SECONDS",
-                          help="reward window T; an iteration is two windows (default: %(default)s, the paper's time step)")
+                          help="reward window T; an iteration is two windows (default: %(default)s = two gait periods; the paper: 2)")
     learning.add_argument("--settle", type=_non_negative_float, default=RewardConfig.settle_s, metavar="SECONDS",
-                          help="unmeasured time at the start of each window, for the gait to settle after a parameter switch (default: %(default)s, leaving two gait periods measured)")
+                          help="unmeasured time at the start of each window (default: %(default)s)")
     sim = parser.add_argument_group("simulation")
     sim.add_argument("--control-period", type=_positive_float, default=WorldConfig.control_period_s, metavar="SECONDS",
                      help="time between set-point updates (default: %(default)s)")
@@ -163,9 +163,6 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     c = args.spsa_c if args.spsa_c is not None else default_perturbation_c(len(morphology.modules))
     physics = PhysicsConfig(timestep_s=args.physics_step, position_gain_1_s=args.servo_position_gain,
                             velocity_gain_nm_s=args.servo_velocity_gain, **dict(args.physics))
-    if args.settle >= args.window and args.settle == RewardConfig.settle_s:
-        raise ValueError(f"--settle (default {RewardConfig.settle_s:g} s) must be shorter than --window {args.window:g} s: "
-                         f"give a shorter one, e.g. --settle 0")
     config = RunConfig(
         robot=args.robot,
         learner=args.learner,

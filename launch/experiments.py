@@ -50,8 +50,8 @@ log = logging.getLogger(__name__)
 EXPERIMENTS = ("morphology", "failure", "terrain")
 NAMES = (*EXPERIMENTS, "all")
 
-# The paper's protocol, in seconds of robot time (one iteration = two reward windows, 4 s each
-# by default: 8 s; see README, "Reading the paper as a specification", for the paper's timing).
+# The paper's protocol, in seconds of robot time (one iteration = two reward windows, 2.5 s each
+# by default: 5 s; the paper's 500 iterations in 2000 s had 2 s windows).
 MORPHOLOGY_S = {"type1": 2000.0, "type2": 8000.0}
 """Type 2: "as long as it needs to converge" (the paper's took ≈ 30 min; at 4000 s ours was still
 rising, from about 4000 s to 8000 s its mean gains 1 cm/s, see README "Our full run"); both

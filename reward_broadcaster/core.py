@@ -8,19 +8,19 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """window_s: reward window T (s); the default is the paper's 4 s "time step". settle_s:
-    time at the start of each window that is not measured, so the gait can settle after a
-    parameter switch (s). The default 1.5 s leaves 2.5 s measured, two periods of the 0.8 Hz
-    gait, so that the centre of mass's swing within a stride cancels out of the reward."""
+    """window_s: reward window T (s); 2.5 s is two periods of the 0.8 Hz gait, so the
+    centre of mass's swing within a stride cancels out of the reward (the paper's 2 s is
+    1.6 periods and adds that swing as noise). settle_s: time at the start of each window
+    that is not measured, so the gait can settle after a parameter switch (s)."""
 
-    window_s: float = 4.0
-    settle_s: float = 1.5
+    window_s: float = 2.5
+    settle_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.window_s > 0:
             raise ValueError(f"window_s must be > 0, got {self.window_s}")
         if not 0 <= self.settle_s < self.window_s:
-            raise ValueError(f"settle_s must be in [0, window_s = {self.window_s:g}), got {self.settle_s:g}")
+            raise ValueError(f"settle_s must be in [0, window_s), got {self.settle_s}")
 
 
 def ticks_in(seconds: float, control_period_s: float, name: str) -> int:

@@ -17,7 +17,7 @@ from launch.recorder import FALL_SPILL_S, POSTURE_EVENTS
 from reward_broadcaster.core import RewardConfig
 from tests.integration.test_zenoh_engine import events
 
-SCALE = "0.008"  # iterations of 8 s: Type 1 16 s (2), Type 2 64 s (8), failure runs 32 s (4), failure at 16 s
+SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 30 s (6), failure runs 15 s (3), failure at 10 s
 TRIALS = 2
 
 CONDITIONS = {
@@ -89,12 +89,12 @@ def test_every_trial_and_output_is_written(sweep):
 @pytest.mark.slow
 def test_protocol_durations_are_scaled(sweep):
     out, _, _ = sweep
-    assert [t for t, _ in rewards(out / "morphology/type1-spsa/seed0")] == [4.0, 8.0, 12.0, 16.0]
-    assert len(rewards(out / "morphology/type2-random/seed1")) == 16  # 8000 s, four times Type 1
+    assert [t for t, _ in rewards(out / "morphology/type1-spsa/seed0")] == [2.5, 5.0, 7.5, 10.0]
+    assert len(rewards(out / "morphology/type2-random/seed1")) == 12  # 8000 s, twice Type 1
     config = json.loads((out / "failure/spine-noadapt/seed1/config.json").read_text())["run"]
-    assert config["failures"] == [{"module": "spine", "time_s": 16.0}] and config["freeze_on_fail"]
-    assert config["duration_s"] == 32.0 and config["engine"] == "inproc"
-    assert [(e["event"], e["module"], e["t_s"]) for e in events(out / "failure/spine-noadapt/seed1")] == [("module_failed", "spine", 16.0)]
+    assert config["failures"] == [{"module": "spine", "time_s": 10.0}] and config["freeze_on_fail"]
+    assert config["duration_s"] == 15.0 and config["engine"] == "inproc"
+    assert [(e["event"], e["module"], e["t_s"]) for e in events(out / "failure/spine-noadapt/seed1")] == [("module_failed", "spine", 10.0)]
     kinds = [r["kind"] for r in csv.DictReader(open(out / "failure/spine-noadapt/seed1/rewards.csv"))]
     assert kinds[:4] == ["plus", "minus"] * 2 and set(kinds[4:]) == {"frozen"}
 
@@ -144,15 +144,15 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
         assert rows[quantity]["n"] == str(TRIALS)
 
     def reevaluated(rel):
-        counted = [[r for t, r in s if t > 4.0] for s in trials(rel)]
-        assert all(len(c) == 2 for c in counted)  # 12 s: a 4 s warm-up window, then two counted windows
+        counted = [[r for t, r in s if t > 5.0] for s in trials(rel)]
+        assert all(len(c) == 2 for c in counted)  # 8 s: 4 s warm-up, then two counted windows
         return cm(np.mean(c) for c in counted), [np.mean(c) / np.std(c, ddof=1) for c in counted]
 
     def reeval(learned, evaluated):
         return reevaluated(f"terrain/reeval-a{learned}-on-a{evaluated}")
 
-    for robot, label, end in (("type1", "Type 1", 16.0), ("type2", "Type 2", 64.0)):
-        online = cm(mean_in(s, end - 8.0, end) for s in trials(f"morphology/{robot}-spsa"))
+    for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 30.0)):
+        online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
         best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
         period = "1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 400 s"
         check(f"{label} SPSA online velocity, {period} (cm/s)", online)
@@ -166,9 +166,9 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
 
     for module, label in (("left", "Leg (left)"), ("spine", "Back (spine)")):
         adapt, frozen = trials(f"failure/{module}-adapt"), trials(f"failure/{module}-noadapt")
-        check(f"{label} failure: before, 1600–2000 s (cm/s)", cm(mean_in(s, 8.0, 16.0) for s in adapt))
-        after_adapt = cm(mean_in(s, 24.0, 32.0) for s in adapt)
-        after_frozen = cm(mean_in(s, 24.0, 32.0) for s in frozen)
+        check(f"{label} failure: before, 1600–2000 s (cm/s)", cm(mean_in(s, 5.0, 10.0) for s in adapt))
+        after_adapt = cm(mean_in(s, 10.0, 15.0) for s in adapt)
+        after_frozen = cm(mean_in(s, 10.0, 15.0) for s in frozen)
         check(f"{label} failure: after, 3000–4000 s, adaptation (cm/s)", after_adapt)
         check(f"{label} failure: after, 3000–4000 s, no adaptation (cm/s)", after_frozen)
         p = stats.ttest_ind(after_adapt, after_frozen, equal_var=False).pvalue
@@ -186,7 +186,7 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
     for seed, series in enumerate(trials("morphology/type2-random")):
         row = results[("type2-random", str(seed))]
         assert math.isclose(float(row["max_cm_s"]), 100 * max(r for _, r in series), rel_tol=1e-12)
-        assert math.isclose(float(row["online_cm_s"]), 100 * mean_in(series, 56.0, 64.0), rel_tol=1e-12)
+        assert math.isclose(float(row["online_cm_s"]), 100 * mean_in(series, 25.0, 30.0), rel_tol=1e-12)
         best_end_s = max(series, key=lambda window: window[1])[0]
         turned = [e for e in events(out / row["run_dir"])
                   if e["event"] in POSTURE_EVENTS and best_end_s - RewardConfig.window_s < e["t_s"] <= best_end_s + FALL_SPILL_S]
@@ -221,7 +221,7 @@ def test_a_second_invocation_skips_every_finished_trial(sweep):
     assert {p: p.stat().st_mtime_ns for p in out.glob("*/*/seed*/summary.json")} == before
     other_scale = [("0.01" if a == SCALE else a) for a in args]
     refused = subprocess.run([*other_scale, "--report-only"], capture_output=True, text=True, timeout=120)
-    assert refused.returncode == 2 and "--duration-scale 0.008, not 0.01" in refused.stderr
+    assert refused.returncode == 2 and "--duration-scale 0.004, not 0.01" in refused.stderr
 
 
 def test_both_engines_start_a_trial_from_the_same_initial_theta(tmp_path):

@@ -13,7 +13,7 @@ from mcap.reader import make_reader
 from bus import keys
 from bus.trace import check
 
-ATTACH_S, DETACH_S, DURATION_S = 16.0, 32.0, 48.0  # iteration starts (8 s iterations)
+ATTACH_S, DETACH_S, DURATION_S = 10.0, 30.0, 45.0
 CONTROL_PERIOD_S = 0.02
 ARGS = ("run", "--robot", "type1", "--duration", str(DURATION_S), "--seed", "5", "--no-progress",
         "--attach", f"extra:spine.a.left@{ATTACH_S}", "--detach", f"left@{DETACH_S}")

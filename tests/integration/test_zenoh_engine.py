@@ -57,15 +57,15 @@ def run_both_engines(roombots, tmp_path, *args: str) -> dict:
 
 @pytest.mark.slow
 def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
-    runs = run_both_engines(roombots, tmp_path, "--robot", "type1", "--duration", "64", "--seed", "7")
-    windows = int(64 / WINDOW_S)
+    runs = run_both_engines(roombots, tmp_path, "--robot", "type1", "--duration", "60", "--seed", "7")
+    windows = int(60 / WINDOW_S)
     assert len(read_rows(runs["zenoh"] / "rewards.csv")) == 1 + windows
     assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // WINDOWS_PER_ITERATION) * 5
 
 
 def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
-    """Random search turns Type 2 over at 52.6 s with seed 2."""
-    runs = run_both_engines(roombots, tmp_path, "--robot", "type2", "--learner", "random", "--duration", "56",
+    """Random search turns Type 2 over at 33 s with seed 2 (and rights it at 39.44 s)."""
+    runs = run_both_engines(roombots, tmp_path, "--robot", "type2", "--learner", "random", "--duration", "40",
                             "--seed", "2")
     names = [e["event"] for e in events(runs["zenoh"])]
     assert "turned_over" in names

@@ -24,7 +24,7 @@ def feed(meter: RewardMeter, track, ticks: int):
 
 @pytest.mark.parametrize("v", [(0.03, 0.04), (-0.2, 0.2), (0.0123, -0.0456)])
 def test_constant_velocity_reward_is_speed(v):
-    meter = RewardMeter(RewardConfig(window_s=2.0, settle_s=0.0), DT)
+    meter = RewardMeter(RewardConfig(window_s=2.0), DT)
     x0, y0 = 1.7, -3.2
     rewards = feed(meter, lambda t: (x0 + v[0] * t, y0 + v[1] * t), 5 * 100 + 1)
     assert [r.window for _, r in rewards] == [0, 1, 2, 3, 4]
@@ -54,12 +54,12 @@ def test_settle_excludes_start_of_window():
         assert r.t_end_s == pytest.approx((r.window + 1) * 2.0, abs=1e-12)
 
     # Without the settling time the same track gives a very different reward.
-    unsettled = feed(RewardMeter(RewardConfig(window_s=2.0, settle_s=0.0), DT), lambda t: positions[round(t / DT)], len(positions))
+    unsettled = feed(RewardMeter(RewardConfig(window_s=2.0), DT), lambda t: positions[round(t / DT)], len(positions))
     assert all(abs(r.reward_m_s - math.hypot(*v)) > 0.1 for _, r in unsettled)
 
 
 def test_no_reward_before_first_window_ends_and_none_between():
-    meter = RewardMeter(RewardConfig(window_s=1.0, settle_s=0.0), DT)
+    meter = RewardMeter(RewardConfig(window_s=1.0), DT)
     results = [meter.on_tick(tick, (0.01 * tick, 0.0)) for tick in range(50)]
     assert all(r is None for r in results)
     r = meter.on_tick(50, (0.5, 0.0))
@@ -69,7 +69,7 @@ def test_no_reward_before_first_window_ends_and_none_between():
 
 def test_starting_mid_run_skips_the_partial_window():
     """A meter that first sees tick 130 (windows of 100 ticks) reports from window 2 on."""
-    meter = RewardMeter(RewardConfig(window_s=2.0, settle_s=0.0), DT)
+    meter = RewardMeter(RewardConfig(window_s=2.0), DT)
     out = [(t, meter.on_tick(t, (0.1 * t * DT, 0.0))) for t in range(130, 401)]
     rewards = [r for _, r in out if r is not None]
     assert [r.window for r in rewards] == [2, 3]
@@ -78,9 +78,9 @@ def test_starting_mid_run_skips_the_partial_window():
 
 def test_config_validation():
     with pytest.raises(ValueError):
-        RewardConfig(window_s=0.0, settle_s=0.0)
+        RewardConfig(window_s=0.0)
     with pytest.raises(ValueError):
         RewardConfig(window_s=2.0, settle_s=2.0)
     with pytest.raises(ValueError):
-        RewardMeter(RewardConfig(window_s=2.01, settle_s=0.0), DT)  # not a whole number of ticks
+        RewardMeter(RewardConfig(window_s=2.01), DT)  # not a whole number of ticks
     assert ticks_in(2.0, 0.02, "window_s") == 100
