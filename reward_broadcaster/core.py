@@ -20,7 +20,7 @@ class RewardConfig:
         if not self.window_s > 0:
             raise ValueError(f"window_s must be > 0, got {self.window_s}")
         if not 0 <= self.settle_s < self.window_s:
-            raise ValueError(f"settle_s must be in [0, window_s), got {self.settle_s}")
+            raise ValueError(f"settle_s must be in [0, window_s = {self.window_s:g}), got {self.settle_s:g}")
 
 
 def ticks_in(seconds: float, control_period_s: float, name: str) -> int:

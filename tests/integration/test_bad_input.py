@@ -58,6 +58,7 @@ def test_invalid_json_is_named(tmp_path):
 @pytest.mark.parametrize("options, message", [
     (["--duration", "-5"], "--duration"),
     (["--window", "0.03"], "window_s must be a multiple of the control period"),
+    (["--window", "2", "--settle", "2"], "settle_s must be in [0, window_s = 2), got 2"),
     (["--fail", "ghost@10"], "ghost"),
     (["--fail", "spine"], "MODULE@SECONDS"),
     (["--terrain", "-0.1"], "--terrain"),

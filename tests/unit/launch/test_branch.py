@@ -41,7 +41,7 @@ def test_a_branch_equals_the_run_straight_through(prefix, tmp_path, freeze):
         assert (tmp_path / "branch" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name
     straight = json.loads((tmp_path / "straight" / "summary.json").read_text())
     assert summary["online_velocity_cm_s"] == straight["online_velocity_cm_s"]
-    assert summary["windows"] == straight["windows"] == 8
+    assert summary["windows"] == straight["windows"] == longer.n_windows == 8
     assert json.loads((tmp_path / "branch" / "config.json").read_text())["branch_of"] == str(prefix)
 
 

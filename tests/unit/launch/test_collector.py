@@ -38,7 +38,7 @@ def theta_rows(tmp_path) -> list[tuple[int, str]]:
 
 
 def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
-    config = RunConfig(robot="type1", duration_s=16.0)  # 4 windows of 4 s
+    config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows of 2.5 s
     collector = collector_for(tmp_path, config)
     modules = TYPE1.module_ids
     for window in range(config.n_windows):
