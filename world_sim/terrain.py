@@ -13,6 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+GROUND_GEOM = "ground"
+"""Name of the terrain's geom (plane or height field) in the robot's model."""
+
 
 @dataclass(frozen=True)
 class Terrain:
@@ -92,5 +95,5 @@ class Terrain:
 
     def geom_xml(self) -> str:
         if self.flat:
-            return '<geom name="ground" type="plane" size="0 0 0.05" material="grid"/>'
-        return f'<geom name="ground" type="hfield" hfield="terrain" pos="0 0 {-self.amplitude_m}" material="grid"/>'
+            return f'<geom name="{GROUND_GEOM}" type="plane" size="0 0 0.05" material="grid"/>'
+        return f'<geom name="{GROUND_GEOM}" type="hfield" hfield="terrain" pos="0 0 {-self.amplitude_m}" material="grid"/>'

@@ -24,7 +24,7 @@ from world_sim import module_geometry as geo
 from world_sim.model_builder import (PhysicsConfig, RobotModel, anchor_body, body_name, build_robot, excluded_pairs,
                                      joint_name, lock_name, module_fragment, place_bodies)
 from world_sim.morphology import Morphology
-from world_sim.terrain import Terrain
+from world_sim.terrain import GROUND_GEOM, Terrain
 
 
 @dataclass(frozen=True)
@@ -453,13 +453,14 @@ class World:
     def ground_penetration_m(self, module_id: str) -> float:
         """How deep ``module_id``'s spheres reach into the ground now (m; 0 if not at all)."""
         mujoco.mj_forward(self.model, self.data)
-        ground = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "ground")
-        prefix = f"{module_id}/"
+        find = mujoco.mj_name2id
+        ground = find(self.model, mujoco.mjtObj.mjOBJ_GEOM, GROUND_GEOM)
+        bodies = {find(self.model, mujoco.mjtObj.mjOBJ_BODY, body_name(module_id, b)) for b in geo.BODIES}
         depth = 0.0
         for contact in self.data.contact[:self.data.ncon]:
             if ground in (contact.geom1, contact.geom2):
                 other = contact.geom2 if contact.geom1 == ground else contact.geom1
-                if self.model.body(self.model.geom_bodyid[other]).name.startswith(prefix):
+                if self.model.geom_bodyid[other] in bodies:
                     depth = max(depth, -float(contact.dist))
         return depth
 
