@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -341,6 +342,22 @@ def _settings_line(conditions) -> str:
     return "no completed SPSA trial yet."
 
 
+def versions_line(conditions) -> str:
+    """The package versions the trials ran with, for a run's bits depend on them (MuJoCo's
+    above all); trials with other versions than the rest are counted apart."""
+    sets = Counter(tuple(sorted(run.versions.items())) for c in conditions.values() for run in c.runs)
+    if not sets:
+        return ""
+
+    def text(versions) -> str:
+        return ", ".join(f"{name} {version}" for name, version in versions)
+
+    if len(sets) == 1:
+        return f"Packages: {text(next(iter(sets)))}."
+    return "Packages differ between trials: " + "; ".join(
+        f"{text(versions)} ({n} trial{'' if n == 1 else 's'})" for versions, n in sets.most_common()) + "."
+
+
 def _leg_text(conditions) -> str:
     robots = sorted({run.config["robot"] for c in conditions.values() for run in c.runs})
     parts = []
@@ -358,7 +375,7 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
         "",
         f"Trials per condition: completed runs found under `{out_dir.name}/` (every seed there). "
         f"Duration scale {scale.factor:g} (1 = the paper's protocol); one iteration = {scale.iteration_s:g} s. "
-        + _settings_line(conditions),
+        + _settings_line(conditions) + " " + versions_line(conditions),
         "",
         "## The paper's numbers and ours",
         "",

@@ -30,6 +30,8 @@ class Run:
     posture_change_s: np.ndarray | None = None
     """Simulated times (s) at which the robot turned over or righted itself; None for a run
     recorded before runs recorded them (no ``times_turned_over`` in its summary)."""
+    versions: dict[str, str] = field(default_factory=dict)
+    """The package versions it ran with (config.json's ``versions``)."""
 
     @property
     def robot(self) -> str:
@@ -46,7 +48,8 @@ def load_run(out_dir: Path, rel_dir: str) -> Run | None:
     summary = ex.completed_summary(path)
     if summary is None:
         return None
-    config = json.loads((path / "config.json").read_text())["run"]
+    recorded = json.loads((path / "config.json").read_text())
+    config = recorded["run"]
     t, r = [], []
     with open(path / "rewards.csv", newline="") as f:
         for row in csv.DictReader(f):
@@ -57,7 +60,7 @@ def load_run(out_dir: Path, rel_dir: str) -> Run | None:
     if "times_turned_over" in summary:
         events = [json.loads(line) for line in (path / "events.jsonl").read_text().splitlines() if line.strip()]
         turns = np.array([e["t_s"] for e in events if e["event"] in POSTURE_EVENTS])
-    return Run(rel_dir, config, np.array(t), np.array(r), theta, turns)
+    return Run(rel_dir, config, np.array(t), np.array(r), theta, turns, recorded.get("versions", {}))
 
 
 def per_iteration(run: Run) -> tuple[np.ndarray, np.ndarray]:

@@ -8,6 +8,7 @@ import csv
 import json
 import math
 import re
+from importlib import metadata
 
 import numpy as np
 import pytest
@@ -78,6 +79,8 @@ def test_every_trial_and_output_is_written(sweep):
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, png
     report = (out / "report.md").read_text()
     assert "## Gaits" in report and "trot" in report
+    packages = re.search(r"Packages: (.*)\.", report).group(1).split(", ")
+    assert f"mujoco {metadata.version('mujoco')}" in packages
     with open(out / "results.csv") as f:
         rows = list(csv.DictReader(f))
     # one row per trial and condition: 4 morphology + 2 of their re-evaluations + 4 failure

@@ -1,4 +1,5 @@
-"""The report's definitions: gait classes, hip phases, convergence time, statistics, verdicts."""
+"""The report's definitions: gait classes, hip phases, convergence time, statistics, verdicts,
+the package versions it names."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ import pytest
 
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.recorder import FALL_SPILL_S
-from launch.report import Row
-from launch.run_stats import (Run, best_upright_reward, best_window_turned, convergence_time, mean_std,
+from launch.report import Row, versions_line
+from launch.run_stats import (Condition, Run, best_upright_reward, best_window_turned, convergence_time, mean_std,
                               moving_average, welch_p)
 
 PI = math.pi
@@ -158,3 +159,17 @@ def test_the_best_upright_reward_skips_the_windows_that_score_a_fall():
     assert best_upright_reward(run_with_turns([])) == 0.20
     assert math.isnan(best_upright_reward(run_with_turns(None)))  # recorded before runs recorded turns
     assert math.isnan(best_upright_reward(run_with_turns([1.0, 4.0, 6.0, 9.0])))  # no window without one
+
+
+def runs_with_versions(*mujoco_versions: str) -> dict:
+    condition = Condition("morphology", "type1-spsa")
+    condition.runs = [Run("r", {}, np.zeros(0), np.zeros(0), {}, versions={"mujoco": v, "numpy": "2.4.6"})
+                      for v in mujoco_versions]
+    return {("morphology", "type1-spsa"): condition}
+
+
+def test_the_report_names_the_package_versions_and_counts_trials_that_ran_with_others():
+    assert versions_line(runs_with_versions("4.0.1", "4.0.1")) == "Packages: mujoco 4.0.1, numpy 2.4.6."
+    assert versions_line(runs_with_versions("4.0.1", "4.1.0", "4.0.1")) == (
+        "Packages differ between trials: mujoco 4.0.1, numpy 2.4.6 (2 trials); mujoco 4.1.0, numpy 2.4.6 (1 trial).")
+    assert versions_line({}) == ""
