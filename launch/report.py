@@ -345,7 +345,7 @@ def _settings_line(conditions) -> str:
 def versions_line(conditions) -> str:
     """The package versions the trials ran with, for a run's bits depend on them (MuJoCo's
     above all); trials with other versions than the rest are counted apart."""
-    sets = Counter(tuple(sorted(run.versions.items())) for c in conditions.values() for run in c.runs)
+    sets = Counter(tuple(sorted(run.versions.items())) for c in conditions.values() for run in c.runs if run.versions)
     if not sets:
         return ""
 
@@ -375,7 +375,7 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
         "",
         f"Trials per condition: completed runs found under `{out_dir.name}/` (every seed there). "
         f"Duration scale {scale.factor:g} (1 = the paper's protocol); one iteration = {scale.iteration_s:g} s. "
-        + _settings_line(conditions) + " " + versions_line(conditions),
+        + " ".join(filter(None, (_settings_line(conditions), versions_line(conditions)))),
         "",
         "## The paper's numbers and ours",
         "",
