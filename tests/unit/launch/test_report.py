@@ -173,3 +173,6 @@ def test_the_report_names_the_package_versions_and_counts_trials_that_ran_with_o
     assert versions_line(runs_with_versions("4.0.1", "4.1.0", "4.0.1")) == (
         "Packages differ between trials: mujoco 4.0.1, numpy 2.4.6 (2 trials); mujoco 4.1.0, numpy 2.4.6 (1 trial).")
     assert versions_line({}) == ""
+    unrecorded = runs_with_versions("4.0.1")
+    unrecorded[("morphology", "type1-spsa")].runs[0].versions = {}
+    assert versions_line(unrecorded) == ""  # a run whose config.json has no versions
