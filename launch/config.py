@@ -120,6 +120,14 @@ class RunConfig:
         return int(math.floor(self.duration_s / self.reward.window_s + 1e-9))
 
     @property
+    def final_iteration(self) -> int:
+        """The iteration that theta.csv's last rows (θ at the end of the run) belong to. A run of
+        an odd number of windows ends inside an iteration: its last window (SPSA's θ + cΔ,
+        or a random draw that may be the best so far) counts as an iteration of its own, so
+        that no iteration has two sets of rows."""
+        return -(-self.n_windows // WINDOWS_PER_ITERATION)
+
+    @property
     def n_ticks(self) -> int:
         return self.n_windows * self.ticks_per_window
 

@@ -165,7 +165,7 @@ class Collector:
             return
         if status.final:
             self.final[status.module] = status
-            report = (tick, self.config.n_windows // WINDOWS_PER_ITERATION)
+            report = (tick, self.config.final_iteration)
         elif status.window > 0 and status.window % WINDOWS_PER_ITERATION == 0:
             report = (tick, status.window // WINDOWS_PER_ITERATION)
         else:

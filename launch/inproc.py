@@ -174,7 +174,7 @@ def run_inproc(
         if tick == config.n_ticks:
             for controller in controllers.values():
                 controller.finish(reward)
-            recorder.theta(config.n_windows // WINDOWS_PER_ITERATION, world.sim_time_s,
+            recorder.theta(config.final_iteration, world.sim_time_s,
                            {m: c.learner.theta for m, c in controllers.items()})
             recorder.extra_summary.update(tick_timing(tick_wall_s))
             break

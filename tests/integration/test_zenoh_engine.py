@@ -63,6 +63,19 @@ def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
     assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // WINDOWS_PER_ITERATION) * 5
 
 
+def test_a_last_odd_window_has_theta_rows_of_its_own(roombots, tmp_path):
+    """Three windows: iteration 1, then a lone window whose random draw is the best so far
+    (seed 0) and must not be written under iteration 1 again."""
+    runs = run_both_engines(roombots, tmp_path, "--learner", "random", "--duration", str(3 * WINDOW_S), "--seed", "0")
+    rows = [(int(r[0]), float(r[1]), r[2], r[3:]) for r in read_rows(runs["zenoh"] / "theta.csv")[1:]]
+    assert sorted({(i, t) for i, t, _, _ in rows}) == [(1, 2 * WINDOW_S), (2, 3 * WINDOW_S)]
+    assert len({(i, m) for i, _, m, _ in rows}) == len(rows)
+    rewards = [float(r[2]) for r in read_rows(runs["zenoh"] / "rewards.csv")[1:]]
+    assert rewards[2] > max(rewards[:2])  # so the last rows carry a θ not written before
+    last = {m: theta for i, _, m, theta in rows if i == 2}
+    assert all(last[m] != theta for i, _, m, theta in rows if i == 1)
+
+
 def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
     """Random search turns Type 2 over at 33 s with seed 2 (and rights it at 39.44 s)."""
     runs = run_both_engines(roombots, tmp_path, "--robot", "type2", "--learner", "random", "--duration", "40",
