@@ -36,6 +36,8 @@ output files in DIR:
   summary.json   online_velocity_cm_s (mean of the last 100 iterations), best_velocity_cm_s,
                  best_upright_velocity_cm_s (the best window without a fall), duration_s,
                  iterations, times_turned_over, realtime_factor (from tick 0), startup_s, ...
+  learning.png   the learning curve: window rewards, velocity per iteration, best so far,
+                 failures and falls (drawn at the end, also of a stopped run)
 
 examples:
   roombots run                                     # Type 1 learns to walk for 2000 s (SPSA)
@@ -267,18 +269,34 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options)
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
+        plot_learning(out_dir)
         return 130
     except EngineError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     except SimulationDiverged as err:
         print(f"error: {err}; results up to then are kept in {out_dir}", file=sys.stderr)
+        plot_learning(out_dir)
         return 1
+    plot_learning(out_dir)
     print(
         f"{out_dir}: online velocity {summary['online_velocity_cm_s']:.1f} cm/s, best {summary['best_velocity_cm_s']:.1f} cm/s, "
         f"{summary['iterations']} iterations, {summary['realtime_factor']:.1f}x real time"
     )
     return 0
+
+
+def plot_learning(out_dir: Path) -> None:
+    """Draw the run's learning curve (DIR/learning.png). A run's files are its result: a plot
+    that cannot be drawn is reported and the run keeps its exit status."""
+    from launch.figures import plot_run
+
+    try:
+        plot_run(out_dir)
+    except KeyboardInterrupt:
+        print("learning curve not drawn (interrupted)", file=sys.stderr)
+    except Exception as err:  # any plotting fault is reported, never fatal
+        print(f"warning: learning curve not drawn: {err}", file=sys.stderr)
 
 
 def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -369,6 +387,17 @@ def cmd_render(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
         parser.error(str(err))
     print(f"{info['video']}: {info['frames']} frames at {info['fps']} fps of θ after iteration {info['iteration']}; "
           f"stills: {info['stills']}")
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from launch.figures import plot_run
+
+    run_dir = Path(args.run_dir)
+    missing = [name for name in ("config.json", "rewards.csv", "events.jsonl") if not (run_dir / name).is_file()]
+    if missing:
+        parser.error(f"{run_dir} is not a run directory: no {', '.join(missing)}")
+    print(plot_run(run_dir))
     return 0
 
 
@@ -470,6 +499,14 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--width", type=_positive_int, default=640, help="frame width, at most 1280 (default: %(default)s)")
     render.add_argument("--height", type=_positive_int, default=480, help="frame height, at most 720 (default: %(default)s)")
     render.set_defaults(handler=cmd_render, parser=render)
+
+    plot = commands.add_parser("plot", help="draw a run's learning curve (RUN_DIR/learning.png)",
+                               description="Draw a run's learning curve from its files, also of a run that is "
+                                           "unfinished or still running: every window's reward, the velocity per "
+                                           "iteration, the best window so far, failures, morphosis and falls. "
+                                           "`roombots run` draws it when it ends.")
+    plot.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (config.json, rewards.csv, events.jsonl)")
+    plot.set_defaults(handler=cmd_plot, parser=plot)
     return parser
 
 

@@ -3,13 +3,15 @@ with standard-deviation bands, Max (best-so-far) curves, the failure time marked
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
 import numpy as np
 
 from launch import experiments as ex
-from launch.run_stats import Condition, Run, best_so_far, mean_std, moving_average, per_iteration
+from launch.run_stats import (Condition, Run, best_so_far, mean_std, moving_average, per_iteration, read_events,
+                              read_rewards)
 
 SMOOTHING_ITERATIONS = 10
 """Figures show the trailing moving average of the velocity per iteration over this many iterations."""
@@ -125,6 +127,49 @@ def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
     ax.grid(alpha=0.3, axis="y")
     ax.legend(fontsize=8)
     _save(plt, fig, path)
+
+
+RUN_PLOT = "learning.png"
+MODULE_EVENTS = {"module_failed": ("fails", "tab:red"), "module_attached": ("attached", "tab:green"),
+                 "module_detached": ("detached", "tab:green")}
+
+
+def plot_run(run_dir: Path) -> Path:
+    """One run's learning curve, from its files as they are (also of an unfinished run): every
+    window's reward, the velocity per iteration smoothed over SMOOTHING_ITERATIONS, the best
+    window so far, module failures and morphosis as vertical lines and falls as markers.
+    Writes and returns run_dir / RUN_PLOT."""
+    run_dir = Path(run_dir)
+    config = json.loads((run_dir / "config.json").read_text())["run"]
+    t, reward = read_rewards(run_dir)
+    run = Run(run_dir.name, config, t, reward, {})
+    plt, fig, (ax,) = _figure(1)
+    ax.plot(t, reward * 100, ".", color="0.6", markersize=2, label="window")
+    t_it, v_it = per_iteration(run)
+    ax.plot(t_it, moving_average(v_it, SMOOTHING_ITERATIONS) * 100, color="tab:blue", linewidth=1.4,
+            label=f"per iteration, mean of {SMOOTHING_ITERATIONS}")
+    t_best, best = best_so_far(run)
+    ax.plot(t_best, best * 100, color="tab:blue", linestyle="--", linewidth=1.2, label="best window so far")
+    events = read_events(run_dir)
+    for event in events:
+        if event["event"] in MODULE_EVENTS:
+            what, color = MODULE_EVENTS[event["event"]]
+            ax.axvline(event["t_s"], color=color, linestyle=":", linewidth=1.2, label=f"{event['module']} {what}")
+    falls = [e["t_s"] for e in events if e["event"] == "turned_over"]
+    if falls:
+        ax.plot(falls, np.zeros(len(falls)), "v", color="k", markersize=6, clip_on=False, label="turned over")
+    robot = Path(config["robot"]).stem
+    title = f"{robot}, {config['learner']}, seed {config['seed']}"
+    summary_path = run_dir / "summary.json"
+    if summary_path.exists():
+        summary = json.loads(summary_path.read_text())
+        online = summary.get("online_velocity_cm_s")
+        title += f": online {online:.1f} cm/s" if online is not None else ""
+        title += f" ({summary['status']})" if summary.get("status") else ""
+    _finish(ax, title)
+    path = run_dir / RUN_PLOT
+    _save(plt, fig, path)
+    return path
 
 
 PLOTS = {"morphology": plot_morphology, "failure": plot_failure, "terrain": plot_terrain}

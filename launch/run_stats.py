@@ -50,17 +50,27 @@ def load_run(out_dir: Path, rel_dir: str) -> Run | None:
         return None
     recorded = json.loads((path / "config.json").read_text())
     config = recorded["run"]
-    t, r = [], []
-    with open(path / "rewards.csv", newline="") as f:
-        for row in csv.DictReader(f):
-            t.append(float(row["t_end_s"]))
-            r.append(float(row["reward_m_s"]))
+    t, r = read_rewards(path)
     theta = {m: np.array(v) for m, v in ex.final_theta(path).items()}
     turns = None
     if "times_turned_over" in summary:
-        events = [json.loads(line) for line in (path / "events.jsonl").read_text().splitlines() if line.strip()]
-        turns = np.array([e["t_s"] for e in events if e["event"] in POSTURE_EVENTS])
-    return Run(rel_dir, config, np.array(t), np.array(r), theta, turns, recorded.get("versions", {}))
+        turns = np.array([e["t_s"] for e in read_events(path) if e["event"] in POSTURE_EVENTS])
+    return Run(rel_dir, config, t, r, theta, turns, recorded.get("versions", {}))
+
+
+def read_rewards(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(window end time s, reward m/s) of every window in run_dir's rewards.csv."""
+    t, r = [], []
+    with open(run_dir / "rewards.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            t.append(float(row["t_end_s"]))
+            r.append(float(row["reward_m_s"]))
+    return np.array(t), np.array(r)
+
+
+def read_events(run_dir: Path) -> list[dict]:
+    """The events of run_dir's events.jsonl, in order."""
+    return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines() if line.strip()]
 
 
 def per_iteration(run: Run) -> tuple[np.ndarray, np.ndarray]:

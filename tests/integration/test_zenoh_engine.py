@@ -134,6 +134,7 @@ def test_sigterm_stops_every_process_and_leaves_valid_files(roombots, tmp_path):
     summary = assert_valid_run(out)
     assert summary["status"] == "interrupted"
     assert summary["windows"] >= 3
+    assert (out / "learning.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # drawn for what ran
 
 
 def test_children_exit_on_their_own_when_the_launcher_is_killed(roombots, tmp_path):

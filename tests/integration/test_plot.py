@@ -1,0 +1,25 @@
+"""`roombots run` leaves its learning curve; `roombots plot` draws it again, or says why not."""
+
+from __future__ import annotations
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_run_leaves_its_learning_curve_and_plot_redraws_it(roombots, tmp_path):
+    out = tmp_path / "run"
+    done = roombots.run("run", "--engine", "inproc", "--duration", "10", "--fail", "left@5", "--out", str(out),
+                        "--no-progress")
+    assert done.returncode == 0, done.stderr
+    curve = out / "learning.png"
+    assert curve.read_bytes()[:8] == PNG
+    curve.unlink()
+    again = roombots.run("plot", str(out))
+    assert again.returncode == 0, again.stderr
+    assert again.stdout.strip() == str(curve) and curve.read_bytes()[:8] == PNG
+
+
+def test_plot_names_what_a_directory_lacks(roombots, tmp_path):
+    (tmp_path / "config.json").write_text("{}")
+    done = roombots.run("plot", str(tmp_path))
+    assert done.returncode == 2
+    assert f"{tmp_path} is not a run directory: no rewards.csv, events.jsonl" in done.stderr

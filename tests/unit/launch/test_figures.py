@@ -1,0 +1,78 @@
+"""A run's learning curve (learning.png) drawn from its files, also while it is unfinished."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from launch import figures
+from launch.recorder import RunRecorder
+from launch.run_stats import moving_average
+
+PNG = b"\x89PNG\r\n\x1a\n"
+
+
+def recorded_run(tmp_path, rewards_m_s, events=(), close=True):
+    recorder = RunRecorder(tmp_path, {"run": {"robot": "type1", "learner": "spsa", "seed": 3}},
+                           windows_per_iteration=2, window_s=2.5)
+    for window, reward in enumerate(rewards_m_s):
+        recorder.reward(window, 2.5 * (window + 1), reward, "plus" if window % 2 == 0 else "minus")
+    for t_s, event, fields in events:
+        recorder.event(t_s, event, **fields)
+    if close:
+        recorder.close(status="completed")
+    return tmp_path
+
+
+@pytest.fixture
+def drawn(monkeypatch):
+    """The figure plot_run draws, kept open for inspection (and still saved)."""
+    figs = []
+
+    def keep(plt, fig, path):
+        figs.append(fig)
+        fig.savefig(path)
+
+    monkeypatch.setattr(figures, "_save", keep)
+    yield figs
+    import matplotlib.pyplot as plt
+
+    for fig in figs:
+        plt.close(fig)
+
+
+def lines_by_label(fig) -> dict:
+    return {line.get_label(): line for line in fig.axes[0].get_lines()}
+
+
+def test_the_curve_shows_every_window_the_iterations_the_best_and_the_events(tmp_path, drawn):
+    rewards = np.linspace(0.01, 0.2, 24)
+    rewards[5] = 0.5  # a fall's fast window
+    run_dir = recorded_run(tmp_path, rewards, [(31.0, "module_failed", {"module": "left", "locked_at": "initial"}),
+                                               (13.9, "turned_over", {"up_z": -0.95})])
+    path = figures.plot_run(run_dir)
+    assert path == run_dir / "learning.png" and path.read_bytes()[:8] == PNG
+    (fig,) = drawn
+    lines = lines_by_label(fig)
+    np.testing.assert_allclose(lines["window"].get_ydata(), rewards * 100)
+    per_iteration = rewards.reshape(-1, 2).mean(axis=1)
+    np.testing.assert_allclose(lines[f"per iteration, mean of {figures.SMOOTHING_ITERATIONS}"].get_ydata(),
+                               moving_average(per_iteration, figures.SMOOTHING_ITERATIONS) * 100)
+    best = lines["best window so far"].get_ydata()
+    assert best[0] == pytest.approx(100 * rewards[1]) and best[2:].max() == pytest.approx(50.0)
+    np.testing.assert_allclose(lines["left fails"].get_xdata(), [31.0, 31.0])
+    np.testing.assert_allclose(lines["turned over"].get_xdata(), [13.9])
+    title = fig.axes[0].get_title()
+    online = json.loads((run_dir / "summary.json").read_text())["online_velocity_cm_s"]
+    assert title == f"type1, spsa, seed 3: online {online:.1f} cm/s (completed)"
+
+
+def test_an_unfinished_run_with_an_odd_window_is_drawn(tmp_path, drawn):
+    run_dir = recorded_run(tmp_path, [0.01, 0.02, 0.03], close=False)
+    assert figures.plot_run(run_dir).read_bytes()[:8] == PNG
+    (fig,) = drawn
+    assert len(lines_by_label(fig)["window"].get_ydata()) == 3
+    assert len(lines_by_label(fig)["best window so far"].get_ydata()) == 1  # one whole iteration
+    assert fig.axes[0].get_title() == "type1, spsa, seed 3"
