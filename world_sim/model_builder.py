@@ -48,7 +48,7 @@ class PhysicsConfig:
     friction: float = 1.0
     restitution: float = 0.5
     contact_timeconst_s: float = 0.01
-    armature_kg_m2: float = 0.002
+    armature_kg_m2: float = 0.0005
     damping_nm_s: float = 0.02
     module_mass_kg: float = geo.MODULE_MASS_KG
 
