@@ -36,7 +36,8 @@ class PhysicsConfig:
     velocity_gain_nm_s: servo's velocity loop (N·m per rad/s). friction: sliding friction
     coefficient. restitution: ratio of rebound to impact speed, realised by the contact
     damping ratio. armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
-    friction of each servo.
+    friction of each servo (the spec gives neither; the armature was chosen on held-out
+    seeds, see the README's "Rotor inertia").
     """
 
     timestep_s: float = 0.002
