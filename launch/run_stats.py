@@ -1,6 +1,8 @@
 """Completed runs read back from their directories, and the statistics the report and the
 figures compute over them. Only files that runs write are read (config.json, rewards.csv,
-theta.csv, events.jsonl, summary.json), and only completed runs are used."""
+theta.csv, events.jsonl, summary.json). load_run uses only completed runs; read_rewards and
+read_events read any run's files as they are (a run's learning curve is drawn also while it
+runs)."""
 
 from __future__ import annotations
 
