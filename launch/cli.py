@@ -341,7 +341,7 @@ experiments (paper section 5; seeds 0..N-1 per condition):
   failure     Type 1, SPSA for 4000 s; the left leg or the spine module fails at 2000 s;
               with adaptation and with learning frozen at the failure (Fig. 3c)
   terrain     Type 1, SPSA for 2000 s on a = 0, 0.075, 0.15 m; final gaits re-evaluated
-              frozen for 200 s (+4 s warm-up) on their own terrain, flat gaits on both
+              frozen for 200 s (+30 s warm-up) on their own terrain, flat gaits on both
               rough terrains (Fig. 3d); a = 0 reuses the morphology Type 1 SPSA trials
   all         the three above
 

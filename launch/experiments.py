@@ -65,8 +65,11 @@ TERRAIN_RUN_S = 2000.0
 TERRAINS_M = (0.0, 0.075, 0.15)
 REEVAL_S = 200.0
 """Length of a re-evaluation that counts, after its warm-up."""
-REEVAL_WARMUP_S = 4.0
-"""Re-evaluation time not counted: the oscillators and the robot start from rest (not scaled)."""
+REEVAL_WARMUP_S = 30.0
+"""Re-evaluation time not counted (not scaled): the robot starts from rest, and each motor
+oscillator from 1/1000 of its radius, growing at the rate γμ (1/s, μ = amplitude² in rad²), so a
+0.5 rad swing takes about 25 s to build up. Type 1's learned gaits reach their steady speed
+within 20–30 s; counting from 5 s on halved their y/σ (README, "Our full run")."""
 MANIFEST = "experiment.json"
 
 

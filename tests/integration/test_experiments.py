@@ -14,12 +14,15 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from launch.experiments import REEVAL_WARMUP_S
 from launch.recorder import FALL_SPILL_S, POSTURE_EVENTS
 from reward_broadcaster.core import RewardConfig
 from tests.integration.test_zenoh_engine import events
 
 SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 30 s (6), failure runs 15 s (3), failure at 10 s
 TRIALS = 2
+WARMUP_S = math.ceil(REEVAL_WARMUP_S / RewardConfig.window_s) * RewardConfig.window_s
+"""A re-evaluation's uncounted start, in whole reward windows (not scaled)."""
 
 CONDITIONS = {
     "morphology": ("type1-spsa", "type1-random", "type2-spsa", "type2-random", "reeval-type1-random",
@@ -147,8 +150,8 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
         assert rows[quantity]["n"] == str(TRIALS)
 
     def reevaluated(rel):
-        counted = [[r for t, r in s if t > 5.0] for s in trials(rel)]
-        assert all(len(c) == 2 for c in counted)  # 8 s: 4 s warm-up, then two counted windows
+        counted = [[r for t, r in s if t > WARMUP_S + 1e-6] for s in trials(rel)]
+        assert all(len(c) == 2 for c in counted)  # the warm-up, then two counted windows
         return cm(np.mean(c) for c in counted), [np.mean(c) / np.std(c, ddof=1) for c in counted]
 
     def reeval(learned, evaluated):

@@ -11,6 +11,7 @@ import pytest
 from launch import experiments as ex
 from launch.cli import execute_run
 from launch.config import RunConfig
+from launch.run_stats import read_rewards
 from module_agent.learners import SpsaConfig
 from module_agent.settings import ControllerSettings, build_controller
 from world_sim.morphology import load_morphology
@@ -19,10 +20,10 @@ from world_sim.morphology import load_morphology
 def test_scale_rounds_to_whole_iterations():
     full = ex.Scale(1.0, 4.0)
     assert full.seconds(2000) == 2000 and full.iterations(100) == 100
-    assert full.reeval_warmup_s() == 4.0 and full.reeval_s() == 204.0
+    assert full.reeval_warmup_s() == 30.0 and full.reeval_s() == 230.0
     tiny = ex.Scale(0.004, 4.0)
     assert tiny.seconds(2000) == 8.0 and tiny.seconds(400) == 4.0 and tiny.seconds(1) == 4.0
-    assert tiny.iterations(100) == 1 and tiny.reeval_s() == 8.0
+    assert tiny.iterations(100) == 1 and tiny.reeval_s() == 34.0
     assert ex.Scale(0.01, 4.0).seconds(4000) == 40.0
 
 
@@ -33,7 +34,7 @@ def test_the_protocol_of_each_experiment():
     by = {(t.condition, t.seed): t.config for t in morphology}
     best_gait = next(t for t in morphology if t.rel_dir == "morphology/reeval-type2-random/seed7")
     assert best_gait.source == "morphology/type2-random/seed7" and best_gait.config.robot == "type2"
-    assert best_gait.config.learner == "frozen" and best_gait.config.duration_s == 204.0
+    assert best_gait.config.learner == "frozen" and best_gait.config.duration_s == 230.0
     assert by[("type1-spsa", 3)].duration_s == 2000 and by[("type2-random", 9)].duration_s == 8000
     assert by[("type2-spsa", 0)].spsa.perturbation_c == 0.05 and by[("type1-spsa", 0)].spsa.perturbation_c == 0.025
     assert by[("type1-random", 4)].learner == "random" and by[("type1-random", 4)].seed == 4
@@ -53,7 +54,7 @@ def test_the_protocol_of_each_experiment():
     flat_on_rough = reevals["terrain/reeval-a0-on-a0.15/seed1"]
     assert flat_on_rough.source == "morphology/type1-spsa/seed1"
     assert flat_on_rough.config.learner == "frozen" and flat_on_rough.config.world.terrain.amplitude_m == 0.15
-    assert flat_on_rough.config.duration_s == 204.0
+    assert flat_on_rough.config.duration_s == 230.0
     assert len(ex.plan("all", 2, scale, "inproc")) == 8 + 4 + 8 + 4 + 10  # the a = 0 runs are the morphology ones
 
 
@@ -119,3 +120,25 @@ def test_a_frozen_run_from_a_final_theta_keeps_it(tmp_path):
     assert resolved.config.initial_theta == theta
     execute_run(resolved.config, load_morphology("type1"), tmp_path / "reeval", show_progress=False)
     assert ex.final_theta(tmp_path / "reeval") == theta
+
+
+LEARNED_TYPE1_GAIT = {
+    "front": (0.916, 0.284, 0.759, 0.498, 0.704, 0.904, 0.228, 0.872, 0.138),
+    "hind": (0.756, 0.150, 0.269, 0.270, 0.652, 0.449, 0.411, 0.668, 0.224),
+    "left": (0.540, 0.679, 0.841, 0.610, 0.699, 0.108, 0.603, 0.930, 0.360),
+    "right": (0.407, 0.838, 0.308, 0.744, 0.401, 0.719, 0.827, 0.211, 0.486),
+    "spine": (0.425, 0.390, 0.044, 0.478, 0.615, 0.258, 0.325, 0.723, 0.632),
+}
+"""Type 1's θ after 2000 s of SPSA with seed 0 (rounded to 3 digits): about 24 cm/s."""
+
+
+def test_a_reevaluation_counts_only_after_the_start_from_rest(tmp_path):
+    """A learned gait started from rest needs many windows to reach its speed (its motor
+    oscillators grow from nearly nothing); the counted part of a re-evaluation starts after."""
+    warmup = ex.Scale(1.0, 5.0).reeval_warmup_s()
+    config = RunConfig(learner="frozen", duration_s=warmup + 40.0, initial_theta=LEARNED_TYPE1_GAIT)
+    execute_run(config, load_morphology("type1"), tmp_path, show_progress=False)
+    t, reward = read_rewards(tmp_path)
+    steady = reward[t > warmup + 20.0 + 1e-6].mean()
+    assert reward[(t > 5.0 + 1e-6) & (t <= 10.0 + 1e-6)].mean() < 0.8 * steady
+    assert reward[(t > warmup + 1e-6) & (t <= warmup + 10.0 + 1e-6)].mean() > 0.9 * steady
