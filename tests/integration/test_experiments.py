@@ -14,15 +14,15 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from launch.experiments import REEVAL_WARMUP_S
+from launch.experiments import Scale
 from launch.recorder import FALL_SPILL_S, POSTURE_EVENTS
 from reward_broadcaster.core import RewardConfig
 from tests.integration.test_zenoh_engine import events
 
 SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 30 s (6), failure runs 15 s (3), failure at 10 s
 TRIALS = 2
-WARMUP_S = math.ceil(REEVAL_WARMUP_S / RewardConfig.window_s) * RewardConfig.window_s
-"""A re-evaluation's uncounted start, in whole reward windows (not scaled)."""
+WARMUP_S = Scale.for_defaults(float(SCALE)).reeval_warmup_s()
+"""A re-evaluation's uncounted start (s): the protocol's warm-up in whole windows, not scaled."""
 
 CONDITIONS = {
     "morphology": ("type1-spsa", "type1-random", "type2-spsa", "type2-random", "reeval-type1-random",
