@@ -2,10 +2,12 @@
 
 Every module contributes four hemisphere bodies joined by its three hinge joints. The
 attached module hangs off the parent hemisphere that carries the connector, so the
-kinematic tree follows the physical connections. Collision: each half-module's sphere is
-carried by its outer hemisphere (the inner one is visual only); parts of one module do not
-collide with each other, nor do the two spheres that touch where two modules are plugged
-together; all other pairs do, so a leg can hit the module it hangs on.
+kinematic tree follows the physical connections. Collision: each hemisphere body collides
+as its own solid hemisphere (a convex mesh), so the ground touches the hemisphere that is
+really there and an outer joint cannot spin the ground contact of an inner hemisphere like
+a wheel; parts of one module do not collide with each other, nor do the hemispheres of the
+two spheres that touch where two modules are plugged together; all other pairs do, so a leg
+can hit the module it hangs on.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from world_sim.morphology import Morphology, MorphologyError
 from world_sim.terrain import Terrain
 
 ROBOT_GROUP = 1
+OUTER_RGBA = ".85 .55 .2 1"
+INNER_RGBA = ".95 .95 .9 1"
 
 
 @dataclass(frozen=True)
@@ -218,11 +222,8 @@ def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict,
     lines.append(
         f'<inertial pos="{_vec(geo.hemisphere_com(body))}" mass="{mass:.9g}" diaginertia="{_vec([inertia] * 3)}"/>'
     )
-    centre = _vec(geo.CENTRE[half])
-    if body.startswith("outer"):
-        lines.append(f'<geom name="{name(module_id, f"sphere_{half}")}" class="collide" pos="{centre}" size="{geo.SPHERE_RADIUS_M}"/>')
-    else:
-        lines.append(f'<geom class="visual" pos="{centre}" size="{geo.SPHERE_RADIUS_M * 0.98:.6g}"/>')
+    colour = OUTER_RGBA if body.startswith("outer") else INNER_RGBA
+    lines.append(f'<geom name="{name(module_id, hemisphere_geom(body))}" class="hemisphere" mesh="{hemisphere_geom(body)}" rgba="{colour}"/>')
     for child in children.get(key, []):
         lines.append(_body_xml(child, placement, physics, children, name))
     lines.append("</body>")
@@ -250,8 +251,8 @@ def _servo_xml(module_id: str, physics: PhysicsConfig, name=body_name) -> tuple[
 
 def excluded_pairs(a: str, b: str, placement: Placement) -> list[tuple[tuple[str, str], tuple[str, str]]]:
     """Body pairs that must not collide, each once: within one module (a == b) every pair;
-    across two plugged-together modules, the two collision spheres that touch at the
-    connection (rigidly, so they would always be in contact). A body and its parent body
+    across two plugged-together modules, the hemispheres of the two spheres that touch at
+    the connection (rigidly, so they would always be in contact). A body and its parent body
     never collide in MuJoCo anyway."""
     centres = sphere_centres(placement) if a != b else {}
     pairs = []
@@ -260,18 +261,26 @@ def excluded_pairs(a: str, b: str, placement: Placement) -> list[tuple[tuple[str
             if a == b:
                 wanted = x < y
             else:
-                wanted = (x.startswith("outer") and y.startswith("outer")
-                          and float(np.linalg.norm(centres[(a, x[-1])] - centres[(b, y[-1])])) < 2 * geo.SPHERE_RADIUS_M + 1e-6)
+                wanted = float(np.linalg.norm(centres[(a, x[-1])] - centres[(b, y[-1])])) < 2 * geo.SPHERE_RADIUS_M + 1e-6
             if wanted and placement.parent.get((b, y)) != (a, x) and placement.parent.get((a, x)) != (b, y):
                 pairs.append(((a, x), (b, y)))
     return pairs
 
 
+def hemisphere_geom(body: str) -> str:
+    """Name of a hemisphere body's collision geom, and of its mesh (the same in every module)."""
+    return f"hemisphere_{body}"
+
+
+def _hemisphere_meshes_xml() -> str:
+    return "".join(f'<mesh name="{hemisphere_geom(body)}" vertex="{" ".join(_vec(p) for p in geo.hemisphere_vertices(body))}"/>'
+                   for body in geo.BODIES)
+
+
 def _defaults_xml(physics: PhysicsConfig) -> str:
     return f"""<default>
     <geom friction="{physics.friction} 0.005 0.0001" solref="{physics.contact_timeconst_s} {physics.contact_dampratio:.6g}"/>
-    <default class="collide"><geom type="sphere" rgba=".85 .55 .2 1" group="{ROBOT_GROUP}"/></default>
-    <default class="visual"><geom type="sphere" contype="0" conaffinity="0" rgba=".95 .95 .9 1" group="{ROBOT_GROUP + 1}"/></default>
+    <default class="hemisphere"><geom type="mesh" group="{ROBOT_GROUP}"/></default>
   </default>"""
 
 
@@ -290,6 +299,7 @@ def module_fragment(morphology: Morphology, module_id: str, physics: PhysicsConf
     excludes = [f'<exclude body1="{x[1]}" body2="{y[1]}"/>' for x, y in excluded_pairs(module_id, module_id, placement)]
     return mujoco.MjSpec.from_string(f"""<mujoco>
   <compiler angle="radian" autolimits="true"/>
+  <asset>{_hemisphere_meshes_xml()}</asset>
   {_defaults_xml(physics)}
   <worldbody>{_body_xml(anchor, placement, physics, children, bare_name)}</worldbody>
   <contact>{"".join(excludes)}</contact>
@@ -361,6 +371,7 @@ def build_robot(morphology: Morphology, terrain: Terrain, physics: PhysicsConfig
   <size memory="20M"/>
   <visual><global offwidth="1280" offheight="720"/></visual>
   <asset>
+    {_hemisphere_meshes_xml()}
     {terrain.asset_xml()}
     <texture name="grid" type="2d" builtin="checker" rgb1=".2 .3 .4" rgb2=".3 .4 .5" width="300" height="300"/>
     <material name="grid" texture="grid" texrepeat="8 8" reflectance="0.1"/>

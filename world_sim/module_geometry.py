@@ -123,6 +123,29 @@ def half_of(body: str) -> str:
     return body[-1]
 
 
+HEMISPHERE_RINGS = 6
+HEMISPHERE_SEGMENTS = 24
+"""Tessellation of a hemisphere's collision hull: rings from pole to rim, points per ring.
+The facets stay within SPHERE_RADIUS_M · (1 − cos 7.5°) ≈ 0.5 mm of the sphere."""
+
+
+def hemisphere_vertices(body: str) -> np.ndarray:
+    """Points (module frame, m) whose convex hull is the hemisphere body's solid: the half of
+    its sphere on its side of the split plane, pole, rings and the rim on the plane itself."""
+    half = half_of(body)
+    pole = DIAGONAL[half] * (1.0 if body.startswith("outer") else -1.0)
+    u = np.cross(pole, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(pole, u)
+    directions = [pole]
+    for ring in range(1, HEMISPHERE_RINGS + 1):
+        polar = (math.pi / 2) * ring / HEMISPHERE_RINGS
+        for segment in range(HEMISPHERE_SEGMENTS):
+            azimuth = 2 * math.pi * segment / HEMISPHERE_SEGMENTS
+            directions.append(math.cos(polar) * pole + math.sin(polar) * (math.cos(azimuth) * u + math.sin(azimuth) * v))
+    return CENTRE[half] + SPHERE_RADIUS_M * np.array(directions)
+
+
 def hemisphere_com(body: str) -> np.ndarray:
     """Centre of mass of a solid hemisphere body in its own frame (3r/8 from the centre)."""
     half = half_of(body)

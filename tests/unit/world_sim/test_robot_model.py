@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from world_sim.model_builder import PhysicsConfig
+from world_sim import module_geometry as geo
 from world_sim.module_geometry import MODULE_MASS_KG
 from world_sim.morphology import load_morphology
+from world_sim.terrain import GROUND_GEOM
 from world_sim.world import World, WorldConfig, total_mass_kg
 
 SHIPPED = {"type1": 5, "type2": 6, "type2star": 6}
@@ -108,8 +110,15 @@ def test_physics_config_rejects_bad_values():
         WorldConfig(control_period_s=0.003)  # not a whole number of 2 ms steps
 
 
+def _sphere_centre(data: mujoco.MjData, body: int) -> np.ndarray:
+    """World position of the centre of the sphere a hemisphere body belongs to."""
+    half = data.model.body(body).name[-1]
+    return data.xpos[body] + data.xmat[body].reshape(3, 3) @ geo.CENTRE[half]
+
+
 def _sphere_pairs(model: mujoco.MjModel, excluded: bool) -> set[frozenset[str]]:
-    """Cross-module pairs of collision-sphere bodies, excluded from collision or not."""
+    """Cross-module pairs of hemisphere bodies, excluded from collision or not, each with
+    whether their spheres touch."""
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     excludes = {frozenset((s >> 16, s & 0xFFFF)) for s in model.exclude_signature}
@@ -121,7 +130,7 @@ def _sphere_pairs(model: mujoco.MjModel, excluded: bool) -> set[frozenset[str]]:
             names = frozenset((model.body(b).name, model.body(c).name))
             if len({name.split("/")[0] for name in names}) == 1:
                 continue
-            gap = np.linalg.norm(data.geom_xpos[g] - data.geom_xpos[h]) - model.geom_size[g][0] - model.geom_size[h][0]
+            gap = np.linalg.norm(_sphere_centre(data, b) - _sphere_centre(data, c)) - 2 * geo.SPHERE_RADIUS_M
             is_excluded = frozenset((b, c)) in excludes or model.body_parentid[b] == c or model.body_parentid[c] == b
             if is_excluded == excluded:
                 pairs.add((names, bool(gap < 1e-6)))
@@ -137,3 +146,61 @@ def test_only_touching_spheres_of_connected_modules_do_not_collide(name):
     assert {names for names, touching in _sphere_pairs(model, excluded=False) if touching} == set()
     assert all(touching for _, touching in _sphere_pairs(model, excluded=True))
     assert len(_sphere_pairs(model, excluded=False)) > 0
+
+
+def _ground_contact_sides(world: World) -> list[float]:
+    """For each contact of the robot with the ground: how far (m) the contact point lies on
+    its own hemisphere's side of the split plane (negative: on the other hemisphere's side)."""
+    model, data = world.model, world.data
+    ground = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, GROUND_GEOM)
+    sides = []
+    for contact in data.contact[:data.ncon]:
+        if ground not in (contact.geom1, contact.geom2):
+            continue
+        body = model.geom_bodyid[contact.geom2 if contact.geom1 == ground else contact.geom1]
+        name = model.body(body).name.split("/")[1]
+        pole = geo.DIAGONAL[name[-1]] * (1.0 if name.startswith("outer") else -1.0)
+        in_body = data.xmat[body].reshape(3, 3).T @ (contact.pos - data.xpos[body])
+        sides.append(float((in_body - geo.CENTRE[name[-1]]) @ pole))
+    return sides
+
+
+def test_the_ground_touches_the_hemisphere_that_is_there(standing):
+    """Lying flat, the robots rest on hemispheres, each contact on the hemisphere whose side
+    of the split it is on (a sphere carried whole by the outer hemisphere made an outer joint
+    spin an inner hemisphere's ground contact like a wheel)."""
+    name, world, _ = standing
+    sides = _ground_contact_sides(world)
+    assert len(sides) >= 4, f"{name}: {len(sides)} ground contacts"
+    assert min(sides) > -1e-4, f"{name}: a contact {-min(sides) * 1000:.1f} mm on the wrong hemisphere"
+
+
+def test_a_module_on_its_inner_hemispheres_does_not_roll_on_its_outer_joints():
+    """A lone module lying flat rests on its inner hemispheres; its outer hemispheres turning
+    about their own axes move nothing that touches the ground, so the module stays put. (With
+    each sphere carried whole by its outer hemisphere, they drove it 0.40 m in these 5 s.)"""
+    world = World(load_morphology("chain:1"))
+    module = world.module_ids[0]
+    for _ in range(50):
+        world.step()
+    start = np.array(world.com_xy())
+    for tick in range(250):
+        angle_rad = 2.0 * tick * world.config.control_period_s  # 2 rad/s, under the servo's top speed
+        world.set_targets(module, [angle_rad, 0.0, angle_rad])
+        world.step()
+    assert world.joint_angles(module)[[0, 2]] == pytest.approx([9.9, 9.9], abs=0.1)
+    assert np.linalg.norm(np.array(world.com_xy()) - start) < 0.01
+    assert world.warnings() == {}
+
+
+@pytest.mark.parametrize("half", ["a", "b"])
+def test_the_two_hemispheres_of_a_sphere_split_it_at_the_outer_joints_plane(half):
+    """Each hull point is on the sphere and on its hemisphere's side of the plane normal to the
+    outer joint's axis, and the two rims lie in that plane, so together they make the sphere."""
+    for body, sign in ((f"outer_{half}", 1.0), (f"inner_{half}", -1.0)):
+        points = geo.hemisphere_vertices(body) - geo.CENTRE[half]
+        np.testing.assert_allclose(np.linalg.norm(points, axis=1), geo.SPHERE_RADIUS_M, rtol=1e-12)
+        height = sign * points @ geo.DIAGONAL[half]
+        assert height.min() > -1e-12
+        assert np.sum(np.abs(height) < 1e-12) == geo.HEMISPHERE_SEGMENTS  # the rim
+        assert height.max() == pytest.approx(geo.SPHERE_RADIUS_M)  # the pole

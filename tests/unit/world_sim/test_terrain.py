@@ -78,8 +78,10 @@ def test_recentre_shift_is_whole_periods_and_keeps_the_ground(rough_world):
 def test_com_xy_continuous_across_recentre():
     """Twin worlds, one of them moved by exactly one period beyond the recentring limit:
     after a tick that world has been shifted back, and its unwrapped com_xy is the other's
-    plus the period (the recentre itself adds no jump), the ground under both the same."""
-    config = WorldConfig(terrain=Terrain(amplitude_m=0.075), settle_s=0.2)
+    plus the period (the recentre itself adds no jump), the ground under both the same.
+    The robot has landed first: a first touch of the ground is decided on margins so thin
+    that the twins' rounding can differ in it (0.1 mm in one tick with hemisphere hulls)."""
+    config = WorldConfig(terrain=Terrain(amplitude_m=0.075), settle_s=1.0)
     morphology = load_morphology("type1")
     reference, moved = World(morphology, config), World(morphology, config)
     p = config.terrain.period_m
