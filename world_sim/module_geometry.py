@@ -125,8 +125,8 @@ def half_of(body: str) -> str:
 
 HEMISPHERE_RINGS = 6
 HEMISPHERE_SEGMENTS = 24
-"""Tessellation of a hemisphere's collision hull: rings from pole to rim, points per ring.
-The facets stay within SPHERE_RADIUS_M · (1 − cos 7.5°) ≈ 0.5 mm of the sphere."""
+"""Tessellation of a hemisphere's collision hull: rings from pole to rim, points per ring
+(15° apart both ways). Its facets lie at most 0.93 mm inside the sphere."""
 
 
 def hemisphere_vertices(body: str) -> np.ndarray:

@@ -8,6 +8,7 @@ from importlib import resources
 import mujoco
 import numpy as np
 import pytest
+from scipy.spatial import ConvexHull
 
 from world_sim.model_builder import PhysicsConfig
 from world_sim import module_geometry as geo
@@ -204,3 +205,6 @@ def test_the_two_hemispheres_of_a_sphere_split_it_at_the_outer_joints_plane(half
         assert height.min() > -1e-12
         assert np.sum(np.abs(height) < 1e-12) == geo.HEMISPHERE_SEGMENTS  # the rim
         assert height.max() == pytest.approx(geo.SPHERE_RADIUS_M)  # the pole
+        facets = ConvexHull(points).equations  # unit outward normal n, offset o: n·p + o = 0
+        curved = sign * facets[:, :3] @ geo.DIAGONAL[half] > -0.99
+        assert geo.SPHERE_RADIUS_M + facets[curved, 3].max() < 0.00093  # facets' depth inside the sphere
