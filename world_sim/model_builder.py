@@ -205,7 +205,6 @@ def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict,
     else:
         r_pw, p_pw = placement.world[parent]
         r_rel, p_rel = r_pw.T @ r_w, r_pw.T @ (p_w - p_pw)
-    half = body[-1]
     mass = physics.module_mass_kg / 4
     inertia = 0.26 * mass * geo.SPHERE_RADIUS_M**2
     lines = [f'<body name="{name(module_id, body)}" pos="{_vec(p_rel)}" quat="{_quat(r_rel)}">']

@@ -129,11 +129,16 @@ HEMISPHERE_SEGMENTS = 24
 (15° apart both ways). Its facets lie at most 0.93 mm inside the sphere."""
 
 
+def hemisphere_pole(body: str) -> np.ndarray:
+    """Unit vector (module frame) from the sphere's centre to the hemisphere body's pole: along
+    its half's diagonal for the outer hemisphere, against it for the inner one."""
+    return DIAGONAL[half_of(body)] * (1.0 if body.startswith("outer") else -1.0)
+
+
 def hemisphere_vertices(body: str) -> np.ndarray:
     """Points (module frame, m) whose convex hull is the hemisphere body's solid: the half of
     its sphere on its side of the split plane, pole, rings and the rim on the plane itself."""
-    half = half_of(body)
-    pole = DIAGONAL[half] * (1.0 if body.startswith("outer") else -1.0)
+    pole = hemisphere_pole(body)
     u = np.cross(pole, [1.0, 0.0, 0.0])
     u /= np.linalg.norm(u)
     v = np.cross(pole, u)
@@ -143,11 +148,9 @@ def hemisphere_vertices(body: str) -> np.ndarray:
         for segment in range(HEMISPHERE_SEGMENTS):
             azimuth = 2 * math.pi * segment / HEMISPHERE_SEGMENTS
             directions.append(math.cos(polar) * pole + math.sin(polar) * (math.cos(azimuth) * u + math.sin(azimuth) * v))
-    return CENTRE[half] + SPHERE_RADIUS_M * np.array(directions)
+    return CENTRE[half_of(body)] + SPHERE_RADIUS_M * np.array(directions)
 
 
 def hemisphere_com(body: str) -> np.ndarray:
     """Centre of mass of a solid hemisphere body in its own frame (3r/8 from the centre)."""
-    half = half_of(body)
-    sign = 1.0 if body.startswith("outer") else -1.0
-    return CENTRE[half] + sign * (3 * SPHERE_RADIUS_M / 8) * DIAGONAL[half]
+    return CENTRE[half_of(body)] + (3 * SPHERE_RADIUS_M / 8) * hemisphere_pole(body)

@@ -113,7 +113,7 @@ def test_physics_config_rejects_bad_values():
 
 def _sphere_centre(data: mujoco.MjData, body: int) -> np.ndarray:
     """World position of the centre of the sphere a hemisphere body belongs to."""
-    half = data.model.body(body).name[-1]
+    half = geo.half_of(data.model.body(body).name)
     return data.xpos[body] + data.xmat[body].reshape(3, 3) @ geo.CENTRE[half]
 
 
@@ -159,10 +159,9 @@ def _ground_contact_sides(world: World) -> list[float]:
         if ground not in (contact.geom1, contact.geom2):
             continue
         body = model.geom_bodyid[contact.geom2 if contact.geom1 == ground else contact.geom1]
-        name = model.body(body).name.split("/")[1]
-        pole = geo.DIAGONAL[name[-1]] * (1.0 if name.startswith("outer") else -1.0)
+        hemisphere = model.body(body).name.split("/")[1]
         in_body = data.xmat[body].reshape(3, 3).T @ (contact.pos - data.xpos[body])
-        sides.append(float((in_body - geo.CENTRE[name[-1]]) @ pole))
+        sides.append(float((in_body - geo.CENTRE[geo.half_of(hemisphere)]) @ geo.hemisphere_pole(hemisphere)))
     return sides
 
 
