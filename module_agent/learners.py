@@ -29,7 +29,7 @@ class SpsaConfig:
     names no unit. Read in cm/s it is 0.015 here, and Type 1 was still rising at 2000 s
     (the paper's converged in about 600 s); read in mm/s (0.15) learning is a random walk at
     the ε cap. 0.03 (twice the cm/s reading) learned fastest of 0.015, 0.03 and 0.05
-    (Type 1, seeds 0–4; see the README).
+    (Type 1, seeds 0–4; see docs/tuning.md).
     perturbation_c: c, perturbation size in scaled units (paper: 0.025 Type 1, 0.05 Type 2).
     max_step: ε, largest change of one parameter per iteration, scaled units (5 % of range).
     """

@@ -41,7 +41,7 @@ class PhysicsConfig:
     coefficient. restitution: ratio of rebound to impact speed, realised by the contact
     damping ratio. armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
     friction of each servo (the spec gives neither; the armature was chosen on held-out
-    seeds, see the README's "Rotor inertia").
+    seeds, see docs/tuning.md, "Rotor inertia").
     """
 
     timestep_s: float = 0.002
