@@ -54,9 +54,10 @@ def test_a_chain_lies_flat_in_a_staircase():
     assert np.ptp(centres[:, 0]) > 0.3 and np.ptp(centres[:, 1]) > 0.3, "not a straight line (it would roll)"
 
 
-def rewards_of_run(spec: str, learner: str, out_dir) -> np.ndarray:
-    """Rewards (m/s) of a 400 s run of ``spec`` with the command's default settings."""
-    args = build_parser().parse_args(["run", "--robot", spec, "--duration", "400", "--seed", "1", "--learner", learner])
+def rewards_of_run(spec: str, learner: str, duration_s: int, out_dir) -> np.ndarray:
+    """Rewards (m/s) of a run of ``spec`` with the command's default settings."""
+    args = build_parser().parse_args(["run", "--robot", spec, "--duration", str(duration_s), "--seed", "1",
+                                      "--learner", learner])
     config, _ = config_from_args(args)
     recorder = RunRecorder(out_dir, config.to_dict(), WINDOWS_PER_ITERATION, config.reward.window_s)
     run_inproc(config, load_morphology(spec), recorder)
@@ -65,10 +66,13 @@ def rewards_of_run(spec: str, learner: str, out_dir) -> np.ndarray:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("spec", ["chain:2", "chain:5", "legged:1", "legged:2"])
+# legged:1 is Type 1 (test_legged_1_is_type_1s_layout), whose learning test_published_results checks
+@pytest.mark.parametrize("spec", ["chain:2", "chain:5", "legged:2"])
 def test_generated_robots_learn_with_the_default_settings(spec, tmp_path):
-    """After 400 s of SPSA the robot walks faster than with its initial gait (θ = 0.5) kept."""
-    learned = rewards_of_run(spec, "spsa", tmp_path / "spsa")
-    initial = rewards_of_run(spec, "frozen", tmp_path / "frozen")
-    quarter = len(learned) // 4
-    assert learned[-quarter:].mean() > initial[-quarter:].mean()
+    """Over its last 100 s of 400 s of SPSA the robot walks faster than its initial gait
+    (θ = 0.5) kept frozen, measured over 100 s after 30 s to build up."""
+    learned = rewards_of_run(spec, "spsa", 400, tmp_path / "spsa")
+    initial = rewards_of_run(spec, "frozen", 130, tmp_path / "frozen")
+    last_100_s = len(learned) // 4
+    assert len(initial) > last_100_s
+    assert learned[-last_100_s:].mean() > initial[-last_100_s:].mean()
