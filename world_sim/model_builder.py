@@ -39,7 +39,8 @@ class PhysicsConfig:
     position_gain_1_s: servo's position loop, commanded speed per radian of error (1/s).
     velocity_gain_nm_s: servo's velocity loop (N·m per rad/s). friction: sliding friction
     coefficient. restitution: ratio of rebound to impact speed, realised by the contact
-    damping ratio. armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
+    damping ratio (the paper's 0.5; Type 1 learns much faster with less, see docs/tuning.md,
+    "Restitution"). armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
     friction of each servo (the spec gives neither; the armature was chosen on held-out
     seeds, see docs/tuning.md, "Rotor inertia").
     """
