@@ -148,8 +148,8 @@ def anchor_body(placement: Placement, module_id: str) -> tuple[str, str]:
 def sphere_centres(placement: Placement) -> dict[tuple[str, str], np.ndarray]:
     """(module, half) -> sphere centre in the root frame at zero posture."""
     return {
-        (module_id, body[-1]): placement.world[(module_id, body)][0] @ geo.CENTRE[body[-1]] + placement.world[(module_id, body)][1]
-        for module_id, body in placement.world
+        (module_id, geo.half_of(body)): rotation @ geo.CENTRE[geo.half_of(body)] + position
+        for (module_id, body), (rotation, position) in placement.world.items()
         if body.startswith("outer")
     }
 
@@ -261,7 +261,7 @@ def excluded_pairs(a: str, b: str, placement: Placement) -> list[tuple[tuple[str
             if a == b:
                 wanted = x < y
             else:
-                wanted = float(np.linalg.norm(centres[(a, x[-1])] - centres[(b, y[-1])])) < 2 * geo.SPHERE_RADIUS_M + 1e-6
+                wanted = float(np.linalg.norm(centres[(a, geo.half_of(x))] - centres[(b, geo.half_of(y))])) < 2 * geo.SPHERE_RADIUS_M + 1e-6
             if wanted and placement.parent.get((b, y)) != (a, x) and placement.parent.get((a, x)) != (b, y):
                 pairs.append(((a, x), (b, y)))
     return pairs

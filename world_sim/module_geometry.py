@@ -120,6 +120,7 @@ def body_transforms(pose_steps: tuple[int, int, int]) -> dict[str, tuple[np.ndar
 
 
 def half_of(body: str) -> str:
+    """The half ("a" or "b") a hemisphere body belongs to."""
     return body[-1]
 
 
