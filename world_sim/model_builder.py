@@ -38,9 +38,13 @@ class PhysicsConfig:
     line (None: torque_limit_nm, the full torque at any speed). Braking torque is not reduced.
     position_gain_1_s: servo's position loop, commanded speed per radian of error (1/s).
     velocity_gain_nm_s: servo's velocity loop (N·m per rad/s). friction: sliding friction
-    coefficient. restitution: ratio of rebound to impact speed, realised by the contact
-    damping ratio (the paper's 0.5; Type 1 learns much faster with less, see docs/tuning.md,
-    "Restitution"). armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
+    coefficient. restitution: ratio of rebound to impact speed (the paper's 0.5), given as ODE
+    gives it (the paper's Webots runs on ODE): a contact whose surfaces approach faster than
+    bounce_speed_m_s (Webots' default 0.01 m/s) is sent back at restitution times its speed
+    within one step (world._bounce_at_impacts); 0 turns it off. contact_dampratio: damping
+    ratio of the contact's spring, critical (1) so that a standing foot does not ring; MuJoCo's
+    own restitution, an underdamped spring, is restitution=0 with contact_dampratio=0.215 for
+    0.5 (see docs/tuning.md, "Restitution"). armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
     friction of each servo (the spec gives neither; the armature was chosen on held-out
     seeds, see docs/tuning.md, "Rotor inertia").
     """
@@ -53,20 +57,23 @@ class PhysicsConfig:
     velocity_gain_nm_s: float = 2.0
     friction: float = 1.0
     restitution: float = 0.5
+    bounce_speed_m_s: float = 0.01
     contact_timeconst_s: float = 0.01
+    contact_dampratio: float = 1.0
     armature_kg_m2: float = 0.0005
     damping_nm_s: float = 0.02
     module_mass_kg: float = geo.MODULE_MASS_KG
 
     def __post_init__(self) -> None:
         require(self, ("timestep_s", "torque_limit_nm", "max_speed_rad_s", "position_gain_1_s",
-                       "velocity_gain_nm_s", "contact_timeconst_s", "module_mass_kg"), positive, "> 0")
-        require(self, ("friction", "armature_kg_m2", "damping_nm_s"), non_negative, ">= 0")
+                       "velocity_gain_nm_s", "contact_timeconst_s", "contact_dampratio", "module_mass_kg"), positive,
+                "> 0")
+        require(self, ("friction", "bounce_speed_m_s", "armature_kg_m2", "damping_nm_s"), non_negative, ">= 0")
         if self.torque_at_max_speed_nm is not None and not 0 <= self.torque_at_max_speed_nm <= self.torque_limit_nm:
             raise ValueError(f"torque_at_max_speed_nm must be in [0, torque_limit_nm = {self.torque_limit_nm}], "
                              f"got {self.torque_at_max_speed_nm}")
-        if not 0 < self.restitution < 1:
-            raise ValueError(f"restitution must be in (0, 1), got {self.restitution}")
+        if not 0 <= self.restitution < 1:
+            raise ValueError(f"restitution must be in [0, 1), got {self.restitution}")
         if self.contact_timeconst_s < 2 * self.timestep_s:
             raise ValueError(f"contact_timeconst_s must be >= 2 * timestep_s, got {self.contact_timeconst_s}")
 
@@ -74,12 +81,6 @@ class PhysicsConfig:
     def drive_torque_at_max_speed_nm(self) -> float:
         """The torque a servo can drive with at max_speed_rad_s (N·m)."""
         return self.torque_limit_nm if self.torque_at_max_speed_nm is None else self.torque_at_max_speed_nm
-
-    @property
-    def contact_dampratio(self) -> float:
-        """Damping ratio ζ of the contact spring giving the restitution e = exp(−ζπ/√(1−ζ²))."""
-        log_e = math.log(self.restitution)
-        return -log_e / math.sqrt(math.pi**2 + log_e**2)
 
 
 @dataclass

@@ -21,6 +21,7 @@ import numba
 import numpy as np
 
 from world_sim import module_geometry as geo
+from world_sim import mujoco_layout as mjl
 from world_sim.model_builder import (PhysicsConfig, RobotModel, anchor_body, body_name, build_robot, excluded_pairs,
                                      joint_name, lock_name, module_fragment, place_bodies)
 from world_sim.morphology import Morphology
@@ -81,20 +82,33 @@ def _mujoco_library() -> str:
 # (MjModel._address, MjData._address, array data) are passed as 64-bit integers, which have their ABI.
 # A MuJoCo error inside (mju_error: e.g. its arena exhausted) cannot unwind through the compiled
 # frames and aborts the process instead of raising mujoco.FatalError; the rows written so far stay.
+_C_FUNCTIONS = {  # name: its arguments, a for an address, i for an int, d for a double (all return void)
+    "mj_solveM": "aaaai", "mj_integratePos": "aaad", "mju_copy": "aai", "mj_checkPos": "aa", "mj_checkVel": "aa",
+    "mj_checkAcc": "aa", "mj_fwdPosition": "aa", "mj_fwdVelocity": "aa", "mj_forwardSkip": "aaii", "mj_implicit": "aa",
+}
 if numba.config.DISABLE_JIT:  # the kernels run as plain Python (see tests/unit/test_compiled_kernels.py)
     _libmujoco = ctypes.CDLL(_mujoco_library())
-    _mj_step, _mj_solveM = _libmujoco.mj_step, _libmujoco.mj_solveM
-    _mj_step.argtypes, _mj_solveM.argtypes = (ctypes.c_uint64,) * 2, (ctypes.c_uint64,) * 4 + (ctypes.c_int32,)
-    _mj_integratePos = _libmujoco.mj_integratePos
-    _mj_integratePos.argtypes = (ctypes.c_uint64,) * 3 + (ctypes.c_double,)
+    _ARGUMENT_TYPES = {"a": ctypes.c_uint64, "i": ctypes.c_int32, "d": ctypes.c_double}
+
+    def _c_function(name: str):
+        function = getattr(_libmujoco, name)
+        kinds = _C_FUNCTIONS[name]
+        function.argtypes, function.restype = tuple(_ARGUMENT_TYPES[kind] for kind in kinds), None
+        return lambda *args: function(*(float(a) if kind == "d" else int(a) for a, kind in zip(args, kinds)))
 else:
     llvm.load_library_permanently(_mujoco_library())
-    _ADDRESS = numba.types.uint64
-    _mj_step = numba.types.ExternalFunction("mj_step", numba.types.void(_ADDRESS, _ADDRESS))
-    _mj_solveM = numba.types.ExternalFunction("mj_solveM", numba.types.void(_ADDRESS, _ADDRESS, _ADDRESS, _ADDRESS,
-                                                                              numba.types.int32))
-    _mj_integratePos = numba.types.ExternalFunction("mj_integratePos", numba.types.void(_ADDRESS, _ADDRESS, _ADDRESS,
-                                                                                          numba.types.float64))
+    _ARGUMENT_TYPES = {"a": numba.types.uint64, "i": numba.types.int32, "d": numba.types.float64}
+
+    def _c_function(name: str):
+        return numba.types.ExternalFunction(name, numba.types.void(*(_ARGUMENT_TYPES[kind] for kind in _C_FUNCTIONS[name])))
+_mj_solveM, _mj_integratePos, _mju_copy = _c_function("mj_solveM"), _c_function("mj_integratePos"), _c_function("mju_copy")
+_mj_checkPos, _mj_checkVel, _mj_checkAcc = _c_function("mj_checkPos"), _c_function("mj_checkVel"), _c_function("mj_checkAcc")
+_mj_fwdPosition, _mj_fwdVelocity = _c_function("mj_fwdPosition"), _c_function("mj_fwdVelocity")
+_mj_forwardSkip, _mj_implicit = _c_function("mj_forwardSkip"), _c_function("mj_implicit")
+_SKIP_POSITION_AND_VELOCITY = int(mujoco.mjtStage.mjSTAGE_VEL)
+_CONTACT_LAYOUT = mjl.checked_contact_layout()
+_MAX_CONTACT_ROWS = 10
+"""A contact's constraint rows: 2(dim − 1) for a pyramidal cone, dim ≤ 6."""
 
 
 # The loops over the joints are compiled (Numba, no fast-math) with explicit signatures: compiled
@@ -236,23 +250,95 @@ def _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows
     return n
 
 
+@numba.njit("int64(uint64, int64[:], float64, float64, float64, int32[:], int64[:], float64[:, :])", cache=True)
+def _bounce_at_impacts(data, layout, restitution, bounce_speed, timestep_s, ints, address, rows):
+    """ODE's bounce (the paper's simulator, Webots, runs on ODE): every contact whose surfaces
+    approach faster than bounce_speed (m/s) gets the reference acceleration that turns its
+    normal speed v into −restitution·v within this step of timestep_s; returns how many did.
+    Runs between MuJoCo's velocity stage and its constraint solver, on the rows of
+    ``data`` (an address) found with ``layout`` (mujoco_layout.contact_layout()). MuJoCo's
+    contacts are pyramidal: a contact's 2(dim − 1) rows are its normal plus or minus μ times a
+    tangent, so the rows' mean speed is the normal's, and shifting every row's reference by the
+    same amount changes only the normal's. ints, address and rows are work space; mju_copy moves
+    whole doubles, so each int read takes 8 bytes, the int and the 4 after it in its struct.
+    Addresses are summed as int64: NumPy's rules (and Numba's) make uint64 + int64 a float."""
+    data = np.int64(data)
+    _mju_copy(ints.ctypes.data, data + layout[mjl.NCON], 1)
+    n_contacts = ints[0]
+    _mju_copy(address.ctypes.data, data + layout[mjl.CONTACT], 1)
+    contacts = address[0]
+    _mju_copy(address.ctypes.data, data + layout[mjl.EFC_VEL], 1)
+    row_speeds = address[0]
+    _mju_copy(address.ctypes.data, data + layout[mjl.EFC_AREF], 1)
+    row_references = address[0]
+    speed, reference = rows[0], rows[1]
+    bounced = 0
+    for i in range(n_contacts):
+        contact = contacts + i * layout[mjl.CONTACT_SIZE]
+        _mju_copy(ints.ctypes.data, contact + layout[mjl.CONTACT_EFC_ADDRESS], 1)
+        first_row = ints[0]
+        if first_row < 0:  # excluded from the constraints
+            continue
+        _mju_copy(ints.ctypes.data, contact + layout[mjl.CONTACT_DIM], 1)
+        n_rows = max(1, 2 * (ints[0] - 1))
+        _mju_copy(speed.ctypes.data, row_speeds + 8 * first_row, n_rows)
+        normal_speed = 0.0
+        for r in range(n_rows):
+            normal_speed += speed[r]
+        normal_speed /= n_rows
+        if normal_speed < -bounce_speed:
+            _mju_copy(reference.ctypes.data, row_references + 8 * first_row, n_rows)
+            normal_reference = 0.0
+            for r in range(n_rows):
+                normal_reference += reference[r]
+            normal_reference /= n_rows
+            change = -(1.0 + restitution) * normal_speed / timestep_s - normal_reference
+            for r in range(n_rows):
+                reference[r] += change
+            _mju_copy(row_references + 8 * first_row, reference.ctypes.data, n_rows)
+            bounced += 1
+    return bounced
+
+
+@numba.njit("int64(uint64, uint64, int64[:], float64, float64, float64, int32[:], int64[:], float64[:, :])", cache=True)
+def _step(model, data, layout, restitution, bounce_speed, timestep_s, ints, address, rows):
+    """One MuJoCo step as mj_step takes it (the model integrates implicitfast), with ODE's bounce
+    (``_bounce_at_impacts``, if restitution > 0) before the constraint solver; returns the
+    number of contacts bounced."""
+    _mj_checkPos(model, data)
+    _mj_checkVel(model, data)
+    _mj_fwdPosition(model, data)
+    _mj_fwdVelocity(model, data)
+    bounced = 0
+    if restitution > 0.0:
+        bounced = _bounce_at_impacts(data, layout, restitution, bounce_speed, timestep_s, ints, address, rows)
+    _mj_forwardSkip(model, data, _SKIP_POSITION_AND_VELOCITY, 0)
+    _mj_checkAcc(model, data)
+    _mj_implicit(model, data)
+    return bounced
+
+
 @numba.njit("void(uint64, uint64, int64, float64[:], float64[:], float64[:], float64[:], int64[:], int64[:], int64[:], "
             "boolean[:], float64, float64, int64[:], float64[:], float64[:, :], float64[:, :], float64[:], float64[:, :], "
-            "float64[:], int64[:], int64[:], float64, float64, float64[:, :], float64[:], float64)", cache=True)
+            "float64[:], int64[:], int64[:], float64, float64, float64[:, :], float64[:], float64, int64[:], float64, "
+            "float64, int32[:], int64[:], float64[:, :], int64[:])", cache=True)
 def _physics_steps(model, data, n_steps, targets, qpos, qvel, ctrl, qadr, dadr, actuator, locked, gain_1_s, v_max,
                    over_dof, direction, unit_rows, response, wanted, block, qvel_free, brake_counts, set_changes,
-                   torque_limit, torque_at_v_max, forcerange, qpos_start, timestep_s):
+                   torque_limit, torque_at_v_max, forcerange, qpos_start, timestep_s, layout, restitution, bounce_speed,
+                   ints, address, rows, bounce_count):
     """n_steps MuJoCo steps of the robot at ``model``/``data`` (addresses), each with the servos'
     speed commands and torque ranges (``forcerange``: the model's actuator_forcerange) before it
     and the speed limiter after it; after braking, the step's positions are integrated again
     from ``qpos_start`` with the braked speeds (timestep_s). brake_counts[k] counts the steps
     after which 0, 1, or 2 and more joints had to be braked; set_changes counts the times the
-    limiter's set of braked joints grew, and the times joints left it."""
+    limiter's set of braked joints grew, and the times joints left it. Each step bounces the
+    contacts that hit faster than bounce_speed with ``restitution`` (``_step``; layout, ints,
+    address and rows as there) and adds their number to bounce_count[0]."""
     for _ in range(n_steps):
         _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator)
         _limit_drive_torques(qvel, dadr, actuator, torque_limit, torque_at_v_max, v_max, forcerange)
         qpos_start[:] = qpos
-        _mj_step(model, data)
+        bounce_count[0] += _step(model, data, layout, restitution, bounce_speed, timestep_s, ints, address, rows)
         braked = _limit_speeds(model, data, qvel, dadr, v_max, over_dof, direction, unit_rows, response, wanted,
                                block, qvel_free, set_changes)
         if braked:
@@ -295,6 +381,11 @@ class World:
         """Physics steps after which the speed limiter braked 0, 1, or 2 and more joints."""
         self.braked_set_changes = np.zeros(2, dtype=np.int64)
         """Times the speed limiter's set of braked joints grew within a step, and times joints left it."""
+        self.bounce_count = np.zeros(1, dtype=np.int64)
+        """Contacts bounced off (ODE's bounce: faster than PhysicsConfig.bounce_speed_m_s) so far."""
+        self._bounce_ints = np.zeros(2, dtype=np.int32)
+        self._bounce_address = np.zeros(1, dtype=np.int64)
+        self._bounce_rows = np.zeros((2, _MAX_CONTACT_ROWS))
         self._settle()
         self._root_up_local = self.data.xmat[self._root_body].reshape(3, 3)[2].copy()
         """The root body's axis (in its own frame) that points up once the robot has settled."""
@@ -344,7 +435,9 @@ class World:
                        self._qadr, self._dadr, self._actuator, self.locked, p.position_gain_1_s, p.max_speed_rad_s,
                        self._over_dof, self._direction, self._unit_rows, self._response, self._wanted, self._block,
                        self._qvel_free, self.brake_counts, self.braked_set_changes, p.torque_limit_nm,
-                       p.drive_torque_at_max_speed_nm, self.model.actuator_forcerange, self._qpos_start, p.timestep_s)
+                       p.drive_torque_at_max_speed_nm, self.model.actuator_forcerange, self._qpos_start, p.timestep_s,
+                       _CONTACT_LAYOUT, p.restitution, p.bounce_speed_m_s, self._bounce_ints, self._bounce_address,
+                       self._bounce_rows, self.bounce_count)
 
     def _settle(self) -> None:
         self._run_physics(round(self.config.settle_s / self.config.physics.timestep_s))

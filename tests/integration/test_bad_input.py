@@ -67,7 +67,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--physics", "bounce=0.5"], "no physics field 'bounce'"),
     (["--physics", "timestep_s=0.001"], "timestep_s has its own option, --physics-step"),
     (["--physics", "friction"], "expected FIELD=VALUE"),
-    (["--physics", "restitution=1.5"], "restitution must be in (0, 1), got 1.5"),
+    (["--physics", "restitution=1.5"], "restitution must be in [0, 1), got 1.5"),
     (["--no-such-option"], "unrecognized arguments"),
     (["--robot", "type3"], "no such morphology file"),
     (["--learner", "genetic"], "invalid choice"),

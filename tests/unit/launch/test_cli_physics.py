@@ -46,13 +46,14 @@ def test_the_servo_position_gain_sets_the_commanded_speed_per_radian_of_error():
 
 def test_the_physics_option_sets_any_other_physical_constant():
     default = world_from_cli([]).model
-    model = world_from_cli(["--physics", "restitution=0.2", "--physics", "armature_kg_m2=0.05",
-                            "--physics", "module_mass_kg=1.5", "--physics", "torque_limit_nm=3"]).model
-    wanted = PhysicsConfig(restitution=0.2)
+    world = world_from_cli(["--physics", "restitution=0.2", "--physics", "contact_dampratio=0.3",
+                            "--physics", "armature_kg_m2=0.05", "--physics", "module_mass_kg=1.5",
+                            "--physics", "torque_limit_nm=3"])
+    model = world.model
+    assert world.config.physics.restitution == 0.2  # read by each physics step's bounce
     robot_geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] != 0]
-    np.testing.assert_allclose(model.geom_solref[robot_geoms, 1], wanted.contact_dampratio, rtol=1e-5)
-    assert wanted.contact_dampratio != PhysicsConfig().contact_dampratio
-    np.testing.assert_allclose(default.geom_solref[robot_geoms, 1], PhysicsConfig().contact_dampratio, rtol=1e-5)
+    np.testing.assert_array_equal(model.geom_solref[robot_geoms, 1], 0.3)
+    np.testing.assert_array_equal(default.geom_solref[robot_geoms, 1], PhysicsConfig.contact_dampratio)
     servo_dofs = model.jnt_dofadr[model.actuator_trnid[:, 0]]
     np.testing.assert_array_equal(model.dof_armature[servo_dofs], 0.05)
     np.testing.assert_array_equal(model.actuator_forcerange, [[-3.0, 3.0]] * model.nu)
