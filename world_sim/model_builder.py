@@ -38,13 +38,15 @@ class PhysicsConfig:
     line (None: torque_limit_nm, the full torque at any speed). Braking torque is not reduced.
     position_gain_1_s: servo's position loop, commanded speed per radian of error (1/s).
     velocity_gain_nm_s: servo's velocity loop (N·m per rad/s). friction: sliding friction
-    coefficient. restitution: ratio of rebound to impact speed (the paper's 0.5), given as ODE
-    gives it (the paper's Webots runs on ODE): a contact whose surfaces approach faster than
-    bounce_speed_m_s (Webots' default 0.01 m/s) is sent back at restitution times its speed
-    within one step (world._bounce_at_impacts); 0 turns it off. contact_dampratio: damping
-    ratio of the contact's spring, critical (1) so that a standing foot does not ring; MuJoCo's
-    own restitution, an underdamped spring, is restitution=0 with contact_dampratio=0.215 for
-    0.5 (see docs/tuning.md, "Restitution"). armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
+    coefficient. restitution: ratio of rebound to impact speed (the paper's 0.5), applied as
+    ODE applies it (the paper's Webots runs on ODE): a contact whose surfaces approach faster
+    than bounce_speed_m_s (Webots' default 0.01 m/s) is sent back at restitution times its
+    speed within one step (world._bounce_at_impacts); 0 turns it off.
+    contact_timeconst_s / contact_dampratio: time constant and damping ratio of the contact's
+    spring (MuJoCo's solref), critically damped so that a standing foot does not ring.
+    MuJoCo's own restitution, an underdamped spring, is restitution=0 with
+    contact_dampratio=0.215 for 0.5 (docs/tuning.md, "ODE's bounce", has both measured).
+    armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
     friction of each servo (the spec gives neither; the armature was chosen on held-out
     seeds, see docs/tuning.md, "Rotor inertia").
     """
