@@ -3,7 +3,9 @@
 The world is stepped one control period at a time. During a period the servos chase the
 set-points last given: each physics step commands the speed
 clip(k_p·(target − q), ±v_max), which a velocity loop limited to the torque limit realises;
-joint speeds are clipped to ±v_max after every step (the gearbox's top speed).
+joint speeds are clipped to ±v_max after every step (the gearbox's top speed). Contacts
+bounce as ODE's do (the paper's simulator): one that hits faster than a threshold is sent
+back at the restitution times its speed within the step.
 A failed module's joints are locked by equality constraints whose reference moves to the
 lock angle at no more than v_max. Modules can be attached and detached while the robot
 runs: the model is edited as an MjSpec and the state carried over by element name.
