@@ -94,7 +94,7 @@ class Replay:
     """Settings (dotted names) the run's config.json lacks, replayed at this version's defaults."""
 
 
-def replay_config(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
+def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     """The replay of the run's gait at at_s (None: its final gait), at least `seconds` long."""
     from launch.config import settings_missing_from
     from launch.experiments import run_config_from_dict
@@ -132,7 +132,7 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     from module_agent.settings import build_controller
     from world_sim.world import World
 
-    replay = replay_config(run_dir, at_s, seconds)
+    replay = replay_of(run_dir, at_s, seconds)
     config, morphology, gait, failed = replay.config, replay.morphology, replay.gait, replay.failed
     world = World(morphology, config.world)
     if width > world.model.vis.global_.offwidth or height > world.model.vis.global_.offheight:

@@ -11,7 +11,7 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
-from launch.render import gait_at, replay_config
+from launch.render import gait_at, replay_of
 
 
 def roombots(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
@@ -46,11 +46,11 @@ def test_theta_and_failures_at_a_given_time(run_dir):
     assert gait_at(run_dir, 4.0).iteration == 1
     final = gait_at(run_dir, None)
     assert final.iteration == 2 and set(final.theta) == {"spine", "front", "hind", "left", "right"}
-    replay = replay_config(run_dir, 5.0, seconds=1.0)
+    replay = replay_of(run_dir, 5.0, seconds=1.0)
     config = replay.config
     assert replay.failed == () and config.learner == "frozen" and config.initial_theta == replay.gait.theta
     assert config.world.terrain.amplitude_m == 0.0 and config.failures == () and replay.unrecorded == ()
-    assert replay_config(run_dir, None, seconds=1.0).failed == ("left",)
+    assert replay_of(run_dir, None, seconds=1.0).failed == ("left",)
 
 
 def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
