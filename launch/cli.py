@@ -246,7 +246,16 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
     return summary
 
 
+ZENOH_ONLY_OPTIONS = ("trace", "zenoh_port", "router", "external_modules", "external_world", "secure",
+                      "restart_failed")
+"""The run options that only the zenoh engine has (their dest names)."""
+
+
 def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if args.engine == "inproc":
+        given = [f"--{name.replace('_', '-')}" for name in ZENOH_ONLY_OPTIONS if getattr(args, name) not in (None, False)]
+        if given:
+            parser.error(f"{', '.join(given)}: only with --engine zenoh")
     try:
         config, morphology = config_from_args(args)
     except (ValueError, MorphologyError) as err:
@@ -257,7 +266,7 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
         options = DistributedOptions(sync=args.sync, trace=args.trace, restart_failed=args.restart_failed,
                                      port=args.zenoh_port, router=args.router, external_modules=args.external_modules,
-                                     secure=args.secure)
+                                     external_world=args.external_world, secure=args.secure)
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options)
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
@@ -420,6 +429,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--external-modules", action="store_true",
                      help="zenoh engine: start no module processes; start them yourself, e.g. on other hosts, "
                           "with `python -m module_agent --robot robot --module ID --connect ENDPOINT`")
+    run.add_argument("--external-world", action="store_true",
+                     help="zenoh engine: start no world process; start it yourself (the launcher prints the command "
+                          "and waits), or drive real modules with a process that serves the same keys")
     run.add_argument("--secure", action="store_true",
                      help="zenoh engine: put the robot behind a router with user/password authentication and access "
                           "control: each module may publish only its own set-points and outgoing clock links")

@@ -12,19 +12,22 @@ import dataclasses
 import json
 import logging
 import os
+import shlex
 import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import zenoh
 
 from bus import keys
-from bus.runtime import Inbox, serve_receipts
-from bus.schema import Control, Event, MessageError, Reward, Status
+from bus.runtime import Inbox, query, serve_receipts
+from bus.schema import Control, Event, MessageError, Reward, Settings, Status
 from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_config
 from launch.cli import EngineError
 from launch.config import WINDOWS_PER_ITERATION, RunConfig
@@ -38,6 +41,8 @@ STOP_GRACE_S = 3.0
 # may be gone before an unfinished run is given up.
 CHECK_INTERVAL_S = 0.2
 WORLD_EXIT_GRACE_S = 2.0
+EXTERNAL_START_S = 600.0
+"""Wall seconds to wait for processes started by hand (--external-world, --external-modules)."""
 
 
 def world_spec(config: RunConfig, morphology_source: str, morphology: Morphology) -> dict:
@@ -100,10 +105,11 @@ class Children:
                 p.wait()
 
 
-def _wait_for_port(port: int, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+def _wait_for_port(port: int, proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
+    """Wait until the world (``proc``, or one started by hand when None) listens on ``port``."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        if proc.poll() is not None:
+        if proc is not None and proc.poll() is not None:
             raise EngineError(f"the world process exited with code {proc.returncode} during start-up")
         with socket.socket() as sock:
             if sock.connect_ex(("127.0.0.1", port)) == 0:
@@ -222,7 +228,9 @@ class DistributedOptions:
     to DIR/trace.mcap. robot_name: the key prefix. restart_failed: restart processes that die.
     port: loopback port the world listens on (default: a free one). router: endpoint of a Zenoh
     router to connect every process to, in client mode, instead. external_modules: start no
-    module processes; they are started by hand, e.g. on other hosts. secure: start a router
+    module processes; they are started by hand, e.g. on other hosts. external_world: start no
+    world process; one is started by hand (a simulator elsewhere, or real modules' hardware
+    process), and must serve this run's settings. secure: start a router
     with user/password authentication and access control (see launch.secure) and connect
     every process to it with its own credentials."""
 
@@ -233,6 +241,7 @@ class DistributedOptions:
     port: int | None = None
     router: str | None = None
     external_modules: bool = False
+    external_world: bool = False
     secure: bool = False
 
 
@@ -305,7 +314,7 @@ def run_distributed(
     source = str(Path(config.robot).resolve()) if Path(config.robot).is_file() else config.robot
     spec_path.write_text(json.dumps(world_spec(config, source, morphology), indent=2))
     net = plan_network(options, out_dir, morphology)
-    startup = ["--startup-timeout", "600"] if options.external_modules else []
+    startup = ["--startup-timeout", str(int(EXTERNAL_START_S))] if options.external_modules else []
     children = Children()
     collector = Collector(config, morphology, recorder, progress)
     session = tracer = None
@@ -313,12 +322,22 @@ def run_distributed(
         if net.router_config is not None:
             children.start("router", ["launch", "router", "--zenoh-config", str(net.router_config)], log_dir)
             _wait_for_port(net.port, children.procs["router"])
-        children.start("world", ["world_sim", "--robot", robot, "--run-config", str(spec_path), "--sync", options.sync,
-                                 *net.world_flags, *startup, *net.credentials.get("world", [])], log_dir)
+        world_argv = ["world_sim", "--robot", robot, "--run-config", str(spec_path), "--sync", options.sync,
+                      *net.world_flags, *startup, *net.credentials.get("world", [])]
+        if options.external_world:
+            log.warning("waiting for the world: python -m %s", shlex.join(world_argv))
+        else:
+            children.start("world", world_argv, log_dir)
         if net.world_flags[0] == "--listen":
-            _wait_for_port(net.port, children.procs["world"])
+            _wait_for_port(net.port, children.procs.get("world"),
+                           EXTERNAL_START_S if options.external_world else 30.0)
         session = net.launcher_session()
         serve_receipts(session, robot)
+        if options.external_world:
+            wait_for_external_world(session, robot, spec_path)
+            world_gone = WorldToken(session, robot)
+        else:
+            world_gone = child_world_gone(children, log_dir)
         inbox = Inbox()
         for key in (keys.reward_key(robot), keys.all_status(robot), keys.event_key(robot)):
             inbox.subscribe(session, key)
@@ -347,7 +366,7 @@ def run_distributed(
         for module_id in morphology.module_ids:
             start_module(module_id)
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
-                  external_modules=options.external_modules)
+                  external_modules=options.external_modules, world_gone=world_gone)
         collector.close()
         recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
         for p in children.procs.values():
@@ -368,14 +387,56 @@ def run_distributed(
             session.close()
 
 
+def child_world_gone(children: Children, log_dir: Path) -> Callable[[], str | None]:
+    """How the launcher's own world process is watched: by its exit."""
+
+    def gone() -> str | None:
+        world = children.procs["world"]
+        if world.poll() is None:
+            return None
+        return f"the world process exited with code {world.returncode}; see {log_dir / 'world.log'}"
+
+    return gone
+
+
+def wait_for_external_world(session: zenoh.Session, robot: str, spec_path: Path) -> None:
+    """Wait for a world started by hand to serve this run's settings; EngineError if it serves
+    others, or none answers within EXTERNAL_START_S."""
+    try:
+        served = query(session, keys.settings_key(robot), Settings, EXTERNAL_START_S)
+    except TimeoutError:
+        raise EngineError(f"no world answered within {EXTERNAL_START_S:.0f} s") from None
+    if json.loads(served.json_text) != json.loads(spec_path.read_text())["serve"]:
+        raise EngineError(f"the world serves other settings than this run's; start it with --run-config {spec_path}")
+
+
+class WorldToken:
+    """A world started by hand, watched through its liveliness token: called, it says why the
+    world is gone, or None while its token is up."""
+
+    def __init__(self, session: zenoh.Session, robot: str):
+        self._up = threading.Event()
+        self._subscriber = session.liveliness().declare_subscriber(
+            keys.liveliness_key(robot, "world", "world"), self._on_token, history=True)
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.DELETE:
+            self._up.clear()
+        else:
+            self._up.set()
+
+    def __call__(self) -> str | None:
+        return None if self._up.is_set() else "the world's liveliness token is gone"
+
+
 def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: RunRecorder,
               restart_failed: bool, log_dir: Path, start_module, external_modules: bool,
-              clock=time.monotonic) -> None:
+              world_gone: Callable[[], str | None], clock=time.monotonic) -> None:
     """Record what the processes report until the run is over; start attached modules
     (``start_module(id)``); restart or give up on processes that die. Modules started
-    elsewhere (external_modules) are waited for as if they were running here. The
-    processes are checked every CHECK_INTERVAL_S of wall time (``clock``), however busy
-    the inbox is."""
+    elsewhere (external_modules) are waited for as if they were running here; the world is
+    given up on when ``world_gone()`` says why. The processes are checked every
+    CHECK_INTERVAL_S of wall time (``clock``), however busy the inbox is."""
     world_gone_at = None
     next_check = clock()
     elsewhere = collector.modules_at(collector.config.n_ticks) if external_modules else frozenset()
@@ -393,12 +454,11 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
         router = children.procs.get("router")
         if router is not None and router.poll() is not None:
             raise EngineError(f"the secure router exited with code {router.returncode}; see {log_dir / 'router.log'}")
-        world = children.procs["world"]
-        if world.poll() is not None and collector.finished_at is None:
+        why = world_gone()
+        if why is not None and collector.finished_at is None:
             world_gone_at = world_gone_at or now
             if now - world_gone_at > WORLD_EXIT_GRACE_S:
-                raise EngineError(f"the world process exited with code {world.returncode} before the run "
-                                  f"completed; results up to then are kept; see {log_dir / 'world.log'}")
+                raise EngineError(f"{why} before the run completed; results up to then are kept")
         for name in children.exited_early():
             if name not in ("world", "router") and restart_failed:
                 log.warning("%s exited with code %s; restarting it", name, children.procs[name].returncode)

@@ -82,6 +82,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--duration", "20", "--detach", "spine@1"], "the root module carries the robot"),
     (["--duration", "20", "--detach", "ghost@1"], "detaching ghost: no such module"),
     (["--duration", "20", "--fail", "extra@1", "--attach", "extra:spine.a.left@2"], "does not have at 1.0 s"),
+    (["--engine", "inproc", "--external-world", "--trace"], "--trace, --external-world: only with --engine zenoh"),
 ])
 def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path):
     out = tmp_path / "out"

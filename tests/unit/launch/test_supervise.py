@@ -1,7 +1,10 @@
 """The Zenoh launcher's supervisor notices a dead process on time even while reports keep
-arriving without a pause."""
+arriving without a pause, and gives up on a world that is gone."""
 
-from launch.distributed import CHECK_INTERVAL_S, supervise
+import pytest
+
+from launch.cli import EngineError
+from launch.distributed import CHECK_INTERVAL_S, WORLD_EXIT_GRACE_S, supervise
 from tests.unit.launch.test_collector import FakeClock
 
 
@@ -79,8 +82,26 @@ def test_a_dead_broadcaster_is_restarted_while_reports_stream_in(tmp_path):
     children, inbox = FakeChildren(), BusyInbox(clock)
     collector, recorder = FakeCollector(clock, ends_at_s=5.0), FakeRecorder(clock)
     supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
-              start_module=lambda module: None, external_modules=False, clock=clock)
+              start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
     assert [(name, fields) for _, name, fields in recorder.events] == [("process_restarted", {"process": "reward"})]
     assert recorder.events[0][0] <= CHECK_INTERVAL_S + 0.01
     assert inbox.dropped > 400
     assert collector.flushes >= 5.0 / CHECK_INTERVAL_S - 1
+
+
+def test_a_world_gone_before_the_end_stops_the_run_after_the_grace(tmp_path):
+    """However the world is watched (its process, or the token of one started by hand), the
+    reason it gives ends the run once the world has been gone for WORLD_EXIT_GRACE_S."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs.pop("reward")
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    gone_from_s = 1.0
+
+    def world_gone():
+        return "the world's liveliness token is gone" if clock.now_s >= gone_from_s else None
+
+    with pytest.raises(EngineError, match="the world's liveliness token is gone before the run completed"):
+        supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False, world_gone=world_gone, clock=clock)
+    assert gone_from_s + WORLD_EXIT_GRACE_S < clock.now_s <= gone_from_s + WORLD_EXIT_GRACE_S + 2 * CHECK_INTERVAL_S
