@@ -191,6 +191,19 @@ def wait_for_launcher(session: zenoh.Session, robot: str, timeout_s: float) -> b
         time.sleep(0.05)
 
 
+def add_launcher_wait_argument(parser: argparse.ArgumentParser, first: str) -> None:
+    """--wait-for-launcher, for a process whose ``first`` messages the launcher must record."""
+    parser.add_argument("--wait-for-launcher", action="store_true",
+                        help=f"send the first {first} only once the launcher (roombots run, which passes this) "
+                             "answers, at most --startup-timeout, so that it records them all")
+
+
+def await_launcher(args: argparse.Namespace, session: zenoh.Session) -> None:
+    """Honour --wait-for-launcher (see wait_for_launcher); without an answer, go on and warn."""
+    if args.wait_for_launcher and not wait_for_launcher(session, args.robot, args.startup_timeout):
+        logger.warning("no launcher answered within %s s: it may miss the first messages", args.startup_timeout)
+
+
 def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     """The common life of a process shell: leave with the launcher, turn SIGTERM/SIGINT into
     Stop, open the session, run ``body``, wait until the launcher has read what it sent, and

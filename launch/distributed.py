@@ -358,7 +358,7 @@ def run_distributed(
                             module_id, robot, module_id, net.endpoint)
                 return
             children.start(f"module-{module_id}", ["module_agent", "--robot", robot, "--module", module_id,
-                                                   "--sync", options.sync, *net.child_flags,
+                                                   "--sync", options.sync, "--wait-for-launcher", *net.child_flags,
                                                    "--checkpoint-dir", str(checkpoints),
                                                    *net.credentials.get(f"module-{module_id}", [])],
                            log_dir, resume_flag="--resume")

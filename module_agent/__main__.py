@@ -17,7 +17,8 @@ import time
 from pathlib import Path
 
 from bus import keys
-from bus.runtime import add_process_arguments, module_id, GONE, Inbox, configure_logging, query, run_process, write_json_atomic
+from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, GONE, Inbox,
+                         configure_logging, query, run_process, write_json_atomic)
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
 from module_agent.settings import ControllerSettings, build_controller
@@ -48,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", action="store_true",
                         help="continue from the checkpoint in --checkpoint-dir instead of starting at θ = 0.5")
     add_process_arguments(parser, waits_for="the world to answer")
+    add_launcher_wait_argument(parser, "status report")
     return parser
 
 
@@ -95,6 +97,9 @@ class ModuleProcess:
         self.live = set(self.neighbours)
         """Neighbours whose process is up; a neighbour that goes away counts as unplugged."""
         self.rewards: dict[int, float] = {}
+        # Like a restarted broadcaster's rewards, a (re)started module's first status reports
+        # must reach the launcher, which records them; the world starts ticking it at its token.
+        await_launcher(args, session)
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "module", self.me))
 
     def _link(self, neighbour: str) -> Sender:

@@ -12,7 +12,8 @@ import logging
 import sys
 
 from bus import keys
-from bus.runtime import GONE, add_process_arguments, Inbox, configure_logging, query, run_process, wait_for_launcher
+from bus.runtime import (GONE, add_launcher_wait_argument, add_process_arguments, await_launcher, Inbox,
+                         configure_logging, query, run_process)
 from bus.schema import Control, MessageError, Pose, Reward, Settings
 from bus.session import Sender
 from reward_broadcaster.core import RewardConfig, RewardMeter
@@ -26,9 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Publish the robot's shared reward (centre-of-mass speed over each window) to every module.",
     )
     add_process_arguments(parser, waits_for="the world to answer")
-    parser.add_argument("--wait-for-launcher", action="store_true",
-                        help="publish the first reward only once the launcher (roombots run, which passes this) "
-                             "answers, at most --startup-timeout, so that it records every reward")
+    add_launcher_wait_argument(parser, "reward")
     return parser
 
 
@@ -41,8 +40,7 @@ def run(args: argparse.Namespace, session) -> None:
     publisher = Sender(session, keys.reward_key(args.robot))
     # A restarted broadcaster's first rewards must reach the launcher, which records them, not
     # only the modules, which learn from them; modules wait for rewards once its token is up.
-    if args.wait_for_launcher and not wait_for_launcher(session, args.robot, args.startup_timeout):
-        log.warning("no launcher answered within %s s: it may miss the first rewards", args.startup_timeout)
+    await_launcher(args, session)
     inbox.subscribe_liveliness(session, keys.liveliness_prefix(args.robot, "world"))
     token = session.liveliness().declare_token(keys.liveliness_key(args.robot, "reward", "reward"))
     # After the last reward the broadcaster stays up until the world leaves: modules that see

@@ -100,6 +100,11 @@ def test_a_restarted_module_resumes_from_its_checkpoint(roombots, tmp_path):
     # Started afresh, its update count would fall back to 0; resumed, it goes on from there.
     iterations = [report["iteration"] for _, report in sorted(status_reports(out / "trace.mcap")["hind"].items())]
     assert iterations == sorted(iterations) and iterations[-1] > checkpoint["learner"]["iteration"]
+    # Its first report after the restart reaches the launcher too: from the first iteration that
+    # ends after it rejoined, every iteration but the last (stopped midway) has its row.
+    rows = [(int(r[0]), float(r[1]), r[2]) for r in read_rows(out / "theta.csv")[1:]]
+    since = sorted({i for i, t, _ in rows if t > rejoined_s})[:-1]
+    assert since and {i for i, _, m in rows if m == "hind"} >= set(since)
 
 
 def test_a_hung_module_fails_and_rejoins_when_continued(roombots, tmp_path):
