@@ -7,6 +7,7 @@ import dataclasses
 import logging
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -66,6 +67,7 @@ _positive_float = _number(float, lambda v: v > 0, "a number > 0")
 _non_negative_float = _number(float, lambda v: v >= 0, "a number >= 0")
 _positive_int = _number(int, lambda v: v >= 1, "an integer >= 1")
 _non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
+_tcp_port = _number(int, lambda v: 1 <= v <= 65535, "a TCP port, 1 to 65535")
 
 
 PHYSICS_FIELDS_WITH_OWN_OPTION = {"timestep_s": "--physics-step", "position_gain_1_s": "--servo-position-gain",
@@ -84,9 +86,12 @@ def _physics_setting(text: str) -> tuple[str, float]:
     if name not in PHYSICS_FIELDS:
         raise argparse.ArgumentTypeError(f"no physics field {name!r} (fields: {', '.join(PHYSICS_FIELDS)})")
     try:
-        return name, float(value)
+        number = float(value)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{name} needs a number, got {value!r}") from None
+        number = math.nan
+    if not math.isfinite(number):
+        raise argparse.ArgumentTypeError(f"{name} needs a finite number, got {value!r}")
+    return name, number
 
 
 def _physics_default(defaults: PhysicsConfig, name: str) -> str:
@@ -147,8 +152,25 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                      + "), e.g. --physics restitution=0.2 --physics armature_kg_m2=0.02")
 
 
+OPTION_OF_FIELD = {"duration_s": "--duration", "window_s": "--window", "settle_s": "--settle",
+                   "control_period_s": "--control-period", **PHYSICS_FIELDS_WITH_OWN_OPTION}
+"""The settings' field names and the options that set them, for error messages."""
+
+
+def in_option_names(message: str) -> str:
+    """A settings error in the command line's terms: each field name becomes its option."""
+    return re.sub(r"\b(" + "|".join(OPTION_OF_FIELD) + r")\b", lambda m: OPTION_OF_FIELD[m.group(1)], message)
+
+
 def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
-    """Resolve and validate the options; ValueError/MorphologyError name the bad value."""
+    """Resolve and validate the options; ValueError/MorphologyError name the bad value (by its option)."""
+    try:
+        return _config_from_args(args)
+    except ValueError as err:
+        raise ValueError(in_option_names(str(err))) from err
+
+
+def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     morphology = load_morphology(args.robot)
     check_overlaps(morphology, place_bodies(morphology))
     failures = tuple(Failure.parse(text) for text in args.fail)
@@ -174,6 +196,9 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     shapes = [(0, morphology)] + [(change.tick, shape) for change, shape in config.changes(morphology)]
     for failure in failures:
         tick = config.failure_tick(failure)
+        if tick >= config.n_ticks:
+            raise ValueError(f"--fail {failure.module}@{failure.time_s:g}: not before the run ends at "
+                             f"{config.n_ticks * config.control_period_s:g} s")
         present = [shape for start, shape in shapes if start <= tick][-1].module_ids
         if failure.module not in present:
             raise ValueError(
@@ -254,6 +279,8 @@ ZENOH_ONLY_OPTIONS = ("trace", "zenoh_port", "router", "external_modules", "exte
 def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.engine == "inproc":
         given = [f"--{name.replace('_', '-')}" for name in ZENOH_ONLY_OPTIONS if getattr(args, name) not in (None, False)]
+        if args.sync != "lockstep":
+            given.insert(0, f"--sync {args.sync}")
         if given:
             parser.error(f"{', '.join(given)}: only with --engine zenoh")
     try:
@@ -422,7 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="zenoh engine: lockstep is deterministic and as fast as the machine allows; "
                           "realtime paces the world to the wall clock and waits for nobody (default: lockstep)")
     run.add_argument("--trace", action="store_true", help="zenoh engine: record every message to DIR/trace.mcap")
-    run.add_argument("--zenoh-port", type=int, default=None, metavar="PORT",
+    run.add_argument("--zenoh-port", type=_tcp_port, default=None, metavar="PORT",
                      help="zenoh engine: loopback TCP port the world listens on, for attaching tools (default: a free port)")
     run.add_argument("--router", metavar="ENDPOINT", default=None,
                      help="zenoh engine: connect every process to this Zenoh router (see `roombots router`) in client mode")

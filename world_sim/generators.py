@@ -67,6 +67,8 @@ def generate(spec: str) -> Morphology:
         raise MorphologyError(f"{spec}: a generated robot is chain:N or legged:S with whole numbers N, S >= 1")
     kind, size = match.group(1), int(match.group(2))
     n_modules = size if kind == "chain" else 3 * size + 2
-    if size < 1 or n_modules > MAX_MODULES:
-        raise MorphologyError(f"{spec}: size must give 1 to {MAX_MODULES} modules, got {n_modules}")
+    if size < 1:
+        raise MorphologyError(f"{spec}: {'N' if kind == 'chain' else 'S'} must be >= 1")
+    if n_modules > MAX_MODULES:
+        raise MorphologyError(f"{spec}: at most {MAX_MODULES} modules, this would have {n_modules}")
     return parse_morphology(chain(size) if kind == "chain" else legged(size), source=spec)

@@ -57,10 +57,13 @@ def test_invalid_json_is_named(tmp_path):
 
 @pytest.mark.parametrize("options, message", [
     (["--duration", "-5"], "--duration"),
-    (["--window", "0.03"], "window_s must be a multiple of the control period"),
-    (["--window", "2", "--settle", "2"], "settle_s must be in [0, window_s = 2), got 2"),
+    (["--window", "0.03"], "--window must be a multiple of the control period"),
+    (["--window", "2", "--settle", "2"], "--settle must be in [0, --window = 2), got 2"),
+    (["--duration", "1"], "--duration must hold at least one 2.5 s window, got 1.0"),
+    (["--control-period", "0.003"], "--control-period must be a whole number of physics steps"),
     (["--fail", "ghost@10"], "ghost"),
     (["--fail", "spine"], "MODULE@SECONDS"),
+    (["--duration", "5", "--fail", "spine@100"], "--fail spine@100: not before the run ends at 5 s"),
     (["--terrain", "-0.1"], "--terrain"),
     (["--terrain", "flat"], "--terrain: must be a number >= 0, got 'flat'"),
     (["--duration", "inf"], "--duration: must be a number > 0, got 'inf'"),
@@ -71,8 +74,10 @@ def test_invalid_json_is_named(tmp_path):
     (["--physics", "timestep_s=0.001"], "timestep_s has its own option, --physics-step"),
     (["--physics", "friction"], "expected FIELD=VALUE"),
     (["--physics", "restitution=1.5"], "restitution must be in [0, 1), got 1.5"),
+    (["--physics", "friction=nan"], "friction needs a finite number, got 'nan'"),
     (["--no-such-option"], "unrecognized arguments"),
     (["--robot", "type3"], "no such morphology file"),
+    (["--robot", "legged:0"], "legged:0: S must be >= 1"),
     (["--learner", "genetic"], "invalid choice"),
     (["--attach", "extra@10"], "MODULE:PARENT.HALF.FACE@SECONDS"),
     (["--duration", "20", "--attach", "extra:spine.b.left@1"], "connector spine.b.left is already used"),
@@ -83,6 +88,8 @@ def test_invalid_json_is_named(tmp_path):
     (["--duration", "20", "--detach", "ghost@1"], "detaching ghost: no such module"),
     (["--duration", "20", "--fail", "extra@1", "--attach", "extra:spine.a.left@2"], "does not have at 1.0 s"),
     (["--engine", "inproc", "--external-world", "--trace"], "--trace, --external-world: only with --engine zenoh"),
+    (["--engine", "inproc", "--sync", "realtime"], "--sync realtime: only with --engine zenoh"),
+    (["--zenoh-port", "99999"], "--zenoh-port: must be a TCP port, 1 to 65535, got '99999'"),
 ])
 def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path):
     out = tmp_path / "out"
