@@ -101,7 +101,7 @@ def reward_key(robot: str) -> str:
 
 
 def control_key(robot: str) -> str:
-    """Launcher/world -> all: control commands such as stop."""
+    """Launcher -> all: control commands such as stop."""
     return _key(robot, "control")
 
 

@@ -272,9 +272,9 @@ class Reward(Message):
 @dataclass(frozen=True)
 class Neighbours(Message):
     """World -> module: connector (``a.end``, ``b.left``...) -> module id plugged into it.
-    The reply to a module's neighbour query, and put on the same key when a module is
-    attached or detached while the robot runs. ``attached`` False: this module has been
-    detached from the robot (its process ends)."""
+    The reply to a module's neighbour query, and the payload of the world's query on the
+    module's rewire key when a module is attached or detached while the robot runs.
+    ``attached`` False: this module has been detached from the robot (its process ends)."""
 
     TYPE: ClassVar[str] = "neighbours"
     module: str = _field("m", _module_id)

@@ -235,6 +235,23 @@ def default_out_dir(config: RunConfig) -> Path:
     return Path("runs") / f"{robot}-{config.learner}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+def set_aside_earlier_run(out_dir: Path) -> Path | None:
+    """Rename the run already in out_dir (a directory with a config.json), if any, to
+    OUT_DIR-<its start time>, so that a new run there neither overwrites it nor leaves its
+    files (a trace, logs) looking like the new run's. Returns the new name, or None."""
+    config = out_dir / "config.json"
+    if not config.is_file():
+        return None
+    stem = f"{out_dir.name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(config.stat().st_mtime))}"
+    target = out_dir.with_name(stem)
+    for n in range(2, 1000):
+        if not target.exists():
+            break
+        target = out_dir.with_name(f"{stem}-{n}")
+    out_dir.rename(target)
+    return target
+
+
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
                 options=None, branch_from: Path | None = None, save_state: bool = False) -> dict:
     """Run one experiment into out_dir and return its summary (also on Ctrl-C).
@@ -288,6 +305,9 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except (ValueError, MorphologyError) as err:
         parser.error(str(err))
     out_dir = Path(args.out) if args.out else default_out_dir(config)
+    earlier = set_aside_earlier_run(out_dir)
+    if earlier is not None:
+        print(f"{out_dir} held an earlier run; it is now in {earlier}", file=sys.stderr)
     try:
         from launch.distributed import DistributedOptions
 
@@ -398,6 +418,9 @@ def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
     except KeyboardInterrupt:
         print(f"interrupted; finished trials are kept in {args.out}, re-run the command to continue", file=sys.stderr)
         return 130
+    if args.report_only:
+        print(f"report rebuilt from the trials in {args.out} (none run): {report}")
+        return 0
     print(f"{len(result.completed)} trials run, {len(result.skipped)} already done, {len(result.failed)} failed "
           f"in {time.perf_counter() - started:.0f} s; report: {report}")
     for rel_dir, why in result.failed.items():

@@ -225,6 +225,8 @@ def test_a_second_invocation_skips_every_finished_trial(sweep):
     assert again.returncode == 0, again.stderr
     assert "0 trials run, 34 already done, 0 failed" in again.stdout
     assert {p: p.stat().st_mtime_ns for p in out.glob("*/*/seed*/summary.json")} == before
+    rebuilt = subprocess.run([*args, "--report-only"], capture_output=True, text=True, timeout=120)
+    assert rebuilt.returncode == 0 and "report rebuilt from the trials in" in rebuilt.stdout, rebuilt.stderr
     other_scale = [("0.01" if a == SCALE else a) for a in args]
     refused = subprocess.run([*other_scale, "--report-only"], capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "--duration-scale 0.004, not 0.01" in refused.stderr
