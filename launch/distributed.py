@@ -367,7 +367,6 @@ def run_distributed(
             start_module(module_id)
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
                   external_modules=options.external_modules, world_gone=world_gone)
-        collector.close()
         recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
         for p in children.procs.values():
             try:
@@ -375,6 +374,9 @@ def run_distributed(
             except subprocess.TimeoutExpired:
                 pass
     finally:
+        # Also when the run is stopped or fails: the θ rows still waiting for a silent module's
+        # report (up to LATE_REPORT_S) are what ran, and are written.
+        collector.close()
         if session is not None:
             try:
                 session.put(keys.control_key(robot), Control("stop").encode())

@@ -70,6 +70,22 @@ def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_pa
     assert wait_until_gone(launcher.pid, 5) == []
 
 
+def test_a_run_stopped_soon_after_a_module_died_keeps_every_theta_row(roombots, tmp_path):
+    """The iterations after a module died wait LATE_REPORT_S for its report before their rows
+    are written; a run stopped before that must still write them."""
+    out = tmp_path / "stopped"
+    launcher = start(roombots, out, "2000")
+    wait_for_rewards(out, 4)
+    os.kill(process_of(launcher.pid, "--module left"), signal.SIGKILL)
+    wait_for_event(out, "module_lost", "left")
+    wait_for_rewards(out, len(read_rows(out / "rewards.csv")) - 1 + 3 * WINDOWS_PER_ITERATION)
+    stop_and_check(launcher, out)
+    # The last iteration's reports may still have been on their way when the launcher stopped.
+    reported = (len(read_rows(out / "rewards.csv")) - 1) // WINDOWS_PER_ITERATION - 1
+    spine = [int(row[0]) for row in read_rows(out / "theta.csv")[1:] if row[2] == "spine"]
+    assert spine[:reported] == list(range(1, reported + 1))
+
+
 def wait_for_event(out: Path, event: str, module: str, timeout_s: float = 120) -> float:
     """Sim time (s) of the first ``event`` of ``module`` in the run's events.jsonl, once it is there."""
     deadline = time.monotonic() + timeout_s
@@ -83,14 +99,14 @@ def wait_for_event(out: Path, event: str, module: str, timeout_s: float = 120) -
 
 def test_a_restarted_module_resumes_from_its_checkpoint(roombots, tmp_path):
     """How much sim time the restart takes depends on the machine's speed, so the run is
-    stopped once the module has been back for two iterations."""
+    stopped once the module has been back for three iterations."""
     out = tmp_path / "resumed"
     launcher = start(roombots, out, "2000", "--restart-failed")
     wait_for_rewards(out, 12)
     checkpoint = json.loads((out / "checkpoints" / "hind.json").read_text())
     os.kill(process_of(launcher.pid, "--module hind"), signal.SIGKILL)
     rejoined_s = wait_for_event(out, "module_rejoined", "hind")
-    wait_for_rewards(out, int(rejoined_s / RewardConfig.window_s) + 2 * WINDOWS_PER_ITERATION)
+    wait_for_rewards(out, int(rejoined_s / RewardConfig.window_s) + 3 * WINDOWS_PER_ITERATION)
     stop_and_check(launcher, out)
     names = [e["event"] for e in events(out) if e.get("module") == "hind" or e.get("process") == "module-hind"]
     assert {"module_lost", "process_restarted"} <= set(names[:names.index("module_rejoined")])
