@@ -1,5 +1,6 @@
 """Bad files and options stop `roombots run` before any process starts: exit code 2 and
-one message naming the file, field and value."""
+one message naming the file, field and value. The console script itself is run for a bad file;
+the many cases of options go through its entry point in this process."""
 
 from __future__ import annotations
 
@@ -36,15 +37,27 @@ def roombots(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "launch", *args], capture_output=True, text=True, timeout=60)
 
 
+def roombots_here(capsys, *args: str) -> tuple[int, str]:
+    """`roombots ARGS` run by this process's ``launch.cli.main`` (the entry point of the
+    console script, without an interpreter's start-up per case): exit code and stderr."""
+    from launch.cli import main
+
+    try:
+        code = main(list(args))
+    except SystemExit as exit_:
+        code = exit_.code
+    return code, capsys.readouterr().err
+
+
 @pytest.mark.parametrize("case", BAD_FILES)
-def test_a_bad_morphology_file_stops_the_run_with_exit_code_2(case, tmp_path):
+def test_a_bad_morphology_file_stops_the_run_with_exit_code_2(case, tmp_path, capsys):
     data, problem = BAD_FILES[case]
     path = tmp_path / "robot.json"
     path.write_text(json.dumps(data))
     out = tmp_path / "out"
-    done = roombots("run", "--robot", str(path), "--duration", "4", "--out", str(out))
-    assert done.returncode == 2
-    assert str(path) in done.stderr and problem in done.stderr
+    code, err = roombots_here(capsys, "run", "--robot", str(path), "--duration", "4", "--out", str(out))
+    assert code == 2
+    assert str(path) in err and problem in err
     assert not out.exists(), "no run may start"
 
 
@@ -91,9 +104,9 @@ def test_invalid_json_is_named(tmp_path):
     (["--engine", "inproc", "--sync", "realtime"], "--sync realtime: only with --engine zenoh"),
     (["--zenoh-port", "99999"], "--zenoh-port: must be a TCP port, 1 to 65535, got '99999'"),
 ])
-def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path):
+def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path, capsys):
     out = tmp_path / "out"
-    done = roombots("run", "--duration", "4", *options, "--out", str(out))  # a later --duration wins
-    assert done.returncode == 2, done.stderr
-    assert message in done.stderr
+    code, err = roombots_here(capsys, "run", "--duration", "4", *options, "--out", str(out))  # a later --duration wins
+    assert code == 2, err
+    assert message in err
     assert not out.exists()
