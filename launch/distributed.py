@@ -374,9 +374,6 @@ def run_distributed(
             except subprocess.TimeoutExpired:
                 pass
     finally:
-        # Also when the run is stopped or fails: the θ rows still waiting for a silent module's
-        # report (up to LATE_REPORT_S) are what ran, and are written.
-        collector.close()
         if session is not None:
             try:
                 session.put(keys.control_key(robot), Control("stop").encode())
@@ -387,6 +384,9 @@ def run_distributed(
             tracer.close()
         if session is not None:
             session.close()
+        # Also when the run is stopped or fails: the θ rows still waiting for a silent module's
+        # report (up to LATE_REPORT_S) are what ran, and are written.
+        collector.close()
 
 
 def child_world_gone(children: Children, log_dir: Path) -> Callable[[], str | None]:
