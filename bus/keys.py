@@ -110,7 +110,8 @@ def receipt_key(robot: str) -> str:
     reader has not read yet, so a process asks it before closing: the answer comes once the
     launcher has read everything the process sent before the question (its callbacks may
     still be handling the last of it, but it is in the launcher's process). A broadcaster
-    the launcher started also asks it before its first reward (``bus.runtime.wait_for_launcher``)."""
+    or module the launcher started also asks it before its first reward or status report
+    (``bus.runtime.wait_for_launcher``)."""
     return _key(robot, "launcher", "receipt")
 
 

@@ -243,11 +243,9 @@ def set_aside_earlier_run(out_dir: Path) -> Path | None:
     if not config.is_file():
         return None
     stem = f"{out_dir.name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(config.stat().st_mtime))}"
-    target = out_dir.with_name(stem)
-    for n in range(2, 1000):
-        if not target.exists():
-            break
-        target = out_dir.with_name(f"{stem}-{n}")
+    target, n = out_dir.with_name(stem), 2
+    while target.exists():
+        target, n = out_dir.with_name(f"{stem}-{n}"), n + 1
     out_dir.rename(target)
     return target
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 
 from bus import keys
@@ -17,8 +16,6 @@ from bus.runtime import (GONE, add_launcher_wait_argument, add_process_arguments
 from bus.schema import Control, MessageError, Pose, Reward, Settings
 from bus.session import Sender
 from reward_broadcaster.core import RewardConfig, RewardMeter
-
-log = logging.getLogger("reward_broadcaster")
 
 
 def build_parser() -> argparse.ArgumentParser:
