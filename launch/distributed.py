@@ -353,15 +353,13 @@ def run_distributed(
         checkpoints.mkdir(exist_ok=True)
 
         def start_module(module_id: str) -> None:
+            argv = ["module_agent", "--robot", robot, "--module", module_id, "--sync", options.sync,
+                    "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(checkpoints),
+                    *net.credentials.get(f"module-{module_id}", [])]
             if options.external_modules:
-                log.warning("waiting for module %s: python -m module_agent --robot %s --module %s --connect %s",
-                            module_id, robot, module_id, net.endpoint)
-                return
-            children.start(f"module-{module_id}", ["module_agent", "--robot", robot, "--module", module_id,
-                                                   "--sync", options.sync, "--wait-for-launcher", *net.child_flags,
-                                                   "--checkpoint-dir", str(checkpoints),
-                                                   *net.credentials.get(f"module-{module_id}", [])],
-                           log_dir, resume_flag="--resume")
+                log.warning("waiting for module %s: python -m %s", module_id, shlex.join(argv))
+            else:
+                children.start(f"module-{module_id}", argv, log_dir, resume_flag="--resume")
 
         for module_id in morphology.module_ids:
             start_module(module_id)

@@ -1,7 +1,8 @@
-"""`roombots run --external-world`: the launcher starts no world and waits for one started by
-hand (a simulator elsewhere, or the hardware process of real modules), with the command it
-prints. Such a world reproduces the in-process run, and one that serves other settings or
-goes away ends the run with an error."""
+"""Processes started by hand with the commands the launcher prints: `roombots run
+--external-world` starts no world and waits for one (a simulator elsewhere, or the hardware
+process of real modules), `--external-modules` no modules. Such processes reproduce the
+in-process run, and a world that serves other settings or goes away ends the run with an
+error."""
 
 from __future__ import annotations
 
@@ -17,15 +18,25 @@ from tests.integration.conftest import wait_until_gone
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
 
 WAITING = "waiting for the world: python -m "
+TYPE1_MODULES = ("spine", "front", "hind", "left", "right")
+
+
+def printed_commands(launcher: subprocess.Popen, prefix: str, count: int) -> list[list[str]]:
+    """The first ``count`` commands the launcher logs after ``prefix``, as argument lists."""
+    commands = []
+    for line in launcher.stderr:
+        if prefix in line:
+            commands.append(shlex.split(line.split(prefix, 1)[1]))
+            if len(commands) == count:
+                return commands
+    raise AssertionError(f"the launcher exited with {launcher.wait()} after printing {len(commands)} of "
+                         f"{count} commands")
 
 
 def start_launcher(roombots, out: Path, *args: str) -> tuple[subprocess.Popen, list[str]]:
     """Start `roombots run --external-world`; return it and the world command it prints."""
     launcher = roombots.start("run", "--engine", "zenoh", "--external-world", "--out", str(out), "--no-progress", *args)
-    for line in launcher.stderr:
-        if WAITING in line:
-            return launcher, shlex.split(line.split(WAITING, 1)[1])
-    raise AssertionError(f"the launcher exited with {launcher.wait()} without printing the world's command")
+    return launcher, printed_commands(launcher, WAITING, 1)[0]
 
 
 @pytest.fixture
@@ -47,11 +58,16 @@ def by_hand():
             proc.wait()
 
 
-def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand, tmp_path):
+def in_process_reference(roombots, tmp_path: Path) -> Path:
     reference = tmp_path / "reference"
     done = roombots.run("run", "--engine", "inproc", "--duration", "20", "--seed", "5", "--out", str(reference),
                         "--no-progress")
     assert done.returncode == 0, done.stderr
+    return reference
+
+
+def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand, tmp_path):
+    reference = in_process_reference(roombots, tmp_path)
     out = tmp_path / "external"
     launcher, world_argv = start_launcher(roombots, out, "--duration", "20", "--seed", "5")
     assert world_argv[0] == "world_sim" and str(out / "world.json") in world_argv
@@ -61,6 +77,25 @@ def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand
     assert world.wait(timeout=30) == 0
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert wait_until_gone(launcher.pid, 5) == []
+
+
+def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(roombots, by_hand, tmp_path):
+    reference = in_process_reference(roombots, tmp_path)
+    out = tmp_path / "external"
+    launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", "--duration", "20", "--seed", "5",
+                              "--out", str(out), "--no-progress")
+    commands = {argv[argv.index("--module") + 1]: argv
+                for argv in printed_commands(launcher, "python -m ", len(TYPE1_MODULES))}
+    assert sorted(commands) == sorted(TYPE1_MODULES)
+    for module, argv in commands.items():
+        assert argv[0] == "module_agent"
+        by_hand(argv, tmp_path / f"{module}.log")
+    _, err = launcher.communicate(timeout=240)
+    assert launcher.returncode == 0, err
+    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert sorted(path.stem for path in (out / "checkpoints").glob("*.json")) == sorted(TYPE1_MODULES)
     assert wait_until_gone(launcher.pid, 5) == []
 
 
