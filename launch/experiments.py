@@ -40,7 +40,7 @@ from pathlib import Path
 
 from launch.config import WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig
 from launch.inproc import STATE_FILE, BranchError
-from module_agent.cpg import CpgConfig
+from module_agent.cpg import GAIT_BUILD_UP_S, CpgConfig
 from module_agent.learners import SpsaConfig
 from reward_broadcaster.core import RewardConfig
 from world_sim.world import WorldConfig
@@ -65,10 +65,8 @@ TERRAIN_RUN_S = 2000.0
 TERRAINS_M = (0.0, 0.075, 0.15)
 REEVAL_S = 200.0
 """Length of a re-evaluation that counts, after its warm-up."""
-REEVAL_WARMUP_S = 30.0
-"""Re-evaluation time not counted (not scaled): the robot starts from rest, and each motor
-oscillator from 1/1000 of its radius, growing at the rate γμ (1/s, μ = amplitude² in rad²), so a
-0.5 rad swing takes about 25 s to build up. Type 1's learned gaits reach their steady speed
+REEVAL_WARMUP_S = GAIT_BUILD_UP_S
+"""Re-evaluation time not counted (not scaled). Type 1's learned gaits reach their steady speed
 within 20–30 s; counting from 5 s on halved their y/σ (README, "Our full run")."""
 MANIFEST = "experiment.json"
 

@@ -3,6 +3,7 @@
 The gait is θ of every module from the run's theta.csv (the final estimate, or the last one
 at or before a given time), run with frozen learners in a fresh in-process world with the
 run's robot, terrain and physics. Modules that had failed by then are locked from the start.
+The clip begins LEAD_IN_S after the replay's start, once the oscillators have grown from rest.
 Frames come from MuJoCo's offscreen renderer (EGL unless MUJOCO_GL says otherwise), the
 camera following the robot's centre of mass; the MP4 is encoded by imageio's ffmpeg.
 """
@@ -20,11 +21,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from module_agent.cpg import GAIT_BUILD_UP_S
+
 if TYPE_CHECKING:
     from launch.config import RunConfig
     from world_sim.morphology import Morphology
 
 STILLS = 6
+LEAD_IN_S = GAIT_BUILD_UP_S
+"""Seconds of the replay before the first frame; a clip from rest would show a robot still
+building up its gait."""
 
 
 class RenderError(RuntimeError):
@@ -132,7 +138,7 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     from module_agent.settings import build_controller
     from world_sim.world import World
 
-    replay = replay_of(run_dir, at_s, seconds)
+    replay = replay_of(run_dir, at_s, LEAD_IN_S + seconds)
     config, morphology, gait, failed = replay.config, replay.morphology, replay.gait, replay.failed
     world = World(morphology, config.world)
     if width > world.model.vis.global_.offwidth or height > world.model.vis.global_.offheight:
@@ -152,7 +158,7 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     camera.distance, camera.azimuth, camera.elevation = 1.0, 135.0, -25.0
     n_frames = max(1, round(seconds * fps))
-    frame_times = np.arange(n_frames) / fps
+    frame_times = LEAD_IN_S + np.arange(n_frames) / fps
     out.parent.mkdir(parents=True, exist_ok=True)
     stills_at = set(np.linspace(0, n_frames - 1, min(STILLS, n_frames)).round().astype(int).tolist())
     stills: list[tuple[float, np.ndarray]] = []

@@ -27,6 +27,13 @@ import numpy as np
 
 from bus.validate import non_negative, positive, require
 
+MOTOR_START_RADIUS = 1e-3
+"""Radius a motor oscillator starts at, relative to the clock's, off the unstable origin."""
+GAIT_BUILD_UP_S = 30.0
+"""Seconds for a gait to build up from rest: a motor oscillator grows from MOTOR_START_RADIUS at
+the rate γμ (1/s, μ = amplitude² in rad²), so a 0.5 rad swing takes about 25 s, Table 2's
+initial 0.35π about 7 s."""
+
 N_MOTORS = 3
 N_PARAMS = 3 * N_MOTORS
 """Open parameters per module: (amplitude, phase, offset) for each of the three motors."""
@@ -153,7 +160,7 @@ class ModuleCpg:
         yc = config.clock_radius * math.sin(initial_phase_rad)
         # Motors start a little off the origin so that they are not stuck on the
         # unstable equilibrium; the clock coupling pulls them to their phase at once.
-        self.state = np.array([xc] + [1e-3 * xc] * N_MOTORS + [yc] + [1e-3 * yc] * N_MOTORS)
+        self.state = np.array([xc] + [MOTOR_START_RADIUS * xc] * N_MOTORS + [yc] + [MOTOR_START_RADIUS * yc] * N_MOTORS)
         self.set_params(params)
 
     @property

@@ -36,7 +36,9 @@ def test_clip_has_its_frames_and_they_move(run_dir, tmp_path):
     frames = [np.asarray(f, dtype=np.int16) for f in imageio.get_reader(video)]
     assert len(frames) == 10
     assert frames[0].shape == (240, 320, 3)
-    assert all(np.abs(a - b).mean() > 0 for a, b in zip(frames, frames[1:]))
+    # A robot that walks changes each 320×240 frame by several grey levels on average; one still
+    # growing from rest (a clip without the lead-in) by less than 1.
+    assert all(np.abs(a - b).mean() > 1 for a, b in zip(frames, frames[1:]))
     strip = video.with_suffix(".png")
     assert strip.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
