@@ -69,20 +69,20 @@ def test_invalid_json_is_named(tmp_path):
 
 
 @pytest.mark.parametrize("options, message", [
-    (["--duration", "-5"], "--duration"),
+    (["--duration", "-5"], "--duration: must be a number > 0, got '-5'"),
     (["--window", "0.03"], "--window must be a multiple of the control period"),
     (["--window", "2", "--settle", "2"], "--settle must be in [0, --window = 2), got 2"),
     (["--duration", "1"], "--duration must hold at least one 2.5 s window, got 1.0"),
     (["--control-period", "0.003"], "--control-period must be a whole number of physics steps"),
-    (["--fail", "ghost@10"], "ghost"),
-    (["--fail", "spine"], "MODULE@SECONDS"),
+    (["--duration", "20", "--fail", "ghost@1"], "--fail names module 'ghost', which type1 does not have"),
+    (["--fail", "spine"], "--fail must look like MODULE@SECONDS, got 'spine'"),
     (["--duration", "5", "--fail", "spine@100"], "--fail spine@100: not before the run ends at 5 s"),
-    (["--terrain", "-0.1"], "--terrain"),
+    (["--terrain", "-0.1"], "--terrain: must be a number >= 0, got '-0.1'"),
     (["--terrain", "flat"], "--terrain: must be a number >= 0, got 'flat'"),
     (["--duration", "inf"], "--duration: must be a number > 0, got 'inf'"),
     (["--seed", "1.5"], "--seed: must be an integer >= 0, got '1.5'"),
-    (["--servo-velocity-gain", "0"], "--servo-velocity-gain"),
-    (["--servo-position-gain", "-1"], "--servo-position-gain"),
+    (["--servo-velocity-gain", "0"], "--servo-velocity-gain: must be a number > 0, got '0'"),
+    (["--servo-position-gain", "-1"], "--servo-position-gain: must be a number > 0, got '-1'"),
     (["--physics", "bounce=0.5"], "no physics field 'bounce'"),
     (["--physics", "timestep_s=0.001"], "timestep_s has its own option, --physics-step"),
     (["--physics", "friction"], "expected FIELD=VALUE"),
@@ -92,7 +92,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--robot", "type3"], "no such morphology file"),
     (["--robot", "legged:0"], "legged:0: S must be >= 1"),
     (["--learner", "genetic"], "invalid choice"),
-    (["--attach", "extra@10"], "MODULE:PARENT.HALF.FACE@SECONDS"),
+    (["--attach", "extra@10"], "--attach must look like MODULE:PARENT.HALF.FACE@SECONDS"),
     (["--duration", "20", "--attach", "extra:spine.b.left@1"], "connector spine.b.left is already used"),
     (["--duration", "20", "--attach", "front:spine.a.left@1"], "duplicate module id 'front'"),
     (["--attach", "extra:spine.a.left@0"], "--attach time must be > 0"),
@@ -108,5 +108,5 @@ def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path, c
     out = tmp_path / "out"
     code, err = roombots_here(capsys, "run", "--duration", "4", *options, "--out", str(out))  # a later --duration wins
     assert code == 2, err
-    assert message in err
+    assert message in err.strip().splitlines()[-1], "the error, not the usage text, must say it"
     assert not out.exists()

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import sys
 import threading
 
 import pytest
@@ -151,10 +152,21 @@ def test_unclosed_and_truncated_traces_are_readable(tmp_path):
 
 def test_record_is_thread_safe(tmp_path):
     path = tmp_path / "run.mcap"
+    # Without a tiny switch interval the threads hardly interleave, and an unlocked writer passes too.
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        record_from_threads(path)
+    finally:
+        sys.setswitchinterval(interval)
+    assert [s.count for s in summarize(path)] == [500, 500, 500]
+
+
+def record_from_threads(path):
     with TraceWriter(path, ROBOT, CHAIN) as trace:
 
         def burst(module):
-            for tick in range(200):
+            for tick in range(500):
                 trace.record(
                     keys.setpoints_key(ROBOT, module),
                     tick,
@@ -166,7 +178,6 @@ def test_record_is_thread_safe(tmp_path):
             thread.start()
         for thread in threads:
             thread.join()
-    assert [s.count for s in summarize(path)] == [200, 200, 200]
 
 
 def test_trace_without_graph_metadata_fails_the_check(tmp_path):
@@ -212,6 +223,11 @@ def test_every_message_type_records_with_a_json_schema(tmp_path):
         decoded = [json.loads(m.data) for _, _, m in make_reader(stream).iter_messages()]
     assert len(decoded) == len(SAMPLES)
     assert not any(d.get("undecodable") for d in decoded)
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    schemas = {summary.schemas[channel.schema_id].name: summary.schemas[channel.schema_id].encoding
+               for channel in summary.channels.values()}
+    assert schemas == {cls.__name__: "jsonschema" for cls in SAMPLES}
 
 
 def record_change(trace, event, module, tick, graph):
