@@ -345,8 +345,11 @@ def run_distributed(
             from bus.trace import TraceWriter
 
             tracer = TraceWriter(out_dir / "trace.mcap", robot, morphology.neighbours())
+            # The launcher's own stop is recorded where it is sent: delivered back to this session
+            # it may come after the trace is closed.
             session.declare_subscriber(keys.robot_wildcard(robot),
-                                       lambda s: tracer.record(str(s.key_expr), time.time_ns(), s.payload.to_bytes()))
+                                       lambda s: tracer.record(str(s.key_expr), time.time_ns(), s.payload.to_bytes()),
+                                       allowed_origin=zenoh.Locality.REMOTE)
         children.start("reward", ["reward_broadcaster", "--robot", robot, "--wait-for-launcher", *net.child_flags,
                                   *net.credentials.get("reward", [])], log_dir)
         checkpoints = out_dir / "checkpoints"
@@ -373,10 +376,13 @@ def run_distributed(
                 pass
     finally:
         if session is not None:
+            stop = Control("stop").encode()
             try:
-                session.put(keys.control_key(robot), Control("stop").encode())
+                session.put(keys.control_key(robot), stop)
             except zenoh.ZError:
                 pass
+            if tracer is not None:
+                tracer.record(keys.control_key(robot), time.time_ns(), stop)
         children.stop()
         if tracer is not None:
             tracer.close()

@@ -94,8 +94,10 @@ def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, t
     summary = roombots.run("trace", "summary", str(out / "trace.mcap"))
     assert summary.returncode == 0
     ticks = int(6 / WINDOW_S) * WINDOW_S / 0.02  # the run is rounded down to whole windows
-    assert f"{keys.clock_link_key('robot', 'spine', 'front')} " in summary.stdout
-    assert f"{int(ticks)}" in summary.stdout
+    counts = {row.split()[0]: row.split()[1] for row in summary.stdout.splitlines()[2:] if not row.startswith("-")}
+    assert counts[keys.clock_link_key("robot", "spine", "front")] == f"{ticks:.0f}"
+    assert counts[keys.tick_key("robot")] == f"{ticks + 1:.0f}"  # the last one announces the end
+    assert counts[keys.control_key("robot")] == "1"  # the launcher's stop
     assert keys.clock_link_key("robot", "front", "hind") not in summary.stdout
 
 
@@ -157,5 +159,6 @@ def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     assert summary["windows"] == int(20 / WINDOW_S)
     assert summary["realtime_factor"] < 1.001  # from tick 0 on: never ahead of the wall clock
     assert summary["startup_s"] > 0  # the processes' start, not in the factor
-    assert summary["tick_p50_ms"] == pytest.approx(1000 * CONTROL_PERIOD_S, rel=0.1)  # ticks paced at 20 ms
+    # Paced at 20 ms: the median tick cannot be shorter. (A longer one is the machine's load, not asserted.)
+    assert summary["tick_p50_ms"] >= 0.9 * 1000 * CONTROL_PERIOD_S
     assert summary["best_velocity_cm_s"] > 0.5

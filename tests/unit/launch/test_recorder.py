@@ -10,11 +10,20 @@ from launch.recorder import FALL_SPILL_S, REWARD_COLUMNS, THETA_COLUMNS, RunReco
 from world_sim.world import tick_timing
 
 
+NOW_S = 1000.0
+"""The wall clock the recorder reads while a test runs: fixed, so that no stall moves its figures."""
+
+
+@pytest.fixture(autouse=True)
+def stopped_clock(monkeypatch):
+    monkeypatch.setattr(time, "perf_counter", lambda: NOW_S)
+
+
 def recorder_with_rewards(tmp_path, robot_s: float, wall_s: float) -> RunRecorder:
     recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
     for window in range(int(robot_s / 2.5)):
         recorder.reward(window, 2.5 * (window + 1), 0.1, "plus")
-    recorder.started = time.perf_counter() - wall_s  # as if the run had started wall_s ago
+    recorder.started = NOW_S - wall_s  # as if the run had started wall_s ago
     return recorder
 
 
@@ -30,15 +39,15 @@ def test_the_realtime_factor_counts_from_tick_0_and_start_up_is_reported_apart(t
     recorder.extra_summary.update(tick_timing(np.full(5000, 0.002)))  # 5000 ticks in 10 s
     summary = recorder.close()
     assert summary["realtime_factor"] == pytest.approx(100.0 / 10.0)
-    assert summary["startup_s"] == pytest.approx(2.0, abs=0.1)
-    assert summary["wall_time_s"] == pytest.approx(12.0, abs=0.1)
+    assert summary["startup_s"] == pytest.approx(2.0)
+    assert summary["wall_time_s"] == pytest.approx(12.0)
     assert json.loads((tmp_path / "summary.json").read_text())["realtime_factor"] == summary["realtime_factor"]
 
 
 def test_a_run_stopped_before_its_timing_counts_from_the_start(tmp_path):
     recorder = recorder_with_rewards(tmp_path, robot_s=100.0, wall_s=20.0)
     summary = recorder.close(status="interrupted")
-    assert summary["realtime_factor"] == pytest.approx(100.0 / 20.0, rel=0.01)
+    assert summary["realtime_factor"] == pytest.approx(100.0 / 20.0)
     assert "startup_s" not in summary
 
 

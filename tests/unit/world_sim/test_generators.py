@@ -40,10 +40,17 @@ def test_a_chain_is_a_line_of_neighbours():
     assert graph == {"m0": ["m1"], "m1": ["m0", "m2"], "m2": ["m1", "m3"], "m3": ["m2"]}
 
 
-@pytest.mark.parametrize("spec", ["chain:0", "chain:-1", "legged:two", "chain:65", "snake:3"])
-def test_bad_generator_specs_are_named(spec):
-    with pytest.raises(MorphologyError, match=spec.split(":")[0]):
+@pytest.mark.parametrize("spec, problem", [
+    ("chain:0", "N must be >= 1"),
+    ("chain:-1", "a generated robot is chain:N or legged:S with whole numbers N, S >= 1"),
+    ("legged:two", "a generated robot is chain:N or legged:S"),
+    ("chain:65", "at most 64 modules, this would have 65"),
+    ("snake:3", "no such morphology file"),
+])
+def test_bad_generator_specs_are_named(spec, problem):
+    with pytest.raises(MorphologyError) as caught:
         load_morphology(spec)
+    assert str(caught.value).startswith(f"{spec}: ") and problem in str(caught.value)
 
 
 def test_a_chain_lies_flat_in_a_staircase():

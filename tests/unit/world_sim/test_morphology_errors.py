@@ -79,7 +79,7 @@ BROKEN = {
         spine_with_legs(*GOOD) | {"colour": "red"},
         ["top level", "colour"],
     ),
-    "no_modules": ({"modules": [], "connections": []}, ["modules"]),
+    "no_modules": ({"modules": [], "connections": []}, ["modules: must be a non-empty list"]),
 }
 
 
@@ -92,8 +92,9 @@ def test_broken_file_names_file_and_entry(tmp_path, case):
         load_morphology(str(path))
     message = str(caught.value)
     assert message.startswith(f"{path}: "), message
+    problem = message.removeprefix(f"{path}: ")  # the file is named after its case: not a match
     for fragment in expected:
-        assert fragment in message, f"{fragment!r} not in {message!r}"
+        assert fragment in problem, f"{fragment!r} not in {problem!r}"
 
 
 def test_good_document_parses():
