@@ -313,8 +313,10 @@ def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = (
     path = out_dir / MANIFEST
     data = {"duration_scale": scale.factor, "iteration_s": scale.iteration_s, "experiments": [],
             "created_unix_s": time.time(), "command": sys.argv}
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ExperimentError(f"--out {out_dir} is a file, not a directory")
     if path.exists():
-        data = json.loads(path.read_text())
+        data = read_manifest(out_dir)
         if data.get("duration_scale") != scale.factor:
             raise ExperimentError(
                 f"{out_dir} holds trials at --duration-scale {data.get('duration_scale')}, not {scale.factor}; "
@@ -322,16 +324,32 @@ def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = (
             )
     known = set(data.get("experiments", [])) | set(experiments)
     data["experiments"] = [e for e in EXPERIMENTS if e in known]
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ExperimentError(f"--out {out_dir}: cannot make the directory: {err.strerror or err}") from None
     write_json_atomic(path, data)
 
 
+def read_manifest(out_dir: Path) -> dict:
+    """DIR/experiment.json; ExperimentError if it is not one that write_manifest wrote."""
+    path = out_dir / MANIFEST
+    try:
+        data = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ExperimentError(f"{path} is not valid JSON ({err}); choose another --out") from None
+    if not (isinstance(data, dict) and {"duration_scale", "iteration_s"} <= data.keys()):
+        raise ExperimentError(f"{path} is not an experiment manifest (no duration_scale, iteration_s); "
+                              "choose another --out")
+    return data
+
+
 def recorded_experiments(out_dir: Path) -> tuple[str, ...]:
-    return tuple(json.loads((out_dir / MANIFEST).read_text()).get("experiments", ()))
+    return tuple(read_manifest(out_dir).get("experiments", ()))
 
 
 def read_scale(out_dir: Path) -> Scale:
-    data = json.loads((out_dir / MANIFEST).read_text())
+    data = read_manifest(out_dir)
     return Scale(data["duration_scale"], data["iteration_s"])
 
 

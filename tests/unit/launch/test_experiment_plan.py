@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 
 import numpy as np
 import pytest
@@ -150,3 +151,22 @@ def test_a_reevaluation_counts_only_after_the_start_from_rest(tmp_path):
     steady = reward[t > warmup + 20.0 + 1e-6].mean()
     assert reward[(t > 5.0 + 1e-6) & (t <= 10.0 + 1e-6)].mean() < 0.8 * steady
     assert reward[(t > warmup + 1e-6) & (t <= warmup + 10.0 + 1e-6)].mean() > 0.9 * steady
+
+
+@pytest.mark.parametrize("manifest, problem", [
+    ("{not json", "is not valid JSON"),
+    ("[1]", "is not an experiment manifest (no duration_scale, iteration_s)"),
+])
+def test_an_out_dir_whose_manifest_no_sweep_wrote_is_refused(tmp_path, manifest, problem):
+    (tmp_path / ex.MANIFEST).write_text(manifest)
+    with pytest.raises(ex.ExperimentError, match=re.escape(f"{tmp_path / ex.MANIFEST} {problem}")):
+        ex.run_experiment("morphology", 1, 1, "inproc", tmp_path, report_only=True)
+
+
+def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("")
+    with pytest.raises(ex.ExperimentError, match="is a file, not a directory"):
+        ex.run_experiment("morphology", 1, 1, "inproc", a_file, report_only=True)
+    with pytest.raises(ex.ExperimentError, match="cannot make the directory: Not a directory"):
+        ex.run_experiment("morphology", 1, 1, "inproc", a_file / "sweep", report_only=True)
