@@ -231,5 +231,9 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
 def write_json_atomic(path: Path, data: object) -> None:
     """Write JSON to a temporary file and rename it over path: never a half-written file."""
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    try:
+        tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+    except OSError:
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)

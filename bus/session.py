@@ -121,6 +121,16 @@ def free_tcp_port() -> int:
         return sock.getsockname()[1]
 
 
+def tcp_port_in_use(port: int) -> bool:
+    """Whether something holds ``port`` on 127.0.0.1 (it cannot be bound)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        try:
+            sock.bind(("127.0.0.1", port))
+        except OSError:
+            return True
+    return False
+
+
 def loopback_endpoint(port: int) -> str:
     """Zenoh TCP endpoint on 127.0.0.1 at ``port``."""
     return f"tcp/127.0.0.1:{port}"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import logging
 import math
 import os
@@ -14,7 +15,7 @@ import time
 from pathlib import Path
 
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
-from launch.recorder import RunRecorder
+from launch.recorder import RunRecorder, run_in_progress
 from launch.render import LEAD_IN_S
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
@@ -69,6 +70,14 @@ _non_negative_float = _number(float, lambda v: v >= 0, "a number >= 0")
 _positive_int = _number(int, lambda v: v >= 1, "an integer >= 1")
 _non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
 _tcp_port = _number(int, lambda v: 1 <= v <= 65535, "a TCP port, 1 to 65535")
+
+
+def _endpoint(text: str) -> str:
+    """A Zenoh endpoint, PROTOCOL/ADDRESS (e.g. tcp/192.0.2.1:7447)."""
+    if not re.fullmatch(r"[a-z][a-z0-9-]*/\S+", text):
+        raise argparse.ArgumentTypeError(f"must be a Zenoh endpoint PROTOCOL/ADDRESS such as tcp/192.0.2.1:7447, "
+                                         f"got {text!r}")
+    return text
 
 
 PHYSICS_FIELDS_WITH_OWN_OPTION = {"timestep_s": "--physics-step", "position_gain_1_s": "--servo-position-gain",
@@ -236,19 +245,44 @@ def default_out_dir(config: RunConfig) -> Path:
     return Path("runs") / f"{robot}-{config.learner}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def set_aside_earlier_run(out_dir: Path) -> Path | None:
-    """Rename the run already in out_dir (a directory with a config.json), if any, to
-    OUT_DIR-<its start time>, so that a new run there neither overwrites it nor leaves its
-    files (a trace, logs) looking like the new run's. Returns the new name, or None."""
+def prepare_out_dir(out_dir: Path) -> Path | None:
+    """Make out_dir ready for a new run; ValueError, naming --out, if it cannot hold one.
+
+    A run already there (a config.json written by `roombots run`) is renamed to
+    OUT_DIR-<its start time>, so that the new run neither overwrites it nor leaves its files (a
+    trace, logs) looking like the new run's; returns that name, or None. A run that is still
+    going there (its recorder holds config.json locked), or a config.json that is not a run's,
+    is left alone and refused."""
+    out_dir = out_dir.resolve()  # a name to rename, also for "."
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir} is a file, not a directory")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--out {out_dir}: cannot make the directory: {err.strerror or err}") from None
     config = out_dir / "config.json"
     if not config.is_file():
         return None
+    if not is_run_config(config):
+        raise ValueError(f"--out {out_dir} holds a config.json that no run wrote; give another directory")
+    if run_in_progress(config):
+        raise ValueError(f"--out {out_dir} holds a run that is still going")
     stem = f"{out_dir.name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(config.stat().st_mtime))}"
     target, n = out_dir.with_name(stem), 2
     while target.exists():
         target, n = out_dir.with_name(f"{stem}-{n}"), n + 1
     out_dir.rename(target)
+    out_dir.mkdir()
     return target
+
+
+def is_run_config(path: Path) -> bool:
+    """Whether path is a config.json that RunRecorder wrote."""
+    try:
+        config = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(config, dict) and {"run", "versions"} <= config.keys()
 
 
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
@@ -283,7 +317,12 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
         raise
     finally:
         progress.close()
-        summary = recorder.close(status=status, engine=config.engine)
+        try:
+            summary = recorder.close(status=status, engine=config.engine)
+        except OSError as err:
+            if status == "completed":
+                raise
+            print(f"{out_dir}: summary.json not written: {err}", file=sys.stderr)  # the run's own error goes on
     return summary
 
 
@@ -299,12 +338,21 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             given.insert(0, f"--sync {args.sync}")
         if given:
             parser.error(f"{', '.join(given)}: only with --engine zenoh")
+    elif args.zenoh_port is not None:
+        from bus.session import tcp_port_in_use
+
+        if tcp_port_in_use(args.zenoh_port):
+            parser.error(f"--zenoh-port {args.zenoh_port}: the port is in use on 127.0.0.1")
     try:
         config, morphology = config_from_args(args)
     except (ValueError, MorphologyError) as err:
         parser.error(str(err))
-    out_dir = Path(args.out) if args.out else default_out_dir(config)
-    earlier = set_aside_earlier_run(out_dir)
+    # Absolute: the directory a run names "." may be set aside, and the process's working directory with it.
+    out_dir = (Path(args.out) if args.out else default_out_dir(config)).absolute()
+    try:
+        earlier = prepare_out_dir(out_dir)
+    except ValueError as err:
+        parser.error(str(err))
     if earlier is not None:
         print(f"{out_dir} held an earlier run; it is now in {earlier}", file=sys.stderr)
     try:
@@ -320,10 +368,14 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 130
     except EngineError as err:
         print(f"error: {err}", file=sys.stderr)
+        plot_learning(out_dir)
         return 1
     except SimulationDiverged as err:
         print(f"error: {err}; results up to then are kept in {out_dir}", file=sys.stderr)
         plot_learning(out_dir)
+        return 1
+    except OSError as err:  # a full disk, say: the files hold what was written before
+        print(f"error: {err}; results up to then are in {out_dir}", file=sys.stderr)
         return 1
     plot_learning(out_dir)
     print(
@@ -353,6 +405,10 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
     if not args.listen and not args.zenoh_config:
         parser.error("give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints")
+    if os.environ.get("ROOMBOTS_LAUNCHER_PID"):  # the router of a --secure run goes with its launcher
+        from bus.runtime import exit_with_parent
+
+        exit_with_parent()
     session = zenoh.open(zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config))
     print(f"Zenoh router {session.zid()} up; Ctrl-C stops it", file=sys.stderr)
     try:
@@ -473,7 +529,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--trace", action="store_true", help="zenoh engine: record every message to DIR/trace.mcap")
     run.add_argument("--zenoh-port", type=_tcp_port, default=None, metavar="PORT",
                      help="zenoh engine: loopback TCP port the world listens on, for attaching tools (default: a free port)")
-    run.add_argument("--router", metavar="ENDPOINT", default=None,
+    run.add_argument("--router", metavar="ENDPOINT", default=None, type=_endpoint,
                      help="zenoh engine: connect every process to this Zenoh router (see `roombots router`) in client mode")
     run.add_argument("--external-modules", action="store_true",
                      help="zenoh engine: start no module processes; start them yourself, e.g. on other hosts, "

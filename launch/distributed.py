@@ -43,6 +43,8 @@ CHECK_INTERVAL_S = 0.2
 WORLD_EXIT_GRACE_S = 2.0
 EXTERNAL_START_S = 600.0
 """Wall seconds to wait for processes started by hand (--external-world, --external-modules)."""
+MAX_RESTARTS = 5
+"""With --restart-failed, restarts of one process before the run is given up (one that cannot run)."""
 
 
 def world_spec(config: RunConfig, morphology_source: str, morphology: Morphology) -> dict:
@@ -68,20 +70,24 @@ class Children:
 
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     argv: dict[str, list[str]] = field(default_factory=dict)
-    resume_flags: dict[str, str] = field(default_factory=dict)
+    checkpoints: dict[str, Path] = field(default_factory=dict)
+    restarts: dict[str, int] = field(default_factory=dict)
 
-    def start(self, name: str, argv: list[str], log_dir: Path, resume_flag: str | None = None) -> None:
+    def start(self, name: str, argv: list[str], log_dir: Path, checkpoint: Path | None = None) -> None:
+        """Start ``python -m argv``; checkpoint: the file it resumes from (--resume) when restarted."""
         env = {**os.environ, "ROOMBOTS_LAUNCHER_PID": str(os.getpid()), "PYTHONUNBUFFERED": "1"}
         with open(log_dir / f"{name}.log", "a") as stream:
             self.procs[name] = subprocess.Popen([sys.executable, "-m", *argv], stdout=stream,
                                                 stderr=subprocess.STDOUT, env=env, start_new_session=True)
         self.argv.setdefault(name, argv)
-        if resume_flag:
-            self.resume_flags[name] = resume_flag
+        if checkpoint is not None:
+            self.checkpoints[name] = checkpoint
 
     def restart(self, name: str, log_dir: Path) -> None:
-        """Start a process again, resuming from its checkpoint if it has one."""
-        resume = [self.resume_flags[name]] if name in self.resume_flags else []
+        """Start a process again, resuming from its checkpoint if it has written one."""
+        checkpoint = self.checkpoints.get(name)
+        resume = ["--resume"] if checkpoint is not None and checkpoint.exists() else []
+        self.restarts[name] = self.restarts.get(name, 0) + 1
         self.start(name, self.argv[name] + resume, log_dir)
 
     def exited_early(self) -> list[str]:
@@ -259,10 +265,17 @@ class Network:
     launcher_config: Path | None = None
 
     def launcher_session(self) -> zenoh.Session:
-        if self.router_config is None and self.world_flags[0] == "--listen":
-            return open_retrying(lambda: zenoh_config(connect=[self.endpoint], listen=["tcp/127.0.0.1:0"]))
-        return open_retrying(lambda: zenoh_config(connect=[self.endpoint], mode="client",
-                                                  config_file=self.launcher_config))
+        peer = self.router_config is None and self.world_flags[0] == "--listen"
+
+        def config() -> zenoh.Config:
+            if peer:
+                return zenoh_config(connect=[self.endpoint], listen=["tcp/127.0.0.1:0"])
+            return zenoh_config(connect=[self.endpoint], mode="client", config_file=self.launcher_config)
+
+        try:
+            return open_retrying(config)
+        except zenoh.ZError as err:
+            raise EngineError(f"cannot open a Zenoh session to {self.endpoint}: {err}") from None
 
 
 def plan_network(options: DistributedOptions, out_dir: Path, morphology: Morphology) -> Network:
@@ -362,7 +375,7 @@ def run_distributed(
             if options.external_modules:
                 log.warning("waiting for module %s: python -m %s", module_id, shlex.join(argv))
             else:
-                children.start(f"module-{module_id}", argv, log_dir, resume_flag="--resume")
+                children.start(f"module-{module_id}", argv, log_dir, checkpoint=checkpoints / f"{module_id}.json")
 
         for module_id in morphology.module_ids:
             start_module(module_id)
@@ -466,7 +479,16 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             if now - world_gone_at > WORLD_EXIT_GRACE_S:
                 raise EngineError(f"{why} before the run completed; results up to then are kept")
         for name in children.exited_early():
-            if name not in ("world", "router") and restart_failed:
-                log.warning("%s exited with code %s; restarting it", name, children.procs[name].returncode)
+            if name in ("world", "router"):
+                continue
+            code, log_file = children.procs[name].returncode, log_dir / f"{name}.log"
+            if restart_failed:
+                if children.restarts.get(name, 0) >= MAX_RESTARTS:
+                    raise EngineError(f"{name} exited with code {code} after {MAX_RESTARTS} restarts; see {log_file}; "
+                                      "results up to then are kept")
+                log.warning("%s exited with code %s; restarting it", name, code)
                 children.restart(name, log_dir)
                 recorder.event(recorder.sim_time_s, "process_restarted", process=name)
+            elif name == "reward":
+                raise EngineError(f"the reward broadcaster exited with code {code}; see {log_file}; without it no "
+                                  "window is measured (--restart-failed restarts it); results up to then are kept")

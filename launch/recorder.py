@@ -7,6 +7,7 @@ complete and valid for what ran; summary.json is written at the end in any case.
 from __future__ import annotations
 
 import csv
+import fcntl
 import io
 import json
 import math
@@ -62,6 +63,18 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def run_in_progress(config_json: Path) -> bool:
+    """Whether a run is still writing the directory of config_json: its recorder holds the
+    file locked (flock) until it closes, and the lock goes with its process."""
+    with open(config_json) as stream:
+        try:
+            fcntl.flock(stream, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(stream, fcntl.LOCK_UN)
+    return False
+
+
 class RunRecorder:
     """Writes one run's output files into ``out_dir`` as the run proceeds. measured_s: the
     measured part of each reward window (s; RewardConfig.measured_s)."""
@@ -75,6 +88,8 @@ class RunRecorder:
             self.out_dir / "config.json",
             {**config, "versions": package_versions(), "command": sys.argv, "started_unix_s": time.time()},
         )
+        self._running = open(self.out_dir / "config.json")
+        fcntl.flock(self._running, fcntl.LOCK_EX | fcntl.LOCK_NB)  # see run_in_progress
         self._rewards_file = open(self.out_dir / "rewards.csv", "w", newline="")
         self._rewards = csv.writer(self._rewards_file, lineterminator="\n")
         self._rewards.writerow(REWARD_COLUMNS)
@@ -180,8 +195,10 @@ class RunRecorder:
         """Write summary.json (with any extra fields) and close the files; idempotent."""
         summary = {**self.summary(), **self.extra_summary, **extra}
         if not self.closed:
-            write_json_atomic(self.out_dir / "summary.json", summary)
-            for f in (self._rewards_file, self._theta_file, self._events_file):
-                f.close()
             self.closed = True
+            try:
+                write_json_atomic(self.out_dir / "summary.json", summary)
+            finally:
+                for f in (self._rewards_file, self._theta_file, self._events_file, self._running):
+                    f.close()
         return summary

@@ -5,6 +5,7 @@ the many cases of options go through its entry point in this process."""
 from __future__ import annotations
 
 import json
+import socket
 import subprocess
 import sys
 
@@ -103,6 +104,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--engine", "inproc", "--external-world", "--trace"], "--trace, --external-world: only with --engine zenoh"),
     (["--engine", "inproc", "--sync", "realtime"], "--sync realtime: only with --engine zenoh"),
     (["--zenoh-port", "99999"], "--zenoh-port: must be a TCP port, 1 to 65535, got '99999'"),
+    (["--router", "192.0.2.1:7447"], "--router: must be a Zenoh endpoint PROTOCOL/ADDRESS"),
 ])
 def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path, capsys):
     out = tmp_path / "out"
@@ -110,3 +112,13 @@ def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path, c
     assert code == 2, err
     assert message in err.strip().splitlines()[-1], "the error, not the usage text, must say it"
     assert not out.exists()
+
+
+def test_a_zenoh_port_in_use_is_refused_before_anything_starts(tmp_path, capsys):
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        code, err = roombots_here(capsys, "run", "--zenoh-port", str(port), "--out", str(tmp_path / "out"))
+    assert code == 2 and err.strip().splitlines()[-1].endswith(f"--zenoh-port {port}: the port is in use on 127.0.0.1")
+    assert not (tmp_path / "out").exists()

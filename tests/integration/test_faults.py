@@ -10,6 +10,8 @@ import signal
 import time
 from pathlib import Path
 
+import pytest
+
 from bus import keys
 from bus.trace import scan
 from launch.config import WINDOWS_PER_ITERATION
@@ -204,14 +206,21 @@ def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
                 assert changed == (pair in learnt), (module, iteration, "θ changed" if changed else "θ kept")
 
 
-def test_a_dead_world_stops_the_run_with_an_error_and_keeps_the_results(roombots, tmp_path):
-    out = tmp_path / "world"
+@pytest.mark.parametrize("process, error", [
+    ("world_sim", "the world process exited with code -9"),
+    # Without --restart-failed: no window would be measured any more.
+    ("reward_broadcaster", "the reward broadcaster exited with code -9"),
+])
+def test_a_dead_world_or_broadcaster_stops_the_run_with_an_error_and_keeps_the_results(roombots, tmp_path,
+                                                                                      process, error):
+    out = tmp_path / "dead"
     launcher = start(roombots, out, "2000")
     wait_for_rewards(out, 3)
-    os.kill(process_of(launcher.pid, "world_sim"), signal.SIGKILL)
+    os.kill(process_of(launcher.pid, process), signal.SIGKILL)
     _, err = launcher.communicate(timeout=60)
     assert launcher.returncode == 1
-    assert "world process exited" in err
+    assert error in err and "results up to then are kept" in err
     summary = assert_valid_run(out)
+    assert (out / "learning.png").is_file()
     assert summary["status"] == "failed" and summary["windows"] >= 3
     assert wait_until_gone(launcher.pid, 10) == []

@@ -139,12 +139,14 @@ def test_sigterm_stops_every_process_and_leaves_valid_files(roombots, tmp_path):
     assert (out / "learning.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # drawn for what ran
 
 
-def test_children_exit_on_their_own_when_the_launcher_is_killed(roombots, tmp_path):
+@pytest.mark.parametrize("options, n_children", [([], 7), (["--secure"], 8)])  # --secure: and the router
+def test_children_exit_on_their_own_when_the_launcher_is_killed(roombots, tmp_path, options, n_children):
     out = tmp_path / "kill"
-    launcher = roombots.start("run", "--engine", "zenoh", "--duration", "2000", "--out", str(out), "--no-progress")
+    launcher = roombots.start("run", "--engine", "zenoh", "--duration", "2000", "--out", str(out), "--no-progress",
+                              *options)
     wait_for_rewards(out, 2)
     children = launched_by(launcher.pid)
-    assert len(children) == 7
+    assert len(children) == n_children
     launcher.send_signal(signal.SIGKILL)
     launcher.wait()
     assert wait_until_gone(launcher.pid, 10) == []

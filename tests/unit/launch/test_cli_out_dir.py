@@ -4,6 +4,7 @@ under another name, and starts the new one in an empty DIR."""
 from __future__ import annotations
 
 from launch.cli import main
+from launch.recorder import RunRecorder
 from reward_broadcaster.core import RewardConfig
 
 RUN = ["run", "--engine", "inproc", "--no-progress", "--duration", str(2 * RewardConfig.window_s)]
@@ -22,3 +23,50 @@ def test_an_earlier_run_in_the_out_dir_is_set_aside_not_overwritten(tmp_path, ca
     assert (earlier / "rewards.csv").read_bytes() == first_rewards
     assert (earlier / "trace.mcap").exists() and not (out / "trace.mcap").exists()
     assert (out / "rewards.csv").read_bytes() != first_rewards
+
+
+def exit_code_and_error(capsys, *args: str) -> tuple[int, str]:
+    try:
+        code = main(list(args))
+    except SystemExit as exit_:
+        code = exit_.code
+    return code, capsys.readouterr().err.strip().splitlines()[-1]
+
+
+def test_a_run_still_going_in_the_out_dir_is_refused_and_left_alone(tmp_path, capsys):
+    out = tmp_path / "busy"
+    going = RunRecorder(out, {"run": {}}, windows_per_iteration=2, measured_s=2.5)  # holds config.json locked
+    try:
+        code, error = exit_code_and_error(capsys, *RUN, "--out", str(out))
+        assert code == 2 and error.endswith(f"--out {out} holds a run that is still going")
+        assert list(tmp_path.iterdir()) == [out]
+    finally:
+        going.close()
+    assert main([*RUN, "--out", str(out)]) == 0  # once it has ended, it is set aside
+
+
+def test_a_directory_whose_config_json_no_run_wrote_is_refused_and_left_alone(tmp_path, capsys):
+    project = tmp_path / "project"
+    project.mkdir()
+    (project / "config.json").write_text('{"editor": "vim"}')
+    code, error = exit_code_and_error(capsys, *RUN, "--out", str(project))
+    assert code == 2 and error.endswith(f"--out {project} holds a config.json that no run wrote; give another directory")
+    assert list(tmp_path.iterdir()) == [project] and [p.name for p in project.iterdir()] == ["config.json"]
+
+
+def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path, capsys):
+    a_file = tmp_path / "a-file"
+    a_file.write_text("")
+    assert exit_code_and_error(capsys, *RUN, "--out", str(a_file)) == (
+        2, f"roombots run: error: --out {a_file} is a file, not a directory")
+    code, error = exit_code_and_error(capsys, *RUN, "--out", str(a_file / "run"))
+    assert code == 2 and error.endswith("cannot make the directory: Not a directory")
+
+
+def test_an_earlier_run_in_the_working_directory_is_set_aside(tmp_path, monkeypatch, capsys):
+    here = tmp_path / "here"
+    assert main([*RUN, "--out", str(here)]) == 0
+    monkeypatch.chdir(here)
+    assert main([*RUN, "--out", "."]) == 0
+    assert (tmp_path / "here" / "summary.json").is_file()
+    assert [p.name.startswith("here-") for p in tmp_path.iterdir() if p != here] == [True]

@@ -4,7 +4,7 @@ arriving without a pause, and gives up on a world that is gone."""
 import pytest
 
 from launch.cli import EngineError
-from launch.distributed import CHECK_INTERVAL_S, WORLD_EXIT_GRACE_S, supervise
+from launch.distributed import CHECK_INTERVAL_S, MAX_RESTARTS, WORLD_EXIT_GRACE_S, Children, supervise
 from tests.unit.launch.test_collector import FakeClock
 
 
@@ -19,6 +19,7 @@ class FakeProcess:
 class FakeChildren:
     def __init__(self):
         self.procs = {"world": FakeProcess(), "reward": FakeProcess(returncode=-9)}
+        self.restarts: dict[str, int] = {}
 
     def running_modules(self) -> set[str]:
         return set()
@@ -27,7 +28,10 @@ class FakeChildren:
         return [name for name, p in self.procs.items() if p.poll() not in (None, 0)]
 
     def restart(self, name, log_dir) -> None:
-        self.procs[name] = FakeProcess()
+        self.restarts[name] = self.restarts.get(name, 0) + 1
+        self.procs[name] = FakeProcess(self.returncode_after_restart)
+
+    returncode_after_restart = None
 
 
 class BusyInbox:
@@ -105,3 +109,38 @@ def test_a_world_gone_before_the_end_stops_the_run_after_the_grace(tmp_path):
         supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False, world_gone=world_gone, clock=clock)
     assert gone_from_s + WORLD_EXIT_GRACE_S < clock.now_s <= gone_from_s + WORLD_EXIT_GRACE_S + 2 * CHECK_INTERVAL_S
+
+
+def test_a_dead_broadcaster_not_restarted_ends_the_run(tmp_path):
+    """Without the broadcaster no window is measured: a run that goes on is no run."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    with pytest.raises(EngineError, match=r"the reward broadcaster exited with code -9; see .*reward\.log"):
+        supervise(children, collector, inbox, recorder, restart_failed=False, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
+    assert clock.now_s <= 2 * CHECK_INTERVAL_S
+
+
+def test_a_process_that_keeps_dying_is_given_up_after_its_restarts(tmp_path):
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.returncode_after_restart = 1
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    with pytest.raises(EngineError, match=f"reward exited with code 1 after {MAX_RESTARTS} restarts"):
+        supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
+    assert children.restarts == {"reward": MAX_RESTARTS}
+    assert [name for _, name, _ in recorder.events] == ["process_restarted"] * MAX_RESTARTS
+
+
+def test_a_module_is_restarted_with_resume_only_once_it_has_a_checkpoint(tmp_path, monkeypatch):
+    started: list[list[str]] = []
+    monkeypatch.setattr(Children, "start", lambda self, name, argv, log_dir, checkpoint=None: started.append(argv))
+    children = Children(argv={"module-front": ["module_agent", "--module", "front"]},
+                        checkpoints={"module-front": tmp_path / "front.json"})
+    children.restart("module-front", tmp_path)  # died before its first checkpoint: --resume would fail
+    (tmp_path / "front.json").write_text("{}")
+    children.restart("module-front", tmp_path)
+    assert started == [["module_agent", "--module", "front"], ["module_agent", "--module", "front", "--resume"]]
+    assert children.restarts == {"module-front": 2}
