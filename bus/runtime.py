@@ -213,7 +213,11 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
 
     exit_with_parent()
     raise_stop_on_signals()
-    session = open_session(args)
+    try:
+        session = open_session(args)
+    except Stop as sig:  # stopped while the session was still opening (an endpoint not up yet)
+        logger.info("stopping on %s", sig)
+        return 0
     try:
         body(session)
         if not wait_until_read(session, args.robot):

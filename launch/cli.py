@@ -506,7 +506,10 @@ def cmd_plot(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     missing = [name for name in ("config.json", "rewards.csv", "events.jsonl") if not (run_dir / name).is_file()]
     if missing:
         parser.error(f"{run_dir} is not a run directory: no {', '.join(missing)}")
-    print(plot_run(run_dir))
+    try:
+        print(plot_run(run_dir))
+    except (KeyError, TypeError, ValueError) as err:  # json.JSONDecodeError is a ValueError
+        parser.error(f"{run_dir}: its files cannot be read ({type(err).__name__}: {err})")
     return 0
 
 

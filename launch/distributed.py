@@ -331,6 +331,7 @@ def run_distributed(
     children = Children()
     collector = Collector(config, morphology, recorder, progress)
     session = tracer = None
+    inbox = Inbox()
     try:
         if net.router_config is not None:
             children.start("router", ["launch", "router", "--zenoh-config", str(net.router_config)], log_dir)
@@ -351,7 +352,6 @@ def run_distributed(
             world_gone = WorldToken(session, robot)
         else:
             world_gone = child_world_gone(children, log_dir)
-        inbox = Inbox()
         for key in (keys.reward_key(robot), keys.all_status(robot), keys.event_key(robot)):
             inbox.subscribe(session, key)
         if options.trace:
@@ -381,7 +381,6 @@ def run_distributed(
             start_module(module_id)
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
                   external_modules=options.external_modules, world_gone=world_gone)
-        recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
         for p in children.procs.values():
             try:
                 p.wait(10.0)
@@ -404,6 +403,7 @@ def run_distributed(
         # Also when the run is stopped or fails: the θ rows still waiting for a silent module's
         # report (up to LATE_REPORT_S) are what ran, and are written.
         collector.close()
+        recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
 
 
 def child_world_gone(children: Children, log_dir: Path) -> Callable[[], str | None]:

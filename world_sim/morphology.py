@@ -242,7 +242,11 @@ def load_morphology(spec: str) -> Morphology:
         path = Path(spec)
         if not path.is_file():
             raise MorphologyError(f"{spec}: no such morphology file (shipped: {', '.join(SHIPPED)})")
-        text, source = path.read_text(), str(path)
+        source = str(path)
+        try:
+            text = path.read_text()
+        except UnicodeDecodeError as err:
+            raise MorphologyError(f"{source}: not a UTF-8 text file ({err.reason} at byte {err.start})") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as err:

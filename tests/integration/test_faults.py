@@ -7,6 +7,8 @@ import csv
 import json
 import os
 import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -222,5 +224,26 @@ def test_a_dead_world_or_broadcaster_stops_the_run_with_an_error_and_keeps_the_r
     assert error in err and "results up to then are kept" in err
     summary = assert_valid_run(out)
     assert (out / "learning.png").is_file()
+    assert summary["launcher_dropped_messages"] == 0  # counted also when the run fails
     assert summary["status"] == "failed" and summary["windows"] >= 3
     assert wait_until_gone(launcher.pid, 10) == []
+
+
+def test_a_process_stopped_while_its_session_is_still_opening_exits_cleanly(tmp_path):
+    """A module whose world is not up yet retries its connection; SIGTERM then is a stop, not a crash."""
+    from bus.session import free_tcp_port, loopback_endpoint
+
+    module = subprocess.Popen([sys.executable, "-m", "module_agent", "--robot", "robot", "--module", "spine",
+                               "--connect", loopback_endpoint(free_tcp_port()), "--mode", "client", "--no-scouting", "-v"],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        for line in module.stdout:
+            if "cannot open the Zenoh session yet" in line:
+                break
+        module.send_signal(signal.SIGTERM)
+        output, _ = module.communicate(timeout=10)
+    finally:
+        module.kill()
+        module.wait()
+    assert module.returncode == 0, output
+    assert "Traceback" not in output and "stopping on SIGTERM" in output

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 
@@ -155,3 +156,10 @@ def test_top_level_not_an_object(tmp_path):
 
 def test_morphology_error_is_value_error():
     assert issubclass(MorphologyError, ValueError)
+
+
+def test_a_file_that_is_not_text_is_named(tmp_path):
+    path = tmp_path / "robot.json"
+    path.write_bytes(b"\xff\xfe{")
+    with pytest.raises(MorphologyError, match=re.escape(f"{path}: not a UTF-8 text file")):
+        load_morphology(str(path))
