@@ -112,7 +112,15 @@ def test_coupled_clocks_synchronise():
     assert abs(wrap(phase(a) - phase(b))) < 0.05
     # Without the coupling they keep their phase difference (the test is not trivially true).
     assert abs(wrap(phase(free_a) - phase(free_b))) > 2.0
-    # Synchronised, they still run at ω and keep their radius.
+    # Synchronised, they keep their radius and run a little slower than ω (4 periods in 5 s):
+    # each sees the other's clock of the previous tick, 0.1 rad behind, which pulls it back.
+    start = phase(a)
+    for _ in range(round(5.0 / DT)):
+        state_a, state_b = a.clock_state, b.clock_state
+        a.step(DT, [state_b])
+        b.step(DT, [state_a])
+    frequency_hz = (4 * 2 * math.pi + wrap(phase(a) - start)) / (2 * math.pi * 5.0)
+    assert 0.97 * 0.8 < frequency_hz < 0.8
     assert math.hypot(*a.clock_state) == pytest.approx(1.0, rel=0.01)
 
 
@@ -139,8 +147,11 @@ def test_amplitude_switch_carries_state_over():
     cpg = ModuleCpg(CpgConfig(), MotorParams(AMPLITUDES, PHASES, (0.0, 0.0, 0.0)))
     run(cpg, 5.0)
     before = cpg.setpoints()
-    cpg.set_params(MotorParams((0.1, 0.1, 0.1), (2.0, 2.0, 2.0), (0.0, 0.0, 0.0)))
+    cpg.set_params(MotorParams((0.5, 0.5, 0.5), (2.0, 2.0, 2.0), (0.0, 0.0, 0.0)))
     assert cpg.setpoints() == before
+    run(cpg, 20.0)  # and the new parameters take over from there (at the rate 2γμ = 0.5/s)
+    radii = [math.hypot(x, y) for x, y in zip(cpg.x[1:], cpg.y[1:])]
+    assert radii == pytest.approx([0.5] * 3, rel=0.01)
 
 
 def test_unscale_midpoint_is_table2_initial_values():
