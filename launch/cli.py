@@ -140,7 +140,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     learning.add_argument("--spsa-epsilon", type=_positive_float, default=SpsaConfig.max_step,
                           help="largest parameter step per iteration, scaled units (default: %(default)s)")
     learning.add_argument("--window", type=_positive_float, default=RewardConfig.window_s, metavar="SECONDS",
-                          help="reward window T; an iteration is two windows (default: %(default)s = two gait periods; the paper: 2)")
+                          help="reward window T; an iteration is two windows (default: %(default)s = two periods of 0.8 Hz; the paper: 2)")
     learning.add_argument("--settle", type=_non_negative_float, default=RewardConfig.settle_s, metavar="SECONDS",
                           help="unmeasured time at the start of each window (default: %(default)s)")
     sim = parser.add_argument_group("simulation")
