@@ -609,8 +609,9 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--at", type=_non_negative_float, default=None, metavar="SECONDS",
                         help="use θ of the last iteration ending at or before this run time, and the modules failed "
                              "by then (default: the final θ)")
-    render.add_argument("--seconds", type=_positive_float, default=10.0, help=f"length of the clip, which starts {LEAD_IN_S:g} s into the replay, once the gait "
-                             "has built up from rest (default: %(default)s)")
+    render.add_argument("--seconds", type=_positive_float, default=10.0,
+                        help=f"length of the clip, which starts {LEAD_IN_S:g} s into the replay, once the gait has "
+                             "built up from rest (default: %(default)s)")
     render.add_argument("--fps", type=_positive_int, default=30, help="frames per second (default: %(default)s)")
     render.add_argument("--width", type=_positive_int, default=640, help="frame width, at most 1280 (default: %(default)s)")
     render.add_argument("--height", type=_positive_int, default=480, help="frame height, at most 720 (default: %(default)s)")
