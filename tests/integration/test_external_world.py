@@ -58,16 +58,17 @@ def by_hand():
             proc.wait()
 
 
-def in_process_reference(roombots, tmp_path: Path) -> Path:
-    reference = tmp_path / "reference"
-    done = roombots.run("run", "--engine", "inproc", "--duration", "20", "--seed", "5", "--out", str(reference),
-                        "--no-progress")
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory) -> Path:
+    """The in-process run that the runs with processes started by hand must equal."""
+    out = tmp_path_factory.mktemp("reference") / "run"
+    done = subprocess.run([sys.executable, "-m", "launch", "run", "--engine", "inproc", "--duration", "20", "--seed",
+                           "5", "--out", str(out), "--no-progress"], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
-    return reference
+    return out
 
 
-def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand, tmp_path):
-    reference = in_process_reference(roombots, tmp_path)
+def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand, reference, tmp_path):
     out = tmp_path / "external"
     launcher, world_argv = start_launcher(roombots, out, "--duration", "20", "--seed", "5")
     assert world_argv[0] == "world_sim" and str(out / "world.json") in world_argv
@@ -80,8 +81,8 @@ def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand
     assert wait_until_gone(launcher.pid, 5) == []
 
 
-def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(roombots, by_hand, tmp_path):
-    reference = in_process_reference(roombots, tmp_path)
+def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(roombots, by_hand, reference,
+                                                                                tmp_path):
     out = tmp_path / "external"
     launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", "--duration", "20", "--seed", "5",
                               "--out", str(out), "--no-progress")
