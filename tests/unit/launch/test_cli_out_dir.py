@@ -1,5 +1,6 @@
 """`roombots run --out DIR` into a directory that holds an earlier run keeps that run whole,
-under another name, and starts the new one in an empty DIR."""
+under another name, and starts the new one in an empty DIR; a run still going there, a
+config.json that no run wrote, or a DIR that cannot be a directory is refused."""
 
 from __future__ import annotations
 

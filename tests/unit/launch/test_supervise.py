@@ -1,5 +1,7 @@
 """The Zenoh launcher's supervisor notices a dead process on time even while reports keep
-arriving without a pause, and gives up on a world that is gone."""
+arriving without a pause, restarts what may be restarted (a module from its checkpoint, if it
+has one, at most MAX_RESTARTS times), and gives up on a world that is gone or a broadcaster
+that is not restarted."""
 
 import pytest
 
