@@ -1,5 +1,6 @@
-"""A module that dies, hangs or restarts, a broadcaster that restarts, a world that dies:
-the run goes on (or stops cleanly) and nothing measured is lost."""
+"""A module that dies, hangs or restarts, a broadcaster that restarts or dies, a world that
+dies, a process stopped while it connects: the run goes on (or stops cleanly) and nothing
+measured is lost."""
 
 from __future__ import annotations
 
