@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
-from launch.recorder import RunRecorder, run_in_progress
+from launch.recorder import RunRecorder, make_out_dir, run_in_progress
 from launch.render import LEAD_IN_S
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
@@ -254,12 +254,7 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
     going there (its recorder holds config.json locked), or a config.json that is not a run's,
     is left alone and refused."""
     out_dir = out_dir.resolve()  # a name to rename, also for "."
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"--out {out_dir} is a file, not a directory")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ValueError(f"--out {out_dir}: cannot make the directory: {err.strerror or err}") from None
+    make_out_dir(out_dir)
     config = out_dir / "config.json"
     if not config.is_file():
         return None

@@ -308,13 +308,15 @@ def resolve(trial: Trial, out_dir: Path) -> Trial:
 def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = ()) -> None:
     """DIR/experiment.json: the scale of every trial in DIR (a DIR holds one scale only) and
     the experiments run into it so far (the report covers them all)."""
-    from launch.recorder import write_json_atomic
+    from launch.recorder import make_out_dir, write_json_atomic
 
     path = out_dir / MANIFEST
     data = {"duration_scale": scale.factor, "iteration_s": scale.iteration_s, "experiments": [],
             "created_unix_s": time.time(), "command": sys.argv}
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ExperimentError(f"--out {out_dir} is a file, not a directory")
+    try:
+        make_out_dir(out_dir)
+    except ValueError as err:
+        raise ExperimentError(str(err)) from None
     if path.exists():
         data = read_manifest(out_dir)
         if data.get("duration_scale") != scale.factor:
@@ -324,10 +326,6 @@ def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = (
             )
     known = set(data.get("experiments", [])) | set(experiments)
     data["experiments"] = [e for e in EXPERIMENTS if e in known]
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ExperimentError(f"--out {out_dir}: cannot make the directory: {err.strerror or err}") from None
     write_json_atomic(path, data)
 
 

@@ -63,6 +63,16 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def make_out_dir(out_dir: Path) -> None:
+    """Make the directory an --out option names; ValueError, naming --out, if it cannot be one."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ValueError(f"--out {out_dir} is a file, not a directory")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"--out {out_dir}: cannot make the directory: {err.strerror or err}") from None
+
+
 def run_in_progress(config_json: Path) -> bool:
     """Whether a run is still writing the directory of config_json: its recorder holds the
     file locked (flock) until it closes, and the lock goes with its process."""

@@ -11,6 +11,8 @@ import sys
 
 import pytest
 
+from tests.in_process_cli import roombots_here
+
 SPINE_AND_LEG = {"root": "spine", "modules": [{"id": "spine"}, {"id": "leg", "pose": [-1, 0, 0]}],
                  "connections": [{"connectors": ["spine.b.end", "leg.a.end"]}]}
 
@@ -36,18 +38,6 @@ BAD_FILES = {
 
 def roombots(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "launch", *args], capture_output=True, text=True, timeout=60)
-
-
-def roombots_here(capsys, *args: str) -> tuple[int, str]:
-    """`roombots ARGS` run by this process's ``launch.cli.main`` (the entry point of the
-    console script, without an interpreter's start-up per case): exit code and stderr."""
-    from launch.cli import main
-
-    try:
-        code = main(list(args))
-    except SystemExit as exit_:
-        code = exit_.code
-    return code, capsys.readouterr().err
 
 
 @pytest.mark.parametrize("case", BAD_FILES)

@@ -7,6 +7,7 @@ from __future__ import annotations
 from launch.cli import main
 from launch.recorder import RunRecorder
 from reward_broadcaster.core import RewardConfig
+from tests.in_process_cli import roombots_here
 
 RUN = ["run", "--engine", "inproc", "--no-progress", "--duration", str(2 * RewardConfig.window_s)]
 
@@ -27,11 +28,9 @@ def test_an_earlier_run_in_the_out_dir_is_set_aside_not_overwritten(tmp_path, ca
 
 
 def exit_code_and_error(capsys, *args: str) -> tuple[int, str]:
-    try:
-        code = main(list(args))
-    except SystemExit as exit_:
-        code = exit_.code
-    return code, capsys.readouterr().err.strip().splitlines()[-1]
+    """Exit code and the last line of stderr, the error itself."""
+    code, err = roombots_here(capsys, *args)
+    return code, err.strip().splitlines()[-1]
 
 
 def test_a_run_still_going_in_the_out_dir_is_refused_and_left_alone(tmp_path, capsys):

@@ -6,8 +6,6 @@ from __future__ import annotations
 import errno
 import json
 
-import pytest
-
 from launch.cli import main
 from launch.recorder import RunRecorder
 from reward_broadcaster.core import RewardConfig
