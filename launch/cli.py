@@ -117,7 +117,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=_positive_float, default=2000.0, metavar="SECONDS",
                         help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 400 iterations of 5 s)")
     parser.add_argument("--terrain", type=_non_negative_float, default=0.0, metavar="A",
-                        help="terrain amplitude a in metres of height a·cos(2.5y)·sin(2.5x); 0 is flat (default: 0)")
+                        help="terrain amplitude a in metres of height a·cos(2.5y)·sin(2.5x); 0 is flat; at most "
+                             "friction / 2.5 (0.4 m), above which its steepest slopes let a standing module slide "
+                             "(default: 0)")
     parser.add_argument("--fail", action="append", default=[], metavar="MODULE@SECONDS",
                         help="lock MODULE's joints at their initial angles from SECONDS on (repeatable)")
     parser.add_argument("--freeze-on-fail", action="store_true",
@@ -163,7 +165,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 OPTION_OF_FIELD = {"duration_s": "--duration", "window_s": "--window", "settle_s": "--settle",
-                   "control_period_s": "--control-period", **PHYSICS_FIELDS_WITH_OWN_OPTION}
+                   "control_period_s": "--control-period", "amplitude_m": "--terrain",
+                   **PHYSICS_FIELDS_WITH_OWN_OPTION}
 """The settings' field names and the options that set them, for error messages."""
 
 

@@ -42,6 +42,11 @@ class Terrain:
         return self.amplitude_m == 0.0
 
     @property
+    def steepest_slope(self) -> float:
+        """Largest gradient magnitude of the surface, a·b (rise per run, dimensionless)."""
+        return self.amplitude_m * self.wavenumber_rad_m
+
+    @property
     def period_m(self) -> float:
         return 2 * math.pi / self.wavenumber_rad_m
 

@@ -51,6 +51,13 @@ class WorldConfig:
                 f"control_period_s must be a whole number of physics steps "
                 f"({self.physics.timestep_s} s), got {self.control_period_s}"
             )
+        slope = self.terrain.steepest_slope
+        if slope > self.physics.friction:
+            raise ValueError(
+                f"amplitude_m {self.terrain.amplitude_m:g} makes slopes of up to {slope:.3g} (rise per run), "
+                f"steeper than friction {self.physics.friction:g} holds a standing module on; "
+                f"at most {self.physics.friction / self.terrain.wavenumber_rad_m:.3g} m with this friction"
+            )
 
     @property
     def physics_steps_per_tick(self) -> int:

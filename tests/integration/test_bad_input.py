@@ -70,6 +70,8 @@ def test_invalid_json_is_named(tmp_path):
     (["--duration", "5", "--fail", "spine@100"], "--fail spine@100: not before the run ends at 5 s"),
     (["--terrain", "-0.1"], "--terrain: must be a number >= 0, got '-0.1'"),
     (["--terrain", "flat"], "--terrain: must be a number >= 0, got 'flat'"),
+    (["--terrain", "5"], "--terrain 5 makes slopes of up to 12.5"),
+    (["--terrain", "0.5", "--physics", "friction=0.5"], "at most 0.2 m with this friction"),
     (["--duration", "inf"], "--duration: must be a number > 0, got 'inf'"),
     (["--seed", "1.5"], "--seed: must be an integer >= 0, got '1.5'"),
     (["--servo-velocity-gain", "0"], "--servo-velocity-gain: must be a number > 0, got '0'"),

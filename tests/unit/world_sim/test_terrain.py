@@ -8,6 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
+from world_sim.model_builder import PhysicsConfig
 from world_sim.morphology import load_morphology
 from world_sim.world import World, WorldConfig
 from world_sim.terrain import Terrain
@@ -128,3 +129,15 @@ def test_terrain_rejects_bad_values():
     for kwargs in ({"amplitude_m": -0.1}, {"periods": 3}, {"wavenumber_rad_m": 0.0}, {"samples_per_period": 4}):
         with pytest.raises(ValueError):
             Terrain(**kwargs)
+
+
+def test_terrain_steeper_than_friction_holds_is_refused():
+    """The surface's steepest slope is a·b; above the friction coefficient a standing module slides."""
+    terrain = Terrain(amplitude_m=0.15)
+    x, y = np.meshgrid(np.linspace(0, terrain.period_m, 801), np.linspace(0, terrain.period_m, 801))
+    dz_dy, dz_dx = np.gradient(terrain.height(x, y), y[:, 0], x[0])
+    assert np.hypot(dz_dx, dz_dy).max() == pytest.approx(terrain.steepest_slope, rel=1e-3)
+    WorldConfig(terrain=Terrain(amplitude_m=0.4))
+    WorldConfig(terrain=Terrain(amplitude_m=0.8), physics=PhysicsConfig(friction=2.0))
+    with pytest.raises(ValueError, match=r"slopes of up to 1\.25 .* at most 0\.4 m"):
+        WorldConfig(terrain=Terrain(amplitude_m=0.5))
