@@ -1,7 +1,8 @@
 """A run directory: config.json, rewards.csv, theta.csv, events.jsonl, summary.json.
 
-Rows are written and flushed as they happen, so a crash or Ctrl-C leaves every file
-complete and valid for what ran; summary.json is written at the end in any case.
+Rows are written to disk as they happen, each iteration's whole or (on a write error such as
+a full disk) not at all, so a crash or Ctrl-C leaves every file complete and valid for what
+ran; summary.json is written at the end in any case.
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import fcntl
 import io
 import json
 import math
+import os
 import platform
 import sys
 import time
@@ -85,6 +87,42 @@ def run_in_progress(config_json: Path) -> bool:
     return False
 
 
+class LineFile:
+    """A file of whole lines, appended with one unbuffered write each: a write that fails
+    part-way (a full disk) is cut off again, so the file always ends with a complete line."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
+        self._size = 0
+
+    def append(self, text: str) -> None:
+        data = text.encode()
+        unwritten = memoryview(data)
+        try:
+            while unwritten:
+                unwritten = unwritten[os.write(self._fd, unwritten):]
+        except OSError:
+            os.ftruncate(self._fd, self._size)
+            raise
+        self._size += len(data)
+
+    def replace(self, text: str) -> None:
+        os.ftruncate(self._fd, 0)
+        self._size = 0
+        self.append(text)
+
+    def close(self) -> None:
+        os.close(self._fd)
+
+
+def csv_lines(rows) -> str:
+    """Rows as CSV text, one line each."""
+    text = io.StringIO()
+    csv.writer(text, lineterminator="\n").writerows(rows)
+    return text.getvalue()
+
+
 class RunRecorder:
     """Writes one run's output files into ``out_dir`` as the run proceeds. measured_s: the
     measured part of each reward window (s; RewardConfig.measured_s)."""
@@ -100,17 +138,13 @@ class RunRecorder:
         )
         self._running = open(self.out_dir / "config.json")
         fcntl.flock(self._running, fcntl.LOCK_EX | fcntl.LOCK_NB)  # see run_in_progress
-        self._rewards_file = open(self.out_dir / "rewards.csv", "w", newline="")
-        self._rewards = csv.writer(self._rewards_file, lineterminator="\n")
-        self._rewards.writerow(REWARD_COLUMNS)
-        self._theta_file = open(self.out_dir / "theta.csv", "w", newline="")
-        self._theta = csv.writer(self._theta_file, lineterminator="\n")
-        self._theta.writerow(THETA_COLUMNS)
-        self._events_file = open(self.out_dir / "events.jsonl", "w")
         # The headers go to disk now: a run that stops, or is saved, before its first row
         # must leave valid files.
-        self._rewards_file.flush()
-        self._theta_file.flush()
+        self._rewards_file = LineFile(self.out_dir / "rewards.csv")
+        self._rewards_file.append(csv_lines([REWARD_COLUMNS]))
+        self._theta_file = LineFile(self.out_dir / "theta.csv")
+        self._theta_file.append(csv_lines([THETA_COLUMNS]))
+        self._events_file = LineFile(self.out_dir / "events.jsonl")
         self.rewards: list[float] = []
         self.reward_end_s: list[float] = []
         self.kinds: list[str] = []
@@ -125,12 +159,8 @@ class RunRecorder:
     def restore_files(self, files: dict[str, str]) -> None:
         """Start from another run's rewards.csv, theta.csv and events.jsonl (whole texts, with
         headers): the rows of the run this one continues."""
-        for handle, name in ((self._rewards_file, "rewards.csv"), (self._theta_file, "theta.csv"),
-                             (self._events_file, "events.jsonl")):
-            handle.seek(0)
-            handle.truncate()
-            handle.write(files[name])
-            handle.flush()
+        for handle in (self._rewards_file, self._theta_file, self._events_file):
+            handle.replace(files[handle.path.name])
         rows = list(csv.DictReader(io.StringIO(files["rewards.csv"])))
         self.rewards = [float(r["reward_m_s"]) for r in rows]
         self.reward_end_s = [float(r["t_end_s"]) for r in rows]
@@ -142,8 +172,7 @@ class RunRecorder:
         self.posture_change_s = [e["t_s"] for e in events if e["event"] in POSTURE_EVENTS]
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
-        self._rewards.writerow((window, repr(float(t_end_s)), repr(float(reward_m_s)), kind))
-        self._rewards_file.flush()
+        self._rewards_file.append(csv_lines([(window, repr(float(t_end_s)), repr(float(reward_m_s)), kind)]))
         self.rewards.append(float(reward_m_s))
         self.reward_end_s.append(float(t_end_s))
         self.kinds.append(kind)
@@ -151,13 +180,12 @@ class RunRecorder:
 
     def theta(self, iteration: int, t_s: float, thetas: dict[str, np.ndarray]) -> None:
         """The learners' estimates θ (scaled) after an iteration, one row per module."""
-        for module_id in sorted(thetas):
-            self._theta.writerow((iteration, repr(float(t_s)), module_id, *(repr(float(v)) for v in thetas[module_id])))
-        self._theta_file.flush()
+        self._theta_file.append(csv_lines(
+            (iteration, repr(float(t_s)), module_id, *(repr(float(v)) for v in thetas[module_id]))
+            for module_id in sorted(thetas)))
 
     def event(self, t_s: float, event: str, **fields) -> None:
-        self._events_file.write(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
-        self._events_file.flush()
+        self._events_file.append(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
         if event == "turned_over":
             self.times_turned_over += 1
         if event in POSTURE_EVENTS:

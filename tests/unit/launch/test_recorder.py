@@ -1,6 +1,8 @@
 """RunRecorder: summary.json's timing (the real-time factor counts from tick 0, start-up apart) and its files."""
 
+import errno
 import json
+import os
 import time
 
 import numpy as np
@@ -100,3 +102,29 @@ def test_the_headers_are_on_disk_before_the_first_row(tmp_path):
     assert (tmp_path / "rewards.csv").read_text() == ",".join(REWARD_COLUMNS) + "\n"
     assert (tmp_path / "theta.csv").read_text() == ",".join(THETA_COLUMNS) + "\n"
     recorder.close(status="completed")
+
+
+def test_a_write_cut_off_by_a_full_disk_leaves_whole_rows_only(tmp_path, monkeypatch):
+    """Half of an iteration's theta rows reach the disk, then it is full: they are cut off again,
+    and once there is room the next iteration's rows follow the last whole ones."""
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    thetas = {module: np.full(9, 0.5) for module in ("front", "hind", "spine")}
+    recorder.theta(1, 5.0, thetas)
+    whole = (tmp_path / "theta.csv").read_text()
+    real_write, calls = os.write, []
+
+    def filling_write(fd, data):
+        calls.append(len(data))
+        if len(calls) == 1:
+            return real_write(fd, data[:len(data) // 2])
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "write", filling_write)
+    with pytest.raises(OSError):
+        recorder.theta(2, 10.0, thetas)
+    assert len(calls) == 2 and (tmp_path / "theta.csv").read_text() == whole
+    monkeypatch.setattr(os, "write", real_write)
+    recorder.theta(3, 15.0, thetas)
+    recorder.close()
+    rows = (tmp_path / "theta.csv").read_text().splitlines()
+    assert [row.split(",")[0] for row in rows[1:]] == ["1"] * 3 + ["3"] * 3
