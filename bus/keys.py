@@ -5,6 +5,7 @@ Call sites build keys only through these functions; ``parse_key`` reverses them.
 
 from __future__ import annotations
 
+import argparse
 import re
 from dataclasses import dataclass
 
@@ -22,6 +23,18 @@ def check_id(what: str, value: object) -> str:
     if not isinstance(value, str) or not ID_PATTERN.fullmatch(value):
         raise ValueError(f"{what} must match {ID_PATTERN.pattern}, got {value!r}")
     return value
+
+
+def id_argument(what: str):
+    """argparse type of an option that takes an id (a robot name, a module id)."""
+
+    def parse(text: str) -> str:
+        try:
+            return check_id(what, text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
+
+    return parse
 
 
 def _key(robot: str, *parts: str) -> str:

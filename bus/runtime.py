@@ -30,26 +30,17 @@ ALIVE, GONE = b"+", b"-"
 """Inbox payloads of liveliness samples."""
 
 
-def _id_argument(what: str):
-    def parse(text: str) -> str:
-        try:
-            return keys.check_id(what, text)
-        except ValueError as err:
-            raise argparse.ArgumentTypeError(str(err)) from None
-
-    return parse
-
-
-module_id = _id_argument("module id")
+module_id = keys.id_argument("module id")
 """argparse type of a module id option."""
-_robot_name = _id_argument("robot name")
+robot_name = keys.id_argument("robot name")
+"""argparse type of a robot name option."""
 
 
 def add_process_arguments(parser: argparse.ArgumentParser, waits_for: str) -> None:
     """Options every process shell has: --robot, --startup-timeout, -v and the Zenoh flags."""
     from bus.session import add_zenoh_arguments
 
-    parser.add_argument("--robot", default="robot", type=_robot_name,
+    parser.add_argument("--robot", default="robot", type=robot_name,
                         help="robot name, the key prefix shared by all its processes (default: robot)")
     parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
                         help=f"how long to wait for {waits_for} (default: 60)")

@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+from bus import keys
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
 from launch.recorder import RunRecorder, make_out_dir, run_in_progress
 from launch.render import LEAD_IN_S
@@ -78,6 +79,9 @@ def _endpoint(text: str) -> str:
         raise argparse.ArgumentTypeError(f"must be a Zenoh endpoint PROTOCOL/ADDRESS such as tcp/192.0.2.1:7447, "
                                          f"got {text!r}")
     return text
+
+
+_robot_name = keys.id_argument("robot name")
 
 
 PHYSICS_FIELDS_WITH_OWN_OPTION = {"timestep_s": "--physics-step", "position_gain_1_s": "--servo-position-gain",
@@ -324,8 +328,8 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
     return summary
 
 
-ZENOH_ONLY_OPTIONS = ("trace", "zenoh_port", "router", "external_modules", "external_world", "secure",
-                      "restart_failed")
+ZENOH_ONLY_OPTIONS = ("trace", "zenoh_port", "router", "name", "external_modules", "external_world", "secure",
+                      "secure_listen", "restart_failed")
 """The run options that only the zenoh engine has (their dest names)."""
 
 
@@ -336,6 +340,11 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             given.insert(0, f"--sync {args.sync}")
         if given:
             parser.error(f"{', '.join(given)}: only with --engine zenoh")
+    elif args.router and (args.zenoh_port is not None or args.secure):
+        parser.error(f"--router: not with {'--secure, which starts a router of its own' if args.secure else '--zenoh-port'}"
+                     " (every process connects to the given router)")
+    elif args.secure_listen and not args.secure:
+        parser.error("--secure-listen: only with --secure")
     elif args.zenoh_port is not None:
         from bus.session import tcp_port_in_use
 
@@ -358,7 +367,9 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
         options = DistributedOptions(sync=args.sync, trace=args.trace, restart_failed=args.restart_failed,
                                      port=args.zenoh_port, router=args.router, external_modules=args.external_modules,
-                                     external_world=args.external_world, secure=args.secure)
+                                     external_world=args.external_world, secure=args.secure,
+                                     robot_name=args.name or DistributedOptions.robot_name,
+                                     secure_listen=args.secure_listen)
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options)
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
@@ -529,18 +540,26 @@ def build_parser() -> argparse.ArgumentParser:
                           "realtime paces the world to the wall clock and waits for nobody (default: lockstep)")
     run.add_argument("--trace", action="store_true", help="zenoh engine: record every message to DIR/trace.mcap")
     run.add_argument("--zenoh-port", type=_tcp_port, default=None, metavar="PORT",
-                     help="zenoh engine: loopback TCP port the world listens on, for attaching tools (default: a free port)")
+                     help="zenoh engine: loopback TCP port the world (with --secure: the router) listens on, for "
+                          "attaching tools; not with --router (default: a free port)")
     run.add_argument("--router", metavar="ENDPOINT", default=None, type=_endpoint,
                      help="zenoh engine: connect every process to this Zenoh router (see `roombots router`) in client mode")
+    run.add_argument("--name", type=_robot_name, default=None, metavar="NAME",
+                     help="zenoh engine: the robot's name, which starts every message key (roombots/NAME/...) and is "
+                          "every process's --robot; robots that share a router or network need names of their own "
+                          "(default: robot)")
     run.add_argument("--external-modules", action="store_true",
                      help="zenoh engine: start no module processes; start them yourself, e.g. on other hosts, "
-                          "with `python -m module_agent --robot robot --module ID --connect ENDPOINT`")
+                          "with the commands it prints")
     run.add_argument("--external-world", action="store_true",
                      help="zenoh engine: start no world process; start it yourself (the launcher prints the command "
                           "and waits), or drive real modules with a process that serves the same keys")
     run.add_argument("--secure", action="store_true",
                      help="zenoh engine: put the robot behind a router with user/password authentication and access "
                           "control: each module may publish only its own set-points and outgoing clock links")
+    run.add_argument("--secure-listen", metavar="ENDPOINT", default=None, type=_endpoint,
+                     help="zenoh engine, with --secure: let the router listen here too, for modules on other hosts, "
+                          "e.g. tcp/0.0.0.0:7448 (it always listens on 127.0.0.1)")
     run.add_argument("--restart-failed", action="store_true",
                      help="zenoh engine: restart a module or broadcaster process that dies; a module resumes "
                           "from its last checkpoint (DIR/checkpoints) and the world unlocks its joints")

@@ -111,17 +111,19 @@ class Children:
                 p.wait()
 
 
-def _wait_for_port(port: int, proc: subprocess.Popen | None, timeout_s: float = 30.0) -> None:
-    """Wait until the world (``proc``, or one started by hand when None) listens on ``port``."""
+def _wait_for_port(port: int, name: str, proc: subprocess.Popen | None, log_dir: Path, timeout_s: float = 30.0) -> None:
+    """Wait until the world or the router (``name``: ``proc``, or one started by hand when
+    None) listens on ``port``."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc is not None and proc.poll() is not None:
-            raise EngineError(f"the world process exited with code {proc.returncode} during start-up")
+            raise EngineError(f"the {name} process exited with code {proc.returncode} during start-up; "
+                              f"see {log_dir / name}.log")
         with socket.socket() as sock:
             if sock.connect_ex(("127.0.0.1", port)) == 0:
                 return
         time.sleep(0.05)
-    raise EngineError(f"the world did not listen on port {port} within {timeout_s} s")
+    raise EngineError(f"the {name} did not listen on port {port} within {timeout_s} s")
 
 
 LATE_REPORT_S = 10.0
@@ -238,7 +240,8 @@ class DistributedOptions:
     world process; one is started by hand (a simulator elsewhere, or real modules' hardware
     process), and must serve this run's settings. secure: start a router
     with user/password authentication and access control (see launch.secure) and connect
-    every process to it with its own credentials."""
+    every process to it with its own credentials. secure_listen: another endpoint that router
+    listens on, for modules on other hosts (it always listens on the loopback port)."""
 
     sync: str = "lockstep"
     trace: bool = False
@@ -249,6 +252,7 @@ class DistributedOptions:
     external_modules: bool = False
     external_world: bool = False
     secure: bool = False
+    secure_listen: str | None = None
 
 
 @dataclass(frozen=True)
@@ -286,7 +290,8 @@ def plan_network(options: DistributedOptions, out_dir: Path, morphology: Morphol
     port = options.port or free_tcp_port()
     endpoint = loopback_endpoint(port)
     if options.secure:
-        secure = write_secure_configs(out_dir / "secure", options.robot_name, morphology.neighbours(), endpoint)
+        listen = [endpoint, *([options.secure_listen] if options.secure_listen else [])]
+        secure = write_secure_configs(out_dir / "secure", options.robot_name, morphology.neighbours(), listen)
         flags = ["--connect", endpoint, *client]
         credentials = {name: ["--zenoh-config", str(path)] for name, path in secure.clients.items()}
         return Network(endpoint, port, flags, flags, credentials, secure.router, secure.clients["launcher"])
@@ -335,7 +340,7 @@ def run_distributed(
     try:
         if net.router_config is not None:
             children.start("router", ["launch", "router", "--zenoh-config", str(net.router_config)], log_dir)
-            _wait_for_port(net.port, children.procs["router"])
+            _wait_for_port(net.port, "router", children.procs["router"], log_dir)
         world_argv = ["world_sim", "--robot", robot, "--run-config", str(spec_path), "--sync", options.sync,
                       *net.world_flags, *startup, *net.credentials.get("world", [])]
         if options.external_world:
@@ -343,7 +348,7 @@ def run_distributed(
         else:
             children.start("world", world_argv, log_dir)
         if net.world_flags[0] == "--listen":
-            _wait_for_port(net.port, children.procs.get("world"),
+            _wait_for_port(net.port, "world", children.procs.get("world"), log_dir,
                            EXTERNAL_START_S if options.external_world else 30.0)
         session = net.launcher_session()
         serve_receipts(session, robot)

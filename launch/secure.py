@@ -60,8 +60,8 @@ def _write_private(path: Path, text: str) -> None:
         f.write(text)
 
 
-def write_secure_configs(folder: Path, robot: str, neighbours: dict[str, list[str]], endpoint: str) -> SecureConfigs:
-    """Credentials and ACL for one run; ``endpoint`` is where the router listens."""
+def write_secure_configs(folder: Path, robot: str, neighbours: dict[str, list[str]], listen: list[str]) -> SecureConfigs:
+    """Credentials and ACL for one run; ``listen``: the endpoints the router listens on."""
     folder.mkdir(mode=0o700, parents=True, exist_ok=True)
     names = [*TRUSTED, *(f"module-{m}" for m in neighbours)]
     passwords = {name: secrets.token_hex(16) for name in ["router", *names]}
@@ -80,7 +80,7 @@ def write_secure_configs(folder: Path, robot: str, neighbours: dict[str, list[st
         policies.append({"rules": [r["id"] for r in own], "subjects": [f"module-{module}"]})
     router = {
         "mode": "router",
-        "listen": {"endpoints": [endpoint]},
+        "listen": {"endpoints": listen},
         "scouting": {"multicast": {"enabled": False}},
         "transport": {"auth": {"usrpwd": {"user": "router", "password": passwords["router"],
                                           "dictionary_file": str(folder / "users.txt")}}},

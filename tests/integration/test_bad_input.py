@@ -97,6 +97,12 @@ def test_invalid_json_is_named(tmp_path):
     (["--engine", "inproc", "--sync", "realtime"], "--sync realtime: only with --engine zenoh"),
     (["--zenoh-port", "99999"], "--zenoh-port: must be a TCP port, 1 to 65535, got '99999'"),
     (["--router", "192.0.2.1:7447"], "--router: must be a Zenoh endpoint PROTOCOL/ADDRESS"),
+    (["--engine", "zenoh", "--router", "tcp/192.0.2.1:7447", "--secure"],
+     "--router: not with --secure, which starts a router of its own"),
+    (["--engine", "zenoh", "--router", "tcp/192.0.2.1:7447", "--zenoh-port", "7447"], "--router: not with --zenoh-port"),
+    (["--engine", "zenoh", "--secure-listen", "tcp/0.0.0.0:7448"], "--secure-listen: only with --secure"),
+    (["--engine", "inproc", "--name", "alpha"], "--name: only with --engine zenoh"),
+    (["--engine", "zenoh", "--name", "a/b"], "--name: robot name must match"),
 ])
 def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path, capsys):
     out = tmp_path / "out"

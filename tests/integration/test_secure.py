@@ -33,17 +33,19 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
                         "--no-progress")
     assert done.returncode == 0, done.stderr
 
-    out, port = tmp_path / "secure", free_tcp_port()
+    # --secure-listen is where modules on other hosts connect: here a second loopback address
+    out, port, other_host_endpoint = tmp_path / "secure", free_tcp_port(), f"tcp/127.0.0.2:{free_tcp_port()}"
     endpoint = loopback_endpoint(port)
     launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "30", "--seed", "2",
-                              "--out", str(out), "--no-progress", "--zenoh-port", str(port))
+                              "--out", str(out), "--no-progress", "--zenoh-port", str(port),
+                              "--secure-listen", other_host_endpoint)
     wait_for_rewards(out, 1)
     with pytest.raises(zenoh.ZError):
         client(endpoint, "module-left", "not-the-password")
     with pytest.raises(zenoh.ZError):
-        client(endpoint, "intruder", "intruder")
+        client(other_host_endpoint, "intruder", "intruder")
 
-    left = client(endpoint, *credentials(out, "module-left"))
+    left = client(other_host_endpoint, *credentials(out, "module-left"))
     watcher = client(endpoint, *credentials(out, "launcher"))
     forged_seen = []
     watcher.declare_subscriber(keys.setpoints_key("robot", "front"),

@@ -86,8 +86,10 @@ def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
 
 
 def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, tmp_path):
+    """Also: --name gives every process the robot's name, the prefix of every key."""
     out = tmp_path / "traced"
-    done = roombots.run("run", "--engine", "zenoh", "--duration", "6", "--trace", "--out", str(out), "--no-progress")
+    done = roombots.run("run", "--engine", "zenoh", "--duration", "6", "--trace", "--name", "alpha",
+                        "--out", str(out), "--no-progress")
     assert done.returncode == 0, done.stderr
     check = roombots.run("trace", "check", str(out / "trace.mcap"))
     assert check.returncode == 0, check.stdout + check.stderr
@@ -95,10 +97,12 @@ def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, t
     assert summary.returncode == 0
     ticks = int(6 / WINDOW_S) * WINDOW_S / 0.02  # the run is rounded down to whole windows
     counts = {row.split()[0]: row.split()[1] for row in summary.stdout.splitlines()[2:] if not row.startswith("-")}
-    assert counts[keys.clock_link_key("robot", "spine", "front")] == f"{ticks:.0f}"
-    assert counts[keys.tick_key("robot")] == f"{ticks + 1:.0f}"  # the last one announces the end
-    assert counts[keys.control_key("robot")] == "1"  # the launcher's stop
-    assert keys.clock_link_key("robot", "front", "hind") not in summary.stdout
+    assert counts[keys.clock_link_key("alpha", "spine", "front")] == f"{ticks:.0f}"
+    assert counts[keys.tick_key("alpha")] == f"{ticks + 1:.0f}"  # the last one announces the end
+    assert counts[keys.control_key("alpha")] == "1"  # the launcher's stop
+    assert counts[keys.reward_key("alpha")] == f"{int(6 / WINDOW_S)}"
+    assert keys.clock_link_key("alpha", "front", "hind") not in summary.stdout
+    assert all(key.startswith("roombots/alpha/") for key in counts if key != "total")
 
 
 def test_trace_check_fails_on_a_clock_message_between_non_neighbours(roombots, tmp_path):
