@@ -20,6 +20,7 @@ import zenoh
 
 from bus import keys
 from bus.schema import Message, MessageError
+from bus.validate import number_argument, positive
 
 logger = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -42,8 +43,9 @@ def add_process_arguments(parser: argparse.ArgumentParser, waits_for: str) -> No
 
     parser.add_argument("--robot", default="robot", type=robot_name,
                         help="robot name, the key prefix shared by all its processes (default: robot)")
-    parser.add_argument("--startup-timeout", type=float, default=60.0, metavar="SECONDS",
-                        help=f"how long to wait for {waits_for} (default: 60)")
+    parser.add_argument("--startup-timeout", type=number_argument(float, positive, "a number > 0"), default=60.0,
+                        metavar="SECONDS",
+                        help=f"how long to wait for the Zenoh endpoints to connect to, and for {waits_for} (default: 60)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_zenoh_arguments(parser)
 
@@ -205,10 +207,13 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     exit_with_parent()
     raise_stop_on_signals()
     try:
-        session = open_session(args)
+        session = open_session(args, retry_s=args.startup_timeout)
     except Stop as sig:  # stopped while the session was still opening (an endpoint not up yet)
         logger.info("stopping on %s", sig)
         return 0
+    except zenoh.ZError as err:
+        logger.error("cannot open the Zenoh session: %s", err)
+        return 1
     try:
         body(session)
         if not wait_until_read(session, args.robot):

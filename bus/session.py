@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import socket
 import time
 from collections.abc import Callable, Sequence
@@ -15,6 +16,23 @@ import zenoh
 logger = logging.getLogger(__name__)
 
 MODES = ("peer", "client")
+
+
+def existing_file(text: str) -> Path:
+    """argparse type of a file that must exist."""
+    if not Path(text).is_file():
+        raise argparse.ArgumentTypeError(f"no such file: {text!r}")
+    return Path(text)
+
+
+def endpoint(text: str) -> str:
+    """argparse type of a Zenoh endpoint, PROTOCOL/ADDRESS (e.g. tcp/192.0.2.1:7447); a port
+    at the end of the address must be a TCP/UDP port."""
+    port = re.search(r":(\d+)(?:[#?]\S*)?$", text)
+    if not re.fullmatch(r"[a-z][a-z0-9-]*/\S+", text) or (port and int(port.group(1)) > 65535):
+        raise argparse.ArgumentTypeError(f"must be a Zenoh endpoint PROTOCOL/ADDRESS such as tcp/192.0.2.1:7447, "
+                                         f"got {text!r}")
+    return text
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,6 +47,7 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         action="append",
         default=[],
+        type=endpoint,
         help="endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
     group.add_argument(
@@ -36,12 +55,13 @@ def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ENDPOINT",
         action="append",
         default=[],
+        type=endpoint,
         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
     )
     group.add_argument(
         "--zenoh-config",
         metavar="FILE",
-        type=Path,
+        type=existing_file,
         default=None,
         help="Zenoh JSON5 configuration file to start from",
     )
@@ -90,8 +110,9 @@ def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0
     started a moment later) is retried for retry_s."""
     deadline = time.monotonic() + retry_s
     while True:
+        config = make_config()  # a configuration Zenoh cannot take fails here, and is not retried
         try:
-            return zenoh.open(make_config())
+            return zenoh.open(config)
         except zenoh.ZError as err:
             if time.monotonic() > deadline:
                 raise

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import math
 from collections.abc import Callable
 
 
@@ -20,3 +22,19 @@ def positive(value: float) -> bool:
 
 def non_negative(value: float) -> bool:
     return value >= 0
+
+
+def number_argument(parse, accepts: Callable[[float], bool], what: str):
+    """An argparse type: ``parse(text)`` (int or float), finite, that ``accepts``; errors say it
+    must be ``what``."""
+
+    def convert(text: str):
+        try:
+            value = parse(text)
+        except ValueError:
+            value = None
+        if value is None or not (math.isfinite(value) and accepts(value)):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
+        return value
+
+    return convert

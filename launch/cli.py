@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 
 from bus import keys
+from bus.session import endpoint, existing_file
+from bus.validate import non_negative, number_argument, positive
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
 from launch.recorder import RunRecorder, make_out_dir, run_in_progress
 from launch.render import LEAD_IN_S
@@ -53,32 +55,11 @@ examples:
 """
 
 
-def _number(parse, accepts, what: str):
-    """An argparse type: ``parse(text)`` (int or float) that ``accepts``; errors say it must be ``what``."""
-    def convert(text: str):
-        try:
-            value = parse(text)
-        except ValueError:
-            value = None
-        if value is None or not (accepts(value) and math.isfinite(value)):
-            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
-        return value
-    return convert
-
-
-_positive_float = _number(float, lambda v: v > 0, "a number > 0")
-_non_negative_float = _number(float, lambda v: v >= 0, "a number >= 0")
-_positive_int = _number(int, lambda v: v >= 1, "an integer >= 1")
-_non_negative_int = _number(int, lambda v: v >= 0, "an integer >= 0")
-_tcp_port = _number(int, lambda v: 1 <= v <= 65535, "a TCP port, 1 to 65535")
-
-
-def _endpoint(text: str) -> str:
-    """A Zenoh endpoint, PROTOCOL/ADDRESS (e.g. tcp/192.0.2.1:7447)."""
-    if not re.fullmatch(r"[a-z][a-z0-9-]*/\S+", text):
-        raise argparse.ArgumentTypeError(f"must be a Zenoh endpoint PROTOCOL/ADDRESS such as tcp/192.0.2.1:7447, "
-                                         f"got {text!r}")
-    return text
+_positive_float = number_argument(float, positive, "a number > 0")
+_non_negative_float = number_argument(float, non_negative, "a number >= 0")
+_positive_int = number_argument(int, lambda v: v >= 1, "an integer >= 1")
+_non_negative_int = number_argument(int, non_negative, "an integer >= 0")
+_tcp_port = number_argument(int, lambda v: 1 <= v <= 65535, "a TCP port, 1 to 65535")
 
 
 _robot_name = keys.id_argument("robot name")
@@ -418,7 +399,11 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
         from bus.runtime import exit_with_parent
 
         exit_with_parent()
-    session = zenoh.open(zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config))
+    try:
+        session = zenoh.open(zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config))
+    except (zenoh.ZError, ValueError) as err:  # an endpoint taken or not of this host; a bad config file
+        print(f"error: cannot start the router: {err}", file=sys.stderr)
+        return 1
     print(f"Zenoh router {session.zid()} up; Ctrl-C stops it", file=sys.stderr)
     try:
         signal.pause()
@@ -542,7 +527,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--zenoh-port", type=_tcp_port, default=None, metavar="PORT",
                      help="zenoh engine: loopback TCP port the world (with --secure: the router) listens on, for "
                           "attaching tools; not with --router (default: a free port)")
-    run.add_argument("--router", metavar="ENDPOINT", default=None, type=_endpoint,
+    run.add_argument("--router", metavar="ENDPOINT", default=None, type=endpoint,
                      help="zenoh engine: connect every process to this Zenoh router (see `roombots router`) in client mode")
     run.add_argument("--name", type=_robot_name, default=None, metavar="NAME",
                      help="zenoh engine: the robot's name, which starts every message key (roombots/NAME/...) and is "
@@ -557,7 +542,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--secure", action="store_true",
                      help="zenoh engine: put the robot behind a router with user/password authentication and access "
                           "control: each module may publish only its own set-points and outgoing clock links")
-    run.add_argument("--secure-listen", metavar="ENDPOINT", default=None, type=_endpoint,
+    run.add_argument("--secure-listen", metavar="ENDPOINT", default=None, type=endpoint,
                      help="zenoh engine, with --secure: let the router listen here too, for modules on other hosts, "
                           "e.g. tcp/0.0.0.0:7448 (it always listens on 127.0.0.1)")
     run.add_argument("--restart-failed", action="store_true",
@@ -568,9 +553,9 @@ def build_parser() -> argparse.ArgumentParser:
     router = commands.add_parser("router", help="run a Zenoh router for robots spread over several hosts",
                                  description="Run a Zenoh router; processes on other hosts connect to it with "
                                              "--connect ENDPOINT (and `roombots run --router ENDPOINT`).")
-    router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+    router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint,
                         help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
-    router.add_argument("--zenoh-config", type=Path, default=None, metavar="FILE",
+    router.add_argument("--zenoh-config", type=existing_file, default=None, metavar="FILE",
                         help="Zenoh JSON5 configuration to start from (authentication, access control, ...)")
     router.set_defaults(handler=cmd_router, parser=router)
 

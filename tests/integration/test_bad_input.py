@@ -120,3 +120,19 @@ def test_a_zenoh_port_in_use_is_refused_before_anything_starts(tmp_path, capsys)
         code, err = roombots_here(capsys, "run", "--zenoh-port", str(port), "--out", str(tmp_path / "out"))
     assert code == 2 and err.strip().splitlines()[-1].endswith(f"--zenoh-port {port}: the port is in use on 127.0.0.1")
     assert not (tmp_path / "out").exists()
+
+
+def test_a_process_that_cannot_reach_its_endpoint_gives_up_after_its_startup_timeout():
+    with socket.socket() as probe:  # a port nobody listens on
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    done = subprocess.run([sys.executable, "-m", "reward_broadcaster", "--mode", "client", "--connect",
+                           f"tcp/127.0.0.1:{port}", "--startup-timeout", "1"], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 1
+    assert "cannot open the Zenoh session" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_a_router_that_cannot_listen_says_so_in_one_line():
+    done = roombots("router", "--listen", "tcp/192.0.2.1:7447")  # an address of no interface here
+    assert done.returncode == 1
+    assert done.stderr.strip().splitlines() == [done.stderr.strip()] and "cannot start the router" in done.stderr

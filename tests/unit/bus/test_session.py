@@ -14,6 +14,7 @@ from bus.session import (
     add_zenoh_arguments,
     free_tcp_port,
     loopback_endpoint,
+    open_retrying,
     open_session,
     zenoh_config,
 )
@@ -62,6 +63,34 @@ def test_flags_repeat_and_toggle():
     assert args.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
     assert (args.mode, args.scouting) == ("client", True)
     assert parse("--no-scouting").scouting is False
+
+
+@pytest.mark.parametrize("flag", ["--connect", "--listen"])
+@pytest.mark.parametrize("bad", ["garbage", "127.0.0.1:7447", "tcp/127.0.0.1:99999", "tcp/"])
+def test_an_endpoint_that_is_not_one_is_a_usage_error(flag, bad, capsys):
+    with pytest.raises(SystemExit) as stop:
+        parse(flag, bad)
+    assert stop.value.code == 2 and "must be a Zenoh endpoint PROTOCOL/ADDRESS" in capsys.readouterr().err
+
+
+def test_endpoints_zenoh_takes_pass(tmp_path):
+    for good in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "udp/192.0.2.1:7447", "tcp/host.example:0#iface=eth0"):
+        assert parse("--connect", good).connect == [good]
+    with pytest.raises(SystemExit):
+        parse("--zenoh-config", str(tmp_path / "missing.json5"))
+
+
+def test_a_configuration_zenoh_refuses_is_not_retried():
+    """Only endpoints not up yet are worth retrying; a configuration error fails at once."""
+    made = []
+
+    def bad_config():
+        made.append(1)
+        return zenoh_config(connect=["not an endpoint"])
+
+    with pytest.raises(zenoh.ZError):
+        open_retrying(bad_config, retry_s=30.0)
+    assert len(made) == 1
 
 
 def get(config, key):
