@@ -594,12 +594,13 @@ def build_parser() -> argparse.ArgumentParser:
                             help="engine of every trial; both give the same results (default: inproc)")
     experiment.add_argument("--out", default="runs/experiments", metavar="DIR",
                             help="where the trials, figures and report go (default: %(default)s)")
-    experiment.add_argument("--duration-scale", type=_positive_float, default=1.0, metavar="X",
+    experiment.add_argument("--duration-scale", type=_positive_float, default=None, metavar="X",
                             help="multiply every duration, failure time and averaging interval by X, rounded to "
                                  "whole iterations (at least one), e.g. 0.01 for a quick look; a DIR holds one "
                                  "scale only (default: 1, the paper's protocol)")
     experiment.add_argument("--report-only", action="store_true",
-                            help="run nothing; write the report of the trials completed so far")
+                            help="run nothing; write the report of the trials completed so far in DIR, at "
+                                 "the scale they were run at")
     experiment.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     experiment.set_defaults(handler=cmd_experiment, parser=experiment)
 

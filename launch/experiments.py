@@ -488,20 +488,25 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
     return result
 
 
-def run_experiment(name: str, n: int, jobs: int, engine: str, out_dir: Path, scale_factor: float = 1.0,
+def run_experiment(name: str, n: int, jobs: int, engine: str, out_dir: Path, scale_factor: float | None = None,
                    show_progress: bool = True, report_only: bool = False) -> tuple[SweepResult, Path]:
     """Run (or resume) experiment ``name`` into out_dir and write its report; returns the
-    sweep's outcome and the path of report.md."""
+    sweep's outcome and the path of report.md. scale_factor: --duration-scale (None: 1, or
+    with report_only the scale out_dir was run at)."""
     from launch.report import write_report
 
     if name not in NAMES:
         raise ExperimentError(f"experiment must be one of {', '.join(NAMES)}, got {name!r}")
     out_dir = Path(out_dir)
-    scale = Scale.for_defaults(scale_factor)
+    if report_only:  # of the trials in out_dir, at their scale
+        if not (out_dir / MANIFEST).is_file():
+            raise ExperimentError(f"{out_dir} holds no experiment ({MANIFEST}): nothing to report")
+        recorded = read_manifest(out_dir)["duration_scale"]
+        if scale_factor is not None and scale_factor != recorded:
+            raise ExperimentError(f"{out_dir} holds trials at --duration-scale {recorded}, not {scale_factor}; "
+                                  "leave --duration-scale out to report them")
+        return SweepResult([], [], {}), write_report(out_dir, experiments_of(name))
+    scale = Scale.for_defaults(1.0 if scale_factor is None else scale_factor)
     write_manifest(out_dir, scale, experiments_of(name))
-    if report_only:
-        result = SweepResult([], [], {})
-    else:
-        result = run_trials(plan(name, n, scale, engine), out_dir, jobs, show_progress)
-    report = write_report(out_dir, experiments_of(name))
-    return result, report
+    result = run_trials(plan(name, n, scale, engine), out_dir, jobs, show_progress)
+    return result, write_report(out_dir, experiments_of(name))

@@ -225,11 +225,20 @@ def test_a_second_invocation_skips_every_finished_trial(sweep):
     assert again.returncode == 0, again.stderr
     assert "0 trials run, 34 already done, 0 failed" in again.stdout
     assert {p: p.stat().st_mtime_ns for p in out.glob("*/*/seed*/summary.json")} == before
-    rebuilt = subprocess.run([*args, "--report-only"], capture_output=True, text=True, timeout=120)
+    without_scale = args[:args.index("--duration-scale")] + args[args.index("--duration-scale") + 2:]
+    rebuilt = subprocess.run([*without_scale, "--report-only"], capture_output=True, text=True, timeout=120)
     assert rebuilt.returncode == 0 and "report rebuilt from the trials in" in rebuilt.stdout, rebuilt.stderr
     other_scale = [("0.01" if a == SCALE else a) for a in args]
     refused = subprocess.run([*other_scale, "--report-only"], capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "--duration-scale 0.004, not 0.01" in refused.stderr
+
+
+def test_a_report_of_a_directory_without_an_experiment_is_refused(tmp_path, capsys):
+    from launch.cli import main
+
+    assert main(["experiment", "all", "--report-only", "--out", str(tmp_path / "typo")]) == 2
+    assert "holds no experiment (experiment.json): nothing to report" in capsys.readouterr().err
+    assert not (tmp_path / "typo").exists()
 
 
 def test_both_engines_start_a_trial_from_the_same_initial_theta(tmp_path):

@@ -167,6 +167,6 @@ def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path):
     a_file = tmp_path / "a-file"
     a_file.write_text("")
     with pytest.raises(ex.ExperimentError, match="is a file, not a directory"):
-        ex.run_experiment("morphology", 1, 1, "inproc", a_file, report_only=True)
+        ex.run_experiment("morphology", 1, 1, "inproc", a_file)
     with pytest.raises(ex.ExperimentError, match="cannot make the directory: Not a directory"):
-        ex.run_experiment("morphology", 1, 1, "inproc", a_file / "sweep", report_only=True)
+        ex.run_experiment("morphology", 1, 1, "inproc", a_file / "sweep")
