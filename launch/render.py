@@ -65,14 +65,18 @@ def gait_at(run_dir: Path, at_s: float | None) -> Gait:
     """θ per module after the last iteration ending at or before at_s (None: the final one);
     iteration 0 (θ = the run's initial θ) when none ended by then."""
     best: dict[int, tuple[float, dict]] = {}
-    with open(run_dir / "theta.csv", newline="") as f:
-        for row in csv.DictReader(f):
-            t = float(row["t_s"])
-            if at_s is not None and t > at_s + 1e-9:
-                continue
-            it = int(row["iteration"])
-            entry = best.setdefault(it, (t, {}))
-            entry[1][row["module"]] = tuple(float(v) for k, v in row.items() if k not in ("iteration", "t_s", "module"))
+    try:
+        with open(run_dir / "theta.csv", newline="") as f:
+            for row in csv.DictReader(f):
+                t = float(row["t_s"])
+                if at_s is not None and t > at_s + 1e-9:
+                    continue
+                it = int(row["iteration"])
+                entry = best.setdefault(it, (t, {}))
+                entry[1][row["module"]] = tuple(float(v) for k, v in row.items()
+                                                if k not in ("iteration", "t_s", "module"))
+    except (OSError, ValueError, KeyError, TypeError) as err:  # TypeError: a short row's missing values
+        raise RenderError(f"{run_dir / 'theta.csv'} cannot be read: {getattr(err, 'strerror', None) or err}") from None
     if not best:
         return Gait(0, 0.0, {})
     iteration = max(best)
@@ -131,6 +135,12 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     run_dir, out = Path(run_dir), Path(out)
     if not (seconds > 0 and fps > 0):
         raise RenderError(f"seconds and fps must be > 0, got {seconds} and {fps}")
+    if out.suffix.lower() != ".mp4" or out.is_dir():
+        raise RenderError(f"--out must name an .mp4 file, got {out}")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RenderError(f"cannot make the directory of --out {out}: {err.strerror}") from None
     headless_gl()
     import imageio.v2 as imageio
     import mujoco
@@ -159,7 +169,6 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     camera.distance, camera.azimuth, camera.elevation = 1.0, 135.0, -25.0
     n_frames = max(1, round(seconds * fps))
     frame_times = LEAD_IN_S + np.arange(n_frames) / fps
-    out.parent.mkdir(parents=True, exist_ok=True)
     stills_at = set(np.linspace(0, n_frames - 1, min(STILLS, n_frames)).round().astype(int).tolist())
     stills: list[tuple[float, np.ndarray]] = []
     clocks: dict[str, tuple[float, float]] = {}

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from launch.render import gait_at, replay_of
+from tests.in_process_cli import roombots_here
 
 
 def roombots(*args: str, timeout_s: float = 300) -> subprocess.CompletedProcess:
@@ -70,3 +71,26 @@ def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
 def test_a_directory_without_a_run_is_refused(tmp_path):
     done = roombots("render", str(tmp_path), "--out", str(tmp_path / "x.mp4"))
     assert done.returncode == 2 and "is not a run directory" in done.stderr
+
+
+@pytest.mark.parametrize("out, problem", [
+    ("clip", "--out must name an .mp4 file"),
+    ("clip.png", "--out must name an .mp4 file"),
+    ("a-file/clip.mp4", "cannot make the directory of --out"),
+])
+def test_an_out_that_cannot_be_a_clip_is_refused_before_anything_is_rendered(run_dir, tmp_path, capsys, out, problem):
+    (tmp_path / "a-file").write_text("")
+    code, err = roombots_here(capsys, "render", str(run_dir), "--out", str(tmp_path / out))
+    assert code == 2 and problem in err.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("theta_csv, problem", [(None, "No such file or directory"),
+                                                ("iteration,t_s,module\n1,x,spine\n", "could not convert")])
+def test_a_run_without_a_readable_theta_csv_is_named(run_dir, tmp_path, capsys, theta_csv, problem):
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    shutil.copy(run_dir / "config.json", broken)
+    if theta_csv is not None:
+        (broken / "theta.csv").write_text(theta_csv)
+    code, err = roombots_here(capsys, "render", str(broken), "--out", str(tmp_path / "x.mp4"))
+    assert code == 2 and f"{broken / 'theta.csv'} cannot be read: {problem}" in err
