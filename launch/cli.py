@@ -423,6 +423,17 @@ def cmd_trace(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from launch.bench import run_bench, run_scaling
 
+    try:  # before any run: a bad robot, a duration shorter than a window, an --out that is no directory
+        for robot in args.robots:
+            load_morphology(robot)
+        for option, duration_s in (("--duration", args.duration), ("--trace-duration", args.trace_duration)):
+            try:
+                RunConfig(duration_s=duration_s)
+            except ValueError as err:
+                raise ValueError(re.sub(r"\bduration_s\b", option, str(err))) from None
+        make_out_dir(Path(args.out))
+    except (ValueError, MorphologyError) as err:
+        parser.error(str(err))
     if args.scaling:
         print(run_scaling(duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out)))
     else:

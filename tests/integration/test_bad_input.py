@@ -136,3 +136,14 @@ def test_a_router_that_cannot_listen_says_so_in_one_line():
     done = roombots("router", "--listen", "tcp/192.0.2.1:7447")  # an address of no interface here
     assert done.returncode == 1
     assert done.stderr.strip().splitlines() == [done.stderr.strip()] and "cannot start the router" in done.stderr
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--robots", "type1", "nonsense"], "nonsense: no such morphology file"),
+    (["--duration", "1"], "--duration must hold at least one 2.5 s window, got 1.0"),
+    (["--trace-duration", "2"], "--trace-duration must hold at least one 2.5 s window, got 2.0"),
+])
+def test_bad_bench_options_stop_it_before_any_run(options, message, tmp_path, capsys):
+    code, err = roombots_here(capsys, "bench", *options, "--out", str(tmp_path / "bench"))
+    assert code == 2 and message in err.strip().splitlines()[-1]
+    assert not (tmp_path / "bench").exists()
