@@ -61,6 +61,10 @@ def alive(session: zenoh.Session, robot: str, role: str) -> set[str]:
     return found
 
 
+WORLD_SPEC_KEYS = ("morphology", "world", "n_ticks", "serve")
+"""What a --run-config (launch.distributed.world_spec) must hold."""
+
+
 class WorldProcess:
     def __init__(self, args: argparse.Namespace, session: zenoh.Session, spec: dict):
         self.args, self.session, self.robot = args, session, args.robot
@@ -271,8 +275,12 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging("world", "", args.verbose)
     try:
         spec = json.loads(args.run_config.read_text())
+        missing = [key for key in WORLD_SPEC_KEYS if not (isinstance(spec, dict) and key in spec)]
+        if missing:
+            raise ValueError(f"not a world.json (the run directory's DIR/world.json): no {', '.join(missing)}")
         load_morphology(spec["morphology"])
-    except (OSError, ValueError, KeyError, MorphologyError) as err:
+        WorldConfig.from_dict(spec["world"])
+    except (OSError, ValueError, KeyError, TypeError, MorphologyError) as err:
         print(f"error: {args.run_config}: {err}", file=sys.stderr)
         return 2
 

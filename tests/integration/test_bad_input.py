@@ -147,3 +147,18 @@ def test_bad_bench_options_stop_it_before_any_run(options, message, tmp_path, ca
     code, err = roombots_here(capsys, "bench", *options, "--out", str(tmp_path / "bench"))
     assert code == 2 and message in err.strip().splitlines()[-1]
     assert not (tmp_path / "bench").exists()
+
+
+@pytest.mark.parametrize("content, message", [
+    ({"run": {}, "morphology": "type1"}, "not a world.json (the run directory's DIR/world.json): no world, n_ticks, serve"),
+    ([1], "no morphology, world, n_ticks, serve"),
+    ("{ not json", "Expecting property name"),
+])
+def test_a_world_given_a_run_config_that_is_no_world_json_stops_at_once(content, message, tmp_path, capsys):
+    from world_sim.__main__ import main as world_main
+
+    path = tmp_path / "config.json"
+    path.write_text(content if isinstance(content, str) else json.dumps(content))
+    assert world_main(["--run-config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {path}: ") and message in err
