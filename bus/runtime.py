@@ -4,6 +4,7 @@ signals and leaving when the launcher dies."""
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import json
 import logging
@@ -234,6 +235,7 @@ def write_json_atomic(path: Path, data: object) -> None:
     try:
         tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
     except OSError:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # the write's error is the one to report
+            tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, path)

@@ -21,6 +21,7 @@ from bus.runtime import (add_launcher_wait_argument, add_process_arguments, awai
                          configure_logging, query, run_process, write_json_atomic)
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
+from module_agent.controller import CHECKPOINT_KEYS
 from module_agent.settings import ControllerSettings, build_controller
 
 log = logging.getLogger("module_agent")
@@ -56,7 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
 class ModuleProcess:
     """The module's bus shell around its ModuleController."""
 
-    def __init__(self, args: argparse.Namespace, session):
+    def __init__(self, args: argparse.Namespace, session, checkpoint: dict | None = None):
+        """checkpoint: the state to resume from (read_checkpoint), or None to start afresh."""
         self.args = args
         self.session = session
         self.robot, self.me = args.robot, args.module
@@ -79,10 +81,8 @@ class ModuleProcess:
         log.info("connectors %s -> neighbours %s", plugged.connectors, self.neighbours)
         self.controller = build_controller(self.me, self.neighbours, self.settings)
         self.checkpoint_path = args.checkpoint_dir / f"{self.me}.json" if args.checkpoint_dir else None
-        if args.resume:
-            if self.checkpoint_path is None or not self.checkpoint_path.exists():
-                raise TimeoutError(f"--resume needs a checkpoint, found none at {self.checkpoint_path}")
-            self.controller.restore(json.loads(self.checkpoint_path.read_text()), self.settings.spsa)
+        if checkpoint is not None:
+            self.controller.restore(checkpoint, self.settings.spsa)
             log.info("resumed from %s at window %d", self.checkpoint_path, self.controller.window)
         self.pub_setpoints = Sender(session, keys.setpoints_key(self.robot, self.me))
         self.pub_status = Sender(session, keys.status_key(self.robot, self.me))
@@ -240,10 +240,39 @@ class ModuleProcess:
                 self.step(newest)
 
 
+def read_checkpoint(path: Path) -> dict:
+    """The checkpoint --resume continues from; ValueError naming the file if it is none."""
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"--resume: no checkpoint at {path}") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"--resume: {path} cannot be read: {err}") from None
+    missing = [key for key in CHECKPOINT_KEYS if not (isinstance(data, dict) and key in data)]
+    if missing:
+        raise ValueError(f"--resume: {path} is not a module checkpoint (no {', '.join(missing)})")
+    return data
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    checkpoint = None
+    try:  # before the session: a checkpoint directory or file that cannot serve
+        if args.checkpoint_dir is not None:
+            if args.checkpoint_dir.exists() and not args.checkpoint_dir.is_dir():
+                raise ValueError(f"--checkpoint-dir {args.checkpoint_dir} is a file, not a directory")
+            args.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        if args.resume:
+            if args.checkpoint_dir is None:
+                raise ValueError("--resume needs --checkpoint-dir")
+            checkpoint = read_checkpoint(args.checkpoint_dir / f"{args.module}.json")
+    except OSError as err:
+        parser.error(f"--checkpoint-dir {args.checkpoint_dir}: {err.strerror or err}")
+    except ValueError as err:
+        parser.error(str(err))
     configure_logging("module", args.module, args.verbose)
-    return run_process(args, lambda session: ModuleProcess(args, session).run())
+    return run_process(args, lambda session: ModuleProcess(args, session, checkpoint).run())
 
 
 if __name__ == "__main__":

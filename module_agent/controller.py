@@ -35,6 +35,10 @@ class WindowStart:
     iteration: int
 
 
+CHECKPOINT_KEYS = ("window", "kind", "theta_run", "learner", "cpg")
+"""The fields of a module's checkpoint (ModuleController.checkpoint)."""
+
+
 class ModuleController:
     """neighbours: ids of the modules physically plugged into this one. Coupling terms are
     summed in sorted id order so that every engine computes the same bits."""
@@ -88,7 +92,7 @@ class ModuleController:
         return self.last_window
 
     def checkpoint(self) -> dict:
-        """The controller's state as plain JSON-able values (see ``restore``)."""
+        """The controller's state as plain JSON-able values (see ``restore``), CHECKPOINT_KEYS."""
         return {"window": self.window, "kind": self.kind, "theta_run": self.last_window.theta_run.tolist(),
                 "learner": self.learner.state(), "cpg": self.cpg.snapshot()}
 

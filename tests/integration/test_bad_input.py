@@ -162,3 +162,30 @@ def test_a_world_given_a_run_config_that_is_no_world_json_stops_at_once(content,
     assert world_main(["--run-config", str(path)]) == 2
     err = capsys.readouterr().err
     assert err.startswith(f"error: {path}: ") and message in err
+
+
+@pytest.mark.parametrize("checkpoint, options, message", [
+    ("{bad", ["--resume"], "front.json cannot be read: Expecting property name"),
+    ("{}", ["--resume"], "front.json is not a module checkpoint (no window, kind, theta_run, learner, cpg)"),
+    (None, ["--resume"], "--resume: no checkpoint at"),
+    (None, ["--checkpoint-dir", "FILE"], "is a file, not a directory"),
+])
+def test_a_module_with_a_checkpoint_it_cannot_use_stops_before_its_session(checkpoint, options, message, tmp_path,
+                                                                          capsys):
+    from module_agent.__main__ import main as module_main
+
+    (tmp_path / "a-file").write_text("")
+    if checkpoint is not None:
+        (tmp_path / "front.json").write_text(checkpoint)
+    argv = ["--module", "front", "--checkpoint-dir", str(tmp_path), *options]
+    with pytest.raises(SystemExit) as stop:
+        module_main([str(tmp_path / "a-file") if a == "FILE" else a for a in argv])  # a later --checkpoint-dir wins
+    assert stop.value.code == 2 and message in capsys.readouterr().err.strip().splitlines()[-1]
+
+
+def test_resume_needs_a_checkpoint_dir(capsys):
+    from module_agent.__main__ import main as module_main
+
+    with pytest.raises(SystemExit) as stop:
+        module_main(["--module", "front", "--resume"])
+    assert stop.value.code == 2 and "--resume needs --checkpoint-dir" in capsys.readouterr().err
