@@ -20,7 +20,7 @@ from typing import TypeVar
 import zenoh
 
 from bus import keys
-from bus.schema import Message, MessageError
+from bus.schema import Message, MessageError, Refusal
 from bus.validate import number_argument, positive
 
 logger = logging.getLogger(__name__)
@@ -140,13 +140,22 @@ class Inbox:
             logger.warning("dropped message on %s (%d dropped so far): %s", key, self.dropped, error)
 
 
+class QueryRefused(Exception):
+    """A queryable answered a query with an error (its text is the message)."""
+
+
 def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: float, stop: Callable[[], bool] = lambda: False) -> M:
-    """Ask a queryable until it answers with a valid ``message_type`` or timeout_s passes."""
+    """Ask a queryable until it answers with a valid ``message_type`` or timeout_s passes
+    (TimeoutError); a Refusal raises QueryRefused with its reason."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline and not stop():
         for reply in session.get(key, timeout=1.0):
             if reply.ok is None:
-                continue
+                try:
+                    refusal = Refusal.decode(reply.err.payload.to_bytes())
+                except MessageError:
+                    continue  # Zenoh's own error (a timeout): ask again
+                raise QueryRefused(f"{key}: {refusal.reason}")
             try:
                 return message_type.decode(reply.ok.payload.to_bytes())
             except MessageError as err:
@@ -221,7 +230,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
             logger.info("no launcher confirmed it read this process's last messages")
     except Stop as sig:
         logger.info("stopping on %s", sig)
-    except TimeoutError as err:
+    except (TimeoutError, QueryRefused) as err:
         logger.error("%s", err)
         return 1
     finally:

@@ -326,10 +326,21 @@ class Event(Message):
     fields_json: str = _field("f", _json_object)
 
 
+@dataclass(frozen=True)
+class Refusal(Message):
+    """The payload of an error reply to a query that can never be answered (a neighbours query
+    for a module the robot does not have): why. Zenoh's own error replies (a timeout) are no
+    Refusal."""
+
+    TYPE: ClassVar[str] = "refusal"
+    reason: str = _field("r", _matching(r"[^\x00-\x1f]{1,1000}"))
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.TYPE: cls for cls in (Tick, Pose, ClockState, SetPoints, Reward, Neighbours, Control, Status, Settings, Event)
 }
-"""Message class per key kind (see ``bus.keys.parse_key``)."""
+"""Message class per key kind (see ``bus.keys.parse_key``); a Refusal travels on the key of the
+query it refuses."""
 
 
 def decode_any(key: str, payload: bytes) -> Message:

@@ -26,7 +26,7 @@ import zenoh
 
 from bus import keys
 from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, run_process
-from bus.schema import Control, Event, MessageError, Neighbours, Pose, SetPoints, Settings, Tick
+from bus.schema import Control, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
 from world_sim.attendance import Attendance
 from world_sim.morphology import MorphologyError, load_morphology
@@ -98,8 +98,8 @@ class WorldProcess:
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "world", "world"))
 
     def _answer_neighbours(self, query: zenoh.Query) -> None:
-        """The connector handshake: who is plugged into each connector of the asking module
-        (no answer for a module that is not part of the robot, or not yet)."""
+        """The connector handshake: who is plugged into each connector of the asking module; no
+        answer for one the run attaches later, an error for one it never has."""
         try:
             module_id = keys.parse_key(str(query.key_expr)).module
         except ValueError:
@@ -108,6 +108,9 @@ class WorldProcess:
         if module_id in morphology.module_ids:
             key = keys.neighbours_key(self.robot, module_id)
             query.reply(key, Neighbours(module_id, morphology.connectors_of(module_id)).encode())
+        elif not any(change.kind == "attach" and change.module == module_id for change, _ in self.changes.values()):
+            query.reply_err(Refusal(f"the robot has no module {module_id} (modules: "
+                                    f"{', '.join(sorted(morphology.module_ids))})").encode())
 
     def _change(self, tick: int) -> None:
         """Attach or detach a module at ``tick`` (between the physics and the release of the tick)."""

@@ -89,6 +89,11 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
     commands = {argv[argv.index("--module") + 1]: argv
                 for argv in printed_commands(launcher, "python -m ", len(TYPE1_MODULES))}
     assert sorted(commands) == sorted(TYPE1_MODULES)
+    # A module the robot does not have is told so by the world, and changes nothing.
+    stranger = subprocess.run([sys.executable, "-m", *[("nosuch" if a == "front" else a) for a in commands["front"]],
+                               "--startup-timeout", "30"], capture_output=True, text=True, timeout=60)
+    assert stranger.returncode == 1
+    assert "the robot has no module nosuch (modules: front, hind, left, right, spine)" in stranger.stderr
     for module, argv in commands.items():
         assert argv[0] == "module_agent"
         by_hand(argv, tmp_path / f"{module}.log")

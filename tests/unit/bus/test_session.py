@@ -9,7 +9,8 @@ import pytest
 import zenoh
 
 from bus import keys
-from bus.schema import Neighbours, Tick
+from bus.runtime import QueryRefused, query
+from bus.schema import Neighbours, Refusal, Tick
 from bus.session import (
     add_zenoh_arguments,
     free_tcp_port,
@@ -189,3 +190,14 @@ def test_neighbour_query_gets_the_world_reply(peers):
     sample = eventually(attempt, "no reply to the neighbour query")
     queryable.undeclare()
     assert Neighbours.decode(sample.payload.to_bytes()) == answer
+
+
+def test_a_refused_query_ends_at_once_and_other_error_replies_are_asked_again(peers):
+    world, module = peers
+    refused, garbled = keys.neighbours_key("r1", "ghost"), keys.neighbours_key("r1", "shy")
+    world.declare_queryable(refused, lambda query: query.reply_err(Refusal("the robot has no module ghost").encode()))
+    world.declare_queryable(garbled, lambda query: query.reply_err(b"Timeout"))  # like Zenoh's own error replies
+    with pytest.raises(QueryRefused, match="neighbours/ghost: the robot has no module ghost"):
+        query(module, refused, Neighbours, timeout_s=30.0)
+    with pytest.raises(TimeoutError, match="no answer on .*neighbours/shy within 1.5 s"):
+        query(module, garbled, Neighbours, timeout_s=1.5)
