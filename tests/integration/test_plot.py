@@ -16,6 +16,10 @@ def test_a_run_leaves_its_learning_curve_and_plot_redraws_it(roombots, tmp_path)
     again = roombots.run("plot", str(out))
     assert again.returncode == 0, again.stderr
     assert again.stdout.strip() == str(curve) and curve.read_bytes()[:8] == PNG
+    curve.unlink()
+    curve.mkdir()  # where the plot cannot be written
+    blocked = roombots.run("plot", str(out))
+    assert blocked.returncode == 1 and blocked.stderr.strip() == f"error: cannot write {curve}: Is a directory"
 
 
 def test_plot_names_what_a_directory_lacks(roombots, tmp_path):
