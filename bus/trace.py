@@ -163,6 +163,8 @@ def scan(
                     "trace %s ends mid-record (run killed?); read what precedes it", path
                 )
         return None if metadata is None else _check_graph(json.loads(metadata["neighbours"]))
+    except EndOfFile:
+        raise TraceError(f"cannot read trace {path}: it ends before its first record (empty?)") from None
     except (OSError, McapError, struct.error, KeyError, ValueError) as bad:
         raise TraceError(f"cannot read trace {path}: {type(bad).__name__}: {bad}") from None
 

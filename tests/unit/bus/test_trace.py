@@ -198,7 +198,10 @@ def test_unreadable_files_exit_2_with_a_message(tmp_path, capsys, content):
         summarize(path)
     assert summary_main(path) == 2
     assert check_main(path) == 2
-    assert "cannot read trace" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "cannot read trace" in err
+    if content == b"":
+        assert "it ends before its first record (empty?)" in err
 
 
 def test_writer_rejects_bad_graphs_and_robot_names(tmp_path):
