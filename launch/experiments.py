@@ -313,6 +313,8 @@ def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = (
     path = out_dir / MANIFEST
     data = {"duration_scale": scale.factor, "iteration_s": scale.iteration_s, "experiments": [],
             "created_unix_s": time.time(), "command": sys.argv}
+    if (out_dir / "config.json").exists():
+        raise ExperimentError(f"--out {out_dir} holds a run, not a sweep; give another directory")
     try:
         make_out_dir(out_dir)
     except ValueError as err:

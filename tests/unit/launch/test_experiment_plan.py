@@ -163,6 +163,13 @@ def test_an_out_dir_whose_manifest_no_sweep_wrote_is_refused(tmp_path, manifest,
         ex.run_experiment("morphology", 1, 1, "inproc", tmp_path, report_only=True)
 
 
+def test_an_out_dir_that_holds_a_run_is_refused(tmp_path):
+    (tmp_path / "config.json").write_text("{}")
+    with pytest.raises(ex.ExperimentError, match="holds a run, not a sweep"):
+        ex.run_experiment("morphology", 1, 1, "inproc", tmp_path)
+    assert [p.name for p in tmp_path.iterdir()] == ["config.json"]
+
+
 def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path):
     a_file = tmp_path / "a-file"
     a_file.write_text("")
