@@ -112,6 +112,8 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
 
     recorded = recorded_run(run_dir)
     config = run_config_from_dict(recorded)
+    if at_s is not None and at_s > config.duration_s:
+        raise RenderError(f"--at {at_s:g} is after the run's end at {config.duration_s:g} s")
     gait = gait_at(run_dir, at_s)
     when = config.duration_s if at_s is None else at_s
     failed = tuple(f.module for f in config.failures if f.time_s <= when)

@@ -11,7 +11,7 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
-from launch.render import gait_at, replay_of
+from launch.render import RenderError, gait_at, replay_of
 from tests.in_process_cli import roombots_here
 
 
@@ -54,6 +54,8 @@ def test_theta_and_failures_at_a_given_time(run_dir):
     assert replay.failed == () and config.learner == "frozen" and config.initial_theta == replay.gait.theta
     assert config.world.terrain.amplitude_m == 0.0 and config.failures == () and replay.unrecorded == ()
     assert replay_of(run_dir, None, seconds=1.0).failed == ("left",)
+    with pytest.raises(RenderError, match="--at 9 is after the run's end at 8 s"):
+        replay_of(run_dir, 9.0, seconds=1.0)
 
 
 def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
