@@ -141,7 +141,7 @@ class Inbox:
 
 
 class QueryRefused(Exception):
-    """A queryable answered a query with an error (its text is the message)."""
+    """A queryable answered a query with a Refusal (its reason is in the message)."""
 
 
 def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: float, stop: Callable[[], bool] = lambda: False) -> M:

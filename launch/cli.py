@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from bus import keys
+from bus.runtime import robot_name
 from bus.session import endpoint, existing_file
 from bus.validate import non_negative, number_argument, positive
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
@@ -60,9 +60,6 @@ _non_negative_float = number_argument(float, non_negative, "a number >= 0")
 _positive_int = number_argument(int, lambda v: v >= 1, "an integer >= 1")
 _non_negative_int = number_argument(int, non_negative, "an integer >= 0")
 _tcp_port = number_argument(int, lambda v: 1 <= v <= 65535, "a TCP port, 1 to 65535")
-
-
-_robot_name = keys.id_argument("robot name")
 
 
 PHYSICS_FIELDS_WITH_OWN_OPTION = {"timestep_s": "--physics-step", "position_gain_1_s": "--servo-position-gain",
@@ -423,14 +420,15 @@ def cmd_trace(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from launch.bench import run_bench, run_scaling
 
-    try:  # before any run: a bad robot, a duration shorter than a window, an --out that is no directory
+    # Before any run: a bad robot, a duration shorter than a window, an --out that is no directory.
+    for option, duration_s in (("--duration", args.duration), ("--trace-duration", args.trace_duration)):
+        try:
+            RunConfig(duration_s=duration_s)
+        except ValueError as err:
+            parser.error(re.sub(r"\bduration_s\b", option, str(err)))
+    try:
         for robot in args.robots:
             load_morphology(robot)
-        for option, duration_s in (("--duration", args.duration), ("--trace-duration", args.trace_duration)):
-            try:
-                RunConfig(duration_s=duration_s)
-            except ValueError as err:
-                raise ValueError(re.sub(r"\bduration_s\b", option, str(err))) from None
         make_out_dir(Path(args.out))
     except (ValueError, MorphologyError) as err:
         parser.error(str(err))
@@ -543,7 +541,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "attaching tools; not with --router (default: a free port)")
     run.add_argument("--router", metavar="ENDPOINT", default=None, type=endpoint,
                      help="zenoh engine: connect every process to this Zenoh router (see `roombots router`) in client mode")
-    run.add_argument("--name", type=_robot_name, default=None, metavar="NAME",
+    run.add_argument("--name", type=robot_name, default=None, metavar="NAME",
                      help="zenoh engine: the robot's name, which starts every message key (roombots/NAME/...) and is "
                           "every process's --robot; robots that share a router or network need names of their own "
                           "(default: robot)")
