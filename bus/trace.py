@@ -133,12 +133,12 @@ class TraceWriter:
 
 
 def scan(
-    path: str | Path, on_message: Callable[[str, int, dict], None]
+    path: str | Path, on_message: Callable[[str, int, dict], None], warn_if_cut: bool = True
 ) -> dict[str, list[str]] | None:
     """Call ``on_message(key, log_time_ns, data)`` per message in file order; return the graph.
 
     The neighbour graph is None if the trace has no ``roombots`` metadata. A file that ends
-    mid-record (a killed run) is read up to that record.
+    mid-record (a killed run) is read up to that record, with a warning if ``warn_if_cut``.
     """
     topics: dict[int, str] = {}
     metadata: dict[str, str] | None = None
@@ -156,12 +156,11 @@ def scan(
                         on_message(
                             topics[record.channel_id], record.log_time, json.loads(record.data)
                         )
-            except EndOfFile:
+            except (EndOfFile, struct.error):  # struct.error: cut inside a record's fixed-size fields
                 if not started:
                     raise
-                logger.warning(
-                    "trace %s ends mid-record (run killed?); read what precedes it", path
-                )
+                if warn_if_cut:
+                    logger.warning("trace %s ends mid-record (run killed?); read what precedes it", path)
         return None if metadata is None else _check_graph(json.loads(metadata["neighbours"]))
     except EndOfFile:
         raise TraceError(f"cannot read trace {path}: it ends before its first record (empty?)") from None
@@ -232,9 +231,9 @@ def format_summary(stats: Sequence[KeyStats]) -> str:
 MORPHOSIS_EVENTS = ("module_attached", "module_detached")
 
 
-def _changes(path: str | Path) -> list[tuple[int, dict[str, list[str]]]]:
-    """(tick, neighbour graph from that tick on) of every attachment and detachment in the
-    trace, from the world's events, in tick order."""
+def _graph_and_changes(path: str | Path) -> tuple[dict[str, list[str]] | None, list[tuple[int, dict[str, list[str]]]]]:
+    """The trace's neighbour graph (see ``scan``) and (tick, neighbour graph from that tick on)
+    of every attachment and detachment, from the world's events, in tick order."""
     changes = []
 
     def visit(key: str, log_time_ns: int, data: dict) -> None:
@@ -242,8 +241,8 @@ def _changes(path: str | Path) -> list[tuple[int, dict[str, list[str]]]]:
             fields = json.loads(data["fields_json"])
             changes.append((int(fields["tick"]), _check_graph(fields["neighbours"])))
 
-    scan(path, visit)
-    return sorted(changes, key=lambda change: change[0])
+    graph = scan(path, visit)
+    return graph, sorted(changes, key=lambda change: change[0])
 
 
 def check(path: str | Path) -> list[str]:
@@ -255,7 +254,9 @@ def check(path: str | Path) -> list[str]:
     and every link must carry at least one message while it exists. Undecodable payloads on
     any key are problems too.
     """
-    changes = _changes(path)
+    graph, changes = _graph_and_changes(path)
+    if graph is None:
+        return [f"trace has no {METADATA_NAME!r} metadata with the neighbour graph"]
     starts = [tick for tick, _ in changes]
     links: Counter[tuple[str, str, int]] = Counter()  # (sender, receiver, epoch)
     strays: Counter[tuple[str, str]] = Counter()
@@ -279,11 +280,8 @@ def check(path: str | Path) -> list[str]:
             if (data["sender"], data["receiver"]) != (parsed.sender, parsed.receiver):
                 mismatched[key, data["sender"], data["receiver"]] += 1
 
-    graph = scan(path, lambda *_: None)
-    if graph is None:
-        return [f"trace has no {METADATA_NAME!r} metadata with the neighbour graph"]
     epochs += [graph, *(g for _, g in changes)]
-    scan(path, visit)
+    scan(path, visit, warn_if_cut=False)  # the first pass warned
     problems = [
         f"{count} undecodable messages on {key} (first: {first_error[key]})"
         for key, count in sorted(undecodable.items())

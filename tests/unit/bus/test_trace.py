@@ -150,6 +150,16 @@ def test_unclosed_and_truncated_traces_are_readable(tmp_path):
     trace.record(keys.tick_key(ROBOT), 0, b"")  # after close: dropped, not an error
 
 
+def test_a_truncated_trace_is_checked_with_one_warning(tmp_path, caplog):
+    path = tmp_path / "run.mcap"
+    write(path, ticks=3)
+    with open(path, "r+b") as stream:  # cut inside the summary section a closed trace ends with
+        stream.truncate(path.stat().st_size - 3)
+    assert check(path) == []
+    assert [r.message for r in caplog.records].count(f"trace {path} ends mid-record (run killed?); "
+                                                     "read what precedes it") == 1
+
+
 def test_record_is_thread_safe(tmp_path):
     path = tmp_path / "run.mcap"
     # Without a tiny switch interval the threads hardly interleave, and an unlocked writer passes too.
