@@ -369,6 +369,9 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         f"{out_dir}: online velocity {summary['online_velocity_cm_s']:.1f} cm/s, best {summary['best_velocity_cm_s']:.1f} cm/s, "
         f"{summary['iterations']} iterations, {summary['realtime_factor']:.1f}x real time"
     )
+    if summary["module_faults"]:
+        print(f"warning: {summary['module_faults']} time(s) a module process died or hung and its joints were "
+              f"locked (module_lost, module_unresponsive in {out_dir / 'events.jsonl'})", file=sys.stderr)
     return 0
 
 

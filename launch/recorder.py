@@ -31,6 +31,8 @@ THETA_COLUMNS = ("iteration", "t_s", "module") + tuple(
 ONLINE_ITERATIONS = 100
 """summary.json's online velocity is the mean reward over this many final iterations."""
 POSTURE_EVENTS = ("turned_over", "righted")
+MODULE_FAULT_EVENTS = ("module_lost", "module_unresponsive")
+"""The world's events for a module process that died or hung (its joints locked meanwhile)."""
 FALL_SPILL_S = 1.0
 """A fall is recorded when it is nearly over (the root's up axis passes -0.9), so one that
 scored in a window may be recorded up to about this long (s) after the window's end."""
@@ -153,6 +155,7 @@ class RunRecorder:
         self.sim_time_at_start_s = 0.0  # robot time of the run this one continues: not in the real-time factor
         self.extra_summary: dict = {}
         self.times_turned_over = 0
+        self.module_faults = 0
         self.posture_change_s: list[float] = []
         self.closed = False
 
@@ -169,6 +172,7 @@ class RunRecorder:
         self.sim_time_at_start_s = self.sim_time_s
         events = [json.loads(line) for line in files["events.jsonl"].splitlines() if line.strip()]
         self.times_turned_over = sum(e["event"] == "turned_over" for e in events)
+        self.module_faults = sum(e["event"] in MODULE_FAULT_EVENTS for e in events)
         self.posture_change_s = [e["t_s"] for e in events if e["event"] in POSTURE_EVENTS]
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
@@ -188,6 +192,8 @@ class RunRecorder:
         self._events_file.append(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
         if event == "turned_over":
             self.times_turned_over += 1
+        if event in MODULE_FAULT_EVENTS:
+            self.module_faults += 1
         if event in POSTURE_EVENTS:
             self.posture_change_s.append(t_s)
 
@@ -226,6 +232,7 @@ class RunRecorder:
             "windows": int(rewards.size),
             "iterations": self.iterations,
             "times_turned_over": self.times_turned_over,
+            "module_faults": self.module_faults,
             **timing,
         }
 

@@ -66,6 +66,8 @@ def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_pa
     assert summary["windows"] == int(60 / RewardConfig.window_s)
     lost = [e for e in events(out) if e["event"] == "module_lost"]
     assert [e["module"] for e in lost] == ["left"]
+    assert summary["module_faults"] == 1
+    assert "warning: 1 time(s) a module process died or hung and its joints were locked" in err
     spine = thetas(out, "spine")
     after = [row for row, (_, t) in zip(spine, [(r[0], float(r[1])) for r in read_rows(out / "theta.csv")[1:]
                                                    if r[2] == "spine"]) if t > lost[0]["t_s"] + 4]

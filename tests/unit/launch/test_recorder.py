@@ -60,17 +60,21 @@ def test_config_json_records_the_versions_that_decide_the_bits(tmp_path):
     assert versions["numba"] != "not installed"
 
 
-def test_the_summary_counts_the_falls_also_of_the_run_a_branch_continues(tmp_path):
+def test_the_summary_counts_the_falls_and_module_faults_also_of_the_run_a_branch_continues(tmp_path):
     first = RunRecorder(tmp_path / "a", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
     first.event(1.0, "turned_over", up_z=-0.6)
     first.event(2.0, "righted", up_z=0.6)
     first.event(3.0, "turned_over", up_z=-0.7)
-    assert first.close()["times_turned_over"] == 2
+    first.event(3.5, "module_lost", module="hind")
+    summary = first.close()
+    assert summary["times_turned_over"] == 2 and summary["module_faults"] == 1
     branch = RunRecorder(tmp_path / "b", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
     branch.restore_files({name: (tmp_path / "a" / name).read_text()
                           for name in ("rewards.csv", "theta.csv", "events.jsonl")})
     branch.event(4.0, "module_failed", module="spine")
-    assert branch.close()["times_turned_over"] == 2
+    branch.event(5.0, "module_unresponsive", module="left")
+    summary = branch.close()
+    assert summary["times_turned_over"] == 2 and summary["module_faults"] == 2
 
 
 def test_the_best_upright_window_leaves_out_windows_that_score_a_fall(tmp_path):
