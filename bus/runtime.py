@@ -36,6 +36,8 @@ module_id = keys.id_argument("module id")
 """argparse type of a module id option."""
 robot_name = keys.id_argument("robot name")
 """argparse type of a robot name option."""
+positive_seconds = number_argument(float, positive, "a number > 0")
+"""argparse type of a time option (s)."""
 
 
 def add_process_arguments(parser: argparse.ArgumentParser, waits_for: str) -> None:
@@ -44,8 +46,7 @@ def add_process_arguments(parser: argparse.ArgumentParser, waits_for: str) -> No
 
     parser.add_argument("--robot", default="robot", type=robot_name,
                         help="robot name, the key prefix shared by all its processes (default: robot)")
-    parser.add_argument("--startup-timeout", type=number_argument(float, positive, "a number > 0"), default=60.0,
-                        metavar="SECONDS",
+    parser.add_argument("--startup-timeout", type=positive_seconds, default=60.0, metavar="SECONDS",
                         help=f"how long to wait for the Zenoh endpoints to connect to, and for {waits_for} (default: 60)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_zenoh_arguments(parser)
@@ -211,7 +212,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     """The common life of a process shell: leave with the launcher, turn SIGTERM/SIGINT into
     Stop, open the session, run ``body``, wait until the launcher has read what it sent, and
     always close the session. Exit code 0 on a normal end or a stop, 1 when something it
-    waited for never came."""
+    waited for never came (or refused it), 2 for a --zenoh-config Zenoh cannot read."""
     from bus.session import open_session
 
     exit_with_parent()
@@ -224,6 +225,9 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     except zenoh.ZError as err:
         logger.error("cannot open the Zenoh session: %s", err)
         return 1
+    except ValueError as err:  # a --zenoh-config that is no Zenoh configuration
+        logger.error("%s", err)
+        return 2
     try:
         body(session)
         if not wait_until_read(session, args.robot):

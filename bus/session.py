@@ -16,6 +16,8 @@ import zenoh
 logger = logging.getLogger(__name__)
 
 MODES = ("peer", "client")
+CONNECT_FAILURE = "Unable to connect"
+"""How the message of Zenoh's error for endpoints that do not answer (yet) begins."""
 
 
 def existing_file(text: str) -> Path:
@@ -25,11 +27,19 @@ def existing_file(text: str) -> Path:
     return Path(text)
 
 
+INET_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+"""Zenoh link protocols whose address is HOST:PORT."""
+
+
 def endpoint(text: str) -> str:
-    """argparse type of a Zenoh endpoint, PROTOCOL/ADDRESS (e.g. tcp/192.0.2.1:7447); a port
-    at the end of the address must be a TCP/UDP port."""
-    port = re.search(r":(\d+)(?:[#?]\S*)?$", text)
-    if not re.fullmatch(r"[a-z][a-z0-9-]*/\S+", text) or (port and int(port.group(1)) > 65535):
+    """argparse type of a Zenoh endpoint, PROTOCOL/ADDRESS (e.g. tcp/192.0.2.1:7447); the
+    address of tcp, udp, tls, quic and ws is HOST:PORT, optionally followed by ?… or #…."""
+    whole = re.fullmatch(r"([a-z][a-z0-9-]*)/(\S+)", text)
+    valid = whole is not None
+    if valid and whole.group(1) in INET_PROTOCOLS:
+        address = re.fullmatch(r"(\[[0-9A-Fa-f:.]+\]|[^\s:\[\]/?#]+):(\d{1,5})(?:[?#]\S*)?", whole.group(2))
+        valid = address is not None and int(address.group(2)) <= 65535
+    if not valid:
         raise argparse.ArgumentTypeError(f"must be a Zenoh endpoint PROTOCOL/ADDRESS such as tcp/192.0.2.1:7447, "
                                          f"got {text!r}")
     return text
@@ -110,11 +120,14 @@ def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0
     started a moment later) is retried for retry_s."""
     deadline = time.monotonic() + retry_s
     while True:
-        config = make_config()  # a configuration Zenoh cannot take fails here, and is not retried
+        config = make_config()  # a malformed configuration fails here, and is not retried
         try:
             return zenoh.open(config)
         except zenoh.ZError as err:
-            if time.monotonic() > deadline:
+            # Only an endpoint that does not answer yet is worth retrying; Zenoh says which
+            # errors those are only in its message. Any other (an unknown protocol, an address
+            # to listen on that is taken or not of this host) stays what it is.
+            if time.monotonic() > deadline or not str(err).startswith(CONNECT_FAILURE):
                 raise
             logger.info("cannot open the Zenoh session yet (%s); retrying", err)
             time.sleep(0.5)

@@ -11,6 +11,7 @@ import bisect
 import dataclasses
 import json
 import logging
+import os
 import struct
 import sys
 import threading
@@ -157,8 +158,8 @@ def scan(
                             topics[record.channel_id], record.log_time, json.loads(record.data)
                         )
             except (EndOfFile, struct.error):  # struct.error: cut inside a record's fixed-size fields
-                if not started:
-                    raise
+                if not started or stream.tell() < os.fstat(stream.fileno()).st_size:
+                    raise  # not a cut: nothing read yet, or a bad record before the end
                 if warn_if_cut:
                     logger.warning("trace %s ends mid-record (run killed?); read what precedes it", path)
         return None if metadata is None else _check_graph(json.loads(metadata["neighbours"]))

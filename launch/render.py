@@ -111,7 +111,10 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     from world_sim.morphology import load_morphology
 
     recorded = recorded_run(run_dir)
-    config = run_config_from_dict(recorded)
+    try:
+        config = run_config_from_dict(recorded)
+    except (ValueError, TypeError, KeyError) as err:
+        raise RenderError(f"{run_dir / 'config.json'} holds settings this version cannot run: {err}") from None
     if at_s is not None and at_s > config.duration_s:
         raise RenderError(f"--at {at_s:g} is after the run's end at {config.duration_s:g} s")
     gait = gait_at(run_dir, at_s)
@@ -139,10 +142,6 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
         raise RenderError(f"seconds and fps must be > 0, got {seconds} and {fps}")
     if out.suffix.lower() != ".mp4" or out.is_dir():
         raise RenderError(f"--out must name an .mp4 file, got {out}")
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise RenderError(f"cannot make the directory of --out {out}: {err.strerror}") from None
     headless_gl()
     import imageio.v2 as imageio
     import mujoco
@@ -151,6 +150,10 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     from world_sim.world import World
 
     replay = replay_of(run_dir, at_s, LEAD_IN_S + seconds)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RenderError(f"cannot make the directory of --out {out}: {err.strerror}") from None
     config, morphology, gait, failed = replay.config, replay.morphology, replay.gait, replay.failed
     world = World(morphology, config.world)
     if width > world.model.vis.global_.offwidth or height > world.model.vis.global_.offheight:

@@ -25,7 +25,7 @@ import numpy as np
 import zenoh
 
 from bus import keys
-from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, run_process
+from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, positive_seconds, run_process
 from bus.schema import Control, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
 from world_sim.attendance import Attendance
@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="world settings: morphology, world config, failures, n_ticks, settings served to modules")
     parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: step when every module's set-points arrived; realtime: paced to the wall clock (default: lockstep)")
-    parser.add_argument("--deadline", type=float, default=2.0, metavar="SECONDS",
+    parser.add_argument("--deadline", type=positive_seconds, default=2.0, metavar="SECONDS",
                         help="lockstep: longest wall time to wait for a module's set-points (default: 2)")
     add_process_arguments(parser, waits_for="all modules and the reward broadcaster to come up")
     return parser
@@ -61,6 +61,8 @@ def alive(session: zenoh.Session, robot: str, role: str) -> set[str]:
     return found
 
 
+MODULES_LISTED = 10
+"""How many module ids a Refusal names (ids are up to 64 characters; a Refusal up to 1000)."""
 WORLD_SPEC_KEYS = ("morphology", "world", "n_ticks", "serve")
 """What a --run-config (launch.distributed.world_spec) must hold."""
 
@@ -99,7 +101,8 @@ class WorldProcess:
 
     def _answer_neighbours(self, query: zenoh.Query) -> None:
         """The connector handshake: who is plugged into each connector of the asking module; no
-        answer for one the run attaches later, an error for one it never has."""
+        answer for one the run attaches later, a Refusal for one the robot does not have (or no
+        longer has) and no --attach brings."""
         try:
             module_id = keys.parse_key(str(query.key_expr)).module
         except ValueError:
@@ -109,8 +112,9 @@ class WorldProcess:
             key = keys.neighbours_key(self.robot, module_id)
             query.reply(key, Neighbours(module_id, morphology.connectors_of(module_id)).encode())
         elif not any(change.kind == "attach" and change.module == module_id for change, _ in self.changes.values()):
-            query.reply_err(Refusal(f"the robot has no module {module_id} (modules: "
-                                    f"{', '.join(sorted(morphology.module_ids))})").encode())
+            ids = sorted(morphology.module_ids)
+            listed = ", ".join(ids[:MODULES_LISTED]) + (f", … ({len(ids)} in all)" if len(ids) > MODULES_LISTED else "")
+            query.reply_err(Refusal(f"the robot has no module {module_id} (modules: {listed})").encode())
 
     def _change(self, tick: int) -> None:
         """Attach or detach a module at ``tick`` (between the physics and the release of the tick)."""

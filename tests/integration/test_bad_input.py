@@ -91,6 +91,8 @@ def test_invalid_json_is_named(tmp_path):
     (["--attach", "extra:spine.a.left@0"], "--attach time must be > 0"),
     (["--attach", "extra:spine.a.left@9"], "not before the run ends"),
     (["--duration", "20", "--detach", "spine@1"], "the root module carries the robot"),
+    (["--duration", "20", "--attach", "extra:spine.a.left@4", "--detach", "left@5"],
+     "attach of extra and detach of left both take effect at 5 s, the same iteration start"),
     (["--duration", "20", "--detach", "ghost@1"], "detaching ghost: no such module"),
     (["--duration", "20", "--fail", "extra@1", "--attach", "extra:spine.a.left@2"], "does not have at 1.0 s"),
     (["--engine", "inproc", "--external-world", "--trace"], "--trace, --external-world: only with --engine zenoh"),

@@ -19,7 +19,7 @@ def test_a_run_leaves_its_learning_curve_and_plot_redraws_it(roombots, tmp_path)
     curve.unlink()
     curve.mkdir()  # where the plot cannot be written
     blocked = roombots.run("plot", str(out))
-    assert blocked.returncode == 1 and blocked.stderr.strip() == f"error: cannot write {curve}: Is a directory"
+    assert blocked.returncode == 1 and blocked.stderr.strip() == f"error: {curve}: Is a directory"
 
 
 def test_plot_names_what_a_directory_lacks(roombots, tmp_path):

@@ -94,5 +94,16 @@ def test_a_run_without_a_readable_theta_csv_is_named(run_dir, tmp_path, capsys, 
     shutil.copy(run_dir / "config.json", broken)
     if theta_csv is not None:
         (broken / "theta.csv").write_text(theta_csv)
-    code, err = roombots_here(capsys, "render", str(broken), "--out", str(tmp_path / "x.mp4"))
+    code, err = roombots_here(capsys, "render", str(broken), "--out", str(tmp_path / "clips" / "x.mp4"))
     assert code == 2 and f"{broken / 'theta.csv'} cannot be read: {problem}" in err
+    assert not (tmp_path / "clips").exists(), "a refused render makes no directory"
+
+
+def test_a_run_with_settings_this_version_refuses_is_named(run_dir, tmp_path, capsys):
+    old_run = tmp_path / "old-run"
+    shutil.copytree(run_dir, old_run)
+    config = json.loads((old_run / "config.json").read_text())
+    config["run"]["world"]["terrain"]["amplitude_m"] = 5.0  # accepted before steep terrains were refused
+    (old_run / "config.json").write_text(json.dumps(config))
+    code, err = roombots_here(capsys, "render", str(old_run), "--out", str(tmp_path / "x.mp4"))
+    assert code == 2 and "holds settings this version cannot run: amplitude_m 5 makes slopes" in err

@@ -67,7 +67,8 @@ def test_flags_repeat_and_toggle():
 
 
 @pytest.mark.parametrize("flag", ["--connect", "--listen"])
-@pytest.mark.parametrize("bad", ["garbage", "127.0.0.1:7447", "tcp/127.0.0.1:99999", "tcp/"])
+@pytest.mark.parametrize("bad", ["garbage", "127.0.0.1:7447", "tcp/127.0.0.1:99999", "tcp/", "tcp/127.0.0.1",
+                                 "tcp/host:abc", "tcp/127.0.0.1:"])
 def test_an_endpoint_that_is_not_one_is_a_usage_error(flag, bad, capsys):
     with pytest.raises(SystemExit) as stop:
         parse(flag, bad)
@@ -75,23 +76,30 @@ def test_an_endpoint_that_is_not_one_is_a_usage_error(flag, bad, capsys):
 
 
 def test_endpoints_zenoh_takes_pass(tmp_path):
-    for good in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "udp/192.0.2.1:7447", "tcp/host.example:0#iface=eth0"):
+    for good in ("tcp/127.0.0.1:7447", "tcp/[::1]:7447", "udp/192.0.2.1:7447", "tcp/host.example:0#iface=eth0",
+                 "unixsock-stream//tmp/run:123456"):
         assert parse("--connect", good).connect == [good]
     with pytest.raises(SystemExit):
         parse("--zenoh-config", str(tmp_path / "missing.json5"))
 
 
-def test_a_configuration_zenoh_refuses_is_not_retried():
-    """Only endpoints not up yet are worth retrying; a configuration error fails at once."""
+def test_only_endpoints_that_do_not_answer_are_retried():
+    """An endpoint not up yet may come up; an unknown protocol never works, so it fails at once."""
     made = []
 
-    def bad_config():
-        made.append(1)
-        return zenoh_config(connect=["not an endpoint"])
+    def config(connect: str, mode: str):
+        def make():
+            made.append(connect)
+            return zenoh_config(connect=[connect], mode=mode)
+        return make
 
-    with pytest.raises(zenoh.ZError):
-        open_retrying(bad_config, retry_s=30.0)
-    assert len(made) == 1
+    with pytest.raises(zenoh.ZError, match="not supported for foo protocol"):
+        open_retrying(config("foo/bar", "peer"), retry_s=30.0)
+    assert made == ["foo/bar"]
+    closed = loopback_endpoint(free_tcp_port())
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        open_retrying(config(closed, "client"), retry_s=1.0)
+    assert made.count(closed) > 1
 
 
 def get(config, key):

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from module_agent.controller import ModuleController
+from module_agent.controller import CHECKPOINT_KEYS, ModuleController
 from module_agent.cpg import N_PARAMS, CpgConfig, ModuleCpg, unscale
 from module_agent.learners import FrozenLearner, SpsaConfig, SpsaLearner
 from module_agent.settings import ControllerSettings, build_controller, module_rng
@@ -134,6 +134,7 @@ def test_a_restored_checkpoint_continues_exactly_where_the_original_goes(learner
     for tick in range(55):
         original.on_tick(tick, {}, 0.1 * tick if tick % 10 == 0 else None)
     resumed = build_controller("m", [], settings)
+    assert sorted(original.checkpoint()) == sorted(CHECKPOINT_KEYS)  # what module_agent --resume checks for
     resumed.restore(json.loads(json.dumps(original.checkpoint())), settings.spsa)
     for tick in range(55, 200):
         reward = 0.01 * tick if tick % 10 == 0 else None

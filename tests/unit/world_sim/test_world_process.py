@@ -1,0 +1,62 @@
+"""The world process without a session: the connector handshake (world/neighbours/<id>) and its run config."""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+from bus import keys
+from bus.schema import Neighbours, Refusal
+from world_sim.__main__ import WorldProcess
+from world_sim.morphology import load_morphology
+from world_sim.morphosis import Change
+
+
+class RecordingQuery:
+    """What _answer_neighbours sees of a zenoh.Query, keeping the replies."""
+
+    def __init__(self, module: str):
+        self.key_expr = keys.neighbours_key("robot", module)
+        self.answers: list[Neighbours] = []
+        self.refusals: list[Refusal] = []
+
+    def reply(self, key: str, payload: bytes) -> None:
+        assert key == self.key_expr
+        self.answers.append(Neighbours.decode(payload))
+
+    def reply_err(self, payload: bytes) -> None:
+        self.refusals.append(Refusal.decode(payload))
+
+
+def ask(module: str, changes: tuple[Change, ...] = ()) -> RecordingQuery:
+    world = SimpleNamespace(robot="robot", world=SimpleNamespace(morphology=load_morphology("type1")),
+                            changes={change.tick: (change, None) for change in changes})
+    question = RecordingQuery(module)
+    WorldProcess._answer_neighbours(world, question)
+    return question
+
+
+def test_a_module_of_the_robot_is_told_its_neighbours():
+    question = ask("front")
+    assert [answer.module for answer in question.answers] == ["front"] and question.refusals == []
+    assert set(question.answers[0].connectors.values()) == {"spine"}
+
+
+def test_a_module_the_robot_does_not_have_is_refused():
+    question = ask("extra")
+    assert question.answers == []
+    assert [r.reason for r in question.refusals] == ["the robot has no module extra "
+                                                     "(modules: front, hind, left, right, spine)"]
+
+
+def test_a_module_an_attach_brings_later_waits_for_it():
+    question = ask("extra", (Change("attach", "extra", 2000, "spine.a.left"),))
+    assert question.answers == [] and question.refusals == []
+
+
+def test_the_launcher_writes_every_key_a_world_checks_its_run_config_for():
+    from launch.config import RunConfig
+    from launch.distributed import world_spec
+    from world_sim.__main__ import WORLD_SPEC_KEYS
+
+    morphology = load_morphology("type1")
+    assert set(world_spec(RunConfig(duration_s=10.0), "type1", morphology)) >= set(WORLD_SPEC_KEYS)
