@@ -151,6 +151,8 @@ class Collector:
             (frozenset(shape.module_ids), change.tick) for change, shape in config.changes(morphology)]
         self.attached: list[str] = []
         """Modules attached whose process the launcher has still to start."""
+        self.detached: set[str] = set()
+        """Modules detached so far: a process of theirs that dies is not brought back."""
         self.kinds: dict[int, str] = {}
         self.rewards: list[Reward] = []
         self.estimates: dict[tuple[int, int], dict[str, tuple[float, ...]]] = {}
@@ -171,6 +173,9 @@ class Collector:
             return
         if event.event == "module_attached":
             self.attached.append(fields["module"])
+            self.detached.discard(fields["module"])
+        elif event.event == "module_detached":
+            self.detached.add(fields["module"])
         self.recorder.event(event.sim_time_s, event.event, **fields)
 
     def on_status(self, status: Status) -> None:
@@ -484,8 +489,8 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             if now - world_gone_at > WORLD_EXIT_GRACE_S:
                 raise EngineError(f"{why} before the run completed; results up to then are kept")
         for name in children.exited_early():
-            if name in ("world", "router"):
-                continue
+            if name in ("world", "router") or name.removeprefix("module-") in collector.detached:
+                continue  # watched above; a detached module's process the world would refuse
             code, log_file = children.procs[name].returncode, log_dir / f"{name}.log"
             if restart_failed:
                 if children.restarts.get(name, 0) >= MAX_RESTARTS:

@@ -129,3 +129,11 @@ def test_a_dead_modules_iterations_are_written_after_waiting_and_at_the_end(tmp_
     assert [i for i, _ in theta_rows(tmp_path)] == [1] * 4
     collector.close()
     assert [i for i, _ in theta_rows(tmp_path)] == [1] * 4 + [2] * 4
+
+
+def test_the_collector_keeps_which_modules_are_detached(tmp_path):
+    collector = collector_for(tmp_path, RunConfig(robot="type1", duration_s=10.0))
+    collector.on_event(Event(5.0, "module_detached", json.dumps({"module": "left", "tick": 250})))
+    assert collector.detached == {"left"}
+    collector.on_event(Event(7.5, "module_attached", json.dumps({"module": "left", "tick": 375})))
+    assert collector.detached == set() and collector.attached == ["left"]

@@ -55,6 +55,7 @@ class FakeCollector:
     """A run that ends after a given wall time."""
 
     attached: list[str] = []
+    detached: set[str] = set()
     finished_at = None
 
     def __init__(self, clock: FakeClock, ends_at_s: float):
@@ -146,3 +147,16 @@ def test_a_module_is_restarted_with_resume_only_once_it_has_a_checkpoint(tmp_pat
     children.restart("module-front", tmp_path)
     assert started == [["module_agent", "--module", "front"], ["module_agent", "--module", "front", "--resume"]]
     assert children.restarts == {"module-front": 2}
+
+
+def test_the_process_of_a_module_detached_meanwhile_is_not_restarted(tmp_path):
+    """The world would refuse it (the robot no longer has the module) and it would die again."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs["reward"] = FakeProcess()
+    children.procs["module-left"] = FakeProcess(returncode=1)
+    collector, recorder = FakeCollector(clock, ends_at_s=5.0), FakeRecorder(clock)
+    collector.detached = {"left"}
+    supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+              start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
+    assert children.restarts == {} and recorder.events == []
