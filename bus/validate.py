@@ -24,6 +24,11 @@ def non_negative(value: float) -> bool:
     return value >= 0
 
 
+def missing_keys(data: object, keys: tuple[str, ...]) -> list[str]:
+    """The ``keys`` that a JSON document read from a file lacks (all of them if it is no object)."""
+    return [key for key in keys if not (isinstance(data, dict) and key in data)]
+
+
 def number_argument(parse, accepts: Callable[[float], bool], what: str):
     """An argparse type: ``parse(text)`` (int or float), finite, that ``accepts``; errors say it
     must be ``what``."""

@@ -38,6 +38,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from dataclasses import dataclass
 from pathlib import Path
 
+from bus.validate import missing_keys
 from launch.config import WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig
 from launch.inproc import STATE_FILE, BranchError
 from module_agent.cpg import GAIT_BUILD_UP_S, CpgConfig
@@ -338,7 +339,7 @@ def read_manifest(out_dir: Path) -> dict:
         data = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ExperimentError(f"{path} is not valid JSON ({err}); choose another --out") from None
-    if not (isinstance(data, dict) and {"duration_scale", "iteration_s"} <= data.keys()):
+    if missing_keys(data, ("duration_scale", "iteration_s")):
         raise ExperimentError(f"{path} is not an experiment manifest (no duration_scale, iteration_s); "
                               "choose another --out")
     return data

@@ -16,6 +16,7 @@ import os
 import platform
 import sys
 import time
+from collections import Counter
 from importlib import metadata
 from pathlib import Path
 
@@ -154,8 +155,8 @@ class RunRecorder:
         self.sim_time_s = 0.0
         self.sim_time_at_start_s = 0.0  # robot time of the run this one continues: not in the real-time factor
         self.extra_summary: dict = {}
-        self.times_turned_over = 0
-        self.module_faults = 0
+        self.event_counts: Counter[str] = Counter()
+        """How often each event (events.jsonl's "event") was recorded, the continued run's too."""
         self.posture_change_s: list[float] = []
         self.closed = False
 
@@ -171,8 +172,7 @@ class RunRecorder:
         self.sim_time_s = float(rows[-1]["t_end_s"]) if rows else 0.0
         self.sim_time_at_start_s = self.sim_time_s
         events = [json.loads(line) for line in files["events.jsonl"].splitlines() if line.strip()]
-        self.times_turned_over = sum(e["event"] == "turned_over" for e in events)
-        self.module_faults = sum(e["event"] in MODULE_FAULT_EVENTS for e in events)
+        self.event_counts = Counter(e["event"] for e in events)
         self.posture_change_s = [e["t_s"] for e in events if e["event"] in POSTURE_EVENTS]
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
@@ -190,10 +190,7 @@ class RunRecorder:
 
     def event(self, t_s: float, event: str, **fields) -> None:
         self._events_file.append(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
-        if event == "turned_over":
-            self.times_turned_over += 1
-        if event in MODULE_FAULT_EVENTS:
-            self.module_faults += 1
+        self.event_counts[event] += 1
         if event in POSTURE_EVENTS:
             self.posture_change_s.append(t_s)
 
@@ -231,8 +228,8 @@ class RunRecorder:
             "duration_s": self.sim_time_s,
             "windows": int(rewards.size),
             "iterations": self.iterations,
-            "times_turned_over": self.times_turned_over,
-            "module_faults": self.module_faults,
+            "times_turned_over": self.event_counts["turned_over"],
+            "module_faults": sum(self.event_counts[e] for e in MODULE_FAULT_EVENTS),
             **timing,
         }
 

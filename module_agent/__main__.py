@@ -21,6 +21,7 @@ from bus.runtime import (add_launcher_wait_argument, add_process_arguments, awai
                          GONE, Inbox, configure_logging, query, run_process, write_json_atomic)
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
+from bus.validate import missing_keys
 from module_agent.controller import CHECKPOINT_KEYS
 from module_agent.settings import ControllerSettings, build_controller
 
@@ -248,7 +249,7 @@ def read_checkpoint(path: Path) -> dict:
         raise ValueError(f"--resume: no checkpoint at {path}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"--resume: {path} cannot be read: {err}") from None
-    missing = [key for key in CHECKPOINT_KEYS if not (isinstance(data, dict) and key in data)]
+    missing = missing_keys(data, CHECKPOINT_KEYS)
     if missing:
         raise ValueError(f"--resume: {path} is not a module checkpoint (no {', '.join(missing)})")
     return data

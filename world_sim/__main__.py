@@ -28,6 +28,7 @@ from bus import keys
 from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, positive_seconds, run_process
 from bus.schema import Control, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
+from bus.validate import missing_keys
 from world_sim.attendance import Attendance
 from world_sim.morphology import MorphologyError, load_morphology
 from world_sim.morphosis import Change, change_event, morphologies
@@ -282,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
     configure_logging("world", "", args.verbose)
     try:
         spec = json.loads(args.run_config.read_text())
-        missing = [key for key in WORLD_SPEC_KEYS if not (isinstance(spec, dict) and key in spec)]
+        missing = missing_keys(spec, WORLD_SPEC_KEYS)
         if missing:
             raise ValueError(f"not a world.json (the run directory's DIR/world.json): no {', '.join(missing)}")
         load_morphology(spec["morphology"])
