@@ -21,7 +21,7 @@ import zenoh
 
 from bus import keys
 from bus.schema import Message, MessageError, Refusal
-from bus.validate import number_argument, positive
+from bus.validate import positive_number
 
 logger = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -36,8 +36,6 @@ module_id = keys.id_argument("module id")
 """argparse type of a module id option."""
 robot_name = keys.id_argument("robot name")
 """argparse type of a robot name option."""
-positive_seconds = number_argument(float, positive, "a number > 0")
-"""argparse type of a time option (s)."""
 
 
 def add_process_arguments(parser: argparse.ArgumentParser, waits_for: str) -> None:
@@ -46,7 +44,7 @@ def add_process_arguments(parser: argparse.ArgumentParser, waits_for: str) -> No
 
     parser.add_argument("--robot", default="robot", type=robot_name,
                         help="robot name, the key prefix shared by all its processes (default: robot)")
-    parser.add_argument("--startup-timeout", type=positive_seconds, default=60.0, metavar="SECONDS",
+    parser.add_argument("--startup-timeout", type=positive_number, default=60.0, metavar="SECONDS",
                         help=f"how long to wait for the Zenoh endpoints to connect to, and for {waits_for} (default: 60)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     add_zenoh_arguments(parser)

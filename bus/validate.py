@@ -43,3 +43,7 @@ def number_argument(parse, accepts: Callable[[float], bool], what: str):
         return value
 
     return convert
+
+
+positive_number = number_argument(float, positive, "a number > 0")
+"""argparse type of an option that takes a number > 0 (a time, a gain)."""

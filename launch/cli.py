@@ -16,7 +16,7 @@ from pathlib import Path
 
 from bus.runtime import robot_name
 from bus.session import endpoint, existing_file
-from bus.validate import non_negative, number_argument, positive
+from bus.validate import non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
 from launch.recorder import RunRecorder, make_out_dir, run_in_progress
 from launch.render import LEAD_IN_S
@@ -55,7 +55,6 @@ examples:
 """
 
 
-_positive_float = number_argument(float, positive, "a number > 0")
 _non_negative_float = number_argument(float, non_negative, "a number >= 0")
 _positive_int = number_argument(int, lambda v: v >= 1, "an integer >= 1")
 _non_negative_int = number_argument(int, non_negative, "an integer >= 0")
@@ -96,7 +95,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robot", default="type1",
                         help="type1, type2, type2star, chain:N, legged:S or a morphology JSON file (default: type1)")
     parser.add_argument("--learner", default="spsa", choices=LEARNERS, help="learning strategy (default: spsa)")
-    parser.add_argument("--duration", type=_positive_float, default=2000.0, metavar="SECONDS",
+    parser.add_argument("--duration", type=positive_number, default=2000.0, metavar="SECONDS",
                         help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 400 iterations of 5 s)")
     parser.add_argument("--terrain", type=_non_negative_float, default=0.0, metavar="A",
                         help="terrain amplitude a in metres of height a·cos(2.5y)·sin(2.5x); 0 is flat; at most "
@@ -117,25 +116,25 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--engine", default="zenoh", choices=ENGINES,
                         help="zenoh: one process per module over Zenoh; inproc: everything in one process, same results (default: zenoh)")
     learning = parser.add_argument_group("learning (paper Table 1)")
-    learning.add_argument("--spsa-a", type=_positive_float, default=SpsaConfig.gain_a,
+    learning.add_argument("--spsa-a", type=positive_number, default=SpsaConfig.gain_a,
                           help="SPSA gain a for a reward in m/s (default: %(default)s, twice the paper's 0.00015 read for a reward in cm/s)")
-    learning.add_argument("--spsa-c", type=_positive_float, default=None,
+    learning.add_argument("--spsa-c", type=positive_number, default=None,
                           help="SPSA perturbation c, scaled units (default: 0.025 up to 5 modules, else 0.05)")
-    learning.add_argument("--spsa-epsilon", type=_positive_float, default=SpsaConfig.max_step,
+    learning.add_argument("--spsa-epsilon", type=positive_number, default=SpsaConfig.max_step,
                           help="largest parameter step per iteration, scaled units (default: %(default)s)")
-    learning.add_argument("--window", type=_positive_float, default=RewardConfig.window_s, metavar="SECONDS",
+    learning.add_argument("--window", type=positive_number, default=RewardConfig.window_s, metavar="SECONDS",
                           help="reward window T; an iteration is two windows (default: %(default)s = two periods of 0.8 Hz; the paper: 2)")
     learning.add_argument("--settle", type=_non_negative_float, default=RewardConfig.settle_s, metavar="SECONDS",
                           help="unmeasured time at the start of each window (default: %(default)s)")
     sim = parser.add_argument_group("simulation")
-    sim.add_argument("--control-period", type=_positive_float, default=WorldConfig.control_period_s, metavar="SECONDS",
+    sim.add_argument("--control-period", type=positive_number, default=WorldConfig.control_period_s, metavar="SECONDS",
                      help="time between set-point updates (default: %(default)s)")
-    sim.add_argument("--physics-step", type=_positive_float, default=PhysicsConfig.timestep_s, metavar="SECONDS",
+    sim.add_argument("--physics-step", type=positive_number, default=PhysicsConfig.timestep_s, metavar="SECONDS",
                      help="MuJoCo time step (default: %(default)s)")
-    sim.add_argument("--servo-position-gain", type=_positive_float, default=PhysicsConfig.position_gain_1_s,
+    sim.add_argument("--servo-position-gain", type=positive_number, default=PhysicsConfig.position_gain_1_s,
                      metavar="PER_S", help="speed each servo's position loop commands per radian of set-point error, "
                      "rad/s per rad, up to the 2.62 rad/s limit (default: %(default)s)")
-    sim.add_argument("--servo-velocity-gain", type=_positive_float, default=PhysicsConfig.velocity_gain_nm_s,
+    sim.add_argument("--servo-velocity-gain", type=positive_number, default=PhysicsConfig.velocity_gain_nm_s,
                      metavar="NM_S", help="torque per unit of speed error of each servo's velocity loop, N·m per "
                      "rad/s, up to the 5 N·m limit (default: %(default)s; above about 4, at the 2 ms physics step, the "
                      "clamped loop chatters: see README, Servos)")
@@ -587,9 +586,9 @@ def build_parser() -> argparse.ArgumentParser:
                                             "and print real-time factors, their ratio, messages and bytes per tick "
                                             "and tick times. Figures are measured, never asserted.")
     bench.add_argument("--robots", nargs="+", default=["type1", "type2"], help="robots to measure (default: type1 type2)")
-    bench.add_argument("--duration", type=_positive_float, default=60.0, metavar="SECONDS",
+    bench.add_argument("--duration", type=positive_number, default=60.0, metavar="SECONDS",
                        help="simulated seconds per timed run (default: %(default)s)")
-    bench.add_argument("--trace-duration", type=_positive_float, default=10.0, metavar="SECONDS",
+    bench.add_argument("--trace-duration", type=positive_number, default=10.0, metavar="SECONDS",
                        help="simulated seconds of the traced run that counts messages (default: %(default)s)")
     bench.add_argument("--scaling", action="store_true",
                        help="instead: Zenoh lockstep chains of 2, 5, 10, 20 and 30 modules, with traffic per module")
@@ -609,7 +608,7 @@ def build_parser() -> argparse.ArgumentParser:
                             help="engine of every trial; both give the same results (default: inproc)")
     experiment.add_argument("--out", default="runs/experiments", metavar="DIR",
                             help="where the trials, figures and report go (default: %(default)s)")
-    experiment.add_argument("--duration-scale", type=_positive_float, default=None, metavar="X",
+    experiment.add_argument("--duration-scale", type=positive_number, default=None, metavar="X",
                             help="multiply every duration, failure time and averaging interval by X, rounded to "
                                  "whole iterations (at least one), e.g. 0.01 for a quick look; a DIR holds one "
                                  "scale only (default: 1, the paper's protocol)")
@@ -627,7 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--at", type=_non_negative_float, default=None, metavar="SECONDS",
                         help="use θ of the last iteration ending at or before this run time, and the modules failed "
                              "by then (default: the final θ)")
-    render.add_argument("--seconds", type=_positive_float, default=10.0,
+    render.add_argument("--seconds", type=positive_number, default=10.0,
                         help=f"length of the clip, which starts {LEAD_IN_S:g} s into the replay, once the gait has "
                              "built up from rest (default: %(default)s)")
     render.add_argument("--fps", type=_positive_int, default=30, help="frames per second (default: %(default)s)")

@@ -17,11 +17,11 @@ import time
 from pathlib import Path
 
 from bus import keys
-from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, positive_seconds,
-                         GONE, Inbox, configure_logging, query, run_process, write_json_atomic)
+from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, GONE, Inbox,
+                         configure_logging, query, run_process, write_json_atomic)
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
-from bus.validate import missing_keys
+from bus.validate import missing_keys, positive_number
 from module_agent.controller import CHECKPOINT_KEYS
 from module_agent.settings import ControllerSettings, build_controller
 
@@ -39,10 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: wait for neighbours' clocks and the reward every tick (deterministic); "
                              "realtime: use whatever has arrived (default: lockstep)")
-    parser.add_argument("--deadline", type=positive_seconds, default=1.0, metavar="SECONDS",
+    parser.add_argument("--deadline", type=positive_number, default=1.0, metavar="SECONDS",
                         help="longest wall time to wait for a neighbour's clock before going on without it; keep it "
                              "below the world's deadline (default: 1)")
-    parser.add_argument("--reward-wait", type=positive_seconds, default=1.5, metavar="SECONDS",
+    parser.add_argument("--reward-wait", type=positive_number, default=1.5, metavar="SECONDS",
                         help="longest wall time to wait for a window's reward while the broadcaster is up (none when "
                              "it is gone); without it the module keeps its parameters and skips that update. Keep it "
                              "below the world's deadline (default: 1.5)")

@@ -25,10 +25,10 @@ import numpy as np
 import zenoh
 
 from bus import keys
-from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, positive_seconds, run_process
+from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, run_process
 from bus.schema import Control, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
-from bus.validate import missing_keys
+from bus.validate import missing_keys, positive_number
 from world_sim.attendance import Attendance
 from world_sim.morphology import MorphologyError, load_morphology
 from world_sim.morphosis import Change, change_event, morphologies
@@ -47,7 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="world settings: morphology, world config, failures, n_ticks, settings served to modules")
     parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: step when every module's set-points arrived; realtime: paced to the wall clock (default: lockstep)")
-    parser.add_argument("--deadline", type=positive_seconds, default=2.0, metavar="SECONDS",
+    parser.add_argument("--deadline", type=positive_number, default=2.0, metavar="SECONDS",
                         help="lockstep: longest wall time to wait for a module's set-points (default: 2)")
     add_process_arguments(parser, waits_for="all modules and the reward broadcaster to come up")
     return parser
