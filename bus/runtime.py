@@ -240,6 +240,17 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     return 0
 
 
+def make_directory(path: Path, option: str) -> None:
+    """Make the directory that ``option`` (e.g. --out) names; ValueError naming the option if
+    it cannot be one."""
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{option} {path} is a file, not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ValueError(f"{option} {path}: cannot make the directory: {err.strerror or err}") from None
+
+
 def write_json_atomic(path: Path, data: object) -> None:
     """Write JSON to a temporary file and rename it over path: never a half-written file."""
     tmp = path.with_suffix(path.suffix + ".tmp")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus.runtime import write_json_atomic
+from bus.runtime import make_directory, write_json_atomic
 from module_agent.cpg import N_MOTORS
 
 REWARD_COLUMNS = ("window", "t_end_s", "reward_m_s", "kind")
@@ -70,12 +70,7 @@ def package_versions() -> dict[str, str]:
 
 def make_out_dir(out_dir: Path) -> None:
     """Make the directory an --out option names; ValueError, naming --out, if it cannot be one."""
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ValueError(f"--out {out_dir} is a file, not a directory")
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ValueError(f"--out {out_dir}: cannot make the directory: {err.strerror or err}") from None
+    make_directory(out_dir, "--out")
 
 
 def run_in_progress(config_json: Path) -> bool:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from bus import keys
 from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, GONE, Inbox,
-                         configure_logging, query, run_process, write_json_atomic)
+                         configure_logging, make_directory, query, run_process, write_json_atomic)
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
 from bus.validate import missing_keys, positive_number
@@ -261,15 +261,11 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = None
     try:  # before the session: a checkpoint directory or file that cannot serve
         if args.checkpoint_dir is not None:
-            if args.checkpoint_dir.exists() and not args.checkpoint_dir.is_dir():
-                raise ValueError(f"--checkpoint-dir {args.checkpoint_dir} is a file, not a directory")
-            args.checkpoint_dir.mkdir(parents=True, exist_ok=True)
+            make_directory(args.checkpoint_dir, "--checkpoint-dir")
         if args.resume:
             if args.checkpoint_dir is None:
                 raise ValueError("--resume needs --checkpoint-dir")
             checkpoint = read_checkpoint(args.checkpoint_dir / f"{args.module}.json")
-    except OSError as err:
-        parser.error(f"--checkpoint-dir {args.checkpoint_dir}: {err.strerror or err}")
     except ValueError as err:
         parser.error(str(err))
     configure_logging("module", args.module, args.verbose)
