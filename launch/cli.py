@@ -16,7 +16,7 @@ from pathlib import Path
 
 from bus.runtime import robot_name
 from bus.session import endpoint, existing_file
-from bus.validate import non_negative, number_argument, positive_number
+from bus.validate import missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
 from launch.recorder import RunRecorder, make_out_dir, run_in_progress
 from launch.render import LEAD_IN_S
@@ -261,7 +261,7 @@ def is_run_config(path: Path) -> bool:
         config = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return False
-    return isinstance(config, dict) and {"run", "versions"} <= config.keys()
+    return not missing_keys(config, ("run", "versions"))
 
 
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
