@@ -234,7 +234,8 @@ MORPHOSIS_EVENTS = ("module_attached", "module_detached")
 
 def _graph_and_changes(path: str | Path) -> tuple[dict[str, list[str]] | None, list[tuple[int, dict[str, list[str]]]]]:
     """The trace's neighbour graph (see ``scan``) and (tick, neighbour graph from that tick on)
-    of every attachment and detachment, from the world's events, in tick order."""
+    of every tick with attachments or detachments, from the world's events (the graph after
+    the tick's last), in tick order."""
     changes = []
 
     def visit(key: str, log_time_ns: int, data: dict) -> None:
@@ -243,7 +244,8 @@ def _graph_and_changes(path: str | Path) -> tuple[dict[str, list[str]] | None, l
             changes.append((int(fields["tick"]), _check_graph(fields["neighbours"])))
 
     graph = scan(path, visit)
-    return graph, sorted(changes, key=lambda change: change[0])
+    last_of_tick = dict(sorted(changes, key=lambda change: change[0]))  # several changes can share a tick
+    return graph, list(last_of_tick.items())
 
 
 def check(path: str | Path) -> list[str]:

@@ -144,10 +144,12 @@ class RunConfig:
         """Every change at its tick with the morphology after it, in order; ValueError or
         MorphologyError if one cannot be made or falls after the run's end."""
         changes = [Change(c.kind, c.module, self.morphosis_tick(c), c.parent) for c in self.morphosis]
-        for change, after in zip(changes, changes[1:]):
-            if change.tick == after.tick:  # the engines make one change per tick
-                raise ValueError(f"{change.kind} of {change.module} and {after.kind} of {after.module} both take "
-                                 f"effect at {change.tick * self.control_period_s:g} s, the same iteration start; "
+        earlier: dict[tuple[str, int], Change] = {}
+        for change in changes:
+            first = earlier.setdefault((change.module, change.tick), change)
+            if first is not change:
+                raise ValueError(f"{first.kind} and {change.kind} of {change.module} both take effect at "
+                                 f"{change.tick * self.control_period_s:g} s, the same iteration start; "
                                  f"give them times in different iterations")
         for change in changes:
             if change.tick >= self.n_ticks:

@@ -24,7 +24,7 @@ from module_agent.controller import ModuleController, WindowStart
 from module_agent.settings import build_controller
 from reward_broadcaster.core import RewardMeter
 from world_sim.morphology import Morphology
-from world_sim.morphosis import Change, change_event
+from world_sim.morphosis import Change, by_tick, change_event
 from world_sim.world import World, tick_timing
 
 Progress = Callable[[RunRecorder], None]
@@ -83,7 +83,7 @@ class EngineState:
         if change.kind == "attach":
             self.world.attach(morphology, change.module)
             self.controllers[change.module] = build_controller(change.module, neighbours[change.module], settings)
-            self.new_links = {pair for n in neighbours[change.module] for pair in ((n, change.module), (change.module, n))}
+            self.new_links |= {pair for n in neighbours[change.module] for pair in ((n, change.module), (change.module, n))}
         else:
             self.world.detach(morphology, change.module)
             del self.controllers[change.module]
@@ -155,7 +155,7 @@ def run_inproc(
     else:
         state = fresh_state(config, morphology, world)
     world, controllers, meter, kinds = state.world, state.controllers, state.meter, state.kinds
-    changes = {change.tick: (change, shape) for change, shape in config.changes(morphology)}
+    changes = by_tick(config.changes(morphology))
     settings = config.controller_settings()
     tick_wall_s = np.zeros(config.n_ticks - state.tick)
     previous = time.perf_counter()
@@ -180,8 +180,8 @@ def run_inproc(
                            {m: c.learner.theta for m, c in controllers.items()})
             recorder.extra_summary.update(tick_timing(tick_wall_s))
             break
-        if tick in changes:
-            state.change(*changes[tick], settings, recorder)
+        for change, shape in changes.get(tick, ()):
+            state.change(change, shape, settings, recorder)
         apply_failures(config, world, tick, recorder)
         new_clocks = {}
         for module_id, controller in controllers.items():

@@ -30,8 +30,8 @@ from bus.schema import Control, Event, MessageError, Neighbours, Pose, Refusal, 
 from bus.session import Sender
 from bus.validate import missing_keys, positive_number
 from world_sim.attendance import Attendance
-from world_sim.morphology import MorphologyError, load_morphology
-from world_sim.morphosis import Change, change_event, morphologies
+from world_sim.morphology import Morphology, MorphologyError, load_morphology
+from world_sim.morphosis import Change, by_tick, change_event, morphologies
 from world_sim.world import World, WorldConfig, tick_timing
 
 log = logging.getLogger("world_sim")
@@ -76,7 +76,7 @@ class WorldProcess:
         self.n_ticks = int(spec["n_ticks"])
         self.failures = sorted((int(f["tick"]), f["module"]) for f in spec.get("failures", []))
         changes = [Change(**c) for c in spec.get("morphosis", [])]
-        self.changes = {change.tick: (change, shape) for change, shape in zip(changes, morphologies(self.morphology, changes))}
+        self.changes = by_tick(list(zip(changes, morphologies(self.morphology, changes))))
         self.world = World(self.morphology, self.config)
         self.modules = self.morphology.module_ids
         settings_json = json.dumps(spec["serve"])
@@ -112,14 +112,19 @@ class WorldProcess:
         if module_id in morphology.module_ids:
             key = keys.neighbours_key(self.robot, module_id)
             query.reply(key, Neighbours(module_id, morphology.connectors_of(module_id)).encode())
-        elif not any(change.kind == "attach" and change.module == module_id for change, _ in self.changes.values()):
+        elif not any(change.kind == "attach" and change.module == module_id
+                     for changes in self.changes.values() for change, _ in changes):
             ids = sorted(morphology.module_ids)
             listed = ", ".join(ids[:MODULES_LISTED]) + (f", … ({len(ids)} in all)" if len(ids) > MODULES_LISTED else "")
             query.reply_err(Refusal(f"the robot has no module {module_id} (modules: {listed})").encode())
 
-    def _change(self, tick: int) -> None:
-        """Attach or detach a module at ``tick`` (between the physics and the release of the tick)."""
-        change, shape = self.changes[tick]
+    def _changes(self, tick: int) -> None:
+        """Attach and detach modules at ``tick`` (between the physics and the release of the tick)."""
+        for change, shape in self.changes[tick]:
+            self._change(change, shape)
+
+    def _change(self, change: Change, shape: Morphology) -> None:
+        """One attachment or detachment: the world, then every module whose links it changes."""
         before = self.world.morphology.neighbours()
         if change.kind == "attach":
             self.world.attach(shape, change.module)
@@ -132,7 +137,7 @@ class WorldProcess:
         for module_id in sorted(m for m in self.modules if m != change.module and before.get(m) != after[m]):
             self._tell_neighbours(module_id, shape.connectors_of(module_id))
         self._event(change.event, **change_event(change, shape))
-        log.info("%s %sed at tick %d", change.module, change.kind, tick)
+        log.info("%s %sed at tick %d", change.module, change.kind, change.tick)
         if change.kind == "attach":
             self._wait_for_module(change.module)
 
@@ -253,7 +258,7 @@ class WorldProcess:
                 self._apply(tick, require_all=False)
             if tick + 1 in self.changes:  # the change needs the physics done: no pipelining this tick
                 self._step_physics()
-                self._change(tick + 1)
+                self._changes(tick + 1)
                 self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
             else:
                 self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())

@@ -50,6 +50,14 @@ def morphologies(morphology: Morphology, changes: list[Change]) -> list[Morpholo
     return shapes
 
 
+def by_tick(changes: list[tuple[Change, Morphology]]) -> dict[int, list[tuple[Change, Morphology]]]:
+    """(change, robot after it) grouped by tick, in order: several changes can share an iteration start."""
+    grouped: dict[int, list[tuple[Change, Morphology]]] = {}
+    for change, shape in changes:
+        grouped.setdefault(change.tick, []).append((change, shape))
+    return grouped
+
+
 def change_event(change: Change, morphology: Morphology) -> dict:
     """The fields of the change's event, ``morphology`` being the robot after it: the
     neighbour graph from then on lets a trace check follow the links (both engines record it)."""
