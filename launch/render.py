@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from bus.runtime import make_directory
 from module_agent.cpg import GAIT_BUILD_UP_S
 
 if TYPE_CHECKING:
@@ -151,9 +152,9 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
 
     replay = replay_of(run_dir, at_s, LEAD_IN_S + seconds)
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise RenderError(f"cannot make the directory of --out {out}: {err.strerror}") from None
+        make_directory(out.parent, "--out's directory")
+    except ValueError as err:
+        raise RenderError(str(err)) from None
     config, morphology, gait, failed = replay.config, replay.morphology, replay.gait, replay.failed
     world = World(morphology, config.world)
     if width > world.model.vis.global_.offwidth or height > world.model.vis.global_.offheight:
