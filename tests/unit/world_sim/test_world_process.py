@@ -8,7 +8,7 @@ from bus import keys
 from bus.schema import Neighbours, Refusal
 from world_sim.__main__ import WorldProcess
 from world_sim.morphology import load_morphology
-from world_sim.morphosis import Change
+from world_sim.morphosis import Change, by_tick
 
 
 class RecordingQuery:
@@ -29,7 +29,7 @@ class RecordingQuery:
 
 def ask(module: str, changes: tuple[Change, ...] = ()) -> RecordingQuery:
     world = SimpleNamespace(robot="robot", world=SimpleNamespace(morphology=load_morphology("type1")),
-                            changes={change.tick: (change, None) for change in changes})
+                            changes=by_tick([(change, None) for change in changes]))
     question = RecordingQuery(module)
     WorldProcess._answer_neighbours(world, question)
     return question
