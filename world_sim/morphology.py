@@ -153,13 +153,18 @@ def _parse_ref(source: str, where: str, ref: object, ids: set[str]) -> tuple[str
     return module_id, connector
 
 
+def _refuse_unknown_fields(source: str, where: str, entry: dict, known: set[str]) -> None:
+    """A misspelt field would silently take its default, and so build another robot."""
+    unknown = set(entry) - known
+    if unknown:
+        raise _fail(source, where, f"unknown field(s) {sorted(unknown)} (known: {', '.join(sorted(known))})")
+
+
 def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
     """Validate a decoded morphology document (see the module docstring)."""
     if not isinstance(data, dict):
         raise _fail(source, "top level", "must be a JSON object")
-    unknown = set(data) - {"name", "description", "root", "modules", "connections"}
-    if unknown:
-        raise _fail(source, "top level", f"unknown field(s) {sorted(unknown)}")
+    _refuse_unknown_fields(source, "top level", data, {"name", "description", "root", "modules", "connections"})
     name = data.get("name", Path(source).stem)
     modules_raw = data.get("modules")
     if not isinstance(modules_raw, list) or not modules_raw:
@@ -172,6 +177,7 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
         module_id = entry["id"]
         if not isinstance(module_id, str) or not ID_PATTERN.match(module_id):
             raise _fail(source, where, f"id must match {ID_PATTERN.pattern}, got {module_id!r}")
+        _refuse_unknown_fields(source, f"{where} ({module_id})", entry, {"id", "pose"})
         if module_id in {m.id for m in modules}:
             raise _fail(source, where, f"duplicate module id {module_id!r}")
         pose = entry.get("pose", [0, 0, 0])
@@ -198,6 +204,7 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
         where = f"connections[{i}]"
         if not isinstance(entry, dict) or not isinstance(entry.get("connectors"), list) or len(entry["connectors"]) != 2:
             raise _fail(source, where, "must be an object with 'connectors': [two connector references]")
+        _refuse_unknown_fields(source, where, entry, {"connectors", "rotation"})
         first = _parse_ref(source, where, entry["connectors"][0], ids)
         second = _parse_ref(source, where, entry["connectors"][1], ids)
         rotation = entry.get("rotation", 0)

@@ -80,6 +80,20 @@ BROKEN = {
         spine_with_legs(*GOOD) | {"colour": "red"},
         ["top level", "colour"],
     ),
+    "misspelt_module_field": (
+        {"modules": [{"id": "a"}, {"id": "b", "psoe": [0, 1, 0]}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
+        ["modules[1] (b)", "'psoe'", "known: id, pose"],
+    ),
+    "misspelt_connection_field": (
+        spine_with_legs(*GOOD) | {
+            "connections": [
+                {"connectors": list(GOOD[0])},
+                {"connectors": list(GOOD[1]), "rotaton": 1},
+                {"connectors": list(GOOD[2])},
+            ]
+        },
+        ["connections[1]", "'rotaton'", "known: connectors, rotation"],
+    ),
     "no_modules": ({"modules": [], "connections": []}, ["modules: must be a non-empty list"]),
 }
 
