@@ -113,7 +113,7 @@ def _flag(value: object) -> bool:
     return value
 
 
-_kind = _matching(r"plus|minus|random|frozen")
+_kind = _matching(r"[a-z][a-z_]{0,31}")  # a learner's name for its window: plus, minus, random, frozen, …
 
 
 def _json_object(value: object) -> str:

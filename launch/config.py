@@ -9,14 +9,13 @@ import re
 from dataclasses import dataclass, field
 
 from module_agent.cpg import CpgConfig
-from module_agent.learners import WINDOWS_PER_ITERATION, SpsaConfig
+from module_agent.learners import LEARNERS, WINDOWS_PER_ITERATION, SpsaConfig
 from module_agent.settings import ControllerSettings
 from reward_broadcaster.core import RewardConfig, ticks_in
 from world_sim.morphology import Morphology
 from world_sim.morphosis import Change, morphologies
 from world_sim.world import WorldConfig
 
-LEARNERS = ("spsa", "random", "frozen")
 ENGINES = ("inproc", "zenoh")
 
 

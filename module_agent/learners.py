@@ -5,10 +5,16 @@ parameters to run during the coming window and what kind of measurement it is;
 ``observe(reward)`` reports the reward (m/s) measured for it. In a robot, the controller
 first tells it the window's index (``align``). All learners work on θ in
 [0, 1]^9 and keep their own random generator, so that nothing but the reward is shared.
+
+A new learner is a subclass of ``Learner`` with its own ``name`` (the --learner choice), the
+methods above, and ``state``/``load_state`` for whatever it keeps beyond θ, the iteration and
+the random stream (a restarted module resumes from them); adding it to ``LEARNERS`` makes
+it a choice of ``roombots run --learner`` in both engines.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,6 +87,11 @@ class Learner:
             "rng": self.rng.bit_generator.state,
         }
 
+    def load_state(self, state: dict) -> None:
+        """Take up where the learner that wrote ``state()`` was (θ is given to the constructor)."""
+        self.rng.bit_generator.state = state["rng"]
+        self.iteration = int(state["iteration"])
+
 
 class FrozenLearner(Learner):
     """Runs θ unchanged, no perturbation ("no adaptation")."""
@@ -148,6 +159,12 @@ class SpsaLearner(Learner):
     def state(self) -> dict:
         return {**super().state(), "delta": self.delta.tolist(), "reward_plus": self.reward_plus, "kind": self.kind}
 
+    def load_state(self, state: dict) -> None:
+        super().load_state(state)
+        self.delta = np.array(state["delta"], dtype=float)
+        self.reward_plus = state["reward_plus"]
+        self.kind = state["kind"]
+
 
 class RandomSearchLearner(Learner):
     """Fresh uniform θ every window; the estimate θ is the best one seen so far."""
@@ -172,30 +189,30 @@ class RandomSearchLearner(Learner):
     def state(self) -> dict:
         return {**super().state(), "best_reward": self.best_reward}
 
+    def load_state(self, state: dict) -> None:
+        super().load_state(state)
+        self.best_reward = float(state["best_reward"])
+
+
+LEARNERS: dict[str, Callable[[np.ndarray, np.random.Generator, SpsaConfig], Learner]] = {
+    SpsaLearner.name: SpsaLearner,
+    RandomSearchLearner.name: lambda theta, rng, _spsa: RandomSearchLearner(theta, rng),
+    FrozenLearner.name: lambda theta, rng, _spsa: FrozenLearner(theta, rng),
+}
+"""Every learner by name: how to build it from θ, its random stream and the SPSA gains."""
+
 
 def make_learner(name: str, rng: np.random.Generator, spsa: SpsaConfig, theta: np.ndarray | None = None) -> Learner:
-    """Build a learner by name ("spsa", "random" or "frozen"), starting at θ = 0.5."""
-    theta = np.full(N_PARAMS, 0.5) if theta is None else theta
-    if name == "spsa":
-        return SpsaLearner(theta, rng, spsa)
-    if name == "random":
-        return RandomSearchLearner(theta, rng)
-    if name == "frozen":
-        return FrozenLearner(theta, rng)
-    raise ValueError(f"learner must be one of spsa, random, frozen, got {name!r}")
+    """Build a learner of ``LEARNERS`` by name, starting at θ = 0.5 unless given."""
+    if name not in LEARNERS:
+        raise ValueError(f"learner must be one of {', '.join(LEARNERS)}, got {name!r}")
+    return LEARNERS[name](np.full(N_PARAMS, 0.5) if theta is None else theta, rng, spsa)
 
 
 def restore_learner(state: dict, spsa: SpsaConfig) -> Learner:
     """The learner that ``Learner.state()`` described, random stream included."""
     learner = make_learner(state["name"], np.random.default_rng(), spsa, np.array(state["theta"], dtype=float))
-    learner.rng.bit_generator.state = state["rng"]
-    learner.iteration = int(state["iteration"])
-    if isinstance(learner, SpsaLearner):
-        learner.delta = np.array(state["delta"], dtype=float)
-        learner.reward_plus = state["reward_plus"]
-        learner.kind = state["kind"]
-    elif isinstance(learner, RandomSearchLearner):
-        learner.best_reward = float(state["best_reward"])
+    learner.load_state(state)
     return learner
 
 

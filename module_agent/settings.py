@@ -22,7 +22,7 @@ def module_rng(seed: int, module_id: str) -> np.random.Generator:
 
 @dataclass(frozen=True)
 class ControllerSettings:
-    """learner: "spsa", "random" or "frozen". seed: the run's root seed.
+    """learner: a name in module_agent.learners.LEARNERS ("spsa", "random", "frozen"). seed: the run's root seed.
     ticks_per_window: control ticks per reward window. control_period_s: tick length (s).
     freeze_at_window: first window run with the learner frozen (None: never).
     initial_theta: scaled θ ∈ [0, 1]⁹ to start a module's learner at, by module id

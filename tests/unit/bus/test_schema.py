@@ -43,7 +43,7 @@ messages = st.one_of(
     st.builds(Reward, counts, times, finite),
     st.builds(Neighbours, ids, st.dictionaries(connectors, ids, max_size=10), st.booleans()),
     st.builds(Control, st.just("stop")),
-    st.builds(Status, ids, counts, st.sampled_from(["plus", "minus", "random", "frozen"]), counts,
+    st.builds(Status, ids, counts, st.sampled_from(["plus", "minus", "random", "frozen", "trial"]), counts,
               st.tuples(*[finite] * 9), st.tuples(*[finite] * 9), st.booleans(), counts),
     st.builds(Settings, st.dictionaries(ids, finite, max_size=4).map(json.dumps)),
     st.builds(Event, times, st.just("module_failed"), st.dictionaries(ids, ids, max_size=3).map(json.dumps)),
@@ -174,6 +174,9 @@ def patched(cls, **changes):
         (Neighbours, patched(Neighbours, n=["a.end"]), "Neighbours.connectors"),
         (Neighbours, patched(Neighbours, a=1), "Neighbours.attached"),
         (Control, patched(Control, c="go"), "Control.command must be one of ('stop',), got 'go'"),
+        (Status, patched(Status, d="Plus"), "Status.kind must be a string matching"),
+        (Status, patched(Status, d=""), "Status.kind must be a string matching"),
+        (Status, patched(Status, d="x" * 33), "Status.kind must be a string matching"),
         (Tick, msgpack.packb({"v": 1, "type": "tick", "pad": "x" * MAX_PAYLOAD_BYTES}), "exceeds"),
     ],
 )

@@ -7,7 +7,9 @@ import pytest
 
 from module_agent.cpg import N_PARAMS
 from module_agent.learners import (
+    LEARNERS,
     FrozenLearner,
+    Learner,
     RandomSearchLearner,
     SpsaConfig,
     SpsaLearner,
@@ -259,3 +261,53 @@ def test_make_learner():
     np.testing.assert_array_equal(frozen.window_params()[0], np.full(N_PARAMS, 0.25))
     with pytest.raises(ValueError):
         make_learner("adam", rng, config)
+
+
+class HillClimber(Learner):
+    """A learner of the kind a user adds: a "base" window at θ, then a "trial" window at θ
+    plus Gaussian noise, kept if it scored better."""
+
+    name = "hill"
+
+    def __init__(self, theta, rng):
+        super().__init__(theta, rng)
+        self.kind, self.base_reward, self.trial = "base", None, self.theta.copy()
+
+    def window_params(self):
+        if self.kind == "trial":
+            self.trial = np.clip(self.theta + self.rng.normal(0.0, 0.05, N_PARAMS), 0.0, 1.0)
+            return self.trial.copy(), "trial"
+        return self.theta.copy(), "base"
+
+    def observe(self, reward_m_s):
+        if self.kind == "base":
+            self.kind, self.base_reward = "trial", reward_m_s
+            return
+        if reward_m_s > self.base_reward:
+            self.theta = self.trial.copy()
+        self.kind = "base"
+        self.iteration += 1
+
+    def state(self):
+        return {**super().state(), "kind": self.kind, "base_reward": self.base_reward, "trial": self.trial.tolist()}
+
+    def load_state(self, state):
+        super().load_state(state)
+        self.kind, self.base_reward, self.trial = state["kind"], state["base_reward"], np.array(state["trial"])
+
+
+def test_a_learner_added_to_learners_is_built_and_resumed_by_name(monkeypatch):
+    monkeypatch.setitem(LEARNERS, "hill", lambda theta, rng, _spsa: HillClimber(theta, rng))
+    target = np.full(N_PARAMS, 0.3)
+    original = make_learner("hill", np.random.default_rng(7), SpsaConfig())
+    for _ in range(5):  # stop after a base window: half an iteration pending
+        original.observe(objective(original.window_params()[0], target))
+    restored = restore_learner(original.state(), SpsaConfig())
+    assert type(restored) is HillClimber
+    for learner in (original, restored):
+        for _ in range(6):
+            params, kind = learner.window_params()
+            learner.observe(objective(params, target))
+    np.testing.assert_array_equal(restored.theta, original.theta)
+    assert restored.iteration == original.iteration == 5
+    assert (restored.kind, restored.base_reward) == (original.kind, original.base_reward)
