@@ -365,13 +365,19 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 1
     plot_learning(out_dir)
     print(
-        f"{out_dir}: online velocity {summary['online_velocity_cm_s']:.1f} cm/s, best {summary['best_velocity_cm_s']:.1f} cm/s, "
+        f"{out_dir}: online velocity {_cm_s(summary['online_velocity_cm_s'])}, best {_cm_s(summary['best_velocity_cm_s'])}, "
         f"{summary['iterations']} iterations, {summary['realtime_factor']:.1f}x real time"
     )
     if summary["module_faults"]:
         print(f"warning: {summary['module_faults']} time(s) a module process died or hung and its joints were "
-              f"locked (module_lost, module_unresponsive in {out_dir / 'events.jsonl'})", file=sys.stderr)
+              f"locked (module_lost, module_unresponsive in {out_dir / 'events.jsonl'}; the processes' logs "
+              f"are in {out_dir / 'logs'})", file=sys.stderr)
     return 0
+
+
+def _cm_s(velocity: float | None) -> str:
+    """A summary's velocity for people; None (no window recorded) as n/a."""
+    return "n/a" if velocity is None else f"{velocity:.1f} cm/s"
 
 
 def plot_learning(out_dir: Path) -> None:
