@@ -187,11 +187,12 @@ class RandomSearchLearner(Learner):
         self.iteration += 1
 
     def state(self) -> dict:
-        return {**super().state(), "best_reward": self.best_reward}
+        return {**super().state(), "best_reward": self.best_reward, "current": self._current.tolist()}
 
     def load_state(self, state: dict) -> None:
         super().load_state(state)
         self.best_reward = float(state["best_reward"])
+        self._current = np.array(state["current"], dtype=float)
 
 
 LEARNERS: dict[str, Callable[[np.ndarray, np.random.Generator, SpsaConfig], Learner]] = {

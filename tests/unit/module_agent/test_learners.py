@@ -219,6 +219,17 @@ def test_a_restored_spsa_learner_keeps_the_kind_of_its_coming_window():
     assert restored.iteration == 0 and restored.window_params()[1] == "plus"
 
 
+def test_a_random_search_resumed_during_a_window_keeps_that_windows_theta():
+    learner = RandomSearchLearner(MID, np.random.default_rng(8))
+    learner.observe(0.1)
+    running, _ = learner.window_params()
+    restored = restore_learner(learner.state(), SpsaConfig())  # a checkpoint at the window's start
+    for resumed in (learner, restored):
+        resumed.observe(0.9)
+    np.testing.assert_array_equal(restored.theta, running)
+    np.testing.assert_array_equal(restored.theta, learner.theta)
+
+
 def test_random_search_estimate_not_aliased_to_returned_params():
     learner = RandomSearchLearner(MID, np.random.default_rng(6))
     params, _ = learner.window_params()
