@@ -52,7 +52,7 @@ R_MIN = 1e-9
 class CpgConfig:
     """Fixed oscillator parameters (Table 1) and the integrator's step.
 
-    frequency_hz: ω/2π of every oscillator. gamma: amplitude contraction γ (1/s·rad²).
+    frequency_hz: ω/2π of every oscillator. gamma: amplitude contraction γ (1/(s·rad²)).
     clock_radius: limit-cycle radius of the clock oscillator (dimensionless).
     w_*: coupling strengths (1/s). substeps: RK4 steps per control period.
     """

@@ -34,8 +34,9 @@ class SpsaConfig:
     gain_a: a, step per unit of gradient (scaled units per (m/s)). The paper's a = 0.00015
     names no unit. Read in cm/s it is 0.015 here, and Type 1 was still rising at 2000 s
     (the paper's converged in about 600 s); read in mm/s (0.15) learning is a random walk at
-    the ε cap. 0.03 (twice the cm/s reading) learned fastest of 0.015, 0.03 and 0.05
-    (Type 1, seeds 0–4; see docs/tuning.md).
+    the ε cap. 0.03 (twice the cm/s reading) learned fastest of 0.015, 0.03 and 0.05 on
+    Type 1's seeds 0–4, where it was chosen; on other seeds it learns within their noise of
+    0.015 (docs/tuning.md).
     perturbation_c: c, perturbation size in scaled units (paper: 0.025 Type 1, 0.05 Type 2).
     max_step: ε, largest change of one parameter per iteration, scaled units (5 % of range).
     """

@@ -8,11 +8,12 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """window_s: reward window T (s); 2.5 s is two periods of the oscillators' 0.8 Hz, so
-    the centre of mass's swing within a stride all but cancels out of the reward (the paper's
-    2 s is 1.6 periods and adds that swing as noise; the coupled robot's clocks run at about
-    0.77 Hz, see docs/tuning.md). settle_s: time at the start of each window
-    that is not measured, so the gait can settle after a parameter switch (s)."""
+    """window_s: reward window T (s); 2.5 s is two periods of the oscillators' own 0.8 Hz,
+    chosen so that the centre of mass's swing within a stride cancels out of the reward (the
+    paper's 2 s is 1.6 periods). The coupled robot's clocks run at about 0.768 Hz, so it is
+    1.92 of their periods; 2.6 s, two of them, learned no better (docs/tuning.md).
+    settle_s: time at the start of each window that is not measured, so the gait can settle
+    after a parameter switch (s)."""
 
     window_s: float = 2.5
     settle_s: float = 0.0
