@@ -36,7 +36,7 @@ class EngineError(RuntimeError):
 
 RUN_EPILOG = """\
 output files in DIR:
-  config.json    every resolved setting, the seed, package versions
+  config.json    every resolved setting, the seed, the robot (its morphology document), package versions
   rewards.csv    window,t_end_s,reward_m_s,kind (kind: plus, minus, random, frozen)
   theta.csv      scaled parameters of every module after every iteration
   events.jsonl   failures and other events with their sim time
@@ -273,7 +273,7 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
     if config.engine != "inproc" and (branch_from is not None or save_state):
         raise ValueError("only the inproc engine saves and continues run states")
     extra = {"branch_of": str(branch_from)} if branch_from is not None else {}
-    recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.name, **extra},
+    recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.to_dict(), **extra},
                            WINDOWS_PER_ITERATION, config.reward.measured_s)
     progress = ProgressBar(config.n_windows * config.reward.window_s, show_progress)
     status = "completed"

@@ -47,11 +47,12 @@ MAX_RESTARTS = 5
 """With --restart-failed, restarts of one process before the run is given up (one that cannot run)."""
 
 
-def world_spec(config: RunConfig, morphology_source: str, morphology: Morphology) -> dict:
-    """The world's run config (DIR/world.json): everything the world process needs, and
-    the settings it serves to the modules and the broadcaster."""
+def world_spec(config: RunConfig, morphology: Morphology) -> dict:
+    """The world's run config (DIR/world.json): everything the world process needs (the
+    robot as its document, so a world on another host needs no morphology file), and the
+    settings it serves to the modules and the broadcaster."""
     return {
-        "morphology": morphology_source,
+        "morphology": morphology.to_dict(),
         "world": config.to_dict()["world"],
         "n_ticks": config.n_ticks,
         "failures": [{"module": f.module, "tick": config.failure_tick(f)} for f in config.failures],
@@ -333,9 +334,7 @@ def run_distributed(
     log_dir = out_dir / "logs"
     log_dir.mkdir(exist_ok=True)
     spec_path = out_dir / "world.json"
-    # The world loads the robot itself: a shipped or generated name as it is, a file by its full path.
-    source = str(Path(config.robot).resolve()) if Path(config.robot).is_file() else config.robot
-    spec_path.write_text(json.dumps(world_spec(config, source, morphology), indent=2))
+    spec_path.write_text(json.dumps(world_spec(config, morphology), indent=2))
     net = plan_network(options, out_dir, morphology)
     startup = ["--startup-timeout", str(int(EXTERNAL_START_S))] if options.external_modules else []
     children = Children()

@@ -86,11 +86,13 @@ def gait_at(run_dir: Path, at_s: float | None) -> Gait:
 
 
 def recorded_run(run_dir: Path) -> dict:
-    """config.json's "run": the run's settings as it recorded them."""
+    """config.json: the run's settings ("run") and robot as it recorded them."""
     try:
-        return json.loads((run_dir / "config.json").read_text())["run"]
-    except (OSError, ValueError, KeyError) as err:
+        recorded = json.loads((run_dir / "config.json").read_text())
+        recorded["run"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
         raise RenderError(f"{run_dir} is not a run directory (config.json: {err})") from None
+    return recorded
 
 
 @dataclass(frozen=True)
@@ -109,12 +111,17 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     """The replay of the run's gait at at_s (None: its final gait), at least `seconds` long."""
     from launch.config import settings_missing_from
     from launch.experiments import run_config_from_dict
-    from world_sim.morphology import load_morphology
+    from world_sim.morphology import load_morphology, parse_morphology
 
     recorded = recorded_run(run_dir)
     try:
-        config = run_config_from_dict(recorded)
-    except (ValueError, TypeError, KeyError) as err:
+        config = run_config_from_dict(recorded["run"])
+        # The robot as the run recorded it (its file may have changed or gone since); older
+        # runs recorded only its name, and are rebuilt from --robot.
+        document = recorded.get("morphology")
+        morphology = (parse_morphology(document, str(run_dir / "config.json")) if isinstance(document, dict)
+                      else load_morphology(config.robot))
+    except (ValueError, TypeError, KeyError) as err:  # MorphologyError is a ValueError
         raise RenderError(f"{run_dir / 'config.json'} holds settings this version cannot run: {err}") from None
     if at_s is not None and at_s > config.duration_s:
         raise RenderError(f"--at {at_s:g} is after the run's end at {config.duration_s:g} s")
@@ -124,14 +131,13 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     theta = {**(config.initial_theta or {}), **gait.theta}
     window_s = config.reward.window_s
     duration = max(window_s, math.ceil(seconds / window_s) * window_s)
-    morphology = load_morphology(config.robot)
     for change, shape in config.changes(morphology):  # the robot as it was then
         if change.tick * config.control_period_s <= when:
             morphology = shape
     frozen = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
                                  initial_theta=theta or None, engine="inproc", morphosis=())
     return Replay(frozen, morphology, gait, tuple(m for m in failed if m in morphology.module_ids),
-                  tuple(settings_missing_from(recorded)))
+                  tuple(settings_missing_from(recorded["run"])))
 
 
 def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: float = 10.0, fps: int = 30,

@@ -30,7 +30,7 @@ from bus.schema import Control, Event, MessageError, Neighbours, Pose, Refusal, 
 from bus.session import Sender
 from bus.validate import missing_keys, positive_number
 from world_sim.attendance import Attendance
-from world_sim.morphology import Morphology, MorphologyError, load_morphology
+from world_sim.morphology import Morphology, MorphologyError, morphology_from
 from world_sim.morphosis import Change, by_tick, change_event, morphologies
 from world_sim.world import World, WorldConfig, tick_timing
 
@@ -71,7 +71,7 @@ WORLD_SPEC_KEYS = ("morphology", "world", "n_ticks", "serve")
 class WorldProcess:
     def __init__(self, args: argparse.Namespace, session: zenoh.Session, spec: dict):
         self.args, self.session, self.robot = args, session, args.robot
-        self.morphology = load_morphology(spec["morphology"])
+        self.morphology = morphology_from(spec["morphology"], str(args.run_config))
         self.config = WorldConfig.from_dict(spec["world"])
         self.n_ticks = int(spec["n_ticks"])
         self.failures = sorted((int(f["tick"]), f["module"]) for f in spec.get("failures", []))
@@ -291,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         missing = missing_keys(spec, WORLD_SPEC_KEYS)
         if missing:
             raise ValueError(f"not a world.json (the run directory's DIR/world.json): no {', '.join(missing)}")
-        load_morphology(spec["morphology"])
+        morphology_from(spec["morphology"], str(args.run_config))
         WorldConfig.from_dict(spec["world"])
     except (OSError, ValueError, KeyError, TypeError, MorphologyError) as err:
         print(f"error: {args.run_config}: {err}", file=sys.stderr)

@@ -260,3 +260,8 @@ def load_morphology(spec: str) -> Morphology:
         raise MorphologyError(f"{source}: not valid JSON: {err}") from None
     return parse_morphology(data, source)
 
+
+def morphology_from(value: object, source: str) -> Morphology:
+    """A robot as config.json and world.json record it: its JSON document (read as from
+    ``source``), or, as older ones do, ``load_morphology``'s name, generator or path."""
+    return load_morphology(value) if isinstance(value, str) else parse_morphology(value, source)

@@ -107,3 +107,19 @@ def test_a_run_with_settings_this_version_refuses_is_named(run_dir, tmp_path, ca
     (old_run / "config.json").write_text(json.dumps(config))
     code, err = roombots_here(capsys, "render", str(old_run), "--out", str(tmp_path / "x.mp4"))
     assert code == 2 and "holds settings this version cannot run: amplitude_m 5 makes slopes" in err
+
+
+def test_a_run_is_replayed_on_the_robot_it_recorded_though_its_file_changed(tmp_path, capsys):
+    from world_sim.morphology import load_morphology
+
+    robot = tmp_path / "mine.json"
+    recorded = load_morphology("type1").to_dict() | {"name": "mine"}
+    robot.write_text(json.dumps(recorded))
+    out = tmp_path / "run"
+    code, err = roombots_here(capsys, "run", "--engine", "inproc", "--robot", str(robot), "--duration", "5",
+                              "--out", str(out), "--no-progress")
+    assert code == 0, err
+    robot.write_text(json.dumps(recorded | {"connections": recorded["connections"][:2], "modules": recorded["modules"][:3]}))
+    assert replay_of(out, None, 1.0).morphology.to_dict() == recorded
+    robot.unlink()
+    assert replay_of(out, None, 1.0).morphology.to_dict() == recorded

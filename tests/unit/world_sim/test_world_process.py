@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 from bus import keys
@@ -59,4 +60,17 @@ def test_the_launcher_writes_every_key_a_world_checks_its_run_config_for():
     from world_sim.__main__ import WORLD_SPEC_KEYS
 
     morphology = load_morphology("type1")
-    assert set(world_spec(RunConfig(duration_s=10.0), "type1", morphology)) >= set(WORLD_SPEC_KEYS)
+    assert set(world_spec(RunConfig(duration_s=10.0), morphology)) >= set(WORLD_SPEC_KEYS)
+
+
+def test_world_json_carries_the_robot_itself_so_a_world_needs_no_morphology_file(tmp_path):
+    from launch.config import RunConfig
+    from launch.distributed import world_spec
+    from world_sim.morphology import morphology_from
+
+    path = tmp_path / "mine.json"
+    path.write_text(json.dumps(load_morphology("type1").to_dict() | {"name": "mine"}))
+    spec = json.loads(json.dumps(world_spec(RunConfig(duration_s=10.0, robot=str(path)), load_morphology(str(path)))))
+    path.unlink()
+    rebuilt = morphology_from(spec["morphology"], "world.json")
+    assert rebuilt.to_dict() == load_morphology("type1").to_dict() | {"name": "mine"}
