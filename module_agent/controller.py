@@ -35,7 +35,7 @@ class WindowStart:
     iteration: int
 
 
-CHECKPOINT_KEYS = ("window", "kind", "theta_run", "learner", "cpg")
+CHECKPOINT_KEYS = ("window", "kind", "window_from_start", "theta_run", "learner", "cpg")
 """The fields of a module's checkpoint (ModuleController.checkpoint)."""
 
 
@@ -63,6 +63,8 @@ class ModuleController:
         self.freeze_at_window = freeze_at_window
         self.window = -1
         self.kind = ""
+        self.window_from_start = False
+        """Whether this controller has run the current window since its first tick."""
         self.cpg = ModuleCpg(cpg_config, unscale(learner.theta))
         self.last_window: WindowStart | None = None
 
@@ -79,10 +81,11 @@ class ModuleController:
         """Close the previous window with its reward (None: no reward arrived, no update)
         and start the window that this tick belongs to. A reward is only learnt from if
         this controller ran the whole of the window it measures."""
-        ran_previous = self.window == tick // self.ticks_per_window - 1 and tick % self.ticks_per_window == 0
+        on_time = tick % self.ticks_per_window == 0
+        ran_previous = self.window == tick // self.ticks_per_window - 1 and on_time and self.window_from_start
         if tick > 0 and reward_m_s is not None and ran_previous:
             self.learner.observe(reward_m_s)
-        self.window = tick // self.ticks_per_window
+        self.window, self.window_from_start = tick // self.ticks_per_window, on_time
         if self.freeze_at_window is not None and self.window >= self.freeze_at_window and self.learner.name != "frozen":
             self.learner = freeze(self.learner)
         self.learner.align(self.window)
@@ -93,21 +96,24 @@ class ModuleController:
 
     def checkpoint(self) -> dict:
         """The controller's state as plain JSON-able values (see ``restore``), CHECKPOINT_KEYS."""
-        return {"window": self.window, "kind": self.kind, "theta_run": self.last_window.theta_run.tolist(),
-                "learner": self.learner.state(), "cpg": self.cpg.snapshot()}
+        return {"window": self.window, "kind": self.kind, "window_from_start": self.window_from_start,
+                "theta_run": self.last_window.theta_run.tolist(), "learner": self.learner.state(),
+                "cpg": self.cpg.snapshot()}
 
     def restore(self, checkpoint: dict, spsa: SpsaConfig) -> None:
         """Continue from a checkpoint: learner estimate, iteration, random stream and oscillator state."""
         self.learner = restore_learner(checkpoint["learner"], spsa)
         self.window, self.kind = int(checkpoint["window"]), checkpoint["kind"]
+        self.window_from_start = bool(checkpoint["window_from_start"])
         theta_run = np.array(checkpoint["theta_run"], dtype=float)
         self.cpg.set_params(unscale(theta_run))
         self.cpg.restore(checkpoint["cpg"])
         self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
 
     def finish(self, reward_m_s: float | None) -> None:
-        """Deliver the reward of the final window so the last iteration completes."""
-        if reward_m_s is not None:
+        """Deliver the reward of the final window so the last iteration completes (if this
+        controller ran the whole window, like ``begin_window``)."""
+        if reward_m_s is not None and self.window_from_start:
             self.learner.observe(reward_m_s)
 
     def on_tick(self, tick: int, neighbour_clocks: dict[str, tuple[float, float]], reward_m_s: float | None = None) -> TickOutput:

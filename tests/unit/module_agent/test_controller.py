@@ -9,7 +9,7 @@ import pytest
 
 from module_agent.controller import CHECKPOINT_KEYS, ModuleController
 from module_agent.cpg import N_PARAMS, CpgConfig, ModuleCpg, unscale
-from module_agent.learners import FrozenLearner, SpsaConfig, SpsaLearner
+from module_agent.learners import FrozenLearner, RandomSearchLearner, SpsaConfig, SpsaLearner
 from module_agent.settings import ControllerSettings, build_controller, module_rng
 
 TICKS = 5
@@ -93,6 +93,25 @@ def test_finish_completes_last_iteration():
     controller.finish(0.1)
     assert learner.iteration == 1
     assert not np.array_equal(learner.theta, START)
+
+
+def test_a_window_joined_late_is_not_learnt_from():
+    """A module that missed a window's first ticks ran other set-points through part of what
+    the reward measured: neither the next window start nor ``finish`` learns from it."""
+    spsa = SpsaLearner(START, np.random.default_rng(2), SpsaConfig())
+    controller = ModuleController("m", [], CpgConfig(), spsa, TICKS, DT)
+    for tick in range(2, 2 * TICKS + 1):  # the plus window joined at its third tick
+        controller.on_tick(tick, {}, {TICKS: 0.2, 2 * TICKS: 0.1}.get(tick))
+    assert spsa.iteration == 0
+    np.testing.assert_array_equal(spsa.theta, START)
+
+    random = RandomSearchLearner(START, np.random.default_rng(2))
+    controller = ModuleController("m", [], CpgConfig(), random, TICKS, DT)
+    for tick in [*range(TICKS), TICKS + 2]:  # the last window joined at its third tick
+        controller.on_tick(tick, {}, 0.2 if tick == TICKS + 2 else None)
+    best = random.theta.copy()
+    controller.finish(0.9)
+    np.testing.assert_array_equal(random.theta, best)
 
 
 def test_controller_rejects_empty_window():
