@@ -76,12 +76,24 @@ class Stop(Exception):
     """Raised in the main thread by SIGTERM/SIGINT so that shells leave through finally."""
 
 
+_stop_signal: list[str] = []
+"""The name of the first SIGTERM/SIGINT received, once one was."""
+
+
 def raise_stop_on_signals() -> None:
     def handler(signum, _frame):
-        raise Stop(signal.Signals(signum).name)
+        _stop_signal.append(signal.Signals(signum).name)
+        raise Stop(_stop_signal[0])
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)
+
+
+def raise_if_stopped() -> None:
+    """Raise Stop if a signal asked for one, also when its Stop was raised where it got lost
+    (inside a call into Zenoh, which swallows it)."""
+    if _stop_signal:
+        raise Stop(_stop_signal[0])
 
 
 class Inbox:
@@ -216,7 +228,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     exit_with_parent()
     raise_stop_on_signals()
     try:
-        session = open_session(args, retry_s=args.startup_timeout)
+        session = open_session(args, retry_s=args.startup_timeout, check_stop=raise_if_stopped)
     except Stop as sig:  # stopped while the session was still opening (an endpoint not up yet)
         logger.info("stopping on %s", sig)
         return 0

@@ -115,11 +115,14 @@ def zenoh_config(
     return config
 
 
-def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0) -> zenoh.Session:
+def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0,
+                  check_stop: Callable[[], None] = lambda: None) -> zenoh.Session:
     """Open a session; an endpoint to connect to that is not up yet (a router or world
-    started a moment later) is retried for retry_s."""
+    started a moment later) is retried for retry_s. ``check_stop`` is called before each
+    attempt and may raise to give up (a signal's exception raised inside zenoh.open is lost)."""
     deadline = time.monotonic() + retry_s
     while True:
+        check_stop()
         config = make_config()  # a malformed configuration fails here, and is not retried
         try:
             return zenoh.open(config)
@@ -133,10 +136,12 @@ def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0
             time.sleep(0.5)
 
 
-def open_session(args: argparse.Namespace, retry_s: float = 30.0) -> zenoh.Session:
+def open_session(args: argparse.Namespace, retry_s: float = 30.0,
+                 check_stop: Callable[[], None] = lambda: None) -> zenoh.Session:
     """Open a session from flags added by ``add_zenoh_arguments`` (see ``open_retrying``)."""
     session = open_retrying(
-        lambda: zenoh_config(args.connect, args.listen, args.zenoh_config, args.mode, args.scouting), retry_s)
+        lambda: zenoh_config(args.connect, args.listen, args.zenoh_config, args.mode, args.scouting), retry_s,
+        check_stop)
     logger.info(
         "zenoh session %s open: mode=%s connect=%s listen=%s scouting=%s",
         session.zid(),

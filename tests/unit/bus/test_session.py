@@ -102,6 +102,21 @@ def test_only_endpoints_that_do_not_answer_are_retried():
     assert made.count(closed) > 1
 
 
+def test_retrying_gives_up_when_told_to_stop():
+    """A SIGTERM's exception raised inside zenoh.open is lost, so the retry loop asks check_stop."""
+    attempts = []
+
+    def check_stop():
+        attempts.append(None)
+        if len(attempts) == 3:
+            raise InterruptedError("stop")
+
+    closed = loopback_endpoint(free_tcp_port())
+    with pytest.raises(InterruptedError):
+        open_retrying(lambda: zenoh_config(connect=[closed], mode="client"), retry_s=30.0, check_stop=check_stop)
+    assert len(attempts) == 3
+
+
 def get(config, key):
     return json.loads(config.get_json(key))
 
