@@ -61,33 +61,48 @@ _non_negative_int = number_argument(int, non_negative, "an integer >= 0")
 _tcp_port = number_argument(int, lambda v: 1 <= v <= 65535, "a TCP port, 1 to 65535")
 
 
+class FieldSetting:
+    """The argparse type of FIELD=VALUE for a config dataclass's numeric fields (--physics,
+    --cpg): the field's name is checked, and its value read as its default's type."""
+
+    def __init__(self, config_class, label: str, own_options: dict[str, str] | None = None):
+        self.label, self.own_options = label, own_options or {}
+        self.defaults = config_class()
+        self.fields = tuple(f.name for f in dataclasses.fields(config_class) if f.name not in self.own_options)
+
+    def __call__(self, text: str) -> tuple[str, float | int]:
+        name, equals, value = text.partition("=")
+        if not equals:
+            raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, got {text!r}")
+        if name in self.own_options:
+            raise argparse.ArgumentTypeError(f"{name} has its own option, {self.own_options[name]}")
+        if name not in self.fields:
+            raise argparse.ArgumentTypeError(f"no {self.label} field {name!r} (fields: {', '.join(self.fields)})")
+        if isinstance(getattr(self.defaults, name), int):
+            try:
+                return name, int(value)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"{name} needs an integer, got {value!r}") from None
+        try:
+            number = float(value)
+        except ValueError:
+            number = math.nan
+        if not math.isfinite(number):
+            raise argparse.ArgumentTypeError(f"{name} needs a finite number, got {value!r}")
+        return name, number
+
+    def defaults_text(self, none_means: str = "") -> str:
+        """FIELD=DEFAULT for every field, for --help (a default of None shown as ``none_means``)."""
+        return ", ".join(f"{name}={none_means if value is None else f'{value:g}'}"
+                         for name in self.fields for value in [getattr(self.defaults, name)])
+
+
 PHYSICS_FIELDS_WITH_OWN_OPTION = {"timestep_s": "--physics-step", "position_gain_1_s": "--servo-position-gain",
                                   "velocity_gain_nm_s": "--servo-velocity-gain"}
-PHYSICS_FIELDS = tuple(f.name for f in dataclasses.fields(PhysicsConfig) if f.name not in PHYSICS_FIELDS_WITH_OWN_OPTION)
+PHYSICS_SETTING = FieldSetting(PhysicsConfig, "physics", PHYSICS_FIELDS_WITH_OWN_OPTION)
 """The PhysicsConfig fields that --physics FIELD=VALUE sets."""
-
-
-def _physics_setting(text: str) -> tuple[str, float]:
-    """FIELD=VALUE of --physics, checked against PhysicsConfig's fields."""
-    name, equals, value = text.partition("=")
-    if not equals:
-        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, got {text!r}")
-    if name in PHYSICS_FIELDS_WITH_OWN_OPTION:
-        raise argparse.ArgumentTypeError(f"{name} has its own option, {PHYSICS_FIELDS_WITH_OWN_OPTION[name]}")
-    if name not in PHYSICS_FIELDS:
-        raise argparse.ArgumentTypeError(f"no physics field {name!r} (fields: {', '.join(PHYSICS_FIELDS)})")
-    try:
-        number = float(value)
-    except ValueError:
-        number = math.nan
-    if not math.isfinite(number):
-        raise argparse.ArgumentTypeError(f"{name} needs a finite number, got {value!r}")
-    return name, number
-
-
-def _physics_default(defaults: PhysicsConfig, name: str) -> str:
-    value = getattr(defaults, name)
-    return "torque_limit_nm" if value is None else f"{value:g}"
+CPG_SETTING = FieldSetting(CpgConfig, "oscillator")
+"""The CpgConfig fields (Table 1's fixed values) that --cpg FIELD=VALUE sets."""
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -126,6 +141,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                           help="reward window T; an iteration is two windows (default: %(default)s = two periods of 0.8 Hz; the paper: 2)")
     learning.add_argument("--settle", type=_non_negative_float, default=RewardConfig.settle_s, metavar="SECONDS",
                           help="unmeasured time at the start of each window (default: %(default)s)")
+    learning.add_argument("--cpg", type=CPG_SETTING, action="append", default=[], metavar="FIELD=VALUE",
+                          help="set a fixed oscillator value of module_agent.cpg.CpgConfig (repeatable; defaults: "
+                          f"{CPG_SETTING.defaults_text()}), e.g. --cpg frequency_hz=1.0 --cpg w_motor_clock=0")
     sim = parser.add_argument_group("simulation")
     sim.add_argument("--control-period", type=positive_number, default=WorldConfig.control_period_s, metavar="SECONDS",
                      help="time between set-point updates (default: %(default)s)")
@@ -138,11 +156,10 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
                      metavar="NM_S", help="torque per unit of speed error of each servo's velocity loop, N·m per "
                      "rad/s, up to the 5 N·m limit (default: %(default)s; above about 4, at the 2 ms physics step, the "
                      "clamped loop chatters: see README, Servos)")
-    defaults = PhysicsConfig()
-    sim.add_argument("--physics", type=_physics_setting, action="append", default=[], metavar="FIELD=VALUE",
+    sim.add_argument("--physics", type=PHYSICS_SETTING, action="append", default=[], metavar="FIELD=VALUE",
                      help="set another physical constant of world_sim.model_builder.PhysicsConfig, SI units "
-                     "(repeatable; defaults: " + ", ".join(f"{name}={_physics_default(defaults, name)}" for name in PHYSICS_FIELDS)
-                     + "), e.g. --physics restitution=0.2 --physics armature_kg_m2=0.02")
+                     f"(repeatable; defaults: {PHYSICS_SETTING.defaults_text(none_means='torque_limit_nm')}), "
+                     "e.g. --physics restitution=0.2 --physics armature_kg_m2=0.02")
 
 
 OPTION_OF_FIELD = {"duration_s": "--duration", "window_s": "--window", "settle_s": "--settle",
@@ -181,7 +198,7 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
         engine=args.engine,
         failures=failures,
         freeze_on_fail=args.freeze_on_fail,
-        cpg=CpgConfig(),
+        cpg=CpgConfig(**dict(args.cpg)),
         spsa=SpsaConfig(gain_a=args.spsa_a, perturbation_c=c, max_step=args.spsa_epsilon),
         world=WorldConfig(control_period_s=args.control_period, physics=physics, terrain=Terrain(amplitude_m=args.terrain)),
         reward=RewardConfig(window_s=args.window, settle_s=args.settle),

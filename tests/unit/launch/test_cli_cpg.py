@@ -1,0 +1,16 @@
+"""--cpg sets Table 1's fixed oscillator values, and they reach every module's oscillators."""
+
+import math
+
+from launch.cli import build_parser, config_from_args
+from module_agent.cpg import CpgConfig
+from module_agent.settings import ControllerSettings, build_controller
+
+
+def test_the_cpg_option_reaches_the_modules_oscillators():
+    config, _ = config_from_args(build_parser().parse_args(
+        ["run", "--cpg", "frequency_hz=1.25", "--cpg", "substeps=2", "--cpg", "w_motor_clock=0"]))
+    assert config.cpg == CpgConfig(frequency_hz=1.25, substeps=2, w_motor_clock=0.0)
+    settings = ControllerSettings.from_dict(config.controller_settings().to_dict())  # as a module process gets them
+    controller = build_controller("spine", [], settings)
+    assert controller.cpg.omega == 2 * math.pi * 1.25 and controller.cpg.config.substeps == 2
