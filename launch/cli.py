@@ -13,6 +13,7 @@ import signal
 import sys
 import time
 from pathlib import Path
+from typing import NoReturn
 
 from bus.runtime import robot_name
 from bus.session import endpoint, existing_file
@@ -327,6 +328,12 @@ ZENOH_ONLY_OPTIONS = ("trace", "zenoh_port", "router", "name", "external_modules
 """The run options that only the zenoh engine has (their dest names)."""
 
 
+def refuse(parser: argparse.ArgumentParser, message: str) -> NoReturn:
+    """Exit 2 with one line for a value the run cannot use (argparse's own errors, for options
+    it cannot parse, print the usage too, which would bury this line)."""
+    parser.exit(2, f"{parser.prog}: error: {message}\n")
+
+
 def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.engine == "inproc":
         given = [f"--{name.replace('_', '-')}" for name in ZENOH_ONLY_OPTIONS if getattr(args, name) not in (None, False)]
@@ -343,17 +350,17 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         from bus.session import tcp_port_in_use
 
         if tcp_port_in_use(args.zenoh_port):
-            parser.error(f"--zenoh-port {args.zenoh_port}: the port is in use on 127.0.0.1")
+            refuse(parser, f"--zenoh-port {args.zenoh_port}: the port is in use on 127.0.0.1")
     try:
         config, morphology = config_from_args(args)
     except (ValueError, MorphologyError) as err:
-        parser.error(str(err))
+        refuse(parser, str(err))
     # Absolute: the directory a run names "." may be set aside, and the process's working directory with it.
     out_dir = (Path(args.out) if args.out else default_out_dir(config)).absolute()
     try:
         earlier = prepare_out_dir(out_dir)
     except ValueError as err:
-        parser.error(str(err))
+        refuse(parser, str(err))
     if earlier is not None:
         print(f"{out_dir} held an earlier run; it is now in {earlier}", file=sys.stderr)
     try:
@@ -450,13 +457,13 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         try:
             RunConfig(duration_s=duration_s)
         except ValueError as err:
-            parser.error(re.sub(r"\bduration_s\b", option, str(err)))
+            refuse(parser, re.sub(r"\bduration_s\b", option, str(err)))
     try:
         for robot in args.robots:
             load_morphology(robot)
         make_out_dir(Path(args.out))
     except (ValueError, MorphologyError) as err:
-        parser.error(str(err))
+        refuse(parser, str(err))
     if args.scaling:
         print(run_scaling(duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out)))
     else:
@@ -518,7 +525,7 @@ def cmd_render(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
         info = render_run(Path(args.run_dir), Path(args.out), at_s=args.at, seconds=args.seconds, fps=args.fps,
                           width=args.width, height=args.height)
     except RenderError as err:
-        parser.error(str(err))
+        refuse(parser, str(err))
     if info["unrecorded"]:
         print(f"warning: {args.run_dir}/config.json has no {', '.join(info['unrecorded'])} (written by an older "
               f"version): replayed with this version's defaults, which may not be what it ran with", file=sys.stderr)
