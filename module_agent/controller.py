@@ -35,7 +35,7 @@ class WindowStart:
     iteration: int
 
 
-CHECKPOINT_KEYS = ("window", "kind", "window_from_start", "theta_run", "learner", "cpg")
+CHECKPOINT_KEYS = ("window", "kind", "theta_run", "learner", "cpg")
 """The fields of a module's checkpoint (ModuleController.checkpoint)."""
 
 
@@ -96,15 +96,16 @@ class ModuleController:
 
     def checkpoint(self) -> dict:
         """The controller's state as plain JSON-able values (see ``restore``), CHECKPOINT_KEYS."""
-        return {"window": self.window, "kind": self.kind, "window_from_start": self.window_from_start,
-                "theta_run": self.last_window.theta_run.tolist(), "learner": self.learner.state(),
-                "cpg": self.cpg.snapshot()}
+        return {"window": self.window, "kind": self.kind, "theta_run": self.last_window.theta_run.tolist(),
+                "learner": self.learner.state(), "cpg": self.cpg.snapshot()}
 
     def restore(self, checkpoint: dict, spsa: SpsaConfig) -> None:
-        """Continue from a checkpoint: learner estimate, iteration, random stream and oscillator state."""
+        """Continue from a checkpoint: learner estimate, iteration, random stream and oscillator
+        state. A restarted process has missed ticks of the checkpoint's window, so it does not
+        learn from that window's reward."""
         self.learner = restore_learner(checkpoint["learner"], spsa)
         self.window, self.kind = int(checkpoint["window"]), checkpoint["kind"]
-        self.window_from_start = bool(checkpoint["window_from_start"])
+        self.window_from_start = False
         theta_run = np.array(checkpoint["theta_run"], dtype=float)
         self.cpg.set_params(unscale(theta_run))
         self.cpg.restore(checkpoint["cpg"])

@@ -171,7 +171,7 @@ def test_a_world_given_a_run_config_that_is_no_world_json_stops_at_once(content,
 
 @pytest.mark.parametrize("checkpoint, options, message", [
     ("{bad", ["--resume"], "front.json cannot be read: Expecting property name"),
-    ("{}", ["--resume"], "front.json is not a module checkpoint (no window, kind, window_from_start, theta_run, learner, cpg)"),
+    ("{}", ["--resume"], "front.json is not a module checkpoint (no window, kind, theta_run, learner, cpg)"),
     (None, ["--resume"], "--resume: no checkpoint at"),
     (None, ["--checkpoint-dir", "FILE"], "is a file, not a directory"),
 ])

@@ -146,16 +146,26 @@ def test_settings_round_trip_and_build_controller():
     np.testing.assert_array_equal(controller.learner.delta, twin.delta)
 
 
+def reward_at(tick: int) -> float | None:
+    return 0.01 * tick if tick % 10 == 0 else None
+
+
 @pytest.mark.parametrize("learner", ["spsa", "random", "frozen"])
-def test_a_restored_checkpoint_continues_exactly_where_the_original_goes(learner):
+def test_a_restarted_module_goes_on_from_its_checkpoint_but_not_from_the_window_it_missed_part_of(learner):
+    """module_agent writes a checkpoint at the first tick of an even window; a process that
+    restarts from it comes back later in that window (here 5 ticks), so it learns as a module
+    would that ran every tick but got no reward for that window."""
     settings = ControllerSettings(learner, 1, 10, 0.02)
-    original = build_controller("m", [], settings)
-    for tick in range(55):
-        original.on_tick(tick, {}, 0.1 * tick if tick % 10 == 0 else None)
-    resumed = build_controller("m", [], settings)
+    original, twin = build_controller("m", [], settings), build_controller("m", [], settings)
+    for tick in range(41):
+        original.on_tick(tick, {}, reward_at(tick))
     assert sorted(original.checkpoint()) == sorted(CHECKPOINT_KEYS)  # what module_agent --resume checks for
+    resumed = build_controller("m", [], settings)
     resumed.restore(json.loads(json.dumps(original.checkpoint())), settings.spsa)
-    for tick in range(55, 200):
-        reward = 0.01 * tick if tick % 10 == 0 else None
-        assert original.on_tick(tick, {}, reward) == resumed.on_tick(tick, {}, reward)
-    assert original.learner.theta.tolist() == resumed.learner.theta.tolist()
+    assert resumed.cpg.snapshot() == original.cpg.snapshot()
+    for tick in range(200):
+        twin.on_tick(tick, {}, None if tick == 50 else reward_at(tick))
+        if tick >= 46:
+            resumed.on_tick(tick, {}, reward_at(tick))
+    assert resumed.learner.iteration == twin.learner.iteration
+    assert resumed.learner.theta.tolist() == twin.learner.theta.tolist()
