@@ -137,6 +137,9 @@ class Inbox:
         self._subscribers.append(session.declare_queryable(key, on_query))
 
     def get(self, timeout_s: float) -> tuple[str, bytes] | None:
+        """The next sample, or None after timeout_s. Every process loop waits here, so this is
+        where a stop whose Stop a call into Zenoh swallowed is raised again."""
+        raise_if_stopped()
         try:
             return self._queue.get(timeout=timeout_s)
         except queue.Empty:

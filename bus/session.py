@@ -125,7 +125,7 @@ def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0
         check_stop()
         config = make_config()  # a malformed configuration fails here, and is not retried
         try:
-            return zenoh.open(config)
+            session = zenoh.open(config)
         except zenoh.ZError as err:
             # Only an endpoint that does not answer yet is worth retrying; Zenoh says which
             # errors those are only in its message. Any other (an unknown protocol, an address
@@ -134,6 +134,13 @@ def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0
                 raise
             logger.info("cannot open the Zenoh session yet (%s); retrying", err)
             time.sleep(0.5)
+            continue
+        try:
+            check_stop()  # a stop that zenoh.open swallowed
+        except BaseException:
+            session.close()
+            raise
+        return session
 
 
 def open_session(args: argparse.Namespace, retry_s: float = 30.0,

@@ -20,3 +20,34 @@ def test_an_atomic_write_leaves_the_whole_file_only(tmp_path):
     write_json_atomic(tmp_path / "front.json", {"window": 2})
     assert [p.name for p in tmp_path.iterdir()] == ["front.json"]
     assert (tmp_path / "front.json").read_text() == '{\n "window": 2\n}\n'
+
+
+def test_every_process_loop_raises_a_stop_that_a_call_into_zenoh_swallowed(monkeypatch):
+    """The signal handler records the stop; the inbox, where every process loop waits, raises it."""
+    from bus import runtime
+
+    monkeypatch.setattr(runtime, "_stop_signal", [])
+    assert runtime.Inbox().get(0.0) is None
+    monkeypatch.setattr(runtime, "_stop_signal", ["SIGTERM"])
+    with pytest.raises(runtime.Stop, match="SIGTERM"):
+        runtime.Inbox().get(0.0)
+
+
+def test_a_sigterm_raises_stop_and_is_recorded(monkeypatch):
+    import os
+    import signal
+    import time
+
+    from bus import runtime
+
+    monkeypatch.setattr(runtime, "_stop_signal", [])
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        runtime.raise_stop_on_signals()
+        with pytest.raises(runtime.Stop, match="SIGTERM"):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1.0)  # the handler raises before this ends
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    assert runtime._stop_signal == ["SIGTERM"]

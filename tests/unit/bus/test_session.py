@@ -117,6 +117,20 @@ def test_retrying_gives_up_when_told_to_stop():
     assert len(attempts) == 3
 
 
+def test_a_stop_that_came_while_the_session_opened_closes_it_and_is_raised():
+    calls = []
+
+    def check_stop():
+        calls.append(None)
+        if len(calls) == 2:  # after a successful zenoh.open
+            raise InterruptedError("stop")
+
+    with pytest.raises(InterruptedError):
+        open_retrying(lambda: zenoh_config(listen=[loopback_endpoint(free_tcp_port())], mode="peer"),
+                      check_stop=check_stop)
+    assert len(calls) == 2
+
+
 def get(config, key):
     return json.loads(config.get_json(key))
 
