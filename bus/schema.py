@@ -113,7 +113,9 @@ def _flag(value: object) -> bool:
     return value
 
 
-_kind = _matching(r"[a-z][a-z_]{0,31}")  # a learner's name for its window: plus, minus, random, frozen, …
+WINDOW_KIND = re.compile(r"[a-z][a-z_]{0,31}")
+"""A learner's word for a window (plus, minus, random, frozen, …), as Status carries it."""
+_kind = _matching(WINDOW_KIND.pattern)
 
 
 def _json_object(value: object) -> str:

@@ -38,7 +38,7 @@ class EngineError(RuntimeError):
 RUN_EPILOG = """\
 output files in DIR:
   config.json    every resolved setting, the seed, the robot (its morphology document), package versions
-  rewards.csv    window,t_end_s,reward_m_s,kind (kind: plus, minus, random, frozen)
+  rewards.csv    window,t_end_s,reward_m_s,kind (kind: plus, minus, random, frozen, or another learner's)
   theta.csv      scaled parameters of every module after every iteration
   events.jsonl   failures and other events with their sim time
   summary.json   online_velocity_cm_s (mean of the last 100 iterations), best_velocity_cm_s,
@@ -540,11 +540,11 @@ def cmd_plot(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     run_dir = Path(args.run_dir)
     missing = [name for name in ("config.json", "rewards.csv", "events.jsonl") if not (run_dir / name).is_file()]
     if missing:
-        parser.error(f"{run_dir} is not a run directory: no {', '.join(missing)}")
+        refuse(parser, f"{run_dir} is not a run directory: no {', '.join(missing)}")
     try:
         print(plot_run(run_dir))
     except (KeyError, TypeError, ValueError) as err:  # json.JSONDecodeError is a ValueError
-        parser.error(f"{run_dir}: its files cannot be read ({type(err).__name__}: {err})")
+        refuse(parser, f"{run_dir}: its files cannot be read ({type(err).__name__}: {err})")
     except OSError as err:  # a file it cannot read, or a learning.png it cannot write
         print(f"error: {err.filename or run_dir}: {err.strerror or err}", file=sys.stderr)
         return 1

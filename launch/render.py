@@ -85,7 +85,7 @@ def gait_at(run_dir: Path, at_s: float | None) -> Gait:
     return Gait(iteration, t, theta)
 
 
-def recorded_run(run_dir: Path) -> dict:
+def recorded_config(run_dir: Path) -> dict:
     """config.json: the run's settings ("run") and robot as it recorded them."""
     try:
         recorded = json.loads((run_dir / "config.json").read_text())
@@ -113,7 +113,7 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     from launch.experiments import run_config_from_dict
     from world_sim.morphology import load_morphology, parse_morphology
 
-    recorded = recorded_run(run_dir)
+    recorded = recorded_config(run_dir)
     try:
         config = run_config_from_dict(recorded["run"])
         # The robot as the run recorded it (its file may have changed or gone since); older

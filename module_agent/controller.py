@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus.schema import WINDOW_KIND
 from module_agent.cpg import CpgConfig, ModuleCpg, unscale
 from module_agent.learners import Learner, SpsaConfig, freeze, restore_learner
 
@@ -90,6 +91,9 @@ class ModuleController:
             self.learner = freeze(self.learner)
         self.learner.align(self.window)
         theta_run, self.kind = self.learner.window_params()
+        if not WINDOW_KIND.fullmatch(self.kind):  # checked here, so that both engines refuse it alike
+            raise ValueError(f"learner {self.learner.name!r} calls a window {self.kind!r}; a window kind must "
+                             f"match {WINDOW_KIND.pattern}")
         self.cpg.set_params(unscale(theta_run))
         self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
         return self.last_window

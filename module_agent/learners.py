@@ -7,9 +7,10 @@ first tells it the window's index (``align``). All learners work on θ in
 [0, 1]^9 and keep their own random generator, so that nothing but the reward is shared.
 
 A new learner is a subclass of ``Learner`` with its own ``name`` (the --learner choice), the
-methods above, and ``state``/``load_state`` for whatever it keeps beyond θ, the iteration and
-the random stream (a restarted module resumes from them); adding it to ``LEARNERS`` makes
-it a choice of ``roombots run --learner`` in both engines.
+methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as
+rewards.csv records them), and ``state``/``load_state`` for whatever it keeps beyond θ, the
+iteration and the random stream (a restarted module resumes from them); adding it to
+``LEARNERS`` makes it a choice of ``roombots run --learner`` in both engines.
 """
 
 from __future__ import annotations

@@ -169,3 +169,13 @@ def test_a_restarted_module_goes_on_from_its_checkpoint_but_not_from_the_window_
             resumed.on_tick(tick, {}, reward_at(tick))
     assert resumed.learner.iteration == twin.learner.iteration
     assert resumed.learner.theta.tolist() == twin.learner.theta.tolist()
+
+
+def test_a_window_kind_that_no_status_message_could_carry_is_refused_in_any_engine():
+    class Shouting(FrozenLearner):
+        def window_params(self):
+            return self.theta.copy(), "FROZEN!"
+
+    controller = ModuleController("m", [], CpgConfig(), Shouting(START, np.random.default_rng(0)), TICKS, DT)
+    with pytest.raises(ValueError, match="calls a window 'FROZEN!'; a window kind must match"):
+        controller.on_tick(0, {}, None)
