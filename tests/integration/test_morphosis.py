@@ -1,8 +1,8 @@
 """Hot-plugged modules over Zenoh: a module attached to a running Type 1 robot gets its own
 process and couples with its neighbour only; one detached ends; the run equals the
 in-process run bit for bit and the trace keeps to the (changing) neighbour graph. Two
-modules are attached at one iteration start and two detached at another, so that the
-engines make several changes at one tick."""
+modules are attached at one iteration start, the second into the first, and two detached
+at another, so that the engines make several changes at one tick."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from bus.trace import check
 ATTACH_S, DETACH_S, DURATION_S = 10.0, 30.0, 45.0
 CONTROL_PERIOD_S = 0.02
 ARGS = ("run", "--robot", "type1", "--duration", str(DURATION_S), "--seed", "5", "--no-progress",
-        "--attach", f"extra:spine.a.left@{ATTACH_S}", "--attach", f"tail:hind.b.end@{ATTACH_S}",
+        "--attach", f"extra:spine.a.left@{ATTACH_S}", "--attach", f"tail:extra.b.end@{ATTACH_S}",
         "--detach", f"left@{DETACH_S}", "--detach", f"right@{DETACH_S}")
 
 
@@ -64,9 +64,9 @@ def test_the_trace_follows_the_changing_neighbour_graph(runs):
     path = runs / "zenoh" / "trace.mcap"
     assert check(path) == []
     links = {(p.sender, p.receiver) for p in map(keys.parse_key, (t for t, _ in trace_messages(path))) if p.kind == "clock"}
-    for new, parent in (("extra", "spine"), ("tail", "hind")):
-        assert {(new, parent), (parent, new)} <= links
-        assert not {link for link in links if new in link} - {(new, parent), (parent, new)}
+    expected = {("extra", "spine"), ("spine", "extra"), ("extra", "tail"), ("tail", "extra")}
+    assert expected <= links
+    assert not {link for link in links if "extra" in link or "tail" in link} - expected
 
 
 @pytest.mark.slow
@@ -74,7 +74,7 @@ def test_only_the_modules_whose_links_change_are_told(runs):
     told = {}
     for log in (runs / "zenoh" / "logs").glob("module-*.log"):
         told[log.stem.removeprefix("module-")] = log.read_text().count("-> neighbours") - 1  # minus the handshake
-    assert told == {"spine": 3, "front": 0, "hind": 1, "left": 0, "right": 0, "extra": 0, "tail": 0}
+    assert told == {"spine": 3, "front": 0, "hind": 0, "left": 0, "right": 0, "extra": 1, "tail": 0}
     for module in ("left", "right"):
         assert "detached from the robot" in (runs / "zenoh" / "logs" / f"module-{module}.log").read_text()
 
