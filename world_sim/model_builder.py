@@ -199,6 +199,16 @@ def bare_name(_module_id: str, name: str) -> str:
     return name
 
 
+def hemisphere_inertia(body: str, mass_kg: float) -> list[float]:
+    """A solid hemisphere's inertia about its centre of mass in its body's frame (kg·m², as
+    MJCF's fullinertia: xx, yy, zz, xy, xz, yz): 2/5·m·r² about its axis of symmetry (the
+    pole, which its joint turns about) and 83/320·m·r² about any axis across it."""
+    pole = geo.hemisphere_pole(body)
+    across, along = 83 / 320 * mass_kg * geo.SPHERE_RADIUS_M**2, 2 / 5 * mass_kg * geo.SPHERE_RADIUS_M**2
+    tensor = across * np.eye(3) + (along - across) * np.outer(pole, pole)
+    return [tensor[0, 0], tensor[1, 1], tensor[2, 2], tensor[0, 1], tensor[0, 2], tensor[1, 2]]
+
+
 def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict, name=body_name) -> str:
     """A body and its subtree; ``name(module, element)`` names every element."""
     module_id, body = key
@@ -210,7 +220,6 @@ def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict,
         r_pw, p_pw = placement.world[parent]
         r_rel, p_rel = r_pw.T @ r_w, r_pw.T @ (p_w - p_pw)
     mass = physics.module_mass_kg / 4
-    inertia = 0.26 * mass * geo.SPHERE_RADIUS_M**2
     lines = [f'<body name="{name(module_id, body)}" pos="{_vec(p_rel)}" quat="{_quat(r_rel)}">']
     if parent is None:
         lines.append('<freejoint name="root"/>')
@@ -223,7 +232,8 @@ def _body_xml(key, placement: Placement, physics: PhysicsConfig, children: dict,
             f'axis="{_vec(axis)}" armature="{physics.armature_kg_m2}" damping="{physics.damping_nm_s}"/>'
         )
     lines.append(
-        f'<inertial pos="{_vec(geo.hemisphere_com(body))}" mass="{mass:.9g}" diaginertia="{_vec([inertia] * 3)}"/>'
+        f'<inertial pos="{_vec(geo.hemisphere_com(body))}" mass="{mass:.9g}" '
+        f'fullinertia="{_vec(hemisphere_inertia(body, mass))}"/>'
     )
     colour = OUTER_RGBA if body.startswith("outer") else INNER_RGBA
     lines.append(f'<geom name="{name(module_id, hemisphere_geom(body))}" class="hemisphere" mesh="{hemisphere_geom(body)}" rgba="{colour}"/>')

@@ -64,6 +64,23 @@ def test_counts_mass_and_actuators(standing):
     assert np.all(model.jnt_type[driven] == mujoco.mjtJoint.mjJNT_HINGE)
 
 
+def test_each_hemisphere_has_a_solid_hemispheres_inertia_about_its_pole(standing):
+    """2/5·m·r² about the axis its joint turns it about, 83/320·m·r² across it."""
+    _, world, _ = standing
+    model = world.model
+    m_r2 = MODULE_MASS_KG / 4 * geo.SPHERE_RADIUS_M**2
+    for body in range(1, model.nbody):
+        hemisphere = model.body(body).name.split("/")[-1]
+        principal = np.zeros(9)
+        mujoco.mju_quat2Mat(principal, model.body_iquat[body])
+        tensor = principal.reshape(3, 3) @ np.diag(model.body_inertia[body]) @ principal.reshape(3, 3).T
+        pole = geo.hemisphere_pole(hemisphere)
+        assert pole @ tensor @ pole == pytest.approx(2 / 5 * m_r2, rel=1e-6), model.body(body).name
+        across = np.cross(pole, [1.0, 0.0, 0.0])
+        across /= np.linalg.norm(across)
+        assert across @ tensor @ across == pytest.approx(83 / 320 * m_r2, rel=1e-6), model.body(body).name
+
+
 def test_friction_is_one(standing):
     _, world, _ = standing
     np.testing.assert_allclose(world.model.geom_friction[:, 0], 1.0)
