@@ -117,6 +117,14 @@ def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path, c
     assert not out.exists()
 
 
+@pytest.mark.parametrize("command", [["run", "--robot", "type3"], ["bench", "--robots", "type3"],
+                                     ["render", "nowhere", "--out", "x.mp4"], ["plot", "nowhere"]])
+def test_a_value_that_cannot_be_used_is_refused_in_one_line_without_the_usage(command, capsys):
+    code, err = roombots_here(capsys, *command)
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert err.startswith(f"roombots {command[0]}: error: ")
+
+
 def test_a_zenoh_port_in_use_is_refused_before_anything_starts(tmp_path, capsys):
     with socket.socket() as holder:
         holder.bind(("127.0.0.1", 0))
