@@ -202,7 +202,7 @@ def bare_name(_module_id: str, name: str) -> str:
 def hemisphere_inertia(body: str, mass_kg: float) -> list[float]:
     """A solid hemisphere's inertia about its centre of mass in its body's frame (kg·m², as
     MJCF's fullinertia: xx, yy, zz, xy, xz, yz): 2/5·m·r² about its axis of symmetry (the
-    pole, which its joint turns about) and 83/320·m·r² about any axis across it."""
+    pole, the axis of its half's outer joint) and 83/320·m·r² about any axis across it."""
     pole = geo.hemisphere_pole(body)
     across, along = 83 / 320 * mass_kg * geo.SPHERE_RADIUS_M**2, 2 / 5 * mass_kg * geo.SPHERE_RADIUS_M**2
     tensor = across * np.eye(3) + (along - across) * np.outer(pole, pole)

@@ -65,7 +65,7 @@ def test_counts_mass_and_actuators(standing):
 
 
 def test_each_hemisphere_has_a_solid_hemispheres_inertia_about_its_pole(standing):
-    """2/5·m·r² about the axis its joint turns it about, 83/320·m·r² across it."""
+    """2/5·m·r² about its pole (the axis of its half's outer joint), 83/320·m·r² across it."""
     _, world, _ = standing
     model = world.model
     m_r2 = MODULE_MASS_KG / 4 * geo.SPHERE_RADIUS_M**2
