@@ -69,10 +69,11 @@ WORLD_SPEC_KEYS = ("morphology", "world", "n_ticks", "serve")
 
 
 class WorldProcess:
-    def __init__(self, args: argparse.Namespace, session: zenoh.Session, spec: dict):
+    def __init__(self, args: argparse.Namespace, session: zenoh.Session, spec: dict, morphology: Morphology,
+                 config: WorldConfig):
+        """spec: the --run-config (world.json); morphology and config: its robot and world, read by main."""
         self.args, self.session, self.robot = args, session, args.robot
-        self.morphology = morphology_from(spec["morphology"], str(args.run_config))
-        self.config = WorldConfig.from_dict(spec["world"])
+        self.morphology, self.config = morphology, config
         self.n_ticks = int(spec["n_ticks"])
         self.failures = sorted((int(f["tick"]), f["module"]) for f in spec.get("failures", []))
         changes = [Change(**c) for c in spec.get("morphosis", [])]
@@ -291,14 +292,14 @@ def main(argv: list[str] | None = None) -> int:
         missing = missing_keys(spec, WORLD_SPEC_KEYS)
         if missing:
             raise ValueError(f"not a world.json (the run directory's DIR/world.json): no {', '.join(missing)}")
-        morphology_from(spec["morphology"], str(args.run_config))
-        WorldConfig.from_dict(spec["world"])
+        morphology = morphology_from(spec["morphology"], str(args.run_config))
+        config = WorldConfig.from_dict(spec["world"])
     except (OSError, ValueError, KeyError, TypeError, MorphologyError) as err:
         print(f"error: {args.run_config}: {err}", file=sys.stderr)
         return 2
 
     def body(session: zenoh.Session) -> None:
-        process = WorldProcess(args, session, spec)
+        process = WorldProcess(args, session, spec, morphology, config)
         process.wait_for_processes()
         log.info("all processes up; running %d ticks (%s)", process.n_ticks, args.sync)
         process.run()

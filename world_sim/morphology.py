@@ -262,6 +262,6 @@ def load_morphology(spec: str) -> Morphology:
 
 
 def morphology_from(value: object, source: str) -> Morphology:
-    """A robot as config.json and world.json record it: its JSON document (read as from
-    ``source``), or, as older ones do, ``load_morphology``'s name, generator or path."""
+    """A robot as world.json records it: its JSON document (read as from ``source``), or, as
+    older world.json files do, ``load_morphology``'s name, generator or path."""
     return load_morphology(value) if isinstance(value, str) else parse_morphology(value, source)
