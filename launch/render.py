@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from bus.runtime import make_directory
+from bus.validate import missing_keys
 from module_agent.cpg import GAIT_BUILD_UP_S
 
 if TYPE_CHECKING:
@@ -89,9 +90,10 @@ def recorded_config(run_dir: Path) -> dict:
     """config.json: the run's settings ("run") and robot as it recorded them."""
     try:
         recorded = json.loads((run_dir / "config.json").read_text())
-        recorded["run"]
-    except (OSError, ValueError, KeyError, TypeError) as err:
+    except (OSError, ValueError) as err:
         raise RenderError(f"{run_dir} is not a run directory (config.json: {err})") from None
+    if missing_keys(recorded, ("run",)):
+        raise RenderError(f"{run_dir} is not a run directory (config.json: no run)")
     return recorded
 
 
