@@ -48,7 +48,7 @@ class PhysicsConfig:
     contact_dampratio=0.215 for 0.5 (docs/tuning.md, "ODE's bounce", has both measured).
     armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
     friction of each servo (the spec gives neither; the armature was chosen on held-out
-    seeds, see docs/tuning.md, "Rotor inertia").
+    seeds, see docs/tuning.md, "Rotor inertia chosen again after the hemispheres' inertia").
     """
 
     timestep_s: float = 0.002
@@ -62,7 +62,7 @@ class PhysicsConfig:
     bounce_speed_m_s: float = 0.01
     contact_timeconst_s: float = 0.01
     contact_dampratio: float = 1.0
-    armature_kg_m2: float = 0.0005
+    armature_kg_m2: float = 0.0008
     damping_nm_s: float = 0.02
     module_mass_kg: float = geo.MODULE_MASS_KG
 
