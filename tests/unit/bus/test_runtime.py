@@ -33,6 +33,30 @@ def test_every_process_loop_raises_a_stop_that_a_call_into_zenoh_swallowed(monke
         runtime.Inbox().get(0.0)
 
 
+def test_a_stop_raised_while_a_line_is_logged_leaves_the_logging_call(capsys):
+    """SIGTERM during a log line's write (a module retrying its connection logs every attempt)
+    must stop the process, not be printed as a logging error and lost."""
+    import io
+    import logging
+
+    from bus import runtime
+
+    class InterruptedStream(io.StringIO):
+        def write(self, text):
+            raise runtime.Stop("SIGTERM")
+
+    log = logging.getLogger("test_runtime.stop_in_logging")
+    handler = runtime._StderrHandler(InterruptedStream())
+    log.addHandler(handler)
+    log.propagate = False
+    try:
+        with pytest.raises(runtime.Stop, match="SIGTERM"):
+            log.warning("cannot open the Zenoh session yet; retrying")
+    finally:
+        log.removeHandler(handler)
+    assert "Logging error" not in capsys.readouterr().err
+
+
 def test_a_sigterm_raises_stop_and_is_recorded(monkeypatch):
     import os
     import signal
