@@ -155,6 +155,16 @@ class Inbox:
         except queue.Empty:
             return None
 
+    def pending(self) -> list[tuple[str, bytes]]:
+        """Every sample queued so far, taken without waiting (and without raising on a stop:
+        this is for what arrived before a stopped process closes its files)."""
+        items = []
+        while True:
+            try:
+                items.append(self._queue.get_nowait())
+            except queue.Empty:
+                return items
+
     def drop(self, key: str, error: Exception) -> None:
         """Count a message that failed to decode or validate; log at most every few seconds."""
         self.dropped += 1

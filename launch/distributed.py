@@ -409,8 +409,11 @@ def run_distributed(
             tracer.close()
         if session is not None:
             session.close()
-        # Also when the run is stopped or fails: the θ rows still waiting for a silent module's
-        # report (up to LATE_REPORT_S) are what ran, and are written.
+        # Also when the run is stopped or fails: the reports that arrived but were not handled
+        # yet, and the θ rows still waiting for a silent module's report (up to LATE_REPORT_S),
+        # are what ran, and are written.
+        for item in inbox.pending():
+            _dispatch(collector, inbox, *item)
         collector.close()
         recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
 

@@ -57,6 +57,18 @@ def test_a_stop_raised_while_a_line_is_logged_leaves_the_logging_call(capsys):
     assert "Logging error" not in capsys.readouterr().err
 
 
+def test_a_stopped_process_still_gets_what_its_inbox_had_queued(monkeypatch):
+    """A launcher stopped mid-run records the reports that had arrived but were not handled."""
+    from bus import runtime
+
+    inbox = runtime.Inbox()
+    for n in range(3):
+        inbox._queue.put(("roombots/robot/module/spine/status", bytes([n])))
+    monkeypatch.setattr(runtime, "_stop_signal", ["SIGTERM"])
+    assert [payload for _, payload in inbox.pending()] == [b"\x00", b"\x01", b"\x02"]
+    assert inbox.pending() == []
+
+
 def test_a_sigterm_raises_stop_and_is_recorded(monkeypatch):
     import os
     import signal
