@@ -50,23 +50,13 @@ def add_process_arguments(parser: argparse.ArgumentParser, waits_for: str) -> No
     add_zenoh_arguments(parser)
 
 
-class _StderrHandler(logging.StreamHandler):
-    """Logs to stderr, and lets a Stop that a signal raised while a line was being written leave
-    the logging call: logging would print it as its own error and swallow it."""
-
-    def handleError(self, record: logging.LogRecord) -> None:
-        if isinstance(sys.exc_info()[1], Stop):
-            raise
-        super().handleError(record)
-
-
 def configure_logging(role: str, ident: str = "", verbose: bool = False) -> None:
     """Log lines carry the process's role and id, e.g. ``module[leg_fl]``."""
     name = f"{role}[{ident}]" if ident else role
     logging.basicConfig(
         level=logging.DEBUG if verbose else logging.INFO,
         format=f"%(asctime)s %(levelname)s {name} %(name)s: %(message)s",
-        handlers=[_StderrHandler(sys.stderr)],
+        stream=sys.stderr,
     )
 
 
@@ -82,8 +72,11 @@ def exit_with_parent() -> None:
         sys.exit("launcher is gone")
 
 
-class Stop(Exception):
-    """Raised in the main thread by SIGTERM/SIGINT so that shells leave through finally."""
+class Stop(BaseException):
+    """Raised in the main thread by SIGTERM/SIGINT so that shells leave through finally. Like
+    KeyboardInterrupt it is no Exception, so no ``except Exception`` swallows it: logging's
+    handlers, for one, would print a stop that came while a line was written as their own
+    error and go on."""
 
 
 _stop_signal: list[str] = []

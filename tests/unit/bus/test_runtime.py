@@ -46,7 +46,7 @@ def test_a_stop_raised_while_a_line_is_logged_leaves_the_logging_call(capsys):
             raise runtime.Stop("SIGTERM")
 
     log = logging.getLogger("test_runtime.stop_in_logging")
-    handler = runtime._StderrHandler(InterruptedStream())
+    handler = logging.StreamHandler(InterruptedStream())
     log.addHandler(handler)
     log.propagate = False
     try:
