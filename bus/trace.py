@@ -1,8 +1,8 @@
 """MCAP traces of bus traffic: recording, a per-key summary and the neighbour-only check.
 
 A trace holds one JSON message per received payload (topic = key) and, as metadata named
-``roombots``, the robot name, schema version and physical neighbour graph. Every record is
-flushed as it is written, so a run killed mid-way leaves a readable prefix.
+``roombots``, the robot name, schema version and physical neighbour graph. Records are
+flushed as soon as they are written, so a run killed mid-way leaves a readable prefix.
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import dataclasses
 import json
 import logging
 import os
+import queue
 import struct
 import sys
 import threading
@@ -67,7 +68,14 @@ def _json_schema(cls: type) -> bytes:
 
 
 class TraceWriter:
-    """Write received bus payloads to an MCAP file; ``record`` may be called from any thread."""
+    """Write received bus payloads to an MCAP file.
+
+    ``record`` may be called from any thread and only queues the payload; a thread of the
+    writer's own decodes and writes the queue in arrival order, flushing the file after each
+    batch it takes. So a Zenoh callback that records returns at once: recording inside the
+    callback held up the other messages of the callback's link (a module's status reports
+    among them) by up to 8 s on a loaded machine.
+    """
 
     def __init__(self, path: str | Path, robot: str, neighbours: Mapping[str, Sequence[str]]):
         graph = _check_graph(neighbours)
@@ -86,8 +94,11 @@ class TraceWriter:
         self._file.flush()
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
-        self._lock = threading.Lock()
+        self._queue: queue.Queue[tuple[str, int, bytes] | None] = queue.Queue()
         self._closed = False
+        self._failed = False
+        self._thread = threading.Thread(target=self._write_queued, name="trace-writer", daemon=True)
+        self._thread.start()
 
     def __enter__(self) -> TraceWriter:
         return self
@@ -111,26 +122,58 @@ class TraceWriter:
         return self._channels[key]
 
     def record(self, key: str, log_time_ns: int, payload: bytes) -> None:
-        """Record ``payload`` received on ``key`` at ``log_time_ns`` (ns since the Unix epoch)."""
+        """Queue ``payload`` received on ``key`` at ``log_time_ns`` (ns since the Unix epoch)."""
+        if self._closed:
+            logger.debug("trace closed, dropped a message on %s", key)
+            return
+        self._queue.put((key, log_time_ns, payload))
+
+    def flush(self) -> None:
+        """Return once every payload recorded so far is written and flushed to the file."""
+        if not self._closed:
+            self._queue.join()
+
+    def _write(self, key: str, log_time_ns: int, payload: bytes) -> None:
         try:
             data = {**dataclasses.asdict(decode_any(key, payload)), "wire_bytes": len(payload)}
         except MessageError as bad:
             data = {"undecodable": True, "wire_bytes": len(payload), "error": str(bad)}
-        encoded = json.dumps(data).encode()
-        with self._lock:
-            if self._closed:
-                logger.debug("trace closed, dropped a message on %s", key)
+        self._writer.add_message(self._channel(key), log_time_ns, json.dumps(data).encode(), log_time_ns)
+
+    def _write_queued(self) -> None:
+        while True:
+            batch = [self._queue.get()]
+            while True:
+                try:
+                    batch.append(self._queue.get_nowait())
+                except queue.Empty:
+                    break
+            try:
+                if not self._failed:
+                    for item in batch:
+                        if item is not None:
+                            self._write(*item)
+                    self._file.flush()
+            except Exception:  # a full disk, say: the run goes on, its trace ends here
+                self._failed = True
+                logger.exception("cannot write the trace any more; it ends here")
+            for _ in batch:
+                self._queue.task_done()
+            if None in batch:
                 return
-            self._writer.add_message(self._channel(key), log_time_ns, encoded, log_time_ns)
-            self._file.flush()
 
     def close(self) -> None:
-        """Write the MCAP summary and close the file; later records are dropped."""
-        with self._lock:
-            if not self._closed:
-                self._closed = True
+        """Write what is queued and the MCAP summary, and close the file; later records are dropped."""
+        if self._closed:
+            return
+        self._closed = True
+        self._queue.put(None)
+        self._thread.join()
+        try:
+            with self._file:
                 self._writer.finish()
-                self._file.close()
+        except OSError as err:
+            logger.error("cannot finish the trace %s (it is readable up to its last record): %s", self._file.name, err)
 
 
 def scan(

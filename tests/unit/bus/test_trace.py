@@ -138,6 +138,7 @@ def test_unclosed_and_truncated_traces_are_readable(tmp_path):
             trace.record(
                 keys.setpoints_key(ROBOT, "a"), tick * S, SetPoints("a", tick, (0.0,) * 3).encode()
             )
+        trace.flush()
         assert summarize(path)[0].count == 4  # as a killed run leaves it
         cut = tmp_path / "cut.mcap"
         shutil.copy(path, cut)
@@ -188,6 +189,45 @@ def record_from_threads(path):
             thread.start()
         for thread in threads:
             thread.join()
+
+
+def test_record_returns_while_the_file_is_still_being_written(tmp_path, monkeypatch):
+    """A Zenoh callback records: it must not wait for the decoding and the disk."""
+    path = tmp_path / "run.mcap"
+    writing = threading.Event()
+    write = TraceWriter._write
+
+    def held_write(self, *item):
+        writing.wait()
+        write(self, *item)
+
+    monkeypatch.setattr(TraceWriter, "_write", held_write)
+    with TraceWriter(path, ROBOT, CHAIN) as trace:
+        caller = threading.Thread(target=lambda: [record_clock(trace, "a", "b", tick) for tick in range(100)])
+        caller.start()
+        caller.join(timeout=10.0)  # a guard against a hang, not a measure of speed
+        returned = not caller.is_alive()
+        writing.set()
+    assert returned
+    assert [s.count for s in summarize(path)] == [100]
+
+
+def test_a_trace_that_cannot_be_written_ends_without_stopping_the_run(tmp_path, monkeypatch, caplog):
+    path = tmp_path / "run.mcap"
+    trace = TraceWriter(path, ROBOT, CHAIN)
+    record_clock(trace, "a", "b", 0)
+    trace.flush()
+
+    def full_disk(*_):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(TraceWriter, "_write", full_disk)
+    for tick in range(1, 4):
+        record_clock(trace, "a", "b", tick)
+    trace.flush()  # returns: the failed records are dropped, not left queued
+    trace.close()
+    assert [r.message for r in caplog.records] == ["cannot write the trace any more; it ends here"]
+    assert [s.count for s in summarize(path)] == [1]
 
 
 def test_trace_without_graph_metadata_fails_the_check(tmp_path):
