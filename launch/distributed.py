@@ -142,7 +142,8 @@ class Collector:
     at that iteration (the run's attachments and detachments applied) has reported it. Reports
     arrive in any order, and a live module's may lag the others' by several iterations, so an
     incomplete iteration is written only when it has waited LATE_REPORT_S (its module is dead,
-    or hung through it) or at the end.
+    or hung through it) or at the end. A report for an iteration written already (its module
+    was given up on, then spoke again) is written at once, so it holds up no later iteration.
     """
 
     def __init__(self, config: RunConfig, morphology: Morphology, recorder: RunRecorder, progress,
@@ -158,6 +159,8 @@ class Collector:
         self.rewards: list[Reward] = []
         self.estimates: dict[tuple[int, int], dict[str, tuple[float, ...]]] = {}
         self.first_reported_at: dict[tuple[int, int], float] = {}
+        self.written_through: tuple[int, int] = (-1, -1)
+        """The last (tick, iteration) report whose θ rows are written."""
         self.final: dict[str, Status] = {}
         self.finished_at: float | None = None
         """Wall time at which the world reported the end of the run."""
@@ -192,7 +195,9 @@ class Collector:
             report = None
         if not status.final:
             self.kinds.setdefault(status.window, status.kind)
-        if report is not None:
+        if report is not None and report <= self.written_through:
+            self.recorder.theta(report[1], tick * self.config.control_period_s, {status.module: status.theta})
+        elif report is not None:
             self.estimates.setdefault(report, {})[status.module] = status.theta
             self.first_reported_at.setdefault(report, self.clock())
             self.flush_estimates()
@@ -208,6 +213,7 @@ class Collector:
             tick, iteration = report
             self.recorder.theta(iteration, tick * self.config.control_period_s, self.estimates.pop(report))
             del self.first_reported_at[report]
+            self.written_through = report
 
     def on_reward(self, reward: Reward) -> None:
         self.rewards.append(reward)

@@ -131,6 +131,23 @@ def test_a_dead_modules_iterations_are_written_after_waiting_and_at_the_end(tmp_
     assert [i for i, _ in theta_rows(tmp_path)] == [1] * 4 + [2] * 4
 
 
+def test_a_report_after_its_module_was_given_up_on_holds_up_no_later_iteration(tmp_path):
+    clock = FakeClock()
+    config = RunConfig(robot="type1", duration_s=50.0)
+    collector = collector_for(tmp_path, config, clock)
+    for module in TYPE1.module_ids:
+        if module != "left":
+            collector.on_status(report(module, 1))
+    clock.now_s = 1.05 * LATE_REPORT_S
+    collector.flush_estimates()  # iteration 1 without left, which hung through it
+    collector.on_status(report("left", 1))  # it speaks again
+    for module in TYPE1.module_ids:
+        collector.on_status(report(module, 2))
+    rows = theta_rows(tmp_path)
+    assert rows == ([(1, m) for m in sorted(set(TYPE1.module_ids) - {"left"})] + [(1, "left")]
+                    + [(2, m) for m in sorted(TYPE1.module_ids)])
+
+
 def test_the_collector_keeps_which_modules_are_detached(tmp_path):
     collector = collector_for(tmp_path, RunConfig(robot="type1", duration_s=10.0))
     collector.on_event(Event(5.0, "module_detached", json.dumps({"module": "left", "tick": 250})))
