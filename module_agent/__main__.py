@@ -208,6 +208,13 @@ class ModuleProcess:
                                    learner.iteration, tuple(learner.theta.tolist()) if final else tuple(start.theta_estimate.tolist()),
                                    tuple(start.theta_run.tolist()), final, self.inbox.dropped).encode())
 
+    def _start_window(self) -> None:
+        """Checkpoint (at each iteration's start), then report the window: a module killed
+        between the two must not have told the launcher of an iteration it would resume before."""
+        if self.checkpoint_path is not None and self.controller.window % 2 == 0:
+            write_json_atomic(self.checkpoint_path, self.controller.checkpoint())
+        self._status(final=False)
+
     def step(self, tick: Tick) -> None:
         k = tick.tick
         self.next_tick = k + 1
@@ -226,9 +233,7 @@ class ModuleProcess:
         for n, pub in self.pub_clock.items():
             pub.put(ClockState(self.me, n, k, *out.clock).encode())
         if new_window:
-            self._status(final=False)
-            if self.checkpoint_path is not None and self.controller.window % 2 == 0:
-                write_json_atomic(self.checkpoint_path, self.controller.checkpoint())
+            self._start_window()
 
     def run(self) -> None:
         while not self.stopped:

@@ -1,0 +1,47 @@
+"""The module process's shell: what it tells the launcher is already in its checkpoint."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from bus.schema import Status
+from module_agent.__main__ import ModuleProcess
+from module_agent.controller import ModuleController
+from module_agent.cpg import CpgConfig
+from module_agent.learners import SpsaConfig, SpsaLearner
+
+TICKS = 5
+
+
+class CheckpointReadingSender:
+    """Stands in for the status sender: notes each report with the checkpoint on disk as it is sent."""
+
+    def __init__(self, checkpoint_path):
+        self.checkpoint_path = checkpoint_path
+        self.sent: list[tuple[int, int, int | None]] = []
+
+    def put(self, payload: bytes) -> None:
+        status = Status.decode(payload)
+        on_disk = json.loads(self.checkpoint_path.read_text()) if self.checkpoint_path.exists() else None
+        self.sent.append((status.window, status.iteration, on_disk and on_disk["learner"]["iteration"]))
+
+
+def test_a_window_is_reported_only_once_its_checkpoint_is_written(tmp_path):
+    process = ModuleProcess.__new__(ModuleProcess)  # the shell's bookkeeping, without a bus
+    process.me = "m"
+    process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
+                                                                            SpsaConfig()), TICKS, 0.02)
+    process.checkpoint_path = tmp_path / "m.json"
+    process.pub_status = CheckpointReadingSender(process.checkpoint_path)
+    process.inbox = type("NoInbox", (), {"dropped": 0})()
+    for tick in range(6 * TICKS):
+        new_window = process.controller.starts_window(tick)
+        process.controller.on_tick(tick, {}, 0.1 + 0.01 * tick if new_window and tick else None)
+        if new_window:
+            process._start_window()
+    assert [(window, iteration) for window, iteration, _ in process.pub_status.sent] == [
+        (0, 0), (1, 0), (2, 1), (3, 1), (4, 2), (5, 2)]
+    for window, iteration, checkpointed in process.pub_status.sent:
+        assert checkpointed is not None and checkpointed >= iteration, (window, iteration, checkpointed)
