@@ -84,9 +84,13 @@ _stop_signal: list[str] = []
 
 
 def raise_stop_on_signals() -> None:
+    """The first SIGTERM/SIGINT raises Stop; later ones do nothing, so that they cannot cut the
+    stop's clean-up short (a launcher killed outright sends its children its parent-death
+    signal once for each of its threads that exits)."""
     def handler(signum, _frame):
-        _stop_signal.append(signal.Signals(signum).name)
-        raise Stop(_stop_signal[0])
+        if not _stop_signal:
+            _stop_signal.append(signal.Signals(signum).name)
+            raise Stop(_stop_signal[0])
 
     signal.signal(signal.SIGTERM, handler)
     signal.signal(signal.SIGINT, handler)

@@ -417,6 +417,19 @@ def plot_learning(out_dir: Path) -> None:
         print(f"warning: learning curve not drawn: {err}", file=sys.stderr)
 
 
+def stop_signal_pipe() -> int:
+    """A file descriptor that becomes readable once SIGINT or SIGTERM has arrived, whichever of
+    the process's threads the kernel hands the signal to (signal.pause would sleep on when it
+    lands in one of Zenoh's). From then on both signals do nothing else: a launcher killed
+    outright sends its children its parent-death signal once for each of its threads that exits."""
+    read_end, write_end = os.pipe()
+    os.set_blocking(write_end, False)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda _signum, _frame: None)
+    signal.set_wakeup_fd(write_end)
+    return read_end
+
+
 def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     import zenoh
 
@@ -424,6 +437,7 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
     if not args.listen and not args.zenoh_config:
         parser.error("give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints")
+    stop_signalled = stop_signal_pipe()  # before any exit_with_parent: a signal from now on is kept
     if os.environ.get("ROOMBOTS_LAUNCHER_PID"):  # the router of a --secure run goes with its launcher
         from bus.runtime import exit_with_parent
 
@@ -435,9 +449,7 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
         return 1
     print(f"Zenoh router {session.zid()} up; Ctrl-C stops it", file=sys.stderr)
     try:
-        signal.pause()
-    except KeyboardInterrupt:
-        pass
+        os.read(stop_signalled, 1)
     finally:
         session.close()
     return 0

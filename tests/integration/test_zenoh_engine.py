@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import ctypes
 import json
+import os
 import signal
 import time
 
@@ -11,14 +13,15 @@ import pytest
 
 from bus import keys
 from bus.schema import ClockState
+from bus.session import free_tcp_port, loopback_endpoint
 from bus.trace import TraceWriter
 from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
+from tests.integration.conftest import launched_by, wait_until_gone
 from world_sim.world import WorldConfig
 
 WINDOW_S = RewardConfig.window_s
 CONTROL_PERIOD_S = WorldConfig.control_period_s
-from tests.integration.conftest import launched_by, wait_until_gone
 
 
 def read_rows(path):
@@ -154,6 +157,17 @@ def test_children_exit_on_their_own_when_the_launcher_is_killed(roombots, tmp_pa
     launcher.send_signal(signal.SIGKILL)
     launcher.wait()
     assert wait_until_gone(launcher.pid, 10) == []
+
+
+def test_the_router_stops_on_a_sigterm_that_lands_in_one_of_zenohs_threads(roombots):
+    """The kernel hands a process's SIGTERM (the launcher's stop, or its parent-death signal) to
+    any of its threads; the router must stop whichever one gets it, not only its main thread."""
+    router = roombots.start("router", "--listen", loopback_endpoint(free_tcp_port()))
+    assert "up" in router.stderr.readline()
+    zenoh_thread = next(int(tid) for tid in os.listdir(f"/proc/{router.pid}/task") if int(tid) != router.pid)
+    assert ctypes.CDLL("libc.so.6").tgkill(router.pid, zenoh_thread, signal.SIGTERM) == 0
+    router.communicate(timeout=10)
+    assert router.returncode == 0
 
 
 def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):

@@ -69,7 +69,7 @@ def test_a_stopped_process_still_gets_what_its_inbox_had_queued(monkeypatch):
     assert inbox.pending() == []
 
 
-def test_a_sigterm_raises_stop_and_is_recorded(monkeypatch):
+def test_the_first_sigterm_raises_stop_and_is_recorded_and_later_ones_do_nothing(monkeypatch):
     import os
     import signal
     import time
@@ -83,6 +83,8 @@ def test_a_sigterm_raises_stop_and_is_recorded(monkeypatch):
         with pytest.raises(runtime.Stop, match="SIGTERM"):
             os.kill(os.getpid(), signal.SIGTERM)
             time.sleep(1.0)  # the handler raises before this ends
+        os.kill(os.getpid(), signal.SIGINT)  # while the stop cleans up
+        time.sleep(0.1)
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
