@@ -356,6 +356,9 @@ def read_scale(out_dir: Path) -> Scale:
 
 # ----------------------------------------------------------------------------- the pool
 
+SIGNAL_CHECK_S = 0.5
+"""How often the sweep's main thread wakes to run a signal handler whose signal another thread got."""
+
 _job_running = False
 _stopping = False
 
@@ -460,7 +463,9 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                 running[pool.submit(run_trial, trial.config, str(run_dir), branch_from, trial.save_state)] = trial
             if not running:
                 continue
-            done, _ = wait(running, return_when=FIRST_COMPLETED)
+            # Never wait without a timeout: a Ctrl-C or SIGTERM that lands in one of the pool's
+            # threads instead of this one only runs its handler once this wait returns.
+            done, _ = wait(running, timeout=SIGNAL_CHECK_S, return_when=FIRST_COMPLETED)
             for future in done:
                 trial = running.pop(future)
                 try:

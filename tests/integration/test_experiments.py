@@ -4,10 +4,17 @@ and a second invocation runs nothing."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import ctypes
 import json
 import math
+import os
 import re
+import signal
+import subprocess
+import sys
+import time
 from importlib import metadata
 
 import numpy as np
@@ -57,9 +64,6 @@ def table(report: str) -> dict[str, dict[str, str]]:
 
 @pytest.fixture(scope="module")
 def sweep(tmp_path_factory):
-    import subprocess
-    import sys
-
     out = tmp_path_factory.mktemp("experiments") / "all"
     args = [sys.executable, "-m", "launch", "experiment", "all", "--trials", str(TRIALS), "--jobs", "2",
             "--engine", "inproc", "--duration-scale", SCALE, "--no-progress", "--out", str(out)]
@@ -217,8 +221,6 @@ def test_verdicts_say_plainly_where_we_disagree(sweep):
 
 @pytest.mark.slow
 def test_a_second_invocation_skips_every_finished_trial(sweep):
-    import subprocess
-
     out, _, args = sweep
     before = {p: p.stat().st_mtime_ns for p in out.glob("*/*/seed*/summary.json")}
     again = subprocess.run(args, capture_output=True, text=True, timeout=300)
@@ -259,3 +261,27 @@ def test_both_engines_start_a_trial_from_the_same_initial_theta(tmp_path):
     with open(tmp_path / "zenoh" / "theta.csv") as f:
         for row in csv.DictReader(f):
             assert tuple(float(v) for k, v in row.items() if k not in ("iteration", "t_s", "module")) == theta[row["module"]]
+
+
+def test_a_sweep_stops_on_a_sigterm_that_lands_in_one_of_its_threads(tmp_path):
+    """The kernel hands a process's SIGTERM (or Ctrl-C) to any of its threads: the sweep must stop
+    when the pool's thread gets it too, not only once the running trial (here 8000 s) ends."""
+    out = tmp_path / "long"
+    sweep = subprocess.Popen([sys.executable, "-m", "launch", "experiment", "morphology", "--trials", "1",
+                              "--jobs", "1", "--duration-scale", "4", "--no-progress", "--out", str(out)],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        trial_rewards = out / "morphology" / "type1-spsa" / "seed0" / "rewards.csv"
+        deadline = time.monotonic() + 120
+        while not (trial_rewards.exists() and len(trial_rewards.read_text().splitlines()) > 2):
+            assert time.monotonic() < deadline and sweep.poll() is None, "the trial wrote no rewards"
+            time.sleep(0.2)
+        pool_thread = next(int(tid) for tid in os.listdir(f"/proc/{sweep.pid}/task") if int(tid) != sweep.pid)
+        assert ctypes.CDLL("libc.so.6").tgkill(sweep.pid, pool_thread, signal.SIGTERM) == 0
+        _, err = sweep.communicate(timeout=30)
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # the pool's workers too, whatever happened
+            os.killpg(sweep.pid, signal.SIGKILL)
+        sweep.wait()
+    assert sweep.returncode != 0
+    assert json.loads((trial_rewards.parent / "summary.json").read_text())["status"] == "interrupted", err
