@@ -3,6 +3,7 @@ clean up after themselves: every process a test's launcher started is killed at 
 
 from __future__ import annotations
 
+import ctypes
 import os
 import signal
 import subprocess
@@ -29,6 +30,13 @@ def launched_by(launcher_pid: int) -> list[int]:
         except OSError:
             continue
     return found
+
+
+def sigterm_a_thread_other_than_the_main_one(pid: int) -> None:
+    """Send SIGTERM to one of process pid's other threads: the kernel may hand a signal sent to
+    the process (the launcher's stop, a parent-death signal, Ctrl-C) to any of its threads."""
+    other = next(int(tid) for tid in os.listdir(f"/proc/{pid}/task") if int(tid) != pid)
+    assert ctypes.CDLL("libc.so.6").tgkill(pid, other, signal.SIGTERM) == 0
 
 
 def wait_until_gone(launcher_pid: int, timeout_s: float) -> list[int]:

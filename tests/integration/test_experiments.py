@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import ctypes
 import json
 import math
 import os
@@ -24,6 +23,7 @@ from scipy import stats
 from launch.experiments import Scale
 from launch.recorder import FALL_SPILL_S, POSTURE_EVENTS
 from reward_broadcaster.core import RewardConfig
+from tests.integration.conftest import sigterm_a_thread_other_than_the_main_one
 from tests.integration.test_zenoh_engine import events
 
 SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 30 s (6), failure runs 15 s (3), failure at 10 s
@@ -276,8 +276,7 @@ def test_a_sweep_stops_on_a_sigterm_that_lands_in_one_of_its_threads(tmp_path):
         while not (trial_rewards.exists() and len(trial_rewards.read_text().splitlines()) > 2):
             assert time.monotonic() < deadline and sweep.poll() is None, "the trial wrote no rewards"
             time.sleep(0.2)
-        pool_thread = next(int(tid) for tid in os.listdir(f"/proc/{sweep.pid}/task") if int(tid) != sweep.pid)
-        assert ctypes.CDLL("libc.so.6").tgkill(sweep.pid, pool_thread, signal.SIGTERM) == 0
+        sigterm_a_thread_other_than_the_main_one(sweep.pid)  # the pool's
         _, err = sweep.communicate(timeout=30)
     finally:
         with contextlib.suppress(ProcessLookupError):  # the pool's workers too, whatever happened

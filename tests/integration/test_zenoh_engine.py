@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import csv
-import ctypes
 import json
-import os
 import signal
 import time
 
@@ -17,7 +15,7 @@ from bus.session import free_tcp_port, loopback_endpoint
 from bus.trace import TraceWriter
 from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
-from tests.integration.conftest import launched_by, wait_until_gone
+from tests.integration.conftest import launched_by, sigterm_a_thread_other_than_the_main_one, wait_until_gone
 from world_sim.world import WorldConfig
 
 WINDOW_S = RewardConfig.window_s
@@ -164,8 +162,7 @@ def test_the_router_stops_on_a_sigterm_that_lands_in_one_of_zenohs_threads(roomb
     any of its threads; the router must stop whichever one gets it, not only its main thread."""
     router = roombots.start("router", "--listen", loopback_endpoint(free_tcp_port()))
     assert "up" in router.stderr.readline()
-    zenoh_thread = next(int(tid) for tid in os.listdir(f"/proc/{router.pid}/task") if int(tid) != router.pid)
-    assert ctypes.CDLL("libc.so.6").tgkill(router.pid, zenoh_thread, signal.SIGTERM) == 0
+    sigterm_a_thread_other_than_the_main_one(router.pid)  # one of Zenoh's
     router.communicate(timeout=10)
     assert router.returncode == 0
 
