@@ -19,6 +19,14 @@ from world_sim.world import WorldConfig
 ENGINES = ("inproc", "zenoh")
 
 
+def completed_iteration(window: int) -> int | None:
+    """The iteration whose estimate θ the start of ``window`` reports, if it starts a new one
+    (both engines write theta.csv's rows at these windows)."""
+    if window > 0 and window % WINDOWS_PER_ITERATION == 0:
+        return window // WINDOWS_PER_ITERATION
+    return None
+
+
 @dataclass(frozen=True)
 class Failure:
     """Module ``module`` fails (joints locked at their initial angles) at ``time_s``."""

@@ -30,7 +30,7 @@ from bus.runtime import Inbox, query, serve_receipts
 from bus.schema import Control, Event, MessageError, Reward, Settings, Status
 from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_config
 from launch.cli import EngineError
-from launch.config import WINDOWS_PER_ITERATION, RunConfig
+from launch.config import RunConfig, completed_iteration
 from launch.recorder import RunRecorder
 from launch.secure import write_secure_configs
 from world_sim.morphology import Morphology
@@ -189,8 +189,8 @@ class Collector:
         if status.final:
             self.final[status.module] = status
             report = (tick, self.config.final_iteration)
-        elif status.window > 0 and status.window % WINDOWS_PER_ITERATION == 0:
-            report = (tick, status.window // WINDOWS_PER_ITERATION)
+        elif (iteration := completed_iteration(status.window)) is not None:
+            report = (tick, iteration)
         else:
             report = None
         if not status.final:

@@ -18,9 +18,9 @@ from typing import Callable
 
 import numpy as np
 
-from launch.config import WINDOWS_PER_ITERATION, RunConfig
+from launch.config import RunConfig, completed_iteration
 from launch.recorder import RunRecorder
-from module_agent.controller import ModuleController, WindowStart
+from module_agent.controller import ModuleController
 from module_agent.settings import build_controller
 from reward_broadcaster.core import RewardMeter
 from world_sim.morphology import Morphology
@@ -48,13 +48,6 @@ BRANCH_MAY_CHANGE = frozenset({"duration_s", "failures", "freeze_on_fail", "engi
 
 class BranchError(ValueError):
     """A run cannot continue from the saved state it was given; the message says why."""
-
-
-def completed_iteration(start: WindowStart) -> int | None:
-    """The iteration whose estimate θ a window start reports, if it starts a new iteration."""
-    if start.window > 0 and start.window % WINDOWS_PER_ITERATION == 0:
-        return start.window // WINDOWS_PER_ITERATION
-    return None
 
 
 def apply_failures(config: RunConfig, world: World, tick: int, recorder: RunRecorder) -> None:
@@ -194,7 +187,7 @@ def run_inproc(
         if tick % config.ticks_per_window == 0:
             start = controllers[world.morphology.root].last_window
             kinds[start.window] = start.kind
-            iteration = completed_iteration(start)
+            iteration = completed_iteration(start.window)
             if iteration is not None:
                 recorder.theta(iteration, world.sim_time_s, {m: c.last_window.theta_estimate for m, c in controllers.items()})
         state.clocks, state.new_links = new_clocks, set()
