@@ -237,11 +237,17 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
 
 def load_morphology(spec: str) -> Morphology:
     """A shipped morphology by name ("type1", "type2"), a generated one ("chain:N",
-    "legged:S", see world_sim.generators) or a file path."""
+    "legged:S", see world_sim.generators) or a file path. A name or generator always means
+    that robot, even where a file of that name exists: write ``./NAME`` to read the file."""
     from world_sim.generators import GENERATORS, generate
 
-    if spec.split(":")[0] in GENERATORS and not Path(spec).exists():
-        return generate(spec)
+    if spec.split(":")[0] in GENERATORS:
+        try:
+            return generate(spec)
+        except MorphologyError as err:
+            if Path(spec).exists():
+                raise MorphologyError(f"{err}; to read the file {spec}, write ./{spec}") from None
+            raise
     if spec in SHIPPED:
         text = resources.files("world_sim.morphologies").joinpath(f"{spec}.json").read_text()
         source = f"{spec}.json"

@@ -177,3 +177,19 @@ def test_a_file_that_is_not_text_is_named(tmp_path):
     path.write_bytes(b"\xff\xfe{")
     with pytest.raises(MorphologyError, match=re.escape(f"{path}: not a UTF-8 text file")):
         load_morphology(str(path))
+
+
+@pytest.mark.parametrize("name, modules", [("type1", 5), ("chain:2", 2)])
+def test_a_name_means_its_robot_even_beside_a_file_of_that_name(tmp_path, monkeypatch, name, modules):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / name).write_text(json.dumps(spine_with_legs(*GOOD)))
+    assert len(load_morphology(name).modules) == modules
+    assert len(load_morphology(f"./{name}").modules) == 4, "./NAME reads the file"
+
+
+def test_a_bad_generator_beside_a_file_of_that_name_says_how_to_read_the_file(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "chain:x").write_text(json.dumps(spine_with_legs(*GOOD)))
+    with pytest.raises(MorphologyError, match=r"chain:N or legged:S .*; to read the file chain:x, write \./chain:x$"):
+        load_morphology("chain:x")
+    assert len(load_morphology("./chain:x").modules) == 4
