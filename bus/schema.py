@@ -263,12 +263,15 @@ class SetPoints(Message):
 
 @dataclass(frozen=True)
 class Reward(Message):
-    """Broadcaster -> modules: reward of window ``window`` (ended at sim time ``t_end_s``)."""
+    """Broadcaster -> modules and launcher: reward of window ``window`` (ended at sim time
+    ``t_end_s``). ``dropped`` counts the malformed or unexpected messages the broadcaster has
+    dropped since it started."""
 
     TYPE: ClassVar[str] = "reward"
     window: int = _field("w", _count)
     t_end_s: float = _field("t", _time)
     reward_m_s: float = _field("r", _finite)
+    dropped: int = _field("x", _count)
 
 
 @dataclass(frozen=True)

@@ -157,6 +157,8 @@ class Collector:
         """Modules detached so far: a process of theirs that dies is not brought back."""
         self.kinds: dict[int, str] = {}
         self.rewards: list[Reward] = []
+        self.broadcaster_dropped = 0
+        """The dropped count of the latest reward: the broadcaster's, since it last started."""
         self.estimates: dict[tuple[int, int], dict[str, tuple[float, ...]]] = {}
         self.first_reported_at: dict[tuple[int, int], float] = {}
         self.written_through: tuple[int, int] = (-1, -1)
@@ -217,6 +219,7 @@ class Collector:
 
     def on_reward(self, reward: Reward) -> None:
         self.rewards.append(reward)
+        self.broadcaster_dropped = reward.dropped
         self._flush_rewards()
 
     def _flush_rewards(self) -> None:
@@ -240,6 +243,7 @@ class Collector:
     def close(self) -> None:
         self.flush_estimates(everything=True)
         self.recorder.extra_summary["module_dropped_messages"] = {m: s.dropped for m, s in sorted(self.final.items())}
+        self.recorder.extra_summary["broadcaster_dropped_messages"] = self.broadcaster_dropped
 
 
 @dataclass(frozen=True)

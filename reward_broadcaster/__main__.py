@@ -64,7 +64,7 @@ def run(args: argparse.Namespace, session) -> None:
                 continue
             measured = meter.on_tick(pose.tick, pose.com_xy)
             if measured is not None:
-                publisher.put(Reward(measured.window, measured.t_end_s, measured.reward_m_s).encode())
+                publisher.put(Reward(measured.window, measured.t_end_s, measured.reward_m_s, inbox.dropped).encode())
     finally:
         token.undeclare()
 

@@ -73,3 +73,4 @@ def test_garbage_on_every_key_changes_nothing(roombots, tmp_path):
     assert summary["world_dropped_messages"] > 0
     assert all(count > 0 for count in summary["module_dropped_messages"].values())
     assert summary["launcher_dropped_messages"] > 0
+    assert summary["broadcaster_dropped_messages"] > 0

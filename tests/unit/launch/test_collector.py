@@ -47,15 +47,17 @@ def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
                                        window // WINDOWS_PER_ITERATION,
                                        THETA, THETA, False, 0))
     for window in range(config.n_windows - 1):
-        collector.on_reward(Reward(window, config.reward.window_s * (window + 1), 0.1))
+        collector.on_reward(Reward(window, config.reward.window_s * (window + 1), 0.1, window))
     collector.on_event(Event(10.0, "timing", json.dumps({"ticking_wall_s": 1.0})))
     for module in modules:  # sent once the modules had the last reward, which the launcher has not yet
         collector.on_status(Status(module, config.n_windows, "plus", config.n_windows // WINDOWS_PER_ITERATION,
                                    THETA, THETA, True, 0))
     assert not collector.done(set(modules))
-    collector.on_reward(Reward(config.n_windows - 1, 10.0, 0.1))
+    collector.on_reward(Reward(config.n_windows - 1, 10.0, 0.1, 7))
     assert collector.done(set(modules))
     assert len(collector.recorder.rewards) == config.n_windows
+    collector.close()
+    assert collector.recorder.extra_summary["broadcaster_dropped_messages"] == 7, "the latest reward's count"
 
 
 def test_a_module_silent_at_the_end_is_given_up_on_after_the_final_wait(tmp_path):
