@@ -109,7 +109,7 @@ CPG_SETTING = FieldSetting(CpgConfig, "oscillator")
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     """The options of `roombots run` (shared with the experiment commands)."""
     parser.add_argument("--robot", default="type1",
-                        help="type1, type2, type2star, chain:N, legged:S or a morphology JSON file (default: type1)")
+                        help="type1, type2, type2star, chain:N, legged:S or a morphology JSON file (./NAME for a file named like one of those; default: type1)")
     parser.add_argument("--learner", default="spsa", choices=LEARNERS, help="learning strategy (default: spsa)")
     parser.add_argument("--duration", type=positive_number, default=2000.0, metavar="SECONDS",
                         help="simulated time to learn for, rounded down to whole reward windows (default: 2000 = 400 iterations of 5 s)")
