@@ -21,7 +21,8 @@ import msgpack
 
 from bus.keys import ID_PATTERN, parse_key
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""Raised with every change of the wire format (2: ``Reward`` carries the broadcaster's ``dropped``)."""
 MAX_PAYLOAD_BYTES = 64 * 1024
 CONNECTOR_PATTERN = r"[ab]\.(end|left|right|front|back)"
 STOP = "stop"

@@ -142,8 +142,8 @@ def patched(cls, **changes):
         (Tick, b"", "not msgpack"),
         (Tick, msgpack.packb([1, 2]), "must be a msgpack map"),
         (Tick, SAMPLES[Tick].encode() + b"\x00", "not msgpack"),
-        (Tick, patched(Tick, v=DROP), "version v must be 1, got None"),
-        (Tick, patched(Tick, v=2), "version v must be 1, got 2"),
+        (Tick, patched(Tick, v=DROP), f"version v must be {SCHEMA_VERSION}, got None"),
+        (Tick, patched(Tick, v=SCHEMA_VERSION - 1), f"version v must be {SCHEMA_VERSION}, got {SCHEMA_VERSION - 1}"),
         (Tick, patched(Tick, v=True), "got True"),
         (Tick, SAMPLES[Reward].encode(), "type must be 'tick', got 'reward'"),
         (Tick, patched(Tick, k=DROP), "missing fields ['k']"),
@@ -177,7 +177,7 @@ def patched(cls, **changes):
         (Status, patched(Status, d="Plus"), "Status.kind must be a string matching"),
         (Status, patched(Status, d=""), "Status.kind must be a string matching"),
         (Status, patched(Status, d="x" * 33), "Status.kind must be a string matching"),
-        (Tick, msgpack.packb({"v": 1, "type": "tick", "pad": "x" * MAX_PAYLOAD_BYTES}), "exceeds"),
+        (Tick, msgpack.packb({"v": SCHEMA_VERSION, "type": "tick", "pad": "x" * MAX_PAYLOAD_BYTES}), "exceeds"),
     ],
 )
 def test_bad_payloads_raise_message_error_naming_the_problem(cls, payload, expected):

@@ -10,7 +10,7 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from bus import keys
-from bus.schema import ClockState, Event, SetPoints, Tick
+from bus.schema import SCHEMA_VERSION, ClockState, Event, SetPoints, Tick
 from bus.trace import (
     METADATA_NAME,
     TraceError,
@@ -53,7 +53,7 @@ def test_trace_is_valid_mcap_with_graph_metadata_and_json_messages(tmp_path):
         messages = [(c.topic, json.loads(m.data)) for _, c, m in reader.iter_messages()]
     assert metadata.name == METADATA_NAME
     assert metadata.metadata["robot"] == ROBOT
-    assert metadata.metadata["schema_version"] == "1"
+    assert metadata.metadata["schema_version"] == str(SCHEMA_VERSION)
     assert json.loads(metadata.metadata["neighbours"]) == {"a": ["b"], "b": ["a", "c"], "c": ["b"]}
     payload = Tick(0, 0.0).encode()
     assert messages[0] == (
