@@ -9,7 +9,7 @@ import re
 from dataclasses import dataclass, field
 
 from module_agent.cpg import CpgConfig
-from module_agent.learners import LEARNERS, WINDOWS_PER_ITERATION, SpsaConfig
+from module_agent.learners import LEARNERS, WINDOWS_PER_ITERATION, SpsaConfig, starts_iteration
 from module_agent.settings import ControllerSettings
 from reward_broadcaster.core import RewardConfig, ticks_in
 from world_sim.morphology import Morphology
@@ -22,7 +22,7 @@ ENGINES = ("inproc", "zenoh")
 def completed_iteration(window: int) -> int | None:
     """The iteration whose estimate θ the start of ``window`` reports, if it starts a new one
     (both engines write theta.csv's rows at these windows)."""
-    if window > 0 and window % WINDOWS_PER_ITERATION == 0:
+    if window > 0 and starts_iteration(window):
         return window // WINDOWS_PER_ITERATION
     return None
 

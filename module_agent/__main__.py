@@ -23,7 +23,7 @@ from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, Se
 from bus.session import Sender
 from bus.validate import missing_keys, positive_number
 from module_agent.controller import CHECKPOINT_KEYS
-from module_agent.learners import WINDOWS_PER_ITERATION
+from module_agent.learners import starts_iteration
 from module_agent.settings import ControllerSettings, build_controller
 
 log = logging.getLogger("module_agent")
@@ -212,7 +212,7 @@ class ModuleProcess:
     def _start_window(self) -> None:
         """Checkpoint (at each iteration's start), then report the window: a module killed
         between the two must not have told the launcher of an iteration it would resume before."""
-        if self.checkpoint_path is not None and self.controller.window % WINDOWS_PER_ITERATION == 0:
+        if self.checkpoint_path is not None and starts_iteration(self.controller.window):
             write_json_atomic(self.checkpoint_path, self.controller.checkpoint())
         self._status(final=False)
 

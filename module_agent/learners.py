@@ -28,6 +28,11 @@ WINDOWS_PER_ITERATION = 2
 are counted in the same iterations so that the time axes agree."""
 
 
+def starts_iteration(window: int) -> bool:
+    """Whether robot window ``window`` (0, 1, ...) is the first of an iteration: SPSA's plus window."""
+    return window % WINDOWS_PER_ITERATION == 0
+
+
 @dataclass(frozen=True)
 class SpsaConfig:
     """SPSA gains (eqs. 4–6) for a reward in m/s.
@@ -132,7 +137,7 @@ class SpsaLearner(Learner):
         return self.rng.integers(0, 2, size=N_PARAMS).astype(float) * 2.0 - 1.0
 
     def align(self, window: int) -> None:
-        kind = "plus" if window % WINDOWS_PER_ITERATION == 0 else "minus"
+        kind = "plus" if starts_iteration(window) else "minus"
         if kind != self.kind:
             self.reward_plus = None  # half a pair: its reward is of no use without the other's
             self.kind = kind
