@@ -20,6 +20,7 @@ from typing import TypeVar
 import zenoh
 
 from bus import keys
+from bus.queues import take_waiting
 from bus.schema import Message, MessageError, Refusal
 from bus.validate import positive_number
 
@@ -155,12 +156,7 @@ class Inbox:
     def pending(self) -> list[tuple[str, bytes]]:
         """Every sample queued so far, taken without waiting (and without raising on a stop:
         this is for what arrived before a stopped process closes its files)."""
-        items = []
-        while True:
-            try:
-                items.append(self._queue.get_nowait())
-            except queue.Empty:
-                return items
+        return take_waiting(self._queue)
 
     def drop(self, key: str, error: Exception) -> None:
         """Count a message that failed to decode or validate; log at most every few seconds."""

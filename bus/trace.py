@@ -28,6 +28,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from bus.keys import check_id, parse_key
+from bus.queues import take_waiting
 from bus.schema import MESSAGE_TYPES, SCHEMA_VERSION, MessageError, decode_any
 
 logger = logging.getLogger(__name__)
@@ -142,12 +143,7 @@ class TraceWriter:
 
     def _write_queued(self) -> None:
         while True:
-            batch = [self._queue.get()]
-            while True:
-                try:
-                    batch.append(self._queue.get_nowait())
-                except queue.Empty:
-                    break
+            batch = [self._queue.get(), *take_waiting(self._queue)]
             try:
                 if not self._failed:
                     for item in batch:
