@@ -6,7 +6,6 @@ import argparse
 import dataclasses
 import json
 import logging
-import math
 import os
 import re
 import signal
@@ -60,6 +59,8 @@ _non_negative_float = number_argument(float, non_negative, "a number >= 0")
 _positive_int = number_argument(int, lambda v: v >= 1, "an integer >= 1")
 _non_negative_int = number_argument(int, non_negative, "an integer >= 0")
 _tcp_port = number_argument(int, lambda v: 1 <= v <= 65535, "a TCP port, 1 to 65535")
+_integer = number_argument(int, lambda v: True, "an integer")
+_finite_number = number_argument(float, lambda v: True, "a finite number")
 
 
 class FieldSetting:
@@ -79,18 +80,11 @@ class FieldSetting:
             raise argparse.ArgumentTypeError(f"{name} has its own option, {self.own_options[name]}")
         if name not in self.fields:
             raise argparse.ArgumentTypeError(f"no {self.label} field {name!r} (fields: {', '.join(self.fields)})")
-        if isinstance(getattr(self.defaults, name), int):
-            try:
-                return name, int(value)
-            except ValueError:
-                raise argparse.ArgumentTypeError(f"{name} needs an integer, got {value!r}") from None
+        parse = _integer if isinstance(getattr(self.defaults, name), int) else _finite_number
         try:
-            number = float(value)
-        except ValueError:
-            number = math.nan
-        if not math.isfinite(number):
-            raise argparse.ArgumentTypeError(f"{name} needs a finite number, got {value!r}")
-        return name, number
+            return name, parse(value)
+        except argparse.ArgumentTypeError as error:
+            raise argparse.ArgumentTypeError(f"{name} {error}") from None
 
     def defaults_text(self, none_means: str = "") -> str:
         """FIELD=DEFAULT for every field, for --help (a default of None shown as ``none_means``)."""
