@@ -564,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "(Christensen, Sproewitz, Ijspeert, SAB 2010).",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    commands = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     run = commands.add_parser("run", help="let a robot learn to walk", description="Let a robot learn to walk and record the run.",
                               epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_arguments(run)
@@ -689,6 +689,9 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, _interrupt)
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.command is None:  # argparse would only say that one is required, not which there are
+        parser.print_help(sys.stderr)
+        return 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s launcher %(name)s: %(message)s")
     return args.handler(args, args.parser)
