@@ -349,6 +349,15 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         config, morphology = config_from_args(args)
     except (ValueError, MorphologyError) as err:
         refuse(parser, str(err))
+    from launch.distributed import DistributedOptions
+
+    options = DistributedOptions(sync=args.sync, trace=args.trace, restart_failed=args.restart_failed,
+                                 port=args.zenoh_port, router=args.router, external_modules=args.external_modules,
+                                 external_world=args.external_world, secure=args.secure,
+                                 robot_name=args.name or DistributedOptions.robot_name,
+                                 secure_listen=args.secure_listen)
+    if (why := options.refusal(config)) is not None:
+        refuse(parser, why)
     # Absolute: the directory a run names "." may be set aside, and the process's working directory with it.
     out_dir = (Path(args.out) if args.out else default_out_dir(config)).absolute()
     try:
@@ -358,13 +367,6 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if earlier is not None:
         print(f"{out_dir} held an earlier run; it is now in {earlier}", file=sys.stderr)
     try:
-        from launch.distributed import DistributedOptions
-
-        options = DistributedOptions(sync=args.sync, trace=args.trace, restart_failed=args.restart_failed,
-                                     port=args.zenoh_port, router=args.router, external_modules=args.external_modules,
-                                     external_world=args.external_world, secure=args.secure,
-                                     robot_name=args.name or DistributedOptions.robot_name,
-                                     secure_listen=args.secure_listen)
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options)
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)

@@ -270,6 +270,13 @@ class DistributedOptions:
     secure: bool = False
     secure_listen: str | None = None
 
+    def refusal(self, config: RunConfig) -> str | None:
+        """Why these options cannot run ``config``, if they cannot (checked before anything starts)."""
+        if self.secure and config.morphosis:
+            return ("--secure cannot be combined with --attach/--detach: the router's access rules "
+                    "are written for the robot's links at the start")
+        return None
+
 
 @dataclass(frozen=True)
 class Network:
@@ -336,9 +343,8 @@ def run_distributed(
     options: DistributedOptions = DistributedOptions(),
 ) -> None:
     """Run the experiment as separate processes; raises EngineError if a process fails."""
-    if options.secure and config.morphosis:
-        raise EngineError("--secure cannot be combined with --attach/--detach: the router's access rules "
-                          "are written for the robot's links at the start")
+    if (why := options.refusal(config)) is not None:
+        raise EngineError(why)
     robot = options.robot_name
     out_dir = recorder.out_dir
     log_dir = out_dir / "logs"
