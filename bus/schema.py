@@ -290,7 +290,7 @@ class Neighbours(Message):
 
 @dataclass(frozen=True)
 class Control(Message):
-    """Launcher/world -> all: a command from COMMANDS."""
+    """Launcher -> all: a command from COMMANDS."""
 
     TYPE: ClassVar[str] = "control"
     command: str = _field("c", _command)
