@@ -142,6 +142,21 @@ def test_a_hung_module_fails_and_rejoins_when_continued(roombots, tmp_path):
     stop_and_check(launcher, out)
 
 
+def test_a_robot_whose_every_module_hung_takes_them_back(roombots, tmp_path):
+    """With no module left to wait for, the lockstep world still reads its inbox, so the hung
+    module's set-points bring it back (and a stop would still be heard)."""
+    out = tmp_path / "alone"
+    launcher = start(roombots, out, "2000", "--robot", "chain:1")
+    wait_for_rewards(out, 4)
+    pid = process_of(launcher.pid, "--module m0")
+    os.kill(pid, signal.SIGSTOP)
+    unresponsive_s = wait_for_event(out, "module_unresponsive", "m0")
+    os.kill(pid, signal.SIGCONT)
+    # Its set-points for the tick it failed at may arrive just after the deadline, on a busy machine.
+    assert wait_for_event(out, "module_rejoined", "m0", timeout_s=30) >= unresponsive_s
+    stop_and_check(launcher, out)
+
+
 def reward_windows(out: Path) -> list[int]:
     return [int(row[0]) for row in read_rows(out / "rewards.csv")[1:]]
 
