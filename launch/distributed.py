@@ -502,7 +502,9 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
         if router is not None and router.poll() is not None:
             raise EngineError(f"the secure router exited with code {router.returncode}; see {log_dir / 'router.log'}")
         why = world_gone()
-        if why is not None and collector.finished_at is None:
+        if why is None or collector.finished_at is not None:
+            world_gone_at = None  # back (or done): a later loss gets the whole grace again
+        else:
             world_gone_at = world_gone_at or now
             if now - world_gone_at > WORLD_EXIT_GRACE_S:
                 raise EngineError(f"{why} before the run completed; results up to then are kept")

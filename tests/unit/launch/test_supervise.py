@@ -114,6 +114,25 @@ def test_a_world_gone_before_the_end_stops_the_run_after_the_grace(tmp_path):
     assert gone_from_s + WORLD_EXIT_GRACE_S < clock.now_s <= gone_from_s + WORLD_EXIT_GRACE_S + 2 * CHECK_INTERVAL_S
 
 
+def test_a_world_back_within_the_grace_gets_the_whole_grace_when_it_goes_again(tmp_path):
+    """A token lost for a moment (a flaky link to a world on another host) is forgiven; the
+    grace of a later loss counts from that loss, not from the first."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs.pop("reward")
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    first_loss_s, second_loss_s = (1.0, 1.0 + WORLD_EXIT_GRACE_S / 2), (10.0, 60.0)
+
+    def world_gone():
+        gone = any(start <= clock.now_s < end for start, end in (first_loss_s, second_loss_s))
+        return "the world's liveliness token is gone" if gone else None
+
+    with pytest.raises(EngineError, match="the world's liveliness token is gone before the run completed"):
+        supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False, world_gone=world_gone, clock=clock)
+    assert second_loss_s[0] + WORLD_EXIT_GRACE_S < clock.now_s <= second_loss_s[0] + WORLD_EXIT_GRACE_S + 2 * CHECK_INTERVAL_S
+
+
 def test_a_dead_broadcaster_not_restarted_ends_the_run(tmp_path):
     """Without the broadcaster no window is measured: a run that goes on is no run."""
     clock = FakeClock()
