@@ -70,7 +70,7 @@ class ModuleProcess:
             self.inbox.subscribe(session, key)
         self.inbox.serve(session, keys.rewire_key(self.robot, self.me))
         self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "module"))
-        self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "reward"))
+        self.inbox.subscribe_liveliness(session, keys.liveliness_key(self.robot, "reward", "reward"))
         self.broadcaster_up = True
         """False while the reward broadcaster's token is gone: then no reward is waited for."""
         self.stopped = False

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 
 from bus import keys
@@ -16,6 +17,8 @@ from bus.runtime import (GONE, add_launcher_wait_argument, add_process_arguments
 from bus.schema import Control, MessageError, Pose, Reward, Settings
 from bus.session import Sender
 from reward_broadcaster.core import RewardConfig, RewardMeter
+
+log = logging.getLogger("reward_broadcaster")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,10 +41,14 @@ def run(args: argparse.Namespace, session) -> None:
     # A restarted broadcaster's first rewards must reach the launcher, which records them, not
     # only the modules, which learn from them; modules wait for rewards once its token is up.
     await_launcher(args, session)
-    inbox.subscribe_liveliness(session, keys.liveliness_prefix(args.robot, "world"))
+    inbox.subscribe_liveliness(session, keys.liveliness_key(args.robot, "world", "world"))
     token = session.liveliness().declare_token(keys.liveliness_key(args.robot, "reward", "reward"))
+    last_window = spec["n_ticks"] // meter.ticks_per_window - 1
+    measured_last = False
     # After the last reward the broadcaster stays up until the world leaves: modules that see
     # its token vanish stop waiting for rewards, and the last one may still be on its way.
+    # Before it, a world that is gone may come back (a flaky link to another host); one gone
+    # for good is the launcher's to give up on, and its stop ends the broadcaster too.
     try:
         while True:
             item = inbox.get(0.5)
@@ -51,8 +58,10 @@ def run(args: argparse.Namespace, session) -> None:
             try:
                 kind = keys.parse_key(key).kind
                 if kind == "alive":
-                    if payload == GONE:
+                    if payload == GONE and measured_last:
                         return
+                    if payload == GONE:
+                        log.warning("the world's liveliness token is gone before the last window; waiting")
                     continue
                 if kind == "control":
                     if Control.decode(payload).command == "stop":
@@ -65,6 +74,7 @@ def run(args: argparse.Namespace, session) -> None:
             measured = meter.on_tick(pose.tick, pose.com_xy)
             if measured is not None:
                 publisher.put(Reward(measured.window, measured.t_end_s, measured.reward_m_s, inbox.dropped).encode())
+                measured_last = measured.window >= last_window
     finally:
         token.undeclare()
 

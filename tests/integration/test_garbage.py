@@ -1,4 +1,5 @@
-"""Garbage on every key of a running robot is dropped and counted, and changes nothing."""
+"""Garbage on every key of a running robot is dropped and counted, and changes nothing; nor do
+liveliness tokens of strangers that come and go."""
 
 from __future__ import annotations
 
@@ -60,6 +61,10 @@ def test_garbage_on_every_key_changes_nothing(roombots, tmp_path):
         for key, payload in garbage():
             session.put(key, payload)
             sent += 1
+        # Processes that come and go beside the robot's own: no one may take their leaving for the
+        # world's, the broadcaster's or a module's.
+        for role in ("world", "reward", "module"):
+            session.liveliness().declare_token(keys.liveliness_key(ROBOT, role, "stray")).undeclare()
 
     try:
         err = repeat_while_running(launcher, attack, period_s=0.05, timeout_s=240)
