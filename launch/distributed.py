@@ -406,7 +406,9 @@ def run_distributed(
             start_module(module_id)
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
                   external_modules=options.external_modules, world_gone=world_gone)
-        for p in children.procs.values():
+        for name, p in children.procs.items():
+            if name == "router":
+                continue  # it serves the others until they are done, and ends only when stopped
             try:
                 p.wait(10.0)
             except subprocess.TimeoutExpired:
