@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import logging
@@ -328,7 +329,33 @@ def refuse(parser: argparse.ArgumentParser, message: str) -> NoReturn:
     parser.exit(2, f"{parser.prog}: error: {message}\n")
 
 
+@contextlib.contextmanager
+def stopped_by_the_first_signal():
+    """Within, the first Ctrl-C or SIGTERM raises KeyboardInterrupt and later ones are ignored,
+    so that an impatient second one cannot cut the stop's clean-up short (the children
+    stopped, the trace and summary finished, the learning curve drawn). The handlers before
+    are restored after (the tests run commands in their own process)."""
+    stop_signals = (signal.SIGINT, signal.SIGTERM)
+
+    def stop(signum, _frame):
+        for sig in stop_signals:
+            signal.signal(sig, signal.SIG_IGN)
+        raise KeyboardInterrupt(signal.Signals(signum).name)
+
+    previous = {sig: signal.signal(sig, stop) for sig in stop_signals}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
 def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    with stopped_by_the_first_signal():
+        return _run(args, parser)
+
+
+def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.engine == "inproc":
         given = [f"--{name.replace('_', '-')}" for name in ZENOH_ONLY_OPTIONS if getattr(args, name) not in (None, False)]
         if args.sync != "lockstep":

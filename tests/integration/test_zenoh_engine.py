@@ -135,12 +135,16 @@ def test_sigterm_stops_every_process_and_leaves_valid_files(roombots, tmp_path):
     wait_for_rewards(out, 3)
     assert len(launched_by(launcher.pid)) == 7
     launcher.send_signal(signal.SIGTERM)
+    while launcher.poll() is None:  # and again and again, as an impatient user would: the clean-up still ends
+        time.sleep(0.05)
+        launcher.send_signal(signal.SIGTERM)
     launcher.communicate(timeout=10)
     assert launcher.returncode != 0
     assert wait_until_gone(launcher.pid, 5) == []
     summary = assert_valid_run(out)
     assert summary["status"] == "interrupted"
     assert summary["windows"] >= 3
+    assert "launcher_dropped_messages" in summary, "written at the very end of the zenoh engine's clean-up"
     assert (out / "learning.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # drawn for what ran
 
 
