@@ -45,6 +45,8 @@ EXTERNAL_START_S = 600.0
 """Wall seconds to wait for processes started by hand (--external-world, --external-modules)."""
 MAX_RESTARTS = 5
 """With --restart-failed, restarts of one process before the run is given up (one that cannot run)."""
+UNREPORTED = "unreported"
+"""rewards.csv's kind of a window that no module reported the start of."""
 
 
 def world_spec(config: RunConfig, morphology: Morphology) -> dict:
@@ -222,10 +224,21 @@ class Collector:
         self.broadcaster_dropped = reward.dropped
         self._flush_rewards()
 
-    def _flush_rewards(self) -> None:
-        while self.rewards and self.rewards[0].window in self.kinds:
+    def _flush_rewards(self, everything: bool = False) -> None:
+        """Write the rewards in window order, each with the kind its window's first status
+        report named. A window that no module reported (every one dead or hung through it) is
+        written as UNREPORTED once a later window's kind is in, or at the end (``everything``),
+        so that it holds up no later reward and none is lost."""
+        while self.rewards:
+            window = self.rewards[0].window
+            if window in self.kinds:
+                kind = self.kinds.pop(window)
+            elif everything or any(later > window for later in self.kinds):
+                kind = UNREPORTED
+            else:
+                return
             reward = self.rewards.pop(0)
-            self.recorder.reward(reward.window, reward.t_end_s, reward.reward_m_s, self.kinds.pop(reward.window))
+            self.recorder.reward(reward.window, reward.t_end_s, reward.reward_m_s, kind)
             if self.progress:
                 self.progress(self.recorder)
 
@@ -242,6 +255,7 @@ class Collector:
 
     def close(self) -> None:
         self.flush_estimates(everything=True)
+        self._flush_rewards(everything=True)
         self.recorder.extra_summary["module_dropped_messages"] = {m: s.dropped for m, s in sorted(self.final.items())}
         self.recorder.extra_summary["broadcaster_dropped_messages"] = self.broadcaster_dropped
 

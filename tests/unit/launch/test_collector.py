@@ -5,7 +5,7 @@ import json
 
 from bus.schema import Event, Reward, Status
 from launch.config import WINDOWS_PER_ITERATION, Morphosis, RunConfig
-from launch.distributed import FINAL_REPORT_WAIT_S, LATE_REPORT_S, Collector
+from launch.distributed import FINAL_REPORT_WAIT_S, LATE_REPORT_S, UNREPORTED, Collector
 from launch.recorder import RunRecorder
 from world_sim.morphology import load_morphology
 
@@ -58,6 +58,22 @@ def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
     assert len(collector.recorder.rewards) == config.n_windows
     collector.close()
     assert collector.recorder.extra_summary["broadcaster_dropped_messages"] == 7, "the latest reward's count"
+
+
+def test_a_window_no_module_reported_holds_up_no_later_reward_and_none_is_lost(tmp_path):
+    """Every module dead or hung through windows 1 and 3 (a one-module robot, say): their
+    rewards still come, and are written with their neighbours', not kept back for ever."""
+    config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows of 2.5 s
+    collector = collector_for(tmp_path, config)
+    for window in (0, 2):
+        collector.on_status(Status("spine", window, "plus", window // WINDOWS_PER_ITERATION, THETA, THETA, False, 0))
+    for window in range(config.n_windows):
+        collector.on_reward(Reward(window, config.reward.window_s * (window + 1), 0.1, 0))
+    assert collector.recorder.kinds == ["plus", UNREPORTED, "plus"]
+    collector.close()
+    assert collector.recorder.kinds == ["plus", UNREPORTED, "plus", UNREPORTED]
+    rows = [line.split(",") for line in (tmp_path / "rewards.csv").read_text().splitlines()[1:]]
+    assert [(int(row[0]), row[3]) for row in rows] == [(0, "plus"), (1, UNREPORTED), (2, "plus"), (3, UNREPORTED)]
 
 
 def test_a_module_silent_at_the_end_is_given_up_on_after_the_final_wait(tmp_path):
