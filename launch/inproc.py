@@ -30,7 +30,7 @@ from world_sim.world import World, tick_timing
 Progress = Callable[[RunRecorder], None]
 STATE_FILE = "state.pkl"
 """A run's whole in-process state at its end, before the last window's reward is used (pickle)."""
-STATE_VERSION = 14
+STATE_VERSION = 15
 """Bumped whenever a pickled object changes its attributes or the bits it computes (2: the world's
 speed limiter and the oscillators cache constants; 3: the oscillator state is one array, the
 limiter has work space; 4: the physics loop compiled whole, the limiter's own solve; 5: the
@@ -40,7 +40,8 @@ kind of its coming window, aligned to the robot's window pairs; 9: the physics h
 torque at top speed; 10: braked steps integrate the positions again from the step's start;
 11: each hemisphere collides as its own hull, no longer a whole sphere on the outer one;
 12: contacts bounce as ODE's do, the world counts the bounces; 13: a controller learns only
-from windows it ran from their first tick; 14: each hemisphere has a solid hemisphere's inertia).
+from windows it ran from their first tick; 14: each hemisphere has a solid hemisphere's inertia;
+15: SPSA remembers the window it was last aligned to).
 tests/unit/launch/test_state_layout.py fails on a change of attributes without a bump."""
 BRANCH_MAY_CHANGE = frozenset({"duration_s", "failures", "freeze_on_fail", "engine"})
 """RunConfig fields a branch may set differently from the run it continues."""

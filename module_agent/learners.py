@@ -132,15 +132,21 @@ class SpsaLearner(Learner):
         self.reward_plus: float | None = None
         self.kind = "plus"
         """The kind of the coming (or running) window."""
+        self._aligned_to = -1
+        """The robot window of the last ``align`` (-1: none yet, also after a restore, whose
+        first window is never learnt from)."""
 
     def _draw_delta(self) -> np.ndarray:
         return self.rng.integers(0, 2, size=N_PARAMS).astype(float) * 2.0 - 1.0
 
     def align(self, window: int) -> None:
         kind = "plus" if starts_iteration(window) else "minus"
-        if kind != self.kind:
-            self.reward_plus = None  # half a pair: its reward is of no use without the other's
+        if kind != self.kind or window != self._aligned_to + 1:
+            # Half a pair, or a plus reward from an iteration before the windows this module
+            # missed: of no use without its own minus window's reward.
+            self.reward_plus = None
             self.kind = kind
+        self._aligned_to = window
 
     def window_params(self) -> tuple[np.ndarray, str]:
         c = self.config.perturbation_c

@@ -199,6 +199,17 @@ def test_in_a_robot_spsa_pairs_are_the_even_and_odd_windows_whatever_rewards_are
     assert not np.array_equal(learner.theta, MID)
 
 
+def test_in_a_robot_spsa_never_pairs_windows_of_two_iterations_after_missing_a_window():
+    """A module that ran windows 0 and 1, then missed window 2 and came back for window 3 from
+    its first tick, must not pair window 0's plus reward with window 3's minus one."""
+    learner = SpsaLearner(MID, np.random.default_rng(2), SpsaConfig())
+    aligned_window(learner, 0, 0.3)
+    aligned_window(learner, 1, None)  # its reward is not learnt from: the module missed what followed
+    aligned_window(learner, 3, 0.1)
+    np.testing.assert_array_equal(learner.theta, MID)
+    assert learner.iteration == 0
+
+
 def test_aligned_spsa_with_every_reward_computes_what_it_computes_on_its_own():
     on_its_own, aligned = (SpsaLearner(MID, np.random.default_rng(4), SpsaConfig()) for _ in range(2))
     for window in range(40):
