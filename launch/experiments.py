@@ -203,12 +203,18 @@ def failure_condition(kind: str, adapt: bool) -> str:
     return f"{FAILED_MODULES[kind]}-{'adapt' if adapt else 'noadapt'}"
 
 
+def failure_run_s(scale: Scale) -> float:
+    """How long a failure trial runs (s): the protocol's 4000 s scaled, and at least one
+    iteration past the failure, which a tiny scale would otherwise put at the very end."""
+    return max(scale.seconds(FAILURE_RUN_S), scale.seconds(FAILURE_AT_S) + scale.iteration_s)
+
+
 def failure_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
     at = scale.seconds(FAILURE_AT_S)
     assert at == scale.seconds(MORPHOLOGY_S["type1"]), "failure branches start where the Type 1 trials end"
     return [
         Trial("failure", failure_condition(kind, adapt), seed,
-              make_config(engine, duration=scale.seconds(FAILURE_RUN_S), fail=[f"{module}@{at!r}"],
+              make_config(engine, duration=failure_run_s(scale), fail=[f"{module}@{at!r}"],
                           freeze_on_fail=not adapt, seed=seed),
               branch_of=morphology_trial("type1", "spsa", seed, scale, engine).rel_dir if engine == "inproc" else None)
         for kind, module in FAILED_MODULES.items() for adapt in (True, False) for seed in range(n)

@@ -81,7 +81,7 @@ def _learning_row(experiment: str, condition: str, run: Run, scale: ex.Scale, du
 
 
 def _failure_row(condition: str, run: Run, scale: ex.Scale) -> dict:
-    at, end = scale.seconds(ex.FAILURE_AT_S), scale.seconds(ex.FAILURE_RUN_S)
+    at, end = scale.seconds(ex.FAILURE_AT_S), ex.failure_run_s(scale)
     t, v = per_iteration(run)
     after = t > at + 1e-6
     window = scale.iterations(CONVERGENCE_MA_ITERATIONS)

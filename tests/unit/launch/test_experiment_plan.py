@@ -28,6 +28,16 @@ def test_scale_rounds_to_whole_iterations():
     assert ex.Scale(0.01, 4.0).seconds(4000) == 40.0
 
 
+def test_the_failure_trials_run_past_the_failure_at_any_scale():
+    """Scaled down to one iteration, the failure (at 2000 s) and the run's end (4000 s) would
+    fall on the same instant, which no run can take."""
+    tiny = ex.Scale(0.001, 5.0)
+    [failure] = {t.config.failures[0].time_s for t in ex.plan("failure", 1, tiny, "inproc")}
+    assert failure == 5.0
+    assert {t.config.duration_s for t in ex.plan("failure", 1, tiny, "inproc")} == {10.0}
+    assert ex.failure_run_s(ex.Scale(1.0, 5.0)) == 4000.0
+
+
 def test_the_protocol_of_each_experiment():
     scale = ex.Scale(1.0, 4.0)
     morphology = ex.plan("morphology", 10, scale, "inproc")
