@@ -423,7 +423,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def _cm_s(velocity: float | None) -> str:
-    """A summary's velocity for people; None (no window recorded) as n/a."""
+    """A summary's velocity for people; None (no window or iteration recorded) as n/a."""
     return "n/a" if velocity is None else f"{velocity:.1f} cm/s"
 
 

@@ -210,7 +210,8 @@ class RunRecorder:
         righted itself (see windows_with_posture_change)."""
         rewards = np.array(self.rewards)
         upright = best_upright_reward(rewards, self.reward_end_s, self.measured_s, self.posture_change_s)
-        online = rewards[-ONLINE_ITERATIONS * self.windows_per_iteration:]
+        whole = self.iterations * self.windows_per_iteration  # a lone last window is no iteration
+        online = rewards[max(0, whole - ONLINE_ITERATIONS * self.windows_per_iteration):whole]
         wall_s = time.perf_counter() - self.started
         ticking_s = self.extra_summary.get("ticking_wall_s")
         timing = {"wall_time_s": wall_s, "realtime_factor": self._robot_time_over(ticking_s or wall_s)}

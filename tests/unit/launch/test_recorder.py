@@ -93,6 +93,19 @@ def test_the_best_upright_window_leaves_out_windows_that_score_a_fall(tmp_path):
     assert branch.close()["best_upright_velocity_cm_s"] == pytest.approx(12.0)  # window 4 holds the righting
 
 
+def test_the_online_velocity_is_the_mean_of_the_last_100_whole_iterations(tmp_path):
+    """201 windows are 100 iterations and a lone window, which is no iteration and not counted;
+    one window alone is none."""
+    recorder = RunRecorder(tmp_path / "a", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    for window in range(201):
+        recorder.reward(window, 2.5 * (window + 1), 0.1 if window < 200 else 0.5, "plus")
+    summary = recorder.close()
+    assert summary["iterations"] == 100 and summary["online_velocity_cm_s"] == pytest.approx(10.0)
+    lone = RunRecorder(tmp_path / "b", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    lone.reward(0, 2.5, 0.1, "plus")
+    assert lone.close()["online_velocity_cm_s"] is None
+
+
 def test_a_run_without_upright_windows_has_no_best_upright_velocity(tmp_path):
     recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
     recorder.reward(0, 2.5, 0.3, "plus")
