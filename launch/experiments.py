@@ -456,9 +456,14 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                 trial = resolve(trial, out_dir)
                 run_dir = out_dir / trial.rel_dir
                 if is_completed(run_dir):
-                    check_same_settings(run_dir, trial.config)
-                    finished.add(trial.rel_dir)
-                    result.skipped.append(trial.rel_dir)
+                    try:
+                        check_same_settings(run_dir, trial.config)
+                    except ExperimentError as err:  # known only now that its source has finished: the others go on
+                        log.error("%s", err)
+                        result.failed[trial.rel_dir] = str(err)
+                    else:
+                        finished.add(trial.rel_dir)
+                        result.skipped.append(trial.rel_dir)
                     bar.update(1)
                     continue
                 branch_from = None

@@ -10,6 +10,7 @@ import json
 import math
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -233,6 +234,22 @@ def test_a_second_invocation_skips_every_finished_trial(sweep):
     other_scale = [("0.01" if a == SCALE else a) for a in args]
     refused = subprocess.run([*other_scale, "--report-only"], capture_output=True, text=True, timeout=120)
     assert refused.returncode == 2 and "--duration-scale 0.004, not 0.01" in refused.stderr
+
+
+def test_a_reevaluation_done_from_another_theta_fails_alone(sweep, tmp_path):
+    """Whether a finished re-evaluation used its source's final θ is known only once the sweep
+    reaches it: it is reported as failed, and the sweep goes on rather than stopping there."""
+    out, _, args = sweep
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    stale = copy / "morphology" / "reeval-type1-random" / "seed0" / "config.json"
+    config = json.loads(stale.read_text())
+    config["run"]["initial_theta"] = {module: [0.5] * 9 for module in config["run"]["initial_theta"]}
+    stale.write_text(json.dumps(config))
+    again = subprocess.run([*args[:args.index("--out")], "--out", str(copy)], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 1, again.stderr
+    assert "0 trials run, 33 already done, 1 failed" in again.stdout
+    assert "reeval-type1-random/seed0 was run with other settings (initial_theta differ)" in again.stdout + again.stderr
 
 
 def test_a_report_of_a_directory_without_an_experiment_is_refused(tmp_path, capsys):
