@@ -27,6 +27,10 @@ from module_agent.learners import starts_iteration
 from module_agent.settings import ControllerSettings, build_controller
 
 log = logging.getLogger("module_agent")
+REALTIME_CLOCK_MAX_AGE_TICKS = 5
+"""In realtime, a neighbour whose latest clock state is older than this many ticks (100 ms)
+counts as unplugged (DESIGN.md §2) rather than being held at that state: a hung neighbour's
+frozen phasor, pulling at w = 5 against ω = 5 rad/s, would all but stop this module's clock."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -200,7 +204,8 @@ class ModuleProcess:
             self.clocks = {k: v for k, v in self.clocks.items() if k[1] >= tick}
             return inputs
         self.clocks.clear()
-        return {n: state for n, (t, state) in self.latest_clock.items() if t >= 0 and n in self.live}
+        return {n: state for n, (t, state) in self.latest_clock.items()
+                if t >= max(0, tick - 1 - REALTIME_CLOCK_MAX_AGE_TICKS) and n in self.live}
 
     def _status(self, final: bool) -> None:
         start = self.controller.last_window

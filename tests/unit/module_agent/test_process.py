@@ -45,3 +45,19 @@ def test_a_window_is_reported_only_once_its_checkpoint_is_written(tmp_path):
         (0, 0), (1, 0), (2, 1), (3, 1), (4, 2), (5, 2)]
     for window, iteration, checkpointed in process.pub_status.sent:
         assert checkpointed is not None and checkpointed >= iteration, (window, iteration, checkpointed)
+
+
+def test_in_realtime_a_neighbour_silent_for_a_while_counts_as_unplugged():
+    """Its last clock state is used while it is recent, not held on for ever."""
+    from argparse import Namespace
+
+    from module_agent.__main__ import REALTIME_CLOCK_MAX_AGE_TICKS
+
+    process = ModuleProcess.__new__(ModuleProcess)
+    process.args = Namespace(sync="realtime")
+    process.live = {"front", "hind"}
+    process.clocks = {}
+    process.latest_clock = {"front": (99, (1.0, 0.0)), "hind": (99 - REALTIME_CLOCK_MAX_AGE_TICKS, (0.0, 1.0))}
+    assert process._neighbour_clocks(100) == {"front": (1.0, 0.0), "hind": (0.0, 1.0)}
+    assert process._neighbour_clocks(101) == {"front": (1.0, 0.0)}
+    assert process._neighbour_clocks(100 + REALTIME_CLOCK_MAX_AGE_TICKS + 1) == {}
