@@ -25,12 +25,15 @@ Learning settings are the defaults of `roombots run`; nothing here is tuned.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
+import fcntl
 import json
 import logging
 import math
 import multiprocessing
+import os
 import signal
 import sys
 import time
@@ -338,6 +341,28 @@ def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = (
     write_json_atomic(path, data)
 
 
+@contextlib.contextmanager
+def sweep_lock(out_dir: Path):
+    """Hold out_dir for this sweep while the body runs (a flock on the directory, which goes
+    with the process); ExperimentError if another sweep holds it: two sweeps writing the same
+    trial directories would interleave their rows."""
+    from launch.recorder import make_out_dir
+
+    try:
+        make_out_dir(out_dir)
+    except ValueError as err:
+        raise ExperimentError(str(err)) from None
+    directory = os.open(out_dir, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        try:
+            fcntl.flock(directory, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ExperimentError(f"another sweep is writing {out_dir}; wait for it to end or choose another --out") from None
+        yield
+    finally:
+        os.close(directory)
+
+
 def read_manifest(out_dir: Path) -> dict:
     """DIR/experiment.json; ExperimentError if it is not one that write_manifest wrote."""
     path = out_dir / MANIFEST
@@ -526,6 +551,7 @@ def run_experiment(name: str, n: int, jobs: int, engine: str, out_dir: Path, sca
                                   "leave --duration-scale out to report them")
         return SweepResult([], [], {}), write_report(out_dir, experiments_of(name))
     scale = Scale.for_defaults(1.0 if scale_factor is None else scale_factor)
-    write_manifest(out_dir, scale, experiments_of(name))
-    result = run_trials(plan(name, n, scale, engine), out_dir, jobs, show_progress)
-    return result, write_report(out_dir, experiments_of(name))
+    with sweep_lock(out_dir):
+        write_manifest(out_dir, scale, experiments_of(name))
+        result = run_trials(plan(name, n, scale, engine), out_dir, jobs, show_progress)
+        return result, write_report(out_dir, experiments_of(name))

@@ -173,6 +173,15 @@ def test_an_out_dir_whose_manifest_no_sweep_wrote_is_refused(tmp_path, manifest,
         ex.run_experiment("morphology", 1, 1, "inproc", tmp_path, report_only=True)
 
 
+def test_an_out_dir_another_sweep_is_writing_is_refused(tmp_path):
+    with ex.sweep_lock(tmp_path):
+        with pytest.raises(ex.ExperimentError, match="another sweep is writing"):
+            ex.run_experiment("morphology", 1, 1, "inproc", tmp_path, scale_factor=0.001)
+    assert list(tmp_path.iterdir()) == []
+    with ex.sweep_lock(tmp_path):  # free again once the other sweep has ended
+        pass
+
+
 def test_an_out_dir_that_holds_a_run_is_refused(tmp_path):
     (tmp_path / "config.json").write_text("{}")
     with pytest.raises(ex.ExperimentError, match="holds a run, not a sweep"):
