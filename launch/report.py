@@ -244,7 +244,8 @@ def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
         return conditions.get((experiment, name), Condition(experiment, name))
 
     def p_row(section, quantity, paper, paper_text, a: list[float], b: list[float]) -> Row:
-        return Row(section, quantity, paper, paper_text, "p", [welch_p(a, b)], n=min(len(a), len(b)))
+        counted = [sum(not math.isnan(v) for v in group) for group in (a, b)]  # as welch_p counts them
+        return Row(section, quantity, paper, paper_text, "p", [welch_p(a, b)], n=min(counted))
 
     rows: list[Row] = []
     if any(e == "morphology" for e, _ in conditions):

@@ -10,7 +10,7 @@ import pytest
 
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.recorder import FALL_SPILL_S
-from launch.report import Row, versions_line
+from launch.report import Row, paper_rows, versions_line
 from launch.run_stats import (Condition, Run, best_upright_reward, best_window_turned, convergence_time, mean_std,
                               moving_average, welch_p)
 
@@ -182,3 +182,17 @@ def test_the_report_names_the_package_versions_and_counts_trials_that_ran_with_o
     unrecorded = runs_with_versions("4.0.1")
     unrecorded[("morphology", "type1-spsa")].runs[0].versions = {}
     assert versions_line(unrecorded) == ""  # a run whose config.json has no versions
+
+
+def test_a_p_value_row_counts_the_trials_its_test_used():
+    """A trial without the quantity (NaN: a run without posture data has no upright maximum)
+    is left out of the test, and so of the row's n."""
+    spsa = Condition("morphology", "type1-spsa", rows=[{"online_cm_s": v, "gait": "trot"} for v in (25.0, 26.0, 27.0)])
+    random = Condition("morphology", "type1-random", rows=[
+        {"max_cm_s": 15.0, "max_upright_cm_s": 15.0, "gait": "trot"},
+        {"max_cm_s": 16.0, "max_upright_cm_s": math.nan, "gait": "trot"},
+        {"max_cm_s": 14.0, "max_upright_cm_s": 14.0, "gait": "trot"}])
+    rows = {row.quantity: row for row in paper_rows({("morphology", "type1-spsa"): spsa,
+                                                     ("morphology", "type1-random"): random})}
+    assert rows["Type 1 P, SPSA online vs random search maximum"].n == 3
+    assert rows["Type 1 P, SPSA online vs random search maximum without a fall (not in the paper)"].n == 2
