@@ -131,6 +131,9 @@ def load_branch(path: Path, config: RunConfig, recorder: RunRecorder) -> EngineS
     for controller in state.controllers.values():
         controller.freeze_at_window = config.freeze_at_window
     recorder.restore_files(saved["files"])
+    # The saved rows end a window before the state does (its last reward is the branch's to
+    # record), and only what the branch simulates counts in its real-time factor.
+    recorder.sim_time_at_start_s = state.tick * config.control_period_s
     return state
 
 

@@ -10,9 +10,10 @@ import shutil
 import pytest
 
 from launch.cli import execute_run
-from launch.config import Failure, RunConfig
+from launch.config import WINDOWS_PER_ITERATION, Failure, RunConfig
 from launch.experiments import run_trial
-from launch.inproc import STATE_FILE, BranchError
+from launch.inproc import STATE_FILE, BranchError, load_branch
+from launch.recorder import RunRecorder
 from reward_broadcaster.core import RewardConfig
 from world_sim.morphology import load_morphology
 
@@ -43,6 +44,15 @@ def test_a_branch_equals_the_run_straight_through(prefix, tmp_path, freeze):
     assert summary["online_velocity_cm_s"] == straight["online_velocity_cm_s"]
     assert summary["windows"] == straight["windows"] == longer.n_windows == 8
     assert json.loads((tmp_path / "branch" / "config.json").read_text())["branch_of"] == str(prefix)
+
+
+def test_a_branchs_realtime_factor_counts_only_the_robot_time_it_simulated(prefix, tmp_path):
+    longer = dataclasses.replace(PREFIX, duration_s=20.0)
+    recorder = RunRecorder(tmp_path, {"run": longer.to_dict()}, WINDOWS_PER_ITERATION, longer.reward.measured_s)
+    state = load_branch(prefix / STATE_FILE, longer, recorder)
+    assert state.tick * longer.control_period_s == PREFIX.duration_s
+    assert recorder.sim_time_at_start_s == PREFIX.duration_s
+    recorder.close()
 
 
 def test_the_prefix_rows_are_the_saved_runs_rows(prefix, tmp_path):
