@@ -61,3 +61,20 @@ def test_in_realtime_a_neighbour_silent_for_a_while_counts_as_unplugged():
     assert process._neighbour_clocks(100) == {"front": (1.0, 0.0), "hind": (0.0, 1.0)}
     assert process._neighbour_clocks(101) == {"front": (1.0, 0.0)}
     assert process._neighbour_clocks(100 + REALTIME_CLOCK_MAX_AGE_TICKS + 1) == {}
+
+
+def test_a_module_that_resumed_midway_does_not_wait_for_that_windows_reward():
+    """It would not learn from it (it missed the window's start), so waiting would only stall the robot."""
+    from argparse import Namespace
+
+    controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
+                                                                    SpsaConfig()), TICKS, 0.02)
+    controller.on_tick(TICKS + 2, {}, None)  # joined window 1 after its start, as a resumed module does
+    process = ModuleProcess.__new__(ModuleProcess)
+    process.controller, process.settings = controller, type("Settings", (), {"ticks_per_window": TICKS})()
+    process.args, process.broadcaster_up, process.rewards = Namespace(sync="lockstep", reward_wait=1.5), True, {}
+    waited = []
+    process._wait_for = lambda ready, what, timeout_s: waited.append(what)
+    assert process._reward_for(2 * TICKS) is None and waited == []
+    controller.on_tick(2 * TICKS, {}, None)  # window 2 it runs from its start: its reward is waited for
+    assert process._reward_for(3 * TICKS) is None and waited == ["the reward of window 2"]
