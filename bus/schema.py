@@ -124,7 +124,7 @@ def _json_object(value: object) -> str:
         try:
             if isinstance(json.loads(value), dict):
                 return value
-        except ValueError:
+        except (ValueError, RecursionError):  # RecursionError: nested deeper than the parser goes
             pass
     raise _Invalid("a JSON object as text")
 

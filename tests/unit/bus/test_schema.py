@@ -174,6 +174,7 @@ def patched(cls, **changes):
         (Neighbours, patched(Neighbours, n=["a.end"]), "Neighbours.connectors"),
         (Neighbours, patched(Neighbours, a=1), "Neighbours.attached"),
         (Control, patched(Control, c="go"), "Control.command must be one of ('stop',), got 'go'"),
+        (Settings, patched(Settings, j='{"a": ' + "[" * 20_000 + "]" * 20_000 + "}"), "Settings.json_text must be a JSON object"),
         (Status, patched(Status, d="Plus"), "Status.kind must be a string matching"),
         (Status, patched(Status, d=""), "Status.kind must be a string matching"),
         (Status, patched(Status, d="x" * 33), "Status.kind must be a string matching"),
