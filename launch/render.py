@@ -128,7 +128,7 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     if at_s is not None and at_s > config.duration_s:
         raise RenderError(f"--at {at_s:g} is after the run's end at {config.duration_s:g} s")
     gait = gait_at(run_dir, at_s)
-    when = config.duration_s if at_s is None else at_s
+    when = gait.t_s if at_s is None else at_s  # a stopped run's last gait: what had happened by then
     failed = tuple(f.module for f in config.failures if f.time_s <= when)
     theta = {**(config.initial_theta or {}), **gait.theta}
     window_s = config.reward.window_s

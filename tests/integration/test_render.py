@@ -58,6 +58,17 @@ def test_theta_and_failures_at_a_given_time(run_dir):
         replay_of(run_dir, 9.0, seconds=1.0)
 
 
+def test_a_run_stopped_before_its_failure_is_replayed_without_it(run_dir, tmp_path):
+    """Its final gait is the last θ it recorded, on the robot as it was then: the failure at
+    6 s, after the stop, never happened."""
+    stopped = tmp_path / "stopped"
+    shutil.copytree(run_dir, stopped)
+    lines = (stopped / "theta.csv").read_text().splitlines(keepends=True)
+    (stopped / "theta.csv").write_text("".join(lines[:1] + [line for line in lines[1:] if float(line.split(",")[1]) <= 4.0]))
+    replay = replay_of(stopped, None, seconds=1.0)
+    assert replay.gait.iteration == 1 and replay.failed == ()
+
+
 def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
     old_run = tmp_path / "old-run"
     shutil.copytree(run_dir, old_run)
