@@ -3,6 +3,7 @@ the Zenoh engine scales with the number of modules."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from bus.trace import summarize
@@ -33,14 +34,21 @@ def _table(header: tuple[str, ...], rows: list[tuple]) -> str:
     return "\n".join("  ".join(str(c).rjust(w) for c, w in zip(row, widths)) for row in [header, *rows])
 
 
+def run_dir_name(robot: str) -> str:
+    """The start of a robot's bench run directories: a file's stem, a generator with _ for :,
+    so that every run stays inside the bench's --out whatever --robots names."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", Path(robot).stem)
+
+
 def run_bench(robots: list[str], duration_s: float, trace_duration_s: float, out_root: Path) -> str:
     """Run every robot on both engines and return the table as text."""
     header = ("robot", "engine", "RTF", "zenoh/inproc", "msgs/tick", "bytes/tick", "tick p50 ms", "tick p99 ms")
     rows = []
     for robot in robots:
-        inproc = _run(robot, "inproc", duration_s, out_root / f"{robot}-inproc")
-        zenoh = _run(robot, "zenoh", duration_s, out_root / f"{robot}-zenoh")
-        messages, payload = _traffic(robot, trace_duration_s, out_root / f"{robot}-zenoh-traced")
+        name = run_dir_name(robot)
+        inproc = _run(robot, "inproc", duration_s, out_root / f"{name}-inproc")
+        zenoh = _run(robot, "zenoh", duration_s, out_root / f"{name}-zenoh")
+        messages, payload = _traffic(robot, trace_duration_s, out_root / f"{name}-zenoh-traced")
         ratio = zenoh["realtime_factor"] / inproc["realtime_factor"]
         rows.append((robot, "inproc", f"{inproc['realtime_factor']:.1f}", "", "0", "0",
                      f"{inproc['tick_p50_ms']:.3f}", f"{inproc['tick_p99_ms']:.3f}"))
