@@ -65,7 +65,9 @@ class Gait:
 
 def gait_at(run_dir: Path, at_s: float | None) -> Gait:
     """θ per module after the last iteration ending at or before at_s (None: the final one);
-    iteration 0 (θ = the run's initial θ) when none ended by then."""
+    iteration 0 (θ = the run's initial θ) when none ended by then. A module without a row of
+    that iteration (the zenoh engine writes none for a module that died or hung) keeps its
+    latest θ before it."""
     best: dict[int, tuple[float, dict]] = {}
     try:
         with open(run_dir / "theta.csv", newline="") as f:
@@ -82,8 +84,10 @@ def gait_at(run_dir: Path, at_s: float | None) -> Gait:
     if not best:
         return Gait(0, 0.0, {})
     iteration = max(best)
-    t, theta = best[iteration]
-    return Gait(iteration, t, theta)
+    theta: dict[str, tuple[float, ...]] = {}
+    for it in sorted(best):
+        theta.update(best[it][1])
+    return Gait(iteration, best[iteration][0], theta)
 
 
 def recorded_config(run_dir: Path) -> dict:
@@ -130,12 +134,12 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     gait = gait_at(run_dir, at_s)
     when = gait.t_s if at_s is None else at_s  # a stopped run's last gait: what had happened by then
     failed = tuple(f.module for f in config.failures if f.time_s <= when)
-    theta = {**(config.initial_theta or {}), **gait.theta}
     window_s = config.reward.window_s
     duration = max(window_s, math.ceil(seconds / window_s) * window_s)
     for change, shape in config.changes(morphology):  # the robot as it was then
         if change.tick * config.control_period_s <= when:
             morphology = shape
+    theta = {m: t for m, t in {**(config.initial_theta or {}), **gait.theta}.items() if m in morphology.module_ids}
     frozen = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
                                  initial_theta=theta or None, engine="inproc", morphosis=())
     return Replay(frozen, morphology, gait, tuple(m for m in failed if m in morphology.module_ids),

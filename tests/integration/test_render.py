@@ -69,6 +69,17 @@ def test_a_run_stopped_before_its_failure_is_replayed_without_it(run_dir, tmp_pa
     assert replay.gait.iteration == 1 and replay.failed == ()
 
 
+def test_a_module_without_a_row_of_the_last_iteration_keeps_its_latest_theta(run_dir, tmp_path):
+    """The zenoh engine writes no row for a module that died or hung; it is not replayed at 0.5."""
+    gappy = tmp_path / "gappy"
+    shutil.copytree(run_dir, gappy)
+    lines = (gappy / "theta.csv").read_text().splitlines(keepends=True)
+    (gappy / "theta.csv").write_text("".join(line for line in lines if not line.startswith("2,8.0,left,")))
+    assert len((gappy / "theta.csv").read_text().splitlines()) == len(lines) - 1
+    assert gait_at(gappy, None).iteration == 2
+    assert gait_at(gappy, None).theta["left"] == gait_at(run_dir, 4.0).theta["left"]
+
+
 def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
     old_run = tmp_path / "old-run"
     shutil.copytree(run_dir, old_run)
