@@ -201,6 +201,8 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
         morphosis=morphosis,
     )
     shapes = [(0, morphology)] + [(change.tick, shape) for change, shape in config.changes(morphology)]
+    for _, shape in shapes[1:]:  # a module plugged in where another already is would stop the run midway
+        check_overlaps(shape, place_bodies(shape))
     for failure in failures:
         tick = config.failure_tick(failure)
         if tick >= config.n_ticks:

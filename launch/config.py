@@ -110,6 +110,7 @@ class RunConfig:
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
         ticks_in(self.reward.window_s, self.control_period_s, "window_s")
+        ticks_in(self.reward.settle_s, self.control_period_s, "settle_s")
         if self.n_windows < 1:
             raise ValueError(f"duration_s must hold at least one {self.reward.window_s} s window, got {self.duration_s}")
 

@@ -97,6 +97,8 @@ def test_invalid_json_is_named(tmp_path):
     (["--duration", "20", "--attach", "extra:spine.a.left@4", "--detach", "extra@5"],
      "attach and detach of extra both take effect at 5 s, the same iteration start"),
     (["--duration", "20", "--detach", "ghost@1"], "detaching ghost: no such module"),
+    (["--robot", "legged:2", "--duration", "60", "--attach", "extra:leg0b.a.left@40"], "overlap"),
+    (["--settle", "0.01"], "--settle must be a multiple of the control period 0.02 s, got 0.01"),
     (["--duration", "20", "--fail", "extra@1", "--attach", "extra:spine.a.left@2"], "does not have at 1.0 s"),
     (["--engine", "inproc", "--external-world", "--trace"], "--trace, --external-world: only with --engine zenoh"),
     (["--engine", "inproc", "--sync", "realtime"], "--sync realtime: only with --engine zenoh"),
