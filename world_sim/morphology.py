@@ -187,7 +187,7 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
     ids = {m.id for m in modules}
 
     root = data.get("root", modules[0].id)
-    if root not in ids:
+    if not isinstance(root, str) or root not in ids:
         raise _fail(source, "root", f"unknown module {root!r}")
 
     connections: list[Connection] = []
@@ -200,7 +200,10 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
             module_id = component[module_id]
         return module_id
 
-    for i, entry in enumerate(data.get("connections", [])):
+    connections_raw = data.get("connections", [])
+    if not isinstance(connections_raw, list):
+        raise _fail(source, "connections", f"must be a list, got {connections_raw!r}")
+    for i, entry in enumerate(connections_raw):
         where = f"connections[{i}]"
         if not isinstance(entry, dict) or not isinstance(entry.get("connectors"), list) or len(entry["connectors"]) != 2:
             raise _fail(source, where, "must be an object with 'connectors': [two connector references]")

@@ -95,6 +95,8 @@ BROKEN = {
         ["connections[1]", "'rotaton'", "known: connectors, rotation"],
     ),
     "no_modules": ({"modules": [], "connections": []}, ["modules: must be a non-empty list"]),
+    "connections_not_a_list": (spine_with_legs(*GOOD) | {"connections": None}, ["connections: must be a list"]),
+    "root_not_a_name": (spine_with_legs(*GOOD) | {"root": ["spine"]}, ["root", "unknown module ['spine']"]),
 }
 
 
