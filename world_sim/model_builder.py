@@ -108,15 +108,16 @@ def place_bodies(morphology: Morphology) -> Placement:
             module_frames[module_id] = (np.eye(3), np.zeros(3))
             anchor, parent_body = "inner_a", None
         else:
+            # Turning the second module by the rotation about the first connector's normal is
+            # turning the first by it about the second's, so it applies alike either way round.
             mine, theirs = (connection.second, connection.first)
-            sign = 1
             if mine[0] != module_id:
-                mine, theirs, sign = connection.first, connection.second, -1
+                mine, theirs = connection.first, connection.second
             parent_id, parent_conn = theirs
             parent_body = (parent_id, geo.connector_body(parent_conn))
             rp, pp = placement.world[parent_body]
             n_p = rp @ geo.connector_normal(parent_conn)
-            t_p = geo.rotation(n_p, sign * connection.rotation * math.pi / 2) @ (rp @ geo.connector_tangent(parent_conn))
+            t_p = geo.rotation(n_p, connection.rotation * math.pi / 2) @ (rp @ geo.connector_tangent(parent_conn))
             c_p = rp @ geo.connector_position(parent_conn) + pp
             anchor = geo.connector_body(mine[1])
             n_c, t_c = geo.connector_normal(mine[1]), geo.connector_tangent(mine[1])
