@@ -263,19 +263,26 @@ def _servo_xml(module_id: str, physics: PhysicsConfig, name=body_name) -> tuple[
     return actuators, equalities
 
 
+def _plugged_halves(a: str, b: str, placement: Placement) -> tuple[str, str]:
+    """The halves of modules a and b whose spheres touch where they plug together (only those:
+    other spheres of the two may lie side by side, but move against each other)."""
+    for (module, body), parent in placement.parent.items():
+        if parent is not None and module != parent[0] and {module, parent[0]} == {a, b}:
+            halves = {module: geo.half_of(body), parent[0]: geo.half_of(parent[1])}
+            return halves[a], halves[b]
+    raise ValueError(f"modules {a} and {b} are not plugged together")
+
+
 def excluded_pairs(a: str, b: str, placement: Placement) -> list[tuple[tuple[str, str], tuple[str, str]]]:
     """Body pairs that must not collide, each once: within one module (a == b) every pair;
     across two plugged-together modules, the hemispheres of the two spheres that touch at
     the connection (rigidly, so they would always be in contact). A body and its parent body
     never collide in MuJoCo anyway."""
-    centres = sphere_centres(placement) if a != b else {}
+    touching = _plugged_halves(a, b, placement) if a != b else None
     pairs = []
     for x in geo.BODIES:
         for y in geo.BODIES:
-            if a == b:
-                wanted = x < y
-            else:
-                wanted = float(np.linalg.norm(centres[(a, geo.half_of(x))] - centres[(b, geo.half_of(y))])) < 2 * geo.SPHERE_RADIUS_M + 1e-6
+            wanted = x < y if a == b else (geo.half_of(x), geo.half_of(y)) == touching
             if wanted and placement.parent.get((b, y)) != (a, x) and placement.parent.get((a, x)) != (b, y):
                 pairs.append(((a, x), (b, y)))
     return pairs

@@ -35,3 +35,15 @@ def test_the_root_does_not_change_the_robot(rotation, connectors):
 def test_rotations_differ():
     poses = [relative_pose("A", rotation, ["A.b.end", "B.a.end"]) for rotation in range(4)]
     assert all(not np.allclose(poses[i], poses[j]) for i in range(4) for j in range(i + 1, 4))
+
+
+def test_only_the_two_spheres_at_a_connection_are_kept_from_colliding():
+    """Plugged side by side (a.left to a.right), the two modules lie parallel and their b
+    spheres touch too, but the outer joints move those against each other: they must collide."""
+    from world_sim.model_builder import excluded_pairs
+    from world_sim.module_geometry import half_of
+
+    document = {"name": "pair", "root": "A", "modules": [{"id": "A"}, {"id": "B"}],
+                "connections": [{"connectors": ["A.a.left", "B.a.right"], "rotation": 0}]}
+    pairs = excluded_pairs("A", "B", place_bodies(parse_morphology(document)))
+    assert {(half_of(x[1]), half_of(y[1])) for x, y in pairs} == {("a", "a")}
