@@ -179,7 +179,6 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
 
 def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     morphology = load_morphology(args.robot)
-    check_overlaps(morphology, place_bodies(morphology))
     failures = tuple(Failure.parse(text) for text in args.fail)
     morphosis = tuple(sorted((*map(Morphosis.parse_attach, args.attach), *map(Morphosis.parse_detach, args.detach)),
                              key=lambda change: change.time_s))
@@ -201,7 +200,7 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
         morphosis=morphosis,
     )
     shapes = [(0, morphology)] + [(change.tick, shape) for change, shape in config.changes(morphology)]
-    for _, shape in shapes[1:]:  # a module plugged in where another already is would stop the run midway
+    for _, shape in shapes:  # the robot as it starts, and after each module plugged in while it runs
         check_overlaps(shape, place_bodies(shape))
     for failure in failures:
         tick = config.failure_tick(failure)
