@@ -237,8 +237,9 @@ class WorldProcess:
             self.world.set_targets(module_id, angles_rad)
 
     def run(self) -> None:
-        """Tick k+1 is released as soon as the set-points of tick k are in, and the physics
-        of tick k runs while the modules compute (their set-points never depend on it)."""
+        """Tick k+1 is released as soon as the set-points of tick k are in (realtime: when its
+        time on the wall clock comes), and the physics of tick k runs while the modules compute
+        (their set-points never depend on it)."""
         lockstep = self.args.sync == "lockstep"
         started = time.monotonic()
         tick_wall_s = np.zeros(self.n_ticks)
@@ -263,7 +264,11 @@ class WorldProcess:
                 self._apply(tick, require_all=False)
             if tick + 1 in self.changes:  # the change needs the physics done: no pipelining this tick
                 self._step_physics()
+                changing = time.monotonic()
                 self._changes(tick + 1)
+                # Realtime: the schedule goes on from the end of the change (an attachment waits
+                # for its module's process) rather than racing through the ticks it fell behind.
+                started += time.monotonic() - changing
                 self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
             else:
                 self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())

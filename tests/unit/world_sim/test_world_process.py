@@ -74,3 +74,44 @@ def test_world_json_carries_the_robot_itself_so_a_world_needs_no_morphology_file
     path.unlink()
     rebuilt = morphology_from(spec["morphology"], "world.json")
     assert rebuilt.to_dict() == load_morphology("type1").to_dict() | {"name": "mine"}
+
+
+class FakeClock:
+    """time.monotonic and time.perf_counter for a world that runs without a session: it moves
+    on only when the world waits (its inbox) or when a test says so."""
+
+    def __init__(self):
+        self.now_s = 0.0
+
+    def __call__(self) -> float:
+        return self.now_s
+
+
+def test_in_realtime_the_ticks_after_an_attachments_wait_keep_to_the_period(monkeypatch):
+    import world_sim.__main__ as world_main
+
+    clock = FakeClock()
+    monkeypatch.setattr(world_main.time, "monotonic", clock)
+    monkeypatch.setattr(world_main.time, "perf_counter", clock)
+    period_s, attach_tick, wait_s = 0.02, 5, 1.0
+    released_at_s: dict[int, float] = {}
+
+    def wait(timeout_s: float) -> None:
+        clock.now_s += timeout_s
+
+    def attach(tick: int) -> None:
+        clock.now_s += wait_s  # the new module's process coming up
+
+    world = SimpleNamespace(
+        args=SimpleNamespace(sync="realtime"), n_ticks=12, config=SimpleNamespace(control_period_s=period_s),
+        stopped=False, failures=[], scheduled=set(), changes={attach_tick: ["attach"]},
+        world=SimpleNamespace(com_xy=lambda: (0.0, 0.0)), inbox=SimpleNamespace(dropped=0),
+        pub_pose=SimpleNamespace(put=lambda payload: None),
+        pub_tick=SimpleNamespace(put=lambda payload: released_at_s.setdefault(
+            world_main.Tick.decode(payload).tick, clock.now_s)),
+        _pump=wait, _apply=lambda tick, require_all: None, _step_physics=lambda: None, _changes=attach,
+        _event=lambda event, **fields: None)
+    WorldProcess.run(world)
+
+    gaps_s = [released_at_s[t + 1] - released_at_s[t] for t in range(attach_tick, world.n_ticks)]
+    assert min(gaps_s) > 0.9 * period_s, gaps_s
