@@ -228,7 +228,7 @@ class WorldProcess:
                         self._fail(module_id, "module_unresponsive")
                     break
                 self._pump(0.01)
-            if self.attendance.failed >= set(self.modules):
+            if self.attendance.all_failed(self.modules):
                 # Nobody to wait for: the inbox is still read, at up to 100 ticks a second, so a
                 # module that comes back can catch up and rejoin, and a stop is heard.
                 self._pump(0.01)

@@ -21,6 +21,10 @@ class Attendance:
         return [m for m in modules
                 if m not in self.failed and (m not in self.latest or self.latest[m].tick < tick)]
 
+    def all_failed(self, modules: Iterable[str]) -> bool:
+        """Whether every one of ``modules`` has failed (none left to wait for)."""
+        return self.failed.issuperset(modules)
+
     def fail(self, module: str) -> bool:
         """Mark a module failed; False if it already was. Its set-points so far are dropped:
         only set-points that arrive after the failure can bring it back."""

@@ -58,3 +58,13 @@ def test_a_detached_module_is_forgotten():
     attendance.forget("hind")
     assert attendance.targets() == {} and attendance.failed == set()
     assert attendance.late(("front",), 2) == ["front"]
+
+
+def test_all_failed_until_one_module_is_back():
+    attendance = Attendance()
+    attendance.fail("front")
+    attendance.fail("hind")
+    assert attendance.all_failed(["front", "hind"]) and not attendance.all_failed(["front", "hind", "spine"])
+    attendance.receive(set_points("hind", 3))
+    attendance.rejoining(3)
+    assert not attendance.all_failed(["front", "hind"])
