@@ -19,7 +19,7 @@ from bus.runtime import robot_name
 from bus.session import endpoint, existing_file
 from bus.validate import missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
-from launch.recorder import RunRecorder, make_out_dir, run_in_progress
+from launch.recorder import OutDirBusy, RunRecorder, make_out_dir, run_in_progress
 from launch.render import LEAD_IN_S
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
@@ -249,7 +249,7 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
     A run already there (a config.json written by `roombots run`) is renamed to
     OUT_DIR-<its start time>, so that the new run neither overwrites it nor leaves its files (a
     trace, logs) looking like the new run's; returns that name, or None. A run that is still
-    going there (its recorder holds config.json locked), or a config.json that is not a run's,
+    going there (its recorder holds the directory), or a config.json that is not a run's,
     is left alone and refused."""
     out_dir = out_dir.resolve()  # a name to rename, also for "."
     make_out_dir(out_dir)
@@ -258,7 +258,7 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
         return None
     if not is_run_config(config):
         raise ValueError(f"--out {out_dir} holds a config.json that no run wrote; give another directory")
-    if run_in_progress(config):
+    if run_in_progress(out_dir):
         raise ValueError(f"--out {out_dir} holds a run that is still going")
     stem = f"{out_dir.name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(config.stat().st_mtime))}"
     target, n = out_dir.with_name(stem), 2
@@ -396,6 +396,8 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         print(f"{out_dir} held an earlier run; it is now in {earlier}", file=sys.stderr)
     try:
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options)
+    except OutDirBusy as err:  # another run began there since prepare_out_dir looked
+        refuse(parser, str(err))
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
         plot_learning(out_dir)
@@ -486,7 +488,12 @@ def cmd_trace(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from launch.bench import run_bench, run_scaling
+    with stopped_by_the_first_signal():
+        return _bench(args, parser)
+
+
+def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from launch.bench import BenchError, run_bench, run_scaling
 
     # Before any run: a bad robot, a duration shorter than a window, an --out that is no directory.
     for option, duration_s in (("--duration", args.duration), ("--trace-duration", args.trace_duration)):
@@ -500,11 +507,19 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         make_out_dir(Path(args.out))
     except (ValueError, MorphologyError) as err:
         refuse(parser, str(err))
-    if args.scaling:
-        print(run_scaling(duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out)))
-    else:
-        print(run_bench(robots=args.robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
-                        out_root=Path(args.out)))
+    try:
+        if args.scaling:
+            table = run_scaling(duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out))
+        else:
+            table = run_bench(robots=args.robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
+                              out_root=Path(args.out))
+    except KeyboardInterrupt:
+        print(f"interrupted; the runs so far are in {args.out}", file=sys.stderr)
+        return 130
+    except (BenchError, EngineError, SimulationDiverged, OSError) as err:
+        print(f"error: {err}; the runs so far are in {args.out}", file=sys.stderr)
+        return 1
+    print(table)
     return 0
 
 

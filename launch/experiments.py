@@ -28,7 +28,6 @@ import argparse
 import contextlib
 import csv
 import dataclasses
-import fcntl
 import json
 import logging
 import math
@@ -346,18 +345,16 @@ def sweep_lock(out_dir: Path):
     """Hold out_dir for this sweep while the body runs (a flock on the directory, which goes
     with the process); ExperimentError if another sweep holds it: two sweeps writing the same
     trial directories would interleave their rows."""
-    from launch.recorder import make_out_dir
+    from launch.recorder import hold_directory, make_out_dir
 
     try:
         make_out_dir(out_dir)
     except ValueError as err:
         raise ExperimentError(str(err)) from None
-    directory = os.open(out_dir, os.O_RDONLY | os.O_DIRECTORY)
+    directory = hold_directory(out_dir)
+    if directory is None:
+        raise ExperimentError(f"another sweep is writing {out_dir}; wait for it to end or choose another --out")
     try:
-        try:
-            fcntl.flock(directory, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise ExperimentError(f"another sweep is writing {out_dir}; wait for it to end or choose another --out") from None
         yield
     finally:
         os.close(directory)

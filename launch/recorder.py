@@ -73,15 +73,29 @@ def make_out_dir(out_dir: Path) -> None:
     make_directory(out_dir, "--out")
 
 
-def run_in_progress(config_json: Path) -> bool:
-    """Whether a run is still writing the directory of config_json: its recorder holds the
-    file locked (flock) until it closes, and the lock goes with its process."""
-    with open(config_json) as stream:
-        try:
-            fcntl.flock(stream, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return True
-        fcntl.flock(stream, fcntl.LOCK_UN)
+class OutDirBusy(RuntimeError):
+    """Another run is writing the directory a run was to write."""
+
+
+def hold_directory(path: Path) -> int | None:
+    """A lock (flock) on the directory ``path``: its file descriptor, which holds the lock until
+    it is closed, or None if another process holds it. The lock goes with its process."""
+    directory = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        fcntl.flock(directory, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        os.close(directory)
+        return None
+    return directory
+
+
+def run_in_progress(run_dir: Path) -> bool:
+    """Whether a run is still writing run_dir: its recorder holds the directory (hold_directory)
+    until it closes."""
+    held = hold_directory(run_dir)
+    if held is None:
+        return True
+    os.close(held)
     return False
 
 
@@ -128,14 +142,17 @@ class RunRecorder:
     def __init__(self, out_dir: Path, config: dict, windows_per_iteration: int, measured_s: float):
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        # Held before the first file is written: two runs that passed the CLI's check of the
+        # out dir at the same time, or benches into the same folders, would mix their rows.
+        self._running = hold_directory(self.out_dir)
+        if self._running is None:
+            raise OutDirBusy(f"another run is writing {self.out_dir}; wait for it to end or choose another --out")
         self.windows_per_iteration = windows_per_iteration
         self.measured_s = measured_s
         write_json_atomic(
             self.out_dir / "config.json",
             {**config, "versions": package_versions(), "command": sys.argv, "started_unix_s": time.time()},
         )
-        self._running = open(self.out_dir / "config.json")
-        fcntl.flock(self._running, fcntl.LOCK_EX | fcntl.LOCK_NB)  # see run_in_progress
         # The headers go to disk now: a run that stops, or is saved, before its first row
         # must leave valid files.
         self._rewards_file = LineFile(self.out_dir / "rewards.csv")
@@ -237,6 +254,7 @@ class RunRecorder:
             try:
                 write_json_atomic(self.out_dir / "summary.json", summary)
             finally:
-                for f in (self._rewards_file, self._theta_file, self._events_file, self._running):
+                for f in (self._rewards_file, self._theta_file, self._events_file):
                     f.close()
+                os.close(self._running)
         return summary

@@ -1,4 +1,6 @@
-"""`roombots bench` keeps every run it makes inside its --out, whatever --robots names."""
+"""`roombots bench` keeps every run it makes inside its --out, whatever --robots names, sets
+earlier runs there aside as `roombots run` does, and ends with one line, not a traceback, when
+it is stopped or cannot write a run."""
 
 from __future__ import annotations
 
@@ -6,7 +8,10 @@ from pathlib import Path
 
 import pytest
 
+from launch import bench
 from launch.bench import run_dir_name
+from launch.recorder import RunRecorder
+from tests.in_process_cli import roombots_here
 
 
 @pytest.mark.parametrize("robot, name", [("type1", "type1"), ("chain:5", "chain_5"), ("legged:2", "legged_2"),
@@ -15,3 +20,48 @@ def test_a_robots_run_directories_are_inside_the_bench_out_dir(robot, name):
     assert run_dir_name(robot) == name
     out = Path("runs/bench")
     assert (out / f"{run_dir_name(robot)}-zenoh-traced").parent == out
+
+
+BENCH = ["bench", "--robots", "type1", "--duration", "5", "--trace-duration", "5"]
+
+
+@pytest.fixture
+def runs_made(monkeypatch):
+    """bench's runs, recorded instead of run: (engine, out dir) each."""
+    made = []
+
+    def fake_run(config, morphology, out_dir, show_progress, options):
+        made.append((config.engine, Path(out_dir)))
+        RunRecorder(out_dir, {"run": {}}, windows_per_iteration=2, measured_s=2.5).close()
+        return {"realtime_factor": 1.0, "tick_p50_ms": 1.0, "tick_p99_ms": 1.0, "duration_s": 5.0}
+
+    monkeypatch.setattr(bench, "execute_run", fake_run)
+    monkeypatch.setattr(bench, "summarize", lambda trace: [])
+    return made
+
+
+def test_a_bench_over_an_earlier_one_sets_its_runs_aside(runs_made, tmp_path, capsys):
+    assert roombots_here(capsys, *BENCH, "--out", str(tmp_path))[0] == 0
+    assert roombots_here(capsys, *BENCH, "--out", str(tmp_path))[0] == 0
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert len(names) == 6 and sum(name.startswith("type1-inproc") for name in names) == 2, names
+
+
+def test_a_bench_whose_run_is_still_being_written_stops_with_one_line(runs_made, tmp_path, capsys):
+    going = RunRecorder(tmp_path / "type1-inproc", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    try:
+        code, err = roombots_here(capsys, *BENCH, "--out", str(tmp_path))
+    finally:
+        going.close()
+    assert code == 1 and runs_made == [] and "Traceback" not in err
+    assert err.strip().splitlines()[-1] == (f"error: --out {tmp_path / 'type1-inproc'} holds a run that is still going; "
+                                            f"the runs so far are in {tmp_path}")
+
+
+def test_a_bench_stopped_by_ctrl_c_says_where_its_runs_are(runs_made, monkeypatch, tmp_path, capsys):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(bench, "execute_run", interrupted)
+    code, err = roombots_here(capsys, *BENCH, "--out", str(tmp_path))
+    assert code == 130 and err.strip().splitlines()[-1] == f"interrupted; the runs so far are in {tmp_path}"

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from launch.recorder import FALL_SPILL_S, REWARD_COLUMNS, THETA_COLUMNS, RunRecorder
+from launch.recorder import FALL_SPILL_S, REWARD_COLUMNS, THETA_COLUMNS, OutDirBusy, RunRecorder, run_in_progress
 from world_sim.world import tick_timing
 
 
@@ -145,3 +145,17 @@ def test_a_write_cut_off_by_a_full_disk_leaves_whole_rows_only(tmp_path, monkeyp
     recorder.close()
     rows = (tmp_path / "theta.csv").read_text().splitlines()
     assert [row.split(",")[0] for row in rows[1:]] == ["1"] * 3 + ["3"] * 3
+
+
+def test_a_second_recorder_in_a_directory_being_written_is_refused_and_touches_nothing(tmp_path):
+    out = tmp_path / "run"
+    first = RunRecorder(out, {"run": {"seed": 1}}, windows_per_iteration=2, measured_s=2.5)
+    first.reward(0, 2.5, 0.1, "plus")
+    assert run_in_progress(out)
+    with pytest.raises(OutDirBusy, match=f"another run is writing {out}"):
+        RunRecorder(out, {"run": {"seed": 2}}, windows_per_iteration=2, measured_s=2.5)
+    assert json.loads((out / "config.json").read_text())["run"] == {"seed": 1}
+    assert (out / "rewards.csv").read_text().splitlines()[1:] == ["0,2.5,0.1,plus"]
+    first.close()
+    assert not run_in_progress(out)
+    RunRecorder(out, {"run": {"seed": 2}}, windows_per_iteration=2, measured_s=2.5).close()
