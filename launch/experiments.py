@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import csv
 import dataclasses
 import json
 import logging
@@ -267,19 +266,13 @@ def plan(name: str, n: int, scale: Scale, engine: str) -> list[Trial]:
 
 
 def final_theta(run_dir: Path) -> dict[str, tuple[float, ...]]:
-    """The learners' last estimate θ (scaled) per module, from theta.csv."""
-    rows: dict[str, tuple[float, ...]] = {}
-    last = -1
-    with open(run_dir / "theta.csv", newline="") as f:
-        for row in csv.DictReader(f):
-            iteration = int(row["iteration"])
-            if iteration > last:
-                rows, last = {}, iteration
-            if iteration == last:
-                rows[row["module"]] = tuple(float(v) for k, v in row.items() if k not in ("iteration", "t_s", "module"))
-    if not rows:
+    """The learners' last estimate θ (scaled) per module, from theta.csv (see read_gait)."""
+    from launch.recorder import read_gait
+
+    theta = read_gait(run_dir).theta
+    if not theta:
         raise ExperimentError(f"{run_dir / 'theta.csv'} holds no estimate")
-    return rows
+    return theta
 
 
 def completed_summary(run_dir: Path) -> dict | None:

@@ -17,6 +17,7 @@ import platform
 import sys
 import time
 from collections import Counter
+from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
 
@@ -71,6 +72,37 @@ def package_versions() -> dict[str, str]:
 def make_out_dir(out_dir: Path) -> None:
     """Make the directory an --out option names; ValueError, naming --out, if it cannot be one."""
     make_directory(out_dir, "--out")
+
+
+@dataclass(frozen=True)
+class Gait:
+    """The learners' estimates θ (scaled) per module after an iteration of a run."""
+    iteration: int
+    t_s: float
+    theta: dict[str, tuple[float, ...]]
+
+
+def read_gait(run_dir: Path, at_s: float | None = None) -> Gait:
+    """From run_dir's theta.csv: θ per module after the last iteration ending at or before at_s
+    (None: the last one); iteration 0 with no θ (the run's initial θ) when none ended by then.
+    A module without a row of that iteration (the zenoh engine writes none for a module that
+    died or hung) keeps its latest θ before it. OSError, ValueError, KeyError or TypeError for
+    a file that cannot be read."""
+    by_iteration: dict[int, tuple[float, dict]] = {}
+    with open(run_dir / "theta.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            t = float(row["t_s"])
+            if at_s is not None and t > at_s + 1e-9:
+                continue
+            entry = by_iteration.setdefault(int(row["iteration"]), (t, {}))
+            entry[1][row["module"]] = tuple(float(v) for k, v in row.items() if k not in ("iteration", "t_s", "module"))
+    if not by_iteration:
+        return Gait(0, 0.0, {})
+    theta: dict[str, tuple[float, ...]] = {}
+    for iteration in sorted(by_iteration):
+        theta.update(by_iteration[iteration][1])
+    last = max(by_iteration)
+    return Gait(last, by_iteration[last][0], theta)
 
 
 class OutDirBusy(RuntimeError):

@@ -10,7 +10,6 @@ camera following the robot's centre of mass; the MP4 is encoded by imageio's ffm
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -23,6 +22,7 @@ import numpy as np
 
 from bus.runtime import make_directory
 from bus.validate import missing_keys
+from launch.recorder import Gait, read_gait
 from module_agent.cpg import GAIT_BUILD_UP_S
 
 if TYPE_CHECKING:
@@ -56,38 +56,12 @@ def headless_gl() -> None:
         gl_context.GLContext = GLContext
 
 
-@dataclass(frozen=True)
-class Gait:
-    iteration: int
-    t_s: float
-    theta: dict[str, tuple[float, ...]]
-
-
 def gait_at(run_dir: Path, at_s: float | None) -> Gait:
-    """θ per module after the last iteration ending at or before at_s (None: the final one);
-    iteration 0 (θ = the run's initial θ) when none ended by then. A module without a row of
-    that iteration (the zenoh engine writes none for a module that died or hung) keeps its
-    latest θ before it."""
-    best: dict[int, tuple[float, dict]] = {}
+    """read_gait, with RenderError for a theta.csv that cannot be read."""
     try:
-        with open(run_dir / "theta.csv", newline="") as f:
-            for row in csv.DictReader(f):
-                t = float(row["t_s"])
-                if at_s is not None and t > at_s + 1e-9:
-                    continue
-                it = int(row["iteration"])
-                entry = best.setdefault(it, (t, {}))
-                entry[1][row["module"]] = tuple(float(v) for k, v in row.items()
-                                                if k not in ("iteration", "t_s", "module"))
+        return read_gait(run_dir, at_s)
     except (OSError, ValueError, KeyError, TypeError) as err:  # TypeError: a short row's missing values
         raise RenderError(f"{run_dir / 'theta.csv'} cannot be read: {getattr(err, 'strerror', None) or err}") from None
-    if not best:
-        return Gait(0, 0.0, {})
-    iteration = max(best)
-    theta: dict[str, tuple[float, ...]] = {}
-    for it in sorted(best):
-        theta.update(best[it][1])
-    return Gait(iteration, best[iteration][0], theta)
 
 
 def recorded_config(run_dir: Path) -> dict:

@@ -141,6 +141,19 @@ def test_a_frozen_run_from_a_final_theta_keeps_it(tmp_path):
     assert ex.final_theta(tmp_path / "reeval") == theta
 
 
+def test_a_module_without_a_row_of_the_last_iteration_is_reevaluated_at_its_latest_theta(tmp_path):
+    """The zenoh engine writes no row for a module that died or hung; a re-evaluation must
+    not start it at the midpoint 0.5."""
+    learned = tmp_path / "learned"
+    execute_run(RunConfig(duration_s=10.0), load_morphology("type1"), learned, show_progress=False)
+    lines = (learned / "theta.csv").read_text().splitlines(keepends=True)
+    (learned / "theta.csv").write_text("".join(line for line in lines if not line.startswith("2,10.0,left,")))
+    earlier_left = next(line for line in lines if line.startswith("1,5.0,left,")).strip().split(",")[3:]
+    theta = ex.final_theta(learned)
+    assert set(theta) == {"spine", "front", "hind", "left", "right"}
+    assert theta["left"] == tuple(float(v) for v in earlier_left) != theta["front"]
+
+
 LEARNED_TYPE1_GAIT = {
     "front": (0.460, 0.348, 0.822, 0.581, 0.835, 0.320, 0.856, 0.632, 0.804),
     "hind": (0.281, 0.441, 0.561, 0.656, 0.913, 0.089, 0.027, 0.170, 0.494),
