@@ -710,7 +710,9 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--seconds", type=positive_number, default=10.0,
                         help=f"length of the clip, which starts {LEAD_IN_S:g} s into the replay, once the gait has "
                              "built up from rest (default: %(default)s)")
-    render.add_argument("--fps", type=_positive_int, default=30, help="frames per second (default: %(default)s)")
+    render.add_argument("--fps", type=_positive_int, default=25,
+                        help="frames per second, a divisor of the control rate (50 at the default 20 ms): frames fall "
+                             "on control ticks (default: %(default)s)")
     render.add_argument("--width", type=_positive_int, default=640, help="frame width, at most 1280 (default: %(default)s)")
     render.add_argument("--height", type=_positive_int, default=480, help="frame height, at most 720 (default: %(default)s)")
     render.set_defaults(handler=cmd_render, parser=render)

@@ -10,6 +10,7 @@ camera following the robot's centre of mass; the MP4 is encoded by imageio's ffm
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -75,6 +76,16 @@ def recorded_config(run_dir: Path) -> dict:
     return recorded
 
 
+def ran_until_s(run_dir: Path, planned_s: float) -> float:
+    """The robot time (s) the run reached: summary.json's duration_s, or planned_s for a run
+    without a readable summary (one still going, or killed)."""
+    try:
+        reached = json.loads((run_dir / "summary.json").read_text())["duration_s"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return planned_s
+    return float(reached) if isinstance(reached, (int, float)) else planned_s
+
+
 @dataclass(frozen=True)
 class Replay:
     """What `render` replays: a frozen in-process run of the gait on the robot as it was then."""
@@ -103,8 +114,10 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
                       else load_morphology(config.robot))
     except (ValueError, TypeError, KeyError) as err:  # MorphologyError is a ValueError
         raise RenderError(f"{run_dir / 'config.json'} holds settings this version cannot run: {err}") from None
-    if at_s is not None and at_s > config.duration_s:
-        raise RenderError(f"--at {at_s:g} is after the run's end at {config.duration_s:g} s")
+    ended_s = ran_until_s(run_dir, config.duration_s)
+    if at_s is not None and at_s > ended_s + 1e-9:
+        stopped = "" if ended_s == config.duration_s else f" (it stopped before its {config.duration_s:g} s)"
+        raise RenderError(f"--at {at_s:g} is after the run's end at {ended_s:g} s{stopped}")
     gait = gait_at(run_dir, at_s)
     when = gait.t_s if at_s is None else at_s  # a stopped run's last gait: what had happened by then
     failed = tuple(f.module for f in config.failures if f.time_s <= when)
@@ -120,7 +133,19 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
                   tuple(settings_missing_from(recorded["run"])))
 
 
-def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: float = 10.0, fps: int = 30,
+def check_frame_rate(fps: int, control_period_s: float) -> None:
+    """RenderError unless frames fall on control ticks (the replay steps the world a control
+    period at a time): at other rates the frames would be unevenly spaced in robot time."""
+    ticks_per_frame = 1.0 / (fps * control_period_s)
+    if round(ticks_per_frame) < 1 or abs(ticks_per_frame - round(ticks_per_frame)) > 1e-6:
+        ticks_per_s = 1.0 / control_period_s
+        rates = [str(n) for n in range(1, int(round(ticks_per_s)) + 1)
+                 if abs(ticks_per_s / n - round(ticks_per_s / n)) < 1e-6][::-1]
+        raise RenderError(f"--fps {fps}: frames must fall on the control ticks, {ticks_per_s:g} a second; "
+                          f"use one of {', '.join(rates) or 'none (the control period is no whole fraction of 1 s)'}")
+
+
+def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: float = 10.0, fps: int = 25,
                width: int = 640, height: int = 480) -> dict:
     """Write out (MP4) and out with .png (a strip of still frames); returns what was rendered,
     with "unrecorded": the settings the run's config.json lacks, replayed at today's defaults."""
@@ -137,10 +162,15 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     from world_sim.world import World
 
     replay = replay_of(run_dir, at_s, LEAD_IN_S + seconds)
+    check_frame_rate(fps, replay.config.control_period_s)
     try:
         make_directory(out.parent, "--out's directory")
+        with open(out, "ab"):
+            pass  # ffmpeg that cannot open out says so only on stderr, and a short clip raises nothing
     except ValueError as err:
         raise RenderError(str(err)) from None
+    except OSError as err:
+        raise RenderError(f"{out} cannot be written: {err.strerror or err}") from None
     config, morphology, gait, failed = replay.config, replay.morphology, replay.gait, replay.failed
     world = World(morphology, config.world)
     if width > world.model.vis.global_.offwidth or height > world.model.vis.global_.offheight:
@@ -152,48 +182,66 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     settings = config.controller_settings()
     controllers = {m: build_controller(m, neighbours[m], settings) for m in morphology.module_ids}
 
+    n_frames = max(1, round(seconds * fps))
+    frame_times = LEAD_IN_S + np.arange(n_frames) / fps
     renderer = mujoco.Renderer(world.model, height, width)
-    # Shadows and reflections cost ~20x the frame time in a software (llvmpipe) GL context.
-    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
-    renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+    try:
+        # Shadows and reflections cost ~20x the frame time in a software (llvmpipe) GL context.
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        try:
+            with contextlib.closing(imageio.get_writer(out, fps=fps, codec="libx264", quality=8, macro_block_size=8,
+                                                       format="FFMPEG")) as writer:
+                frames, stills = film(world, controllers, config.n_ticks, renderer, writer, frame_times)
+        except OSError as err:  # ffmpeg could not write out (it says why on stderr)
+            raise RenderError(f"{out} cannot be written: {err.strerror or err}") from None
+    finally:
+        renderer.close()
+    strip = out.with_suffix(".png")
+    try:
+        write_strip(strip, stills, f"{run_dir.name}: θ after iteration {gait.iteration} (t = {gait.t_s:g} s)"
+                    + (f", {', '.join(failed)} failed" if failed else ""))
+    except OSError as err:
+        raise RenderError(f"{strip} cannot be written: {err.strerror or err}") from None
+    return {"video": str(out), "stills": str(strip), "frames": frames, "fps": fps, "iteration": gait.iteration,
+            "theta_t_s": gait.t_s, "failed": list(failed), "unrecorded": list(replay.unrecorded)}
+
+
+def film(world, controllers: dict, n_ticks: int, renderer, writer,
+         frame_times: np.ndarray) -> tuple[int, list[tuple[float, np.ndarray]]]:
+    """Run the frozen controllers on the world for up to n_ticks, writing a frame at each of
+    frame_times (s of robot time, on control ticks) with a camera that follows the centre of
+    mass; returns the frames written and STILLS of them, evenly spread, with their times."""
+    import mujoco
+
     camera = mujoco.MjvCamera()
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     camera.distance, camera.azimuth, camera.elevation = 1.0, 135.0, -25.0
-    n_frames = max(1, round(seconds * fps))
-    frame_times = LEAD_IN_S + np.arange(n_frames) / fps
+    n_frames = len(frame_times)
     stills_at = set(np.linspace(0, n_frames - 1, min(STILLS, n_frames)).round().astype(int).tolist())
     stills: list[tuple[float, np.ndarray]] = []
     clocks: dict[str, tuple[float, float]] = {}
     frame = 0
-    writer = imageio.get_writer(out, fps=fps, codec="libx264", quality=8, macro_block_size=8, format="FFMPEG")
-    try:
-        for tick in range(config.n_ticks + 1):
-            while frame < n_frames and world.sim_time_s >= frame_times[frame] - 1e-9:
-                camera.lookat[:] = world.com()
-                renderer.update_scene(world.data, camera=camera)
-                image = renderer.render()
-                writer.append_data(image)
-                if frame in stills_at:
-                    stills.append((world.sim_time_s, image.copy()))
-                frame += 1
-            if frame >= n_frames or tick == config.n_ticks:
-                break
-            new_clocks = {}
-            for module_id, controller in controllers.items():
-                inputs = {n: clocks[n] for n in controller.neighbours if n in clocks}
-                output = controller.on_tick(tick, inputs)
-                world.set_targets(module_id, output.setpoints_rad)
-                new_clocks[module_id] = output.clock
-            clocks = new_clocks
-            world.step()
-    finally:
-        writer.close()
-        renderer.close()
-    strip = out.with_suffix(".png")
-    write_strip(strip, stills, f"{run_dir.name}: θ after iteration {gait.iteration} (t = {gait.t_s:g} s)"
-                + (f", {', '.join(failed)} failed" if failed else ""))
-    return {"video": str(out), "stills": str(strip), "frames": frame, "fps": fps, "iteration": gait.iteration,
-            "theta_t_s": gait.t_s, "failed": list(failed), "unrecorded": list(replay.unrecorded)}
+    for tick in range(n_ticks + 1):
+        while frame < n_frames and world.sim_time_s >= frame_times[frame] - 1e-9:
+            camera.lookat[:] = world.com()
+            renderer.update_scene(world.data, camera=camera)
+            image = renderer.render()
+            writer.append_data(image)
+            if frame in stills_at:
+                stills.append((world.sim_time_s, image.copy()))
+            frame += 1
+        if frame >= n_frames or tick == n_ticks:
+            break
+        new_clocks = {}
+        for module_id, controller in controllers.items():
+            inputs = {n: clocks[n] for n in controller.neighbours if n in clocks}
+            output = controller.on_tick(tick, inputs)
+            world.set_targets(module_id, output.setpoints_rad)
+            new_clocks[module_id] = output.clock
+        clocks = new_clocks
+        world.step()
+    return frame, stills
 
 
 def write_strip(path: Path, stills: list[tuple[float, np.ndarray]], title: str) -> None:

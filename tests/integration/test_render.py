@@ -65,8 +65,12 @@ def test_a_run_stopped_before_its_failure_is_replayed_without_it(run_dir, tmp_pa
     shutil.copytree(run_dir, stopped)
     lines = (stopped / "theta.csv").read_text().splitlines(keepends=True)
     (stopped / "theta.csv").write_text("".join(lines[:1] + [line for line in lines[1:] if float(line.split(",")[1]) <= 4.0]))
+    summary = json.loads((stopped / "summary.json").read_text())
+    (stopped / "summary.json").write_text(json.dumps(summary | {"duration_s": 4.0, "status": "interrupted"}))
     replay = replay_of(stopped, None, seconds=1.0)
     assert replay.gait.iteration == 1 and replay.failed == ()
+    with pytest.raises(RenderError, match=r"--at 7 is after the run's end at 4 s \(it stopped before its 8 s\)"):
+        replay_of(stopped, 7.0, seconds=1.0)  # a robot with the failure of 6 s, which never happened
 
 
 def test_a_module_without_a_row_of_the_last_iteration_keeps_its_latest_theta(run_dir, tmp_path):
@@ -106,6 +110,21 @@ def test_an_out_that_cannot_be_a_clip_is_refused_before_anything_is_rendered(run
     (tmp_path / "a-file").write_text("")
     code, err = roombots_here(capsys, "render", str(run_dir), "--out", str(tmp_path / out))
     assert code == 2 and problem.format(tmp_path=tmp_path) in err.strip().splitlines()[-1]
+
+
+def test_a_frame_rate_whose_frames_miss_the_control_ticks_is_refused(run_dir, tmp_path, capsys):
+    """At 30 fps frames would be 40, 40 and 20 ms of robot time apart, shown evenly."""
+    code, err = roombots_here(capsys, "render", str(run_dir), "--out", str(tmp_path / "clips" / "x.mp4"), "--fps", "30")
+    assert code == 2 and err.strip().splitlines()[-1].endswith(
+        "--fps 30: frames must fall on the control ticks, 50 a second; use one of 50, 25, 10, 5, 2, 1")
+    assert not (tmp_path / "clips").exists()
+
+
+def test_a_clip_ffmpeg_cannot_write_ends_with_one_line(run_dir, capsys):
+    code, err = roombots_here(capsys, "render", str(run_dir), "--out", "/proc/clip.mp4", "--seconds", "0.1",
+                              "--fps", "10", "--width", "64", "--height", "48")
+    assert code == 2 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].endswith("/proc/clip.mp4 cannot be written: No such file or directory")
 
 
 @pytest.mark.parametrize("theta_csv, problem", [(None, "No such file or directory"),
