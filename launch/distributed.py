@@ -176,7 +176,7 @@ class Collector:
     def on_event(self, event: Event) -> None:
         fields = json.loads(event.fields_json)
         if event.event == "timing":
-            self.recorder.extra_summary.update(fields)
+            self.recorder.ticks_timed(fields)
             self.finished_at = self.clock()
             return
         if event.event == "module_attached":

@@ -176,7 +176,7 @@ def run_inproc(
                 controller.finish(reward)
             recorder.theta(config.final_iteration, world.sim_time_s,
                            {m: c.learner.theta for m, c in controllers.items()})
-            recorder.extra_summary.update(tick_timing(tick_wall_s))
+            recorder.ticks_timed(tick_timing(tick_wall_s))
             break
         for change, shape in changes.get(tick, ()):
             state.change(change, shape, settings, recorder)

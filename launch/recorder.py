@@ -199,6 +199,8 @@ class RunRecorder:
         self.sim_time_s = 0.0
         self.sim_time_at_start_s = 0.0  # robot time of the run this one continues: not in the real-time factor
         self.extra_summary: dict = {}
+        self.ticks_ended: float | None = None
+        """Wall clock (perf_counter) when the engine reported its ticks' timing (ticks_timed)."""
         self.event_counts: Counter[str] = Counter()
         """How often each event (events.jsonl's "event") was recorded, the continued run's too."""
         self.posture_change_s: list[float] = []
@@ -238,6 +240,11 @@ class RunRecorder:
         if event in POSTURE_EVENTS:
             self.posture_change_s.append(t_s)
 
+    def ticks_timed(self, timing: dict) -> None:
+        """The engine's timing of its ticks (world.tick_timing), reported once they have ended."""
+        self.extra_summary.update(timing)
+        self.ticks_ended = time.perf_counter()
+
     @property
     def iterations(self) -> int:
         return len(self.rewards) // self.windows_per_iteration
@@ -252,9 +259,10 @@ class RunRecorder:
 
     def summary(self) -> dict:
         """The run's figures. realtime_factor: robot time over the wall time of the ticks, from
-        tick 0 on, once the engine has reported it (``ticking_wall_s``, see tick_timing); then
-        startup_s is the rest of the wall time (processes, model, Numba's kernels). Before that
-        (a run stopped early) the factor counts from the recorder's start.
+        tick 0 on, once the engine has reported it (``ticking_wall_s``, see ticks_timed); then
+        startup_s is the wall time before tick 0 (processes, model, Numba's kernels) and
+        shutdown_s the time after the ticks ended (the processes' final reports and exits).
+        Before that (a run stopped early) the factor counts from the recorder's start.
         best_upright_velocity_cm_s: the best window in which the robot neither turned over nor
         righted itself (see windows_with_posture_change)."""
         rewards = np.array(self.rewards)
@@ -264,8 +272,10 @@ class RunRecorder:
         wall_s = time.perf_counter() - self.started
         ticking_s = self.extra_summary.get("ticking_wall_s")
         timing = {"wall_time_s": wall_s, "realtime_factor": self._robot_time_over(ticking_s or wall_s)}
-        if ticking_s:
-            timing["startup_s"] = max(0.0, wall_s - ticking_s)
+        if ticking_s and self.ticks_ended is not None:
+            ticks_ended_s = self.ticks_ended - self.started
+            timing["startup_s"] = max(0.0, ticks_ended_s - ticking_s)
+            timing["shutdown_s"] = max(0.0, wall_s - ticks_ended_s)
         return {
             "online_velocity_cm_s": float(online.mean() * 100) if online.size else None,
             "best_velocity_cm_s": float(rewards.max() * 100) if rewards.size else None,

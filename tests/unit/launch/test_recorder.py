@@ -36,12 +36,14 @@ def test_tick_timing_reports_the_wall_time_of_all_ticks():
     assert tick_timing(np.zeros(0)) == {}
 
 
-def test_the_realtime_factor_counts_from_tick_0_and_start_up_is_reported_apart(tmp_path):
+def test_the_realtime_factor_counts_from_tick_0_and_start_up_and_shutdown_are_reported_apart(tmp_path, monkeypatch):
     recorder = recorder_with_rewards(tmp_path, robot_s=100.0, wall_s=12.0)
-    recorder.extra_summary.update(tick_timing(np.full(5000, 0.002)))  # 5000 ticks in 10 s
+    monkeypatch.setattr(time, "perf_counter", lambda: NOW_S - 1.5)  # the ticks ended 1.5 s ago
+    recorder.ticks_timed(tick_timing(np.full(5000, 0.002)))  # 5000 ticks in 10 s
+    monkeypatch.setattr(time, "perf_counter", lambda: NOW_S)
     summary = recorder.close()
     assert summary["realtime_factor"] == pytest.approx(100.0 / 10.0)
-    assert summary["startup_s"] == pytest.approx(2.0)
+    assert summary["startup_s"] == pytest.approx(0.5) and summary["shutdown_s"] == pytest.approx(1.5)
     assert summary["wall_time_s"] == pytest.approx(12.0)
     assert json.loads((tmp_path / "summary.json").read_text())["realtime_factor"] == summary["realtime_factor"]
 
