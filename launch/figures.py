@@ -131,13 +131,16 @@ def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
 
 RUN_PLOT = "learning.png"
 MODULE_EVENTS = {"module_failed": ("fails", "tab:red"), "module_attached": ("attached", "tab:green"),
-                 "module_detached": ("detached", "tab:green")}
+                 "module_detached": ("detached", "tab:green"), "module_lost": ("process lost", "tab:orange"),
+                 "module_unresponsive": ("process hung", "tab:orange"), "module_rejoined": ("rejoined", "tab:olive")}
+"""The events learning.png draws as vertical lines: what they say after the module's name, and their colour."""
 
 
 def plot_run(run_dir: Path) -> Path:
     """One run's learning curve, from its files as they are (also of an unfinished run): every
     window's reward, the velocity per iteration smoothed over SMOOTHING_ITERATIONS, the best
-    window so far, module failures and morphosis as vertical lines and falls as markers.
+    window so far, module failures, module processes lost or hung, and morphosis as vertical
+    lines, and falls as markers.
     Writes and returns run_dir / RUN_PLOT."""
     run_dir = Path(run_dir)
     config = json.loads((run_dir / "config.json").read_text())["run"]
@@ -148,8 +151,8 @@ def plot_run(run_dir: Path) -> Path:
     t_it, v_it = per_iteration(run)
     ax.plot(t_it, moving_average(v_it, SMOOTHING_ITERATIONS) * 100, color="tab:blue", linewidth=1.4,
             label=f"per iteration, mean of {SMOOTHING_ITERATIONS}")
-    t_best, best = best_so_far(run)
-    ax.plot(t_best, best * 100, color="tab:blue", linestyle="--", linewidth=1.2, label="best window so far")
+    ax.plot(t, np.maximum.accumulate(reward) * 100, color="tab:blue", linestyle="--",
+            linewidth=1.2, label="best window so far")
     events = read_events(run_dir)
     for event in events:
         if event["event"] in MODULE_EVENTS:

@@ -51,7 +51,9 @@ def test_the_curve_shows_every_window_the_iterations_the_best_and_the_events(tmp
     rewards = np.linspace(0.01, 0.2, 24)
     rewards[5] = 0.5  # a fall's fast window
     run_dir = recorded_run(tmp_path, rewards, [(31.0, "module_failed", {"module": "left", "locked_at": "initial"}),
-                                               (13.9, "turned_over", {"up_z": -0.95})])
+                                               (13.9, "turned_over", {"up_z": -0.95}),
+                                               (20.0, "module_lost", {"module": "front", "locked_at": "current"}),
+                                               (25.0, "module_rejoined", {"module": "front"})])
     path = figures.plot_run(run_dir)
     assert path == run_dir / "learning.png" and path.read_bytes()[:8] == PNG
     (fig,) = drawn
@@ -60,9 +62,10 @@ def test_the_curve_shows_every_window_the_iterations_the_best_and_the_events(tmp
     per_iteration = rewards.reshape(-1, 2).mean(axis=1)
     np.testing.assert_allclose(lines[f"per iteration, mean of {figures.SMOOTHING_ITERATIONS}"].get_ydata(),
                                moving_average(per_iteration, figures.SMOOTHING_ITERATIONS) * 100)
-    best = lines["best window so far"].get_ydata()
-    assert best[0] == pytest.approx(100 * rewards[1]) and best[2:].max() == pytest.approx(50.0)
+    np.testing.assert_allclose(lines["best window so far"].get_ydata(), np.maximum.accumulate(rewards) * 100)
     np.testing.assert_allclose(lines["left fails"].get_xdata(), [31.0, 31.0])
+    np.testing.assert_allclose(lines["front process lost"].get_xdata(), [20.0, 20.0])
+    np.testing.assert_allclose(lines["front rejoined"].get_xdata(), [25.0, 25.0])
     np.testing.assert_allclose(lines["turned over"].get_xdata(), [13.9])
     title = fig.axes[0].get_title()
     online = json.loads((run_dir / "summary.json").read_text())["online_velocity_cm_s"]
@@ -74,5 +77,5 @@ def test_an_unfinished_run_with_an_odd_window_is_drawn(tmp_path, drawn):
     assert figures.plot_run(run_dir).read_bytes()[:8] == PNG
     (fig,) = drawn
     assert len(lines_by_label(fig)["window"].get_ydata()) == 3
-    assert len(lines_by_label(fig)["best window so far"].get_ydata()) == 1  # one whole iteration
+    np.testing.assert_allclose(lines_by_label(fig)["best window so far"].get_ydata(), [1.0, 2.0, 3.0])  # the lone last too
     assert fig.axes[0].get_title() == "type1, spsa, seed 3"
