@@ -137,6 +137,15 @@ FINAL_REPORT_WAIT_S = 10.0
 and the last reward before it closes the run without them."""
 
 
+TIMING_FIELDS = ("tick_p50_ms", "tick_p99_ms", "ticking_wall_s", "world_dropped_messages")
+"""The fields of the world's timing event (world_sim.world.tick_timing and its dropped count),
+the only ones it may add to summary.json."""
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 class Collector:
     """Turns the processes' reports into rows of the run's files.
 
@@ -153,6 +162,8 @@ class Collector:
         self.config, self.recorder, self.progress, self.clock = config, recorder, progress, clock
         self.shapes = [(frozenset(morphology.module_ids), 0)] + [
             (frozenset(shape.module_ids), change.tick) for change, shape in config.changes(morphology)]
+        self.changing = frozenset(change.module for change, _ in config.changes(morphology))
+        """The modules the run attaches or detaches."""
         self.attached: list[str] = []
         """Modules attached whose process the launcher has still to start."""
         self.detached: set[str] = set()
@@ -174,11 +185,21 @@ class Collector:
         return next(modules for modules, since in reversed(self.shapes) if since <= tick)
 
     def on_event(self, event: Event) -> None:
+        """Record a world event; MessageError for fields this launcher cannot record or act on
+        (a world of someone else's making, or a stranger's, may send anything)."""
         fields = json.loads(event.fields_json)
+        if reserved := sorted({"t_s", "event"} & fields.keys()):
+            raise MessageError(f"event {event.event} has fields named {', '.join(reserved)}, which events.jsonl keeps "
+                               "for the time and the event's name")
         if event.event == "timing":
+            if unknown := sorted(k for k, v in fields.items() if k not in TIMING_FIELDS or not _is_number(v)):
+                raise MessageError(f"timing event with unknown or non-numeric fields: {', '.join(unknown)}")
             self.recorder.ticks_timed(fields)
             self.finished_at = self.clock()
             return
+        if event.event in ("module_attached", "module_detached") and fields.get("module") not in self.changing:
+            raise MessageError(f"{event.event} of {fields.get('module')!r}, which this run neither attaches nor "
+                               "detaches")
         if event.event == "module_attached":
             self.attached.append(fields["module"])
             self.detached.discard(fields["module"])
@@ -187,6 +208,10 @@ class Collector:
         self.recorder.event(event.sim_time_s, event.event, **fields)
 
     def on_status(self, status: Status) -> None:
+        """A module's report; MessageError for a window the run does not have."""
+        if not status.final and status.window >= self.config.n_windows:
+            raise MessageError(f"status of {status.module} for window {status.window}; the run has "
+                               f"{self.config.n_windows}")
         tick = self.config.n_ticks if status.final else status.window * self.config.ticks_per_window
         if status.module not in self.modules_at(tick):
             return
@@ -338,12 +363,15 @@ def plan_network(options: DistributedOptions, out_dir: Path, morphology: Morphol
 
 def _dispatch(collector: Collector, inbox: Inbox, key: str, payload: bytes) -> None:
     try:
-        kind = keys.parse_key(key).kind
-        if kind == "reward":
+        parsed = keys.parse_key(key)
+        if parsed.kind == "reward":
             collector.on_reward(Reward.decode(payload))
-        elif kind == "status":
-            collector.on_status(Status.decode(payload))
-        elif kind == "event":
+        elif parsed.kind == "status":
+            status = Status.decode(payload)
+            if status.module != parsed.module:  # under --secure a module may publish on its own key only
+                raise MessageError(f"status of {status.module!r} on {key}")
+            collector.on_status(status)
+        elif parsed.kind == "event":
             collector.on_event(Event.decode(payload))
     except (MessageError, ValueError) as err:
         inbox.drop(key, err)

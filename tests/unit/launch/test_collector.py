@@ -167,8 +167,74 @@ def test_a_report_after_its_module_was_given_up_on_holds_up_no_later_iteration(t
 
 
 def test_the_collector_keeps_which_modules_are_detached(tmp_path):
-    collector = collector_for(tmp_path, RunConfig(robot="type1", duration_s=10.0))
+    config = RunConfig(robot="type1", duration_s=20.0, morphosis=(Morphosis("detach", "left", 5.0),
+                                                                   Morphosis("attach", "left", 7.5, "spine.b.left")))
+    collector = collector_for(tmp_path, config)
     collector.on_event(Event(5.0, "module_detached", json.dumps({"module": "left", "tick": 250})))
     assert collector.detached == {"left"}
     collector.on_event(Event(7.5, "module_attached", json.dumps({"module": "left", "tick": 375})))
     assert collector.detached == set() and collector.attached == ["left"]
+
+
+def test_events_it_cannot_record_or_act_on_are_refused_and_change_nothing(tmp_path):
+    """A world of someone else's making (README "Real modules"), or a stranger, may send any
+    well-formed event; the launcher drops what it cannot record instead of crashing."""
+    import pytest
+
+    from bus.schema import MessageError
+
+    config = RunConfig(robot="type1", duration_s=30.0, morphosis=(Morphosis("attach", "extra", 10.0, "spine.a.left"),))
+    collector = collector_for(tmp_path, config)
+    bad = [Event(5.0, "module_failed", json.dumps({"module": "left", "t_s": 5})),
+           Event(5.0, "turned_over", json.dumps({"event": "x"})),
+           Event(5.0, "module_attached", json.dumps({})),
+           Event(5.0, "module_attached", json.dumps({"module": "stranger"})),
+           Event(5.0, "module_detached", json.dumps({"module": "left"})),
+           Event(5.0, "timing", json.dumps({"duration_s": 1e9})),
+           Event(5.0, "timing", json.dumps({"ticking_wall_s": "fast"}))]
+    for event in bad:
+        with pytest.raises(MessageError):
+            collector.on_event(event)
+    assert collector.attached == [] and collector.detached == set() and collector.finished_at is None
+    assert collector.recorder.extra_summary == {} and (tmp_path / "events.jsonl").read_text() == ""
+    collector.on_event(Event(10.0, "module_attached", json.dumps({"module": "extra", "parent": "spine.a.left"})))
+    assert collector.attached == ["extra"]
+
+
+def test_the_worlds_timing_event_is_one_the_launcher_takes():
+    import numpy as np
+
+    from launch.distributed import TIMING_FIELDS
+    from world_sim.world import tick_timing
+
+    assert set(tick_timing(np.ones(3))) | {"world_dropped_messages"} == set(TIMING_FIELDS)
+
+
+def test_a_status_for_a_window_the_run_does_not_have_is_refused(tmp_path):
+    import pytest
+
+    from bus.schema import MessageError
+
+    config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows
+    collector = collector_for(tmp_path, config)
+    with pytest.raises(MessageError, match="window 4; the run has 4"):
+        collector.on_status(Status("front", 4, "plus", 2, THETA, THETA, False, 0))
+    collector.on_reward(Reward(0, 2.5, 0.1, 0))
+    assert collector.recorder.rewards == [], "no window's kind was taken from it"
+
+
+def test_a_status_on_another_modules_key_is_dropped(tmp_path):
+    """Under --secure the router lets a module publish on its own status key only; the key,
+    not the payload, says whose report it is."""
+    from bus import keys
+    from bus.runtime import Inbox
+    from launch.distributed import _dispatch
+
+    config = RunConfig(robot="type1", duration_s=10.0)
+    collector = collector_for(tmp_path, config)
+    inbox = Inbox()
+    forged = Status("front", 0, "plus", 0, (0.99,) * 9, THETA, False, 0)
+    _dispatch(collector, inbox, keys.status_key("robot", "spine"), forged.encode())
+    assert inbox.dropped == 1 and collector.kinds == {} and collector.estimates == {}
+    _dispatch(collector, inbox, keys.status_key("robot", "front"), forged.encode())
+    assert inbox.dropped == 1 and collector.kinds == {0: "plus"}
