@@ -168,8 +168,10 @@ def free_tcp_port() -> int:
 
 
 def tcp_port_in_use(port: int) -> bool:
-    """Whether something holds ``port`` on 127.0.0.1 (it cannot be bound)."""
+    """Whether something listens on ``port`` on 127.0.0.1 (it cannot be bound). Connections of
+    an earlier run still in TIME-WAIT do not count: a listener, Zenoh's too, binds over them."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sock.bind(("127.0.0.1", port))
         except OSError:

@@ -238,3 +238,22 @@ def test_a_refused_query_ends_at_once_and_other_error_replies_are_asked_again(pe
         query(module, refused, Neighbours, timeout_s=30.0)
     with pytest.raises(TimeoutError, match="no answer on .*neighbours/shy within 1.5 s"):
         query(module, garbled, Neighbours, timeout_s=1.5)
+
+
+def test_a_port_is_in_use_while_something_listens_but_not_for_an_earlier_runs_closed_connections():
+    import socket
+
+    from bus.session import free_tcp_port, tcp_port_in_use
+
+    port = free_tcp_port()
+    listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    listener.bind(("127.0.0.1", port))
+    listener.listen()
+    client = socket.create_connection(("127.0.0.1", port))
+    served, _ = listener.accept()
+    assert tcp_port_in_use(port)
+    served.close()  # the listening side closes first: its end of the connection stays in TIME-WAIT
+    client.close()
+    listener.close()
+    assert not tcp_port_in_use(port)
