@@ -8,6 +8,7 @@ flushed as soon as they are written, so a run killed mid-way leaves a readable p
 from __future__ import annotations
 
 import bisect
+import contextlib
 import dataclasses
 import json
 import logging
@@ -159,12 +160,17 @@ class TraceWriter:
                 return
 
     def close(self) -> None:
-        """Write what is queued and the MCAP summary, and close the file; later records are dropped."""
+        """Write what is queued and the MCAP summary (none after a failed write: the file then
+        reads up to its last whole record), and close the file; later records are dropped."""
         if self._closed:
             return
         self._closed = True
         self._queue.put(None)
         self._thread.join()
+        if self._failed:  # it may end in a torn record: a summary after it would make the file unreadable
+            with contextlib.suppress(OSError), self._file:
+                pass
+            return
         try:
             with self._file:
                 self._writer.finish()

@@ -8,6 +8,7 @@ when the launcher itself is killed.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -456,26 +457,49 @@ def run_distributed(
             except subprocess.TimeoutExpired:
                 pass
     finally:
-        if session is not None:
-            stop = Control("stop").encode()
-            try:
-                session.put(keys.control_key(robot), stop)
-            except zenoh.ZError:
-                pass
-            if tracer is not None:
-                tracer.record(keys.control_key(robot), time.time_ns(), stop)
-        children.stop()
+        with stop_signals_ignored():
+            _clean_up(robot, children, session, tracer, inbox, collector, recorder)
+
+
+@contextlib.contextmanager
+def stop_signals_ignored():
+    """Within, Ctrl-C and SIGTERM are ignored: the clean-up after a run is its stop, and a first
+    signal landing in it would cut it short (files unfinished, children left running). Outside
+    the main thread, which cannot set handlers, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+
+
+def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, collector: Collector,
+              recorder: RunRecorder) -> None:
+    """Stop every process, finish the trace and write what the reports still hold."""
+    if session is not None:
+        stop = Control("stop").encode()
+        try:
+            session.put(keys.control_key(robot), stop)
+        except zenoh.ZError:
+            pass
         if tracer is not None:
-            tracer.close()
-        if session is not None:
-            session.close()
-        # Also when the run is stopped or fails: the reports that arrived but were not handled
-        # yet, and the θ rows still waiting for a silent module's report (up to LATE_REPORT_S),
-        # are what ran, and are written.
-        for item in inbox.pending():
-            _dispatch(collector, inbox, *item)
-        collector.close()
-        recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
+            tracer.record(keys.control_key(robot), time.time_ns(), stop)
+    children.stop()
+    if tracer is not None:
+        tracer.close()
+    if session is not None:
+        session.close()
+    # Also when the run is stopped or fails: the reports that arrived but were not handled
+    # yet, and the θ rows still waiting for a silent module's report (up to LATE_REPORT_S),
+    # are what ran, and are written.
+    for item in inbox.pending():
+        _dispatch(collector, inbox, *item)
+    collector.close()
+    recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
 
 
 def child_world_gone(children: Children, log_dir: Path) -> Callable[[], str | None]:

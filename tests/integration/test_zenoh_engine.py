@@ -183,3 +183,26 @@ def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     # Paced at 20 ms: the median tick cannot be shorter. (A longer one is the machine's load, not asserted.)
     assert summary["tick_p50_ms"] >= 0.9 * 1000 * CONTROL_PERIOD_S
     assert summary["best_velocity_cm_s"] > 0.5
+
+
+def test_a_first_stop_signal_during_the_clean_up_cannot_cut_it_short(tmp_path, capsys, monkeypatch):
+    """A Ctrl-C or SIGTERM may first come while a finished run stops its processes: the run
+    stays completed, with its trace finished and every count in its summary."""
+    import os
+
+    from launch import distributed
+    from tests.in_process_cli import roombots_here
+
+    stop = distributed.Children.stop
+
+    def stop_with_a_signal(children):
+        os.kill(os.getpid(), signal.SIGTERM)
+        stop(children)
+
+    monkeypatch.setattr(distributed.Children, "stop", stop_with_a_signal)
+    out = tmp_path / "run"
+    code, err = roombots_here(capsys, "run", "--duration", "5", "--trace", "--out", str(out), "--no-progress")
+    assert code == 0, err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "completed" and "launcher_dropped_messages" in summary
+    assert (out / "trace.mcap").read_bytes().endswith(b"\x89MCAP0\r\n"), "the trace's footer is written"

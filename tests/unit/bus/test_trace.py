@@ -320,3 +320,47 @@ def test_a_link_used_outside_its_lifetime_is_reported(tmp_path):
     assert check(path) == ["clock message from d to c, which are not neighbours (1 messages)",
                            "no clock message from c to its neighbour d after tick 2",
                            "no clock message from d to its neighbour c after tick 2"]
+
+
+class TearingFile:
+    """A trace file whose next write, once torn, stops half-way with a full disk; later writes
+    succeed (space freed meanwhile)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self.tear = False
+
+    def write(self, data):
+        if self.tear:
+            self.tear = False
+            self._stream.write(data[:len(data) // 2])
+            self._stream.flush()
+            raise OSError(28, "No space left on device")
+        return self._stream.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc_info):
+        self._stream.close()
+
+
+def test_a_trace_torn_by_a_failed_write_stays_readable_up_to_the_tear(tmp_path, monkeypatch):
+    import bus.trace
+
+    opened = []
+    monkeypatch.setattr(bus.trace, "open", lambda *args: opened.append(TearingFile(open(*args))) or opened[-1],
+                        raising=False)
+    path = tmp_path / "run.mcap"
+    trace = TraceWriter(path, ROBOT, CHAIN)
+    record_clock(trace, "a", "b", 0)
+    trace.flush()
+    opened[0].tear = True
+    record_clock(trace, "a", "b", 1)
+    trace.flush()
+    record_clock(trace, "a", "b", 2)
+    trace.close()  # a summary written after the torn record would make the whole file unreadable
+    assert [s.count for s in summarize(path)] == [1]
