@@ -39,10 +39,7 @@ class Failure:
         match = re.fullmatch(r"([A-Za-z0-9_-]+)@([0-9.eE+-]+)", text)
         if not match:
             raise ValueError(f"--fail must look like MODULE@SECONDS, got {text!r}")
-        time_s = float(match.group(2))
-        if not (math.isfinite(time_s) and time_s >= 0):
-            raise ValueError(f"--fail time must be >= 0 seconds, got {match.group(2)}")
-        return cls(match.group(1), time_s)
+        return cls(match.group(1), _event_time("--fail", match.group(2), zero_allowed=True))
 
 
 @dataclass(frozen=True)
@@ -74,11 +71,14 @@ class Morphosis:
         return cls("detach", match.group(1), _event_time("--detach", match.group(2)))
 
 
-
-def _event_time(option: str, text: str) -> float:
-    time_s = float(text)
-    if not (math.isfinite(time_s) and time_s > 0):
-        raise ValueError(f"{option} time must be > 0 seconds, got {text}")
+def _event_time(option: str, text: str, zero_allowed: bool = False) -> float:
+    """The time (s) of an option's MODULE@SECONDS; ValueError naming the option."""
+    try:
+        time_s = float(text)
+    except ValueError:
+        raise ValueError(f"{option} time must be a number of seconds, got {text!r}") from None
+    if not (math.isfinite(time_s) and (time_s >= 0 if zero_allowed else time_s > 0)):
+        raise ValueError(f"{option} time must be {'>=' if zero_allowed else '>'} 0 seconds, got {text}")
     return time_s
 
 

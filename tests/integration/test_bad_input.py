@@ -67,6 +67,8 @@ def test_invalid_json_is_named(tmp_path):
     (["--control-period", "0.003"], "--control-period must be a whole number of physics steps"),
     (["--duration", "20", "--fail", "ghost@1"], "--fail names module 'ghost', which type1 does not have"),
     (["--fail", "spine"], "--fail must look like MODULE@SECONDS, got 'spine'"),
+    (["--fail", "spine@1.2.3"], "--fail time must be a number of seconds, got '1.2.3'"),
+    (["--detach", "left@1e"], "--detach time must be a number of seconds, got '1e'"),
     (["--duration", "5", "--fail", "spine@100"], "--fail spine@100: not before the run ends at 5 s"),
     (["--terrain", "-0.1"], "--terrain: must be a number >= 0, got '-0.1'"),
     (["--terrain", "flat"], "--terrain: must be a number >= 0, got 'flat'"),
