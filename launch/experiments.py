@@ -211,13 +211,16 @@ def failure_run_s(scale: Scale) -> float:
 
 
 def failure_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
+    """The four failure conditions per seed; in process, after the Type 1 SPSA trials that they
+    continue from (so `experiment failure` alone runs each seed's first 2000 s once too)."""
     at = scale.seconds(FAILURE_AT_S)
     assert at == scale.seconds(MORPHOLOGY_S["type1"]), "failure branches start where the Type 1 trials end"
-    return [
+    sources = [morphology_trial("type1", "spsa", seed, scale, engine) for seed in range(n)] if engine == "inproc" else []
+    return sources + [
         Trial("failure", failure_condition(kind, adapt), seed,
               make_config(engine, duration=failure_run_s(scale), fail=[f"{module}@{at!r}"],
                           freeze_on_fail=not adapt, seed=seed),
-              branch_of=morphology_trial("type1", "spsa", seed, scale, engine).rel_dir if engine == "inproc" else None)
+              branch_of=sources[seed].rel_dir if sources else None)
         for kind, module in FAILED_MODULES.items() for adapt in (True, False) for seed in range(n)
     ]
 

@@ -32,9 +32,10 @@ def test_the_failure_trials_run_past_the_failure_at_any_scale():
     """Scaled down to one iteration, the failure (at 2000 s) and the run's end (4000 s) would
     fall on the same instant, which no run can take."""
     tiny = ex.Scale(0.001, 5.0)
-    [failure] = {t.config.failures[0].time_s for t in ex.plan("failure", 1, tiny, "inproc")}
+    trials = [t for t in ex.plan("failure", 1, tiny, "inproc") if t.experiment == "failure"]
+    [failure] = {t.config.failures[0].time_s for t in trials}
     assert failure == 5.0
-    assert {t.config.duration_s for t in ex.plan("failure", 1, tiny, "inproc")} == {10.0}
+    assert {t.config.duration_s for t in trials} == {10.0}
     assert ex.failure_run_s(ex.Scale(1.0, 5.0)) == 4000.0
 
 
@@ -77,6 +78,15 @@ def test_inproc_failure_trials_continue_from_the_type1_learning_trials():
     assert all(t.branch_of is None and not t.save_state for t in ex.plan("all", 2, scale, "zenoh"))
 
 
+def test_the_failure_experiment_alone_runs_the_trials_it_continues_from():
+    scale = ex.Scale(1.0, 4.0)
+    trials = {t.rel_dir: t for t in ex.plan("failure", 2, scale, "inproc")}
+    assert {d for d, t in trials.items() if t.save_state} == {"morphology/type1-spsa/seed0", "morphology/type1-spsa/seed1"}
+    branched = [t for t in trials.values() if t.experiment == "failure"]
+    assert len(branched) == 8 and all(t.branch_of in trials for t in branched)
+    assert all(t.experiment == "failure" for t in ex.plan("failure", 2, scale, "zenoh"))
+
+
 def test_learning_settings_are_the_run_commands_defaults():
     config = ex.make_config("inproc", seed=2)
     assert config.spsa.gain_a == SpsaConfig().gain_a and config.spsa.max_step == SpsaConfig().max_step
@@ -86,7 +96,7 @@ def test_learning_settings_are_the_run_commands_defaults():
 
 
 def test_config_round_trips_through_config_json():
-    config = dataclasses.replace(ex.failure_trials(1, ex.Scale(0.01, 4.0), "inproc")[0].config,
+    config = dataclasses.replace(ex.failure_trials(1, ex.Scale(0.01, 4.0), "zenoh")[0].config,
                                  initial_theta={"spine": (0.1,) * 9})
     assert ex.run_config_from_dict(json.loads(json.dumps(config.to_dict()))) == config
 
