@@ -144,8 +144,8 @@ def plot_run(run_dir: Path) -> Path:
     Writes and returns run_dir / RUN_PLOT."""
     run_dir = Path(run_dir)
     config = json.loads((run_dir / "config.json").read_text())["run"]
-    t, reward = read_rewards(run_dir)
-    run = Run(run_dir.name, config, t, reward, {})
+    window, t, reward = read_rewards(run_dir)
+    run = Run(run_dir.name, config, t, reward, {}, window=window)
     plt, fig, (ax,) = _figure(1)
     ax.plot(t, reward * 100, ".", color="0.6", markersize=2, label="window")
     t_it, v_it = per_iteration(run)

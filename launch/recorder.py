@@ -59,6 +59,18 @@ def best_upright_reward(rewards, t_end_s, measured_s: float, posture_change_s) -
     return float(upright.max()) if upright.size else math.nan
 
 
+def whole_iteration_rows(windows, windows_per_iteration: int) -> np.ndarray:
+    """Indices of the rows, of windows recorded in order and each once, that make whole
+    iterations: iteration i is windows i·n to i·n + n − 1 (n = windows_per_iteration), whole
+    when all n are recorded. A window that is missing (the one a restarted broadcaster was
+    measuring) leaves its iteration out, rather than pair the windows around it."""
+    windows = np.asarray(windows, dtype=np.int64)
+    if windows.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    iteration = windows // windows_per_iteration
+    return np.flatnonzero(np.bincount(iteration)[iteration] == windows_per_iteration)
+
+
 def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
     for dist in ("roombots-gait", "mujoco", "eclipse-zenoh", "numpy", "numba", "msgpack"):
@@ -192,6 +204,7 @@ class RunRecorder:
         self._theta_file = LineFile(self.out_dir / "theta.csv")
         self._theta_file.append(csv_lines([THETA_COLUMNS]))
         self._events_file = LineFile(self.out_dir / "events.jsonl")
+        self.windows: list[int] = []
         self.rewards: list[float] = []
         self.reward_end_s: list[float] = []
         self.kinds: list[str] = []
@@ -212,6 +225,7 @@ class RunRecorder:
         for handle in (self._rewards_file, self._theta_file, self._events_file):
             handle.replace(files[handle.path.name])
         rows = list(csv.DictReader(io.StringIO(files["rewards.csv"])))
+        self.windows = [int(r["window"]) for r in rows]
         self.rewards = [float(r["reward_m_s"]) for r in rows]
         self.reward_end_s = [float(r["t_end_s"]) for r in rows]
         self.kinds = [r["kind"] for r in rows]
@@ -223,6 +237,7 @@ class RunRecorder:
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
         self._rewards_file.append(csv_lines([(window, repr(float(t_end_s)), repr(float(reward_m_s)), kind)]))
+        self.windows.append(int(window))
         self.rewards.append(float(reward_m_s))
         self.reward_end_s.append(float(t_end_s))
         self.kinds.append(kind)
@@ -247,7 +262,8 @@ class RunRecorder:
 
     @property
     def iterations(self) -> int:
-        return len(self.rewards) // self.windows_per_iteration
+        """Whole iterations recorded (see whole_iteration_rows)."""
+        return len(whole_iteration_rows(self.windows, self.windows_per_iteration)) // self.windows_per_iteration
 
     @property
     def realtime_factor(self) -> float:
@@ -267,8 +283,8 @@ class RunRecorder:
         righted itself (see windows_with_posture_change)."""
         rewards = np.array(self.rewards)
         upright = best_upright_reward(rewards, self.reward_end_s, self.measured_s, self.posture_change_s)
-        whole = self.iterations * self.windows_per_iteration  # a lone last window is no iteration
-        online = rewards[max(0, whole - ONLINE_ITERATIONS * self.windows_per_iteration):whole]
+        whole = whole_iteration_rows(self.windows, self.windows_per_iteration)  # a lone last window is no iteration
+        online = rewards[whole[-ONLINE_ITERATIONS * self.windows_per_iteration:]]
         wall_s = time.perf_counter() - self.started
         ticking_s = self.extra_summary.get("ticking_wall_s")
         timing = {"wall_time_s": wall_s, "realtime_factor": self._robot_time_over(ticking_s or wall_s)}

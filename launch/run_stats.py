@@ -17,7 +17,7 @@ import numpy as np
 from launch import experiments as ex
 from launch import recorder
 from launch.config import WINDOWS_PER_ITERATION
-from launch.recorder import POSTURE_EVENTS, windows_with_posture_change
+from launch.recorder import POSTURE_EVENTS, whole_iteration_rows, windows_with_posture_change
 from reward_broadcaster.core import RewardConfig
 
 CONVERGENCE_FRACTION = 0.9
@@ -35,14 +35,21 @@ class Run:
     recorded before runs recorded them (no ``times_turned_over`` in its summary)."""
     versions: dict[str, str] = field(default_factory=dict)
     """The package versions it ran with (config.json's ``versions``)."""
+    window: np.ndarray | None = None
+    """Each reward's window number (rewards.csv's ``window``); None: 0, 1, 2, ... in order."""
 
     @property
     def robot(self) -> str:
         return Path(self.config["robot"]).stem
 
+    def whole_iteration_rows(self) -> np.ndarray:
+        """Indices of the windows that make whole iterations (recorder.whole_iteration_rows)."""
+        windows = np.arange(len(self.reward_m_s)) if self.window is None else self.window
+        return whole_iteration_rows(windows, WINDOWS_PER_ITERATION)
+
     @property
     def iterations(self) -> int:
-        return len(self.reward_m_s) // WINDOWS_PER_ITERATION
+        return len(self.whole_iteration_rows()) // WINDOWS_PER_ITERATION
 
 
 def load_run(out_dir: Path, rel_dir: str) -> Run | None:
@@ -53,22 +60,23 @@ def load_run(out_dir: Path, rel_dir: str) -> Run | None:
         return None
     recorded = json.loads((path / "config.json").read_text())
     config = recorded["run"]
-    t, r = read_rewards(path)
+    window, t, r = read_rewards(path)
     theta = {m: np.array(v) for m, v in ex.final_theta(path).items()}
     turns = None
     if "times_turned_over" in summary:
         turns = np.array([e["t_s"] for e in read_events(path) if e["event"] in POSTURE_EVENTS])
-    return Run(rel_dir, config, t, r, theta, turns, recorded.get("versions", {}))
+    return Run(rel_dir, config, t, r, theta, turns, recorded.get("versions", {}), window)
 
 
-def read_rewards(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(window end time s, reward m/s) of every window in run_dir's rewards.csv."""
-    t, r = [], []
+def read_rewards(run_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(window number, window end time s, reward m/s) of every window in run_dir's rewards.csv."""
+    window, t, r = [], [], []
     with open(run_dir / "rewards.csv", newline="") as f:
         for row in csv.DictReader(f):
+            window.append(int(row["window"]))
             t.append(float(row["t_end_s"]))
             r.append(float(row["reward_m_s"]))
-    return np.array(t), np.array(r)
+    return np.array(window, dtype=np.int64), np.array(t), np.array(r)
 
 
 def read_events(run_dir: Path) -> list[dict]:
@@ -77,17 +85,17 @@ def read_events(run_dir: Path) -> list[dict]:
 
 
 def per_iteration(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    """(end time s, velocity m/s) per iteration: the mean reward of its two windows."""
-    n = run.iterations * WINDOWS_PER_ITERATION
-    v = run.reward_m_s[:n].reshape(-1, WINDOWS_PER_ITERATION).mean(axis=1)
-    return run.t_end_s[WINDOWS_PER_ITERATION - 1:n:WINDOWS_PER_ITERATION], v
+    """(end time s, velocity m/s) per whole iteration: the mean reward of its two windows."""
+    rows = run.whole_iteration_rows()
+    v = run.reward_m_s[rows].reshape(-1, WINDOWS_PER_ITERATION).mean(axis=1)
+    return run.t_end_s[rows[WINDOWS_PER_ITERATION - 1::WINDOWS_PER_ITERATION]], v
 
 
 def best_so_far(run: Run) -> tuple[np.ndarray, np.ndarray]:
-    """(end time s, best window reward so far m/s) per iteration: the "Max" curve."""
-    n = run.iterations * WINDOWS_PER_ITERATION
-    best = np.maximum.accumulate(run.reward_m_s[:n])
-    return run.t_end_s[WINDOWS_PER_ITERATION - 1:n:WINDOWS_PER_ITERATION], best[WINDOWS_PER_ITERATION - 1::WINDOWS_PER_ITERATION]
+    """(end time s, best window reward so far m/s) at the end of each whole iteration: the
+    "Max" curve (the best of every window by then, those of broken iterations too)."""
+    ends = run.whole_iteration_rows()[WINDOWS_PER_ITERATION - 1::WINDOWS_PER_ITERATION]
+    return run.t_end_s[ends], np.maximum.accumulate(run.reward_m_s)[ends]
 
 
 def measured_s(run: Run) -> float:

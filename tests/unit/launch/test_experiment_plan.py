@@ -180,7 +180,7 @@ def test_a_reevaluation_counts_only_after_the_start_from_rest(tmp_path):
     warmup = ex.Scale(1.0, 5.0).reeval_warmup_s()
     config = RunConfig(learner="frozen", duration_s=warmup + 40.0, initial_theta=LEARNED_TYPE1_GAIT)
     execute_run(config, load_morphology("type1"), tmp_path, show_progress=False)
-    t, reward = read_rewards(tmp_path)
+    _, t, reward = read_rewards(tmp_path)
     steady = reward[t > warmup + 20.0 + 1e-6].mean()
     assert reward[(t > 5.0 + 1e-6) & (t <= 10.0 + 1e-6)].mean() < 0.8 * steady
     assert reward[(t > warmup + 1e-6) & (t <= warmup + 10.0 + 1e-6)].mean() > 0.9 * steady

@@ -108,6 +108,17 @@ def test_the_online_velocity_is_the_mean_of_the_last_100_whole_iterations(tmp_pa
     assert lone.close()["online_velocity_cm_s"] is None
 
 
+def test_an_iteration_with_a_window_missing_is_no_iteration_and_pairs_no_others(tmp_path):
+    """A restarted broadcaster loses the window it was measuring (here window 3): iteration 1
+    is broken, and windows 4 and 5 still make iteration 2, not 2 with 4 nor 5 with 6."""
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    for window, reward in [(0, 0.1), (1, 0.1), (2, 0.9), (4, 0.3), (5, 0.3), (6, 0.7)]:
+        recorder.reward(window, 2.5 * (window + 1), reward, "plus" if window % 2 == 0 else "minus")
+    summary = recorder.close()
+    assert summary["iterations"] == 2 and summary["online_velocity_cm_s"] == pytest.approx(20.0)
+    assert summary["windows"] == 6 and summary["best_velocity_cm_s"] == pytest.approx(90.0)
+
+
 def test_a_run_without_upright_windows_has_no_best_upright_velocity(tmp_path):
     recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
     recorder.reward(0, 2.5, 0.3, "plus")

@@ -196,3 +196,19 @@ def test_a_p_value_row_counts_the_trials_its_test_used():
                                                      ("morphology", "type1-random"): random})}
     assert rows["Type 1 P, SPSA online vs random search maximum"].n == 3
     assert rows["Type 1 P, SPSA online vs random search maximum without a fall (not in the paper)"].n == 2
+
+
+def test_the_curves_leave_out_an_iteration_with_a_window_missing():
+    """Windows 0–7 with window 3 lost: iterations 0, 2 and 3, each the mean of its own two windows."""
+    from launch.run_stats import best_so_far, per_iteration
+
+    window = np.array([0, 1, 2, 4, 5, 6, 7])
+    reward = np.array([0.1, 0.1, 0.9, 0.3, 0.3, 0.5, 0.7])
+    run = Run("r", {}, 2.5 * (window + 1), reward, {}, window=window)
+    assert run.iterations == 3
+    t, v = per_iteration(run)
+    np.testing.assert_allclose(t, [5.0, 15.0, 20.0])
+    np.testing.assert_allclose(v, [0.1, 0.3, 0.6])
+    t_best, best = best_so_far(run)
+    np.testing.assert_allclose(t_best, [5.0, 15.0, 20.0])
+    np.testing.assert_allclose(best, [0.1, 0.9, 0.9])
