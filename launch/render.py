@@ -2,7 +2,8 @@
 
 The gait is θ of every module from the run's theta.csv (the final estimate, or the last one
 at or before a given time), run with frozen learners in a fresh in-process world with the
-run's robot, terrain and physics. Modules that had failed by then are locked from the start.
+run's robot, terrain and physics. Modules that had failed by then, or whose process had died or
+hung and not come back, are locked from the start.
 The clip begins LEAD_IN_S after the replay's start, once the oscillators have grown from rest.
 Frames come from MuJoCo's offscreen renderer (EGL unless MUJOCO_GL says otherwise), the
 camera following the robot's centre of mass; the MP4 is encoded by imageio's ffmpeg.
@@ -86,6 +87,27 @@ def ran_until_s(run_dir: Path, planned_s: float) -> float:
     return float(reached) if isinstance(reached, (int, float)) else planned_s
 
 
+def faulted_by(run_dir: Path, when_s: float) -> tuple[str, ...]:
+    """Modules whose process had died or hung by when_s (events.jsonl's module_lost or
+    module_unresponsive) and had not rejoined since: the run held their joints locked. None
+    are for a run without readable events."""
+    from launch.recorder import MODULE_FAULT_EVENTS
+
+    down: set[str] = set()
+    try:
+        lines = (run_dir / "events.jsonl").read_text().splitlines()
+        for event in (json.loads(line) for line in lines if line.strip()):
+            if event["t_s"] > when_s + 1e-9:
+                continue
+            if event["event"] in MODULE_FAULT_EVENTS:
+                down.add(event["module"])
+            elif event["event"] == "module_rejoined":
+                down.discard(event["module"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return ()
+    return tuple(sorted(down))
+
+
 @dataclass(frozen=True)
 class Replay:
     """What `render` replays: a frozen in-process run of the gait on the robot as it was then."""
@@ -93,7 +115,7 @@ class Replay:
     morphology: Morphology
     gait: Gait
     failed: tuple[str, ...]
-    """Modules failed by then, locked from the start."""
+    """Modules failed by then, or whose process had died or hung, locked from the start."""
     unrecorded: tuple[str, ...]
     """Settings (dotted names) the run's config.json lacks, replayed at this version's defaults."""
 
@@ -120,7 +142,7 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
         raise RenderError(f"--at {at_s:g} is after the run's end at {ended_s:g} s{stopped}")
     gait = gait_at(run_dir, at_s)
     when = gait.t_s if at_s is None else at_s  # a stopped run's last gait: what had happened by then
-    failed = tuple(f.module for f in config.failures if f.time_s <= when)
+    failed = tuple(f.module for f in config.failures if f.time_s <= when) + faulted_by(run_dir, when)
     window_s = config.reward.window_s
     duration = max(window_s, math.ceil(seconds / window_s) * window_s)
     for change, shape in config.changes(morphology):  # the robot as it was then
@@ -129,7 +151,7 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     theta = {m: t for m, t in {**(config.initial_theta or {}), **gait.theta}.items() if m in morphology.module_ids}
     frozen = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
                                  initial_theta=theta or None, engine="inproc", morphosis=())
-    return Replay(frozen, morphology, gait, tuple(m for m in failed if m in morphology.module_ids),
+    return Replay(frozen, morphology, gait, tuple(sorted({m for m in failed if m in morphology.module_ids})),
                   tuple(settings_missing_from(recorded["run"])))
 
 

@@ -84,6 +84,18 @@ def test_a_module_without_a_row_of_the_last_iteration_keeps_its_latest_theta(run
     assert gait_at(gappy, None).theta["left"] == gait_at(run_dir, 4.0).theta["left"]
 
 
+def test_a_module_whose_process_was_down_is_replayed_locked(run_dir, tmp_path):
+    """The zenoh engine locks a module whose process died or hung until it sends set-points again."""
+    faulty = tmp_path / "faulty"
+    shutil.copytree(run_dir, faulty)
+    with open(faulty / "events.jsonl", "a") as events:
+        for t_s, event in ((1.0, "module_lost"), (2.0, "module_rejoined"), (3.0, "module_unresponsive")):
+            events.write(json.dumps({"t_s": t_s, "event": event, "module": "front"}) + "\n")
+    assert replay_of(faulty, 1.5, seconds=1.0).failed == ("front",)
+    assert replay_of(faulty, 2.5, seconds=1.0).failed == ()
+    assert replay_of(faulty, None, seconds=1.0).failed == ("front", "left")
+
+
 def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
     old_run = tmp_path / "old-run"
     shutil.copytree(run_dir, old_run)
