@@ -239,7 +239,19 @@ class Row:
         return "lower" if mean < self.paper else "higher"
 
 
-def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
+def interval_label(scale: ex.Scale, start_s: float, end_s: float, paper: str) -> str:
+    """The interval a row's numbers are measured over: the paper's own at the paper's scale,
+    else the scaled one, naming the paper's it stands for."""
+    measured = f"{start_s:g}–{end_s:g} s"
+    return measured if measured == paper else f"{measured}, for the paper's {paper}"
+
+
+def paper_rows(conditions: dict[tuple[str, str], Condition], scale: ex.Scale) -> list[Row]:
+    """The rows of the report's table, labelled with the intervals measured at ``scale``."""
+    online_s, after_s = scale.seconds(ONLINE_S), scale.seconds(AFTER_FAILURE_S)
+    at, end = scale.seconds(ex.FAILURE_AT_S), ex.failure_run_s(scale)
+    type1_s = scale.seconds(ex.MORPHOLOGY_S["type1"])
+
     def cond(experiment: str, name: str) -> Condition:
         return conditions.get((experiment, name), Condition(experiment, name))
 
@@ -255,7 +267,8 @@ def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
         ):
             spsa, rand = cond("morphology", f"{robot}-spsa"), cond("morphology", f"{robot}-random")
             rand_reeval = cond("morphology", ex.random_reeval_condition(robot))
-            period = "1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 400 s"
+            period = (f"{interval_label(scale, type1_s - online_s, type1_s, '1600–2000 s')}, the paper's it. 400–500"
+                      if robot == "type1" else f"last {online_s:g} s")
             rows += [
                 Row(section, f"{label} SPSA online velocity, {period} (cm/s)", online, f"{online}", "velocity",
                     spsa.values("online_cm_s")),
@@ -282,17 +295,19 @@ def paper_rows(conditions: dict[tuple[str, str], Condition]) -> list[Row]:
                     rand.gaits()),
             ]
     if any(e == "failure" for e, _ in conditions):
+        before_text = interval_label(scale, at - online_s, at, "1600–2000 s")
+        after_text = interval_label(scale, end - after_s, end, "3000–4000 s")
         for kind, label, before, after_adapt, after_frozen, p in (
             ("leg", "Leg (left)", 31.4, 27.6, 27.1, 0.33),
             ("back", "Back (spine)", None, 20.9, 13.2, 0.00063),
         ):
             adapt, frozen = cond("failure", ex.failure_condition(kind, True)), cond("failure", ex.failure_condition(kind, False))
             rows += [
-                Row("5.2 Fig. 3c", f"{label} failure: before, 1600–2000 s (cm/s)", before,
+                Row("5.2 Fig. 3c", f"{label} failure: before, {before_text} (cm/s)", before,
                     "—" if before is None else f"{before}", "velocity", adapt.values("before_cm_s")),
-                Row("5.2 Fig. 3c", f"{label} failure: after, 3000–4000 s, adaptation (cm/s)", after_adapt,
+                Row("5.2 Fig. 3c", f"{label} failure: after, {after_text}, adaptation (cm/s)", after_adapt,
                     f"{after_adapt}", "velocity", adapt.values("after_cm_s")),
-                Row("5.2 Fig. 3c", f"{label} failure: after, 3000–4000 s, no adaptation (cm/s)", after_frozen,
+                Row("5.2 Fig. 3c", f"{label} failure: after, {after_text}, no adaptation (cm/s)", after_frozen,
                     f"{after_frozen}", "velocity", frozen.values("after_cm_s")),
                 p_row("5.2 Fig. 3c", f"{label} failure: P, adaptation vs no adaptation", p, f"{p:.3g}",
                       adapt.values("after_cm_s"), frozen.values("after_cm_s")),
@@ -370,7 +385,7 @@ def _leg_text(conditions) -> str:
 
 
 def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple[str, ...]) -> str:
-    rows = paper_rows(conditions)
+    rows = paper_rows(conditions, scale)
     lines = [
         "# Experiments of section 5, reproduced",
         "",

@@ -165,7 +165,7 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
     for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 30.0)):
         online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
         best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
-        period = "1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 400 s"
+        period = "5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 5 s"
         check(f"{label} SPSA online velocity, {period} (cm/s)", online)
         check(f"{label} random search maximum velocity (cm/s)", best)
         p = stats.ttest_ind(online, best, equal_var=False).pvalue
@@ -177,11 +177,11 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
 
     for module, label in (("left", "Leg (left)"), ("spine", "Back (spine)")):
         adapt, frozen = trials(f"failure/{module}-adapt"), trials(f"failure/{module}-noadapt")
-        check(f"{label} failure: before, 1600–2000 s (cm/s)", cm(mean_in(s, 5.0, 10.0) for s in adapt))
+        check(f"{label} failure: before, 5–10 s, for the paper's 1600–2000 s (cm/s)", cm(mean_in(s, 5.0, 10.0) for s in adapt))
         after_adapt = cm(mean_in(s, 10.0, 15.0) for s in adapt)
         after_frozen = cm(mean_in(s, 10.0, 15.0) for s in frozen)
-        check(f"{label} failure: after, 3000–4000 s, adaptation (cm/s)", after_adapt)
-        check(f"{label} failure: after, 3000–4000 s, no adaptation (cm/s)", after_frozen)
+        check(f"{label} failure: after, 10–15 s, for the paper's 3000–4000 s, adaptation (cm/s)", after_adapt)
+        check(f"{label} failure: after, 10–15 s, for the paper's 3000–4000 s, no adaptation (cm/s)", after_frozen)
         p = stats.ttest_ind(after_adapt, after_frozen, equal_var=False).pvalue
         assert rows[f"{label} failure: P, adaptation vs no adaptation"]["ours"] == f"{p:.3g}"
 
@@ -210,7 +210,7 @@ def test_verdicts_say_plainly_where_we_disagree(sweep):
     out, _, _ = sweep
     report = (out / "report.md").read_text()
     rows = table(report)
-    assert rows["Type 1 SPSA online velocity, 1600–2000 s, the paper's it. 400–500 (cm/s)"]["paper"] == "30.7"
+    assert rows["Type 1 SPSA online velocity, 5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500 (cm/s)"]["paper"] == "30.7"
     assert rows["Back (spine) failure: P, adaptation vs no adaptation"]["paper"] == "0.00063"
     for row in rows.values():
         assert re.fullmatch(r"agrees.*|lower|higher|differs.*|n/a|—", row["verdict"]), row

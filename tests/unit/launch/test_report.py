@@ -11,6 +11,7 @@ import pytest
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.recorder import FALL_SPILL_S
 from launch.report import Row, paper_rows, versions_line
+from launch.experiments import Scale
 from launch.run_stats import (Condition, Run, best_upright_reward, best_window_turned, convergence_time, mean_std,
                               moving_average, welch_p)
 
@@ -193,7 +194,7 @@ def test_a_p_value_row_counts_the_trials_its_test_used():
         {"max_cm_s": 16.0, "max_upright_cm_s": math.nan, "gait": "trot"},
         {"max_cm_s": 14.0, "max_upright_cm_s": 14.0, "gait": "trot"}])
     rows = {row.quantity: row for row in paper_rows({("morphology", "type1-spsa"): spsa,
-                                                     ("morphology", "type1-random"): random})}
+                                                     ("morphology", "type1-random"): random}, Scale(1.0, 5.0))}
     assert rows["Type 1 P, SPSA online vs random search maximum"].n == 3
     assert rows["Type 1 P, SPSA online vs random search maximum without a fall (not in the paper)"].n == 2
 
@@ -212,3 +213,16 @@ def test_the_curves_leave_out_an_iteration_with_a_window_missing():
     t_best, best = best_so_far(run)
     np.testing.assert_allclose(t_best, [5.0, 15.0, 20.0])
     np.testing.assert_allclose(best, [0.1, 0.9, 0.9])
+
+
+def test_the_rows_name_the_intervals_they_were_measured_over():
+    """At the paper's scale, the paper's intervals; scaled down, the scaled ones."""
+    conditions = {("morphology", "type1-spsa"): Condition("morphology", "type1-spsa"),
+                  ("failure", "spine-adapt"): Condition("failure", "spine-adapt")}
+    full = {row.quantity for row in paper_rows(conditions, Scale(1.0, 5.0))}
+    assert "Type 1 SPSA online velocity, 1600–2000 s, the paper's it. 400–500 (cm/s)" in full
+    assert "Back (spine) failure: after, 3000–4000 s, adaptation (cm/s)" in full
+    scaled = {row.quantity for row in paper_rows(conditions, Scale(0.01, 5.0))}
+    assert "Type 1 SPSA online velocity, 15–20 s, for the paper's 1600–2000 s, the paper's it. 400–500 (cm/s)" in scaled
+    assert "Back (spine) failure: before, 15–20 s, for the paper's 1600–2000 s (cm/s)" in scaled
+    assert "Back (spine) failure: after, 30–40 s, for the paper's 3000–4000 s, adaptation (cm/s)" in scaled
