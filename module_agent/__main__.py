@@ -251,7 +251,9 @@ class ModuleProcess:
                 # stopped or slow: then it catches up at once with the newest.
                 newest = max(self.ticks, key=lambda t: t.tick)
                 self.ticks = []
-                self.step(newest)
+                last = self.controller.last_tick
+                if last is None or newest.tick > last:  # a tick again (a duplicate on the way) is not run again
+                    self.step(newest)
 
 
 def read_checkpoint(path: Path) -> dict:

@@ -65,7 +65,9 @@ class ModuleController:
         self.window = -1
         self.kind = ""
         self.window_from_start = False
-        """Whether this controller has run the current window since its first tick."""
+        """Whether this controller has run every tick of the current window since its first."""
+        self.last_tick: int | None = None
+        """The last tick run (None: none yet)."""
         self.cpg = ModuleCpg(cpg_config, unscale(learner.theta))
         self.last_window: WindowStart | None = None
 
@@ -110,6 +112,7 @@ class ModuleController:
         self.learner = restore_learner(checkpoint["learner"], spsa)
         self.window, self.kind = int(checkpoint["window"]), checkpoint["kind"]
         self.window_from_start = False
+        self.last_tick = self.window * self.ticks_per_window  # the checkpoint is written after its window's first tick
         theta_run = np.array(checkpoint["theta_run"], dtype=float)
         self.cpg.set_params(unscale(theta_run))
         self.cpg.restore(checkpoint["cpg"])
@@ -122,9 +125,23 @@ class ModuleController:
             self.learner.observe(reward_m_s)
 
     def on_tick(self, tick: int, neighbour_clocks: dict[str, tuple[float, float]], reward_m_s: float | None = None) -> TickOutput:
-        """One control tick; reward_m_s is the reward of the window ending at this tick."""
+        """One control tick; reward_m_s is the reward of the window ending at this tick.
+
+        Ticks may be missed (a process that hung, or ran behind in realtime): the oscillators
+        then run on through them first, uncoupled from the neighbours, whose states of then
+        are unknown, so that the gait keeps to robot time (at most a window of ticks), and a
+        window with a missed tick is not learnt from: its reward measures a gait that this
+        module did not run through."""
+        if self.last_tick is not None:
+            if tick <= self.last_tick:
+                raise ValueError(f"tick {tick} after tick {self.last_tick}: ticks run forwards only")
+            for _ in range(min(tick - self.last_tick - 1, self.ticks_per_window)):
+                self.cpg.step(self.control_period_s, [])
         if self.starts_window(tick):
             self.begin_window(tick, reward_m_s)
+        elif self.last_tick is not None and tick != self.last_tick + 1:
+            self.window_from_start = False
+        self.last_tick = tick
         setpoints = self.cpg.setpoints()
         clocks = [neighbour_clocks[n] for n in self.neighbours if n in neighbour_clocks]
         self.cpg.step(self.control_period_s, clocks)

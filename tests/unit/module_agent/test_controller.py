@@ -114,6 +114,38 @@ def test_a_window_joined_late_is_not_learnt_from():
     np.testing.assert_array_equal(random.theta, best)
 
 
+def test_a_window_with_ticks_missed_in_its_middle_is_not_learnt_from():
+    """A module that hung for a while (its joints locked by the world meanwhile) and caught up
+    before the window's end did not run the gait its reward measures."""
+    spsa = SpsaLearner(START, np.random.default_rng(2), SpsaConfig())
+    controller = ModuleController("m", [], CpgConfig(), spsa, TICKS, DT)
+    for tick in [0, 1, 4, *range(TICKS, 2 * TICKS)]:  # ticks 2 and 3 of the plus window missed
+        controller.on_tick(tick, {}, 0.2 if tick == TICKS else None)
+    controller.finish(0.1)
+    assert spsa.iteration == 0
+    np.testing.assert_array_equal(spsa.theta, START)
+
+
+def test_missed_ticks_leave_the_oscillators_where_robot_time_has_them():
+    """Alone (no neighbours), a module that missed ticks holds the very state of one that ran
+    them all; a gait whose module ran behind in realtime would otherwise slow down."""
+    def run(ticks):
+        controller = ModuleController("m", [], CpgConfig(), FrozenLearner(START, np.random.default_rng(0)), TICKS, DT)
+        return [controller.on_tick(tick, {}) for tick in ticks][-1]
+
+    every_tick = run(range(41))
+    assert run([t for t in range(41) if t % 4 != 3]) == every_tick
+    assert run([0, 1, 2, 40]) != every_tick, "at most a window of ticks is caught up"
+
+
+def test_a_tick_that_does_not_move_forwards_is_refused():
+    controller = ModuleController("m", [], CpgConfig(), FrozenLearner(START, np.random.default_rng(0)), TICKS, DT)
+    controller.on_tick(0, {})
+    controller.on_tick(1, {})
+    with pytest.raises(ValueError, match="tick 1 after tick 1"):
+        controller.on_tick(1, {})
+
+
 def test_controller_rejects_empty_window():
     with pytest.raises(ValueError):
         ModuleController("m", [], CpgConfig(), FrozenLearner(START, np.random.default_rng(0)), 0, DT)

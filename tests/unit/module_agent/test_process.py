@@ -78,3 +78,30 @@ def test_a_module_that_resumed_midway_does_not_wait_for_that_windows_reward():
     assert process._reward_for(2 * TICKS) is None and waited == []
     controller.on_tick(2 * TICKS, {}, None)  # window 2 it runs from its start: its reward is waited for
     assert process._reward_for(3 * TICKS) is None and waited == ["the reward of window 2"]
+
+
+def test_a_tick_that_comes_again_is_not_run_again():
+    """A duplicate (or stale) tick on the way would step the oscillators twice and send the
+    neighbours a second, different clock state for the same tick."""
+    from bus.schema import Tick
+
+    process = ModuleProcess.__new__(ModuleProcess)
+    process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
+                                                                            SpsaConfig()), TICKS, 0.02)
+    process.stopped = False
+    arriving = [[Tick(0, 0.0)], [Tick(1, 0.02)], [Tick(2, 0.04)], [Tick(2, 0.04)], [Tick(1, 0.02)], [Tick(3, 0.06)]]
+    stepped = []
+
+    def pump(timeout_s):
+        if not arriving:
+            process.stopped = True
+            return
+        process.ticks = arriving.pop(0)
+
+    def step(tick):
+        stepped.append(tick.tick)
+        process.controller.on_tick(tick.tick, {})
+
+    process._pump, process.step, process.ticks = pump, step, []
+    process.run()
+    assert stepped == [0, 1, 2, 3]
