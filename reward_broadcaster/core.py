@@ -66,5 +66,6 @@ class RewardMeter:
             distance = math.sqrt((com_xy[0] - x0) ** 2 + (com_xy[1] - y0) ** 2)
             result = WindowReward(window - 1, tick * self.control_period_s, distance / self.measured_s)
         if phase == self.settle_ticks:
-            self._start[window] = (float(com_xy[0]), float(com_xy[1]))
+            # Only this window's start can still be used: one whose end sample was lost goes.
+            self._start = {window: (float(com_xy[0]), float(com_xy[1]))}
         return result

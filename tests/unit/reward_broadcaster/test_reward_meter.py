@@ -84,3 +84,12 @@ def test_config_validation():
     with pytest.raises(ValueError):
         RewardMeter(RewardConfig(window_s=2.01), DT)  # not a whole number of ticks
     assert ticks_in(2.0, 0.02, "window_s") == 100
+
+
+def test_a_lost_boundary_sample_costs_the_two_windows_it_ends_and_starts_and_keeps_nothing():
+    """Without the pose of tick 200 (windows of 100 ticks) neither window 1 (no end) nor
+    window 2 (no start) can be measured; the meter holds no start for them after."""
+    meter = RewardMeter(RewardConfig(window_s=2.0), DT)
+    rewards = [meter.on_tick(t, (0.1 * t * DT, 0.0)) for t in range(501) if t != 200]
+    assert [r.window for r in rewards if r is not None] == [0, 3, 4]
+    assert list(meter._start) == [5]
