@@ -171,6 +171,11 @@ class QueryRefused(Exception):
     """A queryable answered a query with a Refusal (its reason is in the message)."""
 
 
+class Unusable(Exception):
+    """An input the process found it cannot use only once its session was open (a checkpoint
+    of another run's settings, say): it ends with exit code 2, like a bad option."""
+
+
 def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: float, stop: Callable[[], bool] = lambda: False) -> M:
     """Ask a queryable until it answers with a valid ``message_type`` or timeout_s passes
     (TimeoutError); a Refusal raises QueryRefused with its reason."""
@@ -238,7 +243,8 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     """The common life of a process shell: leave with the launcher, turn SIGTERM/SIGINT into
     Stop, open the session, run ``body``, wait until the launcher has read what it sent, and
     always close the session. Exit code 0 on a normal end or a stop, 1 when something it
-    waited for never came (or refused it), 2 for a --zenoh-config Zenoh cannot read."""
+    waited for never came (or refused it), 2 for a --zenoh-config Zenoh cannot read or another
+    input the body found Unusable."""
     from bus.session import open_session
 
     exit_with_parent()
@@ -263,6 +269,9 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     except (TimeoutError, QueryRefused) as err:
         logger.error("%s", err)
         return 1
+    except Unusable as err:
+        logger.error("%s", err)
+        return 2
     finally:
         session.close()
     return 0
@@ -283,7 +292,10 @@ def write_json_atomic(path: Path, data: object) -> None:
     """Write JSON to a temporary file and rename it over path: never a half-written file."""
     tmp = path.with_suffix(path.suffix + ".tmp")
     try:
-        tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
+        with open(tmp, "w") as f:
+            f.write(json.dumps(data, indent=1, sort_keys=True) + "\n")
+            f.flush()
+            os.fsync(f.fileno())  # on disk before the rename: a power cut leaves the old file or the new one
     except OSError:
         with contextlib.suppress(OSError):  # the write's error is the one to report
             tmp.unlink(missing_ok=True)

@@ -18,11 +18,11 @@ from pathlib import Path
 
 from bus import keys
 from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, GONE, Inbox,
-                         configure_logging, make_directory, query, run_process, write_json_atomic)
+                         Unusable, configure_logging, make_directory, query, run_process, write_json_atomic)
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
-from bus.validate import missing_keys, positive_number
-from module_agent.controller import CHECKPOINT_KEYS
+from bus.validate import positive_number
+from module_agent.controller import check_checkpoint
 from module_agent.learners import starts_iteration
 from module_agent.settings import ControllerSettings, build_controller
 
@@ -88,7 +88,10 @@ class ModuleProcess:
         self.controller = build_controller(self.me, self.neighbours, self.settings)
         self.checkpoint_path = args.checkpoint_dir / f"{self.me}.json" if args.checkpoint_dir else None
         if checkpoint is not None:
-            self.controller.restore(checkpoint, self.settings.spsa)
+            try:
+                self.controller.restore(checkpoint, self.settings.spsa)
+            except ValueError as err:  # written by another run
+                raise Unusable(f"--resume: {self.checkpoint_path} cannot be resumed in this run: {err}") from None
             log.info("resumed from %s at window %d", self.checkpoint_path, self.controller.window)
         self.pub_setpoints = Sender(session, keys.setpoints_key(self.robot, self.me))
         self.pub_status = Sender(session, keys.status_key(self.robot, self.me))
@@ -264,9 +267,10 @@ def read_checkpoint(path: Path) -> dict:
         raise ValueError(f"--resume: no checkpoint at {path}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"--resume: {path} cannot be read: {err}") from None
-    missing = missing_keys(data, CHECKPOINT_KEYS)
-    if missing:
-        raise ValueError(f"--resume: {path} is not a module checkpoint (no {', '.join(missing)})")
+    try:
+        check_checkpoint(data)
+    except ValueError as err:
+        raise ValueError(f"--resume: {path} is not a module checkpoint ({err})") from None
     return data
 
 

@@ -15,8 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from bus.schema import WINDOW_KIND
-from module_agent.cpg import CpgConfig, ModuleCpg, unscale
-from module_agent.learners import Learner, SpsaConfig, freeze, restore_learner
+from bus.validate import missing_keys
+from module_agent.cpg import N_MOTORS, CpgConfig, ModuleCpg, unscale
+from module_agent.learners import (Learner, SpsaConfig, check_learner_state, check_scaled, freeze, is_number,
+                                   restore_learner)
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,25 @@ class WindowStart:
 
 CHECKPOINT_KEYS = ("window", "kind", "theta_run", "learner", "cpg")
 """The fields of a module's checkpoint (ModuleController.checkpoint)."""
+
+
+def check_checkpoint(data) -> None:
+    """ValueError naming what a checkpoint read back from a file (ModuleController.checkpoint)
+    lacks or holds out of its range: resuming from it could not run, or would run nonsense."""
+    missing = missing_keys(data, CHECKPOINT_KEYS)
+    if missing:
+        raise ValueError(f"no {', '.join(missing)}")
+    if not (isinstance(data["window"], int) and not isinstance(data["window"], bool) and data["window"] >= 0):
+        raise ValueError("window must be an integer >= 0")
+    if not (isinstance(data["kind"], str) and WINDOW_KIND.fullmatch(data["kind"])):
+        raise ValueError(f"kind must match {WINDOW_KIND.pattern}")
+    check_scaled("theta_run", data["theta_run"])
+    cpg = data["cpg"]
+    for axis in ("x", "y"):
+        values = cpg.get(axis) if isinstance(cpg, dict) else None
+        if not (isinstance(values, list) and len(values) == N_MOTORS + 1 and all(is_number(v) for v in values)):
+            raise ValueError(f"cpg.{axis} must be {N_MOTORS + 1} finite numbers")
+    check_learner_state(data["learner"])
 
 
 class ModuleController:
@@ -106,9 +127,15 @@ class ModuleController:
                 "learner": self.learner.state(), "cpg": self.cpg.snapshot()}
 
     def restore(self, checkpoint: dict, spsa: SpsaConfig) -> None:
-        """Continue from a checkpoint: learner estimate, iteration, random stream and oscillator
+        """Continue from a checkpoint (ValueError if it cannot be: see check_checkpoint, and
+        one written by another learner than this run's): learner estimate, iteration, random stream and oscillator
         state. A restarted process has missed ticks of the checkpoint's window, so it does not
         learn from that window's reward."""
+        check_checkpoint(checkpoint)
+        expected = "frozen" if self.freeze_at_window is not None and checkpoint["window"] >= self.freeze_at_window \
+            else self.learner.name
+        if checkpoint["learner"]["name"] != expected:
+            raise ValueError(f"it holds a {checkpoint['learner']['name']} learner, where this run's module runs {expected}")
         self.learner = restore_learner(checkpoint["learner"], spsa)
         self.window, self.kind = int(checkpoint["window"]), checkpoint["kind"]
         self.window_from_start = False

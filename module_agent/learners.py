@@ -15,6 +15,7 @@ iteration and the random stream (a restarted module resumes from them); adding i
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -221,6 +222,44 @@ def make_learner(name: str, rng: np.random.Generator, spsa: SpsaConfig, theta: n
     if name not in LEARNERS:
         raise ValueError(f"learner must be one of {', '.join(LEARNERS)}, got {name!r}")
     return LEARNERS[name](np.full(N_PARAMS, 0.5) if theta is None else theta, rng, spsa)
+
+
+def check_scaled(name: str, value) -> None:
+    """ValueError unless value, read back from a file, is N_PARAMS numbers in [0, 1] (a scaled θ)."""
+    if not (isinstance(value, list) and len(value) == N_PARAMS and all(is_number(v) and 0.0 <= v <= 1.0 for v in value)):
+        raise ValueError(f"{name} must be {N_PARAMS} numbers in [0, 1]")
+
+
+def is_number(value) -> bool:
+    """A finite int or float (not a bool), as JSON gives numbers."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def check_learner_state(state) -> None:
+    """ValueError naming what a ``Learner.state()`` read back from a file (a checkpoint) lacks
+    or holds out of its range, before any learner is built from it."""
+    if not isinstance(state, dict) or state.get("name") not in LEARNERS:
+        raise ValueError(f"learner must be a learner state of one of {', '.join(LEARNERS)}")
+    check_scaled("learner.theta", state.get("theta"))
+    if not (isinstance(state.get("iteration"), int) and not isinstance(state["iteration"], bool) and state["iteration"] >= 0):
+        raise ValueError("learner.iteration must be an integer >= 0")
+    try:
+        np.random.default_rng().bit_generator.state = state.get("rng")
+    except (TypeError, ValueError, KeyError):
+        raise ValueError("learner.rng must be the state of a PCG64 random stream") from None
+    if state["name"] == SpsaLearner.name:
+        delta = state.get("delta")
+        if not (isinstance(delta, list) and len(delta) == N_PARAMS and all(d in (-1.0, 1.0) for d in delta)):
+            raise ValueError(f"learner.delta must be {N_PARAMS} values of ±1")
+        if not (state.get("reward_plus") is None or is_number(state.get("reward_plus"))):
+            raise ValueError("learner.reward_plus must be a finite number or null")
+        if state.get("kind") not in ("plus", "minus"):
+            raise ValueError("learner.kind must be plus or minus")
+    elif state["name"] == RandomSearchLearner.name:
+        best = state.get("best_reward")
+        if not (isinstance(best, (int, float)) and not isinstance(best, bool) and (math.isfinite(best) or best == -math.inf)):
+            raise ValueError("learner.best_reward must be a finite number or -Infinity (none yet)")
+        check_scaled("learner.current", state.get("current"))
 
 
 def restore_learner(state: dict, spsa: SpsaConfig) -> Learner:

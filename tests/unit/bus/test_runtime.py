@@ -1,4 +1,4 @@
-"""bus.runtime helpers that need no session."""
+"""bus.runtime helpers, and the exit code of a process shell (run in a subprocess of its own)."""
 
 from __future__ import annotations
 
@@ -89,3 +89,28 @@ def test_the_first_sigterm_raises_stop_and_is_recorded_and_later_ones_do_nothing
         for sig, handler in previous.items():
             signal.signal(sig, handler)
     assert runtime._stop_signal == ["SIGTERM"]
+
+
+UNUSABLE_BODY = """
+import argparse, sys
+from bus.runtime import Unusable, add_process_arguments, run_process
+
+def body(session):
+    raise Unusable("--resume: m.json cannot be resumed in this run: it holds a frozen learner")
+
+parser = argparse.ArgumentParser()
+add_process_arguments(parser, "nothing")
+sys.exit(run_process(parser.parse_args(), body))
+"""
+
+
+def test_an_input_found_unusable_after_the_session_opened_ends_the_process_with_exit_code_2():
+    import subprocess
+    import sys
+
+    from bus.session import free_tcp_port, loopback_endpoint
+
+    done = subprocess.run([sys.executable, "-c", UNUSABLE_BODY, "--robot", "r", "--no-scouting",
+                           "--listen", loopback_endpoint(free_tcp_port())], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert "cannot be resumed in this run: it holds a frozen learner" in done.stderr and "Traceback" not in done.stderr

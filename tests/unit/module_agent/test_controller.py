@@ -211,3 +211,58 @@ def test_a_window_kind_that_no_status_message_could_carry_is_refused_in_any_engi
     controller = ModuleController("m", [], CpgConfig(), Shouting(START, np.random.default_rng(0)), TICKS, DT)
     with pytest.raises(ValueError, match="calls a window 'FROZEN!'; a window kind must match"):
         controller.on_tick(0, {}, None)
+
+
+def a_checkpoint(learner) -> dict:
+    """A checkpoint as a module writes it to disk (JSON), after a few ticks."""
+    controller = ModuleController("m", [], CpgConfig(), learner, TICKS, DT)
+    for tick in range(2 * TICKS + 1):
+        controller.on_tick(tick, {}, 0.1 if tick == TICKS else None)
+    return json.loads(json.dumps(controller.checkpoint()))
+
+
+@pytest.mark.parametrize("field, value, problem", [
+    (("window",), -1, "window must be an integer >= 0"),
+    (("kind",), "Plus!", "kind must match"),
+    (("theta_run",), [0.5] * 8, "theta_run must be 9 numbers in [0, 1]"),
+    (("theta_run",), [5.0] * 9, "theta_run must be 9 numbers in [0, 1]"),
+    (("cpg", "x"), [0.0, 0.0, 0.0], "cpg.x must be 4 finite numbers"),
+    (("cpg", "y"), [float("nan")] * 4, "cpg.y must be 4 finite numbers"),
+    (("learner", "name"), "genetic", "learner must be a learner state of one of spsa, random, frozen"),
+    (("learner", "theta"), [float("nan")] * 9, "learner.theta must be 9 numbers in [0, 1]"),
+    (("learner", "iteration"), 1.5, "learner.iteration must be an integer >= 0"),
+    (("learner", "rng"), {"bit_generator": "MT19937"}, "learner.rng must be the state of a PCG64 random stream"),
+    (("learner", "delta"), [0.5] * 9, "learner.delta must be 9 values of ±1"),
+    (("learner", "reward_plus"), float("inf"), "learner.reward_plus must be a finite number or null"),
+    (("learner", "kind"), "frozen", "learner.kind must be plus or minus"),
+])
+def test_a_checkpoint_out_of_shape_or_range_is_refused_naming_the_field(field, value, problem):
+    """Read back from a file it could hold anything: a cpg state of 3 values would reach the
+    compiled kernel, which does not check its bounds; NaN would end the process at its first
+    set-points."""
+    from module_agent.controller import check_checkpoint
+
+    checkpoint = a_checkpoint(SpsaLearner(START, np.random.default_rng(2), SpsaConfig()))
+    check_checkpoint(checkpoint)
+    target = checkpoint
+    for key in field[:-1]:
+        target = target[key]
+    target[field[-1]] = value
+    with pytest.raises(ValueError, match=problem.replace("(", r"\(").replace("[", r"\[")):
+        check_checkpoint(checkpoint)
+
+
+def test_a_checkpoint_of_another_learner_is_refused_and_a_frozen_one_only_after_the_freeze():
+    spsa = a_checkpoint(SpsaLearner(START, np.random.default_rng(2), SpsaConfig()))
+    frozen = a_checkpoint(FrozenLearner(START, np.random.default_rng(2)))
+
+    def controller(freeze_at_window=None):
+        return ModuleController("m", [], CpgConfig(), SpsaLearner(START, np.random.default_rng(0), SpsaConfig()),
+                                TICKS, DT, freeze_at_window)
+
+    with pytest.raises(ValueError, match="it holds a frozen learner, where this run's module runs spsa"):
+        controller().restore(frozen, SpsaConfig())
+    controller(freeze_at_window=2).restore(frozen, SpsaConfig())  # frozen at window 2 by --freeze-on-fail
+    with pytest.raises(ValueError, match="it holds a spsa learner, where this run's module runs frozen"):
+        controller(freeze_at_window=1).restore(spsa, SpsaConfig())
+    controller().restore(spsa, SpsaConfig())
