@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 import time
 
 import zenoh
@@ -46,6 +47,8 @@ def test_a_world_gone_for_a_moment_is_waited_for_and_its_leaving_at_the_end_ends
         broadcaster = subprocess.Popen([sys.executable, "-m", "reward_broadcaster", "--robot", ROBOT, "--connect",
                                         loopback_endpoint(port), "--no-scouting", "--startup-timeout", "20"],
                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        output: list[str] = []
+        threading.Thread(target=lambda: output.extend(broadcaster.stdout), daemon=True).start()
         alive = keys.liveliness_key(ROBOT, "reward", "reward")
         wait_for(lambda: any(True for _ in session.liveliness().get(alive, timeout=0.5)), "broadcaster token")
 
@@ -57,8 +60,9 @@ def test_a_world_gone_for_a_moment_is_waited_for_and_its_leaving_at_the_end_ends
         walk(range(half + 1))
         wait_for(lambda: len(rewards) == WINDOWS // 2, "rewards of the first half")
         world_token.undeclare()
-        time.sleep(1.0)
-        assert broadcaster.poll() is None, broadcaster.communicate()[0]
+        wait_for(lambda: any("token is gone before the last window; waiting" in line for line in output),
+                 "word that the broadcaster saw the world go")
+        assert broadcaster.poll() is None, "".join(output)
         world_token = session.liveliness().declare_token(keys.liveliness_key(ROBOT, "world", "world"))
         walk(range(half + 1, SERVED["n_ticks"] + 1))
         wait_for(lambda: len(rewards) == WINDOWS, "rewards of the second half")

@@ -86,7 +86,8 @@ def test_every_trial_and_output_is_written(sweep):
         data = (out / png).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000, png
     report = (out / "report.md").read_text()
-    assert "## Gaits" in report and "trot" in report
+    gait_table = [line.split("|")[1:-1] for line in report.split("## Gaits")[1].split("## Definitions")[0].splitlines()
+                  if line.startswith("|") and not line.startswith(("| experiment", "|---", "| ---"))]
     packages = re.search(r"Packages: (.*)\.", report).group(1).split(", ")
     assert f"mujoco {metadata.version('mujoco')}" in packages
     with open(out / "results.csv") as f:
@@ -95,6 +96,10 @@ def test_every_trial_and_output_is_written(sweep):
     # + 3 terrain learning + 5 re-evaluations
     assert len(rows) == TRIALS * (4 + 2 + 4 + 3 + 5)
     assert {r["gait"] for r in rows if r["learner"] != "frozen"} <= {"trot", "pace", "bound", "other"}
+    classified = sorted((r["condition"], r["seed"], r["gait"]) for r in rows
+                        if r["learner"] != "frozen" and r["gait"] not in ("", "n/a"))
+    assert classified and sorted((condition.strip(), seed.strip(), gait.strip())
+                                 for _, condition, seed, gait, *_ in gait_table) == classified
 
 
 @pytest.mark.slow

@@ -51,6 +51,7 @@ def stop_and_check(launcher, out: Path) -> None:
     """Stop a run with SIGTERM: every process must be gone and the run's files whole."""
     launcher.send_signal(signal.SIGTERM)
     launcher.communicate(timeout=10)
+    assert launcher.returncode == 130, "README: a run stopped by a signal exits with code 130"
     assert wait_until_gone(launcher.pid, 5) == []
     assert_valid_run(out)
 

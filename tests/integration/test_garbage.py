@@ -76,6 +76,7 @@ def test_garbage_on_every_key_changes_nothing(roombots, tmp_path):
     assert (out / "rewards.csv").read_bytes() == (reference / "rewards.csv").read_bytes()
     assert (out / "theta.csv").read_bytes() == (reference / "theta.csv").read_bytes()
     assert summary["world_dropped_messages"] > 0
-    assert all(count > 0 for count in summary["module_dropped_messages"].values())
+    dropped = summary["module_dropped_messages"]
+    assert sorted(dropped) == sorted(MODULES) and all(count > 0 for count in dropped.values()), dropped
     assert summary["launcher_dropped_messages"] > 0
     assert summary["broadcaster_dropped_messages"] > 0

@@ -18,6 +18,10 @@ from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
 
 ROBOT = "receipt"
 BURST = 5000
+PAYLOAD_BYTES = 4000
+"""A burst of 20 MB, far more than the sockets between the two processes buffer: a writer that
+closed its session without waiting would lose what was still on its side (measured: with the
+wait removed, messages were lost; with 64-byte payloads nothing was, wait or not)."""
 READ_S = 0.0005
 """What the reader spends on each message (s): the burst takes it ≥ 2.5 s to read, the
 writer well under that to send."""
@@ -35,7 +39,7 @@ def burst(session):
         time.sleep(0.01)
     sender = Sender(session, key)
     for i in range({BURST}):
-        sender.put(i.to_bytes(4, "big") + bytes(60))
+        sender.put(i.to_bytes(4, "big") + bytes({PAYLOAD_BYTES - 4}))
 
 parser = argparse.ArgumentParser()
 add_process_arguments(parser, "nothing")

@@ -64,6 +64,15 @@ def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
     assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // WINDOWS_PER_ITERATION) * 5
 
 
+def test_both_engines_agree_with_a_failure_a_freeze_a_terrain_and_settings_of_their_own(roombots, tmp_path):
+    """Every setting that reaches the processes through world.json or the served settings."""
+    runs = run_both_engines(roombots, tmp_path, "--duration", "15", "--seed", "3", "--fail", "left@5",
+                            "--freeze-on-fail", "--terrain", "0.05", "--physics", "friction=0.8",
+                            "--cpg", "frequency_hz=0.9", "--settle", "0.5", "--spsa-a", "0.05")
+    events = [json.loads(line) for line in (runs["zenoh"] / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "module_failed" and e["module"] == "left" for e in events)
+
+
 def test_a_last_odd_window_has_theta_rows_of_its_own(roombots, tmp_path):
     """Three windows: iteration 1, then a lone window whose random draw is the best so far
     (seed 0) and must not be written under iteration 1 again."""
@@ -139,7 +148,9 @@ def test_sigterm_stops_every_process_and_leaves_valid_files(roombots, tmp_path):
         time.sleep(0.05)
         launcher.send_signal(signal.SIGTERM)
     launcher.communicate(timeout=10)
-    assert launcher.returncode != 0
+    # 130, as a single stop gives; or the default action of a SIGTERM this loop sent after the
+    # launcher had put its handlers back on its way out, its clean-up done (the files below).
+    assert launcher.returncode in (130, -signal.SIGTERM)
     assert wait_until_gone(launcher.pid, 5) == []
     summary = assert_valid_run(out)
     assert summary["status"] == "interrupted"

@@ -65,3 +65,16 @@ def test_a_bench_stopped_by_ctrl_c_says_where_its_runs_are(runs_made, monkeypatc
     monkeypatch.setattr(bench, "execute_run", interrupted)
     code, err = roombots_here(capsys, *BENCH, "--out", str(tmp_path))
     assert code == 130 and err.strip().splitlines()[-1] == f"interrupted; the runs so far are in {tmp_path}"
+
+
+def test_a_bench_of_robot_files_and_generators_writes_only_inside_its_out_dir(runs_made, tmp_path, capsys):
+    robot = tmp_path / "elsewhere" / "bot.json"
+    robot.parent.mkdir()
+    robot.write_text((Path(__file__).parents[3] / "world_sim" / "morphologies" / "type1.json").read_text())
+    out = tmp_path / "bench"
+    code, err = roombots_here(capsys, "bench", "--robots", str(robot), "chain:5", "--duration", "5",
+                              "--trace-duration", "5", "--out", str(out))
+    assert code == 0, err
+    assert sorted(path.name for _, path in runs_made) == sorted(
+        ["bot-inproc", "bot-zenoh", "bot-zenoh-traced", "chain_5-inproc", "chain_5-zenoh", "chain_5-zenoh-traced"])
+    assert {path.parent for _, path in runs_made} == {out}

@@ -35,3 +35,4 @@ def test_a_diverged_inproc_run_ends_with_an_error_and_keeps_its_files(tmp_path, 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed" and summary["windows"] == 1
     assert (out / "rewards.csv").read_text().count("\n") == 2  # header and the window before the blow-up
+    assert (out / "learning.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # drawn for what ran

@@ -93,3 +93,16 @@ def test_a_lost_boundary_sample_costs_the_two_windows_it_ends_and_starts_and_kee
     rewards = [meter.on_tick(t, (0.1 * t * DT, 0.0)) for t in range(501) if t != 200]
     assert [r.window for r in rewards if r is not None] == [0, 3, 4]
     assert list(meter._start) == [5]
+
+
+@pytest.mark.parametrize("track, expected_m_s", [
+    (lambda t: (0.05 * math.sin(math.pi * t / 2.0), 0.0), 0.0),  # out 5 cm and back within the window
+    (lambda t: (0.1 * math.cos(math.pi * t), 0.1 * math.sin(math.pi * t)), 0.0),  # a whole circle
+    (lambda t: (0.03 * t + 0.04 * math.sin(2 * math.pi * t), 0.02 * math.sin(6 * math.pi * t)), 0.03),  # drift + wiggle
+])
+def test_the_reward_is_the_displacement_over_the_window_not_the_path(track, expected_m_s):
+    """The paper's √(Δx² + Δy²)/T: a robot that sways and comes back has not moved."""
+    meter = RewardMeter(RewardConfig(window_s=2.0), DT)
+    rewards = feed(meter, track, 3 * 100 + 1)
+    assert [r.window for _, r in rewards] == [0, 1, 2]
+    assert all(r.reward_m_s == pytest.approx(expected_m_s, abs=1e-9) for _, r in rewards)
