@@ -18,6 +18,7 @@ import pytest
 from bus import keys
 from bus.trace import scan
 from launch.config import WINDOWS_PER_ITERATION
+from launch.distributed import LATE_REPORT_S
 from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import (
@@ -87,11 +88,15 @@ def test_a_run_stopped_soon_after_a_module_died_keeps_every_theta_row(roombots, 
     os.kill(process_of(launcher.pid, "--module left"), signal.SIGKILL)
     wait_for_event(out, "module_lost", "left")
     wait_for_rewards(out, len(read_rows(out / "rewards.csv")) - 1 + 3 * WINDOWS_PER_ITERATION)
+    written_before_the_stop = sum(row[2] == "spine" for row in read_rows(out / "theta.csv")[1:])
     stop_and_check(launcher, out)
     # The last iteration's reports may still have been on their way when the launcher stopped.
     reported = (len(read_rows(out / "rewards.csv")) - 1) // WINDOWS_PER_ITERATION - 1
     spine = [int(row[0]) for row in read_rows(out / "theta.csv")[1:] if row[2] == "spine"]
     assert spine[:reported] == list(range(1, reported + 1))
+    if len(spine) == written_before_the_stop:
+        pytest.skip(f"the iterations after the loss took over {LATE_REPORT_S:g} s of wall time here, so their rows "
+                    "were written on time-out before the stop, whose path this test is for")
 
 
 def wait_for_event(out: Path, event: str, module: str, timeout_s: float = 120) -> float:
