@@ -24,7 +24,7 @@ from launch.render import LEAD_IN_S
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
 from reward_broadcaster.core import RewardConfig
-from world_sim.model_builder import PhysicsConfig, check_overlaps, place_bodies
+from world_sim.model_builder import PhysicsConfig, check_overlaps, place_bodies, reach_m
 from world_sim.morphology import Morphology, MorphologyError, load_morphology
 from world_sim.terrain import Terrain
 from world_sim.world import SimulationDiverged, WorldConfig
@@ -202,6 +202,11 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     shapes = [(0, morphology)] + [(change.tick, shape) for change, shape in config.changes(morphology)]
     for _, shape in shapes:  # the robot as it starts, and after each module plugged in while it runs
         check_overlaps(shape, place_bodies(shape))
+    terrain = config.world.terrain
+    periods = max(terrain.periods_for(reach_m(shape)) for _, shape in shapes)
+    if not terrain.flat and periods != terrain.periods:  # a height field the largest shape stays on
+        config = dataclasses.replace(config, world=dataclasses.replace(
+            config.world, terrain=dataclasses.replace(terrain, periods=periods)))
     for failure in failures:
         tick = config.failure_tick(failure)
         if tick >= config.n_ticks:

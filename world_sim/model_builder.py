@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from xml.sax.saxutils import quoteattr
 
 import mujoco
 import numpy as np
@@ -156,6 +157,13 @@ def sphere_centres(placement: Placement) -> dict[tuple[str, str], np.ndarray]:
         for (module_id, body), (rotation, position) in placement.world.items()
         if body.startswith("outer")
     }
+
+
+def reach_m(morphology: Morphology) -> float:
+    """How far (m, in the xy-plane) the robot may reach from its root: its farthest sphere in
+    the zero posture, and a module's length more for the joints' swing."""
+    centres = sphere_centres(place_bodies(morphology)).values()
+    return max(float(np.hypot(c[0], c[1])) for c in centres) + geo.SPHERE_RADIUS_M + 2 * geo.HALF_UNIT_M
 
 
 def check_overlaps(morphology: Morphology, placement: Placement) -> None:
@@ -386,7 +394,7 @@ def build_robot(morphology: Morphology, terrain: Terrain, physics: PhysicsConfig
         actuators += servos
         equalities += locks
 
-    xml = f"""<mujoco model="{morphology.name}">
+    xml = f"""<mujoco model={quoteattr(morphology.name)}>
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{physics.timestep_s}" integrator="implicitfast"/>
   <size memory="20M"/>

@@ -19,15 +19,14 @@ connector's normal in 90° steps. Connections must form a tree (one piece, no lo
 from __future__ import annotations
 
 import json
-import re
 from collections import deque
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
+from bus.keys import ID_PATTERN
 from world_sim.module_geometry import parse_connector
 
-ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 SHIPPED = ("type1", "type2", "type2star")
 
 
@@ -175,7 +174,7 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
         if not isinstance(entry, dict) or "id" not in entry:
             raise _fail(source, where, "must be an object with an 'id'")
         module_id = entry["id"]
-        if not isinstance(module_id, str) or not ID_PATTERN.match(module_id):
+        if not isinstance(module_id, str) or not ID_PATTERN.fullmatch(module_id):  # the bus's ids: no "front\n"
             raise _fail(source, where, f"id must match {ID_PATTERN.pattern}, got {module_id!r}")
         _refuse_unknown_fields(source, f"{where} ({module_id})", entry, {"id", "pose"})
         if module_id in {m.id for m in modules}:

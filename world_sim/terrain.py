@@ -8,6 +8,7 @@ a = 0 is a flat plane and needs no shifting.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -68,11 +69,25 @@ class Terrain:
         inside = (gx - x_m) ** 2 + (gy - y_m) ** 2 <= radius_m**2
         return float(self.height(gx[inside], gy[inside]).max())
 
-    def recentre_shift(self, x_m: float, y_m: float) -> tuple[float, float]:
-        """Whole-period shift (m) that brings a robot at (x, y) back near the origin, or (0, 0)."""
+    def recentre_limit_m(self, reach_m: float) -> float:
+        """How far (m, along x or y) a robot's root may go from the origin before it is shifted
+        back, so that no part of a robot reaching reach_m from its root leaves the height field."""
+        return self.half_width_m - max(self.period_m, reach_m)
+
+    def periods_for(self, reach_m: float) -> int:
+        """The fewest periods (even, and at least this terrain's) of a height field on which a
+        robot reaching reach_m from its root stays: its root may go a period from the origin."""
+        periods = self.periods
+        while dataclasses.replace(self, periods=periods).recentre_limit_m(reach_m) < self.period_m:
+            periods += 2
+        return periods
+
+    def recentre_shift(self, x_m: float, y_m: float, reach_m: float = 0.0) -> tuple[float, float]:
+        """Whole-period shift (m) that brings a robot at (x, y), reaching reach_m from there,
+        back near the origin, or (0, 0)."""
         if self.flat:
             return 0.0, 0.0
-        limit = self.half_width_m - self.period_m
+        limit = self.recentre_limit_m(reach_m)
         p = self.period_m
         shift_x = -round(x_m / p) * p if abs(x_m) > limit else 0.0
         shift_y = -round(y_m / p) * p if abs(y_m) > limit else 0.0

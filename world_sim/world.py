@@ -25,7 +25,7 @@ import numpy as np
 from world_sim import module_geometry as geo
 from world_sim import mujoco_layout as mjl
 from world_sim.model_builder import (PhysicsConfig, RobotModel, anchor_body, body_name, build_robot, excluded_pairs,
-                                     joint_name, lock_name, module_fragment, place_bodies)
+                                     joint_name, lock_name, module_fragment, place_bodies, reach_m)
 from world_sim.morphology import Morphology
 from world_sim.terrain import GROUND_GEOM, Terrain
 
@@ -378,6 +378,7 @@ class World:
     def __init__(self, morphology: Morphology, config: WorldConfig = WorldConfig()):
         self.config = config
         self.morphology = morphology
+        self._reach_m = self._terrain_reach(morphology)
         self.robot: RobotModel = build_robot(morphology, config.terrain, config.physics)
         self.model_xml = self.robot.xml
         """MJCF of the robot as it is now (attachments included)."""
@@ -502,7 +503,7 @@ class World:
 
     def _recentre(self) -> None:
         x, y = self.data.qpos[0], self.data.qpos[1]
-        shift_x, shift_y = self.config.terrain.recentre_shift(x, y)
+        shift_x, shift_y = self.config.terrain.recentre_shift(x, y, self._reach_m)
         if shift_x or shift_y:
             self.data.qpos[0] += shift_x
             self.data.qpos[1] += shift_y
@@ -590,9 +591,19 @@ class World:
         spec.delete(spec.body(body_name(*anchor)))  # with its subtree, servos, locks and exclusions
         self._rebuild(spec, morphology)
 
+    def _terrain_reach(self, morphology: Morphology) -> float:
+        """How far the robot reaches from its root (model_builder.reach_m); ValueError if the
+        terrain's height field is too small for it to stay on (Terrain.periods_for)."""
+        reach, terrain = reach_m(morphology), self.config.terrain
+        if not terrain.flat and terrain.recentre_limit_m(reach) < terrain.period_m:
+            raise ValueError(f"a height field of {terrain.periods} terrain periods is too small for {morphology.name}, "
+                             f"which reaches {reach:.2f} m from its root: it needs {terrain.periods_for(reach)}")
+        return reach
+
     def _rebuild(self, spec: mujoco.MjSpec, morphology: Morphology) -> None:
         """Compile the edited model and carry the state over: joints by name, time, the
         servos' set-points and locks of the modules that stay."""
+        self._reach_m = self._terrain_reach(morphology)
         com_before = np.array(self.com_xy())
         old_model, old_data, old_slot = self.model, self.data, self._slot
         old = {m: (self.targets[s].copy(), self.locked[s].copy(), self._lock_target[s].copy(), self._lock_ref[s].copy())

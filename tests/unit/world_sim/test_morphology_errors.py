@@ -97,6 +97,10 @@ BROKEN = {
     "no_modules": ({"modules": [], "connections": []}, ["modules: must be a non-empty list"]),
     "connections_not_a_list": (spine_with_legs(*GOOD) | {"connections": None}, ["connections: must be a list"]),
     "root_not_a_name": (spine_with_legs(*GOOD) | {"root": ["spine"]}, ["root", "unknown module ['spine']"]),
+    "id_with_a_line_break": (  # accepted once, it ran in process and hung the zenoh engine, whose keys refuse it
+        {"modules": [{"id": "a"}, {"id": "b\n"}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
+        ["modules[1]", "id must match", "'b\\n'"],
+    ),
 }
 
 
@@ -195,3 +199,10 @@ def test_a_bad_generator_beside_a_file_of_that_name_says_how_to_read_the_file(tm
     with pytest.raises(MorphologyError, match=r"chain:N or legged:S .*; to read the file chain:x, write \./chain:x$"):
         load_morphology("chain:x")
     assert len(load_morphology("./chain:x").modules) == 4
+
+
+def test_a_robot_whose_name_holds_xml_markup_builds():
+    """The name goes into the model's XML: quoted there, not a parse error's traceback."""
+    document = spine_with_legs(*GOOD) | {"name": 'my "robot" <&>'}
+    morphology = parse_morphology(document, "quoted.json")
+    assert build_robot(morphology, Terrain()).compile().nbody > 1

@@ -141,3 +141,32 @@ def test_terrain_steeper_than_friction_holds_is_refused():
     WorldConfig(terrain=Terrain(amplitude_m=0.8), physics=PhysicsConfig(friction=2.0))
     with pytest.raises(ValueError, match=r"slopes of up to 1\.25 .* at most 0\.4 m"):
         WorldConfig(terrain=Terrain(amplitude_m=0.5))
+
+
+def test_a_robot_too_large_for_the_height_field_is_refused_and_the_command_sizes_the_field_for_it():
+    """A long chain on 4 periods (5 m either way) would hang off the field's edge and fall into
+    empty space once its root has drifted a period from the origin."""
+    from launch.cli import build_parser, config_from_args
+    from world_sim.model_builder import reach_m
+
+    chain = load_morphology("chain:24")
+    reach = reach_m(chain)
+    small = Terrain(amplitude_m=0.1)
+    assert small.recentre_limit_m(reach) < small.period_m
+    with pytest.raises(ValueError, match="a height field of 4 terrain periods is too small for chain:24, which reaches"):
+        World(chain, WorldConfig(terrain=small))
+    config, _ = config_from_args(build_parser().parse_args(["run", "--robot", "chain:24", "--terrain", "0.1"]))
+    terrain = config.world.terrain
+    assert terrain.periods == 6 and terrain.recentre_limit_m(reach) >= terrain.period_m
+    # The shipped robots keep the field and the shifts they had.
+    type1 = config_from_args(build_parser().parse_args(["run", "--terrain", "0.1"]))[0].world.terrain
+    assert type1.periods == 4 and type1.recentre_limit_m(reach_m(load_morphology("type1"))) == small.half_width_m - small.period_m
+
+
+def test_a_large_robot_is_shifted_back_before_any_part_of_it_leaves_the_field():
+    terrain = Terrain(amplitude_m=0.1, periods=6)
+    reach = 3.9
+    limit = terrain.recentre_limit_m(reach)
+    assert terrain.recentre_shift(limit - 0.01, 0.0, reach) == (0.0, 0.0)
+    shift_x, _ = terrain.recentre_shift(limit + 0.01, 0.0, reach)
+    assert shift_x < 0 and limit + 0.01 + shift_x + reach <= terrain.half_width_m
