@@ -62,7 +62,7 @@ def legged(spine_modules: int) -> dict:
 
 def generate(spec: str) -> Morphology:
     """The morphology named by ``chain:N`` or ``legged:S``; MorphologyError for anything else."""
-    match = re.fullmatch(r"(chain|legged):(\d+)", spec)
+    match = re.fullmatch(r"(chain|legged):([1-9][0-9]*|0)", spec)  # ASCII digits, written once: chain:5, not chain:05
     if not match:
         raise MorphologyError(f"{spec}: a generated robot is chain:N or legged:S with whole numbers N, S >= 1")
     kind, size = match.group(1), int(match.group(2))

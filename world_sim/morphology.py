@@ -180,7 +180,7 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
         if module_id in {m.id for m in modules}:
             raise _fail(source, where, f"duplicate module id {module_id!r}")
         pose = entry.get("pose", [0, 0, 0])
-        if not (isinstance(pose, list) and len(pose) == 3 and all(isinstance(p, int) and -3 <= p <= 3 for p in pose)):
+        if not (isinstance(pose, list) and len(pose) == 3 and all(isinstance(p, int) and not isinstance(p, bool) and -3 <= p <= 3 for p in pose)):
             raise _fail(source, f"{where} ({module_id})", f"pose must be three integers in [-3, 3], got {pose!r}")
         modules.append(ModuleSpec(module_id, tuple(pose)))
     ids = {m.id for m in modules}
@@ -210,7 +210,7 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
         first = _parse_ref(source, where, entry["connectors"][0], ids)
         second = _parse_ref(source, where, entry["connectors"][1], ids)
         rotation = entry.get("rotation", 0)
-        if not isinstance(rotation, int) or not 0 <= rotation <= 3:
+        if not isinstance(rotation, int) or isinstance(rotation, bool) or not 0 <= rotation <= 3:
             raise _fail(source, where, f"rotation must be an integer 0-3, got {rotation!r}")
         if first[0] == second[0]:
             raise _fail(source, where, f"module {first[0]!r} is attached to itself")

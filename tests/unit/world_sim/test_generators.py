@@ -44,6 +44,8 @@ def test_a_chain_is_a_line_of_neighbours():
     ("chain:0", "N must be >= 1"),
     ("chain:-1", "a generated robot is chain:N or legged:S with whole numbers N, S >= 1"),
     ("legged:two", "a generated robot is chain:N or legged:S"),
+    ("chain:\u0663", "a generated robot is chain:N or legged:S"),  # an Arabic-Indic 3: it ran as chain:3
+    ("chain:05", "a generated robot is chain:N or legged:S"),  # it ran as chain:5, recorded as chain:05
     ("chain:65", "at most 64 modules, this would have 65"),
     ("snake:3", "no such morphology file"),
 ])

@@ -62,6 +62,14 @@ BROKEN = {
         {"modules": [{"id": "a"}, {"id": "b", "pose": [0, 7, 0]}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
         ["modules[1]", "pose"],
     ),
+    "pose_of_booleans": (
+        {"modules": [{"id": "a"}, {"id": "b", "pose": [0, True, 0]}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
+        ["modules[1]", "pose"],
+    ),
+    "rotation_a_boolean": (
+        {"modules": [{"id": "a"}, {"id": "b"}], "connections": [{"connectors": ["a.a.end", "b.a.end"], "rotation": True}]},
+        ["connections[0]", "rotation"],
+    ),
     "bad_rotation": (
         spine_with_legs(*GOOD) | {
             "connections": [
