@@ -24,6 +24,16 @@ def non_negative(value: float) -> bool:
     return value >= 0
 
 
+def finite_number(value) -> bool:
+    """Whether a value read back from JSON is a finite int or float (not a bool)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def count(value) -> bool:
+    """Whether a value read back from JSON is an int >= 0 (not a bool)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 0
+
+
 def missing_keys(data: object, keys: tuple[str, ...]) -> list[str]:
     """The ``keys`` that a JSON document read from a file lacks (all of them if it is no object)."""
     return [key for key in keys if not (isinstance(data, dict) and key in data)]

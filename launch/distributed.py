@@ -30,6 +30,7 @@ from bus import keys
 from bus.runtime import Inbox, query, serve_receipts
 from bus.schema import Control, Event, MessageError, Reward, Settings, Status
 from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_config
+from bus.validate import finite_number
 from launch.cli import EngineError
 from launch.config import RunConfig, completed_iteration
 from launch.recorder import RunRecorder
@@ -143,10 +144,6 @@ TIMING_FIELDS = ("tick_p50_ms", "tick_p99_ms", "ticking_wall_s", "world_dropped_
 the only ones it may add to summary.json."""
 
 
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
 class Collector:
     """Turns the processes' reports into rows of the run's files.
 
@@ -193,7 +190,7 @@ class Collector:
             raise MessageError(f"event {event.event} has fields named {', '.join(reserved)}, which events.jsonl keeps "
                                "for the time and the event's name")
         if event.event == "timing":
-            if unknown := sorted(k for k, v in fields.items() if k not in TIMING_FIELDS or not _is_number(v)):
+            if unknown := sorted(k for k, v in fields.items() if k not in TIMING_FIELDS or not finite_number(v)):
                 raise MessageError(f"timing event with unknown or non-numeric fields: {', '.join(unknown)}")
             self.recorder.ticks_timed(fields)
             self.finished_at = self.clock()

@@ -15,10 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from bus.schema import WINDOW_KIND
-from bus.validate import missing_keys
+from bus.validate import count, finite_number, missing_keys
 from module_agent.cpg import N_MOTORS, CpgConfig, ModuleCpg, unscale
-from module_agent.learners import (Learner, SpsaConfig, check_learner_state, check_scaled, freeze, is_number,
-                                   restore_learner)
+from module_agent.learners import Learner, SpsaConfig, check_learner_state, check_scaled, freeze, restore_learner
 
 
 @dataclass(frozen=True)
@@ -48,7 +47,7 @@ def check_checkpoint(data) -> None:
     missing = missing_keys(data, CHECKPOINT_KEYS)
     if missing:
         raise ValueError(f"no {', '.join(missing)}")
-    if not (isinstance(data["window"], int) and not isinstance(data["window"], bool) and data["window"] >= 0):
+    if not count(data["window"]):
         raise ValueError("window must be an integer >= 0")
     if not (isinstance(data["kind"], str) and WINDOW_KIND.fullmatch(data["kind"])):
         raise ValueError(f"kind must match {WINDOW_KIND.pattern}")
@@ -56,7 +55,7 @@ def check_checkpoint(data) -> None:
     cpg = data["cpg"]
     for axis in ("x", "y"):
         values = cpg.get(axis) if isinstance(cpg, dict) else None
-        if not (isinstance(values, list) and len(values) == N_MOTORS + 1 and all(is_number(v) for v in values)):
+        if not (isinstance(values, list) and len(values) == N_MOTORS + 1 and all(finite_number(v) for v in values)):
             raise ValueError(f"cpg.{axis} must be {N_MOTORS + 1} finite numbers")
     check_learner_state(data["learner"])
 

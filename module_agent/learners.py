@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bus.validate import positive, require
+from bus.validate import count, finite_number, positive, require
 from module_agent.cpg import N_PARAMS
 
 WINDOWS_PER_ITERATION = 2
@@ -226,13 +226,9 @@ def make_learner(name: str, rng: np.random.Generator, spsa: SpsaConfig, theta: n
 
 def check_scaled(name: str, value) -> None:
     """ValueError unless value, read back from a file, is N_PARAMS numbers in [0, 1] (a scaled θ)."""
-    if not (isinstance(value, list) and len(value) == N_PARAMS and all(is_number(v) and 0.0 <= v <= 1.0 for v in value)):
+    if not (isinstance(value, list) and len(value) == N_PARAMS
+            and all(finite_number(v) and 0.0 <= v <= 1.0 for v in value)):
         raise ValueError(f"{name} must be {N_PARAMS} numbers in [0, 1]")
-
-
-def is_number(value) -> bool:
-    """A finite int or float (not a bool), as JSON gives numbers."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def check_learner_state(state) -> None:
@@ -241,7 +237,7 @@ def check_learner_state(state) -> None:
     if not isinstance(state, dict) or state.get("name") not in LEARNERS:
         raise ValueError(f"learner must be a learner state of one of {', '.join(LEARNERS)}")
     check_scaled("learner.theta", state.get("theta"))
-    if not (isinstance(state.get("iteration"), int) and not isinstance(state["iteration"], bool) and state["iteration"] >= 0):
+    if not count(state.get("iteration")):
         raise ValueError("learner.iteration must be an integer >= 0")
     try:
         np.random.default_rng().bit_generator.state = state.get("rng")
@@ -251,13 +247,13 @@ def check_learner_state(state) -> None:
         delta = state.get("delta")
         if not (isinstance(delta, list) and len(delta) == N_PARAMS and all(d in (-1.0, 1.0) for d in delta)):
             raise ValueError(f"learner.delta must be {N_PARAMS} values of ±1")
-        if not (state.get("reward_plus") is None or is_number(state.get("reward_plus"))):
+        if not (state.get("reward_plus") is None or finite_number(state.get("reward_plus"))):
             raise ValueError("learner.reward_plus must be a finite number or null")
         if state.get("kind") not in ("plus", "minus"):
             raise ValueError("learner.kind must be plus or minus")
     elif state["name"] == RandomSearchLearner.name:
         best = state.get("best_reward")
-        if not (isinstance(best, (int, float)) and not isinstance(best, bool) and (math.isfinite(best) or best == -math.inf)):
+        if not (finite_number(best) or best == -math.inf):
             raise ValueError("learner.best_reward must be a finite number or -Infinity (none yet)")
         check_scaled("learner.current", state.get("current"))
 
