@@ -126,10 +126,11 @@ class ModuleController:
                 "learner": self.learner.state(), "cpg": self.cpg.snapshot()}
 
     def restore(self, checkpoint: dict, spsa: SpsaConfig) -> None:
-        """Continue from a checkpoint (ValueError if it cannot be: see check_checkpoint, and
-        one written by another learner than this run's): learner estimate, iteration, random stream and oscillator
-        state. A restarted process has missed ticks of the checkpoint's window, so it does not
-        learn from that window's reward."""
+        """Continue from a checkpoint: learner estimate, iteration, random stream and oscillator
+        state; ValueError for one that check_checkpoint refuses, or of another learner than
+        this run's. A restarted process has missed ticks of the checkpoint's window, so it does
+        not learn from that window's reward, and its oscillators run on through the ticks it
+        missed (on_tick)."""
         check_checkpoint(checkpoint)
         expected = "frozen" if self.freeze_at_window is not None and checkpoint["window"] >= self.freeze_at_window \
             else self.learner.name
