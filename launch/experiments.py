@@ -7,7 +7,7 @@ interrupted sweep continues where it stopped. Trials run in parallel in a proces
 
 The protocol (paper §5, 10 trials per condition, seeds 0..N-1):
 
-- morphology: Type 1 for 2000 s (500 iterations) and Type 2 for 8000 s, SPSA and random search
+- morphology: Type 1 for 2000 s (400 iterations) and Type 2 for 8000 s, SPSA and random search
   (Type 2 until it has converged: at 4000 s its SPSA curve is still rising).
 - failure: Type 1, SPSA for 4000 s; at 2000 s a leg module (``left``) or the back module
   (``spine``) fails; with adaptation, and with every learner frozen at the failure. With the
