@@ -173,7 +173,7 @@ def run_inproc(
                 progress(recorder)
         if tick == config.n_ticks:
             for controller in controllers.values():
-                controller.finish(reward)
+                controller.finish(tick, reward)
             recorder.theta(config.final_iteration, world.sim_time_s,
                            {m: c.learner.theta for m, c in controllers.items()})
             recorder.ticks_timed(tick_timing(tick_wall_s))

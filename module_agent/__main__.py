@@ -186,8 +186,8 @@ class ModuleProcess:
         window = tick // self.settings.ticks_per_window - 1
         if tick == 0 or not self.controller.starts_window(tick) or self.controller.window != window:
             return None  # no window ends here, or this module did not run it (it just joined)
-        if not self.controller.window_from_start:
-            return self.rewards.pop(window, None)  # it resumed midway: not learnt from, so not waited for
+        if not self.controller.ran_window_before(tick):
+            return self.rewards.pop(window, None)  # it missed ticks of it: not learnt from, so not waited for
         if self.broadcaster_up:
             # Realtime waits for nobody: at most half a control period.
             timeout_s = self.args.reward_wait if self.args.sync == "lockstep" else self.settings.control_period_s / 2
@@ -234,7 +234,7 @@ class ModuleProcess:
                 self.link_since[n] = k
         reward = self._reward_for(k)
         if k >= self.n_ticks:
-            self.controller.finish(reward)
+            self.controller.finish(k, reward)
             self._status(final=True)
             self.stopped = True
             return

@@ -100,15 +100,19 @@ class ModuleController:
         (normally the window's first tick; later if the module missed ticks)."""
         return tick // self.ticks_per_window != self.window
 
+    def ran_window_before(self, tick: int) -> bool:
+        """True if this controller ran every tick of the window that ends just before ``tick``
+        (a window's first tick), the last one included: only then is its reward learnt from."""
+        return (tick % self.ticks_per_window == 0 and self.window == tick // self.ticks_per_window - 1
+                and self.window_from_start and self.last_tick == tick - 1)
+
     def begin_window(self, tick: int, reward_m_s: float | None) -> WindowStart:
         """Close the previous window with its reward (None: no reward arrived, no update)
         and start the window that this tick belongs to. A reward is only learnt from if
         this controller ran the whole of the window it measures."""
-        on_time = tick % self.ticks_per_window == 0
-        ran_previous = self.window == tick // self.ticks_per_window - 1 and on_time and self.window_from_start
-        if tick > 0 and reward_m_s is not None and ran_previous:
+        if reward_m_s is not None and self.ran_window_before(tick):
             self.learner.observe(reward_m_s)
-        self.window, self.window_from_start = tick // self.ticks_per_window, on_time
+        self.window, self.window_from_start = tick // self.ticks_per_window, tick % self.ticks_per_window == 0
         if self.freeze_at_window is not None and self.window >= self.freeze_at_window and self.learner.name != "frozen":
             self.learner = freeze(self.learner)
         self.learner.align(self.window)
@@ -145,10 +149,11 @@ class ModuleController:
         self.cpg.restore(checkpoint["cpg"])
         self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
 
-    def finish(self, reward_m_s: float | None) -> None:
-        """Deliver the reward of the final window so the last iteration completes (if this
-        controller ran the whole window, like ``begin_window``)."""
-        if reward_m_s is not None and self.window_from_start:
+    def finish(self, tick: int, reward_m_s: float | None) -> None:
+        """Deliver the reward of the final window, which ends before ``tick`` (the run's
+        number of ticks), so the last iteration completes (if this controller ran the whole
+        window, like ``begin_window``)."""
+        if reward_m_s is not None and self.ran_window_before(tick):
             self.learner.observe(reward_m_s)
 
     def on_tick(self, tick: int, neighbour_clocks: dict[str, tuple[float, float]], reward_m_s: float | None = None) -> TickOutput:

@@ -90,7 +90,7 @@ def test_finish_completes_last_iteration():
     controller = ModuleController("m", [], CpgConfig(), learner, TICKS, DT)
     for tick in range(2 * TICKS):
         controller.on_tick(tick, {}, 0.2 if tick == TICKS else None)
-    controller.finish(0.1)
+    controller.finish(2 * TICKS, 0.1)
     assert learner.iteration == 1
     assert not np.array_equal(learner.theta, START)
 
@@ -110,7 +110,7 @@ def test_a_window_joined_late_is_not_learnt_from():
     for tick in [*range(TICKS), TICKS + 2]:  # the last window joined at its third tick
         controller.on_tick(tick, {}, 0.2 if tick == TICKS + 2 else None)
     best = random.theta.copy()
-    controller.finish(0.9)
+    controller.finish(2 * TICKS, 0.9)
     np.testing.assert_array_equal(random.theta, best)
 
 
@@ -121,9 +121,29 @@ def test_a_window_with_ticks_missed_in_its_middle_is_not_learnt_from():
     controller = ModuleController("m", [], CpgConfig(), spsa, TICKS, DT)
     for tick in [0, 1, 4, *range(TICKS, 2 * TICKS)]:  # ticks 2 and 3 of the plus window missed
         controller.on_tick(tick, {}, 0.2 if tick == TICKS else None)
-    controller.finish(0.1)
+    controller.finish(2 * TICKS, 0.1)
     assert spsa.iteration == 0
     np.testing.assert_array_equal(spsa.theta, START)
+
+
+def test_a_window_with_its_last_ticks_missed_is_not_learnt_from():
+    """A module that caught up straight to the next window's first tick, or to the run's end,
+    missed the end of the window that the reward measures."""
+    spsa = SpsaLearner(START, np.random.default_rng(2), SpsaConfig())
+    controller = ModuleController("m", [], CpgConfig(), spsa, TICKS, DT)
+    for tick in [*range(TICKS - 3), *range(TICKS, 2 * TICKS)]:  # the plus window's last 3 ticks missed
+        controller.on_tick(tick, {}, 0.2 if tick == TICKS else None)
+    controller.finish(2 * TICKS, 0.1)
+    assert spsa.iteration == 0
+    np.testing.assert_array_equal(spsa.theta, START)
+
+    random = RandomSearchLearner(START, np.random.default_rng(2))
+    controller = ModuleController("m", [], CpgConfig(), random, TICKS, DT)
+    for tick in [*range(TICKS), *range(TICKS, 2 * TICKS - 2)]:  # the last window's last 2 ticks missed
+        controller.on_tick(tick, {}, None)
+    best = random.theta.copy()
+    controller.finish(2 * TICKS, 0.9)
+    np.testing.assert_array_equal(random.theta, best)
 
 
 def test_missed_ticks_leave_the_oscillators_where_robot_time_has_them():

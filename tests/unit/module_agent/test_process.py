@@ -63,8 +63,9 @@ def test_in_realtime_a_neighbour_silent_for_a_while_counts_as_unplugged():
     assert process._neighbour_clocks(100 + REALTIME_CLOCK_MAX_AGE_TICKS + 1) == {}
 
 
-def test_a_module_that_resumed_midway_does_not_wait_for_that_windows_reward():
-    """It would not learn from it (it missed the window's start), so waiting would only stall the robot."""
+def test_a_module_that_missed_ticks_of_a_window_does_not_wait_for_its_reward():
+    """It would not learn from it (it resumed after the window's start, or missed its end), so
+    waiting would only stall the robot."""
     from argparse import Namespace
 
     controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
@@ -76,8 +77,12 @@ def test_a_module_that_resumed_midway_does_not_wait_for_that_windows_reward():
     waited = []
     process._wait_for = lambda ready, what, timeout_s: waited.append(what)
     assert process._reward_for(2 * TICKS) is None and waited == []
-    controller.on_tick(2 * TICKS, {}, None)  # window 2 it runs from its start: its reward is waited for
+    for tick in range(2 * TICKS, 3 * TICKS):  # window 2 it runs whole: its reward is waited for
+        controller.on_tick(tick, {}, None)
     assert process._reward_for(3 * TICKS) is None and waited == ["the reward of window 2"]
+    for tick in range(3 * TICKS, 4 * TICKS - 1):  # window 3 without its last tick: it is not
+        controller.on_tick(tick, {}, None)
+    assert process._reward_for(4 * TICKS) is None and waited == ["the reward of window 2"]
 
 
 def test_a_tick_that_comes_again_is_not_run_again():
