@@ -25,8 +25,14 @@ def non_negative(value: float) -> bool:
 
 
 def finite_number(value) -> bool:
-    """Whether a value read back from JSON is a finite int or float (not a bool)."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    """Whether a value read back from JSON is a finite int or float (not a bool) that a float
+    can hold (JSON's integers have any number of digits)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
 
 
 def count(value) -> bool:
@@ -48,7 +54,7 @@ def number_argument(parse, accepts: Callable[[float], bool], what: str):
             value = parse(text)
         except ValueError:
             value = None
-        if value is None or not (math.isfinite(value) and accepts(value)):
+        if value is None or not ((isinstance(value, int) or math.isfinite(value)) and accepts(value)):
             raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}")
         return value
 

@@ -105,6 +105,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--engine", "inproc", "--external-world", "--trace"], "--trace, --external-world: only with --engine zenoh"),
     (["--engine", "inproc", "--sync", "realtime"], "--sync realtime: only with --engine zenoh"),
     (["--zenoh-port", "99999"], "--zenoh-port: must be a TCP port, 1 to 65535, got '99999'"),
+    (["--zenoh-port", "9" * 400], "--zenoh-port: must be a TCP port, 1 to 65535, got '999"),
     (["--router", "192.0.2.1:7447"], "--router: must be a Zenoh endpoint PROTOCOL/ADDRESS"),
     (["--engine", "zenoh", "--router", "tcp/192.0.2.1:7447", "--secure"],
      "--router: not with --secure, which starts a router of its own"),

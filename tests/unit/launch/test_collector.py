@@ -191,7 +191,8 @@ def test_events_it_cannot_record_or_act_on_are_refused_and_change_nothing(tmp_pa
            Event(5.0, "module_attached", json.dumps({"module": "stranger"})),
            Event(5.0, "module_detached", json.dumps({"module": "left"})),
            Event(5.0, "timing", json.dumps({"duration_s": 1e9})),
-           Event(5.0, "timing", json.dumps({"ticking_wall_s": "fast"}))]
+           Event(5.0, "timing", json.dumps({"ticking_wall_s": "fast"})),
+           Event(5.0, "timing", json.dumps({"ticking_wall_s": 10 ** 400}))]
     for event in bad:
         with pytest.raises(MessageError):
             collector.on_event(event)

@@ -248,6 +248,7 @@ def a_checkpoint(learner) -> dict:
     (("theta_run",), [5.0] * 9, "theta_run must be 9 numbers in [0, 1]"),
     (("cpg", "x"), [0.0, 0.0, 0.0], "cpg.x must be 4 finite numbers"),
     (("cpg", "y"), [float("nan")] * 4, "cpg.y must be 4 finite numbers"),
+    (("cpg", "y"), [10 ** 400] * 4, "cpg.y must be 4 finite numbers"),
     (("learner", "name"), "genetic", "learner must be a learner state of one of spsa, random, frozen"),
     (("learner", "theta"), [float("nan")] * 9, "learner.theta must be 9 numbers in [0, 1]"),
     (("learner", "iteration"), 1.5, "learner.iteration must be an integer >= 0"),
