@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from bus.runtime import make_directory
-from bus.validate import missing_keys
+from bus.validate import finite_number, missing_keys
 from launch.recorder import Gait, read_gait
 from module_agent.cpg import GAIT_BUILD_UP_S
 
@@ -78,13 +78,17 @@ def recorded_config(run_dir: Path) -> dict:
 
 
 def ran_until_s(run_dir: Path, planned_s: float) -> float:
-    """The robot time (s) the run reached: summary.json's duration_s, or planned_s for a run
-    without a readable summary (one still going, or killed)."""
+    """The robot time (s) the run reached: planned_s for a completed run (its last reward may
+    have been lost, and summary.json's duration_s is the last reward's end) or one without a
+    readable summary (one still going, or killed), else summary.json's duration_s."""
     try:
-        reached = json.loads((run_dir / "summary.json").read_text())["duration_s"]
-    except (OSError, ValueError, KeyError, TypeError):
+        summary = json.loads((run_dir / "summary.json").read_text())
+        reached, status = summary["duration_s"], summary.get("status")
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return planned_s
-    return float(reached) if isinstance(reached, (int, float)) else planned_s
+    if status == "completed" or not finite_number(reached):
+        return planned_s
+    return float(reached)
 
 
 def faulted_by(run_dir: Path, when_s: float) -> tuple[str, ...]:
@@ -167,6 +171,30 @@ def check_frame_rate(fps: int, control_period_s: float) -> None:
                           f"use one of {', '.join(rates) or 'none (the control period is no whole fraction of 1 s)'}")
 
 
+@contextlib.contextmanager
+def clip_file(out: Path):
+    """A path beside out to write the clip to, opened once first (ffmpeg that cannot open it
+    says so only on stderr, and a short clip raises nothing), that becomes out once the block
+    ends: a clip whose writing fails or is interrupted leaves no torn file, nor an earlier
+    clip of that name overwritten. RenderError if it cannot be written."""
+    partial = out.with_name(f".{out.stem}.partial{out.suffix}")
+    try:
+        make_directory(out.parent, "--out's directory")
+        with open(partial, "wb"):
+            pass
+    except ValueError as err:
+        raise RenderError(str(err)) from None
+    except OSError as err:
+        raise RenderError(f"{out} cannot be written: {err.strerror or err}") from None
+    try:
+        yield partial
+        os.replace(partial, out)
+    except OSError as err:  # ffmpeg could not write (it says why on stderr)
+        raise RenderError(f"{out} cannot be written: {err.strerror or err}") from None
+    finally:
+        partial.unlink(missing_ok=True)
+
+
 def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: float = 10.0, fps: int = 25,
                width: int = 640, height: int = 480) -> dict:
     """Write out (MP4) and out with .png (a strip of still frames); returns what was rendered,
@@ -185,14 +213,6 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
 
     replay = replay_of(run_dir, at_s, LEAD_IN_S + seconds)
     check_frame_rate(fps, replay.config.control_period_s)
-    try:
-        make_directory(out.parent, "--out's directory")
-        with open(out, "ab"):
-            pass  # ffmpeg that cannot open out says so only on stderr, and a short clip raises nothing
-    except ValueError as err:
-        raise RenderError(str(err)) from None
-    except OSError as err:
-        raise RenderError(f"{out} cannot be written: {err.strerror or err}") from None
     config, morphology, gait, failed = replay.config, replay.morphology, replay.gait, replay.failed
     world = World(morphology, config.world)
     if width > world.model.vis.global_.offwidth or height > world.model.vis.global_.offheight:
@@ -211,12 +231,10 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
         # Shadows and reflections cost ~20x the frame time in a software (llvmpipe) GL context.
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        try:
-            with contextlib.closing(imageio.get_writer(out, fps=fps, codec="libx264", quality=8, macro_block_size=8,
+        with clip_file(out) as clip:
+            with contextlib.closing(imageio.get_writer(clip, fps=fps, codec="libx264", quality=8, macro_block_size=8,
                                                        format="FFMPEG")) as writer:
                 frames, stills = film(world, controllers, config.n_ticks, renderer, writer, frame_times)
-        except OSError as err:  # ffmpeg could not write out (it says why on stderr)
-            raise RenderError(f"{out} cannot be written: {err.strerror or err}") from None
     finally:
         renderer.close()
     strip = out.with_suffix(".png")

@@ -73,6 +73,35 @@ def test_a_run_stopped_before_its_failure_is_replayed_without_it(run_dir, tmp_pa
         replay_of(stopped, 7.0, seconds=1.0)  # a robot with the failure of 6 s, which never happened
 
 
+def test_a_completed_run_whose_last_reward_was_lost_is_replayed_to_its_end(run_dir, tmp_path):
+    """summary.json's duration_s is the last recorded reward's end; a zenoh run whose last
+    reward never reached the launcher still ran the robot to its planned end."""
+    lost = tmp_path / "lost"
+    shutil.copytree(run_dir, lost)
+    summary = json.loads((lost / "summary.json").read_text())
+    assert summary["status"] == "completed"
+    (lost / "summary.json").write_text(json.dumps(summary | {"duration_s": 6.0}))
+    assert replay_of(lost, 8.0, seconds=1.0).failed == ("left",)
+
+
+@pytest.mark.parametrize("failure", [KeyboardInterrupt, OSError])
+def test_a_clip_whose_writing_fails_leaves_no_torn_file_and_the_earlier_clip(run_dir, tmp_path, monkeypatch, failure):
+    import launch.render
+
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"an earlier clip")
+
+    def film_then_fail(world, controllers, n_ticks, renderer, writer, frame_times):
+        writer.append_data(np.zeros((48, 64, 3), dtype=np.uint8))
+        raise failure("the disk filled up")
+
+    monkeypatch.setattr(launch.render, "film", film_then_fail)
+    with pytest.raises(KeyboardInterrupt if failure is KeyboardInterrupt else RenderError):
+        launch.render.render_run(run_dir, video, seconds=0.2, fps=10, width=64, height=48)
+    assert video.read_bytes() == b"an earlier clip"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.mp4"]
+
+
 def test_a_module_without_a_row_of_the_last_iteration_keeps_its_latest_theta(run_dir, tmp_path):
     """The zenoh engine writes no row for a module that died or hung; it is not replayed at 0.5."""
     gappy = tmp_path / "gappy"
