@@ -29,10 +29,20 @@ def test_generated_robots_compile_and_settle(spec):
 
 
 def test_legged_1_is_type_1s_layout():
-    def layout(m):
-        return sorted(sorted((c.first[1], c.second[1])) for c in m.connections)
+    """The same robot under other names: root, poses, every connection with its rotation, and
+    where each sphere ends up."""
+    from world_sim.model_builder import place_bodies, sphere_centres
 
-    assert layout(load_morphology("legged:1")) == layout(load_morphology("type1"))
+    type1_name = {"s0": "spine", "leg0a": "hind", "leg0b": "right", "leg1a": "front", "leg1b": "left"}
+
+    def layout(morphology, rename):
+        connections = sorted(((rename(c.first[0]), c.first[1]), (rename(c.second[0]), c.second[1]), c.rotation)
+                             for c in morphology.connections)
+        spheres = {(rename(m), half): centre.round(9).tolist()
+                   for (m, half), centre in sphere_centres(place_bodies(morphology)).items()}
+        return rename(morphology.root), {rename(m.id): m.pose for m in morphology.modules}, connections, spheres
+
+    assert layout(load_morphology("legged:1"), type1_name.__getitem__) == layout(load_morphology("type1"), str)
 
 
 def test_a_chain_is_a_line_of_neighbours():

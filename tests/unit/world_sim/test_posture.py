@@ -53,12 +53,20 @@ def test_turning_over_and_back_is_reported_once_each(type1):
     assert world.posture_change() == ("righted", {"up_z": round(world.root_up_z(), 3)})
 
 
-def test_a_robot_on_its_side_does_not_flap(type1):
+def test_a_robot_rocking_on_its_side_does_not_flap(type1):
+    """Only crossing -0.9 turns it over and only crossing +0.9 rights it: a robot rocking
+    about up_z = 0, or half way over and back, reports nothing (posed, not simulated, so
+    that it does not fall back upright first)."""
     world = World(type1)
-    turn_about_x(world, math.pi / 2)
-    world.step()
-    assert abs(world.root_up_z()) < 0.5
-    assert world.posture_change() is None
+    start = world.data.qpos[3:7].copy()
+    reported = []
+    for degrees in [60, 120, 87, 93, 87, 93, 150, 170, 120, 87, 93, 60, 30, 10, 93]:
+        turn = np.array([math.cos(math.radians(degrees) / 2), math.sin(math.radians(degrees) / 2), 0.0, 0.0])
+        mujoco.mju_mulQuat(world.data.qpos[3:7], turn, start)
+        mujoco.mj_kinematics(world.model, world.data)
+        change = world.posture_change()
+        reported.append((degrees, change and change[0]))
+    assert [r for r in reported if r[1]] == [(170, "turned_over"), (10, "righted")], reported
 
 
 def test_the_in_process_run_records_the_turn(type1, tmp_path):
