@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.conftest import wait_until_gone
+from tests.integration.conftest import launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
 
 WAITING = "waiting for the world: python -m "
@@ -89,6 +89,8 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
     commands = {argv[argv.index("--module") + 1]: argv
                 for argv in printed_commands(launcher, "python -m ", len(TYPE1_MODULES))}
     assert sorted(commands) == sorted(TYPE1_MODULES)
+    started = [Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") for pid in launched_by(launcher.pid)]
+    assert started and not [argv for argv in started if b"module_agent" in argv], "it starts no module of its own"
     # A module the robot does not have is told so by the world, and changes nothing.
     stranger = subprocess.run([sys.executable, "-m", *[("nosuch" if a == "front" else a) for a in commands["front"]],
                                "--startup-timeout", "30"], capture_output=True, text=True, timeout=60)

@@ -53,6 +53,8 @@ def run_both_engines(roombots, tmp_path, *args: str) -> dict:
         runs[engine] = out
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
         assert (runs["inproc"] / name).read_bytes() == (runs["zenoh"] / name).read_bytes(), name
+    assert json.loads((runs["zenoh"] / "summary.json").read_text())["engine"] == "zenoh"
+    assert (runs["zenoh"] / "logs" / "world.log").exists(), "the processes ran"
     return runs
 
 
@@ -71,6 +73,11 @@ def test_both_engines_agree_with_a_failure_a_freeze_a_terrain_and_settings_of_th
                             "--cpg", "frequency_hz=0.9", "--settle", "0.5", "--spsa-a", "0.05")
     events = [json.loads(line) for line in (runs["zenoh"] / "events.jsonl").read_text().splitlines()]
     assert any(e["event"] == "module_failed" and e["module"] == "left" for e in events)
+    # Each setting reached the runs: agreeing on the defaults would prove nothing.
+    assert [row[3] for row in read_rows(runs["zenoh"] / "rewards.csv")[1:]] == ["plus", "minus"] + ["frozen"] * 4
+    run = json.loads((runs["zenoh"] / "config.json").read_text())["run"]
+    assert (run["spsa"]["gain_a"], run["reward"]["settle_s"], run["cpg"]["frequency_hz"]) == (0.05, 0.5, 0.9)
+    assert (run["world"]["physics"]["friction"], run["world"]["terrain"]["amplitude_m"]) == (0.8, 0.05)
 
 
 def test_a_last_odd_window_has_theta_rows_of_its_own(roombots, tmp_path):
@@ -125,7 +132,8 @@ def test_trace_check_fails_on_a_clock_message_between_non_neighbours(roombots, t
                          ClockState(sender, receiver, 0, 1.0, 0.0).encode())
     check = roombots.run("trace", "check", str(path))
     assert check.returncode == 1
-    assert "front" in check.stdout + check.stderr and "hind" in check.stdout + check.stderr
+    assert check.stdout.splitlines() == ["clock message from front to hind, which are not neighbours (1 messages)",
+                                         f"{path}: 1 problem(s)"]
 
 
 def wait_for_rewards(out, at_least, timeout_s=120):

@@ -16,10 +16,8 @@ from tests.in_process_cli import roombots_here
 
 @pytest.mark.parametrize("robot, name", [("type1", "type1"), ("chain:5", "chain_5"), ("legged:2", "legged_2"),
                                          ("/home/someone/robots/bot.json", "bot"), ("../bot.json", "bot")])
-def test_a_robots_run_directories_are_inside_the_bench_out_dir(robot, name):
+def test_a_robots_run_directories_are_named_after_its_file_or_generator_alone(robot, name):
     assert run_dir_name(robot) == name
-    out = Path("runs/bench")
-    assert (out / f"{run_dir_name(robot)}-zenoh-traced").parent == out
 
 
 BENCH = ["bench", "--robots", "type1", "--duration", "5", "--trace-duration", "5"]
