@@ -167,7 +167,9 @@ class ModuleController:
         if self.last_tick is not None:
             if tick <= self.last_tick:
                 raise ValueError(f"tick {tick} after tick {self.last_tick}: ticks run forwards only")
-            for _ in range(min(tick - self.last_tick - 1, self.ticks_per_window)):
+            for missed in range(max(self.last_tick + 1, tick - self.ticks_per_window), tick):
+                if self.starts_window(missed):  # the missed ticks of a new window run its parameters
+                    self.begin_window(missed, None)
                 self.cpg.step(self.control_period_s, [])
         if self.starts_window(tick):
             self.begin_window(tick, reward_m_s)

@@ -158,6 +158,19 @@ def test_missed_ticks_leave_the_oscillators_where_robot_time_has_them():
     assert run([0, 1, 2, 40]) != every_tick, "at most a window of ticks is caught up"
 
 
+def test_missed_ticks_of_a_new_window_run_its_parameters():
+    """Random search runs fresh parameters each window: a module that caught up across a
+    window's start runs the new window's from there, as one that missed nothing did."""
+    def run(ticks):
+        controller = ModuleController("m", [], CpgConfig(), RandomSearchLearner(START, np.random.default_rng(0)),
+                                      TICKS, DT)
+        outputs = [controller.on_tick(tick, {}) for tick in ticks]
+        return outputs[-1], controller.window, controller.last_window.theta_run.tolist()
+
+    every_tick = run(range(TICKS + 3))
+    assert run([*range(TICKS - 2), TICKS + 2]) == every_tick  # ticks TICKS - 2 to TICKS + 1 missed
+
+
 def test_a_tick_that_does_not_move_forwards_is_refused():
     controller = ModuleController("m", [], CpgConfig(), FrozenLearner(START, np.random.default_rng(0)), TICKS, DT)
     controller.on_tick(0, {})
