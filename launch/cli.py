@@ -284,9 +284,11 @@ def is_run_config(path: Path) -> bool:
 
 
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
-                options=None, branch_from: Path | None = None, save_state: bool = False) -> dict:
+                options=None, branch_from: Path | None = None, save_state: bool = False,
+                draw_curve: bool = False) -> dict:
     """Run one experiment into out_dir and return its summary (also on Ctrl-C).
-    options: the zenoh engine's DistributedOptions (default ones if None).
+    options: the zenoh engine's DistributedOptions (default ones if None). draw_curve: draw
+    learning.png when the run ends, however it ends, while the run still holds out_dir.
     In-process only: branch_from, a run directory whose saved state this run continues;
     save_state, save this run's state at its end into out_dir (see ``launch.inproc``)."""
     if config.engine != "inproc" and (branch_from is not None or save_state):
@@ -315,6 +317,8 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
         raise
     finally:
         progress.close()
+        if draw_curve:  # before recorder.close lets another run set out_dir aside
+            plot_learning(out_dir)
         try:
             summary = recorder.close(status=status, engine=config.engine)
         except OSError as err:
@@ -400,25 +404,22 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if earlier is not None:
         print(f"{out_dir} held an earlier run; it is now in {earlier}", file=sys.stderr)
     try:
-        summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options)
+        summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options,
+                              draw_curve=True)
     except OutDirBusy as err:  # another run began there since prepare_out_dir looked
         refuse(parser, str(err))
     except KeyboardInterrupt:
         print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
-        plot_learning(out_dir)
         return 130
     except EngineError as err:
         print(f"error: {err}", file=sys.stderr)
-        plot_learning(out_dir)
         return 1
     except SimulationDiverged as err:
         print(f"error: {err}; results up to then are kept in {out_dir}", file=sys.stderr)
-        plot_learning(out_dir)
         return 1
     except OSError as err:  # a full disk, say: the files hold what was written before
         print(f"error: {err}; results up to then are in {out_dir}", file=sys.stderr)
         return 1
-    plot_learning(out_dir)
     print(
         f"{out_dir}: online velocity {_cm_s(summary['online_velocity_cm_s'])}, best {_cm_s(summary['best_velocity_cm_s'])}, "
         f"{summary['iterations']} iterations, {summary['realtime_factor']:.1f}x real time"

@@ -45,6 +45,22 @@ def test_a_run_still_going_in_the_out_dir_is_refused_and_left_alone(tmp_path, ca
     assert main([*RUN, "--out", str(out)]) == 0  # once it has ended, it is set aside
 
 
+def test_a_run_holds_its_out_dir_until_its_learning_curve_is_drawn(tmp_path, capsys, monkeypatch):
+    """A second run into the same DIR while the first draws learning.png (a second or two)
+    would set the directory aside and take the first run's curve into its own."""
+    import launch.figures
+    from launch.recorder import run_in_progress
+
+    drawn = []
+    real_plot_run = launch.figures.plot_run
+    monkeypatch.setattr(launch.figures, "plot_run", lambda run_dir: drawn.append(run_in_progress(run_dir))
+                        or real_plot_run(run_dir))
+    out = tmp_path / "demo"
+    assert main([*RUN, "--out", str(out)]) == 0
+    assert drawn == [True] and (out / "learning.png").exists()
+    assert not run_in_progress(out)
+
+
 def test_a_directory_whose_config_json_no_run_wrote_is_refused_and_left_alone(tmp_path, capsys):
     project = tmp_path / "project"
     project.mkdir()
