@@ -236,7 +236,7 @@ class ProgressBar:
         self.best = max(self.best, latest)
         self.bar.set_postfix_str(
             f"it {recorder.iterations} latest {latest * 100:5.1f} cm/s best {self.best * 100:5.1f} cm/s "
-            f"RTF {recorder.realtime_factor:5.1f}x", refresh=False)
+            f"RTF {recorder.live_realtime_factor:5.1f}x", refresh=False)
         self.bar.update(round(recorder.sim_time_s) - self.bar.n)
 
     def close(self) -> None:

@@ -211,6 +211,8 @@ class RunRecorder:
         self.started = time.perf_counter()
         self.sim_time_s = 0.0
         self.sim_time_at_start_s = 0.0  # robot time of the run this one continues: not in the real-time factor
+        self.first_reward_at: tuple[float, float] | None = None
+        """Wall clock (perf_counter) and robot time (s) of the first reward this recorder took."""
         self.extra_summary: dict = {}
         self.ticks_ended: float | None = None
         """Wall clock (perf_counter) when the engine reported its ticks' timing (ticks_timed)."""
@@ -242,6 +244,8 @@ class RunRecorder:
         self.reward_end_s.append(float(t_end_s))
         self.kinds.append(kind)
         self.sim_time_s = t_end_s
+        if self.first_reward_at is None:
+            self.first_reward_at = (time.perf_counter(), float(t_end_s))
 
     def theta(self, iteration: int, t_s: float, thetas: dict[str, np.ndarray]) -> None:
         """The learners' estimates θ (scaled) after an iteration, one row per module."""
@@ -266,9 +270,14 @@ class RunRecorder:
         return len(whole_iteration_rows(self.windows, self.windows_per_iteration)) // self.windows_per_iteration
 
     @property
-    def realtime_factor(self) -> float:
-        """Robot time over wall time since the recorder was made (start-up included)."""
-        return self._robot_time_over(time.perf_counter() - self.started)
+    def live_realtime_factor(self) -> float:
+        """Robot time over wall time of the run going on, for its progress display: from the
+        first reward this recorder took on, start-up left out as in summary.json's
+        realtime_factor; until a later one, since the recorder was made."""
+        if self.first_reward_at is None or self.sim_time_s <= self.first_reward_at[1]:
+            return self._robot_time_over(time.perf_counter() - self.started)
+        wall_s, robot_s = self.first_reward_at
+        return (self.sim_time_s - robot_s) / (time.perf_counter() - wall_s)
 
     def _robot_time_over(self, wall_s: float) -> float:
         return (self.sim_time_s - self.sim_time_at_start_s) / wall_s if wall_s > 0 else math.nan

@@ -48,6 +48,17 @@ def test_the_realtime_factor_counts_from_tick_0_and_start_up_and_shutdown_are_re
     assert json.loads((tmp_path / "summary.json").read_text())["realtime_factor"] == summary["realtime_factor"]
 
 
+def test_the_progress_displays_real_time_factor_leaves_start_up_out(tmp_path, monkeypatch):
+    """As summary.json's does: 20 s of start-up before a robot that runs 5x real time would
+    show as 2.5x after 50 s of robot time."""
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    for window in range(20):
+        monkeypatch.setattr(time, "perf_counter", lambda: NOW_S + 20.0 + 0.5 * (window + 1))
+        recorder.reward(window, 2.5 * (window + 1), 0.1, "plus")
+        assert recorder.live_realtime_factor == pytest.approx(
+            5.0 if window else 2.5 / 20.5), window
+
+
 def test_a_run_stopped_before_its_timing_counts_from_the_start(tmp_path):
     recorder = recorder_with_rewards(tmp_path, robot_s=100.0, wall_s=20.0)
     summary = recorder.close(status="interrupted")
