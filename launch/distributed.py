@@ -583,7 +583,7 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
                                       "results up to then are kept")
                 log.warning("%s exited with code %s; restarting it", name, code)
                 children.restart(name, log_dir)
-                recorder.event(recorder.sim_time_s, "process_restarted", process=name)
+                recorder.event(recorder.heard_until_s, "process_restarted", process=name)
             elif name == "reward":
                 raise EngineError(f"the reward broadcaster exited with code {code}; see {log_file}; without it no "
                                   "window is measured (--restart-failed restarts it); results up to then are kept")

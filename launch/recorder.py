@@ -211,6 +211,8 @@ class RunRecorder:
         self.started = time.perf_counter()
         self.sim_time_s = 0.0
         self.sim_time_at_start_s = 0.0  # robot time of the run this one continues: not in the real-time factor
+        self.last_event_t_s = 0.0
+        """Robot time (s) of the latest event recorded."""
         self.first_reward_at: tuple[float, float] | None = None
         """Wall clock (perf_counter) and robot time (s) of the first reward this recorder took."""
         self.extra_summary: dict = {}
@@ -235,6 +237,7 @@ class RunRecorder:
         self.sim_time_at_start_s = self.sim_time_s
         events = [json.loads(line) for line in files["events.jsonl"].splitlines() if line.strip()]
         self.event_counts = Counter(e["event"] for e in events)
+        self.last_event_t_s = max((e["t_s"] for e in events), default=0.0)
         self.posture_change_s = [e["t_s"] for e in events if e["event"] in POSTURE_EVENTS]
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
@@ -256,6 +259,7 @@ class RunRecorder:
     def event(self, t_s: float, event: str, **fields) -> None:
         self._events_file.append(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
         self.event_counts[event] += 1
+        self.last_event_t_s = max(self.last_event_t_s, t_s)
         if event in POSTURE_EVENTS:
             self.posture_change_s.append(t_s)
 
@@ -263,6 +267,12 @@ class RunRecorder:
         """The engine's timing of its ticks (world.tick_timing), reported once they have ended."""
         self.extra_summary.update(timing)
         self.ticks_ended = time.perf_counter()
+
+    @property
+    def heard_until_s(self) -> float:
+        """The latest robot time (s) of a reward or event recorded: the time of an event of the
+        launcher's own (a process restarted), which comes after all of those in events.jsonl."""
+        return max(self.sim_time_s, self.last_event_t_s)
 
     @property
     def iterations(self) -> int:

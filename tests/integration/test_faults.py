@@ -123,6 +123,8 @@ def test_a_restarted_module_resumes_from_its_checkpoint(roombots, tmp_path):
     stop_and_check(launcher, out)
     names = [e["event"] for e in events(out) if e.get("module") == "hind" or e.get("process") == "module-hind"]
     assert {"module_lost", "process_restarted"} <= set(names[:names.index("module_rejoined")])
+    times = [e["t_s"] for e in events(out)]
+    assert times == sorted(times), "events.jsonl is in robot time order, the launcher's own events too"
     log = (out / "logs" / "module-hind.log").read_text()
     assert "resumed from" in log
     assert checkpoint["learner"]["iteration"] >= 2

@@ -59,6 +59,15 @@ def test_the_progress_displays_real_time_factor_leaves_start_up_out(tmp_path, mo
             5.0 if window else 2.5 / 20.5), window
 
 
+def test_the_robot_time_heard_until_is_the_latest_reward_or_event(tmp_path):
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    recorder.reward(0, 2.5, 0.1, "plus")
+    recorder.event(3.14, "module_lost", module="left")
+    assert recorder.heard_until_s == 3.14
+    recorder.reward(1, 5.0, 0.1, "minus")
+    assert recorder.heard_until_s == 5.0
+
+
 def test_a_run_stopped_before_its_timing_counts_from_the_start(tmp_path):
     recorder = recorder_with_rewards(tmp_path, robot_s=100.0, wall_s=20.0)
     summary = recorder.close(status="interrupted")
