@@ -3,12 +3,11 @@ the Zenoh engine scales with the number of modules."""
 
 from __future__ import annotations
 
-import re
 import sys
 from pathlib import Path
 
 from bus.trace import summarize
-from launch.cli import execute_run, prepare_out_dir
+from launch.cli import execute_run, prepare_out_dir, run_dir_name
 from launch.config import RunConfig
 from launch.distributed import DistributedOptions
 from world_sim.morphology import load_morphology
@@ -44,12 +43,6 @@ def _traffic(robot: str, duration_s: float, out_dir: Path) -> tuple[float, float
 def _table(header: tuple[str, ...], rows: list[tuple]) -> str:
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
     return "\n".join("  ".join(str(c).rjust(w) for c, w in zip(row, widths)) for row in [header, *rows])
-
-
-def run_dir_name(robot: str) -> str:
-    """The start of a robot's bench run directories: a file's stem, a generator with _ for :,
-    so that every run stays inside the bench's --out whatever --robots names."""
-    return re.sub(r"[^A-Za-z0-9_.-]", "_", Path(robot).stem)
 
 
 def run_bench(robots: list[str], duration_s: float, trace_duration_s: float, out_root: Path) -> str:

@@ -243,9 +243,15 @@ class ProgressBar:
         self.bar.close()
 
 
+def run_dir_name(robot: str) -> str:
+    """The start of a robot's run directories: a file's stem, a generator with _ for : (a
+    colon in a path trips up scp and others), so that a bench's runs stay inside its --out
+    whatever --robots names."""
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", Path(robot).stem)
+
+
 def default_out_dir(config: RunConfig) -> Path:
-    robot = Path(config.robot).stem
-    return Path("runs") / f"{robot}-{config.learner}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return Path("runs") / f"{run_dir_name(config.robot)}-{config.learner}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def prepare_out_dir(out_dir: Path) -> Path | None:

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from launch import bench
-from launch.bench import run_dir_name
+from launch.cli import run_dir_name
 from launch.recorder import RunRecorder
 from tests.in_process_cli import roombots_here
 
@@ -17,7 +17,12 @@ from tests.in_process_cli import roombots_here
 @pytest.mark.parametrize("robot, name", [("type1", "type1"), ("chain:5", "chain_5"), ("legged:2", "legged_2"),
                                          ("/home/someone/robots/bot.json", "bot"), ("../bot.json", "bot")])
 def test_a_robots_run_directories_are_named_after_its_file_or_generator_alone(robot, name):
+    from launch.cli import build_parser, config_from_args, default_out_dir
+
     assert run_dir_name(robot) == name
+    if not robot.endswith(".json"):  # a generator or shipped robot: also run's default --out
+        config, _ = config_from_args(build_parser().parse_args(["run", "--robot", robot, "--seed", "4"]))
+        assert default_out_dir(config).name.startswith(f"{name}-spsa-s4-")
 
 
 BENCH = ["bench", "--robots", "type1", "--duration", "5", "--trace-duration", "5"]
