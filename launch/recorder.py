@@ -287,7 +287,8 @@ class RunRecorder:
         if self.first_reward_at is None or self.sim_time_s <= self.first_reward_at[1]:
             return self._robot_time_over(time.perf_counter() - self.started)
         wall_s, robot_s = self.first_reward_at
-        return (self.sim_time_s - robot_s) / (time.perf_counter() - wall_s)
+        elapsed_s = time.perf_counter() - wall_s
+        return (self.sim_time_s - robot_s) / elapsed_s if elapsed_s > 0 else math.nan
 
     def _robot_time_over(self, wall_s: float) -> float:
         return (self.sim_time_s - self.sim_time_at_start_s) / wall_s if wall_s > 0 else math.nan

@@ -74,7 +74,7 @@ class FakeCollector:
 
 
 class FakeRecorder:
-    sim_time_s = 12.5
+    heard_until_s = 12.5
 
     def __init__(self, clock: FakeClock):
         self.clock = clock
