@@ -323,14 +323,16 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
         raise
     finally:
         progress.close()
-        if draw_curve:  # before recorder.close lets another run set out_dir aside
-            plot_learning(out_dir)
         try:
-            summary = recorder.close(status=status, engine=config.engine)
+            summary = recorder.close(status=status, engine=config.engine, keep_directory_held=draw_curve)
         except OSError as err:
             if status == "completed":
                 raise
             print(f"{out_dir}: summary.json not written: {err}", file=sys.stderr)  # the run's own error goes on
+        finally:
+            if draw_curve:  # titled from summary.json, and drawn before another run may set out_dir aside
+                plot_learning(out_dir)
+                recorder.release_directory()
     return summary
 
 

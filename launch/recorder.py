@@ -324,8 +324,10 @@ class RunRecorder:
             **timing,
         }
 
-    def close(self, **extra) -> dict:
-        """Write summary.json (with any extra fields) and close the files; idempotent."""
+    def close(self, keep_directory_held: bool = False, **extra) -> dict:
+        """Write summary.json (with any extra fields) and close the files; idempotent. The
+        directory is released too, unless keep_directory_held: then release_directory does,
+        once files written after the summary (learning.png) are in place."""
         summary = {**self.summary(), **self.extra_summary, **extra}
         if not self.closed:
             self.closed = True
@@ -334,5 +336,12 @@ class RunRecorder:
             finally:
                 for f in (self._rewards_file, self._theta_file, self._events_file):
                     f.close()
-                os.close(self._running)
+                if not keep_directory_held:
+                    self.release_directory()
         return summary
+
+    def release_directory(self) -> None:
+        """Let another run have the directory (hold_directory); idempotent."""
+        if self._running is not None:
+            os.close(self._running)
+            self._running = None

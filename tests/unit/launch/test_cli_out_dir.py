@@ -4,6 +4,8 @@ config.json that no run wrote, or a DIR that cannot be a directory is refused.""
 
 from __future__ import annotations
 
+import json
+
 from launch.cli import main
 from launch.recorder import RunRecorder
 from reward_broadcaster.core import RewardConfig
@@ -53,11 +55,16 @@ def test_a_run_holds_its_out_dir_until_its_learning_curve_is_drawn(tmp_path, cap
 
     drawn = []
     real_plot_run = launch.figures.plot_run
-    monkeypatch.setattr(launch.figures, "plot_run", lambda run_dir: drawn.append(run_in_progress(run_dir))
-                        or real_plot_run(run_dir))
+
+    def plot_run(run_dir):
+        summary = json.loads((run_dir / "summary.json").read_text())  # the curve's title says how it ended
+        drawn.append((run_in_progress(run_dir), summary["status"]))
+        return real_plot_run(run_dir)
+
+    monkeypatch.setattr(launch.figures, "plot_run", plot_run)
     out = tmp_path / "demo"
     assert main([*RUN, "--out", str(out)]) == 0
-    assert drawn == [True] and (out / "learning.png").exists()
+    assert drawn == [(True, "completed")] and (out / "learning.png").exists()
     assert not run_in_progress(out)
 
 
