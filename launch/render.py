@@ -138,11 +138,12 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
         document = recorded.get("morphology")
         morphology = (parse_morphology(document, str(run_dir / "config.json")) if isinstance(document, dict)
                       else load_morphology(config.robot))
-    except (ValueError, TypeError, KeyError) as err:  # MorphologyError is a ValueError
+    except (ValueError, TypeError, KeyError, OverflowError) as err:  # MorphologyError is a ValueError
         raise RenderError(f"{run_dir / 'config.json'} holds settings this version cannot run: {err}") from None
-    ended_s = ran_until_s(run_dir, config.duration_s)
+    planned_s = config.n_windows * config.reward.window_s  # --duration rounded down to whole windows
+    ended_s = ran_until_s(run_dir, planned_s)
     if at_s is not None and at_s > ended_s + 1e-9:
-        stopped = "" if ended_s == config.duration_s else f" (it stopped before its {config.duration_s:g} s)"
+        stopped = "" if ended_s == planned_s else f" (it stopped before its {planned_s:g} s)"
         raise RenderError(f"--at {at_s:g} is after the run's end at {ended_s:g} s{stopped}")
     gait = gait_at(run_dir, at_s)
     when = gait.t_s if at_s is None else at_s  # a stopped run's last gait: what had happened by then
@@ -169,6 +170,29 @@ def check_frame_rate(fps: int, control_period_s: float) -> None:
                  if abs(ticks_per_s / n - round(ticks_per_s / n)) < 1e-6][::-1]
         raise RenderError(f"--fps {fps}: frames must fall on the control ticks, {ticks_per_s:g} a second; "
                           f"use one of {', '.join(rates) or 'none (the control period is no whole fraction of 1 s)'}")
+
+
+def mp4_is_whole(path: Path) -> bool:
+    """Whether an MP4 file is whole: its top-level boxes (ISO 14496-12) fill it to the byte
+    and hold the media (mdat) and its index (moov), which ffmpeg writes last."""
+    seen, size = set(), os.path.getsize(path)
+    with open(path, "rb") as f:
+        at = 0
+        while at < size:
+            f.seek(at)
+            header = f.read(16)
+            if len(header) < 8:
+                return False
+            length, kind = int.from_bytes(header[:4], "big"), header[4:8]
+            if length == 1 and len(header) == 16:
+                length = int.from_bytes(header[8:16], "big")
+            elif length == 0:
+                length = size - at
+            if length < 8:
+                return False
+            seen.add(kind)
+            at += length
+    return at == size and {b"moov", b"mdat"} <= seen
 
 
 @contextlib.contextmanager
@@ -235,6 +259,8 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
             with contextlib.closing(imageio.get_writer(clip, fps=fps, codec="libx264", quality=8, macro_block_size=8,
                                                        format="FFMPEG")) as writer:
                 frames, stills = film(world, controllers, config.n_ticks, renderer, writer, frame_times)
+            if not mp4_is_whole(clip):  # ffmpeg's exit status is not passed on: a failed end raises nothing
+                raise RenderError(f"{out} cannot be written: ffmpeg left the clip unfinished (it says why above)")
     finally:
         renderer.close()
     strip = out.with_suffix(".png")

@@ -84,6 +84,42 @@ def test_a_completed_run_whose_last_reward_was_lost_is_replayed_to_its_end(run_d
     assert replay_of(lost, 8.0, seconds=1.0).failed == ("left",)
 
 
+def test_a_completed_runs_end_is_its_duration_in_whole_windows(run_dir, tmp_path):
+    longer = tmp_path / "longer"
+    shutil.copytree(run_dir, longer)
+    config = json.loads((longer / "config.json").read_text())
+    config["run"]["duration_s"] = 9.0  # four 2 s windows: the run ended at 8 s
+    (longer / "config.json").write_text(json.dumps(config))
+    with pytest.raises(RenderError, match=r"--at 8.5 is after the run's end at 8 s$"):
+        replay_of(longer, 8.5, seconds=1.0)
+
+
+def test_a_clip_is_whole_only_with_its_index_and_every_byte(tmp_path):
+    from launch.render import mp4_is_whole
+
+    video = tmp_path / "clip.mp4"
+    with imageio.get_writer(video, fps=10, codec="libx264", format="FFMPEG", macro_block_size=8) as writer:
+        for shade in range(5):
+            writer.append_data(np.full((48, 64, 3), 50 * shade, dtype=np.uint8))
+    whole = video.read_bytes()
+    assert mp4_is_whole(video)
+    for torn in (whole[:len(whole) // 2], whole[:-1], whole + b"\0" * 3):
+        video.write_bytes(torn)
+        assert not mp4_is_whole(video)
+
+
+def test_a_clip_ffmpeg_left_unfinished_does_not_replace_the_earlier_one(run_dir, tmp_path, monkeypatch):
+    import launch.render
+
+    video = tmp_path / "clip.mp4"
+    video.write_bytes(b"an earlier clip")
+    monkeypatch.setattr(launch.render, "mp4_is_whole", lambda path: False)
+    with pytest.raises(RenderError, match="ffmpeg left the clip unfinished"):
+        launch.render.render_run(run_dir, video, seconds=0.2, fps=10, width=64, height=48)
+    assert video.read_bytes() == b"an earlier clip"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.mp4"]
+
+
 @pytest.mark.parametrize("failure", [KeyboardInterrupt, OSError])
 def test_a_clip_whose_writing_fails_leaves_no_torn_file_and_the_earlier_clip(run_dir, tmp_path, monkeypatch, failure):
     import launch.render
