@@ -8,6 +8,7 @@ import math
 import re
 from dataclasses import dataclass, field
 
+from bus.validate import finite_number
 from module_agent.cpg import CpgConfig
 from module_agent.learners import LEARNERS, WINDOWS_PER_ITERATION, SpsaConfig, starts_iteration
 from module_agent.settings import ControllerSettings
@@ -107,7 +108,7 @@ class RunConfig:
             raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {self.engine!r}")
         if not (isinstance(self.seed, int) and self.seed >= 0):
             raise ValueError(f"seed must be an integer >= 0, got {self.seed}")
-        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+        if not (finite_number(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
         ticks_in(self.reward.window_s, self.control_period_s, "window_s")
         ticks_in(self.reward.settle_s, self.control_period_s, "settle_s")

@@ -48,13 +48,18 @@ R_MIN = 1e-9
 """Radius below which 1/r of eq. 3 is taken at this value (amplitude 0 is legal)."""
 
 
+MAX_SUBSTEPS = 1000
+"""The most RK4 steps per control period CpgConfig takes."""
+
+
 @dataclass(frozen=True)
 class CpgConfig:
     """Fixed oscillator parameters (Table 1) and the integrator's step.
 
     frequency_hz: ω/2π of every oscillator. gamma: amplitude contraction γ (1/(s·rad²)).
     clock_radius: limit-cycle radius of the clock oscillator (dimensionless).
-    w_*: coupling strengths (1/s). substeps: RK4 steps per control period.
+    w_*: coupling strengths (1/s). substeps: RK4 steps per control period, at most
+    MAX_SUBSTEPS (a 20 µs step in a 20 ms period: far finer than the oscillators need).
     """
 
     frequency_hz: float = 0.8
@@ -69,8 +74,8 @@ class CpgConfig:
     def __post_init__(self) -> None:
         require(self, ("frequency_hz", "gamma", "clock_radius"), positive, "> 0")
         require(self, ("w_clock_clock", "w_clock_motor", "w_motor_clock"), non_negative, ">= 0")
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
-            raise ValueError(f"substeps must be an integer >= 1, got {self.substeps}")
+        if not (isinstance(self.substeps, int) and 1 <= self.substeps <= MAX_SUBSTEPS):
+            raise ValueError(f"substeps must be an integer in [1, {MAX_SUBSTEPS}], got {self.substeps}")
 
 
 @dataclass(frozen=True)

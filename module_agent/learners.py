@@ -241,7 +241,7 @@ def check_learner_state(state) -> None:
         raise ValueError("learner.iteration must be an integer >= 0")
     try:
         np.random.default_rng().bit_generator.state = state.get("rng")
-    except (TypeError, ValueError, KeyError):
+    except (TypeError, ValueError, KeyError, OverflowError):  # OverflowError: an int past 128 bits
         raise ValueError("learner.rng must be the state of a PCG64 random stream") from None
     if state["name"] == SpsaLearner.name:
         delta = state.get("delta")

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus.validate import finite_number
+
 GROUND_GEOM = "ground"
 """Name of the terrain's geom (plane or height field) in the robot's model."""
 
@@ -29,7 +31,7 @@ class Terrain:
     samples_per_period: int = 100
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.amplitude_m) and self.amplitude_m >= 0):
+        if not (finite_number(self.amplitude_m) and self.amplitude_m >= 0):
             raise ValueError(f"terrain amplitude_m must be >= 0, got {self.amplitude_m}")
         if not self.wavenumber_rad_m > 0:
             raise ValueError(f"wavenumber_rad_m must be > 0, got {self.wavenumber_rad_m}")

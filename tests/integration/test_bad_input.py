@@ -83,6 +83,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--physics", "friction"], "expected FIELD=VALUE"),
     (["--cpg", "omega=1"], "no oscillator field 'omega'"),
     (["--cpg", "substeps=1.5"], "substeps must be an integer, got '1.5'"),
+    (["--cpg", "substeps=" + "9" * 400], "substeps must be an integer in [1, 1000], got 999"),
     (["--cpg", "gamma=-1"], "gamma must be > 0, got -1.0"),
     (["--physics", "restitution=1.5"], "restitution must be in [0, 1), got 1.5"),
     (["--physics", "friction=nan"], "friction must be a finite number, got 'nan'"),

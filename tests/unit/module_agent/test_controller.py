@@ -266,6 +266,7 @@ def a_checkpoint(learner) -> dict:
     (("learner", "theta"), [float("nan")] * 9, "learner.theta must be 9 numbers in [0, 1]"),
     (("learner", "iteration"), 1.5, "learner.iteration must be an integer >= 0"),
     (("learner", "rng"), {"bit_generator": "MT19937"}, "learner.rng must be the state of a PCG64 random stream"),
+    (("learner", "rng", "has_uint32"), 10 ** 400, "learner.rng must be the state of a PCG64 random stream"),
     (("learner", "delta"), [0.5] * 9, "learner.delta must be 9 values of ±1"),
     (("learner", "reward_plus"), float("inf"), "learner.reward_plus must be a finite number or null"),
     (("learner", "kind"), "frozen", "learner.kind must be plus or minus"),
