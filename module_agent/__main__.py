@@ -186,14 +186,16 @@ class ModuleProcess:
         window = tick // self.settings.ticks_per_window - 1
         if tick == 0 or not self.controller.starts_window(tick) or self.controller.window != window:
             return None  # no window ends here, or this module did not run it (it just joined)
-        if not self.controller.ran_window_before(tick):
-            return self.rewards.pop(window, None)  # it missed ticks of it: not learnt from, so not waited for
-        if self.broadcaster_up:
+        # A module that missed ticks of the window does not learn from it, so does not wait for it.
+        if self.controller.ran_window_before(tick - tick % self.settings.ticks_per_window) and self.broadcaster_up:
             # Realtime waits for nobody: at most half a control period.
             timeout_s = self.args.reward_wait if self.args.sync == "lockstep" else self.settings.control_period_s / 2
             self._wait_for(lambda: window in self.rewards or not self.broadcaster_up,
                            f"the reward of window {window}", timeout_s)
-        return self.rewards.pop(window, None)
+        reward = self.rewards.pop(window, None)
+        for stale in [w for w in self.rewards if w < window]:  # of windows it missed whole: never asked for
+            del self.rewards[stale]
+        return reward
 
     def _neighbour_clocks(self, tick: int) -> dict[str, tuple[float, float]]:
         if tick == 0:

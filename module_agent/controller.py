@@ -157,7 +157,8 @@ class ModuleController:
             self.learner.observe(reward_m_s)
 
     def on_tick(self, tick: int, neighbour_clocks: dict[str, tuple[float, float]], reward_m_s: float | None = None) -> TickOutput:
-        """One control tick; reward_m_s is the reward of the window ending at this tick.
+        """One control tick; reward_m_s is the reward of the window that ended where this tick's
+        window began (None: none, or no window ended there).
 
         Ticks may be missed (a process that hung, or ran behind in realtime): the oscillators
         then run on through them first, uncoupled from the neighbours, whose states of then
@@ -167,9 +168,10 @@ class ModuleController:
         if self.last_tick is not None:
             if tick <= self.last_tick:
                 raise ValueError(f"tick {tick} after tick {self.last_tick}: ticks run forwards only")
+            own_window_start = tick - tick % self.ticks_per_window  # where the rewarded window ended
             for missed in range(max(self.last_tick + 1, tick - self.ticks_per_window), tick):
                 if self.starts_window(missed):  # the missed ticks of a new window run its parameters
-                    self.begin_window(missed, None)
+                    self.begin_window(missed, reward_m_s if missed == own_window_start else None)
                 self.cpg.step(self.control_period_s, [])
         if self.starts_window(tick):
             self.begin_window(tick, reward_m_s)

@@ -158,6 +158,15 @@ def test_missed_ticks_leave_the_oscillators_where_robot_time_has_them():
     assert run([0, 1, 2, 40]) != every_tick, "at most a window of ticks is caught up"
 
 
+def test_a_window_run_whole_is_learnt_from_though_the_next_windows_first_tick_was_missed():
+    """The reward comes with the first tick the module runs of the next window."""
+    spsa = SpsaLearner(START, np.random.default_rng(2), SpsaConfig())
+    controller = ModuleController("m", [], CpgConfig(), spsa, TICKS, DT)
+    for tick in [*range(TICKS), TICKS + 1]:  # the plus window whole, the minus window's first tick missed
+        controller.on_tick(tick, {}, 0.2 if tick == TICKS + 1 else None)
+    assert spsa.reward_plus == 0.2
+
+
 def test_missed_ticks_of_a_new_window_run_its_parameters():
     """Random search runs fresh parameters each window: a module that caught up across a
     window's start runs the new window's from there, as one that missed nothing did."""

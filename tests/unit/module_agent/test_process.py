@@ -83,6 +83,13 @@ def test_a_module_that_missed_ticks_of_a_window_does_not_wait_for_its_reward():
     for tick in range(3 * TICKS, 4 * TICKS - 1):  # window 3 without its last tick: it is not
         controller.on_tick(tick, {}, None)
     assert process._reward_for(4 * TICKS) is None and waited == ["the reward of window 2"]
+    for tick in range(4 * TICKS, 5 * TICKS):  # window 4 whole, then the next window's first tick missed
+        controller.on_tick(tick, {}, None)
+    assert process._reward_for(5 * TICKS + 1) is None and waited == ["the reward of window 2", "the reward of window 4"]
+    process.rewards = {1: 0.1, 5: 0.2, 6: 0.3}  # window 1's never asked for: the module missed its end
+    for tick in range(5 * TICKS + 1, 6 * TICKS):
+        controller.on_tick(tick, {}, None)
+    assert process._reward_for(6 * TICKS) == 0.2 and process.rewards == {6: 0.3}
 
 
 def test_a_tick_that_comes_again_is_not_run_again():
