@@ -33,6 +33,14 @@ def printed_commands(launcher: subprocess.Popen, prefix: str, count: int) -> lis
                          f"{count} commands")
 
 
+def command_line(pid: int) -> list[bytes]:
+    """A process's arguments ([] for one that has exited since it was listed)."""
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except (FileNotFoundError, ProcessLookupError):
+        return []
+
+
 def start_launcher(roombots, out: Path, *args: str) -> tuple[subprocess.Popen, list[str]]:
     """Start `roombots run --external-world`; return it and the world command it prints."""
     launcher = roombots.start("run", "--engine", "zenoh", "--external-world", "--out", str(out), "--no-progress", *args)
@@ -89,8 +97,8 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
     commands = {argv[argv.index("--module") + 1]: argv
                 for argv in printed_commands(launcher, "python -m ", len(TYPE1_MODULES))}
     assert sorted(commands) == sorted(TYPE1_MODULES)
-    started = [Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") for pid in launched_by(launcher.pid)]
-    assert started and not [argv for argv in started if b"module_agent" in argv], "it starts no module of its own"
+    started = [command_line(pid) for pid in launched_by(launcher.pid)]
+    assert any(started) and not [argv for argv in started if b"module_agent" in argv], "it starts no module of its own"
     # A module the robot does not have is told so by the world, and changes nothing.
     stranger = subprocess.run([sys.executable, "-m", *[("nosuch" if a == "front" else a) for a in commands["front"]],
                                "--startup-timeout", "30"], capture_output=True, text=True, timeout=60)
