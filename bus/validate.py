@@ -8,10 +8,12 @@ from collections.abc import Callable
 
 
 def require(config: object, names: tuple[str, ...], test: Callable[[float], bool], rule: str) -> None:
-    """ValueError naming the first field of ``names`` whose value fails ``test``,
-    e.g. ``window_s must be > 0, got -2``."""
+    """ValueError naming the first field of ``names`` whose value is no finite number (one
+    read back from JSON may be anything) or fails ``test``, e.g. ``window_s must be > 0, got -2``."""
     for name in names:
         value = getattr(config, name)
+        if not finite_number(value):
+            raise ValueError(f"{name} must be a finite number, got {value!r}")
         if not test(value):
             raise ValueError(f"{name} must be {rule}, got {value}")
 

@@ -33,7 +33,7 @@ class Terrain:
     def __post_init__(self) -> None:
         if not (finite_number(self.amplitude_m) and self.amplitude_m >= 0):
             raise ValueError(f"terrain amplitude_m must be >= 0, got {self.amplitude_m}")
-        if not self.wavenumber_rad_m > 0:
+        if not (finite_number(self.wavenumber_rad_m) and self.wavenumber_rad_m > 0):
             raise ValueError(f"wavenumber_rad_m must be > 0, got {self.wavenumber_rad_m}")
         if not (isinstance(self.periods, int) and self.periods >= 2 and self.periods % 2 == 0):
             raise ValueError(f"periods must be an even integer >= 2, got {self.periods}")

@@ -3,9 +3,14 @@ could have had, with a ValueError naming the field (render and branch read them 
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from launch.config import RunConfig
+from module_agent.cpg import CpgConfig
+from module_agent.learners import SpsaConfig
+from world_sim.model_builder import PhysicsConfig
 from world_sim.terrain import Terrain
 
 
@@ -19,3 +24,16 @@ def test_a_duration_that_is_no_positive_finite_number_is_refused(duration_s):
 def test_a_terrain_amplitude_that_is_no_finite_number_at_least_0_is_refused(amplitude_m):
     with pytest.raises(ValueError, match="amplitude_m must be >= 0"):
         Terrain(amplitude_m)
+
+
+@pytest.mark.parametrize("settings, problem", [
+    (lambda: CpgConfig(frequency_hz=10 ** 400), "frequency_hz must be a finite number, got 1000"),
+    (lambda: CpgConfig(gamma=float("inf")), "gamma must be a finite number, got inf"),
+    (lambda: CpgConfig(w_motor_clock=True), "w_motor_clock must be a finite number, got True"),
+    (lambda: PhysicsConfig(friction=float("nan")), "friction must be a finite number, got nan"),
+    (lambda: SpsaConfig(gain_a=10 ** 400), "gain_a must be a finite number"),
+    (lambda: Terrain(0.1, wavenumber_rad_m=float("inf")), "wavenumber_rad_m must be > 0"),
+])
+def test_settings_that_are_no_finite_numbers_are_refused_naming_the_field(settings, problem):
+    with pytest.raises(ValueError, match=re.escape(problem)):
+        settings()
