@@ -328,12 +328,13 @@ class RunRecorder:
         """Write summary.json (with any extra fields) and close the files; idempotent. The
         directory is released too, unless keep_directory_held: then release_directory does,
         once files written after the summary (learning.png) are in place."""
-        summary = {**self.summary(), **self.extra_summary, **extra}
-        if not self.closed:
-            self.closed = True
-            try:
+        try:
+            summary = {**self.summary(), **self.extra_summary, **extra}
+            if not self.closed:
                 write_json_atomic(self.out_dir / "summary.json", summary)
-            finally:
+        finally:  # also when the summary cannot be made or written: the files and the lock go
+            if not self.closed:
+                self.closed = True
                 for f in (self._rewards_file, self._theta_file, self._events_file):
                     f.close()
                 if not keep_directory_held:

@@ -192,3 +192,11 @@ def test_a_second_recorder_in_a_directory_being_written_is_refused_and_touches_n
     first.close()
     assert not run_in_progress(out)
     RunRecorder(out, {"run": {"seed": 2}}, windows_per_iteration=2, measured_s=2.5).close()
+
+
+def test_a_summary_that_cannot_be_made_still_releases_the_directory(tmp_path, monkeypatch):
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    monkeypatch.setattr(recorder, "summary", lambda: 1 / 0)
+    with pytest.raises(ZeroDivisionError):
+        recorder.close()
+    assert not run_in_progress(tmp_path)
