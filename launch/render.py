@@ -96,11 +96,11 @@ def faulted_by(run_dir: Path, when_s: float) -> tuple[str, ...]:
     module_unresponsive) and had not rejoined since: the run held their joints locked. None
     are for a run without readable events."""
     from launch.recorder import MODULE_FAULT_EVENTS
+    from launch.run_stats import read_events
 
     down: set[str] = set()
     try:
-        lines = (run_dir / "events.jsonl").read_text().splitlines()
-        for event in (json.loads(line) for line in lines if line.strip()):
+        for event in read_events(run_dir):
             if event["t_s"] > when_s + 1e-9:
                 continue
             if event["event"] in MODULE_FAULT_EVENTS:

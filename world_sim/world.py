@@ -595,9 +595,9 @@ class World:
         """How far the robot reaches from its root (model_builder.reach_m); ValueError if the
         terrain's height field is too small for it to stay on (Terrain.periods_for)."""
         reach, terrain = reach_m(morphology), self.config.terrain
-        if not terrain.flat and terrain.recentre_limit_m(reach) < terrain.period_m:
+        if not terrain.flat and (needed := terrain.periods_for(reach)) > terrain.periods:
             raise ValueError(f"a height field of {terrain.periods} terrain periods is too small for {morphology.name}, "
-                             f"which reaches {reach:.2f} m from its root: it needs {terrain.periods_for(reach)}")
+                             f"which reaches {reach:.2f} m from its root: it needs {needed}")
         return reach
 
     def _rebuild(self, spec: mujoco.MjSpec, morphology: Morphology) -> None:
