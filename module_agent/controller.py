@@ -168,10 +168,10 @@ class ModuleController:
         if self.last_tick is not None:
             if tick <= self.last_tick:
                 raise ValueError(f"tick {tick} after tick {self.last_tick}: ticks run forwards only")
-            own_window_start = tick - tick % self.ticks_per_window  # where the rewarded window ended
             for missed in range(max(self.last_tick + 1, tick - self.ticks_per_window), tick):
                 if self.starts_window(missed):  # the missed ticks of a new window run its parameters
-                    self.begin_window(missed, reward_m_s if missed == own_window_start else None)
+                    ends_rewarded_window = missed == tick - tick % self.ticks_per_window  # this tick's window's start
+                    self.begin_window(missed, reward_m_s if ends_rewarded_window else None)
                 self.cpg.step(self.control_period_s, [])
         if self.starts_window(tick):
             self.begin_window(tick, reward_m_s)
