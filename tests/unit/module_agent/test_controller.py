@@ -139,7 +139,7 @@ def test_a_window_with_its_last_ticks_missed_is_not_learnt_from():
 
     random = RandomSearchLearner(START, np.random.default_rng(2))
     controller = ModuleController("m", [], CpgConfig(), random, TICKS, DT)
-    for tick in [*range(TICKS), *range(TICKS, 2 * TICKS - 2)]:  # the last window's last 2 ticks missed
+    for tick in range(2 * TICKS - 2):  # the last window's last 2 ticks missed
         controller.on_tick(tick, {}, None)
     best = random.theta.copy()
     controller.finish(2 * TICKS, 0.9)
