@@ -100,7 +100,15 @@ class Morphology:
         data = self.to_dict()
         data["modules"].append({"id": module_id, "pose": [0, 0, 0]})
         data["connections"].append({"connectors": [parent, f"{module_id}.{connector}"], "rotation": rotation})
-        return parse_morphology(data, f"{self.source}, attaching {module_id} to {parent}")
+        source = f"{self.source}, attaching {module_id} to {parent}"
+        try:
+            return parse_morphology(data, source)
+        except MorphologyError as err:
+            # The new entries are the attachment itself, not lines of the robot's file: name no index.
+            message = str(err)
+            for entry in (f"modules[{len(data['modules']) - 1}]", f"connections[{len(data['connections']) - 1}]"):
+                message = message.replace(f"{source}: {entry}: ", f"{source}: ")
+            raise MorphologyError(message) from None
 
     def without(self, module_id: str) -> Morphology:
         """This robot with a module unplugged and taken away; only a module on the outside
