@@ -222,10 +222,10 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
             raise _fail(source, where, f"rotation must be an integer 0-3, got {rotation!r}")
         if first[0] == second[0]:
             raise _fail(source, where, f"module {first[0]!r} is attached to itself")
-        for ref in (first, second):
+        for ref, other in ((first, second), (second, first)):
             if ref in used:
                 raise _fail(source, where, f"connector {'.'.join(ref)} is already used by {used[ref]}")
-            used[ref] = where
+            used[ref] = f"{where} (module {other[0]!r})"
         pair = frozenset((first[0], second[0]))
         if pair in pairs:
             raise _fail(source, where, f"modules {first[0]!r} and {second[0]!r} are attached twice (loops are not supported)")
