@@ -196,11 +196,11 @@ def mp4_is_whole(path: Path) -> bool:
 
 
 @contextlib.contextmanager
-def clip_file(out: Path):
-    """A path beside out to write the clip to, opened once first (ffmpeg that cannot open it
-    says so only on stderr, and a short clip raises nothing), that becomes out once the block
-    ends: a clip whose writing fails or is interrupted leaves no torn file, nor an earlier
-    clip of that name overwritten. RenderError if it cannot be written."""
+def written_whole(out: Path):
+    """A path beside out to write to, opened once first (ffmpeg that cannot open it says so
+    only on stderr, and a short clip raises nothing), that becomes out once the block ends: a
+    file whose writing fails or is interrupted leaves no torn file, nor an earlier file of that
+    name overwritten. RenderError if it cannot be written."""
     partial = out.with_name(f".{out.stem}.partial{out.suffix}")
     try:
         make_directory(out.parent, "--out's directory")
@@ -255,7 +255,7 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
         # Shadows and reflections cost ~20x the frame time in a software (llvmpipe) GL context.
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        with clip_file(out) as clip:
+        with written_whole(out) as clip:
             with contextlib.closing(imageio.get_writer(clip, fps=fps, codec="libx264", quality=8, macro_block_size=8,
                                                        format="FFMPEG")) as writer:
                 frames, stills = film(world, controllers, config.n_ticks, renderer, writer, frame_times)
@@ -265,10 +265,11 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
         renderer.close()
     strip = out.with_suffix(".png")
     try:
-        write_strip(strip, stills, f"{run_dir.name}: θ after iteration {gait.iteration} (t = {gait.t_s:g} s)"
-                    + (f", {', '.join(failed)} failed" if failed else ""))
-    except OSError as err:
-        raise RenderError(f"{strip} cannot be written: {err.strerror or err}") from None
+        with written_whole(strip) as partial_strip:
+            write_strip(partial_strip, stills, f"{run_dir.name}: θ after iteration {gait.iteration} "
+                        f"(t = {gait.t_s:g} s)" + (f", {', '.join(failed)} failed" if failed else ""))
+    except RenderError as err:
+        raise RenderError(f"{err}; the clip is written, {out}") from None
     return {"video": str(out), "stills": str(strip), "frames": frames, "fps": fps, "iteration": gait.iteration,
             "theta_t_s": gait.t_s, "failed": list(failed), "unrecorded": list(replay.unrecorded)}
 

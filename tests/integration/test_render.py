@@ -204,6 +204,18 @@ def test_a_clip_ffmpeg_cannot_write_ends_with_one_line(run_dir, capsys):
     assert err.strip().splitlines()[-1].endswith("/proc/clip.mp4 cannot be written: No such file or directory")
 
 
+def test_a_strip_that_cannot_be_written_leaves_the_clip_and_says_so(run_dir, tmp_path, capsys):
+    video = tmp_path / "clip.mp4"
+    video.with_suffix(".png").mkdir()  # where the strip cannot go
+    code, err = roombots_here(capsys, "render", str(run_dir), "--out", str(video), "--seconds", "0.2",
+                              "--fps", "10", "--width", "64", "--height", "48")
+    assert code == 2 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].endswith(f"{tmp_path}/clip.png cannot be written: Is a directory; "
+                                                 f"the clip is written, {video}")
+    assert len(imageio.mimread(video)) == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.mp4", "clip.png"], "no partial file is left"
+
+
 @pytest.mark.parametrize("theta_csv, problem", [(None, "No such file or directory"),
                                                 ("iteration,t_s,module\n1,x,spine\n", "could not convert")])
 def test_a_run_without_a_readable_theta_csv_is_named(run_dir, tmp_path, capsys, theta_csv, problem):
