@@ -3,7 +3,6 @@ the Zenoh engine scales with the number of modules."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 from bus.trace import summarize
@@ -22,11 +21,9 @@ class BenchError(RuntimeError):
 def _run(robot: str, engine: str, duration_s: float, out_dir: Path, trace: bool = False) -> dict:
     """One run into out_dir; an earlier run there is set aside, as `roombots run` does."""
     try:
-        earlier = prepare_out_dir(out_dir)
+        prepare_out_dir(out_dir)
     except ValueError as err:
         raise BenchError(str(err)) from None
-    if earlier is not None:
-        print(f"{out_dir} held an earlier run; it is now in {earlier}", file=sys.stderr)
     config = RunConfig(robot=robot, duration_s=duration_s, engine=engine)
     return execute_run(config, load_morphology(robot), out_dir, show_progress=False,
                        options=DistributedOptions(trace=trace))

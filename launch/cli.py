@@ -259,7 +259,7 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
 
     A run already there (a config.json written by `roombots run`) is renamed to
     OUT_DIR-<its start time>, so that the new run neither overwrites it nor leaves its files (a
-    trace, logs) looking like the new run's; returns that name, or None. A run that is still
+    trace, logs) looking like the new run's; says so on stderr and returns that name, or None. A run that is still
     going there (its recorder holds the directory), or a config.json that is not a run's,
     is left alone and refused."""
     out_dir = out_dir.resolve()  # a name to rename, also for "."
@@ -277,6 +277,7 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
         target, n = out_dir.with_name(f"{stem}-{n}"), n + 1
     out_dir.rename(target)
     out_dir.mkdir()
+    print(f"{out_dir} held an earlier run; it is now in {target}", file=sys.stderr)
     return target
 
 
@@ -406,11 +407,9 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     # Absolute: the directory a run names "." may be set aside, and the process's working directory with it.
     out_dir = (Path(args.out) if args.out else default_out_dir(config)).absolute()
     try:
-        earlier = prepare_out_dir(out_dir)
+        prepare_out_dir(out_dir)
     except ValueError as err:
         refuse(parser, str(err))
-    if earlier is not None:
-        print(f"{out_dir} held an earlier run; it is now in {earlier}", file=sys.stderr)
     try:
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options,
                               draw_curve=True)

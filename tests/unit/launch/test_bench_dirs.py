@@ -45,9 +45,12 @@ def runs_made(monkeypatch):
 
 def test_a_bench_over_an_earlier_one_sets_its_runs_aside(runs_made, tmp_path, capsys):
     assert roombots_here(capsys, *BENCH, "--out", str(tmp_path))[0] == 0
-    assert roombots_here(capsys, *BENCH, "--out", str(tmp_path))[0] == 0
+    code, err = roombots_here(capsys, *BENCH, "--out", str(tmp_path))
+    assert code == 0
     names = sorted(p.name for p in tmp_path.iterdir())
     assert len(names) == 6 and sum(name.startswith("type1-inproc") for name in names) == 2, names
+    [earlier] = [name for name in names if name.startswith("type1-inproc-")]
+    assert f"{tmp_path / 'type1-inproc'} held an earlier run; it is now in {tmp_path / earlier}" in err
 
 
 def test_a_bench_whose_run_is_still_being_written_stops_with_one_line(runs_made, tmp_path, capsys):
