@@ -259,9 +259,9 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
 
     A run already there (a config.json written by `roombots run`) is renamed to
     OUT_DIR-<its start time>, so that the new run neither overwrites it nor leaves its files (a
-    trace, logs) looking like the new run's; says so on stderr and returns that name, or None. A run that is still
-    going there (its recorder holds the directory), or a config.json that is not a run's,
-    is left alone and refused."""
+    trace, logs) looking like the new run's; says so on stderr and returns that name, or None.
+    A run that is still going there (its recorder holds the directory), or a config.json that
+    is not a run's, is left alone and refused."""
     out_dir = out_dir.resolve()  # a name to rename, also for "."
     make_out_dir(out_dir)
     config = out_dir / "config.json"

@@ -269,7 +269,7 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
             write_strip(partial_strip, stills, f"{run_dir.name}: θ after iteration {gait.iteration} "
                         f"(t = {gait.t_s:g} s)" + (f", {', '.join(failed)} failed" if failed else ""))
     except RenderError as err:
-        raise RenderError(f"{err}; the clip is written, {out}") from None
+        raise RenderError(f"{err}; the clip is in {out}") from None
     return {"video": str(out), "stills": str(strip), "frames": frames, "fps": fps, "iteration": gait.iteration,
             "theta_t_s": gait.t_s, "failed": list(failed), "unrecorded": list(replay.unrecorded)}
 

@@ -211,7 +211,7 @@ def test_a_strip_that_cannot_be_written_leaves_the_clip_and_says_so(run_dir, tmp
                               "--fps", "10", "--width", "64", "--height", "48")
     assert code == 2 and "Traceback" not in err
     assert err.strip().splitlines()[-1].endswith(f"{tmp_path}/clip.png cannot be written: Is a directory; "
-                                                 f"the clip is written, {video}")
+                                                 f"the clip is in {video}")
     assert len(imageio.mimread(video)) == 2
     assert sorted(p.name for p in tmp_path.iterdir()) == ["clip.mp4", "clip.png"], "no partial file is left"
 
