@@ -62,14 +62,18 @@ def configure_logging(role: str, ident: str = "", verbose: bool = False) -> None
 
 
 def exit_with_parent() -> None:
-    """Ask Linux to send SIGTERM to this process when its parent (the launcher) dies,
-    so that no process outlives a launcher killed with SIGKILL."""
+    """A process the launcher started (ROOMBOTS_LAUNCHER_PID in its environment) asks Linux
+    for SIGTERM when its parent dies, so that none outlives a launcher killed with SIGKILL.
+    One started by hand (on another host, by a start script, under nohup) outlives the shell
+    that started it."""
+    parent = os.environ.get("ROOMBOTS_LAUNCHER_PID")
+    if not parent:
+        return
     if sys.platform.startswith("linux"):
         pr_set_pdeathsig = 1
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(pr_set_pdeathsig, signal.SIGTERM)
-    parent = os.environ.get("ROOMBOTS_LAUNCHER_PID")
-    if parent and os.getppid() != int(parent):
+    if os.getppid() != int(parent):
         sys.exit("launcher is gone")
 
 

@@ -476,11 +476,10 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
     if not args.listen and not args.zenoh_config:
         parser.error("give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints")
-    stop_signalled = stop_signal_pipe()  # before any exit_with_parent: a signal from now on is kept
-    if os.environ.get("ROOMBOTS_LAUNCHER_PID"):  # the router of a --secure run goes with its launcher
-        from bus.runtime import exit_with_parent
+    stop_signalled = stop_signal_pipe()  # before exit_with_parent: a signal from now on is kept
+    from bus.runtime import exit_with_parent
 
-        exit_with_parent()
+    exit_with_parent()  # the router of a --secure run goes with its launcher
     try:
         session = zenoh.open(zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config))
     except (zenoh.ZError, ValueError) as err:  # an endpoint taken or not of this host; a bad config file

@@ -404,7 +404,7 @@ def run_distributed(
         world_argv = ["world_sim", "--robot", robot, "--run-config", str(spec_path), "--sync", options.sync,
                       *net.world_flags, *startup, *net.credentials.get("world", [])]
         if options.external_world:
-            log.warning("waiting for the world: python -m %s", shlex.join(world_argv))
+            log.warning("waiting for the world: python3 -m %s", shlex.join(world_argv))
         else:
             children.start("world", world_argv, log_dir)
         if net.world_flags[0] == "--listen":
@@ -438,7 +438,7 @@ def run_distributed(
                     "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(checkpoints),
                     *net.credentials.get(f"module-{module_id}", [])]
             if options.external_modules:
-                log.warning("waiting for module %s: python -m %s", module_id, shlex.join(argv))
+                log.warning("waiting for module %s: python3 -m %s", module_id, shlex.join(argv))
             else:
                 children.start(f"module-{module_id}", argv, log_dir, checkpoint=checkpoints / f"{module_id}.json")
 

@@ -17,7 +17,7 @@ import pytest
 from tests.integration.conftest import launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
 
-WAITING = "waiting for the world: python -m "
+WAITING = "waiting for the world: python3 -m "
 TYPE1_MODULES = ("spine", "front", "hind", "left", "right")
 
 
@@ -95,7 +95,7 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
     launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", "--duration", "20", "--seed", "5",
                               "--out", str(out), "--no-progress")
     commands = {argv[argv.index("--module") + 1]: argv
-                for argv in printed_commands(launcher, "python -m ", len(TYPE1_MODULES))}
+                for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES))}
     assert sorted(commands) == sorted(TYPE1_MODULES)
     started = [command_line(pid) for pid in launched_by(launcher.pid)]
     assert any(started) and not [argv for argv in started if b"module_agent" in argv], "it starts no module of its own"

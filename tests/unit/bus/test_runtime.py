@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from bus.runtime import write_json_atomic
@@ -114,3 +116,45 @@ def test_an_input_found_unusable_after_the_session_opened_ends_the_process_with_
                            "--listen", loopback_endpoint(free_tcp_port())], capture_output=True, text=True, timeout=60)
     assert done.returncode == 2, done.stderr
     assert "cannot be resumed in this run: it holds a frozen learner" in done.stderr and "Traceback" not in done.stderr
+
+
+def running(pid: int) -> bool:
+    """Whether process pid is alive (not gone, nor a zombie nobody has reaped)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.parametrize("started_by_launcher", [True, False])
+def test_only_a_process_the_launcher_started_ends_with_its_parent(tmp_path, started_by_launcher):
+    """A module started by hand on another host (nohup, a start script) must outlive the shell
+    that started it; one the launcher started must not outlive a launcher killed with SIGKILL."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    child = ("from bus.runtime import exit_with_parent; exit_with_parent(); "
+             "import time; print('up', flush=True); time.sleep(30)")
+    marker = "ROOMBOTS_LAUNCHER_PID=$$ " if started_by_launcher else ""
+    pid_file, up_file = tmp_path / "pid", tmp_path / "up"
+    env = {k: v for k, v in os.environ.items() if k != "ROOMBOTS_LAUNCHER_PID"}
+    # The shell starts the child, waits until it is up (past its prctl), then exits.
+    shell = (f"{marker}{sys.executable} -c \"{child}\" > {up_file} & echo $! > {pid_file}; "
+             f"while ! [ -s {up_file} ]; do sleep 0.05; done")
+    subprocess.run(["sh", "-c", shell], env=env, timeout=30, check=True)
+    pid = int(pid_file.read_text())
+    try:
+        if started_by_launcher:
+            deadline = time.monotonic() + 10
+            while running(pid) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert not running(pid), "a process the launcher started outlived it"
+        else:
+            time.sleep(2)
+            assert running(pid), "a process started by hand ended with the shell that started it"
+    finally:
+        if running(pid):
+            os.kill(pid, signal.SIGKILL)
