@@ -175,6 +175,8 @@ class Collector:
         self.written_through: tuple[int, int] = (-1, -1)
         """The last (tick, iteration) report whose θ rows are written."""
         self.final: dict[str, Status] = {}
+        self.module_dropped: dict[str, int] = {}
+        """The dropped count of each module's latest status: its process's, since it last started."""
         self.finished_at: float | None = None
         """Wall time at which the world reported the end of the run."""
 
@@ -213,6 +215,7 @@ class Collector:
         tick = self.config.n_ticks if status.final else status.window * self.config.ticks_per_window
         if status.module not in self.modules_at(tick):
             return
+        self.module_dropped[status.module] = status.dropped
         if status.final:
             self.final[status.module] = status
             report = (tick, self.config.final_iteration)
@@ -279,7 +282,7 @@ class Collector:
     def close(self) -> None:
         self.flush_estimates(everything=True)
         self._flush_rewards(everything=True)
-        self.recorder.extra_summary["module_dropped_messages"] = {m: s.dropped for m, s in sorted(self.final.items())}
+        self.recorder.extra_summary["module_dropped_messages"] = dict(sorted(self.module_dropped.items()))
         self.recorder.extra_summary["broadcaster_dropped_messages"] = self.broadcaster_dropped
 
 
