@@ -260,7 +260,7 @@ def load_morphology(spec: str) -> Morphology:
             raise
     if spec in SHIPPED:
         text = resources.files("world_sim.morphologies").joinpath(f"{spec}.json").read_text()
-        source = f"{spec}.json"
+        source = spec  # as the user named it; the file is the package's
     else:
         path = Path(spec)
         if not path.is_file():
