@@ -257,6 +257,7 @@ class RunRecorder:
             for module_id in sorted(thetas)))
 
     def event(self, t_s: float, event: str, **fields) -> None:
+        t_s = round(t_s, 9)  # a tick's time, tick × control period, carries float noise: 21.740000000000002
         self._events_file.append(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
         self.event_counts[event] += 1
         self.last_event_t_s = max(self.last_event_t_s, t_s)

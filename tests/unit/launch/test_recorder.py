@@ -68,6 +68,13 @@ def test_the_robot_time_heard_until_is_the_latest_reward_or_event(tmp_path):
     assert recorder.heard_until_s == 5.0
 
 
+def test_an_events_time_is_written_without_the_float_noise_of_tick_times_control_period(tmp_path):
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    recorder.event(1087 * 0.02, "module_lost", module="left")  # 21.740000000000002
+    recorder.close(status="completed", engine="inproc")
+    assert json.loads((tmp_path / "events.jsonl").read_text())["t_s"] == 21.74
+
+
 def test_a_run_stopped_before_its_timing_counts_from_the_start(tmp_path):
     recorder = recorder_with_rewards(tmp_path, robot_s=100.0, wall_s=20.0)
     summary = recorder.close(status="interrupted")
