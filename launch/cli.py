@@ -239,6 +239,12 @@ class ProgressBar:
             f"RTF {recorder.live_realtime_factor:5.1f}x", refresh=False)
         self.bar.update(round(recorder.sim_time_s) - self.bar.n)
 
+    def logging_above(self):
+        """A context in which the log's console lines are written above the bar."""
+        from tqdm.contrib.logging import logging_redirect_tqdm
+
+        return logging_redirect_tqdm()
+
     def close(self) -> None:
         self.bar.close()
 
@@ -305,17 +311,20 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
                            WINDOWS_PER_ITERATION, config.reward.measured_s)
     progress = ProgressBar(config.n_windows * config.reward.window_s, show_progress)
     status = "completed"
+    # Log lines (among them the commands to start by hand) go above the bar, not glued to it.
+    above_the_bar = progress.logging_above() if show_progress else contextlib.nullcontext()
     try:
-        if config.engine == "inproc":
-            from launch.inproc import STATE_FILE, run_inproc
+        with above_the_bar:
+            if config.engine == "inproc":
+                from launch.inproc import STATE_FILE, run_inproc
 
-            run_inproc(config, morphology, recorder, progress,
-                       branch_from=None if branch_from is None else Path(branch_from) / STATE_FILE,
-                       save_state_to=Path(out_dir) / STATE_FILE if save_state else None)
-        else:
-            from launch.distributed import DistributedOptions, run_distributed
+                run_inproc(config, morphology, recorder, progress,
+                           branch_from=None if branch_from is None else Path(branch_from) / STATE_FILE,
+                           save_state_to=Path(out_dir) / STATE_FILE if save_state else None)
+            else:
+                from launch.distributed import DistributedOptions, run_distributed
 
-            run_distributed(config, morphology, recorder, progress, options or DistributedOptions())
+                run_distributed(config, morphology, recorder, progress, options or DistributedOptions())
     except KeyboardInterrupt:
         status = "interrupted"
         raise

@@ -1,0 +1,36 @@
+"""`roombots run`'s progress bar shares stderr with the launcher's log lines, among them the
+commands it prints for processes to start by hand: each line must stand on a line of its own."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+
+from reward_broadcaster.core import RewardConfig
+
+LOGS_DURING_THE_RUN = """
+import logging, sys
+import launch.inproc
+from launch.cli import main
+
+real_run = launch.inproc.run_inproc
+
+def run_that_logs(*args, **kwargs):
+    logging.getLogger("launch.distributed").warning("waiting for module spine: python3 -m module_agent")
+    return real_run(*args, **kwargs)
+
+launch.inproc.run_inproc = run_that_logs
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_log_line_during_a_run_is_written_above_the_bar_not_after_it(tmp_path):
+    done = subprocess.run([sys.executable, "-c", LOGS_DURING_THE_RUN, "run", "--engine", "inproc", "--duration",
+                           str(2 * RewardConfig.window_s), "--out", str(tmp_path / "run")],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    [line] = [line for line in done.stderr.split("\n") if "waiting for module spine" in line]
+    shown = line.split("\r")[-1]  # what the terminal shows of that line: the text after its last carriage return
+    assert re.match(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} WARNING ", shown), f"the bar begins the line: {shown!r}"
+    assert done.stderr.count("sim ") >= 2, "the bar is drawn"
