@@ -391,6 +391,9 @@ def _on_sigterm(signum, _frame):
     global _stopping
     _stopping = True
     if _job_running:
+        # A worker can get two: the group's (timeout, systemd, Slurm), then the sweep's terminate.
+        # The second must not cut the trial's clean-up short, which writes its summary.json.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
         raise KeyboardInterrupt("SIGTERM")
     sys.exit(0)
 

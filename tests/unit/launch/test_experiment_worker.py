@@ -1,0 +1,47 @@
+"""A sweep's worker stops its running trial on SIGTERM and lets it close its files, however
+many SIGTERMs follow (the process group's stop, then the sweep's own terminate)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+WORKER = """
+import os, signal, sys, time
+from pathlib import Path
+import launch.cli
+from launch import experiments
+from launch.config import RunConfig
+
+run_dir = Path(sys.argv[1])
+
+def trial_that_closes_slowly(config, morphology, out_dir, **kwargs):
+    try:
+        (run_dir / "running").write_text("")
+        while True:
+            time.sleep(0.01)
+    finally:  # like execute_run's: the summary is written here
+        os.kill(os.getpid(), signal.SIGTERM)  # the second signal comes while it closes
+        time.sleep(0.2)
+        (run_dir / "summary.json").write_text("{}")
+
+launch.cli.execute_run = trial_that_closes_slowly
+experiments._worker_init()
+print(experiments.run_trial(RunConfig(robot="type1", duration_s=5.0), str(run_dir)), flush=True)
+"""
+
+
+def test_a_second_sigterm_does_not_cut_a_stopping_trials_clean_up_short(tmp_path):
+    worker = subprocess.Popen([sys.executable, "-c", WORKER, str(tmp_path)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        while not (tmp_path / "running").exists():
+            assert worker.poll() is None, worker.stderr.read()
+            time.sleep(0.01)
+        worker.terminate()
+        out, err = worker.communicate(timeout=60)
+    finally:
+        worker.kill()
+    assert (tmp_path / "summary.json").exists(), err
+    assert out.strip() == "{'status': 'interrupted'}" and worker.returncode == 0, err
