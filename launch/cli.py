@@ -234,9 +234,10 @@ class ProgressBar:
     def __call__(self, recorder: RunRecorder) -> None:
         latest = recorder.rewards[-1]
         self.best = max(self.best, latest)
+        rtf = recorder.live_realtime_factor
         self.bar.set_postfix_str(
             f"it {recorder.iterations} latest {latest * 100:5.1f} cm/s best {self.best * 100:5.1f} cm/s "
-            f"RTF {recorder.live_realtime_factor:5.1f}x", refresh=False)
+            + (f"RTF {rtf:5.1f}x" if rtf is not None else "RTF     -"), refresh=False)
         self.bar.update(round(recorder.sim_time_s) - self.bar.n)
 
     def logging_above(self):

@@ -281,12 +281,12 @@ class RunRecorder:
         return len(whole_iteration_rows(self.windows, self.windows_per_iteration)) // self.windows_per_iteration
 
     @property
-    def live_realtime_factor(self) -> float:
+    def live_realtime_factor(self) -> float | None:
         """Robot time over wall time of the run going on, for its progress display: from the
         first reward this recorder took on, start-up left out as in summary.json's
-        realtime_factor; until a later one, since the recorder was made."""
+        realtime_factor; None until a later one has come."""
         if self.first_reward_at is None or self.sim_time_s <= self.first_reward_at[1]:
-            return self._robot_time_over(time.perf_counter() - self.started)
+            return None
         wall_s, robot_s = self.first_reward_at
         elapsed_s = time.perf_counter() - wall_s
         return (self.sim_time_s - robot_s) / elapsed_s if elapsed_s > 0 else math.nan

@@ -50,13 +50,16 @@ def test_the_realtime_factor_counts_from_tick_0_and_start_up_and_shutdown_are_re
 
 def test_the_progress_displays_real_time_factor_leaves_start_up_out(tmp_path, monkeypatch):
     """As summary.json's does: 20 s of start-up before a robot that runs 5x real time would
-    show as 2.5x after 50 s of robot time."""
+    show as 2.5x after 50 s of robot time. Before a second reward there is nothing to measure."""
     recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    assert recorder.live_realtime_factor is None
     for window in range(20):
         monkeypatch.setattr(time, "perf_counter", lambda: NOW_S + 20.0 + 0.5 * (window + 1))
         recorder.reward(window, 2.5 * (window + 1), 0.1, "plus")
-        assert recorder.live_realtime_factor == pytest.approx(
-            5.0 if window else 2.5 / 20.5), window
+        if window == 0:
+            assert recorder.live_realtime_factor is None, "it would count the start-up"
+        else:
+            assert recorder.live_realtime_factor == pytest.approx(5.0), window
 
 
 def test_the_robot_time_heard_until_is_the_latest_reward_or_event(tmp_path):
