@@ -37,15 +37,20 @@ def _traffic(robot: str, duration_s: float, out_dir: Path) -> tuple[float, float
     return sum(s.count for s in stats) / ticks, sum(s.total_bytes for s in stats) / ticks
 
 
-def _table(header: tuple[str, ...], rows: list[tuple]) -> str:
+BENCH_HEADER = ("robot", "engine", "RTF", "zenoh/inproc", "msgs/tick", "bytes/tick", "tick p50 ms", "tick p99 ms")
+SCALING_HEADER = ("modules", "RTF", "msgs/tick", "msgs/tick/module", "bytes/tick", "bytes/tick/module",
+                  "tick p50 ms", "tick p99 ms")
+
+
+def table(header: tuple[str, ...], rows: list[tuple]) -> str:
+    """The rows under their header as text, in right-aligned columns."""
     widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
     return "\n".join("  ".join(str(c).rjust(w) for c, w in zip(row, widths)) for row in [header, *rows])
 
 
-def run_bench(robots: list[str], duration_s: float, trace_duration_s: float, out_root: Path) -> str:
-    """Run every robot on both engines and return the table as text."""
-    header = ("robot", "engine", "RTF", "zenoh/inproc", "msgs/tick", "bytes/tick", "tick p50 ms", "tick p99 ms")
-    rows = []
+def run_bench(robots: list[str], duration_s: float, trace_duration_s: float, out_root: Path, rows: list) -> None:
+    """Run every robot on both engines, appending BENCH_HEADER's rows to rows as each robot's
+    are measured (a bench stopped mid-way still has the robots before)."""
     for robot in robots:
         name = run_dir_name(robot)
         inproc = _run(robot, "inproc", duration_s, out_root / f"{name}-inproc")
@@ -56,18 +61,14 @@ def run_bench(robots: list[str], duration_s: float, trace_duration_s: float, out
                      f"{inproc['tick_p50_ms']:.3f}", f"{inproc['tick_p99_ms']:.3f}"))
         rows.append((robot, "zenoh lockstep", f"{zenoh['realtime_factor']:.1f}", f"{ratio:.2f}", f"{messages:.1f}",
                      f"{payload:.0f}", f"{zenoh['tick_p50_ms']:.3f}", f"{zenoh['tick_p99_ms']:.3f}"))
-    return _table(header, rows)
 
 
-def run_scaling(duration_s: float, trace_duration_s: float, out_root: Path, sizes=SCALING_CHAINS) -> str:
-    """Chains of growing length in Zenoh lockstep: speed and traffic, in total and per module."""
-    header = ("modules", "RTF", "msgs/tick", "msgs/tick/module", "bytes/tick", "bytes/tick/module",
-              "tick p50 ms", "tick p99 ms")
-    rows = []
+def run_scaling(duration_s: float, trace_duration_s: float, out_root: Path, rows: list, sizes=SCALING_CHAINS) -> None:
+    """Chains of growing length in Zenoh lockstep: speed and traffic, in total and per module,
+    appended to rows as SCALING_HEADER's, one chain at a time."""
     for n in sizes:
         robot = f"chain:{n}"
         timed = _run(robot, "zenoh", duration_s, out_root / f"chain{n}")
         messages, payload = _traffic(robot, trace_duration_s, out_root / f"chain{n}-traced")
         rows.append((n, f"{timed['realtime_factor']:.2f}", f"{messages:.1f}", f"{messages / n:.2f}", f"{payload:.0f}",
                      f"{payload / n:.0f}", f"{timed['tick_p50_ms']:.3f}", f"{timed['tick_p99_ms']:.3f}"))
-    return _table(header, rows)

@@ -515,7 +515,7 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 
 def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from launch.bench import BenchError, run_bench, run_scaling
+    from launch.bench import BENCH_HEADER, SCALING_HEADER, BenchError, run_bench, run_scaling, table
 
     # Before any run: a bad robot, a duration shorter than a window, an --out that is no directory.
     for option, duration_s in (("--duration", args.duration), ("--trace-duration", args.trace_duration)):
@@ -529,19 +529,21 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         make_out_dir(Path(args.out))
     except (ValueError, MorphologyError) as err:
         refuse(parser, str(err))
+    rows: list[tuple] = []
     try:
         if args.scaling:
-            table = run_scaling(duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out))
+            run_scaling(duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out),
+                        rows=rows)
         else:
-            table = run_bench(robots=args.robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
-                              out_root=Path(args.out))
-    except KeyboardInterrupt:
-        print(f"interrupted; the runs so far are in {args.out}", file=sys.stderr)
-        return 130
-    except (BenchError, EngineError, SimulationDiverged, OSError) as err:
-        print(f"error: {err}; the runs so far are in {args.out}", file=sys.stderr)
-        return 1
-    print(table)
+            run_bench(robots=args.robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
+                      out_root=Path(args.out), rows=rows)
+    except (KeyboardInterrupt, BenchError, EngineError, SimulationDiverged, OSError) as err:
+        if rows:  # what was measured before the stop
+            print(table(SCALING_HEADER if args.scaling else BENCH_HEADER, rows))
+        stopped = "interrupted" if isinstance(err, KeyboardInterrupt) else f"error: {err}"
+        print(f"{stopped}; the runs so far are in {args.out}", file=sys.stderr)
+        return 130 if isinstance(err, KeyboardInterrupt) else 1
+    print(table(SCALING_HEADER if args.scaling else BENCH_HEADER, rows))
     return 0
 
 

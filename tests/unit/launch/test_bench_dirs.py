@@ -73,6 +73,25 @@ def test_a_bench_stopped_by_ctrl_c_says_where_its_runs_are(runs_made, monkeypatc
     assert code == 130 and err.strip().splitlines()[-1] == f"interrupted; the runs so far are in {tmp_path}"
 
 
+def test_a_bench_stopped_mid_way_prints_the_rows_it_measured(runs_made, monkeypatch, tmp_path, capsys):
+    measured = bench.execute_run
+
+    def interrupted_at_chain_2(config, *args, **kwargs):
+        if config.robot == "chain:2":
+            raise KeyboardInterrupt
+        return measured(config, *args, **kwargs)
+
+    monkeypatch.setattr(bench, "execute_run", interrupted_at_chain_2)
+    from launch.cli import main
+
+    assert main(["bench", "--robots", "type1", "chain:2", "--duration", "5", "--trace-duration", "5",
+                 "--out", str(tmp_path)]) == 130
+    out, err = capsys.readouterr()
+    assert [line.split()[:2] for line in out.splitlines()] == [["robot", "engine"], ["type1", "inproc"],
+                                                               ["type1", "zenoh"]]
+    assert err.strip().splitlines()[-1] == f"interrupted; the runs so far are in {tmp_path}"
+
+
 def test_a_bench_of_robot_files_and_generators_writes_only_inside_its_out_dir(runs_made, tmp_path, capsys):
     robot = tmp_path / "elsewhere" / "bot.json"
     robot.parent.mkdir()
@@ -84,3 +103,12 @@ def test_a_bench_of_robot_files_and_generators_writes_only_inside_its_out_dir(ru
     assert sorted(path.name for _, path in runs_made) == sorted(
         ["bot-inproc", "bot-zenoh", "bot-zenoh-traced", "chain_5-inproc", "chain_5-zenoh", "chain_5-zenoh-traced"])
     assert {path.parent for _, path in runs_made} == {out}
+
+
+def test_a_scaling_bench_prints_a_row_per_chain(runs_made, tmp_path, capsys):
+    from launch.cli import main
+
+    assert main(["bench", "--scaling", "--duration", "5", "--trace-duration", "5", "--out", str(tmp_path)]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split()[:2] == ["modules", "RTF"]
+    assert [int(line.split()[0]) for line in lines[1:]] == list(bench.SCALING_CHAINS)
