@@ -518,13 +518,16 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from launch.bench import BENCH_HEADER, SCALING_HEADER, BenchError, run_bench, run_scaling, table
 
     # Before any run: a bad robot, a duration shorter than a window, an --out that is no directory.
+    if args.scaling and args.robots:
+        refuse(parser, "--robots is not used with --scaling, which measures chains of its own")
+    robots = args.robots or ([] if args.scaling else ["type1", "type2"])
     for option, duration_s in (("--duration", args.duration), ("--trace-duration", args.trace_duration)):
         try:
             RunConfig(duration_s=duration_s)
         except ValueError as err:
             refuse(parser, re.sub(r"\bduration_s\b", option, str(err)))
     try:
-        for robot in args.robots:
+        for robot in robots:
             load_morphology(robot)
         make_out_dir(Path(args.out))
     except (ValueError, MorphologyError) as err:
@@ -535,7 +538,7 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             run_scaling(duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out),
                         rows=rows)
         else:
-            run_bench(robots=args.robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
+            run_bench(robots=robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
                       out_root=Path(args.out), rows=rows)
     except (KeyboardInterrupt, BenchError, EngineError, SimulationDiverged, OSError) as err:
         if rows:  # what was measured before the stop
@@ -690,7 +693,7 @@ def build_parser() -> argparse.ArgumentParser:
                                 description="Run each robot with --engine inproc and --engine zenoh --sync lockstep "
                                             "and print real-time factors, their ratio, messages and bytes per tick "
                                             "and tick times. Figures are measured, never asserted.")
-    bench.add_argument("--robots", nargs="+", default=["type1", "type2"], help="robots to measure (default: type1 type2)")
+    bench.add_argument("--robots", nargs="+", help="robots to measure (default: type1 type2); not with --scaling")
     bench.add_argument("--duration", type=positive_number, default=60.0, metavar="SECONDS",
                        help="simulated seconds per timed run (default: %(default)s)")
     bench.add_argument("--trace-duration", type=positive_number, default=10.0, metavar="SECONDS",

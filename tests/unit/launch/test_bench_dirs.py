@@ -112,3 +112,9 @@ def test_a_scaling_bench_prints_a_row_per_chain(runs_made, tmp_path, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].split()[:2] == ["modules", "RTF"]
     assert [int(line.split()[0]) for line in lines[1:]] == list(bench.SCALING_CHAINS)
+
+
+def test_robots_given_to_a_scaling_bench_are_refused_not_ignored(runs_made, tmp_path, capsys):
+    code, err = roombots_here(capsys, "bench", "--scaling", "--robots", "type2", "--out", str(tmp_path))
+    assert code == 2 and runs_made == []
+    assert err.strip().splitlines()[-1].endswith("--robots is not used with --scaling, which measures chains of its own")
