@@ -532,7 +532,7 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         make_out_dir(Path(args.out))
     except (ValueError, MorphologyError) as err:
         refuse(parser, str(err))
-    rows: list[tuple] = []
+    header, rows = (SCALING_HEADER if args.scaling else BENCH_HEADER), []
     try:
         if args.scaling:
             run_scaling(duration_s=args.duration, trace_duration_s=args.trace_duration, out_root=Path(args.out),
@@ -542,11 +542,11 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                       out_root=Path(args.out), rows=rows)
     except (KeyboardInterrupt, BenchError, EngineError, SimulationDiverged, OSError) as err:
         if rows:  # what was measured before the stop
-            print(table(SCALING_HEADER if args.scaling else BENCH_HEADER, rows))
+            print(table(header, rows))
         stopped = "interrupted" if isinstance(err, KeyboardInterrupt) else f"error: {err}"
         print(f"{stopped}; the runs so far are in {args.out}", file=sys.stderr)
         return 130 if isinstance(err, KeyboardInterrupt) else 1
-    print(table(SCALING_HEADER if args.scaling else BENCH_HEADER, rows))
+    print(table(header, rows))
     return 0
 
 
