@@ -271,7 +271,10 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     except Stop as sig:
         logger.info("stopping on %s", sig)
     except (TimeoutError, QueryRefused) as err:
-        logger.error("%s", err)
+        # A router's access rules drop what a user may not ask, silently: name the likely cause.
+        credentials = "; is --zenoh-config this process's own file? A router's access rules drop, without a word, " \
+                      "what its user may not ask" if isinstance(err, TimeoutError) and args.zenoh_config else ""
+        logger.error("%s%s", err, credentials)
         return 1
     except Unusable as err:
         logger.error("%s", err)

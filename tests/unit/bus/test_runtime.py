@@ -118,6 +118,40 @@ def test_an_input_found_unusable_after_the_session_opened_ends_the_process_with_
     assert "cannot be resumed in this run: it holds a frozen learner" in done.stderr and "Traceback" not in done.stderr
 
 
+UNANSWERED_BODY = """
+import argparse, sys
+from bus.runtime import add_process_arguments, run_process
+
+def body(session):
+    raise TimeoutError("no answer on roombots/r/world/neighbours within 5 s")
+
+parser = argparse.ArgumentParser()
+add_process_arguments(parser, "nothing")
+sys.exit(run_process(parser.parse_args(), body))
+"""
+
+
+@pytest.mark.parametrize("with_credentials", [True, False])
+def test_a_query_nobody_answers_suspects_the_credentials_only_where_there_are_some(tmp_path, with_credentials):
+    """A module given another module's --zenoh-config is refused by the router without a word."""
+    import subprocess
+    import sys
+
+    from bus.session import free_tcp_port, loopback_endpoint
+
+    config = tmp_path / "module-front.json5"
+    config.write_text("{}")
+    done = subprocess.run([sys.executable, "-c", UNANSWERED_BODY, "--robot", "r", "--no-scouting",
+                           "--listen", loopback_endpoint(free_tcp_port()),
+                           *(["--zenoh-config", str(config)] if with_credentials else [])],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 1, done.stderr
+    last = done.stderr.strip().splitlines()[-1]
+    assert last.endswith("no answer on roombots/r/world/neighbours within 5 s" + (
+        "; is --zenoh-config this process's own file? A router's access rules drop, without a word, what its user "
+        "may not ask" if with_credentials else "")), last
+
+
 def running(pid: int) -> bool:
     """Whether process pid is alive (not gone, nor a zombie nobody has reaped)."""
     try:
