@@ -93,12 +93,12 @@ def test_the_first_sigterm_raises_stop_and_is_recorded_and_later_ones_do_nothing
     assert runtime._stop_signal == ["SIGTERM"]
 
 
-UNUSABLE_BODY = """
+PROCESS_WHOSE_BODY_RAISES = """
 import argparse, sys
 from bus.runtime import Unusable, add_process_arguments, run_process
 
 def body(session):
-    raise Unusable("--resume: m.json cannot be resumed in this run: it holds a frozen learner")
+    raise {error}
 
 parser = argparse.ArgumentParser()
 add_process_arguments(parser, "nothing")
@@ -106,45 +106,33 @@ sys.exit(run_process(parser.parse_args(), body))
 """
 
 
-def test_an_input_found_unusable_after_the_session_opened_ends_the_process_with_exit_code_2():
+def process_whose_body_raises(error: str, *args: str):
+    """A process shell run in a process of its own, whose body raises ``error`` (Python source)
+    once its session is open; its CompletedProcess."""
     import subprocess
     import sys
 
     from bus.session import free_tcp_port, loopback_endpoint
 
-    done = subprocess.run([sys.executable, "-c", UNUSABLE_BODY, "--robot", "r", "--no-scouting",
-                           "--listen", loopback_endpoint(free_tcp_port())], capture_output=True, text=True, timeout=60)
+    return subprocess.run([sys.executable, "-c", PROCESS_WHOSE_BODY_RAISES.format(error=error), "--robot", "r",
+                           "--no-scouting", "--listen", loopback_endpoint(free_tcp_port()), *args],
+                          capture_output=True, text=True, timeout=60)
+
+
+def test_an_input_found_unusable_after_the_session_opened_ends_the_process_with_exit_code_2():
+    done = process_whose_body_raises(
+        'Unusable("--resume: m.json cannot be resumed in this run: it holds a frozen learner")')
     assert done.returncode == 2, done.stderr
     assert "cannot be resumed in this run: it holds a frozen learner" in done.stderr and "Traceback" not in done.stderr
-
-
-UNANSWERED_BODY = """
-import argparse, sys
-from bus.runtime import add_process_arguments, run_process
-
-def body(session):
-    raise TimeoutError("no answer on roombots/r/world/neighbours within 5 s")
-
-parser = argparse.ArgumentParser()
-add_process_arguments(parser, "nothing")
-sys.exit(run_process(parser.parse_args(), body))
-"""
 
 
 @pytest.mark.parametrize("with_credentials", [True, False])
 def test_a_query_nobody_answers_suspects_the_credentials_only_where_there_are_some(tmp_path, with_credentials):
     """A module given another module's --zenoh-config is refused by the router without a word."""
-    import subprocess
-    import sys
-
-    from bus.session import free_tcp_port, loopback_endpoint
-
     config = tmp_path / "module-front.json5"
     config.write_text("{}")
-    done = subprocess.run([sys.executable, "-c", UNANSWERED_BODY, "--robot", "r", "--no-scouting",
-                           "--listen", loopback_endpoint(free_tcp_port()),
-                           *(["--zenoh-config", str(config)] if with_credentials else [])],
-                          capture_output=True, text=True, timeout=60)
+    done = process_whose_body_raises('TimeoutError("no answer on roombots/r/world/neighbours within 5 s")',
+                                     *(["--zenoh-config", str(config)] if with_credentials else []))
     assert done.returncode == 1, done.stderr
     last = done.stderr.strip().splitlines()[-1]
     assert last.endswith("no answer on roombots/r/world/neighbours within 5 s" + (
