@@ -241,10 +241,11 @@ class ProgressBar:
         self.bar.update(round(recorder.sim_time_s) - self.bar.n)
 
     def logging_above(self):
-        """A context in which the log's console lines are written above the bar."""
+        """A context in which the log's console lines are written above the bar (a bar that is
+        not shown needs none)."""
         from tqdm.contrib.logging import logging_redirect_tqdm
 
-        return logging_redirect_tqdm()
+        return contextlib.nullcontext() if self.bar.disable else logging_redirect_tqdm()
 
     def close(self) -> None:
         self.bar.close()
@@ -312,10 +313,8 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
                            WINDOWS_PER_ITERATION, config.reward.measured_s)
     progress = ProgressBar(config.n_windows * config.reward.window_s, show_progress)
     status = "completed"
-    # Log lines (among them the commands to start by hand) go above the bar, not glued to it.
-    above_the_bar = progress.logging_above() if show_progress else contextlib.nullcontext()
     try:
-        with above_the_bar:
+        with progress.logging_above():  # log lines (the commands to start by hand) not glued to the bar
             if config.engine == "inproc":
                 from launch.inproc import STATE_FILE, run_inproc
 
