@@ -270,10 +270,14 @@ def load_morphology(spec: str) -> Morphology:
             text = path.read_text()
         except UnicodeDecodeError as err:
             raise MorphologyError(f"{source}: not a UTF-8 text file ({err.reason} at byte {err.start})") from None
+        except OSError as err:
+            raise MorphologyError(f"{source}: cannot be read: {err.strerror or err}") from None
     try:
         data = json.loads(text)
     except json.JSONDecodeError as err:
         raise MorphologyError(f"{source}: not valid JSON: {err}") from None
+    except RecursionError:
+        raise MorphologyError(f"{source}: not a morphology: its JSON nests too deep to read") from None
     return parse_morphology(data, source)
 
 

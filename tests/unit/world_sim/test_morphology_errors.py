@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import pytest
 
@@ -190,6 +191,23 @@ def test_a_file_that_is_not_text_is_named(tmp_path):
     path = tmp_path / "robot.json"
     path.write_bytes(b"\xff\xfe{")
     with pytest.raises(MorphologyError, match=re.escape(f"{path}: not a UTF-8 text file")):
+        load_morphology(str(path))
+
+
+def test_a_file_that_cannot_be_read_is_named(tmp_path, monkeypatch):
+    path = tmp_path / "robot.json"
+    path.write_text("{}")
+    def refuse(self, *args, **kwargs):
+        raise PermissionError(13, "Permission denied", str(self))
+    monkeypatch.setattr(Path, "read_text", refuse)  # chmod 000 does not stop root
+    with pytest.raises(MorphologyError, match=re.escape(f"{path}: cannot be read: Permission denied")):
+        load_morphology(str(path))
+
+
+def test_json_nested_too_deep_to_read_is_named(tmp_path):
+    path = tmp_path / "robot.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(MorphologyError, match=re.escape(f"{path}: not a morphology: its JSON nests too deep")):
         load_morphology(str(path))
 
 
