@@ -46,7 +46,8 @@ class PhysicsConfig:
     contact_timeconst_s / contact_dampratio: time constant and damping ratio of the contact's
     spring (MuJoCo's solref), critically damped so that a standing foot does not ring.
     MuJoCo's own restitution, an underdamped spring, is restitution=0 with
-    contact_dampratio=0.215 for 0.5 (docs/tuning.md, "ODE's bounce", has both measured).
+    contact_dampratio=0.215 for a nominal 0.5 (a dropped module rebounds at 0.44–0.64 of its
+    impact speed; docs/tuning.md, "ODE's bounce", has both measured).
     armature_kg_m2 / damping_nm_s: reflected rotor inertia and viscous
     friction of each servo (the spec gives neither; the armature was chosen on held-out
     seeds, see docs/tuning.md, "Rotor inertia chosen again after the hemispheres' inertia").
