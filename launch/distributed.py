@@ -13,6 +13,7 @@ import dataclasses
 import json
 import logging
 import os
+import re
 import shlex
 import signal
 import socket
@@ -69,6 +70,36 @@ def world_spec(config: RunConfig, morphology: Morphology) -> dict:
     }
 
 
+LOG_RECORD = re.compile(r"\d{4}-\d\d-\d\d [\d:,]+ (?P<level>[A-Z]+) \S+ \S+: (?P<message>.*)")
+"""A line of a process's log as bus.runtime's logging writes it."""
+
+
+def last_error(log_file: Path, tail_bytes: int = 8192) -> str | None:
+    """The last error a process wrote to its log: its last line that is neither blank nor an
+    INFO, WARNING or DEBUG record (an ERROR record's message, or a traceback's last line:
+    the exception); None if there is none, or no log."""
+    try:
+        with open(log_file, "rb") as stream:
+            stream.seek(max(0, stream.seek(0, os.SEEK_END) - tail_bytes))
+            lines = stream.read().decode(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines):
+        record = LOG_RECORD.fullmatch(line.strip())
+        if record is not None and record["level"] in ("INFO", "WARNING", "DEBUG"):
+            continue
+        if line.strip():
+            return (record["message"] if record is not None else line.strip())[:300]
+    return None
+
+
+def exited(what: str, code: int, log_file: Path, when: str = "") -> str:
+    """'WHAT exited with code N WHEN (its last error); see LOG'. A signal's exit (code < 0)
+    left no error of its own, so none is quoted then."""
+    error = last_error(log_file) if code > 0 else None
+    return f"{what} exited with code {code}{when}{f' ({error})' if error else ''}; see {log_file}"
+
+
 @dataclass
 class Children:
     """The processes the launcher started, stopped together."""
@@ -122,8 +153,8 @@ def _wait_for_port(port: int, name: str, proc: subprocess.Popen | None, log_dir:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc is not None and proc.poll() is not None:
-            raise EngineError(f"the {name} process exited with code {proc.returncode} during start-up; "
-                              f"see {log_dir / name}.log")
+            raise EngineError(exited(f"the {name} process", proc.returncode, log_dir / f"{name}.log",
+                                     " during start-up"))
         with socket.socket() as sock:
             if sock.connect_ex(("127.0.0.1", port)) == 0:
                 return
@@ -509,7 +540,7 @@ def child_world_gone(children: Children, log_dir: Path) -> Callable[[], str | No
         world = children.procs["world"]
         if world.poll() is None:
             return None
-        return f"the world process exited with code {world.returncode}; see {log_dir / 'world.log'}"
+        return exited("the world process", world.returncode, log_dir / "world.log")
 
     return gone
 
@@ -568,25 +599,25 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
         collector.flush_estimates()
         router = children.procs.get("router")
         if router is not None and router.poll() is not None:
-            raise EngineError(f"the secure router exited with code {router.returncode}; see {log_dir / 'router.log'}")
+            raise EngineError(exited("the secure router", router.returncode, log_dir / "router.log"))
         why = world_gone()
         if why is None or collector.finished_at is not None:
             world_gone_at = None  # back (or done): a later loss gets the whole grace again
         else:
             world_gone_at = world_gone_at or now
             if now - world_gone_at > WORLD_EXIT_GRACE_S:
-                raise EngineError(f"{why} before the run completed; results up to then are kept")
+                raise EngineError(f"before the run completed, {why}; results up to then are kept")
         for name in children.exited_early():
             if name in ("world", "router") or name.removeprefix("module-") in collector.detached:
                 continue  # watched above; a detached module's process the world would refuse
             code, log_file = children.procs[name].returncode, log_dir / f"{name}.log"
             if restart_failed:
                 if children.restarts.get(name, 0) >= MAX_RESTARTS:
-                    raise EngineError(f"{name} exited with code {code} after {MAX_RESTARTS} restarts; see {log_file}; "
+                    raise EngineError(f"{exited(name, code, log_file, f' after {MAX_RESTARTS} restarts')}; "
                                       "results up to then are kept")
-                log.warning("%s exited with code %s; restarting it", name, code)
+                log.warning("%s; restarting it", exited(name, code, log_file))
                 children.restart(name, log_dir)
                 recorder.event(recorder.heard_until_s, "process_restarted", process=name)
             elif name == "reward":
-                raise EngineError(f"the reward broadcaster exited with code {code}; see {log_file}; without it no "
+                raise EngineError(f"{exited('the reward broadcaster', code, log_file)}; without it no "
                                   "window is measured (--restart-failed restarts it); results up to then are kept")

@@ -137,7 +137,7 @@ def test_a_world_that_goes_away_ends_the_run_and_keeps_its_results(roombots, by_
     world.kill()
     _, err = launcher.communicate(timeout=120)
     assert launcher.returncode == 1
-    assert "the world's liveliness token is gone before the run completed; results up to then are kept" in err
+    assert "before the run completed, the world's liveliness token is gone; results up to then are kept" in err
     assert wait_until_gone(launcher.pid, 5) == []
     summary = assert_valid_run(out)
     assert summary["windows"] >= 4

@@ -6,7 +6,7 @@ that is not restarted."""
 import pytest
 
 from launch.cli import EngineError
-from launch.distributed import CHECK_INTERVAL_S, MAX_RESTARTS, WORLD_EXIT_GRACE_S, Children, supervise
+from launch.distributed import CHECK_INTERVAL_S, MAX_RESTARTS, WORLD_EXIT_GRACE_S, Children, child_world_gone, last_error, supervise
 from tests.unit.launch.test_collector import FakeClock
 
 
@@ -34,6 +34,36 @@ class FakeChildren:
         self.procs[name] = FakeProcess(self.returncode_after_restart)
 
     returncode_after_restart = None
+
+
+INFO = "2026-12-24 03:18:59,090 INFO world bus.session: zenoh session 2d29 open"
+
+
+@pytest.mark.parametrize("log, error", [
+    (f"{INFO}\nWARNING: Nan in QACC.\n\nTraceback (most recent call last):\n  File \"w.py\", line 1\n"
+     "world_sim.world.SimulationDiverged: the physics diverged (NaN/Inf acceleration) at t = 2.18 s\n",
+     "world_sim.world.SimulationDiverged: the physics diverged (NaN/Inf acceleration) at t = 2.18 s"),
+    (f"{INFO}\n2026-12-24 03:19:03,151 ERROR world bus.runtime: no answer on roombots/type1/settings\n{INFO}\n",
+     "no answer on roombots/type1/settings"),
+    (f"{INFO}\n2026-12-24 03:19:03,151 WARNING world world_sim: slow\n\n", None),
+    ("", None),
+])
+def test_the_last_error_of_a_log_is_its_last_line_that_is_no_info(tmp_path, log, error):
+    (tmp_path / "world.log").write_text(log)
+    assert last_error(tmp_path / "world.log") == error
+
+
+def test_a_world_that_crashed_is_reported_with_its_error_and_one_killed_without(tmp_path):
+    (tmp_path / "world.log").write_text(f"{INFO}\nworld_sim.world.SimulationDiverged: the physics diverged\n")
+    children = FakeChildren()
+    gone = child_world_gone(children, tmp_path)
+    assert gone() is None
+    children.procs["world"] = FakeProcess(returncode=1)
+    assert gone() == (f"the world process exited with code 1 (world_sim.world.SimulationDiverged: the physics "
+                      f"diverged); see {tmp_path / 'world.log'}")
+    children.procs["world"] = FakeProcess(returncode=-9)  # a signal: the log's last error is not why
+    assert gone() == f"the world process exited with code -9; see {tmp_path / 'world.log'}"
+    assert last_error(tmp_path / "no.log") is None
 
 
 class BusyInbox:
@@ -108,7 +138,7 @@ def test_a_world_gone_before_the_end_stops_the_run_after_the_grace(tmp_path):
     def world_gone():
         return "the world's liveliness token is gone" if clock.now_s >= gone_from_s else None
 
-    with pytest.raises(EngineError, match="the world's liveliness token is gone before the run completed"):
+    with pytest.raises(EngineError, match="before the run completed, the world's liveliness token is gone"):
         supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False, world_gone=world_gone, clock=clock)
     assert gone_from_s + WORLD_EXIT_GRACE_S < clock.now_s <= gone_from_s + WORLD_EXIT_GRACE_S + 2 * CHECK_INTERVAL_S
@@ -127,7 +157,7 @@ def test_a_world_back_within_the_grace_gets_the_whole_grace_when_it_goes_again(t
         gone = any(start <= clock.now_s < end for start, end in (first_loss_s, second_loss_s))
         return "the world's liveliness token is gone" if gone else None
 
-    with pytest.raises(EngineError, match="the world's liveliness token is gone before the run completed"):
+    with pytest.raises(EngineError, match="before the run completed, the world's liveliness token is gone"):
         supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False, world_gone=world_gone, clock=clock)
     assert second_loss_s[0] + WORLD_EXIT_GRACE_S < clock.now_s <= second_loss_s[0] + WORLD_EXIT_GRACE_S + 2 * CHECK_INTERVAL_S
@@ -149,7 +179,9 @@ def test_a_process_that_keeps_dying_is_given_up_after_its_restarts(tmp_path):
     children, inbox = FakeChildren(), BusyInbox(clock)
     children.returncode_after_restart = 1
     collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
-    with pytest.raises(EngineError, match=f"reward exited with code 1 after {MAX_RESTARTS} restarts"):
+    (tmp_path / "reward.log").write_text(f"{INFO}\nTraceback (most recent call last):\n  File ...\nKeyError: 'robot'\n")
+    with pytest.raises(EngineError, match=f"reward exited with code 1 after {MAX_RESTARTS} restarts "
+                                          r"\(KeyError: 'robot'\); see .*reward\.log; results"):
         supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
     assert children.restarts == {"reward": MAX_RESTARTS}
