@@ -69,10 +69,10 @@ class PhysicsConfig:
     module_mass_kg: float = geo.MODULE_MASS_KG
 
     def __post_init__(self) -> None:
-        require(self, ("timestep_s", "torque_limit_nm", "max_speed_rad_s", "position_gain_1_s",
-                       "velocity_gain_nm_s", "contact_timeconst_s", "contact_dampratio", "module_mass_kg"), positive,
-                "> 0")
-        require(self, ("friction", "bounce_speed_m_s", "armature_kg_m2", "damping_nm_s"), non_negative, ">= 0")
+        # friction 0 too: MuJoCo's pyramidal cone then has no sides, and a Type 1 run diverged at 2.2 s
+        require(self, ("timestep_s", "torque_limit_nm", "max_speed_rad_s", "position_gain_1_s", "velocity_gain_nm_s",
+                       "contact_timeconst_s", "contact_dampratio", "module_mass_kg", "friction"), positive, "> 0")
+        require(self, ("bounce_speed_m_s", "armature_kg_m2", "damping_nm_s"), non_negative, ">= 0")
         if self.torque_at_max_speed_nm is not None and not 0 <= self.torque_at_max_speed_nm <= self.torque_limit_nm:
             raise ValueError(f"torque_at_max_speed_nm must be in [0, torque_limit_nm = {self.torque_limit_nm}], "
                              f"got {self.torque_at_max_speed_nm}")

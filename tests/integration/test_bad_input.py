@@ -87,6 +87,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--cpg", "gamma=-1"], "gamma must be > 0, got -1.0"),
     (["--physics", "restitution=1.5"], "restitution must be in [0, 1), got 1.5"),
     (["--physics", "friction=nan"], "friction must be a finite number, got 'nan'"),
+    (["--physics", "friction=0"], "friction must be > 0, got 0.0"),
     (["--no-such-option"], "unrecognized arguments"),
     (["--robot", "type3"], "no such morphology file"),
     (["--robot", "legged:0"], "legged:0: S must be >= 1"),
