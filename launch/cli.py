@@ -19,7 +19,7 @@ from bus.runtime import robot_name
 from bus.session import endpoint, existing_file
 from bus.validate import missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
-from launch.recorder import OutDirBusy, RunRecorder, make_out_dir, run_in_progress
+from launch.recorder import SWEEP_MANIFEST, OutDirBusy, RunRecorder, make_out_dir, run_in_progress
 from launch.render import LEAD_IN_S
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
@@ -268,10 +268,12 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
     A run already there (a config.json written by `roombots run`) is renamed to
     OUT_DIR-<its start time>, so that the new run neither overwrites it nor leaves its files (a
     trace, logs) looking like the new run's; says so on stderr and returns that name, or None.
-    A run that is still going there (its recorder holds the directory), or a config.json that
-    is not a run's, is left alone and refused."""
+    A run that is still going there (its recorder holds the directory), a config.json that
+    is not a run's, or a sweep's directory, is left alone and refused."""
     out_dir = out_dir.resolve()  # a name to rename, also for "."
     make_out_dir(out_dir)
+    if (out_dir / SWEEP_MANIFEST).is_file():
+        raise ValueError(f"--out {out_dir} holds a sweep ({SWEEP_MANIFEST}), not a run; give another directory")
     config = out_dir / "config.json"
     if not config.is_file():
         return None

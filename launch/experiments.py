@@ -42,6 +42,7 @@ from pathlib import Path
 from bus.validate import missing_keys
 from launch.config import WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig
 from launch.inproc import STATE_FILE, BranchError
+from launch.recorder import SWEEP_MANIFEST
 from module_agent.cpg import GAIT_BUILD_UP_S, CpgConfig
 from module_agent.learners import SpsaConfig
 from reward_broadcaster.core import RewardConfig
@@ -70,7 +71,6 @@ REEVAL_S = 200.0
 REEVAL_WARMUP_S = GAIT_BUILD_UP_S
 """Re-evaluation time not counted (not scaled). Type 1's learned gaits reach their steady speed
 within 20–30 s; counting from 5 s on halved their y/σ (README, "Our full run")."""
-MANIFEST = "experiment.json"
 
 
 class ExperimentError(RuntimeError):
@@ -315,7 +315,7 @@ def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = (
     the experiments run into it so far (the report covers them all)."""
     from launch.recorder import make_out_dir, write_json_atomic
 
-    path = out_dir / MANIFEST
+    path = out_dir / SWEEP_MANIFEST
     data = {"duration_scale": scale.factor, "iteration_s": scale.iteration_s, "experiments": [],
             "created_unix_s": time.time(), "command": sys.argv}
     if (out_dir / "config.json").exists():
@@ -358,7 +358,7 @@ def sweep_lock(out_dir: Path):
 
 def read_manifest(out_dir: Path) -> dict:
     """DIR/experiment.json; ExperimentError if it is not one that write_manifest wrote."""
-    path = out_dir / MANIFEST
+    path = out_dir / SWEEP_MANIFEST
     try:
         data = json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as err:
@@ -539,8 +539,8 @@ def run_experiment(name: str, n: int, jobs: int, engine: str, out_dir: Path, sca
         raise ExperimentError(f"experiment must be one of {', '.join(NAMES)}, got {name!r}")
     out_dir = Path(out_dir)
     if report_only:  # of the trials in out_dir, at their scale
-        if not (out_dir / MANIFEST).is_file():
-            raise ExperimentError(f"{out_dir} holds no experiment ({MANIFEST}): nothing to report")
+        if not (out_dir / SWEEP_MANIFEST).is_file():
+            raise ExperimentError(f"{out_dir} holds no experiment ({SWEEP_MANIFEST}): nothing to report")
         recorded = read_manifest(out_dir)["duration_scale"]
         if scale_factor is not None and scale_factor != recorded:
             raise ExperimentError(f"{out_dir} holds trials at --duration-scale {recorded}, not {scale_factor}; "

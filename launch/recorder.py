@@ -32,6 +32,8 @@ THETA_COLUMNS = ("iteration", "t_s", "module") + tuple(
 )
 ONLINE_ITERATIONS = 100
 """summary.json's online velocity is the mean reward over this many final iterations."""
+SWEEP_MANIFEST = "experiment.json"
+"""The file that makes a directory a sweep's (launch.experiments.write_manifest), not a run's."""
 POSTURE_EVENTS = ("turned_over", "righted")
 MODULE_FAULT_EVENTS = ("module_lost", "module_unresponsive")
 """The world's events for a module process that died or hung (its joints locked meanwhile)."""

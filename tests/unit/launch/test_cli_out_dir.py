@@ -1,6 +1,6 @@
 """`roombots run --out DIR` into a directory that holds an earlier run keeps that run whole,
 under another name, and starts the new one in an empty DIR; a run still going there, a
-config.json that no run wrote, or a DIR that cannot be a directory is refused."""
+config.json that no run wrote, a sweep's DIR, or a DIR that cannot be a directory is refused."""
 
 from __future__ import annotations
 
@@ -75,6 +75,17 @@ def test_a_directory_whose_config_json_no_run_wrote_is_refused_and_left_alone(tm
     code, error = exit_code_and_error(capsys, *RUN, "--out", str(project))
     assert code == 2 and error.endswith(f"--out {project} holds a config.json that no run wrote; give another directory")
     assert list(tmp_path.iterdir()) == [project] and [p.name for p in project.iterdir()] == ["config.json"]
+
+
+def test_a_sweeps_directory_is_refused_and_left_alone(tmp_path, capsys):
+    """A run there would write its files beside the sweep's report, and the sweep would then
+    refuse to go on (it holds a run), or the next run would rename the whole sweep away."""
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "experiment.json").write_text('{"duration_scale": 1.0}')
+    code, error = exit_code_and_error(capsys, *RUN, "--out", str(sweep))
+    assert code == 2 and error.endswith(f"--out {sweep} holds a sweep (experiment.json), not a run; give another directory")
+    assert list(tmp_path.iterdir()) == [sweep] and [p.name for p in sweep.iterdir()] == ["experiment.json"]
 
 
 def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path, capsys):
