@@ -337,10 +337,10 @@ def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = (
 
 
 @contextlib.contextmanager
-def sweep_lock(out_dir: Path):
+def sweep_lock(out_dir: Path, busy_hint: str = "wait for it to end or choose another --out"):
     """Hold out_dir for this sweep while the body runs (a flock on the directory, which goes
-    with the process); ExperimentError if another sweep holds it: two sweeps writing the same
-    trial directories would interleave their rows."""
+    with the process); ExperimentError (ending in busy_hint) if another sweep holds it: two
+    sweeps writing the same trial directories would interleave their rows."""
     from launch.recorder import hold_directory, make_out_dir
 
     try:
@@ -349,7 +349,7 @@ def sweep_lock(out_dir: Path):
         raise ExperimentError(str(err)) from None
     directory = hold_directory(out_dir)
     if directory is None:
-        raise ExperimentError(f"another sweep is writing {out_dir}; wait for it to end or choose another --out")
+        raise ExperimentError(f"another sweep is writing {out_dir}; {busy_hint}")
     try:
         yield
     finally:
@@ -545,7 +545,12 @@ def run_experiment(name: str, n: int, jobs: int, engine: str, out_dir: Path, sca
         if scale_factor is not None and scale_factor != recorded:
             raise ExperimentError(f"{out_dir} holds trials at --duration-scale {recorded}, not {scale_factor}; "
                                   "leave --duration-scale out to report them")
-        return SweepResult([], [], {}), write_report(out_dir, experiments_of(name))
+        held = recorded_experiments(out_dir)
+        if name != "all" and name not in held:
+            raise ExperimentError(f"{out_dir} holds no {name} experiment (it holds: {', '.join(held) or 'none'}); "
+                                  f"run `roombots experiment {name}` into it first")
+        with sweep_lock(out_dir, "its report is rebuilt when it ends"):  # not from its half-written trials
+            return SweepResult([], [], {}), write_report(out_dir, held)
     scale = Scale.for_defaults(1.0 if scale_factor is None else scale_factor)
     with sweep_lock(out_dir):
         write_manifest(out_dir, scale, experiments_of(name))

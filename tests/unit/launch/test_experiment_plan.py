@@ -191,8 +191,8 @@ def test_a_reevaluation_counts_only_after_the_start_from_rest(tmp_path):
     ("[1]", "is not an experiment manifest (no duration_scale, iteration_s)"),
 ])
 def test_an_out_dir_whose_manifest_no_sweep_wrote_is_refused(tmp_path, manifest, problem):
-    (tmp_path / ex.MANIFEST).write_text(manifest)
-    with pytest.raises(ex.ExperimentError, match=re.escape(f"{tmp_path / ex.MANIFEST} {problem}")):
+    (tmp_path / ex.SWEEP_MANIFEST).write_text(manifest)
+    with pytest.raises(ex.ExperimentError, match=re.escape(f"{tmp_path / ex.SWEEP_MANIFEST} {problem}")):
         ex.run_experiment("morphology", 1, 1, "inproc", tmp_path, report_only=True)
 
 
@@ -203,6 +203,24 @@ def test_an_out_dir_another_sweep_is_writing_is_refused(tmp_path):
     assert list(tmp_path.iterdir()) == []
     with ex.sweep_lock(tmp_path):  # free again once the other sweep has ended
         pass
+
+
+def test_a_report_of_an_experiment_the_directory_does_not_hold_is_refused(tmp_path):
+    """Not a report with empty rows and a blank figure for trials that never ran."""
+    ex.write_manifest(tmp_path, ex.Scale.for_defaults(0.001), ("morphology", "terrain"))
+    with pytest.raises(ex.ExperimentError, match=re.escape(
+            f"{tmp_path} holds no failure experiment (it holds: morphology, terrain); run `roombots experiment "
+            "failure` into it first")):
+        ex.run_experiment("failure", 1, 1, "inproc", tmp_path, report_only=True)
+    assert not (tmp_path / "report.md").exists() and not (tmp_path / "failure.png").exists()
+
+
+def test_a_report_is_not_rebuilt_while_a_sweep_is_writing_the_directory(tmp_path):
+    ex.write_manifest(tmp_path, ex.Scale.for_defaults(0.001), ("morphology",))
+    with ex.sweep_lock(tmp_path):
+        with pytest.raises(ex.ExperimentError, match="another sweep is writing .*; its report is rebuilt when it ends"):
+            ex.run_experiment("morphology", 1, 1, "inproc", tmp_path, report_only=True)
+    assert not (tmp_path / "report.md").exists()
 
 
 def test_an_out_dir_that_holds_a_run_is_refused(tmp_path):
