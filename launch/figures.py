@@ -108,6 +108,7 @@ def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
     _finish(axes[0], f"(d) SPSA in three terrains, {_caption_n(group)} trials")
     ax = axes[1]
     width = 0.38
+    labelled: set[str] = set()  # each kind of bar named once, by whichever terrain has it first
     for i, a in enumerate(ex.TERRAINS_M):
         for offset, learned_on, label, color in ((-width / 2, a, "own gait", "tab:gray"),
                                                   (width / 2, 0.0, "flat-terrain gait", "tab:olive")):
@@ -119,13 +120,15 @@ def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
             mean, std, _ = mean_std(c.values("reeval_cm_s"))
             snr = mean_std(c.values("snr"))[0]
             ax.bar(i + offset, mean, width, yerr=0 if math.isnan(std) else std, color=color, capsize=3,
-                   label=label if i == 1 else None)
+                   label=None if label in labelled else label)
+            labelled.add(label)
             ax.text(i + offset, mean / 2, f"SNR\n{snr:.1f}", ha="center", va="center", fontsize=7)
     ax.set_xticks(range(len(ex.TERRAINS_M)), [f"a = {a:g} m" for a in ex.TERRAINS_M])
     ax.set_ylabel("re-evaluated velocity (cm/s)")
     ax.set_title("final gaits re-evaluated without adaptation")
     ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8)
+    if labelled:
+        ax.legend(fontsize=8)
     _save(plt, fig, path)
 
 

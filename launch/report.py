@@ -348,13 +348,14 @@ def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def _settings_line(conditions) -> str:
-    for condition in conditions.values():
-        for run in condition.runs:
-            if run.config["learner"] == "spsa":
-                s, w = run.config["spsa"], run.config["reward"]
-                return (f"SPSA gain a = {s['gain_a']:g} per (m/s), c = {s['perturbation_c']:g} (Type 1; Type 2 see its "
-                        f"config.json), ε = {s['max_step']:g}; reward window T = {w['window_s']:g} s, settle "
-                        f"{w['settle_s']:g} s; engine results are engine-independent.")
+    runs = [run for condition in conditions.values() for run in condition.runs]
+    engines = ", ".join(sorted({run.config["engine"] for run in runs}))
+    for run in runs:
+        if run.config["learner"] == "spsa":
+            s, w = run.config["spsa"], run.config["reward"]
+            return (f"SPSA gain a = {s['gain_a']:g} per (m/s), c = {s['perturbation_c']:g} (Type 1; Type 2 see its "
+                    f"config.json), ε = {s['max_step']:g}; reward window T = {w['window_s']:g} s, settle "
+                    f"{w['settle_s']:g} s; engine {engines} (the two engines compute the same bits).")
     return "no completed SPSA trial yet."
 
 

@@ -79,3 +79,23 @@ def test_an_unfinished_run_with_an_odd_window_is_drawn(tmp_path, drawn):
     assert len(lines_by_label(fig)["window"].get_ydata()) == 3
     np.testing.assert_allclose(lines_by_label(fig)["best window so far"].get_ydata(), [1.0, 2.0, 3.0])  # the lone last too
     assert fig.axes[0].get_title() == "type1, spsa, seed 3"
+
+
+def test_the_terrain_bars_are_named_whichever_terrains_have_them(tmp_path, drawn):
+    """A partial sweep (stopped, or reported while running) may lack the a = 0.075 m bars;
+    the legend then names the others, without matplotlib's warning of an empty legend."""
+    import warnings
+
+    from launch import experiments as ex
+    from launch.run_stats import Condition
+
+    def reevaluated(learned_on, evaluated_on):
+        name = ex.reeval_condition(learned_on, evaluated_on)
+        return ("terrain", name), Condition("terrain", name, rows=[{"reeval_cm_s": 5.0, "snr": 3.0}] * 2)
+
+    conditions = dict((reevaluated(0.15, 0.15), reevaluated(0.0, 0.15)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        figures.plot_terrain(tmp_path / "terrain.png", conditions, ex.Scale(1.0, 5.0))
+    legend = drawn[0].axes[1].get_legend()
+    assert [text.get_text() for text in legend.get_texts()] == ["own gait", "flat-terrain gait"]

@@ -10,7 +10,7 @@ import pytest
 
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.recorder import FALL_SPILL_S
-from launch.report import Row, paper_rows, versions_line
+from launch.report import Row, _settings_line, paper_rows, versions_line
 from launch.experiments import Scale
 from launch.run_stats import (Condition, Run, best_upright_reward, best_window_turned, convergence_time, mean_std,
                               moving_average, welch_p)
@@ -226,3 +226,12 @@ def test_the_rows_name_the_intervals_they_were_measured_over():
     assert "Type 1 SPSA online velocity, 15–20 s, for the paper's 1600–2000 s, the paper's it. 400–500 (cm/s)" in scaled
     assert "Back (spine) failure: before, 15–20 s, for the paper's 1600–2000 s (cm/s)" in scaled
     assert "Back (spine) failure: after, 30–40 s, for the paper's 3000–4000 s, adaptation (cm/s)" in scaled
+
+
+def test_the_settings_line_names_the_engines_the_trials_ran_on():
+    config = {"learner": "spsa", "engine": "zenoh", "spsa": {"gain_a": 0.03, "perturbation_c": 0.025, "max_step": 0.05},
+              "reward": {"window_s": 2.5, "settle_s": 0.0}}
+    condition = Condition("morphology", "type1-spsa")
+    condition.runs = [Run("r", {**config, "engine": engine}, np.zeros(0), np.zeros(0), {}) for engine in ("zenoh", "inproc")]
+    assert _settings_line({("morphology", "type1-spsa"): condition}).endswith(
+        "settle 0 s; engine inproc, zenoh (the two engines compute the same bits).")
