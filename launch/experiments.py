@@ -461,6 +461,7 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
     context = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=context, initializer=_worker_init)
     running: dict[Future, Trial] = {}
+    shown_counts = ""
     try:
         while waiting or running:
             for trial in list(waiting):
@@ -493,6 +494,12 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                 elif trial.branch_of is not None:
                     log.info("%s runs from the start: %s saved no state", trial.rel_dir, trial.branch_of)
                 running[pool.submit(run_trial, trial.config, str(run_dir), branch_from, trial.save_state)] = trial
+            # Queued: in the pool behind the jobs, or waiting for the trial they continue from.
+            counts = (f"running {min(jobs, len(running))}, queued {max(0, len(running) - jobs) + len(waiting)}, "
+                      f"failed {len(result.failed)}")
+            if counts != shown_counts:
+                bar.set_postfix_str(counts)
+                shown_counts = counts
             if not running:
                 continue
             # Never wait without a timeout: a Ctrl-C or SIGTERM that lands in one of the pool's
@@ -512,8 +519,6 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                     else:
                         result.failed[trial.rel_dir] = f"status {summary.get('status')}"
                 bar.update(1)
-                bar.set_postfix_str(f"running {min(jobs, len(running))}, queued {max(0, len(running) - jobs)}, "
-                                    f"failed {len(result.failed)}", refresh=False)
     except KeyboardInterrupt:
         for future in running:
             future.cancel()

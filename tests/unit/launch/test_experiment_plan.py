@@ -237,3 +237,56 @@ def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path):
         ex.run_experiment("morphology", 1, 1, "inproc", a_file)
     with pytest.raises(ex.ExperimentError, match="cannot make the directory: Not a directory"):
         ex.run_experiment("morphology", 1, 1, "inproc", a_file / "sweep")
+
+
+def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_path, monkeypatch):
+    """done + running + queued = all trials, each time the counts change: they are shown after
+    the new trials are handed to the pool, and count those waiting for the trial they continue."""
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    import tqdm
+
+    shown: list[tuple[int, str]] = []
+
+    class Bar:
+        def __init__(self, total, initial, **_):
+            self.total, self.n = total, initial
+
+        def update(self, n):
+            self.n += n
+
+        def set_postfix_str(self, text, refresh=True):
+            shown.append((self.n, text))
+
+        def close(self):
+            pass
+
+    gate = threading.Semaphore(0)
+
+    def run_trial(config, run_dir, branch_from, save_state):
+        gate.acquire(timeout=10)  # the trials end one by one, as the test lets them
+        return {"status": "completed"}
+
+    monkeypatch.setattr(tqdm, "tqdm", Bar)
+    monkeypatch.setattr(ex, "ProcessPoolExecutor", lambda max_workers, **_: ThreadPoolExecutor(max_workers))
+    monkeypatch.setattr(ex, "run_trial", run_trial)
+    monkeypatch.setattr(ex, "resolve", lambda trial, out_dir: trial)
+    first = ex.Trial("morphology", "type1-spsa", 0, RunConfig())
+    trials = [first, *(ex.Trial("morphology", f"type1-c{k}", 0, RunConfig()) for k in range(3)),
+              ex.Trial("failure", "left-adapt", 0, RunConfig(), branch_of=first.rel_dir)]
+    def end_trials_one_by_one():
+        for _ in trials:
+            gate.release()
+            time.sleep(0.3)
+
+    releaser = threading.Thread(target=end_trials_one_by_one)
+    releaser.start()
+    result = ex.run_trials(trials, tmp_path, jobs=2, show_progress=True)
+    releaser.join()
+    assert len(result.completed) == len(trials)
+    assert shown[0] == (0, "running 2, queued 3, failed 0")
+    for done, text in shown:
+        running, queued = (int(word) for word in re.findall(r"(?:running|queued) (\d+)", text))
+        assert done + running + queued == len(trials), shown
