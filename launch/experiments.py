@@ -492,7 +492,8 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                 if trial.branch_of is not None and (out_dir / trial.branch_of / STATE_FILE).exists():
                     branch_from = str(out_dir / trial.branch_of)
                 elif trial.branch_of is not None:
-                    log.info("%s runs from the start: %s saved no state", trial.rel_dir, trial.branch_of)
+                    log.warning("%s runs from the start: %s saved no state (%s)", trial.rel_dir, trial.branch_of,
+                                STATE_FILE)
                 running[pool.submit(run_trial, trial.config, str(run_dir), branch_from, trial.save_state)] = trial
             # Queued: in the pool behind the jobs, or waiting for the trial they continue from.
             counts = (f"running {min(jobs, len(running))}, queued {max(0, len(running) - jobs) + len(waiting)}, "

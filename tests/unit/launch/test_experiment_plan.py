@@ -239,29 +239,54 @@ def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path):
         ex.run_experiment("morphology", 1, 1, "inproc", a_file / "sweep")
 
 
-def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_path, monkeypatch):
-    """done + running + queued = all trials, each time the counts change: they are shown after
-    the new trials are handed to the pool, and count those waiting for the trial they continue."""
-    import threading
-    import time
+class FakeBar:
+    """tqdm as run_trials uses it; shown: (trials done, counts) each time the counts are set."""
+
+    last: FakeBar | None = None
+    """The bar the latest sweep drew."""
+
+    def __init__(self, total, initial, **_):
+        self.total, self.n, self.shown = total, initial, []
+        FakeBar.last = self
+
+    def update(self, n):
+        self.n += n
+
+    def set_postfix_str(self, text, refresh=True):
+        self.shown.append((self.n, text))
+
+    def close(self):
+        pass
+
+
+@pytest.fixture
+def sweep_in_threads(monkeypatch):
+    """run_trials with its pool in threads and its bar a FakeBar; the trials are run by the
+    function the test passes (config, run_dir, branch_from, save_state -> summary)."""
     from concurrent.futures import ThreadPoolExecutor
 
     import tqdm
 
-    shown: list[tuple[int, str]] = []
+    monkeypatch.setattr(tqdm, "tqdm", FakeBar)
+    monkeypatch.setattr(ex, "ProcessPoolExecutor", lambda max_workers, **_: ThreadPoolExecutor(max_workers))
+    monkeypatch.setattr(ex, "resolve", lambda trial, out_dir: trial)
 
-    class Bar:
-        def __init__(self, total, initial, **_):
-            self.total, self.n = total, initial
+    def sweep(trials, out_dir, jobs, run_trial):
+        monkeypatch.setattr(ex, "run_trial", run_trial)
+        return ex.run_trials(trials, out_dir, jobs=jobs, show_progress=True)
 
-        def update(self, n):
-            self.n += n
+    return sweep
 
-        def set_postfix_str(self, text, refresh=True):
-            shown.append((self.n, text))
 
-        def close(self):
-            pass
+FIRST = ex.Trial("morphology", "type1-spsa", 0, RunConfig())
+BRANCH = ex.Trial("failure", "left-adapt", 0, RunConfig(), branch_of=FIRST.rel_dir)
+
+
+def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_path, sweep_in_threads):
+    """done + running + queued = all trials, each time the counts change: they are shown after
+    the new trials are handed to the pool, and count those waiting for the trial they continue."""
+    import threading
+    import time
 
     gate = threading.Semaphore(0)
 
@@ -269,13 +294,8 @@ def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_
         gate.acquire(timeout=10)  # the trials end one by one, as the test lets them
         return {"status": "completed"}
 
-    monkeypatch.setattr(tqdm, "tqdm", Bar)
-    monkeypatch.setattr(ex, "ProcessPoolExecutor", lambda max_workers, **_: ThreadPoolExecutor(max_workers))
-    monkeypatch.setattr(ex, "run_trial", run_trial)
-    monkeypatch.setattr(ex, "resolve", lambda trial, out_dir: trial)
-    first = ex.Trial("morphology", "type1-spsa", 0, RunConfig())
-    trials = [first, *(ex.Trial("morphology", f"type1-c{k}", 0, RunConfig()) for k in range(3)),
-              ex.Trial("failure", "left-adapt", 0, RunConfig(), branch_of=first.rel_dir)]
+    trials = [FIRST, *(ex.Trial("morphology", f"type1-c{k}", 0, RunConfig()) for k in range(3)), BRANCH]
+
     def end_trials_one_by_one():
         for _ in trials:
             gate.release()
@@ -283,10 +303,26 @@ def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_
 
     releaser = threading.Thread(target=end_trials_one_by_one)
     releaser.start()
-    result = ex.run_trials(trials, tmp_path, jobs=2, show_progress=True)
+    result = sweep_in_threads(trials, tmp_path, 2, run_trial)
     releaser.join()
     assert len(result.completed) == len(trials)
+    shown = FakeBar.last.shown
     assert shown[0] == (0, "running 2, queued 3, failed 0")
     for done, text in shown:
         running, queued = (int(word) for word in re.findall(r"(?:running|queued) (\d+)", text))
         assert done + running + queued == len(trials), shown
+
+
+def test_a_branch_whose_trial_saved_no_state_runs_from_the_start_with_a_warning(tmp_path, sweep_in_threads, caplog):
+    """The state may have been deleted, or its trial run by a version that saved none: the
+    same bits, but the whole first part run again, which the user should know."""
+    branched_from = []
+
+    def run_trial(config, run_dir, branch_from, save_state):
+        branched_from.append(branch_from)
+        return {"status": "completed"}
+
+    result = sweep_in_threads([FIRST, BRANCH], tmp_path, 1, run_trial)
+    assert len(result.completed) == 2 and branched_from == [None, None]
+    assert [(r.levelname, r.getMessage()) for r in caplog.records] == [
+        ("WARNING", f"{BRANCH.rel_dir} runs from the start: {FIRST.rel_dir} saved no state ({ex.STATE_FILE})")]
