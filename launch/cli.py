@@ -606,8 +606,10 @@ def cmd_render(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     except RenderError as err:
         refuse(parser, str(err))
     if info["unrecorded"]:
+        robot = " and the robot's file as it is now" if "morphology" in info["unrecorded"] else ""
         print(f"warning: {args.run_dir}/config.json has no {', '.join(info['unrecorded'])} (written by an older "
-              f"version): replayed with this version's defaults, which may not be what it ran with", file=sys.stderr)
+              f"version): replayed with this version's defaults{robot}, which may not be what it ran with",
+              file=sys.stderr)
     print(f"{info['video']}: {info['frames']} frames at {info['fps']} fps of θ after iteration {info['iteration']}; "
           f"stills: {info['stills']}")
     return 0

@@ -121,7 +121,8 @@ class Replay:
     failed: tuple[str, ...]
     """Modules failed by then, or whose process had died or hung, locked from the start."""
     unrecorded: tuple[str, ...]
-    """Settings (dotted names) the run's config.json lacks, replayed at this version's defaults."""
+    """Settings (dotted names) the run's config.json lacks, replayed at this version's defaults,
+    and "morphology" if it lacks the robot's document (then rebuilt from its file as it is now)."""
 
 
 def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
@@ -156,8 +157,8 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     theta = {m: t for m, t in {**(config.initial_theta or {}), **gait.theta}.items() if m in morphology.module_ids}
     frozen = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
                                  initial_theta=theta or None, engine="inproc", morphosis=())
-    return Replay(frozen, morphology, gait, tuple(sorted({m for m in failed if m in morphology.module_ids})),
-                  tuple(settings_missing_from(recorded["run"])))
+    unrecorded = (*settings_missing_from(recorded["run"]), *(() if isinstance(document, dict) else ("morphology",)))
+    return Replay(frozen, morphology, gait, tuple(sorted({m for m in failed if m in morphology.module_ids})), unrecorded)
 
 
 def check_frame_rate(fps: int, control_period_s: float) -> None:

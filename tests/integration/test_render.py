@@ -173,6 +173,16 @@ def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
     assert "has no world.physics.contact_dampratio" in done.stderr and "this version's defaults" in done.stderr
 
 
+def test_a_run_that_did_not_record_its_robot_is_named_as_rebuilt_from_its_file(run_dir, tmp_path):
+    old_run = tmp_path / "old-run"
+    shutil.copytree(run_dir, old_run)
+    config = json.loads((old_run / "config.json").read_text())
+    del config["morphology"]  # as a config.json written before runs recorded the robot's document
+    (old_run / "config.json").write_text(json.dumps(config))
+    replay = replay_of(old_run, None, seconds=1.0)
+    assert replay.unrecorded == ("morphology",) and len(replay.morphology.modules) == 5
+
+
 def test_a_directory_without_a_run_is_refused(tmp_path):
     done = roombots("render", str(tmp_path), "--out", str(tmp_path / "x.mp4"))
     assert done.returncode == 2 and "is not a run directory" in done.stderr
