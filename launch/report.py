@@ -392,6 +392,8 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
         "",
         f"Trials per condition: completed runs found under `{out_dir.name}/` (every seed there). "
         f"Duration scale {scale.factor:g} (1 = the paper's protocol); one iteration = {scale.iteration_s:g} s. "
+        + ("" if scale.factor == 1 else "The verdicts compare these shortened runs with the paper's full-length "
+           "ones: they say what the scale does, not whether the paper is reproduced. ")
         + " ".join(filter(None, (_settings_line(conditions), versions_line(conditions)))),
         "",
         "## The paper's numbers and ours",

@@ -214,6 +214,7 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
 def test_verdicts_say_plainly_where_we_disagree(sweep):
     out, _, _ = sweep
     report = (out / "report.md").read_text()
+    assert "The verdicts compare these shortened runs with the paper's full-length ones" in report
     rows = table(report)
     assert rows["Type 1 SPSA online velocity, 5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500 (cm/s)"]["paper"] == "30.7"
     assert rows["Back (spine) failure: P, adaptation vs no adaptation"]["paper"] == "0.00063"

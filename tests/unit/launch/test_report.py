@@ -10,7 +10,7 @@ import pytest
 
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.recorder import FALL_SPILL_S
-from launch.report import Row, _settings_line, paper_rows, versions_line
+from launch.report import Row, _settings_line, paper_rows, render_report, versions_line
 from launch.experiments import Scale
 from launch.run_stats import (Condition, Run, best_upright_reward, best_window_turned, convergence_time, mean_std,
                               moving_average, welch_p)
@@ -235,3 +235,9 @@ def test_the_settings_line_names_the_engines_the_trials_ran_on():
     condition.runs = [Run("r", {**config, "engine": engine}, np.zeros(0), np.zeros(0), {}) for engine in ("zenoh", "inproc")]
     assert _settings_line({("morphology", "type1-spsa"): condition}).endswith(
         "settle 0 s; engine inproc, zenoh (the two engines compute the same bits).")
+
+
+@pytest.mark.parametrize("factor, warned", [(1.0, False), (0.01, True)])
+def test_a_shortened_sweeps_report_says_its_verdicts_are_against_full_length_runs(tmp_path, factor, warned):
+    report = render_report(tmp_path, {}, Scale(factor, 5.0), ())
+    assert ("The verdicts compare these shortened runs with the paper's full-length ones" in report) == warned
