@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from launch.cli import main
 from launch.recorder import RunRecorder
 from reward_broadcaster.core import RewardConfig
@@ -68,24 +70,19 @@ def test_a_run_holds_its_out_dir_until_its_learning_curve_is_drawn(tmp_path, cap
     assert not run_in_progress(out)
 
 
-def test_a_directory_whose_config_json_no_run_wrote_is_refused_and_left_alone(tmp_path, capsys):
+@pytest.mark.parametrize("file, text, problem", [
+    ("config.json", '{"editor": "vim"}', "holds a config.json that no run wrote"),
+    # A run into a sweep's directory would write its files beside the report; the sweep would
+    # then refuse to go on (it holds a run), or the next run would rename the whole sweep away.
+    ("experiment.json", '{"duration_scale": 1.0}', "holds a sweep (experiment.json), not a run"),
+])
+def test_a_directory_that_holds_no_run_is_refused_and_left_alone(tmp_path, capsys, file, text, problem):
     project = tmp_path / "project"
     project.mkdir()
-    (project / "config.json").write_text('{"editor": "vim"}')
+    (project / file).write_text(text)
     code, error = exit_code_and_error(capsys, *RUN, "--out", str(project))
-    assert code == 2 and error.endswith(f"--out {project} holds a config.json that no run wrote; give another directory")
-    assert list(tmp_path.iterdir()) == [project] and [p.name for p in project.iterdir()] == ["config.json"]
-
-
-def test_a_sweeps_directory_is_refused_and_left_alone(tmp_path, capsys):
-    """A run there would write its files beside the sweep's report, and the sweep would then
-    refuse to go on (it holds a run), or the next run would rename the whole sweep away."""
-    sweep = tmp_path / "sweep"
-    sweep.mkdir()
-    (sweep / "experiment.json").write_text('{"duration_scale": 1.0}')
-    code, error = exit_code_and_error(capsys, *RUN, "--out", str(sweep))
-    assert code == 2 and error.endswith(f"--out {sweep} holds a sweep (experiment.json), not a run; give another directory")
-    assert list(tmp_path.iterdir()) == [sweep] and [p.name for p in sweep.iterdir()] == ["experiment.json"]
+    assert code == 2 and error.endswith(f"--out {project} {problem}; give another directory")
+    assert list(tmp_path.iterdir()) == [project] and [p.name for p in project.iterdir()] == [file]
 
 
 def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path, capsys):
