@@ -234,7 +234,7 @@ def check_scaled(name: str, value) -> None:
 def check_learner_state(state) -> None:
     """ValueError naming what a ``Learner.state()`` read back from a file (a checkpoint) lacks
     or holds out of its range, before any learner is built from it."""
-    if not isinstance(state, dict) or state.get("name") not in LEARNERS:
+    if not isinstance(state, dict) or not isinstance(state.get("name"), str) or state["name"] not in LEARNERS:
         raise ValueError(f"learner must be a learner state of one of {', '.join(LEARNERS)}")
     check_scaled("learner.theta", state.get("theta"))
     if not count(state.get("iteration")):
