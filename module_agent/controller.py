@@ -37,7 +37,7 @@ class WindowStart:
     iteration: int
 
 
-CHECKPOINT_KEYS = ("window", "kind", "theta_run", "learner", "cpg")
+CHECKPOINT_KEYS = ("window", "last_tick", "kind", "theta_run", "learner", "cpg")
 """The fields of a module's checkpoint (ModuleController.checkpoint)."""
 
 
@@ -49,6 +49,8 @@ def check_checkpoint(data) -> None:
         raise ValueError(f"no {', '.join(missing)}")
     if not count(data["window"]):
         raise ValueError("window must be an integer >= 0")
+    if not count(data["last_tick"]):
+        raise ValueError("last_tick must be an integer >= 0")
     if not (isinstance(data["kind"], str) and WINDOW_KIND.fullmatch(data["kind"])):
         raise ValueError(f"kind must match {WINDOW_KIND.pattern}")
     check_scaled("theta_run", data["theta_run"])
@@ -126,8 +128,9 @@ class ModuleController:
 
     def checkpoint(self) -> dict:
         """The controller's state as plain JSON-able values (see ``restore``), CHECKPOINT_KEYS."""
-        return {"window": self.window, "kind": self.kind, "theta_run": self.last_window.theta_run.tolist(),
-                "learner": self.learner.state(), "cpg": self.cpg.snapshot()}
+        return {"window": self.window, "last_tick": self.last_tick, "kind": self.kind,
+                "theta_run": self.last_window.theta_run.tolist(), "learner": self.learner.state(),
+                "cpg": self.cpg.snapshot()}
 
     def restore(self, checkpoint: dict, spsa: SpsaConfig) -> None:
         """Continue from a checkpoint: learner estimate, iteration, random stream and oscillator
@@ -142,8 +145,14 @@ class ModuleController:
             raise ValueError(f"it holds a {checkpoint['learner']['name']} learner, where this run's module runs {expected}")
         self.learner = restore_learner(checkpoint["learner"], spsa)
         self.window, self.kind = int(checkpoint["window"]), checkpoint["kind"]
+        last_tick = int(checkpoint["last_tick"])
+        if last_tick // self.ticks_per_window != self.window:
+            raise ValueError(f"its last tick {last_tick} is not in its window {self.window} of "
+                             f"{self.ticks_per_window} ticks")
         self.window_from_start = False
-        self.last_tick = self.window * self.ticks_per_window  # the checkpoint is written after its window's first tick
+        # The tick the oscillators' state was saved after: the window's first, or a later one
+        # for a module that had missed the window's first ticks.
+        self.last_tick = last_tick
         theta_run = np.array(checkpoint["theta_run"], dtype=float)
         self.cpg.set_params(unscale(theta_run))
         self.cpg.restore(checkpoint["cpg"])

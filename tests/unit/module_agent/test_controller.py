@@ -245,6 +245,31 @@ def test_a_restarted_module_goes_on_from_its_checkpoint_but_not_from_the_window_
     assert resumed.learner.theta.tolist() == twin.learner.theta.tolist()
 
 
+def test_a_checkpoint_written_after_missed_ticks_resumes_the_oscillators_at_robot_time():
+    """A module that missed the first ticks of an even window checkpoints at the first tick it
+    ran; resumed from it, its oscillators must run on from that tick, not from the window's
+    first (which would put its gait ticks ahead of the robot's time)."""
+    settings = ControllerSettings("spsa", 1, 10, 0.02)
+    original = build_controller("m", [], settings)
+    for tick in (*range(20), 23):  # misses ticks 20-22, then checkpoints at 23 (window 2)
+        original.on_tick(tick, {}, None)
+    resumed = build_controller("m", [], settings)
+    resumed.restore(json.loads(json.dumps(original.checkpoint())), settings.spsa)
+    original.on_tick(27, {}, None)
+    resumed.on_tick(27, {}, None)
+    assert resumed.cpg.snapshot() == original.cpg.snapshot()
+
+
+def test_a_checkpoint_whose_last_tick_is_outside_its_window_is_refused():
+    settings = ControllerSettings("spsa", 1, 10, 0.02)
+    original = build_controller("m", [], settings)
+    for tick in range(21):
+        original.on_tick(tick, {}, None)
+    checkpoint = json.loads(json.dumps(original.checkpoint())) | {"last_tick": 35}
+    with pytest.raises(ValueError, match="its last tick 35 is not in its window 2 of 10 ticks"):
+        build_controller("m", [], settings).restore(checkpoint, settings.spsa)
+
+
 def test_a_window_kind_that_no_status_message_could_carry_is_refused_in_any_engine():
     class Shouting(FrozenLearner):
         def window_params(self):
@@ -265,6 +290,7 @@ def a_checkpoint(learner) -> dict:
 
 @pytest.mark.parametrize("field, value, problem", [
     (("window",), -1, "window must be an integer >= 0"),
+    (("last_tick",), 2.5, "last_tick must be an integer >= 0"),
     (("kind",), "Plus!", "kind must match"),
     (("theta_run",), [0.5] * 8, "theta_run must be 9 numbers in [0, 1]"),
     (("theta_run",), [5.0] * 9, "theta_run must be 9 numbers in [0, 1]"),
@@ -272,6 +298,7 @@ def a_checkpoint(learner) -> dict:
     (("cpg", "y"), [float("nan")] * 4, "cpg.y must be 4 finite numbers"),
     (("cpg", "y"), [10 ** 400] * 4, "cpg.y must be 4 finite numbers"),
     (("learner", "name"), "genetic", "learner must be a learner state of one of spsa, random, frozen"),
+    (("learner", "name"), ["spsa"], "learner must be a learner state of one of spsa, random, frozen"),
     (("learner", "theta"), [float("nan")] * 9, "learner.theta must be 9 numbers in [0, 1]"),
     (("learner", "iteration"), 1.5, "learner.iteration must be an integer >= 0"),
     (("learner", "rng"), {"bit_generator": "MT19937"}, "learner.rng must be the state of a PCG64 random stream"),
