@@ -180,6 +180,17 @@ class Unusable(Exception):
     of another run's settings, say): it ends with exit code 2, like a bad option."""
 
 
+@contextlib.contextmanager
+def reading(what: str):
+    """Read the fields of a reply inside this block: a field it lacks or holds out of shape (a
+    world of another version, say) ends the process as Unusable, naming ``what``."""
+    try:
+        yield
+    except (KeyError, TypeError, ValueError, AttributeError, ArithmeticError) as err:
+        problem = f"no {err}" if isinstance(err, KeyError) else str(err)
+        raise Unusable(f"{what} cannot be used by this version: {problem}") from None
+
+
 def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: float, stop: Callable[[], bool] = lambda: False) -> M:
     """Ask a queryable until it answers with a valid ``message_type`` or timeout_s passes
     (TimeoutError); a Refusal raises QueryRefused with its reason."""

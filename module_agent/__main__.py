@@ -18,10 +18,10 @@ from pathlib import Path
 
 from bus import keys
 from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, GONE, Inbox,
-                         Unusable, configure_logging, make_directory, query, run_process, write_json_atomic)
+                         Unusable, configure_logging, make_directory, query, reading, run_process, write_json_atomic)
 from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
-from bus.validate import positive_number
+from bus.validate import count, positive_number
 from module_agent.controller import check_checkpoint
 from module_agent.learners import starts_iteration
 from module_agent.settings import ControllerSettings, build_controller
@@ -79,13 +79,20 @@ class ModuleProcess:
         """False while the reward broadcaster's token is gone: then no reward is waited for."""
         self.stopped = False
         settings_msg = query(session, keys.settings_key(self.robot), Settings, args.startup_timeout)
-        settings = json.loads(settings_msg.json_text)
-        self.settings = ControllerSettings.from_dict(settings["controller"])
-        self.n_ticks = settings["n_ticks"]
+        with reading("the world's settings"):
+            settings = json.loads(settings_msg.json_text)
+            self.settings = ControllerSettings.from_dict(settings["controller"])
+            self.n_ticks = settings["n_ticks"]
+            if not count(self.n_ticks):
+                raise ValueError(f"n_ticks must be an integer >= 0, got {self.n_ticks!r}")
         plugged = query(session, keys.neighbours_key(self.robot, self.me), Neighbours, args.startup_timeout)
-        self.neighbours = sorted(set(plugged.connectors.values()))
+        try:
+            self.neighbours = neighbours_of(plugged, self.me)
+        except MessageError as err:
+            raise Unusable(f"the world's answer to who is plugged in: {err}") from None
         log.info("connectors %s -> neighbours %s", plugged.connectors, self.neighbours)
-        self.controller = build_controller(self.me, self.neighbours, self.settings)
+        with reading("the world's settings"):  # initial_theta, checked as the learner takes it
+            self.controller = build_controller(self.me, self.neighbours, self.settings)
         self.checkpoint_path = args.checkpoint_dir / f"{self.me}.json" if args.checkpoint_dir else None
         if checkpoint is not None:
             try:
@@ -116,11 +123,11 @@ class ModuleProcess:
 
     def _rewire(self, plugged: Neighbours) -> None:
         """A module was plugged into or unplugged from this one, or this one was detached."""
-        if not plugged.attached:
+        if plugged.module == self.me and not plugged.attached:
             log.info("detached from the robot; stopping")
             self.stopped = True
             return
-        neighbours = sorted(set(plugged.connectors.values()))
+        neighbours = neighbours_of(plugged, self.me)
         for n in set(neighbours) - set(self.neighbours):
             self.pub_clock[n] = self._link(n)
             self.latest_clock[n] = (-1, None)
@@ -159,10 +166,7 @@ class ModuleProcess:
                 if Control.decode(payload).command == "stop":
                     self.stopped = True
             elif kind == "rewire":
-                plugged = Neighbours.decode(payload)
-                if plugged.module != self.me:
-                    raise MessageError(f"neighbours of {plugged.module} on {key}")
-                self._rewire(plugged)
+                self._rewire(Neighbours.decode(payload))
         except (MessageError, ValueError) as err:
             self.inbox.drop(key, err)
 
@@ -259,6 +263,19 @@ class ModuleProcess:
                 last = self.controller.last_tick
                 if last is None or newest.tick > last:  # a tick again (a duplicate on the way) is not run again
                     self.step(newest)
+
+
+def neighbours_of(plugged: Neighbours, me: str) -> list[str]:
+    """The sorted ids of the modules plugged into module ``me``'s connectors, from the world's
+    connector handshake; MessageError if it is another module's, or plugs ``me`` into itself."""
+    if plugged.module != me:
+        raise MessageError(f"it names the neighbours of {plugged.module}, not of {me}")
+    if not plugged.attached:
+        raise MessageError(f"it says {me} is not part of the robot")
+    neighbours = sorted(set(plugged.connectors.values()))
+    if me in neighbours:
+        raise MessageError(f"it plugs {me} into itself")
+    return neighbours
 
 
 def read_checkpoint(path: Path) -> dict:

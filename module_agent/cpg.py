@@ -74,6 +74,7 @@ class CpgConfig:
     def __post_init__(self) -> None:
         require(self, ("frequency_hz", "gamma", "clock_radius"), positive, "> 0")
         require(self, ("w_clock_clock", "w_clock_motor", "w_motor_clock"), non_negative, ">= 0")
+        require(self, ("phase_clock_clock_rad",), math.isfinite, "finite")
         if not (isinstance(self.substeps, int) and 1 <= self.substeps <= MAX_SUBSTEPS):
             raise ValueError(f"substeps must be an integer in [1, {MAX_SUBSTEPS}], got {self.substeps}")
 

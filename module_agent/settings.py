@@ -10,7 +10,8 @@ import numpy as np
 
 from module_agent.controller import ModuleController
 from module_agent.cpg import CpgConfig
-from module_agent.learners import SpsaConfig, make_learner
+from bus.validate import count, positive, require
+from module_agent.learners import LEARNERS, SpsaConfig, make_learner
 
 
 def module_rng(seed: int, module_id: str) -> np.random.Generator:
@@ -36,6 +37,17 @@ class ControllerSettings:
     spsa: SpsaConfig = field(default_factory=SpsaConfig)
     freeze_at_window: int | None = None
     initial_theta: dict[str, tuple[float, ...]] | None = None
+
+    def __post_init__(self) -> None:  # read from the world's settings reply, which may be anything
+        if not (isinstance(self.learner, str) and self.learner in LEARNERS):
+            raise ValueError(f"learner must be one of {', '.join(LEARNERS)}, got {self.learner!r}")
+        if not count(self.seed):
+            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        if not (count(self.ticks_per_window) and self.ticks_per_window >= 1):
+            raise ValueError(f"ticks_per_window must be an integer >= 1, got {self.ticks_per_window!r}")
+        if not (self.freeze_at_window is None or count(self.freeze_at_window)):
+            raise ValueError(f"freeze_at_window must be null or an integer >= 0, got {self.freeze_at_window!r}")
+        require(self, ("control_period_s",), positive, "> 0")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -13,9 +13,10 @@ import sys
 
 from bus import keys
 from bus.runtime import (GONE, add_launcher_wait_argument, add_process_arguments, await_launcher, Inbox,
-                         configure_logging, query, run_process)
+                         configure_logging, query, reading, run_process)
 from bus.schema import Control, MessageError, Pose, Reward, Settings
 from bus.session import Sender
+from bus.validate import count
 from reward_broadcaster.core import RewardConfig, RewardMeter
 
 log = logging.getLogger("reward_broadcaster")
@@ -35,8 +36,12 @@ def run(args: argparse.Namespace, session) -> None:
     inbox = Inbox()
     inbox.subscribe(session, keys.pose_key(args.robot))
     inbox.subscribe(session, keys.control_key(args.robot))
-    spec = json.loads(query(session, keys.settings_key(args.robot), Settings, args.startup_timeout).json_text)
-    meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
+    settings = query(session, keys.settings_key(args.robot), Settings, args.startup_timeout)
+    with reading("the world's settings"):
+        spec = json.loads(settings.json_text)
+        meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
+        if not count(spec["n_ticks"]):
+            raise ValueError(f"n_ticks must be an integer >= 0, got {spec['n_ticks']!r}")
     publisher = Sender(session, keys.reward_key(args.robot))
     # A restarted broadcaster's first rewards must reach the launcher, which records them, not
     # only the modules, which learn from them; modules wait for rewards once its token is up.

@@ -5,6 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from bus.validate import non_negative, positive, require
+
 
 @dataclass(frozen=True)
 class RewardConfig:
@@ -19,9 +21,9 @@ class RewardConfig:
     settle_s: float = 0.0
 
     def __post_init__(self) -> None:
-        if not self.window_s > 0:
-            raise ValueError(f"window_s must be > 0, got {self.window_s}")
-        if not 0 <= self.settle_s < self.window_s:
+        require(self, ("window_s",), positive, "> 0")
+        require(self, ("settle_s",), non_negative, ">= 0")
+        if not self.settle_s < self.window_s:
             raise ValueError(f"settle_s must be in [0, window_s = {self.window_s:g}), got {self.settle_s:g}")
 
     @property

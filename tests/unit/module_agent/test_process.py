@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
+import pytest
 
-from bus.schema import Status
+from bus.schema import MessageError, Neighbours, Status
 from module_agent.__main__ import ModuleProcess
 from module_agent.controller import ModuleController
 from module_agent.cpg import CpgConfig
@@ -117,3 +119,59 @@ def test_a_tick_that_comes_again_is_not_run_again():
     process._pump, process.step, process.ticks = pump, step, []
     process.run()
     assert stepped == [0, 1, 2, 3]
+
+
+def settings_reply(**changes) -> dict:
+    """The world's settings reply as JSON carries it, with some fields changed (None: removed)."""
+    from launch.config import RunConfig
+
+    data = json.loads(json.dumps({"controller": RunConfig().controller_settings().to_dict(), "n_ticks": 100}))
+    for path, value in changes.items():
+        *parents, last = path.split("__")
+        target = data
+        for key in parents:
+            target = target[key]
+        if value is None:
+            del target[last]
+        else:
+            target[last] = value
+    return data
+
+
+@pytest.mark.parametrize("changes, problem", [
+    ({"controller__spsa": None}, "no 'spsa'"),
+    ({"controller__learner": "genetic"}, "learner must be one of spsa, random, frozen, got 'genetic'"),
+    ({"controller__ticks_per_window": 0}, "ticks_per_window must be an integer >= 1, got 0"),
+    ({"controller__control_period_s": "20 ms"}, "control_period_s must be a finite number, got '20 ms'"),
+    ({"controller__freeze_at_window": -1}, "freeze_at_window must be null or an integer >= 0, got -1"),
+    ({"controller__cpg__phase_clock_clock_rad": None}, None),  # a field a newer world may leave out: its default
+    ({"controller__cpg__phase_clock_clock_rad": "π"}, "phase_clock_clock_rad must be a finite number, got 'π'"),
+    ({"controller__cpg__extra": 1}, "unexpected keyword argument 'extra'"),
+])
+def test_settings_a_module_cannot_use_end_it_as_unusable_naming_the_field(changes, problem):
+    """A world of another version, or not this project's, may send anything: the module ends
+    with exit code 2 and a line that says what it could not use, not with a traceback."""
+    from bus.runtime import Unusable, reading
+    from module_agent.settings import ControllerSettings
+
+    data = settings_reply(**changes)
+    if problem is None:
+        with reading("the world's settings"):
+            ControllerSettings.from_dict(data["controller"])
+        return
+    with pytest.raises(Unusable, match="^the world's settings cannot be used by this version: .*" + re.escape(problem)):
+        with reading("the world's settings"):
+            ControllerSettings.from_dict(data["controller"])
+
+
+@pytest.mark.parametrize("plugged, problem", [
+    (Neighbours("hind", {"a.end": "spine"}), "it names the neighbours of hind, not of front"),
+    (Neighbours("front", {"a.end": "front"}), "it plugs front into itself"),
+    (Neighbours("front", {}, attached=False), "it says front is not part of the robot"),
+])
+def test_a_connector_handshake_a_module_cannot_trust_is_refused(plugged, problem):
+    from module_agent.__main__ import neighbours_of
+
+    assert neighbours_of(Neighbours("front", {"a.end": "spine", "b.left": "left"}), "front") == ["left", "spine"]
+    with pytest.raises(MessageError, match=re.escape(problem)):
+        neighbours_of(plugged, "front")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import pytest
 
@@ -106,3 +107,15 @@ def test_the_reward_is_the_displacement_over_the_window_not_the_path(track, expe
     rewards = feed(meter, track, 3 * 100 + 1)
     assert [r.window for _, r in rewards] == [0, 1, 2]
     assert all(r.reward_m_s == pytest.approx(expected_m_s, abs=1e-9) for _, r in rewards)
+
+
+@pytest.mark.parametrize("fields, problem", [
+    ({"window_s": "2.5"}, "window_s must be a finite number, got '2.5'"),
+    ({"window_s": 0.0}, "window_s must be > 0, got 0.0"),
+    ({"settle_s": -1.0}, "settle_s must be >= 0, got -1.0"),
+    ({"settle_s": None}, "settle_s must be a finite number, got None"),
+    ({"window_s": 2.0, "settle_s": 2.0}, "settle_s must be in [0, window_s = 2), got 2"),
+])
+def test_a_reward_window_read_from_the_worlds_settings_is_checked(fields, problem):
+    with pytest.raises(ValueError, match=re.escape(problem)):
+        RewardConfig(**fields)
