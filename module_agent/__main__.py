@@ -10,6 +10,7 @@ it ends.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -78,6 +79,8 @@ class ModuleProcess:
         self.broadcaster_up = True
         """False while the reward broadcaster's token is gone: then no reward is waited for."""
         self.stopped = False
+        self.warned_behind = False
+        """Whether it has warned of a tick far behind the last it ran (once is enough)."""
         settings_msg = query(session, keys.settings_key(self.robot), Settings, args.startup_timeout)
         with reading("the world's settings"):
             settings = json.loads(settings_msg.json_text)
@@ -229,7 +232,14 @@ class ModuleProcess:
         """Checkpoint (at each iteration's start), then report the window: a module killed
         between the two must not have told the launcher of an iteration it would resume before."""
         if self.checkpoint_path is not None and starts_iteration(self.controller.window):
-            write_json_atomic(self.checkpoint_path, self.controller.checkpoint())
+            try:
+                write_json_atomic(self.checkpoint_path, self.controller.checkpoint())
+            except OSError as err:  # a full disk must not stop the gait: run on, without checkpoints
+                log.error("cannot write the checkpoint %s (%s); going on without checkpoints, so a restart "
+                          "starts afresh", self.checkpoint_path, err.strerror or err)
+                with contextlib.suppress(OSError):  # not an older one to resume from, behind what it reported
+                    self.checkpoint_path.unlink(missing_ok=True)
+                self.checkpoint_path = None
         self._status(final=False)
 
     def step(self, tick: Tick) -> None:
@@ -241,7 +251,8 @@ class ModuleProcess:
         reward = self._reward_for(k)
         if k >= self.n_ticks:
             self.controller.finish(k, reward)
-            self._status(final=True)
+            if self.controller.last_window is not None:  # else it ran no window to report (started at the end)
+                self._status(final=True)
             self.stopped = True
             return
         new_window = self.controller.starts_window(k)
@@ -263,6 +274,11 @@ class ModuleProcess:
                 last = self.controller.last_tick
                 if last is None or newest.tick > last:  # a tick again (a duplicate on the way) is not run again
                     self.step(newest)
+                elif newest.tick < last - 1 and not self.warned_behind:
+                    self.warned_behind = True
+                    log.warning("tick %d after tick %d: the world is behind this module (restarted, or this module "
+                                "resumed a checkpoint of a later run); its ticks are not run until tick %d",
+                                newest.tick, last, last + 1)
 
 
 def neighbours_of(plugged: Neighbours, me: str) -> list[str]:

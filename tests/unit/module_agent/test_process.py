@@ -175,3 +175,62 @@ def test_a_connector_handshake_a_module_cannot_trust_is_refused(plugged, problem
     assert neighbours_of(Neighbours("front", {"a.end": "spine", "b.left": "left"}), "front") == ["left", "spine"]
     with pytest.raises(MessageError, match=re.escape(problem)):
         neighbours_of(plugged, "front")
+
+
+def a_process_at_its_window_start(tmp_path) -> ModuleProcess:
+    """The shell's bookkeeping, without a bus, with its status reports noted."""
+    process = ModuleProcess.__new__(ModuleProcess)
+    process.me, process.n_ticks, process.stopped, process.warned_behind = "m", 4 * TICKS, False, False
+    process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
+                                                                            SpsaConfig()), TICKS, 0.02)
+    process.checkpoint_path = tmp_path / "m.json"
+    process.pub_status = CheckpointReadingSender(process.checkpoint_path)
+    process.inbox = type("NoInbox", (), {"dropped": 0})()
+    return process
+
+
+def test_a_checkpoint_that_cannot_be_written_is_given_up_and_the_gait_runs_on(tmp_path, caplog):
+    """A full disk must not end the module (the world would lock its joints): it runs on and
+    reports its windows, without checkpoints, and leaves no older one to be resumed from."""
+    process = a_process_at_its_window_start(tmp_path)
+    older = process.checkpoint_path
+    older.write_text("{}")  # an older checkpoint, behind what it will report
+    (tmp_path / "m.json.tmp").mkdir()  # the atomic write's temporary file cannot be made (as on a full disk)
+    process.controller.on_tick(0, {}, None)
+    process._start_window()
+    assert process.checkpoint_path is None and not older.exists()
+    assert [status[0] for status in process.pub_status.sent] == [0]
+    assert "cannot write the checkpoint" in caplog.text and "going on without checkpoints" in caplog.text
+
+
+def test_a_module_started_at_the_runs_end_stops_without_a_report(tmp_path):
+    """It ran no window, so it has none to report (it was restarted as the run ended)."""
+    from bus.schema import Tick
+
+    process = a_process_at_its_window_start(tmp_path)
+    process.rewards, process.broadcaster_up, process.link_since = {}, True, {}
+    process.settings = type("Settings", (), {"ticks_per_window": TICKS})()
+    process.step(Tick(process.n_ticks, 0.4))
+    assert process.stopped and process.pub_status.sent == []
+
+
+def test_a_tick_far_behind_the_last_one_run_is_warned_of_once(tmp_path, caplog):
+    """The world restarted, or this module resumed a checkpoint ahead of it: the ticks it
+    skips would otherwise lock its joints without a word."""
+    from bus.schema import Tick
+
+    process = a_process_at_its_window_start(tmp_path)
+    process.controller.on_tick(50, {}, None)
+    arriving = [[Tick(49, 0.98)], [Tick(3, 0.06)], [Tick(4, 0.08)]]
+
+    def pump(timeout_s):
+        if not arriving:
+            process.stopped = True
+            return
+        process.ticks = arriving.pop(0)
+
+    process._pump, process.ticks = pump, []
+    process.run()
+    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert warnings == ["tick 3 after tick 50: the world is behind this module (restarted, or this module resumed a "
+                        "checkpoint of a later run); its ticks are not run until tick 51"]
