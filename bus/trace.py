@@ -284,6 +284,8 @@ def _graph_and_changes(path: str | Path) -> tuple[dict[str, list[str]] | None, l
     changes = []
 
     def visit(key: str, log_time_ns: int, data: dict) -> None:
+        if data.get("undecodable"):  # on a key that is no roombots key, say: check reports it
+            return
         if parse_key(key).kind == "event" and data.get("event") in MORPHOSIS_EVENTS:
             fields = json.loads(data["fields_json"])
             changes.append((int(fields["tick"]), _check_graph(fields["neighbours"])))

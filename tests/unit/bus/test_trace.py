@@ -94,11 +94,14 @@ def test_key_payload_mismatch_and_undecodable_payloads_are_reported(tmp_path):
             record_clock(trace, sender, receiver, 0)
         record_clock(trace, "c", "b", 1, key_sender="a")
         trace.record(keys.setpoints_key(ROBOT, "a"), 2 * S, b"\xc1")
+        trace.record(f"roombots/{ROBOT}/debug/foo", 2 * S, b"\x90")  # a key no process of ours uses
     problems = check(path)
-    assert len(problems) == 2
-    assert problems[0].startswith("1 undecodable messages on roombots/r1/module/a/setpoints")
+    assert len(problems) == 3
+    assert problems[0] == f"1 undecodable messages on roombots/{ROBOT}/debug/foo (first: not a roombots key: " \
+                          f"'roombots/{ROBOT}/debug/foo')"
+    assert problems[1].startswith("1 undecodable messages on roombots/r1/module/a/setpoints")
     assert (
-        problems[1]
+        problems[2]
         == "clock key roombots/r1/link/a/b/clock carries a payload from c to b (1 messages)"
     )
 
