@@ -29,7 +29,7 @@ import zenoh
 
 from bus import keys
 from bus.runtime import Inbox, query, serve_receipts
-from bus.schema import Control, Event, MessageError, Reward, Settings, Status
+from bus.schema import STOP, Control, Event, MessageError, Reward, Settings, Status
 from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_config
 from bus.validate import finite_number
 from launch.cli import EngineError
@@ -512,7 +512,7 @@ def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, col
               recorder: RunRecorder) -> None:
     """Stop every process, finish the trace and write what the reports still hold."""
     if session is not None:
-        stop = Control("stop").encode()
+        stop = Control(STOP).encode()
         try:
             session.put(keys.control_key(robot), stop)
         except zenoh.ZError:

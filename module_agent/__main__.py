@@ -20,7 +20,7 @@ from pathlib import Path
 from bus import keys
 from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, GONE, Inbox,
                          Unusable, configure_logging, make_directory, query, reading, run_process, write_json_atomic)
-from bus.schema import ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
+from bus.schema import STOP, ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
 from bus.validate import count, positive_number
 from module_agent.controller import check_checkpoint
@@ -29,9 +29,10 @@ from module_agent.settings import ControllerSettings, build_controller
 
 log = logging.getLogger("module_agent")
 REALTIME_CLOCK_MAX_AGE_TICKS = 5
-"""In realtime, a neighbour whose latest clock state is older than this many ticks (100 ms)
-counts as unplugged (DESIGN.md §2) rather than being held at that state: a hung neighbour's
-frozen phasor, pulling at w = 5 against ω = 5 rad/s, would all but stop this module's clock."""
+"""In realtime, a neighbour whose latest clock state is older than this many ticks (100 ms at
+the default 20 ms control period) counts as unplugged (DESIGN.md §2) rather than being held at
+that state: a hung neighbour's frozen phasor, pulling at w = 5 against ω = 5 rad/s, would all
+but stop this module's clock."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,7 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "it is gone); without it the module keeps its parameters and skips that update. Keep it "
                              "below the world's deadline (default: 1.5)")
     parser.add_argument("--checkpoint-dir", type=Path, default=None, metavar="DIR",
-                        help="write this module's learner state to DIR/<module>.json after every iteration (atomically)")
+                        help="write this module's state (learner and oscillators) to DIR/<module>.json at the start of "
+                             "every iteration (atomically), for --resume")
     parser.add_argument("--resume", action="store_true",
                         help="continue from the checkpoint in --checkpoint-dir instead of starting at θ = 0.5")
     add_process_arguments(parser, waits_for="the world to answer")
@@ -166,7 +168,7 @@ class ModuleProcess:
                 elif ident in self.neighbours:
                     (self.live.discard if payload == GONE else self.live.add)(ident)
             elif kind == "control":
-                if Control.decode(payload).command == "stop":
+                if Control.decode(payload).command == STOP:
                     self.stopped = True
             elif kind == "rewire":
                 self._rewire(Neighbours.decode(payload))

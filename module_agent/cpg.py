@@ -178,7 +178,9 @@ class ModuleCpg:
         return self.state[N_MOTORS + 1:].tolist()
 
     def set_params(self, params: MotorParams) -> None:
-        """Switch to new open parameters; the state carries over (no jump in set-points)."""
+        """Switch to new open parameters. The oscillators' state carries over, so each x moves
+        on smoothly towards its new amplitude and phase; a new offset shifts its set-point at
+        once (by up to 0.4π for random search), which the servos' speed limit then spreads."""
         cfg = self.config
         self.params = params
         self.mu = [cfg.clock_radius**2] + [a * a for a in params.amplitude_rad]

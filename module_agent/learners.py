@@ -68,7 +68,10 @@ def _check_theta(theta: np.ndarray) -> np.ndarray:
 
 
 class Learner:
-    """Common interface; ``theta`` is the current estimate, ``iteration`` counts updates."""
+    """Common interface; ``theta`` is the current estimate, ``iteration`` counts the rewards
+    learnt from: SPSA's updates (one per pair of windows), the other learners' windows (a
+    frozen learner made by ``freeze`` goes on from SPSA's count). The run's files count
+    iterations from the windows instead (launch.config.completed_iteration)."""
 
     name = "learner"
 

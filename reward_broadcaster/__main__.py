@@ -14,7 +14,7 @@ import sys
 from bus import keys
 from bus.runtime import (GONE, add_launcher_wait_argument, add_process_arguments, await_launcher, Inbox,
                          configure_logging, query, reading, run_process)
-from bus.schema import Control, MessageError, Pose, Reward, Settings
+from bus.schema import STOP, Control, MessageError, Pose, Reward, Settings
 from bus.session import Sender
 from bus.validate import count
 from reward_broadcaster.core import RewardConfig, RewardMeter
@@ -69,7 +69,7 @@ def run(args: argparse.Namespace, session) -> None:
                         log.warning("the world's liveliness token is gone before the last window; waiting")
                     continue
                 if kind == "control":
-                    if Control.decode(payload).command == "stop":
+                    if Control.decode(payload).command == STOP:
                         return
                     continue
                 pose = Pose.decode(payload)

@@ -26,7 +26,7 @@ import zenoh
 
 from bus import keys
 from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, run_process
-from bus.schema import Control, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
+from bus.schema import STOP, Control, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
 from bus.validate import missing_keys, positive_number
 from world_sim.attendance import Attendance
@@ -171,7 +171,7 @@ class WorldProcess:
             try:
                 kind = keys.parse_key(key).kind
                 if kind == "control":
-                    self.stopped = Control.decode(payload).command == "stop"
+                    self.stopped = Control.decode(payload).command == STOP
                 elif kind == "alive":
                     module_id = keys.parse_key(key).ident
                     if payload == GONE and module_id in self.modules:
