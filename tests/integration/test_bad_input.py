@@ -188,8 +188,8 @@ def test_a_world_given_a_run_config_that_is_no_world_json_stops_at_once(content,
 
 @pytest.mark.parametrize("checkpoint, options, message", [
     ("{bad", ["--resume"], "front.json cannot be read: Expecting property name"),
-    ("{}", ["--resume"], "front.json is not a module checkpoint (no window, kind, theta_run, learner, cpg)"),
-    (json.dumps({"window": 0, "kind": "plus", "theta_run": [0.5] * 9, "learner": {},
+    ("{}", ["--resume"], "front.json is not a module checkpoint (no window, last_tick, kind, theta_run, learner, cpg)"),
+    (json.dumps({"window": 0, "last_tick": 0, "kind": "plus", "theta_run": [0.5] * 9, "learner": {},
                  "cpg": {"x": [0.0] * 3, "y": [0.0] * 4}}), ["--resume"],
      "front.json is not a module checkpoint (cpg.x must be 4 finite numbers)"),
     (None, ["--resume"], "--resume: no checkpoint at"),
