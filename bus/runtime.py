@@ -180,6 +180,11 @@ class Unusable(Exception):
     of another run's settings, say): it ends with exit code 2, like a bad option."""
 
 
+EXIT_UNUSABLE = 2
+"""A process shell's exit code for an input it cannot use (Unusable, a bad --zenoh-config):
+a restart given the same input would end alike."""
+
+
 @contextlib.contextmanager
 def reading(what: str):
     """Read the fields of a reply inside this block: a field it lacks or holds out of shape (a
@@ -274,7 +279,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
         return 1
     except ValueError as err:  # a --zenoh-config that is no Zenoh configuration
         logger.error("%s", err)
-        return 2
+        return EXIT_UNUSABLE
     try:
         body(session)
         if not wait_until_read(session, args.robot):
@@ -289,7 +294,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
         return 1
     except Unusable as err:
         logger.error("%s", err)
-        return 2
+        return EXIT_UNUSABLE
     finally:
         session.close()
     return 0

@@ -7,6 +7,11 @@ import math
 from collections.abc import Callable
 
 
+class Diverged(RuntimeError):
+    """The physics or a module's oscillators reached NaN or infinity: the run cannot go on
+    (world_sim.world.SimulationDiverged, module_agent.controller.OscillatorsDiverged)."""
+
+
 def require(config: object, names: tuple[str, ...], test: Callable[[float], bool], rule: str) -> None:
     """ValueError naming the first field of ``names`` whose value is no finite number (one
     read back from JSON may be anything) or fails ``test``, e.g. ``window_s must be > 0, got -2``."""

@@ -17,7 +17,7 @@ from typing import NoReturn
 
 from bus.runtime import robot_name
 from bus.session import endpoint, existing_file
-from bus.validate import missing_keys, non_negative, number_argument, positive_number
+from bus.validate import Diverged, missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
 from launch.recorder import SWEEP_MANIFEST, OutDirBusy, RunRecorder, make_out_dir, run_in_progress
 from launch.render import LEAD_IN_S
@@ -27,7 +27,7 @@ from reward_broadcaster.core import RewardConfig
 from world_sim.model_builder import PhysicsConfig, check_overlaps, place_bodies, reach_m
 from world_sim.morphology import Morphology, MorphologyError, load_morphology
 from world_sim.terrain import Terrain
-from world_sim.world import SimulationDiverged, WorldConfig
+from world_sim.world import WorldConfig
 
 log = logging.getLogger(__name__)
 
@@ -432,7 +432,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except EngineError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    except SimulationDiverged as err:
+    except Diverged as err:  # the physics, or a module's oscillators
         print(f"error: {err}; results up to then are kept in {out_dir}", file=sys.stderr)
         return 1
     except OSError as err:  # a full disk, say: the files hold what was written before
@@ -541,7 +541,7 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         else:
             run_bench(robots=robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
                       out_root=Path(args.out), rows=rows)
-    except (KeyboardInterrupt, BenchError, EngineError, SimulationDiverged, OSError) as err:
+    except (KeyboardInterrupt, BenchError, EngineError, Diverged, OSError) as err:
         if rows:  # what was measured before the stop
             print(table(header, rows))
         stopped = "interrupted" if isinstance(err, KeyboardInterrupt) else f"error: {err}"

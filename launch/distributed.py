@@ -28,7 +28,7 @@ from pathlib import Path
 import zenoh
 
 from bus import keys
-from bus.runtime import Inbox, query, serve_receipts
+from bus.runtime import EXIT_UNUSABLE, Inbox, query, serve_receipts
 from bus.schema import STOP, Control, Event, MessageError, Reward, Settings, Status
 from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_config
 from bus.validate import finite_number
@@ -611,6 +611,8 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             if name in ("world", "router") or name.removeprefix("module-") in collector.detached:
                 continue  # watched above; a detached module's process the world would refuse
             code, log_file = children.procs[name].returncode, log_dir / f"{name}.log"
+            if code == EXIT_UNUSABLE:  # what it was given, not the process: a restart would end alike
+                raise EngineError(f"{exited(name, code, log_file)}; results up to then are kept")
             if restart_failed:
                 if children.restarts.get(name, 0) >= MAX_RESTARTS:
                     raise EngineError(f"{exited(name, code, log_file, f' after {MAX_RESTARTS} restarts')}; "

@@ -10,12 +10,13 @@ The same object runs inside a module process and inside the in-process engine.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from bus.schema import WINDOW_KIND
-from bus.validate import count, finite_number, missing_keys
+from bus.validate import Diverged, count, finite_number, missing_keys
 from module_agent.cpg import N_MOTORS, CpgConfig, ModuleCpg, unscale
 from module_agent.learners import Learner, SpsaConfig, check_learner_state, check_scaled, freeze, restore_learner
 
@@ -60,6 +61,10 @@ def check_checkpoint(data) -> None:
         if not (isinstance(values, list) and len(values) == N_MOTORS + 1 and all(finite_number(v) for v in values)):
             raise ValueError(f"cpg.{axis} must be {N_MOTORS + 1} finite numbers")
     check_learner_state(data["learner"])
+
+
+class OscillatorsDiverged(Diverged):
+    """A module's oscillators reached NaN or infinity (settings too stiff for the integrator's step)."""
 
 
 class ModuleController:
@@ -190,4 +195,10 @@ class ModuleController:
         setpoints = self.cpg.setpoints()
         clocks = [neighbour_clocks[n] for n in self.neighbours if n in neighbour_clocks]
         self.cpg.step(self.control_period_s, clocks)
-        return TickOutput(setpoints, self.cpg.clock_state)
+        out = TickOutput(setpoints, self.cpg.clock_state)
+        if not all(math.isfinite(value) for value in (*out.setpoints_rad, *out.clock)):  # so both engines stop alike
+            raise OscillatorsDiverged(
+                f"module {self.module_id}'s oscillators diverged (NaN/Inf) at tick {tick}: their settings are too "
+                f"stiff for RK4 at a {self.control_period_s / self.cpg.config.substeps * 1000:g} ms step "
+                "(--cpg substeps=N divides it)")
+        return out

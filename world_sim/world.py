@@ -22,6 +22,7 @@ import mujoco
 import numba
 import numpy as np
 
+from bus.validate import Diverged
 from world_sim import module_geometry as geo
 from world_sim import mujoco_layout as mjl
 from world_sim.model_builder import (PhysicsConfig, RobotModel, anchor_body, body_name, build_robot, excluded_pairs,
@@ -68,13 +69,15 @@ class WorldConfig:
         return cls(**{**data, "physics": PhysicsConfig(**data["physics"]), "terrain": Terrain(**data["terrain"])})
 
 
-class SimulationDiverged(RuntimeError):
-    """MuJoCo found a NaN or infinite position, speed or acceleration and reset the simulation."""
+class SimulationDiverged(Diverged):
+    """MuJoCo found a NaN or infinite position, speed, acceleration or control and reset the
+    simulation, or every servo's command."""
 
 
-_RESETTING_WARNINGS = (("position", mujoco.mjtWarning.mjWARN_BADQPOS), ("speed", mujoco.mjtWarning.mjWARN_BADQVEL),
-                       ("acceleration", mujoco.mjtWarning.mjWARN_BADQACC))
-"""The warnings with which mj_step resets the state to the model's start (mj_checkPos/Vel/Acc)."""
+_DIVERGED_WARNINGS = (("position", mujoco.mjtWarning.mjWARN_BADQPOS), ("speed", mujoco.mjtWarning.mjWARN_BADQVEL),
+                      ("acceleration", mujoco.mjtWarning.mjWARN_BADQACC), ("control", mujoco.mjtWarning.mjWARN_BADCTRL))
+"""The warnings with which mj_step resets the state to the model's start (mj_checkPos/Vel/Acc),
+or sets every control to 0 for the step (a NaN set-point: the whole robot would go limp)."""
 
 
 def _mujoco_library() -> str:
@@ -470,9 +473,10 @@ class World:
             for i in np.flatnonzero(self.locked):
                 self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
         self._run_physics(self.config.physics_steps_per_tick)
-        bad = [what for what, warning in _RESETTING_WARNINGS if self.data.warning[warning].number]
+        bad = [what for what, warning in _DIVERGED_WARNINGS if self.data.warning[warning].number]
         if bad:
-            # MuJoCo has reset the state to the start pose: any reward from here on would be wrong.
+            # MuJoCo has reset the state to the start pose, or zeroed the servos: any reward from
+            # here on would be wrong.
             raise SimulationDiverged(f"the physics diverged (NaN/Inf {' and '.join(bad)}) at t = {self.sim_time_s:.2f} s")
         self.tick += 1
         self._recentre()

@@ -36,3 +36,15 @@ def test_a_diverged_inproc_run_ends_with_an_error_and_keeps_its_files(tmp_path, 
     assert summary["status"] == "failed" and summary["windows"] == 1
     assert (out / "rewards.csv").read_text().count("\n") == 2  # header and the window before the blow-up
     assert (out / "learning.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # drawn for what ran
+
+
+def test_oscillators_too_stiff_for_their_step_end_an_inproc_run_with_an_error(tmp_path, capsys):
+    """γ = 1000 diverges under RK4 at a 20 ms step; the module says so, as it does in a zenoh
+    run (where its process ends as unusable and the launcher ends the run)."""
+    out = tmp_path / "run"
+    code = main(["run", "--engine", "inproc", "--no-progress", "--duration", str(2 * RewardConfig.window_s),
+                 "--cpg", "gamma=1000", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err
+    assert "oscillators diverged (NaN/Inf) at tick 2: their settings are too stiff for RK4 at a 20 ms step" in err
+    assert json.loads((out / "summary.json").read_text())["status"] == "failed"

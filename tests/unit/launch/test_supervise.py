@@ -188,6 +188,23 @@ def test_a_process_that_keeps_dying_is_given_up_after_its_restarts(tmp_path):
     assert [name for _, name, _ in recorder.events] == ["process_restarted"] * MAX_RESTARTS
 
 
+@pytest.mark.parametrize("restart_failed", [False, True])
+def test_a_module_that_found_its_input_unusable_ends_the_run_even_with_restarts(tmp_path, restart_failed):
+    """Exit code 2: its settings or checkpoint, not the process, failed (oscillators that
+    diverge, say); a restart would end alike, and without one the robot would run on limp."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs = {"world": FakeProcess(), "reward": FakeProcess(), "module-front": FakeProcess(returncode=2)}
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    (tmp_path / "module-front.log").write_text(f"{INFO}\n2026-12-24 04:10:00,000 ERROR module bus.runtime: module "
+                                               "front's oscillators diverged (NaN/Inf) at tick 2\n")
+    with pytest.raises(EngineError, match=r"^module-front exited with code 2 \(module front's oscillators diverged "
+                                          r"\(NaN/Inf\) at tick 2\); see .*module-front\.log; results up to then are kept$"):
+        supervise(children, collector, inbox, recorder, restart_failed=restart_failed, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
+    assert children.restarts == {}
+
+
 def test_a_module_is_restarted_with_resume_only_once_it_has_a_checkpoint(tmp_path, monkeypatch):
     started: list[list[str]] = []
     monkeypatch.setattr(Children, "start", lambda self, name, argv, log_dir, checkpoint=None: started.append(argv))

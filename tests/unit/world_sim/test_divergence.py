@@ -27,3 +27,13 @@ def test_a_healthy_step_does_not_raise():
     for _ in range(50):
         world.step()
     assert np.isfinite(world.data.qpos).all()
+
+
+def test_a_set_point_gone_bad_raises_simulation_diverged():
+    """MuJoCo zeroes every servo's command for a step with a NaN control, and the robot would
+    go limp without a word: the world stops instead."""
+    world = World(load_morphology("type1"))
+    world.step()
+    world.set_targets("front", [np.nan, 0.0, 0.0])
+    with pytest.raises(SimulationDiverged, match=r"diverged \(NaN/Inf control\)"):
+        world.step()
