@@ -145,9 +145,10 @@ class RunConfig:
 
     def morphosis_tick(self, change: Morphosis) -> int:
         """The tick of the first iteration start at or after the change's time: a module
-        joins or leaves between two SPSA iterations, so all modules' perturbations stay in step."""
+        joins or leaves between two SPSA iterations, so all modules' perturbations stay in step.
+        Never tick 0 (a time within the rounding's 1e-9 of it): the robot starts as its file is."""
         per_iteration = WINDOWS_PER_ITERATION * self.ticks_per_window
-        return math.ceil(change.time_s / self.control_period_s / per_iteration - 1e-9) * per_iteration
+        return max(1, math.ceil(change.time_s / self.control_period_s / per_iteration - 1e-9)) * per_iteration
 
     def changes(self, morphology: Morphology) -> list[tuple[Change, Morphology]]:
         """Every change at its tick with the morphology after it, in order; ValueError or

@@ -7,7 +7,7 @@ import re
 
 import pytest
 
-from launch.config import RunConfig
+from launch.config import Morphosis, RunConfig
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
 from world_sim.model_builder import PhysicsConfig
@@ -37,3 +37,11 @@ def test_a_terrain_amplitude_that_is_no_finite_number_at_least_0_is_refused(ampl
 def test_settings_that_are_no_finite_numbers_are_refused_naming_the_field(settings, problem):
     with pytest.raises(ValueError, match=re.escape(problem)):
         settings()
+
+
+@pytest.mark.parametrize("time_s, iteration", [(1e-9, 1), (5.0, 1), (5.01, 2)])
+def test_a_module_is_plugged_in_at_the_first_iteration_start_after_its_time_never_at_tick_0(time_s, iteration):
+    """Tick 0 is the robot as its file has it; the zenoh world only applies changes after a tick."""
+    config = RunConfig(duration_s=20.0)
+    ticks_per_iteration = round(5.0 / config.control_period_s)
+    assert config.morphosis_tick(Morphosis.parse_attach(f"extra:spine.a.left@{time_s}")) == iteration * ticks_per_iteration
