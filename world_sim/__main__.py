@@ -19,6 +19,7 @@ import json
 import logging
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +29,7 @@ from bus import keys
 from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, run_process
 from bus.schema import STOP, Control, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
-from bus.validate import missing_keys, positive_number
+from bus.validate import count, missing_keys, positive_number
 from world_sim.attendance import Attendance
 from world_sim.morphology import Morphology, MorphologyError, morphology_from
 from world_sim.morphosis import Change, by_tick, change_event, morphologies
@@ -58,7 +59,10 @@ def alive(session: zenoh.Session, robot: str, role: str) -> set[str]:
     found = set()
     for reply in session.liveliness().get(keys.liveliness_prefix(robot, role), timeout=1.0):
         if reply.ok is not None:
-            found.add(keys.parse_key(str(reply.ok.key_expr)).ident)
+            try:
+                found.add(keys.parse_key(str(reply.ok.key_expr)).ident)
+            except ValueError:  # a stranger's token under the prefix, with an ident no process of ours has
+                log.debug("ignored the liveliness token %s", reply.ok.key_expr)
     return found
 
 
@@ -68,17 +72,44 @@ WORLD_SPEC_KEYS = ("morphology", "world", "n_ticks", "serve")
 """What a --run-config (launch.distributed.world_spec) must hold."""
 
 
-class WorldProcess:
-    def __init__(self, args: argparse.Namespace, session: zenoh.Session, spec: dict, morphology: Morphology,
-                 config: WorldConfig):
-        """spec: the --run-config (world.json); morphology and config: its robot and world, read by main."""
-        self.args, self.session, self.robot = args, session, args.robot
-        self.morphology, self.config = morphology, config
-        self.n_ticks = int(spec["n_ticks"])
-        self.failures = sorted((int(f["tick"]), f["module"]) for f in spec.get("failures", []))
+@dataclass(frozen=True)
+class Schedule:
+    """What world.json has happen when: the run's length, its failures (tick, module) in order
+    and its morphosis (tick -> [(change, robot after it)])."""
+
+    n_ticks: int
+    failures: list[tuple[int, str]]
+    changes: dict[int, list[tuple[Change, Morphology]]]
+
+    @classmethod
+    def of(cls, spec: dict, morphology: Morphology) -> Schedule:
+        """ValueError (or KeyError, TypeError) naming what cannot run: a tick outside the run,
+        a failure of a module the robot does not have then, a change that cannot be made."""
+        n_ticks = spec["n_ticks"]
+        if not count(n_ticks):
+            raise ValueError(f"n_ticks must be an integer >= 0, got {n_ticks!r}")
         changes = [Change(**c) for c in spec.get("morphosis", [])]
-        self.changes = by_tick(list(zip(changes, morphologies(self.morphology, changes))))
-        self.world = World(self.morphology, self.config)
+        for change in changes:
+            if not (count(change.tick) and 1 <= change.tick < n_ticks):
+                raise ValueError(f"morphosis: the {change.kind} of {change.module} at tick {change.tick!r} is not "
+                                 f"in ticks 1 to {n_ticks - 1}")
+        shapes = list(zip(changes, morphologies(morphology, changes)))
+        failures = sorted((f["tick"], f["module"]) for f in spec.get("failures", []))
+        for tick, module in failures:
+            if not (count(tick) and tick < n_ticks):
+                raise ValueError(f"failures: {module} at tick {tick!r} is not in ticks 0 to {n_ticks - 1}")
+            robot_then = ([morphology] + [shape for change, shape in shapes if change.tick <= tick])[-1]
+            if module not in robot_then.module_ids:
+                raise ValueError(f"failures: {module} at tick {tick}: the robot has no such module then")
+        return cls(n_ticks, failures, by_tick(shapes))
+
+
+class WorldProcess:
+    def __init__(self, args: argparse.Namespace, session: zenoh.Session, spec: dict, world: World, schedule: Schedule):
+        """spec: the --run-config (world.json); world and schedule: its robot, world and timetable, read by main."""
+        self.args, self.session, self.robot = args, session, args.robot
+        self.world, self.morphology, self.config = world, world.morphology, world.config
+        self.n_ticks, self.failures, self.changes = schedule.n_ticks, schedule.failures, schedule.changes
         self.modules = self.morphology.module_ids
         settings_json = json.dumps(spec["serve"])
         self.inbox = Inbox()
@@ -302,13 +333,15 @@ def main(argv: list[str] | None = None) -> int:
         if missing:
             raise ValueError(f"not a world.json (the run directory's DIR/world.json): no {', '.join(missing)}")
         morphology = morphology_from(spec["morphology"], str(args.run_config))
-        config = WorldConfig.from_dict(spec["world"])
+        schedule = Schedule.of(spec, morphology)
+        world = World(morphology, WorldConfig.from_dict(spec["world"]))
     except (OSError, ValueError, KeyError, TypeError, MorphologyError) as err:
-        print(f"error: {args.run_config}: {err}", file=sys.stderr)
+        problem = f"no {err}" if isinstance(err, KeyError) else err
+        print(f"error: {args.run_config}: {problem}", file=sys.stderr)
         return 2
 
     def body(session: zenoh.Session) -> None:
-        process = WorldProcess(args, session, spec, morphology, config)
+        process = WorldProcess(args, session, spec, world, schedule)
         process.wait_for_processes()
         log.info("all processes up; running %d ticks (%s)", process.n_ticks, args.sync)
         process.run()

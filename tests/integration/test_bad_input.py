@@ -186,6 +186,37 @@ def test_a_world_given_a_run_config_that_is_no_world_json_stops_at_once(content,
     assert err.startswith(f"error: {path}: ") and message in err
 
 
+def a_world_json(**changes) -> dict:
+    """The world.json of a 20 s Type 1 run with its left leg failing at 10 s, some fields changed."""
+    from launch.config import Failure, RunConfig
+    from launch.distributed import world_spec
+    from world_sim.morphology import load_morphology
+
+    config = RunConfig(duration_s=20.0, failures=(Failure("left", 10.0),))
+    return json.loads(json.dumps(world_spec(config, load_morphology("type1")))) | changes
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"n_ticks": "1000"}, "n_ticks must be an integer >= 0, got '1000'"),
+    ({"failures": [{"module": "ghost", "tick": 10}]}, "failures: ghost at tick 10: the robot has no such module then"),
+    ({"failures": [{"module": "left", "tick": 5000}]}, "failures: left at tick 5000 is not in ticks 0 to 999"),
+    ({"failures": [{"module": "left"}]}, "no 'tick'"),
+    ({"morphosis": [{"kind": "attach", "module": "extra", "tick": 0, "parent": "spine.a.left"}]},
+     "morphosis: the attach of extra at tick 0 is not in ticks 1 to 999"),
+    ({"morphosis": [{"kind": "detach", "module": "left", "tick": 250}], "failures": [{"module": "left", "tick": 500}]},
+     "failures: left at tick 500: the robot has no such module then"),
+])
+def test_a_world_json_whose_schedule_cannot_run_stops_at_once(changes, message, tmp_path, capsys):
+    """A world.json written by hand (for --external-world, say) is checked as the launcher checks
+    its options: before the session, not by a KeyError in the middle of the run."""
+    from world_sim.__main__ import main as world_main
+
+    path = tmp_path / "world.json"
+    path.write_text(json.dumps(a_world_json(**changes)))
+    assert world_main(["--run-config", str(path)]) == 2
+    assert capsys.readouterr().err.strip() == f"error: {path}: {message}"
+
+
 @pytest.mark.parametrize("checkpoint, options, message", [
     ("{bad", ["--resume"], "front.json cannot be read: Expecting property name"),
     ("{}", ["--resume"], "front.json is not a module checkpoint (no window, last_tick, kind, theta_run, learner, cpg)"),
