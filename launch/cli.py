@@ -11,6 +11,7 @@ import os
 import re
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import NoReturn
@@ -334,17 +335,18 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
         status = "failed"
         raise
     finally:
-        progress.close()
-        try:
-            summary = recorder.close(status=status, engine=config.engine, keep_directory_held=draw_curve)
-        except OSError as err:
-            if status == "completed":
-                raise
-            print(f"{out_dir}: summary.json not written: {err}", file=sys.stderr)  # the run's own error goes on
-        finally:
-            if draw_curve:  # titled from summary.json, and drawn before another run may set out_dir aside
-                plot_learning(out_dir)
-                recorder.release_directory()
+        with stop_signals_ignored():  # a first signal now would leave no summary of a run that ran
+            try:
+                summary = recorder.close(status=status, engine=config.engine, keep_directory_held=draw_curve)
+            except OSError as err:
+                if status == "completed":
+                    raise
+                print(f"{out_dir}: summary.json not written: {err}", file=sys.stderr)  # the run's own error goes on
+            finally:
+                progress.close()
+                if draw_curve:  # titled from summary.json, and drawn before another run may set out_dir aside
+                    plot_learning(out_dir)
+                    recorder.release_directory()
     return summary
 
 
@@ -357,6 +359,22 @@ def refuse(parser: argparse.ArgumentParser, message: str) -> NoReturn:
     """Exit 2 with one line for a value the run cannot use (argparse's own errors, for options
     it cannot parse, print the usage too, which would bury this line)."""
     parser.exit(2, f"{parser.prog}: error: {message}\n")
+
+
+@contextlib.contextmanager
+def stop_signals_ignored():
+    """Within, Ctrl-C and SIGTERM are ignored: the clean-up after a run is its stop, and a first
+    signal landing in it would cut it short (files unfinished, children left running). Outside
+    the main thread, which cannot set handlers, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 @contextlib.contextmanager

@@ -8,7 +8,6 @@ when the launcher itself is killed.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import logging
@@ -32,7 +31,7 @@ from bus.runtime import EXIT_UNUSABLE, Inbox, query, serve_receipts
 from bus.schema import STOP, Control, Event, MessageError, Reward, Settings, Status
 from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_config
 from bus.validate import finite_number
-from launch.cli import EngineError
+from launch.cli import EngineError, stop_signals_ignored
 from launch.config import RunConfig, completed_iteration
 from launch.recorder import RunRecorder
 from launch.secure import write_secure_configs
@@ -490,22 +489,6 @@ def run_distributed(
     finally:
         with stop_signals_ignored():
             _clean_up(robot, children, session, tracer, inbox, collector, recorder)
-
-
-@contextlib.contextmanager
-def stop_signals_ignored():
-    """Within, Ctrl-C and SIGTERM are ignored: the clean-up after a run is its stop, and a first
-    signal landing in it would cut it short (files unfinished, children left running). Outside
-    the main thread, which cannot set handlers, nothing changes."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, collector: Collector,

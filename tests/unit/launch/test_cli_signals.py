@@ -24,3 +24,26 @@ def test_the_first_stop_signal_interrupts_and_later_ones_cannot_cut_the_clean_up
             cleaned_up = True
     assert cleaned_up
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+
+
+def test_a_first_stop_signal_while_a_finished_run_closes_its_files_cannot_cut_that_short(tmp_path, capsys, monkeypatch):
+    """The run ran every tick: its summary and curve are written, and it is completed."""
+    import json
+
+    from launch import recorder
+    from launch.cli import main
+    from reward_broadcaster.core import RewardConfig
+
+    close = recorder.RunRecorder.close
+
+    def close_after_a_signal(self, *args, **kwargs):
+        os.kill(os.getpid(), signal.SIGTERM)
+        return close(self, *args, **kwargs)
+
+    monkeypatch.setattr(recorder.RunRecorder, "close", close_after_a_signal)
+    out = tmp_path / "run"
+    code = main(["run", "--engine", "inproc", "--no-progress", "--duration", str(2 * RewardConfig.window_s),
+                 "--out", str(out)])
+    assert code == 0, capsys.readouterr().err
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
+    assert (out / "learning.png").exists()
