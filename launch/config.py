@@ -83,6 +83,11 @@ def _event_time(option: str, text: str, zero_allowed: bool = False) -> float:
     return time_s
 
 
+MAX_TICKS = 10**8
+"""The longest run in control ticks (23 days of robot time at 20 ms; the engines keep a number
+per tick, 0.8 GB at this length)."""
+
+
 @dataclass(frozen=True)
 class RunConfig:
     robot: str = "type1"
@@ -110,10 +115,15 @@ class RunConfig:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed}")
         if not (finite_number(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
-        ticks_in(self.reward.window_s, self.control_period_s, "window_s")
+        if ticks_in(self.reward.window_s, self.control_period_s, "window_s") < 1:
+            raise ValueError(f"window_s must be at least one control period ({self.control_period_s:g} s), "
+                             f"got {self.reward.window_s:g}")
         ticks_in(self.reward.settle_s, self.control_period_s, "settle_s")
         if self.n_windows < 1:
             raise ValueError(f"duration_s must hold at least one {self.reward.window_s} s window, got {self.duration_s}")
+        if self.n_ticks > MAX_TICKS:
+            raise ValueError(f"duration_s must be at most {MAX_TICKS * self.control_period_s:g} s ({MAX_TICKS:.0e} "
+                             f"control ticks), got {self.duration_s:g}")
 
     @property
     def control_period_s(self) -> float:

@@ -31,6 +31,11 @@ from world_sim.morphology import Morphology
 from world_sim.terrain import GROUND_GEOM, Terrain
 
 
+MAX_PHYSICS_STEPS_PER_TICK = 100_000
+"""Physics steps a control period may hold (a 0.2 µs step at 20 ms; a run that fine would take
+days per second of robot time)."""
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """control_period_s: time between two set-point updates (s). settle_s: time the robot
@@ -52,6 +57,9 @@ class WorldConfig:
                 f"control_period_s must be a whole number of physics steps "
                 f"({self.physics.timestep_s} s), got {self.control_period_s}"
             )
+        if round(ratio) > MAX_PHYSICS_STEPS_PER_TICK:
+            raise ValueError(f"timestep_s {self.physics.timestep_s:g} s makes {ratio:.3g} physics steps per control "
+                             f"period (control_period_s {self.control_period_s:g} s); at most {MAX_PHYSICS_STEPS_PER_TICK}")
         slope = self.terrain.steepest_slope
         if slope > self.physics.friction:
             raise ValueError(
