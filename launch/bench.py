@@ -9,6 +9,7 @@ from bus.trace import summarize
 from launch.cli import execute_run, prepare_out_dir, run_dir_name
 from launch.config import RunConfig
 from launch.distributed import DistributedOptions
+from launch.experiments import make_config
 from world_sim.morphology import load_morphology
 
 SCALING_CHAINS = (2, 5, 10, 20, 30)
@@ -24,7 +25,7 @@ def _run(robot: str, engine: str, duration_s: float, out_dir: Path, trace: bool 
         prepare_out_dir(out_dir)
     except ValueError as err:
         raise BenchError(str(err)) from None
-    config = RunConfig(robot=robot, duration_s=duration_s, engine=engine)
+    config = make_config(engine, robot=robot, duration=duration_s)  # `roombots run`'s defaults: Type 2's c, say
     return execute_run(config, load_morphology(robot), out_dir, show_progress=False,
                        options=DistributedOptions(trace=trace))
 

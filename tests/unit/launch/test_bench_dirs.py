@@ -118,3 +118,20 @@ def test_robots_given_to_a_scaling_bench_are_refused_not_ignored(runs_made, tmp_
     code, err = roombots_here(capsys, "bench", "--scaling", "--robots", "type2", "--out", str(tmp_path))
     assert code == 2 and runs_made == []
     assert err.strip().splitlines()[-1].endswith("--robots is not used with --scaling, which measures chains of its own")
+
+
+def test_a_bench_runs_each_robot_with_roombots_runs_defaults(runs_made, monkeypatch, tmp_path, capsys):
+    """Type 2's perturbation c is 0.05 in `roombots run`; a bench of it at Type 1's 0.025 would
+    measure another run than the one it names."""
+    configs = []
+    record = bench.execute_run
+
+    def noting_the_config(config, *args, **kwargs):
+        configs.append(config)
+        return record(config, *args, **kwargs)
+
+    monkeypatch.setattr(bench, "execute_run", noting_the_config)
+    code, err = roombots_here(capsys, "bench", "--robots", "type2", "--duration", "5", "--trace-duration", "5",
+                              "--out", str(tmp_path))
+    assert code == 0, err
+    assert len(configs) == 3 and {config.spsa.perturbation_c for config in configs} == {0.05}
