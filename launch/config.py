@@ -190,11 +190,12 @@ class RunConfig:
 
     @property
     def freeze_at_window(self) -> int | None:
-        """First window run frozen when --freeze-on-fail: the one starting at or after the first failure."""
+        """First window run frozen when --freeze-on-fail: the one starting at or after the first
+        failure's tick (its time rounded as failure_tick rounds it)."""
         if not (self.freeze_on_fail and self.failures):
             return None
-        first = min(f.time_s for f in self.failures)
-        return math.ceil(first / self.reward.window_s - 1e-9)
+        first_tick = min(self.failure_tick(f) for f in self.failures)
+        return -(-first_tick // self.ticks_per_window)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -45,3 +45,14 @@ def test_a_module_is_plugged_in_at_the_first_iteration_start_after_its_time_neve
     config = RunConfig(duration_s=20.0)
     ticks_per_iteration = round(5.0 / config.control_period_s)
     assert config.morphosis_tick(Morphosis.parse_attach(f"extra:spine.a.left@{time_s}")) == iteration * ticks_per_iteration
+
+
+@pytest.mark.parametrize("time_s, window", [(5.0, 2), (5.000000001, 3), (4.99, 2), (0.0, 0)])
+def test_learning_freezes_from_the_first_window_at_or_after_the_failures_tick(time_s, window):
+    """A failure a hair after a window's start falls on that window's second tick: freezing
+    from that window on would freeze the learners a tick before the failure."""
+    from launch.config import Failure
+
+    config = RunConfig(duration_s=20.0, failures=(Failure("left", time_s),), freeze_on_fail=True)
+    assert config.freeze_at_window == window
+    assert window * config.ticks_per_window >= config.failure_tick(config.failures[0])
