@@ -30,7 +30,6 @@ from world_sim.morphology import Morphology, MorphologyError, load_morphology
 from world_sim.terrain import Terrain
 from world_sim.world import WorldConfig
 
-log = logging.getLogger(__name__)
 
 
 class EngineError(RuntimeError):
@@ -304,7 +303,8 @@ def is_run_config(path: Path) -> bool:
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,
                 options=None, branch_from: Path | None = None, save_state: bool = False,
                 draw_curve: bool = False) -> dict:
-    """Run one experiment into out_dir and return its summary (also on Ctrl-C).
+    """Run one experiment into out_dir and return its summary. On Ctrl-C (KeyboardInterrupt,
+    raised on) or an error, out_dir still gets the summary of what ran.
     options: the zenoh engine's DistributedOptions (default ones if None). draw_curve: draw
     learning.png when the run ends, however it ends, while the run still holds out_dir.
     In-process only: branch_from, a run directory whose saved state this run continues;

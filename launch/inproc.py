@@ -41,7 +41,8 @@ torque at top speed; 10: braked steps integrate the positions again from the ste
 11: each hemisphere collides as its own hull, no longer a whole sphere on the outer one;
 12: contacts bounce as ODE's do, the world counts the bounces; 13: a controller learns only
 from windows it ran from their first tick; 14: each hemisphere has a solid hemisphere's inertia;
-15: SPSA remembers the window it was last aligned to).
+15: SPSA remembers the window it was last aligned to; 16: the controller keeps its last tick;
+17: the world keeps how far its robot reaches).
 tests/unit/launch/test_state_layout.py fails on a change of attributes without a bump."""
 BRANCH_MAY_CHANGE = frozenset({"duration_s", "failures", "freeze_on_fail", "engine"})
 """RunConfig fields a branch may set differently from the run it continues."""

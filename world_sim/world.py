@@ -3,7 +3,8 @@
 The world is stepped one control period at a time. During a period the servos chase the
 set-points last given: each physics step commands the speed
 clip(k_p·(target − q), ±v_max), which a velocity loop limited to the torque limit realises;
-joint speeds are clipped to ±v_max after every step (the gearbox's top speed). Contacts
+a joint still faster than v_max after a step (the gearbox's top speed) is braked by an impulse
+and its positions integrated again (see _run_physics). Contacts
 bounce as ODE's do (the paper's simulator): one that hits faster than a threshold is sent
 back at the restitution times its speed within the step.
 A failed module's joints are locked by equality constraints whose reference moves to the
@@ -152,7 +153,8 @@ def _command_speeds(targets, qpos, qadr, locked, gain_1_s, v_max, ctrl, actuator
 def _limit_drive_torques(qvel, dadr, actuator, torque_limit, torque_at_v_max, v_max, forcerange):
     """Set each servo's torque range for the coming step: braking up to torque_limit, driving
     (in the joint's direction of turning) up to a limit that falls linearly with the speed
-    from torque_limit at rest to torque_at_v_max at v_max (N·m), and to none beyond."""
+    from torque_limit at rest to torque_at_v_max at v_max (N·m) and on beyond, never below 0
+    (torque_at_v_max = torque_limit, the default: a flat limit)."""
     for i in range(dadr.shape[0]):
         speed = qvel[dadr[i]]
         drive = max(0.0, torque_limit - (torque_limit - torque_at_v_max) * abs(speed) / v_max)
@@ -537,7 +539,9 @@ class World:
 
     def lock_module(self, module_id: str, angles_rad=None) -> None:
         """Lock a module's joints; they move to angles_rad (default: the initial angles, 0)
-        at no more than the servo speed and are then held rigidly."""
+        at no more than the servo speed and are then held by equality constraints as stiff
+        as the physics step allows (a swinging robot's impacts push them by up to about 0.007
+        rad, 0.0005 on average: tests/unit/world_sim/test_servos.py)."""
         s = self._slot[module_id]
         self._lock_target[s] = 0.0 if angles_rad is None else angles_rad
         self._lock_ref[s] = self.data.qpos[self._qadr[s]]

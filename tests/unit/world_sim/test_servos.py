@@ -88,8 +88,9 @@ def test_locked_module_holds_under_load(type1):
     # after 6 ticks the reference is still 0.6 − 6 · 0.0524 = 0.29 rad away.
     assert angles[5].max() > 0.2
     after_ramp = angles[25:]
-    # The lock is the servo holding 0 (40 N·m per rad at rest): the swinging robot's impacts
-    # push it by up to about 0.01 rad (0.6°) for a moment; on average it holds 10 times closer.
+    # The lock is an equality constraint with a 4 ms time constant (two physics steps): the
+    # swinging robot's impacts push it by up to about 0.007 rad (0.4°) for a moment; on average
+    # it holds 15 times closer.
     assert after_ramp.max() < 0.02, f"locked joints moved by {after_ramp.max():.4f} rad"
     assert after_ramp.mean() < 0.002, f"locked joints moved by {after_ramp.mean():.4f} rad on average"
     # The rest of the robot did move (the lock was under load).
