@@ -130,6 +130,8 @@ class WorldProcess:
         self.pub_pose = Sender(session, keys.pose_key(self.robot))
         self.pub_event = Sender(session, keys.event_key(self.robot))
         self.stopped = False
+        self.released = -1
+        """The latest tick published to the modules (-1: none yet)."""
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "world", "world"))
 
     def _answer_neighbours(self, query: zenoh.Query) -> None:
@@ -211,6 +213,9 @@ class WorldProcess:
                     message = SetPoints.decode(payload)
                     if keys.setpoints_key(self.robot, message.module) != key or message.module not in self.modules:
                         raise MessageError(f"set-points for {message.module!r} on {key}")
+                    if message.tick > self.released:  # it would count as on time for ever after
+                        raise MessageError(f"set-points of {message.module} for tick {message.tick}, which is not "
+                                           f"released yet (tick {self.released} is)")
                     self.attendance.receive(message)
             except (MessageError, ValueError) as err:
                 self.inbox.drop(key, err)
@@ -276,7 +281,7 @@ class WorldProcess:
         tick_wall_s = np.zeros(self.n_ticks)
         previous = time.perf_counter()
         dt = self.config.control_period_s
-        self.pub_tick.put(Tick(0, 0.0).encode())
+        self._release(0)
         self.pub_pose.put(Pose(0, 0.0, self.world.com_xy()).encode())
         for tick in range(self.n_ticks):
             if self.stopped:
@@ -300,14 +305,19 @@ class WorldProcess:
                 # Realtime: the schedule goes on from the end of the change (an attachment waits
                 # for its module's process) rather than racing through the ticks it fell behind.
                 started += time.monotonic() - changing
-                self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
+                self._release(tick + 1)
             else:
-                self.pub_tick.put(Tick(tick + 1, (tick + 1) * dt).encode())
+                self._release(tick + 1)
                 self._step_physics()
             now = time.perf_counter()
             tick_wall_s[tick] = now - previous
             previous = now
         self._event("timing", **tick_timing(tick_wall_s), world_dropped_messages=self.inbox.dropped)
+
+    def _release(self, tick: int) -> None:
+        """Publish ``tick``: the modules may now compute its set-points."""
+        self.released = tick
+        self.pub_tick.put(Tick(tick, tick * self.config.control_period_s).encode())
 
     def _step_physics(self) -> None:
         """One control period of physics, then the centre of mass to the broadcaster."""

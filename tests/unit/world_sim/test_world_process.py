@@ -111,7 +111,24 @@ def test_in_realtime_the_ticks_after_an_attachments_wait_keep_to_the_period(monk
             world_main.Tick.decode(payload).tick, clock.now_s)),
         _pump=wait, _apply=lambda tick, require_all: None, _step_physics=lambda: None, _changes=attach,
         _event=lambda event, **fields: None)
+    world._release = lambda tick: WorldProcess._release(world, tick)
     WorldProcess.run(world)
 
     gaps_s = [released_at_s[t + 1] - released_at_s[t] for t in range(attach_tick, world.n_ticks)]
     assert min(gaps_s) > 0.9 * period_s, gaps_s
+
+
+def test_set_points_for_a_tick_not_yet_released_are_dropped():
+    """One for tick 2**63 would make its module count as on time for ever: hung, it would never
+    be found unresponsive, and failed, it would rejoin at once."""
+    from bus.runtime import Inbox
+    from bus.schema import SetPoints
+    from world_sim.attendance import Attendance
+
+    inbox = Inbox()
+    for tick in (3, 4, 2**63):
+        inbox._queue.put((keys.setpoints_key("robot", "front"), SetPoints("front", tick, (0.0, 0.0, 0.0)).encode()))
+    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front",), released=3, attendance=Attendance(),
+                            stopped=False)
+    WorldProcess._pump(world, 0.0)
+    assert world.attendance.latest["front"].tick == 3 and inbox.dropped == 2
