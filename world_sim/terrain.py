@@ -20,6 +20,10 @@ GROUND_GEOM = "ground"
 """Name of the terrain's geom (plane or height field) in the robot's model."""
 
 
+MAX_HEIGHT_FIELD_SIDE = 10_001
+"""Samples along a side of the height field: 10⁸ heights, 0.4 GB (a Type 1 field has 401)."""
+
+
 @dataclass(frozen=True)
 class Terrain:
     """amplitude_m: a (m). wavenumber_rad_m: b (rad/m). periods: height-field width in periods.
@@ -37,8 +41,12 @@ class Terrain:
             raise ValueError(f"wavenumber_rad_m must be > 0, got {self.wavenumber_rad_m}")
         if not (isinstance(self.periods, int) and self.periods >= 2 and self.periods % 2 == 0):
             raise ValueError(f"periods must be an even integer >= 2, got {self.periods}")
-        if not self.samples_per_period >= 8:
-            raise ValueError(f"samples_per_period must be >= 8, got {self.samples_per_period}")
+        if not (isinstance(self.samples_per_period, int) and self.samples_per_period >= 8):
+            raise ValueError(f"samples_per_period must be an integer >= 8, got {self.samples_per_period}")
+        if self.periods * self.samples_per_period + 1 > MAX_HEIGHT_FIELD_SIDE:
+            raise ValueError(f"periods × samples_per_period must be below {MAX_HEIGHT_FIELD_SIDE} (a height field "
+                             f"of at most {MAX_HEIGHT_FIELD_SIDE} samples a side), got {self.periods} × "
+                             f"{self.samples_per_period}")
 
     @property
     def flat(self) -> bool:

@@ -33,8 +33,10 @@ def test_a_terrain_amplitude_that_is_no_finite_number_at_least_0_is_refused(ampl
     (lambda: PhysicsConfig(friction=float("nan")), "friction must be a finite number, got nan"),
     (lambda: SpsaConfig(gain_a=10 ** 400), "gain_a must be a finite number"),
     (lambda: Terrain(0.1, wavenumber_rad_m=float("inf")), "wavenumber_rad_m must be > 0"),
+    (lambda: Terrain(0.1, samples_per_period=100.5), "samples_per_period must be an integer >= 8, got 100.5"),
+    (lambda: Terrain(0.1, periods=2000), "periods × samples_per_period must be below 10001"),
 ])
-def test_settings_that_are_no_finite_numbers_are_refused_naming_the_field(settings, problem):
+def test_settings_that_are_no_finite_numbers_or_out_of_shape_are_refused_naming_the_field(settings, problem):
     with pytest.raises(ValueError, match=re.escape(problem)):
         settings()
 
