@@ -285,8 +285,12 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
     target, n = out_dir.with_name(stem), 2
     while target.exists():
         target, n = out_dir.with_name(f"{stem}-{n}"), n + 1
-    out_dir.rename(target)
-    out_dir.mkdir()
+    try:
+        out_dir.rename(target)
+        out_dir.mkdir()
+    except OSError as err:  # a mount point, a parent that cannot be written
+        raise ValueError(f"--out {out_dir} holds an earlier run that cannot be set aside as {target}: "
+                         f"{err.strerror or err}") from None
     print(f"{out_dir} held an earlier run; it is now in {target}", file=sys.stderr)
     return target
 

@@ -101,3 +101,20 @@ def test_an_earlier_run_in_the_working_directory_is_set_aside(tmp_path, monkeypa
     assert main([*RUN, "--out", "."]) == 0
     assert (tmp_path / "here" / "summary.json").is_file()
     assert [p.name.startswith("here-") for p in tmp_path.iterdir() if p != here] == [True]
+
+
+def test_an_earlier_run_that_cannot_be_set_aside_is_refused_and_left_alone(tmp_path, capsys, monkeypatch):
+    """A mount point, or a parent directory it may not write: one line, not a traceback."""
+    from pathlib import Path
+
+    out = tmp_path / "demo"
+    assert main([*RUN, "--out", str(out)]) == 0
+    before = sorted(p.name for p in out.iterdir())
+
+    def refuse(self, target):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(Path, "rename", refuse)
+    code, error = exit_code_and_error(capsys, *RUN, "--out", str(out))
+    assert code == 2 and f"--out {out} holds an earlier run that cannot be set aside as {out}-" in error
+    assert error.endswith(": Permission denied") and sorted(p.name for p in out.iterdir()) == before
