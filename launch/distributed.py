@@ -33,7 +33,7 @@ from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_c
 from bus.validate import finite_number
 from launch.cli import EngineError, stop_signals_ignored
 from launch.config import RunConfig, completed_iteration
-from launch.recorder import RunRecorder
+from launch.recorder import RunRecorder, signals_deferred
 from launch.secure import write_secure_configs
 from world_sim.morphology import Morphology
 
@@ -271,9 +271,10 @@ class Collector:
             if not (everything or complete or now - self.first_reported_at[report] > LATE_REPORT_S):
                 return
             tick, iteration = report
-            self.recorder.theta(iteration, tick * self.config.control_period_s, self.estimates.pop(report))
-            del self.first_reported_at[report]
-            self.written_through = report
+            with signals_deferred():  # taken from the reports only once written
+                self.recorder.theta(iteration, tick * self.config.control_period_s, self.estimates.pop(report))
+                del self.first_reported_at[report]
+                self.written_through = report
 
     def on_reward(self, reward: Reward) -> None:
         self.rewards.append(reward)
@@ -287,14 +288,12 @@ class Collector:
         so that it holds up no later reward and none is lost."""
         while self.rewards:
             window = self.rewards[0].window
-            if window in self.kinds:
-                kind = self.kinds.pop(window)
-            elif everything or any(later > window for later in self.kinds):
-                kind = UNREPORTED
-            else:
+            if not (window in self.kinds or everything or any(later > window for later in self.kinds)):
                 return
-            reward = self.rewards.pop(0)
-            self.recorder.reward(reward.window, reward.t_end_s, reward.reward_m_s, kind)
+            with signals_deferred():  # taken from the reports only once written
+                kind = self.kinds.pop(window) if window in self.kinds else UNREPORTED
+                reward = self.rewards.pop(0)
+                self.recorder.reward(reward.window, reward.t_end_s, reward.reward_m_s, kind)
             if self.progress:
                 self.progress(self.recorder)
 

@@ -7,6 +7,7 @@ ran; summary.json is written at the end in any case.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import fcntl
 import io
@@ -14,7 +15,9 @@ import json
 import math
 import os
 import platform
+import signal
 import sys
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -145,6 +148,26 @@ def run_in_progress(run_dir: Path) -> bool:
     return False
 
 
+@contextlib.contextmanager
+def signals_deferred():
+    """Within, a Ctrl-C or SIGTERM waits for the block's end and then takes its course: a row
+    and the recorder's count of it are written together or not at all (a signal handler may
+    otherwise raise between any two steps). Outside the main thread nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    stop_signals = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.signal(sig, lambda signum, _frame: caught.append(signum)) for sig in stop_signals}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if caught:
+            signal.raise_signal(caught[0])  # to the handler of before, now that the block is whole
+
+
 class LineFile:
     """A file of whole lines, appended with one unbuffered write each: a write that fails
     part-way (a full disk) is cut off again, so the file always ends with a complete line."""
@@ -243,14 +266,15 @@ class RunRecorder:
         self.posture_change_s = [e["t_s"] for e in events if e["event"] in POSTURE_EVENTS]
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
-        self._rewards_file.append(csv_lines([(window, repr(float(t_end_s)), repr(float(reward_m_s)), kind)]))
-        self.windows.append(int(window))
-        self.rewards.append(float(reward_m_s))
-        self.reward_end_s.append(float(t_end_s))
-        self.kinds.append(kind)
-        self.sim_time_s = t_end_s
-        if self.first_reward_at is None:
-            self.first_reward_at = (time.perf_counter(), float(t_end_s))
+        with signals_deferred():  # the row and its count in the summary, or neither
+            self._rewards_file.append(csv_lines([(window, repr(float(t_end_s)), repr(float(reward_m_s)), kind)]))
+            self.windows.append(int(window))
+            self.rewards.append(float(reward_m_s))
+            self.reward_end_s.append(float(t_end_s))
+            self.kinds.append(kind)
+            self.sim_time_s = t_end_s
+            if self.first_reward_at is None:
+                self.first_reward_at = (time.perf_counter(), float(t_end_s))
 
     def theta(self, iteration: int, t_s: float, thetas: dict[str, np.ndarray]) -> None:
         """The learners' estimates θ (scaled) after an iteration, one row per module."""
@@ -260,11 +284,12 @@ class RunRecorder:
 
     def event(self, t_s: float, event: str, **fields) -> None:
         t_s = round(t_s, 9)  # a tick's time, tick × control period, carries float noise: 21.740000000000002
-        self._events_file.append(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
-        self.event_counts[event] += 1
-        self.last_event_t_s = max(self.last_event_t_s, t_s)
-        if event in POSTURE_EVENTS:
-            self.posture_change_s.append(t_s)
+        with signals_deferred():
+            self._events_file.append(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")
+            self.event_counts[event] += 1
+            self.last_event_t_s = max(self.last_event_t_s, t_s)
+            if event in POSTURE_EVENTS:
+                self.posture_change_s.append(t_s)
 
     def ticks_timed(self, timing: dict) -> None:
         """The engine's timing of its ticks (world.tick_timing), reported once they have ended."""

@@ -253,3 +253,30 @@ def test_a_status_on_another_modules_key_is_dropped(tmp_path):
     assert inbox.dropped == 1 and collector.kinds == {} and collector.estimates == {}
     _dispatch(collector, inbox, keys.status_key("robot", "front"), forged.encode())
     assert inbox.dropped == 1 and collector.kinds == {0: "plus"}
+
+
+def test_a_stop_signal_as_a_reward_is_taken_from_the_reports_cannot_lose_it(tmp_path, monkeypatch):
+    """The reward leaves the collector's queue and reaches rewards.csv together: a Ctrl-C in
+    between is raised once it is written (the clean-up writes only what is still queued)."""
+    import os
+    import signal
+
+    import pytest
+
+    from launch.cli import stopped_by_the_first_signal
+
+    config = RunConfig(robot="type1", duration_s=10.0)
+    collector = collector_for(tmp_path, config)
+    record = collector.recorder.reward
+
+    def signal_then_record(*args):
+        os.kill(os.getpid(), signal.SIGINT)  # after the pop, before the write
+        record(*args)
+
+    monkeypatch.setattr(collector.recorder, "reward", signal_then_record)
+    for module in TYPE1.module_ids:
+        collector.on_status(Status(module, 0, "plus", 0, THETA, THETA, False, 0))
+    with stopped_by_the_first_signal(), pytest.raises(KeyboardInterrupt):
+        collector.on_reward(Reward(0, 2.5, 0.1, 0))
+    collector.close()
+    assert (tmp_path / "rewards.csv").read_text().splitlines()[1:] == ["0,2.5,0.1,plus"]

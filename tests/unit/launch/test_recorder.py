@@ -210,3 +210,25 @@ def test_a_summary_that_cannot_be_made_still_releases_the_directory(tmp_path, mo
     with pytest.raises(ZeroDivisionError):
         recorder.close()
     assert not run_in_progress(tmp_path)
+
+
+def test_a_stop_signal_while_a_row_is_written_waits_until_it_is_counted(tmp_path, monkeypatch):
+    """A Ctrl-C between the row's write and the recorder's count of it would leave a summary
+    that disagrees with rewards.csv; it is raised once both are done."""
+    import signal
+
+    from launch import recorder as recorder_module
+    from launch.cli import stopped_by_the_first_signal
+
+    run = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    write = recorder_module.LineFile.append
+
+    def write_then_signal(self, text):
+        write(self, text)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(recorder_module.LineFile, "append", write_then_signal)
+    with stopped_by_the_first_signal(), pytest.raises(KeyboardInterrupt):
+        run.reward(0, 2.5, 0.1, "plus")
+    summary = run.close(status="interrupted")
+    assert summary["windows"] == 1 and (tmp_path / "rewards.csv").read_text().count("\n") == 2
