@@ -793,4 +793,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(asctime)s %(levelname)s launcher %(name)s: %(message)s")
-    return args.handler(args, args.parser)
+    try:
+        return args.handler(args, args.parser)
+    except KeyboardInterrupt:  # before anything started (each command reports a stop of what it ran itself)
+        print("interrupted", file=sys.stderr)
+        return 130

@@ -47,3 +47,15 @@ def test_a_first_stop_signal_while_a_finished_run_closes_its_files_cannot_cut_th
     assert code == 0, capsys.readouterr().err
     assert json.loads((out / "summary.json").read_text())["status"] == "completed"
     assert (out / "learning.png").exists()
+
+
+def test_a_stop_before_the_run_starts_ends_with_one_line(monkeypatch, capsys):
+    """A Ctrl-C while the options are resolved (the robot's model is built): no traceback."""
+    from launch import cli
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "config_from_args", interrupted)
+    assert cli.main(["run", "--engine", "inproc", "--no-progress"]) == 130
+    assert capsys.readouterr().err == "interrupted\n"
