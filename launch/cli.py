@@ -563,7 +563,7 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         else:
             run_bench(robots=robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
                       out_root=Path(args.out), rows=rows)
-    except (KeyboardInterrupt, BenchError, EngineError, Diverged, OSError) as err:
+    except (KeyboardInterrupt, BenchError, EngineError, Diverged, OSError, OutDirBusy) as err:
         if rows:  # what was measured before the stop
             print(table(header, rows))
         stopped = "interrupted" if isinstance(err, KeyboardInterrupt) else f"error: {err}"

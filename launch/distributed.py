@@ -509,10 +509,12 @@ def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, col
     # Also when the run is stopped or fails: the reports that arrived but were not handled
     # yet, and the θ rows still waiting for a silent module's report (up to LATE_REPORT_S),
     # are what ran, and are written.
-    for item in inbox.pending():
-        _dispatch(collector, inbox, *item)
-    collector.close()
-    recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
+    try:
+        for item in inbox.pending():
+            _dispatch(collector, inbox, *item)
+    finally:  # a row that cannot be written (a full disk) must not cost the others and the counts
+        collector.close()
+        recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
 
 
 def child_world_gone(children: Children, log_dir: Path) -> Callable[[], str | None]:

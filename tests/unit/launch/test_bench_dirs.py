@@ -135,3 +135,17 @@ def test_a_bench_runs_each_robot_with_roombots_runs_defaults(runs_made, monkeypa
                               "--out", str(tmp_path))
     assert code == 0, err
     assert len(configs) == 3 and {config.spsa.perturbation_c for config in configs} == {0.05}
+
+
+def test_a_bench_whose_run_another_takes_after_the_check_stops_with_one_line(runs_made, monkeypatch, tmp_path, capsys):
+    """Another run may take the directory between prepare_out_dir's look and the run's start."""
+    from launch.recorder import OutDirBusy
+
+    def taken(config, morphology, out_dir, show_progress, options):
+        raise OutDirBusy(f"{out_dir} is being written by another run")
+
+    monkeypatch.setattr(bench, "execute_run", taken)
+    code, err = roombots_here(capsys, *BENCH, "--out", str(tmp_path))
+    assert code == 1 and "Traceback" not in err
+    assert err.strip().splitlines()[-1] == (f"error: {tmp_path / 'type1-inproc'} is being written by another run; "
+                                            f"the runs so far are in {tmp_path}")

@@ -280,3 +280,29 @@ def test_a_stop_signal_as_a_reward_is_taken_from_the_reports_cannot_lose_it(tmp_
         collector.on_reward(Reward(0, 2.5, 0.1, 0))
     collector.close()
     assert (tmp_path / "rewards.csv").read_text().splitlines()[1:] == ["0,2.5,0.1,plus"]
+
+
+def test_a_report_that_cannot_be_written_at_the_clean_up_costs_not_the_rest(tmp_path):
+    """A full disk as the queued reports are written: the collector still closes (θ rows
+    waiting, dropped counts) before the error goes on."""
+    import pytest
+
+    from bus import keys
+    from bus.runtime import Inbox
+    from launch.distributed import _clean_up
+
+    config = RunConfig(robot="type1", duration_s=10.0)
+    collector = collector_for(tmp_path, config)
+    closed = []
+    collector.close = lambda: closed.append(True)
+
+    def disk_full(*args):
+        raise OSError(28, "No space left on device")
+
+    collector.on_reward = disk_full
+    inbox = Inbox()
+    inbox._queue.put((keys.reward_key("robot"), Reward(0, 2.5, 0.1, 0).encode()))
+    children = type("NoChildren", (), {"stop": lambda self: None})()
+    with pytest.raises(OSError, match="No space left"):
+        _clean_up("robot", children, None, None, inbox, collector, collector.recorder)
+    assert closed == [True] and collector.recorder.extra_summary["launcher_dropped_messages"] == 0
