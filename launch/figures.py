@@ -19,17 +19,27 @@ SMOOTHING_ITERATIONS = 10
 
 def _curves(runs: list[Run], which: str, smoothing: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """(time s, mean cm/s, std cm/s) across runs of the smoothed velocity ("online") or the
-    best-so-far ("max") per iteration."""
+    best-so-far ("max") per iteration, up to the end of the shortest run. Runs are matched by
+    their iterations' end times: a run missing an iteration (a window lost in a zenoh run) is
+    left out of that point's mean, not shifted against the others."""
     if not runs:
         return None
     series = [best_so_far(r) if which == "max" else per_iteration(r) for r in runs]
-    n = min(len(v) for _, v in series)
-    if n == 0:
+    if any(len(v) == 0 for _, v in series):
         return None
-    t = series[0][0][:n]
-    values = np.array([v[:n] if which == "max" else moving_average(v[:n], smoothing) for _, v in series]) * 100
-    std = values.std(axis=0, ddof=1) if len(values) > 1 else np.zeros(n)
-    return t, values.mean(axis=0), std
+    end_s = min(t[-1] for t, _ in series)
+    t = np.unique(np.round(np.concatenate([t for t, _ in series]), 9))
+    t = t[t <= end_s + 1e-9]
+    values = np.full((len(series), len(t)), np.nan)
+    for row, (run_t, v) in zip(values, series):
+        smoothed = v if which == "max" else moving_average(v, smoothing)
+        keep = run_t <= end_s + 1e-9
+        row[np.searchsorted(t, np.round(run_t[keep], 9))] = smoothed[keep] * 100
+    counted = np.sum(~np.isnan(values), axis=0)
+    mean = np.nansum(values, axis=0) / counted
+    spread = np.nansum((values - mean) ** 2, axis=0)
+    std = np.sqrt(np.divide(spread, counted - 1, out=np.zeros_like(spread), where=counted > 1))
+    return t, mean, std
 
 
 def _plot(ax, curve, label: str, color: str, dashed: bool = False) -> None:

@@ -99,3 +99,19 @@ def test_the_terrain_bars_are_named_whichever_terrains_have_them(tmp_path, drawn
         figures.plot_terrain(tmp_path / "terrain.png", conditions, ex.Scale(1.0, 5.0))
     legend = drawn[0].axes[1].get_legend()
     assert [text.get_text() for text in legend.get_texts()] == ["own gait", "flat-terrain gait"]
+
+
+def test_the_curves_match_runs_by_time_when_one_misses_an_iteration():
+    """Two runs alike but for a window lost in one: its later iterations are not shifted onto
+    the other's earlier ones (the mean and spread stay those of identical runs)."""
+    from launch.run_stats import Run
+
+    t_end = 2.5 * np.arange(1, 21)
+    reward = t_end / 100.0  # rising: a shift would show
+    whole = Run("a", {"learner": "frozen"}, t_end, reward, {})
+    missing = Run("b", {"learner": "frozen"}, np.delete(t_end, 9), np.delete(reward, 9), {},
+                  window=np.delete(np.arange(20), 9))
+    t, mean, std = figures._curves([whole, missing], "max", 1)
+    np.testing.assert_allclose(t, 5.0 * np.arange(1, 11))  # iteration 5 (windows 8, 9) is missing in one
+    assert std[t > 25.0].max() < 1e-9  # after the lost window: the same values at the same times
+    np.testing.assert_allclose(mean[t > 25.0], 100 * t[t > 25.0] / 100.0)
