@@ -90,7 +90,8 @@ def _failure_row(condition: str, run: Run, scale: ex.Scale) -> dict:
         **_max_columns(run),
         "before_cm_s": 100 * interval_mean(run, at - scale.seconds(ONLINE_S), at),
         "after_cm_s": 100 * interval_mean(run, end - scale.seconds(AFTER_FAILURE_S), end),
-        "convergence_s": convergence_time(t[after] - at, v[after], window),
+        # Without adaptation nothing learns after the failure: no convergence to time.
+        "convergence_s": None if run.config.get("freeze_on_fail") else convergence_time(t[after] - at, v[after], window),
         **_gait_columns(run),
     }
 
@@ -250,7 +251,7 @@ def paper_rows(conditions: dict[tuple[str, str], Condition], scale: ex.Scale) ->
     """The rows of the report's table, labelled with the intervals measured at ``scale``."""
     online_s, after_s = scale.seconds(ONLINE_S), scale.seconds(AFTER_FAILURE_S)
     at, end = scale.seconds(ex.FAILURE_AT_S), ex.failure_run_s(scale)
-    type1_s = scale.seconds(ex.MORPHOLOGY_S["type1"])
+    type1_s, type2_s = scale.seconds(ex.MORPHOLOGY_S["type1"]), scale.seconds(ex.MORPHOLOGY_S["type2"])
 
     def cond(experiment: str, name: str) -> Condition:
         return conditions.get((experiment, name), Condition(experiment, name))
@@ -267,12 +268,14 @@ def paper_rows(conditions: dict[tuple[str, str], Condition], scale: ex.Scale) ->
         ):
             spsa, rand = cond("morphology", f"{robot}-spsa"), cond("morphology", f"{robot}-random")
             rand_reeval = cond("morphology", ex.random_reeval_condition(robot))
+            # Type 2 runs until it has converged, longer than the paper's ≈ 30 min: its rows say how long.
             period = (f"{interval_label(scale, type1_s - online_s, type1_s, '1600–2000 s')}, the paper's it. 400–500"
-                      if robot == "type1" else f"last {online_s:g} s")
+                      if robot == "type1" else f"last {online_s:g} s of {type2_s:g} s")
+            run_length = "" if robot == "type1" else f" in {type2_s:g} s"
             rows += [
                 Row(section, f"{label} SPSA online velocity, {period} (cm/s)", online, f"{online}", "velocity",
                     spsa.values("online_cm_s")),
-                Row(section, f"{label} random search maximum velocity (cm/s)", rmax, f"{rmax}", "velocity",
+                Row(section, f"{label} random search maximum velocity{run_length} (cm/s)", rmax, f"{rmax}", "velocity",
                     rand.values("max_cm_s")),
                 p_row(section, f"{label} P, SPSA online vs random search maximum", p, f"{p:.3g}",
                       spsa.values("online_cm_s"), rand.values("max_cm_s")),
@@ -329,9 +332,8 @@ def paper_rows(conditions: dict[tuple[str, str], Condition], scale: ex.Scale) ->
                             c.values("snr")))
         for a in flat:
             mine, others = cond("terrain", ex.reeval_condition(a, a)), cond("terrain", ex.reeval_condition(0.0, a))
-            rows.append(Row("5.2", f"a = {a:g} m: P, flat-terrain gaits vs own gaits (not tested in the paper)", None,
-                            "— (flat gaits faster)", "p", [welch_p(others.values("reeval_cm_s"), mine.values("reeval_cm_s"))],
-                            n=min(len(mine.rows), len(others.rows))))
+            rows.append(p_row("5.2", f"a = {a:g} m: P, flat-terrain gaits vs own gaits (not tested in the paper)", None,
+                              "— (flat gaits faster)", others.values("reeval_cm_s"), mine.values("reeval_cm_s")))
         for a in ex.TERRAINS_M:
             c = cond("terrain", ex.amplitude_label(a))
             rows.append(Row("5.2", f"a = {a:g} m: SPSA gaits that are trots", None, "all trot-like", "gait", c.gaits()))
@@ -421,8 +423,11 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
               f"velocity per iteration (random search: of the best-so-far Max curve) reaches "
               f"{CONVERGENCE_FRACTION:.0%} of its final value (the mean of the last "
               f"{scale.iterations(CONVERGENCE_MA_ITERATIONS)} iterations), as the end time of that window. A trailing "
-              f"window cannot end before iteration {scale.iterations(CONVERGENCE_MA_ITERATIONS)}. Failure runs: "
-              "measured from the failure, over the iterations after it.", ""]
+              f"window cannot end before iteration {scale.iterations(CONVERGENCE_MA_ITERATIONS)}, so a trial given "
+              f"{scale.iterations(CONVERGENCE_MA_ITERATIONS) * scale.iteration_s:g} s had reached that level within "
+              "the first window, and a curve that reaches its level at once is timed a window late (the paper's "
+              "times are read off its curves). Failure runs: measured from the failure, over the iterations after "
+              "it; without adaptation nothing learns after it, so there is no time.", ""]
     conv_rows = []
     for condition in conditions.values():
         values = condition.values("convergence_s")

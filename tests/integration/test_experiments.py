@@ -95,6 +95,10 @@ def test_every_trial_and_output_is_written(sweep):
     # one row per trial and condition: 4 morphology + 2 of their re-evaluations + 4 failure
     # + 3 terrain learning + 5 re-evaluations
     assert len(rows) == TRIALS * (4 + 2 + 4 + 3 + 5)
+    failure_rows = [r for r in rows if r["experiment"] == "failure"]
+    assert {r["convergence_s"] == "" for r in failure_rows if r["condition"].endswith("-noadapt")} == {True}, \
+        "nothing learns after the failure without adaptation: no convergence time"
+    assert {r["convergence_s"] == "" for r in failure_rows if r["condition"].endswith("-adapt")} == {False}
     assert {r["gait"] for r in rows if r["learner"] != "frozen"} <= {"trot", "pace", "bound", "other"}
     classified = sorted((r["condition"], r["seed"], r["gait"]) for r in rows
                         if r["learner"] != "frozen" and r["gait"] not in ("", "n/a"))
@@ -170,9 +174,9 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
     for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 30.0)):
         online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
         best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
-        period = "5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 5 s"
+        period = "5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 5 s of 80 s"
         check(f"{label} SPSA online velocity, {period} (cm/s)", online)
-        check(f"{label} random search maximum velocity (cm/s)", best)
+        check(f"{label} random search maximum velocity{'' if robot == 'type1' else ' in 80 s'} (cm/s)", best)
         p = stats.ttest_ind(online, best, equal_var=False).pvalue
         assert rows[f"{label} P, SPSA online vs random search maximum"]["ours"] == f"{p:.3g}"
         best_gait = reevaluated(f"morphology/reeval-{robot}-random")[0]
