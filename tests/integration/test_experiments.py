@@ -174,9 +174,9 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
     for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 30.0)):
         online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
         best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
-        period = "5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500" if robot == "type1" else "last 5 s of 80 s"
+        period = "5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500" if robot == "type1" else f"last 5 s of {end:g} s"
         check(f"{label} SPSA online velocity, {period} (cm/s)", online)
-        check(f"{label} random search maximum velocity{'' if robot == 'type1' else ' in 80 s'} (cm/s)", best)
+        check(f"{label} random search maximum velocity{'' if robot == 'type1' else f' in {end:g} s'} (cm/s)", best)
         p = stats.ttest_ind(online, best, equal_var=False).pvalue
         assert rows[f"{label} P, SPSA online vs random search maximum"]["ours"] == f"{p:.3g}"
         best_gait = reevaluated(f"morphology/reeval-{robot}-random")[0]
