@@ -257,3 +257,17 @@ def test_a_port_is_in_use_while_something_listens_but_not_for_an_earlier_runs_cl
     client.close()
     listener.close()
     assert not tcp_port_in_use(port)
+
+
+def test_the_worlds_roll_call_passes_over_a_strangers_token_under_the_module_prefix(peers):
+    """A token whose ident no process of ours could have must not end the world process."""
+    from world_sim.__main__ import alive
+
+    world, module = peers
+    tokens = [module.liveliness().declare_token(keys.liveliness_key("r1", "module", "front")),
+              module.liveliness().declare_token(f"{keys.liveliness_prefix('r1', 'module').rstrip('*/')}/not.an.id")]
+    try:
+        assert eventually(lambda: alive(world, "r1", "module") or None, "no module token") == {"front"}
+    finally:
+        for token in tokens:
+            token.undeclare()
