@@ -12,6 +12,7 @@ import os
 import queue
 import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -86,6 +87,26 @@ class Stop(BaseException):
 
 _stop_signal: list[str] = []
 """The name of the first SIGTERM/SIGINT received, once one was."""
+
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""Ctrl-C and the SIGTERM of a launcher, a sweep or a system shutting down."""
+
+
+@contextlib.contextmanager
+def stop_signals_handled(handler):
+    """Within, STOP_SIGNALS go to ``handler`` (a function of the signal and frame, or
+    signal.SIG_IGN); the handlers before are restored after. Outside the main thread, which
+    cannot set handlers, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for sig, before in previous.items():
+            signal.signal(sig, before)
 
 
 def raise_stop_on_signals() -> None:

@@ -11,12 +11,11 @@ import os
 import re
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import NoReturn
 
-from bus.runtime import robot_name
+from bus.runtime import STOP_SIGNALS, robot_name, stop_signals_handled
 from bus.session import endpoint, existing_file
 from bus.validate import Diverged, missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
@@ -29,7 +28,6 @@ from world_sim.model_builder import PhysicsConfig, check_overlaps, place_bodies,
 from world_sim.morphology import Morphology, MorphologyError, load_morphology
 from world_sim.terrain import Terrain
 from world_sim.world import WorldConfig
-
 
 
 class EngineError(RuntimeError):
@@ -365,20 +363,11 @@ def refuse(parser: argparse.ArgumentParser, message: str) -> NoReturn:
     parser.exit(2, f"{parser.prog}: error: {message}\n")
 
 
-@contextlib.contextmanager
 def stop_signals_ignored():
-    """Within, Ctrl-C and SIGTERM are ignored: the clean-up after a run is its stop, and a first
-    signal landing in it would cut it short (files unfinished, children left running). Outside
-    the main thread, which cannot set handlers, nothing changes."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = {sig: signal.signal(sig, signal.SIG_IGN) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    """A context in which Ctrl-C and SIGTERM are ignored: the clean-up after a run is its stop,
+    and a first signal landing in it would cut it short (files unfinished, children left
+    running). Outside the main thread, which cannot set handlers, nothing changes."""
+    return stop_signals_handled(signal.SIG_IGN)
 
 
 @contextlib.contextmanager
@@ -387,19 +376,14 @@ def stopped_by_the_first_signal():
     so that an impatient second one cannot cut the stop's clean-up short (the children
     stopped, the trace and summary finished, the learning curve drawn). The handlers before
     are restored after (the tests run commands in their own process)."""
-    stop_signals = (signal.SIGINT, signal.SIGTERM)
 
     def stop(signum, _frame):
-        for sig in stop_signals:
+        for sig in STOP_SIGNALS:
             signal.signal(sig, signal.SIG_IGN)
         raise KeyboardInterrupt(signal.Signals(signum).name)
 
-    previous = {sig: signal.signal(sig, stop) for sig in stop_signals}
-    try:
+    with stop_signals_handled(stop):
         yield
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
 
 
 def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:

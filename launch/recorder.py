@@ -17,7 +17,6 @@ import os
 import platform
 import signal
 import sys
-import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -26,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus.runtime import make_directory, write_json_atomic
+from bus.runtime import make_directory, stop_signals_handled, write_json_atomic
 from module_agent.cpg import N_MOTORS
 
 REWARD_COLUMNS = ("window", "t_end_s", "reward_m_s", "kind")
@@ -153,17 +152,11 @@ def signals_deferred():
     """Within, a Ctrl-C or SIGTERM waits for the block's end and then takes its course: a row
     and the recorder's count of it are written together or not at all (a signal handler may
     otherwise raise between any two steps). Outside the main thread nothing changes."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
     caught: list[int] = []
-    stop_signals = (signal.SIGINT, signal.SIGTERM)
-    previous = {sig: signal.signal(sig, lambda signum, _frame: caught.append(signum)) for sig in stop_signals}
     try:
-        yield
+        with stop_signals_handled(lambda signum, _frame: caught.append(signum)):
+            yield
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
         if caught:
             signal.raise_signal(caught[0])  # to the handler of before, now that the block is whole
 
