@@ -47,6 +47,14 @@ def count(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
+def require_count(name: str, value) -> int:
+    """``value``, read back from JSON (it may be anything), if it is an integer >= 0; else
+    ValueError naming ``name``."""
+    if not count(value):
+        raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    return value
+
+
 def missing_keys(data: object, keys: tuple[str, ...]) -> list[str]:
     """The ``keys`` that a JSON document read from a file lacks (all of them if it is no object)."""
     return [key for key in keys if not (isinstance(data, dict) and key in data)]

@@ -22,7 +22,7 @@ from bus.runtime import (add_launcher_wait_argument, add_process_arguments, awai
                          Unusable, configure_logging, make_directory, query, reading, run_process, write_json_atomic)
 from bus.schema import STOP, ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
-from bus.validate import count, positive_number
+from bus.validate import positive_number, require_count
 from module_agent.controller import OscillatorsDiverged, check_checkpoint
 from module_agent.learners import starts_iteration
 from module_agent.settings import ControllerSettings, build_controller
@@ -87,9 +87,7 @@ class ModuleProcess:
         with reading("the world's settings"):
             settings = json.loads(settings_msg.json_text)
             self.settings = ControllerSettings.from_dict(settings["controller"])
-            self.n_ticks = settings["n_ticks"]
-            if not count(self.n_ticks):
-                raise ValueError(f"n_ticks must be an integer >= 0, got {self.n_ticks!r}")
+            self.n_ticks = require_count("n_ticks", settings["n_ticks"])
         plugged = query(session, keys.neighbours_key(self.robot, self.me), Neighbours, args.startup_timeout)
         try:
             self.neighbours = neighbours_of(plugged, self.me)

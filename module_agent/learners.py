@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bus.validate import count, finite_number, positive, require
+from bus.validate import finite_number, positive, require, require_count
 from module_agent.cpg import N_PARAMS
 
 WINDOWS_PER_ITERATION = 2
@@ -240,8 +240,7 @@ def check_learner_state(state) -> None:
     if not isinstance(state, dict) or not isinstance(state.get("name"), str) or state["name"] not in LEARNERS:
         raise ValueError(f"learner must be a learner state of one of {', '.join(LEARNERS)}")
     check_scaled("learner.theta", state.get("theta"))
-    if not count(state.get("iteration")):
-        raise ValueError("learner.iteration must be an integer >= 0")
+    require_count("learner.iteration", state.get("iteration"))
     try:
         np.random.default_rng().bit_generator.state = state.get("rng")
     except (TypeError, ValueError, KeyError, OverflowError):  # OverflowError: an int past 128 bits

@@ -10,7 +10,7 @@ import numpy as np
 
 from module_agent.controller import ModuleController
 from module_agent.cpg import CpgConfig
-from bus.validate import count, positive, require
+from bus.validate import count, positive, require, require_count
 from module_agent.learners import LEARNERS, SpsaConfig, make_learner
 
 
@@ -41,8 +41,7 @@ class ControllerSettings:
     def __post_init__(self) -> None:  # read from the world's settings reply, which may be anything
         if not (isinstance(self.learner, str) and self.learner in LEARNERS):
             raise ValueError(f"learner must be one of {', '.join(LEARNERS)}, got {self.learner!r}")
-        if not count(self.seed):
-            raise ValueError(f"seed must be an integer >= 0, got {self.seed!r}")
+        require_count("seed", self.seed)
         if not (count(self.ticks_per_window) and self.ticks_per_window >= 1):
             raise ValueError(f"ticks_per_window must be an integer >= 1, got {self.ticks_per_window!r}")
         if not (self.freeze_at_window is None or count(self.freeze_at_window)):

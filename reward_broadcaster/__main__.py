@@ -16,7 +16,7 @@ from bus.runtime import (GONE, add_launcher_wait_argument, add_process_arguments
                          configure_logging, query, reading, run_process)
 from bus.schema import STOP, Control, MessageError, Pose, Reward, Settings
 from bus.session import Sender
-from bus.validate import count
+from bus.validate import require_count
 from reward_broadcaster.core import RewardConfig, RewardMeter
 
 log = logging.getLogger("reward_broadcaster")
@@ -40,8 +40,7 @@ def run(args: argparse.Namespace, session) -> None:
     with reading("the world's settings"):
         spec = json.loads(settings.json_text)
         meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
-        if not count(spec["n_ticks"]):
-            raise ValueError(f"n_ticks must be an integer >= 0, got {spec['n_ticks']!r}")
+        require_count("n_ticks", spec["n_ticks"])
     publisher = Sender(session, keys.reward_key(args.robot))
     # A restarted broadcaster's first rewards must reach the launcher, which records them, not
     # only the modules, which learn from them; modules wait for rewards once its token is up.

@@ -29,7 +29,7 @@ from bus import keys
 from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, run_process
 from bus.schema import STOP, Control, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
-from bus.validate import count, missing_keys, positive_number
+from bus.validate import count, missing_keys, positive_number, require_count
 from world_sim.attendance import Attendance
 from world_sim.morphology import Morphology, MorphologyError, morphology_from
 from world_sim.morphosis import Change, by_tick, change_event, morphologies
@@ -85,9 +85,7 @@ class Schedule:
     def of(cls, spec: dict, morphology: Morphology) -> Schedule:
         """ValueError (or KeyError, TypeError) naming what cannot run: a tick outside the run,
         a failure of a module the robot does not have then, a change that cannot be made."""
-        n_ticks = spec["n_ticks"]
-        if not count(n_ticks):
-            raise ValueError(f"n_ticks must be an integer >= 0, got {n_ticks!r}")
+        n_ticks = require_count("n_ticks", spec["n_ticks"])
         changes = [Change(**c) for c in spec.get("morphosis", [])]
         for change in changes:
             if not (count(change.tick) and 1 <= change.tick < n_ticks):
