@@ -73,11 +73,10 @@ class PhysicsConfig:
         require(self, ("timestep_s", "torque_limit_nm", "max_speed_rad_s", "position_gain_1_s", "velocity_gain_nm_s",
                        "contact_timeconst_s", "contact_dampratio", "module_mass_kg", "friction"), positive, "> 0")
         require(self, ("bounce_speed_m_s", "armature_kg_m2", "damping_nm_s"), non_negative, ">= 0")
-        if self.torque_at_max_speed_nm is not None and not 0 <= self.torque_at_max_speed_nm <= self.torque_limit_nm:
-            raise ValueError(f"torque_at_max_speed_nm must be in [0, torque_limit_nm = {self.torque_limit_nm}], "
-                             f"got {self.torque_at_max_speed_nm}")
-        if not 0 <= self.restitution < 1:
-            raise ValueError(f"restitution must be in [0, 1), got {self.restitution}")
+        if self.torque_at_max_speed_nm is not None:
+            require(self, ("torque_at_max_speed_nm",), lambda torque: 0 <= torque <= self.torque_limit_nm,
+                    f"in [0, torque_limit_nm = {self.torque_limit_nm}]")
+        require(self, ("restitution",), lambda restitution: 0 <= restitution < 1, "in [0, 1)")
         if self.contact_timeconst_s < 2 * self.timestep_s:
             raise ValueError(f"contact_timeconst_s must be >= 2 * timestep_s, got {self.contact_timeconst_s}")
 

@@ -31,6 +31,8 @@ def test_a_terrain_amplitude_that_is_no_finite_number_at_least_0_is_refused(ampl
     (lambda: CpgConfig(gamma=float("inf")), "gamma must be a finite number, got inf"),
     (lambda: CpgConfig(w_motor_clock=True), "w_motor_clock must be a finite number, got True"),
     (lambda: PhysicsConfig(friction=float("nan")), "friction must be a finite number, got nan"),
+    (lambda: PhysicsConfig(restitution=False), "restitution must be a finite number, got False"),
+    (lambda: PhysicsConfig(torque_at_max_speed_nm="3"), "torque_at_max_speed_nm must be a finite number, got '3'"),
     (lambda: SpsaConfig(gain_a=10 ** 400), "gain_a must be a finite number"),
     (lambda: Terrain(0.1, wavenumber_rad_m=float("inf")), "wavenumber_rad_m must be > 0"),
     (lambda: Terrain(0.1, samples_per_period=100.5), "samples_per_period must be an integer >= 8, got 100.5"),
