@@ -172,6 +172,9 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
     if not isinstance(data, dict):
         raise _fail(source, "top level", "must be a JSON object")
     _refuse_unknown_fields(source, "top level", data, {"name", "description", "root", "modules", "connections"})
+    for text_field in ("name", "description"):
+        if not isinstance(data.get(text_field, ""), str):
+            raise _fail(source, text_field, f"must be a string, got {data[text_field]!r}")
     name = data.get("name", Path(source).stem)
     modules_raw = data.get("modules")
     if not isinstance(modules_raw, list) or not modules_raw:
@@ -236,8 +239,8 @@ def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
         connections.append(Connection(first, second, rotation))
 
     morphology = Morphology(
-        name=str(name), root=root, modules=tuple(modules), connections=tuple(connections),
-        description=str(data.get("description", "")), source=source,
+        name=name, root=root, modules=tuple(modules), connections=tuple(connections),
+        description=data.get("description", ""), source=source,
     )
     reached = {m for m, _ in morphology.tree()}
     if reached != ids:

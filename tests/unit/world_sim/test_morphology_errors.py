@@ -104,6 +104,9 @@ BROKEN = {
         ["connections[1]", "'rotaton'", "known: connectors, rotation"],
     ),
     "no_modules": ({"modules": [], "connections": []}, ["modules: must be a non-empty list"]),
+    "name_not_a_string": (spine_with_legs(*GOOD) | {"name": None}, ["name: must be a string, got None"]),
+    "description_not_a_string": (spine_with_legs(*GOOD) | {"description": {"x": 1}},
+                                 ["description: must be a string, got {'x': 1}"]),
     "connections_not_a_list": (spine_with_legs(*GOOD) | {"connections": None}, ["connections: must be a list"]),
     "root_not_a_name": (spine_with_legs(*GOOD) | {"root": ["spine"]}, ["root", "unknown module ['spine']"]),
     "id_with_a_line_break": (  # accepted once, it ran in process and hung the zenoh engine, whose keys refuse it
