@@ -87,11 +87,12 @@ def _ccw_corners() -> list[tuple[str, float]]:
     return sorted(CORNERS, key=lambda c: c[1])
 
 
-def gait_of(robot: str, theta: dict[str, np.ndarray]) -> tuple[str, dict[str, float]]:
+def gait_of(robot: str, theta: dict[str, np.ndarray], locked: frozenset[str] = frozenset()) -> tuple[str, dict[str, float]]:
     """The class of a final gait (θ per module, scaled) and its hip phases relative to FL
-    ("n/a" for robots without four legs)."""
+    ("n/a" for robots without four legs, or with a leg among the ``locked`` modules: its θ
+    still has a phase, but its hip does not swing)."""
     legs = leg_places(robot)
-    if legs is None or not all(m in theta for m in legs.values()):
+    if legs is None or not all(m in theta for m in legs.values()) or locked & set(legs.values()):
         return "n/a", {}
     phases = {place: hip_phase_rad(theta[module]) for place, module in legs.items()}
     relative = {place: wrap(p - phases["FL"]) for place, p in phases.items()}

@@ -53,7 +53,7 @@ def _base_row(experiment: str, condition: str, run: Run) -> dict:
 
 
 def _gait_columns(run: Run) -> dict:
-    gait, relative = gait_of(run.config["robot"], run.theta)
+    gait, relative = gait_of(run.config["robot"], run.theta, frozenset(f["module"] for f in run.config["failures"]))
     return {"gait": gait, **{f"hip_phase_{p.lower()}_rad": round(v, 4) for p, v in relative.items()}}
 
 
@@ -445,7 +445,7 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
               "pair (HL, HR); anything else is **other**. A leg's place (FL, FR, HL, HR) is read off its position "
               "around the robot's centre in the zero posture, in the spine's frame (x along the spine, front = +x): "
               "the four legs in counter-clockwise order take the places FR, FL, HL, HR in the rotation with the "
-              "smallest angular error. "
+              "smallest angular error. A run whose failed module is a leg has no class (n/a): that leg is locked. "
               + _leg_text(conditions)
               + " These are controller phases, not measured foot motion, and the robot may walk in any direction "
               "of the plane, so pace and bound name the two adjacent-pair gaits in the robot's frame (for a "

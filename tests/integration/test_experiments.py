@@ -99,7 +99,9 @@ def test_every_trial_and_output_is_written(sweep):
     assert {r["convergence_s"] == "" for r in failure_rows if r["condition"].endswith("-noadapt")} == {True}, \
         "nothing learns after the failure without adaptation: no convergence time"
     assert {r["convergence_s"] == "" for r in failure_rows if r["condition"].endswith("-adapt")} == {False}
-    assert {r["gait"] for r in rows if r["learner"] != "frozen"} <= {"trot", "pace", "bound", "other"}
+    learned = [r for r in rows if r["learner"] != "frozen"]
+    assert {r["gait"] for r in learned if r["failed_module"] != "left"} <= {"trot", "pace", "bound", "other"}
+    assert {r["gait"] for r in learned if r["failed_module"] == "left"} == {"n/a"}, "a locked leg does not swing"
     classified = sorted((r["condition"], r["seed"], r["gait"]) for r in rows
                         if r["learner"] != "frozen" and r["gait"] not in ("", "n/a"))
     assert classified and sorted((condition.strip(), seed.strip(), gait.strip())

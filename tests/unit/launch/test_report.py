@@ -63,11 +63,11 @@ def test_leg_places_come_from_the_morphology():
     assert leg_places("no-such-robot.json") is None
 
 
-def gait_with_phases(robot, scaled: dict[str, float]) -> tuple[str, dict[str, float]]:
+def gait_with_phases(robot, scaled: dict[str, float], locked: frozenset[str] = frozenset()) -> tuple[str, dict[str, float]]:
     theta = {m: np.full(9, 0.5) for m in (*leg_places(robot).values(), "spine")}
     for module, value in scaled.items():
         theta[module][1] = value
-    return gait_of(robot, theta)
+    return gait_of(robot, theta, locked)
 
 
 def test_type1_diamond_trot_moves_front_with_hind_and_left_with_right():
@@ -77,6 +77,13 @@ def test_type1_diamond_trot_moves_front_with_hind_and_left_with_right():
     assert abs(relative["FR"]) == pytest.approx(PI)  # front
     assert gait_with_phases("type1", {"front": 0.5, "left": 0.5, "hind": 0.0, "right": 0.0})[0] == "bound"
     assert gait_with_phases("type1", {"left": 0.5, "hind": 0.5, "front": 0.0, "right": 0.0})[0] == "pace"
+
+
+def test_a_robot_with_a_locked_leg_has_no_gait_class_whatever_the_leg_s_phase():
+    trot = {"front": 0.5, "hind": 0.5, "left": 0.0, "right": 0.0}
+    assert gait_with_phases("type1", trot)[0] == "trot"
+    assert gait_with_phases("type1", trot, frozenset({"left"})) == ("n/a", {})
+    assert gait_with_phases("type1", trot, frozenset({"spine"}))[0] == "trot"  # the legs still swing
 
 
 def test_type2_legs_and_unknown_robots():
