@@ -158,6 +158,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 
 OPTION_OF_FIELD = {"duration_s": "--duration", "window_s": "--window", "settle_s": "--settle",
                    "control_period_s": "--control-period", "amplitude_m": "--terrain",
+                   "gain_a": "--spsa-a", "perturbation_c": "--spsa-c", "max_step": "--spsa-epsilon",
                    **PHYSICS_FIELDS_WITH_OWN_OPTION}
 """The settings' field names and the options that set them, for error messages."""
 

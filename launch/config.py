@@ -78,7 +78,9 @@ def _event_time(option: str, text: str, zero_allowed: bool = False) -> float:
         time_s = float(text)
     except ValueError:
         raise ValueError(f"{option} time must be a number of seconds, got {text!r}") from None
-    if not (math.isfinite(time_s) and (time_s >= 0 if zero_allowed else time_s > 0)):
+    if not math.isfinite(time_s):
+        raise ValueError(f"{option} time must be a finite number of seconds, got {text}")
+    if not (time_s >= 0 if zero_allowed else time_s > 0):
         raise ValueError(f"{option} time must be {'>=' if zero_allowed else '>'} 0 seconds, got {text}")
     return time_s
 

@@ -69,6 +69,8 @@ def test_invalid_json_is_named(tmp_path):
     (["--fail", "spine"], "--fail must look like MODULE@SECONDS, got 'spine'"),
     (["--fail", "spine@1.2.3"], "--fail time must be a number of seconds, got '1.2.3'"),
     (["--detach", "left@1e"], "--detach time must be a number of seconds, got '1e'"),
+    (["--fail", "spine@1e400"], "--fail time must be a finite number of seconds, got 1e400"),
+    (["--spsa-c", "0.6"], "--spsa-c must be < 0.5, got 0.6"),
     (["--duration", "5", "--fail", "spine@100"], "--fail spine@100: not before the run ends at 5 s"),
     (["--terrain", "-0.1"], "--terrain: must be a number >= 0, got '-0.1'"),
     (["--terrain", "flat"], "--terrain: must be a number >= 0, got 'flat'"),
