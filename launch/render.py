@@ -155,8 +155,11 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
         if change.tick * config.control_period_s <= when:
             morphology = shape
     theta = {m: t for m, t in {**(config.initial_theta or {}), **gait.theta}.items() if m in morphology.module_ids}
-    frozen = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
-                                 initial_theta=theta or None, engine="inproc", morphosis=())
+    try:
+        frozen = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
+                                     initial_theta=theta or None, engine="inproc", morphosis=())
+    except ValueError as err:  # a replay too long to run
+        raise RenderError(f"--seconds {seconds:g}: too long to replay ({err})") from None
     unrecorded = (*settings_missing_from(recorded["run"]), *(() if isinstance(document, dict) else ("morphology",)))
     return Replay(frozen, morphology, gait, tuple(sorted({m for m in failed if m in morphology.module_ids})), unrecorded)
 

@@ -207,6 +207,15 @@ def test_a_frame_rate_whose_frames_miss_the_control_ticks_is_refused(run_dir, tm
     assert not (tmp_path / "clips").exists()
 
 
+def test_a_clip_too_long_to_replay_is_refused_with_one_line(run_dir, tmp_path, capsys):
+    code, err = roombots_here(capsys, "render", str(run_dir), "--out", str(tmp_path / "clips" / "x.mp4"),
+                              "--seconds", "1e7")
+    assert code == 2 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].endswith("--seconds 1e+07: too long to replay (duration_s must be at most "
+                                                  "2e+06 s (1e+08 control ticks), got 1e+07)")
+    assert not (tmp_path / "clips").exists()
+
+
 def test_a_clip_ffmpeg_cannot_write_ends_with_one_line(run_dir, capsys):
     code, err = roombots_here(capsys, "render", str(run_dir), "--out", "/proc/clip.mp4", "--seconds", "0.1",
                               "--fps", "10", "--width", "64", "--height", "48")
