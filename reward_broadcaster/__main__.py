@@ -72,12 +72,16 @@ def run(args: argparse.Namespace, session) -> None:
                         return
                     continue
                 pose = Pose.decode(payload)
+                # A pose far out (a forged one: the world stops on diverging physics) can make a
+                # window's reward infinite, which no Reward holds: the window is lost, the broadcaster goes on.
+                measured = meter.on_tick(pose.tick, pose.com_xy)
+                reward = None if measured is None else Reward(measured.window, measured.t_end_s, measured.reward_m_s,
+                                                              inbox.dropped).encode()
             except (MessageError, ValueError) as err:
                 inbox.drop(key, err)
                 continue
-            measured = meter.on_tick(pose.tick, pose.com_xy)
-            if measured is not None:
-                publisher.put(Reward(measured.window, measured.t_end_s, measured.reward_m_s, inbox.dropped).encode())
+            if reward is not None:
+                publisher.put(reward)
                 measured_last = measured.window >= last_window
     finally:
         token.undeclare()

@@ -60,12 +60,15 @@ class RewardMeter:
 
     def on_tick(self, tick: int, com_xy: tuple[float, float]) -> WindowReward | None:
         """Feed the centre of mass (m) at the start of a tick; returns the reward of the
-        window that ends at this tick, if one does."""
+        window that ends at this tick, if one does (infinite if the displacement overflows)."""
         window, phase = divmod(tick, self.ticks_per_window)
         result = None
         if phase == 0 and window > 0 and (window - 1) in self._start:
             x0, y0 = self._start.pop(window - 1)
-            distance = math.sqrt((com_xy[0] - x0) ** 2 + (com_xy[1] - y0) ** 2)
+            try:
+                distance = math.sqrt((com_xy[0] - x0) ** 2 + (com_xy[1] - y0) ** 2)
+            except OverflowError:  # a track out beyond 1e154 m; the next window's start is still kept
+                distance = math.inf
             result = WindowReward(window - 1, tick * self.control_period_s, distance / self.measured_s)
         if phase == self.settle_ticks:
             # Only this window's start can still be used: one whose end sample was lost goes.

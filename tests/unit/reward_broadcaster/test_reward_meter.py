@@ -119,3 +119,10 @@ def test_the_reward_is_the_displacement_over_the_window_not_the_path(track, expe
 def test_a_reward_window_read_from_the_worlds_settings_is_checked(fields, problem):
     with pytest.raises(ValueError, match=re.escape(problem)):
         RewardConfig(**fields)
+
+
+def test_a_displacement_that_overflows_gives_an_infinite_reward_and_keeps_the_next_window_s_start():
+    meter = RewardMeter(RewardConfig(window_s=2.0), DT)
+    rewards = feed(meter, lambda t: (1e200 if round(t / DT) == 100 else 0.03 * t, 0.0), 2 * 100 + 1)
+    assert [r.window for _, r in rewards] == [0, 1]
+    assert all(r.reward_m_s == math.inf for _, r in rewards)  # 0 → 1e200 → 6 m
