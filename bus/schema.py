@@ -119,14 +119,25 @@ WINDOW_KIND = re.compile(r"[a-z][a-z_]{0,31}")
 _kind = _matching(WINDOW_KIND.pattern)
 
 
+def _not_json(constant: str) -> float:
+    raise ValueError(f"{constant} is not JSON")
+
+
+def _finite_json_number(text: str) -> float:
+    value = float(text)
+    if not math.isfinite(value):  # 1e999: Python reads it as inf, and writes it back as Infinity
+        raise ValueError(f"{text} is out of a float's range")
+    return value
+
+
 def _json_object(value: object) -> str:
     if isinstance(value, str):
         try:
-            if isinstance(json.loads(value), dict):
+            if isinstance(json.loads(value, parse_constant=_not_json, parse_float=_finite_json_number), dict):
                 return value
         except (ValueError, RecursionError):  # RecursionError: nested deeper than the parser goes
             pass
-    raise _Invalid("a JSON object as text")
+    raise _Invalid("a JSON object as text (no NaN or Infinity)")
 
 
 def _command(value: object) -> str:
@@ -170,7 +181,10 @@ class Message:
         """msgpack bytes of this message."""
         body = {"v": SCHEMA_VERSION, "type": self.TYPE}
         body.update((wire, getattr(self, name)) for name, wire, _ in self._fields())
-        return msgpack.packb(body, use_bin_type=True, use_single_float=False)
+        payload = msgpack.packb(body, use_bin_type=True, use_single_float=False)
+        if len(payload) > MAX_PAYLOAD_BYTES:  # every receiver would drop it
+            raise MessageError(f"{type(self).__name__}: payload of {len(payload)} bytes exceeds {MAX_PAYLOAD_BYTES}")
+        return payload
 
     @classmethod
     def decode(cls: type[M], payload: bytes) -> M:
@@ -196,7 +210,7 @@ def _unpack(name: str, payload: bytes) -> dict:
     try:
         body = msgpack.unpackb(payload, raw=False, use_list=False, strict_map_key=True)
     except (ValueError, TypeError) as bad:
-        raise MessageError(f"{name}: payload is not msgpack: {bad}") from None
+        raise MessageError(f"{name}: payload is not msgpack: {str(bad) or type(bad).__name__}") from None
     if not isinstance(body, dict):
         raise MessageError(f"{name}: payload must be a msgpack map, got {_show(body)}")
     version = body.get("v")

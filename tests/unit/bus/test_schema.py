@@ -175,6 +175,10 @@ def patched(cls, **changes):
         (Neighbours, patched(Neighbours, a=1), "Neighbours.attached"),
         (Control, patched(Control, c="go"), "Control.command must be one of ('stop',), got 'go'"),
         (Settings, patched(Settings, j='{"a": ' + "[" * 20_000 + "]" * 20_000 + "}"), "Settings.json_text must be a JSON object"),
+        (Event, patched(Event, f='{"module": "spine", "x": NaN}'), "Event.fields_json must be a JSON object as text"),
+        (Event, patched(Event, f='{"x": -Infinity}'), "Event.fields_json must be a JSON object"),
+        (Settings, patched(Settings, j='{"x": 1e999}'), "Settings.json_text must be a JSON object"),
+        pytest.param(Tick, b"\x91" * 2000 + b"\xc0", "payload is not msgpack: StackError", id="nested-too-deep"),
         (Status, patched(Status, d="Plus"), "Status.kind must be a string matching"),
         (Status, patched(Status, d=""), "Status.kind must be a string matching"),
         (Status, patched(Status, d="x" * 33), "Status.kind must be a string matching"),
@@ -186,6 +190,11 @@ def test_bad_payloads_raise_message_error_naming_the_problem(cls, payload, expec
         cls.decode(payload)
     assert expected in str(info.value)
     assert cls.__name__ in str(info.value)
+
+
+def test_a_message_no_receiver_would_take_cannot_be_encoded():
+    with pytest.raises(MessageError, match=f"Settings: payload of 700.. bytes exceeds {MAX_PAYLOAD_BYTES}"):
+        Settings(json.dumps({"x": "a" * 70_000})).encode()
 
 
 def test_constructors_validate_like_decode():
