@@ -210,7 +210,8 @@ def scan(
         return None if metadata is None else _check_graph(json.loads(metadata["neighbours"]))
     except EndOfFile:
         raise TraceError(f"cannot read trace {path}: it ends before its first record (empty?)") from None
-    except (OSError, McapError, struct.error, KeyError, ValueError) as bad:
+    # TypeError, AttributeError: a valid MCAP file whose messages or graph are not of our shapes
+    except (OSError, McapError, struct.error, KeyError, ValueError, TypeError, AttributeError) as bad:
         raise TraceError(f"cannot read trace {path}: {type(bad).__name__}: {bad}") from None
 
 

@@ -242,6 +242,20 @@ def test_trace_without_graph_metadata_fails_the_check(tmp_path):
     assert check(path) == ["trace has no 'roombots' metadata with the neighbour graph"]
 
 
+@pytest.mark.parametrize("message, graph", [(b"[1, 2]", None), (b'{"undecodable": true}', "[]")])
+def test_a_valid_mcap_file_of_other_shapes_exits_2_with_a_message(tmp_path, capsys, message, graph):
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        if graph is not None:
+            writer.add_metadata(METADATA_NAME, {"robot": ROBOT, "neighbours": graph})
+        writer.add_message(writer.register_channel(keys.tick_key(ROBOT), "json", 0), 1, message, 1)
+        writer.finish()
+    assert summary_main(path) == 2 and check_main(path) == 2
+    assert capsys.readouterr().err.count("cannot read trace") == 2
+
+
 @pytest.mark.parametrize("content", [None, b"", b"MCAP", b"not an mcap file at all"])
 def test_unreadable_files_exit_2_with_a_message(tmp_path, capsys, content):
     path = tmp_path / "bad.mcap"
