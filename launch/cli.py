@@ -728,8 +728,8 @@ def build_parser() -> argparse.ArgumentParser:
                             help="where the trials, figures and report go (default: %(default)s)")
     experiment.add_argument("--duration-scale", type=positive_number, default=None, metavar="X",
                             help="multiply every duration, failure time and averaging interval by X, rounded to "
-                                 "whole iterations (at least one), e.g. 0.01 for a quick look; a DIR holds one "
-                                 "scale only (default: 1, the paper's protocol)")
+                                 "whole iterations (at least one), e.g. 0.01 for a quick look; the re-evaluations' "
+                                 "30 s lead-in stays; a DIR holds one scale only (default: 1, the paper's protocol)")
     experiment.add_argument("--report-only", action="store_true",
                             help="run nothing; write the report of the trials completed so far in DIR, at "
                                  "the scale they were run at")
