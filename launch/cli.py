@@ -66,8 +66,8 @@ class FieldSetting:
     """The argparse type of FIELD=VALUE for a config dataclass's numeric fields (--physics,
     --cpg): the field's name is checked, and its value read as its default's type."""
 
-    def __init__(self, config_class, label: str, own_options: dict[str, str] | None = None):
-        self.label, self.own_options = label, own_options or {}
+    def __init__(self, config_class, label: str, option: str, own_options: dict[str, str] | None = None):
+        self.label, self.option, self.own_options = label, option, own_options or {}
         self.defaults = config_class()
         self.fields = tuple(f.name for f in dataclasses.fields(config_class) if f.name not in self.own_options)
 
@@ -85,6 +85,11 @@ class FieldSetting:
         except argparse.ArgumentTypeError as error:
             raise argparse.ArgumentTypeError(f"{name} {error}") from None
 
+    def option_of_fields(self) -> dict[str, str]:
+        """field -> "--option field", for error messages; only names with an underscore, which
+        no sentence uses as a word (a message may speak of friction, not of contact_timeconst_s)."""
+        return {name: f"{self.option} {name}" for name in self.fields if "_" in name}
+
     def defaults_text(self, none_means: str = "") -> str:
         """FIELD=DEFAULT for every field, for --help (a default of None shown as ``none_means``)."""
         return ", ".join(f"{name}={none_means if value is None else f'{value:g}'}"
@@ -93,9 +98,9 @@ class FieldSetting:
 
 PHYSICS_FIELDS_WITH_OWN_OPTION = {"timestep_s": "--physics-step", "position_gain_1_s": "--servo-position-gain",
                                   "velocity_gain_nm_s": "--servo-velocity-gain"}
-PHYSICS_SETTING = FieldSetting(PhysicsConfig, "physics", PHYSICS_FIELDS_WITH_OWN_OPTION)
+PHYSICS_SETTING = FieldSetting(PhysicsConfig, "physics", "--physics", PHYSICS_FIELDS_WITH_OWN_OPTION)
 """The PhysicsConfig fields that --physics FIELD=VALUE sets."""
-CPG_SETTING = FieldSetting(CpgConfig, "oscillator")
+CPG_SETTING = FieldSetting(CpgConfig, "oscillator", "--cpg")
 """The CpgConfig fields (Table 1's fixed values) that --cpg FIELD=VALUE sets."""
 
 
@@ -159,7 +164,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
 OPTION_OF_FIELD = {"duration_s": "--duration", "window_s": "--window", "settle_s": "--settle",
                    "control_period_s": "--control-period", "amplitude_m": "--terrain",
                    "gain_a": "--spsa-a", "perturbation_c": "--spsa-c", "max_step": "--spsa-epsilon",
-                   **PHYSICS_FIELDS_WITH_OWN_OPTION}
+                   **PHYSICS_FIELDS_WITH_OWN_OPTION, **PHYSICS_SETTING.option_of_fields(),
+                   **CPG_SETTING.option_of_fields()}
 """The settings' field names and the options that set them, for error messages."""
 
 

@@ -79,6 +79,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--duration", "inf"], "--duration: must be a number > 0, got 'inf'"),
     (["--window", "1e-10"], "--window must be at least one control period (0.02 s), got 1e-10"),
     (["--duration", "1e12"], "--duration must be at most 2e+06 s (1e+08 control ticks), got 1e+12"),
+    (["--physics-step", "0.03"], "--physics contact_timeconst_s must be >= 2 * --physics-step, got 0.01"),
     (["--physics-step", "1e-300"], "--physics-step 1e-300 s makes 2e+298 physics steps per control period"),
     (["--seed", "1.5"], "--seed: must be an integer >= 0, got '1.5'"),
     (["--servo-velocity-gain", "0"], "--servo-velocity-gain: must be a number > 0, got '0'"),
