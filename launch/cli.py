@@ -789,3 +789,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # before anything started (each command reports a stop of what it ran itself)
         print("interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `roombots trace summary T | head`: the reader has all it wants
+        # Python flushes stdout again at exit, into the same closed pipe; point it at /dev/null.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE, as a shell tool killed by the broken pipe

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import subprocess
 import sys
 import threading
 
@@ -381,3 +382,15 @@ def test_a_trace_torn_by_a_failed_write_stays_readable_up_to_the_tear(tmp_path, 
     record_clock(trace, "a", "b", 2)
     trace.close()  # a summary written after the torn record would make the whole file unreadable
     assert [s.count for s in summarize(path)] == [1]
+
+
+def test_a_summary_piped_into_a_reader_that_stops_early_ends_quietly(tmp_path):
+    """`roombots trace summary T | head -1`: the launcher's stdout is a pipe closed before it writes."""
+    path = tmp_path / "run.mcap"
+    write(path, ticks=3)
+    proc = subprocess.Popen([sys.executable, "-m", "launch", "trace", "summary", str(path)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    proc.stdout.close()
+    err = proc.stderr.read()
+    assert proc.wait(timeout=120) == 141, err
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
