@@ -78,7 +78,9 @@ class ExperimentError(RuntimeError):
 
 
 def run_config_from_dict(data: dict) -> RunConfig:
-    """The RunConfig that ``RunConfig.to_dict()`` (config.json's "run") describes."""
+    """The RunConfig that ``RunConfig.to_dict()`` (config.json's "run") describes; settings it
+    lacks, whole sections too (a config.json of an older version), take today's defaults."""
+    data = _with_defaults(RunConfig().to_dict(), data)
     theta = data.get("initial_theta")
     return RunConfig(**{
         **data,
@@ -90,6 +92,13 @@ def run_config_from_dict(data: dict) -> RunConfig:
         "initial_theta": None if theta is None else {m: tuple(v) for m, v in theta.items()},
         "morphosis": tuple(Morphosis(**change) for change in data.get("morphosis", ())),
     })
+
+
+def _with_defaults(defaults: dict, found: dict) -> dict:
+    """``found`` with what it lacks of ``defaults``, section by section."""
+    return {**defaults, **{key: _with_defaults(defaults[key], value)
+                           if isinstance(defaults.get(key), dict) and isinstance(value, dict) else value
+                           for key, value in found.items()}}
 
 
 def default_run_args() -> argparse.Namespace:

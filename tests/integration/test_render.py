@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 from launch.render import RenderError, gait_at, replay_of
+from module_agent.cpg import CpgConfig
+from world_sim.terrain import Terrain
 from tests.in_process_cli import roombots_here
 
 
@@ -171,6 +173,17 @@ def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
                     "--width", "160", "--height", "120")
     assert done.returncode == 0, done.stderr
     assert "has no world.physics.contact_dampratio" in done.stderr and "this version's defaults" in done.stderr
+
+
+def test_a_run_that_did_not_record_whole_sections_of_settings_takes_their_defaults(run_dir, tmp_path):
+    old_run = tmp_path / "old-run"
+    shutil.copytree(run_dir, old_run)
+    config = json.loads((old_run / "config.json").read_text())
+    del config["run"]["cpg"], config["run"]["world"]["terrain"]
+    (old_run / "config.json").write_text(json.dumps(config))
+    replay = replay_of(old_run, None, seconds=1.0)
+    assert {"cpg", "world.terrain"} <= set(replay.unrecorded)
+    assert replay.config.cpg == CpgConfig() and replay.config.world.terrain == Terrain()
 
 
 def test_a_run_that_did_not_record_its_robot_is_named_as_rebuilt_from_its_file(run_dir, tmp_path):
