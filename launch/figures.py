@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -71,9 +72,16 @@ def _figure(ncols: int):
 
 
 def _save(plt, fig, path: Path) -> None:
+    """Write the figure beside ``path`` and rename it: one that cannot be written whole (a full
+    disk) leaves no torn file, and an earlier figure of that name as it was."""
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        fig.savefig(partial, dpi=120)
+        os.replace(partial, path)
+    finally:
+        partial.unlink(missing_ok=True)
+        plt.close(fig)
 
 
 def _caption_n(conditions: list[Condition]) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -115,3 +116,20 @@ def test_the_curves_match_runs_by_time_when_one_misses_an_iteration():
     np.testing.assert_allclose(t, 5.0 * np.arange(1, 11))  # iteration 5 (windows 8, 9) is missing in one
     assert std[t > 25.0].max() < 1e-9  # after the lost window: the same values at the same times
     np.testing.assert_allclose(mean[t > 25.0], 100 * t[t > 25.0] / 100.0)
+
+
+def test_a_curve_that_cannot_be_written_whole_leaves_no_torn_file_and_the_earlier_one(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    run_dir = recorded_run(tmp_path, [0.01, 0.02])
+    earlier = figures.plot_run(run_dir).read_bytes()
+
+    def disk_full(fig, path, **options):
+        Path(path).write_bytes(PNG)  # the start of a file, then no space left
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        figures.plot_run(run_dir)
+    assert (run_dir / figures.RUN_PLOT).read_bytes() == earlier
+    assert sorted(p.name for p in run_dir.iterdir() if "partial" in p.name) == []
