@@ -308,10 +308,16 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     except Stop as sig:
         logger.info("stopping on %s", sig)
     except (TimeoutError, QueryRefused) as err:
-        # A router's access rules drop what a user may not ask, silently: name the likely cause.
-        credentials = "; is --zenoh-config this process's own file? A router's access rules drop, without a word, " \
-                      "what its user may not ask" if isinstance(err, TimeoutError) and args.zenoh_config else ""
-        logger.error("%s%s", err, credentials)
+        # Nothing answers a key of another robot name, and a router's access rules drop what a
+        # user may not ask, silently: name the likely cause.
+        if not isinstance(err, TimeoutError):
+            cause = ""
+        elif args.zenoh_config:
+            cause = "; is --zenoh-config this process's own file? A router's access rules drop, without a word, " \
+                    "what its user may not ask"
+        else:
+            cause = f"; is the run's robot named {args.robot!r} (--robot here, the launcher's --name)?"
+        logger.error("%s%s", err, cause)
         return 1
     except Unusable as err:
         logger.error("%s", err)

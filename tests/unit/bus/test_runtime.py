@@ -127,7 +127,7 @@ def test_an_input_found_unusable_after_the_session_opened_ends_the_process_with_
 
 
 @pytest.mark.parametrize("with_credentials", [True, False])
-def test_a_query_nobody_answers_suspects_the_credentials_only_where_there_are_some(tmp_path, with_credentials):
+def test_a_query_nobody_answers_suspects_the_credentials_where_there_are_some_else_the_robot_name(tmp_path, with_credentials):
     """A module given another module's --zenoh-config is refused by the router without a word."""
     config = tmp_path / "module-front.json5"
     config.write_text("{}")
@@ -137,7 +137,7 @@ def test_a_query_nobody_answers_suspects_the_credentials_only_where_there_are_so
     last = done.stderr.strip().splitlines()[-1]
     assert last.endswith("no answer on roombots/r/world/neighbours within 5 s" + (
         "; is --zenoh-config this process's own file? A router's access rules drop, without a word, what its user "
-        "may not ask" if with_credentials else "")), last
+        "may not ask" if with_credentials else "; is the run's robot named 'r' (--robot here, the launcher's --name)?")), last
 
 
 def running(pid: int) -> bool:
