@@ -286,7 +286,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     always close the session. Exit code 0 on a normal end or a stop, 1 when something it
     waited for never came (or refused it), 2 for a --zenoh-config Zenoh cannot read or another
     input the body found Unusable."""
-    from bus.session import open_session
+    from bus.session import open_session, zenoh_error_text
 
     exit_with_parent()
     raise_stop_on_signals()
@@ -296,7 +296,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
         logger.info("stopping on %s", sig)
         return 0
     except zenoh.ZError as err:
-        logger.error("cannot open the Zenoh session: %s", err)
+        logger.error("cannot open the Zenoh session: %s", zenoh_error_text(err))
         return 1
     except ValueError as err:  # a --zenoh-config that is no Zenoh configuration
         logger.error("%s", err)

@@ -20,6 +20,12 @@ CONNECT_FAILURE = "Unable to connect"
 """How the message of Zenoh's error for endpoints that do not answer (yet) begins."""
 
 
+def zenoh_error_text(err: zenoh.ZError) -> str:
+    """Zenoh's error message without the place in Zenoh's Rust source it ends with
+    (``Unable to connect to any of [Single(tcp/127.0.0.1:7657)]!  at /root/.cargo/…/orchestrator.rs:447.``)."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(err).strip())
+
+
 def existing_file(text: str) -> Path:
     """argparse type of a file that must exist."""
     if not Path(text).is_file():
@@ -132,7 +138,7 @@ def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0
             # to listen on that is taken or not of this host) stays what it is.
             if time.monotonic() > deadline or not str(err).startswith(CONNECT_FAILURE):
                 raise
-            logger.info("cannot open the Zenoh session yet (%s); retrying", err)
+            logger.info("cannot open the Zenoh session yet (%s); retrying", zenoh_error_text(err))
             time.sleep(0.5)
             continue
         try:

@@ -29,7 +29,7 @@ import zenoh
 from bus import keys
 from bus.runtime import EXIT_UNUSABLE, Inbox, query, serve_receipts
 from bus.schema import STOP, Control, Event, MessageError, Reward, Settings, Status
-from bus.session import free_tcp_port, loopback_endpoint, open_retrying, zenoh_config
+from bus.session import CONNECT_FAILURE, free_tcp_port, loopback_endpoint, open_retrying, zenoh_config, zenoh_error_text
 from bus.validate import finite_number
 from launch.cli import EngineError, stop_signals_ignored
 from launch.config import RunConfig, completed_iteration
@@ -371,7 +371,9 @@ class Network:
         try:
             return open_retrying(config)
         except zenoh.ZError as err:
-            raise EngineError(f"cannot open a Zenoh session to {self.endpoint}: {err}") from None
+            nobody = "; is a Zenoh router (roombots router) listening there?" if self.router_config is None and not peer \
+                and str(err).startswith(CONNECT_FAILURE) else ""
+            raise EngineError(f"cannot open a Zenoh session to {self.endpoint}: {zenoh_error_text(err)}{nobody}") from None
 
 
 def plan_network(options: DistributedOptions, out_dir: Path, morphology: Morphology) -> Network:

@@ -157,7 +157,8 @@ def test_a_process_that_cannot_reach_its_endpoint_gives_up_after_its_startup_tim
     done = subprocess.run([sys.executable, "-m", "reward_broadcaster", "--mode", "client", "--connect",
                            f"tcp/127.0.0.1:{port}", "--startup-timeout", "1"], capture_output=True, text=True, timeout=30)
     assert done.returncode == 1
-    assert "cannot open the Zenoh session" in done.stderr and "Traceback" not in done.stderr
+    assert "cannot open the Zenoh session: Unable to connect" in done.stderr and "Traceback" not in done.stderr
+    assert ".rs:" not in done.stderr, "Zenoh's place in its Rust source means nothing to a user"
 
 
 def test_a_router_that_cannot_listen_says_so_in_one_line():

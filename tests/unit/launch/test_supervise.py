@@ -4,6 +4,7 @@ has one, at most MAX_RESTARTS times), and gives up on a world that is gone or a 
 that is not restarted."""
 
 import pytest
+import zenoh
 
 from launch.cli import EngineError
 from launch.distributed import CHECK_INTERVAL_S, MAX_RESTARTS, WORLD_EXIT_GRACE_S, Children, child_world_gone, last_error, supervise
@@ -228,3 +229,19 @@ def test_the_process_of_a_module_detached_meanwhile_is_not_restarted(tmp_path):
     supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
               start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
     assert children.restarts == {} and recorder.events == []
+
+
+@pytest.mark.parametrize("flag, hint", [("--connect", True), ("--listen", False)])
+def test_a_launcher_that_cannot_reach_a_given_router_asks_whether_one_listens_there(monkeypatch, flag, hint):
+    from launch import distributed
+
+    def unreachable(make_config):
+        raise zenoh.ZError("Unable to connect to any of [Single(tcp/127.0.0.1:7657)]!  at /root/.cargo/x/orchestrator.rs:447.")
+
+    monkeypatch.setattr(distributed, "open_retrying", unreachable)
+    network = distributed.Network("tcp/127.0.0.1:7657", None, [flag, "tcp/127.0.0.1:7657"], [])
+    with pytest.raises(EngineError) as caught:
+        network.launcher_session()
+    assert str(caught.value) == ("cannot open a Zenoh session to tcp/127.0.0.1:7657: Unable to connect to any of "
+                                 "[Single(tcp/127.0.0.1:7657)]!" + ("; is a Zenoh router (roombots router) listening "
+                                                                      "there?" if hint else ""))
