@@ -406,8 +406,8 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         if given:
             parser.error(f"{', '.join(given)}: only with --engine zenoh")
     elif args.router and (args.zenoh_port is not None or args.secure):
-        parser.error(f"--router: not with {'--secure, which starts a router of its own' if args.secure else '--zenoh-port'}"
-                     " (every process connects to the given router)")
+        parser.error("--router: not with --secure, which starts a router of its own" if args.secure else
+                     "--router: not with --zenoh-port (every process connects to the given router)")
     elif args.secure_listen and not args.secure:
         parser.error("--secure-listen: only with --secure")
     elif args.zenoh_port is not None:

@@ -569,6 +569,7 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
     elsewhere (external_modules) are waited for as if they were running here; the world is
     given up on when ``world_gone()`` says why. The processes are checked every
     CHECK_INTERVAL_S of wall time (``clock``), however busy the inbox is."""
+    kept = f"results up to then are kept in {recorder.out_dir}"
     world_gone_at = None
     next_check = clock()
     elsewhere = collector.modules_at(collector.config.n_ticks) if external_modules else frozenset()
@@ -592,20 +593,19 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
         else:
             world_gone_at = world_gone_at or now
             if now - world_gone_at > WORLD_EXIT_GRACE_S:
-                raise EngineError(f"before the run completed, {why}; results up to then are kept")
+                raise EngineError(f"before the run completed, {why}; {kept}")
         for name in children.exited_early():
             if name in ("world", "router") or name.removeprefix("module-") in collector.detached:
                 continue  # watched above; a detached module's process the world would refuse
             code, log_file = children.procs[name].returncode, log_dir / f"{name}.log"
             if code == EXIT_UNUSABLE:  # what it was given, not the process: a restart would end alike
-                raise EngineError(f"{exited(name, code, log_file)}; results up to then are kept")
+                raise EngineError(f"{exited(name, code, log_file)}; {kept}")
             if restart_failed:
                 if children.restarts.get(name, 0) >= MAX_RESTARTS:
-                    raise EngineError(f"{exited(name, code, log_file, f' after {MAX_RESTARTS} restarts')}; "
-                                      "results up to then are kept")
+                    raise EngineError(f"{exited(name, code, log_file, f' after {MAX_RESTARTS} restarts')}; {kept}")
                 log.warning("%s; restarting it", exited(name, code, log_file))
                 children.restart(name, log_dir)
                 recorder.event(recorder.heard_until_s, "process_restarted", process=name)
             elif name == "reward":
                 raise EngineError(f"{exited('the reward broadcaster', code, log_file)}; without it no "
-                                  "window is measured (--restart-failed restarts it); results up to then are kept")
+                                  f"window is measured (--restart-failed restarts it); {kept}")

@@ -3,6 +3,8 @@ arriving without a pause, restarts what may be restarted (a module from its chec
 has one, at most MAX_RESTARTS times), and gives up on a world that is gone or a broadcaster
 that is not restarted."""
 
+from pathlib import Path
+
 import pytest
 import zenoh
 
@@ -106,6 +108,7 @@ class FakeCollector:
 
 class FakeRecorder:
     heard_until_s = 12.5
+    out_dir = Path("/runs/this-run")
 
     def __init__(self, clock: FakeClock):
         self.clock = clock
@@ -200,7 +203,8 @@ def test_a_module_that_found_its_input_unusable_ends_the_run_even_with_restarts(
     (tmp_path / "module-front.log").write_text(f"{INFO}\n2026-12-24 04:10:00,000 ERROR module bus.runtime: module "
                                                "front's oscillators diverged (NaN/Inf) at tick 2\n")
     with pytest.raises(EngineError, match=r"^module-front exited with code 2 \(module front's oscillators diverged "
-                                          r"\(NaN/Inf\) at tick 2\); see .*module-front\.log; results up to then are kept$"):
+                                          r"\(NaN/Inf\) at tick 2\); see .*module-front\.log; results up to then are kept in "
+                                          r"/runs/this-run$"):
         supervise(children, collector, inbox, recorder, restart_failed=restart_failed, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
     assert children.restarts == {}
