@@ -55,7 +55,10 @@ def module_rules(robot: str, module: str, neighbours: list[str]) -> list[dict]:
 
 
 def _write_private(path: Path, text: str) -> None:
+    """Write a file only its owner may read, also one that was there before (open's mode
+    applies only to a file it creates)."""
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)
     with os.fdopen(fd, "w") as f:
         f.write(text)
 
@@ -63,6 +66,7 @@ def _write_private(path: Path, text: str) -> None:
 def write_secure_configs(folder: Path, robot: str, neighbours: dict[str, list[str]], listen: list[str]) -> SecureConfigs:
     """Credentials and ACL for one run; ``listen``: the endpoints the router listens on."""
     folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    folder.chmod(0o700)  # a folder that was there before keeps its mode otherwise
     names = [*TRUSTED, *(f"module-{m}" for m in neighbours)]
     passwords = {name: secrets.token_hex(16) for name in ["router", *names]}
     _write_private(folder / "users.txt", "".join(f"{n}:{p}\n" for n, p in passwords.items()))
