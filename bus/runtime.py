@@ -284,8 +284,9 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     """The common life of a process shell: leave with the launcher, turn SIGTERM/SIGINT into
     Stop, open the session, run ``body``, wait until the launcher has read what it sent, and
     always close the session. Exit code 0 on a normal end or a stop, 1 when something it
-    waited for never came (or refused it), 2 for a --zenoh-config Zenoh cannot read or another
-    input the body found Unusable."""
+    waited for never came (or refused it) or the session cannot open (an endpoint that does
+    not answer, or a --zenoh-config whose content Zenoh refuses only then), 2 for a
+    --zenoh-config that is no Zenoh configuration or another input the body found Unusable."""
     from bus.session import open_session, zenoh_error_text
 
     exit_with_parent()
@@ -296,7 +297,10 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
         logger.info("stopping on %s", sig)
         return 0
     except zenoh.ZError as err:
-        logger.error("cannot open the Zenoh session: %s", zenoh_error_text(err))
+        # A router refuses a user of wrong credentials as if it were down.
+        credentials = "; if a router listens there, is --zenoh-config this process's own file, of this run (each " \
+                      "secure run makes new passwords)?" if args.zenoh_config else ""
+        logger.error("cannot open the Zenoh session: %s%s", zenoh_error_text(err), credentials)
         return 1
     except ValueError as err:  # a --zenoh-config that is no Zenoh configuration
         logger.error("%s", err)

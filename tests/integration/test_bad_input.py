@@ -150,15 +150,21 @@ def test_a_zenoh_port_in_use_is_refused_before_anything_starts(tmp_path, capsys)
     assert not (tmp_path / "out").exists()
 
 
-def test_a_process_that_cannot_reach_its_endpoint_gives_up_after_its_startup_timeout():
+@pytest.mark.parametrize("with_credentials", [False, True])
+def test_a_process_that_cannot_reach_its_endpoint_gives_up_after_its_startup_timeout(tmp_path, with_credentials):
+    """With credentials the cause may be the file: a router refuses wrong ones as if it were down."""
     with socket.socket() as probe:  # a port nobody listens on
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
+    (tmp_path / "module-a.json5").write_text("{}")
+    credentials = ["--zenoh-config", str(tmp_path / "module-a.json5")] if with_credentials else []
     done = subprocess.run([sys.executable, "-m", "reward_broadcaster", "--mode", "client", "--connect",
-                           f"tcp/127.0.0.1:{port}", "--startup-timeout", "1"], capture_output=True, text=True, timeout=30)
+                           f"tcp/127.0.0.1:{port}", "--startup-timeout", "1", *credentials], capture_output=True,
+                          text=True, timeout=30)
     assert done.returncode == 1
     assert "cannot open the Zenoh session: Unable to connect" in done.stderr and "Traceback" not in done.stderr
     assert ".rs:" not in done.stderr, "Zenoh's place in its Rust source means nothing to a user"
+    assert ("is --zenoh-config this process's own file, of this run" in done.stderr) == with_credentials
 
 
 def test_a_router_that_cannot_listen_says_so_in_one_line():
