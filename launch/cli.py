@@ -694,7 +694,8 @@ def build_parser() -> argparse.ArgumentParser:
     router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint,
                         help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     router.add_argument("--zenoh-config", type=existing_file, default=None, metavar="FILE",
-                        help="Zenoh JSON5 configuration to start from (authentication, access control, ...)")
+                        help="Zenoh JSON5 configuration to start from (authentication, access control, ...); its "
+                             "mode is router and its multicast scouting off, whatever the file says")
     router.set_defaults(handler=cmd_router, parser=router)
 
     trace = commands.add_parser("trace", help="inspect a trace.mcap written by `run --trace`",
