@@ -639,8 +639,8 @@ def cmd_plot(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         print(plot_run(run_dir))
     except (KeyError, TypeError, ValueError) as err:  # json.JSONDecodeError is a ValueError
         refuse(parser, f"{run_dir}: its files cannot be read ({type(err).__name__}: {err})")
-    except OSError as err:  # a file it cannot read, or a learning.png it cannot write
-        print(f"error: {err.filename or run_dir}: {err.strerror or err}", file=sys.stderr)
+    except OSError as err:  # a file it cannot read, or a learning.png it cannot write (or rename to: filename2)
+        print(f"error: {err.filename2 or err.filename or run_dir}: {err.strerror or err}", file=sys.stderr)
         return 1
     return 0
 
