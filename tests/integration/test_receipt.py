@@ -64,7 +64,9 @@ def test_a_process_that_ends_after_a_burst_loses_none_of_it_at_a_slow_launcher()
                                   stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         out, _ = writer.communicate(timeout=120)
         assert writer.returncode == 0, out
-        deadline = time.monotonic() + 10.0
+        # The reader takes ≥ 2.5 s, and far longer on a loaded machine (1273 of the 5000 in 10 s
+        # beside a sweep and the suite): the deadline is only for messages that never come.
+        deadline = time.monotonic() + 120.0
         while len(received) < BURST and time.monotonic() < deadline:
             time.sleep(0.1)
         assert received == list(range(BURST))
