@@ -342,16 +342,25 @@ def make_directory(path: Path, option: str) -> None:
         raise ValueError(f"{option} {path}: cannot make the directory: {err.strerror or err}") from None
 
 
+@contextlib.contextmanager
+def written_then_renamed(path: Path, temporary: Path | None = None):
+    """A file beside ``path`` to write within the block (default ``.NAME.partial.SUFFIX``, whose
+    suffix still tells a writer the format), renamed over ``path`` once the block ends and
+    removed if it fails: ``path`` is never torn, and an earlier one stays as it was."""
+    temporary = temporary or path.with_name(f".{path.stem}.partial{path.suffix}")
+    try:
+        yield temporary
+        os.replace(temporary, path)
+    except BaseException:
+        with contextlib.suppress(OSError):  # the write's error is the one to report
+            temporary.unlink(missing_ok=True)
+        raise
+
+
 def write_json_atomic(path: Path, data: object) -> None:
     """Write JSON to a temporary file and rename it over path: never a half-written file."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    try:
+    with written_then_renamed(path, path.with_suffix(path.suffix + ".tmp")) as tmp:
         # No fsync: measured, it slowed a lockstep run by 3–7 % (every module writes its
         # checkpoint at each iteration's start, on the tick's path); a crashed process leaves
         # the old file or the new one without it, and ext4 flushes a file renamed over another.
         tmp.write_text(json.dumps(data, indent=1, sort_keys=True) + "\n")
-    except OSError:
-        with contextlib.suppress(OSError):  # the write's error is the one to report
-            tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
 
+from bus.runtime import written_then_renamed
 from launch import experiments as ex
 from launch.run_stats import (Condition, Run, best_so_far, mean_std, moving_average, per_iteration, read_events,
                               read_rewards)
@@ -75,12 +75,10 @@ def _save(plt, fig, path: Path) -> None:
     """Write the figure beside ``path`` and rename it: one that cannot be written whole (a full
     disk) leaves no torn file, and an earlier figure of that name as it was."""
     fig.tight_layout()
-    partial = path.with_name(f".{path.stem}.partial{path.suffix}")
     try:
-        fig.savefig(partial, dpi=120)
-        os.replace(partial, path)
+        with written_then_renamed(path) as partial:
+            fig.savefig(partial, dpi=120)
     finally:
-        partial.unlink(missing_ok=True)
         plt.close(fig)
 
 

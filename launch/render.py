@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from bus.runtime import make_directory
+from bus.runtime import make_directory, written_then_renamed
 from bus.validate import finite_number, missing_keys
 from launch.recorder import Gait, read_gait
 from module_agent.cpg import GAIT_BUILD_UP_S
@@ -205,22 +205,17 @@ def written_whole(out: Path):
     only on stderr, and a short clip raises nothing), that becomes out once the block ends: a
     file whose writing fails or is interrupted leaves no torn file, nor an earlier file of that
     name overwritten. RenderError if it cannot be written."""
-    partial = out.with_name(f".{out.stem}.partial{out.suffix}")
     try:
         make_directory(out.parent, "--out's directory")
-        with open(partial, "wb"):
-            pass
     except ValueError as err:
         raise RenderError(str(err)) from None
-    except OSError as err:
-        raise RenderError(f"{out} cannot be written: {err.strerror or err}") from None
     try:
-        yield partial
-        os.replace(partial, out)
-    except OSError as err:  # ffmpeg could not write (it says why on stderr)
+        with written_then_renamed(out) as partial:
+            with open(partial, "wb"):
+                pass
+            yield partial
+    except OSError as err:  # it cannot be made, or ffmpeg could not write it (it says why on stderr)
         raise RenderError(f"{out} cannot be written: {err.strerror or err}") from None
-    finally:
-        partial.unlink(missing_ok=True)
 
 
 def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: float = 10.0, fps: int = 25,
