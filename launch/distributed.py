@@ -319,7 +319,8 @@ class Collector:
 class DistributedOptions:
     """How the Zenoh engine runs. sync: "lockstep" or "realtime". trace: record every message
     to DIR/trace.mcap. robot_name: the key prefix. restart_failed: restart processes that die.
-    port: loopback port the world listens on (default: a free one). router: endpoint of a Zenoh
+    port: loopback port the world listens on, or under --secure the router (default: a free
+    one). router: endpoint of a Zenoh
     router to connect every process to, in client mode, instead. external_modules: start no
     module processes; they are started by hand, e.g. on other hosts. external_world: start no
     world process; one is started by hand (a simulator elsewhere, or real modules' hardware
@@ -416,7 +417,9 @@ def run_distributed(
     progress=None,
     options: DistributedOptions = DistributedOptions(),
 ) -> None:
-    """Run the experiment as separate processes; raises EngineError if a process fails."""
+    """Run the experiment as separate processes. Raises EngineError if the world or the
+    broadcaster fails, or a module that restart_failed cannot bring back; a module that dies
+    without restart_failed has its joints locked and the run goes on (a module_lost or module_unresponsive event)."""
     if (why := options.refusal(config)) is not None:
         raise EngineError(why)
     robot = options.robot_name

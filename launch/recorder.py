@@ -346,7 +346,8 @@ class RunRecorder:
         }
 
     def close(self, keep_directory_held: bool = False, **extra) -> dict:
-        """Write summary.json (with any extra fields) and close the files; idempotent. The
+        """Write summary.json (with any extra fields) and close the files; idempotent (a
+        later call writes nothing and returns a summary computed afresh). The
         directory is released too, unless keep_directory_held: then release_directory does,
         once files written after the summary (learning.png) are in place."""
         try:

@@ -25,7 +25,7 @@ import numpy as np
 from bus.runtime import make_directory, written_then_renamed
 from bus.validate import finite_number, missing_keys
 from launch.recorder import Gait, read_gait
-from module_agent.cpg import GAIT_BUILD_UP_S
+from module_agent.cpg import GAIT_BUILD_UP_S, N_MOTORS
 
 if TYPE_CHECKING:
     from launch.config import RunConfig
@@ -91,25 +91,30 @@ def ran_until_s(run_dir: Path, planned_s: float) -> float:
     return float(reached)
 
 
-def faulted_by(run_dir: Path, when_s: float) -> tuple[str, ...]:
+def faulted_by(run_dir: Path, when_s: float) -> dict[str, tuple[float, ...] | None]:
     """Modules whose process had died or hung by when_s (events.jsonl's module_lost or
-    module_unresponsive) and had not rejoined since: the run held their joints locked. None
-    are for a run without readable events."""
+    module_unresponsive) and had not rejoined since, each with the joint angles (rad) the run
+    held it locked at (None where the event names none: runs before it did, or a module
+    already failed by --fail, which stays at its initial angles). Empty for a run without
+    readable events."""
     from launch.recorder import MODULE_FAULT_EVENTS
     from launch.run_stats import read_events
 
-    down: set[str] = set()
+    down: dict[str, tuple[float, ...] | None] = {}
     try:
         for event in read_events(run_dir):
             if event["t_s"] > when_s + 1e-9:
                 continue
             if event["event"] in MODULE_FAULT_EVENTS:
-                down.add(event["module"])
+                angles = event.get("angles_rad")
+                valid = (isinstance(angles, list) and len(angles) == N_MOTORS
+                         and all(finite_number(a) for a in angles))
+                down[event["module"]] = tuple(map(float, angles)) if valid else None
             elif event["event"] == "module_rejoined":
-                down.discard(event["module"])
+                down.pop(event["module"], None)
     except (OSError, ValueError, KeyError, TypeError):
-        return ()
-    return tuple(sorted(down))
+        return {}
+    return dict(sorted(down.items()))
 
 
 @dataclass(frozen=True)
@@ -120,6 +125,9 @@ class Replay:
     gait: Gait
     failed: tuple[str, ...]
     """Modules failed by then, or whose process had died or hung, locked from the start."""
+    locked_at: dict[str, tuple[float, ...]]
+    """The joint angles (rad) of those among them the run locked elsewhere than at their
+    initial angles (a process that died or hung)."""
     unrecorded: tuple[str, ...]
     """Settings (dotted names) the run's config.json lacks, replayed at this version's defaults,
     and "morphology" if it lacks the robot's document (then rebuilt from its file as it is now)."""
@@ -148,7 +156,9 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
         raise RenderError(f"--at {at_s:g} is after the run's end at {ended_s:g} s{stopped}")
     gait = gait_at(run_dir, at_s)
     when = gait.t_s if at_s is None else at_s  # a stopped run's last gait: what had happened by then
-    failed = tuple(f.module for f in config.failures if f.time_s <= when) + faulted_by(run_dir, when)
+    failed_here = {f.module for f in config.failures if f.time_s <= when}  # at their initial angles
+    faulted = faulted_by(run_dir, when)
+    failed = (*failed_here, *faulted)
     window_s = config.reward.window_s
     duration = max(window_s, math.ceil(seconds / window_s) * window_s)
     for change, shape in config.changes(morphology):  # the robot as it was then
@@ -161,7 +171,10 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     except ValueError as err:  # a replay too long to run
         raise RenderError(f"--seconds {seconds:g}: too long to replay ({err})") from None
     unrecorded = (*settings_missing_from(recorded["run"]), *(() if isinstance(document, dict) else ("morphology",)))
-    return Replay(frozen, morphology, gait, tuple(sorted({m for m in failed if m in morphology.module_ids})), unrecorded)
+    locked_at = {m: angles for m, angles in faulted.items()
+                 if angles is not None and m not in failed_here and m in morphology.module_ids}
+    return Replay(frozen, morphology, gait, tuple(sorted({m for m in failed if m in morphology.module_ids})),
+                  locked_at, unrecorded)
 
 
 def check_frame_rate(fps: int, control_period_s: float) -> None:
@@ -242,7 +255,7 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
         raise RenderError(f"frame size {width}×{height} exceeds the model's offscreen buffer "
                           f"{world.model.vis.global_.offwidth}×{world.model.vis.global_.offheight}")
     for module_id in failed:
-        world.lock_module(module_id)
+        world.lock_module(module_id, replay.locked_at.get(module_id))
     neighbours = morphology.neighbours()
     settings = config.controller_settings()
     controllers = {m: build_controller(m, neighbours[m], settings) for m in morphology.module_ids}

@@ -223,10 +223,14 @@ class WorldProcess:
         """A module that died or hangs: lock its joints where they are and stop waiting for it."""
         if not self.attendance.fail(module_id):
             return
-        if module_id not in self.scheduled:
-            self.world.lock_module(module_id, self.world.joint_angles(module_id))
+        if module_id in self.scheduled:  # failed already (--fail): it stays at its initial angles
+            where = {"locked_at": "initial"}
+        else:
+            angles = self.world.joint_angles(module_id)
+            self.world.lock_module(module_id, angles)
+            where = {"locked_at": "current", "angles_rad": [float(a) for a in angles]}
         log.warning("%s: %s; joints locked", module_id, event.replace("_", " "))
-        self._event(event, module=module_id, locked_at="current")
+        self._event(event, module=module_id, **where)
 
     def _rejoin(self, tick: int) -> None:
         """Failed modules whose set-points are current again take part once more."""

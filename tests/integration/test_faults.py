@@ -68,6 +68,7 @@ def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_pa
     assert summary["windows"] == int(60 / RewardConfig.window_s)
     lost = [e for e in events(out) if e["event"] == "module_lost"]
     assert [e["module"] for e in lost] == ["left"]
+    assert lost[0]["locked_at"] == "current" and len(lost[0]["angles_rad"]) == 3, "render locks it there"
     assert summary["module_faults"] == 1
     assert "warning: 1 time(s) a module process died or hung and its joints were locked" in err
     spine = thetas(out, "spine")

@@ -11,6 +11,7 @@ import imageio.v2 as imageio
 import numpy as np
 import pytest
 
+import launch.render
 from launch.render import RenderError, gait_at, replay_of
 from module_agent.cpg import CpgConfig
 from world_sim.terrain import Terrain
@@ -111,8 +112,6 @@ def test_a_clip_is_whole_only_with_its_index_and_every_byte(tmp_path):
 
 
 def test_a_clip_ffmpeg_left_unfinished_does_not_replace_the_earlier_one(run_dir, tmp_path, monkeypatch):
-    import launch.render
-
     video = tmp_path / "clip.mp4"
     video.write_bytes(b"an earlier clip")
     monkeypatch.setattr(launch.render, "mp4_is_whole", lambda path: False)
@@ -124,8 +123,6 @@ def test_a_clip_ffmpeg_left_unfinished_does_not_replace_the_earlier_one(run_dir,
 
 @pytest.mark.parametrize("failure", [KeyboardInterrupt, OSError])
 def test_a_clip_whose_writing_fails_leaves_no_torn_file_and_the_earlier_clip(run_dir, tmp_path, monkeypatch, failure):
-    import launch.render
-
     video = tmp_path / "clip.mp4"
     video.write_bytes(b"an earlier clip")
 
@@ -161,6 +158,34 @@ def test_a_module_whose_process_was_down_is_replayed_locked(run_dir, tmp_path):
     assert replay_of(faulty, 1.5, seconds=1.0).failed == ("front",)
     assert replay_of(faulty, 2.5, seconds=1.0).failed == ()
     assert replay_of(faulty, None, seconds=1.0).failed == ("front", "left")
+    assert replay_of(faulty, None, seconds=1.0).locked_at == {}, "events without angles: at the initial ones"
+
+
+def test_a_module_whose_process_died_is_replayed_locked_where_the_run_locked_it(run_dir, tmp_path, monkeypatch):
+    """The world locks such a module where it stands (events.jsonl's angles_rad), not at 0 rad;
+    a module that --fail had locked already stays at its initial angles."""
+    faulty = tmp_path / "faulty"
+    shutil.copytree(run_dir, faulty)
+    where = [0.3, -0.4, 0.5]
+    with open(faulty / "events.jsonl", "a") as events:
+        events.write(json.dumps({"t_s": 7.0, "event": "module_lost", "module": "front", "locked_at": "current",
+                                 "angles_rad": where}) + "\n")
+        events.write(json.dumps({"t_s": 7.5, "event": "module_lost", "module": "left", "locked_at": "initial"}) + "\n")
+    replay = replay_of(faulty, None, seconds=1.0)
+    assert replay.failed == ("front", "left") and replay.locked_at == {"front": tuple(where)}
+    held = {}
+
+    def film_and_measure(world, controllers, n_ticks, renderer, writer, frame_times):
+        for _ in range(100):  # 2 s: the servos reach the lock's angles at 2.62 rad/s
+            world.step()
+        held.update({m: world.joint_angles(m) for m in ("front", "left")})
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(launch.render, "film", film_and_measure)
+    with pytest.raises(KeyboardInterrupt):
+        launch.render.render_run(faulty, tmp_path / "clip.mp4", seconds=0.2, fps=10, width=64, height=48)
+    np.testing.assert_allclose(held["front"], where, atol=0.02)
+    np.testing.assert_allclose(held["left"], 0.0, atol=0.02)
 
 
 def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
