@@ -685,7 +685,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "e.g. tcp/0.0.0.0:7448 (it always listens on 127.0.0.1)")
     run.add_argument("--restart-failed", action="store_true",
                      help="zenoh engine: restart a module or broadcaster process that dies; a module resumes "
-                          "from its last checkpoint (DIR/checkpoints) and the world unlocks its joints")
+                          "from its last checkpoint (DIR/checkpoints) and the world unlocks its joints. Only "
+                          "processes the launcher started: with --external-modules, the broadcaster")
     run.set_defaults(handler=cmd_run, parser=run)
 
     router = commands.add_parser("router", help="run a Zenoh router for robots spread over several hosts",
