@@ -42,6 +42,10 @@ class _Invalid(Exception):
     """Raised by field checks; turned into MessageError naming type and field."""
 
 
+MESSAGE_COUNT_LIMIT = 2**64
+"""Ticks, windows and iterations in messages are below this: msgpack's uint64."""
+
+
 def _count(value: object) -> int:
     """Tick and window indices: ints that fit msgpack's uint64."""
     try:
@@ -50,7 +54,7 @@ def _count(value: object) -> int:
         number = operator.index(value)
     except TypeError:
         raise _Invalid("an int") from None
-    if not 0 <= number < 2**64:
+    if not 0 <= number < MESSAGE_COUNT_LIMIT:
         raise _Invalid("an int in [0, 2**64)")
     return number
 

@@ -47,11 +47,13 @@ def count(value) -> bool:
     return isinstance(value, int) and not isinstance(value, bool) and value >= 0
 
 
-def require_count(name: str, value) -> int:
-    """``value``, read back from JSON (it may be anything), if it is an integer >= 0; else
-    ValueError naming ``name``."""
+def require_count(name: str, value, below: int | None = None) -> int:
+    """``value``, read back from JSON (it may be anything), if it is an integer >= 0 (and
+    < ``below``, if given); else ValueError naming ``name``."""
     if not count(value):
         raise ValueError(f"{name} must be an integer >= 0, got {value!r}")
+    if below is not None and value >= below:
+        raise ValueError(f"{name} must be below {below}, got {value}")
     return value
 
 

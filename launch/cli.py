@@ -23,6 +23,7 @@ from launch.recorder import SWEEP_MANIFEST, OutDirBusy, RunRecorder, make_out_di
 from launch.render import LEAD_IN_S
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
+from module_agent.settings import sharing_a_stream
 from reward_broadcaster.core import RewardConfig
 from world_sim.model_builder import PhysicsConfig, check_overlaps, place_bodies, reach_m
 from world_sim.morphology import Morphology, MorphologyError, load_morphology
@@ -207,6 +208,9 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     shapes = [(0, morphology)] + [(change.tick, shape) for change, shape in config.changes(morphology)]
     for _, shape in shapes:  # the robot as it starts, and after each module plugged in while it runs
         check_overlaps(shape, place_bodies(shape))
+    if (pair := sharing_a_stream({m for _, shape in shapes for m in shape.module_ids})) is not None:
+        raise ValueError(f"modules {pair[0]!r} and {pair[1]!r} would draw the same random perturbations "
+                         f"(their ids have the same CRC-32, which keys each module's random stream); rename one")
     terrain = config.world.terrain
     periods = max(terrain.periods_for(reach_m(shape)) for _, shape in shapes)
     if not terrain.flat and periods != terrain.periods:  # a height field the largest shape stays on

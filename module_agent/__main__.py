@@ -47,12 +47,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="lockstep: wait for neighbours' clocks and the reward every tick (deterministic); "
                              "realtime: use whatever has arrived (default: lockstep)")
     parser.add_argument("--deadline", type=positive_number, default=1.0, metavar="SECONDS",
-                        help="longest wall time to wait for a neighbour's clock before going on without it; keep it "
-                             "below the world's deadline (default: 1)")
+                        help="lockstep: longest wall time to wait for a neighbour's clock before going on without "
+                             "it; keep it below the world's deadline (default: 1). Realtime waits for no clock")
     parser.add_argument("--reward-wait", type=positive_number, default=1.5, metavar="SECONDS",
                         help="longest wall time to wait for a window's reward while the broadcaster is up (none when "
                              "it is gone); without it the module keeps its parameters and skips that update. Keep it "
-                             "below the world's deadline (default: 1.5)")
+                             "below the world's deadline (default: 1.5). Realtime waits half a control period")
     parser.add_argument("--checkpoint-dir", type=Path, default=None, metavar="DIR",
                         help="write this module's state (learner and oscillators) to DIR/<module>.json at the start of "
                              "every iteration (atomically), for --resume")
@@ -305,6 +305,8 @@ def read_checkpoint(path: Path) -> dict:
         raise ValueError(f"--resume: no checkpoint at {path}") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise ValueError(f"--resume: {path} cannot be read: {err}") from None
+    except RecursionError:
+        raise ValueError(f"--resume: {path} cannot be read: nested too deeply") from None
     try:
         check_checkpoint(data)
     except ValueError as err:

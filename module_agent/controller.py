@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bus.schema import WINDOW_KIND
+from bus.schema import MESSAGE_COUNT_LIMIT, WINDOW_KIND
 from bus.validate import Diverged, finite_number, missing_keys, require_count
 from module_agent.cpg import N_MOTORS, CpgConfig, ModuleCpg, unscale
 from module_agent.learners import Learner, SpsaConfig, check_learner_state, check_scaled, freeze, restore_learner
@@ -48,8 +48,8 @@ def check_checkpoint(data) -> None:
     missing = missing_keys(data, CHECKPOINT_KEYS)
     if missing:
         raise ValueError(f"no {', '.join(missing)}")
-    require_count("window", data["window"])
-    require_count("last_tick", data["last_tick"])
+    require_count("window", data["window"], MESSAGE_COUNT_LIMIT)
+    require_count("last_tick", data["last_tick"], MESSAGE_COUNT_LIMIT)
     if not (isinstance(data["kind"], str) and WINDOW_KIND.fullmatch(data["kind"])):
         raise ValueError(f"kind must match {WINDOW_KIND.pattern}")
     check_scaled("theta_run", data["theta_run"])

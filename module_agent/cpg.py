@@ -75,6 +75,9 @@ class CpgConfig:
         require(self, ("frequency_hz", "gamma", "clock_radius"), positive, "> 0")
         require(self, ("w_clock_clock", "w_clock_motor", "w_motor_clock"), non_negative, ">= 0")
         require(self, ("phase_clock_clock_rad",), math.isfinite, "finite")
+        require(self, ("frequency_hz",), lambda f: math.isfinite(2.0 * math.pi * f),
+                "small enough that ω = 2π·f is finite")
+        require(self, ("clock_radius",), lambda r: math.isfinite(r * r), "small enough that μ = radius² is finite")
         if not (isinstance(self.substeps, int) and 1 <= self.substeps <= MAX_SUBSTEPS):
             raise ValueError(f"substeps must be an integer in [1, {MAX_SUBSTEPS}], got {self.substeps}")
 

@@ -9,8 +9,9 @@ first tells it the window's index (``align``). All learners work on θ in
 A new learner is a subclass of ``Learner`` with its own ``name`` (the --learner choice), the
 methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as
 rewards.csv records them), and ``state``/``load_state`` for whatever it keeps beyond θ, the
-iteration and the random stream (a restarted module resumes from them); adding it to
-``LEARNERS`` makes it a choice of ``roombots run --learner`` in both engines.
+iteration and the random stream (a restarted module resumes from them); adding a factory
+of it to ``LEARNERS``, ``LEARNERS["hill"] = lambda theta, rng, spsa: Hill(theta, rng)``, makes
+it a choice of ``roombots run --learner`` in both engines.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bus.schema import MESSAGE_COUNT_LIMIT
 from bus.validate import finite_number, positive, require, require_count
 from module_agent.cpg import N_PARAMS
 
@@ -240,7 +242,7 @@ def check_learner_state(state) -> None:
     if not isinstance(state, dict) or not isinstance(state.get("name"), str) or state["name"] not in LEARNERS:
         raise ValueError(f"learner must be a learner state of one of {', '.join(LEARNERS)}")
     check_scaled("learner.theta", state.get("theta"))
-    require_count("learner.iteration", state.get("iteration"))
+    require_count("learner.iteration", state.get("iteration"), MESSAGE_COUNT_LIMIT)
     try:
         np.random.default_rng().bit_generator.state = state.get("rng")
     except (TypeError, ValueError, KeyError, OverflowError):  # OverflowError: an int past 128 bits

@@ -17,8 +17,23 @@ from module_agent.learners import LEARNERS, SpsaConfig, make_learner
 def module_rng(seed: int, module_id: str) -> np.random.Generator:
     """The module's own random stream, derived from the run's root seed and its id only,
     so it does not depend on which other modules exist or on where the module runs."""
-    sequence = np.random.SeedSequence(entropy=seed, spawn_key=(zlib.crc32(module_id.encode()),))
+    sequence = np.random.SeedSequence(entropy=seed, spawn_key=(_stream_key(module_id),))
     return np.random.default_rng(sequence)
+
+
+def _stream_key(module_id: str) -> int:
+    return zlib.crc32(module_id.encode())
+
+
+def sharing_a_stream(module_ids) -> tuple[str, str] | None:
+    """Two of the ids whose modules would draw the same random stream (their keys, CRC-32s
+    of the ids, collide: "plumless" and "buckeroo", say), or None if every id has its own."""
+    seen: dict[int, str] = {}
+    for module_id in sorted(module_ids):
+        other = seen.setdefault(_stream_key(module_id), module_id)
+        if other != module_id:
+            return other, module_id
+    return None
 
 
 @dataclass(frozen=True)

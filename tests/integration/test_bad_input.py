@@ -91,6 +91,9 @@ def test_invalid_json_is_named(tmp_path):
     (["--cpg", "substeps=1.5"], "substeps must be an integer, got '1.5'"),
     (["--cpg", "substeps=" + "9" * 400], "substeps must be an integer in [1, 1000], got 999"),
     (["--cpg", "gamma=-1"], "gamma must be > 0, got -1.0"),
+    (["--cpg", "clock_radius=1e200"], "--cpg clock_radius must be small enough that μ = radius² is finite"),
+    (["--duration", "20", "--attach", "plumless:spine.a.left@4", "--attach", "buckeroo:spine.b.right@8"],
+     "modules 'buckeroo' and 'plumless' would draw the same random perturbations"),
     (["--physics", "restitution=1.5"], "restitution must be in [0, 1), got 1.5"),
     (["--physics", "friction=nan"], "friction must be a finite number, got 'nan'"),
     (["--physics", "friction=0"], "friction must be > 0, got 0.0"),
@@ -232,6 +235,8 @@ def test_a_world_json_whose_schedule_cannot_run_stops_at_once(changes, message, 
 
 @pytest.mark.parametrize("checkpoint, options, message", [
     ("{bad", ["--resume"], "front.json cannot be read: Expecting property name"),
+    pytest.param("[" * 100_000 + "]" * 100_000, ["--resume"], "front.json cannot be read: nested too deeply",
+                 id="nested-too-deeply"),
     ("{}", ["--resume"], "front.json is not a module checkpoint (no window, last_tick, kind, theta_run, learner, cpg)"),
     (json.dumps({"window": 0, "last_tick": 0, "kind": "plus", "theta_run": [0.5] * 9, "learner": {},
                  "cpg": {"x": [0.0] * 3, "y": [0.0] * 4}}), ["--resume"],

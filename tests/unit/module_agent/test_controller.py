@@ -10,7 +10,7 @@ import pytest
 from module_agent.controller import CHECKPOINT_KEYS, ModuleController
 from module_agent.cpg import N_PARAMS, CpgConfig, ModuleCpg, unscale
 from module_agent.learners import FrozenLearner, RandomSearchLearner, SpsaConfig, SpsaLearner
-from module_agent.settings import ControllerSettings, build_controller, module_rng
+from module_agent.settings import ControllerSettings, build_controller, module_rng, sharing_a_stream
 
 TICKS = 5
 DT = 0.02
@@ -203,6 +203,13 @@ def test_module_rng_depends_on_seed_and_id_only():
     assert not np.array_equal(a1, c)
 
 
+def test_ids_whose_random_streams_would_be_one_are_found():
+    """The streams are keyed by the ids' CRC-32: "plumless" and "buckeroo" share one."""
+    assert module_rng(0, "plumless").random() == module_rng(0, "buckeroo").random()
+    assert sharing_a_stream(["spine", "buckeroo", "front", "plumless"]) == ("buckeroo", "plumless")
+    assert sharing_a_stream(["spine", "front", "hind", "left", "right"]) is None
+
+
 def test_settings_round_trip_and_build_controller():
     settings = ControllerSettings(
         learner="spsa", seed=3, ticks_per_window=100, control_period_s=0.02,
@@ -301,6 +308,9 @@ def a_checkpoint(learner) -> dict:
     (("learner", "name"), ["spsa"], "learner must be a learner state of one of spsa, random, frozen"),
     (("learner", "theta"), [float("nan")] * 9, "learner.theta must be 9 numbers in [0, 1]"),
     (("learner", "iteration"), 1.5, "learner.iteration must be an integer >= 0"),
+    (("learner", "iteration"), 2 ** 64, "learner.iteration must be below 18446744073709551616"),  # its status
+    (("window",), 2 ** 64, "window must be below 18446744073709551616"),
+    (("last_tick",), 2 ** 64, "last_tick must be below 18446744073709551616"),
     (("learner", "rng"), {"bit_generator": "MT19937"}, "learner.rng must be the state of a PCG64 random stream"),
     (("learner", "rng", "has_uint32"), 10 ** 400, "learner.rng must be the state of a PCG64 random stream"),
     (("learner", "delta"), [0.5] * 9, "learner.delta must be 9 values of ±1"),

@@ -186,7 +186,8 @@ def test_unscale_rejects_wrong_shape(shape):
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"frequency_hz": 0.0}, {"gamma": -1.0}, {"clock_radius": 0.0}, {"w_clock_motor": -0.1}, {"substeps": 0}]
+    "kwargs", [{"frequency_hz": 0.0}, {"gamma": -1.0}, {"clock_radius": 0.0}, {"w_clock_motor": -0.1}, {"substeps": 0},
+               {"clock_radius": 1e200}, {"frequency_hz": 1e308}]  # μ = 1e400 or ω = 6e308 overflow
 )
 def test_cpg_config_rejects_bad_values(kwargs):
     with pytest.raises(ValueError):
