@@ -1,7 +1,7 @@
 """The reward broadcaster: ``python -m reward_broadcaster --robot R``.
 
 Follows the robot's centre of mass in the world's pose messages and publishes the shared reward,
-y = distance / T, at the end of every window. This is the only global signal.
+y = distance / T (the window's measured time), at the end of every window. This is the only global signal.
 """
 
 from __future__ import annotations

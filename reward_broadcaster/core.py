@@ -1,4 +1,5 @@
-"""The shared reward (paper §4): y = √(Δx² + Δy²) / T of the robot's centre of mass per window."""
+"""The shared reward (paper §4): y = √(Δx² + Δy²) / T of the robot's centre of mass per window
+(T the window's measured time: the window less its unmeasured start, RewardConfig.settle_s)."""
 
 from __future__ import annotations
 
