@@ -35,6 +35,10 @@ from world_sim.terrain import GROUND_GEOM, Terrain
 MAX_PHYSICS_STEPS_PER_TICK = 100_000
 """Physics steps a control period may hold (a 0.2 µs step at 20 ms; a run that fine would take
 days per second of robot time)."""
+LIFT_TOLERANCE_M = 1e-4
+"""How deep a module plugged in may still reach into the ground once the robot is lifted (m)."""
+MAX_LIFTS = 100
+"""Lifts by the contacts' depth after plugging a module in, at most (a hull sunk into a hill takes about 6)."""
 
 
 @dataclass(frozen=True)
@@ -591,10 +595,17 @@ class World:
     def _lift_out_of_the_ground(self, module_id: str) -> None:
         """A module plugged in while the parent's hemisphere is tilted can reach into the
         ground; the contact would then fling the robot. Lift the robot so that it does not
-        (as a person plugging it in would), and let it drop from there."""
-        depth = self.ground_penetration_m(module_id)
-        if depth > 0:
+        (as a person plugging it in would), and let it drop from there. Against a height
+        field a deeply sunk hull's contacts report only part of its depth, so the robot is
+        lifted by what they report until less than LIFT_TOLERANCE_M remains."""
+        lifted = False
+        for _ in range(MAX_LIFTS):
+            depth = self.ground_penetration_m(module_id)
+            if depth <= (LIFT_TOLERANCE_M if lifted else 0.0):
+                break
             self.data.qpos[2] += depth
+            lifted = True
+        if lifted:
             self._update_com()
 
     def detach(self, morphology: Morphology, module_id: str) -> None:

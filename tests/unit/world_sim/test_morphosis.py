@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from world_sim.morphology import MorphologyError, load_morphology
-from world_sim.world import World
+from world_sim.terrain import Terrain
+from world_sim.world import LIFT_TOLERANCE_M, World, WorldConfig
 
 TYPE1 = load_morphology("type1")
 PLUS = TYPE1.with_attached("extra", "spine.a.left")
@@ -108,6 +109,18 @@ def test_a_module_plugged_in_towards_the_ground_lifts_the_robot_instead_of_fling
         world.set_targets("spine", (0.0, 0.8, 0.0))
         world.step()
         assert world.root_up_z() > 0.5 and world.posture_change() is None
+    assert world.warnings() == {} and world.is_finite()
+
+
+@pytest.mark.parametrize("amplitude_m, face", [(0.075, "left.a.back"), (0.15, "hind.a.back")])
+def test_a_module_plugged_into_a_hill_is_lifted_out_of_it_too(amplitude_m, face):
+    """A hull sunk deep into a height field reports only part of its depth (about 5 of 23 cm
+    at hind.a.back on the 0.15 m terrain): one lift by it leaves the module in the hill."""
+    world = World(TYPE1, WorldConfig(terrain=Terrain(amplitude_m=amplitude_m)))
+    world.attach(TYPE1.with_attached("x", face), "x")
+    assert world.ground_penetration_m("x") <= LIFT_TOLERANCE_M
+    for _ in range(50):
+        world.step()
     assert world.warnings() == {} and world.is_finite()
 
 
