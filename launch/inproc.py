@@ -18,7 +18,8 @@ from typing import Callable
 
 import numpy as np
 
-from launch.config import RunConfig, completed_iteration
+from bus.runtime import written_then_renamed
+from launch.config import Failure, RunConfig, completed_iteration
 from launch.recorder import RunRecorder
 from module_agent.controller import ModuleController
 from module_agent.settings import build_controller
@@ -53,7 +54,7 @@ class BranchError(ValueError):
 
 
 def apply_failures(config: RunConfig, world: World, tick: int, recorder: RunRecorder) -> None:
-    for failure in config.failures:
+    for failure in sorted(config.failures, key=lambda f: f.module):  # the world process's order
         if config.failure_tick(failure) == tick:
             world.lock_module(failure.module)
             recorder.event(world.sim_time_s, "module_failed", module=failure.module, locked_at="initial")
@@ -102,10 +103,8 @@ RECORDED_FILES = ("rewards.csv", "theta.csv", "events.jsonl")
 def save_state(path: Path, state: EngineState, config: RunConfig, run_dir: Path) -> None:
     """Pickle the engine state with the config and the run's files written so far."""
     files = {name: (run_dir / name).read_text() for name in RECORDED_FILES}
-    tmp = path.with_suffix(".tmp")
-    with open(tmp, "wb") as f:
+    with written_then_renamed(path, path.with_suffix(".tmp")) as partial, open(partial, "wb") as f:
         pickle.dump({"version": STATE_VERSION, "config": config.to_dict(), "state": state, "files": files}, f)
-    tmp.replace(path)
 
 
 def load_branch(path: Path, config: RunConfig, recorder: RunRecorder) -> EngineState:
@@ -114,8 +113,10 @@ def load_branch(path: Path, config: RunConfig, recorder: RunRecorder) -> EngineS
     try:
         with open(path, "rb") as f:
             saved = pickle.load(f)
-    except (OSError, pickle.UnpicklingError, EOFError) as err:
-        raise BranchError(f"cannot read the saved state {path}: {err}") from err
+    # Unpickling runs the saved classes' code: one saved by another version of it can fail in
+    # any way (a class or module that is gone, an MjModel of another MuJoCo).
+    except Exception as err:
+        raise BranchError(f"cannot read the saved state {path}: {type(err).__name__}: {err}") from err
     if saved.get("version") != STATE_VERSION:
         raise BranchError(f"{path} holds state version {saved.get('version')}, this code reads {STATE_VERSION}")
     differing = config.differences(saved["config"], BRANCH_MAY_CHANGE)
@@ -125,10 +126,16 @@ def load_branch(path: Path, config: RunConfig, recorder: RunRecorder) -> EngineS
     state: EngineState = saved["state"]
     if state.tick > config.n_ticks:
         raise BranchError(f"{path} ends at tick {state.tick}, after this run's last tick {config.n_ticks}")
-    early = [f for f in config.failures if config.failure_tick(f) < state.tick]
-    if early:
-        raise BranchError(f"failure {early[0].module}@{early[0].time_s} lies before the saved state's end "
-                          f"({state.tick * config.control_period_s} s)")
+    # The saved world already holds the failures before its end locked: the branch must name
+    # them as they were (render and a rerun read them from config.json), and no other.
+    happened = sorted((config.failure_tick(Failure(**f)), f["module"]) for f in saved["config"]["failures"]
+                      if config.failure_tick(Failure(**f)) < state.tick)
+    early = sorted((config.failure_tick(f), f.module) for f in config.failures if config.failure_tick(f) < state.tick)
+    if early != happened:
+        def named(failures):
+            return ", ".join(f"{m}@{t * config.control_period_s:g}" for t, m in failures) or "none"
+        raise BranchError(f"the failures before the saved state's end ({state.tick * config.control_period_s:g} s) "
+                          f"must be the saved run's ({named(happened)}), got {named(early)}")
     for controller in state.controllers.values():
         controller.freeze_at_window = config.freeze_at_window
     recorder.restore_files(saved["files"])

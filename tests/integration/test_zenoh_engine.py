@@ -67,12 +67,13 @@ def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
 
 
 def test_both_engines_agree_with_a_failure_a_freeze_a_terrain_and_settings_of_their_own(roombots, tmp_path):
-    """Every setting that reaches the processes through world.json or the served settings."""
-    runs = run_both_engines(roombots, tmp_path, "--duration", "15", "--seed", "3", "--fail", "left@5",
-                            "--freeze-on-fail", "--terrain", "0.05", "--physics", "friction=0.8",
+    """Every setting that reaches the processes through world.json or the served settings
+    (two failures at one tick, named out of order: both engines record them in one order)."""
+    runs = run_both_engines(roombots, tmp_path, "--duration", "15", "--seed", "3", "--fail", "right@5",
+                            "--fail", "left@5", "--freeze-on-fail", "--terrain", "0.05", "--physics", "friction=0.8",
                             "--cpg", "frequency_hz=0.9", "--settle", "0.5", "--spsa-a", "0.05")
     events = [json.loads(line) for line in (runs["zenoh"] / "events.jsonl").read_text().splitlines()]
-    assert any(e["event"] == "module_failed" and e["module"] == "left" for e in events)
+    assert [e["module"] for e in events if e["event"] == "module_failed"] == ["left", "right"]
     # Each setting reached the runs: agreeing on the defaults would prove nothing.
     assert [row[3] for row in read_rows(runs["zenoh"] / "rewards.csv")[1:]] == ["plus", "minus"] + ["frozen"] * 4
     run = json.loads((runs["zenoh"] / "config.json").read_text())["run"]

@@ -65,13 +65,47 @@ def test_the_prefix_rows_are_the_saved_runs_rows(prefix, tmp_path):
 @pytest.mark.parametrize("change, message", [
     ({"seed": 4}, "seed differ"),
     ({"learner": "random"}, "learner differ"),
-    ({"failures": (Failure("left", 5.0),)}, "lies before the saved state's end"),
+    ({"failures": (Failure("left", 5.0),)}, r"must be the saved run's \(none\), got left@5"),
     ({"duration_s": 5.0}, "after this run's last tick"),
 ])
 def test_a_branch_that_cannot_continue_the_saved_run_is_refused(prefix, tmp_path, change, message):
     config = dataclasses.replace(PREFIX, **{"duration_s": 20.0, **change})
     with pytest.raises(BranchError, match=message):
         run(config, tmp_path / "branch", branch_from=prefix)
+
+
+def test_a_branch_names_the_failures_the_saved_run_had_already_locked(tmp_path):
+    """The saved world holds them locked: a branch without them would record a config.json
+    that neither render nor a rerun could reproduce."""
+    failed = dataclasses.replace(PREFIX, failures=(Failure("left", 5.0),))
+    run(failed, tmp_path / "prefix", save_state=True)
+    longer = dataclasses.replace(failed, duration_s=20.0, failures=(Failure("left", 5.0), Failure("right", 15.0)))
+    run(longer, tmp_path / "straight")
+    run(longer, tmp_path / "branch", branch_from=tmp_path / "prefix")
+    for name in RECORDED:
+        assert (tmp_path / "branch" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name
+    for failures in ((), (Failure("right", 5.0),), (Failure("left", 2.5),)):
+        with pytest.raises(BranchError, match=r"must be the saved run's \(left@5\)"):
+            run(dataclasses.replace(longer, failures=failures), tmp_path / "refused", branch_from=tmp_path / "prefix")
+
+
+def test_a_saved_state_that_cannot_be_unpickled_is_a_branch_error(prefix, tmp_path):
+    """A state saved by another version may name a class this code no longer has."""
+    stale = tmp_path / "stale"
+    stale.mkdir()
+    (stale / STATE_FILE).write_bytes(b"cworld_sim.world\nOldWorld\n.")  # a pickle of a class that is gone
+    with pytest.raises(BranchError, match="AttributeError"):
+        run(dataclasses.replace(PREFIX, duration_s=20.0), tmp_path / "refused", branch_from=stale)
+
+
+def test_a_state_that_cannot_be_saved_leaves_no_partial_file(tmp_path, monkeypatch):
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(pickle, "dump", full_disk)
+    with pytest.raises(OSError, match="No space left"):
+        run(dataclasses.replace(PREFIX, duration_s=5.0), tmp_path / "run", save_state=True)
+    assert not list((tmp_path / "run").glob("state*"))
 
 
 def test_only_the_inproc_engine_branches(prefix, tmp_path):
