@@ -23,7 +23,7 @@ import zenoh
 from bus import keys
 from bus.queues import take_waiting
 from bus.schema import Message, MessageError, Refusal
-from bus.validate import positive_number
+from bus.validate import Diverged, positive_number
 
 logger = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -286,7 +286,8 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     always close the session. Exit code 0 on a normal end or a stop, 1 when something it
     waited for never came (or refused it) or the session cannot open (an endpoint that does
     not answer, or a --zenoh-config whose content Zenoh refuses only then), 2 for a
-    --zenoh-config that is no Zenoh configuration or another input the body found Unusable."""
+    --zenoh-config that is no Zenoh configuration or another input the body found Unusable,
+    or physics or oscillators that Diverged."""
     from bus.session import open_session, zenoh_error_text
 
     exit_with_parent()
@@ -323,7 +324,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
             cause = f"; is the run's robot named {args.robot!r} (--robot here, the launcher's --name)?"
         logger.error("%s%s", err, cause)
         return 1
-    except Unusable as err:
+    except (Unusable, Diverged) as err:  # Diverged: the settings, not this process; a restart would diverge again
         logger.error("%s", err)
         return EXIT_UNUSABLE
     finally:

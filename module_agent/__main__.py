@@ -23,7 +23,7 @@ from bus.runtime import (add_launcher_wait_argument, add_process_arguments, awai
 from bus.schema import STOP, ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
 from bus.validate import positive_number, require_count
-from module_agent.controller import OscillatorsDiverged, check_checkpoint
+from module_agent.controller import check_checkpoint
 from module_agent.learners import starts_iteration
 from module_agent.settings import ControllerSettings, build_controller
 
@@ -256,10 +256,7 @@ class ModuleProcess:
             self.stopped = True
             return
         new_window = self.controller.starts_window(k)
-        try:
-            out = self.controller.on_tick(k, self._neighbour_clocks(k), reward)
-        except OscillatorsDiverged as err:  # the settings, not this process: a restart would diverge again
-            raise Unusable(str(err)) from None
+        out = self.controller.on_tick(k, self._neighbour_clocks(k), reward)
         self.pub_setpoints.put(SetPoints(self.me, k, out.setpoints_rad).encode())
         for n, pub in self.pub_clock.items():
             pub.put(ClockState(self.me, n, k, *out.clock).encode())

@@ -96,6 +96,7 @@ def test_the_first_sigterm_raises_stop_and_is_recorded_and_later_ones_do_nothing
 PROCESS_WHOSE_BODY_RAISES = """
 import argparse, sys
 from bus.runtime import Unusable, add_process_arguments, run_process
+from bus.validate import Diverged
 
 def body(session):
     raise {error}
@@ -124,6 +125,14 @@ def test_an_input_found_unusable_after_the_session_opened_ends_the_process_with_
         'Unusable("--resume: m.json cannot be resumed in this run: it holds a frozen learner")')
     assert done.returncode == 2, done.stderr
     assert "cannot be resumed in this run: it holds a frozen learner" in done.stderr and "Traceback" not in done.stderr
+
+
+def test_a_simulation_that_diverged_ends_the_process_in_one_line_with_exit_code_2():
+    """The world's physics or a module's oscillators: their settings, so a restart would end alike."""
+    done = process_whose_body_raises('Diverged("the physics diverged (NaN/Inf speed) at t = 3.00 s")')
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.strip().splitlines()[-1].endswith("the physics diverged (NaN/Inf speed) at t = 3.00 s")
+    assert "Traceback" not in done.stderr
 
 
 @pytest.mark.parametrize("with_credentials", [True, False])
