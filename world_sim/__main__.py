@@ -163,6 +163,7 @@ class WorldProcess:
         else:
             self.world.detach(shape, change.module)
             self.attendance.forget(change.module)
+            self.scheduled.discard(change.module)  # plugged in again later, it is a fresh module
             self._tell_neighbours(change.module, {}, attached=False)
         self.modules = shape.module_ids
         after = shape.neighbours()

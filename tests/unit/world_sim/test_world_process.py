@@ -132,3 +132,16 @@ def test_set_points_for_a_tick_not_yet_released_are_dropped():
                             stopped=False)
     WorldProcess._pump(world, 0.0)
     assert world.attendance.latest["front"].tick == 3 and inbox.dropped == 2
+
+
+def test_a_failed_module_detached_and_plugged_in_again_is_a_fresh_one():
+    """The world (World.detach) forgets its lock; the process must forget its --fail too, or
+    the new module's process dying would leave it driven by its last set-points, unlocked."""
+    from world_sim.attendance import Attendance
+
+    type1 = load_morphology("type1")
+    world = SimpleNamespace(world=SimpleNamespace(morphology=type1, detach=lambda shape, module: None),
+                            attendance=Attendance(), scheduled={"left"}, _tell_neighbours=lambda *a, **k: None,
+                            _event=lambda event, **fields: None)
+    WorldProcess._change(world, Change("detach", "left", 250, None), type1.without("left"))
+    assert world.scheduled == set()
