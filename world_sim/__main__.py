@@ -92,10 +92,16 @@ class Schedule:
                 raise ValueError(f"morphosis: the {change.kind} of {change.module} at tick {change.tick!r} is not "
                                  f"in ticks 1 to {n_ticks - 1}")
         shapes = list(zip(changes, morphologies(morphology, changes)))
-        failures = sorted((f["tick"], f["module"]) for f in spec.get("failures", []))
+        failures = []
+        for entry in spec.get("failures", []):
+            if not (isinstance(entry, dict) and isinstance(entry.get("module"), str) and "tick" in entry):
+                raise ValueError(f"failures: each must be an object with a module and a tick, got {entry!r}")
+            if not (count(entry["tick"]) and entry["tick"] < n_ticks):
+                raise ValueError(f"failures: {entry['module']} at tick {entry['tick']!r} is not in ticks 0 to "
+                                 f"{n_ticks - 1}")
+            failures.append((entry["tick"], entry["module"]))
+        failures.sort()
         for tick, module in failures:
-            if not (count(tick) and tick < n_ticks):
-                raise ValueError(f"failures: {module} at tick {tick!r} is not in ticks 0 to {n_ticks - 1}")
             robot_then = ([morphology] + [shape for change, shape in shapes if change.tick <= tick])[-1]
             if module not in robot_then.module_ids:
                 raise ValueError(f"failures: {module} at tick {tick}: the robot has no such module then")

@@ -35,6 +35,8 @@ from world_sim.terrain import GROUND_GEOM, Terrain
 MAX_PHYSICS_STEPS_PER_TICK = 100_000
 """Physics steps a control period may hold (a 0.2 µs step at 20 ms; a run that fine would take
 days per second of robot time)."""
+MAX_SETTLE_S = 600.0
+"""The longest a robot may stand before tick 0 (s): ten minutes of physics steps to compute."""
 LIFT_TOLERANCE_M = 1e-4
 """How deep a module plugged in may still reach into the ground once the robot is lifted (m)."""
 MAX_LIFTS = 100
@@ -54,8 +56,8 @@ class WorldConfig:
     def __post_init__(self) -> None:
         if not self.control_period_s > 0:
             raise ValueError(f"control_period_s must be > 0, got {self.control_period_s}")
-        if not self.settle_s >= 0:
-            raise ValueError(f"settle_s must be >= 0, got {self.settle_s}")
+        if not 0 <= self.settle_s <= MAX_SETTLE_S:
+            raise ValueError(f"settle_s must be in [0, {MAX_SETTLE_S:g}] s, got {self.settle_s}")
         ratio = self.control_period_s / self.physics.timestep_s
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(

@@ -216,7 +216,11 @@ def a_world_json(**changes) -> dict:
     ({"n_ticks": "1000"}, "n_ticks must be an integer >= 0, got '1000'"),
     ({"failures": [{"module": "ghost", "tick": 10}]}, "failures: ghost at tick 10: the robot has no such module then"),
     ({"failures": [{"module": "left", "tick": 5000}]}, "failures: left at tick 5000 is not in ticks 0 to 999"),
-    ({"failures": [{"module": "left"}]}, "no 'tick'"),
+    ({"failures": [{"module": "left"}]}, "failures: each must be an object with a module and a tick, "
+                                         "got {'module': 'left'}"),
+    ({"failures": ["left@5"]}, "failures: each must be an object with a module and a tick, got 'left@5'"),
+    ({"failures": [{"module": "left", "tick": "5"}, {"module": "right", "tick": 3}]},
+     "failures: left at tick '5' is not in ticks 0 to 999"),
     ({"morphosis": [{"kind": "attach", "module": "extra", "tick": 0, "parent": "spine.a.left"}]},
      "morphosis: the attach of extra at tick 0 is not in ticks 1 to 999"),
     ({"morphosis": [{"kind": "detach", "module": "left", "tick": 250}], "failures": [{"module": "left", "tick": 500}]},

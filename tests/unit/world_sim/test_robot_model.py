@@ -126,6 +126,9 @@ def test_physics_config_rejects_bad_values():
             PhysicsConfig(**kwargs)
     with pytest.raises(ValueError):
         WorldConfig(control_period_s=0.003)  # not a whole number of 2 ms steps
+    for settle_s in (float("nan"), float("inf"), 1e300, -1.0):  # 1e300: years of physics before tick 0
+        with pytest.raises(ValueError, match=r"settle_s must be in \[0, 600\] s"):
+            WorldConfig(settle_s=settle_s)
 
 
 def _sphere_centre(data: mujoco.MjData, body: int) -> np.ndarray:
