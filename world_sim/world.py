@@ -7,9 +7,10 @@ a joint still faster than v_max after a step (the gearbox's top speed) is braked
 and its positions integrated again (see _run_physics). Contacts
 bounce as ODE's do (the paper's simulator): one that hits faster than a threshold is sent
 back at the restitution times its speed within the step.
-A failed module's joints are locked by equality constraints whose reference moves to the
-lock angle at no more than v_max. Modules can be attached and detached while the robot
-runs: the model is edited as an MjSpec and the state carried over by element name.
+A failed module's joints are driven by their servos (within their speed and torque limits)
+to their lock angles and held by equality constraints where they settle, within
+LOCK_CAPTURE_RAD of them. Modules can be attached and detached while the robot runs: the
+model is edited as an MjSpec and the state carried over by element name.
 """
 
 from __future__ import annotations
@@ -37,6 +38,12 @@ MAX_PHYSICS_STEPS_PER_TICK = 100_000
 days per second of robot time)."""
 MAX_SETTLE_S = 600.0
 """The longest a robot may stand before tick 0 (s): ten minutes of physics steps to compute."""
+LOCK_CAPTURE_RAD = 0.05
+LOCK_CAPTURE_RAD_S = 0.1
+"""A failing joint is locked where it is once its servo has brought it within LOCK_CAPTURE_RAD
+(rad) of its lock angle and it turns slower than LOCK_CAPTURE_RAD_S (rad/s). The servo's
+position loop stops short by 1/40 rad per N·m of load, so it settles within reach under loads
+up to 2 N·m; an unloaded joint settles within 0.005 rad."""
 LIFT_TOLERANCE_M = 1e-4
 """How deep a module plugged in may still reach into the ground once the robot is lifted (m)."""
 MAX_LIFTS = 100
@@ -406,8 +413,11 @@ class World:
         n = 3 * len(morphology.module_ids)
         self.targets = np.zeros(n)
         self.locked = np.zeros(n, dtype=bool)
+        self.locking = np.zeros(n, dtype=bool)
+        """Joints of failed modules that their servos are still driving to their lock angles."""
         self._lock_target = np.zeros(n)
-        self._lock_ref = np.zeros(n)
+        self._held_at = np.zeros(n)
+        """The angle each locked joint is held at (rad): where its servo settled."""
         self._index(morphology)
         self.offset_xy = np.zeros(2)
         self.tick = 0
@@ -483,11 +493,14 @@ class World:
 
     def step(self) -> None:
         """Advance one control period."""
-        if self.locked.any():
-            max_move = self.config.physics.max_speed_rad_s * self.config.control_period_s
-            self._lock_ref += np.clip(self._lock_target - self._lock_ref, -max_move, max_move)
-            for i in np.flatnonzero(self.locked):
-                self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
+        if self.locking.any():
+            angles, speeds = self.data.qpos[self._qadr], self.data.qvel[self._dadr]
+            settled = (np.abs(angles - self._lock_target) <= LOCK_CAPTURE_RAD) & (np.abs(speeds) <= LOCK_CAPTURE_RAD_S)
+            for i in np.flatnonzero(self.locking & settled):
+                self.locking[i], self.locked[i], self._held_at[i] = False, True, angles[i]
+                self.model.eq_data[self._lock_eq[i], 0] = self._held_at[i]
+                self.data.eq_active[self._lock_eq[i]] = 1
+            self.targets[self.locking] = self._lock_target[self.locking]  # whatever their controllers send
         self._run_physics(self.config.physics_steps_per_tick)
         bad = [what for what, warning in _DIVERGED_WARNINGS if self.data.warning[warning].number]
         if bad:
@@ -544,21 +557,20 @@ class World:
         return self.data.qvel[self._dadr[self._slot[module_id]]].copy()
 
     def lock_module(self, module_id: str, angles_rad=None) -> None:
-        """Lock a module's joints; they move to angles_rad (default: the initial angles, 0)
-        at no more than the servo speed and are then held by equality constraints as stiff
-        as the physics step allows (a swinging robot's impacts push them by up to about 0.007
-        rad, 0.0005 on average: tests/unit/world_sim/test_servos.py)."""
+        """Lock a module's joints at angles_rad (default: the initial angles, 0) from the next
+        step on: their servos drive them there, within their speed and torque limits, and
+        each is held where it settles (see LOCK_CAPTURE_RAD) by an equality constraint as
+        stiff as the physics step allows (a swinging robot's impacts then push it by up to
+        about 0.01 rad: tests/unit/world_sim/test_servos.py). A joint its servo cannot bring
+        that close under its load keeps being driven towards it."""
+        self.unlock_module(module_id)
         s = self._slot[module_id]
         self._lock_target[s] = 0.0 if angles_rad is None else angles_rad
-        self._lock_ref[s] = self.data.qpos[self._qadr[s]]
-        self.locked[s] = True
-        for i in range(s.start, s.stop):
-            self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
-            self.data.eq_active[self._lock_eq[i]] = 1
+        self.locking[s] = True
 
     def unlock_module(self, module_id: str) -> None:
         s = self._slot[module_id]
-        self.locked[s] = False
+        self.locked[s] = self.locking[s] = False
         for i in range(s.start, s.stop):
             self.data.eq_active[self._lock_eq[i]] = 0
 
@@ -635,22 +647,24 @@ class World:
         self._reach_m = self._terrain_reach(morphology)
         com_before = np.array(self.com_xy())
         old_model, old_data, old_slot = self.model, self.data, self._slot
-        old = {m: (self.targets[s].copy(), self.locked[s].copy(), self._lock_target[s].copy(), self._lock_ref[s].copy())
+        old = {m: (self.targets[s].copy(), self.locked[s].copy(), self.locking[s].copy(), self._lock_target[s].copy(),
+                   self._held_at[s].copy())
                for m, s in old_slot.items()}
         self.model = self.robot.with_terrain(spec.compile())
         self.model_xml = spec.to_xml()
         self.data = mujoco.MjData(self.model)
         carry_state(old_model, old_data, self.model, self.data)
         n = 3 * len(morphology.module_ids)
-        self.targets, self.locked = np.zeros(n), np.zeros(n, dtype=bool)
-        self._lock_target, self._lock_ref = np.zeros(n), np.zeros(n)
+        self.targets, self.locked, self.locking = np.zeros(n), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+        self._lock_target, self._held_at = np.zeros(n), np.zeros(n)
         self._index(morphology)
-        for module_id, (targets, locked, lock_target, lock_ref) in old.items():
+        for module_id, (targets, locked, locking, lock_target, held_at) in old.items():
             if module_id in self._slot:
                 s = self._slot[module_id]
-                self.targets[s], self.locked[s], self._lock_target[s], self._lock_ref[s] = targets, locked, lock_target, lock_ref
+                self.targets[s], self.locked[s], self.locking[s] = targets, locked, locking
+                self._lock_target[s], self._held_at[s] = lock_target, held_at
         for i in np.flatnonzero(self.locked):
-            self.model.eq_data[self._lock_eq[i], 0] = self._lock_ref[i]
+            self.model.eq_data[self._lock_eq[i], 0] = self._held_at[i]
             self.data.eq_active[self._lock_eq[i]] = 1
         self._update_com()
         self.offset_xy += com_before - np.array(self.com_xy())

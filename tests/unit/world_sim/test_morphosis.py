@@ -134,7 +134,8 @@ def test_detaching_takes_the_module_away_and_keeps_the_rest():
     assert by_name(world.model) == by_name(World(smaller).model)
     assert world.com_xy() == pytest.approx(com, abs=1e-12)
     assert np.array_equal(world.joint_angles("spine"), spine)
-    assert world.locked[world._slot["right"]].all() and not world.locked[world._slot["extra"]].any()
+    assert world.locking[world._slot["right"]].all(), "its lock carried over (it locks at the next step)"
+    assert not (world.locked | world.locking)[world._slot["extra"]].any()
     walk(world, 100, start=60)
     assert world.warnings() == {} and world.is_finite()
     assert np.abs(world.joint_angles("right")).max() < 0.02  # still locked, at its initial angles

@@ -10,7 +10,7 @@ import pytest
 
 from world_sim.morphology import load_morphology
 from world_sim.model_builder import PhysicsConfig
-from world_sim.world import World, WorldConfig
+from world_sim.world import LOCK_CAPTURE_RAD, World, WorldConfig
 
 MAX_SPEED = 2.62
 
@@ -69,30 +69,37 @@ def test_servo_step_reaches_target_at_max_speed_not_faster(type1):
     assert ticks < 200
 
 
-def test_locked_module_holds_under_load(type1):
+def test_locked_module_is_driven_to_its_lock_by_its_servos_and_holds_there_under_load(type1):
     world = World(type1)
     world.set_targets("front", [0.6, -0.6, 0.6])
     for _ in range(50):
         world.step()
     assert np.abs(world.joint_angles("front")).min() > 0.5
     world.lock_module("front")  # back to its initial angles, 0
-    angles = []
+    front = world._slot["front"]
+    angles, driven = [], []
     for k in range(300):  # 6 s of a vigorous gait on the other four modules
         t = k * world.config.control_period_s
         swing(world, ("spine", "hind", "left", "right"), t)
         swing(world, ("front",), t)  # ignored
         world.step()
         angles.append(world.joint_angles("front"))
-    angles = np.abs(np.array(angles))
-    # Ramp to 0 at no more than the servo speed: 0.6 rad take ≥ 0.23 s (12 ticks);
-    # after 6 ticks the reference is still 0.6 − 6 · 0.0524 = 0.29 rad away.
-    assert angles[5].max() > 0.2
-    after_ramp = angles[25:]
+        driven.append(world.locking[front].copy())
+        # Until a joint is held, only its servo moves it: no constraint, which no torque limit binds.
+        assert not world.data.eq_active[world._lock_eq[front]][world.locking[front]].any()
+    angles, driven = np.array(angles), np.array(driven)
+    # 0.6 rad at no more than the servo speed take ≥ 0.23 s (12 ticks).
+    assert np.abs(angles[5]).max() > 0.2 and driven[5].all()
+    held_from = int(np.flatnonzero(~driven.any(axis=1))[0])
+    assert held_from < 50, "every joint settled and was locked within a second"
+    held = angles[held_from:]
+    assert np.abs(held[0]).max() <= LOCK_CAPTURE_RAD
     # The lock is an equality constraint with a 4 ms time constant (two physics steps): the
-    # swinging robot's impacts push it by up to about 0.007 rad (0.4°) for a moment; on average
-    # it holds 15 times closer.
-    assert after_ramp.max() < 0.02, f"locked joints moved by {after_ramp.max():.4f} rad"
-    assert after_ramp.mean() < 0.002, f"locked joints moved by {after_ramp.mean():.4f} rad on average"
+    # swinging robot's impacts push it by up to about 0.01 rad for a moment; on average it
+    # holds ten times closer.
+    moved = np.abs(held - held[0])
+    assert moved.max() < 0.02, f"locked joints moved by {moved.max():.4f} rad"
+    assert moved.mean() < 0.002, f"locked joints moved by {moved.mean():.4f} rad on average"
     # The rest of the robot did move (the lock was under load).
     assert np.abs(world.joint_angles("spine")).max() > 0.3
     assert world.warnings() == {}
@@ -103,7 +110,8 @@ def test_lock_at_given_angles_and_unlock(type1):
     world.lock_module("hind", [0.3, -0.2, 0.1])
     for _ in range(50):
         world.step()
-    np.testing.assert_allclose(world.joint_angles("hind"), [0.3, -0.2, 0.1], atol=0.01)
+    assert world.locked[world._slot["hind"]].all()
+    np.testing.assert_allclose(world.joint_angles("hind"), [0.3, -0.2, 0.1], atol=LOCK_CAPTURE_RAD)
     world.unlock_module("hind")
     world.set_targets("hind", [-0.5, -0.5, -0.5])
     for _ in range(50):
