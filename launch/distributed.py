@@ -45,6 +45,8 @@ CHECK_INTERVAL_S = 0.2
 WORLD_EXIT_GRACE_S = 2.0
 EXTERNAL_START_S = 600.0
 """Wall seconds to wait for processes started by hand (--external-world, --external-modules)."""
+OWN_EXIT_WAIT_S = 10.0
+"""Wall seconds, all together, that the children of a complete run get to end on their own."""
 MAX_RESTARTS = 5
 """With --restart-failed, restarts of one process before the run is given up (one that cannot run)."""
 UNREPORTED = "unreported"
@@ -483,13 +485,15 @@ def run_distributed(
             start_module(module_id)
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
                   external_modules=options.external_modules, world_gone=world_gone)
-        for name, p in children.procs.items():
-            if name == "router":
-                continue  # it serves the others until they are done, and ends only when stopped
-            try:
-                p.wait(10.0)
-            except subprocess.TimeoutExpired:
-                pass
+        with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
+            deadline = time.monotonic() + OWN_EXIT_WAIT_S
+            for name, p in children.procs.items():
+                if name == "router":
+                    continue  # it serves the others until they are done, and ends only when stopped
+                try:
+                    p.wait(max(0.0, deadline - time.monotonic()))
+                except subprocess.TimeoutExpired:
+                    break  # the clean-up stops what is left
     finally:
         with stop_signals_ignored():
             _clean_up(robot, children, session, tracer, inbox, collector, recorder)

@@ -226,3 +226,35 @@ def test_a_first_stop_signal_during_the_clean_up_cannot_cut_it_short(tmp_path, c
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and "launcher_dropped_messages" in summary
     assert (out / "trace.mcap").read_bytes().endswith(b"\x89MCAP0\r\n"), "the trace's footer is written"
+
+
+def test_a_first_stop_signal_while_a_complete_runs_processes_end_on_their_own_is_ignored(tmp_path, capsys,
+                                                                                          monkeypatch):
+    """After the last tick the launcher gives its children time to end on their own; a signal
+    then would have marked a complete run interrupted (and a sweep would run it again)."""
+    import os
+    import subprocess
+
+    from launch import distributed
+    from tests.in_process_cli import roombots_here
+
+    supervise, wait = distributed.supervise, subprocess.Popen.wait
+    signalled = []
+
+    def supervise_then_flag(*args, **kwargs):
+        supervise(*args, **kwargs)
+        signalled.append(False)
+
+    def wait_with_a_signal(process, timeout=None):
+        if signalled == [False]:  # the first wait for a child once the run is over
+            signalled[0] = True
+            os.kill(os.getpid(), signal.SIGTERM)
+        return wait(process, timeout)
+
+    monkeypatch.setattr(distributed, "supervise", supervise_then_flag)
+    monkeypatch.setattr(subprocess.Popen, "wait", wait_with_a_signal)
+    out = tmp_path / "run"
+    code, err = roombots_here(capsys, "run", "--duration", "5", "--out", str(out), "--no-progress")
+    assert signalled == [True]
+    assert code == 0, err
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"
