@@ -68,13 +68,18 @@ def exit_with_parent() -> None:
     One started by hand (on another host, by a start script, under nohup) outlives the shell
     that started it."""
     parent = os.environ.get("ROOMBOTS_LAUNCHER_PID")
-    if not parent:
-        return
+    if parent:
+        exit_with(int(parent))
+
+
+def exit_with(parent_pid: int, death_signal: int = signal.SIGTERM) -> None:
+    """Ask Linux for ``death_signal`` when this process's parent dies; exit at once if
+    ``parent_pid``, which started it, is gone already (its orphan is then another's child)."""
     if sys.platform.startswith("linux"):
         pr_set_pdeathsig = 1
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(pr_set_pdeathsig, signal.SIGTERM)
-    if os.getppid() != int(parent):
+        libc.prctl(pr_set_pdeathsig, death_signal)
+    if os.getppid() != parent_pid:
         sys.exit("launcher is gone")
 
 

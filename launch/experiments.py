@@ -39,6 +39,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from dataclasses import dataclass
 from pathlib import Path
 
+from bus.runtime import exit_with
 from bus.validate import missing_keys
 from launch.config import WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig
 from launch.inproc import STATE_FILE, BranchError
@@ -394,6 +395,10 @@ SIGNAL_CHECK_S = 0.5
 
 _job_running = False
 _stopping = False
+_orphaned = False
+"""In a worker: its sweep died (SWEEP_DEATH_SIGNAL), and can read no result."""
+SWEEP_DEATH_SIGNAL = signal.SIGHUP
+"""The signal a worker asks for when its sweep dies: not SIGTERM, the sweep's own stop."""
 
 
 def _on_sigterm(signum, _frame):
@@ -407,11 +412,21 @@ def _on_sigterm(signum, _frame):
     sys.exit(0)
 
 
-def _worker_init() -> None:
+def _on_sweep_death(signum, frame):
+    global _orphaned
+    _orphaned = True
+    signal.signal(SWEEP_DEATH_SIGNAL, signal.SIG_IGN)  # sent again as each of the sweep's threads ends
+    _on_sigterm(signum, frame)
+
+
+def _worker_init(sweep_pid: int | None = None) -> None:
     # Ctrl-C reaches the whole process group: the launcher alone handles it and stops the
     # workers with SIGTERM, which ends a running trial through execute_run's finally.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
+    if sweep_pid is not None:  # a sweep killed with SIGKILL stops no worker: its death does
+        signal.signal(SWEEP_DEATH_SIGNAL, _on_sweep_death)
+        exit_with(sweep_pid, SWEEP_DEATH_SIGNAL)
 
 
 def run_trial(config: RunConfig, run_dir: str, branch_from: str | None = None, save_state: bool = False) -> dict:
@@ -435,6 +450,10 @@ def run_trial(config: RunConfig, run_dir: str, branch_from: str | None = None, s
         return {"status": "interrupted"}
     finally:
         _job_running = False
+        if _orphaned:
+            # Nobody reads the result, and the pool's queue, whose other end this worker holds
+            # too, would keep it waiting for a next trial for ever.
+            os._exit(0)
 
 
 @dataclass
@@ -468,7 +487,8 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
     bar = tqdm(total=len(trials), initial=len(result.skipped), unit="trial", desc="trials",
                disable=not show_progress, dynamic_ncols=True)
     context = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=context, initializer=_worker_init)
+    pool = ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=context, initializer=_worker_init,
+                               initargs=(os.getpid(),))
     running: dict[Future, Trial] = {}
     shown_counts = ""
     try:

@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 from importlib import metadata
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -313,3 +314,42 @@ def test_a_sweep_stops_on_a_sigterm_that_lands_in_one_of_its_threads(tmp_path):
         sweep.wait()
     assert sweep.returncode != 0
     assert json.loads((trial_rewards.parent / "summary.json").read_text())["status"] == "interrupted", err
+
+
+def children_of(pid: int) -> list[int]:
+    """PIDs of the live processes whose parent is pid."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        with contextlib.suppress(OSError, IndexError):
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            if entry.name.isdigit() and int(fields[1]) == pid and fields[0] != "Z":
+                found.append(int(entry.name))
+    return found
+
+
+def test_the_workers_of_a_sweep_killed_with_sigkill_end_their_trials_and_exit(tmp_path):
+    """Nothing can stop them on the sweep's way out: its death must, or they would run on as
+    orphans, and a second sweep into the same directory would not be refused."""
+    out = tmp_path / "killed"
+    sweep = subprocess.Popen([sys.executable, "-m", "launch", "experiment", "morphology", "--trials", "1",
+                              "--jobs", "1", "--duration-scale", "4", "--no-progress", "--out", str(out)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        trial_rewards = out / "morphology" / "type1-spsa" / "seed0" / "rewards.csv"
+        deadline = time.monotonic() + 120
+        while not (trial_rewards.exists() and len(trial_rewards.read_text().splitlines()) > 2):
+            assert time.monotonic() < deadline and sweep.poll() is None, "the trial wrote no rewards"
+            time.sleep(0.2)
+        workers = [pid for pid in children_of(sweep.pid) if b"multiprocessing" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        assert workers
+        sweep.kill()
+        sweep.wait()
+        deadline = time.monotonic() + 30
+        while any(Path(f"/proc/{pid}").exists() and (Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+                                                     != "Z") for pid in workers):
+            assert time.monotonic() < deadline, "a worker outlived its sweep"
+            time.sleep(0.2)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(sweep.pid, signal.SIGKILL)
+    assert json.loads((trial_rewards.parent / "summary.json").read_text())["status"] == "interrupted"
