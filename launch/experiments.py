@@ -339,7 +339,7 @@ def write_manifest(out_dir: Path, scale: Scale, experiments: tuple[str, ...] = (
         if data.get("duration_scale") != scale.factor:
             raise ExperimentError(
                 f"{out_dir} holds trials at --duration-scale {data.get('duration_scale')}, not {scale.factor}; "
-                f"choose another --out"
+                f"give --duration-scale {data.get('duration_scale')} to go on with them, or choose another --out"
             )
     known = set(data.get("experiments", [])) | set(experiments)
     data["experiments"] = [e for e in EXPERIMENTS if e in known]
@@ -587,7 +587,11 @@ def run_experiment(name: str, n: int, jobs: int, engine: str, out_dir: Path, sca
         with sweep_lock(out_dir, "its report is rebuilt when it ends"):  # not from its half-written trials
             return SweepResult([], [], {}), write_report(out_dir, held)
     scale = Scale.for_defaults(1.0 if scale_factor is None else scale_factor)
+    try:  # before the manifest commits out_dir to this scale
+        trials = plan(name, n, scale, engine)
+    except ValueError as err:  # a duration the runs refuse (--duration-scale 1e6: Type 2 for 8e9 s)
+        raise ExperimentError(f"--duration-scale {scale.factor:g}: {err}") from None
     with sweep_lock(out_dir):
         write_manifest(out_dir, scale, experiments_of(name))
-        result = run_trials(plan(name, n, scale, engine), out_dir, jobs, show_progress)
+        result = run_trials(trials, out_dir, jobs, show_progress)
         return result, write_report(out_dir, experiments_of(name))

@@ -12,6 +12,7 @@ import pytest
 from launch import experiments as ex
 from launch.cli import execute_run
 from launch.config import RunConfig, settings_missing_from
+from launch.recorder import SWEEP_MANIFEST
 from launch.run_stats import read_rewards
 from module_agent.learners import SpsaConfig
 from module_agent.settings import ControllerSettings, build_controller
@@ -123,7 +124,7 @@ def test_manifest_keeps_one_scale_per_directory(tmp_path):
     ex.write_manifest(tmp_path, ex.Scale(0.5, 4.0))
     ex.write_manifest(tmp_path, ex.Scale(0.5, 4.0))
     assert ex.read_scale(tmp_path) == ex.Scale(0.5, 4.0)
-    with pytest.raises(ex.ExperimentError, match="--duration-scale 0.5, not 1.0"):
+    with pytest.raises(ex.ExperimentError, match="--duration-scale 0.5, not 1.0; give --duration-scale 0.5 to go on"):
         ex.write_manifest(tmp_path, ex.Scale(1.0, 4.0))
 
 
@@ -228,6 +229,14 @@ def test_an_out_dir_that_holds_a_run_is_refused(tmp_path):
     with pytest.raises(ex.ExperimentError, match="holds a run, not a sweep"):
         ex.run_experiment("morphology", 1, 1, "inproc", tmp_path)
     assert [p.name for p in tmp_path.iterdir()] == ["config.json"]
+
+
+def test_a_scale_whose_durations_cannot_run_is_refused_before_the_directory_is_committed_to_it(tmp_path):
+    """Type 2's 8000 s at --duration-scale 1e6 is past the longest run; a manifest of that
+    scale would have refused every later sweep into the directory at another."""
+    with pytest.raises(ex.ExperimentError, match=r"--duration-scale 1e\+06: --duration must be at most"):
+        ex.run_experiment("morphology", 1, 1, "inproc", tmp_path / "sweep", scale_factor=1e6)
+    assert not (tmp_path / "sweep" / SWEEP_MANIFEST).exists()
 
 
 def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path):
