@@ -275,7 +275,7 @@ class RunRecorder:
             (iteration, repr(float(t_s)), module_id, *(repr(float(v)) for v in thetas[module_id]))
             for module_id in sorted(thetas)))
 
-    def event(self, t_s: float, event: str, **fields) -> None:
+    def event(self, t_s: float, event: str, /, **fields) -> None:
         t_s = round(t_s, 9)  # a tick's time, tick × control period, carries float noise: 21.740000000000002
         with signals_deferred():
             self._events_file.append(json.dumps({"t_s": t_s, "event": event, **fields}, sort_keys=True) + "\n")

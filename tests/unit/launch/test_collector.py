@@ -214,6 +214,9 @@ def test_events_it_cannot_record_or_act_on_are_refused_and_change_nothing(tmp_pa
     assert collector.recorder.extra_summary == {} and (tmp_path / "events.jsonl").read_text() == ""
     collector.on_event(Event(10.0, "module_attached", json.dumps({"module": "extra", "parent": "spine.a.left"})))
     assert collector.attached == ["extra"]
+    collector.on_event(Event(11.0, "oddity", json.dumps({"self": 1})))  # recorder.event's own argument's name
+    assert json.loads((tmp_path / "events.jsonl").read_text().splitlines()[-1]) == {"t_s": 11.0, "event": "oddity",
+                                                                                  "self": 1}
 
 
 def test_the_worlds_timing_event_is_one_the_launcher_takes():
