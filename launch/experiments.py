@@ -304,7 +304,12 @@ def is_completed(run_dir: Path) -> bool:
 def check_same_settings(run_dir: Path, config: RunConfig) -> None:
     """ExperimentError unless the finished run in run_dir was made with config's settings
     (the engine aside: both give the same bits)."""
-    differing = config.differences(json.loads((run_dir / "config.json").read_text())["run"], frozenset({"engine"}))
+    try:
+        recorded = json.loads((run_dir / "config.json").read_text())["run"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ExperimentError(f"{run_dir} has a summary but no readable config.json ({type(err).__name__}: {err}); "
+                              "remove it (the sweep then runs it again)") from None
+    differing = config.differences(recorded, frozenset({"engine"}))
     if differing:
         raise ExperimentError(
             f"{run_dir} was run with other settings ({', '.join(differing)} differ) than this sweep would use; "

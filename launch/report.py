@@ -125,7 +125,11 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
     def add(experiment: str, name: str, rel: str, make_row) -> None:
         condition = conditions.setdefault((experiment, name), Condition(experiment, name))
         for rel_dir in seeds(rel):
-            run = load_run(out_dir, rel_dir)
+            try:
+                run = load_run(out_dir, rel_dir)
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # damaged by hand, or by a disk
+                raise ex.ExperimentError(f"{out_dir / rel_dir} cannot be read ({type(err).__name__}: {err}); repair "
+                                         "or remove it (a sweep into the directory runs it again)") from None
             if run is not None:
                 condition.runs.append(run)
                 condition.rows.append(make_row(run))

@@ -248,3 +248,24 @@ def test_the_settings_line_names_the_engines_the_trials_ran_on():
 def test_a_shortened_sweeps_report_says_its_verdicts_are_against_full_length_runs(tmp_path, factor, warned):
     report = render_report(tmp_path, {}, Scale(factor, 5.0), ())
     assert ("The verdicts compare these shortened runs with the paper's full-length ones" in report) == warned
+
+
+@pytest.mark.parametrize("damage", ["a row that is no row", "no config.json"])
+def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
+    """Leaving it out would report fewer trials than ran, without a word."""
+    from launch.cli import execute_run
+    from launch.config import RunConfig
+    from launch.experiments import ExperimentError
+    from launch.report import collect
+    from world_sim.morphology import load_morphology
+
+    trial = tmp_path / "morphology" / "type1-spsa" / "seed0"
+    config = RunConfig(robot="type1", duration_s=5.0)
+    execute_run(config, load_morphology("type1"), trial, show_progress=False)
+    if damage == "no config.json":
+        (trial / "config.json").unlink()
+    else:
+        with open(trial / "rewards.csv", "a") as rewards:
+            rewards.write("garbage,row\n")
+    with pytest.raises(ExperimentError, match=f"{trial} cannot be read"):
+        collect(tmp_path, ("morphology",), Scale())
