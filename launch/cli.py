@@ -290,7 +290,7 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
         raise ValueError(f"--out {out_dir} holds a config.json that no run wrote; give another directory")
     if run_in_progress(out_dir):
         raise ValueError(f"--out {out_dir} holds a run that is still going")
-    stem = f"{out_dir.name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(config.stat().st_mtime))}"
+    stem = f"{out_dir.name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(started_unix_s(config)))}"
     target, n = out_dir.with_name(stem), 2
     while target.exists():
         target, n = out_dir.with_name(f"{stem}-{n}"), n + 1
@@ -302,6 +302,16 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
                          f"{err.strerror or err}") from None
     print(f"{out_dir} held an earlier run; it is now in {target}", file=sys.stderr)
     return target
+
+
+def started_unix_s(path: Path) -> float:
+    """When the run of config.json ``path`` started: its started_unix_s, or for a config.json
+    without one the file's last change (a copy's is the copy's)."""
+    with contextlib.suppress(OSError, ValueError, TypeError, AttributeError, OverflowError):
+        started = json.loads(path.read_text()).get("started_unix_s")
+        time.localtime(started)  # a number of seconds that is a time
+        return float(started)
+    return path.stat().st_mtime
 
 
 def is_run_config(path: Path) -> bool:

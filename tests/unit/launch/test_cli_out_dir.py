@@ -31,6 +31,19 @@ def test_an_earlier_run_in_the_out_dir_is_set_aside_not_overwritten(tmp_path, ca
     assert (out / "rewards.csv").read_bytes() != first_rewards
 
 
+def test_the_earlier_run_is_named_by_its_start_not_by_its_files_last_change(tmp_path, capsys):
+    """A run copied, or its config.json touched, keeps the time it was run at."""
+    import time
+
+    out = tmp_path / "copy"
+    assert main([*RUN, "--out", str(out)]) == 0
+    config = json.loads((out / "config.json").read_text())
+    started = time.mktime((2026, 1, 2, 3, 4, 5, 0, 0, -1))
+    (out / "config.json").write_text(json.dumps({**config, "started_unix_s": started}))  # its mtime: now
+    assert main([*RUN, "--out", str(out)]) == 0
+    assert (tmp_path / "copy-20260102-030405").is_dir()
+
+
 def exit_code_and_error(capsys, *args: str) -> tuple[int, str]:
     """Exit code and the last line of stderr, the error itself."""
     code, err = roombots_here(capsys, *args)
