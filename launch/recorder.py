@@ -176,9 +176,9 @@ class LineFile:
         try:
             while unwritten:
                 unwritten = unwritten[os.write(self._fd, unwritten):]
-        except OSError:
+        except OSError as err:
             os.ftruncate(self._fd, self._size)
-            raise
+            raise OSError(err.errno, err.strerror, str(self.path)) from None  # os.write's names no file
         self._size += len(data)
 
     def replace(self, text: str) -> None:

@@ -180,8 +180,9 @@ def test_a_write_cut_off_by_a_full_disk_leaves_whole_rows_only(tmp_path, monkeyp
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(os, "write", filling_write)
-    with pytest.raises(OSError):
+    with pytest.raises(OSError) as full:
         recorder.theta(2, 10.0, thetas)
+    assert full.value.errno == errno.ENOSPC and full.value.filename == str(tmp_path / "theta.csv"), "it names the file"
     assert len(calls) == 2 and (tmp_path / "theta.csv").read_text() == whole
     monkeypatch.setattr(os, "write", real_write)
     recorder.theta(3, 15.0, thetas)
