@@ -200,6 +200,7 @@ class Collector:
         """Modules detached so far: a process of theirs that dies is not brought back."""
         self.kinds: dict[int, str] = {}
         self.rewards: list[Reward] = []
+        self.last_reward_window: int | None = None
         self.broadcaster_dropped = 0
         """The dropped count of the latest reward: the broadcaster's, since it last started."""
         self.estimates: dict[tuple[int, int], dict[str, tuple[float, ...]]] = {}
@@ -279,6 +280,13 @@ class Collector:
                 self.written_through = report
 
     def on_reward(self, reward: Reward) -> None:
+        """A window's reward; MessageError for a window the run does not have, or one at or
+        before the last one taken (a copy, or out of order: rewards.csv has each once, in order)."""
+        if reward.window >= self.config.n_windows:
+            raise MessageError(f"reward of window {reward.window}; the run has {self.config.n_windows}")
+        if self.last_reward_window is not None and reward.window <= self.last_reward_window:
+            raise MessageError(f"reward of window {reward.window} after that of window {self.last_reward_window}")
+        self.last_reward_window = reward.window
         self.rewards.append(reward)
         self.broadcaster_dropped = reward.dropped
         self._flush_rewards()

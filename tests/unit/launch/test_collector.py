@@ -285,6 +285,22 @@ def test_a_stop_signal_as_a_reward_is_taken_from_the_reports_cannot_lose_it(tmp_
     assert (tmp_path / "rewards.csv").read_text().splitlines()[1:] == ["0,2.5,0.1,plus"]
 
 
+def test_a_reward_of_no_window_of_the_run_or_again_is_refused(tmp_path):
+    """rewards.csv holds each window once, in order (iterations are read from its pairs)."""
+    import pytest
+
+    from bus.schema import MessageError
+
+    config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows
+    collector = collector_for(tmp_path, config)
+    collector.on_reward(Reward(1, 5.0, 0.1, 0))
+    for bad, problem in ((Reward(4, 12.5, 0.1, 0), "the run has 4"), (Reward(1, 5.0, 0.2, 0), "after that of window 1"),
+                         (Reward(0, 2.5, 0.1, 0), "after that of window 1")):
+        with pytest.raises(MessageError, match=problem):
+            collector.on_reward(bad)
+    assert [r.window for r in collector.rewards] == [1]
+
+
 def test_a_report_that_cannot_be_written_at_the_clean_up_costs_not_the_rest(tmp_path):
     """A full disk as the queued reports are written: the collector still closes (θ rows
     waiting, dropped counts) before the error goes on."""
