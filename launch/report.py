@@ -12,6 +12,7 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+from bus.runtime import written_then_renamed
 from launch import experiments as ex
 from launch.config import WINDOWS_PER_ITERATION
 from launch.figures import PLOTS, SMOOTHING_ITERATIONS
@@ -163,7 +164,7 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
 
 
 def write_results_csv(path: Path, conditions: dict[tuple[str, str], Condition]) -> None:
-    with open(path, "w", newline="") as f:
+    with written_then_renamed(path) as partial, open(partial, "w", newline="") as f:
         writer = csv.DictWriter(f, CSV_COLUMNS, lineterminator="\n")
         writer.writeheader()
         for condition in conditions.values():
@@ -356,13 +357,17 @@ def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
 def _settings_line(conditions) -> str:
     runs = [run for condition in conditions.values() for run in condition.runs]
     engines = ", ".join(sorted({run.config["engine"] for run in runs}))
-    for run in runs:
-        if run.config["learner"] == "spsa":
-            s, w = run.config["spsa"], run.config["reward"]
-            return (f"SPSA gain a = {s['gain_a']:g} per (m/s), c = {s['perturbation_c']:g} (Type 1; Type 2 see its "
-                    f"config.json), ε = {s['max_step']:g}; reward window T = {w['window_s']:g} s, settle "
-                    f"{w['settle_s']:g} s; engine {engines} (the two engines compute the same bits).")
-    return "no completed SPSA trial yet."
+    spsa = [run for run in runs if run.config["learner"] == "spsa"]
+    if not spsa:
+        return "no completed SPSA trial yet."
+    s, w = spsa[0].config["spsa"], spsa[0].config["reward"]
+    c_of: dict[str, float] = {}
+    for run in spsa:  # c is set per robot (paper §4)
+        c_of.setdefault(run.config["robot"], run.config["spsa"]["perturbation_c"])
+    c = ", ".join(f"{value:g} ({robot})" for robot, value in c_of.items())
+    return (f"SPSA gain a = {s['gain_a']:g} per (m/s), c = {c}, ε = {s['max_step']:g}; reward window "
+            f"T = {w['window_s']:g} s, settle {w['settle_s']:g} s; engine {engines} (the two engines compute the "
+            "same bits).")
 
 
 def versions_line(conditions) -> str:
@@ -499,5 +504,7 @@ def write_report(out_dir: Path, experiments: tuple[str, ...]) -> Path:
         PLOTS[experiment](out_dir / f"{experiment}.png", conditions, scale)
     write_results_csv(out_dir / "results.csv", conditions)
     path = out_dir / "report.md"
-    path.write_text(render_report(out_dir, conditions, scale, present))
+    text = render_report(out_dir, conditions, scale, present)
+    with written_then_renamed(path) as partial:  # a report stopped while it is written keeps the one before
+        partial.write_text(text)
     return path

@@ -235,13 +235,18 @@ def test_the_rows_name_the_intervals_they_were_measured_over():
     assert "Back (spine) failure: after, 30–40 s, for the paper's 3000–4000 s, adaptation (cm/s)" in scaled
 
 
-def test_the_settings_line_names_the_engines_the_trials_ran_on():
-    config = {"learner": "spsa", "engine": "zenoh", "spsa": {"gain_a": 0.03, "perturbation_c": 0.025, "max_step": 0.05},
-              "reward": {"window_s": 2.5, "settle_s": 0.0}}
-    condition = Condition("morphology", "type1-spsa")
-    condition.runs = [Run("r", {**config, "engine": engine}, np.zeros(0), np.zeros(0), {}) for engine in ("zenoh", "inproc")]
-    assert _settings_line({("morphology", "type1-spsa"): condition}).endswith(
-        "settle 0 s; engine inproc, zenoh (the two engines compute the same bits).")
+def test_the_settings_line_names_the_engines_the_trials_ran_on_and_each_robots_c():
+    config = {"learner": "spsa", "engine": "zenoh", "robot": "type1", "reward": {"window_s": 2.5, "settle_s": 0.0},
+              "spsa": {"gain_a": 0.03, "perturbation_c": 0.025, "max_step": 0.05}}
+    type2 = {**config, "robot": "type2", "spsa": {**config["spsa"], "perturbation_c": 0.05}}
+    conditions = {("morphology", "type2-spsa"): Condition("morphology", "type2-spsa"),
+                  ("morphology", "type1-spsa"): Condition("morphology", "type1-spsa")}
+    conditions["morphology", "type2-spsa"].runs = [Run("r", type2, np.zeros(0), np.zeros(0), {})]
+    conditions["morphology", "type1-spsa"].runs = [Run("r", {**config, "engine": engine}, np.zeros(0), np.zeros(0), {})
+                                                   for engine in ("zenoh", "inproc")]
+    line = _settings_line(conditions)
+    assert "c = 0.05 (type2), 0.025 (type1), ε = 0.05" in line
+    assert line.endswith("settle 0 s; engine inproc, zenoh (the two engines compute the same bits).")
 
 
 @pytest.mark.parametrize("factor, warned", [(1.0, False), (0.01, True)])
