@@ -174,15 +174,27 @@ def free_tcp_port() -> int:
 
 
 def tcp_port_in_use(port: int) -> bool:
-    """Whether something listens on ``port`` on 127.0.0.1 (it cannot be bound). Connections of
-    an earlier run still in TIME-WAIT do not count: a listener, Zenoh's too, binds over them."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+    """Whether something listens on ``port`` on 127.0.0.1 (it cannot be bound)."""
+    return tcp_listen_problem(loopback_endpoint(port)) is not None
+
+
+def tcp_listen_problem(endpoint: str) -> str | None:
+    """Why a listener cannot bind the Zenoh endpoint ``tcp/HOST:PORT`` on this host (an
+    address not of this host, a port in use), or None; other protocols are not checked.
+    Connections of an earlier run still in TIME-WAIT do not count: a listener, Zenoh's too,
+    binds over them."""
+    protocol, _, address = endpoint.partition("/")
+    host, _, port = address.split("?")[0].split("#")[0].rpartition(":")
+    if protocol != "tcp" or not port.isdigit():
+        return None
+    host = host.removeprefix("[").removesuffix("]")
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            sock.bind(("127.0.0.1", port))
-        except OSError:
-            return True
-    return False
+            sock.bind((host, int(port)))
+        except (OSError, OverflowError) as err:
+            return getattr(err, "strerror", None) or str(err)
+    return None
 
 
 def loopback_endpoint(port: int) -> str:

@@ -429,6 +429,11 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
         if tcp_port_in_use(args.zenoh_port):
             refuse(parser, f"--zenoh-port {args.zenoh_port}: the port is in use on 127.0.0.1")
+    if args.secure_listen:
+        from bus.session import tcp_listen_problem
+
+        if (problem := tcp_listen_problem(args.secure_listen)) is not None:
+            refuse(parser, f"--secure-listen {args.secure_listen}: the router cannot listen there ({problem})")
     try:
         config, morphology = config_from_args(args)
     except (ValueError, MorphologyError) as err:

@@ -122,6 +122,8 @@ def test_invalid_json_is_named(tmp_path):
      "--router: not with --secure, which starts a router of its own"),
     (["--engine", "zenoh", "--router", "tcp/192.0.2.1:7447", "--zenoh-port", "7447"], "--router: not with --zenoh-port"),
     (["--engine", "zenoh", "--secure-listen", "tcp/0.0.0.0:7448"], "--secure-listen: only with --secure"),
+    (["--engine", "zenoh", "--secure", "--secure-listen", "tcp/192.0.2.1:7448"],  # an address of no host here
+     "--secure-listen tcp/192.0.2.1:7448: the router cannot listen there (Cannot assign requested address)"),
     (["--engine", "zenoh", "--secure", "--duration", "20", "--attach", "extra:spine.a.left@4"],
      "--secure cannot be combined with --attach/--detach"),
     (["--engine", "inproc", "--name", "alpha"], "--name: only with --engine zenoh"),
