@@ -293,27 +293,44 @@ def test_both_engines_start_a_trial_from_the_same_initial_theta(tmp_path):
             assert tuple(float(v) for k, v in row.items() if k not in ("iteration", "t_s", "module")) == theta[row["module"]]
 
 
-def test_a_sweep_stops_on_a_sigterm_that_lands_in_one_of_its_threads(tmp_path):
-    """The kernel hands a process's SIGTERM (or Ctrl-C) to any of its threads: the sweep must stop
-    when the pool's thread gets it too, not only once the running trial (here 8000 s) ends."""
-    out = tmp_path / "long"
+@contextlib.contextmanager
+def a_long_sweep_writing_rewards(out: Path, **streams):
+    """A sweep of one 8000 s trial (Type 1 at --duration-scale 4), once its trial has written
+    rewards: (the sweep's process, the trial's rewards.csv). Every process of it is killed at
+    the end, whatever happened."""
     sweep = subprocess.Popen([sys.executable, "-m", "launch", "experiment", "morphology", "--trials", "1",
                               "--jobs", "1", "--duration-scale", "4", "--no-progress", "--out", str(out)],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+                             start_new_session=True, **streams)
     try:
         trial_rewards = out / "morphology" / "type1-spsa" / "seed0" / "rewards.csv"
         deadline = time.monotonic() + 120
         while not (trial_rewards.exists() and len(trial_rewards.read_text().splitlines()) > 2):
             assert time.monotonic() < deadline and sweep.poll() is None, "the trial wrote no rewards"
             time.sleep(0.2)
-        sigterm_a_thread_other_than_the_main_one(sweep.pid)  # the pool's
-        _, err = sweep.communicate(timeout=30)
+        yield sweep, trial_rewards
     finally:
-        with contextlib.suppress(ProcessLookupError):  # the pool's workers too, whatever happened
+        with contextlib.suppress(ProcessLookupError):  # the pool's workers too
             os.killpg(sweep.pid, signal.SIGKILL)
         sweep.wait()
+
+
+def test_a_sweep_stops_on_a_sigterm_that_lands_in_one_of_its_threads(tmp_path):
+    """The kernel hands a process's SIGTERM (or Ctrl-C) to any of its threads: the sweep must stop
+    when the pool's thread gets it too, not only once the running trial (here 8000 s) ends."""
+    with a_long_sweep_writing_rewards(tmp_path / "long", stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True) as (sweep, trial_rewards):
+        sigterm_a_thread_other_than_the_main_one(sweep.pid)  # the pool's
+        _, err = sweep.communicate(timeout=30)
     assert sweep.returncode != 0
     assert json.loads((trial_rewards.parent / "summary.json").read_text())["status"] == "interrupted", err
+
+
+def state_of(pid: int) -> str | None:
+    """A process's state letter (Z: a zombie), or None if there is none of that pid."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
 
 
 def children_of(pid: int) -> list[int]:
@@ -321,8 +338,8 @@ def children_of(pid: int) -> list[int]:
     found = []
     for entry in Path("/proc").iterdir():
         with contextlib.suppress(OSError, IndexError):
-            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
-            if entry.name.isdigit() and int(fields[1]) == pid and fields[0] != "Z":
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split() if entry.name.isdigit() else ["Z"]
+            if fields[0] != "Z" and int(fields[1]) == pid:
                 found.append(int(entry.name))
     return found
 
@@ -330,26 +347,14 @@ def children_of(pid: int) -> list[int]:
 def test_the_workers_of_a_sweep_killed_with_sigkill_end_their_trials_and_exit(tmp_path):
     """Nothing can stop them on the sweep's way out: its death must, or they would run on as
     orphans, and a second sweep into the same directory would not be refused."""
-    out = tmp_path / "killed"
-    sweep = subprocess.Popen([sys.executable, "-m", "launch", "experiment", "morphology", "--trials", "1",
-                              "--jobs", "1", "--duration-scale", "4", "--no-progress", "--out", str(out)],
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        trial_rewards = out / "morphology" / "type1-spsa" / "seed0" / "rewards.csv"
-        deadline = time.monotonic() + 120
-        while not (trial_rewards.exists() and len(trial_rewards.read_text().splitlines()) > 2):
-            assert time.monotonic() < deadline and sweep.poll() is None, "the trial wrote no rewards"
-            time.sleep(0.2)
+    with a_long_sweep_writing_rewards(tmp_path / "killed", stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL) as (sweep, trial_rewards):
         workers = [pid for pid in children_of(sweep.pid) if b"multiprocessing" in Path(f"/proc/{pid}/cmdline").read_bytes()]
         assert workers
         sweep.kill()
         sweep.wait()
         deadline = time.monotonic() + 30
-        while any(Path(f"/proc/{pid}").exists() and (Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-                                                     != "Z") for pid in workers):
+        while any(state_of(pid) not in (None, "Z") for pid in workers):
             assert time.monotonic() < deadline, "a worker outlived its sweep"
             time.sleep(0.2)
-    finally:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(sweep.pid, signal.SIGKILL)
     assert json.loads((trial_rewards.parent / "summary.json").read_text())["status"] == "interrupted"
