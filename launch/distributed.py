@@ -329,15 +329,14 @@ class Collector:
 class DistributedOptions:
     """How the Zenoh engine runs. sync: "lockstep" or "realtime". trace: record every message
     to DIR/trace.mcap. robot_name: the key prefix. restart_failed: restart processes that die.
-    port: loopback port the world listens on, or under --secure the router (default: a free
-    one). router: endpoint of a Zenoh
-    router to connect every process to, in client mode, instead. external_modules: start no
-    module processes; they are started by hand, e.g. on other hosts. external_world: start no
-    world process; one is started by hand (a simulator elsewhere, or real modules' hardware
-    process), and must serve this run's settings. secure: start a router
-    with user/password authentication and access control (see launch.secure) and connect
-    every process to it with its own credentials. secure_listen: another endpoint that router
-    listens on, for modules on other hosts (it always listens on the loopback port)."""
+    port: loopback port the world (under --secure, the router) listens on (default: a free
+    one). router: endpoint of a Zenoh router to connect every process to, in client mode,
+    instead. external_modules: start no module processes; they are started by hand, e.g. on
+    other hosts. external_world: start no world process; one is started by hand (a simulator
+    elsewhere, or real modules' hardware process), and must serve this run's settings. secure:
+    start a router with user/password authentication and access control (see launch.secure)
+    and connect every process to it with its own credentials. secure_listen: another endpoint
+    that router listens on, for modules on other hosts (it always listens on the loopback port)."""
 
     sync: str = "lockstep"
     trace: bool = False
@@ -429,7 +428,8 @@ def run_distributed(
 ) -> None:
     """Run the experiment as separate processes. Raises EngineError if the world or the
     broadcaster fails, or a module that restart_failed cannot bring back; a module that dies
-    without restart_failed has its joints locked and the run goes on (a module_lost or module_unresponsive event)."""
+    without restart_failed has its joints locked and the run goes on (the world's module_lost
+    or module_unresponsive event)."""
     if (why := options.refusal(config)) is not None:
         raise EngineError(why)
     robot = options.robot_name
