@@ -271,9 +271,10 @@ class RunRecorder:
 
     def theta(self, iteration: int, t_s: float, thetas: dict[str, np.ndarray]) -> None:
         """The learners' estimates θ (scaled) after an iteration, one row per module."""
-        self._theta_file.append(csv_lines(
-            (iteration, repr(float(t_s)), module_id, *(repr(float(v)) for v in thetas[module_id]))
-            for module_id in sorted(thetas)))
+        with signals_deferred():  # a stop between two parts of a partial write would tear a row
+            self._theta_file.append(csv_lines(
+                (iteration, repr(float(t_s)), module_id, *(repr(float(v)) for v in thetas[module_id]))
+                for module_id in sorted(thetas)))
 
     def event(self, t_s: float, event: str, /, **fields) -> None:
         t_s = round(t_s, 9)  # a tick's time, tick × control period, carries float noise: 21.740000000000002

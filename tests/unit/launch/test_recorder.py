@@ -233,3 +233,29 @@ def test_a_stop_signal_while_a_row_is_written_waits_until_it_is_counted(tmp_path
         run.reward(0, 2.5, 0.1, "plus")
     summary = run.close(status="interrupted")
     assert summary["windows"] == 1 and (tmp_path / "rewards.csv").read_text().count("\n") == 2
+
+
+def test_a_stop_signal_between_two_parts_of_a_partial_write_tears_no_theta_row(tmp_path, monkeypatch):
+    """os.write may write part of an iteration's rows; a stop before the rest is written would
+    leave a torn row at the end of theta.csv."""
+    import signal
+
+    from launch.cli import stopped_by_the_first_signal
+
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    real_write, calls = os.write, []
+
+    def half_then_a_signal(fd, data):
+        calls.append(len(data))
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGINT)
+            return real_write(fd, data[:len(data) // 2])
+        return real_write(fd, data)
+
+    monkeypatch.setattr(os, "write", half_then_a_signal)
+    with stopped_by_the_first_signal(), pytest.raises(KeyboardInterrupt):
+        recorder.theta(1, 5.0, {module: np.full(9, 0.5) for module in ("front", "hind", "spine")})
+    monkeypatch.setattr(os, "write", real_write)
+    recorder.close(status="interrupted")
+    rows = (tmp_path / "theta.csv").read_text().splitlines()
+    assert len(calls) == 2 and [row.split(",")[2] for row in rows[1:]] == ["front", "hind", "spine"]
