@@ -403,6 +403,16 @@ def plan_network(options: DistributedOptions, out_dir: Path, morphology: Morphol
                    ["--connect", endpoint, "--listen", "tcp/127.0.0.1:0", "--no-scouting"])
 
 
+def started_elsewhere(argv: list[str], secure_listen: str | None) -> list[str]:
+    """A child's argv as printed for starting it by hand: under --secure-listen it connects to
+    that endpoint, where the router listens for other hosts, not to the loopback one (a
+    wildcard address, 0.0.0.0 or [::], then stands for this host's)."""
+    if secure_listen is None or "--connect" not in argv:
+        return argv
+    at = argv.index("--connect") + 1
+    return [*argv[:at], secure_listen, *argv[at + 1:]]
+
+
 def _dispatch(collector: Collector, inbox: Inbox, key: str, payload: bytes) -> None:
     try:
         parsed = keys.parse_key(key)
@@ -451,7 +461,8 @@ def run_distributed(
         world_argv = ["world_sim", "--robot", robot, "--run-config", str(spec_path), "--sync", options.sync,
                       *net.world_flags, *startup, *net.credentials.get("world", [])]
         if options.external_world:
-            log.warning("waiting for the world: python3 -m %s", shlex.join(world_argv))
+            log.warning("waiting for the world: python3 -m %s",
+                        shlex.join(started_elsewhere(world_argv, options.secure_listen)))
         else:
             children.start("world", world_argv, log_dir)
         if net.world_flags[0] == "--listen":
@@ -485,7 +496,8 @@ def run_distributed(
                     "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(checkpoints),
                     *net.credentials.get(f"module-{module_id}", [])]
             if options.external_modules:
-                log.warning("waiting for module %s: python3 -m %s", module_id, shlex.join(argv))
+                log.warning("waiting for module %s: python3 -m %s", module_id,
+                            shlex.join(started_elsewhere(argv, options.secure_listen)))
             else:
                 children.start(f"module-{module_id}", argv, log_dir, checkpoint=checkpoints / f"{module_id}.json")
 

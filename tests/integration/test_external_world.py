@@ -115,6 +115,27 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
     assert wait_until_gone(launcher.pid, 5) == []
 
 
+def test_secure_modules_started_with_the_printed_commands_connect_where_the_router_listens_for_other_hosts(
+        roombots, by_hand, reference, tmp_path):
+    """Under --secure-listen the printed commands connect there (here a second loopback
+    address stands for this host's), with their own credentials, not to the loopback port."""
+    from bus.session import free_tcp_port
+
+    out, other_host_endpoint = tmp_path / "external", f"tcp/127.0.0.2:{free_tcp_port()}"
+    launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", "--secure", "--secure-listen",
+                              other_host_endpoint, "--duration", "20", "--seed", "5", "--out", str(out), "--no-progress")
+    for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES)):
+        module = argv[argv.index("--module") + 1]
+        assert argv[argv.index("--connect") + 1] == other_host_endpoint
+        assert argv[argv.index("--zenoh-config") + 1] == str(out / "secure" / f"module-{module}.json5")
+        by_hand(argv, tmp_path / f"{module}.log")
+    _, err = launcher.communicate(timeout=240)
+    assert launcher.returncode == 0, err
+    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
+        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+    assert wait_until_gone(launcher.pid, 5) == []
+
+
 def test_a_world_serving_other_settings_is_refused(roombots, by_hand, tmp_path):
     out = tmp_path / "external"
     launcher, world_argv = start_launcher(roombots, out, "--duration", "20")
