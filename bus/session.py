@@ -37,14 +37,28 @@ INET_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
 """Zenoh link protocols whose address is HOST:PORT."""
 
 
+_ENDPOINT = re.compile(r"([a-z][a-z0-9-]*)/(\S+)")
+_HOST_PORT = re.compile(r"(\[[0-9A-Fa-f:.]+\]|[^\s:\[\]/?#]+):(\d{1,5})(?:[?#]\S*)?")
+
+
+def host_and_port(text: str) -> tuple[str, str, int] | None:
+    """(protocol, host, port) of a Zenoh endpoint whose protocol's address is HOST:PORT (an
+    IPv6 host without its brackets), or None for any other text."""
+    whole = _ENDPOINT.fullmatch(text)
+    address = _HOST_PORT.fullmatch(whole.group(2)) if whole and whole.group(1) in INET_PROTOCOLS else None
+    if address is None:
+        return None
+    return whole.group(1), address.group(1).removeprefix("[").removesuffix("]"), int(address.group(2))
+
+
 def endpoint(text: str) -> str:
     """argparse type of a Zenoh endpoint, PROTOCOL/ADDRESS (e.g. tcp/192.0.2.1:7447); the
     address of tcp, udp, tls, quic and ws is HOST:PORT, optionally followed by ?… or #…."""
-    whole = re.fullmatch(r"([a-z][a-z0-9-]*)/(\S+)", text)
+    whole = _ENDPOINT.fullmatch(text)
     valid = whole is not None
     if valid and whole.group(1) in INET_PROTOCOLS:
-        address = re.fullmatch(r"(\[[0-9A-Fa-f:.]+\]|[^\s:\[\]/?#]+):(\d{1,5})(?:[?#]\S*)?", whole.group(2))
-        valid = address is not None and int(address.group(2)) <= 65535
+        address = host_and_port(text)
+        valid = address is not None and address[2] <= 65535
     if not valid:
         raise argparse.ArgumentTypeError(f"must be a Zenoh endpoint PROTOCOL/ADDRESS such as tcp/192.0.2.1:7447, "
                                          f"got {text!r}")
@@ -183,15 +197,14 @@ def tcp_listen_problem(endpoint: str) -> str | None:
     address not of this host, a port in use), or None; other protocols are not checked.
     Connections of an earlier run still in TIME-WAIT do not count: a listener, Zenoh's too,
     binds over them."""
-    protocol, _, address = endpoint.partition("/")
-    host, _, port = address.split("?")[0].split("#")[0].rpartition(":")
-    if protocol != "tcp" or not port.isdigit():
+    address = host_and_port(endpoint)
+    if address is None or address[0] != "tcp":
         return None
-    host = host.removeprefix("[").removesuffix("]")
+    _, host, port = address
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            sock.bind((host, int(port)))
+            sock.bind((host, port))
         except (OSError, OverflowError) as err:
             return getattr(err, "strerror", None) or str(err)
     return None
