@@ -129,9 +129,11 @@ def load_branch(path: Path, config: RunConfig, recorder: RunRecorder) -> EngineS
         raise BranchError(f"{path} ends at tick {state.tick}, after this run's last tick {config.n_ticks}")
     # The saved world already holds the failures before its end locked: the branch must name
     # them as they were (render and a rerun read them from config.json), and no other.
-    happened = sorted((config.failure_tick(Failure(**f)), f["module"]) for f in saved["config"]["failures"]
-                      if config.failure_tick(Failure(**f)) < state.tick)
-    early = sorted((config.failure_tick(f), f.module) for f in config.failures if config.failure_tick(f) < state.tick)
+    def before_the_end(failures) -> list[tuple[int, str]]:
+        return sorted((tick, f.module) for f in failures if (tick := config.failure_tick(f)) < state.tick)
+
+    happened = before_the_end(Failure(**f) for f in saved["config"]["failures"])
+    early = before_the_end(config.failures)
     if early != happened:
         def named(failures):
             return ", ".join(f"{m}@{t * config.control_period_s:g}" for t, m in failures) or "none"
