@@ -31,7 +31,7 @@ from world_sim.world import World, tick_timing
 Progress = Callable[[RunRecorder], None]
 STATE_FILE = "state.pkl"
 """A run's whole in-process state at its end, before the last window's reward is used (pickle)."""
-STATE_VERSION = 18
+STATE_VERSION = 19
 """Bumped whenever a pickled object changes its attributes or the bits it computes (2: the world's
 speed limiter and the oscillators cache constants; 3: the oscillator state is one array, the
 limiter has work space; 4: the physics loop compiled whole, the limiter's own solve; 5: the

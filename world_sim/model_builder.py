@@ -344,8 +344,6 @@ class RobotModel:
     morphology: Morphology
     terrain: Terrain
     xml: str
-    joints: dict[str, tuple[str, str, str]]
-    spawn_height_m: float
 
     def spec(self) -> mujoco.MjSpec:
         """The model as an editable MjSpec (compiles to the same model as the XML)."""
@@ -373,8 +371,7 @@ def build_robot(morphology: Morphology, terrain: Terrain, physics: PhysicsConfig
     centres = sphere_centres(placement)
     clearance = 0.005
     lift = max(terrain.max_height_near(c[0], c[1], geo.SPHERE_RADIUS_M) + geo.SPHERE_RADIUS_M - c[2] for c in centres.values())
-    spawn = lift + clearance
-    up = np.array([0.0, 0.0, spawn])
+    up = np.array([0.0, 0.0, lift + clearance])
     placement.world = {key: (r, p + up) for key, (r, p) in placement.world.items()}
     robot_xml = _body_xml(root_key, placement, physics, children)
 
@@ -386,7 +383,6 @@ def build_robot(morphology: Morphology, terrain: Terrain, physics: PhysicsConfig
             if a == b or b in neighbours[a]:
                 excludes += [f'<exclude body1="{body_name(*x)}" body2="{body_name(*y)}"/>'
                              for x, y in excluded_pairs(a, b, placement)]
-    joints = {m: tuple(joint_name(m, j) for j in geo.JOINTS) for m in modules}
     actuators = []
     equalities = []
     for m in modules:
@@ -422,4 +418,4 @@ def build_robot(morphology: Morphology, terrain: Terrain, physics: PhysicsConfig
   </actuator>
 </mujoco>
 """
-    return RobotModel(morphology=morphology, terrain=terrain, xml=xml, joints=joints, spawn_height_m=spawn)
+    return RobotModel(morphology=morphology, terrain=terrain, xml=xml)
