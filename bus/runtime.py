@@ -52,14 +52,24 @@ def add_process_arguments(parser: argparse.ArgumentParser, waits_for: str) -> No
     add_zenoh_arguments(parser)
 
 
+OWN_PACKAGES = ("bus", "launch", "module_agent", "reward_broadcaster", "world_sim")
+"""The loggers that ``-v`` turns to debug level; other libraries' (Matplotlib's font search,
+Numba's compiler) stay at the process's level, or their debug lines would bury ours."""
+
+
+def log_debug_of_own_packages(verbose: bool) -> None:
+    """``-v``: our packages' loggers at debug level."""
+    for package in OWN_PACKAGES:
+        logging.getLogger(package).setLevel(logging.DEBUG if verbose else logging.NOTSET)
+
+
 def configure_logging(role: str, ident: str = "", verbose: bool = False) -> None:
-    """Log lines carry the process's role and id, e.g. ``module[leg_fl]``."""
+    """Log lines carry the process's role and id, e.g. ``module[leg_fl]``; verbose: our
+    packages' debug lines too."""
     name = f"{role}[{ident}]" if ident else role
-    logging.basicConfig(
-        level=logging.DEBUG if verbose else logging.INFO,
-        format=f"%(asctime)s %(levelname)s {name} %(name)s: %(message)s",
-        stream=sys.stderr,
-    )
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s %(levelname)s {name} %(name)s: %(message)s",
+                        stream=sys.stderr)
+    log_debug_of_own_packages(verbose)
 
 
 def exit_with_parent() -> None:

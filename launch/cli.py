@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import NoReturn
 
-from bus.runtime import STOP_SIGNALS, robot_name, stop_signals_handled
+from bus.runtime import STOP_SIGNALS, log_debug_of_own_packages, robot_name, stop_signals_handled
 from bus.session import endpoint, existing_file
 from bus.validate import Diverged, missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
@@ -444,7 +444,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                                  port=args.zenoh_port, router=args.router, external_modules=args.external_modules,
                                  external_world=args.external_world, secure=args.secure,
                                  robot_name=args.name or DistributedOptions.robot_name,
-                                 secure_listen=args.secure_listen)
+                                 secure_listen=args.secure_listen, verbose=args.verbose)
     if (why := options.refusal(config)) is not None:
         refuse(parser, why)
     # Absolute: the directory a run names "." may be set aside, and the process's working directory with it.
@@ -670,7 +670,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Distributed online CPG gait learning for Roombots modular robots "
                     "(Christensen, Sproewitz, Ijspeert, SAB 2010).",
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true",
+                        help="debug logging, also of the processes that --engine zenoh starts")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
     run = commands.add_parser("run", help="let a robot learn to walk", description="Let a robot learn to walk and record the run.",
                               epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -803,8 +804,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:  # argparse would only say that one is required, not which there are
         parser.print_help(sys.stderr)
         return 2
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(asctime)s %(levelname)s launcher %(name)s: %(message)s")
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(levelname)s launcher %(name)s: %(message)s")
+    log_debug_of_own_packages(args.verbose)
     try:
         return args.handler(args, args.parser)
     except KeyboardInterrupt:  # before anything started (each command reports a stop of what it ran itself)

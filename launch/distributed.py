@@ -336,7 +336,8 @@ class DistributedOptions:
     elsewhere, or real modules' hardware process), and must serve this run's settings. secure:
     start a router with user/password authentication and access control (see launch.secure)
     and connect every process to it with its own credentials. secure_listen: another endpoint
-    that router listens on, for modules on other hosts (it always listens on the loopback port)."""
+    that router listens on, for modules on other hosts (it always listens on the loopback port).
+    verbose: the world, broadcaster and modules log at debug level (``-v``)."""
 
     sync: str = "lockstep"
     trace: bool = False
@@ -348,6 +349,7 @@ class DistributedOptions:
     external_world: bool = False
     secure: bool = False
     secure_listen: str | None = None
+    verbose: bool = False
 
     def refusal(self, config: RunConfig) -> str | None:
         """Why these options cannot run ``config``, if they cannot (checked before anything starts)."""
@@ -450,6 +452,7 @@ def run_distributed(
     spec_path.write_text(json.dumps(world_spec(config, morphology), indent=2))
     net = plan_network(options, out_dir, morphology)
     startup = ["--startup-timeout", str(int(EXTERNAL_START_S))] if options.external_modules else []
+    verbose = ["-v"] if options.verbose else []
     children = Children()
     collector = Collector(config, morphology, recorder, progress)
     session = tracer = None
@@ -459,7 +462,7 @@ def run_distributed(
             children.start("router", ["launch", "router", "--zenoh-config", str(net.router_config)], log_dir)
             _wait_for_port(net.port, "router", children.procs["router"], log_dir)
         world_argv = ["world_sim", "--robot", robot, "--run-config", str(spec_path), "--sync", options.sync,
-                      *net.world_flags, *startup, *net.credentials.get("world", [])]
+                      *net.world_flags, *startup, *verbose, *net.credentials.get("world", [])]
         if options.external_world:
             log.warning("waiting for the world: python3 -m %s",
                         shlex.join(started_elsewhere(world_argv, options.secure_listen)))
@@ -487,14 +490,14 @@ def run_distributed(
                                        lambda s: tracer.record(str(s.key_expr), time.time_ns(), s.payload.to_bytes()),
                                        allowed_origin=zenoh.Locality.REMOTE)
         children.start("reward", ["reward_broadcaster", "--robot", robot, "--wait-for-launcher", *net.child_flags,
-                                  *net.credentials.get("reward", [])], log_dir)
+                                  *verbose, *net.credentials.get("reward", [])], log_dir)
         checkpoints = out_dir / "checkpoints"
         checkpoints.mkdir(exist_ok=True)
 
         def start_module(module_id: str) -> None:
             argv = ["module_agent", "--robot", robot, "--module", module_id, "--sync", options.sync,
                     "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(checkpoints),
-                    *net.credentials.get(f"module-{module_id}", [])]
+                    *verbose, *net.credentials.get(f"module-{module_id}", [])]
             if options.external_modules:
                 log.warning("waiting for module %s: python3 -m %s", module_id,
                             shlex.join(started_elsewhere(argv, options.secure_listen)))

@@ -200,6 +200,7 @@ class ModuleProcess:
             self._wait_for(lambda: window in self.rewards or not self.broadcaster_up,
                            f"the reward of window {window}", timeout_s)
         reward = self.rewards.pop(window, None)
+        log.debug("window %d: reward %s m/s", window, "none" if reward is None else f"{reward:.6f}")
         for stale in [w for w in self.rewards if w < window]:  # of windows it missed whole: never asked for
             del self.rewards[stale]
         return reward

@@ -104,11 +104,14 @@ def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
 
 
 def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, tmp_path):
-    """Also: --name gives every process the robot's name, the prefix of every key."""
+    """Also: --name gives every process the robot's name, the prefix of every key; -v gives
+    the processes' debug lines, and not other libraries' (Matplotlib's, drawing the curve)."""
     out = tmp_path / "traced"
-    done = roombots.run("run", "--engine", "zenoh", "--duration", "6", "--trace", "--name", "alpha",
+    done = roombots.run("-v", "run", "--engine", "zenoh", "--duration", "6", "--trace", "--name", "alpha",
                         "--out", str(out), "--no-progress")
     assert done.returncode == 0, done.stderr
+    assert "DEBUG module[spine] module_agent: window 1: reward" in (out / "logs" / "module-spine.log").read_text()
+    assert "matplotlib" not in done.stderr
     check = roombots.run("trace", "check", str(out / "trace.mcap"))
     assert check.returncode == 0, check.stdout + check.stderr
     summary = roombots.run("trace", "summary", str(out / "trace.mcap"))
