@@ -228,4 +228,8 @@ class Sender:
     def put(self, payload: bytes) -> None:
         self._session.put(self._key, payload, congestion_control=zenoh.CongestionControl.BLOCK)
 
+    def close(self) -> None:
+        """Undeclare the key (a link to a module unplugged: the session lives on without it)."""
+        self._session.undeclare(self._key)
+
 

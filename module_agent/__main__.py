@@ -137,7 +137,8 @@ class ModuleProcess:
             self.link_since[n] = self.next_tick
             self.live.add(n)
         for n in set(self.neighbours) - set(neighbours):
-            del self.pub_clock[n], self.latest_clock[n], self.link_since[n]
+            self.pub_clock.pop(n).close()
+            del self.latest_clock[n], self.link_since[n]
             self.live.discard(n)
         log.info("connectors %s -> neighbours %s", plugged.connectors, neighbours)
         self.neighbours = neighbours

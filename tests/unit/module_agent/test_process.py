@@ -8,6 +8,7 @@ import re
 import numpy as np
 import pytest
 
+from bus import keys
 from bus.schema import MessageError, Neighbours, Status
 from module_agent.__main__ import ModuleProcess
 from module_agent.controller import ModuleController
@@ -175,6 +176,37 @@ def test_a_connector_handshake_a_module_cannot_trust_is_refused(plugged, problem
     assert neighbours_of(Neighbours("front", {"a.end": "spine", "b.left": "left"}), "front") == ["left", "spine"]
     with pytest.raises(MessageError, match=re.escape(problem)):
         neighbours_of(plugged, "front")
+
+
+class KeyNoting:
+    """Stands in for a Zenoh session: notes the keys declared and undeclared."""
+
+    def __init__(self):
+        self.declared: list[str] = []
+        self.undeclared: list[str] = []
+
+    def declare_keyexpr(self, key: str) -> str:
+        self.declared.append(key)
+        return key
+
+    def undeclare(self, key: str) -> None:
+        self.undeclared.append(key)
+
+
+def test_the_clock_link_to_an_unplugged_neighbour_is_undeclared():
+    """Hot-plugging again and again must not pile up key declarations in the session."""
+    process = ModuleProcess.__new__(ModuleProcess)
+    process.me, process.robot, process.session, process.next_tick = "front", "robot", KeyNoting(), 10
+    process.neighbours, process.live, process.latest_clock, process.link_since = [], set(), {}, {}
+    process.pub_clock = {}
+    process.controller = ModuleController("front", [], CpgConfig(), SpsaLearner(np.full(9, 0.5),
+                                          np.random.default_rng(0), SpsaConfig()), TICKS, 0.02)
+    process._rewire(Neighbours("front", {"a.end": "spine", "b.left": "left"}))
+    process._rewire(Neighbours("front", {"a.end": "spine"}))
+    link = {n: keys.clock_link_key("robot", "front", n) for n in ("left", "spine")}
+    assert sorted(process.session.declared) == [link["left"], link["spine"]]
+    assert process.session.undeclared == [link["left"]]
+    assert list(process.pub_clock) == ["spine"]
 
 
 def a_process_at_its_window_start(tmp_path) -> ModuleProcess:
