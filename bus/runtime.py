@@ -22,7 +22,7 @@ import zenoh
 
 from bus import keys
 from bus.queues import take_waiting
-from bus.schema import Message, MessageError, Refusal
+from bus.schema import STOP, Control, Message, MessageError, Refusal
 from bus.validate import Diverged, positive_number
 
 logger = logging.getLogger(__name__)
@@ -91,6 +91,16 @@ def exit_with(parent_pid: int, death_signal: int = signal.SIGTERM) -> None:
         libc.prctl(pr_set_pdeathsig, death_signal)
     if os.getppid() != parent_pid:
         sys.exit("launcher is gone")
+
+
+def is_stop(payload: bytes) -> bool:
+    """Whether a ``control`` payload is the launcher's stop (MessageError if it is no
+    Control). A stop that gives the run up is logged with the launcher's reason: a process
+    started by hand would otherwise just end."""
+    control = Control.decode(payload)
+    if control.command == STOP and control.reason:
+        logger.error("the launcher gave the run up: %s", control.reason)
+    return control.command == STOP
 
 
 class Stop(BaseException):

@@ -21,8 +21,9 @@ import msgpack
 
 from bus.keys import ID_PATTERN, parse_key
 
-SCHEMA_VERSION = 2
-"""Raised with every change of the wire format (2: ``Reward`` carries the broadcaster's ``dropped``)."""
+SCHEMA_VERSION = 3
+"""Raised with every change of the wire format (2: ``Reward`` carries the broadcaster's
+``dropped``; 3: ``Control`` carries the launcher's ``reason``)."""
 MAX_PAYLOAD_BYTES = 64 * 1024
 CONNECTOR_PATTERN = r"[ab]\.(end|left|right|front|back)"
 STOP = "stop"
@@ -142,6 +143,15 @@ def _json_object(value: object) -> str:
         except (ValueError, RecursionError):  # RecursionError: nested deeper than the parser goes
             pass
     raise _Invalid("a JSON object as text (no NaN or Infinity)")
+
+
+MAX_REASON_CHARS = 2000
+
+
+def _reason(value: object) -> str:
+    if not isinstance(value, str) or len(value) > MAX_REASON_CHARS:
+        raise _Invalid(f"a string of at most {MAX_REASON_CHARS} characters")
+    return value
 
 
 def _command(value: object) -> str:
@@ -308,10 +318,12 @@ class Neighbours(Message):
 
 @dataclass(frozen=True)
 class Control(Message):
-    """Launcher -> all: a command from COMMANDS."""
+    """Launcher -> all: a command from COMMANDS. ``reason``: why the launcher gave the run up
+    ("" when it ended or was stopped), for the processes started by hand to say."""
 
     TYPE: ClassVar[str] = "control"
     command: str = _field("c", _command)
+    reason: str = _field("r", _reason, default="")
 
 
 @dataclass(frozen=True)

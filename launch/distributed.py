@@ -28,7 +28,7 @@ import zenoh
 
 from bus import keys
 from bus.runtime import EXIT_UNUSABLE, Inbox, query, serve_receipts
-from bus.schema import STOP, Control, Event, MessageError, Reward, Settings, Status
+from bus.schema import MAX_REASON_CHARS, STOP, Control, Event, MessageError, Reward, Settings, Status
 from bus.session import CONNECT_FAILURE, free_tcp_port, loopback_endpoint, open_retrying, zenoh_config, zenoh_error_text
 from bus.validate import finite_number
 from launch.cli import EngineError, stop_signals_ignored
@@ -457,6 +457,7 @@ def run_distributed(
     collector = Collector(config, morphology, recorder, progress)
     session = tracer = None
     inbox = Inbox()
+    gave_up = ""  # why, for the processes started by hand
     try:
         if net.router_config is not None:
             children.start("router", ["launch", "router", "--zenoh-config", str(net.router_config)], log_dir)
@@ -517,16 +518,20 @@ def run_distributed(
                     p.wait(max(0.0, deadline - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     break  # the clean-up stops what is left
+    except EngineError as failed:
+        gave_up = str(failed)[:MAX_REASON_CHARS]
+        raise
     finally:
         with stop_signals_ignored():
-            _clean_up(robot, children, session, tracer, inbox, collector, recorder)
+            _clean_up(robot, children, session, tracer, inbox, collector, recorder, gave_up)
 
 
 def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, collector: Collector,
-              recorder: RunRecorder) -> None:
-    """Stop every process, finish the trace and write what the reports still hold."""
+              recorder: RunRecorder, gave_up: str = "") -> None:
+    """Stop every process (gave_up: why the run failed, "" if it did not), finish the trace
+    and write what the reports still hold."""
     if session is not None:
-        stop = Control(STOP).encode()
+        stop = Control(STOP, gave_up).encode()
         try:
             session.put(keys.control_key(robot), stop)
         except zenoh.ZError:

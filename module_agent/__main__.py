@@ -19,8 +19,9 @@ from pathlib import Path
 
 from bus import keys
 from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, GONE, Inbox,
-                         Unusable, configure_logging, make_directory, query, reading, run_process, write_json_atomic)
-from bus.schema import STOP, ClockState, Control, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
+                         Unusable, configure_logging, is_stop, make_directory, query, reading, run_process,
+                         write_json_atomic)
+from bus.schema import ClockState, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
 from bus.validate import positive_number, require_count
 from module_agent.controller import check_checkpoint
@@ -167,7 +168,7 @@ class ModuleProcess:
                 elif ident in self.neighbours:
                     (self.live.discard if payload == GONE else self.live.add)(ident)
             elif kind == "control":
-                if Control.decode(payload).command == STOP:
+                if is_stop(payload):
                     self.stopped = True
             elif kind == "rewire":
                 self._rewire(Neighbours.decode(payload))

@@ -13,8 +13,8 @@ import sys
 
 from bus import keys
 from bus.runtime import (GONE, add_launcher_wait_argument, add_process_arguments, await_launcher, Inbox,
-                         configure_logging, query, reading, run_process)
-from bus.schema import STOP, Control, MessageError, Pose, Reward, Settings
+                         configure_logging, is_stop, query, reading, run_process)
+from bus.schema import MessageError, Pose, Reward, Settings
 from bus.session import Sender
 from bus.validate import require_count
 from reward_broadcaster.core import RewardConfig, RewardMeter
@@ -68,7 +68,7 @@ def run(args: argparse.Namespace, session) -> None:
                         log.warning("the world's liveliness token is gone before the last window; waiting")
                     continue
                 if kind == "control":
-                    if Control.decode(payload).command == STOP:
+                    if is_stop(payload):
                         return
                     continue
                 pose = Pose.decode(payload)

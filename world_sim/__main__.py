@@ -26,8 +26,8 @@ import numpy as np
 import zenoh
 
 from bus import keys
-from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, run_process
-from bus.schema import STOP, Control, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
+from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, is_stop, run_process
+from bus.schema import Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
 from bus.validate import count, missing_keys, positive_number, require_count
 from world_sim.attendance import Attendance
@@ -209,7 +209,7 @@ class WorldProcess:
             try:
                 kind = keys.parse_key(key).kind
                 if kind == "control":
-                    self.stopped = Control.decode(payload).command == STOP
+                    self.stopped = is_stop(payload)
                 elif kind == "alive":
                     module_id = keys.parse_key(key).ident
                     if payload == GONE and module_id in self.modules:

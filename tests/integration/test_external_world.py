@@ -143,11 +143,15 @@ def test_a_world_serving_other_settings_is_refused(roombots, by_hand, tmp_path):
     other["n_ticks"] = other["serve"]["n_ticks"] = 10
     other_path = tmp_path / "other.json"
     other_path.write_text(json.dumps(other))
-    by_hand([str(other_path) if arg == str(out / "world.json") else arg for arg in world_argv], tmp_path / "world.log")
+    world = by_hand([str(other_path) if arg == str(out / "world.json") else arg for arg in world_argv],
+                    tmp_path / "world.log")
     _, err = launcher.communicate(timeout=120)
     assert launcher.returncode == 1
-    assert f"the world serves other settings than this run's; start it with --run-config {out / 'world.json'}" in err
+    refusal = f"the world serves other settings than this run's; start it with --run-config {out / 'world.json'}"
+    assert refusal in err
     assert wait_until_gone(launcher.pid, 5) == []
+    world.wait(timeout=30)  # and the world says why, to whoever started it
+    assert f"ERROR world bus.runtime: the launcher gave the run up: {refusal}" in (tmp_path / "world.log").read_text()
 
 
 def test_a_world_that_goes_away_ends_the_run_and_keeps_its_results(roombots, by_hand, tmp_path):
