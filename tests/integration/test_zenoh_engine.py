@@ -32,12 +32,23 @@ def events(out) -> list[dict]:
 
 
 def assert_valid_run(out):
-    """Every output file is complete: CSVs parse with whole rows, JSON loads."""
-    for name, width in (("rewards.csv", 4), ("theta.csv", 12)):
-        rows = read_rows(out / name)
-        assert rows and all(len(r) == width for r in rows), name
+    """Every output file is complete: CSVs of whole rows (each ends its line, its numbers
+    parse, a reward's kind is a kind), JSON loads, and the summary counts the rewards' rows."""
+    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
+        text = (out / name).read_text()
+        assert text == "" or text.endswith("\n"), f"{name} ends inside a row"
+    rewards = read_rows(out / "rewards.csv")
+    assert rewards[0] == ["window", "t_end_s", "reward_m_s", "kind"]
+    for window, t_end_s, reward_m_s, kind in rewards[1:]:
+        int(window), float(t_end_s), float(reward_m_s)
+        assert kind in ("plus", "minus", "random", "frozen"), kind
+    theta = read_rows(out / "theta.csv")
+    assert theta and all(len(row) == 12 for row in theta)
+    for row in theta[1:]:
+        int(row[0]), float(row[1]), [float(p) for p in row[3:]]
     json.loads((out / "config.json").read_text())
     summary = json.loads((out / "summary.json").read_text())
+    assert summary["windows"] == len(rewards) - 1
     for line in (out / "events.jsonl").read_text().splitlines():
         json.loads(line)
     return summary
