@@ -285,6 +285,31 @@ def test_a_stop_signal_as_a_reward_is_taken_from_the_reports_cannot_lose_it(tmp_
     assert (tmp_path / "rewards.csv").read_text().splitlines()[1:] == ["0,2.5,0.1,plus"]
 
 
+def test_a_stop_signal_as_an_iterations_estimates_are_taken_from_the_reports_cannot_lose_them(tmp_path,
+                                                                                              monkeypatch):
+    """The θ rows of an iteration leave the collector's reports and reach theta.csv together."""
+    import os
+    import signal
+
+    import pytest
+
+    from launch.cli import stopped_by_the_first_signal
+
+    collector = collector_for(tmp_path, RunConfig(robot="type1", duration_s=10.0))
+    record = collector.recorder.theta
+
+    def signal_then_record(*args):
+        os.kill(os.getpid(), signal.SIGINT)  # after the pop, before the write
+        record(*args)
+
+    monkeypatch.setattr(collector.recorder, "theta", signal_then_record)
+    with stopped_by_the_first_signal(), pytest.raises(KeyboardInterrupt):
+        for module in TYPE1.module_ids:
+            collector.on_status(report(module, 1))
+    collector.close()
+    assert theta_rows(tmp_path) == [(1, module) for module in sorted(TYPE1.module_ids)]
+
+
 def test_a_reward_of_no_window_of_the_run_or_again_is_refused(tmp_path):
     """rewards.csv holds each window once, in order (iterations are read from its pairs)."""
     import pytest

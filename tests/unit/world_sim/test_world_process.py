@@ -6,7 +6,7 @@ import json
 from types import SimpleNamespace
 
 from bus import keys
-from bus.schema import Neighbours, Refusal
+from bus.schema import Neighbours, Refusal, SetPoints
 from world_sim.__main__ import WorldProcess
 from world_sim.morphology import load_morphology
 from world_sim.morphosis import Change, by_tick
@@ -145,3 +145,40 @@ def test_a_failed_module_detached_and_plugged_in_again_is_a_fresh_one():
                             _event=lambda event, **fields: None)
     WorldProcess._change(world, Change("detach", "left", 250, None), type1.without("left"))
     assert world.scheduled == set()
+
+
+class RecordingWorld:
+    """What _fail and _rejoin use of a World, noting the locks and unlocks."""
+
+    def __init__(self):
+        self.calls: list[tuple] = []
+
+    def joint_angles(self, module_id: str) -> tuple[float, float, float]:
+        return {"front": (0.1, -0.2, 0.3), "hind": (0.4, 0.5, -0.6)}[module_id]
+
+    def lock_module(self, module_id: str, angles) -> None:
+        self.calls.append(("lock", module_id, tuple(angles)))
+
+    def unlock_module(self, module_id: str) -> None:
+        self.calls.append(("unlock", module_id))
+
+
+def test_a_lost_module_is_locked_where_it_stands_and_unlocked_when_it_rejoins():
+    """A module that --fail locked already stays locked at its initial angles when its process
+    is lost and comes back; the events say which lock each got."""
+    from world_sim.attendance import Attendance
+
+    events = []
+    world = SimpleNamespace(world=RecordingWorld(), attendance=Attendance(), scheduled={"hind"},
+                            _event=lambda event, **fields: events.append((event, fields)))
+    for module_id in ("front", "hind"):
+        WorldProcess._fail(world, module_id, "module_lost")
+    WorldProcess._fail(world, "front", "module_unresponsive")  # failed already: nothing more
+    assert world.world.calls == [("lock", "front", (0.1, -0.2, 0.3))]
+    assert events == [("module_lost", {"module": "front", "locked_at": "current", "angles_rad": [0.1, -0.2, 0.3]}),
+                      ("module_lost", {"module": "hind", "locked_at": "initial"})]
+    for module_id in ("front", "hind"):
+        world.attendance.receive(SetPoints(module_id, 12, (0.0, 0.0, 0.0)))
+    WorldProcess._rejoin(world, 12)
+    assert world.world.calls[1:] == [("unlock", "front")]
+    assert events[2:] == [("module_rejoined", {"module": "front"}), ("module_rejoined", {"module": "hind"})]
