@@ -15,6 +15,17 @@ from pathlib import Path
 import pytest
 
 
+_prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl  # looked up here: the child may not load a library
+PR_SET_PDEATHSIG = 1
+
+
+def dies_with_pytest() -> None:
+    """``preexec_fn`` of every process a test starts: SIGTERM for it when pytest dies (a CI
+    timeout's SIGKILL runs no fixture's teardown), so that a launcher still running stops
+    its children too."""
+    _prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+
+
 def launched_by(launcher_pid: int) -> list[int]:
     """PIDs of live processes that a launcher started (they carry its pid in their environment)."""
     marker = f"ROOMBOTS_LAUNCHER_PID={launcher_pid}".encode()
@@ -76,7 +87,7 @@ class Roombots:
 
     def start(self, *args: str, **kwargs) -> subprocess.Popen:
         proc = subprocess.Popen([sys.executable, "-m", "launch", *args], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, **kwargs)
+                                stderr=subprocess.PIPE, text=True, preexec_fn=dies_with_pytest, **kwargs)
         self.launchers.append(proc)
         return proc
 

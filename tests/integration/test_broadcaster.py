@@ -17,6 +17,7 @@ import zenoh
 from bus import keys
 from bus.schema import Pose, Reward, Settings
 from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
+from tests.integration.conftest import dies_with_pytest
 
 ROBOT = "robot"
 CONTROL_PERIOD_S = 0.02
@@ -52,7 +53,8 @@ def broadcaster_of_a_played_world():
         world_token = session.liveliness().declare_token(keys.liveliness_key(ROBOT, "world", "world"))
         broadcaster = subprocess.Popen([sys.executable, "-m", "reward_broadcaster", "--robot", ROBOT, "--connect",
                                         loopback_endpoint(port), "--no-scouting", "--startup-timeout", "20"],
-                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                       preexec_fn=dies_with_pytest)
         output: list[str] = []
         threading.Thread(target=lambda: output.extend(broadcaster.stdout), daemon=True).start()
         alive = keys.liveliness_key(ROBOT, "reward", "reward")

@@ -25,7 +25,7 @@ from scipy import stats
 from launch.experiments import Scale
 from launch.recorder import FALL_SPILL_S, POSTURE_EVENTS
 from reward_broadcaster.core import RewardConfig
-from tests.integration.conftest import sigterm_a_thread_other_than_the_main_one
+from tests.integration.conftest import dies_with_pytest, sigterm_a_thread_other_than_the_main_one
 from tests.integration.test_zenoh_engine import events
 
 SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 30 s (6), failure runs 15 s (3), failure at 10 s
@@ -300,7 +300,7 @@ def a_long_sweep_writing_rewards(out: Path, **streams):
     the end, whatever happened."""
     sweep = subprocess.Popen([sys.executable, "-m", "launch", "experiment", "morphology", "--trials", "1",
                               "--jobs", "1", "--duration-scale", "4", "--no-progress", "--out", str(out)],
-                             start_new_session=True, **streams)
+                             start_new_session=True, preexec_fn=dies_with_pytest, **streams)
     try:
         trial_rewards = out / "morphology" / "type1-spsa" / "seed0" / "rewards.csv"
         deadline = time.monotonic() + 120

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.conftest import launched_by, wait_until_gone
+from tests.integration.conftest import dies_with_pytest, launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
 
 WAITING = "waiting for the world: python3 -m "
@@ -54,7 +54,8 @@ def by_hand():
 
     def start(argv: list[str], log: Path) -> subprocess.Popen:
         with open(log, "w") as stream:
-            procs.append(subprocess.Popen([sys.executable, "-m", *argv], stdout=stream, stderr=subprocess.STDOUT))
+            procs.append(subprocess.Popen([sys.executable, "-m", *argv], stdout=stream, stderr=subprocess.STDOUT,
+                                          preexec_fn=dies_with_pytest))
         return procs[-1]
 
     try:

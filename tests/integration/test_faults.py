@@ -20,7 +20,7 @@ from bus.trace import scan
 from launch.config import WINDOWS_PER_ITERATION
 from launch.distributed import LATE_REPORT_S
 from reward_broadcaster.core import RewardConfig
-from tests.integration.conftest import launched_by, wait_until_gone
+from tests.integration.conftest import dies_with_pytest, launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import (
     assert_valid_run,
     events,
@@ -262,7 +262,7 @@ def test_a_process_stopped_while_its_session_is_still_opening_exits_cleanly(tmp_
 
     module = subprocess.Popen([sys.executable, "-m", "module_agent", "--robot", "robot", "--module", "spine",
                                "--connect", loopback_endpoint(free_tcp_port()), "--mode", "client", "--no-scouting", "-v"],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, preexec_fn=dies_with_pytest)
     try:
         for line in module.stdout:
             if "cannot open the Zenoh session yet" in line:

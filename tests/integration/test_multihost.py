@@ -11,6 +11,8 @@ import sys
 
 import pytest
 
+from tests.integration.conftest import dies_with_pytest
+
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
                                 reason="needs root and iproute2 to make network namespaces")
 
@@ -51,7 +53,7 @@ def hosts():
 
 def in_host(name: str, log, *argv: str) -> subprocess.Popen:
     return subprocess.Popen(["ip", "netns", "exec", name, sys.executable, *argv],
-                            stdout=log, stderr=subprocess.STDOUT, text=True)
+                            stdout=log, stderr=subprocess.STDOUT, text=True, preexec_fn=dies_with_pytest)
 
 
 @pytest.mark.slow

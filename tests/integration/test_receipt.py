@@ -15,6 +15,7 @@ import zenoh
 from bus import keys
 from bus.runtime import serve_receipts, wait_for_launcher
 from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
+from tests.integration.conftest import dies_with_pytest
 
 ROBOT = "receipt"
 BURST = 5000
@@ -61,7 +62,8 @@ def test_a_process_that_ends_after_a_burst_loses_none_of_it_at_a_slow_launcher()
         session.declare_subscriber(keys.all_status(ROBOT), read_slowly)
         serve_receipts(session, ROBOT)
         writer = subprocess.Popen([sys.executable, "-c", WRITER, "--robot", ROBOT, "--connect", endpoint],
-                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                  preexec_fn=dies_with_pytest)
         out, _ = writer.communicate(timeout=120)
         assert writer.returncode == 0, out
         # The reader takes ≥ 2.5 s, and far longer on a loaded machine (1273 of the 5000 in 10 s

@@ -6,6 +6,7 @@ import csv
 import json
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
@@ -193,6 +194,36 @@ def test_children_exit_on_their_own_when_the_launcher_is_killed(roombots, tmp_pa
     launcher.send_signal(signal.SIGKILL)
     launcher.wait()
     assert wait_until_gone(launcher.pid, 10) == []
+
+
+A_TEST_RUNNER = """
+import sys, time
+from tests.integration.conftest import Roombots
+launcher = Roombots().start("run", "--engine", "zenoh", "--duration", "2000", "--out", sys.argv[1], "--no-progress")
+print(launcher.pid, flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_launcher_a_test_started_stops_with_its_children_when_pytest_is_killed(tmp_path):
+    """A CI timeout's SIGKILL runs no fixture's teardown: what the tests started must stop anyway."""
+    import subprocess
+    import sys
+
+    runner = subprocess.Popen([sys.executable, "-c", A_TEST_RUNNER, str(tmp_path / "run")], stdout=subprocess.PIPE,
+                              text=True)
+    launcher_pid = int(runner.stdout.readline())
+    try:
+        wait_for_rewards(tmp_path / "run", 1)
+        assert len(launched_by(launcher_pid)) == 7
+    finally:
+        runner.kill()
+        runner.wait()
+    assert wait_until_gone(launcher_pid, 30) == []
+    deadline = time.monotonic() + 30
+    while Path(f"/proc/{launcher_pid}").exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not Path(f"/proc/{launcher_pid}").exists(), "the launcher outlived the test runner"
 
 
 def test_the_router_stops_on_a_sigterm_that_lands_in_one_of_zenohs_threads(roombots):
