@@ -249,3 +249,27 @@ def test_a_launcher_that_cannot_reach_a_given_router_asks_whether_one_listens_th
     assert str(caught.value) == ("cannot open a Zenoh session to tcp/127.0.0.1:7657: Unable to connect to any of "
                                  "[Single(tcp/127.0.0.1:7657)]!" + ("; is a Zenoh router (roombots router) listening "
                                                                       "there?" if hint else ""))
+
+
+def test_a_child_that_ignores_its_stop_is_killed_after_the_grace_time(monkeypatch):
+    """A hung or stopped process must not outlive the launcher's clean-up; one that obeys is
+    not killed."""
+    import signal
+    import subprocess
+    import sys
+
+    monkeypatch.setattr("launch.distributed.STOP_GRACE_S", 0.5)
+    deaf = "import signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print(flush=True); time.sleep(60)"
+    children = Children()
+    children.procs["deaf"] = subprocess.Popen([sys.executable, "-c", deaf], stdout=subprocess.PIPE)
+    children.procs["obeying"] = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        children.procs["deaf"].stdout.readline()  # its handler is in place
+        children.stop()
+        assert children.procs["deaf"].returncode == -signal.SIGKILL
+        assert children.procs["obeying"].returncode == -signal.SIGTERM
+    finally:
+        for proc in children.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
