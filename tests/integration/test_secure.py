@@ -9,7 +9,7 @@ import pytest
 import zenoh
 
 from bus import keys
-from bus.schema import SetPoints
+from bus.schema import SetPoints, Tick
 from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
 from tests.integration.conftest import repeat_while_running
 from tests.integration.test_zenoh_engine import wait_for_rewards
@@ -47,13 +47,16 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
 
     left = client(other_host_endpoint, *credentials(out, "module-left"))
     watcher = client(endpoint, *credentials(out, "launcher"))
-    forged_seen = []
+    forged_seen, ticks = [], [0]
     watcher.declare_subscriber(keys.setpoints_key("robot", "front"),
                                lambda s: forged_seen.append(SetPoints.decode(s.payload.to_bytes()).angles_rad))
+    watcher.declare_subscriber(keys.tick_key("robot"), lambda s: ticks.append(Tick.decode(s.payload.to_bytes()).tick))
     forged_key = left.declare_keyexpr(keys.setpoints_key("robot", "front"))
+    forged = []
 
-    def forge():
-        left.put(forged_key, SetPoints("front", 10**6, (3.0, 3.0, 3.0)).encode())
+    def forge():  # for the tick the world waits for: let through, the world would take them
+        left.put(forged_key, SetPoints("front", ticks[-1], (3.0, 3.0, 3.0)).encode())
+        forged.append(ticks[-1])
 
     try:
         err = repeat_while_running(launcher, forge, period_s=0.01)
@@ -62,6 +65,7 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
         left.close()
         watcher.close()
     assert launcher.returncode == 0, err
+    assert len(set(forged)) > 10, "set-points were forged for the ticks of the run"
     assert forged_seen, "the watcher must see front's real set-points"
     assert (3.0, 3.0, 3.0) not in forged_seen, "a module must not publish on another module's key"
     assert (out / "rewards.csv").read_bytes() == (reference / "rewards.csv").read_bytes()
