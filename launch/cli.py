@@ -549,8 +549,10 @@ def cmd_bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from launch.bench import BENCH_HEADER, SCALING_HEADER, BenchError, run_bench, run_scaling, table
+    from launch.experiments import make_config
 
-    # Before any run: a bad robot, a duration shorter than a window, an --out that is no directory.
+    # Before any run: a bad robot (one `roombots run` refuses), a duration shorter than a window,
+    # an --out that is no directory.
     if args.scaling and args.robots:
         refuse(parser, "--robots is not used with --scaling, which measures chains of its own")
     robots = args.robots or ([] if args.scaling else ["type1", "type2"])
@@ -561,7 +563,7 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             refuse(parser, re.sub(r"\bduration_s\b", option, str(err)))
     try:
         for robot in robots:
-            load_morphology(robot)
+            make_config("inproc", robot=robot, duration=args.duration)
         make_out_dir(Path(args.out))
     except (ValueError, MorphologyError) as err:
         refuse(parser, str(err))

@@ -189,6 +189,17 @@ def test_bad_bench_options_stop_it_before_any_run(options, message, tmp_path, ca
     assert not (tmp_path / "bench").exists()
 
 
+def test_a_robot_that_roombots_run_refuses_stops_bench_before_any_run(tmp_path, capsys):
+    """A morphology file that loads but whose modules overlap in the zero posture."""
+    from tests.unit.world_sim.test_morphology_errors import OVERLAPPING
+
+    path = tmp_path / "overlap.json"
+    path.write_text(json.dumps(OVERLAPPING))
+    code, err = roombots_here(capsys, "bench", "--robots", str(path), "--out", str(tmp_path / "bench"))
+    assert code == 2 and "overlap in the zero posture" in err.strip().splitlines()[-1]
+    assert not (tmp_path / "bench").exists()
+
+
 @pytest.mark.parametrize("content, message", [
     ({"run": {}, "morphology": "type1"}, "not a world.json (the run directory's DIR/world.json): no world, n_ticks, serve"),
     ([1], "no morphology, world, n_ticks, serve"),
