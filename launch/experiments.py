@@ -306,10 +306,10 @@ def check_same_settings(run_dir: Path, config: RunConfig) -> None:
     (the engine aside: both give the same bits)."""
     try:
         recorded = json.loads((run_dir / "config.json").read_text())["run"]
-    except (OSError, ValueError, KeyError, TypeError) as err:
+        differing = config.differences(recorded, frozenset({"engine"}))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # AttributeError: "run": []
         raise ExperimentError(f"{run_dir} has a summary but no readable config.json ({type(err).__name__}: {err}); "
                               "remove it (the sweep then runs it again)") from None
-    differing = config.differences(recorded, frozenset({"engine"}))
     if differing:
         raise ExperimentError(
             f"{run_dir} was run with other settings ({', '.join(differing)} differ) than this sweep would use; "

@@ -147,7 +147,8 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
         document = recorded.get("morphology")
         morphology = (parse_morphology(document, str(run_dir / "config.json")) if isinstance(document, dict)
                       else load_morphology(config.robot))
-    except (ValueError, TypeError, KeyError, OverflowError) as err:  # MorphologyError is a ValueError
+    # MorphologyError is a ValueError; AttributeError: a field of another JSON type ("run": [])
+    except (ValueError, TypeError, KeyError, OverflowError, AttributeError) as err:
         raise RenderError(f"{run_dir / 'config.json'} holds settings this version cannot run: {err}") from None
     planned_s = config.n_windows * config.reward.window_s  # --duration rounded down to whole windows
     ended_s = ran_until_s(run_dir, planned_s)

@@ -128,12 +128,13 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
         for rel_dir in seeds(rel):
             try:
                 run = load_run(out_dir, rel_dir)
+                row = None if run is None else make_row(run)  # reads the config's settings too
             except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # damaged by hand, or by a disk
                 raise ex.ExperimentError(f"{out_dir / rel_dir} cannot be read ({type(err).__name__}: {err}); repair "
                                          "or remove it (a sweep into the directory runs it again)") from None
             if run is not None:
                 condition.runs.append(run)
-                condition.rows.append(make_row(run))
+                condition.rows.append(row)
 
     if "morphology" in experiments:
         for robot, duration_s in ex.MORPHOLOGY_S.items():

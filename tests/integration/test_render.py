@@ -294,6 +294,10 @@ def test_a_run_with_settings_this_version_refuses_is_named(run_dir, tmp_path, ca
     (old_run / "config.json").write_text(json.dumps(config))
     code, err = roombots_here(capsys, "render", str(old_run), "--out", str(tmp_path / "x.mp4"))
     assert code == 2 and "holds settings this version cannot run: amplitude_m 5 makes slopes" in err
+    config["run"] = []  # damaged by hand
+    (old_run / "config.json").write_text(json.dumps(config))
+    code, err = roombots_here(capsys, "render", str(old_run), "--out", str(tmp_path / "x.mp4"))
+    assert code == 2 and "holds settings this version cannot run" in err
 
 
 def test_a_run_is_replayed_on_the_robot_it_recorded_though_its_file_changed(tmp_path, capsys):

@@ -118,9 +118,10 @@ def test_a_finished_trial_with_other_settings_is_refused(tmp_path):
     with pytest.raises(ex.ExperimentError, match="duration_s differ"):
         ex.check_same_settings(tmp_path / "run", dataclasses.replace(config, duration_s=8.0))
     assert not ex.is_completed(tmp_path / "missing")
-    (tmp_path / "run" / "config.json").write_text("{")  # a run its disk damaged
-    with pytest.raises(ex.ExperimentError, match="has a summary but no readable config.json"):
-        ex.check_same_settings(tmp_path / "run", config)
+    for damaged in ("{", '{"run": []}'):  # a run its disk damaged, or a hand
+        (tmp_path / "run" / "config.json").write_text(damaged)
+        with pytest.raises(ex.ExperimentError, match="has a summary but no readable config.json"):
+            ex.check_same_settings(tmp_path / "run", config)
 
 
 def test_manifest_keeps_one_scale_per_directory(tmp_path):

@@ -255,7 +255,7 @@ def test_a_shortened_sweeps_report_says_its_verdicts_are_against_full_length_run
     assert ("The verdicts compare these shortened runs with the paper's full-length ones" in report) == warned
 
 
-@pytest.mark.parametrize("damage", ["a row that is no row", "no config.json"])
+@pytest.mark.parametrize("damage", ["a row that is no row", "no config.json", "a config.json of no settings"])
 def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
     """Leaving it out would report fewer trials than ran, without a word."""
     from launch.cli import execute_run
@@ -269,6 +269,8 @@ def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
     execute_run(config, load_morphology("type1"), trial, show_progress=False)
     if damage == "no config.json":
         (trial / "config.json").unlink()
+    elif damage == "a config.json of no settings":
+        (trial / "config.json").write_text('{"run": {}, "versions": {}}')
     else:
         with open(trial / "rewards.csv", "a") as rewards:
             rewards.write("garbage,row\n")
