@@ -167,14 +167,34 @@ def _refuse_unknown_fields(source: str, where: str, entry: dict, known: set[str]
         raise _fail(source, where, f"unknown field(s) {sorted(unknown)} (known: {', '.join(sorted(known))})")
 
 
+class _RepeatedField(Exception):
+    """A JSON object of the file names a field twice (its repr is the message)."""
+
+
+def _without_repeated_fields(pairs: list[tuple[str, object]]) -> dict:
+    fields: dict = {}
+    for key, value in pairs:
+        if key in fields:
+            raise _RepeatedField(repr(key))
+        fields[key] = value
+    return fields
+
+
 def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
     """Validate a decoded morphology document (see the module docstring)."""
     if not isinstance(data, dict):
         raise _fail(source, "top level", "must be a JSON object")
     _refuse_unknown_fields(source, "top level", data, {"name", "description", "root", "modules", "connections"})
     for text_field in ("name", "description"):
-        if not isinstance(data.get(text_field, ""), str):
-            raise _fail(source, text_field, f"must be a string, got {data[text_field]!r}")
+        text = data.get(text_field, "")
+        if not isinstance(text, str):
+            raise _fail(source, text_field, f"must be a string, got {text!r}")
+        try:  # a lone surrogate ("\ud800" in the JSON) is valid JSON but no text msgpack or MuJoCo takes
+            text.encode("utf-8")
+        except UnicodeEncodeError:
+            raise _fail(source, text_field, f"must be Unicode text, got {text!r}") from None
+    if not data.get("name", "x").isprintable():  # the model's name in MJCF: no control characters
+        raise _fail(source, "name", f"must be printable, without control characters, got {data['name']!r}")
     name = data.get("name", Path(source).stem)
     modules_raw = data.get("modules")
     if not isinstance(modules_raw, list) or not modules_raw:
@@ -276,7 +296,9 @@ def load_morphology(spec: str) -> Morphology:
         except OSError as err:
             raise MorphologyError(f"{source}: cannot be read: {err.strerror or err}") from None
     try:
-        data = json.loads(text)
+        data = json.loads(text, object_pairs_hook=_without_repeated_fields)
+    except _RepeatedField as err:  # the last one would win silently, and build another robot
+        raise MorphologyError(f"{source}: the field {err} appears twice in one object") from None
     except json.JSONDecodeError as err:
         raise MorphologyError(f"{source}: not valid JSON: {err}") from None
     except RecursionError:

@@ -109,6 +109,11 @@ BROKEN = {
                                  ["description: must be a string, got {'x': 1}"]),
     "connections_not_a_list": (spine_with_legs(*GOOD) | {"connections": None}, ["connections: must be a list"]),
     "root_not_a_name": (spine_with_legs(*GOOD) | {"root": ["spine"]}, ["root", "unknown module ['spine']"]),
+    "name_with_a_lone_surrogate": (spine_with_legs(*GOOD) | {"name": "t\ud800"}, ["name: must be Unicode text"]),
+    "description_with_a_lone_surrogate": (spine_with_legs(*GOOD) | {"description": "\udc80"},
+                                          ["description: must be Unicode text"]),
+    "name_with_a_control_character": (spine_with_legs(*GOOD) | {"name": "t\x00"},  # MuJoCo's XML parser refused it
+                                      ["name: must be printable", "'t\\x00'"]),
     "id_with_a_line_break": (  # accepted once, it ran in process and hung the zenoh engine, whose keys refuse it
         {"modules": [{"id": "a"}, {"id": "b\n"}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
         ["modules[1]", "id must match", "'b\\n'"],
@@ -159,6 +164,14 @@ def test_overlapping_modules(tmp_path):
         message = str(caught.value)
         assert message.startswith(f"{path}: ")
         assert "l1" in message and "l2" in message and "overlap" in message
+
+
+def test_a_field_named_twice_in_one_object_is_refused(tmp_path):
+    """json.loads keeps the last, so the file would build another robot than it seems to say."""
+    path = tmp_path / "twice.json"
+    path.write_text('{"modules": [{"id": "a"}, {"id": "b", "id": "c"}], "connections": []}')
+    with pytest.raises(MorphologyError, match=re.escape(f"{path}: the field 'id' appears twice in one object")):
+        load_morphology(str(path))
 
 
 def test_invalid_json(tmp_path):
