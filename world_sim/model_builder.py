@@ -13,6 +13,7 @@ can hit the module it hangs on.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, field
 from xml.sax.saxutils import quoteattr
 
@@ -160,10 +161,30 @@ def sphere_centres(placement: Placement) -> dict[tuple[str, str], np.ndarray]:
 
 
 def reach_m(morphology: Morphology) -> float:
-    """How far (m, in the xy-plane) the robot may reach from its root: its farthest sphere in
-    the zero posture, and a module's length more for the joints' swing."""
-    centres = sphere_centres(place_bodies(morphology)).values()
-    return max(float(np.hypot(c[0], c[1])) for c in centres) + geo.SPHERE_RADIUS_M + 2 * geo.HALF_UNIT_M
+    """How far (m) any part of the robot can reach from its root body, in any posture. Whatever
+    the joints' angles, a module's two sphere centres stay one sphere diameter apart, and so do
+    those of two connected halves; so a sphere n such steps from the root's half a is within
+    n diameters of that half's centre."""
+    def sphere(end: tuple[str, str]) -> tuple[str, str]:  # (module, connector) -> (module, half)
+        return end[0], geo.half_of(geo.connector_body(end[1]))
+
+    links: dict[tuple[str, str], list[tuple[str, str]]] = {}
+    for module_id in morphology.module_ids:
+        links[(module_id, "a")], links[(module_id, "b")] = [(module_id, "b")], [(module_id, "a")]
+    for c in morphology.connections:
+        links[sphere(c.first)].append(sphere(c.second))
+        links[sphere(c.second)].append(sphere(c.first))
+    start = (morphology.root, "a")
+    steps, queue = {start: 0}, deque([start])
+    while queue:
+        here = queue.popleft()
+        for there in links[here]:
+            if there not in steps:
+                steps[there] = steps[here] + 1
+                queue.append(there)
+    root_origin = geo.body_transforms(morphology.module(morphology.root).pose)["inner_a"][1]
+    return (float(np.linalg.norm(root_origin - geo.CENTRE["a"])) + max(steps.values()) * 2 * geo.SPHERE_RADIUS_M
+            + geo.SPHERE_RADIUS_M)
 
 
 def check_overlaps(morphology: Morphology, placement: Placement) -> None:

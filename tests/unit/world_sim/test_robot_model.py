@@ -227,3 +227,28 @@ def test_the_two_hemispheres_of_a_sphere_split_it_at_the_outer_joints_plane(half
         facets = ConvexHull(points).equations  # unit outward normal n, offset o: n·p + o = 0
         curved = sign * facets[:, :3] @ geo.DIAGONAL[half] > -0.99
         assert geo.SPHERE_RADIUS_M + facets[curved, 3].max() < 0.00093  # facets' depth inside the sphere
+
+
+@pytest.mark.parametrize("name", ["chain:20", "legged:4", "type2"])
+def test_no_posture_reaches_past_reach_m(name):
+    """The terrain keeps the robot's root at least reach_m from the height field's edge, so
+    no posture may reach further. Lattice postures (every joint a whole step) of one module
+    pose repeated, or of two alternating, as a chain that coils (the farthest of chain:20's
+    (0, -1, -1), (1, 1, -1) reaches 3.38 m), and random ones."""
+    import dataclasses
+    import itertools
+
+    from world_sim.model_builder import place_bodies, reach_m, sphere_centres
+
+    morphology = load_morphology(name)
+    bound = reach_m(morphology)
+    steps = list(itertools.product(range(-3, 4), repeat=3))
+    rng = np.random.default_rng(0)
+    pairs = [((0, -1, -1), (1, 1, -1))] + [(steps[i], steps[j]) for i, j in rng.integers(len(steps), size=(300, 2))]
+    farthest = 0.0
+    for first, second in pairs:
+        posed = dataclasses.replace(morphology, modules=tuple(
+            dataclasses.replace(m, pose=(first, second)[i % 2]) for i, m in enumerate(morphology.modules)))
+        centres = sphere_centres(place_bodies(posed)).values()  # from the root body's origin
+        farthest = max(farthest, max(float(np.linalg.norm(c)) for c in centres) + geo.SPHERE_RADIUS_M)
+    assert farthest <= bound + 1e-9

@@ -149,13 +149,13 @@ def test_a_robot_too_large_for_the_height_field_is_refused_and_the_command_sizes
     from launch.cli import build_parser, config_from_args
     from world_sim.model_builder import reach_m
 
-    chain = load_morphology("chain:24")
+    chain = load_morphology("chain:20")
     reach = reach_m(chain)
     small = Terrain(amplitude_m=0.1)
     assert small.recentre_limit_m(reach) < small.period_m
-    with pytest.raises(ValueError, match="a height field of 4 terrain periods is too small for chain:24, which reaches"):
+    with pytest.raises(ValueError, match="a height field of 4 terrain periods is too small for chain:20, which reaches"):
         World(chain, WorldConfig(terrain=small))
-    config, _ = config_from_args(build_parser().parse_args(["run", "--robot", "chain:24", "--terrain", "0.1"]))
+    config, _ = config_from_args(build_parser().parse_args(["run", "--robot", "chain:20", "--terrain", "0.1"]))
     terrain = config.world.terrain
     assert terrain.periods == 6 and terrain.recentre_limit_m(reach) >= terrain.period_m
     # The shipped robots keep the field and the shifts they had.
