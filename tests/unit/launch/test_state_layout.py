@@ -66,5 +66,9 @@ def test_the_saved_state_has_the_layout_recorded_for_its_version():
 
 
 if __name__ == "__main__":
-    LAYOUT_FILE.write_text(json.dumps({"state_version": STATE_VERSION, "layout": saved_state_layout()}, indent=1) + "\n")
+    recorded = json.loads(LAYOUT_FILE.read_text())
+    layout = saved_state_layout()
+    if recorded["state_version"] == STATE_VERSION and recorded["layout"] != layout:  # the old states would load
+        sys.exit(f"the layout changed but STATE_VERSION is still {STATE_VERSION}: bump it in launch/inproc.py first")
+    LAYOUT_FILE.write_text(json.dumps({"state_version": STATE_VERSION, "layout": layout}, indent=1) + "\n")
     print(f"wrote {LAYOUT_FILE}", file=sys.stderr)
