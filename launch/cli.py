@@ -374,7 +374,7 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
 
 
 ZENOH_ONLY_OPTIONS = ("trace", "zenoh_port", "router", "name", "external_modules", "external_world", "secure",
-                      "secure_listen", "restart_failed")
+                      "secure_listen", "restart_failed", "step_deadline")
 """The run options that only the zenoh engine has (their dest names)."""
 
 
@@ -424,6 +424,8 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                      "--router: not with --zenoh-port (every process connects to the given router)")
     elif args.secure_listen and not args.secure:
         parser.error("--secure-listen: only with --secure")
+    elif args.step_deadline is not None and args.sync != "lockstep":
+        parser.error("--step-deadline: only with --sync lockstep (realtime waits for no module)")
     elif args.zenoh_port is not None:
         from bus.session import tcp_port_in_use
 
@@ -444,7 +446,8 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                                  port=args.zenoh_port, router=args.router, external_modules=args.external_modules,
                                  external_world=args.external_world, secure=args.secure,
                                  robot_name=args.name or DistributedOptions.robot_name,
-                                 secure_listen=args.secure_listen, verbose=args.verbose)
+                                 secure_listen=args.secure_listen, verbose=args.verbose,
+                                 step_deadline_s=args.step_deadline or DistributedOptions.step_deadline_s)
     if (why := options.refusal(config)) is not None:
         refuse(parser, why)
     # Absolute: the directory a run names "." may be set aside, and the process's working directory with it.
@@ -709,6 +712,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="zenoh engine: restart a module or broadcaster process that dies; a module resumes "
                           "from its last checkpoint (DIR/checkpoints) and the world unlocks its joints. Only "
                           "processes the launcher started: with --external-modules, the broadcaster")
+    run.add_argument("--step-deadline", type=positive_number, default=None, metavar="SECONDS",
+                     help="zenoh engine, lockstep: longest wall time the world waits for a module's set-points "
+                          "before it locks the module as unresponsive; the modules wait half as long for a "
+                          "neighbour's clock (default: 2, for a loaded host or a slow network more)")
     run.set_defaults(handler=cmd_run, parser=run)
 
     router = commands.add_parser("router", help="run a Zenoh router for robots spread over several hosts",

@@ -337,7 +337,9 @@ class DistributedOptions:
     start a router with user/password authentication and access control (see launch.secure)
     and connect every process to it with its own credentials. secure_listen: another endpoint
     that router listens on, for modules on other hosts (it always listens on the loopback port).
-    verbose: the world, broadcaster and modules log at debug level (``-v``)."""
+    verbose: the world, broadcaster and modules log at debug level (``-v``). step_deadline_s:
+    the world's lockstep wait for a module's set-points (s of wall time); the modules wait
+    half as long for a neighbour's clock."""
 
     sync: str = "lockstep"
     trace: bool = False
@@ -350,6 +352,7 @@ class DistributedOptions:
     secure: bool = False
     secure_listen: str | None = None
     verbose: bool = False
+    step_deadline_s: float = 2.0
 
     def refusal(self, config: RunConfig) -> str | None:
         """Why these options cannot run ``config``, if they cannot (checked before anything starts)."""
@@ -463,7 +466,8 @@ def run_distributed(
             children.start("router", ["launch", "router", "--zenoh-config", str(net.router_config)], log_dir)
             _wait_for_port(net.port, "router", children.procs["router"], log_dir)
         world_argv = ["world_sim", "--robot", robot, "--run-config", str(spec_path), "--sync", options.sync,
-                      *net.world_flags, *startup, *verbose, *net.credentials.get("world", [])]
+                      *net.world_flags, *startup, *verbose, "--deadline", str(options.step_deadline_s),
+                      *net.credentials.get("world", [])]
         if options.external_world:
             log.warning("waiting for the world: python3 -m %s",
                         shlex.join(started_elsewhere(world_argv, options.secure_listen)))
@@ -498,7 +502,7 @@ def run_distributed(
         def start_module(module_id: str) -> None:
             argv = ["module_agent", "--robot", robot, "--module", module_id, "--sync", options.sync,
                     "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(checkpoints),
-                    *verbose, *net.credentials.get(f"module-{module_id}", [])]
+                    *verbose, "--deadline", str(options.step_deadline_s / 2), *net.credentials.get(f"module-{module_id}", [])]
             if options.external_modules:
                 log.warning("waiting for module %s: python3 -m %s", module_id,
                             shlex.join(started_elsewhere(argv, options.secure_listen)))

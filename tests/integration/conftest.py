@@ -15,6 +15,10 @@ from pathlib import Path
 import pytest
 
 
+PATIENT = ("--step-deadline", "60")
+"""For zenoh runs that must equal another run bit for bit, or count their faults: a module
+that a loaded machine keeps off the CPU for the default 2 s would be locked as unresponsive."""
+
 _prctl = ctypes.CDLL("libc.so.6", use_errno=True).prctl  # looked up here: the child may not load a library
 PR_SET_PDEATHSIG = 1
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.conftest import dies_with_pytest, launched_by, wait_until_gone
+from tests.integration.conftest import PATIENT, dies_with_pytest, launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
 
 WAITING = "waiting for the world: python3 -m "
@@ -79,8 +79,9 @@ def reference(tmp_path_factory) -> Path:
 
 def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand, reference, tmp_path):
     out = tmp_path / "external"
-    launcher, world_argv = start_launcher(roombots, out, "--duration", "20", "--seed", "5")
+    launcher, world_argv = start_launcher(roombots, out, "--duration", "20", "--seed", "5", *PATIENT)
     assert world_argv[0] == "world_sim" and str(out / "world.json") in world_argv
+    assert world_argv[world_argv.index("--deadline") + 1] == "60.0", "the printed command keeps --step-deadline"
     world = by_hand(world_argv, tmp_path / "world.log")
     _, err = launcher.communicate(timeout=240)
     assert launcher.returncode == 0, err + (tmp_path / "world.log").read_text()
@@ -94,10 +95,11 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
                                                                                 tmp_path):
     out = tmp_path / "external"
     launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", "--duration", "20", "--seed", "5",
-                              "--out", str(out), "--no-progress")
+                              "--out", str(out), "--no-progress", *PATIENT)
     commands = {argv[argv.index("--module") + 1]: argv
                 for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES))}
     assert sorted(commands) == sorted(TYPE1_MODULES)
+    assert {argv[argv.index("--deadline") + 1] for argv in commands.values()} == {"30.0"}, "half the world's"
     started = [command_line(pid) for pid in launched_by(launcher.pid)]
     assert any(started) and not [argv for argv in started if b"module_agent" in argv], "it starts no module of its own"
     # A module the robot does not have is told so by the world, and changes nothing.

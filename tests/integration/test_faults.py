@@ -20,7 +20,7 @@ from bus.trace import scan
 from launch.config import WINDOWS_PER_ITERATION
 from launch.distributed import LATE_REPORT_S
 from reward_broadcaster.core import RewardConfig
-from tests.integration.conftest import dies_with_pytest, launched_by, wait_until_gone
+from tests.integration.conftest import PATIENT, dies_with_pytest, launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import (
     assert_valid_run,
     events,
@@ -59,7 +59,7 @@ def stop_and_check(launcher, out: Path) -> None:
 
 def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_path):
     out = tmp_path / "killed"
-    launcher = start(roombots, out, "60")
+    launcher = start(roombots, out, "60", *PATIENT)  # the killed module's fault alone
     wait_for_rewards(out, 4)
     os.kill(process_of(launcher.pid, "--module left"), signal.SIGKILL)
     _, err = launcher.communicate(timeout=180)

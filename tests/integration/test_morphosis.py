@@ -30,12 +30,12 @@ def phase_gap(a: tuple[float, float], b: tuple[float, float]) -> float:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory, request):
-    from tests.integration.conftest import Roombots
+    from tests.integration.conftest import PATIENT, Roombots
 
     roombots = Roombots()
     request.addfinalizer(roombots.cleanup)
     out = tmp_path_factory.mktemp("morphosis")
-    for engine, extra in (("inproc", ()), ("zenoh", ("--trace",))):
+    for engine, extra in (("inproc", ()), ("zenoh", ("--trace", *PATIENT))):
         done = roombots.run(*ARGS, "--engine", engine, "--out", str(out / engine), *extra)
         assert done.returncode == 0, done.stderr
     return out

@@ -11,7 +11,7 @@ import zenoh
 from bus import keys
 from bus.schema import SetPoints, Tick
 from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
-from tests.integration.conftest import repeat_while_running
+from tests.integration.conftest import PATIENT, repeat_while_running
 from tests.integration.test_zenoh_engine import wait_for_rewards
 
 
@@ -38,7 +38,7 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
     endpoint = loopback_endpoint(port)
     launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "30", "--seed", "2",
                               "--out", str(out), "--no-progress", "--zenoh-port", str(port),
-                              "--secure-listen", other_host_endpoint)
+                              "--secure-listen", other_host_endpoint, *PATIENT)
     wait_for_rewards(out, 1)
     with pytest.raises(zenoh.ZError):
         client(endpoint, "module-left", "not-the-password")

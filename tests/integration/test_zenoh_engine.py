@@ -16,7 +16,7 @@ from bus.session import free_tcp_port, loopback_endpoint
 from bus.trace import TraceWriter
 from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
-from tests.integration.conftest import launched_by, sigterm_a_thread_other_than_the_main_one, wait_until_gone
+from tests.integration.conftest import PATIENT, launched_by, sigterm_a_thread_other_than_the_main_one, wait_until_gone
 from world_sim.world import WorldConfig
 
 WINDOW_S = RewardConfig.window_s
@@ -58,9 +58,9 @@ def assert_valid_run(out):
 def run_both_engines(roombots, tmp_path, *args: str) -> dict:
     """Run ``roombots run ARGS`` in process and over Zenoh; their run files must be identical."""
     runs = {}
-    for engine in ("inproc", "zenoh"):
+    for engine, extra in (("inproc", ()), ("zenoh", PATIENT)):
         out = tmp_path / engine
-        done = roombots.run("run", *args, "--engine", engine, "--out", str(out), "--no-progress")
+        done = roombots.run("run", *args, "--engine", engine, "--out", str(out), "--no-progress", *extra)
         assert done.returncode == 0, done.stderr
         runs[engine] = out
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
