@@ -502,7 +502,8 @@ def run_distributed(
         def start_module(module_id: str) -> None:
             argv = ["module_agent", "--robot", robot, "--module", module_id, "--sync", options.sync,
                     "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(checkpoints),
-                    *verbose, "--deadline", str(options.step_deadline_s / 2), *net.credentials.get(f"module-{module_id}", [])]
+                    *verbose, "--deadline", str(options.step_deadline_s / 2),
+                    *net.credentials.get(f"module-{module_id}", [])]
             if options.external_modules:
                 log.warning("waiting for module %s: python3 -m %s", module_id,
                             shlex.join(started_elsewhere(argv, options.secure_listen)))
