@@ -19,7 +19,7 @@ from launch.figures import PLOTS, SMOOTHING_ITERATIONS
 from launch.gaits import gait_of, leg_places
 from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, best_upright_reward,
                               best_window_turned, convergence_time, interval_mean, load_run, mean_std, per_iteration,
-                              welch_p)
+                              paired_p, welch_p)
 
 CONVERGENCE_MA_ITERATIONS = 100
 ONLINE_S = 400.0
@@ -185,7 +185,7 @@ def _csv_value(value):
 @dataclass
 class Row:
     """One number the paper's text reports, next to ours. kind: velocity (cm/s), snr, time (s),
-    p (Welch p-value; ``values`` holds the one p), gait (``values`` holds class names) or share
+    p (a t-test's p-value; ``values`` holds the one p), gait (``values`` holds class names) or share
     (``values`` holds one bool per trial)."""
 
     section: str
@@ -263,8 +263,14 @@ def paper_rows(conditions: dict[tuple[str, str], Condition], scale: ex.Scale) ->
         return conditions.get((experiment, name), Condition(experiment, name))
 
     def p_row(section, quantity, paper, paper_text, a: list[float], b: list[float]) -> Row:
+        """Welch's test of two groups of separate runs."""
         counted = [sum(not math.isnan(v) for v in group) for group in (a, b)]  # as welch_p counts them
         return Row(section, quantity, paper, paper_text, "p", [welch_p(a, b)], n=min(counted))
+
+    def paired_p_row(section, quantity, paper, paper_text, a: dict[int, float], b: dict[int, float]) -> Row:
+        """The paired t-test of two conditions whose trials of a seed continue one saved run."""
+        p, pairs = paired_p(a, b)
+        return Row(section, quantity, paper, paper_text, "p", [p], n=pairs)
 
     rows: list[Row] = []
     if any(e == "morphology" for e, _ in conditions):
@@ -318,8 +324,8 @@ def paper_rows(conditions: dict[tuple[str, str], Condition], scale: ex.Scale) ->
                     f"{after_adapt}", "velocity", adapt.values("after_cm_s")),
                 Row("5.2 Fig. 3c", f"{label} failure: after, {after_text}, no adaptation (cm/s)", after_frozen,
                     f"{after_frozen}", "velocity", frozen.values("after_cm_s")),
-                p_row("5.2 Fig. 3c", f"{label} failure: P, adaptation vs no adaptation", p, f"{p:.3g}",
-                      adapt.values("after_cm_s"), frozen.values("after_cm_s")),
+                paired_p_row("5.2 Fig. 3c", f"{label} failure: P, adaptation vs no adaptation (paired by seed)", p,
+                             f"{p:.3g}", adapt.by_seed("after_cm_s"), frozen.by_seed("after_cm_s")),
             ]
     if any(e == "terrain" for e, _ in conditions):
         own = {0.0: (32.8, 2.59, 23.1), 0.075: (23.2, 3.67, 10.5), 0.15: (15.1, 2.31, 4.00)}
@@ -413,7 +419,9 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
         "Ours: mean ± sample standard deviation over trials. Verdict: *agrees* when our mean is within "
         f"{VELOCITY_TOLERANCE:.0%} of the paper's value (convergence times: {TIME_TOLERANCE:.0%}, the paper's are "
         "approximate) or within two standard errors of our mean; otherwise *lower* or *higher*. "
-        f"P-values (Welch's t-test, two-sided) agree when both are or both are not below {SIGNIFICANCE}. "
+        "P-values (two-sided; Welch's t-test, but the paired t-test for a failure's two conditions, whose "
+        "trials of a seed continue one saved run) agree when both are or both are not below "
+        f"{SIGNIFICANCE}. "
         "Gait rows agree when every trial is classified as a trot.",
         "",
     ]

@@ -168,6 +168,17 @@ def welch_p(a: list[float], b: list[float]) -> float:
     return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
 
 
+def paired_p(a: dict[int, float], b: dict[int, float]) -> tuple[float, int]:
+    """Two-sided p-value of the paired t-test over the seeds both have a number for, and the
+    number of those pairs; nan with fewer than 2 pairs."""
+    from scipy import stats
+
+    seeds = sorted(seed for seed in a.keys() & b.keys() if not (math.isnan(a[seed]) or math.isnan(b[seed])))
+    if len(seeds) < 2:
+        return math.nan, len(seeds)
+    return float(stats.ttest_rel([a[s] for s in seeds], [b[s] for s in seeds]).pvalue), len(seeds)
+
+
 @dataclass
 class Condition:
     """Completed trials of one condition and their per-trial numbers."""
@@ -179,6 +190,10 @@ class Condition:
 
     def values(self, column: str) -> list[float]:
         return [float(r[column]) for r in self.rows if r.get(column) not in (None, "")]
+
+    def by_seed(self, column: str) -> dict[int, float]:
+        """seed -> the column's number, over the trials that have it."""
+        return {int(r["seed"]): float(r[column]) for r in self.rows if r.get(column) not in (None, "")}
 
     def flags(self, column: str) -> list[bool]:
         """A true/false column, over the trials that have it."""

@@ -194,8 +194,8 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
         after_frozen = cm(mean_in(s, 10.0, 15.0) for s in frozen)
         check(f"{label} failure: after, 10–15 s, for the paper's 3000–4000 s, adaptation (cm/s)", after_adapt)
         check(f"{label} failure: after, 10–15 s, for the paper's 3000–4000 s, no adaptation (cm/s)", after_frozen)
-        p = stats.ttest_ind(after_adapt, after_frozen, equal_var=False).pvalue
-        assert rows[f"{label} failure: P, adaptation vs no adaptation"]["ours"] == f"{p:.3g}"
+        p = stats.ttest_rel(after_adapt, after_frozen).pvalue  # each seed's two continue one saved run
+        assert rows[f"{label} failure: P, adaptation vs no adaptation (paired by seed)"]["ours"] == f"{p:.3g}"
 
     for a in ("0", "0.075", "0.15"):
         velocity, snr = reeval(a, a)
@@ -224,7 +224,7 @@ def test_verdicts_say_plainly_where_we_disagree(sweep):
     assert "The verdicts compare these shortened runs with the paper's full-length ones" in report
     rows = table(report)
     assert rows["Type 1 SPSA online velocity, 5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500 (cm/s)"]["paper"] == "30.7"
-    assert rows["Back (spine) failure: P, adaptation vs no adaptation"]["paper"] == "0.00063"
+    assert rows["Back (spine) failure: P, adaptation vs no adaptation (paired by seed)"]["paper"] == "0.00063"
     for row in rows.values():
         assert re.fullmatch(r"agrees.*|lower|higher|differs.*|n/a|—", row["verdict"]), row
     disagreeing = [r["quantity"] for r in rows.values() if r["verdict"] in ("lower", "higher")]

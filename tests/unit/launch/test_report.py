@@ -276,3 +276,14 @@ def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
             rewards.write("garbage,row\n")
     with pytest.raises(ExperimentError, match=f"{trial} cannot be read"):
         collect(tmp_path, ("morphology",), Scale())
+
+
+def test_the_paired_test_pairs_by_seed_over_the_seeds_both_conditions_have():
+    from scipy import stats
+
+    from launch.run_stats import paired_p
+
+    a = {0: 1.0, 1: 2.0, 2: 3.5, 3: 9.0, 5: math.nan}
+    b = {2: 3.0, 0: 0.5, 1: 1.9, 4: 7.0, 5: 1.0}  # seed 3 and 4 have no partner, seed 5 no number
+    assert paired_p(a, b) == (stats.ttest_rel([1.0, 2.0, 3.5], [0.5, 1.9, 3.0]).pvalue, 3)
+    assert math.isnan(paired_p({0: 1.0}, {0: 2.0})[0])
