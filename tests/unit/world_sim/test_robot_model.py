@@ -232,9 +232,9 @@ def test_the_two_hemispheres_of_a_sphere_split_it_at_the_outer_joints_plane(half
 @pytest.mark.parametrize("name", ["chain:20", "legged:4", "type2"])
 def test_no_posture_reaches_past_reach_m(name):
     """The terrain keeps the robot's root at least reach_m from the height field's edge, so
-    no posture may reach further. Lattice postures (every joint a whole step) of one module
-    pose repeated, or of two alternating, as a chain that coils (the farthest of chain:20's
-    (0, -1, -1), (1, 1, -1) reaches 3.38 m), and random ones."""
+    no posture may reach further. Lattice postures (every joint a whole step) with two module
+    poses alternating along the modules: a chain's that coils ((0, -1, -1), (1, 1, -1): chain:20
+    reaches 3.38 m, past the 3.27 m of the old estimate), then 300 random pairs."""
     import dataclasses
     import itertools
 
