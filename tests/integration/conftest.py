@@ -30,6 +30,15 @@ def dies_with_pytest() -> None:
     _prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
 
 
+def running(pid: int) -> bool:
+    """Whether process pid exists and has not ended: a zombie has (who reaps an orphan is the
+    container's PID 1's business)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
 def launched_by(launcher_pid: int) -> list[int]:
     """PIDs of live processes that a launcher started (they carry its pid in their environment)."""
     marker = f"ROOMBOTS_LAUNCHER_PID={launcher_pid}".encode()
@@ -38,10 +47,8 @@ def launched_by(launcher_pid: int) -> list[int]:
         if not entry.name.isdigit():
             continue
         try:
-            if marker in (entry / "environ").read_bytes().split(b"\0"):
-                state = (entry / "stat").read_text().split(")")[-1].split()[0]
-                if state != "Z":
-                    found.append(int(entry.name))
+            if marker in (entry / "environ").read_bytes().split(b"\0") and running(int(entry.name)):
+                found.append(int(entry.name))
         except OSError:
             continue
     return found

@@ -6,7 +6,6 @@ import csv
 import json
 import signal
 import time
-from pathlib import Path
 
 import pytest
 
@@ -16,8 +15,8 @@ from bus.session import free_tcp_port, loopback_endpoint
 from bus.trace import TraceWriter
 from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
-from tests.integration.conftest import (PATIENT, dies_with_pytest, launched_by, sigterm_a_thread_other_than_the_main_one,
-                                        wait_until_gone)
+from tests.integration.conftest import (PATIENT, dies_with_pytest, launched_by, running,
+                                        sigterm_a_thread_other_than_the_main_one, wait_until_gone)
 from world_sim.world import WorldConfig
 
 WINDOW_S = RewardConfig.window_s
@@ -221,17 +220,10 @@ def test_a_launcher_a_test_started_stops_with_its_children_when_pytest_is_killed
         runner.kill()
         runner.wait()
     assert wait_until_gone(launcher_pid, 30) == []
-
-    def running() -> bool:  # a zombie has ended: who reaps an orphan is the container's PID 1's business
-        try:
-            return Path(f"/proc/{launcher_pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
-        except OSError:
-            return False
-
     deadline = time.monotonic() + 30
-    while running() and time.monotonic() < deadline:
+    while running(launcher_pid) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not running(), "the launcher outlived the test runner"
+    assert not running(launcher_pid), "the launcher outlived the test runner"
 
 
 def test_the_router_stops_on_a_sigterm_that_lands_in_one_of_zenohs_threads(roombots):
