@@ -715,7 +715,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--step-deadline", type=positive_number, default=None, metavar="SECONDS",
                      help="zenoh engine, lockstep: longest wall time the world waits for a module's set-points "
                           "before it locks the module as unresponsive; the modules wait half as long for a "
-                          "neighbour's clock (default: 2, for a loaded host or a slow network more)")
+                          "neighbour's clock and 3/4 as long for a window's reward (default: 2, for a loaded host or a slow network more)")
     run.set_defaults(handler=cmd_run, parser=run)
 
     router = commands.add_parser("router", help="run a Zenoh router for robots spread over several hosts",

@@ -339,7 +339,7 @@ class DistributedOptions:
     that router listens on, for modules on other hosts (it always listens on the loopback port).
     verbose: the world, broadcaster and modules log at debug level (``-v``). step_deadline_s:
     the world's lockstep wait for a module's set-points (s of wall time); the modules wait
-    half as long for a neighbour's clock."""
+    half as long for a neighbour's clock and three quarters as long for a window's reward."""
 
     sync: str = "lockstep"
     trace: bool = False
@@ -503,6 +503,7 @@ def run_distributed(
             argv = ["module_agent", "--robot", robot, "--module", module_id, "--sync", options.sync,
                     "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(checkpoints),
                     *verbose, "--deadline", str(options.step_deadline_s / 2),
+                    "--reward-wait", str(options.step_deadline_s * 3 / 4),
                     *net.credentials.get(f"module-{module_id}", [])]
             if options.external_modules:
                 log.warning("waiting for module %s: python3 -m %s", module_id,

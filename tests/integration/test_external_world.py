@@ -100,6 +100,7 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
                 for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES))}
     assert sorted(commands) == sorted(TYPE1_MODULES)
     assert {argv[argv.index("--deadline") + 1] for argv in commands.values()} == {"30.0"}, "half the world's"
+    assert {argv[argv.index("--reward-wait") + 1] for argv in commands.values()} == {"45.0"}, "3/4 of the world's"
     started = [command_line(pid) for pid in launched_by(launcher.pid)]
     assert any(started) and not [argv for argv in started if b"module_agent" in argv], "it starts no module of its own"
     # A module the robot does not have is told so by the world, and changes nothing.
