@@ -243,9 +243,11 @@ def reading(what: str):
 
 
 def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: float, stop: Callable[[], bool] = lambda: False) -> M:
-    """Ask a queryable until it answers with a valid ``message_type`` or timeout_s passes
-    (TimeoutError); a Refusal raises QueryRefused with its reason."""
+    """Ask a queryable until it answers with a valid ``message_type`` or timeout_s passes; a
+    Refusal raises QueryRefused with its reason. At the deadline: Unusable if every answer was
+    malformed (a world of another schema version, say), else TimeoutError."""
     deadline = time.monotonic() + timeout_s
+    malformed: MessageError | None = None
     while time.monotonic() < deadline and not stop():
         for reply in session.get(key, timeout=1.0):
             if reply.ok is None:
@@ -257,8 +259,12 @@ def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: fl
             try:
                 return message_type.decode(reply.ok.payload.to_bytes())
             except MessageError as err:
-                logger.warning("bad reply on %s: %s", key, err)
+                if malformed is None:  # once: it is asked again ten times a second
+                    logger.warning("bad reply on %s: %s; asking again until %s s have passed", key, err, timeout_s)
+                malformed = err
         time.sleep(0.1)
+    if malformed is not None:
+        raise Unusable(f"the only answers on {key} within {timeout_s} s were malformed: {malformed}")
     raise TimeoutError(f"no answer on {key} within {timeout_s} s")
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import zenoh
 
 from bus import keys
-from bus.runtime import EXIT_UNUSABLE, Inbox, query, serve_receipts
+from bus.runtime import EXIT_UNUSABLE, Inbox, Unusable, query, serve_receipts
 from bus.schema import MAX_REASON_CHARS, STOP, Control, Event, MessageError, Reward, Settings, Status
 from bus.session import CONNECT_FAILURE, free_tcp_port, loopback_endpoint, open_retrying, zenoh_config, zenoh_error_text
 from bus.validate import finite_number
@@ -579,6 +579,8 @@ def wait_for_external_world(session: zenoh.Session, robot: str, spec_path: Path)
         served = query(session, keys.settings_key(robot), Settings, EXTERNAL_START_S)
     except TimeoutError:
         raise EngineError(f"no world answered within {EXTERNAL_START_S:.0f} s") from None
+    except Unusable as err:  # a world of another version of the messages
+        raise EngineError(str(err)) from None
     if json.loads(served.json_text) != json.loads(spec_path.read_text())["serve"]:
         raise EngineError(f"the world serves other settings than this run's; start it with --run-config {spec_path}")
 

@@ -9,7 +9,7 @@ import pytest
 import zenoh
 
 from bus import keys
-from bus.runtime import QueryRefused, query
+from bus.runtime import QueryRefused, Unusable, query
 from bus.schema import Neighbours, Refusal, Tick
 from bus.session import (
     add_zenoh_arguments,
@@ -238,6 +238,17 @@ def test_a_refused_query_ends_at_once_and_other_error_replies_are_asked_again(pe
         query(module, refused, Neighbours, timeout_s=30.0)
     with pytest.raises(TimeoutError, match="no answer on .*neighbours/shy within 1.5 s"):
         query(module, garbled, Neighbours, timeout_s=1.5)
+
+
+def test_a_query_answered_only_with_malformed_replies_ends_unusable_after_one_warning(peers, caplog):
+    """A world of another schema version answers every question alike: the process says so,
+    once, and ends as for a bad input (exit code 2), not as if nothing had answered."""
+    world, module = peers
+    key = keys.neighbours_key("r1", "old")
+    world.declare_queryable(key, lambda query: query.reply(key, b"\x93\x01\x02\x03"))
+    with pytest.raises(Unusable, match="the only answers on .*neighbours/old within 1.5 s were malformed"):
+        query(module, key, Neighbours, timeout_s=1.5)
+    assert len([r for r in caplog.records if "bad reply" in r.getMessage()]) == 1
 
 
 def test_a_port_is_in_use_while_something_listens_but_not_for_an_earlier_runs_closed_connections():
