@@ -12,7 +12,7 @@ from bus.validate import finite_number
 from module_agent.cpg import CpgConfig
 from module_agent.learners import LEARNERS, WINDOWS_PER_ITERATION, SpsaConfig, starts_iteration
 from module_agent.settings import ControllerSettings
-from reward_broadcaster.core import RewardConfig, ticks_in
+from reward_broadcaster.core import RewardConfig, ticks_in, window_ticks
 from world_sim.morphology import Morphology
 from world_sim.morphosis import Change, morphologies
 from world_sim.world import WorldConfig
@@ -117,10 +117,7 @@ class RunConfig:
             raise ValueError(f"seed must be an integer >= 0, got {self.seed}")
         if not (finite_number(self.duration_s) and self.duration_s > 0):
             raise ValueError(f"duration_s must be > 0, got {self.duration_s}")
-        if ticks_in(self.reward.window_s, self.control_period_s, "window_s") < 1:
-            raise ValueError(f"window_s must be at least one control period ({self.control_period_s:g} s), "
-                             f"got {self.reward.window_s:g}")
-        ticks_in(self.reward.settle_s, self.control_period_s, "settle_s")
+        window_ticks(self.reward, self.control_period_s)
         if self.n_windows < 1:
             raise ValueError(f"duration_s must hold at least one {self.reward.window_s} s window, got {self.duration_s}")
         if self.n_ticks > MAX_TICKS:

@@ -6,7 +6,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from bus.validate import non_negative, positive, require
+from bus.validate import finite_number, non_negative, positive, require
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,22 @@ def ticks_in(seconds: float, control_period_s: float, name: str) -> int:
     return ticks
 
 
+def window_ticks(config: RewardConfig, control_period_s: float) -> tuple[int, int]:
+    """The window and its unmeasured start in control ticks; ValueError unless the window is
+    at least one tick and the settle leaves at least one of it measured."""
+    if not (finite_number(control_period_s) and control_period_s > 0):
+        raise ValueError(f"control_period_s must be > 0, got {control_period_s}")
+    window = ticks_in(config.window_s, control_period_s, "window_s")
+    if window < 1:
+        raise ValueError(f"window_s must be at least one control period ({control_period_s:g} s), "
+                         f"got {config.window_s:g}")
+    settle = ticks_in(config.settle_s, control_period_s, "settle_s")
+    if settle >= window:  # shorter in seconds, but as long in ticks
+        raise ValueError(f"settle_s ({config.settle_s!r}) leaves no tick of the {config.window_s:g} s window "
+                         f"measured at a control period of {control_period_s:g} s")
+    return window, settle
+
+
 @dataclass(frozen=True)
 class WindowReward:
     window: int
@@ -54,8 +70,7 @@ class RewardMeter:
     def __init__(self, config: RewardConfig, control_period_s: float):
         self.config = config
         self.control_period_s = control_period_s
-        self.ticks_per_window = ticks_in(config.window_s, control_period_s, "window_s")
-        self.settle_ticks = ticks_in(config.settle_s, control_period_s, "settle_s")
+        self.ticks_per_window, self.settle_ticks = window_ticks(config, control_period_s)
         self.measured_s = (self.ticks_per_window - self.settle_ticks) * control_period_s
         self._start: dict[int, tuple[float, float]] = {}
 

@@ -63,6 +63,8 @@ def test_invalid_json_is_named(tmp_path):
     (["--duration", "-5"], "--duration: must be a number > 0, got '-5'"),
     (["--window", "0.03"], "--window must be a multiple of the control period"),
     (["--window", "2", "--settle", "2"], "--settle must be in [0, --window = 2), got 2"),
+    (["--settle", "2.4999999999"],  # shorter than the window, as long in ticks: no reward would ever come
+     "--settle (2.4999999999) leaves no tick of the 2.5 s window measured at a control period of 0.02 s"),
     (["--duration", "1"], "--duration must hold at least one 2.5 s window, got 1.0"),
     (["--control-period", "0.003"], "--control-period must be a whole number of physics steps"),
     (["--duration", "20", "--fail", "ghost@1"], "--fail names module 'ghost', which type1 does not have"),

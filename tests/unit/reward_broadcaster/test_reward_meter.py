@@ -87,6 +87,19 @@ def test_config_validation():
     assert ticks_in(2.0, 0.02, "window_s") == 100
 
 
+
+@pytest.mark.parametrize("config, control_period_s, problem", [
+    (RewardConfig(window_s=2.5, settle_s=2.4999999999), DT, "leaves no tick of the 2.5 s window measured"),
+    (RewardConfig(), -0.02, "control_period_s must be > 0, got -0.02"),
+    (RewardConfig(), math.nan, "control_period_s must be > 0, got nan"),
+])
+def test_a_meter_that_would_never_give_a_reward_is_refused(config, control_period_s, problem):
+    """A settle within 1e-9 of the window rounds to the whole window in ticks, and a negative
+    control period to negative windows: either meter would run without ever giving a reward."""
+    with pytest.raises(ValueError, match=re.escape(problem)):
+        RewardMeter(config, control_period_s)
+
+
 def test_a_lost_boundary_sample_costs_the_two_windows_it_ends_and_starts_and_keeps_nothing():
     """Without the pose of tick 200 (windows of 100 ticks) neither window 1 (no end) nor
     window 2 (no start) can be measured; the meter holds no start for them after."""
