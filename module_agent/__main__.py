@@ -23,8 +23,8 @@ from bus.runtime import (add_launcher_wait_argument, add_process_arguments, awai
                          write_json_atomic)
 from bus.schema import ClockState, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
 from bus.session import Sender
-from bus.validate import positive_number, require_count
-from module_agent.controller import check_checkpoint
+from bus.validate import missing_keys, positive_number, require_count
+from module_agent.controller import CHECKPOINT_KEYS, check_checkpoint
 from module_agent.learners import starts_iteration
 from module_agent.settings import ControllerSettings, build_controller
 
@@ -100,6 +100,7 @@ class ModuleProcess:
         self.checkpoint_path = args.checkpoint_dir / f"{self.me}.json" if args.checkpoint_dir else None
         if checkpoint is not None:
             try:
+                check_written_by(checkpoint, self.me, self.settings.seed)
                 self.controller.restore(checkpoint, self.settings.spsa)
             except ValueError as err:  # written by another run
                 raise Unusable(f"--resume: {self.checkpoint_path} cannot be resumed in this run: {err}") from None
@@ -236,7 +237,8 @@ class ModuleProcess:
         between the two must not have told the launcher of an iteration it would resume before."""
         if self.checkpoint_path is not None and starts_iteration(self.controller.window):
             try:
-                write_json_atomic(self.checkpoint_path, self.controller.checkpoint())
+                write_json_atomic(self.checkpoint_path,
+                                  {"module": self.me, "seed": self.settings.seed, **self.controller.checkpoint()})
             except OSError as err:  # a full disk must not stop the gait: run on, without checkpoints
                 log.error("cannot write the checkpoint %s (%s); going on without checkpoints, so a restart "
                           "starts afresh", self.checkpoint_path, err.strerror or err)
@@ -297,6 +299,14 @@ def neighbours_of(plugged: Neighbours, me: str) -> list[str]:
     return neighbours
 
 
+def check_written_by(checkpoint: dict, me: str, seed: int) -> None:
+    """ValueError unless module ``me`` of a run with this ``seed`` wrote the checkpoint: another
+    module's (a copied file) would draw that module's random stream, another run's its stream."""
+    if (checkpoint["module"], checkpoint["seed"]) != (me, seed):
+        raise ValueError(f"module {checkpoint['module']} of a run with seed {checkpoint['seed']} wrote it, where "
+                         f"this is module {me} of a run with seed {seed}")
+
+
 def read_checkpoint(path: Path) -> dict:
     """The checkpoint --resume continues from; ValueError naming the file if it is none."""
     try:
@@ -308,6 +318,11 @@ def read_checkpoint(path: Path) -> dict:
     except RecursionError:
         raise ValueError(f"--resume: {path} cannot be read: nested too deeply") from None
     try:
+        missing = missing_keys(data, ("module", "seed", *CHECKPOINT_KEYS))  # module, seed: who wrote it
+        if missing:
+            raise ValueError(f"no {', '.join(missing)}")
+        keys.check_id("module", data["module"])
+        require_count("seed", data["seed"])
         check_checkpoint(data)
     except ValueError as err:
         raise ValueError(f"--resume: {path} is not a module checkpoint ({err})") from None
@@ -319,12 +334,12 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     checkpoint = None
     try:  # before the session: a checkpoint directory or file that cannot serve
-        if args.checkpoint_dir is not None:
-            make_directory(args.checkpoint_dir, "--checkpoint-dir")
-        if args.resume:
+        if args.resume:  # first: a directory without one is not made
             if args.checkpoint_dir is None:
                 raise ValueError("--resume needs --checkpoint-dir")
             checkpoint = read_checkpoint(args.checkpoint_dir / f"{args.module}.json")
+        if args.checkpoint_dir is not None:
+            make_directory(args.checkpoint_dir, "--checkpoint-dir")
     except ValueError as err:
         parser.error(str(err))
     configure_logging("module", args.module, args.verbose)

@@ -256,14 +256,21 @@ def test_a_world_json_whose_schedule_cannot_run_stops_at_once(changes, message, 
     assert capsys.readouterr().err.strip() == f"error: {path}: {message}"
 
 
+A_CHECKPOINT = {"module": "front", "seed": 0, "window": 0, "last_tick": 0, "kind": "plus", "theta_run": [0.5] * 9,
+                "learner": {}, "cpg": {"x": [0.0] * 3, "y": [0.0] * 4}}
+"""A module checkpoint's fields, with a cpg.x one number short."""
+
+
 @pytest.mark.parametrize("checkpoint, options, message", [
     ("{bad", ["--resume"], "front.json cannot be read: Expecting property name"),
     pytest.param("[" * 100_000 + "]" * 100_000, ["--resume"], "front.json cannot be read: nested too deeply",
                  id="nested-too-deeply"),
-    ("{}", ["--resume"], "front.json is not a module checkpoint (no window, last_tick, kind, theta_run, learner, cpg)"),
-    (json.dumps({"window": 0, "last_tick": 0, "kind": "plus", "theta_run": [0.5] * 9, "learner": {},
-                 "cpg": {"x": [0.0] * 3, "y": [0.0] * 4}}), ["--resume"],
-     "front.json is not a module checkpoint (cpg.x must be 4 finite numbers)"),
+    ("{}", ["--resume"],
+     "front.json is not a module checkpoint (no module, seed, window, last_tick, kind, theta_run, learner, cpg)"),
+    (json.dumps(A_CHECKPOINT), ["--resume"], "front.json is not a module checkpoint (cpg.x must be 4 finite numbers)"),
+    (json.dumps(A_CHECKPOINT | {"module": "front/x"}), ["--resume"],
+     "front.json is not a module checkpoint (module must match"),
+    (json.dumps(A_CHECKPOINT | {"seed": -1}), ["--resume"], "front.json is not a module checkpoint (seed must be"),
     (None, ["--resume"], "--resume: no checkpoint at"),
     (None, ["--checkpoint-dir", "FILE"], "is a file, not a directory"),
 ])
@@ -286,3 +293,13 @@ def test_resume_needs_a_checkpoint_dir(capsys):
     with pytest.raises(SystemExit) as stop:
         module_main(["--module", "front", "--resume"])
     assert stop.value.code == 2 and "--resume needs --checkpoint-dir" in capsys.readouterr().err
+
+
+def test_resume_from_a_checkpoint_dir_that_does_not_exist_makes_no_directory(tmp_path, capsys):
+    from module_agent.__main__ import main as module_main
+
+    missing = tmp_path / "typo"
+    with pytest.raises(SystemExit) as stop:
+        module_main(["--module", "front", "--resume", "--checkpoint-dir", str(missing)])
+    assert stop.value.code == 2 and f"--resume: no checkpoint at {missing / 'front.json'}" in capsys.readouterr().err
+    assert not missing.exists()

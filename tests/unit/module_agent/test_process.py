@@ -32,13 +32,7 @@ class CheckpointReadingSender:
 
 
 def test_a_window_is_reported_only_once_its_checkpoint_is_written(tmp_path):
-    process = ModuleProcess.__new__(ModuleProcess)  # the shell's bookkeeping, without a bus
-    process.me = "m"
-    process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
-                                                                            SpsaConfig()), TICKS, 0.02)
-    process.checkpoint_path = tmp_path / "m.json"
-    process.pub_status = CheckpointReadingSender(process.checkpoint_path)
-    process.inbox = type("NoInbox", (), {"dropped": 0})()
+    process = a_process_at_its_window_start(tmp_path)
     for tick in range(6 * TICKS):
         new_window = process.controller.starts_window(tick)
         process.controller.on_tick(tick, {}, 0.1 + 0.01 * tick if new_window and tick else None)
@@ -213,6 +207,7 @@ def a_process_at_its_window_start(tmp_path) -> ModuleProcess:
     """The shell's bookkeeping, without a bus, with its status reports noted."""
     process = ModuleProcess.__new__(ModuleProcess)
     process.me, process.n_ticks, process.stopped, process.warned_behind = "m", 4 * TICKS, False, False
+    process.settings = type("Settings", (), {"ticks_per_window": TICKS, "seed": 3})()
     process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
                                                                             SpsaConfig()), TICKS, 0.02)
     process.checkpoint_path = tmp_path / "m.json"
@@ -235,13 +230,28 @@ def test_a_checkpoint_that_cannot_be_written_is_given_up_and_the_gait_runs_on(tm
     assert "cannot write the checkpoint" in caplog.text and "going on without checkpoints" in caplog.text
 
 
+def test_a_checkpoint_says_which_module_of_which_run_wrote_it_and_only_that_one_resumes_it(tmp_path):
+    """A copied file would draw another module's random stream (correlated perturbations, which
+    the launcher refuses for the ids of one robot), and another run's file that run's stream."""
+    from module_agent.__main__ import check_written_by, read_checkpoint
+
+    process = a_process_at_its_window_start(tmp_path)
+    process.controller.on_tick(0, {}, None)
+    process._start_window()
+    checkpoint = read_checkpoint(process.checkpoint_path)
+    check_written_by(checkpoint, "m", 3)
+    for module, seed in (("front", 3), ("m", 4)):
+        with pytest.raises(ValueError, match=re.escape(f"module m of a run with seed 3 wrote it, where this is "
+                                                       f"module {module} of a run with seed {seed}")):
+            check_written_by(checkpoint, module, seed)
+
+
 def test_a_module_started_at_the_runs_end_stops_without_a_report(tmp_path):
     """It ran no window, so it has none to report (it was restarted as the run ended)."""
     from bus.schema import Tick
 
     process = a_process_at_its_window_start(tmp_path)
     process.rewards, process.broadcaster_up, process.link_since = {}, True, {}
-    process.settings = type("Settings", (), {"ticks_per_window": TICKS})()
     process.step(Tick(process.n_ticks, 0.4))
     assert process.stopped and process.pub_status.sent == []
 
