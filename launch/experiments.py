@@ -289,12 +289,20 @@ def final_theta(run_dir: Path) -> dict[str, tuple[float, ...]]:
 
 
 def completed_summary(run_dir: Path) -> dict | None:
-    """The run's summary.json if the run completed, else None (missing, unfinished or interrupted)."""
+    """The run's summary.json if the run completed, else None: missing, unfinished or
+    interrupted, or damaged since (by a disk, or by hand) so that its rewards.csv does not hold
+    the summary's windows whole (it would count as a shorter run) or its theta.csv is gone or
+    ends mid-row."""
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
-    except (OSError, ValueError):
+        if summary.get("status") != "completed":
+            return None
+        rewards = (run_dir / "rewards.csv").read_bytes()
+        theta_ends_whole = (run_dir / "theta.csv").read_bytes().endswith(b"\n")
+    except (OSError, ValueError, AttributeError):  # AttributeError: a summary that is no object
         return None
-    return summary if summary.get("status") == "completed" else None
+    whole = rewards.endswith(b"\n") and rewards.count(b"\n") - 1 == summary.get("windows")
+    return summary if whole and theta_ends_whole else None
 
 
 def is_completed(run_dir: Path) -> bool:
@@ -321,7 +329,11 @@ def resolve(trial: Trial, out_dir: Path) -> Trial:
     """The trial with its initial θ filled in from its finished source."""
     if trial.source is None:
         return trial
-    theta = final_theta(out_dir / trial.source)
+    try:
+        theta = final_theta(out_dir / trial.source)
+    except (OSError, ValueError, KeyError, TypeError) as err:  # damaged since it completed
+        raise ExperimentError(f"{out_dir / trial.source / 'theta.csv'} cannot be read ({type(err).__name__}: {err}); "
+                              "remove its run (the sweep then runs it again)") from None
     return dataclasses.replace(trial, config=dataclasses.replace(trial.config, initial_theta=theta))
 
 
