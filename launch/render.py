@@ -137,6 +137,7 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     """The replay of the run's gait at at_s (None: its final gait), at least `seconds` long."""
     from launch.config import settings_missing_from
     from launch.experiments import run_config_from_dict
+    from module_agent.learners import check_scaled
     from world_sim.morphology import load_morphology, parse_morphology
 
     recorded = recorded_config(run_dir)
@@ -166,6 +167,11 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
         if change.tick * config.control_period_s <= when:
             morphology = shape
     theta = {m: t for m, t in {**(config.initial_theta or {}), **gait.theta}.items() if m in morphology.module_ids}
+    for module_id, module_theta in theta.items():  # damaged by hand or by a disk; a learner would refuse it
+        try:
+            check_scaled(f"its θ of module {module_id}", list(module_theta))
+        except ValueError as err:
+            raise RenderError(f"{run_dir}: {err}, so it cannot be replayed") from None
     try:
         frozen = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
                                      initial_theta=theta or None, engine="inproc", morphosis=())

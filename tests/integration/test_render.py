@@ -286,6 +286,20 @@ def test_a_run_without_a_readable_theta_csv_is_named(run_dir, tmp_path, capsys, 
     assert not (tmp_path / "clips").exists(), "a refused render makes no directory"
 
 
+@pytest.mark.parametrize("value", ["nan", "1e308", "-0.5"])
+def test_a_run_whose_theta_csv_holds_a_theta_out_of_range_is_named(run_dir, tmp_path, capsys, value):
+    broken = tmp_path / "broken"
+    shutil.copytree(run_dir, broken)
+    lines = (broken / "theta.csv").read_text().splitlines(keepends=True)
+    last = lines[-1].split(",")
+    lines[-1] = ",".join([*last[:3], value, *last[4:]])  # the first parameter of the last row's module
+    (broken / "theta.csv").write_text("".join(lines))
+    code, err = roombots_here(capsys, "render", str(broken), "--out", str(tmp_path / "clips" / "x.mp4"))
+    assert code == 2 and "Traceback" not in err
+    assert f"{broken}: its θ of module {last[2]} must be 9 numbers in [0, 1], so it cannot be replayed" in err
+    assert not (tmp_path / "clips").exists(), "a refused render makes no directory"
+
+
 def test_a_run_with_settings_this_version_refuses_is_named(run_dir, tmp_path, capsys):
     old_run = tmp_path / "old-run"
     shutil.copytree(run_dir, old_run)
