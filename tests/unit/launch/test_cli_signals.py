@@ -59,3 +59,54 @@ def test_a_stop_before_the_run_starts_ends_with_one_line(monkeypatch, capsys):
     monkeypatch.setattr(cli, "config_from_args", interrupted)
     assert cli.main(["run", "--engine", "inproc", "--no-progress"]) == 130
     assert capsys.readouterr().err == "interrupted\n"
+
+
+def roombots_process(*args: str):
+    """`python -m launch ARGS` in a process of its own, which dies with pytest."""
+    import subprocess
+    import sys
+
+    from tests.integration.conftest import dies_with_pytest
+
+    return subprocess.Popen([sys.executable, "-m", "launch", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, preexec_fn=dies_with_pytest)
+
+
+def sigterm_is_caught(proc) -> bool:
+    """Whether the process of /proc/PID ``proc`` has a handler of its own for SIGTERM."""
+    caught = next(line for line in (proc / "status").read_text().splitlines() if line.startswith("SigCgt:"))
+    return bool(int(caught.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_stop_signal_while_the_command_line_still_loads_ends_it_in_one_line(sig, tmp_path):
+    """MuJoCo's and Numba's imports take a second or more, before launch.cli can handle a
+    signal: it used to print a traceback from deep inside one of them."""
+    import time
+    from pathlib import Path
+
+    command = roombots_process("run", "--duration", "5", "--engine", "inproc", "--no-progress", "--out",
+                               str(tmp_path / "run"))
+    proc = Path(f"/proc/{command.pid}")
+    deadline = time.monotonic() + 30
+    while not sigterm_is_caught(proc) and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert "mujoco" not in (proc / "maps").read_text(), "the signal must come while launch.cli still loads"
+    command.send_signal(sig)
+    out, err = command.communicate(timeout=60)
+    assert command.returncode == 130 and err == "interrupted\n", err
+
+
+def test_a_stop_signal_once_the_run_has_ended_leaves_its_exit_code_alone(tmp_path):
+    """The summary line reaches a pipe as the interpreter exits (stdout is buffered there), and
+    the interpreter then resets Python's own signal handlers: a signal then killed a completed
+    run."""
+    command = roombots_process("run", "--duration", "5", "--engine", "inproc", "--no-progress",
+                               "--out", str(tmp_path / "run"))
+    import time
+
+    assert "online velocity" in command.stdout.readline()
+    time.sleep(0.05)  # the interpreter's exit takes some 0.3 s here, once it has flushed stdout
+    command.send_signal(signal.SIGTERM)
+    command.communicate(timeout=60)
+    assert command.returncode == 0
