@@ -19,7 +19,7 @@ from bus.runtime import STOP_SIGNALS, log_debug_of_own_packages, robot_name, sto
 from bus.session import endpoint, existing_file
 from bus.validate import Diverged, missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
-from launch.recorder import SWEEP_MANIFEST, OutDirBusy, RunRecorder, make_out_dir, run_in_progress
+from launch.recorder import SWEEP_MANIFEST, OutDirBusy, RunRecorder, make_out_dir, run_in_progress, signals_deferred
 from launch.render import LEAD_IN_S
 from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
@@ -335,11 +335,14 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
     if config.engine != "inproc" and (branch_from is not None or save_state):
         raise ValueError("only the inproc engine saves and continues run states")
     extra = {"branch_of": str(branch_from)} if branch_from is not None else {}
-    recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.to_dict(), **extra},
-                           WINDOWS_PER_ITERATION, config.reward.measured_s)
     progress = ProgressBar(config.n_windows * config.reward.window_s, show_progress)
-    status = "completed"
+    status, recorder = "completed", None
     try:
+        # A stop while config.json and the headers are written comes once the recorder exists
+        # to close them with a summary: a stop at any moment leaves the run's files complete.
+        with signals_deferred():
+            recorder = RunRecorder(out_dir, {"run": config.to_dict(), "morphology": morphology.to_dict(), **extra},
+                                   WINDOWS_PER_ITERATION, config.reward.measured_s)
         with progress.logging_above():  # log lines (the commands to start by hand) not glued to the bar
             if config.engine == "inproc":
                 from launch.inproc import STATE_FILE, run_inproc
@@ -360,14 +363,15 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
     finally:
         with stop_signals_ignored():  # a first signal now would leave no summary of a run that ran
             try:
-                summary = recorder.close(status=status, engine=config.engine, keep_directory_held=draw_curve)
+                if recorder is not None:  # else out_dir was busy or could not be written, and holds no run
+                    summary = recorder.close(status=status, engine=config.engine, keep_directory_held=draw_curve)
             except OSError as err:
                 if status == "completed":
                     raise
                 print(f"{out_dir}: summary.json not written: {err}", file=sys.stderr)  # the run's own error goes on
             finally:
                 progress.close()
-                if draw_curve:  # titled from summary.json, and drawn before another run may set out_dir aside
+                if draw_curve and recorder is not None:  # from summary.json, before out_dir may be set aside
                     plot_learning(out_dir)
                     recorder.release_directory()
     return summary

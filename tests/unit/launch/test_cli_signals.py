@@ -49,6 +49,30 @@ def test_a_first_stop_signal_while_a_finished_run_closes_its_files_cannot_cut_th
     assert (out / "learning.png").exists()
 
 
+def test_a_stop_while_the_run_writes_its_first_files_leaves_them_complete_with_a_summary(tmp_path, capsys,
+                                                                                          monkeypatch):
+    """Between config.json and the CSV headers there was no recorder yet to write a summary."""
+    import json
+
+    from launch import recorder
+    from launch.cli import main
+    from tests.integration.test_zenoh_engine import assert_valid_run
+
+    line_file = recorder.LineFile.__init__
+
+    def stopped_before_the_headers(self, path):
+        if path.name == "rewards.csv":  # the first file after config.json
+            os.kill(os.getpid(), signal.SIGTERM)
+        line_file(self, path)
+
+    monkeypatch.setattr(recorder.LineFile, "__init__", stopped_before_the_headers)
+    out = tmp_path / "run"
+    assert main(["run", "--engine", "inproc", "--no-progress", "--duration", "5", "--out", str(out)]) == 130
+    assert "interrupted; results so far are in" in capsys.readouterr().err
+    assert json.loads((out / "summary.json").read_text())["status"] == "interrupted"
+    assert_valid_run(out)
+
+
 def test_a_stop_before_the_run_starts_ends_with_one_line(monkeypatch, capsys):
     """A Ctrl-C while the options are resolved (the robot's model is built): no traceback."""
     from launch import cli
