@@ -288,21 +288,49 @@ def final_theta(run_dir: Path) -> dict[str, tuple[float, ...]]:
     return theta
 
 
-def completed_summary(run_dir: Path) -> dict | None:
-    """The run's summary.json if the run completed, else None: missing, unfinished or
-    interrupted, or damaged since (by a disk, or by hand) so that its rewards.csv does not hold
-    the summary's windows whole (it would count as a shorter run) or its theta.csv is gone or
-    ends mid-row."""
+def finished_summary(run_dir: Path) -> dict | None:
+    """The run's summary.json if it says the run completed, else None (missing, unfinished,
+    interrupted or failed)."""
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
-        if summary.get("status") != "completed":
-            return None
-        rewards = (run_dir / "rewards.csv").read_bytes()
-        theta_ends_whole = (run_dir / "theta.csv").read_bytes().endswith(b"\n")
-    except (OSError, ValueError, AttributeError):  # AttributeError: a summary that is no object
+    except (OSError, ValueError):
         return None
-    whole = rewards.endswith(b"\n") and rewards.count(b"\n") - 1 == summary.get("windows")
-    return summary if whole and theta_ends_whole else None
+    return summary if isinstance(summary, dict) and summary.get("status") == "completed" else None
+
+
+def unfinished_status(run_dir: Path) -> str:
+    """Why a run that did not complete did not, in a few words: its status, or no summary."""
+    try:
+        status = json.loads((run_dir / "summary.json").read_text()).get("status")
+    except FileNotFoundError:
+        return "no summary.json (still running, or killed)"
+    except (OSError, ValueError, AttributeError):
+        return "a summary.json that cannot be read"
+    return f"status {status}"
+
+
+def damage(run_dir: Path, summary: dict) -> str | None:
+    """What became of a completed run's files since (by a disk, or by hand), if anything: a
+    rewards.csv that does not hold the summary's windows whole would count as a shorter run,
+    and a theta.csv gone or cut mid-row would give no final θ."""
+    try:
+        rewards = (run_dir / "rewards.csv").read_bytes()
+        theta = (run_dir / "theta.csv").read_bytes()
+    except OSError as err:
+        return f"{err.filename} cannot be read: {err.strerror or err}"
+    rows = rewards.count(b"\n") - 1
+    if not rewards.endswith(b"\n") or rows != summary.get("windows"):
+        return f"rewards.csv holds {rows} whole rows, where its summary.json counts {summary.get('windows')} windows"
+    if not theta.endswith(b"\n"):
+        return "theta.csv ends mid-row"
+    return None
+
+
+def completed_summary(run_dir: Path) -> dict | None:
+    """The run's summary.json if the run completed and its files are as it left them, else
+    None: a sweep runs it (again)."""
+    summary = finished_summary(run_dir)
+    return summary if summary is not None and damage(run_dir, summary) is None else None
 
 
 def is_completed(run_dir: Path) -> bool:

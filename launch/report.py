@@ -135,6 +135,8 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
             if run is not None:
                 condition.runs.append(run)
                 condition.rows.append(row)
+            else:
+                condition.uncounted.append((rel_dir, ex.unfinished_status(out_dir / rel_dir)))
 
     if "morphology" in experiments:
         for robot, duration_s in ex.MORPHOLOGY_S.items():
@@ -433,6 +435,11 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
         lines += [f"- {r.quantity}: paper {r.paper_text}, ours {r.ours()} ({r.verdict()})." for r in disagreements]
     else:
         lines.append("- nowhere, within the tolerances above (or no trials yet).")
+    uncounted = [(rel_dir, why) for c in conditions.values() for rel_dir, why in c.uncounted]
+    if uncounted:
+        lines += ["", "### Trials not counted", "",
+                  "Found, but not completed; a sweep into the directory runs them again.", ""]
+        lines += [f"- `{rel_dir}`: {why}." for rel_dir, why in uncounted]
     lines += ["", "## Figures", ""]
     for experiment in experiments:
         lines.append(f"![{experiment}]({experiment}.png)")

@@ -53,11 +53,15 @@ class Run:
 
 
 def load_run(out_dir: Path, rel_dir: str) -> Run | None:
-    """A completed run, or None (missing, unfinished or interrupted)."""
+    """A completed run, or None (missing, unfinished, interrupted or failed); ValueError for
+    one whose files were damaged since it completed (experiments.damage)."""
     path = out_dir / rel_dir
-    summary = ex.completed_summary(path)
+    summary = ex.finished_summary(path)
     if summary is None:
         return None
+    damaged = ex.damage(path, summary)
+    if damaged:
+        raise ValueError(damaged)
     recorded = json.loads((path / "config.json").read_text())
     config = recorded["run"]
     window, t, r = read_rewards(path)
@@ -187,6 +191,8 @@ class Condition:
     name: str
     runs: list[Run] = field(default_factory=list)
     rows: list[dict] = field(default_factory=list)
+    uncounted: list[tuple[str, str]] = field(default_factory=list)
+    """(run directory, why) of the trials found that did not complete (not in runs)."""
 
     def values(self, column: str) -> list[float]:
         return [float(r[column]) for r in self.rows if r.get(column) not in (None, "")]

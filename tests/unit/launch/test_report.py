@@ -10,7 +10,7 @@ import pytest
 
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.recorder import FALL_SPILL_S
-from launch.report import Row, _settings_line, paper_rows, render_report, versions_line
+from launch.report import Row, _settings_line, collect, paper_rows, render_report, versions_line
 from launch.experiments import Scale
 from launch.run_stats import (Condition, Run, best_upright_reward, best_window_turned, convergence_time, mean_std,
                               moving_average, welch_p)
@@ -255,13 +255,13 @@ def test_a_shortened_sweeps_report_says_its_verdicts_are_against_full_length_run
     assert ("The verdicts compare these shortened runs with the paper's full-length ones" in report) == warned
 
 
-@pytest.mark.parametrize("damage", ["a row that is no row", "no config.json", "a config.json of no settings"])
+@pytest.mark.parametrize("damage", ["a row that is no row", "no config.json", "a config.json of no settings",
+                                    "a rewards.csv cut on a line boundary"])
 def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
     """Leaving it out would report fewer trials than ran, without a word."""
     from launch.cli import execute_run
     from launch.config import RunConfig
     from launch.experiments import ExperimentError
-    from launch.report import collect
     from world_sim.morphology import load_morphology
 
     trial = tmp_path / "morphology" / "type1-spsa" / "seed0"
@@ -271,11 +271,37 @@ def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
         (trial / "config.json").unlink()
     elif damage == "a config.json of no settings":
         (trial / "config.json").write_text('{"run": {}, "versions": {}}')
+    elif damage == "a rewards.csv cut on a line boundary":  # it would count as a shorter run
+        rows = (trial / "rewards.csv").read_text().splitlines(keepends=True)
+        (trial / "rewards.csv").write_text("".join(rows[:-1]))
     else:
         with open(trial / "rewards.csv", "a") as rewards:
             rewards.write("garbage,row\n")
     with pytest.raises(ExperimentError, match=f"{trial} cannot be read"):
         collect(tmp_path, ("morphology",), Scale())
+
+
+def test_trials_found_that_did_not_complete_are_listed_and_not_counted(tmp_path):
+    import json
+
+    from launch.cli import execute_run
+    from launch.config import RunConfig
+    from world_sim.morphology import load_morphology
+
+    condition = tmp_path / "morphology" / "type1-spsa"
+    for seed in range(3):
+        execute_run(RunConfig(robot="type1", duration_s=5.0, seed=seed), load_morphology("type1"),
+                    condition / f"seed{seed}", show_progress=False)
+    summary = json.loads((condition / "seed1" / "summary.json").read_text())
+    (condition / "seed1" / "summary.json").write_text(json.dumps(summary | {"status": "interrupted"}))
+    (condition / "seed2" / "summary.json").unlink()
+    conditions = collect(tmp_path, ("morphology",), Scale())
+    assert [run.rel_dir for run in conditions["morphology", "type1-spsa"].runs] == ["morphology/type1-spsa/seed0"]
+    report = render_report(tmp_path, conditions, Scale(), ("morphology",))
+    assert ("### Trials not counted\n\nFound, but not completed; a sweep into the directory runs them again.\n\n"
+            "- `morphology/type1-spsa/seed1`: status interrupted.\n"
+            "- `morphology/type1-spsa/seed2`: no summary.json (still running, or killed).\n") in report
+    assert "Trials not counted" not in render_report(tmp_path, {}, Scale(), ())
 
 
 def test_the_paired_test_pairs_by_seed_over_the_seeds_both_conditions_have():
