@@ -25,7 +25,7 @@ from module_agent.cpg import CpgConfig
 from module_agent.learners import SpsaConfig
 from module_agent.settings import sharing_a_stream
 from reward_broadcaster.core import RewardConfig
-from world_sim.model_builder import PhysicsConfig, check_overlaps, place_bodies, reach_m
+from world_sim.model_builder import PhysicsConfig, build_robot, check_overlaps, place_bodies, reach_m
 from world_sim.morphology import Morphology, MorphologyError, load_morphology
 from world_sim.terrain import Terrain
 from world_sim.world import WorldConfig
@@ -183,9 +183,21 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
         raise ValueError(in_option_names(str(err))) from err
 
 
+def named_path(text: str) -> str:
+    """argparse type of --out: an empty one would be the working directory (or the default)."""
+    if not text:
+        raise argparse.ArgumentTypeError("must name a path, got ''")
+    return text
+
+
 def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     morphology = load_morphology(args.robot)
     failures = tuple(Failure.parse(text) for text in args.fail)
+    if len({failure.module for failure in failures}) < len(failures):  # a locked module cannot fail again
+        twice = next(f.module for f in failures if sum(g.module == f.module for g in failures) > 1)
+        raise ValueError(f"--fail names module {twice!r} more than once")
+    if args.freeze_on_fail and not failures:
+        raise ValueError("--freeze-on-fail: only with --fail (without a failure nothing is frozen)")
     morphosis = tuple(sorted((*map(Morphosis.parse_attach, args.attach), *map(Morphosis.parse_detach, args.detach)),
                              key=lambda change: change.time_s))
     c = args.spsa_c if args.spsa_c is not None else default_perturbation_c(len(morphology.modules))
@@ -208,6 +220,10 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     shapes = [(0, morphology)] + [(change.tick, shape) for change, shape in config.changes(morphology)]
     for _, shape in shapes:  # the robot as it starts, and after each module plugged in while it runs
         check_overlaps(shape, place_bodies(shape))
+    try:  # settings MuJoCo refuses (a module of 1e-12 kg): here, not once the run's files are written
+        build_robot(morphology, config.world.terrain, config.world.physics).compile()
+    except ValueError as err:
+        raise ValueError(f"MuJoCo cannot build the robot with these settings: {' '.join(str(err).split())}") from None
     if (pair := sharing_a_stream({m for _, shape in shapes for m in shape.module_ids})) is not None:
         raise ValueError(f"modules {pair[0]!r} and {pair[1]!r} would draw the same random perturbations "
                          f"(their ids have the same CRC-32, which keys each module's random stream); rename one")
@@ -455,7 +471,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if (why := options.refusal(config)) is not None:
         refuse(parser, why)
     # Absolute: the directory a run names "." may be set aside, and the process's working directory with it.
-    out_dir = (Path(args.out) if args.out else default_out_dir(config)).absolute()
+    out_dir = (Path(args.out) if args.out is not None else default_out_dir(config)).absolute()
     try:
         prepare_out_dir(out_dir)
     except ValueError as err:
@@ -685,7 +701,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = commands.add_parser("run", help="let a robot learn to walk", description="Let a robot learn to walk and record the run.",
                               epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_arguments(run)
-    run.add_argument("--out", metavar="DIR", help="output directory (default: runs/ROBOT-LEARNER-sSEED-TIME)")
+    run.add_argument("--out", type=named_path, metavar="DIR", help="output directory (default: runs/ROBOT-LEARNER-sSEED-TIME)")
     run.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     run.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                      help="zenoh engine: lockstep is deterministic and as fast as the machine allows; "
@@ -751,7 +767,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="simulated seconds of the traced run that counts messages (default: %(default)s)")
     bench.add_argument("--scaling", action="store_true",
                        help="instead: Zenoh lockstep chains of 2, 5, 10, 20 and 30 modules, with traffic per module")
-    bench.add_argument("--out", default="runs/bench", metavar="DIR", help="where the runs go (default: runs/bench)")
+    bench.add_argument("--out", type=named_path, default="runs/bench", metavar="DIR", help="where the runs go (default: runs/bench)")
     bench.set_defaults(handler=cmd_bench, parser=bench)
 
     experiment = commands.add_parser("experiment", help="run the paper's experiments: figures, numbers, statistics",
@@ -765,7 +781,7 @@ def build_parser() -> argparse.ArgumentParser:
                             help="trials run in parallel (default: the number of CPUs, %(default)s)")
     experiment.add_argument("--engine", default="inproc", choices=ENGINES,
                             help="engine of every trial; both give the same results (default: inproc)")
-    experiment.add_argument("--out", default="runs/experiments", metavar="DIR",
+    experiment.add_argument("--out", type=named_path, default="runs/experiments", metavar="DIR",
                             help="where the trials, figures and report go (default: %(default)s)")
     experiment.add_argument("--duration-scale", type=positive_number, default=None, metavar="X",
                             help="multiply every duration, failure time and averaging interval by X, rounded to "
@@ -781,7 +797,7 @@ def build_parser() -> argparse.ArgumentParser:
                                  description="Replay a run's learned gait (learners frozen) in a fresh world and "
                                              "render it headless with MuJoCo to FILE.mp4 and FILE.png (stills).")
     render.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (config.json, theta.csv)")
-    render.add_argument("--out", required=True, metavar="FILE.mp4", help="the video to write; stills go to FILE.png")
+    render.add_argument("--out", type=named_path, required=True, metavar="FILE.mp4", help="the video to write; stills go to FILE.png")
     render.add_argument("--at", type=_non_negative_float, default=None, metavar="SECONDS",
                         help="use θ of the last iteration ending at or before this run time, and the modules failed "
                              "by then (default: the final θ)")

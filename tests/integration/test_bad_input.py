@@ -68,6 +68,10 @@ def test_invalid_json_is_named(tmp_path):
     (["--duration", "1"], "--duration must hold at least one 2.5 s window, got 1.0"),
     (["--control-period", "0.003"], "--control-period must be a whole number of physics steps"),
     (["--duration", "20", "--fail", "ghost@1"], "--fail names module 'ghost', which type1 does not have"),
+    (["--duration", "20", "--fail", "spine@5", "--fail", "spine@10"], "--fail names module 'spine' more than once"),
+    (["--freeze-on-fail"], "--freeze-on-fail: only with --fail (without a failure nothing is frozen)"),
+    (["--physics", "module_mass_kg=1e-12"],  # MuJoCo's compiler refuses it: here, not once the files are written
+     "MuJoCo cannot build the robot with these settings: Error: error 'inertia must have positive eigenvalues'"),
     (["--fail", "spine"], "--fail must look like MODULE@SECONDS, got 'spine'"),
     (["--fail", "spine@1.2.3"], "--fail time must be a number of seconds, got '1.2.3'"),
     (["--detach", "left@1e"], "--detach time must be a number of seconds, got '1e'"),
@@ -149,6 +153,14 @@ def test_a_value_that_cannot_be_used_is_refused_in_one_line_without_the_usage(co
     code, err = roombots_here(capsys, *command)
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert err.startswith(f"roombots {command[0]}: error: ")
+
+
+@pytest.mark.parametrize("command", [["run"], ["bench"], ["experiment", "all"], ["render", "nowhere"]])
+def test_an_empty_out_is_refused_rather_than_taken_for_the_working_directory(command, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    code, err = roombots_here(capsys, *command, "--out", "")
+    assert code == 2 and "argument --out: must name a path, got ''" in err
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_zenoh_port_in_use_is_refused_before_anything_starts(tmp_path, capsys):
