@@ -287,6 +287,11 @@ def default_out_dir(config: RunConfig) -> Path:
     return Path("runs") / f"{run_dir_name(config.robot)}-{config.learner}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+RUN_OUTPUTS = ("rewards.csv", "theta.csv", "events.jsonl", "summary.json", "learning.png", "world.json",
+               "trace.mcap", "logs", "checkpoints", "state.pkl")
+"""What a run writes into --out besides config.json."""
+
+
 def prepare_out_dir(out_dir: Path) -> Path | None:
     """Make out_dir ready for a new run; ValueError, naming --out, if it cannot hold one.
 
@@ -301,6 +306,10 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
         raise ValueError(f"--out {out_dir} holds a sweep ({SWEEP_MANIFEST}), not a run; give another directory")
     config = out_dir / "config.json"
     if not config.is_file():
+        held = [name for name in RUN_OUTPUTS if (out_dir / name).exists()]
+        if held:  # not a run's (it writes config.json first): the run would overwrite or append to them
+            raise ValueError(f"--out {out_dir} holds {', '.join(held)} that no run wrote (it has no config.json); "
+                             "give another directory")
         return None
     if not is_run_config(config):
         raise ValueError(f"--out {out_dir} holds a config.json that no run wrote; give another directory")

@@ -88,6 +88,8 @@ def test_a_run_holds_its_out_dir_until_its_learning_curve_is_drawn(tmp_path, cap
     # A run into a sweep's directory would write its files beside the report; the sweep would
     # then refuse to go on (it holds a run), or the next run would rename the whole sweep away.
     ("experiment.json", '{"duration_scale": 1.0}', "holds a sweep (experiment.json), not a run"),
+    # The run would truncate it without a word.
+    ("rewards.csv", "precious\n", "holds rewards.csv that no run wrote (it has no config.json)"),
 ])
 def test_a_directory_that_holds_no_run_is_refused_and_left_alone(tmp_path, capsys, file, text, problem):
     project = tmp_path / "project"
