@@ -17,7 +17,7 @@ import numpy as np
 
 from bus.schema import MESSAGE_COUNT_LIMIT, WINDOW_KIND
 from bus.validate import Diverged, finite_number, missing_keys, require_count
-from module_agent.cpg import N_MOTORS, CpgConfig, ModuleCpg, unscale
+from module_agent.cpg import AMPLITUDE_RANGE_RAD, N_MOTORS, CpgConfig, ModuleCpg, unscale
 from module_agent.learners import Learner, SpsaConfig, check_learner_state, check_scaled, freeze, restore_learner
 
 
@@ -59,6 +59,21 @@ def check_checkpoint(data) -> None:
         if not (isinstance(values, list) and len(values) == N_MOTORS + 1 and all(finite_number(v) for v in values)):
             raise ValueError(f"cpg.{axis} must be {N_MOTORS + 1} finite numbers")
     check_learner_state(data["learner"])
+
+
+RESTORED_RADIUS_LIMIT = 10.0
+"""How far beyond its largest limit cycle a restored oscillator may be (check_reachable)."""
+
+
+def check_reachable(snapshot: dict, config: CpgConfig) -> None:
+    """ValueError for an oscillator state (ModuleCpg.snapshot) that no run of this configuration
+    reaches: a clock at the origin (it would never leave it), or a radius beyond
+    RESTORED_RADIUS_LIMIT times the largest limit cycle (RK4 would diverge)."""
+    radii = np.hypot(snapshot["x"], snapshot["y"])
+    largest = RESTORED_RADIUS_LIMIT * max(config.clock_radius, AMPLITUDE_RANGE_RAD[1])
+    if not (radii[0] > 0 and np.all(radii <= largest)):
+        raise ValueError(f"its oscillators' radii {', '.join(f'{r:.3g}' for r in radii)} must be at most "
+                         f"{largest:.3g}, the clock's above 0")
 
 
 class OscillatorsDiverged(Diverged):
@@ -137,8 +152,8 @@ class ModuleController:
 
     def restore(self, checkpoint: dict, spsa: SpsaConfig) -> None:
         """Continue from a checkpoint: learner estimate, iteration, random stream and oscillator
-        state; ValueError for one that check_checkpoint refuses, or of another learner than
-        this run's. A restarted process has missed ticks of the checkpoint's window, so it does
+        state; ValueError for one that check_checkpoint refuses, of another learner than this
+        run's, or with oscillators no run reaches (check_reachable). A restarted process has missed ticks of the checkpoint's window, so it does
         not learn from that window's reward, and its oscillators run on through the ticks it
         missed (on_tick)."""
         check_checkpoint(checkpoint)
@@ -158,6 +173,7 @@ class ModuleController:
         self.last_tick = last_tick
         theta_run = np.array(checkpoint["theta_run"], dtype=float)
         self.cpg.set_params(unscale(theta_run))
+        check_reachable(checkpoint["cpg"], self.cpg.config)
         self.cpg.restore(checkpoint["cpg"])
         self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
 

@@ -333,6 +333,16 @@ def test_a_checkpoint_out_of_shape_or_range_is_refused_naming_the_field(field, v
         check_checkpoint(checkpoint)
 
 
+@pytest.mark.parametrize("x, y", [([0.0] * 4, [0.0] * 4),  # every oscillator at the Hopf origin, for ever
+                                  ([1e200] * 4, [0.0] * 4),  # RK4 would diverge, blaming the settings
+                                  ([1.0, 0.1, 0.1, 23.0], [0.0] * 4)])
+def test_oscillators_no_run_reaches_are_not_resumed(x, y):
+    settings = ControllerSettings("spsa", 1, TICKS, DT)
+    checkpoint = a_checkpoint(SpsaLearner(START, np.random.default_rng(2), SpsaConfig())) | {"cpg": {"x": x, "y": y}}
+    with pytest.raises(ValueError, match=r"its oscillators' radii .* must be at most 22, the clock's above 0"):
+        build_controller("m", [], settings).restore(checkpoint, settings.spsa)
+
+
 def test_a_checkpoint_of_another_learner_is_refused_and_a_frozen_one_only_after_the_freeze():
     spsa = a_checkpoint(SpsaLearner(START, np.random.default_rng(2), SpsaConfig()))
     frozen = a_checkpoint(FrozenLearner(START, np.random.default_rng(2)))
