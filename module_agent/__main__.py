@@ -79,6 +79,7 @@ class ModuleProcess:
         self.inbox.serve(session, keys.rewire_key(self.robot, self.me))
         self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "module"))
         self.inbox.subscribe_liveliness(session, keys.liveliness_key(self.robot, "reward", "reward"))
+        self.inbox.subscribe_liveliness(session, keys.liveliness_key(self.robot, "world", "world"))
         self.broadcaster_up = True
         """False while the reward broadcaster's token is gone: then no reward is waited for."""
         self.stopped = False
@@ -166,6 +167,11 @@ class ModuleProcess:
                 ident = parsed.ident
                 if parsed.role == "reward":
                     self.broadcaster_up = payload != GONE
+                elif parsed.role == "world":
+                    if payload == GONE and not self.stopped:
+                        # Like the broadcaster: a world may come back (a flaky link to another
+                        # host); one gone for good is the launcher's to give up on, and its stop ends this.
+                        log.warning("the world's liveliness token is gone; waiting for its ticks (or the launcher's stop)")
                 elif ident in self.neighbours:
                     (self.live.discard if payload == GONE else self.live.add)(ident)
             elif kind == "control":

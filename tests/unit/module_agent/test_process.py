@@ -276,3 +276,15 @@ def test_a_tick_far_behind_the_last_one_run_is_warned_of_once(tmp_path, caplog):
     warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert warnings == ["tick 3 after tick 50: the world is behind this module (restarted, or this module resumed a "
                         "checkpoint of a later run); its ticks are not run until tick 51"]
+
+
+def test_a_world_that_goes_away_is_warned_of(tmp_path, caplog):
+    """A module started by hand on another host would otherwise wait for ticks without a word."""
+    from bus.runtime import ALIVE, GONE
+
+    process = a_process_at_its_window_start(tmp_path)
+    world = keys.liveliness_key("r", "world", "world")
+    process._dispatch(world, ALIVE)
+    assert "world" not in caplog.text
+    process._dispatch(world, GONE)
+    assert "the world's liveliness token is gone; waiting for its ticks (or the launcher's stop)" in caplog.text
