@@ -113,8 +113,12 @@ def _reeval_row(experiment: str, condition: str, run: Run, learned_on: float, sc
 
 
 def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dict[tuple[str, str], Condition]:
-    """Every condition of the named experiments with its completed trials (any seed in DIR)."""
+    """Every condition of the named experiments with its completed trials (any seed in DIR),
+    and the trials it cannot count: not completed, or run with other settings than the sweep
+    at this scale would give them (a re-evaluation's initial θ and the engine aside)."""
     conditions: dict[tuple[str, str], Condition] = {}
+    found = [int(p.name[4:]) for p in out_dir.glob("*/*/seed*") if p.name[4:].isdigit()]
+    planned = {trial.rel_dir: trial.config for trial in ex.plan("all", 1 + max(found, default=0), scale, "inproc")}
 
     def seeds(rel: str) -> list[str]:
         folder = out_dir / rel
@@ -132,11 +136,14 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
             except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # damaged by hand, or by a disk
                 raise ex.ExperimentError(f"{out_dir / rel_dir} cannot be read ({type(err).__name__}: {err}); repair "
                                          "or remove it (a sweep into the directory runs it again)") from None
-            if run is not None:
+            if run is None:
+                condition.uncounted.append((rel_dir, ex.unfinished_status(out_dir / rel_dir)))
+            elif differing := planned[rel_dir].differences(run.config, frozenset({"engine", "initial_theta"})):
+                condition.uncounted.append((rel_dir, f"run with other settings than the sweep's "
+                                                     f"({', '.join(differing)} differ)"))
+            else:
                 condition.runs.append(run)
                 condition.rows.append(row)
-            else:
-                condition.uncounted.append((rel_dir, ex.unfinished_status(out_dir / rel_dir)))
 
     if "morphology" in experiments:
         for robot, duration_s in ex.MORPHOLOGY_S.items():
@@ -438,7 +445,8 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
     uncounted = [(rel_dir, why) for c in conditions.values() for rel_dir, why in c.uncounted]
     if uncounted:
         lines += ["", "### Trials not counted", "",
-                  "Found, but not completed; a sweep into the directory runs them again.", ""]
+                  "Found, but not completed (a sweep into the directory runs them again) or run with other "
+                  "settings (a sweep into the directory stops at them; remove them to run them again).", ""]
         lines += [f"- `{rel_dir}`: {why}." for rel_dir, why in uncounted]
     lines += ["", "## Figures", ""]
     for experiment in experiments:

@@ -281,27 +281,35 @@ def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
         collect(tmp_path, ("morphology",), Scale())
 
 
-def test_trials_found_that_did_not_complete_are_listed_and_not_counted(tmp_path):
+def test_trials_found_that_did_not_complete_or_ran_other_settings_are_listed_and_not_counted(tmp_path):
+    """Counted, they would change the report's numbers without a word: the condition's folder
+    of seed 3 holds a run of another gain (hand-edited, or of an older version's defaults)."""
+    import dataclasses
     import json
 
     from launch.cli import execute_run
-    from launch.config import RunConfig
+    from launch.experiments import plan
     from world_sim.morphology import load_morphology
 
+    scale = Scale.for_defaults(0.0025)  # Type 1: 5 s
+    planned = {trial.rel_dir: trial.config for trial in plan("morphology", 4, scale, "inproc")}
     condition = tmp_path / "morphology" / "type1-spsa"
-    for seed in range(3):
-        execute_run(RunConfig(robot="type1", duration_s=5.0, seed=seed), load_morphology("type1"),
-                    condition / f"seed{seed}", show_progress=False)
+    for seed in range(4):
+        config = planned[f"morphology/type1-spsa/seed{seed}"]
+        if seed == 3:
+            config = dataclasses.replace(config, spsa=dataclasses.replace(config.spsa, gain_a=0.05))
+        execute_run(config, load_morphology("type1"), condition / f"seed{seed}", show_progress=False)
     summary = json.loads((condition / "seed1" / "summary.json").read_text())
     (condition / "seed1" / "summary.json").write_text(json.dumps(summary | {"status": "interrupted"}))
     (condition / "seed2" / "summary.json").unlink()
-    conditions = collect(tmp_path, ("morphology",), Scale())
+    conditions = collect(tmp_path, ("morphology",), scale)
     assert [run.rel_dir for run in conditions["morphology", "type1-spsa"].runs] == ["morphology/type1-spsa/seed0"]
-    report = render_report(tmp_path, conditions, Scale(), ("morphology",))
-    assert ("### Trials not counted\n\nFound, but not completed; a sweep into the directory runs them again.\n\n"
-            "- `morphology/type1-spsa/seed1`: status interrupted.\n"
-            "- `morphology/type1-spsa/seed2`: no summary.json (still running, or killed).\n") in report
-    assert "Trials not counted" not in render_report(tmp_path, {}, Scale(), ())
+    report = render_report(tmp_path, conditions, scale, ("morphology",))
+    assert "### Trials not counted\n" in report
+    assert ("- `morphology/type1-spsa/seed1`: status interrupted.\n"
+            "- `morphology/type1-spsa/seed2`: no summary.json (still running, or killed).\n"
+            "- `morphology/type1-spsa/seed3`: run with other settings than the sweep's (spsa differ).\n") in report
+    assert "Trials not counted" not in render_report(tmp_path, {}, scale, ())
 
 
 def test_the_paired_test_pairs_by_seed_over_the_seeds_both_conditions_have():
