@@ -192,7 +192,8 @@ class Condition:
     runs: list[Run] = field(default_factory=list)
     rows: list[dict] = field(default_factory=list)
     uncounted: list[tuple[str, str]] = field(default_factory=list)
-    """(run directory, why) of the trials found that did not complete (not in runs)."""
+    """(run directory, why) of the trials found but not counted (not in runs): not completed,
+    or run with other settings than the sweep's (report.collect)."""
 
     def values(self, column: str) -> list[float]:
         return [float(r[column]) for r in self.rows if r.get(column) not in (None, "")]
