@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -190,6 +191,16 @@ def named_path(text: str) -> str:
     return text
 
 
+@functools.lru_cache(maxsize=64)  # a sweep plans 170 runs of a few robots and settings
+def mujoco_refuses(morphology: Morphology, terrain: Terrain, physics: PhysicsConfig) -> str | None:
+    """Why MuJoCo cannot compile the robot with these settings (a module of 1e-12 kg), if it cannot."""
+    try:
+        build_robot(morphology, terrain, physics).compile()
+    except ValueError as err:
+        return " ".join(str(err).split())
+    return None
+
+
 def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     morphology = load_morphology(args.robot)
     failures = tuple(Failure.parse(text) for text in args.fail)
@@ -220,10 +231,9 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     shapes = [(0, morphology)] + [(change.tick, shape) for change, shape in config.changes(morphology)]
     for _, shape in shapes:  # the robot as it starts, and after each module plugged in while it runs
         check_overlaps(shape, place_bodies(shape))
-    try:  # settings MuJoCo refuses (a module of 1e-12 kg): here, not once the run's files are written
-        build_robot(morphology, config.world.terrain, config.world.physics).compile()
-    except ValueError as err:
-        raise ValueError(f"MuJoCo cannot build the robot with these settings: {' '.join(str(err).split())}") from None
+    refused = mujoco_refuses(morphology, config.world.terrain, config.world.physics)
+    if refused:  # here, not once the run's files are written
+        raise ValueError(f"MuJoCo cannot build the robot with these settings: {refused}")
     if (pair := sharing_a_stream({m for _, shape in shapes for m in shape.module_ids})) is not None:
         raise ValueError(f"modules {pair[0]!r} and {pair[1]!r} would draw the same random perturbations "
                          f"(their ids have the same CRC-32, which keys each module's random stream); rename one")
