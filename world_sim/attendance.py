@@ -14,6 +14,12 @@ class Attendance:
         self.failed: set[str] = set()
 
     def receive(self, message: SetPoints) -> None:
+        """Take a module's set-points; ValueError for a tick it has newer or the same of (a
+        copy, or one held up on the way), which would make the module look late, or replace
+        the set-points the world applies with whichever came last."""
+        latest = self.latest.get(message.module)
+        if latest is not None and message.tick <= latest.tick:
+            raise ValueError(f"set-points of {message.module} for tick {message.tick} after those for tick {latest.tick}")
         self.latest[message.module] = message
 
     def late(self, modules: Iterable[str], tick: int) -> list[str]:

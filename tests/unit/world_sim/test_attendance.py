@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from bus.schema import SetPoints
 from world_sim.attendance import Attendance
 
@@ -68,3 +70,15 @@ def test_all_failed_until_one_module_is_back():
     attendance.receive(set_points("hind", 3))
     attendance.rejoining(3)
     assert not attendance.all_failed(["front", "hind"])
+
+
+def test_set_points_of_an_older_or_the_same_tick_are_refused_and_the_first_are_kept():
+    """A copy, or set-points held up on the way, arriving after newer ones would make a module
+    that answered look late (a false fault), and a copy would replace what the world applies."""
+    attendance = Attendance()
+    attendance.receive(set_points("front", 10, angle_rad=0.1))
+    for tick, angle_rad in ((9, 0.2), (10, 0.3)):
+        with pytest.raises(ValueError, match=f"set-points of front for tick {tick} after those for tick 10"):
+            attendance.receive(set_points("front", tick, angle_rad))
+    assert attendance.late(MODULES, 10) == ["hind", "spine"]
+    assert attendance.targets() == {"front": (0.1, 0.0, 0.0)}
