@@ -134,17 +134,24 @@ def stop_signals_handled(handler):
             signal.signal(sig, before)
 
 
+def _raise_stop(signum, _frame) -> None:
+    if not _stop_signal:
+        _stop_signal.append(signal.Signals(signum).name)
+        raise Stop(_stop_signal[0])
+
+
 def raise_stop_on_signals() -> None:
     """The first SIGTERM/SIGINT raises Stop; later ones do nothing, so that they cannot cut the
     stop's clean-up short (a launcher killed outright sends its children its parent-death
     signal once for each of its threads that exits)."""
-    def handler(signum, _frame):
-        if not _stop_signal:
-            _stop_signal.append(signal.Signals(signum).name)
-            raise Stop(_stop_signal[0])
+    signal.signal(signal.SIGTERM, _raise_stop)
+    signal.signal(signal.SIGINT, _raise_stop)
 
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
+
+def stop_raised_on_signals():
+    """A context within which the first SIGTERM/SIGINT raises Stop, as raise_stop_on_signals
+    has it; the handlers before are restored after."""
+    return stop_signals_handled(_raise_stop)
 
 
 def raise_if_stopped() -> None:

@@ -46,6 +46,10 @@ class _Invalid(Exception):
 MESSAGE_COUNT_LIMIT = 2**64
 """Ticks, windows and iterations in messages are below this: msgpack's uint64."""
 
+MAX_TICKS = 10**8
+"""The longest run in control ticks (23 days of robot time at 20 ms; the engines and the world
+process keep a number per tick, 0.8 GB at this length)."""
+
 
 def _count(value: object) -> int:
     """Tick and window indices: ints that fit msgpack's uint64."""

@@ -8,6 +8,7 @@ import math
 import re
 from dataclasses import dataclass, field
 
+from bus.schema import MAX_TICKS
 from bus.validate import finite_number
 from module_agent.cpg import CpgConfig
 from module_agent.learners import LEARNERS, WINDOWS_PER_ITERATION, SpsaConfig, starts_iteration
@@ -85,9 +86,6 @@ def _event_time(option: str, text: str, zero_allowed: bool = False) -> float:
     return time_s
 
 
-MAX_TICKS = 10**8
-"""The longest run in control ticks (23 days of robot time at 20 ms; the engines keep a number
-per tick, 0.8 GB at this length)."""
 
 
 @dataclass(frozen=True)

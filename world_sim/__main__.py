@@ -26,8 +26,9 @@ import numpy as np
 import zenoh
 
 from bus import keys
-from bus.runtime import add_process_arguments, GONE, Inbox, Stop, configure_logging, is_stop, run_process
-from bus.schema import Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
+from bus.runtime import (add_process_arguments, GONE, Inbox, Stop, configure_logging, exit_with_parent, is_stop,
+                         run_process, stop_raised_on_signals)
+from bus.schema import MAX_TICKS, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
 from bus.validate import count, missing_keys, positive_number, require_count
 from world_sim.attendance import Attendance
@@ -85,7 +86,7 @@ class Schedule:
     def of(cls, spec: dict, morphology: Morphology) -> Schedule:
         """ValueError (or KeyError, TypeError) naming what cannot run: a tick outside the run,
         a failure of a module the robot does not have then, a change that cannot be made."""
-        n_ticks = require_count("n_ticks", spec["n_ticks"])
+        n_ticks = require_count("n_ticks", spec["n_ticks"], MAX_TICKS + 1)
         changes = [Change(**c) for c in spec.get("morphosis", [])]
         for change in changes:
             if not (count(change.tick) and 1 <= change.tick < n_ticks):
@@ -108,14 +109,24 @@ class Schedule:
         return cls(n_ticks, failures, by_tick(shapes))
 
 
+def served_settings(spec: dict, n_ticks: int) -> bytes:
+    """The Settings message a --run-config's "serve" makes (what the modules and the broadcaster
+    are told); ValueError if it cannot be one, or is of another length of run than the world's."""
+    served = spec["serve"]
+    if not (isinstance(served, dict) and served.get("n_ticks") == n_ticks):
+        raise ValueError(f"serve must be an object whose n_ticks is the run's {n_ticks}")
+    return Settings(json.dumps(served)).encode()
+
+
 class WorldProcess:
-    def __init__(self, args: argparse.Namespace, session: zenoh.Session, spec: dict, world: World, schedule: Schedule):
-        """spec: the --run-config (world.json); world and schedule: its robot, world and timetable, read by main."""
+    def __init__(self, args: argparse.Namespace, session: zenoh.Session, served: bytes, world: World,
+                 schedule: Schedule):
+        """served: the settings message to answer (served_settings); world and schedule: the
+        run's robot, world and timetable, read by main from the --run-config."""
         self.args, self.session, self.robot = args, session, args.robot
         self.world, self.morphology, self.config = world, world.morphology, world.config
         self.n_ticks, self.failures, self.changes = schedule.n_ticks, schedule.failures, schedule.changes
         self.modules = self.morphology.module_ids
-        settings_json = json.dumps(spec["serve"])
         self.inbox = Inbox()
         self.inbox.subscribe(session, keys.all_setpoints(self.robot))
         self.inbox.subscribe(session, keys.control_key(self.robot))
@@ -127,7 +138,7 @@ class WorldProcess:
         """Modules failed by the run's --fail schedule (locked at their initial angles)."""
         self.queryables = [
             session.declare_queryable(keys.settings_key(self.robot),
-                                      lambda q: q.reply(keys.settings_key(self.robot), Settings(settings_json).encode())),
+                                      lambda q: q.reply(keys.settings_key(self.robot), served)),
             session.declare_queryable(keys.all_neighbours(self.robot), self._answer_neighbours),
         ]
         self.pub_tick = Sender(session, keys.tick_key(self.robot))
@@ -346,21 +357,32 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     configure_logging("world", "", args.verbose)
+    exit_with_parent()  # before the model's build and settle, which can take minutes
     try:
-        spec = json.loads(args.run_config.read_text())
-        missing = missing_keys(spec, WORLD_SPEC_KEYS)
-        if missing:
-            raise ValueError(f"not a world.json (the run directory's DIR/world.json): no {', '.join(missing)}")
-        morphology = morphology_from(spec["morphology"], str(args.run_config))
-        schedule = Schedule.of(spec, morphology)
-        world = World(morphology, WorldConfig.from_dict(spec["world"]))
+        with stop_raised_on_signals():
+            spec = json.loads(args.run_config.read_text())
+            missing = missing_keys(spec, WORLD_SPEC_KEYS)
+            if missing:
+                raise ValueError(f"not a world.json (the run directory's DIR/world.json): no {', '.join(missing)}")
+            morphology = morphology_from(spec["morphology"], str(args.run_config))
+            schedule = Schedule.of(spec, morphology)
+            served = served_settings(spec, schedule.n_ticks)
+            world = World(morphology, WorldConfig.from_dict(spec["world"]))
+            for _, shape in (entry for entries in schedule.changes.values() for entry in entries):
+                world.terrain_reach(shape)  # the robot a morphosis makes stays on the height field too
+    except Stop as sig:
+        log.info("stopping on %s", sig)
+        return 0
+    except RecursionError:
+        print(f"error: {args.run_config}: nested too deeply", file=sys.stderr)
+        return 2
     except (OSError, ValueError, KeyError, TypeError, MorphologyError) as err:
         problem = f"no {err}" if isinstance(err, KeyError) else err
         print(f"error: {args.run_config}: {problem}", file=sys.stderr)
         return 2
 
     def body(session: zenoh.Session) -> None:
-        process = WorldProcess(args, session, spec, world, schedule)
+        process = WorldProcess(args, session, served, world, schedule)
         process.wait_for_processes()
         log.info("all processes up; running %d ticks (%s)", process.n_ticks, args.sync)
         process.run()

@@ -404,7 +404,7 @@ class World:
     def __init__(self, morphology: Morphology, config: WorldConfig = WorldConfig()):
         self.config = config
         self.morphology = morphology
-        self._reach_m = self._terrain_reach(morphology)
+        self._reach_m = self.terrain_reach(morphology)
         self.robot: RobotModel = build_robot(morphology, config.terrain, config.physics)
         self.model_xml = self.robot.xml
         """MJCF of the robot as it is now (attachments included)."""
@@ -632,7 +632,7 @@ class World:
         spec.delete(spec.body(body_name(*anchor)))  # with its subtree, servos, locks and exclusions
         self._rebuild(spec, morphology)
 
-    def _terrain_reach(self, morphology: Morphology) -> float:
+    def terrain_reach(self, morphology: Morphology) -> float:
         """How far the robot reaches from its root (model_builder.reach_m); ValueError if the
         terrain's height field is too small for it to stay on (Terrain.periods_for)."""
         reach, terrain = reach_m(morphology), self.config.terrain
@@ -644,7 +644,7 @@ class World:
     def _rebuild(self, spec: mujoco.MjSpec, morphology: Morphology) -> None:
         """Compile the edited model and carry the state over: joints by name, time, the
         servos' set-points and locks of the modules that stay."""
-        self._reach_m = self._terrain_reach(morphology)
+        self._reach_m = self.terrain_reach(morphology)
         com_before = np.array(self.com_xy())
         old_model, old_data, old_slot = self.model, self.data, self._slot
         old = {m: (self.targets[s].copy(), self.locked[s].copy(), self.locking[s].copy(), self._lock_target[s].copy(),

@@ -39,6 +39,20 @@ def running(pid: int) -> bool:
         return False
 
 
+def catches_sigterm(pid: int) -> bool:
+    """Whether process ``pid`` has a handler of its own for SIGTERM (its signal mask in /proc)."""
+    status = Path(f"/proc/{pid}/status").read_text().splitlines()
+    caught = next(line for line in status if line.startswith("SigCgt:"))
+    return bool(int(caught.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+
+
+def wait_until_it_catches_sigterm(pid: int, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not catches_sigterm(pid):
+        assert time.monotonic() < deadline, f"process {pid} installed no SIGTERM handler within {timeout_s} s"
+        time.sleep(0.005)
+
+
 def launched_by(launcher_pid: int) -> list[int]:
     """PIDs of live processes that a launcher started (they carry its pid in their environment)."""
     marker = f"ROOMBOTS_LAUNCHER_PID={launcher_pid}".encode()

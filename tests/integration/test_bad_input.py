@@ -222,6 +222,7 @@ def test_a_robot_that_roombots_run_refuses_stops_bench_before_any_run(tmp_path, 
     ({"run": {}, "morphology": "type1"}, "not a world.json (the run directory's DIR/world.json): no world, n_ticks, serve"),
     ([1], "no morphology, world, n_ticks, serve"),
     ("{ not json", "Expecting property name"),
+    pytest.param("[" * 100_000 + "]" * 100_000, "nested too deeply", id="nested-too-deeply"),
 ])
 def test_a_world_given_a_run_config_that_is_no_world_json_stops_at_once(content, message, tmp_path, capsys):
     from world_sim.__main__ import main as world_main
@@ -256,6 +257,15 @@ def a_world_json(**changes) -> dict:
      "morphosis: the attach of extra at tick 0 is not in ticks 1 to 999"),
     ({"morphosis": [{"kind": "detach", "module": "left", "tick": 250}], "failures": [{"module": "left", "tick": 500}]},
      "failures: left at tick 500: the robot has no such module then"),
+    ({"n_ticks": 10 ** 30}, "n_ticks must be below 100000001, got 1000000000000000000000000000000"),
+    # Built in the settings query's callback, it failed there on every query, with no answer.
+    ({"serve": ["not", "an", "object"]}, "serve must be an object whose n_ticks is the run's 1000"),
+    # The modules would stop at 1000 and the world lock them all as unresponsive.
+    ({"n_ticks": 1500}, "serve must be an object whose n_ticks is the run's 1500"),
+    ({"world": {**a_world_json()["world"], "terrain": {"amplitude_m": 0.075, "periods": 4}},
+      "morphosis": [{"kind": "attach", "module": f"x{i}", "tick": 50, "parent": f"{'front' if i == 1 else f'x{i - 1}'}.b.end"}
+                    for i in range(1, 11)]},
+     "a height field of 4 terrain periods is too small for type1, which reaches 2.64 m from its root: it needs 6"),
 ])
 def test_a_world_json_whose_schedule_cannot_run_stops_at_once(changes, message, tmp_path, capsys):
     """A world.json written by hand (for --external-world, say) is checked as the launcher checks
@@ -271,6 +281,27 @@ def test_a_world_json_whose_schedule_cannot_run_stops_at_once(changes, message, 
 A_CHECKPOINT = {"module": "front", "seed": 0, "window": 0, "last_tick": 0, "kind": "plus", "theta_run": [0.5] * 9,
                 "learner": {}, "cpg": {"x": [0.0] * 3, "y": [0.0] * 4}}
 """A module checkpoint's fields, with a cpg.x one number short."""
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_world_stopped_while_it_builds_and_settles_its_robot_stops_cleanly(sig, tmp_path):
+    """The build and settle (up to 600 s of physics) came before the process's signal handlers:
+    a stop then ended in a KeyboardInterrupt's traceback, or killed it outright."""
+    import signal
+
+    from bus.session import free_tcp_port, loopback_endpoint
+    from tests.integration.conftest import dies_with_pytest, wait_until_it_catches_sigterm
+
+    path = tmp_path / "world.json"
+    path.write_text(json.dumps(a_world_json(world={**a_world_json()["world"], "settle_s": 600.0})))
+    world = subprocess.Popen([sys.executable, "-m", "world_sim", "--run-config", str(path), "--no-scouting",
+                              "--listen", loopback_endpoint(free_tcp_port())],
+                             stderr=subprocess.PIPE, text=True, preexec_fn=dies_with_pytest)
+    wait_until_it_catches_sigterm(world.pid)
+    world.send_signal(getattr(signal, sig))
+    _, err = world.communicate(timeout=60)
+    assert world.returncode == 0 and "Traceback" not in err, err
+    assert f"world world_sim: stopping on {sig}" in err, "stopped in the build, not once the session was open"
 
 
 @pytest.mark.parametrize("checkpoint, options, message", [

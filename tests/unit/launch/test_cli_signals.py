@@ -96,26 +96,18 @@ def roombots_process(*args: str):
                             text=True, preexec_fn=dies_with_pytest)
 
 
-def sigterm_is_caught(proc) -> bool:
-    """Whether the process of /proc/PID ``proc`` has a handler of its own for SIGTERM."""
-    caught = next(line for line in (proc / "status").read_text().splitlines() if line.startswith("SigCgt:"))
-    return bool(int(caught.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
-
-
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_stop_signal_while_the_command_line_still_loads_ends_it_in_one_line(sig, tmp_path):
     """MuJoCo's and Numba's imports take a second or more, before launch.cli can handle a
     signal: it used to print a traceback from deep inside one of them."""
-    import time
     from pathlib import Path
+
+    from tests.integration.conftest import wait_until_it_catches_sigterm
 
     command = roombots_process("run", "--duration", "5", "--engine", "inproc", "--no-progress", "--out",
                                str(tmp_path / "run"))
-    proc = Path(f"/proc/{command.pid}")
-    deadline = time.monotonic() + 30
-    while not sigterm_is_caught(proc) and time.monotonic() < deadline:
-        time.sleep(0.005)
-    assert "mujoco" not in (proc / "maps").read_text(), "the signal must come while launch.cli still loads"
+    wait_until_it_catches_sigterm(command.pid)
+    assert "mujoco" not in Path(f"/proc/{command.pid}/maps").read_text(), "launch.cli must still be loading"
     command.send_signal(sig)
     out, err = command.communicate(timeout=60)
     assert command.returncode == 130 and err == "interrupted\n", err
