@@ -48,9 +48,11 @@ def module_rules(robot: str, module: str, neighbours: list[str]) -> list[dict]:
                                                     keys.receipt_key(robot)]),
         _rule(f"{r}-token", "ingress", ["liveliness_token"], [keys.liveliness_key(robot, "module", module)]),
         _rule(f"{r}-watch", "ingress", ["declare_liveliness_subscriber"],
-              [keys.liveliness_prefix(robot, "module"), keys.liveliness_prefix(robot, "reward")]),
+              [keys.liveliness_prefix(robot, "module"), keys.liveliness_prefix(robot, "reward"),
+               keys.liveliness_key(robot, "world", "world")]),
         _rule(f"{r}-tokens", "egress", ["liveliness_token"],
-              [keys.liveliness_prefix(robot, "module"), keys.liveliness_prefix(robot, "reward")]),
+              [keys.liveliness_prefix(robot, "module"), keys.liveliness_prefix(robot, "reward"),
+               keys.liveliness_key(robot, "world", "world")]),
     ]
 
 

@@ -46,6 +46,9 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
         client(other_host_endpoint, "intruder", "intruder")
 
     left = client(other_host_endpoint, *credentials(out, "module-left"))
+    world_token = []  # a module watches it, to warn when the world goes
+    left.liveliness().declare_subscriber(keys.liveliness_key("robot", "world", "world"),
+                                         lambda s: world_token.append(s.kind), history=True)
     watcher = client(endpoint, *credentials(out, "launcher"))
     forged_seen, ticks = [], [0]
     watcher.declare_subscriber(keys.setpoints_key("robot", "front"),
@@ -65,6 +68,7 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
         left.close()
         watcher.close()
     assert launcher.returncode == 0, err
+    assert world_token[:1] == [zenoh.SampleKind.PUT], "the module's access rules let it see the world's token"
     assert len(set(forged)) > 10, "set-points were forged for the ticks of the run"
     assert forged_seen, "the watcher must see front's real set-points"
     assert (3.0, 3.0, 3.0) not in forged_seen, "a module must not publish on another module's key"
