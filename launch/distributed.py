@@ -210,6 +210,8 @@ class Collector:
         self.final: dict[str, Status] = {}
         self.module_dropped: dict[str, int] = {}
         """The dropped count of each module's latest status: its process's, since it last started."""
+        self.reported: dict[tuple[str, int, bool], tuple] = {}
+        """(module, window, final) -> what its report said: a second report must say the same."""
         self.finished_at: float | None = None
         """Wall time at which the world reported the end of the run."""
 
@@ -247,6 +249,13 @@ class Collector:
                                f"{self.config.n_windows}")
         tick = self.config.n_ticks if status.final else status.window * self.config.ticks_per_window
         if status.module not in self.modules_at(tick):
+            return
+        said = (status.kind, status.iteration, status.theta, status.theta_run)
+        first = self.reported.setdefault((status.module, status.window, status.final), said)
+        if first is not said:  # a report again: a copy on the way, or a module restarted within its window
+            if first != said:
+                raise MessageError(f"a second report of {status.module}'s window {status.window}, unlike the first: "
+                                   f"do two processes run {status.module}? (start each module once)")
             return
         self.module_dropped[status.module] = status.dropped
         if status.final:

@@ -350,3 +350,25 @@ def test_a_report_that_cannot_be_written_at_the_clean_up_costs_not_the_rest(tmp_
     with pytest.raises(OSError, match="No space left"):
         _clean_up("robot", children, None, None, inbox, collector, collector.recorder)
     assert closed == [True] and collector.recorder.extra_summary["launcher_dropped_messages"] == 0
+
+
+def test_a_second_report_of_a_window_is_taken_once_and_one_unlike_the_first_is_refused(tmp_path):
+    """Two processes running one module (a hung one restarted by hand, or one id started on two
+    hosts) wrote two different θ rows of one iteration without a word."""
+    import pytest
+
+    from bus.schema import MessageError
+
+    config = RunConfig(robot="type1", duration_s=20.0)
+    collector = collector_for(tmp_path, config)
+    collector.on_status(report("spine", 1))
+    collector.on_status(report("spine", 1))  # a copy: nothing more
+    other = Status("spine", WINDOWS_PER_ITERATION, "plus", 1, (0.3,) * 9, THETA, False, 0)
+    with pytest.raises(MessageError, match="a second report of spine's window 2, unlike the first: do two processes "
+                                           r"run spine\? \(start each module once\)"):
+        collector.on_status(other)
+    for module in ("front", "hind", "left", "right"):
+        collector.on_status(report(module, 1))
+    assert sorted(theta_rows(tmp_path)) == [(1, m) for m in ("front", "hind", "left", "right", "spine")]
+    spine = next(line for line in (tmp_path / "theta.csv").read_text().splitlines() if ",spine," in line)
+    assert float(spine.split(",")[3]) == report("spine", 1).theta[0], "the first report's θ"
