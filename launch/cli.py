@@ -736,8 +736,9 @@ def build_parser() -> argparse.ArgumentParser:
                           "every process's --robot; robots that share a router or network need names of their own "
                           "(default: robot)")
     run.add_argument("--external-modules", action="store_true",
-                     help="zenoh engine: start no module processes; start them yourself, e.g. on other hosts, "
-                          "with the commands it prints")
+                     help="zenoh engine: start no module processes; start them yourself with the commands it "
+                          "prints (on other hosts: with --router, or --secure --secure-listen; alone they connect "
+                          "to this host's loopback port)")
     run.add_argument("--external-world", action="store_true",
                      help="zenoh engine: start no world process; start it yourself (the launcher prints the command "
                           "and waits), or drive real modules with a process that serves the same keys")

@@ -520,6 +520,9 @@ def run_distributed(
             else:
                 children.start(f"module-{module_id}", argv, log_dir, checkpoint=checkpoints / f"{module_id}.json")
 
+        if options.external_modules and not (options.router or options.secure_listen):
+            log.warning("the module commands below connect to this host's loopback port: for modules on other "
+                        "hosts, run with --router, or --secure --secure-listen")
         for module_id in morphology.module_ids:
             start_module(module_id)
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,

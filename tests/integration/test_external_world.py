@@ -21,10 +21,14 @@ WAITING = "waiting for the world: python3 -m "
 TYPE1_MODULES = ("spine", "front", "hind", "left", "right")
 
 
-def printed_commands(launcher: subprocess.Popen, prefix: str, count: int) -> list[list[str]]:
-    """The first ``count`` commands the launcher logs after ``prefix``, as argument lists."""
+def printed_commands(launcher: subprocess.Popen, prefix: str, count: int, read: list[str] | None = None
+                     ) -> list[list[str]]:
+    """The first ``count`` commands the launcher logs after ``prefix``, as argument lists;
+    ``read`` gets every line read up to the last of them."""
     commands = []
     for line in launcher.stderr:
+        if read is not None:
+            read.append(line)
         if prefix in line:
             commands.append(shlex.split(line.split(prefix, 1)[1]))
             if len(commands) == count:
@@ -96,8 +100,10 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
     out = tmp_path / "external"
     launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", "--duration", "20", "--seed", "5",
                               "--out", str(out), "--no-progress", *PATIENT)
+    read: list[str] = []
     commands = {argv[argv.index("--module") + 1]: argv
-                for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES))}
+                for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES), read)}
+    assert any("the module commands below connect to this host's loopback port" in line for line in read)
     assert sorted(commands) == sorted(TYPE1_MODULES)
     assert {argv[argv.index("--deadline") + 1] for argv in commands.values()} == {"30.0"}, "half the world's"
     assert {argv[argv.index("--reward-wait") + 1] for argv in commands.values()} == {"45.0"}, "3/4 of the world's"
@@ -128,11 +134,13 @@ def test_secure_modules_started_with_the_printed_commands_connect_where_the_rout
     out, other_host_endpoint = tmp_path / "external", f"tcp/127.0.0.2:{free_tcp_port()}"
     launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", "--secure", "--secure-listen",
                               other_host_endpoint, "--duration", "20", "--seed", "5", "--out", str(out), "--no-progress")
-    for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES)):
+    read: list[str] = []
+    for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES), read):
         module = argv[argv.index("--module") + 1]
         assert argv[argv.index("--connect") + 1] == other_host_endpoint
         assert argv[argv.index("--zenoh-config") + 1] == str(out / "secure" / f"module-{module}.json5")
         by_hand(argv, tmp_path / f"{module}.log")
+    assert not any("connect to this host's loopback port" in line for line in read), "they connect elsewhere"
     _, err = launcher.communicate(timeout=240)
     assert launcher.returncode == 0, err
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
