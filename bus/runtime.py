@@ -338,7 +338,8 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     except zenoh.ZError as err:
         # A router refuses a user of wrong credentials as if it were down.
         credentials = "; if a router listens there, is --zenoh-config this process's own file, of this run (each " \
-                      "secure run makes new passwords)?" if args.zenoh_config else ""
+                      "secure run makes new passwords)?" if args.zenoh_config else \
+            "; if a --secure run's router listens there, give this process its --zenoh-config (DIR/secure/<its name>.json5)"
         logger.error("cannot open the Zenoh session: %s%s", zenoh_error_text(err), credentials)
         return 1
     except ValueError as err:  # a --zenoh-config that is no Zenoh configuration
@@ -359,7 +360,8 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
             cause = "; is --zenoh-config this process's own file? A router's access rules drop, without a word, " \
                     "what its user may not ask"
         else:
-            cause = f"; is the run's robot named {args.robot!r} (--robot here, the launcher's --name)?"
+            cause = (f"; is the run's robot named {args.robot!r} (--robot here, the launcher's --name), and is its "
+                     f"world up and reachable where --connect says?")
         logger.error("%s%s", err, cause)
         return 1
     except (Unusable, Diverged) as err:  # Diverged: the settings, not this process; a restart would diverge again

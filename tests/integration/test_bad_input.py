@@ -188,6 +188,7 @@ def test_a_process_that_cannot_reach_its_endpoint_gives_up_after_its_startup_tim
     assert "cannot open the Zenoh session: Unable to connect" in done.stderr and "Traceback" not in done.stderr
     assert ".rs:" not in done.stderr, "Zenoh's place in its Rust source means nothing to a user"
     assert ("is --zenoh-config this process's own file, of this run" in done.stderr) == with_credentials
+    assert ("give this process its --zenoh-config (DIR/secure/<its name>.json5)" in done.stderr) != with_credentials
 
 
 def test_a_router_that_cannot_listen_says_so_in_one_line():

@@ -146,7 +146,8 @@ def test_a_query_nobody_answers_suspects_the_credentials_where_there_are_some_el
     last = done.stderr.strip().splitlines()[-1]
     assert last.endswith("no answer on roombots/r/world/neighbours within 5 s" + (
         "; is --zenoh-config this process's own file? A router's access rules drop, without a word, what its user "
-        "may not ask" if with_credentials else "; is the run's robot named 'r' (--robot here, the launcher's --name)?")), last
+        "may not ask" if with_credentials else "; is the run's robot named 'r' (--robot here, the launcher's --name), and "
+        "is its world up and reachable where --connect says?")), last
 
 
 def running(pid: int) -> bool:
