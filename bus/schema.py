@@ -244,7 +244,8 @@ class Tick(Message):
     """World -> everyone: modules may compute control tick ``tick`` (at ``sim_time_s``).
 
     Published as soon as the world has every set-point of the previous tick, before it steps
-    the physics, so that the modules compute while the world simulates.
+    the physics, so that the modules compute while the world simulates; at a tick where a
+    module is attached or detached, after the physics and the change.
     """
 
     TYPE: ClassVar[str] = "tick"
