@@ -86,8 +86,6 @@ def _event_time(option: str, text: str, zero_allowed: bool = False) -> float:
     return time_s
 
 
-
-
 @dataclass(frozen=True)
 class RunConfig:
     robot: str = "type1"

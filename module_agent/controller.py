@@ -153,9 +153,9 @@ class ModuleController:
     def restore(self, checkpoint: dict, spsa: SpsaConfig) -> None:
         """Continue from a checkpoint: learner estimate, iteration, random stream and oscillator
         state; ValueError for one that check_checkpoint refuses, of another learner than this
-        run's, or with oscillators no run reaches (check_reachable). A restarted process has missed ticks of the checkpoint's window, so it does
-        not learn from that window's reward, and its oscillators run on through the ticks it
-        missed (on_tick)."""
+        run's, or with oscillators no run reaches (check_reachable). A restarted process has
+        missed ticks of the checkpoint's window, so it does not learn from that window's reward,
+        and its oscillators run on through the ticks it missed (on_tick)."""
         check_checkpoint(checkpoint)
         expected = "frozen" if self.freeze_at_window is not None and checkpoint["window"] >= self.freeze_at_window \
             else self.learner.name
