@@ -326,7 +326,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     not answer, or a --zenoh-config whose content Zenoh refuses only then), 2 for a
     --zenoh-config that is no Zenoh configuration or another input the body found Unusable,
     or physics or oscillators that Diverged."""
-    from bus.session import open_session, zenoh_error_text
+    from bus.session import CONNECT_FAILURE, open_session, zenoh_error_text
 
     exit_with_parent()
     raise_stop_on_signals()
@@ -337,9 +337,14 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
         return 0
     except zenoh.ZError as err:
         # A router refuses a user of wrong credentials as if it were down.
-        credentials = "; if a router listens there, is --zenoh-config this process's own file, of this run (each " \
-                      "secure run makes new passwords)?" if args.zenoh_config else \
-            "; if a --secure run's router listens there, give this process its --zenoh-config (DIR/secure/<its name>.json5)"
+        if not str(err).startswith(CONNECT_FAILURE):  # a port to listen on that is taken, say
+            credentials = ""
+        elif args.zenoh_config:
+            credentials = "; if a router listens there, is --zenoh-config this process's own file, of this run " \
+                          "(each secure run makes new passwords)?"
+        else:
+            credentials = "; if a --secure run's router listens there, give this process its --zenoh-config " \
+                          "(DIR/secure/<its name>.json5)"
         logger.error("cannot open the Zenoh session: %s%s", zenoh_error_text(err), credentials)
         return 1
     except ValueError as err:  # a --zenoh-config that is no Zenoh configuration
@@ -360,8 +365,8 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
             cause = "; is --zenoh-config this process's own file? A router's access rules drop, without a word, " \
                     "what its user may not ask"
         else:
-            cause = (f"; is the run's robot named {args.robot!r} (--robot here, the launcher's --name), and is its "
-                     f"world up and reachable where --connect says?")
+            cause = f"; is the run's robot named {args.robot!r} (--robot here, the launcher's --name)" + (
+                ", and is its world up and reachable where --connect says?" if args.connect else "?")
         logger.error("%s%s", err, cause)
         return 1
     except (Unusable, Diverged) as err:  # Diverged: the settings, not this process; a restart would diverge again

@@ -173,6 +173,18 @@ def test_a_zenoh_port_in_use_is_refused_before_anything_starts(tmp_path, capsys)
     assert not (tmp_path / "out").exists()
 
 
+def test_a_process_whose_listen_port_is_taken_gets_no_hint_about_credentials():
+    """Credentials cannot explain a port that cannot be bound: only a failure to connect."""
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        done = subprocess.run([sys.executable, "-m", "reward_broadcaster", "--no-scouting", "--listen",
+                               f"tcp/127.0.0.1:{holder.getsockname()[1]}", "--startup-timeout", "1"],
+                              capture_output=True, text=True, timeout=30)
+    assert done.returncode == 1 and "cannot open the Zenoh session" in done.stderr, done.stderr
+    assert "--zenoh-config" not in done.stderr
+
+
 @pytest.mark.parametrize("with_credentials", [False, True])
 def test_a_process_that_cannot_reach_its_endpoint_gives_up_after_its_startup_timeout(tmp_path, with_credentials):
     """With credentials the cause may be the file: a router refuses wrong ones as if it were down."""

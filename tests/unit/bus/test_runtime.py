@@ -135,19 +135,29 @@ def test_a_simulation_that_diverged_ends_the_process_in_one_line_with_exit_code_
     assert "Traceback" not in done.stderr
 
 
-@pytest.mark.parametrize("with_credentials", [True, False])
-def test_a_query_nobody_answers_suspects_the_credentials_where_there_are_some_else_the_robot_name(tmp_path, with_credentials):
+@pytest.mark.parametrize("options, cause", [
+    (["--zenoh-config", "CONFIG"], "; is --zenoh-config this process's own file? A router's access rules drop, "
+                                   "without a word, what its user may not ask"),
+    ([], "; is the run's robot named 'r' (--robot here, the launcher's --name)?"),  # a world: it listens only
+    (["--connect", "PEER"], "; is the run's robot named 'r' (--robot here, the launcher's --name), and is its world "
+                            "up and reachable where --connect says?"),
+])
+def test_a_query_nobody_answers_suspects_the_credentials_where_there_are_some_else_the_robot_name(tmp_path, options,
+                                                                                                  cause):
     """A module given another module's --zenoh-config is refused by the router without a word."""
+    import zenoh
+
+    from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
+
     config = tmp_path / "module-front.json5"
     config.write_text("{}")
-    done = process_whose_body_raises('TimeoutError("no answer on roombots/r/world/neighbours within 5 s")',
-                                     *(["--zenoh-config", str(config)] if with_credentials else []))
+    peer_endpoint = loopback_endpoint(free_tcp_port())
+    with zenoh.open(zenoh_config(listen=[peer_endpoint])):
+        done = process_whose_body_raises('TimeoutError("no answer on roombots/r/world/neighbours within 5 s")',
+                                         *[{"CONFIG": str(config), "PEER": peer_endpoint}.get(a, a) for a in options])
     assert done.returncode == 1, done.stderr
     last = done.stderr.strip().splitlines()[-1]
-    assert last.endswith("no answer on roombots/r/world/neighbours within 5 s" + (
-        "; is --zenoh-config this process's own file? A router's access rules drop, without a word, what its user "
-        "may not ask" if with_credentials else "; is the run's robot named 'r' (--robot here, the launcher's --name), and "
-        "is its world up and reachable where --connect says?")), last
+    assert last.endswith("no answer on roombots/r/world/neighbours within 5 s" + cause), last
 
 
 def running(pid: int) -> bool:
