@@ -115,10 +115,20 @@ def _reeval_row(experiment: str, condition: str, run: Run, learned_on: float, sc
 def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dict[tuple[str, str], Condition]:
     """Every condition of the named experiments with its completed trials (any seed in DIR),
     and the trials it cannot count: not completed, or run with other settings than the sweep
-    at this scale would give them (a re-evaluation's initial θ and the engine aside)."""
+    at this scale would give them (the engine aside; a re-evaluation's initial θ is its
+    source's final θ)."""
     conditions: dict[tuple[str, str], Condition] = {}
     found = [int(p.name[4:]) for p in out_dir.glob("*/*/seed*") if p.name[4:].isdigit()]
-    planned = {trial.rel_dir: trial.config for trial in ex.plan("all", 1 + max(found, default=0), scale, "inproc")}
+    planned = {trial.rel_dir: trial for experiment in experiments
+               for trial in ex.plan(experiment, 1 + max(found, default=0), scale, "inproc")}
+
+    def unlike_the_plan(rel_dir: str, run) -> str | None:
+        """Why the run is not the trial the sweep would run there, if it is not."""
+        trial = planned[rel_dir]
+        if trial.source is not None and not ex.is_completed(out_dir / trial.source):
+            return f"its source {trial.source} is not complete, so its initial θ cannot be checked"
+        differing = ex.resolve(trial, out_dir).config.differences(run.config, frozenset({"engine"}))
+        return f"run with other settings than the sweep's ({', '.join(differing)} differ)" if differing else None
 
     def seeds(rel: str) -> list[str]:
         folder = out_dir / rel
@@ -138,9 +148,8 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
                                          "or remove it (a sweep into the directory runs it again)") from None
             if run is None:
                 condition.uncounted.append((rel_dir, ex.unfinished_status(out_dir / rel_dir)))
-            elif differing := planned[rel_dir].differences(run.config, frozenset({"engine", "initial_theta"})):
-                condition.uncounted.append((rel_dir, f"run with other settings than the sweep's "
-                                                     f"({', '.join(differing)} differ)"))
+            elif unlike := unlike_the_plan(rel_dir, run):
+                condition.uncounted.append((rel_dir, unlike))
             else:
                 condition.runs.append(run)
                 condition.rows.append(row)
@@ -446,7 +455,7 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
     if uncounted:
         lines += ["", "### Trials not counted", "",
                   "Found, but not completed (a sweep into the directory runs them again) or run with other "
-                  "settings (a sweep into the directory stops at them; remove them to run them again).", ""]
+                  "settings than the sweep's (it refuses them: remove them to have them run again).", ""]
         lines += [f"- `{rel_dir}`: {why}." for rel_dir, why in uncounted]
     lines += ["", "## Figures", ""]
     for experiment in experiments:

@@ -263,6 +263,8 @@ def test_a_reevaluation_done_from_another_theta_fails_alone(sweep, tmp_path):
     assert again.returncode == 1, again.stderr
     assert "0 trials run, 33 already done, 1 failed" in again.stdout
     assert "reeval-type1-random/seed0 was run with other settings (initial_theta differ)" in again.stdout + again.stderr
+    assert ("- `morphology/reeval-type1-random/seed0`: run with other settings than the sweep's (initial_theta "
+            "differ).") in (copy / "report.md").read_text(), "nor does the report count it"
 
 
 def test_a_trial_whose_files_were_damaged_since_it_completed_is_run_again_to_the_same_bits(sweep, tmp_path):

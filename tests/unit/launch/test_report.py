@@ -321,3 +321,12 @@ def test_the_paired_test_pairs_by_seed_over_the_seeds_both_conditions_have():
     b = {2: 3.0, 0: 0.5, 1: 1.9, 4: 7.0, 5: 1.0}  # seed 3 and 4 have no partner, seed 5 no number
     assert paired_p(a, b) == (stats.ttest_rel([1.0, 2.0, 3.5], [0.5, 1.9, 3.0]).pvalue, 3)
     assert math.isnan(paired_p({0: 1.0}, {0: 2.0})[0])
+
+
+def test_a_report_plans_only_the_experiments_it_reports():
+    """At --duration-scale 300 the terrain runs fit in MAX_TICKS but Type 2's 8000 s do not:
+    planning every experiment made the report of a terrain sweep end in a traceback."""
+    from pathlib import Path
+
+    conditions = collect(Path("/nonexistent"), ("terrain",), Scale(300.0, 5.0))
+    assert {experiment for experiment, _ in conditions} == {"terrain"}
