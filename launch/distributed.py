@@ -176,6 +176,11 @@ TIMING_FIELDS = ("tick_p50_ms", "tick_p99_ms", "ticking_wall_s", "world_dropped_
 the only ones it may add to summary.json."""
 
 
+REPORTS_REMEMBERED = 16
+"""Reports per module whose content the launcher keeps, to tell a copy from a second process's:
+a copy or a restarted module's report comes within a window or two of the first."""
+
+
 class Collector:
     """Turns the processes' reports into rows of the run's files.
 
@@ -210,8 +215,9 @@ class Collector:
         self.final: dict[str, Status] = {}
         self.module_dropped: dict[str, int] = {}
         """The dropped count of each module's latest status: its process's, since it last started."""
-        self.reported: dict[tuple[str, int, bool], tuple] = {}
-        """(module, window, final) -> what its report said: a second report must say the same."""
+        self.reported: dict[str, dict[tuple[int, bool], tuple]] = {}
+        """module -> (window, final) -> what its latest REPORTS_REMEMBERED reports said: a second
+        report of a window must say the same."""
         self.finished_at: float | None = None
         """Wall time at which the world reported the end of the run."""
 
@@ -243,7 +249,8 @@ class Collector:
         self.recorder.event(event.sim_time_s, event.event, **fields)
 
     def on_status(self, status: Status) -> None:
-        """A module's report; MessageError for a window the run does not have."""
+        """A module's report; MessageError for a window the run does not have, or a second
+        report of a window unlike the first (two processes of one module); a copy is ignored."""
         if not status.final and status.window >= self.config.n_windows:
             raise MessageError(f"status of {status.module} for window {status.window}; the run has "
                                f"{self.config.n_windows}")
@@ -251,12 +258,15 @@ class Collector:
         if status.module not in self.modules_at(tick):
             return
         said = (status.kind, status.iteration, status.theta, status.theta_run)
-        first = self.reported.setdefault((status.module, status.window, status.final), said)
+        reported = self.reported.setdefault(status.module, {})
+        first = reported.setdefault((status.window, status.final), said)
         if first is not said:  # a report again: a copy on the way, or a module restarted within its window
             if first != said:
                 raise MessageError(f"a second report of {status.module}'s window {status.window}, unlike the first: "
                                    f"do two processes run {status.module}? (start each module once)")
             return
+        if len(reported) > REPORTS_REMEMBERED:  # a run's worth would grow without bound
+            del reported[min(reported)]
         self.module_dropped[status.module] = status.dropped
         if status.final:
             self.final[status.module] = status

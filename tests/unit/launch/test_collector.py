@@ -372,3 +372,15 @@ def test_a_second_report_of_a_window_is_taken_once_and_one_unlike_the_first_is_r
     assert sorted(theta_rows(tmp_path)) == [(1, m) for m in ("front", "hind", "left", "right", "spine")]
     spine = next(line for line in (tmp_path / "theta.csv").read_text().splitlines() if ",spine," in line)
     assert float(spine.split(",")[3]) == report("spine", 1).theta[0], "the first report's θ"
+
+
+
+def test_the_launcher_remembers_only_a_modules_latest_reports(tmp_path):
+    """A run of MAX_TICKS would otherwise hold some 4 GB of reports."""
+    from launch.distributed import REPORTS_REMEMBERED
+
+    config = RunConfig(robot="type1", duration_s=400.0)
+    collector = collector_for(tmp_path, config)
+    for window in range(3 * REPORTS_REMEMBERED):
+        collector.on_status(Status("spine", window, "plus", window // 2, THETA, THETA, False, 0))
+    assert len(collector.reported["spine"]) == REPORTS_REMEMBERED

@@ -87,7 +87,6 @@ def test_config_validation():
     assert ticks_in(2.0, 0.02, "window_s") == 100
 
 
-
 @pytest.mark.parametrize("config, control_period_s, problem", [
     (RewardConfig(window_s=2.5, settle_s=2.4999999999), DT, "leaves no tick of the 2.5 s window measured"),
     (RewardConfig(), -0.02, "control_period_s must be > 0, got -0.02"),
