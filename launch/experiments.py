@@ -35,6 +35,7 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Mapping
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -353,12 +354,13 @@ def check_same_settings(run_dir: Path, config: RunConfig) -> None:
         )
 
 
-def resolve(trial: Trial, out_dir: Path) -> Trial:
-    """The trial with its initial θ filled in from its finished source."""
+def resolve(trial: Trial, out_dir: Path, read: Mapping[str, dict[str, tuple[float, ...]]] = {}) -> Trial:
+    """The trial with its initial θ filled in from its finished source; ``read``: the final θ
+    of sources read already, by their run directory (theta.csv is not read again)."""
     if trial.source is None:
         return trial
     try:
-        theta = final_theta(out_dir / trial.source)
+        theta = read[trial.source] if trial.source in read else final_theta(out_dir / trial.source)
     except (OSError, ValueError, KeyError, TypeError) as err:  # damaged since it completed
         raise ExperimentError(f"{out_dir / trial.source / 'theta.csv'} cannot be read ({type(err).__name__}: {err}); "
                               "remove its run (the sweep then runs it again)") from None

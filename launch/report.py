@@ -122,12 +122,15 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
     planned = {trial.rel_dir: trial for experiment in experiments
                for trial in ex.plan(experiment, 1 + max(found, default=0), scale, "inproc")}
 
+    final_theta: dict[str, dict[str, tuple[float, ...]]] = {}
+    """Of each run loaded so far (a re-evaluation's source comes before it): its final θ."""
+
     def unlike_the_plan(rel_dir: str, run) -> str | None:
         """Why the run is not the trial the sweep would run there, if it is not."""
         trial = planned[rel_dir]
         if trial.source is not None and not ex.is_completed(out_dir / trial.source):
             return f"its source {trial.source} is not complete, so its initial θ cannot be checked"
-        differing = ex.resolve(trial, out_dir).config.differences(run.config, frozenset({"engine"}))
+        differing = ex.resolve(trial, out_dir, final_theta).config.differences(run.config, frozenset({"engine"}))
         return f"run with other settings than the sweep's ({', '.join(differing)} differ)" if differing else None
 
     def seeds(rel: str) -> list[str]:
@@ -146,6 +149,8 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
             except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # damaged by hand, or by a disk
                 raise ex.ExperimentError(f"{out_dir / rel_dir} cannot be read ({type(err).__name__}: {err}); repair "
                                          "or remove it (a sweep into the directory runs it again)") from None
+            if run is not None:
+                final_theta[rel_dir] = {m: tuple(theta.tolist()) for m, theta in run.theta.items()}
             if run is None:
                 condition.uncounted.append((rel_dir, ex.unfinished_status(out_dir / rel_dir)))
             elif unlike := unlike_the_plan(rel_dir, run):
