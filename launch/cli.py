@@ -13,6 +13,7 @@ import re
 import signal
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import NoReturn
 
@@ -204,9 +205,9 @@ def mujoco_refuses(morphology: Morphology, terrain: Terrain, physics: PhysicsCon
 def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     morphology = load_morphology(args.robot)
     failures = tuple(Failure.parse(text) for text in args.fail)
-    if len({failure.module for failure in failures}) < len(failures):  # a locked module cannot fail again
-        twice = next(f.module for f in failures if sum(g.module == f.module for g in failures) > 1)
-        raise ValueError(f"--fail names module {twice!r} more than once")
+    named = Counter(failure.module for failure in failures)
+    if twice := [module for module, times in named.items() if times > 1]:  # a locked module cannot fail again
+        raise ValueError(f"--fail names module {twice[0]!r} more than once")
     if args.freeze_on_fail and not failures:
         raise ValueError("--freeze-on-fail: only with --fail (without a failure nothing is frozen)")
     morphosis = tuple(sorted((*map(Morphosis.parse_attach, args.attach), *map(Morphosis.parse_detach, args.detach)),

@@ -9,6 +9,8 @@ import signal
 import sys
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""bus.runtime.STOP_SIGNALS; not imported from there, as that imports Zenoh and msgpack before
+the handlers below are in place."""
 
 
 def _stopped_while_loading(_signum, _frame) -> None:
