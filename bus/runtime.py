@@ -12,6 +12,7 @@ import os
 import queue
 import signal
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable
@@ -379,13 +380,18 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
 
 def make_directory(path: Path, option: str) -> None:
     """Make the directory that ``option`` (e.g. --out) names; ValueError naming the option if
-    it cannot be one."""
+    it cannot be one, or if no file can be made in it (a read-only mount, another user's)."""
     if path.exists() and not path.is_dir():
         raise ValueError(f"{option} {path} is a file, not a directory")
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ValueError(f"{option} {path}: cannot make the directory: {err.strerror or err}") from None
+    try:  # a trial file: os.access grants root a directory that still refuses files (/sys/fs)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as err:
+        raise ValueError(f"{option} {path}: cannot write in the directory: {err.strerror or err}") from None
 
 
 @contextlib.contextmanager

@@ -133,3 +133,9 @@ def test_an_earlier_run_that_cannot_be_set_aside_is_refused_and_left_alone(tmp_p
     code, error = exit_code_and_error(capsys, *RUN, "--out", str(out))
     assert code == 2 and f"--out {out} holds an earlier run that cannot be set aside as {out}-" in error
     assert error.endswith(": Permission denied") and sorted(p.name for p in out.iterdir()) == before
+
+
+def test_an_out_dir_that_cannot_be_written_is_refused_before_the_run(unwritable_dir, capsys):
+    """Before, the run started and failed at its first file, exit code 1."""
+    code, error = exit_code_and_error(capsys, *RUN, "--out", str(unwritable_dir))
+    assert code == 2 and error.startswith(f"roombots run: error: --out {unwritable_dir}: cannot write in the directory")
