@@ -35,7 +35,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
@@ -201,14 +201,14 @@ def random_reeval_condition(robot: str) -> str:
     return f"reeval-{robot}-random"
 
 
-def morphology_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
+def morphology_trials(seeds: Sequence[int], scale: Scale, engine: str) -> list[Trial]:
     """Both robots with both learners, and random search's best gaits re-evaluated (its
     maximum is one window's reward, which a transient between two random gaits can make)."""
     learning = [morphology_trial(robot, learner, seed, scale, engine)
-                for robot in MORPHOLOGY_S for learner in LEARNERS for seed in range(n)]
+                for robot in MORPHOLOGY_S for learner in LEARNERS for seed in seeds]
     return learning + [reeval_trial("morphology", random_reeval_condition(robot),
                                     morphology_trial(robot, "random", seed, scale, engine), scale, engine)
-                       for robot in MORPHOLOGY_S for seed in range(n)]
+                       for robot in MORPHOLOGY_S for seed in seeds]
 
 
 def failure_condition(kind: str, adapt: bool) -> str:
@@ -221,18 +221,18 @@ def failure_run_s(scale: Scale) -> float:
     return max(scale.seconds(FAILURE_RUN_S), scale.seconds(FAILURE_AT_S) + scale.iteration_s)
 
 
-def failure_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
+def failure_trials(seeds: Sequence[int], scale: Scale, engine: str) -> list[Trial]:
     """The four failure conditions per seed; in process, after the Type 1 SPSA trials that they
     continue from (so `experiment failure` alone runs each seed's first 2000 s once too)."""
     at = scale.seconds(FAILURE_AT_S)
     assert at == scale.seconds(MORPHOLOGY_S["type1"]), "failure branches start where the Type 1 trials end"
-    sources = [morphology_trial("type1", "spsa", seed, scale, engine) for seed in range(n)] if engine == "inproc" else []
-    return sources + [
+    sources = {seed: morphology_trial("type1", "spsa", seed, scale, engine) for seed in seeds} if engine == "inproc" else {}
+    return [*sources.values()] + [
         Trial("failure", failure_condition(kind, adapt), seed,
               make_config(engine, duration=failure_run_s(scale), fail=[f"{module}@{at!r}"],
                           freeze_on_fail=not adapt, seed=seed),
               branch_of=sources[seed].rel_dir if sources else None)
-        for kind, module in FAILED_MODULES.items() for adapt in (True, False) for seed in range(n)
+        for kind, module in FAILED_MODULES.items() for adapt in (True, False) for seed in seeds
     ]
 
 
@@ -251,10 +251,10 @@ REEVALUATIONS = tuple((a, a) for a in TERRAINS_M) + tuple((0.0, a) for a in TERR
 """(learned on, evaluated on): every gait on its own terrain, the flat gaits on the rough ones."""
 
 
-def terrain_trials(n: int, scale: Scale, engine: str) -> list[Trial]:
-    trials = [terrain_learning_trial(a, seed, scale, engine) for a in TERRAINS_M for seed in range(n)]
+def terrain_trials(seeds: Sequence[int], scale: Scale, engine: str) -> list[Trial]:
+    trials = [terrain_learning_trial(a, seed, scale, engine) for a in TERRAINS_M for seed in seeds]
     for learned_on, evaluated_on in REEVALUATIONS:
-        for seed in range(n):
+        for seed in seeds:
             trials.append(reeval_trial("terrain", reeval_condition(learned_on, evaluated_on),
                                        terrain_learning_trial(learned_on, seed, scale, engine), scale, engine, evaluated_on))
     return trials
@@ -267,11 +267,11 @@ def experiments_of(name: str) -> tuple[str, ...]:
     return EXPERIMENTS if name == "all" else (name,)
 
 
-def plan(name: str, n: int, scale: Scale, engine: str) -> list[Trial]:
-    """Every trial of experiment ``name`` ("all": of every experiment), each once."""
+def plan(name: str, seeds: Sequence[int], scale: Scale, engine: str) -> list[Trial]:
+    """Every trial of experiment ``name`` ("all": of every experiment) for each of seeds, each once."""
     trials: dict[str, Trial] = {}
     for experiment in experiments_of(name):
-        for trial in PLANS[experiment](n, scale, engine):
+        for trial in PLANS[experiment](seeds, scale, engine):
             trials.setdefault(trial.rel_dir, trial)
     return list(trials.values())
 
@@ -635,7 +635,7 @@ def run_experiment(name: str, n: int, jobs: int, engine: str, out_dir: Path, sca
             return SweepResult([], [], {}), write_report(out_dir, held)
     scale = Scale.for_defaults(1.0 if scale_factor is None else scale_factor)
     try:  # before the manifest commits out_dir to this scale
-        trials = plan(name, n, scale, engine)
+        trials = plan(name, range(n), scale, engine)
     except ValueError as err:  # a duration the runs refuse (--duration-scale 1e6: Type 2 for 8e9 s)
         raise ExperimentError(f"--duration-scale {scale.factor:g}: {err}") from None
     with sweep_lock(out_dir):

@@ -118,9 +118,9 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
     at this scale would give them (the engine aside; a re-evaluation's initial θ is its
     source's final θ)."""
     conditions: dict[tuple[str, str], Condition] = {}
-    found = [int(p.name[4:]) for p in out_dir.glob("*/*/seed*") if p.name[4:].isdigit()]
+    found = sorted({int(p.name[4:]) for p in out_dir.glob("*/*/seed*") if p.name[4:].isdigit()})
     planned = {trial.rel_dir: trial for experiment in experiments
-               for trial in ex.plan(experiment, 1 + max(found, default=0), scale, "inproc")}
+               for trial in ex.plan(experiment, found, scale, "inproc")}
 
     final_theta: dict[str, dict[str, tuple[float, ...]]] = {}
     """Of each run loaded so far (a re-evaluation's source comes before it): its final θ."""

@@ -33,7 +33,7 @@ def test_the_failure_trials_run_past_the_failure_at_any_scale():
     """Scaled down to one iteration, the failure (at 2000 s) and the run's end (4000 s) would
     fall on the same instant, which no run can take."""
     tiny = ex.Scale(0.001, 5.0)
-    trials = [t for t in ex.plan("failure", 1, tiny, "inproc") if t.experiment == "failure"]
+    trials = [t for t in ex.plan("failure", range(1), tiny, "inproc") if t.experiment == "failure"]
     [failure] = {t.config.failures[0].time_s for t in trials}
     assert failure == 5.0
     assert {t.config.duration_s for t in trials} == {10.0}
@@ -42,7 +42,7 @@ def test_the_failure_trials_run_past_the_failure_at_any_scale():
 
 def test_the_protocol_of_each_experiment():
     scale = ex.Scale(1.0, 4.0)
-    morphology = ex.plan("morphology", 10, scale, "inproc")
+    morphology = ex.plan("morphology", range(10), scale, "inproc")
     assert len(morphology) == 40 + 20  # and random search's best gaits re-evaluated
     by = {(t.condition, t.seed): t.config for t in morphology}
     best_gait = next(t for t in morphology if t.rel_dir == "morphology/reeval-type2-random/seed7")
@@ -51,13 +51,13 @@ def test_the_protocol_of_each_experiment():
     assert by[("type1-spsa", 3)].duration_s == 2000 and by[("type2-random", 9)].duration_s == 8000
     assert by[("type2-spsa", 0)].spsa.perturbation_c == 0.05 and by[("type1-spsa", 0)].spsa.perturbation_c == 0.025
     assert by[("type1-random", 4)].learner == "random" and by[("type1-random", 4)].seed == 4
-    failure = {(t.condition, t.seed): t.config for t in ex.plan("failure", 2, scale, "zenoh")}
+    failure = {(t.condition, t.seed): t.config for t in ex.plan("failure", range(2), scale, "zenoh")}
     assert sorted({c for c, _ in failure}) == ["left-adapt", "left-noadapt", "spine-adapt", "spine-noadapt"]
     back = failure[("spine-noadapt", 1)]
     assert back.duration_s == 4000 and back.freeze_on_fail and back.engine == "zenoh"
     assert [(f.module, f.time_s) for f in back.failures] == [("spine", 2000.0)]
     assert not failure[("left-adapt", 0)].freeze_on_fail
-    terrain = ex.plan("terrain", 2, scale, "inproc")
+    terrain = ex.plan("terrain", range(2), scale, "inproc")
     learning = [t for t in terrain if t.source is None]
     assert sorted(t.rel_dir for t in learning) == sorted(
         ["morphology/type1-spsa/seed0", "morphology/type1-spsa/seed1", "terrain/a0.075/seed0",
@@ -68,24 +68,24 @@ def test_the_protocol_of_each_experiment():
     assert flat_on_rough.source == "morphology/type1-spsa/seed1"
     assert flat_on_rough.config.learner == "frozen" and flat_on_rough.config.world.terrain.amplitude_m == 0.15
     assert flat_on_rough.config.duration_s == 230.0
-    assert len(ex.plan("all", 2, scale, "inproc")) == 8 + 4 + 8 + 4 + 10  # the a = 0 runs are the morphology ones
+    assert len(ex.plan("all", range(2), scale, "inproc")) == 8 + 4 + 8 + 4 + 10  # the a = 0 runs are the morphology ones
 
 
 def test_inproc_failure_trials_continue_from_the_type1_learning_trials():
     scale = ex.Scale(1.0, 4.0)
-    trials = {t.rel_dir: t for t in ex.plan("all", 2, scale, "inproc")}
+    trials = {t.rel_dir: t for t in ex.plan("all", range(2), scale, "inproc")}
     assert {d for d, t in trials.items() if t.save_state} == {"morphology/type1-spsa/seed0", "morphology/type1-spsa/seed1"}
     assert trials["failure/spine-noadapt/seed1"].branch_of == "morphology/type1-spsa/seed1"
-    assert all(t.branch_of is None and not t.save_state for t in ex.plan("all", 2, scale, "zenoh"))
+    assert all(t.branch_of is None and not t.save_state for t in ex.plan("all", range(2), scale, "zenoh"))
 
 
 def test_the_failure_experiment_alone_runs_the_trials_it_continues_from():
     scale = ex.Scale(1.0, 4.0)
-    trials = {t.rel_dir: t for t in ex.plan("failure", 2, scale, "inproc")}
+    trials = {t.rel_dir: t for t in ex.plan("failure", range(2), scale, "inproc")}
     assert {d for d, t in trials.items() if t.save_state} == {"morphology/type1-spsa/seed0", "morphology/type1-spsa/seed1"}
     branched = [t for t in trials.values() if t.experiment == "failure"]
     assert len(branched) == 8 and all(t.branch_of in trials for t in branched)
-    assert all(t.experiment == "failure" for t in ex.plan("failure", 2, scale, "zenoh"))
+    assert all(t.experiment == "failure" for t in ex.plan("failure", range(2), scale, "zenoh"))
 
 
 def test_learning_settings_are_the_run_commands_defaults():
@@ -97,7 +97,7 @@ def test_learning_settings_are_the_run_commands_defaults():
 
 
 def test_config_round_trips_through_config_json():
-    config = dataclasses.replace(ex.failure_trials(1, ex.Scale(0.01, 4.0), "zenoh")[0].config,
+    config = dataclasses.replace(ex.failure_trials(range(1), ex.Scale(0.01, 4.0), "zenoh")[0].config,
                                  initial_theta={"spine": (0.1,) * 9})
     assert ex.run_config_from_dict(json.loads(json.dumps(config.to_dict()))) == config
 

@@ -292,7 +292,7 @@ def test_trials_found_that_did_not_complete_or_ran_other_settings_are_listed_and
     from world_sim.morphology import load_morphology
 
     scale = Scale.for_defaults(0.0025)  # Type 1: 5 s
-    planned = {trial.rel_dir: trial.config for trial in plan("morphology", 4, scale, "inproc")}
+    planned = {trial.rel_dir: trial.config for trial in plan("morphology", range(4), scale, "inproc")}
     condition = tmp_path / "morphology" / "type1-spsa"
     for seed in range(4):
         config = planned[f"morphology/type1-spsa/seed{seed}"]
@@ -330,3 +330,25 @@ def test_a_report_plans_only_the_experiments_it_reports():
 
     conditions = collect(Path("/nonexistent"), ("terrain",), Scale(300.0, 5.0))
     assert {experiment for experiment, _ in conditions} == {"terrain"}
+
+
+def test_a_report_plans_only_the_seeds_it_finds(tmp_path, monkeypatch):
+    """It planned every seed up to the highest folder's: a stray seed999999 made it plan some
+    ten million trials."""
+    import launch.experiments as ex
+
+    condition = tmp_path / "morphology" / "type1-spsa"
+    for seed in (7, 999999):
+        (condition / f"seed{seed}").mkdir(parents=True)
+    planned_seeds = []
+    real_plan = ex.plan
+
+    def plan(name, seeds, scale, engine):
+        planned_seeds.append(list(seeds))  # before the plan: the old code's range would take minutes
+        return real_plan(name, seeds, scale, engine)
+
+    monkeypatch.setattr(ex, "plan", plan)
+    conditions = collect(tmp_path, ("morphology",), Scale())
+    assert planned_seeds == [[7, 999999]]
+    assert [rel for rel, _ in conditions["morphology", "type1-spsa"].uncounted] == [
+        "morphology/type1-spsa/seed7", "morphology/type1-spsa/seed999999"]
