@@ -322,11 +322,12 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
             raise ValueError(f"--out {out_dir} holds {', '.join(held)} that no run wrote (it has no config.json); "
                              "give another directory")
         return None
-    if not is_run_config(config):
+    recorded = run_config_at(config)
+    if recorded is None:
         raise ValueError(f"--out {out_dir} holds a config.json that no run wrote; give another directory")
     if run_in_progress(out_dir):
         raise ValueError(f"--out {out_dir} holds a run that is still going")
-    stem = f"{out_dir.name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(started_unix_s(config)))}"
+    stem = f"{out_dir.name}-{time.strftime('%Y%m%d-%H%M%S', time.localtime(started_unix_s(recorded, config)))}"
     target, n = out_dir.with_name(stem), 2
     while target.exists():
         target, n = out_dir.with_name(f"{stem}-{n}"), n + 1
@@ -340,23 +341,23 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
     return target
 
 
-def started_unix_s(path: Path) -> float:
-    """When the run of config.json ``path`` started: its started_unix_s, or for a config.json
-    without one the file's last change (a copy's is the copy's)."""
-    with contextlib.suppress(OSError, ValueError, TypeError, AttributeError, OverflowError):
-        started = json.loads(path.read_text()).get("started_unix_s")
+def started_unix_s(recorded: dict, path: Path) -> float:
+    """When the run of config.json ``path`` (read: ``recorded``) started: its started_unix_s,
+    or for a config.json without one the file's last change (a copy's is the copy's)."""
+    with contextlib.suppress(ValueError, TypeError, OverflowError):
+        started = recorded.get("started_unix_s")
         time.localtime(started)  # a number of seconds that is a time
         return float(started)
     return path.stat().st_mtime
 
 
-def is_run_config(path: Path) -> bool:
-    """Whether path is a config.json that RunRecorder wrote."""
+def run_config_at(path: Path) -> dict | None:
+    """The config.json at path if RunRecorder wrote it, else None."""
     try:
         config = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return False
-    return not missing_keys(config, ("run", "versions"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        return None
+    return None if missing_keys(config, ("run", "versions")) else config
 
 
 def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_progress: bool,

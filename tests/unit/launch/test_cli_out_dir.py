@@ -85,6 +85,8 @@ def test_a_run_holds_its_out_dir_until_its_learning_curve_is_drawn(tmp_path, cap
 
 @pytest.mark.parametrize("file, text, problem", [
     ("config.json", '{"editor": "vim"}', "holds a config.json that no run wrote"),
+    pytest.param("config.json", "[" * 100_000 + "]" * 100_000, "holds a config.json that no run wrote",
+                 id="nested-too-deeply"),  # was a traceback
     # A run into a sweep's directory would write its files beside the report; the sweep would
     # then refuse to go on (it holds a run), or the next run would rename the whole sweep away.
     ("experiment.json", '{"duration_scale": 1.0}', "holds a sweep (experiment.json), not a run"),
