@@ -66,6 +66,21 @@ def gait_at(run_dir: Path, at_s: float | None) -> Gait:
         raise RenderError(f"{run_dir / 'theta.csv'} cannot be read: {getattr(err, 'strerror', None) or err}") from None
 
 
+def check_gait_recorded(run_dir: Path, gait: Gait, at_s: float | None) -> None:
+    """RenderError if the run's final gait is wanted (at_s None) and theta.csv holds none,
+    though its summary.json counts iterations: replaying the initial θ would pass it off as
+    the learned gait."""
+    if at_s is not None or gait.iteration > 0:
+        return
+    try:
+        iterations = json.loads((run_dir / "summary.json").read_text())["iterations"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return  # a run still going, or killed before its summary: its initial θ is all it has
+    if isinstance(iterations, int) and iterations > 0:
+        raise RenderError(f"{run_dir / 'theta.csv'} holds no θ, though the run's summary.json counts "
+                          f"{iterations} iterations; give --at 0 to replay the initial θ")
+
+
 def recorded_config(run_dir: Path) -> dict:
     """config.json: the run's settings ("run") and robot as it recorded them."""
     try:
@@ -157,15 +172,21 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
         stopped = "" if ended_s == planned_s else f" (it stopped before its {planned_s:g} s)"
         raise RenderError(f"--at {at_s:g} is after the run's end at {ended_s:g} s{stopped}")
     gait = gait_at(run_dir, at_s)
+    check_gait_recorded(run_dir, gait, at_s)
     when = gait.t_s if at_s is None else at_s  # a stopped run's last gait: what had happened by then
     failed_here = {f.module for f in config.failures if f.time_s <= when}  # at their initial angles
     faulted = faulted_by(run_dir, when)
     failed = (*failed_here, *faulted)
     window_s = config.reward.window_s
     duration = max(window_s, math.ceil(seconds / window_s) * window_s)
+    shapes = [morphology]
     for change, shape in config.changes(morphology):  # the robot as it was then
+        shapes.append(shape)
         if change.tick * config.control_period_s <= when:
             morphology = shape
+    strangers = sorted(set(gait.theta).difference(*(shape.module_ids for shape in shapes)))
+    if strangers:  # a theta.csv of another run, or edited by hand
+        raise RenderError(f"{run_dir / 'theta.csv'} holds θ of {', '.join(strangers)}, which the run's robot never had")
     theta = {m: t for m, t in {**(config.initial_theta or {}), **gait.theta}.items() if m in morphology.module_ids}
     for module_id, module_theta in theta.items():  # damaged by hand or by a disk; a learner would refuse it
         try:

@@ -328,3 +328,27 @@ def test_a_run_is_replayed_on_the_robot_it_recorded_though_its_file_changed(tmp_
     assert replay_of(out, None, 1.0).morphology.to_dict() == recorded
     robot.unlink()
     assert replay_of(out, None, 1.0).morphology.to_dict() == recorded
+
+
+def test_a_final_gait_that_theta_csv_lost_is_refused_not_replaced_by_the_initial_one(run_dir, tmp_path, capsys):
+    """Its rows gone, the replay was of θ = 0.5 everywhere, titled as the run's."""
+    broken = tmp_path / "broken"
+    shutil.copytree(run_dir, broken)
+    header = (broken / "theta.csv").read_text().splitlines(keepends=True)[0]
+    (broken / "theta.csv").write_text(header)
+    code, err = roombots_here(capsys, "render", str(broken), "--out", str(tmp_path / "x.mp4"))
+    assert code == 2 and err.strip().splitlines()[-1].endswith(
+        f"{broken / 'theta.csv'} holds no θ, though the run's summary.json counts 2 iterations; "
+        "give --at 0 to replay the initial θ")
+    assert replay_of(broken, 0.0, 1.0).gait.iteration == 0
+
+
+def test_a_theta_of_a_module_the_robot_never_had_is_refused(run_dir, tmp_path, capsys):
+    broken = tmp_path / "broken"
+    shutil.copytree(run_dir, broken)
+    last = (broken / "theta.csv").read_text().splitlines()[-1].split(",")
+    with open(broken / "theta.csv", "a") as theta:
+        theta.write(",".join([*last[:2], "tail", *last[3:]]) + "\n")
+    code, err = roombots_here(capsys, "render", str(broken), "--out", str(tmp_path / "x.mp4"))
+    assert code == 2 and err.strip().splitlines()[-1].endswith(
+        f"{broken / 'theta.csv'} holds θ of tail, which the run's robot never had")
