@@ -46,13 +46,17 @@ def test_a_branch_equals_the_run_straight_through(prefix, tmp_path, freeze):
     assert json.loads((tmp_path / "branch" / "config.json").read_text())["branch_of"] == str(prefix)
 
 
-def test_a_branchs_realtime_factor_counts_only_the_robot_time_it_simulated(prefix, tmp_path):
+def test_a_branchs_realtime_factor_counts_only_the_robot_time_it_simulated(prefix, tmp_path, monkeypatch):
+    import time
+
     longer = dataclasses.replace(PREFIX, duration_s=20.0)
     recorder = RunRecorder(tmp_path, {"run": longer.to_dict()}, WINDOWS_PER_ITERATION, longer.reward.measured_s)
     state = load_branch(prefix / STATE_FILE, longer, recorder)
     assert state.tick * longer.control_period_s == PREFIX.duration_s
-    assert recorder.sim_time_at_start_s == PREFIX.duration_s
-    recorder.close()
+    window_s = longer.reward.window_s
+    recorder.reward(PREFIX.n_windows, PREFIX.duration_s + window_s, 0.1, "plus")  # the branch's first window
+    monkeypatch.setattr(time, "perf_counter", lambda: recorder.started + 2.0)  # 2 s of wall time since the start
+    assert recorder.close()["realtime_factor"] == pytest.approx(window_s / 2.0)
 
 
 def test_the_prefix_rows_are_the_saved_runs_rows(prefix, tmp_path):
