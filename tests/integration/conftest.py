@@ -3,6 +3,7 @@ clean up after themselves: every process a test's launcher started is killed at 
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
@@ -75,7 +76,9 @@ def sigterm_a_thread_other_than_the_main_one(pid: int) -> None:
     assert ctypes.CDLL("libc.so.6").tgkill(pid, other, signal.SIGTERM) == 0
 
 
-def wait_until_gone(launcher_pid: int, timeout_s: float) -> list[int]:
+def wait_until_gone(launcher_pid: int, timeout_s: float = 60.0) -> list[int]:
+    """The processes of launcher_pid's still running once they are gone or timeout_s has passed
+    (long: on a loaded machine, seven of them must each notice, close Zenoh and exit)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         left = launched_by(launcher_pid)
@@ -131,6 +134,16 @@ class Roombots:
                     os.kill(pid, signal.SIGKILL)
                 except ProcessLookupError:
                     pass
+
+
+@pytest.fixture(autouse=True)
+def nothing_this_process_launched_outlives_the_test():
+    """Kills what a zenoh run inside pytest itself (roombots_here, execute_run) left behind
+    when its test failed: such processes are pytest's own children, which no Roombots tracks."""
+    yield
+    for pid in launched_by(os.getpid()):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
 
 
 @pytest.fixture

@@ -310,9 +310,13 @@ def test_a_world_stopped_while_it_builds_and_settles_its_robot_stops_cleanly(sig
     world = subprocess.Popen([sys.executable, "-m", "world_sim", "--run-config", str(path), "--no-scouting",
                               "--listen", loopback_endpoint(free_tcp_port())],
                              stderr=subprocess.PIPE, text=True, preexec_fn=dies_with_pytest)
-    wait_until_it_catches_sigterm(world.pid)
-    world.send_signal(getattr(signal, sig))
-    _, err = world.communicate(timeout=60)
+    try:
+        wait_until_it_catches_sigterm(world.pid)
+        world.send_signal(getattr(signal, sig))
+        _, err = world.communicate(timeout=60)
+    finally:  # not left to simulate its 600 s
+        world.kill()
+        world.wait()
     assert world.returncode == 0 and "Traceback" not in err, err
     assert f"world world_sim: stopping on {sig}" in err, "stopped in the build, not once the session was open"
 

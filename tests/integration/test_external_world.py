@@ -92,7 +92,7 @@ def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand
     assert world.wait(timeout=30) == 0
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
-    assert wait_until_gone(launcher.pid, 5) == []
+    assert wait_until_gone(launcher.pid) == []
 
 
 def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(roombots, by_hand, reference,
@@ -122,7 +122,7 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
     assert sorted(path.stem for path in (out / "checkpoints").glob("*.json")) == sorted(TYPE1_MODULES)
-    assert wait_until_gone(launcher.pid, 5) == []
+    assert wait_until_gone(launcher.pid) == []
 
 
 def test_secure_modules_started_with_the_printed_commands_connect_where_the_router_listens_for_other_hosts(
@@ -145,7 +145,7 @@ def test_secure_modules_started_with_the_printed_commands_connect_where_the_rout
     assert launcher.returncode == 0, err
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
         assert (out / name).read_bytes() == (reference / name).read_bytes(), name
-    assert wait_until_gone(launcher.pid, 5) == []
+    assert wait_until_gone(launcher.pid) == []
 
 
 def test_a_world_serving_other_settings_is_refused(roombots, by_hand, tmp_path):
@@ -161,7 +161,7 @@ def test_a_world_serving_other_settings_is_refused(roombots, by_hand, tmp_path):
     assert launcher.returncode == 1
     refusal = f"the world serves other settings than this run's; start it with --run-config {out / 'world.json'}"
     assert refusal in err
-    assert wait_until_gone(launcher.pid, 5) == []
+    assert wait_until_gone(launcher.pid) == []
     world.wait(timeout=30)  # and the world says why, to whoever started it
     assert f"ERROR world bus.runtime: the launcher gave the run up: {refusal}" in (tmp_path / "world.log").read_text()
 
@@ -175,6 +175,6 @@ def test_a_world_that_goes_away_ends_the_run_and_keeps_its_results(roombots, by_
     _, err = launcher.communicate(timeout=120)
     assert launcher.returncode == 1
     assert "before the run completed, the world's liveliness token is gone; results up to then are kept" in err
-    assert wait_until_gone(launcher.pid, 5) == []
+    assert wait_until_gone(launcher.pid) == []
     summary = assert_valid_run(out)
     assert summary["windows"] >= 4

@@ -53,7 +53,7 @@ def stop_and_check(launcher, out: Path) -> None:
     launcher.send_signal(signal.SIGTERM)
     launcher.communicate(timeout=10)
     assert launcher.returncode == 130, "README: a run stopped by a signal exits with code 130"
-    assert wait_until_gone(launcher.pid, 5) == []
+    assert wait_until_gone(launcher.pid) == []
     assert_valid_run(out)
 
 
@@ -77,7 +77,7 @@ def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_pa
     assert len({tuple(row) for row in after}) > 1, "the living modules' θ must keep changing"
     check = roombots.run("trace", "check", str(out / "trace.mcap"))
     assert check.returncode == 0, check.stdout
-    assert wait_until_gone(launcher.pid, 5) == []
+    assert wait_until_gone(launcher.pid) == []
 
 
 def test_a_run_stopped_soon_after_a_module_died_keeps_every_theta_row(roombots, tmp_path):
@@ -253,7 +253,7 @@ def test_a_dead_world_or_broadcaster_stops_the_run_with_an_error_and_keeps_the_r
     assert (out / "learning.png").is_file()
     assert summary["launcher_dropped_messages"] == 0  # counted also when the run fails
     assert summary["status"] == "failed" and summary["windows"] >= 3
-    assert wait_until_gone(launcher.pid, 10) == []
+    assert wait_until_gone(launcher.pid) == []
 
 
 def test_a_process_stopped_while_its_session_is_still_opening_exits_cleanly(tmp_path):

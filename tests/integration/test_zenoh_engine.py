@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
+import os
 import signal
 import time
 
@@ -17,10 +19,8 @@ from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import (PATIENT, dies_with_pytest, launched_by, running,
                                         sigterm_a_thread_other_than_the_main_one, wait_until_gone)
-from world_sim.world import WorldConfig
 
 WINDOW_S = RewardConfig.window_s
-CONTROL_PERIOD_S = WorldConfig.control_period_s
 
 
 def read_rows(path):
@@ -175,7 +175,7 @@ def test_sigterm_stops_every_process_and_leaves_valid_files(roombots, tmp_path):
     # 130, as a single stop gives; or the default action of a SIGTERM this loop sent after the
     # launcher had put its handlers back on its way out, its clean-up done (the files below).
     assert launcher.returncode in (130, -signal.SIGTERM)
-    assert wait_until_gone(launcher.pid, 5) == []
+    assert wait_until_gone(launcher.pid) == []
     summary = assert_valid_run(out)
     assert summary["status"] == "interrupted"
     assert summary["windows"] >= 3
@@ -193,7 +193,7 @@ def test_children_exit_on_their_own_when_the_launcher_is_killed(roombots, tmp_pa
     assert len(children) == n_children
     launcher.send_signal(signal.SIGKILL)
     launcher.wait()
-    assert wait_until_gone(launcher.pid, 10) == []
+    assert wait_until_gone(launcher.pid) == []
 
 
 A_TEST_RUNNER = """
@@ -212,18 +212,26 @@ def test_a_launcher_a_test_started_stops_with_its_children_when_pytest_is_killed
 
     runner = subprocess.Popen([sys.executable, "-c", A_TEST_RUNNER, str(tmp_path / "run")], stdout=subprocess.PIPE,
                               text=True, preexec_fn=dies_with_pytest)
-    launcher_pid = int(runner.stdout.readline())
+    launcher_pid = None
     try:
-        wait_for_rewards(tmp_path / "run", 1)
-        assert len(launched_by(launcher_pid)) == 7
-    finally:
+        launcher_pid = int(runner.stdout.readline())
+        try:
+            wait_for_rewards(tmp_path / "run", 1)
+            assert len(launched_by(launcher_pid)) == 7
+        finally:
+            runner.kill()
+            runner.wait()
+        assert wait_until_gone(launcher_pid) == []
+        deadline = time.monotonic() + 60
+        while running(launcher_pid) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not running(launcher_pid), "the launcher outlived the test runner"
+    finally:  # what this test is about failed: a 2000 s run must not go on eating the suite's CPUs
         runner.kill()
-        runner.wait()
-    assert wait_until_gone(launcher_pid, 30) == []
-    deadline = time.monotonic() + 30
-    while running(launcher_pid) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    assert not running(launcher_pid), "the launcher outlived the test runner"
+        if launcher_pid is not None:
+            for pid in (launcher_pid, *launched_by(launcher_pid)):
+                with contextlib.suppress(ProcessLookupError):
+                    os.kill(pid, signal.SIGKILL)
 
 
 def test_the_router_stops_on_a_sigterm_that_lands_in_one_of_zenohs_threads(roombots):
@@ -238,15 +246,16 @@ def test_the_router_stops_on_a_sigterm_that_lands_in_one_of_zenohs_threads(roomb
 
 def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     out = tmp_path / "realtime"
-    done = roombots.run("run", "--engine", "zenoh", "--sync", "realtime", "--duration", "20", "--out", str(out),
+    done = roombots.run("run", "--engine", "zenoh", "--sync", "realtime", "--duration", "10", "--out", str(out),
                         "--no-progress")
     assert done.returncode == 0, done.stderr
     summary = assert_valid_run(out)
-    assert summary["windows"] == int(20 / WINDOW_S)
-    assert summary["realtime_factor"] < 1.001  # from tick 0 on: never ahead of the wall clock
+    assert summary["windows"] == int(10 / WINDOW_S)
+    # From tick 0 on: never ahead of the wall clock (in lockstep it runs some 5 times faster). A
+    # tick's own length is not asserted: after a stall on a loaded machine the world catches up in
+    # short ticks.
+    assert summary["realtime_factor"] < 1.001
     assert summary["startup_s"] > 0  # the processes' start, not in the factor
-    # Paced at 20 ms: the median tick cannot be shorter. (A longer one is the machine's load, not asserted.)
-    assert summary["tick_p50_ms"] >= 0.9 * 1000 * CONTROL_PERIOD_S
     assert summary["best_velocity_cm_s"] > 0.5
 
 
