@@ -84,16 +84,18 @@ def test_once_the_launcher_has_answered_a_new_peer_reaches_its_subscribers():
     linked the two; bus.runtime.wait_for_launcher waits for that, so the very first message
     published after it (a restarted broadcaster's first reward) reaches the launcher."""
     endpoint = loopback_endpoint(free_tcp_port())
-    hub = zenoh.open(zenoh_config(listen=[endpoint]))
-    launcher = zenoh.open(zenoh_config(connect=[endpoint]))
     received: list[bytes] = []
-    newcomers = []
+    sessions = []  # closed whatever fails
     try:
+        hub = zenoh.open(zenoh_config(listen=[endpoint]))
+        sessions.append(hub)
+        launcher = zenoh.open(zenoh_config(connect=[endpoint]))
+        sessions.append(launcher)
         launcher.declare_subscriber(keys.reward_key(ROBOT), lambda sample: received.append(sample.payload.to_bytes()))
         serve_receipts(launcher, ROBOT)
         for attempt in range(5):
             newcomer = zenoh.open(zenoh_config(connect=[endpoint]))
-            newcomers.append(newcomer)
+            sessions.append(newcomer)
             assert wait_for_launcher(newcomer, ROBOT, timeout_s=10.0)
             newcomer.put(keys.reward_key(ROBOT), bytes([attempt]))
             deadline = time.monotonic() + 5.0
@@ -101,7 +103,7 @@ def test_once_the_launcher_has_answered_a_new_peer_reaches_its_subscribers():
                 time.sleep(0.01)
         assert received == [bytes([attempt]) for attempt in range(5)]
     finally:
-        for session in (*newcomers, launcher, hub):
+        for session in reversed(sessions):
             session.close()
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
 
@@ -40,33 +41,37 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
                               "--out", str(out), "--no-progress", "--zenoh-port", str(port),
                               "--secure-listen", other_host_endpoint, *PATIENT)
     wait_for_rewards(out, 1)
-    with pytest.raises(zenoh.ZError):
-        client(endpoint, "module-left", "not-the-password")
-    with pytest.raises(zenoh.ZError):
-        client(other_host_endpoint, "intruder", "intruder")
+    with contextlib.ExitStack() as sessions:  # each closed, whatever fails
 
-    left = client(other_host_endpoint, *credentials(out, "module-left"))
-    world_token = []  # a module watches it, to warn when the world goes
-    left.liveliness().declare_subscriber(keys.liveliness_key("robot", "world", "world"),
-                                         lambda s: world_token.append(s.kind), history=True)
-    watcher = client(endpoint, *credentials(out, "launcher"))
-    forged_seen, ticks = [], [0]
-    watcher.declare_subscriber(keys.setpoints_key("robot", "front"),
-                               lambda s: forged_seen.append(SetPoints.decode(s.payload.to_bytes()).angles_rad))
-    watcher.declare_subscriber(keys.tick_key("robot"), lambda s: ticks.append(Tick.decode(s.payload.to_bytes()).tick))
-    forged_key = left.declare_keyexpr(keys.setpoints_key("robot", "front"))
-    forged = []
+        def opened(*args) -> zenoh.Session:
+            return sessions.enter_context(contextlib.closing(client(*args)))
 
-    def forge():  # for the tick the world waits for: let through, the world would take them
-        left.put(forged_key, SetPoints("front", ticks[-1], (3.0, 3.0, 3.0)).encode())
-        forged.append(ticks[-1])
+        with pytest.raises(zenoh.ZError):
+            opened(endpoint, "module-left", "not-the-password")
+        with pytest.raises(zenoh.ZError):
+            opened(other_host_endpoint, "intruder", "intruder")
 
-    try:
-        err = repeat_while_running(launcher, forge, period_s=0.01)
-    finally:
-        time.sleep(0.2)
-        left.close()
-        watcher.close()
+        left = opened(other_host_endpoint, *credentials(out, "module-left"))
+        world_token = []  # a module watches it, to warn when the world goes
+        left.liveliness().declare_subscriber(keys.liveliness_key("robot", "world", "world"),
+                                             lambda s: world_token.append(s.kind), history=True)
+        watcher = opened(endpoint, *credentials(out, "launcher"))
+        forged_seen, ticks = [], [0]
+        watcher.declare_subscriber(keys.setpoints_key("robot", "front"),
+                                   lambda s: forged_seen.append(SetPoints.decode(s.payload.to_bytes()).angles_rad))
+        watcher.declare_subscriber(keys.tick_key("robot"),
+                                   lambda s: ticks.append(Tick.decode(s.payload.to_bytes()).tick))
+        forged_key = left.declare_keyexpr(keys.setpoints_key("robot", "front"))
+        forged = []
+
+        def forge():  # for the tick the world waits for: let through, the world would take them
+            left.put(forged_key, SetPoints("front", ticks[-1], (3.0, 3.0, 3.0)).encode())
+            forged.append(ticks[-1])
+
+        try:
+            err = repeat_while_running(launcher, forge, period_s=0.01)
+        finally:
+            time.sleep(0.2)  # the last samples' callbacks, before the sessions close
     assert launcher.returncode == 0, err
     assert world_token[:1] == [zenoh.SampleKind.PUT], "the module's access rules let it see the world's token"
     assert len(set(forged)) > 10, "set-points were forged for the ticks of the run"
