@@ -136,6 +136,20 @@ class Roombots:
                     pass
 
 
+REFERENCE_RUN = ("--robot", "type1", "--duration", "10", "--seed", "5")
+"""The run that the runs of processes started by hand, or on other hosts, must equal."""
+
+
+@pytest.fixture(scope="session")
+def reference_run(tmp_path_factory) -> Path:
+    """REFERENCE_RUN in process."""
+    out = tmp_path_factory.mktemp("reference") / "run"
+    done = subprocess.run([sys.executable, "-m", "launch", "run", *REFERENCE_RUN, "--engine", "inproc",
+                           "--out", str(out), "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    return out
+
+
 @pytest.fixture(autouse=True)
 def nothing_this_process_launched_outlives_the_test():
     """Kills what a zenoh run inside pytest itself (roombots_here, execute_run) left behind

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.conftest import PATIENT, dies_with_pytest, launched_by, wait_until_gone
+from tests.integration.conftest import PATIENT, REFERENCE_RUN, dies_with_pytest, launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
 
 WAITING = "waiting for the world: python3 -m "
@@ -71,19 +71,9 @@ def by_hand():
             proc.wait()
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory) -> Path:
-    """The in-process run that the runs with processes started by hand must equal."""
-    out = tmp_path_factory.mktemp("reference") / "run"
-    done = subprocess.run([sys.executable, "-m", "launch", "run", "--engine", "inproc", "--duration", "20", "--seed",
-                           "5", "--out", str(out), "--no-progress"], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
-    return out
-
-
-def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand, reference, tmp_path):
+def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand, reference_run, tmp_path):
     out = tmp_path / "external"
-    launcher, world_argv = start_launcher(roombots, out, "--duration", "20", "--seed", "5", *PATIENT)
+    launcher, world_argv = start_launcher(roombots, out, *REFERENCE_RUN, *PATIENT)
     assert world_argv[0] == "world_sim" and str(out / "world.json") in world_argv
     assert world_argv[world_argv.index("--deadline") + 1] == "60.0", "the printed command keeps --step-deadline"
     world = by_hand(world_argv, tmp_path / "world.log")
@@ -91,14 +81,14 @@ def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand
     assert launcher.returncode == 0, err + (tmp_path / "world.log").read_text()
     assert world.wait(timeout=30) == 0
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
-        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+        assert (out / name).read_bytes() == (reference_run / name).read_bytes(), name
     assert wait_until_gone(launcher.pid) == []
 
 
-def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(roombots, by_hand, reference,
+def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(roombots, by_hand, reference_run,
                                                                                 tmp_path):
     out = tmp_path / "external"
-    launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", "--duration", "20", "--seed", "5",
+    launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", *REFERENCE_RUN,
                               "--out", str(out), "--no-progress", *PATIENT)
     read: list[str] = []
     commands = {argv[argv.index("--module") + 1]: argv
@@ -120,20 +110,20 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
     _, err = launcher.communicate(timeout=240)
     assert launcher.returncode == 0, err
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
-        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+        assert (out / name).read_bytes() == (reference_run / name).read_bytes(), name
     assert sorted(path.stem for path in (out / "checkpoints").glob("*.json")) == sorted(TYPE1_MODULES)
     assert wait_until_gone(launcher.pid) == []
 
 
 def test_secure_modules_started_with_the_printed_commands_connect_where_the_router_listens_for_other_hosts(
-        roombots, by_hand, reference, tmp_path):
+        roombots, by_hand, reference_run, tmp_path):
     """Under --secure-listen the printed commands connect there (here a second loopback
     address stands for this host's), with their own credentials, not to the loopback port."""
     from bus.session import free_tcp_port
 
     out, other_host_endpoint = tmp_path / "external", f"tcp/127.0.0.2:{free_tcp_port()}"
     launcher = roombots.start("run", "--engine", "zenoh", "--external-modules", "--secure", "--secure-listen",
-                              other_host_endpoint, "--duration", "20", "--seed", "5", "--out", str(out), "--no-progress")
+                              other_host_endpoint, *REFERENCE_RUN, "--out", str(out), "--no-progress")
     read: list[str] = []
     for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES), read):
         module = argv[argv.index("--module") + 1]
@@ -144,7 +134,7 @@ def test_secure_modules_started_with_the_printed_commands_connect_where_the_rout
     _, err = launcher.communicate(timeout=240)
     assert launcher.returncode == 0, err
     for name in ("rewards.csv", "theta.csv", "events.jsonl"):
-        assert (out / name).read_bytes() == (reference / name).read_bytes(), name
+        assert (out / name).read_bytes() == (reference_run / name).read_bytes(), name
     assert wait_until_gone(launcher.pid) == []
 
 

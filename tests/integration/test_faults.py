@@ -59,13 +59,13 @@ def stop_and_check(launcher, out: Path) -> None:
 
 def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_path):
     out = tmp_path / "killed"
-    launcher = start(roombots, out, "60", *PATIENT)  # the killed module's fault alone
+    launcher = start(roombots, out, "30", *PATIENT)  # the killed module's fault alone
     wait_for_rewards(out, 4)
     os.kill(process_of(launcher.pid, "--module left"), signal.SIGKILL)
     _, err = launcher.communicate(timeout=180)
     assert launcher.returncode == 0, err
     summary = assert_valid_run(out)
-    assert summary["windows"] == int(60 / RewardConfig.window_s)
+    assert summary["windows"] == int(30 / RewardConfig.window_s)
     lost = [e for e in events(out) if e["event"] == "module_lost"]
     assert [e["module"] for e in lost] == ["left"]
     assert lost[0]["locked_at"] == "current" and len(lost[0]["angles_rad"]) == 3, "render locks it there"

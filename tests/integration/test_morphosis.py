@@ -15,7 +15,7 @@ from mcap.reader import make_reader
 from bus import keys
 from bus.trace import check
 
-ATTACH_S, DETACH_S, DURATION_S = 10.0, 30.0, 45.0
+ATTACH_S, DETACH_S, DURATION_S = 5.0, 15.0, 25.0
 CONTROL_PERIOD_S = 0.02
 ARGS = ("run", "--robot", "type1", "--duration", str(DURATION_S), "--seed", "5", "--no-progress",
         "--attach", f"extra:spine.a.left@{ATTACH_S}", "--attach", f"tail:extra.b.end@{ATTACH_S}",

@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from tests.integration.conftest import dies_with_pytest
+from tests.integration.conftest import REFERENCE_RUN, dies_with_pytest
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
                                 reason="needs root and iproute2 to make network namespaces")
@@ -57,16 +57,13 @@ def in_host(name: str, log, *argv: str) -> subprocess.Popen:
 
 
 @pytest.mark.slow
-def test_modules_on_two_other_hosts_reproduce_the_in_process_run(hosts, tmp_path):
-    reference = tmp_path / "reference"
-    subprocess.run([sys.executable, "-m", "launch", "run", "--engine", "inproc", "--duration", "20", "--seed", "5",
-                    "--out", str(reference), "--no-progress"], check=True, capture_output=True, timeout=120)
+def test_modules_on_two_other_hosts_reproduce_the_in_process_run(hosts, reference_run, tmp_path):
     log = open(tmp_path / "hosts.log", "w")
     procs = [in_host(hosts["a"], log, "-m", "launch", "router", "--listen", "tcp/0.0.0.0:7447")]
     try:
         out = tmp_path / "multihost"
         launcher = in_host(hosts["a"], subprocess.PIPE, "-m", "launch", "run", "--engine", "zenoh", "--router", "tcp/127.0.0.1:7447",
-                           "--external-modules", "--duration", "20", "--seed", "5", "--out", str(out), "--no-progress")
+                           "--external-modules", *REFERENCE_RUN, "--out", str(out), "--no-progress")
         procs.append(launcher)
         for host, modules in MODULES.items():
             for module in modules:
@@ -74,8 +71,8 @@ def test_modules_on_two_other_hosts_reproduce_the_in_process_run(hosts, tmp_path
                                      "--connect", f"tcp/{LINKS[host][0]}:7447", "--mode", "client"))
         output, _ = launcher.communicate(timeout=240)
         assert launcher.returncode == 0, output + (tmp_path / "hosts.log").read_text()
-        assert (out / "rewards.csv").read_bytes() == (reference / "rewards.csv").read_bytes()
-        assert (out / "theta.csv").read_bytes() == (reference / "theta.csv").read_bytes()
+        assert (out / "rewards.csv").read_bytes() == (reference_run / "rewards.csv").read_bytes()
+        assert (out / "theta.csv").read_bytes() == (reference_run / "theta.csv").read_bytes()
     finally:
         for proc in procs:
             if proc.poll() is None:

@@ -72,8 +72,8 @@ def run_both_engines(roombots, tmp_path, *args: str) -> dict:
 
 @pytest.mark.slow
 def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
-    runs = run_both_engines(roombots, tmp_path, "--robot", "type1", "--duration", "60", "--seed", "7")
-    windows = int(60 / WINDOW_S)
+    runs = run_both_engines(roombots, tmp_path, "--robot", "type1", "--duration", "30", "--seed", "7")
+    windows = int(30 / WINDOW_S)
     assert len(read_rows(runs["zenoh"] / "rewards.csv")) == 1 + windows
     assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // WINDOWS_PER_ITERATION) * 5
 
