@@ -15,6 +15,8 @@ from pathlib import Path
 
 import pytest
 
+from tests.shared import running
+
 
 PATIENT = ("--step-deadline", "60")
 """For zenoh runs that must equal another run bit for bit, or count their faults: a module
@@ -29,15 +31,6 @@ def dies_with_pytest() -> None:
     timeout's SIGKILL runs no fixture's teardown), so that a launcher still running stops
     its children too."""
     _prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-
-
-def running(pid: int) -> bool:
-    """Whether process pid exists and has not ended: a zombie has (who reaps an orphan is the
-    container's PID 1's business)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
-    except OSError:
-        return False
 
 
 def catches_sigterm(pid: int) -> bool:

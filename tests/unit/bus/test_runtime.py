@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
 from bus.runtime import write_json_atomic
+from tests.shared import running
 
 
 def test_an_atomic_write_that_fails_reports_its_own_error(tmp_path):
@@ -158,14 +157,6 @@ def test_a_query_nobody_answers_suspects_the_credentials_where_there_are_some_el
     assert done.returncode == 1, done.stderr
     last = done.stderr.strip().splitlines()[-1]
     assert last.endswith("no answer on roombots/r/world/neighbours within 5 s" + cause), last
-
-
-def running(pid: int) -> bool:
-    """Whether process pid is alive (not gone, nor a zombie nobody has reaped)."""
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
 
 
 @pytest.mark.parametrize("started_by_launcher", [True, False])

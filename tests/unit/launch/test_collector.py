@@ -7,18 +7,11 @@ from bus.schema import Event, Reward, Status
 from launch.config import WINDOWS_PER_ITERATION, Morphosis, RunConfig
 from launch.distributed import FINAL_REPORT_WAIT_S, LATE_REPORT_S, UNREPORTED, Collector
 from launch.recorder import RunRecorder
+from tests.shared import FakeClock
 from world_sim.morphology import load_morphology
 
 THETA = (0.5,) * 9
 TYPE1 = load_morphology("type1")
-
-
-class FakeClock:
-    def __init__(self):
-        self.now_s = 0.0
-
-    def __call__(self) -> float:
-        return self.now_s
 
 
 def collector_for(tmp_path, config, clock=None):

@@ -10,7 +10,7 @@ import zenoh
 
 from launch.cli import EngineError
 from launch.distributed import CHECK_INTERVAL_S, MAX_RESTARTS, WORLD_EXIT_GRACE_S, Children, child_world_gone, last_error, supervise
-from tests.unit.launch.test_collector import FakeClock
+from tests.shared import FakeClock
 
 
 class FakeProcess:

@@ -7,6 +7,7 @@ from types import SimpleNamespace
 
 from bus import keys
 from bus.schema import Neighbours, Refusal, SetPoints
+from tests.shared import FakeClock
 from world_sim.__main__ import WorldProcess
 from world_sim.morphology import load_morphology
 from world_sim.morphosis import Change, by_tick
@@ -74,17 +75,6 @@ def test_world_json_carries_the_robot_itself_so_a_world_needs_no_morphology_file
     path.unlink()
     rebuilt = morphology_from(spec["morphology"], "world.json")
     assert rebuilt.to_dict() == load_morphology("type1").to_dict() | {"name": "mine"}
-
-
-class FakeClock:
-    """time.monotonic and time.perf_counter for a world that runs without a session: it moves
-    on only when the world waits (its inbox) or when a test says so."""
-
-    def __init__(self):
-        self.now_s = 0.0
-
-    def __call__(self) -> float:
-        return self.now_s
 
 
 def test_in_realtime_the_ticks_after_an_attachments_wait_keep_to_the_period(monkeypatch):
