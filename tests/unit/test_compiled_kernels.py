@@ -63,6 +63,7 @@ def scenario() -> dict:
 
 
 def test_compiled_kernels_compute_the_bits_of_their_python_source():
+    assert os.environ.get("NUMBA_DISABLE_JIT", "0") == "0", "with Numba off here too, both sides would be Python"
     env = {**os.environ, "NUMBA_DISABLE_JIT": "1"}
     code = f"import json, runpy; print(json.dumps(runpy.run_path({THIS_FILE!r})['scenario']()))"
     interpreted = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)

@@ -304,7 +304,7 @@ def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_
     gate = threading.Semaphore(0)
 
     def run_trial(config, run_dir, branch_from, save_state):
-        gate.acquire(timeout=10)  # the trials end one by one, as the test lets them
+        assert gate.acquire(timeout=60)  # the trials end one by one, as the test lets them
         return {"status": "completed"}
 
     trials = [FIRST, *(ex.Trial("morphology", f"type1-c{k}", 0, RunConfig()) for k in range(3)), BRANCH]

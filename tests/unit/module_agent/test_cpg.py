@@ -190,5 +190,6 @@ def test_unscale_rejects_wrong_shape(shape):
                {"clock_radius": 1e200}, {"frequency_hz": 1e308}]  # μ = 1e400 or ω = 6e308 overflow
 )
 def test_cpg_config_rejects_bad_values(kwargs):
-    with pytest.raises(ValueError):
+    [name] = kwargs
+    with pytest.raises(ValueError, match=f"^{name} must"):
         CpgConfig(**kwargs)

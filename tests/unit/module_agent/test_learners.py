@@ -141,14 +141,15 @@ def test_spsa_same_seed_same_sequence_different_seed_different_delta():
 
 def test_spsa_config_rejects_bad_values():
     for kwargs in ({"gain_a": 0.0}, {"perturbation_c": -0.1}, {"max_step": 0.0}, {"perturbation_c": 0.5}):
-        with pytest.raises(ValueError):
+        [name] = kwargs
+        with pytest.raises(ValueError, match=f"^{name} must"):
             SpsaConfig(**kwargs)
 
 
 def test_learner_rejects_theta_outside_unit_box_or_wrong_shape():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"theta must lie in \[0, 1\]"):
         SpsaLearner(np.full(N_PARAMS, 1.2), np.random.default_rng(0), SpsaConfig())
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"theta must have shape \(9,\)"):
         RandomSearchLearner(np.full(N_PARAMS - 1, 0.5), np.random.default_rng(0))
 
 

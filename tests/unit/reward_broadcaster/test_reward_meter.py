@@ -78,11 +78,11 @@ def test_starting_mid_run_skips_the_partial_window():
 
 
 def test_config_validation():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="^window_s must be > 0"):
         RewardConfig(window_s=0.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match=r"^settle_s must be in \[0, window_s"):
         RewardConfig(window_s=2.0, settle_s=2.0)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="^window_s must be a multiple of the control period"):
         RewardMeter(RewardConfig(window_s=2.01), DT)  # not a whole number of ticks
     assert ticks_in(2.0, 0.02, "window_s") == 100
 

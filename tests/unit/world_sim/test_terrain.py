@@ -127,7 +127,8 @@ def test_robot_spawns_above_rough_ground(rough_world):
 
 def test_terrain_rejects_bad_values():
     for kwargs in ({"amplitude_m": -0.1}, {"periods": 3}, {"wavenumber_rad_m": 0.0}, {"samples_per_period": 4}):
-        with pytest.raises(ValueError):
+        [name] = kwargs
+        with pytest.raises(ValueError, match=f"{name} must"):
             Terrain(**kwargs)
 
 
