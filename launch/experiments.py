@@ -44,7 +44,7 @@ from bus.runtime import exit_with
 from bus.validate import missing_keys
 from launch.config import WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig
 from launch.inproc import STATE_FILE, BranchError
-from launch.recorder import SWEEP_MANIFEST
+from launch.recorder import SWEEP_MANIFEST, theta_damage
 from module_agent.cpg import GAIT_BUILD_UP_S, CpgConfig
 from module_agent.learners import SpsaConfig
 from reward_broadcaster.core import RewardConfig
@@ -313,18 +313,15 @@ def unfinished_status(run_dir: Path) -> str:
 def damage(run_dir: Path, summary: dict) -> str | None:
     """What became of a completed run's files since (by a disk, or by hand), if anything: a
     rewards.csv that does not hold the summary's windows whole would count as a shorter run,
-    and a theta.csv gone or cut mid-row would give no final θ."""
+    and a theta.csv gone, cut or short of rows would give no final θ, or an earlier one."""
     try:
         rewards = (run_dir / "rewards.csv").read_bytes()
-        theta = (run_dir / "theta.csv").read_bytes()
     except OSError as err:
         return f"{err.filename} cannot be read: {err.strerror or err}"
     rows = rewards.count(b"\n") - 1
     if not rewards.endswith(b"\n") or rows != summary.get("windows"):
         return f"rewards.csv holds {rows} whole rows, where its summary.json counts {summary.get('windows')} windows"
-    if not theta.endswith(b"\n"):
-        return "theta.csv ends mid-row"
-    return None
+    return theta_damage(run_dir, summary)
 
 
 def completed_summary(run_dir: Path) -> dict | None:

@@ -85,6 +85,22 @@ def package_versions() -> dict[str, str]:
     return versions
 
 
+def theta_damage(run_dir: Path, summary: dict) -> str | None:
+    """What became of a run's theta.csv since its summary.json was written, if anything: gone,
+    cut mid-row, or of another number of rows than the summary's theta_rows (runs before it
+    was counted are checked for a cut only)."""
+    try:
+        theta = (run_dir / "theta.csv").read_bytes()
+    except OSError as err:
+        return f"{err.filename} cannot be read: {err.strerror or err}"
+    if not theta.endswith(b"\n"):
+        return "theta.csv ends mid-row"
+    rows, counted = theta.count(b"\n") - 1, summary.get("theta_rows")
+    if isinstance(counted, int) and rows != counted:
+        return f"theta.csv holds {rows} whole rows, where its summary.json counts {counted}"
+    return None
+
+
 def make_out_dir(out_dir: Path) -> None:
     """Make the directory an --out option names; ValueError, naming --out, if it cannot be one."""
     make_directory(out_dir, "--out")
@@ -226,6 +242,8 @@ class RunRecorder:
         self.rewards: list[float] = []
         self.reward_end_s: list[float] = []
         self.kinds: list[str] = []
+        self.theta_rows = 0
+        """Rows written to theta.csv, the continued run's too (summary.json's theta_rows)."""
         self.started = time.perf_counter()
         self.sim_time_s = 0.0
         self.sim_time_at_start_s = 0.0  # robot time of the run this one continues: not in the real-time factor
@@ -251,6 +269,7 @@ class RunRecorder:
         self.rewards = [float(r["reward_m_s"]) for r in rows]
         self.reward_end_s = [float(r["t_end_s"]) for r in rows]
         self.kinds = [r["kind"] for r in rows]
+        self.theta_rows = files["theta.csv"].count("\n") - 1
         self.sim_time_s = float(rows[-1]["t_end_s"]) if rows else 0.0
         self.sim_time_at_start_s = self.sim_time_s
         events = [json.loads(line) for line in files["events.jsonl"].splitlines() if line.strip()]
@@ -275,6 +294,7 @@ class RunRecorder:
             self._theta_file.append(csv_lines(
                 (iteration, repr(float(t_s)), module_id, *(repr(float(v)) for v in thetas[module_id]))
                 for module_id in sorted(thetas)))
+            self.theta_rows += len(thetas)
 
     def event(self, t_s: float, event: str, /, **fields) -> None:
         t_s = round(t_s, 9)  # a tick's time, tick × control period, carries float noise: 21.740000000000002
@@ -341,6 +361,7 @@ class RunRecorder:
             "duration_s": self.sim_time_s,
             "windows": int(rewards.size),
             "iterations": self.iterations,
+            "theta_rows": self.theta_rows,
             "times_turned_over": self.event_counts["turned_over"],
             "module_faults": sum(self.event_counts[e] for e in MODULE_FAULT_EVENTS),
             **timing,

@@ -24,7 +24,7 @@ import numpy as np
 
 from bus.runtime import make_directory, written_then_renamed
 from bus.validate import finite_number, missing_keys
-from launch.recorder import Gait, read_gait
+from launch.recorder import Gait, read_gait, theta_damage
 from module_agent.cpg import GAIT_BUILD_UP_S, N_MOTORS
 
 if TYPE_CHECKING:
@@ -66,19 +66,19 @@ def gait_at(run_dir: Path, at_s: float | None) -> Gait:
         raise RenderError(f"{run_dir / 'theta.csv'} cannot be read: {getattr(err, 'strerror', None) or err}") from None
 
 
-def check_gait_recorded(run_dir: Path, gait: Gait, at_s: float | None) -> None:
-    """RenderError if the run's final gait is wanted (at_s None) and theta.csv holds none,
-    though its summary.json counts iterations: replaying the initial θ would pass it off as
-    the learned gait."""
-    if at_s is not None or gait.iteration > 0:
+def check_gait_recorded(run_dir: Path, at_s: float | None) -> None:
+    """RenderError if the run's final gait is wanted (at_s None) and theta.csv has lost rows
+    since the run's summary.json counted them: read_gait would give an earlier θ, or the
+    initial one, as the learned gait."""
+    if at_s is not None:
         return
     try:
-        iterations = json.loads((run_dir / "summary.json").read_text())["iterations"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return  # a run still going, or killed before its summary: its initial θ is all it has
-    if isinstance(iterations, int) and iterations > 0:
-        raise RenderError(f"{run_dir / 'theta.csv'} holds no θ, though the run's summary.json counts "
-                          f"{iterations} iterations; give --at 0 to replay the initial θ")
+        summary = json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return  # a run still going, or killed before its summary
+    problem = theta_damage(run_dir, summary) if isinstance(summary, dict) else None
+    if problem:
+        raise RenderError(f"{run_dir}: {problem}, so its last gait is not there; --at SECONDS replays an earlier one")
 
 
 def recorded_config(run_dir: Path) -> dict:
@@ -172,7 +172,7 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
         stopped = "" if ended_s == planned_s else f" (it stopped before its {planned_s:g} s)"
         raise RenderError(f"--at {at_s:g} is after the run's end at {ended_s:g} s{stopped}")
     gait = gait_at(run_dir, at_s)
-    check_gait_recorded(run_dir, gait, at_s)
+    check_gait_recorded(run_dir, at_s)
     when = gait.t_s if at_s is None else at_s  # a stopped run's last gait: what had happened by then
     failed_here = {f.module for f in config.failures if f.time_s <= when}  # at their initial angles
     faulted = faulted_by(run_dir, when)

@@ -269,18 +269,21 @@ def test_a_reevaluation_done_from_another_theta_fails_alone(sweep, tmp_path):
 
 def test_a_trial_whose_files_were_damaged_since_it_completed_is_run_again_to_the_same_bits(sweep, tmp_path):
     """A rewards.csv cut on a line boundary (by a disk, or by hand) would count as a shorter
-    run, and a re-evaluation's source without its theta.csv ended the sweep in a traceback."""
+    run, a re-evaluation's source without its theta.csv ended the sweep in a traceback, and
+    one whose theta.csv lost its last row counted its earlier θ as the final one."""
     out, _, args = sweep
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     cut = copy / "morphology" / "type1-spsa" / "seed1" / "rewards.csv"
     lost = copy / "morphology" / "type2-random" / "seed0" / "theta.csv"
-    whole = {path: path.read_bytes() for path in (cut, lost)}
-    cut.write_bytes(b"".join(whole[cut].splitlines(keepends=True)[:-1]))
+    short = copy / "morphology" / "type2-random" / "seed1" / "theta.csv"
+    whole = {path: path.read_bytes() for path in (cut, lost, short)}
+    for path in (cut, short):
+        path.write_bytes(b"".join(whole[path].splitlines(keepends=True)[:-1]))
     lost.unlink()
     again = subprocess.run([*args[:args.index("--out")], "--out", str(copy)], capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr
-    assert "2 trials run, 32 already done, 0 failed" in again.stdout, again.stdout + again.stderr
+    assert "3 trials run, 31 already done, 0 failed" in again.stdout, again.stdout + again.stderr
     assert {path: path.read_bytes() for path in whole} == whole
     garbled = copy / "morphology" / "type1-random" / "seed1" / "theta.csv"
     garbled.write_text(garbled.read_text().replace(",", ",x", 5))

@@ -69,7 +69,9 @@ def test_a_run_stopped_before_its_failure_is_replayed_without_it(run_dir, tmp_pa
     lines = (stopped / "theta.csv").read_text().splitlines(keepends=True)
     (stopped / "theta.csv").write_text("".join(lines[:1] + [line for line in lines[1:] if float(line.split(",")[1]) <= 4.0]))
     summary = json.loads((stopped / "summary.json").read_text())
-    (stopped / "summary.json").write_text(json.dumps(summary | {"duration_s": 4.0, "status": "interrupted"}))
+    kept = (stopped / "theta.csv").read_text().count("\n") - 1
+    (stopped / "summary.json").write_text(json.dumps(summary | {"duration_s": 4.0, "status": "interrupted",
+                                                                "theta_rows": kept}))
     replay = replay_of(stopped, None, seconds=1.0)
     assert replay.gait.iteration == 1 and replay.failed == ()
     with pytest.raises(RenderError, match=r"--at 7 is after the run's end at 4 s \(it stopped before its 8 s\)"):
@@ -254,11 +256,12 @@ def test_a_clip_too_long_to_replay_is_refused_with_one_line(run_dir, tmp_path, c
     assert not (tmp_path / "clips").exists()
 
 
-def test_a_clip_ffmpeg_cannot_write_ends_with_one_line(run_dir, capsys):
+def test_a_clip_in_a_directory_that_takes_no_file_ends_with_one_line(run_dir, capsys):
     code, err = roombots_here(capsys, "render", str(run_dir), "--out", "/proc/clip.mp4", "--seconds", "0.1",
                               "--fps", "10", "--width", "64", "--height", "48")
     assert code == 2 and "Traceback" not in err
-    assert err.strip().splitlines()[-1].endswith("/proc/clip.mp4 cannot be written: No such file or directory")
+    assert err.strip().splitlines()[-1].endswith(
+        "--out's directory /proc: cannot write in the directory: No such file or directory")
 
 
 def test_a_strip_that_cannot_be_written_leaves_the_clip_and_says_so(run_dir, tmp_path, capsys):
@@ -330,25 +333,27 @@ def test_a_run_is_replayed_on_the_robot_it_recorded_though_its_file_changed(tmp_
     assert replay_of(out, None, 1.0).morphology.to_dict() == recorded
 
 
-def test_a_final_gait_that_theta_csv_lost_is_refused_not_replaced_by_the_initial_one(run_dir, tmp_path, capsys):
-    """Its rows gone, the replay was of θ = 0.5 everywhere, titled as the run's."""
+@pytest.mark.parametrize("rows_kept", [0, 1])
+def test_a_final_gait_that_theta_csv_lost_is_refused_not_replaced_by_an_earlier_one(run_dir, tmp_path, capsys,
+                                                                                   rows_kept):
+    """Its last rows gone, the replay was of an earlier θ (or θ = 0.5 everywhere), titled as the run's."""
     broken = tmp_path / "broken"
     shutil.copytree(run_dir, broken)
-    header = (broken / "theta.csv").read_text().splitlines(keepends=True)[0]
-    (broken / "theta.csv").write_text(header)
+    lines = (broken / "theta.csv").read_text().splitlines(keepends=True)
+    (broken / "theta.csv").write_text("".join(lines[:1 + rows_kept]))
     code, err = roombots_here(capsys, "render", str(broken), "--out", str(tmp_path / "x.mp4"))
     assert code == 2 and err.strip().splitlines()[-1].endswith(
-        f"{broken / 'theta.csv'} holds no θ, though the run's summary.json counts 2 iterations; "
-        "give --at 0 to replay the initial θ")
+        f"{broken}: theta.csv holds {rows_kept} whole rows, where its summary.json counts {len(lines) - 1}, so its "
+        "last gait is not there; --at SECONDS replays an earlier one")
     assert replay_of(broken, 0.0, 1.0).gait.iteration == 0
 
 
 def test_a_theta_of_a_module_the_robot_never_had_is_refused(run_dir, tmp_path, capsys):
     broken = tmp_path / "broken"
     shutil.copytree(run_dir, broken)
-    last = (broken / "theta.csv").read_text().splitlines()[-1].split(",")
-    with open(broken / "theta.csv", "a") as theta:
-        theta.write(",".join([*last[:2], "tail", *last[3:]]) + "\n")
+    lines = (broken / "theta.csv").read_text().splitlines(keepends=True)
+    last = lines[-1].split(",")
+    (broken / "theta.csv").write_text("".join([*lines[:-1], ",".join([*last[:2], "tail", *last[3:]])]))
     code, err = roombots_here(capsys, "render", str(broken), "--out", str(tmp_path / "x.mp4"))
     assert code == 2 and err.strip().splitlines()[-1].endswith(
         f"{broken / 'theta.csv'} holds θ of tail, which the run's robot never had")
