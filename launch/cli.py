@@ -572,7 +572,8 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     except (zenoh.ZError, ValueError) as err:  # an endpoint taken or not of this host; a bad config file
         print(f"error: cannot start the router: {err}", file=sys.stderr)
         return 1
-    print(f"Zenoh router {session.zid()} up; Ctrl-C stops it", file=sys.stderr)
+    where = ", ".join(args.listen) if args.listen else f"where {args.zenoh_config} says"
+    print(f"Zenoh router {session.zid()} up, listening on {where}; Ctrl-C stops it", file=sys.stderr)
     try:
         os.read(stop_signalled, 1)
     finally:
@@ -773,7 +774,8 @@ def build_parser() -> argparse.ArgumentParser:
     trace = commands.add_parser("trace", help="inspect a trace.mcap written by `run --trace`",
                                 description="Inspect a trace written by `roombots run --engine zenoh --trace`.")
     trace.add_argument("action", choices=("summary", "check"),
-                       help="summary: per-key message counts, rates and bytes; check: exit 1 unless every clock "
+                       help="summary: per-key message counts, rates (per second of wall clock between the trace's "
+                            "first and last message: a lockstep run outpaces real time) and bytes; check: exit 1 unless every clock "
                             "message went to a physical neighbour and every module exchanged clocks with all its neighbours")
     trace.add_argument("file", type=Path, help="the trace.mcap file")
     trace.set_defaults(handler=cmd_trace, parser=trace)

@@ -46,7 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "The run config is the JSON file `roombots run --engine zenoh` writes as DIR/world.json.",
     )
     parser.add_argument("--run-config", required=True, type=Path, metavar="FILE",
-                        help="world settings: morphology, world config, failures, n_ticks, settings served to modules")
+                        help="world settings: morphology, world config, failures, morphosis, n_ticks, settings served to modules")
     parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: step when every module's set-points arrived; realtime: paced to the wall clock (default: lockstep)")
     parser.add_argument("--deadline", type=positive_number, default=2.0, metavar="SECONDS",

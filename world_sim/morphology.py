@@ -287,7 +287,8 @@ def load_morphology(spec: str) -> Morphology:
     else:
         path = Path(spec)
         if not path.is_file():
-            raise MorphologyError(f"{spec}: no such morphology file (shipped: {', '.join(SHIPPED)})")
+            raise MorphologyError(f"{spec}: no such morphology file (shipped: {', '.join(SHIPPED)}; "
+                                  "generated: chain:N, legged:S)")
         source = str(path)
         try:
             text = path.read_text()

@@ -237,8 +237,9 @@ def test_a_launcher_a_test_started_stops_with_its_children_when_pytest_is_killed
 def test_the_router_stops_on_a_sigterm_that_lands_in_one_of_zenohs_threads(roombots):
     """The kernel hands a process's SIGTERM (the launcher's stop, or its parent-death signal) to
     any of its threads; the router must stop whichever one gets it, not only its main thread."""
-    router = roombots.start("router", "--listen", loopback_endpoint(free_tcp_port()))
-    assert "up" in router.stderr.readline()
+    endpoint = loopback_endpoint(free_tcp_port())
+    router = roombots.start("router", "--listen", endpoint)
+    assert f"up, listening on {endpoint};" in router.stderr.readline(), "it says where to connect"
     sigterm_a_thread_other_than_the_main_one(router.pid)  # one of Zenoh's
     router.communicate(timeout=10)
     assert router.returncode == 0

@@ -57,7 +57,7 @@ def test_a_chain_is_a_line_of_neighbours():
     ("chain:\u0663", "a generated robot is chain:N or legged:S"),  # an Arabic-Indic 3: it ran as chain:3
     ("chain:05", "a generated robot is chain:N or legged:S"),  # it ran as chain:5, recorded as chain:05
     ("chain:65", "at most 64 modules, this would have 65"),
-    ("snake:3", "no such morphology file"),
+    ("snake:3", "no such morphology file (shipped: type1, type2, type2star; generated: chain:N, legged:S)"),
 ])
 def test_bad_generator_specs_are_named(spec, problem):
     with pytest.raises(MorphologyError) as caught:
