@@ -88,10 +88,11 @@ def rewards_of_run(spec: str, learner: str, duration_s: int, out_dir) -> np.ndar
 # legged:1 is Type 1 (test_legged_1_is_type_1s_layout), whose learning test_published_results checks
 @pytest.mark.parametrize("spec", ["chain:2", "chain:5", "legged:2"])
 def test_generated_robots_learn_with_the_default_settings(spec, tmp_path):
-    """Over its last 100 s of 400 s of SPSA the robot walks faster than its initial gait
-    (θ = 0.5) kept frozen, measured over 100 s after 30 s to build up."""
-    learned = rewards_of_run(spec, "spsa", 400, tmp_path / "spsa")
+    """Over its last 50 s of 200 s of SPSA the robot walks faster than its initial gait
+    (θ = 0.5) kept frozen, measured over the last 50 s of 130 s. (At seed 1 the learned gaits
+    are 2.0, 1.5 and 4.7 times as fast; 3.1, 2.2 and 6.7 times after 400 s.)"""
+    learned = rewards_of_run(spec, "spsa", 200, tmp_path / "spsa")
     initial = rewards_of_run(spec, "frozen", 130, tmp_path / "frozen")
-    last_100_s = len(learned) // 4
-    assert len(initial) > last_100_s
-    assert learned[-last_100_s:].mean() > initial[-last_100_s:].mean()
+    last_50_s = len(learned) // 4
+    assert len(initial) > last_50_s
+    assert learned[-last_50_s:].mean() > initial[-last_50_s:].mean()
