@@ -380,14 +380,20 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
 
 def make_directory(path: Path, option: str) -> None:
     """Make the directory that ``option`` (e.g. --out) names; ValueError naming the option if
-    it cannot be one, or if no file can be made in it (a read-only mount, another user's)."""
+    it cannot be one."""
     if path.exists() and not path.is_dir():
         raise ValueError(f"{option} {path} is a file, not a directory")
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ValueError(f"{option} {path}: cannot make the directory: {err.strerror or err}") from None
-    try:  # a trial file: os.access grants root a directory that still refuses files (/sys/fs)
+
+
+def check_writable(path: Path, option: str) -> None:
+    """ValueError naming ``option`` if no file can be made in directory ``path`` (a read-only
+    mount, another user's), found with a trial file: os.access grants root a directory that
+    still refuses files (/sys/fs)."""
+    try:
         with tempfile.TemporaryFile(dir=path):
             pass
     except OSError as err:

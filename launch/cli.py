@@ -17,7 +17,8 @@ from collections import Counter
 from pathlib import Path
 from typing import NoReturn
 
-from bus.runtime import STOP_SIGNALS, log_debug_of_own_packages, robot_name, stop_signals_handled
+from bus.runtime import (STOP_SIGNALS, check_writable, log_debug_of_own_packages, make_directory, robot_name,
+                         stop_signals_handled)
 from bus.session import endpoint, existing_file
 from bus.validate import Diverged, missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
@@ -312,7 +313,7 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
     A run that is still going there (its recorder holds the directory), a config.json that
     is not a run's, or a sweep's directory, is left alone and refused."""
     out_dir = out_dir.resolve()  # a name to rename, also for "."
-    make_out_dir(out_dir)
+    make_directory(out_dir, "--out")  # files can be refused in it: an earlier run is still set aside
     if (out_dir / SWEEP_MANIFEST).is_file():
         raise ValueError(f"--out {out_dir} holds a sweep ({SWEEP_MANIFEST}), not a run; give another directory")
     config = out_dir / "config.json"
@@ -321,6 +322,7 @@ def prepare_out_dir(out_dir: Path) -> Path | None:
         if held:  # not a run's (it writes config.json first): the run would overwrite or append to them
             raise ValueError(f"--out {out_dir} holds {', '.join(held)} that no run wrote (it has no config.json); "
                              "give another directory")
+        check_writable(out_dir, "--out")
         return None
     recorded = run_config_at(config)
     if recorded is None:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bus.runtime import make_directory, stop_signals_handled, write_json_atomic
+from bus.runtime import check_writable, make_directory, stop_signals_handled, write_json_atomic
 from module_agent.cpg import N_MOTORS
 
 REWARD_COLUMNS = ("window", "t_end_s", "reward_m_s", "kind")
@@ -87,23 +87,27 @@ def package_versions() -> dict[str, str]:
 
 def theta_damage(run_dir: Path, summary: dict) -> str | None:
     """What became of a run's theta.csv since its summary.json was written, if anything: gone,
-    cut mid-row, or of another number of rows than the summary's theta_rows (runs before it
-    was counted are checked for a cut only)."""
+    cut mid-row, or of another number of rows than the summary's theta_rows (for a run before
+    they were counted: no rows, where the summary counts iterations)."""
     try:
         theta = (run_dir / "theta.csv").read_bytes()
     except OSError as err:
         return f"{err.filename} cannot be read: {err.strerror or err}"
     if not theta.endswith(b"\n"):
         return "theta.csv ends mid-row"
-    rows, counted = theta.count(b"\n") - 1, summary.get("theta_rows")
+    rows, counted, iterations = theta.count(b"\n") - 1, summary.get("theta_rows"), summary.get("iterations")
     if isinstance(counted, int) and rows != counted:
         return f"theta.csv holds {rows} whole rows, where its summary.json counts {counted}"
+    if counted is None and rows == 0 and isinstance(iterations, int) and iterations > 0:
+        return f"theta.csv holds no rows, where its summary.json counts {iterations} iterations"
     return None
 
 
 def make_out_dir(out_dir: Path) -> None:
-    """Make the directory an --out option names; ValueError, naming --out, if it cannot be one."""
+    """Make the directory an --out option names; ValueError, naming --out, if it cannot be one
+    or cannot take files."""
     make_directory(out_dir, "--out")
+    check_writable(out_dir, "--out")
 
 
 @dataclass(frozen=True)

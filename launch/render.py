@@ -24,7 +24,7 @@ import numpy as np
 
 from bus.runtime import make_directory, written_then_renamed
 from bus.validate import finite_number, missing_keys
-from launch.recorder import Gait, read_gait, theta_damage
+from launch.recorder import Gait, read_gait, run_in_progress, theta_damage
 from module_agent.cpg import GAIT_BUILD_UP_S, N_MOTORS
 
 if TYPE_CHECKING:
@@ -67,18 +67,19 @@ def gait_at(run_dir: Path, at_s: float | None) -> Gait:
 
 
 def check_gait_recorded(run_dir: Path, at_s: float | None) -> None:
-    """RenderError if the run's final gait is wanted (at_s None) and theta.csv has lost rows
-    since the run's summary.json counted them: read_gait would give an earlier θ, or the
-    initial one, as the learned gait."""
-    if at_s is not None:
+    """RenderError if the run's final gait is wanted (at_s None) and theta.csv no longer holds
+    the rows its summary.json counted: read_gait would give an earlier θ, or the initial one,
+    as the learned gait."""
+    if at_s is not None or run_in_progress(run_dir):  # a run going on (a sweep's rerun) has a stale summary
         return
     try:
         summary = json.loads((run_dir / "summary.json").read_text())
     except (OSError, ValueError):
-        return  # a run still going, or killed before its summary
+        return  # a run killed before its summary
     problem = theta_damage(run_dir, summary) if isinstance(summary, dict) else None
     if problem:
-        raise RenderError(f"{run_dir}: {problem}, so its last gait is not there; --at SECONDS replays an earlier one")
+        raise RenderError(f"{run_dir}: {problem}, so its last gait may not be there; --at SECONDS replays "
+                          "an earlier one")
 
 
 def recorded_config(run_dir: Path) -> dict:

@@ -333,10 +333,9 @@ def test_a_world_stopped_while_it_builds_and_settles_its_robot_stops_cleanly(sig
     (json.dumps(A_CHECKPOINT | {"seed": -1}), ["--resume"], "front.json is not a module checkpoint (seed must be"),
     (None, ["--resume"], "--resume: no checkpoint at"),
     (None, ["--checkpoint-dir", "FILE"], "is a file, not a directory"),
-    (None, ["--checkpoint-dir", "UNWRITABLE"], "cannot write in the directory"),
 ])
 def test_a_module_with_a_checkpoint_it_cannot_use_stops_before_its_session(checkpoint, options, message, tmp_path,
-                                                                          capsys, request):
+                                                                          capsys):
     from module_agent.__main__ import main as module_main
 
     (tmp_path / "a-file").write_text("")
@@ -344,8 +343,7 @@ def test_a_module_with_a_checkpoint_it_cannot_use_stops_before_its_session(check
         (tmp_path / "front.json").write_text(checkpoint)
     argv = ["--module", "front", "--checkpoint-dir", str(tmp_path), *options]
     with pytest.raises(SystemExit) as stop:
-        paths = {"FILE": lambda: tmp_path / "a-file", "UNWRITABLE": lambda: request.getfixturevalue("unwritable_dir")}
-        module_main([str(paths[a]()) if a in paths else a for a in argv])  # a later --checkpoint-dir wins
+        module_main([str(tmp_path / "a-file") if a == "FILE" else a for a in argv])  # a later --checkpoint-dir wins
     assert stop.value.code == 2 and message in capsys.readouterr().err.strip().splitlines()[-1]
 
 

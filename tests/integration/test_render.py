@@ -256,12 +256,11 @@ def test_a_clip_too_long_to_replay_is_refused_with_one_line(run_dir, tmp_path, c
     assert not (tmp_path / "clips").exists()
 
 
-def test_a_clip_in_a_directory_that_takes_no_file_ends_with_one_line(run_dir, capsys):
+def test_a_clip_ffmpeg_cannot_write_ends_with_one_line(run_dir, capsys):
     code, err = roombots_here(capsys, "render", str(run_dir), "--out", "/proc/clip.mp4", "--seconds", "0.1",
                               "--fps", "10", "--width", "64", "--height", "48")
     assert code == 2 and "Traceback" not in err
-    assert err.strip().splitlines()[-1].endswith(
-        "--out's directory /proc: cannot write in the directory: No such file or directory")
+    assert err.strip().splitlines()[-1].endswith("/proc/clip.mp4 cannot be written: No such file or directory")
 
 
 def test_a_strip_that_cannot_be_written_leaves_the_clip_and_says_so(run_dir, tmp_path, capsys):
@@ -344,8 +343,36 @@ def test_a_final_gait_that_theta_csv_lost_is_refused_not_replaced_by_an_earlier_
     code, err = roombots_here(capsys, "render", str(broken), "--out", str(tmp_path / "x.mp4"))
     assert code == 2 and err.strip().splitlines()[-1].endswith(
         f"{broken}: theta.csv holds {rows_kept} whole rows, where its summary.json counts {len(lines) - 1}, so its "
-        "last gait is not there; --at SECONDS replays an earlier one")
+        "last gait may not be there; --at SECONDS replays an earlier one")
     assert replay_of(broken, 0.0, 1.0).gait.iteration == 0
+
+
+def test_an_older_runs_final_gait_that_theta_csv_lost_whole_is_refused(run_dir, tmp_path, capsys):
+    """A summary written before theta_rows was counted: no rows, where it counts iterations."""
+    broken = tmp_path / "broken"
+    shutil.copytree(run_dir, broken)
+    summary = json.loads((broken / "summary.json").read_text())
+    del summary["theta_rows"]
+    (broken / "summary.json").write_text(json.dumps(summary))
+    (broken / "theta.csv").write_text((broken / "theta.csv").read_text().splitlines(keepends=True)[0])
+    with pytest.raises(RenderError, match="theta.csv holds no rows, where its summary.json counts 2 iterations"):
+        replay_of(broken, None, 1.0)
+
+
+def test_a_run_going_on_is_replayed_from_its_rows_not_judged_by_the_summary_it_replaces(run_dir, tmp_path):
+    """A sweep's rerun writes into the trial's directory, whose summary.json is the last run's
+    until the rerun ends."""
+    from launch.config import WINDOWS_PER_ITERATION
+    from launch.recorder import RunRecorder
+
+    rerun = tmp_path / "rerun"
+    shutil.copytree(run_dir, rerun)
+    recorded = json.loads((rerun / "config.json").read_text())
+    recorder = RunRecorder(rerun, recorded, WINDOWS_PER_ITERATION, 2.0)  # the CSVs start again, summary.json stays
+    try:
+        assert replay_of(rerun, None, 1.0).gait.iteration == 0
+    finally:
+        recorder.close()
 
 
 def test_a_theta_of_a_module_the_robot_never_had_is_refused(run_dir, tmp_path, capsys):

@@ -228,8 +228,8 @@ def test_a_launcher_a_test_started_stops_with_its_children_when_pytest_is_killed
         assert not running(launcher_pid), "the launcher outlived the test runner"
     finally:  # what this test is about failed: a 2000 s run must not go on eating the suite's CPUs
         runner.kill()
-        if launcher_pid is not None:
-            for pid in (launcher_pid, *launched_by(launcher_pid)):
+        if launcher_pid is not None:  # its pid only while it runs: once gone, the number may be another's
+            for pid in ([launcher_pid] if running(launcher_pid) else []) + launched_by(launcher_pid):
                 with contextlib.suppress(ProcessLookupError):
                     os.kill(pid, signal.SIGKILL)
 

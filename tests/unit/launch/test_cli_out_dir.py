@@ -141,3 +141,20 @@ def test_an_out_dir_that_cannot_be_written_is_refused_before_the_run(unwritable_
     """Before, the run started and failed at its first file, exit code 1."""
     code, error = exit_code_and_error(capsys, *RUN, "--out", str(unwritable_dir))
     assert code == 2 and error.startswith(f"roombots run: error: --out {unwritable_dir}: cannot write in the directory")
+
+
+def test_an_earlier_run_in_a_directory_that_takes_no_new_file_is_still_set_aside(tmp_path, monkeypatch):
+    """Setting it aside needs only its parent to be writable, and the new run gets a fresh DIR."""
+    import tempfile
+
+    from launch.cli import prepare_out_dir
+
+    out = tmp_path / "demo"
+    assert main([*RUN, "--out", str(out)]) == 0
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", refuse)
+    earlier = prepare_out_dir(out)
+    assert earlier is not None and (earlier / "config.json").is_file() and list(out.iterdir()) == []
