@@ -137,6 +137,30 @@ def test_an_earlier_run_that_cannot_be_set_aside_is_refused_and_left_alone(tmp_p
     assert error.endswith(": Permission denied") and sorted(p.name for p in out.iterdir()) == before
 
 
+@pytest.fixture
+def unwritable_dir(tmp_path):
+    """A directory in which no file can be made: one of our own made read-only, or for root
+    (whom no mode stops) sysfs's /sys/fs; the test is skipped where neither is to be had."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    if os.geteuid() != 0:
+        folder = tmp_path / "read-only"
+        folder.mkdir(mode=0o555)
+        yield folder
+        folder.chmod(0o755)
+        return
+    folder = Path("/sys/fs")
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError:
+        yield folder
+        return
+    pytest.skip("no directory refuses root a file here")
+
+
 def test_an_out_dir_that_cannot_be_written_is_refused_before_the_run(unwritable_dir, capsys):
     """Before, the run started and failed at its first file, exit code 1."""
     code, error = exit_code_and_error(capsys, *RUN, "--out", str(unwritable_dir))
