@@ -402,10 +402,12 @@ def check_writable(path: Path, option: str) -> None:
 
 @contextlib.contextmanager
 def written_then_renamed(path: Path, temporary: Path | None = None):
-    """A file beside ``path`` to write within the block (default ``.NAME.partial.SUFFIX``, whose
-    suffix still tells a writer the format), renamed over ``path`` once the block ends and
-    removed if it fails: ``path`` is never torn, and an earlier one stays as it was."""
-    temporary = temporary or path.with_name(f".{path.stem}.partial{path.suffix}")
+    """A file beside ``path`` to write within the block (default ``.NAME.PID-THREAD.partial.SUFFIX``:
+    its own to each writer, as two may draw one run's curve at once; the suffix still tells a
+    writer the format), renamed over ``path`` once the block ends and removed if it fails:
+    ``path`` is never torn, and an earlier one stays as it was."""
+    writer = f"{os.getpid()}-{threading.get_ident()}"
+    temporary = temporary or path.with_name(f".{path.stem}.{writer}.partial{path.suffix}")
     try:
         yield temporary
         os.replace(temporary, path)

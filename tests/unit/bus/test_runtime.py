@@ -23,6 +23,37 @@ def test_an_atomic_write_leaves_the_whole_file_only(tmp_path):
     assert (tmp_path / "front.json").read_text() == '{\n "window": 2\n}\n'
 
 
+def test_two_writers_of_one_file_at_once_each_write_their_own_and_one_wins_whole(tmp_path):
+    """`roombots plot` while the run draws its own curve: with one temporary for both, the
+    second writer's rename found it gone (FileNotFoundError)."""
+    import threading
+
+    from bus.runtime import written_then_renamed
+
+    path = tmp_path / "learning.png"
+    first_written, second_done = threading.Event(), threading.Event()
+    errors = []
+
+    def first():
+        try:
+            with written_then_renamed(path) as partial:
+                partial.write_text("first")
+                first_written.set()
+                second_done.wait(10)
+        except OSError as err:
+            errors.append(err)
+
+    writer = threading.Thread(target=first)
+    writer.start()
+    first_written.wait(10)
+    with written_then_renamed(path) as partial:
+        partial.write_text("second")
+    second_done.set()
+    writer.join()
+    assert errors == [] and path.read_text() == "first"
+    assert [p.name for p in tmp_path.iterdir()] == ["learning.png"]
+
+
 def test_every_process_loop_raises_a_stop_that_a_call_into_zenoh_swallowed(monkeypatch):
     """The signal handler records the stop; the inbox, where every process loop waits, raises it."""
     from bus import runtime
