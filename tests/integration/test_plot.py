@@ -37,3 +37,14 @@ def test_plot_names_a_run_whose_files_it_cannot_read(roombots, tmp_path):
     assert done.returncode == 2
     assert done.stderr.strip().splitlines()[-1] == (f"roombots plot: error: {tmp_path}: its files cannot be read "
                                                     "(KeyError: 'run')")
+
+
+def test_plot_names_a_summary_that_is_no_object(tmp_path, capsys):
+    """It was a traceback: AttributeError: 'list' object has no attribute 'get'."""
+    from tests.in_process_cli import roombots_here
+
+    run = tmp_path / "run"
+    assert roombots_here(capsys, "run", "--engine", "inproc", "--duration", "5", "--no-progress", "--out", str(run))[0] == 0
+    (run / "summary.json").write_text("[]")
+    code, err = roombots_here(capsys, "plot", str(run))
+    assert code == 2 and err.strip().splitlines()[-1].startswith(f"roombots plot: error: {run}: its files cannot be read")

@@ -182,3 +182,13 @@ def test_an_earlier_run_in_a_directory_that_takes_no_new_file_is_still_set_aside
     monkeypatch.setattr(tempfile, "TemporaryFile", refuse)
     earlier = prepare_out_dir(out)
     assert earlier is not None and (earlier / "config.json").is_file() and list(out.iterdir()) == []
+
+
+def test_a_directory_holding_a_secure_runs_credentials_but_no_run_is_refused(tmp_path, capsys):
+    """A --secure run would write its new credentials beside the stale ones."""
+    stale = tmp_path / "stale"
+    (stale / "secure").mkdir(parents=True)
+    (stale / "secure" / "module-extra.json5").write_text("{}")
+    code, error = exit_code_and_error(capsys, *RUN, "--out", str(stale))
+    assert code == 2 and error.endswith(f"--out {stale} holds secure that no run wrote (it has no config.json); "
+                                        "give another directory")
