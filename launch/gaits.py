@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import json
 import math
 
 import numpy as np
@@ -54,17 +55,20 @@ def classify_gait(phases: dict[str, float], tolerance_rad: float = GAIT_TOLERANC
 
 
 @functools.lru_cache(maxsize=None)
-def leg_places(robot: str) -> dict[str, str] | None:
-    """FL, FR, HL, HR -> leg module of a robot (type1, type2 or a morphology file), or None
-    unless it has exactly four legs (modules with one neighbour). Each leg's place is read off
+def leg_places(robot: str, document_json: str | None = None) -> dict[str, str] | None:
+    """FL, FR, HL, HR -> leg module of a robot, or None unless it has exactly four legs
+    (modules with one neighbour). The robot is the morphology document a run recorded (its
+    JSON text), or for a run that recorded none its name (type1, type2 or a morphology file)
+    as that file is now. Each leg's place is read off
     its spheres' zero-posture position around the robot's centre, in the root module's frame
     (x along the spine, front = +x): the legs in counter-clockwise order go to FR, FL, HL, HR
     in the rotation with the smallest summed angular error (ties: the first of the order)."""
     from world_sim.model_builder import place_bodies, sphere_centres
-    from world_sim.morphology import MorphologyError, load_morphology
+    from world_sim.morphology import MorphologyError, load_morphology, parse_morphology
 
     try:
-        morphology = load_morphology(robot)
+        morphology = (parse_morphology(json.loads(document_json), robot) if document_json is not None
+                      else load_morphology(robot))
     except (MorphologyError, OSError):
         return None
     neighbours = morphology.neighbours()
@@ -87,11 +91,12 @@ def _ccw_corners() -> list[tuple[str, float]]:
     return sorted(CORNERS, key=lambda c: c[1])
 
 
-def gait_of(robot: str, theta: dict[str, np.ndarray], locked: frozenset[str] = frozenset()) -> tuple[str, dict[str, float]]:
+def gait_of(robot: str, theta: dict[str, np.ndarray], locked: frozenset[str] = frozenset(),
+            document_json: str | None = None) -> tuple[str, dict[str, float]]:
     """The class of a final gait (θ per module, scaled) and its hip phases relative to FL
     ("n/a" for robots without four legs, or with a leg among the ``locked`` modules: its θ
-    still has a phase, but its hip does not swing)."""
-    legs = leg_places(robot)
+    still has a phase, but its hip does not swing); the robot as leg_places takes it."""
+    legs = leg_places(robot, document_json)
     if legs is None or not all(m in theta for m in legs.values()) or locked & set(legs.values()):
         return "n/a", {}
     phases = {place: hip_phase_rad(theta[module]) for place, module in legs.items()}

@@ -54,7 +54,8 @@ def _base_row(experiment: str, condition: str, run: Run) -> dict:
 
 
 def _gait_columns(run: Run) -> dict:
-    gait, relative = gait_of(run.config["robot"], run.theta, frozenset(f["module"] for f in run.config["failures"]))
+    gait, relative = gait_of(run.config["robot"], run.theta, frozenset(f["module"] for f in run.config["failures"]),
+                             run.morphology_json)
     return {"gait": gait, **{f"hip_phase_{p.lower()}_rad": round(v, 4) for p, v in relative.items()}}
 
 
@@ -417,10 +418,10 @@ def versions_line(conditions) -> str:
 
 
 def _leg_text(conditions) -> str:
-    robots = sorted({run.config["robot"] for c in conditions.values() for run in c.runs})
+    robots = {run.config["robot"]: run.morphology_json for c in conditions.values() for run in c.runs}
     parts = []
-    for robot in robots:
-        places = leg_places(robot)
+    for robot, document_json in sorted(robots.items()):  # a robot as its last trial recorded it
+        places = leg_places(robot, document_json)
         if places:
             parts.append(f"{Path(robot).stem}: " + ", ".join(f"{places[p]} = {p}" for p in ("FL", "FR", "HL", "HR")))
     return ("Here " + "; ".join(parts) + ".") if parts else ""

@@ -37,6 +37,9 @@ class Run:
     """The package versions it ran with (config.json's ``versions``)."""
     window: np.ndarray | None = None
     """Each reward's window number (rewards.csv's ``window``); None: 0, 1, 2, ... in order."""
+    morphology_json: str | None = None
+    """The robot's morphology document that config.json recorded, as JSON text; None for a run
+    recorded before runs recorded it."""
 
     @property
     def robot(self) -> str:
@@ -69,7 +72,9 @@ def load_run(out_dir: Path, rel_dir: str) -> Run | None:
     turns = None
     if "times_turned_over" in summary:
         turns = np.array([e["t_s"] for e in read_events(path) if e["event"] in POSTURE_EVENTS])
-    return Run(rel_dir, config, t, r, theta, turns, recorded.get("versions", {}), window)
+    document = recorded.get("morphology")
+    return Run(rel_dir, config, t, r, theta, turns, recorded.get("versions", {}), window,
+               json.dumps(document, sort_keys=True) if isinstance(document, dict) else None)
 
 
 def read_rewards(run_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -352,3 +352,30 @@ def test_a_report_plans_only_the_seeds_it_finds(tmp_path, monkeypatch):
     assert planned_seeds == [[7, 999999]]
     assert [rel for rel, _ in conditions["morphology", "type1-spsa"].uncounted] == [
         "morphology/type1-spsa/seed7", "morphology/type1-spsa/seed999999"]
+
+
+def test_a_gait_is_classed_on_the_robot_the_run_recorded_not_on_its_file_as_it_is_now(tmp_path):
+    """The legs' places came from the file: one changed since (or another version's layout)
+    gave the same θ another class."""
+    import json
+
+    from world_sim.morphology import load_morphology
+
+    recorded = json.dumps(load_morphology("type1").to_dict(), sort_keys=True)
+    changed = json.loads(recorded)
+    for connection in changed["connections"]:  # left and right trade places
+        connection["connectors"] = [{"left.a.end": "right.a.end", "right.a.end": "left.a.end"}.get(c, c)
+                                    for c in connection["connectors"]]
+    robot = tmp_path / "mine.json"
+    robot.write_text(json.dumps(changed))
+    theta = {m: np.full(9, 0.5) for m in ("spine", "front", "hind", "left", "right")}
+    for module in ("hind", "right"):
+        theta[module][1] = 0.0
+    assert gait_of(str(robot), theta, document_json=recorded) == gait_of("type1", theta)
+    assert gait_of(str(robot), theta, document_json=recorded)[0] != gait_of(str(robot), theta)[0]
+    from launch.report import _gait_columns
+    from launch.run_stats import Run
+
+    run = Run("morphology/mine-spsa/seed0", {"robot": str(robot), "failures": []}, np.zeros(0), np.zeros(0), theta,
+              morphology_json=recorded)
+    assert _gait_columns(run)["gait"] == gait_of("type1", theta)[0]
