@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bus.trace import summarize
+from bus.trace import TraceError, summarize
 from launch.cli import execute_run, prepare_out_dir, run_dir_name
 from launch.config import RunConfig
 from launch.distributed import DistributedOptions
@@ -33,7 +33,10 @@ def _run(robot: str, engine: str, duration_s: float, out_dir: Path, trace: bool 
 def _traffic(robot: str, duration_s: float, out_dir: Path) -> tuple[float, float]:
     """Messages and bytes per tick on all the robot's keys, from a traced run."""
     traced = _run(robot, "zenoh", duration_s, out_dir, trace=True)
-    stats = summarize(out_dir / "trace.mcap")
+    try:
+        stats = summarize(out_dir / "trace.mcap")
+    except TraceError as err:
+        raise BenchError(str(err)) from None
     ticks = traced["duration_s"] / RunConfig().control_period_s
     return sum(s.count for s in stats) / ticks, sum(s.total_bytes for s in stats) / ticks
 
@@ -41,6 +44,13 @@ def _traffic(robot: str, duration_s: float, out_dir: Path) -> tuple[float, float
 BENCH_HEADER = ("robot", "engine", "RTF", "zenoh/inproc", "msgs/tick", "bytes/tick", "tick p50 ms", "tick p99 ms")
 SCALING_HEADER = ("modules", "RTF", "msgs/tick", "msgs/tick/module", "bytes/tick", "bytes/tick/module",
                   "tick p50 ms", "tick p99 ms")
+
+
+def tick_ms(summary: dict, key: str) -> str:
+    """A run's tick time figure (tick_p50_ms, tick_p99_ms) as the tables show it: "n/a" for a
+    run whose engine did not report its ticks' timing (its world's timing event lost)."""
+    value = summary.get(key)
+    return "n/a" if value is None else f"{value:.3f}"
 
 
 def table(header: tuple[str, ...], rows: list[tuple]) -> str:
@@ -59,9 +69,9 @@ def run_bench(robots: list[str], duration_s: float, trace_duration_s: float, out
         messages, payload = _traffic(robot, trace_duration_s, out_root / f"{name}-zenoh-traced")
         ratio = zenoh["realtime_factor"] / inproc["realtime_factor"]
         rows.append((robot, "inproc", f"{inproc['realtime_factor']:.1f}", "", "0", "0",
-                     f"{inproc['tick_p50_ms']:.3f}", f"{inproc['tick_p99_ms']:.3f}"))
+                     tick_ms(inproc, "tick_p50_ms"), tick_ms(inproc, "tick_p99_ms")))
         rows.append((robot, "zenoh lockstep", f"{zenoh['realtime_factor']:.1f}", f"{ratio:.2f}", f"{messages:.1f}",
-                     f"{payload:.0f}", f"{zenoh['tick_p50_ms']:.3f}", f"{zenoh['tick_p99_ms']:.3f}"))
+                     f"{payload:.0f}", tick_ms(zenoh, "tick_p50_ms"), tick_ms(zenoh, "tick_p99_ms")))
 
 
 def run_scaling(duration_s: float, trace_duration_s: float, out_root: Path, rows: list, sizes=SCALING_CHAINS) -> None:
@@ -72,4 +82,4 @@ def run_scaling(duration_s: float, trace_duration_s: float, out_root: Path, rows
         timed = _run(robot, "zenoh", duration_s, out_root / f"chain{n}")
         messages, payload = _traffic(robot, trace_duration_s, out_root / f"chain{n}-traced")
         rows.append((n, f"{timed['realtime_factor']:.2f}", f"{messages:.1f}", f"{messages / n:.2f}", f"{payload:.0f}",
-                     f"{payload / n:.0f}", f"{timed['tick_p50_ms']:.3f}", f"{timed['tick_p99_ms']:.3f}"))
+                     f"{payload / n:.0f}", tick_ms(timed, "tick_p50_ms"), tick_ms(timed, "tick_p99_ms")))

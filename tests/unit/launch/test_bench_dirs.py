@@ -149,3 +149,29 @@ def test_a_bench_whose_run_another_takes_after_the_check_stops_with_one_line(run
     assert code == 1 and "Traceback" not in err
     assert err.strip().splitlines()[-1] == (f"error: {tmp_path / 'type1-inproc'} is being written by another run; "
                                             f"the runs so far are in {tmp_path}")
+
+
+def test_a_run_without_its_tick_timing_is_shown_as_such_not_a_traceback(runs_made, monkeypatch, tmp_path):
+    """A zenoh run whose world's timing event was lost has no tick_p50_ms nor tick_p99_ms."""
+    measured = bench.execute_run
+
+    def untimed(config, *args, **kwargs):
+        summary = measured(config, *args, **kwargs)
+        return {k: v for k, v in summary.items() if not k.startswith("tick_")} if config.engine == "zenoh" else summary
+
+    monkeypatch.setattr(bench, "execute_run", untimed)
+    rows = []
+    bench.run_bench(["type1"], 5.0, 5.0, tmp_path, rows)
+    assert [row[-2:] for row in rows] == [("1.000", "1.000"), ("n/a", "n/a")]
+
+
+def test_a_trace_that_cannot_be_read_stops_the_bench_with_one_line(runs_made, monkeypatch, tmp_path, capsys):
+    from bus.trace import TraceError
+
+    def unreadable(trace):
+        raise TraceError(f"cannot read trace {trace}: it ends before its first record (empty?)")
+
+    monkeypatch.setattr(bench, "summarize", unreadable)
+    code, err = roombots_here(capsys, *BENCH, "--out", str(tmp_path))
+    assert code == 1 and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(f"error: cannot read trace {tmp_path / 'type1-zenoh-traced'}")
