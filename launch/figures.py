@@ -173,10 +173,14 @@ def plot_run(run_dir: Path) -> Path:
     ax.plot(t, np.maximum.accumulate(reward) * 100, color="tab:blue", linestyle="--",
             linewidth=1.2, label="best window so far")
     events = read_events(run_dir)
+    labelled = set()  # one legend entry per module and kind: a module that hangs 300 times would bury the curve
     for event in events:
         if event["event"] in MODULE_EVENTS:
             what, color = MODULE_EVENTS[event["event"]]
-            ax.axvline(event["t_s"], color=color, linestyle=":", linewidth=1.2, label=f"{event['module']} {what}")
+            label = f"{event['module']} {what}"
+            ax.axvline(event["t_s"], color=color, linestyle=":", linewidth=1.2,
+                       label=None if label in labelled else label)
+            labelled.add(label)
     falls = [e["t_s"] for e in events if e["event"] == "turned_over"]
     if falls:
         ax.plot(falls, np.zeros(len(falls)), "v", color="k", markersize=6, clip_on=False, label="turned over")

@@ -73,6 +73,18 @@ def test_the_curve_shows_every_window_the_iterations_the_best_and_the_events(tmp
     assert title == f"type1, spsa, seed 3: online {online:.1f} cm/s (completed)"
 
 
+def test_a_module_that_hangs_again_and_again_gets_a_line_each_time_and_one_legend_entry(tmp_path, drawn):
+    """Its 300 lost and rejoined events had 600 legend entries, which covered the curve."""
+    events = [(1.0 + i, kind, {"module": "front"}) for i in range(300)
+              for kind in ("module_lost", "module_rejoined")]
+    figures.plot_run(recorded_run(tmp_path, np.full(8, 0.1), events))
+    (fig,) = drawn
+    ax = fig.axes[0]
+    _, labels = ax.get_legend_handles_labels()
+    assert labels.count("front process lost") == 1 and labels.count("front rejoined") == 1
+    assert sum(1 for line in ax.get_lines() if line.get_linestyle() == ":") == 600
+
+
 def test_an_unfinished_run_with_an_odd_window_is_drawn(tmp_path, drawn):
     run_dir = recorded_run(tmp_path, [0.01, 0.02, 0.03], close=False)
     assert figures.plot_run(run_dir).read_bytes()[:8] == PNG
