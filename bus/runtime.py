@@ -400,14 +400,22 @@ def check_writable(path: Path, option: str) -> None:
         raise ValueError(f"{option} {path}: cannot write in the directory: {err.strerror or err}") from None
 
 
+NAME_MAX_BYTES = 255
+"""The longest file name Linux's file systems take (NAME_MAX)."""
+
+
 @contextlib.contextmanager
 def written_then_renamed(path: Path, temporary: Path | None = None):
-    """A file beside ``path`` to write within the block (default ``.NAME.PID-THREAD.partial.SUFFIX``:
-    its own to each writer, as two may draw one run's curve at once; the suffix still tells a
-    writer the format), renamed over ``path`` once the block ends and removed if it fails:
-    ``path`` is never torn, and an earlier one stays as it was."""
-    writer = f"{os.getpid()}-{threading.get_ident()}"
-    temporary = temporary or path.with_name(f".{path.stem}.{writer}.partial{path.suffix}")
+    """A file beside ``path`` to write within the block (default ``.NAME.PID-THREAD.partial.SUFFIX``,
+    NAME cut short where the whole would pass NAME_MAX_BYTES: its own to each writer, as two may
+    draw one run's curve at once; the suffix still tells a writer the format), renamed over
+    ``path`` once the block ends and removed if it fails: ``path`` is never torn, and an
+    earlier one stays as it was."""
+    if temporary is None:
+        tail, stem = f".{os.getpid():x}-{threading.get_native_id():x}.partial{path.suffix}", path.stem
+        while len(os.fsencode(f".{stem}{tail}")) > NAME_MAX_BYTES and len(stem) > 1:  # room for the tail
+            stem = stem[:-1]
+        temporary = path.with_name(f".{stem}{tail}")
     try:
         yield temporary
         os.replace(temporary, path)

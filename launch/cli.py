@@ -705,7 +705,7 @@ def cmd_plot(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         refuse(parser, f"{run_dir} is not a run directory: no {', '.join(missing)}")
     try:
         print(plot_run(run_dir))
-    except (KeyError, TypeError, ValueError, AttributeError) as err:  # AttributeError: JSON of another shape
+    except (KeyError, TypeError, ValueError) as err:  # json.JSONDecodeError is a ValueError
         refuse(parser, f"{run_dir}: its files cannot be read ({type(err).__name__}: {err})")
     except OSError as err:  # a file it cannot read, or a learning.png it cannot write (or rename to: filename2)
         print(f"error: {err.filename2 or err.filename or run_dir}: {err.strerror or err}", file=sys.stderr)

@@ -189,6 +189,8 @@ def plot_run(run_dir: Path) -> Path:
     summary_path = run_dir / "summary.json"
     if summary_path.exists():
         summary = json.loads(summary_path.read_text())
+        if not isinstance(summary, dict):
+            raise TypeError(f"summary.json holds a {type(summary).__name__}, not an object")
         online = summary.get("online_velocity_cm_s")
         title += f": online {online:.1f} cm/s" if online is not None else ""
         title += f" ({summary['status']})" if summary.get("status") else ""

@@ -58,8 +58,8 @@ def classify_gait(phases: dict[str, float], tolerance_rad: float = GAIT_TOLERANC
 def leg_places(robot: str, document_json: str | None = None) -> dict[str, str] | None:
     """FL, FR, HL, HR -> leg module of a robot, or None unless it has exactly four legs
     (modules with one neighbour). The robot is the morphology document a run recorded (its
-    JSON text), or for a run that recorded none its name (type1, type2 or a morphology file)
-    as that file is now. Each leg's place is read off
+    JSON text), or for a run that recorded none, or one this version cannot read, its name
+    (type1, type2 or a morphology file) as that file is now. Each leg's place is read off
     its spheres' zero-posture position around the robot's centre, in the root module's frame
     (x along the spine, front = +x): the legs in counter-clockwise order go to FR, FL, HL, HR
     in the rotation with the smallest summed angular error (ties: the first of the order)."""
@@ -67,8 +67,11 @@ def leg_places(robot: str, document_json: str | None = None) -> dict[str, str] |
     from world_sim.morphology import MorphologyError, load_morphology, parse_morphology
 
     try:
-        morphology = (parse_morphology(json.loads(document_json), robot) if document_json is not None
-                      else load_morphology(robot))
+        morphology = parse_morphology(json.loads(document_json), robot) if document_json is not None else None
+    except MorphologyError:
+        morphology = None
+    try:
+        morphology = morphology or load_morphology(robot)
     except (MorphologyError, OSError):
         return None
     neighbours = morphology.neighbours()

@@ -54,6 +54,17 @@ def test_two_writers_of_one_file_at_once_each_write_their_own_and_one_wins_whole
     assert [p.name for p in tmp_path.iterdir()] == ["learning.png"]
 
 
+def test_a_file_of_a_name_near_the_longest_is_still_written_through_a_temporary(tmp_path):
+    """The writer's tag in the temporary's name made a 250-byte clip name fail (File name too long)."""
+    from bus.runtime import NAME_MAX_BYTES, written_then_renamed
+
+    path = tmp_path / ("a" * (NAME_MAX_BYTES - 5) + ".mp4")
+    with written_then_renamed(path) as partial:
+        assert len(partial.name) <= NAME_MAX_BYTES and partial.name.endswith(".partial.mp4")
+        partial.write_text("clip")
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
 def test_every_process_loop_raises_a_stop_that_a_call_into_zenoh_swallowed(monkeypatch):
     """The signal handler records the stop; the inbox, where every process loop waits, raises it."""
     from bus import runtime

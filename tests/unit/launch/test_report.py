@@ -379,3 +379,5 @@ def test_a_gait_is_classed_on_the_robot_the_run_recorded_not_on_its_file_as_it_i
     run = Run("morphology/mine-spsa/seed0", {"robot": str(robot), "failures": []}, np.zeros(0), np.zeros(0), theta,
               morphology_json=recorded)
     assert _gait_columns(run)["gait"] == gait_of("type1", theta)[0]
+    unreadable = json.dumps(json.loads(recorded) | {"extra": 1})  # a document this version refuses
+    assert gait_of("type1", theta, document_json=unreadable) == gait_of("type1", theta), "the file, as before"
