@@ -71,7 +71,7 @@ def leg_places(robot: str, document_json: str | None = None) -> dict[str, str] |
     except MorphologyError:
         morphology = None
     try:
-        morphology = morphology or load_morphology(robot)
+        morphology = load_morphology(robot) if morphology is None else morphology
     except (MorphologyError, OSError):
         return None
     neighbours = morphology.neighbours()
