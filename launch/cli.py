@@ -467,8 +467,6 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                      "--router: not with --zenoh-port (every process connects to the given router)")
     elif args.secure_listen and not args.secure:
         parser.error("--secure-listen: only with --secure")
-    elif args.step_deadline is not None and args.sync != "lockstep":
-        parser.error("--step-deadline: only with --sync lockstep (realtime waits for no module)")
     elif args.zenoh_port is not None:
         from bus.session import tcp_port_in_use
 
@@ -758,9 +756,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "from its last checkpoint (DIR/checkpoints) and the world unlocks its joints. Only "
                           "processes the launcher started: with --external-modules, the broadcaster")
     run.add_argument("--step-deadline", type=positive_number, default=None, metavar="SECONDS",
-                     help="zenoh engine, lockstep: longest wall time the world waits for a module's set-points "
-                          "before it locks the module as unresponsive; the modules wait half as long for a "
-                          "neighbour's clock and 3/4 as long for a window's reward (default: 2, for a loaded host or a slow network more)")
+                     help="zenoh engine: longest wall time the world waits for a module's set-points (realtime: "
+                          "longest a tick may go unanswered) before it locks the module as unresponsive; in "
+                          "lockstep the modules wait half as long for a neighbour's clock and 3/4 as long for a "
+                          "window's reward (default: 2, for a loaded host or a slow network more)")
     run.set_defaults(handler=cmd_run, parser=run)
 
     router = commands.add_parser("router", help="run a Zenoh router for robots spread over several hosts",

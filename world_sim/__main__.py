@@ -3,7 +3,8 @@
 Owns the MuJoCo world and the morphology. Answers each module's connector handshake and
 the settings query, publishes one tick per control period, applies the modules' set-points
 and locks failed modules. In lockstep it waits for every module's set-points before it
-steps; in realtime it is paced to the wall clock and waits for nobody.
+steps; in realtime it is paced to the wall clock and waits for nobody, but locks a module
+that leaves a tick unanswered for longer than the deadline.
 
 When a module is attached or detached (the run config's "morphosis"), the world edits its
 model between two physics steps, tells the modules plugged into it their new neighbours
@@ -50,7 +51,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: step when every module's set-points arrived; realtime: paced to the wall clock (default: lockstep)")
     parser.add_argument("--deadline", type=positive_number, default=2.0, metavar="SECONDS",
-                        help="lockstep: longest wall time to wait for a module's set-points (default: 2)")
+                        help="lockstep: longest wall time to wait for a module's set-points; realtime: longest a tick may "
+                             "go unanswered; then the module is locked as unresponsive (default: 2)")
     add_process_arguments(parser, waits_for="all modules and the reward broadcaster to come up")
     return parser
 
@@ -147,6 +149,8 @@ class WorldProcess:
         self.stopped = False
         self.released = -1
         """The latest tick published to the modules (-1: none yet)."""
+        self.released_at_s = np.zeros(self.n_ticks + 1)
+        """When each tick was published (s, monotonic clock)."""
         self.token = session.liveliness().declare_token(keys.liveliness_key(self.robot, "world", "world"))
 
     def _answer_neighbours(self, query: zenoh.Query) -> None:
@@ -177,6 +181,7 @@ class WorldProcess:
         before = self.world.morphology.neighbours()
         if change.kind == "attach":
             self.world.attach(shape, change.module)
+            self.attendance.expect(change.module, change.tick)
         else:
             self.world.detach(shape, change.module)
             self.attendance.forget(change.module)
@@ -288,6 +293,12 @@ class WorldProcess:
                 # Nobody to wait for: the inbox is still read, at up to 100 ticks a second, so a
                 # module that comes back can catch up and rejoin, and a stop is heard.
                 self._pump(0.01)
+        else:
+            # Counted from a tick's release, not from the module's last message: after a stall of
+            # the world itself, the modules, which had answered every tick, are not overdue.
+            for module_id in self.attendance.overdue(self.modules, self.released_at_s, self.released,
+                                                     time.monotonic(), self.args.deadline):
+                self._fail(module_id, "module_unresponsive")
         self._rejoin(tick)
         for module_id, angles_rad in self.attendance.targets().items():
             self.world.set_targets(module_id, angles_rad)
@@ -337,6 +348,7 @@ class WorldProcess:
     def _release(self, tick: int) -> None:
         """Publish ``tick``: the modules may now compute its set-points."""
         self.released = tick
+        self.released_at_s[tick] = time.monotonic()
         self.pub_tick.put(Tick(tick, tick * self.config.control_period_s).encode())
 
     def _step_physics(self) -> None:

@@ -134,8 +134,6 @@ def test_invalid_json_is_named(tmp_path):
      "--secure cannot be combined with --attach/--detach"),
     (["--engine", "inproc", "--name", "alpha"], "--name: only with --engine zenoh"),
     (["--engine", "inproc", "--step-deadline", "10"], "--step-deadline: only with --engine zenoh"),
-    (["--engine", "zenoh", "--sync", "realtime", "--step-deadline", "10"],
-     "--step-deadline: only with --sync lockstep (realtime waits for no module)"),
     (["--engine", "zenoh", "--step-deadline", "0"], "--step-deadline: must be a number > 0, got '0'"),
     (["--engine", "zenoh", "--name", "a/b"], "--name: robot name must match"),
 ])

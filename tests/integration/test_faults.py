@@ -151,6 +151,21 @@ def test_a_hung_module_fails_and_rejoins_when_continued(roombots, tmp_path):
     stop_and_check(launcher, out)
 
 
+def test_a_module_hung_in_realtime_is_locked_and_rejoins_when_continued(roombots, tmp_path):
+    """The realtime world waits for nobody: it tells a hung module by a tick left unanswered
+    for the step deadline, and applies the others' set-points meanwhile."""
+    out = tmp_path / "hung-realtime"
+    launcher = start(roombots, out, "2000", "--sync", "realtime")
+    wait_for_rewards(out, 1)
+    pid = process_of(launcher.pid, "--module front")
+    os.kill(pid, signal.SIGSTOP)
+    unresponsive_s = wait_for_event(out, "module_unresponsive", "front")
+    os.kill(pid, signal.SIGCONT)
+    assert wait_for_event(out, "module_rejoined", "front") > unresponsive_s
+    assert {e["module"] for e in events(out) if e["event"] == "module_unresponsive"} == {"front"}
+    stop_and_check(launcher, out)
+
+
 def test_a_robot_whose_every_module_hung_takes_them_back(roombots, tmp_path):
     """With no module left to wait for, the lockstep world still reads its inbox, so the hung
     module's set-points bring it back (and a stop would still be heard)."""

@@ -258,6 +258,7 @@ def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     assert summary["realtime_factor"] < 1.001
     assert summary["startup_s"] > 0  # the processes' start, not in the factor
     assert summary["best_velocity_cm_s"] > 0.5
+    assert summary["module_faults"] == 0, "no module hung: none may be locked as unresponsive"
 
 
 def test_a_first_stop_signal_during_the_clean_up_cannot_cut_it_short(tmp_path, capsys, monkeypatch):

@@ -82,3 +82,38 @@ def test_set_points_of_an_older_or_the_same_tick_are_refused_and_the_first_are_k
             attendance.receive(set_points("front", tick, angle_rad))
     assert attendance.late(MODULES, 10) == ["hind", "spine"]
     assert attendance.targets() == {"front": (0.1, 0.0, 0.0)}
+
+
+RELEASED_AT_S = [10.0 + 0.02 * tick for tick in range(200)]
+"""Release times of ticks 0-199, one control period (20 ms) apart."""
+
+
+def test_a_module_is_overdue_once_a_tick_it_has_not_answered_was_released_the_deadline_ago():
+    attendance = Attendance()
+    for module, tick in (("front", 150), ("hind", 50), ("spine", 149)):
+        attendance.receive(set_points(module, tick))
+    now_s = RELEASED_AT_S[150] + 0.001
+    # hind has not answered tick 51, released 2 s before now; spine runs one tick behind.
+    assert attendance.overdue(MODULES, RELEASED_AT_S, 150, now_s, limit_s=1.9) == ["hind"]
+    assert attendance.overdue(MODULES, RELEASED_AT_S, 150, now_s, limit_s=2.1) == []
+
+
+def test_the_clock_starts_at_a_tick_s_release_not_at_the_module_s_last_message():
+    """After the world itself stalled, modules that had answered every tick it released are
+    not overdue, however long ago their last set-points came."""
+    attendance = Attendance()
+    for module in MODULES:
+        attendance.receive(set_points(module, 20))
+    assert attendance.overdue(MODULES, RELEASED_AT_S, 20, RELEASED_AT_S[20] + 30.0, limit_s=2.0) == []
+
+
+def test_a_failed_module_is_never_overdue_and_an_attached_one_owes_from_its_attachment():
+    attendance = Attendance()
+    attendance.fail("front")
+    attendance.expect("spine", 140)
+    now_s = RELEASED_AT_S[150] + 0.001
+    # hind, there from the start, never answered; spine owes set-points from tick 140 only.
+    assert attendance.overdue(MODULES, RELEASED_AT_S, 150, now_s, limit_s=0.5) == ["hind"]
+    assert attendance.overdue(MODULES, RELEASED_AT_S, 150, now_s, limit_s=0.1) == ["hind", "spine"]
+    attendance.forget("spine")
+    assert attendance.due_from == {}

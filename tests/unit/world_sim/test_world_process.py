@@ -94,7 +94,7 @@ def test_in_realtime_the_ticks_after_an_attachments_wait_keep_to_the_period(monk
 
     world = SimpleNamespace(
         args=SimpleNamespace(sync="realtime"), n_ticks=12, config=SimpleNamespace(control_period_s=period_s),
-        stopped=False, failures=[], scheduled=set(), changes={attach_tick: ["attach"]},
+        stopped=False, failures=[], scheduled=set(), changes={attach_tick: ["attach"]}, released_at_s=[0.0] * 13,
         world=SimpleNamespace(com_xy=lambda: (0.0, 0.0)), inbox=SimpleNamespace(dropped=0),
         pub_pose=SimpleNamespace(put=lambda payload: None),
         pub_tick=SimpleNamespace(put=lambda payload: released_at_s.setdefault(
