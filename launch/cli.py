@@ -374,6 +374,11 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
     if config.engine != "inproc" and (branch_from is not None or save_state):
         raise ValueError("only the inproc engine saves and continues run states")
     extra = {"branch_of": str(branch_from)} if branch_from is not None else {}
+    if config.engine == "zenoh":
+        from launch.distributed import DistributedOptions
+
+        options = (options or DistributedOptions()).with_port()
+        extra["zenoh"] = dataclasses.asdict(options)
     progress = ProgressBar(config.n_windows * config.reward.window_s, show_progress)
     status, recorder = "completed", None
     try:
@@ -390,9 +395,9 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
                            branch_from=None if branch_from is None else Path(branch_from) / STATE_FILE,
                            save_state_to=Path(out_dir) / STATE_FILE if save_state else None)
             else:
-                from launch.distributed import DistributedOptions, run_distributed
+                from launch.distributed import run_distributed
 
-                run_distributed(config, morphology, recorder, progress, options or DistributedOptions())
+                run_distributed(config, morphology, recorder, progress, options)
     except KeyboardInterrupt:
         status = "interrupted"
         raise

@@ -373,6 +373,13 @@ class DistributedOptions:
     verbose: bool = False
     step_deadline_s: float = 2.0
 
+    def with_port(self) -> DistributedOptions:
+        """These options with their loopback port chosen (a free one unless given; none with a
+        router), so that the run can record where it listens."""
+        if self.port is not None or self.router is not None:
+            return self
+        return dataclasses.replace(self, port=free_tcp_port())
+
     def refusal(self, config: RunConfig) -> str | None:
         """Why these options cannot run ``config``, if they cannot (checked before anything starts)."""
         if self.secure and config.morphosis:
@@ -415,7 +422,7 @@ def plan_network(options: DistributedOptions, out_dir: Path, morphology: Morphol
     if options.router:
         flags = ["--connect", options.router, *client]
         return Network(options.router, None, flags, flags)
-    port = options.port or free_tcp_port()
+    port = options.with_port().port
     endpoint = loopback_endpoint(port)
     if options.secure:
         listen = [endpoint, *([options.secure_listen] if options.secure_listen else [])]
