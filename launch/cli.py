@@ -732,7 +732,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     run.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                      help="zenoh engine: lockstep is deterministic and as fast as the machine allows; "
-                          "realtime paces the world to the wall clock and waits for nobody (default: lockstep)")
+                          "realtime paces the world to the wall clock and waits for nobody, but locks a module "
+                          "that leaves a tick unanswered for --step-deadline (default: lockstep)")
     run.add_argument("--trace", action="store_true", help="zenoh engine: record every message to DIR/trace.mcap")
     run.add_argument("--zenoh-port", type=_tcp_port, default=None, metavar="PORT",
                      help="zenoh engine: loopback TCP port the world (with --secure: the router) listens on, for "
