@@ -238,6 +238,16 @@ EXIT_UNUSABLE = 2
 """A process shell's exit code for an input it cannot use (Unusable, a bad --zenoh-config):
 a restart given the same input would end alike."""
 
+EXIT_SIGNALLED = 130
+"""A process shell's exit code once SIGTERM or SIGINT stopped it (as the launcher's own), so
+that a launcher tells a module or broadcaster someone stopped from one whose run ended."""
+
+
+def stopped_exit_code() -> int:
+    """The exit code of a shell that left on a Stop: EXIT_SIGNALLED once a signal came, else
+    0 (a stop command)."""
+    return EXIT_SIGNALLED if _stop_signal else 0
+
 
 @contextlib.contextmanager
 def reading(what: str):
@@ -322,7 +332,8 @@ def await_launcher(args: argparse.Namespace, session: zenoh.Session) -> None:
 def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     """The common life of a process shell: leave with the launcher, turn SIGTERM/SIGINT into
     Stop, open the session, run ``body``, wait until the launcher has read what it sent, and
-    always close the session. Exit code 0 on a normal end or a stop, 1 when something it
+    always close the session. Exit code 0 on a normal end or a stop command, EXIT_SIGNALLED
+    (130) on a stop by SIGTERM/SIGINT, 1 when something it
     waited for never came (or refused it) or the session cannot open (an endpoint that does
     not answer, or a --zenoh-config whose content Zenoh refuses only then), 2 for a
     --zenoh-config that is no Zenoh configuration or another input the body found Unusable,
@@ -335,7 +346,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
         session = open_session(args, retry_s=args.startup_timeout, check_stop=raise_if_stopped)
     except Stop as sig:  # stopped while the session was still opening (an endpoint not up yet)
         logger.info("stopping on %s", sig)
-        return 0
+        return stopped_exit_code()
     except zenoh.ZError as err:
         # A router refuses a user of wrong credentials as if it were down.
         if not str(err).startswith(CONNECT_FAILURE):  # a port to listen on that is taken, say
@@ -357,6 +368,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
             logger.info("no launcher confirmed it read this process's last messages")
     except Stop as sig:
         logger.info("stopping on %s", sig)
+        return stopped_exit_code()
     except (TimeoutError, QueryRefused) as err:
         # Nothing answers a key of another robot name, and a router's access rules drop what a
         # user may not ask, silently: name the likely cause.

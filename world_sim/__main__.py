@@ -28,7 +28,7 @@ import zenoh
 
 from bus import keys
 from bus.runtime import (add_process_arguments, GONE, Inbox, Stop, configure_logging, exit_with_parent, is_stop,
-                         run_process, stop_raised_on_signals)
+                         run_process, stop_raised_on_signals, stopped_exit_code)
 from bus.schema import MAX_TICKS, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
 from bus.validate import count, missing_keys, positive_number, require_count
@@ -294,8 +294,11 @@ class WorldProcess:
                 # module that comes back can catch up and rejoin, and a stop is heard.
                 self._pump(0.01)
         else:
-            # Counted from a tick's release, not from the module's last message: after a stall of
-            # the world itself, the modules, which had answered every tick, are not overdue.
+            # What came meanwhile is read first: a world running behind the wall clock skips its
+            # wait for the tick's time, where the inbox is read. Counted from a tick's release,
+            # not from a module's last message: after a stall of the world itself, the modules,
+            # which had answered every tick, are not overdue.
+            self._pump(0.0)
             for module_id in self.attendance.overdue(self.modules, self.released_at_s, self.released,
                                                      time.monotonic(), self.args.deadline):
                 self._fail(module_id, "module_unresponsive")
@@ -384,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
                 world.terrain_reach(shape)  # the robot a morphosis makes stays on the height field too
     except Stop as sig:
         log.info("stopping on %s", sig)
-        return 0
+        return stopped_exit_code()
     except RecursionError:
         print(f"error: {args.run_config}: nested too deeply", file=sys.stderr)
         return 2

@@ -315,7 +315,7 @@ def test_a_world_stopped_while_it_builds_and_settles_its_robot_stops_cleanly(sig
     finally:  # not left to simulate its 600 s
         world.kill()
         world.wait()
-    assert world.returncode == 0 and "Traceback" not in err, err
+    assert world.returncode == 130 and "Traceback" not in err, err  # stopped by a signal
     assert f"world world_sim: stopping on {sig}" in err, "stopped in the build, not once the session was open"
 
 

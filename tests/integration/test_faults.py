@@ -250,17 +250,19 @@ def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
                 assert changed == (pair in learnt), (module, iteration, "θ changed" if changed else "θ kept")
 
 
-@pytest.mark.parametrize("process, error", [
-    ("world_sim", "the world process exited with code -9"),
+@pytest.mark.parametrize("process, sig, error", [
+    ("world_sim", signal.SIGKILL, "the world process exited with code -9"),
     # Without --restart-failed: no window would be measured any more.
-    ("reward_broadcaster", "the reward broadcaster exited with code -9"),
+    ("reward_broadcaster", signal.SIGKILL, "the reward broadcaster exited with code -9"),
+    # Someone else's SIGTERM: the broadcaster stops cleanly, but the run has not ended.
+    ("reward_broadcaster", signal.SIGTERM, "the reward broadcaster exited with code 130"),
 ])
 def test_a_dead_world_or_broadcaster_stops_the_run_with_an_error_and_keeps_the_results(roombots, tmp_path,
-                                                                                      process, error):
+                                                                                      process, sig, error):
     out = tmp_path / "dead"
     launcher = start(roombots, out, "2000")
     wait_for_rewards(out, 3)
-    os.kill(process_of(launcher.pid, process), signal.SIGKILL)
+    os.kill(process_of(launcher.pid, process), sig)
     _, err = launcher.communicate(timeout=60)
     assert launcher.returncode == 1
     assert error in err and "results up to then are kept" in err
@@ -287,5 +289,5 @@ def test_a_process_stopped_while_its_session_is_still_opening_exits_cleanly(tmp_
     finally:
         module.kill()
         module.wait()
-    assert module.returncode == 0, output
+    assert module.returncode == 130, output  # stopped by a signal, not at its run's end
     assert "Traceback" not in output and "stopping on SIGTERM" in output

@@ -138,10 +138,14 @@ def test_a_failed_module_detached_and_plugged_in_again_is_a_fresh_one():
 
 
 class RecordingWorld:
-    """What _fail and _rejoin use of a World, noting the locks and unlocks."""
+    """What _fail, _rejoin and _apply use of a World, noting the locks, unlocks and targets."""
 
     def __init__(self):
         self.calls: list[tuple] = []
+        self.targets: dict[str, tuple[float, ...]] = {}
+
+    def set_targets(self, module_id: str, angles_rad) -> None:
+        self.targets[module_id] = tuple(angles_rad)
 
     def joint_angles(self, module_id: str) -> tuple[float, float, float]:
         return {"front": (0.1, -0.2, 0.3), "hind": (0.4, 0.5, -0.6)}[module_id]
@@ -172,3 +176,29 @@ def test_a_lost_module_is_locked_where_it_stands_and_unlocked_when_it_rejoins():
     WorldProcess._rejoin(world, 12)
     assert world.world.calls[1:] == [("unlock", "front")]
     assert events[2:] == [("module_rejoined", {"module": "front"}), ("module_rejoined", {"module": "hind"})]
+
+
+def test_a_realtime_world_behind_the_wall_clock_reads_its_inbox_before_it_finds_a_module_overdue(monkeypatch):
+    """Behind the wall clock, the realtime loop skips its wait for the tick's time, where the
+    inbox is read: set-points that came while the world stalled must count before a module is
+    found overdue (they had answered every tick)."""
+    import world_sim.__main__ as world_main
+    from bus.runtime import Inbox
+    from world_sim.attendance import Attendance
+
+    clock = FakeClock()
+    monkeypatch.setattr(world_main.time, "monotonic", clock)
+    inbox = Inbox()
+    for module in ("front", "hind"):
+        inbox._queue.put((keys.setpoints_key("robot", module), SetPoints(module, 7, (0.1, 0.0, 0.0)).encode()))
+    failed = []
+    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), released=7, stopped=False,
+                            attendance=Attendance(), args=SimpleNamespace(deadline=2.0),
+                            released_at_s=[clock.now_s] * 8, scheduled=set(), world=RecordingWorld(),
+                            _fail=lambda module, event: failed.append(module), _event=lambda event, **fields: None)
+    world._pump = lambda timeout_s: WorldProcess._pump(world, timeout_s)
+    world._rejoin = lambda tick: WorldProcess._rejoin(world, tick)
+    clock.now_s += 3.0  # the world stalled for longer than the deadline after releasing tick 7
+    WorldProcess._apply(world, 7, require_all=False)
+    assert failed == []
+    assert world.world.targets == {"front": (0.1, 0.0, 0.0), "hind": (0.1, 0.0, 0.0)}
