@@ -34,6 +34,12 @@ REALTIME_CLOCK_MAX_AGE_TICKS = 5
 the default 20 ms control period) counts as unplugged (DESIGN.md §2) rather than being held at
 that state: a hung neighbour's frozen phasor, pulling at w = 5 against ω = 5 rad/s, would all
 but stop this module's clock."""
+REALTIME_BURST_MAX_TICKS = 25
+"""In realtime, ticks pending together, up to this many (0.5 s at the default control period),
+are each run in order: a world catching up after a stall (of its own or of a loaded host)
+releases them in a burst, and skipping to the newest would count the rest as missed, so no
+module would learn from the window. A longer backlog means this module itself stopped (it
+hung): it skips to the newest, and does not learn from the window it missed ticks of."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -278,14 +284,21 @@ class ModuleProcess:
         while not self.stopped:
             self._pump(0.5)
             if self.ticks and not self.stopped:  # stopped: also when detached, with the next tick already in
-                # In lockstep there is never more than one tick pending, unless this module was
-                # stopped or slow: then it catches up at once with the newest.
-                newest = max(self.ticks, key=lambda t: t.tick)
-                self.ticks = []
+                pending, self.ticks = self.ticks, []
                 last = self.controller.last_tick
-                if last is None or newest.tick > last:  # a tick again (a duplicate on the way) is not run again
-                    self.step(newest)
-                elif newest.tick < last - 1 and not self.warned_behind:
+                # A tick again (a duplicate on the way) is not run again.
+                ahead = sorted({t.tick: t for t in pending if last is None or t.tick > last}.values(),
+                               key=lambda t: t.tick)
+                # In lockstep there is never more than one tick pending unless this module was
+                # stopped or slow; then, as after a realtime backlog longer than a burst, it
+                # catches up at once with the newest.
+                burst = self.args.sync == "realtime" and len(ahead) <= REALTIME_BURST_MAX_TICKS
+                for tick in ahead if burst else ahead[-1:]:
+                    if self.stopped:
+                        break
+                    self.step(tick)
+                newest = max(pending, key=lambda t: t.tick)
+                if not ahead and newest.tick < last - 1 and not self.warned_behind:
                     self.warned_behind = True
                     log.warning("tick %d after tick %d: the world is behind this module (restarted, or this module "
                                 "resumed a checkpoint of a later run); its ticks are not run until tick %d",

@@ -259,6 +259,8 @@ def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     assert summary["startup_s"] > 0  # the processes' start, not in the factor
     assert summary["best_velocity_cm_s"] > 0.5
     assert summary["module_faults"] == 0, "no module hung: none may be locked as unresponsive"
+    assert any(float(value) != 0.5 for row in read_rows(out / "theta.csv")[1:] for value in row[3:]), \
+        "the modules learnt: θ left its start"
     zenoh_options = json.loads((out / "config.json").read_text())["zenoh"]
     assert zenoh_options["sync"] == "realtime" and zenoh_options["step_deadline_s"] == 2.0
     assert f"listen=['tcp/127.0.0.1:{zenoh_options['port']}']" in (out / "logs" / "world.log").read_text(), \

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -89,31 +90,60 @@ def test_a_module_that_missed_ticks_of_a_window_does_not_wait_for_its_reward():
     assert process._reward_for(6 * TICKS) == 0.2 and process.rewards == {6: 0.3}
 
 
-def test_a_tick_that_comes_again_is_not_run_again():
-    """A duplicate (or stale) tick on the way would step the oscillators twice and send the
-    neighbours a second, different clock state for the same tick."""
+def run_ticks(process: ModuleProcess, arriving: list[list[int]], step=None) -> list[int]:
+    """Run the shell's loop on ticks arriving in batches (each batch pending together, as the
+    inbox hands them over), until none is left; the ticks it ran. step: what running one does
+    (default: the controller's on_tick, without neighbours)."""
     from bus.schema import Tick
 
-    process = ModuleProcess.__new__(ModuleProcess)
-    process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
-                                                                            SpsaConfig()), TICKS, 0.02)
-    process.stopped = False
-    arriving = [[Tick(0, 0.0)], [Tick(1, 0.02)], [Tick(2, 0.04)], [Tick(2, 0.04)], [Tick(1, 0.02)], [Tick(3, 0.06)]]
+    batches = [[Tick(t, 0.02 * t) for t in batch] for batch in arriving]
     stepped = []
 
     def pump(timeout_s):
-        if not arriving:
+        if not batches:
             process.stopped = True
             return
-        process.ticks = arriving.pop(0)
+        process.ticks = batches.pop(0)
 
-    def step(tick):
+    def run_one(tick):
         stepped.append(tick.tick)
-        process.controller.on_tick(tick.tick, {})
+        (step or (lambda t: process.controller.on_tick(t.tick, {})))(tick)
 
-    process._pump, process.step, process.ticks = pump, step, []
+    process._pump, process.step, process.ticks = pump, run_one, []
     process.run()
-    assert stepped == [0, 1, 2, 3]
+    return stepped
+
+
+def a_bare_process(sync: str = "lockstep") -> ModuleProcess:
+    process = ModuleProcess.__new__(ModuleProcess)
+    process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
+                                                                            SpsaConfig()), TICKS, 0.02)
+    process.stopped, process.warned_behind, process.args = False, False, SimpleNamespace(sync=sync)
+    return process
+
+
+def test_a_tick_that_comes_again_is_not_run_again():
+    """A duplicate (or stale) tick on the way would step the oscillators twice and send the
+    neighbours a second, different clock state for the same tick."""
+    assert run_ticks(a_bare_process(), [[0], [1], [2], [2], [1], [3]]) == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize("sync, run, learnt", [("realtime", [0, 1, 2, 3, 4], True), ("lockstep", [0, 1, 3, 4], False)])
+def test_in_realtime_ticks_that_come_together_are_each_run_so_their_window_is_learnt_from(sync, run, learnt):
+    """A realtime world catching up after a stall releases its ticks in a burst. Run only the
+    newest, the others would count as missed, and no module would learn from the window."""
+    process = a_bare_process(sync)
+    assert run_ticks(process, [[0], [1], [3, 2, 3], [4]]) == run
+    assert process.controller.ran_window_before(TICKS) == learnt
+
+
+def test_in_realtime_a_backlog_longer_than_a_burst_is_skipped_to_its_newest_tick():
+    """This module itself stopped (it hung): it catches up at once, as in lockstep."""
+    from module_agent.__main__ import REALTIME_BURST_MAX_TICKS
+
+    backlog = list(range(1, REALTIME_BURST_MAX_TICKS + 2))
+    assert run_ticks(a_bare_process("realtime"), [[0], backlog, [backlog[-1] + 1]]) == [0, backlog[-1],
+                                                                                       backlog[-1] + 1]
 
 
 def settings_reply(**changes) -> dict:
@@ -207,6 +237,7 @@ def a_process_at_its_window_start(tmp_path) -> ModuleProcess:
     """The shell's bookkeeping, without a bus, with its status reports noted."""
     process = ModuleProcess.__new__(ModuleProcess)
     process.me, process.n_ticks, process.stopped, process.warned_behind = "m", 4 * TICKS, False, False
+    process.args = SimpleNamespace(sync="lockstep")
     process.settings = type("Settings", (), {"ticks_per_window": TICKS, "seed": 3})()
     process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
                                                                             SpsaConfig()), TICKS, 0.02)
@@ -259,20 +290,10 @@ def test_a_module_started_at_the_runs_end_stops_without_a_report(tmp_path):
 def test_a_tick_far_behind_the_last_one_run_is_warned_of_once(tmp_path, caplog):
     """The world restarted, or this module resumed a checkpoint ahead of it: the ticks it
     skips would otherwise lock its joints without a word."""
-    from bus.schema import Tick
 
     process = a_process_at_its_window_start(tmp_path)
     process.controller.on_tick(50, {}, None)
-    arriving = [[Tick(49, 0.98)], [Tick(3, 0.06)], [Tick(4, 0.08)]]
-
-    def pump(timeout_s):
-        if not arriving:
-            process.stopped = True
-            return
-        process.ticks = arriving.pop(0)
-
-    process._pump, process.ticks = pump, []
-    process.run()
+    assert run_ticks(process, [[49], [3], [4]], step=process.step) == []
     warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert warnings == ["tick 3 after tick 50: the world is behind this module (restarted, or this module resumed a "
                         "checkpoint of a later run); its ticks are not run until tick 51"]
