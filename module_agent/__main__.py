@@ -197,11 +197,12 @@ class ModuleProcess:
     def _wait_for(self, ready, what: str, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
         while not ready():
-            if self.stopped or time.monotonic() > deadline:
+            left_s = deadline - time.monotonic()
+            if self.stopped or left_s <= 0:
                 if not self.stopped:
-                    log.warning("gave up waiting for %s after %.1f s", what, timeout_s)
+                    log.warning("gave up waiting for %s after %.3g s", what, timeout_s)
                 return False
-            self._pump(0.05)
+            self._pump(min(0.05, left_s))  # not past the deadline: realtime's is 10 ms
         return True
 
     def _reward_for(self, tick: int) -> float | None:

@@ -309,3 +309,21 @@ def test_a_world_that_goes_away_is_warned_of(tmp_path, caplog):
     assert "world" not in caplog.text
     process._dispatch(world, GONE)
     assert "the world's liveliness token is gone; waiting for its ticks (or the launcher's stop)" in caplog.text
+
+
+def test_a_wait_ends_at_its_deadline_not_at_the_next_50_ms_poll(monkeypatch, caplog):
+    """Realtime waits half a control period (10 ms) for a reward; a 50 ms poll made it 50."""
+    import module_agent.__main__ as module_main
+    from tests.shared import FakeClock
+
+    clock = FakeClock()
+    monkeypatch.setattr(module_main.time, "monotonic", clock)
+    process = a_bare_process("realtime")
+
+    def pump(timeout_s):
+        clock.now_s += timeout_s  # nothing came
+
+    process._pump = pump
+    assert not process._wait_for(lambda: False, "the reward of window 3", 0.01)
+    assert clock.now_s == pytest.approx(0.01)
+    assert "gave up waiting for the reward of window 3 after 0.01 s" in caplog.text
