@@ -21,9 +21,10 @@ import msgpack
 
 from bus.keys import ID_PATTERN, parse_key
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Raised with every change of the wire format (2: ``Reward`` carries the broadcaster's
-``dropped``; 3: ``Control`` carries the launcher's ``reason``)."""
+``dropped``; 3: ``Control`` carries the launcher's ``reason``; 4: ``Status`` carries the
+module's ``unrewarded``)."""
 MAX_PAYLOAD_BYTES = 64 * 1024
 CONNECTOR_PATTERN = r"[ab]\.(end|left|right|front|back)"
 STOP = "stop"
@@ -336,7 +337,9 @@ class Status(Message):
     """Module -> launcher, at the start of each reward window: the window's kind, the scaled
     parameters run in it, and the learner's estimate θ after ``iteration`` updates.
     ``final`` marks the last report, sent once the final window's reward has been used.
-    ``dropped`` counts the malformed or unexpected messages the module has dropped so far."""
+    ``dropped`` counts the malformed or unexpected messages the module has dropped so far,
+    ``unrewarded`` the windows it ran whole whose reward did not reach it in time, so that it
+    skipped their update (both since its process started)."""
 
     TYPE: ClassVar[str] = "status"
     module: str = _field("m", _module_id)
@@ -347,6 +350,7 @@ class Status(Message):
     theta_run: tuple[float, ...] = _field("tr", _floats(9))
     final: bool = _field("f", _flag)
     dropped: int = _field("x", _count)
+    unrewarded: int = _field("u", _count, default=0)
 
 
 @dataclass(frozen=True)

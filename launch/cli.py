@@ -527,6 +527,10 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         print(f"warning: {summary['module_faults']} time(s) a module process died or hung and its joints were "
               f"locked (module_lost, module_unresponsive in {out_dir / 'events.jsonl'}; the processes' logs "
               f"are in {out_dir / 'logs'})", file=sys.stderr)
+    if missed := {m: n for m, n in summary.get("module_missed_rewards", {}).items() if n}:
+        print(f"warning: a window's reward came too late for {', '.join(f'{m} ({n})' for m, n in missed.items())}, "
+              f"who skipped that update, so the run differs from the one its seed gives (a slow or stopped "
+              f"broadcaster; --step-deadline waits longer; module_missed_rewards in summary.json)", file=sys.stderr)
     return 0
 
 

@@ -215,6 +215,8 @@ class Collector:
         self.final: dict[str, Status] = {}
         self.module_dropped: dict[str, int] = {}
         """The dropped count of each module's latest status: its process's, since it last started."""
+        self.module_unrewarded: dict[str, int] = {}
+        """Likewise its count of windows run whole whose reward came too late for their update."""
         self.reported: dict[str, dict[tuple[int, bool], tuple]] = {}
         """module -> (window, final) -> what its latest REPORTS_REMEMBERED reports said: a second
         report of a window must say the same."""
@@ -268,6 +270,7 @@ class Collector:
         if len(reported) > REPORTS_REMEMBERED:  # a run's worth would grow without bound
             del reported[min(reported)]
         self.module_dropped[status.module] = status.dropped
+        self.module_unrewarded[status.module] = status.unrewarded
         if status.final:
             self.final[status.module] = status
             report = (tick, self.config.final_iteration)
@@ -341,6 +344,7 @@ class Collector:
         self.flush_estimates(everything=True)
         self._flush_rewards(everything=True)
         self.recorder.extra_summary["module_dropped_messages"] = dict(sorted(self.module_dropped.items()))
+        self.recorder.extra_summary["module_missed_rewards"] = dict(sorted(self.module_unrewarded.items()))
         self.recorder.extra_summary["broadcaster_dropped_messages"] = self.broadcaster_dropped
 
 
@@ -357,8 +361,9 @@ class DistributedOptions:
     and connect every process to it with its own credentials. secure_listen: another endpoint
     that router listens on, for modules on other hosts (it always listens on the loopback port).
     verbose: the world, broadcaster and modules log at debug level (``-v``). step_deadline_s:
-    the world's lockstep wait for a module's set-points (s of wall time); the modules wait
-    half as long for a neighbour's clock and three quarters as long for a window's reward."""
+    the world's wait for a module's set-points (s of wall time; realtime: how long a tick may
+    go unanswered); the modules wait half as long for a neighbour's clock and three quarters as
+    long for a window's reward."""
 
     sync: str = "lockstep"
     trace: bool = False

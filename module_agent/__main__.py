@@ -91,6 +91,8 @@ class ModuleProcess:
         self.stopped = False
         self.warned_behind = False
         """Whether it has warned of a tick far behind the last it ran (once is enough)."""
+        self.unrewarded = 0
+        """Windows it ran whole whose reward did not come in time (their update skipped)."""
         settings_msg = query(session, keys.settings_key(self.robot), Settings, args.startup_timeout)
         with reading("the world's settings"):
             settings = json.loads(settings_msg.json_text)
@@ -210,12 +212,15 @@ class ModuleProcess:
         if tick == 0 or not self.controller.starts_window(tick) or self.controller.window != window:
             return None  # no window ends here, or this module did not run it (it just joined)
         # A module that missed ticks of the window does not learn from it, so does not wait for it.
-        if self.controller.ran_window_before(tick - tick % self.settings.ticks_per_window) and self.broadcaster_up:
+        ran_it_whole = self.controller.ran_window_before(tick - tick % self.settings.ticks_per_window)
+        if ran_it_whole and self.broadcaster_up:
             # Realtime waits for nobody: at most half a control period.
             timeout_s = self.args.reward_wait if self.args.sync == "lockstep" else self.settings.control_period_s / 2
             self._wait_for(lambda: window in self.rewards or not self.broadcaster_up,
                            f"the reward of window {window}", timeout_s)
         reward = self.rewards.pop(window, None)
+        if ran_it_whole and reward is None:
+            self.unrewarded += 1
         log.debug("window %d: reward %s m/s", window, "none" if reward is None else f"{reward:.6f}")
         for stale in [w for w in self.rewards if w < window]:  # of windows it missed whole: never asked for
             del self.rewards[stale]
@@ -243,7 +248,7 @@ class ModuleProcess:
         learner = self.controller.learner
         self.pub_status.put(Status(self.me, start.window if not final else start.window + 1, start.kind,
                                    learner.iteration, tuple(learner.theta.tolist()) if final else tuple(start.theta_estimate.tolist()),
-                                   tuple(start.theta_run.tolist()), final, self.inbox.dropped).encode())
+                                   tuple(start.theta_run.tolist()), final, self.inbox.dropped, self.unrewarded).encode())
 
     def _start_window(self) -> None:
         """Checkpoint (at each iteration's start), then report the window: a module killed

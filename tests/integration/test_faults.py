@@ -166,6 +166,24 @@ def test_a_module_hung_in_realtime_is_locked_and_rejoins_when_continued(roombots
     stop_and_check(launcher, out)
 
 
+def test_rewards_that_came_too_late_for_their_update_are_counted_and_warned_of(roombots, tmp_path):
+    """A broadcaster stopped for longer than the modules' reward wait: each module skips those
+    updates, so the lockstep run is no longer the one its seed gives, and must say so."""
+    out = tmp_path / "late"
+    launcher = start(roombots, out, "30")
+    wait_for_rewards(out, 1)
+    pid = process_of(launcher.pid, "reward_broadcaster")
+    os.kill(pid, signal.SIGSTOP)
+    time.sleep(2 * RewardConfig().window_s)
+    os.kill(pid, signal.SIGCONT)
+    _, err = launcher.communicate(timeout=120)
+    assert launcher.returncode == 0, err
+    summary = assert_valid_run(out)
+    missed = summary["module_missed_rewards"]
+    assert sorted(missed) == ["front", "hind", "left", "right", "spine"] and min(missed.values()) >= 1, missed
+    assert "a window's reward came too late for front (" in err
+
+
 def test_a_robot_whose_every_module_hung_takes_them_back(roombots, tmp_path):
     """With no module left to wait for, the lockstep world still reads its inbox, so the hung
     module's set-points bring it back (and a stop would still be heard)."""

@@ -76,6 +76,8 @@ def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
     windows = int(30 / WINDOW_S)
     assert len(read_rows(runs["zenoh"] / "rewards.csv")) == 1 + windows
     assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // WINDOWS_PER_ITERATION) * 5
+    summary = json.loads((runs["zenoh"] / "summary.json").read_text())
+    assert summary["module_missed_rewards"] == dict.fromkeys(["front", "hind", "left", "right", "spine"], 0)
 
 
 def test_both_engines_agree_with_a_failure_a_freeze_a_terrain_and_settings_of_their_own(roombots, tmp_path):

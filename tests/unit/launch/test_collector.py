@@ -53,18 +53,22 @@ def test_the_run_is_not_over_before_the_last_reward_is_in(tmp_path):
     assert collector.recorder.extra_summary["broadcaster_dropped_messages"] == 7, "the latest reward's count"
 
 
-def test_a_run_that_ends_before_the_final_reports_still_counts_each_modules_dropped_messages(tmp_path):
+def test_a_run_that_ends_before_the_final_reports_still_counts_each_modules_dropped_messages_and_missed_rewards(
+        tmp_path):
     """A run stopped or failed mid-way, or a module process that died, sends no final report:
-    each module's latest status carries its count so far."""
+    each module's latest status carries its counts so far."""
     config = RunConfig(robot="type1", duration_s=10.0)
     collector = collector_for(tmp_path, config)
-    for window, dropped in ((0, 1), (1, 3)):
+    for window, count in ((0, 1), (1, 3)):
         for module in TYPE1.module_ids:
-            collector.on_status(Status(module, window, "plus", 0, THETA, THETA, False, dropped if module == "front" else 0))
-    collector.on_status(Status("spine", 2, "plus", 1, THETA, THETA, False, 5))
+            n = count if module == "front" else 0
+            collector.on_status(Status(module, window, "plus", 0, THETA, THETA, False, n, n))
+    collector.on_status(Status("spine", 2, "plus", 1, THETA, THETA, False, 5, 2))
     collector.close()
     assert collector.recorder.extra_summary["module_dropped_messages"] == {
         "front": 3, "hind": 0, "left": 0, "right": 0, "spine": 5}
+    assert collector.recorder.extra_summary["module_missed_rewards"] == {
+        "front": 3, "hind": 0, "left": 0, "right": 0, "spine": 2}
 
 
 def test_a_window_no_module_reported_holds_up_no_later_reward_and_none_is_lost(tmp_path):

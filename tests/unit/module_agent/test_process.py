@@ -72,6 +72,7 @@ def test_a_module_that_missed_ticks_of_a_window_does_not_wait_for_its_reward():
     process = ModuleProcess.__new__(ModuleProcess)
     process.controller, process.settings = controller, type("Settings", (), {"ticks_per_window": TICKS})()
     process.args, process.broadcaster_up, process.rewards = Namespace(sync="lockstep", reward_wait=1.5), True, {}
+    process.unrewarded = 0
     waited = []
     process._wait_for = lambda ready, what, timeout_s: waited.append(what)
     assert process._reward_for(2 * TICKS) is None and waited == []
@@ -88,6 +89,7 @@ def test_a_module_that_missed_ticks_of_a_window_does_not_wait_for_its_reward():
     for tick in range(5 * TICKS + 1, 6 * TICKS):
         controller.on_tick(tick, {}, None)
     assert process._reward_for(6 * TICKS) == 0.2 and process.rewards == {6: 0.3}
+    assert process.unrewarded == 2, "windows 2 and 4, run whole, had no reward: their updates were skipped"
 
 
 def run_ticks(process: ModuleProcess, arriving: list[list[int]], step=None) -> list[int]:
@@ -236,7 +238,7 @@ def test_the_clock_link_to_an_unplugged_neighbour_is_undeclared():
 def a_process_at_its_window_start(tmp_path) -> ModuleProcess:
     """The shell's bookkeeping, without a bus, with its status reports noted."""
     process = ModuleProcess.__new__(ModuleProcess)
-    process.me, process.n_ticks, process.stopped, process.warned_behind = "m", 4 * TICKS, False, False
+    process.me, process.n_ticks, process.stopped, process.warned_behind, process.unrewarded = "m", 4 * TICKS, False, False, 0
     process.args = SimpleNamespace(sync="lockstep")
     process.settings = type("Settings", (), {"ticks_per_window": TICKS, "seed": 3})()
     process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
