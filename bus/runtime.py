@@ -438,8 +438,10 @@ def written_then_renamed(path: Path, temporary: Path | None = None):
 
 
 def write_json_atomic(path: Path, data: object) -> None:
-    """Write JSON to a temporary file and rename it over path: never a half-written file."""
-    with written_then_renamed(path, path.with_suffix(path.suffix + ".tmp")) as tmp:
+    """Write JSON to a temporary file of this writer's own and rename it over path: never a
+    half-written file, and of two writers at once (two processes of one module checkpointing)
+    the last whole."""
+    with written_then_renamed(path) as tmp:
         # No fsync: measured, it slowed a lockstep run by 3–7 % (every module writes its
         # checkpoint at each iteration's start, on the tick's path); a crashed process leaves
         # the old file or the new one without it, and ext4 flushes a file renamed over another.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from bus.runtime import write_json_atomic
@@ -13,7 +15,7 @@ def test_an_atomic_write_that_fails_reports_its_own_error(tmp_path):
     (tmp_path / "a-file").write_text("")
     with pytest.raises(NotADirectoryError) as failed:
         write_json_atomic(tmp_path / "a-file" / "front.json", {"window": 2})
-    assert failed.value.filename.endswith("front.json.tmp")
+    assert failed.value.filename.endswith(".partial.json")
     assert failed.value.__context__ is None, "no second error while cleaning up"
 
 
@@ -52,6 +54,31 @@ def test_two_writers_of_one_file_at_once_each_write_their_own_and_one_wins_whole
     writer.join()
     assert errors == [] and path.read_text() == "first"
     assert [p.name for p in tmp_path.iterdir()] == ["learning.png"]
+
+
+def test_a_json_file_written_by_another_writer_meanwhile_is_replaced_whole_without_an_error(tmp_path, monkeypatch):
+    """Two processes of one module write one checkpoint: with one temporary for both, the
+    second's write went out under the first's rename, whose own rename then failed, and its
+    module deleted the checkpoint and stopped writing any."""
+    import os
+    import threading
+
+    from bus import runtime
+
+    path = tmp_path / "front.json"
+    replace, others = os.replace, []
+
+    def another_writer_first(source, target):
+        if not others:  # the first writer, about to rename: the other writes the file whole meanwhile
+            others.append(threading.Thread(target=write_json_atomic, args=(path, {"writer": "other"})))
+            others[0].start()
+            others[0].join()
+        replace(source, target)
+
+    monkeypatch.setattr(runtime.os, "replace", another_writer_first)
+    write_json_atomic(path, {"writer": "first"})
+    assert json.loads(path.read_text()) == {"writer": "first"}
+    assert [p.name for p in tmp_path.iterdir()] == ["front.json"]
 
 
 def test_a_file_of_a_name_near_the_longest_is_still_written_through_a_temporary(tmp_path):

@@ -249,13 +249,21 @@ def a_process_at_its_window_start(tmp_path) -> ModuleProcess:
     return process
 
 
-def test_a_checkpoint_that_cannot_be_written_is_given_up_and_the_gait_runs_on(tmp_path, caplog):
+def test_a_checkpoint_that_cannot_be_written_is_given_up_and_the_gait_runs_on(tmp_path, caplog, monkeypatch):
     """A full disk must not end the module (the world would lock its joints): it runs on and
     reports its windows, without checkpoints, and leaves no older one to be resumed from."""
+    import errno
+    import os
+
+    import module_agent.__main__ as module_main
+
+    def disk_full(path, data):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+
     process = a_process_at_its_window_start(tmp_path)
     older = process.checkpoint_path
     older.write_text("{}")  # an older checkpoint, behind what it will report
-    (tmp_path / "m.json.tmp").mkdir()  # the atomic write's temporary file cannot be made (as on a full disk)
+    monkeypatch.setattr(module_main, "write_json_atomic", disk_full)
     process.controller.on_tick(0, {}, None)
     process._start_window()
     assert process.checkpoint_path is None and not older.exists()
