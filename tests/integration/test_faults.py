@@ -139,24 +139,14 @@ def test_a_restarted_module_resumes_from_its_checkpoint(roombots, tmp_path):
     assert since and {i for i, _, m in rows if m == "hind"} >= set(since)
 
 
-def test_a_hung_module_fails_and_rejoins_when_continued(roombots, tmp_path):
+@pytest.mark.parametrize("sync, rewards_before", [("lockstep", 4), ("realtime", 1)])
+def test_a_hung_module_is_locked_and_rejoins_when_continued(roombots, tmp_path, sync, rewards_before):
+    """Lockstep: the world waits the step deadline for the module's set-points. Realtime waits
+    for nobody: it tells a hung module by a tick left unanswered for the step deadline, and
+    applies the others' set-points meanwhile."""
     out = tmp_path / "hung"
-    launcher = start(roombots, out, "2000")
-    wait_for_rewards(out, 4)
-    pid = process_of(launcher.pid, "--module front")
-    os.kill(pid, signal.SIGSTOP)
-    unresponsive_s = wait_for_event(out, "module_unresponsive", "front")
-    os.kill(pid, signal.SIGCONT)
-    assert wait_for_event(out, "module_rejoined", "front") > unresponsive_s
-    stop_and_check(launcher, out)
-
-
-def test_a_module_hung_in_realtime_is_locked_and_rejoins_when_continued(roombots, tmp_path):
-    """The realtime world waits for nobody: it tells a hung module by a tick left unanswered
-    for the step deadline, and applies the others' set-points meanwhile."""
-    out = tmp_path / "hung-realtime"
-    launcher = start(roombots, out, "2000", "--sync", "realtime")
-    wait_for_rewards(out, 1)
+    launcher = start(roombots, out, "2000", "--sync", sync)
+    wait_for_rewards(out, rewards_before)
     pid = process_of(launcher.pid, "--module front")
     os.kill(pid, signal.SIGSTOP)
     unresponsive_s = wait_for_event(out, "module_unresponsive", "front")
