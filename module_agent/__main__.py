@@ -239,9 +239,15 @@ class ModuleProcess:
             inputs = {n: self.clocks[(n, tick - 1)] for n in self.neighbours if (n, tick - 1) in self.clocks}
             self.clocks = {k: v for k, v in self.clocks.items() if k[1] >= tick}
             return inputs
-        self.clocks.clear()
-        return {n: state for n, (t, state) in self.latest_clock.items()
-                if t >= max(0, tick - 1 - REALTIME_CLOCK_MAX_AGE_TICKS) and n in self.live}
+        # Realtime: each live neighbour's newest state of a recent tick before this one. Not of a
+        # later tick: by the time a burst of ticks is run here, the neighbour may have sent those.
+        oldest = tick - 1 - REALTIME_CLOCK_MAX_AGE_TICKS
+        self.clocks = {k: v for k, v in self.clocks.items() if k[1] >= oldest}
+        newest: dict[str, int] = {}
+        for n, t in self.clocks:
+            if t < tick and n in self.live and n in self.latest_clock and t > newest.get(n, -1):
+                newest[n] = t
+        return {n: self.clocks[(n, t)] for n, t in newest.items()}
 
     def _status(self, final: bool) -> None:
         start = self.controller.last_window

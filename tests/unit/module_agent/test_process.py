@@ -47,18 +47,31 @@ def test_a_window_is_reported_only_once_its_checkpoint_is_written(tmp_path):
 
 def test_in_realtime_a_neighbour_silent_for_a_while_counts_as_unplugged():
     """Its last clock state is used while it is recent, not held on for ever."""
-    from argparse import Namespace
-
     from module_agent.__main__ import REALTIME_CLOCK_MAX_AGE_TICKS
 
-    process = ModuleProcess.__new__(ModuleProcess)
-    process.args = Namespace(sync="realtime")
-    process.live = {"front", "hind"}
-    process.clocks = {}
-    process.latest_clock = {"front": (99, (1.0, 0.0)), "hind": (99 - REALTIME_CLOCK_MAX_AGE_TICKS, (0.0, 1.0))}
+    process = a_realtime_process_with_clocks({("front", 99): (1.0, 0.0),
+                                              ("hind", 99 - REALTIME_CLOCK_MAX_AGE_TICKS): (0.0, 1.0)})
     assert process._neighbour_clocks(100) == {"front": (1.0, 0.0), "hind": (0.0, 1.0)}
     assert process._neighbour_clocks(101) == {"front": (1.0, 0.0)}
     assert process._neighbour_clocks(100 + REALTIME_CLOCK_MAX_AGE_TICKS + 1) == {}
+
+
+def a_realtime_process_with_clocks(clocks: dict[tuple[str, int], tuple[float, float]]) -> ModuleProcess:
+    """A realtime module shell of neighbours front and hind, both live, that has received ``clocks``."""
+    process = ModuleProcess.__new__(ModuleProcess)
+    process.args, process.live, process.clocks = SimpleNamespace(sync="realtime"), {"front", "hind"}, dict(clocks)
+    process.latest_clock = {n: max(((t, state) for (m, t), state in clocks.items() if m == n), default=(-1, None))
+                            for n in ("front", "hind")}
+    return process
+
+
+def test_in_realtime_a_tick_of_a_burst_is_coupled_to_its_neighbours_states_before_it_not_after():
+    """Run in a burst, tick 100 may find front's states of ticks up to 120 in already: it takes
+    the newest before it, 99's, not a state from 0.4 s on."""
+    process = a_realtime_process_with_clocks({("front", 98): (0.0, 1.0), ("front", 99): (1.0, 0.0),
+                                              ("front", 120): (-1.0, 0.0)})
+    assert process._neighbour_clocks(100) == {"front": (1.0, 0.0)}
+    assert process._neighbour_clocks(121) == {"front": (-1.0, 0.0)}
 
 
 def test_a_module_that_missed_ticks_of_a_window_does_not_wait_for_its_reward():
