@@ -528,9 +528,11 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
               f"locked (module_lost, module_unresponsive in {out_dir / 'events.jsonl'}; the processes' logs "
               f"are in {out_dir / 'logs'})", file=sys.stderr)
     if missed := {m: n for m, n in summary.get("module_missed_rewards", {}).items() if n}:
+        why = ("so the run differs from the one its seed gives (a slow or stopped broadcaster; --step-deadline "
+               "waits longer" if args.sync == "lockstep" else
+               "(realtime waits half a control period for a reward; a slow or stopped broadcaster")
         print(f"warning: a window's reward came too late for {', '.join(f'{m} ({n})' for m, n in missed.items())}, "
-              f"who skipped that update, so the run differs from the one its seed gives (a slow or stopped "
-              f"broadcaster; --step-deadline waits longer; module_missed_rewards in summary.json)", file=sys.stderr)
+              f"who skipped that update, {why}; module_missed_rewards in summary.json)", file=sys.stderr)
     return 0
 
 

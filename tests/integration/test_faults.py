@@ -145,7 +145,9 @@ def test_a_hung_module_is_locked_and_rejoins_when_continued(roombots, tmp_path, 
     for nobody: it tells a hung module by a tick left unanswered for the step deadline, and
     applies the others' set-points meanwhile."""
     out = tmp_path / "hung"
-    launcher = start(roombots, out, "2000", "--sync", sync)
+    # A deadline of 4 s: a healthy neighbour, which waits half as long for the hung module's clock
+    # in lockstep, keeps 2 s to spare on a loaded machine.
+    launcher = start(roombots, out, "2000", "--sync", sync, "--step-deadline", "4")
     wait_for_rewards(out, rewards_before)
     pid = process_of(launcher.pid, "--module front")
     os.kill(pid, signal.SIGSTOP)
@@ -156,11 +158,16 @@ def test_a_hung_module_is_locked_and_rejoins_when_continued(roombots, tmp_path, 
     stop_and_check(launcher, out)
 
 
-def test_rewards_that_came_too_late_for_their_update_are_counted_and_warned_of(roombots, tmp_path):
+@pytest.mark.parametrize("sync, duration, why", [
+    ("lockstep", "30", "so the run differs from the one its seed gives"),
+    ("realtime", "12", "(realtime waits half a control period for a reward;"),
+])
+def test_rewards_that_came_too_late_for_their_update_are_counted_and_warned_of(roombots, tmp_path, sync, duration,
+                                                                                why):
     """A broadcaster stopped for longer than the modules' reward wait: each module skips those
-    updates, so the lockstep run is no longer the one its seed gives, and must say so."""
+    updates, so a lockstep run is no longer the one its seed gives, and must say so."""
     out = tmp_path / "late"
-    launcher = start(roombots, out, "30")
+    launcher = start(roombots, out, duration, "--sync", sync)
     wait_for_rewards(out, 1)
     pid = process_of(launcher.pid, "reward_broadcaster")
     os.kill(pid, signal.SIGSTOP)
@@ -171,7 +178,7 @@ def test_rewards_that_came_too_late_for_their_update_are_counted_and_warned_of(r
     summary = assert_valid_run(out)
     missed = summary["module_missed_rewards"]
     assert sorted(missed) == ["front", "hind", "left", "right", "spine"] and min(missed.values()) >= 1, missed
-    assert "a window's reward came too late for front (" in err
+    assert "a window's reward came too late for front (" in err and why in err
 
 
 def test_a_robot_whose_every_module_hung_takes_them_back(roombots, tmp_path):

@@ -249,8 +249,10 @@ def test_the_router_stops_on_a_sigterm_that_lands_in_one_of_zenohs_threads(roomb
 
 def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     out = tmp_path / "realtime"
+    # A deadline of 5 s: no module kept off a loaded machine's CPUs is locked, while a world that
+    # stopped reading its set-points would still lock them all within the 10 s.
     done = roombots.run("run", "--engine", "zenoh", "--sync", "realtime", "--duration", "10", "--out", str(out),
-                        "--no-progress")
+                        "--no-progress", "--step-deadline", "5")
     assert done.returncode == 0, done.stderr
     summary = assert_valid_run(out)
     assert summary["windows"] == int(10 / WINDOW_S)
@@ -264,7 +266,7 @@ def test_realtime_run_keeps_to_the_wall_clock_and_walks(roombots, tmp_path):
     assert any(float(value) != 0.5 for row in read_rows(out / "theta.csv")[1:] for value in row[3:]), \
         "the modules learnt: θ left its start"
     zenoh_options = json.loads((out / "config.json").read_text())["zenoh"]
-    assert zenoh_options["sync"] == "realtime" and zenoh_options["step_deadline_s"] == 2.0
+    assert zenoh_options["sync"] == "realtime" and zenoh_options["step_deadline_s"] == 5.0
     assert f"listen=['tcp/127.0.0.1:{zenoh_options['port']}']" in (out / "logs" / "world.log").read_text(), \
         "config.json records the free port the world was given"
 
