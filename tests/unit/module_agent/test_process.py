@@ -130,6 +130,7 @@ def run_ticks(process: ModuleProcess, arriving: list[list[int]], step=None) -> l
 
 
 def a_bare_process(sync: str = "lockstep") -> ModuleProcess:
+    """The shell's tick loop state around a controller of its own, without a bus."""
     process = ModuleProcess.__new__(ModuleProcess)
     process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
                                                                             SpsaConfig()), TICKS, 0.02)
@@ -250,12 +251,9 @@ def test_the_clock_link_to_an_unplugged_neighbour_is_undeclared():
 
 def a_process_at_its_window_start(tmp_path) -> ModuleProcess:
     """The shell's bookkeeping, without a bus, with its status reports noted."""
-    process = ModuleProcess.__new__(ModuleProcess)
-    process.me, process.n_ticks, process.stopped, process.warned_behind, process.unrewarded = "m", 4 * TICKS, False, False, 0
-    process.args = SimpleNamespace(sync="lockstep")
+    process = a_bare_process()
+    process.me, process.n_ticks, process.unrewarded = "m", 4 * TICKS, 0
     process.settings = type("Settings", (), {"ticks_per_window": TICKS, "seed": 3})()
-    process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
-                                                                            SpsaConfig()), TICKS, 0.02)
     process.checkpoint_path = tmp_path / "m.json"
     process.pub_status = CheckpointReadingSender(process.checkpoint_path)
     process.inbox = type("NoInbox", (), {"dropped": 0})()
