@@ -55,7 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "realtime: use whatever has arrived (default: lockstep)")
     parser.add_argument("--deadline", type=positive_number, default=1.0, metavar="SECONDS",
                         help="lockstep: longest wall time to wait for a neighbour's clock before going on without "
-                             "it; keep it below the world's deadline (default: 1). Realtime waits for no clock")
+                             "it (default: 1). A tick's waits for the reward and the clocks together last at most "
+                             "the longer of --deadline and --reward-wait: keep both below the world's deadline. "
+                             "Realtime waits for no clock")
     parser.add_argument("--reward-wait", type=positive_number, default=1.5, metavar="SECONDS",
                         help="longest wall time to wait for a window's reward while the broadcaster is up (none when "
                              "it is gone); without it the module keeps its parameters and skips that update. Keep it "
@@ -127,6 +129,8 @@ class ModuleProcess:
         self.live = set(self.neighbours)
         """Neighbours whose process is up; a neighbour that goes away counts as unplugged."""
         self.rewards: dict[int, float] = {}
+        self.waits_end_s = 0.0
+        """Monotonic time by which the running tick's waits (reward, then clocks) end."""
         # Like a restarted broadcaster's rewards, a (re)started module's first status reports
         # must reach the launcher, which records them; the world starts ticking it at its token.
         await_launcher(args, session)
@@ -197,7 +201,10 @@ class ModuleProcess:
             item = self.inbox.get(0.0)
 
     def _wait_for(self, ready, what: str, timeout_s: float) -> bool:
+        """Pump the inbox until ready() or timeout_s (0: only what is in already) have passed."""
         deadline = time.monotonic() + timeout_s
+        if timeout_s <= 0:
+            self._pump(0.0)
         while not ready():
             left_s = deadline - time.monotonic()
             if self.stopped or left_s <= 0:
@@ -234,8 +241,12 @@ class ModuleProcess:
             # due; one that hangs is waited for once (the deadline) and then not until it speaks again.
             expected = [n for n in self.neighbours if n in self.live and tick - 1 >= self.link_since[n]
                         and (self.latest_clock[n][0] >= tick - 2 or self.link_since[n] == tick - 1)]
+            # What the reward took comes off the clocks' wait: the two together must stay below
+            # the world's deadline, or a slow broadcaster and a dying neighbour in one tick would
+            # get this healthy module locked.
+            left_s = max(0.0, min(self.args.deadline, self.waits_end_s - time.monotonic()))
             self._wait_for(lambda: all((n, tick - 1) in self.clocks for n in expected), f"clocks of tick {tick - 1}",
-                           self.args.deadline)
+                           left_s)
             inputs = {n: self.clocks[(n, tick - 1)] for n in self.neighbours if (n, tick - 1) in self.clocks}
             self.clocks = {k: v for k, v in self.clocks.items() if k[1] >= tick}
             return inputs
@@ -277,6 +288,7 @@ class ModuleProcess:
         for n, since in self.link_since.items():
             if since is None:
                 self.link_since[n] = k
+        self.waits_end_s = time.monotonic() + max(self.args.reward_wait, self.args.deadline)
         reward = self._reward_for(k)
         if k >= self.n_ticks:
             self.controller.finish(k, reward)

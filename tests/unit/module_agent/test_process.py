@@ -134,7 +134,8 @@ def a_bare_process(sync: str = "lockstep") -> ModuleProcess:
     process = ModuleProcess.__new__(ModuleProcess)
     process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
                                                                             SpsaConfig()), TICKS, 0.02)
-    process.stopped, process.warned_behind, process.args = False, False, SimpleNamespace(sync=sync)
+    process.stopped, process.warned_behind = False, False
+    process.args = SimpleNamespace(sync=sync, reward_wait=1.5, deadline=1.0)  # the module's defaults
     return process
 
 
@@ -348,3 +349,33 @@ def test_a_wait_ends_at_its_deadline_not_at_the_next_50_ms_poll(monkeypatch, cap
     assert not process._wait_for(lambda: False, "the reward of window 3", 0.01)
     assert clock.now_s == pytest.approx(0.01)
     assert "gave up waiting for the reward of window 3 after 0.01 s" in caplog.text
+
+
+def test_a_ticks_waits_for_the_reward_and_the_clocks_together_end_by_the_longer_of_the_two_limits(
+        tmp_path, monkeypatch, caplog):
+    """A slow broadcaster and a neighbour gone silent in one tick: 1.5 s for the reward and then
+    1 s for the clocks would be 2.5 s, past the world's 2 s, and the world would lock this
+    healthy module. What the reward took comes off the clocks' wait."""
+    import module_agent.__main__ as module_main
+    from bus.schema import Tick
+    from tests.shared import FakeClock
+
+    clock = FakeClock()
+    monkeypatch.setattr(module_main.time, "monotonic", clock)
+    process = a_process_at_its_window_start(tmp_path)
+    process.rewards, process.broadcaster_up, process.clocks = {}, True, {}
+    process.neighbours, process.live, process.link_since = ["front"], {"front"}, {"front": 0}
+    process.latest_clock = {"front": (TICKS - 2, (1.0, 0.0))}  # heard from lately: its clock is waited for
+    process.pub_setpoints, process.pub_clock = SimpleNamespace(put=lambda payload: None), {}
+    process.checkpoint_path = None
+
+    def pump(timeout_s):
+        clock.now_s += timeout_s  # nothing comes
+
+    process._pump = pump
+    for tick in range(TICKS):
+        process.controller.on_tick(tick, {}, None)
+    process.step(Tick(TICKS, 0.02 * TICKS))  # window 0 ends: its reward is waited for, then front's clock
+    assert clock.now_s == pytest.approx(1.5)
+    assert "gave up waiting for the reward of window 0 after 1.5 s" in caplog.text
+    assert f"gave up waiting for clocks of tick {TICKS - 1} after 0 s" in caplog.text
