@@ -128,6 +128,8 @@ class ModuleProcess:
         self.next_tick: int | None = None
         self.live = set(self.neighbours)
         """Neighbours whose process is up; a neighbour that goes away counts as unplugged."""
+        self.unplugged: set[str] = set()
+        """Former neighbours: clock states they sent before they heard of the rewire are let go."""
         self.rewards: dict[int, float] = {}
         self.waits_end_s = 0.0
         """Monotonic time by which the running tick's waits (reward, then clocks) end."""
@@ -151,10 +153,12 @@ class ModuleProcess:
             self.latest_clock[n] = (-1, None)
             self.link_since[n] = self.next_tick
             self.live.add(n)
+            self.unplugged.discard(n)
         for n in set(self.neighbours) - set(neighbours):
             self.pub_clock.pop(n).close()
             del self.latest_clock[n], self.link_since[n]
             self.live.discard(n)
+            self.unplugged.add(n)
         log.info("connectors %s -> neighbours %s", plugged.connectors, neighbours)
         self.neighbours = neighbours
         self.controller.set_neighbours(neighbours)
@@ -169,7 +173,11 @@ class ModuleProcess:
                 self.rewards[reward.window] = reward.reward_m_s
             elif kind == "clock":
                 clock = ClockState.decode(payload)
-                if clock.receiver != self.me or clock.sender not in self.neighbours or keys.clock_link_key(self.robot, clock.sender, self.me) != key:
+                on_its_link = clock.receiver == self.me and keys.clock_link_key(self.robot, clock.sender, self.me) == key
+                if on_its_link and clock.sender in self.unplugged:
+                    log.debug("clock state of tick %d from %s, unplugged since: let go", clock.tick, clock.sender)
+                    return
+                if not on_its_link or clock.sender not in self.neighbours:
                     raise MessageError(f"clock message from {clock.sender} to {clock.receiver} on {key} is not from a neighbour of {self.me}")
                 self.clocks[(clock.sender, clock.tick)] = (clock.x, clock.y)
                 if clock.tick >= self.latest_clock[clock.sender][0]:

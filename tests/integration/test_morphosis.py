@@ -57,6 +57,8 @@ def test_a_run_with_attach_and_detach_equals_the_inproc_run(runs):
         ("module_detached", "left", DETACH_S), ("module_detached", "right", DETACH_S)]
     for module in ("extra", "tail"):  # the launcher started both
         assert module in (runs / "zenoh" / "logs" / f"module-{module}.log").read_text()
+    summary = json.loads((runs / "zenoh" / "summary.json").read_text())
+    assert set(summary["module_dropped_messages"].values()) == {0}, "no clock of a rewired link counts as malformed"
 
 
 @pytest.mark.slow

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from bus import keys
+from bus.runtime import Inbox
 from bus.schema import MessageError, Neighbours, Status
 from module_agent.__main__ import ModuleProcess
 from module_agent.controller import ModuleController
@@ -234,20 +235,39 @@ class KeyNoting:
         self.undeclared.append(key)
 
 
-def test_the_clock_link_to_an_unplugged_neighbour_is_undeclared():
-    """Hot-plugging again and again must not pile up key declarations in the session."""
+def a_front_that_left_was_plugged_into_and_unplugged_from() -> ModuleProcess:
+    """Module front's shell, without a bus: left and spine plugged in at tick 10, then left unplugged."""
     process = ModuleProcess.__new__(ModuleProcess)
     process.me, process.robot, process.session, process.next_tick = "front", "robot", KeyNoting(), 10
     process.neighbours, process.live, process.latest_clock, process.link_since = [], set(), {}, {}
-    process.pub_clock = {}
+    process.pub_clock, process.unplugged, process.clocks = {}, set(), {}
+    process.inbox = Inbox()
     process.controller = ModuleController("front", [], CpgConfig(), SpsaLearner(np.full(9, 0.5),
                                           np.random.default_rng(0), SpsaConfig()), TICKS, 0.02)
     process._rewire(Neighbours("front", {"a.end": "spine", "b.left": "left"}))
     process._rewire(Neighbours("front", {"a.end": "spine"}))
+    return process
+
+
+def test_the_clock_link_to_an_unplugged_neighbour_is_undeclared():
+    """Hot-plugging again and again must not pile up key declarations in the session."""
+    process = a_front_that_left_was_plugged_into_and_unplugged_from()
     link = {n: keys.clock_link_key("robot", "front", n) for n in ("left", "spine")}
     assert sorted(process.session.declared) == [link["left"], link["spine"]]
     assert process.session.undeclared == [link["left"]]
     assert list(process.pub_clock) == ["spine"]
+
+
+def test_a_clock_state_an_unplugged_neighbour_sent_before_it_heard_of_the_rewire_is_let_go(caplog):
+    """It is on its way as the rewire lands: no malformed message, no warning. A module that
+    never was a neighbour is still refused."""
+    from bus.schema import ClockState
+
+    process = a_front_that_left_was_plugged_into_and_unplugged_from()
+    process._dispatch(keys.clock_link_key("robot", "left", "front"), ClockState("left", "front", 11, 1.0, 0.0).encode())
+    assert process.inbox.dropped == 0 and "dropped" not in caplog.text and process.clocks == {}
+    process._dispatch(keys.clock_link_key("robot", "hind", "front"), ClockState("hind", "front", 11, 1.0, 0.0).encode())
+    assert process.inbox.dropped == 1 and "not from a neighbour of front" in caplog.text
 
 
 def a_process_at_its_window_start(tmp_path) -> ModuleProcess:
