@@ -144,12 +144,18 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
     def add(experiment: str, name: str, rel: str, make_row) -> None:
         condition = conditions.setdefault((experiment, name), Condition(experiment, name))
         for rel_dir in seeds(rel):
+            if rel_dir not in planned:  # made by hand: seed01, or a seed this condition has no trial of
+                condition.uncounted.append((rel_dir, "not a trial of the sweep's plan (its folders are seed0, "
+                                                     "seed1, ... of the seeds the experiment runs)"))
+                continue
             try:
                 run = load_run(out_dir, rel_dir)
                 row = None if run is None else make_row(run)  # reads the config's settings too
             except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # damaged by hand, or by a disk
-                raise ex.ExperimentError(f"{out_dir / rel_dir} cannot be read ({type(err).__name__}: {err}); repair "
-                                         "or remove it (a sweep into the directory runs it again)") from None
+                # A sweep runs again only a trial it finds missing or unfinished (experiments.damage
+                # checks the files a run is cut in, not every value of every file).
+                raise ex.ExperimentError(f"{out_dir / rel_dir} cannot be read ({type(err).__name__}: {err}); remove "
+                                         "it (a sweep into the directory then runs it again)") from None
             if run is not None:
                 final_theta[rel_dir] = {m: tuple(theta.tolist()) for m, theta in run.theta.items()}
             if run is None:

@@ -277,8 +277,11 @@ def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
     else:
         with open(trial / "rewards.csv", "a") as rewards:
             rewards.write("garbage,row\n")
-    with pytest.raises(ExperimentError, match=f"{trial} cannot be read"):
+    with pytest.raises(ExperimentError, match=f"{trial} cannot be read") as refused:
         collect(tmp_path, ("morphology",), Scale())
+    # Its advice must work: a sweep runs a trial that is gone again, but skips one it finds
+    # completed (experiments.damage does not read every value).
+    assert str(refused.value).endswith("; remove it (a sweep into the directory then runs it again)")
 
 
 def test_trials_found_that_did_not_complete_or_ran_other_settings_are_listed_and_not_counted(tmp_path):
@@ -286,6 +289,7 @@ def test_trials_found_that_did_not_complete_or_ran_other_settings_are_listed_and
     of seed 3 holds a run of another gain (hand-edited, or of an older version's defaults)."""
     import dataclasses
     import json
+    import shutil
 
     from launch.cli import execute_run
     from launch.experiments import plan
@@ -302,11 +306,14 @@ def test_trials_found_that_did_not_complete_or_ran_other_settings_are_listed_and
     summary = json.loads((condition / "seed1" / "summary.json").read_text())
     (condition / "seed1" / "summary.json").write_text(json.dumps(summary | {"status": "interrupted"}))
     (condition / "seed2" / "summary.json").unlink()
+    shutil.copytree(condition / "seed0", condition / "seed00")  # a copy by hand, named as no trial is
     conditions = collect(tmp_path, ("morphology",), scale)
     assert [run.rel_dir for run in conditions["morphology", "type1-spsa"].runs] == ["morphology/type1-spsa/seed0"]
     report = render_report(tmp_path, conditions, scale, ("morphology",))
     assert "### Trials not counted\n" in report
-    assert ("- `morphology/type1-spsa/seed1`: status interrupted.\n"
+    assert ("- `morphology/type1-spsa/seed00`: not a trial of the sweep's plan (its folders are seed0, seed1, ... "
+            "of the seeds the experiment runs).\n"
+            "- `morphology/type1-spsa/seed1`: status interrupted.\n"
             "- `morphology/type1-spsa/seed2`: no summary.json (still running, or killed).\n"
             "- `morphology/type1-spsa/seed3`: run with other settings than the sweep's (spsa differ).\n") in report
     assert "Trials not counted" not in render_report(tmp_path, {}, scale, ())
