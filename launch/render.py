@@ -279,7 +279,11 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     replay = replay_of(run_dir, at_s, LEAD_IN_S + seconds)
     check_frame_rate(fps, replay.config.control_period_s)
     config, morphology, gait, failed = replay.config, replay.morphology, replay.gait, replay.failed
-    world = World(morphology, config.world)
+    try:
+        world = World(morphology, config.world)
+    except ValueError as err:  # MuJoCo refuses the model (a module of 1e-12 kg, edited in by hand)
+        raise RenderError(f"{run_dir / 'config.json'} holds settings this version cannot run: "
+                          f"{' '.join(str(err).split())}") from None
     if width > world.model.vis.global_.offwidth or height > world.model.vis.global_.offheight:
         raise RenderError(f"frame size {width}×{height} exceeds the model's offscreen buffer "
                           f"{world.model.vis.global_.offwidth}×{world.model.vis.global_.offheight}")

@@ -310,6 +310,12 @@ def test_a_run_with_settings_this_version_refuses_is_named(run_dir, tmp_path, ca
     (old_run / "config.json").write_text(json.dumps(config))
     code, err = roombots_here(capsys, "render", str(old_run), "--out", str(tmp_path / "x.mp4"))
     assert code == 2 and "holds settings this version cannot run: amplitude_m 5 makes slopes" in err
+    config["run"]["world"]["terrain"]["amplitude_m"] = 0.0
+    config["run"]["world"]["physics"]["module_mass_kg"] = 1e-12  # a number MuJoCo refuses, edited in by hand
+    (old_run / "config.json").write_text(json.dumps(config))
+    code, err = roombots_here(capsys, "render", str(old_run), "--out", str(tmp_path / "x.mp4"))
+    assert code == 2 and "Traceback" not in err
+    assert "holds settings this version cannot run: Error: error 'inertia must have positive eigenvalues'" in err
     config["run"] = []  # damaged by hand
     (old_run / "config.json").write_text(json.dumps(config))
     code, err = roombots_here(capsys, "render", str(old_run), "--out", str(tmp_path / "x.mp4"))
