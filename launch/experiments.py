@@ -420,6 +420,15 @@ def read_manifest(out_dir: Path) -> dict:
     if missing_keys(data, ("duration_scale", "iteration_s")):
         raise ExperimentError(f"{path} is not an experiment manifest (no duration_scale, iteration_s); "
                               "choose another --out")
+    for name in ("duration_scale", "iteration_s"):
+        value = data[name]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
+            raise ExperimentError(f"{path} is not an experiment manifest ({name} {json.dumps(value)} is no "
+                                  "positive number); choose another --out")
+    experiments = data.get("experiments", [])
+    if not isinstance(experiments, list) or not set(experiments) <= set(EXPERIMENTS):
+        raise ExperimentError(f"{path} is not an experiment manifest (experiments {json.dumps(experiments)} is no "
+                              f"list of {', '.join(EXPERIMENTS)}); choose another --out")
     return data
 
 

@@ -194,6 +194,12 @@ def test_a_reevaluation_counts_only_after_the_start_from_rest(tmp_path):
 @pytest.mark.parametrize("manifest, problem", [
     ("{not json", "is not valid JSON"),
     ("[1]", "is not an experiment manifest (no duration_scale, iteration_s)"),
+    ('{"duration_scale": null, "iteration_s": 5.0}', "is not an experiment manifest (duration_scale null is no "
+                                                      "positive number)"),
+    ('{"duration_scale": 1, "iteration_s": true}', "is not an experiment manifest (iteration_s true is no "
+                                                    "positive number)"),
+    ('{"duration_scale": 1, "iteration_s": 5.0, "experiments": ["morphology", "dance"]}',
+     'is not an experiment manifest (experiments ["morphology", "dance"] is no list of morphology'),
 ])
 def test_an_out_dir_whose_manifest_no_sweep_wrote_is_refused(tmp_path, manifest, problem):
     (tmp_path / ex.SWEEP_MANIFEST).write_text(manifest)
