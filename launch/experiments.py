@@ -37,6 +37,7 @@ import sys
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -516,9 +517,16 @@ class SweepResult:
     failed: dict[str, str]
 
 
+MAX_WORKER_DEATHS = 2
+"""A trial whose worker process died (killed, out of memory) is run again in a new pool, up to
+this many deaths in all: its pool's other trials die with it (the pool ends every worker), and
+which of them was the cause cannot be told."""
+
+
 def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: bool = True) -> SweepResult:
     """Run every trial not yet completed, ``jobs`` at a time; a re-evaluation starts once its
-    source has finished. A failing trial is reported and the others go on."""
+    source has finished. A failing trial is reported and the others go on; the trials of a
+    worker that died are run again (MAX_WORKER_DEATHS)."""
     from tqdm import tqdm
 
     result = SweepResult([], [], {})
@@ -539,14 +547,57 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
 
     bar = tqdm(total=len(trials), initial=len(result.skipped), unit="trial", desc="trials",
                disable=not show_progress, dynamic_ncols=True)
-    context = multiprocessing.get_context("spawn")
-    pool = ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=context, initializer=_worker_init,
-                               initargs=(os.getpid(),))
+    jobs = max(1, jobs)
+
+    def new_pool() -> ProcessPoolExecutor:
+        return ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                                   initializer=_worker_init, initargs=(os.getpid(),))
+
+    pool = new_pool()
     running: dict[Future, Trial] = {}
+    """The trials handed to the pool, no more than it has workers: a worker's death then costs
+    only the trials it and its siblings were running."""
+    deaths: dict[str, int] = {}
     shown_counts = ""
+
+    def settle(future: Future) -> bool:
+        """Record a trial that ended; whether its pool broke (a worker died)."""
+        trial = running.pop(future)
+        error = future.exception()
+        died = isinstance(error, BrokenProcessPool)
+        if died:
+            deaths[trial.rel_dir] = deaths.get(trial.rel_dir, 0) + 1
+            if deaths[trial.rel_dir] < MAX_WORKER_DEATHS:
+                log.warning("a worker died while %s ran (killed, or out of memory?); it runs again", trial.rel_dir)
+                waiting.insert(0, by_dir[trial.rel_dir])  # as planned: resolved again when it starts
+                return died
+            result.failed[trial.rel_dir] = f"its worker died {deaths[trial.rel_dir]} times ({error})"
+            log.error("trial %s failed: %s", trial.rel_dir, result.failed[trial.rel_dir])
+        elif error is not None:  # one broken trial must not stop the sweep
+            log.error("trial %s failed: %s", trial.rel_dir, error)
+            result.failed[trial.rel_dir] = f"{type(error).__name__}: {error}"
+        elif (status := future.result().get("status")) == "completed":
+            finished.add(trial.rel_dir)
+            result.completed.append(trial.rel_dir)
+        else:
+            result.failed[trial.rel_dir] = f"status {status}"
+        bar.update(1)
+        return died
+
+    def replace_pool(broken: ProcessPoolExecutor) -> ProcessPoolExecutor:
+        """A new pool for one whose worker died, once its other workers have closed their
+        trials' files (status interrupted): the new one may run them again in the same
+        directories. Every future of the broken pool has failed by then."""
+        broken.shutdown(wait=True)
+        for future in [f for f in running if f.done()]:
+            settle(future)
+        return new_pool()
+
     try:
         while waiting or running:
             for trial in list(waiting):
+                if len(running) >= jobs:
+                    break
                 if trial.branch_of is not None and trial.branch_of not in finished and trial.branch_of in by_dir \
                         and trial.branch_of not in result.failed:
                     continue  # its branch point is still being run
@@ -576,10 +627,14 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                 elif trial.branch_of is not None:
                     log.warning("%s runs from the start: %s saved no state (%s)", trial.rel_dir, trial.branch_of,
                                 STATE_FILE)
-                running[pool.submit(run_trial, trial.config, str(run_dir), branch_from, trial.save_state)] = trial
-            # Queued: in the pool behind the jobs, or waiting for the trial they continue from.
-            counts = (f"running {min(jobs, len(running))}, queued {max(0, len(running) - jobs) + len(waiting)}, "
-                      f"failed {len(result.failed)}")
+                try:
+                    running[pool.submit(run_trial, trial.config, str(run_dir), branch_from, trial.save_state)] = trial
+                except BrokenProcessPool:  # a worker died since the last wait
+                    waiting.insert(0, by_dir[trial.rel_dir])
+                    pool = replace_pool(pool)
+                    break
+            # Queued: waiting for a worker, or for the trial they continue from.
+            counts = f"running {len(running)}, queued {len(waiting)}, failed {len(result.failed)}"
             if counts != shown_counts:
                 bar.set_postfix_str(counts)
                 shown_counts = counts
@@ -588,20 +643,8 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
             # Never wait without a timeout: a Ctrl-C or SIGTERM that lands in one of the pool's
             # threads instead of this one only runs its handler once this wait returns.
             done, _ = wait(running, timeout=SIGNAL_CHECK_S, return_when=FIRST_COMPLETED)
-            for future in done:
-                trial = running.pop(future)
-                try:
-                    summary = future.result()
-                except Exception as err:  # noqa: BLE001 - one broken trial must not stop the sweep
-                    log.error("trial %s failed: %s", trial.rel_dir, err)
-                    result.failed[trial.rel_dir] = f"{type(err).__name__}: {err}"
-                else:
-                    if summary.get("status") == "completed":
-                        finished.add(trial.rel_dir)
-                        result.completed.append(trial.rel_dir)
-                    else:
-                        result.failed[trial.rel_dir] = f"status {summary.get('status')}"
-                bar.update(1)
+            if any([settle(future) for future in done]):  # a list: every one settled
+                pool = replace_pool(pool)
     except KeyboardInterrupt:
         for future in running:
             future.cancel()

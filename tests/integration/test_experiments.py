@@ -386,3 +386,36 @@ def test_the_workers_of_a_sweep_killed_with_sigkill_end_their_trials_and_exit(tm
             assert time.monotonic() < deadline, "a worker outlived its sweep"
             time.sleep(0.2)
     assert json.loads((trial_rewards.parent / "summary.json").read_text())["status"] == "interrupted"
+
+
+@pytest.mark.slow
+def test_the_trials_of_a_worker_killed_mid_trial_run_again_to_the_same_bits(sweep, tmp_path):
+    """An out-of-memory kill of one worker broke the whole pool: every trial still running or
+    queued was reported failed, and their dependants too. They run again in a new pool."""
+    out, _, args = sweep
+    again = tmp_path / "killed"
+    command = [*args[:args.index("all")], "morphology", *args[args.index("all") + 1:args.index("--out")], "--out",
+               str(again)]
+    sweep_process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                     start_new_session=True, preexec_fn=dies_with_pytest)
+    try:
+        deadline = time.monotonic() + 120
+        while not any(not (d / "summary.json").exists() for d in again.glob("morphology/*/seed*")):
+            assert time.monotonic() < deadline and sweep_process.poll() is None, "no trial started"
+            time.sleep(0.01)
+        workers = [pid for pid in children_of(sweep_process.pid)
+                   if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]  # not the resource tracker
+        os.kill(workers[0], signal.SIGKILL)
+        stdout, stderr = sweep_process.communicate(timeout=300)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(sweep_process.pid, signal.SIGKILL)
+        sweep_process.wait()
+    assert sweep_process.returncode == 0, stdout + stderr
+    assert "12 trials run, 0 already done, 0 failed" in stdout, stdout + stderr
+    assert "a worker died while morphology/" in stderr and "; it runs again" in stderr
+    for name in CONDITIONS["morphology"]:
+        for seed in range(TRIALS):
+            for file in ("rewards.csv", "theta.csv"):
+                path = Path("morphology", name, f"seed{seed}", file)
+                assert (again / path).read_bytes() == (out / path).read_bytes(), path

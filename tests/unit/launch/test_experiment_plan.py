@@ -345,3 +345,30 @@ def test_a_branch_whose_trial_saved_no_state_runs_from_the_start_with_a_warning(
     assert len(result.completed) == 2 and branched_from == [None, None]
     assert [(r.levelname, r.getMessage()) for r in caplog.records] == [
         ("WARNING", f"{BRANCH.rel_dir} runs from the start: {FIRST.rel_dir} saved no state ({ex.STATE_FILE})")]
+
+
+def test_the_trials_of_a_worker_that_died_run_again_and_one_that_dies_again_fails(tmp_path, sweep_in_threads):
+    """A dead worker breaks the pool, and every trial in it fails with BrokenProcessPool: each
+    runs again in a new pool, and its dependants wait for it. One whose worker dies each time
+    it runs fails once MAX_WORKER_DEATHS is reached; the others go on."""
+    from collections import Counter
+    from concurrent.futures.process import BrokenProcessPool
+    from pathlib import Path
+
+    killer = ex.Trial("morphology", "type1-c0", 0, RunConfig())
+    other = ex.Trial("morphology", "type1-c1", 0, RunConfig())
+    runs = Counter()
+
+    def run_trial(config, run_dir, branch_from, save_state):
+        rel_dir = Path(run_dir).relative_to(tmp_path).as_posix()
+        runs[rel_dir] += 1
+        if rel_dir == killer.rel_dir or (rel_dir == FIRST.rel_dir and runs[rel_dir] == 1):
+            raise BrokenProcessPool("A process in the process pool was terminated abruptly")
+        return {"status": "completed"}
+
+    result = sweep_in_threads([FIRST, killer, other, BRANCH], tmp_path, 1, run_trial)
+    assert sorted(result.completed) == sorted([FIRST.rel_dir, other.rel_dir, BRANCH.rel_dir])
+    assert result.failed == {killer.rel_dir: f"its worker died {ex.MAX_WORKER_DEATHS} times (A process in the process "
+                                             "pool was terminated abruptly)"}
+    assert runs == {FIRST.rel_dir: 2, killer.rel_dir: ex.MAX_WORKER_DEATHS, other.rel_dir: 1, BRANCH.rel_dir: 1}
+    assert FakeBar.last.n == 4
