@@ -109,10 +109,15 @@ class Children:
     argv: dict[str, list[str]] = field(default_factory=dict)
     checkpoints: dict[str, Path] = field(default_factory=dict)
     restarts: dict[str, int] = field(default_factory=dict)
+    superseded: list[subprocess.Popen] = field(default_factory=list)
+    """Processes still running when their name was started again (a module detached and
+    attached again before its first process had ended): stopped with the others."""
 
     def start(self, name: str, argv: list[str], log_dir: Path, checkpoint: Path | None = None) -> None:
         """Start ``python -m argv``; checkpoint: the file it resumes from (--resume) when restarted."""
         env = {**os.environ, "ROOMBOTS_LAUNCHER_PID": str(os.getpid()), "PYTHONUNBUFFERED": "1"}
+        if name in self.procs and self.procs[name].poll() is None:
+            self.superseded.append(self.procs[name])
         with open(log_dir / f"{name}.log", "a") as stream:
             self.procs[name] = subprocess.Popen([sys.executable, "-m", *argv], stdout=stream,
                                                 stderr=subprocess.STDOUT, env=env, start_new_session=True)
@@ -136,11 +141,12 @@ class Children:
                 if name.startswith("module-") and p.poll() is None}
 
     def stop(self) -> None:
-        for p in self.procs.values():
+        every = [*self.procs.values(), *self.superseded]
+        for p in every:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + STOP_GRACE_S
-        for p in self.procs.values():
+        for p in every:
             try:
                 p.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:

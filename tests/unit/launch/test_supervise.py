@@ -273,3 +273,24 @@ def test_a_child_that_ignores_its_stop_is_killed_after_the_grace_time(monkeypatc
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+
+def test_a_process_still_running_when_its_name_is_started_again_is_stopped_too(tmp_path):
+    """A module detached and attached again before its first process ended: both processes
+    are the launcher's, and neither may outlive its clean-up."""
+    import signal
+
+    children = Children()
+    sleeper = ["timeit", "-n", "1", "-r", "1", "import time; time.sleep(60)"]
+    started = []
+    try:
+        for _ in range(2):
+            children.start("module-extra", sleeper, tmp_path)
+            started.append(children.procs["module-extra"])
+        children.stop()
+        assert [proc.returncode for proc in started] == [-signal.SIGTERM, -signal.SIGTERM]
+    finally:
+        for proc in started:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
