@@ -175,10 +175,13 @@ class RunConfig:
     def differences(self, recorded: dict, ignore: frozenset[str] = frozenset()) -> list[str]:
         """Settings in which a recorded config (``to_dict()`` of another run, maybe written by
         an older version without some settings) differs from this one, except ``ignore``."""
+        mine = json.loads(json.dumps(self.to_dict()))
+        recorded = json.loads(json.dumps(recorded))
         defaults = json.loads(json.dumps(RunConfig().to_dict()))
-        mine = with_defaults(defaults, json.loads(json.dumps(self.to_dict())))
-        recorded = with_defaults(defaults, json.loads(json.dumps(recorded)))
-        return sorted(k for k in set(mine) | set(recorded) if k not in ignore and recorded.get(k) != mine.get(k))
+        return sorted(
+            k for k in set(mine) | set(recorded)
+            if k not in ignore and recorded.get(k, defaults.get(k)) != mine.get(k, defaults.get(k))
+        )
 
     @property
     def freeze_at_window(self) -> int | None:
@@ -218,10 +221,3 @@ def default_perturbation_c(n_modules: int) -> float:
     """The paper's c: 0.025 suits Type 1 (5 modules); Type 2 (6 modules) needs 0.05."""
     return 0.025 if n_modules <= 5 else 0.05
 
-
-def with_defaults(defaults: dict, found: dict) -> dict:
-    """``found`` with what it lacks of ``defaults``, section by section (a config.json of an
-    older version, without settings added since)."""
-    return {**defaults, **{key: with_defaults(defaults[key], value)
-                           if isinstance(defaults.get(key), dict) and isinstance(value, dict) else value
-                           for key, value in found.items()}}

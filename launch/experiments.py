@@ -43,7 +43,7 @@ from pathlib import Path
 
 from bus.runtime import exit_with
 from bus.validate import missing_keys
-from launch.config import WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, with_defaults
+from launch.config import WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig
 from launch.inproc import STATE_FILE, BranchError
 from launch.recorder import SWEEP_MANIFEST, theta_damage
 from module_agent.cpg import GAIT_BUILD_UP_S, CpgConfig
@@ -83,7 +83,7 @@ class ExperimentError(RuntimeError):
 def run_config_from_dict(data: dict) -> RunConfig:
     """The RunConfig that ``RunConfig.to_dict()`` (config.json's "run") describes; settings it
     lacks, whole sections too (a config.json of an older version), take today's defaults."""
-    data = with_defaults(RunConfig().to_dict(), data)
+    data = _with_defaults(RunConfig().to_dict(), data)
     theta = data.get("initial_theta")
     return RunConfig(**{
         **data,
@@ -95,6 +95,13 @@ def run_config_from_dict(data: dict) -> RunConfig:
         "initial_theta": None if theta is None else {m: tuple(v) for m, v in theta.items()},
         "morphosis": tuple(Morphosis(**change) for change in data.get("morphosis", ())),
     })
+
+
+def _with_defaults(defaults: dict, found: dict) -> dict:
+    """``found`` with what it lacks of ``defaults``, section by section."""
+    return {**defaults, **{key: _with_defaults(defaults[key], value)
+                           if isinstance(defaults.get(key), dict) and isinstance(value, dict) else value
+                           for key, value in found.items()}}
 
 
 def default_run_args() -> argparse.Namespace:

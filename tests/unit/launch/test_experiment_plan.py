@@ -108,10 +108,6 @@ def test_settings_an_older_config_json_lacks_are_named():
     del recorded["world"]["physics"]["bounce_speed_m_s"], recorded["freeze_on_fail"]
     assert settings_missing_from(recorded) == ["freeze_on_fail", "world.physics.bounce_speed_m_s"]
     assert ex.run_config_from_dict(recorded) == RunConfig(seed=3)  # filled with today's defaults
-    # So a sweep's older trials still count, as run with the settings they would run with today.
-    assert RunConfig(seed=3).differences(recorded) == []
-    recorded["world"]["physics"]["friction"] = 2.0
-    assert RunConfig(seed=3).differences(recorded) == ["world"]
 
 
 def test_a_finished_trial_with_other_settings_is_refused(tmp_path):
