@@ -14,7 +14,7 @@ from pathlib import Path
 
 from bus.runtime import written_then_renamed
 from launch import experiments as ex
-from launch.config import WINDOWS_PER_ITERATION
+from launch.config import WINDOWS_PER_ITERATION, settings_missing_from
 from launch.figures import PLOTS, SMOOTHING_ITERATIONS
 from launch.gaits import gait_of, leg_places
 from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, best_upright_reward,
@@ -132,7 +132,12 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
         if trial.source is not None and not ex.is_completed(out_dir / trial.source):
             return f"its source {trial.source} is not complete, so its initial θ cannot be checked"
         differing = ex.resolve(trial, out_dir, final_theta).config.differences(run.config, frozenset({"engine"}))
-        return f"run with other settings than the sweep's ({', '.join(differing)} differ)" if differing else None
+        if not differing:
+            return None
+        # A setting added since may have changed what runs, so a run without it is not counted.
+        lacking = [name for name in settings_missing_from(run.config) if name.split(".")[0] in differing]
+        older = f"; its config.json, of an older version, lacks {', '.join(lacking)}" if lacking else ""
+        return f"run with other settings than the sweep's ({', '.join(differing)} differ{older})"
 
     def seeds(rel: str) -> list[str]:
         folder = out_dir / rel

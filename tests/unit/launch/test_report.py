@@ -296,9 +296,9 @@ def test_trials_found_that_did_not_complete_or_ran_other_settings_are_listed_and
     from world_sim.morphology import load_morphology
 
     scale = Scale.for_defaults(0.0025)  # Type 1: 5 s
-    planned = {trial.rel_dir: trial.config for trial in plan("morphology", range(4), scale, "inproc")}
+    planned = {trial.rel_dir: trial.config for trial in plan("morphology", range(5), scale, "inproc")}
     condition = tmp_path / "morphology" / "type1-spsa"
-    for seed in range(4):
+    for seed in range(5):
         config = planned[f"morphology/type1-spsa/seed{seed}"]
         if seed == 3:
             config = dataclasses.replace(config, spsa=dataclasses.replace(config.spsa, gain_a=0.05))
@@ -306,6 +306,9 @@ def test_trials_found_that_did_not_complete_or_ran_other_settings_are_listed_and
     summary = json.loads((condition / "seed1" / "summary.json").read_text())
     (condition / "seed1" / "summary.json").write_text(json.dumps(summary | {"status": "interrupted"}))
     (condition / "seed2" / "summary.json").unlink()
+    recorded = json.loads((condition / "seed4" / "config.json").read_text())
+    del recorded["run"]["world"]["physics"]["bounce_speed_m_s"]  # as a run of a version before ODE's bounce
+    (condition / "seed4" / "config.json").write_text(json.dumps(recorded))
     shutil.copytree(condition / "seed0", condition / "seed00")  # a copy by hand, named as no trial is
     conditions = collect(tmp_path, ("morphology",), scale)
     assert [run.rel_dir for run in conditions["morphology", "type1-spsa"].runs] == ["morphology/type1-spsa/seed0"]
@@ -315,7 +318,9 @@ def test_trials_found_that_did_not_complete_or_ran_other_settings_are_listed_and
             "of the seeds the experiment runs).\n"
             "- `morphology/type1-spsa/seed1`: status interrupted.\n"
             "- `morphology/type1-spsa/seed2`: no summary.json (still running, or killed).\n"
-            "- `morphology/type1-spsa/seed3`: run with other settings than the sweep's (spsa differ).\n") in report
+            "- `morphology/type1-spsa/seed3`: run with other settings than the sweep's (spsa differ).\n"
+            "- `morphology/type1-spsa/seed4`: run with other settings than the sweep's (world differ; its config.json, "
+            "of an older version, lacks world.physics.bounce_speed_m_s).\n") in report
     assert "Trials not counted" not in render_report(tmp_path, {}, scale, ())
 
 
