@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import random
 import re
 import socket
 import time
@@ -180,8 +181,34 @@ def open_session(args: argparse.Namespace, retry_s: float = 30.0,
     return session
 
 
+EPHEMERAL_PORTS_FILE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+"""Where Linux says which local ports it gives outgoing connections."""
+LOWEST_CHOSEN_PORT = 10000
+"""free_tcp_port chooses no lower: below are the ports services are known to listen on."""
+PORT_TRIES = 20
+
+
+def ephemeral_ports() -> range | None:
+    """The local ports the kernel gives outgoing connections, or None where it does not say."""
+    try:
+        low, high = (int(word) for word in EPHEMERAL_PORTS_FILE.read_text().split())
+    except (OSError, ValueError):
+        return None
+    return range(low, high + 1)
+
+
 def free_tcp_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    """A TCP port on 127.0.0.1 that was free a moment ago, chosen at random below the
+    kernel's ephemeral range where there is room: a port of that range (what binding port 0
+    gives) may be taken by some outgoing connection's own end before the process it is meant
+    for listens on it, all the likelier with two test workers opening connections."""
+    ephemeral = ephemeral_ports()
+    if ephemeral is not None and ephemeral.start - LOWEST_CHOSEN_PORT >= 1000:
+        chooser = random.SystemRandom()  # not the random module's: a seeded run must not move it
+        for _ in range(PORT_TRIES):
+            port = chooser.randrange(LOWEST_CHOSEN_PORT, ephemeral.start)
+            if not tcp_port_in_use(port):
+                return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind(("127.0.0.1", 0))
         return sock.getsockname()[1]

@@ -3,12 +3,14 @@
 import argparse
 import json
 import queue
+import socket
 import time
 
 import pytest
 import zenoh
 
 from bus import keys
+from bus import session as session_module
 from bus.runtime import QueryRefused, Unusable, query
 from bus.schema import Neighbours, Refusal, Tick
 from bus.session import (
@@ -163,6 +165,27 @@ def test_free_tcp_port_and_loopback_endpoint():
     port = free_tcp_port()
     assert 0 < port < 65536
     assert loopback_endpoint(port) == f"tcp/127.0.0.1:{port}"
+
+
+def test_a_free_port_is_chosen_below_the_ports_outgoing_connections_get(tmp_path, monkeypatch):
+    ranges = tmp_path / "ip_local_port_range"
+    ranges.write_text("32768\t60999\n")
+    monkeypatch.setattr(session_module, "EPHEMERAL_PORTS_FILE", ranges)
+    ports = {free_tcp_port() for _ in range(20)}
+    assert all(session_module.LOWEST_CHOSEN_PORT <= port < 32768 for port in ports)
+    assert len(ports) > 1  # at random: two runs starting together rarely choose one port
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", ports.pop()))
+
+
+@pytest.mark.parametrize("ranges", [None, "1024 60999", "not a range"])
+def test_without_room_below_the_ephemeral_range_the_kernel_chooses(ranges, tmp_path, monkeypatch):
+    path = tmp_path / "ip_local_port_range"
+    if ranges is not None:
+        path.write_text(ranges)
+    monkeypatch.setattr(session_module, "EPHEMERAL_PORTS_FILE", path)
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind(("127.0.0.1", free_tcp_port()))
 
 
 @pytest.fixture
