@@ -278,22 +278,38 @@ def format_summary(stats: Sequence[KeyStats]) -> str:
 MORPHOSIS_EVENTS = ("module_attached", "module_detached")
 
 
-def _graph_and_changes(path: str | Path) -> tuple[dict[str, list[str]] | None, list[tuple[int, dict[str, list[str]]]]]:
-    """The trace's neighbour graph (see ``scan``) and (tick, neighbour graph from that tick on)
-    of every tick with attachments or detachments, from the world's events (the graph after
-    the tick's last), in tick order."""
+@dataclass
+class _Morphosis:
+    """The trace's neighbour graph (see ``scan``), the changes of its world's attach and detach
+    events, and the events that say no change (a stranger's, or a broken world's)."""
+
+    graph: dict[str, list[str]] | None
+    changes: list[tuple[int, dict[str, list[str]]]]
+    """(tick, neighbour graph from that tick on, after the tick's last change), in tick order."""
+    unreadable: Counter[tuple[str, str]]
+    """(key, why) of the attach and detach events whose tick or graph cannot be read."""
+
+
+def _morphosis(path: str | Path) -> _Morphosis:
     changes = []
+    unreadable: Counter[tuple[str, str]] = Counter()
 
     def visit(key: str, log_time_ns: int, data: dict) -> None:
         if data.get("undecodable"):  # on a key that is no roombots key, say: check reports it
             return
         if parse_key(key).kind == "event" and data.get("event") in MORPHOSIS_EVENTS:
-            fields = json.loads(data["fields_json"])
-            changes.append((int(fields["tick"]), _check_graph(fields["neighbours"])))
+            try:
+                fields = json.loads(data["fields_json"])
+                tick = fields["tick"]
+                if isinstance(tick, bool) or not isinstance(tick, int) or tick < 0:
+                    raise ValueError(f"tick {tick!r} is no tick")
+                changes.append((tick, _check_graph(fields["neighbours"])))
+            except (ValueError, KeyError, TypeError, AttributeError) as err:
+                unreadable[key, f"{data['event']}: {type(err).__name__}: {err}"] += 1
 
     graph = scan(path, visit)
     last_of_tick = dict(sorted(changes, key=lambda change: change[0]))  # several changes can share a tick
-    return graph, list(last_of_tick.items())
+    return _Morphosis(graph, list(last_of_tick.items()), unreadable)
 
 
 def check(path: str | Path) -> list[str]:
@@ -305,7 +321,8 @@ def check(path: str | Path) -> list[str]:
     and every link must carry at least one message while it exists. Undecodable payloads on
     any key are problems too.
     """
-    graph, changes = _graph_and_changes(path)
+    morphosis = _morphosis(path)
+    graph, changes = morphosis.graph, morphosis.changes
     if graph is None:
         return [f"trace has no {METADATA_NAME!r} metadata with the neighbour graph"]
     starts = [tick for tick, _ in changes]
@@ -336,6 +353,10 @@ def check(path: str | Path) -> list[str]:
     problems = [
         f"{count} undecodable messages on {key} (first: {first_error[key]})"
         for key, count in sorted(undecodable.items())
+    ]
+    problems += [
+        f"{count} attach or detach events on {key} that change no graph (first: {why})"
+        for (key, why), count in sorted(morphosis.unreadable.items())
     ]
     problems += [
         f"clock message from {sender} to {receiver}, which are not neighbours ({count} messages)"

@@ -340,6 +340,17 @@ def test_a_link_used_outside_its_lifetime_is_reported(tmp_path):
                            "no clock message from d to its neighbour c after tick 2"]
 
 
+@pytest.mark.parametrize("fields", ["{}", '{"tick": "2", "neighbours": {}}', '{"tick": 2, "neighbours": ["d"]}', '{"tick": 2}'])
+def test_an_attach_event_that_says_no_graph_is_a_problem_not_an_unreadable_trace(fields, tmp_path):
+    path = tmp_path / "run.mcap"
+    with TraceWriter(path, ROBOT, CHAIN) as trace:
+        record_links(trace, LINKS, range(2))
+        trace.record(keys.event_key(ROBOT), S, Event(0.05, "module_attached", fields).encode())
+    [problem] = check(path)
+    assert problem.startswith(f"1 attach or detach events on {keys.event_key(ROBOT)} that change no graph "
+                              "(first: module_attached: ")
+
+
 class TearingFile:
     """A trace file whose next write, once torn, stops half-way with a full disk; later writes
     succeed (space freed meanwhile)."""
