@@ -205,6 +205,8 @@ class Collector:
             (frozenset(shape.module_ids), change.tick) for change, shape in config.changes(morphology)]
         self.changing = frozenset(change.module for change, _ in config.changes(morphology))
         """The modules the run attaches or detaches."""
+        self.every_module = frozenset().union(*(modules for modules, _ in self.shapes))
+        """The modules the robot has at some tick: the only ones a module event may name."""
         self.attached: list[str] = []
         """Modules attached whose process the launcher has still to start."""
         self.detached: set[str] = set()
@@ -246,14 +248,16 @@ class Collector:
             self.recorder.ticks_timed(fields)
             self.finished_at = self.clock()
             return
-        if event.event in ("module_attached", "module_detached") and fields.get("module") not in self.changing:
-            raise MessageError(f"{event.event} of {fields.get('module')!r}, which this run neither attaches nor "
-                               "detaches")
+        module = fields.get("module")
+        if event.event.startswith("module_") and not (isinstance(module, str) and module in self.every_module):
+            raise MessageError(f"{event.event} of {module!r}, which is no module of this run")
+        if event.event in ("module_attached", "module_detached") and module not in self.changing:
+            raise MessageError(f"{event.event} of {module!r}, which this run neither attaches nor detaches")
         if event.event == "module_attached":
-            self.attached.append(fields["module"])
-            self.detached.discard(fields["module"])
+            self.attached.append(module)
+            self.detached.discard(module)
         elif event.event == "module_detached":
-            self.detached.add(fields["module"])
+            self.detached.add(module)
         self.recorder.event(event.sim_time_s, event.event, **fields)
 
     def on_status(self, status: Status) -> None:

@@ -200,6 +200,10 @@ def test_events_it_cannot_record_or_act_on_are_refused_and_change_nothing(tmp_pa
            Event(5.0, "turned_over", json.dumps({"event": "x"})),
            Event(5.0, "module_attached", json.dumps({})),
            Event(5.0, "module_attached", json.dumps({"module": "stranger"})),
+           Event(5.0, "module_attached", json.dumps({"module": ["extra"]})),  # unhashable
+           Event(5.0, "module_detached", json.dumps({"module": {"extra": 1}})),
+           Event(5.0, "module_lost", json.dumps({})),  # learning.png names the module of every module event
+           Event(5.0, "module_unresponsive", json.dumps({"module": "stranger"})),
            Event(5.0, "module_detached", json.dumps({"module": "left"})),
            Event(5.0, "timing", json.dumps({"duration_s": 1e9})),
            Event(5.0, "timing", json.dumps({"ticking_wall_s": "fast"})),
