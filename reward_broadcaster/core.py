@@ -69,9 +69,9 @@ class RewardMeter:
 
     def __init__(self, config: RewardConfig, control_period_s: float):
         self.config = config
-        self.control_period_s = control_period_s
         self.ticks_per_window, self.settle_ticks = window_ticks(config, control_period_s)
-        self.measured_s = (self.ticks_per_window - self.settle_ticks) * control_period_s
+        self.control_period_s = float(control_period_s)  # settings may say 1 for 1.0 s: a window's end time is a float
+        self.measured_s = (self.ticks_per_window - self.settle_ticks) * self.control_period_s
         self._start: dict[int, tuple[float, float]] = {}
 
     def on_tick(self, tick: int, com_xy: tuple[float, float]) -> WindowReward | None:

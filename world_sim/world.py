@@ -65,6 +65,10 @@ class WorldConfig:
             raise ValueError(f"control_period_s must be > 0, got {self.control_period_s}")
         if not 0 <= self.settle_s <= MAX_SETTLE_S:
             raise ValueError(f"settle_s must be in [0, {MAX_SETTLE_S:g}] s, got {self.settle_s}")
+        # As floats: a world.json written by hand may hold 1 for 1.0 s, and a tick's time
+        # computed from an int would be one, which no Tick message carries.
+        object.__setattr__(self, "control_period_s", float(self.control_period_s))
+        object.__setattr__(self, "settle_s", float(self.settle_s))
         ratio = self.control_period_s / self.physics.timestep_s
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(

@@ -138,3 +138,11 @@ def test_a_displacement_that_overflows_gives_an_infinite_reward_and_keeps_the_ne
     rewards = feed(meter, lambda t: (1e200 if round(t / DT) == 100 else 0.03 * t, 0.0), 2 * 100 + 1)
     assert [r.window for _, r in rewards] == [0, 1]
     assert all(r.reward_m_s == math.inf for _, r in rewards)  # 0 → 1e200 → 6 m
+
+
+def test_a_control_period_given_as_an_integer_still_ends_windows_at_a_float_time_a_reward_message_carries():
+    from bus.schema import Reward
+
+    meter = RewardMeter(RewardConfig(window_s=2, settle_s=0), control_period_s=1)  # a hand-written world.json's
+    [(_, reward)] = feed(meter, lambda t: (t, 0.0), 3)
+    Reward(reward.window, reward.t_end_s, reward.reward_m_s, dropped=0).encode()

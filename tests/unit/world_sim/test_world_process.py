@@ -202,3 +202,14 @@ def test_a_realtime_world_behind_the_wall_clock_reads_its_inbox_before_it_finds_
     WorldProcess._apply(world, 7, require_all=False)
     assert failed == []
     assert world.world.targets == {"front": (0.1, 0.0, 0.0), "hind": (0.1, 0.0, 0.0)}
+
+
+def test_a_control_period_written_as_an_integer_still_releases_ticks_at_float_times():
+    from bus.schema import Tick
+    from world_sim.world import WorldConfig
+
+    sent: list[bytes] = []
+    world = SimpleNamespace(config=WorldConfig(control_period_s=1, settle_s=0), released_at_s={},
+                            pub_tick=SimpleNamespace(put=sent.append))  # 1 for 1.0 s, as a hand-written world.json may
+    WorldProcess._release(world, 3)
+    assert Tick.decode(sent[0]) == Tick(3, 3.0)
