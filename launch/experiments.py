@@ -484,16 +484,15 @@ def _worker_init(sweep_pid: int | None = None) -> None:
 
 
 def run_trial(config: RunConfig, run_dir: str, branch_from: str | None = None, save_state: bool = False) -> dict:
-    """One trial in a worker process; returns its summary (status "interrupted" on SIGTERM)."""
+    """One trial in a worker process; returns its summary (status "interrupted" on SIGTERM,
+    after which the worker ends instead of returning it: see below)."""
     global _job_running
-    from launch.cli import execute_run
-    from world_sim.morphology import load_morphology
-
-    if _stopping:  # queued before the sweep was stopped
-        return {"status": "interrupted"}
     _job_running = True
-    morphology = load_morphology(config.robot)
     try:
+        from launch.cli import execute_run
+        from world_sim.morphology import load_morphology
+
+        morphology = load_morphology(config.robot)
         try:
             return execute_run(config, morphology, Path(run_dir), show_progress=False,
                                branch_from=branch_from, save_state=save_state)
@@ -504,9 +503,12 @@ def run_trial(config: RunConfig, run_dir: str, branch_from: str | None = None, s
         return {"status": "interrupted"}
     finally:
         _job_running = False
-        if _orphaned:
-            # Nobody reads the result, and the pool's queue, whose other end this worker holds
-            # too, would keep it waiting for a next trial for ever.
+        if _orphaned or _stopping:
+            # The trial's files are closed. Nobody reads the result (an orphan), or this worker,
+            # stopped, must not wait in the pool's queue for a next trial: it ignores SIGTERM
+            # now, and a sibling's death can leave the queue's lock taken, so the pool, which
+            # then terminates its workers, would wait for it for ever. The sweep takes the
+            # worker's end for a death, as one stopping takes it anyway.
             os._exit(0)
 
 

@@ -322,19 +322,21 @@ def test_both_engines_start_a_trial_from_the_same_initial_theta(tmp_path):
 
 
 @contextlib.contextmanager
-def a_long_sweep_writing_rewards(out: Path, **streams):
-    """A sweep of one 8000 s trial (Type 1 at --duration-scale 4), once its trial has written
-    rewards: (the sweep's process, the trial's rewards.csv). Every process of it is killed at
-    the end, whatever happened."""
+def a_long_sweep_writing_rewards(out: Path, jobs: int = 1, **streams):
+    """A sweep of the morphology experiment's first trials, of 8000 s and more (--duration-scale
+    4), ``jobs`` at a time, once as many trials have written rewards: (the sweep's process, the
+    first trial's rewards.csv, Type 1 SPSA's). Every process of it is killed at the end, whatever
+    happened."""
     sweep = subprocess.Popen([sys.executable, "-m", "launch", "experiment", "morphology", "--trials", "1",
-                              "--jobs", "1", "--duration-scale", "4", "--no-progress", "--out", str(out)],
+                              "--jobs", str(jobs), "--duration-scale", "4", "--no-progress", "--out", str(out)],
                              start_new_session=True, preexec_fn=dies_with_pytest, **streams)
     try:
         trial_rewards = out / "morphology" / "type1-spsa" / "seed0" / "rewards.csv"
         deadline = time.monotonic() + 120
-        while not (trial_rewards.exists() and len(trial_rewards.read_text().splitlines()) > 2):
-            assert time.monotonic() < deadline and sweep.poll() is None, "the trial wrote no rewards"
+        while len([r for r in out.glob("morphology/*/seed0/rewards.csv") if len(r.read_text().splitlines()) > 2]) < jobs:
+            assert time.monotonic() < deadline and sweep.poll() is None, "the trials wrote no rewards"
             time.sleep(0.2)
+        assert len(trial_rewards.read_text().splitlines()) > 2
         yield sweep, trial_rewards
     finally:
         with contextlib.suppress(ProcessLookupError):  # the pool's workers too
@@ -386,6 +388,26 @@ def test_the_workers_of_a_sweep_killed_with_sigkill_end_their_trials_and_exit(tm
             assert time.monotonic() < deadline, "a worker outlived its sweep"
             time.sleep(0.2)
     assert json.loads((trial_rewards.parent / "summary.json").read_text())["status"] == "interrupted"
+
+
+def test_a_stopped_worker_ends_once_its_trial_is_closed_and_the_sweep_still_stops(tmp_path):
+    """A worker stopped by a SIGTERM (timeout's or systemd's, to the whole group) went back to the
+    pool's queue ignoring every later SIGTERM, and a sibling's death can leave that queue's lock
+    taken: the pool, which then terminates its workers and waits for them, waited for ever."""
+    with a_long_sweep_writing_rewards(tmp_path / "sweep", jobs=2, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                      text=True) as (sweep, _):
+        stopped, _ = [pid for pid in children_of(sweep.pid) if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        os.kill(stopped, signal.SIGTERM)
+        deadline = time.monotonic() + 60
+        while state_of(stopped) not in (None, "Z"):
+            assert time.monotonic() < deadline, "the stopped worker went on"
+            time.sleep(0.2)
+        assert "interrupted" in [json.loads(s.read_text())["status"]
+                                 for s in (tmp_path / "sweep").glob("morphology/*/seed0/summary.json")]
+        sweep.send_signal(signal.SIGTERM)
+        _, err = sweep.communicate(timeout=60)
+    assert sweep.returncode == 130, err
+    assert "a worker died while morphology/" in err  # the stopped worker's end: its trials run again
 
 
 @pytest.mark.slow

@@ -1,5 +1,5 @@
 """A sweep's worker stops its running trial on SIGTERM and lets it close its files, however
-many SIGTERMs follow (the process group's stop, then the sweep's own terminate)."""
+many SIGTERMs follow (the process group's stop, then the sweep's own terminate), then ends."""
 
 from __future__ import annotations
 
@@ -44,4 +44,4 @@ def test_a_second_sigterm_does_not_cut_a_stopping_trials_clean_up_short(tmp_path
     finally:
         worker.kill()
     assert (tmp_path / "summary.json").exists(), err
-    assert out.strip() == "{'status': 'interrupted'}" and worker.returncode == 0, err
+    assert out == "" and worker.returncode == 0, err  # ended once the trial closed: it returns to no pool
