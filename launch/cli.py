@@ -373,7 +373,8 @@ def execute_run(config: RunConfig, morphology: Morphology, out_dir: Path, show_p
     save_state, save this run's state at its end into out_dir (see ``launch.inproc``)."""
     if config.engine != "inproc" and (branch_from is not None or save_state):
         raise ValueError("only the inproc engine saves and continues run states")
-    extra = {"branch_of": str(branch_from)} if branch_from is not None else {}
+    # From the run's own directory: a path relative to where the command ran leads nowhere from elsewhere.
+    extra = {"branch_of": os.path.relpath(branch_from, out_dir)} if branch_from is not None else {}
     if config.engine == "zenoh":
         from launch.distributed import DistributedOptions
 

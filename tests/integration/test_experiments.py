@@ -128,7 +128,8 @@ def test_failure_trials_continue_the_type1_learning_trials(sweep):
     learning = out / "morphology/type1-spsa/seed1"
     for condition in CONDITIONS["failure"]:
         trial = out / "failure" / condition / "seed1"
-        assert json.loads((trial / "config.json").read_text())["branch_of"] == str(learning)
+        branch_of = json.loads((trial / "config.json").read_text())["branch_of"]
+        assert not Path(branch_of).is_absolute() and (trial / branch_of).resolve() == learning.resolve()
         assert rewards(trial)[:4] == rewards(learning)
 
 

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import pickle
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -43,7 +44,18 @@ def test_a_branch_equals_the_run_straight_through(prefix, tmp_path, freeze):
     straight = json.loads((tmp_path / "straight" / "summary.json").read_text())
     assert summary["online_velocity_cm_s"] == straight["online_velocity_cm_s"]
     assert summary["windows"] == straight["windows"] == longer.n_windows == 8
-    assert json.loads((tmp_path / "branch" / "config.json").read_text())["branch_of"] == str(prefix)
+    assert branch_of(tmp_path / "branch") == prefix.resolve()
+
+
+def branch_of(run_dir):
+    """The run that config.json's branch_of names, read from the run's directory."""
+    return (run_dir / json.loads((run_dir / "config.json").read_text())["branch_of"]).resolve()
+
+
+def test_branch_of_leads_from_the_run_to_its_source_wherever_the_command_ran(prefix, tmp_path, monkeypatch):
+    monkeypatch.chdir(prefix.parent)
+    run(dataclasses.replace(PREFIX, duration_s=15.0), tmp_path / "branch", branch_from=Path(prefix.name))
+    assert branch_of(tmp_path / "branch") == prefix.resolve()
 
 
 def test_a_branchs_realtime_factor_counts_only_the_robot_time_it_simulated(prefix, tmp_path, monkeypatch):
