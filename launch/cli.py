@@ -729,10 +729,13 @@ def build_parser() -> argparse.ArgumentParser:
         description="Distributed online CPG gait learning for Roombots modular robots "
                     "(Christensen, Sproewitz, Ijspeert, SAB 2010).",
     )
-    parser.add_argument("-v", "--verbose", action="store_true",
-                        help="debug logging, also of the processes that --engine zenoh starts")
+    verbose_help = "debug logging, also of the processes that --engine zenoh starts"
+    parser.add_argument("-v", "--verbose", action="store_true", help=verbose_help)
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
-    run = commands.add_parser("run", help="let a robot learn to walk", description="Let a robot learn to walk and record the run.",
+    after_the_command = argparse.ArgumentParser(add_help=False)  # roombots run -v as well as roombots -v run
+    after_the_command.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help=verbose_help)
+    add_command = functools.partial(commands.add_parser, parents=[after_the_command])
+    run = add_command("run", help="let a robot learn to walk", description="Let a robot learn to walk and record the run.",
                               epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_arguments(run)
     run.add_argument("--out", type=named_path, metavar="DIR", help="output directory (default: runs/ROBOT-LEARNER-sSEED-TIME)")
@@ -775,7 +778,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "window's reward (default: 2, for a loaded host or a slow network more)")
     run.set_defaults(handler=cmd_run, parser=run)
 
-    router = commands.add_parser("router", help="run a Zenoh router for robots spread over several hosts",
+    router = add_command("router", help="run a Zenoh router for robots spread over several hosts",
                                  description="Run a Zenoh router; processes on other hosts connect to it with "
                                              "--connect ENDPOINT (and `roombots run --router ENDPOINT`).")
     router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint,
@@ -785,7 +788,7 @@ def build_parser() -> argparse.ArgumentParser:
                              "mode is router and its multicast scouting off, whatever the file says")
     router.set_defaults(handler=cmd_router, parser=router)
 
-    trace = commands.add_parser("trace", help="inspect a trace.mcap written by `run --trace`",
+    trace = add_command("trace", help="inspect a trace.mcap written by `run --trace`",
                                 description="Inspect a trace written by `roombots run --engine zenoh --trace`.")
     trace.add_argument("action", choices=("summary", "check"),
                        help="summary: per-key message counts, rates (per second of wall clock between the trace's "
@@ -794,7 +797,7 @@ def build_parser() -> argparse.ArgumentParser:
     trace.add_argument("file", type=Path, help="the trace.mcap file")
     trace.set_defaults(handler=cmd_trace, parser=trace)
 
-    bench = commands.add_parser("bench", help="measure in-process against Zenoh lockstep speed",
+    bench = add_command("bench", help="measure in-process against Zenoh lockstep speed",
                                 description="Run each robot with --engine inproc and --engine zenoh --sync lockstep "
                                             "and print real-time factors, their ratio, messages and bytes per tick "
                                             "and tick times. Figures are measured, never asserted.")
@@ -808,7 +811,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--out", type=named_path, default="runs/bench", metavar="DIR", help="where the runs go (default: runs/bench)")
     bench.set_defaults(handler=cmd_bench, parser=bench)
 
-    experiment = commands.add_parser("experiment", help="run the paper's experiments: figures, numbers, statistics",
+    experiment = add_command("experiment", help="run the paper's experiments: figures, numbers, statistics",
                                      description="Run (or resume) an experiment of the paper's section 5 and write "
                                                  "its figures, report.md and results.csv.",
                                      epilog=EXPERIMENT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -831,7 +834,7 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
     experiment.set_defaults(handler=cmd_experiment, parser=experiment)
 
-    render = commands.add_parser("render", help="render a run's learned gait to MP4 and a strip of stills",
+    render = add_command("render", help="render a run's learned gait to MP4 and a strip of stills",
                                  description="Replay a run's learned gait (learners frozen) in a fresh world and "
                                              "render it headless with MuJoCo to FILE.mp4 and FILE.png (stills).")
     render.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (config.json, theta.csv)")
@@ -849,7 +852,7 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--height", type=_positive_int, default=480, help="frame height, at most 720 (default: %(default)s)")
     render.set_defaults(handler=cmd_render, parser=render)
 
-    plot = commands.add_parser("plot", help="draw a run's learning curve (RUN_DIR/learning.png)",
+    plot = add_command("plot", help="draw a run's learning curve (RUN_DIR/learning.png)",
                                description="Draw a run's learning curve from its files, also of a run that is "
                                            "unfinished or still running: every window's reward, the velocity per "
                                            "iteration, the best window so far, failures, morphosis and falls. "

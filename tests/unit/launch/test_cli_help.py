@@ -21,3 +21,19 @@ def test_every_command_explains_itself(command, capsys):
         main([command, "--help"])
     assert exit_.value.code == 0
     assert capsys.readouterr().out.startswith(f"usage: roombots {command}")
+
+
+COMMAND_LINES = {"run": [], "router": [], "trace": ["check", "run.mcap"], "bench": [], "experiment": ["all"],
+                 "render": ["runs/demo", "--out", "gait.mp4"], "plot": ["runs/demo"]}
+"""The least each command parses."""
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize("where", ["before", "after"])
+def test_verbose_goes_before_or_after_the_command(command, where):
+    from launch.cli import build_parser
+
+    line = [command, *COMMAND_LINES[command]]
+    parser = build_parser()
+    assert parser.parse_args(["-v", *line] if where == "before" else [*line, "-v"]).verbose
+    assert not parser.parse_args(line).verbose
