@@ -40,7 +40,8 @@ class EngineError(RuntimeError):
 RUN_EPILOG = """\
 output files in DIR:
   config.json    every resolved setting, the seed, the robot (its morphology document), package versions
-  rewards.csv    window,t_end_s,reward_m_s,kind (kind: plus, minus, random, frozen, or another learner's)
+  rewards.csv    window,t_end_s,reward_m_s,kind (kind: plus, minus, random, frozen, or another learner's;
+                 zenoh engine: unreported, a window whose start no module reported)
   theta.csv      scaled parameters of every module after every iteration
   events.jsonl   failures and other events with their sim time
   summary.json   online_velocity_cm_s (mean of the last 100 iterations), best_velocity_cm_s,
@@ -522,7 +523,8 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 1
     print(
         f"{out_dir}: online velocity {_cm_s(summary['online_velocity_cm_s'])}, best {_cm_s(summary['best_velocity_cm_s'])}, "
-        f"{summary['iterations']} iterations, {summary['realtime_factor']:.1f}x real time"
+        f"{summary['iterations']} iteration{'' if summary['iterations'] == 1 else 's'}, "
+        f"{summary['realtime_factor']:.1f}x real time"
     )
     if summary["module_faults"]:
         print(f"warning: {summary['module_faults']} time(s) a module process died or hung and its joints were "
