@@ -712,6 +712,8 @@ def cmd_plot(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from launch.figures import plot_run
 
     run_dir = Path(args.run_dir)
+    if not run_dir.is_dir():
+        refuse(parser, f"{run_dir}: no such directory" if not run_dir.exists() else f"{run_dir}: not a directory")
     missing = [name for name in ("config.json", "rewards.csv", "events.jsonl") if not (run_dir / name).is_file()]
     if missing:
         refuse(parser, f"{run_dir} is not a run directory: no {', '.join(missing)}")

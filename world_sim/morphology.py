@@ -286,6 +286,8 @@ def load_morphology(spec: str) -> Morphology:
         source = spec  # as the user named it; the file is the package's
     else:
         path = Path(spec)
+        if path.is_dir():
+            raise MorphologyError(f"{spec}: is a directory, not a morphology file")
         if not path.is_file():
             raise MorphologyError(f"{spec}: no such morphology file (shipped: {', '.join(SHIPPED)}; "
                                   "generated: chain:N, legged:S)")

@@ -29,6 +29,12 @@ def test_plot_names_what_a_directory_lacks(roombots, tmp_path):
     assert f"{tmp_path} is not a run directory: no rewards.csv, events.jsonl" in done.stderr
 
 
+def test_plot_names_a_run_directory_that_is_not_there(roombots, tmp_path):
+    done = roombots.run("plot", str(tmp_path / "nosuch"))
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1] == f"roombots plot: error: {tmp_path / 'nosuch'}: no such directory"
+
+
 def test_plot_names_a_run_whose_files_it_cannot_read(roombots, tmp_path):
     for name in ("rewards.csv", "events.jsonl"):
         (tmp_path / name).write_text("")

@@ -192,6 +192,14 @@ def test_missing_file(tmp_path):
     assert "type1" in str(caught.value)  # lists what is shipped
 
 
+def test_a_directory_is_named_as_one(tmp_path):
+    path = tmp_path / "robot.json"
+    path.mkdir()
+    with pytest.raises(MorphologyError) as caught:
+        load_morphology(str(path))
+    assert str(caught.value) == f"{path}: is a directory, not a morphology file"
+
+
 def test_top_level_not_an_object(tmp_path):
     path = tmp_path / "list.json"
     path.write_text("[1, 2]")
