@@ -675,8 +675,7 @@ def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
                                         args.duration_scale, show_progress=not args.no_progress,
                                         report_only=args.report_only)
     except ExperimentError as err:
-        print(f"roombots experiment: {err}", file=sys.stderr)
-        return 2
+        refuse(parser, str(err))
     except KeyboardInterrupt:
         print(f"interrupted; finished trials are kept in {args.out}, re-run the command to continue", file=sys.stderr)
         return 130

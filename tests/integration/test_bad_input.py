@@ -146,7 +146,8 @@ def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path, c
 
 
 @pytest.mark.parametrize("command", [["run", "--robot", "type3"], ["bench", "--robots", "type3"],
-                                     ["render", "nowhere", "--out", "x.mp4"], ["plot", "nowhere"]])
+                                     ["render", "nowhere", "--out", "x.mp4"], ["plot", "nowhere"],
+                                     ["experiment", "all", "--report-only", "--out", "nowhere"]])
 def test_a_value_that_cannot_be_used_is_refused_in_one_line_without_the_usage(command, capsys):
     code, err = roombots_here(capsys, *command)
     assert code == 2 and len(err.strip().splitlines()) == 1, err

@@ -295,10 +295,10 @@ def test_a_trial_whose_files_were_damaged_since_it_completed_is_run_again_to_the
 
 
 def test_a_report_of_a_directory_without_an_experiment_is_refused(tmp_path, capsys):
-    from launch.cli import main
+    from tests.in_process_cli import roombots_here
 
-    assert main(["experiment", "all", "--report-only", "--out", str(tmp_path / "typo")]) == 2
-    assert "holds no experiment (experiment.json): nothing to report" in capsys.readouterr().err
+    code, err = roombots_here(capsys, "experiment", "all", "--report-only", "--out", str(tmp_path / "typo"))
+    assert code == 2 and "holds no experiment (experiment.json): nothing to report" in err
     assert not (tmp_path / "typo").exists()
 
 
