@@ -125,7 +125,7 @@ def zenoh_config(
     try:
         config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     except zenoh.ZError as bad:
-        raise ValueError(f"cannot load Zenoh config file {str(config_file)!r}: {bad}") from None
+        raise ValueError(f"cannot load Zenoh config file {str(config_file)!r}: {zenoh_error_text(bad)}") from None
     overrides = {"mode": mode, "scouting/multicast/enabled": bool(multicast_scouting)}
     if connect:
         overrides["connect/endpoints"] = list(connect)

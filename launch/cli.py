@@ -573,7 +573,7 @@ def stop_signal_pipe() -> int:
 def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     import zenoh
 
-    from bus.session import zenoh_config
+    from bus.session import zenoh_config, zenoh_error_text
 
     if not args.listen and not args.zenoh_config:
         parser.error("give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints")
@@ -583,8 +583,10 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
     exit_with_parent()  # the router of a --secure run goes with its launcher
     try:
         session = zenoh.open(zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config))
-    except (zenoh.ZError, ValueError) as err:  # an endpoint taken or not of this host; a bad config file
-        print(f"error: cannot start the router: {err}", file=sys.stderr)
+    except ValueError as err:  # a bad config file
+        refuse(parser, str(err))
+    except zenoh.ZError as err:  # an endpoint taken, or not of this host
+        print(f"error: cannot start the router: {zenoh_error_text(err)}", file=sys.stderr)
         return 1
     where = ", ".join(args.listen) if args.listen else f"where {args.zenoh_config} says"
     print(f"Zenoh router {session.zid()} up, listening on {where}; Ctrl-C stops it", file=sys.stderr)

@@ -208,6 +208,15 @@ def test_a_router_that_cannot_listen_says_so_in_one_line():
     assert done.stderr.strip().splitlines() == [done.stderr.strip()] and "cannot start the router" in done.stderr
 
 
+def test_a_router_given_a_broken_config_file_is_refused_without_zenohs_place_in_its_source(tmp_path):
+    broken = tmp_path / "router.json5"
+    broken.write_text("{ nonsense")
+    done = roombots("router", "--zenoh-config", str(broken))
+    assert done.returncode == 2, done.stderr
+    assert f"roombots router: error: cannot load Zenoh config file '{broken}'" in done.stderr
+    assert ".rs:" not in done.stderr and "Traceback" not in done.stderr
+
+
 @pytest.mark.parametrize("options, message", [
     (["--robots", "type1", "nonsense"], "nonsense: no such morphology file"),
     (["--duration", "1"], "--duration must hold at least one 2.5 s window, got 1.0"),
