@@ -741,7 +741,7 @@ def build_parser() -> argparse.ArgumentParser:
     after_the_command.add_argument("-v", "--verbose", action="store_true", default=argparse.SUPPRESS, help=verbose_help)
     add_command = functools.partial(commands.add_parser, parents=[after_the_command])
     run = add_command("run", help="let a robot learn to walk", description="Let a robot learn to walk and record the run.",
-                              epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+                      epilog=RUN_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_run_arguments(run)
     run.add_argument("--out", type=named_path, metavar="DIR", help="output directory (default: runs/ROBOT-LEARNER-sSEED-TIME)")
     run.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
@@ -784,8 +784,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(handler=cmd_run, parser=run)
 
     router = add_command("router", help="run a Zenoh router for robots spread over several hosts",
-                                 description="Run a Zenoh router; processes on other hosts connect to it with "
-                                             "--connect ENDPOINT (and `roombots run --router ENDPOINT`).")
+                         description="Run a Zenoh router; processes on other hosts connect to it with "
+                                     "--connect ENDPOINT (and `roombots run --router ENDPOINT`).")
     router.add_argument("--listen", action="append", default=[], metavar="ENDPOINT", type=endpoint,
                         help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     router.add_argument("--zenoh-config", type=existing_file, default=None, metavar="FILE",
@@ -794,7 +794,7 @@ def build_parser() -> argparse.ArgumentParser:
     router.set_defaults(handler=cmd_router, parser=router)
 
     trace = add_command("trace", help="inspect a trace.mcap written by `run --trace`",
-                                description="Inspect a trace written by `roombots run --engine zenoh --trace`.")
+                        description="Inspect a trace written by `roombots run --engine zenoh --trace`.")
     trace.add_argument("action", choices=("summary", "check"),
                        help="summary: per-key message counts, rates (per second of wall clock between the trace's "
                             "first and last message: a lockstep run outpaces real time) and bytes; check: exit 1 unless every clock "
@@ -803,9 +803,9 @@ def build_parser() -> argparse.ArgumentParser:
     trace.set_defaults(handler=cmd_trace, parser=trace)
 
     bench = add_command("bench", help="measure in-process against Zenoh lockstep speed",
-                                description="Run each robot with --engine inproc and --engine zenoh --sync lockstep "
-                                            "and print real-time factors, their ratio, messages and bytes per tick "
-                                            "and tick times. Figures are measured, never asserted.")
+                        description="Run each robot with --engine inproc and --engine zenoh --sync lockstep "
+                                    "and print real-time factors, their ratio, messages and bytes per tick "
+                                    "and tick times. Figures are measured, never asserted.")
     bench.add_argument("--robots", nargs="+", help="robots to measure (default: type1 type2); not with --scaling")
     bench.add_argument("--duration", type=positive_number, default=60.0, metavar="SECONDS",
                        help="simulated seconds per timed run (default: %(default)s)")
@@ -817,9 +817,9 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(handler=cmd_bench, parser=bench)
 
     experiment = add_command("experiment", help="run the paper's experiments: figures, numbers, statistics",
-                                     description="Run (or resume) an experiment of the paper's section 5 and write "
-                                                 "its figures, report.md and results.csv.",
-                                     epilog=EXPERIMENT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+                             description="Run (or resume) an experiment of the paper's section 5 and write "
+                                         "its figures, report.md and results.csv.",
+                             epilog=EXPERIMENT_EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
     experiment.add_argument("name", choices=("morphology", "failure", "terrain", "all"), help="which experiment")
     experiment.add_argument("--trials", type=_positive_int, default=10, metavar="N",
                             help="independent trials per condition, seeds 0..N-1 (default: %(default)s)")
@@ -840,8 +840,8 @@ def build_parser() -> argparse.ArgumentParser:
     experiment.set_defaults(handler=cmd_experiment, parser=experiment)
 
     render = add_command("render", help="render a run's learned gait to MP4 and a strip of stills",
-                                 description="Replay a run's learned gait (learners frozen) in a fresh world and "
-                                             "render it headless with MuJoCo to FILE.mp4 and FILE.png (stills).")
+                         description="Replay a run's learned gait (learners frozen) in a fresh world and "
+                                     "render it headless with MuJoCo to FILE.mp4 and FILE.png (stills).")
     render.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (config.json, theta.csv)")
     render.add_argument("--out", type=named_path, required=True, metavar="FILE.mp4", help="the video to write; stills go to FILE.png")
     render.add_argument("--at", type=_non_negative_float, default=None, metavar="SECONDS",
@@ -858,10 +858,10 @@ def build_parser() -> argparse.ArgumentParser:
     render.set_defaults(handler=cmd_render, parser=render)
 
     plot = add_command("plot", help="draw a run's learning curve (RUN_DIR/learning.png)",
-                               description="Draw a run's learning curve from its files, also of a run that is "
-                                           "unfinished or still running: every window's reward, the velocity per "
-                                           "iteration, the best window so far, failures, morphosis and falls. "
-                                           "`roombots run` draws it when it ends.")
+                       description="Draw a run's learning curve from its files, also of a run that is "
+                                   "unfinished or still running: every window's reward, the velocity per "
+                                   "iteration, the best window so far, failures, morphosis and falls. "
+                                   "`roombots run` draws it when it ends.")
     plot.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (config.json, rewards.csv, events.jsonl)")
     plot.set_defaults(handler=cmd_plot, parser=plot)
     return parser
