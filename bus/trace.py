@@ -286,13 +286,16 @@ class _Morphosis:
     graph: dict[str, list[str]] | None
     changes: list[tuple[int, dict[str, list[str]]]]
     """(tick, neighbour graph from that tick on, after the tick's last change), in tick order."""
-    unreadable: Counter[tuple[str, str]]
-    """(key, why) of the attach and detach events whose tick or graph cannot be read."""
+    unreadable: Counter[str]
+    """Per key, the attach and detach events whose tick or graph cannot be read."""
+    first_unreadable: dict[str, str]
+    """Per key, why the first of them cannot be read."""
 
 
 def _morphosis(path: str | Path) -> _Morphosis:
     changes = []
-    unreadable: Counter[tuple[str, str]] = Counter()
+    unreadable: Counter[str] = Counter()
+    first_unreadable: dict[str, str] = {}
 
     def visit(key: str, log_time_ns: int, data: dict) -> None:
         if data.get("undecodable"):  # on a key that is no roombots key, say: check reports it
@@ -305,11 +308,12 @@ def _morphosis(path: str | Path) -> _Morphosis:
                     raise ValueError(f"tick {tick!r} is no tick")
                 changes.append((tick, _check_graph(fields["neighbours"])))
             except (ValueError, KeyError, TypeError, AttributeError) as err:
-                unreadable[key, f"{data['event']}: {type(err).__name__}: {err}"] += 1
+                unreadable[key] += 1
+                first_unreadable.setdefault(key, f"{data['event']}: {type(err).__name__}: {err}")
 
     graph = scan(path, visit)
     last_of_tick = dict(sorted(changes, key=lambda change: change[0]))  # several changes can share a tick
-    return _Morphosis(graph, list(last_of_tick.items()), unreadable)
+    return _Morphosis(graph, list(last_of_tick.items()), unreadable, first_unreadable)
 
 
 def check(path: str | Path) -> list[str]:
@@ -355,8 +359,8 @@ def check(path: str | Path) -> list[str]:
         for key, count in sorted(undecodable.items())
     ]
     problems += [
-        f"{count} attach or detach events on {key} that change no graph (first: {why})"
-        for (key, why), count in sorted(morphosis.unreadable.items())
+        f"{count} attach or detach events on {key} that change no graph (first: {morphosis.first_unreadable[key]})"
+        for key, count in sorted(morphosis.unreadable.items())
     ]
     problems += [
         f"clock message from {sender} to {receiver}, which are not neighbours ({count} messages)"

@@ -345,9 +345,11 @@ def test_an_attach_event_that_says_no_graph_is_a_problem_not_an_unreadable_trace
     path = tmp_path / "run.mcap"
     with TraceWriter(path, ROBOT, CHAIN) as trace:
         record_links(trace, LINKS, range(2))
-        trace.record(keys.event_key(ROBOT), S, Event(0.05, "module_attached", fields).encode())
+        for _ in range(3):  # one problem for them all, as for undecodable messages on a key
+            trace.record(keys.event_key(ROBOT), S, Event(0.05, "module_attached", fields).encode())
+        trace.record(keys.event_key(ROBOT), S, Event(0.05, "module_attached", '{"tick": "3"}').encode())
     [problem] = check(path)
-    assert problem.startswith(f"1 attach or detach events on {keys.event_key(ROBOT)} that change no graph "
+    assert problem.startswith(f"4 attach or detach events on {keys.event_key(ROBOT)} that change no graph "
                               "(first: module_attached: ")
 
 
