@@ -286,7 +286,7 @@ def load_morphology(spec: str) -> Morphology:
         source = spec  # as the user named it; the file is the package's
     else:
         path = Path(spec)
-        if path.is_dir():
+        if spec and path.is_dir():  # not "": Path("") is the working directory
             raise MorphologyError(f"{spec}: is a directory, not a morphology file")
         if not path.is_file():
             raise MorphologyError(f"{spec}: no such morphology file (shipped: {', '.join(SHIPPED)}; "

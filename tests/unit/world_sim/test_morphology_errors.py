@@ -198,6 +198,8 @@ def test_a_directory_is_named_as_one(tmp_path):
     with pytest.raises(MorphologyError) as caught:
         load_morphology(str(path))
     assert str(caught.value) == f"{path}: is a directory, not a morphology file"
+    with pytest.raises(MorphologyError, match="^: no such morphology file"):  # not the working directory
+        load_morphology("")
 
 
 def test_top_level_not_an_object(tmp_path):
