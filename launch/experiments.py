@@ -487,6 +487,8 @@ def run_trial(config: RunConfig, run_dir: str, branch_from: str | None = None, s
     """One trial in a worker process; returns its summary (status "interrupted" on SIGTERM,
     after which the worker ends instead of returning it: see below)."""
     global _job_running
+    if _stopping:  # stopped between two trials (a SIGTERM while it sent a result back): it runs no more
+        os._exit(0)
     _job_running = True
     try:
         from launch.cli import execute_run

@@ -45,3 +45,14 @@ def test_a_second_sigterm_does_not_cut_a_stopping_trials_clean_up_short(tmp_path
         worker.kill()
     assert (tmp_path / "summary.json").exists(), err
     assert out == "" and worker.returncode == 0, err  # ended once the trial closed: it returns to no pool
+
+
+def test_a_worker_stopped_between_two_trials_runs_no_further_one(tmp_path):
+    """A SIGTERM while it sends a trial's result back leaves it stopped but in the pool."""
+    script = ("import sys; from launch import experiments; from launch.config import RunConfig; "
+              "experiments._stopping = True; "
+              "print(experiments.run_trial(RunConfig(robot='type1', duration_s=5.0), sys.argv[1]))")
+    done = subprocess.run([sys.executable, "-c", script, str(tmp_path / "trial")], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and done.stdout == "", done.stderr
+    assert not (tmp_path / "trial").exists()
