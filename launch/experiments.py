@@ -572,7 +572,8 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
         if died:
             deaths[trial.rel_dir] = deaths.get(trial.rel_dir, 0) + 1
             if deaths[trial.rel_dir] < MAX_WORKER_DEATHS:
-                log.warning("a worker died while %s ran (killed, or out of memory?); it runs again", trial.rel_dir)
+                log.warning("a worker died while %s ran (killed, out of memory, or stopped by a SIGTERM of its "
+                            "own); it runs again", trial.rel_dir)
                 waiting.insert(0, by_dir[trial.rel_dir])  # as planned: resolved again when it starts
                 return died
             result.failed[trial.rel_dir] = f"its worker died {deaths[trial.rel_dir]} times ({error})"
