@@ -671,6 +671,10 @@ examples:
 def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from launch.experiments import ExperimentError, run_experiment
 
+    if args.report_only and (ignored := [f"--{name}" for name in ("trials", "jobs", "engine")
+                                         if getattr(args, name) != parser.get_default(name)]):
+        print(f"warning: {', '.join(ignored)}: ignored with --report-only, which reports every trial in {args.out}",
+              file=sys.stderr)
     started = time.perf_counter()
     try:
         result, report = run_experiment(args.name, args.trials, args.jobs, args.engine, Path(args.out),

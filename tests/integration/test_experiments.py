@@ -297,8 +297,9 @@ def test_a_trial_whose_files_were_damaged_since_it_completed_is_run_again_to_the
 def test_a_report_of_a_directory_without_an_experiment_is_refused(tmp_path, capsys):
     from tests.in_process_cli import roombots_here
 
-    code, err = roombots_here(capsys, "experiment", "all", "--report-only", "--out", str(tmp_path / "typo"))
+    code, err = roombots_here(capsys, "experiment", "all", "--report-only", "--trials", "3", "--out", str(tmp_path / "typo"))
     assert code == 2 and "holds no experiment (experiment.json): nothing to report" in err
+    assert f"warning: --trials: ignored with --report-only, which reports every trial in {tmp_path / 'typo'}" in err
     assert not (tmp_path / "typo").exists()
 
 
