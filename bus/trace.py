@@ -210,8 +210,10 @@ def scan(
         return None if metadata is None else _check_graph(json.loads(metadata["neighbours"]))
     except EndOfFile:
         raise TraceError(f"cannot read trace {path}: it ends before its first record (empty?)") from None
+    except OSError as bad:  # not there, a directory, no permission: what the system says is enough
+        raise TraceError(f"cannot read trace {path}: {bad.strerror or bad}") from None
     # TypeError, AttributeError: a valid MCAP file whose messages or graph are not of our shapes
-    except (OSError, McapError, struct.error, KeyError, ValueError, TypeError, AttributeError) as bad:
+    except (McapError, struct.error, KeyError, ValueError, TypeError, AttributeError) as bad:
         raise TraceError(f"cannot read trace {path}: {type(bad).__name__}: {bad}") from None
 
 

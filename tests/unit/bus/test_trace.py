@@ -270,6 +270,8 @@ def test_unreadable_files_exit_2_with_a_message(tmp_path, capsys, content):
     assert "cannot read trace" in err
     if content == b"":
         assert "it ends before its first record (empty?)" in err
+    if content is None:
+        assert err.splitlines()[-1].endswith(f"cannot read trace {path}: No such file or directory")
 
 
 def test_writer_rejects_bad_graphs_and_robot_names(tmp_path):
