@@ -762,7 +762,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--name", type=robot_name, default=None, metavar="NAME",
                      help="zenoh engine: the robot's name, which starts every message key (roombots/NAME/...) and is "
                           "every process's --robot; robots that share a router or network need names of their own "
-                          "(default: robot)")
+                          "(with --router, a run whose name a launcher there already runs is refused) (default: robot)")
     run.add_argument("--external-modules", action="store_true",
                      help="zenoh engine: start no module processes; start them yourself with the commands it "
                           "prints (on other hosts: with --router, or --secure --secure-listen; alone they connect "

@@ -27,7 +27,7 @@ from pathlib import Path
 import zenoh
 
 from bus import keys
-from bus.runtime import EXIT_UNUSABLE, Inbox, Unusable, query, serve_receipts
+from bus.runtime import EXIT_UNUSABLE, Inbox, Unusable, query, serve_receipts, wait_until_read
 from bus.schema import MAX_REASON_CHARS, STOP, Control, Event, MessageError, Reward, Settings, Status
 from bus.session import CONNECT_FAILURE, free_tcp_port, loopback_endpoint, open_retrying, zenoh_config, zenoh_error_text
 from bus.validate import finite_number
@@ -475,6 +475,24 @@ def _dispatch(collector: Collector, inbox: Inbox, key: str, payload: bytes) -> N
         inbox.drop(key, err)
 
 
+NAME_CHECK_S = 2.0
+"""Wall seconds a run on a shared router waits for another launcher of its robot's name to answer."""
+
+
+def session_of_a_free_name(net: Network, robot: str, router: str) -> zenoh.Session:
+    """The launcher's session on a shared router, once no other launcher there runs a robot of
+    this name; EngineError if one does. Two robots of one name would take each other's
+    messages for their own, and both runs would end 'completed' with a mixed-up robot. The
+    refused run's clean-up must not reach the other robot (its stop on the robot's control
+    key), so the session is closed before it."""
+    session = net.launcher_session()
+    if wait_until_read(session, robot, NAME_CHECK_S):
+        session.close()
+        raise EngineError(f"a robot named {robot!r} already runs on the router {router} (its launcher answers there): "
+                          "give this run a --name of its own")
+    return session
+
+
 def run_distributed(
     config: RunConfig,
     morphology: Morphology,
@@ -503,6 +521,8 @@ def run_distributed(
     inbox = Inbox()
     gave_up = ""  # why, for the processes started by hand
     try:
+        if options.router:  # before anything starts: see session_of_a_free_name
+            session = session_of_a_free_name(net, robot, options.router)
         if net.router_config is not None:
             children.start("router", ["launch", "router", "--zenoh-config", str(net.router_config)], log_dir)
             _wait_for_port(net.port, "router", children.procs["router"], log_dir)
@@ -517,7 +537,8 @@ def run_distributed(
         if net.world_flags[0] == "--listen":
             _wait_for_port(net.port, "world", children.procs.get("world"), log_dir,
                            EXTERNAL_START_S if options.external_world else 30.0)
-        session = net.launcher_session()
+        if session is None:
+            session = net.launcher_session()
         serve_receipts(session, robot)
         if options.external_world:
             wait_for_external_world(session, robot, spec_path)

@@ -1,0 +1,34 @@
+"""Robots that share a Zenoh router (`roombots router`, `run --router`) need names of their own."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+
+from bus.session import free_tcp_port, loopback_endpoint
+
+
+def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on(roombots, tmp_path):
+    """Both ran, took each other's messages for their own, and ended 'completed'."""
+    endpoint = loopback_endpoint(free_tcp_port())
+    roombots.start("router", "--listen", endpoint)
+    first_out = tmp_path / "first"
+    first = roombots.start("run", "--engine", "zenoh", "--router", endpoint, "--duration", "600", "--no-progress",
+                           "--out", str(first_out))
+    deadline = time.monotonic() + 120
+    while not ((first_out / "rewards.csv").exists() and len((first_out / "rewards.csv").read_text().splitlines()) > 1):
+        assert time.monotonic() < deadline and first.poll() is None, "the first robot does not run"
+        time.sleep(0.2)
+    second = roombots.run("run", "--engine", "zenoh", "--router", endpoint, "--duration", "10", "--no-progress",
+                          "--out", str(tmp_path / "second"), timeout_s=120)
+    assert second.returncode == 1, second.stderr
+    assert (f"a robot named 'robot' already runs on the router {endpoint} (its launcher answers there): give this "
+            "run a --name of its own") in second.stderr
+    assert not (tmp_path / "second" / "logs" / "world.log").exists()  # nothing of it started
+    assert first.poll() is None  # the refused run's stop did not reach it
+    first.send_signal(signal.SIGTERM)
+    first.communicate(timeout=60)
+    summary = json.loads((first_out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["module_faults"] == summary["launcher_dropped_messages"] == 0
+    assert set(summary["module_dropped_messages"].values()) == {0}
