@@ -21,10 +21,11 @@ CONNECT_FAILURE = "Unable to connect"
 """How the message of Zenoh's error for endpoints that do not answer (yet) begins."""
 
 
-def zenoh_error_text(err: zenoh.ZError) -> str:
-    """Zenoh's error message without the place in Zenoh's Rust source it ends with
-    (``Unable to connect to any of [Single(tcp/127.0.0.1:7657)]!  at /root/.cargo/…/orchestrator.rs:447.``)."""
-    return re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(err).strip())
+def zenoh_error_text(err: Exception) -> str:
+    """Zenoh's error message without the places in Zenoh's Rust source it names, at its end
+    (``Unable to connect to any of [Single(tcp/127.0.0.1:7657)]!  at /root/.cargo/…/orchestrator.rs:447.``)
+    or inside a cause it quotes (``[127.0.0.1:7447: Address already in use (os error 98) at …/tcp.rs:61.]``)."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(err).strip())
 
 
 def existing_file(text: str) -> Path:

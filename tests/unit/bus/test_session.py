@@ -305,3 +305,17 @@ def test_the_worlds_roll_call_passes_over_a_strangers_token_under_the_module_pre
     finally:
         for token in tokens:
             token.undeclare()
+
+
+@pytest.mark.parametrize("message, text", [
+    ("Unable to connect to any of [Single(tcp/127.0.0.1:7657)]!  at /root/.cargo/x/orchestrator.rs:447.",
+     "Unable to connect to any of [Single(tcp/127.0.0.1:7657)]!"),
+    ("Can not create a new TCP listener bound to tcp/127.0.0.1:7447: [127.0.0.1:7447: Address already in use "
+     "(os error 98) at /root/.cargo/x/io/zenoh-link-commons/src/tcp.rs:61.]",
+     "Can not create a new TCP listener bound to tcp/127.0.0.1:7447: [127.0.0.1:7447: Address already in use "
+     "(os error 98)]"),
+])
+def test_zenohs_places_in_its_rust_source_are_left_out_of_its_errors(message, text):
+    from bus.session import zenoh_error_text
+
+    assert zenoh_error_text(zenoh.ZError(message)) == text
