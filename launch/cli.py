@@ -300,8 +300,11 @@ def default_out_dir(config: RunConfig) -> Path:
     return Path("runs") / f"{run_dir_name(config.robot)}-{config.learner}-s{config.seed}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
+BY_HAND_COMMANDS = "by-hand.txt"
+"""With --external-world or --external-modules: the commands the launcher prints for the
+processes it waits for, one per line, to copy from (a log line wraps each in its time and level)."""
 RUN_OUTPUTS = ("rewards.csv", "theta.csv", "events.jsonl", "summary.json", "learning.png", "world.json",
-               "trace.mcap", "logs", "checkpoints", "state.pkl", "secure")
+               "trace.mcap", "logs", "checkpoints", "state.pkl", "secure", BY_HAND_COMMANDS)
 """What a run writes into --out besides config.json."""
 
 

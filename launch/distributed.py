@@ -31,7 +31,7 @@ from bus.runtime import EXIT_UNUSABLE, Inbox, Unusable, query, serve_receipts, w
 from bus.schema import MAX_REASON_CHARS, STOP, Control, Event, MessageError, Reward, Settings, Status
 from bus.session import CONNECT_FAILURE, free_tcp_port, loopback_endpoint, open_retrying, zenoh_config, zenoh_error_text
 from bus.validate import finite_number
-from launch.cli import EngineError, stop_signals_ignored
+from launch.cli import BY_HAND_COMMANDS, EngineError, stop_signals_ignored
 from launch.config import RunConfig, completed_iteration
 from launch.recorder import RunRecorder, signals_deferred
 from launch.secure import write_secure_configs
@@ -459,6 +459,15 @@ def started_elsewhere(argv: list[str], secure_listen: str | None) -> list[str]:
     return [*argv[:at], secure_listen, *argv[at + 1:]]
 
 
+def print_for_starting_by_hand(what: str, argv: list[str], secure_listen: str | None, out_dir: Path) -> None:
+    """Log the command that starts a process the launcher waits for (``python -m argv``, as
+    ``started_elsewhere`` has it), and add it to DIR/BY_HAND_COMMANDS."""
+    command = f"python3 -m {shlex.join(started_elsewhere(argv, secure_listen))}"
+    with open(out_dir / BY_HAND_COMMANDS, "a") as stream:  # first: whoever sees the line finds the file holding it
+        stream.write(command + "\n")
+    log.warning("waiting for %s: %s", what, command)
+
+
 def _dispatch(collector: Collector, inbox: Inbox, key: str, payload: bytes) -> None:
     try:
         parsed = keys.parse_key(key)
@@ -530,8 +539,7 @@ def run_distributed(
                       *net.world_flags, *startup, *verbose, "--deadline", str(options.step_deadline_s),
                       *net.credentials.get("world", [])]
         if options.external_world:
-            log.warning("waiting for the world: python3 -m %s",
-                        shlex.join(started_elsewhere(world_argv, options.secure_listen)))
+            print_for_starting_by_hand("the world", world_argv, options.secure_listen, out_dir)
         else:
             children.start("world", world_argv, log_dir)
         if net.world_flags[0] == "--listen":
@@ -568,8 +576,7 @@ def run_distributed(
                     "--reward-wait", str(options.step_deadline_s * 3 / 4),
                     *net.credentials.get(f"module-{module_id}", [])]
             if options.external_modules:
-                log.warning("waiting for module %s: python3 -m %s", module_id,
-                            shlex.join(started_elsewhere(argv, options.secure_listen)))
+                print_for_starting_by_hand(f"module {module_id}", argv, options.secure_listen, out_dir)
             else:
                 children.start(f"module-{module_id}", argv, log_dir, checkpoint=checkpoints / f"{module_id}.json")
 

@@ -76,6 +76,7 @@ def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand
     launcher, world_argv = start_launcher(roombots, out, *REFERENCE_RUN, *PATIENT)
     assert world_argv[0] == "world_sim" and str(out / "world.json") in world_argv
     assert world_argv[world_argv.index("--deadline") + 1] == "60.0", "the printed command keeps --step-deadline"
+    assert (out / "by-hand.txt").read_text() == f"python3 -m {shlex.join(world_argv)}\n"
     world = by_hand(world_argv, tmp_path / "world.log")
     _, err = launcher.communicate(timeout=240)
     assert launcher.returncode == 0, err + (tmp_path / "world.log").read_text()
@@ -95,6 +96,8 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
                 for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES), read)}
     assert any("the module commands below connect to this host's loopback port" in line for line in read)
     assert sorted(commands) == sorted(TYPE1_MODULES)
+    assert (out / "by-hand.txt").read_text().splitlines() == [f"python3 -m {shlex.join(argv)}"
+                                                              for argv in commands.values()]  # in printed order
     assert {argv[argv.index("--deadline") + 1] for argv in commands.values()} == {"30.0"}, "half the world's"
     assert {argv[argv.index("--reward-wait") + 1] for argv in commands.values()} == {"45.0"}, "3/4 of the world's"
     started = [command_line(pid) for pid in launched_by(launcher.pid)]
