@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 import signal
-import time
 
 from bus.session import free_tcp_port, loopback_endpoint
+from tests.integration.test_zenoh_engine import wait_for_rewards
 
 
 def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on(roombots, tmp_path):
@@ -16,10 +16,7 @@ def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on
     first_out = tmp_path / "first"
     first = roombots.start("run", "--engine", "zenoh", "--router", endpoint, "--duration", "600", "--no-progress",
                            "--out", str(first_out))
-    deadline = time.monotonic() + 120
-    while not ((first_out / "rewards.csv").exists() and len((first_out / "rewards.csv").read_text().splitlines()) > 1):
-        assert time.monotonic() < deadline and first.poll() is None, "the first robot does not run"
-        time.sleep(0.2)
+    wait_for_rewards(first_out, 1)
     second = roombots.run("run", "--engine", "zenoh", "--router", endpoint, "--duration", "10", "--no-progress",
                           "--out", str(tmp_path / "second"), timeout_s=120)
     assert second.returncode == 1, second.stderr
