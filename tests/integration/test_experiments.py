@@ -376,6 +376,11 @@ def children_of(pid: int) -> list[int]:
     return found
 
 
+def workers_of(sweep_pid: int) -> list[int]:
+    """PIDs of a sweep's pool workers (not its resource tracker)."""
+    return [pid for pid in children_of(sweep_pid) if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+
+
 def test_the_workers_of_a_sweep_killed_with_sigkill_end_their_trials_and_exit(tmp_path):
     """Nothing can stop them on the sweep's way out: its death must, or they would run on as
     orphans, and a second sweep into the same directory would not be refused."""
@@ -398,7 +403,7 @@ def test_a_stopped_worker_ends_once_its_trial_is_closed_and_the_sweep_still_stop
     taken: the pool, which then terminates its workers and waits for them, waited for ever."""
     with a_long_sweep_writing_rewards(tmp_path / "sweep", jobs=2, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                       text=True) as (sweep, _):
-        stopped, _ = [pid for pid in children_of(sweep.pid) if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]
+        stopped, _ = workers_of(sweep.pid)
         os.kill(stopped, signal.SIGTERM)
         deadline = time.monotonic() + 60
         while state_of(stopped) not in (None, "Z"):
@@ -427,8 +432,7 @@ def test_the_trials_of_a_worker_killed_mid_trial_run_again_to_the_same_bits(swee
         while not any(not (d / "summary.json").exists() for d in again.glob("morphology/*/seed*")):
             assert time.monotonic() < deadline and sweep_process.poll() is None, "no trial started"
             time.sleep(0.01)
-        workers = [pid for pid in children_of(sweep_process.pid)
-                   if b"spawn_main" in Path(f"/proc/{pid}/cmdline").read_bytes()]  # not the resource tracker
+        workers = workers_of(sweep_process.pid)
         os.kill(workers[0], signal.SIGKILL)
         stdout, stderr = sweep_process.communicate(timeout=300)
     finally:
