@@ -39,10 +39,10 @@ from world_sim.morphology import Morphology
 
 log = logging.getLogger(__name__)
 STOP_GRACE_S = 3.0
-# How often (wall seconds) the supervisor looks at its children, and how long the world
-# may be gone before an unfinished run is given up.
+# How often (wall seconds) the supervisor looks at its children, and how long the world or
+# the router may be gone before an unfinished run is given up.
 CHECK_INTERVAL_S = 0.2
-WORLD_EXIT_GRACE_S = 2.0
+GONE_GRACE_S = 2.0
 EXTERNAL_START_S = 600.0
 """Wall seconds to wait for processes started by hand (--external-world, --external-modules)."""
 OWN_EXIT_WAIT_S = 10.0
@@ -552,7 +552,7 @@ def run_distributed(
             wait_for_external_world(session, robot, spec_path)
             world_gone = WorldToken(session, robot)
         else:
-            world_gone = child_world_gone(children, log_dir)
+            world_gone = child_gone(children, "world", "the world process", log_dir)
         for key in (keys.reward_key(robot), keys.all_status(robot), keys.event_key(robot)):
             inbox.subscribe(session, key)
         if options.trace:
@@ -586,7 +586,9 @@ def run_distributed(
         for module_id in morphology.module_ids:
             start_module(module_id)
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
-                  external_modules=options.external_modules, world_gone=world_gone)
+                  external_modules=options.external_modules, world_gone=world_gone,
+                  router_gone=router_link_gone(session, options.router) if options.router
+                  else child_gone(children, "router", "the secure router", log_dir))
         with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
             deadline = time.monotonic() + OWN_EXIT_WAIT_S
             for name, p in children.procs.items():
@@ -632,14 +634,26 @@ def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, col
         recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
 
 
-def child_world_gone(children: Children, log_dir: Path) -> Callable[[], str | None]:
-    """How the launcher's own world process is watched: by its exit."""
+def child_gone(children: Children, name: str, what: str, log_dir: Path) -> Callable[[], str | None]:
+    """How a process the launcher started itself (the world, the router of --secure) is
+    watched: by its exit. ``what`` names it in the reason; one never started is not gone."""
 
     def gone() -> str | None:
-        world = children.procs["world"]
-        if world.poll() is None:
+        proc = children.procs.get(name)
+        if proc is None or proc.poll() is None:
             return None
-        return exited("the world process", world.returncode, log_dir / "world.log")
+        return exited(what, proc.returncode, log_dir / f"{name}.log")
+
+    return gone
+
+
+def router_link_gone(session: zenoh.Session, router: str) -> Callable[[], str | None]:
+    """How a router given by --router is watched: through the launcher's own link to it. Every
+    process reaches the others through it, so without it the run cannot go on (and its
+    processes would wait for ever for messages that cannot come)."""
+
+    def gone() -> str | None:
+        return None if session.info.routers_zid() else f"the launcher lost its link to the router {router}"
 
     return gone
 
@@ -678,14 +692,16 @@ class WorldToken:
 
 def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: RunRecorder,
               restart_failed: bool, log_dir: Path, start_module, external_modules: bool,
-              world_gone: Callable[[], str | None], clock=time.monotonic) -> None:
+              world_gone: Callable[[], str | None], router_gone: Callable[[], str | None] = lambda: None,
+              clock=time.monotonic) -> None:
     """Record what the processes report until the run is over; start attached modules
     (``start_module(id)``); restart or give up on processes that die. Modules started
-    elsewhere (external_modules) are waited for as if they were running here; the world is
-    given up on when ``world_gone()`` says why. The processes are checked every
-    CHECK_INTERVAL_S of wall time (``clock``), however busy the inbox is."""
+    elsewhere (external_modules) are waited for as if they were running here; the run is
+    given up on once ``router_gone()`` or ``world_gone()`` has said why for GONE_GRACE_S. The
+    processes are checked every CHECK_INTERVAL_S of wall time (``clock``), however busy the
+    inbox is."""
     kept = f"results up to then are kept in {recorder.out_dir}"
-    world_gone_at = None
+    gone_since = None
     next_check = clock()
     elsewhere = collector.modules_at(collector.config.n_ticks) if external_modules else frozenset()
     while not collector.done(children.running_modules() | elsewhere):
@@ -699,15 +715,13 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             continue
         next_check = now + CHECK_INTERVAL_S
         collector.flush_estimates()
-        router = children.procs.get("router")
-        if router is not None and router.poll() is not None:
-            raise EngineError(exited("the secure router", router.returncode, log_dir / "router.log"))
-        why = world_gone()
-        if why is None or collector.finished_at is not None:
-            world_gone_at = None  # back (or done): a later loss gets the whole grace again
+        # Without the router the world cannot be heard either: the router is the one to blame.
+        why = router_gone() or (None if collector.finished_at is not None else world_gone())
+        if why is None:
+            gone_since = None  # back (or the world done): a later loss gets the whole grace again
         else:
-            world_gone_at = world_gone_at or now
-            if now - world_gone_at > WORLD_EXIT_GRACE_S:
+            gone_since = now if gone_since is None else gone_since
+            if now - gone_since > GONE_GRACE_S:
                 raise EngineError(f"before the run completed, {why}; {kept}")
         for name in children.exited_early():
             if name in ("world", "router") or name.removeprefix("module-") in collector.detached:

@@ -29,3 +29,21 @@ def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on
     summary = json.loads((first_out / "summary.json").read_text())
     assert summary["status"] == "interrupted" and summary["module_faults"] == summary["launcher_dropped_messages"] == 0
     assert set(summary["module_dropped_messages"].values()) == {0}
+
+
+def test_a_run_whose_router_dies_ends_with_the_router_named_and_what_ran_kept(roombots, tmp_path):
+    """Every process waited for ever: the world, cut off, locked every module as lost and
+    waited for messages that could not come, and the launcher with it."""
+    endpoint = loopback_endpoint(free_tcp_port())
+    router = roombots.start("router", "--listen", endpoint)
+    out = tmp_path / "run"
+    run = roombots.start("run", "--engine", "zenoh", "--router", endpoint, "--duration", "600", "--no-progress",
+                         "--out", str(out))
+    wait_for_rewards(out, 2)
+    router.kill()
+    _, stderr = run.communicate(timeout=60)
+    assert run.returncode == 1, stderr
+    assert (f"before the run completed, the launcher lost its link to the router {endpoint}; results up to then "
+            f"are kept in {out}") in stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and summary["iterations"] >= 1

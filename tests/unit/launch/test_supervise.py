@@ -9,7 +9,8 @@ import pytest
 import zenoh
 
 from launch.cli import EngineError
-from launch.distributed import CHECK_INTERVAL_S, MAX_RESTARTS, WORLD_EXIT_GRACE_S, Children, child_world_gone, last_error, supervise
+from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, MAX_RESTARTS, Children, child_gone, last_error,
+                                router_link_gone, supervise)
 from tests.shared import FakeClock
 
 
@@ -59,7 +60,7 @@ def test_the_last_error_of_a_log_is_its_last_line_that_is_no_info(tmp_path, log,
 def test_a_world_that_crashed_is_reported_with_its_error_and_one_killed_without(tmp_path):
     (tmp_path / "world.log").write_text(f"{INFO}\nworld_sim.world.SimulationDiverged: the physics diverged\n")
     children = FakeChildren()
-    gone = child_world_gone(children, tmp_path)
+    gone = child_gone(children, "world", "the world process", tmp_path)
     assert gone() is None
     children.procs["world"] = FakeProcess(returncode=1)
     assert gone() == (f"the world process exited with code 1 (world_sim.world.SimulationDiverged: the physics "
@@ -132,7 +133,7 @@ def test_a_dead_broadcaster_is_restarted_while_reports_stream_in(tmp_path):
 
 def test_a_world_gone_before_the_end_stops_the_run_after_the_grace(tmp_path):
     """However the world is watched (its process, or the token of one started by hand), the
-    reason it gives ends the run once the world has been gone for WORLD_EXIT_GRACE_S."""
+    reason it gives ends the run once the world has been gone for GONE_GRACE_S."""
     clock = FakeClock()
     children, inbox = FakeChildren(), BusyInbox(clock)
     children.procs.pop("reward")
@@ -145,7 +146,7 @@ def test_a_world_gone_before_the_end_stops_the_run_after_the_grace(tmp_path):
     with pytest.raises(EngineError, match="before the run completed, the world's liveliness token is gone"):
         supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False, world_gone=world_gone, clock=clock)
-    assert gone_from_s + WORLD_EXIT_GRACE_S < clock.now_s <= gone_from_s + WORLD_EXIT_GRACE_S + 2 * CHECK_INTERVAL_S
+    assert gone_from_s + GONE_GRACE_S < clock.now_s <= gone_from_s + GONE_GRACE_S + 2 * CHECK_INTERVAL_S
 
 
 def test_a_world_back_within_the_grace_gets_the_whole_grace_when_it_goes_again(tmp_path):
@@ -155,7 +156,7 @@ def test_a_world_back_within_the_grace_gets_the_whole_grace_when_it_goes_again(t
     children, inbox = FakeChildren(), BusyInbox(clock)
     children.procs.pop("reward")
     collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
-    first_loss_s, second_loss_s = (1.0, 1.0 + WORLD_EXIT_GRACE_S / 2), (10.0, 60.0)
+    first_loss_s, second_loss_s = (1.0, 1.0 + GONE_GRACE_S / 2), (10.0, 60.0)
 
     def world_gone():
         gone = any(start <= clock.now_s < end for start, end in (first_loss_s, second_loss_s))
@@ -164,7 +165,60 @@ def test_a_world_back_within_the_grace_gets_the_whole_grace_when_it_goes_again(t
     with pytest.raises(EngineError, match="before the run completed, the world's liveliness token is gone"):
         supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False, world_gone=world_gone, clock=clock)
-    assert second_loss_s[0] + WORLD_EXIT_GRACE_S < clock.now_s <= second_loss_s[0] + WORLD_EXIT_GRACE_S + 2 * CHECK_INTERVAL_S
+    assert second_loss_s[0] + GONE_GRACE_S < clock.now_s <= second_loss_s[0] + GONE_GRACE_S + 2 * CHECK_INTERVAL_S
+
+
+@pytest.mark.parametrize("world_finished", [False, True])
+def test_a_lost_router_is_blamed_before_the_world_it_cut_off(tmp_path, world_finished):
+    """A router given by --router that died left every process waiting for ever: the world,
+    cut off, locked every module as lost and waited for messages that could not come. Its
+    loss ends the run after the grace, also once the world has finished (the last reports
+    cannot come either), and the world's loss with it is laid on the router."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs.pop("reward")
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    collector.finished_at = 1800.0 if world_finished else None
+    lost_s = 1.0
+
+    def router_gone():
+        return "the launcher lost its link to the router tcp/10.0.0.1:7447" if clock.now_s >= lost_s else None
+
+    def world_gone():
+        return "the world's liveliness token is gone" if clock.now_s >= lost_s else None
+
+    with pytest.raises(EngineError, match="before the run completed, the launcher lost its link to the router "
+                                          "tcp/10.0.0.1:7447; results up to then are kept in /runs/this-run"):
+        supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False, world_gone=world_gone,
+                  router_gone=router_gone, clock=clock)
+    assert lost_s + GONE_GRACE_S < clock.now_s <= lost_s + GONE_GRACE_S + 2 * CHECK_INTERVAL_S
+
+
+class FakeSessionInfo:
+    def __init__(self, routers):
+        self.routers = routers
+
+    def routers_zid(self):
+        return list(self.routers)
+
+
+def test_the_link_to_a_given_router_is_watched_through_the_launchers_session():
+    session = type("FakeSession", (), {"info": FakeSessionInfo(["86d589fdc8ff0242f7a8e1ae9edc014a"])})()
+    gone = router_link_gone(session, "tcp/10.0.0.1:7447")
+    assert gone() is None
+    session.info.routers.clear()
+    assert gone() == "the launcher lost its link to the router tcp/10.0.0.1:7447"
+
+
+def test_the_secure_router_is_watched_by_its_exit_and_none_without_secure(tmp_path):
+    children = FakeChildren()
+    gone = child_gone(children, "router", "the secure router", tmp_path)
+    assert gone() is None  # no router was started
+    children.procs["router"] = FakeProcess()
+    assert gone() is None
+    children.procs["router"] = FakeProcess(returncode=-9)
+    assert gone() == f"the secure router exited with code -9; see {tmp_path / 'router.log'}"
 
 
 def test_a_dead_broadcaster_not_restarted_ends_the_run(tmp_path):
