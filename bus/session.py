@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import random
@@ -143,7 +144,7 @@ def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0
     started a moment later) is retried for retry_s. ``check_stop`` is called before each
     attempt and may raise to give up (a signal's exception raised inside zenoh.open is lost)."""
     deadline = time.monotonic() + retry_s
-    while True:
+    for attempt in itertools.count():
         check_stop()
         config = make_config()  # a malformed configuration fails here, and is not retried
         try:
@@ -154,7 +155,10 @@ def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0
             # to listen on that is taken or not of this host) stays what it is.
             if time.monotonic() > deadline or not str(err).startswith(CONNECT_FAILURE):
                 raise
-            logger.info("cannot open the Zenoh session yet (%s); retrying", zenoh_error_text(err))
+            # The first at WARNING: the wait is otherwise silent for retry_s (a frozen progress bar).
+            logger.log(logging.INFO if attempt else logging.WARNING,
+                       "cannot open the Zenoh session yet (%s); retrying for up to %.0f s", zenoh_error_text(err),
+                       retry_s)
             time.sleep(0.5)
             continue
         try:

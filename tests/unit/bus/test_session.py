@@ -2,6 +2,7 @@
 
 import argparse
 import json
+import logging
 import queue
 import socket
 import time
@@ -319,3 +320,13 @@ def test_zenohs_places_in_its_rust_source_are_left_out_of_its_errors(message, te
     from bus.session import zenoh_error_text
 
     assert zenoh_error_text(zenoh.ZError(message)) == text
+
+
+def test_a_wait_for_an_endpoint_is_announced_once_at_warning(caplog):
+    """A launcher given a --router that nobody listens on showed a frozen progress bar for
+    the whole retry, and only then its error."""
+    closed = loopback_endpoint(free_tcp_port())
+    with caplog.at_level(logging.INFO, logger="bus.session"), pytest.raises(zenoh.ZError):
+        open_retrying(lambda: zenoh_config(connect=[closed], mode="client"), retry_s=1.5)
+    levels = [record.levelno for record in caplog.records if "retrying for up to 2 s" in record.getMessage()]
+    assert levels[0] == logging.WARNING and len(levels) > 1 and set(levels[1:]) == {logging.INFO}
