@@ -459,6 +459,21 @@ def started_elsewhere(argv: list[str], secure_listen: str | None) -> list[str]:
     return [*argv[:at], secure_listen, *argv[at + 1:]]
 
 
+WILDCARD_HOSTS = ("0.0.0.0", "[::]")
+
+
+def wildcard_warning(options: DistributedOptions) -> str | None:
+    """What to say before printing commands that connect to a wildcard --secure-listen
+    address: it reaches the router from this host only."""
+    if not (options.external_modules or options.external_world) or options.secure_listen is None:
+        return None
+    host = options.secure_listen.partition("/")[2].partition("#")[0].rpartition(":")[0]
+    if host not in WILDCARD_HOSTS:
+        return None
+    return (f"the commands below connect to {options.secure_listen}, which reaches the router from this host only: "
+            f"on another host, put this host's address in place of {host}")
+
+
 def print_for_starting_by_hand(what: str, argv: list[str], secure_listen: str | None, out_dir: Path) -> None:
     """Log the command that starts a process the launcher waits for (``python -m argv``, as
     ``started_elsewhere`` has it), and add it to DIR/BY_HAND_COMMANDS."""
@@ -522,6 +537,8 @@ def run_distributed(
     spec_path = out_dir / "world.json"
     spec_path.write_text(json.dumps(world_spec(config, morphology), indent=2))
     net = plan_network(options, out_dir, morphology)
+    if (warning := wildcard_warning(options)) is not None:
+        log.warning("%s", warning)
     startup = ["--startup-timeout", str(int(EXTERNAL_START_S))] if options.external_modules else []
     verbose = ["-v"] if options.verbose else []
     children = Children()
