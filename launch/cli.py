@@ -529,17 +529,35 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         f"{summary['iterations']} iteration{'' if summary['iterations'] == 1 else 's'}, "
         f"{summary['realtime_factor']:.1f}x real time"
     )
-    if summary["module_faults"]:
-        print(f"warning: {summary['module_faults']} time(s) a module process died or hung and its joints were "
-              f"locked (module_lost, module_unresponsive in {out_dir / 'events.jsonl'}; the processes' logs "
-              f"are in {out_dir / 'logs'})", file=sys.stderr)
+    for warning in closing_warnings(summary, out_dir, args.sync):
+        print(f"warning: {warning}", file=sys.stderr)
+    return 0
+
+
+def closing_warnings(summary: dict, out_dir: Path, sync: str) -> list[str]:
+    """What a run's closing line is followed by: the faults, late rewards and dropped messages
+    that make a run differ from the one its seed gives (zenoh engine only)."""
+    warnings = []
+    logs = out_dir / "logs"
+    if summary.get("module_faults"):
+        warnings.append(f"{summary['module_faults']} time(s) a module process died or hung and its joints were "
+                        f"locked (module_lost, module_unresponsive in {out_dir / 'events.jsonl'}; the processes' logs "
+                        f"are in {logs})")
     if missed := {m: n for m, n in summary.get("module_missed_rewards", {}).items() if n}:
         why = ("so the run differs from the one its seed gives (a slow or stopped broadcaster; --step-deadline "
-               "waits longer" if args.sync == "lockstep" else
+               "waits longer" if sync == "lockstep" else
                "(realtime waits half a control period for a reward; a slow or stopped broadcaster")
-        print(f"warning: a window's reward came too late for {', '.join(f'{m} ({n})' for m, n in missed.items())}, "
-              f"who skipped that update, {why}; module_missed_rewards in summary.json)", file=sys.stderr)
-    return 0
+        warnings.append(f"a window's reward came too late for {', '.join(f'{m} ({n})' for m, n in missed.items())}, "
+                        f"who skipped that update, {why}; module_missed_rewards in summary.json)")
+    dropped = {"world": summary.get("world_dropped_messages", 0), "launcher": summary.get("launcher_dropped_messages", 0),
+               "broadcaster": summary.get("broadcaster_dropped_messages", 0),
+               **{f"module {m}": n for m, n in summary.get("module_dropped_messages", {}).items()}}
+    if dropped := {who: n for who, n in dropped.items() if n}:
+        warnings.append(f"{sum(dropped.values())} malformed or unexpected message(s) were dropped "
+                        f"({', '.join(f'{who} {n}' for who, n in dropped.items())}: a process started twice, or "
+                        f"another sender on the network?), so the run may differ from the one its seed gives; "
+                        f"each is logged (the launcher's above, the other processes' in {logs})")
+    return warnings
 
 
 def _cm_s(velocity: float | None) -> str:

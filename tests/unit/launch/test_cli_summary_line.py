@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from launch.cli import main
+from launch.cli import closing_warnings, main
 from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
 
@@ -13,3 +13,25 @@ def test_a_run_of_one_iteration_says_one_iteration(tmp_path, capsys):
     assert main(["run", "--engine", "inproc", "--no-progress", "--duration", str(duration_s), "--out", str(out)]) == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert line.startswith(f"{out}: online velocity ") and ", 1 iteration, " in line and "x real time" in line
+
+
+ZENOH_SUMMARY = {"module_faults": 0, "module_missed_rewards": {"spine": 0, "front": 0}, "world_dropped_messages": 0,
+                 "launcher_dropped_messages": 0, "broadcaster_dropped_messages": 0,
+                 "module_dropped_messages": {"spine": 0, "front": 0}}
+
+
+def test_a_clean_run_ends_with_no_warning(tmp_path):
+    assert closing_warnings(ZENOH_SUMMARY, tmp_path, "lockstep") == []
+    assert closing_warnings({"module_faults": 0}, tmp_path, "lockstep") == []  # the in-process engine's
+
+
+def test_dropped_messages_are_warned_of_at_the_end(tmp_path):
+    """A module started twice had the world drop over a thousand set-points and the launcher a
+    dozen reports, and the run ended 'completed' with only the launcher's first drop, rate-limited,
+    scrolled away."""
+    summary = {**ZENOH_SUMMARY, "world_dropped_messages": 1263, "launcher_dropped_messages": 12,
+               "module_dropped_messages": {"spine": 0, "front": 3}}
+    assert closing_warnings(summary, tmp_path, "lockstep") == [
+        "1278 malformed or unexpected message(s) were dropped (world 1263, launcher 12, module front 3: a process "
+        "started twice, or another sender on the network?), so the run may differ from the one its seed gives; each "
+        f"is logged (the launcher's above, the other processes' in {tmp_path / 'logs'})"]
