@@ -468,7 +468,7 @@ def cmd_run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.engine == "inproc":
         given = [f"--{name.replace('_', '-')}" for name in ZENOH_ONLY_OPTIONS if getattr(args, name) not in (None, False)]
-        if args.sync != "lockstep":
+        if args.sync is not None:
             given.insert(0, f"--sync {args.sync}")
         if given:
             parser.error(f"{', '.join(given)}: only with --engine zenoh")
@@ -493,9 +493,9 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         refuse(parser, str(err))
     from launch.distributed import DistributedOptions
 
-    options = DistributedOptions(sync=args.sync, trace=args.trace, restart_failed=args.restart_failed,
-                                 port=args.zenoh_port, router=args.router, external_modules=args.external_modules,
-                                 external_world=args.external_world, secure=args.secure,
+    options = DistributedOptions(sync=args.sync or DistributedOptions.sync, trace=args.trace,
+                                 restart_failed=args.restart_failed, port=args.zenoh_port, router=args.router,
+                                 external_modules=args.external_modules, external_world=args.external_world, secure=args.secure,
                                  robot_name=args.name or DistributedOptions.robot_name,
                                  secure_listen=args.secure_listen, verbose=args.verbose,
                                  step_deadline_s=args.step_deadline or DistributedOptions.step_deadline_s)
@@ -529,7 +529,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         f"{summary['iterations']} iteration{'' if summary['iterations'] == 1 else 's'}, "
         f"{summary['realtime_factor']:.1f}x real time"
     )
-    for warning in closing_warnings(summary, out_dir, args.sync):
+    for warning in closing_warnings(summary, out_dir, options.sync):
         print(f"warning: {warning}", file=sys.stderr)
     return 0
 
@@ -770,7 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_run_arguments(run)
     run.add_argument("--out", type=named_path, metavar="DIR", help="output directory (default: runs/ROBOT-LEARNER-sSEED-TIME)")
     run.add_argument("--no-progress", action="store_true", help="do not show the progress bar")
-    run.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
+    run.add_argument("--sync", choices=("lockstep", "realtime"), default=None,
                      help="zenoh engine: lockstep is deterministic and as fast as the machine allows; "
                           "realtime paces the world to the wall clock and waits for nobody, but locks a module "
                           "that leaves a tick unanswered for --step-deadline (default: lockstep)")

@@ -121,6 +121,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--duration", "20", "--fail", "extra@1", "--attach", "extra:spine.a.left@2"], "does not have at 1.0 s"),
     (["--engine", "inproc", "--external-world", "--trace"], "--trace, --external-world: only with --engine zenoh"),
     (["--engine", "inproc", "--sync", "realtime"], "--sync realtime: only with --engine zenoh"),
+    (["--engine", "inproc", "--sync", "lockstep"], "--sync lockstep: only with --engine zenoh"),
     (["--zenoh-port", "99999"], "--zenoh-port: must be a TCP port, 1 to 65535, got '99999'"),
     (["--zenoh-port", "9" * 400], "--zenoh-port: must be a TCP port, 1 to 65535, got '999"),
     (["--router", "192.0.2.1:7447"], "--router: must be a Zenoh endpoint PROTOCOL/ADDRESS"),
