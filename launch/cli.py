@@ -491,6 +491,9 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         config, morphology = config_from_args(args)
     except (ValueError, MorphologyError) as err:
         refuse(parser, str(err))
+    if (runs_s := config.n_windows * config.reward.window_s) < config.duration_s - 1e-9:
+        print(f"note: --duration {config.duration_s:g} s is no whole number of {config.reward.window_s:g} s windows: "
+              f"the run ends with the last whole one, at {runs_s:g} s", file=sys.stderr)
     from launch.distributed import DistributedOptions
 
     options = DistributedOptions(sync=args.sync or DistributedOptions.sync, trace=args.trace,

@@ -35,3 +35,17 @@ def test_dropped_messages_are_warned_of_at_the_end(tmp_path):
         "1278 malformed or unexpected message(s) were dropped (world 1263, launcher 12, module front 3: a process "
         "started twice, or another sender on the network?), so the run may differ from the one its seed gives; each "
         f"is logged (the launcher's above, the other processes' in {tmp_path / 'logs'})"]
+
+
+def test_a_duration_that_is_no_whole_number_of_windows_is_noted_at_the_start(tmp_path, capsys):
+    """It was cut to the last whole window without a word until the progress bar's total."""
+    window_s = RewardConfig.window_s
+    duration_s = WINDOWS_PER_ITERATION * window_s + window_s / 2
+    assert main(["run", "--engine", "inproc", "--no-progress", "--duration", str(duration_s),
+                 "--out", str(tmp_path / "run")]) == 0
+    err = capsys.readouterr().err
+    assert (f"note: --duration {duration_s:g} s is no whole number of {window_s:g} s windows: the run ends with the "
+            f"last whole one, at {WINDOWS_PER_ITERATION * window_s:g} s") in err
+    assert main(["run", "--engine", "inproc", "--no-progress", "--duration", str(WINDOWS_PER_ITERATION * window_s),
+                 "--out", str(tmp_path / "whole")]) == 0
+    assert "note:" not in capsys.readouterr().err
