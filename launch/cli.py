@@ -8,6 +8,7 @@ import dataclasses
 import functools
 import json
 import logging
+import math
 import os
 import re
 import signal
@@ -259,13 +260,20 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     return config, morphology
 
 
+def whole_seconds(time_s: float) -> int:
+    """The progress bar's simulated seconds: those reached, rounded down (round() would go half
+    to even, showing window ends of 2.5 and 7.5 s as 2 and 8); a time within float error of a
+    second counts as reached."""
+    return math.floor(time_s + 1e-9)
+
+
 class ProgressBar:
     """tqdm bar over simulated seconds with the learner's figures."""
 
     def __init__(self, total_s: float, enabled: bool):
         from tqdm import tqdm
 
-        self.bar = tqdm(total=round(total_s), unit="s", desc="sim", disable=not enabled, dynamic_ncols=True,
+        self.bar = tqdm(total=whole_seconds(total_s), unit="s", desc="sim", disable=not enabled, dynamic_ncols=True,
                         bar_format="{desc} {n_fmt}/{total_fmt} s |{bar}| {elapsed}<{remaining} {postfix}")
         self.best = float("-inf")
 
@@ -276,7 +284,7 @@ class ProgressBar:
         self.bar.set_postfix_str(
             f"it {recorder.iterations} latest {latest * 100:5.1f} cm/s best {self.best * 100:5.1f} cm/s "
             + (f"RTF {rtf:5.1f}x" if rtf is not None else "RTF     -"), refresh=False)
-        self.bar.update(round(recorder.sim_time_s) - self.bar.n)
+        self.bar.update(whole_seconds(recorder.sim_time_s) - self.bar.n)
 
     def logging_above(self):
         """A context in which the log's console lines are written above the bar (a bar that is

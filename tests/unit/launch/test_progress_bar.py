@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 
+from launch.cli import whole_seconds
 from reward_broadcaster.core import RewardConfig
 
 LOGS_DURING_THE_RUN = """
@@ -34,3 +35,9 @@ def test_a_log_line_during_a_run_is_written_above_the_bar_not_after_it(tmp_path)
     shown = line.split("\r")[-1]  # what the terminal shows of that line: the text after its last carriage return
     assert re.match(r"\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} WARNING ", shown), f"the bar begins the line: {shown!r}"
     assert done.stderr.count("sim ") >= 2, "the bar is drawn"
+
+
+def test_the_bar_counts_the_simulated_seconds_reached():
+    """round() showed the window ends 2.5, 5, 7.5, 10, 12.5 s as 2, 5, 8, 10, 12."""
+    assert [whole_seconds(2.5 * k) for k in range(1, 6)] == [2, 5, 7, 10, 12]
+    assert whole_seconds(0.1 + 0.2 + 0.7 - 1e-15) == 1
