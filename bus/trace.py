@@ -23,7 +23,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcap.exceptions import EndOfFile, McapError
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.records import Channel, Header, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
@@ -208,13 +208,21 @@ def scan(
                 if warn_if_cut:
                     logger.warning("trace %s ends mid-record (run killed?); read what precedes it", path)
         return None if metadata is None else _check_graph(json.loads(metadata["neighbours"]))
-    except EndOfFile:
-        raise TraceError(f"cannot read trace {path}: it ends before its first record (empty?)") from None
+    except (EndOfFile, struct.error) as bad:
+        why = ("a record before its end is damaged" if started else
+               "it ends before its first record (empty?)" if isinstance(bad, EndOfFile) else
+               "it is no MCAP file (it does not begin as one)")  # too short for MCAP's magic and header
+        raise TraceError(f"cannot read trace {path}: {why}") from None
     except OSError as bad:  # not there, a directory, no permission: what the system says is enough
         raise TraceError(f"cannot read trace {path}: {bad.strerror or bad}") from None
+    except InvalidMagic:
+        raise TraceError(f"cannot read trace {path}: it is no MCAP file (it does not begin as one)") from None
+    except McapError as bad:
+        raise TraceError(f"cannot read trace {path}: a damaged MCAP file ({bad})") from None
     # TypeError, AttributeError: a valid MCAP file whose messages or graph are not of our shapes
-    except (McapError, struct.error, KeyError, ValueError, TypeError, AttributeError) as bad:
-        raise TraceError(f"cannot read trace {path}: {type(bad).__name__}: {bad}") from None
+    except (KeyError, ValueError, TypeError, AttributeError) as bad:
+        detail = f"no field {bad}" if isinstance(bad, KeyError) else str(bad)
+        raise TraceError(f"cannot read trace {path}: an MCAP file, but no roombots trace ({detail})") from None
 
 
 @dataclass(frozen=True)

@@ -257,8 +257,13 @@ def test_a_valid_mcap_file_of_other_shapes_exits_2_with_a_message(tmp_path, caps
     assert capsys.readouterr().err.count("cannot read trace") == 2
 
 
-@pytest.mark.parametrize("content", [None, b"", b"MCAP", b"not an mcap file at all"])
-def test_unreadable_files_exit_2_with_a_message(tmp_path, capsys, content):
+@pytest.mark.parametrize("content, why", [
+    (None, "No such file or directory"), (b"", "it ends before its first record (empty?)"),
+    (b"MCAP", "it is no MCAP file (it does not begin as one)"),
+    (b"not an mcap file at all", "it is no MCAP file (it does not begin as one)")])
+def test_unreadable_files_exit_2_with_a_message(tmp_path, capsys, content, why):
+    """In words, not Python's exception names ('error: unpack requires a buffer of 8 bytes',
+    'InvalidMagic: ...')."""
     path = tmp_path / "bad.mcap"
     if content is not None:
         path.write_bytes(content)
@@ -266,12 +271,19 @@ def test_unreadable_files_exit_2_with_a_message(tmp_path, capsys, content):
         summarize(path)
     assert summary_main(path) == 2
     assert check_main(path) == 2
-    err = capsys.readouterr().err
-    assert "cannot read trace" in err
-    if content == b"":
-        assert "it ends before its first record (empty?)" in err
-    if content is None:
-        assert err.splitlines()[-1].endswith(f"cannot read trace {path}: No such file or directory")
+    assert capsys.readouterr().err.splitlines() == [f"cannot read trace {path}: {why}"] * 2
+
+
+def test_a_trace_damaged_before_its_end_is_named_so(tmp_path):
+    path = tmp_path / "run.mcap"
+    write(path, ticks=3)
+    data = bytearray(path.read_bytes())
+    header_end = 8 + 9 + int.from_bytes(data[9:17], "little")  # magic, then the header's opcode, length, content
+    data[header_end:header_end + 9] = b"\xff" * 9  # the next record: an unknown opcode, a length past the end
+    path.write_bytes(bytes(data))
+    with pytest.raises(TraceError) as raised:
+        summarize(path)
+    assert str(raised.value).startswith(f"cannot read trace {path}: a damaged MCAP file (unknown (opcode 255) record")
 
 
 def test_writer_rejects_bad_graphs_and_robot_names(tmp_path):
