@@ -667,10 +667,12 @@ def child_gone(children: Children, name: str, what: str, log_dir: Path) -> Calla
 def router_link_gone(session: zenoh.Session, router: str) -> Callable[[], str | None]:
     """How a router given by --router is watched: through the launcher's own link to it. Every
     process reaches the others through it, so without it the run cannot go on (and its
-    processes would wait for ever for messages that cannot come)."""
+    processes would wait for ever for messages that cannot come). A client session's link
+    to a Zenoh peer given as --router counts too."""
 
     def gone() -> str | None:
-        return None if session.info.routers_zid() else f"the launcher lost its link to the router {router}"
+        linked = session.info.routers_zid() or session.info.peers_zid()
+        return None if linked else f"the launcher lost its link to the router {router}"
 
     return gone
 

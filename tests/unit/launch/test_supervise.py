@@ -196,18 +196,24 @@ def test_a_lost_router_is_blamed_before_the_world_it_cut_off(tmp_path, world_fin
 
 
 class FakeSessionInfo:
-    def __init__(self, routers):
-        self.routers = routers
+    def __init__(self, routers, peers):
+        self.routers, self.peers = routers, peers
 
     def routers_zid(self):
         return list(self.routers)
 
+    def peers_zid(self):
+        return list(self.peers)
 
-def test_the_link_to_a_given_router_is_watched_through_the_launchers_session():
-    session = type("FakeSession", (), {"info": FakeSessionInfo(["86d589fdc8ff0242f7a8e1ae9edc014a"])})()
-    gone = router_link_gone(session, "tcp/10.0.0.1:7447")
+
+@pytest.mark.parametrize("linked_to", ["routers", "peers"])
+def test_the_link_to_a_given_router_is_watched_through_the_launchers_session(linked_to):
+    """A client session linked to a Zenoh peer given as --router lists it among its peers."""
+    info = FakeSessionInfo([], [])
+    getattr(info, linked_to).append("86d589fdc8ff0242f7a8e1ae9edc014a")
+    gone = router_link_gone(type("FakeSession", (), {"info": info})(), "tcp/10.0.0.1:7447")
     assert gone() is None
-    session.info.routers.clear()
+    getattr(info, linked_to).clear()
     assert gone() == "the launcher lost its link to the router tcp/10.0.0.1:7447"
 
 
