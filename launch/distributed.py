@@ -462,9 +462,13 @@ def started_elsewhere(argv: list[str], secure_listen: str | None) -> list[str]:
 WILDCARD_HOSTS = ("0.0.0.0", "[::]")
 
 
-def wildcard_warning(options: DistributedOptions) -> str | None:
-    """What to say before printing commands that connect to a wildcard --secure-listen
-    address: it reaches the router from this host only."""
+def by_hand_warning(options: DistributedOptions) -> str | None:
+    """What to say before printing the commands of processes to start by hand that can reach
+    the run from this host only: module commands that connect to the loopback port, or
+    commands that connect to a wildcard --secure-listen address."""
+    if options.external_modules and not (options.router or options.secure_listen):
+        return ("the module commands below connect to this host's loopback port: for modules on other hosts, run "
+                "with --router, or --secure --secure-listen")
     if not (options.external_modules or options.external_world) or options.secure_listen is None:
         return None
     host = options.secure_listen.partition("/")[2].partition("#")[0].rpartition(":")[0]
@@ -537,7 +541,7 @@ def run_distributed(
     spec_path = out_dir / "world.json"
     spec_path.write_text(json.dumps(world_spec(config, morphology), indent=2))
     net = plan_network(options, out_dir, morphology)
-    if (warning := wildcard_warning(options)) is not None:
+    if (warning := by_hand_warning(options)) is not None:
         log.warning("%s", warning)
     startup = ["--startup-timeout", str(int(EXTERNAL_START_S))] if options.external_modules else []
     verbose = ["-v"] if options.verbose else []
@@ -597,9 +601,6 @@ def run_distributed(
             else:
                 children.start(f"module-{module_id}", argv, log_dir, checkpoint=checkpoints / f"{module_id}.json")
 
-        if options.external_modules and not (options.router or options.secure_listen):
-            log.warning("the module commands below connect to this host's loopback port: for modules on other "
-                        "hosts, run with --router, or --secure --secure-listen")
         for module_id in morphology.module_ids:
             start_module(module_id)
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,

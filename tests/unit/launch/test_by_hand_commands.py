@@ -1,11 +1,12 @@
 """The commands printed for processes started by hand connect where those processes can reach
-the run: a wildcard --secure-listen address is named as reaching it from this host only."""
+the run; those that reach it from this host only (the loopback port, a wildcard --secure-listen
+address) are named so."""
 
 from __future__ import annotations
 
 import pytest
 
-from launch.distributed import DistributedOptions, started_elsewhere, wildcard_warning
+from launch.distributed import DistributedOptions, started_elsewhere, by_hand_warning
 
 ARGV = ["module_agent", "--module", "spine", "--connect", "tcp/127.0.0.1:7448", "--mode", "client"]
 
@@ -19,7 +20,7 @@ def test_under_secure_listen_the_printed_command_connects_to_that_endpoint():
                                           ("tcp/0.0.0.0:7448#iface=eth0", "0.0.0.0")])
 def test_a_wildcard_endpoint_in_the_printed_commands_is_warned_of(listen, host):
     options = DistributedOptions(secure=True, secure_listen=listen, external_modules=True)
-    assert wildcard_warning(options) == (f"the commands below connect to {listen}, which reaches the router from this "
+    assert by_hand_warning(options) == (f"the commands below connect to {listen}, which reaches the router from this "
                                          f"host only: on another host, put this host's address in place of {host}")
 
 
@@ -27,7 +28,14 @@ def test_a_wildcard_endpoint_in_the_printed_commands_is_warned_of(listen, host):
     DistributedOptions(secure=True, secure_listen="tcp/192.0.2.1:7448", external_modules=True),
     DistributedOptions(secure=True, secure_listen="tcp/[2001:db8::1]:7448", external_world=True),
     DistributedOptions(secure=True, secure_listen="tcp/0.0.0.0:7448"),  # nothing is started by hand
-    DistributedOptions(external_modules=True),
+    DistributedOptions(router="tcp/192.0.2.1:7447", external_modules=True),
+    DistributedOptions(external_world=True),  # the world's command listens on this host's port
 ])
 def test_no_warning_where_the_commands_reach_the_run(options):
-    assert wildcard_warning(options) is None
+    assert by_hand_warning(options) is None
+
+
+def test_module_commands_on_the_loopback_port_are_warned_of():
+    assert by_hand_warning(DistributedOptions(external_modules=True)) == (
+        "the module commands below connect to this host's loopback port: for modules on other hosts, run with "
+        "--router, or --secure --secure-listen")
