@@ -199,30 +199,43 @@ def scan(
                     elif isinstance(record, Metadata) and record.name == METADATA_NAME:
                         metadata = record.metadata
                     elif isinstance(record, Message):
-                        on_message(
-                            topics[record.channel_id], record.log_time, json.loads(record.data)
-                        )
+                        if record.channel_id not in topics:
+                            raise TraceError(f"cannot read trace {path}: a message on channel {record.channel_id}, "
+                                             "which no record before it declares (a damaged file)")
+                        on_message(topics[record.channel_id], record.log_time, json.loads(record.data))
             except (EndOfFile, struct.error):  # struct.error: cut inside a record's fixed-size fields
                 if not started or stream.tell() < os.fstat(stream.fileno()).st_size:
                     raise  # not a cut: nothing read yet, or a bad record before the end
                 if warn_if_cut:
                     logger.warning("trace %s ends mid-record (run killed?); read what precedes it", path)
         return None if metadata is None else _check_graph(json.loads(metadata["neighbours"]))
-    except (EndOfFile, struct.error) as bad:
-        why = ("a record before its end is damaged" if started else
-               "it ends before its first record (empty?)" if isinstance(bad, EndOfFile) else
-               "it is no MCAP file (it does not begin as one)")  # too short for MCAP's magic and header
-        raise TraceError(f"cannot read trace {path}: {why}") from None
+    except (EndOfFile, struct.error, InvalidMagic) as bad:
+        raise TraceError(f"cannot read trace {path}: {_unreadable_why(path, started, bad)}") from None
     except OSError as bad:  # not there, a directory, no permission: what the system says is enough
         raise TraceError(f"cannot read trace {path}: {bad.strerror or bad}") from None
-    except InvalidMagic:
-        raise TraceError(f"cannot read trace {path}: it is no MCAP file (it does not begin as one)") from None
     except McapError as bad:
         raise TraceError(f"cannot read trace {path}: a damaged MCAP file ({bad})") from None
     # TypeError, AttributeError: a valid MCAP file whose messages or graph are not of our shapes
     except (KeyError, ValueError, TypeError, AttributeError) as bad:
         detail = f"no field {bad}" if isinstance(bad, KeyError) else str(bad)
-        raise TraceError(f"cannot read trace {path}: an MCAP file, but no roombots trace ({detail})") from None
+        raise TraceError(f"cannot read trace {path}: an MCAP file, but no roombots trace this version reads "
+                         f"({detail})") from None
+
+
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+"""The eight bytes an MCAP file begins and ends with."""
+
+
+def _unreadable_why(path: str | Path, started: bool, bad: Exception) -> str:
+    """Why the MCAP reader stopped in a file (EndOfFile, struct.error, InvalidMagic): how far it
+    got, and how the file begins, tell a damaged trace from a file that is none."""
+    if started:
+        return "its closing magic is damaged" if isinstance(bad, InvalidMagic) else "a record before its end is damaged"
+    with open(path, "rb") as stream:
+        begins = stream.read(len(MCAP_MAGIC))
+    if begins == MCAP_MAGIC:
+        return "it ends inside its header"
+    return "it is empty" if not begins else "it is no MCAP file (it does not begin as one)"
 
 
 @dataclass(frozen=True)

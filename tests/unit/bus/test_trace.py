@@ -13,6 +13,7 @@ from mcap.writer import Writer
 from bus import keys
 from bus.schema import SCHEMA_VERSION, ClockState, Event, SetPoints, Tick
 from bus.trace import (
+    MCAP_MAGIC,
     METADATA_NAME,
     TraceError,
     TraceWriter,
@@ -258,8 +259,8 @@ def test_a_valid_mcap_file_of_other_shapes_exits_2_with_a_message(tmp_path, caps
 
 
 @pytest.mark.parametrize("content, why", [
-    (None, "No such file or directory"), (b"", "it ends before its first record (empty?)"),
-    (b"MCAP", "it is no MCAP file (it does not begin as one)"),
+    (None, "No such file or directory"), (b"", "it is empty"),
+    (b"MCAP", "it is no MCAP file (it does not begin as one)"), (MCAP_MAGIC + b"\x01\x02\x03", "it ends inside its header"),
     (b"not an mcap file at all", "it is no MCAP file (it does not begin as one)")])
 def test_unreadable_files_exit_2_with_a_message(tmp_path, capsys, content, why):
     """In words, not Python's exception names ('error: unpack requires a buffer of 8 bytes',
@@ -284,6 +285,24 @@ def test_a_trace_damaged_before_its_end_is_named_so(tmp_path):
     with pytest.raises(TraceError) as raised:
         summarize(path)
     assert str(raised.value).startswith(f"cannot read trace {path}: a damaged MCAP file (unknown (opcode 255) record")
+    write(path, ticks=3)
+    path.write_bytes(path.read_bytes()[:-1] + b"?")
+    with pytest.raises(TraceError, match="its closing magic is damaged"):
+        summarize(path)
+
+
+def test_a_message_on_a_channel_never_declared_is_named_a_damage(tmp_path):
+    """It read 'no field 3', as if the file were of another program."""
+    path = tmp_path / "run.mcap"
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start()
+        writer.add_metadata(METADATA_NAME, {"robot": ROBOT, "neighbours": "{}"})
+        writer.add_message(3, 1, b"{}", 1)
+        writer.finish()
+    with pytest.raises(TraceError, match=f"cannot read trace {path}: a message on channel 3, which no record before "
+                                         r"it declares \(a damaged file\)"):
+        summarize(path)
 
 
 def test_writer_rejects_bad_graphs_and_robot_names(tmp_path):

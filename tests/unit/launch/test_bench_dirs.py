@@ -169,7 +169,7 @@ def test_a_trace_that_cannot_be_read_stops_the_bench_with_one_line(runs_made, mo
     from bus.trace import TraceError
 
     def unreadable(trace):
-        raise TraceError(f"cannot read trace {trace}: it ends before its first record (empty?)")
+        raise TraceError(f"cannot read trace {trace}: it is empty")
 
     monkeypatch.setattr(bench, "summarize", unreadable)
     code, err = roombots_here(capsys, *BENCH, "--out", str(tmp_path))
