@@ -157,7 +157,7 @@ def open_retrying(make_config: Callable[[], zenoh.Config], retry_s: float = 30.0
                 raise
             # The first at WARNING: the wait is otherwise silent for retry_s (a frozen progress bar).
             logger.log(logging.INFO if attempt else logging.WARNING,
-                       "cannot open the Zenoh session yet (%s); retrying for up to %.0f s", zenoh_error_text(err),
+                       "cannot open the Zenoh session yet (%s); retrying for up to %g s", zenoh_error_text(err),
                        retry_s)
             time.sleep(0.5)
             continue

@@ -328,5 +328,5 @@ def test_a_wait_for_an_endpoint_is_announced_once_at_warning(caplog):
     closed = loopback_endpoint(free_tcp_port())
     with caplog.at_level(logging.INFO, logger="bus.session"), pytest.raises(zenoh.ZError):
         open_retrying(lambda: zenoh_config(connect=[closed], mode="client"), retry_s=1.5)
-    levels = [record.levelno for record in caplog.records if "retrying for up to 2 s" in record.getMessage()]
+    levels = [record.levelno for record in caplog.records if "retrying for up to 1.5 s" in record.getMessage()]
     assert levels[0] == logging.WARNING and len(levels) > 1 and set(levels[1:]) == {logging.INFO}
