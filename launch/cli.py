@@ -499,15 +499,12 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         config, morphology = config_from_args(args)
     except (ValueError, MorphologyError) as err:
         refuse(parser, str(err))
-    if (runs_s := config.n_windows * config.reward.window_s) < config.duration_s - 1e-9:
-        print(f"note: --duration {config.duration_s:g} s is no whole number of {config.reward.window_s:g} s windows: "
-              f"the run ends with the last whole one, at {runs_s:g} s", file=sys.stderr)
     from launch.distributed import DistributedOptions
 
     options = DistributedOptions(sync=args.sync or DistributedOptions.sync, trace=args.trace,
                                  restart_failed=args.restart_failed, port=args.zenoh_port, router=args.router,
-                                 external_modules=args.external_modules, external_world=args.external_world, secure=args.secure,
-                                 robot_name=args.name or DistributedOptions.robot_name,
+                                 external_modules=args.external_modules, external_world=args.external_world,
+                                 secure=args.secure, robot_name=args.name or DistributedOptions.robot_name,
                                  secure_listen=args.secure_listen, verbose=args.verbose,
                                  step_deadline_s=args.step_deadline or DistributedOptions.step_deadline_s)
     if (why := options.refusal(config)) is not None:
@@ -518,22 +515,24 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         prepare_out_dir(out_dir)
     except ValueError as err:
         refuse(parser, str(err))
+    if (note := duration_note(config)) is not None:
+        print(f"note: {note}", file=sys.stderr)
     try:
         summary = execute_run(config, morphology, out_dir, show_progress=not args.no_progress, options=options,
                               draw_curve=True)
     except OutDirBusy as err:  # another run began there since prepare_out_dir looked
         refuse(parser, str(err))
     except KeyboardInterrupt:
-        print(f"interrupted; results so far are in {out_dir}", file=sys.stderr)
+        stopped_with(out_dir, options.sync, f"interrupted; results so far are in {out_dir}")
         return 130
     except EngineError as err:
-        print(f"error: {err}", file=sys.stderr)
+        stopped_with(out_dir, options.sync, f"error: {err}")
         return 1
     except Diverged as err:  # the physics, or a module's oscillators
-        print(f"error: {err}; results up to then are kept in {out_dir}", file=sys.stderr)
+        stopped_with(out_dir, options.sync, f"error: {err}; results up to then are kept in {out_dir}")
         return 1
     except OSError as err:  # a full disk, say: the files hold what was written before
-        print(f"error: {err}; results up to then are in {out_dir}", file=sys.stderr)
+        stopped_with(out_dir, options.sync, f"error: {err}; results up to then are in {out_dir}")
         return 1
     print(
         f"{out_dir}: online velocity {_cm_s(summary['online_velocity_cm_s'])}, best {_cm_s(summary['best_velocity_cm_s'])}, "
@@ -543,6 +542,28 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     for warning in closing_warnings(summary, out_dir, options.sync):
         print(f"warning: {warning}", file=sys.stderr)
     return 0
+
+
+def duration_note(config: RunConfig) -> str | None:
+    """What to say of a --duration that is no whole number of windows (the run is cut to the
+    last whole one)."""
+    runs_s = config.n_windows * config.reward.window_s
+    if runs_s >= config.duration_s - 1e-9:
+        return None
+    return (f"--duration {config.duration_s:.10g} s is no whole number of {config.reward.window_s:.10g} s windows: "
+            f"the run ends with the last whole one, at {runs_s:.10g} s")
+
+
+def stopped_with(out_dir: Path, sync: str, why: str) -> None:
+    """End a run that failed or was stopped: the closing warnings of what it wrote to
+    summary.json (none if it wrote none), then ``why`` as the last line."""
+    try:
+        summary = json.loads((out_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        summary = {}
+    for warning in closing_warnings(summary, out_dir, sync):
+        print(f"warning: {warning}", file=sys.stderr)
+    print(why, file=sys.stderr)
 
 
 def closing_warnings(summary: dict, out_dir: Path, sync: str) -> list[str]:
@@ -567,7 +588,7 @@ def closing_warnings(summary: dict, out_dir: Path, sync: str) -> list[str]:
         warnings.append(f"{sum(dropped.values())} malformed or unexpected message(s) were dropped "
                         f"({', '.join(f'{who} {n}' for who, n in dropped.items())}: a process started twice, or "
                         f"another sender on the network?), so the run may differ from the one its seed gives; "
-                        f"each is logged (the launcher's above, the other processes' in {logs})")
+                        f"they are logged, rate-limited (the launcher's above, the other processes' in {logs})")
     return warnings
 
 

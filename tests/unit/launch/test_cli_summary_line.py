@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
-from launch.cli import closing_warnings, main
-from launch.config import WINDOWS_PER_ITERATION
+import json
+
+from launch.cli import closing_warnings, duration_note, main, stopped_with
+from launch.config import WINDOWS_PER_ITERATION, RunConfig
 from reward_broadcaster.core import RewardConfig
 
 
@@ -33,8 +35,8 @@ def test_dropped_messages_are_warned_of_at_the_end(tmp_path):
                "module_dropped_messages": {"spine": 0, "front": 3}}
     assert closing_warnings(summary, tmp_path, "lockstep") == [
         "1278 malformed or unexpected message(s) were dropped (world 1263, launcher 12, module front 3: a process "
-        "started twice, or another sender on the network?), so the run may differ from the one its seed gives; each "
-        f"is logged (the launcher's above, the other processes' in {tmp_path / 'logs'})"]
+        "started twice, or another sender on the network?), so the run may differ from the one its seed gives; they "
+        f"are logged, rate-limited (the launcher's above, the other processes' in {tmp_path / 'logs'})"]
 
 
 def test_a_duration_that_is_no_whole_number_of_windows_is_noted_at_the_start(tmp_path, capsys):
@@ -49,3 +51,22 @@ def test_a_duration_that_is_no_whole_number_of_windows_is_noted_at_the_start(tmp
     assert main(["run", "--engine", "inproc", "--no-progress", "--duration", str(WINDOWS_PER_ITERATION * window_s),
                  "--out", str(tmp_path / "whole")]) == 0
     assert "note:" not in capsys.readouterr().err
+
+
+def test_a_failed_run_ends_with_its_warnings_then_its_error(tmp_path, capsys):
+    """The warnings came only after a completed run, though a failed one's summary counts its
+    dropped messages too."""
+    (tmp_path / "summary.json").write_text(json.dumps({**ZENOH_SUMMARY, "world_dropped_messages": 2}))
+    stopped_with(tmp_path, "lockstep", "error: the world process exited with code 1")
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("warning: 2 malformed or unexpected message(s) were dropped (world 2: ")
+    assert err[1:] == ["error: the world process exited with code 1"]
+    stopped_with(tmp_path / "nothing-written", "lockstep", "interrupted")
+    assert capsys.readouterr().err == "interrupted\n"
+
+
+def test_the_duration_note_keeps_every_digit_of_a_long_run():
+    """:g wrote --duration 1000001 as 1e+06, and the run's end as 1e+06 too."""
+    assert duration_note(RunConfig(duration_s=1000001.0)) == (
+        "--duration 1000001 s is no whole number of 2.5 s windows: the run ends with the last whole one, at 1000000 s")
+    assert duration_note(RunConfig(duration_s=1000000.0)) is None
