@@ -175,9 +175,11 @@ OPTION_OF_FIELD = {"duration_s": "--duration", "window_s": "--window", "settle_s
 """The settings' field names and the options that set them, for error messages."""
 
 
-def in_option_names(message: str) -> str:
-    """A settings error in the command line's terms: each field name becomes its option."""
-    return re.sub(r"\b(" + "|".join(OPTION_OF_FIELD) + r")\b", lambda m: OPTION_OF_FIELD[m.group(1)], message)
+def in_option_names(message: str, given: dict[str, str] | None = None) -> str:
+    """A settings error in the command line's terms: each field name becomes its option.
+    ``given``: more field -> option names, for fields the command line named itself."""
+    options = {**OPTION_OF_FIELD, **(given or {})}
+    return re.sub(r"\b(" + "|".join(map(re.escape, options)) + r")\b", lambda m: options[m.group(1)], message)
 
 
 def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
@@ -185,7 +187,12 @@ def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     try:
         return _config_from_args(args)
     except ValueError as err:
-        raise ValueError(in_option_names(str(err))) from err
+        # Also the one-word fields the user set (substeps, restitution), which OPTION_OF_FIELD
+        # leaves alone since a sentence may use them as words.
+        given = {name: f"{setting.option} {name}" for setting, pairs in ((CPG_SETTING, args.cpg),
+                                                                          (PHYSICS_SETTING, args.physics))
+                 for name, _ in pairs}
+        raise ValueError(in_option_names(str(err), given)) from err
 
 
 def named_path(text: str) -> str:
