@@ -9,15 +9,23 @@ first tells it the window's index (``align``). All learners work on θ in
 A new learner is a subclass of ``Learner`` with its own ``name`` (the --learner choice), the
 methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as
 rewards.csv records them), and ``state``/``load_state`` for whatever it keeps beyond θ, the
-iteration and the random stream (a restarted module resumes from them); adding a factory
-of it to ``LEARNERS``, ``LEARNERS["hill"] = lambda theta, rng, spsa: Hill(theta, rng)``, makes
-it a choice of ``roombots run --learner`` in both engines.
+iteration and the random stream (a restarted module resumes from them). A factory of it in
+``LEARNERS`` makes it a choice of ``roombots run --learner`` in both engines. Every process of
+a run (the launcher, each module, on any host) builds ``LEARNERS`` on its own, so a learner of
+another package is declared as an entry point of the group ``roombots.learners`` in that
+package's pyproject.toml, ``hill = "my_package.hill:make_hill"``, where ``make_hill(theta, rng,
+spsa)`` returns the learner, and each process finds it wherever that package is installed
+(``add_installed_learners``). A factory put into ``LEARNERS`` by hand reaches the in-process
+engine only.
 """
 
 from __future__ import annotations
 
+import importlib.metadata
+import logging
 import math
-from collections.abc import Callable
+import re
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,6 +33,8 @@ import numpy as np
 from bus.schema import MESSAGE_COUNT_LIMIT
 from bus.validate import finite_number, positive, require, require_count
 from module_agent.cpg import N_PARAMS
+
+logger = logging.getLogger(__name__)
 
 WINDOWS_PER_ITERATION = 2
 """One SPSA iteration is a θ + cΔ window and a θ − cΔ window; random search and frozen runs
@@ -274,3 +284,36 @@ def freeze(learner: Learner) -> FrozenLearner:
     frozen = FrozenLearner(learner.theta, learner.rng)
     frozen.iteration = learner.iteration
     return frozen
+
+
+LEARNER_ENTRY_POINTS = "roombots.learners"
+"""The entry-point group through which installed packages add learners (add_installed_learners)."""
+LEARNER_NAME = re.compile(r"[a-z][a-z0-9_-]{0,31}")
+"""A learner's name: a --learner choice that reads as one word in config.json and messages."""
+
+
+def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | None = None) -> None:
+    """Add to LEARNERS the learners that installed packages declare as entry points of the group
+    LEARNER_ENTRY_POINTS (``entries``: those, by default): each entry's name is its --learner
+    choice, its object a factory as LEARNERS holds. One with a name that is no LEARNER_NAME or
+    is taken, or that cannot be loaded, is left out with a warning: a broken package must not
+    stop runs of the other learners."""
+    for entry in importlib.metadata.entry_points(group=LEARNER_ENTRY_POINTS) if entries is None else entries:
+        where = f"the learner {entry.name!r} ({entry.value}) is left out"
+        if not LEARNER_NAME.fullmatch(entry.name) or entry.name in LEARNERS:
+            why = "the name is taken" if entry.name in LEARNERS else f"a name must match {LEARNER_NAME.pattern}"
+            logger.warning("%s: %s", where, why)
+            continue
+        try:
+            factory = entry.load()
+        except Exception as err:  # a package's import can fail in any way
+            logger.warning("%s: it cannot be loaded (%s: %s)", where, type(err).__name__, err)
+            continue
+        if not callable(factory):
+            logger.warning("%s: %r is no factory of learners", where, factory)
+            continue
+        LEARNERS[entry.name] = factory
+
+
+# At the end: an installed learner's module imports this one, all of it defined by now.
+add_installed_learners()

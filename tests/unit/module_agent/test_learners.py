@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import logging
+from importlib.metadata import EntryPoint
+
 import numpy as np
 import pytest
 
+from module_agent import learners
 from module_agent.cpg import N_PARAMS
 from module_agent.learners import (
     LEARNERS,
@@ -334,3 +338,30 @@ def test_a_learner_added_to_learners_is_built_and_resumed_by_name(monkeypatch):
     np.testing.assert_array_equal(restored.theta, original.theta)
     assert restored.iteration == original.iteration == 5
     assert (restored.kind, restored.base_reward) == (original.kind, original.base_reward)
+
+
+def test_installed_learners_join_and_broken_ones_are_left_out_with_a_warning(monkeypatch, caplog):
+    """A broken package must not stop runs of the other learners, nor take a learner's name."""
+    monkeypatch.setattr(learners, "LEARNERS", dict(learners.LEARNERS))
+    group = learners.LEARNER_ENTRY_POINTS
+    entries = [EntryPoint(name, value, group) for name, value in [
+        ("still", "module_agent.learners:FrozenLearner"),
+        ("spsa", "module_agent.learners:RandomSearchLearner"),
+        ("Hill Climber", "module_agent.learners:FrozenLearner"),
+        ("broken", "no_such_package_of_learners:make"),
+        ("word", "module_agent.learners:LEARNER_ENTRY_POINTS"),
+    ]]
+    with caplog.at_level(logging.WARNING, logger="module_agent.learners"):
+        learners.add_installed_learners(entries)
+    assert learners.LEARNERS["still"] is learners.FrozenLearner
+    assert learners.LEARNERS["spsa"] is learners.SpsaLearner
+    assert set(learners.LEARNERS) == {"spsa", "random", "frozen", "still"}
+    assert [record.getMessage() for record in caplog.records] == [
+        "the learner 'spsa' (module_agent.learners:RandomSearchLearner) is left out: the name is taken",
+        "the learner 'Hill Climber' (module_agent.learners:FrozenLearner) is left out: a name must match "
+        f"{learners.LEARNER_NAME.pattern}",
+        "the learner 'broken' (no_such_package_of_learners:make) is left out: it cannot be loaded "
+        "(ModuleNotFoundError: No module named 'no_such_package_of_learners')",
+        "the learner 'word' (module_agent.learners:LEARNER_ENTRY_POINTS) is left out: 'roombots.learners' is no "
+        "factory of learners",
+    ]

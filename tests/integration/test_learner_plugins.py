@@ -1,0 +1,88 @@
+"""A learner of another installed package (an entry point of the group roombots.learners)
+is a --learner choice in every process of a run: the zenoh engine's modules find it as the
+launcher does, and give the in-process run's bits. A learner put into LEARNERS by hand
+reached the in-process engine only, and every module process of a zenoh run then refused
+the run's settings."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from module_agent.learners import LEARNER_ENTRY_POINTS
+from reward_broadcaster.core import RewardConfig
+
+HILL = textwrap.dedent('''
+    """A (1+1) hill climber: each window tries a Gaussian step from the best θ so far."""
+
+    import numpy as np
+
+    from module_agent.learners import Learner
+
+
+    class Hill(Learner):
+        name = "hill"
+
+        def __init__(self, theta, rng):
+            super().__init__(theta, rng)
+            self.best = None
+            self.trial = self.theta.copy()
+
+        def window_params(self):
+            self.trial = np.clip(self.theta + self.rng.normal(0.0, 0.05, self.theta.size), 0.0, 1.0)
+            return self.trial.copy(), "hill"
+
+        def observe(self, reward_m_s):
+            if self.best is None or reward_m_s > self.best:
+                self.best, self.theta = float(reward_m_s), self.trial.copy()
+            self.iteration += 1
+
+        def state(self):
+            return {**super().state(), "best": self.best, "trial": self.trial.tolist()}
+
+        def load_state(self, state):
+            super().load_state(state)
+            self.best, self.trial = state["best"], np.array(state["trial"])
+
+
+    def make_hill(theta, rng, spsa):
+        return Hill(theta, rng)
+''')
+
+
+@pytest.fixture
+def plugin_env(tmp_path):
+    """The environment of a host where a package with the learner 'hill' is installed."""
+    site = tmp_path / "site"
+    (site / "hill_plugin-0.1.dist-info").mkdir(parents=True)
+    (site / "hill_plugin.py").write_text(HILL)
+    (site / "hill_plugin-0.1.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: hill-plugin\nVersion: 0.1\n")
+    (site / "hill_plugin-0.1.dist-info" / "entry_points.txt").write_text(
+        f"[{LEARNER_ENTRY_POINTS}]\nhill = hill_plugin:make_hill\n")
+    return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")]))}
+
+
+def test_an_installed_learner_runs_alike_in_both_engines(roombots, tmp_path, plugin_env):
+    duration = str(4 * RewardConfig.window_s)
+    runs = {}
+    for engine in ("inproc", "zenoh"):
+        out = tmp_path / engine
+        run = roombots.start("run", "--engine", engine, "--learner", "hill", "--seed", "3", "--duration", duration,
+                             "--no-progress", "--out", str(out), env=plugin_env)
+        _, stderr = run.communicate(timeout=180)
+        assert run.returncode == 0, stderr
+        runs[engine] = out
+    rewards = (runs["inproc"] / "rewards.csv").read_text()
+    assert [line.rsplit(",", 1)[1] for line in rewards.splitlines()[1:]] == ["hill"] * 4
+    for name in ("rewards.csv", "theta.csv"):
+        assert (runs["zenoh"] / name).read_bytes() == (runs["inproc"] / name).read_bytes(), name
+
+
+def test_the_installed_learner_is_a_choice_of_run(plugin_env):
+    shown = subprocess.run([sys.executable, "-m", "launch", "run", "--help"], env=plugin_env, capture_output=True,
+                           text=True, timeout=60)
+    assert "{spsa,random,frozen,hill}" in shown.stdout
