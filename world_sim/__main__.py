@@ -69,6 +69,10 @@ def alive(session: zenoh.Session, robot: str, role: str) -> set[str]:
     return found
 
 
+LOCKSTEP_WAIT_STEP_S = 0.01
+"""Wall seconds of one step of the lockstep wait for a tick's set-points (between two reads of the inbox)."""
+LONGEST_WAIT_STEP_S = 0.1
+"""The most one step of that wait counts towards --deadline, however long it took."""
 MODULES_LISTED = 10
 """How many module ids a Refusal names (ids are up to 64 characters; a Refusal up to 1000)."""
 WORLD_SPEC_KEYS = ("morphology", "world", "n_ticks", "serve")
@@ -282,13 +286,18 @@ class WorldProcess:
 
     def _apply(self, tick: int, require_all: bool) -> None:
         if require_all:
-            deadline = time.monotonic() + self.args.deadline
+            waited_s = 0.0
             while not self.stopped and self.attendance.late(self.modules, tick):
-                if time.monotonic() > deadline:
+                if waited_s > self.args.deadline:
                     for module_id in self.attendance.late(self.modules, tick):
                         self._fail(module_id, "module_unresponsive")
                     break
-                self._pump(0.01)
+                before = time.monotonic()
+                self._pump(LOCKSTEP_WAIT_STEP_S)
+                # A step that took much longer was this process not running (stopped, or not
+                # scheduled on a loaded host): the modules were not late by that time, and what
+                # they sent meanwhile is read in the next step, before anyone is found late.
+                waited_s += min(time.monotonic() - before, LONGEST_WAIT_STEP_S)
             if self.attendance.all_failed(self.modules):
                 # Nobody to wait for: the inbox is still read, at up to 100 ticks a second, so a
                 # module that comes back can catch up and rejoin, and a stop is heard.

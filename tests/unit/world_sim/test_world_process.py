@@ -213,3 +213,61 @@ def test_a_control_period_written_as_an_integer_still_releases_ticks_at_float_ti
                             pub_tick=SimpleNamespace(put=sent.append))  # 1 for 1.0 s, as a hand-written world.json may
     WorldProcess._release(world, 3)
     assert Tick.decode(sent[0]) == Tick(3, 3.0)
+
+
+def waiting_world(monkeypatch, pump_step) -> tuple[SimpleNamespace, FakeClock, list[str]]:
+    """A lockstep world of modules front and hind waiting for tick 7's set-points on a fake clock;
+    ``pump_step(world, clock, timeout_s)`` is one step of its wait. Also returns what it failed."""
+    import world_sim.__main__ as world_main
+    from bus.runtime import Inbox
+    from world_sim.attendance import Attendance
+
+    clock = FakeClock()
+    monkeypatch.setattr(world_main.time, "monotonic", clock)
+    failed: list[str] = []
+    world = SimpleNamespace(robot="robot", inbox=Inbox(), modules=("front", "hind"), released=7, stopped=False,
+                            attendance=Attendance(), args=SimpleNamespace(deadline=2.0), scheduled=set(),
+                            world=RecordingWorld(), _fail=lambda module, event: failed.append(module),
+                            _event=lambda event, **fields: None)
+    world._pump = lambda timeout_s: pump_step(world, clock, timeout_s)
+    world._rejoin = lambda tick: WorldProcess._rejoin(world, tick)
+    return world, clock, failed
+
+
+def send_setpoints(world: SimpleNamespace, *modules: str) -> None:
+    for module in modules:
+        world.inbox._queue.put((keys.setpoints_key("robot", module), SetPoints(module, 7, (0.1, 0.0, 0.0)).encode()))
+
+
+def test_a_lockstep_world_that_was_stopped_reads_its_inbox_before_it_finds_a_module_late(monkeypatch):
+    """A world stopped (SIGSTOP, or descheduled) while it waited for a tick's set-points found
+    every module late once it ran again, before it read the set-points that had come
+    meanwhile: all five were locked as unresponsive and rejoined at once, five faults."""
+    stopped_for_s = [5.0]
+
+    def pump_step(world, clock, timeout_s: float) -> None:
+        if stopped_for_s:  # stopped in this step; the set-points come meanwhile
+            clock.now_s += stopped_for_s.pop()
+            send_setpoints(world, "front", "hind")
+            return
+        clock.now_s += timeout_s
+        WorldProcess._pump(world, timeout_s)
+
+    world, _, failed = waiting_world(monkeypatch, pump_step)
+    WorldProcess._apply(world, 7, require_all=True)
+    assert failed == []
+    assert world.world.targets == {"front": (0.1, 0.0, 0.0), "hind": (0.1, 0.0, 0.0)}
+
+
+def test_a_lockstep_module_silent_for_the_deadline_is_found_late(monkeypatch):
+    import world_sim.__main__ as world_main
+
+    def pump_step(world, clock, timeout_s: float) -> None:
+        clock.now_s += timeout_s
+        WorldProcess._pump(world, timeout_s)
+
+    world, clock, failed = waiting_world(monkeypatch, pump_step)
+    send_setpoints(world, "front")
+    WorldProcess._apply(world, 7, require_all=True)
+    assert failed == ["hind"]
+    assert 2.0 < clock.now_s <= 2.0 + 2 * world_main.LOCKSTEP_WAIT_STEP_S
