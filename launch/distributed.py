@@ -9,6 +9,7 @@ when the launcher itself is killed.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -606,7 +607,8 @@ def run_distributed(
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
                   external_modules=options.external_modules, world_gone=world_gone,
                   router_gone=router_link_gone(session, options.router) if options.router
-                  else child_gone(children, "router", "the secure router", log_dir))
+                  else child_gone(children, "router", "the secure router", log_dir),
+                  silent=SilentChildren(session, robot))
         with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
             deadline = time.monotonic() + OWN_EXIT_WAIT_S
             for name, p in children.procs.items():
@@ -710,16 +712,68 @@ class WorldToken:
         return None if self._up.is_set() else "the world's liveliness token is gone"
 
 
+HUNG_AFTER_S = 5.0
+"""Wall seconds a process's liveliness token may be gone while the process runs before it is
+taken for hung (a process that ends closes its session first, and is gone well within this)."""
+
+
+class SilentChildren:
+    """The launcher's own world and broadcaster, watched through their liveliness tokens: a
+    token that went while its process runs is a process stopped (SIGSTOP) or hung, which its
+    exit would never tell. Called, it names those silent for longer than HUNG_AFTER_S."""
+
+    WATCHED = {"world": ("world", "the world process"), "reward": ("reward", "the reward broadcaster")}
+    """Child name -> the role (and ident) of its token, and what it is called in messages."""
+
+    def __init__(self, session: zenoh.Session, robot: str, clock=time.monotonic):
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._gone_since: dict[str, float] = {}
+        self._subscribers = [
+            session.liveliness().declare_subscriber(keys.liveliness_key(robot, role, role),
+                                                    functools.partial(self._on_token, name), history=True)
+            for name, (role, _) in self.WATCHED.items()]
+
+    def _on_token(self, name: str, sample: zenoh.Sample) -> None:
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._gone_since.setdefault(name, self._clock())
+            else:
+                self._gone_since.pop(name, None)
+
+    def __call__(self) -> list[str]:
+        now = self._clock()
+        with self._lock:
+            return sorted(name for name, since in self._gone_since.items() if now - since > HUNG_AFTER_S)
+
+    def forget(self, name: str) -> None:
+        """A child started again: the token its former process took away is not the new one's,
+        which is up only once the new process has started."""
+        with self._lock:
+            self._gone_since.pop(name, None)
+
+
+class NeverSilent:
+    """No child watched through its token (SilentChildren's interface)."""
+
+    def __call__(self) -> list[str]:
+        return []
+
+    def forget(self, name: str) -> None:
+        pass
+
+
 def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: RunRecorder,
               restart_failed: bool, log_dir: Path, start_module, external_modules: bool,
               world_gone: Callable[[], str | None], router_gone: Callable[[], str | None] = lambda: None,
-              clock=time.monotonic) -> None:
+              silent: SilentChildren | NeverSilent = NeverSilent(), clock=time.monotonic) -> None:
     """Record what the processes report until the run is over; start attached modules
     (``start_module(id)``); restart or give up on processes that die. Modules started
     elsewhere (external_modules) are waited for as if they were running here; the run is
-    given up on once ``router_gone()`` or ``world_gone()`` has said why for GONE_GRACE_S. The
-    processes are checked every CHECK_INTERVAL_S of wall time (``clock``), however busy the
-    inbox is."""
+    given up on once ``router_gone()`` or ``world_gone()`` has said why for GONE_GRACE_S; a
+    child that ``silent()`` names while it runs is killed, and its death handled as any other.
+    The processes are checked every CHECK_INTERVAL_S of wall time (``clock``), however busy
+    the inbox is."""
     kept = f"results up to then are kept in {recorder.out_dir}"
     gone_since = None
     next_check = clock()
@@ -743,6 +797,13 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             gone_since = now if gone_since is None else gone_since
             if now - gone_since > GONE_GRACE_S:
                 raise EngineError(f"before the run completed, {why}; {kept}")
+        for name in silent():
+            proc = children.procs.get(name)
+            if proc is not None and proc.poll() is None and not (name == "world" and collector.finished_at is not None):
+                log.warning("%s stopped answering (its liveliness token went while it runs: stopped, or hung); "
+                            "killing it", SilentChildren.WATCHED[name][1])
+                proc.kill()
+                proc.wait()
         for name in children.exited_early():
             if name in ("world", "router") or name.removeprefix("module-") in collector.detached:
                 continue  # watched above; a detached module's process the world would refuse
@@ -754,6 +815,7 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
                     raise EngineError(f"{exited(name, code, log_file, f' after {MAX_RESTARTS} restarts')}; {kept}")
                 log.warning("%s; restarting it", exited(name, code, log_file))
                 children.restart(name, log_dir)
+                silent.forget(name)
                 recorder.event(recorder.heard_until_s, "process_restarted", process=name)
             elif name == "reward":
                 raise EngineError(f"{exited('the reward broadcaster', code, log_file)}; without it no "

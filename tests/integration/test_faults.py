@@ -271,6 +271,9 @@ def test_the_broadcaster_can_die_and_come_back(roombots, tmp_path):
     ("reward_broadcaster", signal.SIGKILL, "the reward broadcaster exited with code -9"),
     # Someone else's SIGTERM: the broadcaster stops cleanly, but the run has not ended.
     ("reward_broadcaster", signal.SIGTERM, "the reward broadcaster exited with code 130"),
+    # Stopped (or hung) for good: the run waited for ever, or ended 'completed' with almost no window measured.
+    ("world_sim", signal.SIGSTOP, "the world process exited with code -9"),
+    ("reward_broadcaster", signal.SIGSTOP, "the reward broadcaster exited with code -9"),
 ])
 def test_a_dead_world_or_broadcaster_stops_the_run_with_an_error_and_keeps_the_results(roombots, tmp_path,
                                                                                       process, sig, error):
@@ -281,6 +284,8 @@ def test_a_dead_world_or_broadcaster_stops_the_run_with_an_error_and_keeps_the_r
     _, err = launcher.communicate(timeout=60)
     assert launcher.returncode == 1
     assert error in err and "results up to then are kept" in err
+    if sig == signal.SIGSTOP:
+        assert f"{error.split(' exited')[0]} stopped answering (its liveliness token went while it runs" in err
     summary = assert_valid_run(out)
     assert (out / "learning.png").is_file()
     assert summary["launcher_dropped_messages"] == 0  # counted also when the run fails

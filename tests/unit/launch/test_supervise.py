@@ -4,13 +4,15 @@ has one, at most MAX_RESTARTS times), and gives up on a world that is gone or a 
 that is not restarted."""
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import zenoh
 
 from launch.cli import EngineError
-from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, MAX_RESTARTS, Children, child_gone, last_error,
-                                router_link_gone, supervise)
+from bus import keys
+from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, HUNG_AFTER_S, MAX_RESTARTS, Children, SilentChildren,
+                                child_gone, last_error, router_link_gone, supervise)
 from tests.shared import FakeClock
 
 
@@ -225,6 +227,97 @@ def test_the_secure_router_is_watched_by_its_exit_and_none_without_secure(tmp_pa
     assert gone() is None
     children.procs["router"] = FakeProcess(returncode=-9)
     assert gone() == f"the secure router exited with code -9; see {tmp_path / 'router.log'}"
+
+
+class KillableProcess(FakeProcess):
+    def kill(self):
+        self.returncode = -9
+
+    def wait(self):
+        return self.returncode
+
+
+class Silent:
+    """SilentChildren's interface: names ``name`` silent while ``when(now)``, until forgotten."""
+
+    def __init__(self, clock: FakeClock, name: str, when):
+        self.clock, self.name, self.when, self.forgotten = clock, name, when, False
+
+    def __call__(self) -> list[str]:
+        return [self.name] if self.when(self.clock.now_s) and not self.forgotten else []
+
+    def forget(self, name: str) -> None:
+        self.forgotten = self.forgotten or name == self.name
+
+
+def test_a_silent_world_is_killed_and_its_death_ends_the_run(tmp_path):
+    """A world stopped (SIGSTOP) or hung never exits: the run waited for ever."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs = {"world": KillableProcess()}
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    silent_from_s = 1.0
+    with pytest.raises(EngineError, match="before the run completed, the world process exited with code -9"):
+        supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False,
+                  world_gone=child_gone(children, "world", "the world process", tmp_path),
+                  silent=Silent(clock, "world", lambda now: now >= silent_from_s), clock=clock)
+    assert silent_from_s + GONE_GRACE_S < clock.now_s <= silent_from_s + GONE_GRACE_S + 2 * CHECK_INTERVAL_S
+
+
+def test_a_silent_broadcaster_is_killed_and_restarted(tmp_path):
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs["reward"] = KillableProcess()
+    collector, recorder = FakeCollector(clock, ends_at_s=5.0), FakeRecorder(clock)
+    supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+              start_module=lambda module: None, external_modules=False, world_gone=lambda: None,
+              silent=Silent(clock, "reward", lambda now: now >= 1.0), clock=clock)
+    assert children.restarts == {"reward": 1}  # not the new process: the old one's token went
+    assert [name for _, name, _ in recorder.events] == ["process_restarted"]
+
+
+def test_a_world_silent_after_it_finished_is_left_to_end(tmp_path):
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs = {"world": KillableProcess()}
+    collector, recorder = FakeCollector(clock, ends_at_s=5.0), FakeRecorder(clock)
+    collector.finished_at = 0.0
+    supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+              start_module=lambda module: None, external_modules=False, world_gone=lambda: None,
+              silent=Silent(clock, "world", lambda now: True), clock=clock)
+    assert children.procs["world"].returncode is None
+
+
+class FakeLiveliness:
+    def __init__(self):
+        self.callbacks = {}
+
+    def declare_subscriber(self, key, callback, history):
+        assert history  # a token up before the launcher looked counts
+        self.callbacks[key] = callback
+        return object()
+
+
+def test_a_token_gone_for_longer_than_a_process_takes_to_end_names_it_silent():
+    clock = FakeClock()
+    liveliness = FakeLiveliness()
+    silent = SilentChildren(type("FakeSession", (), {"liveliness": lambda self: liveliness})(), "robot", clock)
+    world = liveliness.callbacks[keys.liveliness_key("robot", "world", "world")]
+    reward = liveliness.callbacks[keys.liveliness_key("robot", "reward", "reward")]
+    put, delete = (SimpleNamespace(kind=kind) for kind in (zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE))
+    world(put), reward(put)
+    reward(delete)
+    clock.now_s += HUNG_AFTER_S - 0.1
+    assert silent() == []
+    world(delete)
+    clock.now_s += 0.2
+    assert silent() == ["reward"]
+    reward(put)  # a restarted one
+    clock.now_s += HUNG_AFTER_S
+    assert silent() == ["world"]
+    silent.forget("world")
+    assert silent() == []
 
 
 def test_a_dead_broadcaster_not_restarted_ends_the_run(tmp_path):
