@@ -97,9 +97,17 @@ def last_error(log_file: Path, tail_bytes: int = 8192) -> str | None:
 
 def exited(what: str, code: int, log_file: Path, when: str = "") -> str:
     """'WHAT exited with code N WHEN (its last error); see LOG'. A signal's exit (code < 0)
-    left no error of its own, so none is quoted then."""
-    error = last_error(log_file) if code > 0 else None
-    return f"{what} exited with code {code}{when}{f' ({error})' if error else ''}; see {log_file}"
+    left no error of its own: the signal is named instead."""
+    why = last_error(log_file) if code > 0 else signal_name(-code)
+    return f"{what} exited with code {code}{when}{f' ({why})' if why else ''}; see {log_file}"
+
+
+def signal_name(number: int) -> str:
+    """SIGKILL for 9; 'signal N' for one this system has no name for."""
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return f"signal {number}"
 
 
 @dataclass

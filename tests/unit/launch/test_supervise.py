@@ -68,7 +68,7 @@ def test_a_world_that_crashed_is_reported_with_its_error_and_one_killed_without(
     assert gone() == (f"the world process exited with code 1 (world_sim.world.SimulationDiverged: the physics "
                       f"diverged); see {tmp_path / 'world.log'}")
     children.procs["world"] = FakeProcess(returncode=-9)  # a signal: the log's last error is not why
-    assert gone() == f"the world process exited with code -9; see {tmp_path / 'world.log'}"
+    assert gone() == f"the world process exited with code -9 (SIGKILL); see {tmp_path / 'world.log'}"
     assert last_error(tmp_path / "no.log") is None
 
 
@@ -226,7 +226,9 @@ def test_the_secure_router_is_watched_by_its_exit_and_none_without_secure(tmp_pa
     children.procs["router"] = FakeProcess()
     assert gone() is None
     children.procs["router"] = FakeProcess(returncode=-9)
-    assert gone() == f"the secure router exited with code -9; see {tmp_path / 'router.log'}"
+    assert gone() == f"the secure router exited with code -9 (SIGKILL); see {tmp_path / 'router.log'}"
+    children.procs["router"] = FakeProcess(returncode=-200)
+    assert gone() == f"the secure router exited with code -200 (signal 200); see {tmp_path / 'router.log'}"
 
 
 class KillableProcess(FakeProcess):
@@ -325,7 +327,7 @@ def test_a_dead_broadcaster_not_restarted_ends_the_run(tmp_path):
     clock = FakeClock()
     children, inbox = FakeChildren(), BusyInbox(clock)
     collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
-    with pytest.raises(EngineError, match=r"the reward broadcaster exited with code -9; see .*reward\.log"):
+    with pytest.raises(EngineError, match=r"the reward broadcaster exited with code -9 \(SIGKILL\); see .*reward\.log"):
         supervise(children, collector, inbox, recorder, restart_failed=False, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
     assert clock.now_s <= 2 * CHECK_INTERVAL_S
