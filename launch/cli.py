@@ -177,9 +177,13 @@ OPTION_OF_FIELD = {"duration_s": "--duration", "window_s": "--window", "settle_s
 
 def in_option_names(message: str, given: dict[str, str] | None = None) -> str:
     """A settings error in the command line's terms: each field name becomes its option.
-    ``given``: more field -> option names, for fields the command line named itself."""
-    options = {**OPTION_OF_FIELD, **(given or {})}
-    return re.sub(r"\b(" + "|".join(map(re.escape, options)) + r")\b", lambda m: options[m.group(1)], message)
+    ``given``: more field -> option names, for fields the command line named itself, whose
+    names are words a sentence may use: only the one a message begins with ('substeps must
+    be ...') is its field."""
+    first, _, rest = message.partition(" ")
+    if given and first in given:
+        return f"{given[first]} {in_option_names(rest)}"
+    return re.sub(r"\b(" + "|".join(OPTION_OF_FIELD) + r")\b", lambda m: OPTION_OF_FIELD[m.group(1)], message)
 
 
 def config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:

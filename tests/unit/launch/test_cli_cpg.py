@@ -22,6 +22,9 @@ def test_the_cpg_option_reaches_the_modules_oscillators():
     (["--cpg", "substeps=0"], "--cpg substeps must be an integer in [1, 1000], got 0"),
     (["--physics", "restitution=2"], "--physics restitution must be in [0, 1), got 2.0"),
     (["--physics", "contact_timeconst_s=-1"], "--physics contact_timeconst_s must be > 0, got -1.0"),
+    # The word elsewhere in a message is no field ('./--cpg gamma.json: no such morphology file').
+    (["--cpg", "gamma=2", "--robot", "./gamma.json"],
+     "./gamma.json: no such morphology file (shipped: type1, type2, type2star; generated: chain:N, legged:S)"),
 ])
 def test_a_bad_value_of_a_one_word_field_is_named_by_its_option(argv, message):
     """Fields with an underscore were named by their option, one-word ones (substeps,
