@@ -98,7 +98,7 @@ def last_error(log_file: Path, tail_bytes: int = 8192) -> str | None:
 def exited(what: str, code: int, log_file: Path, when: str = "") -> str:
     """'WHAT exited with code N WHEN (its last error); see LOG'. A signal's exit (code < 0)
     left no error of its own: the signal is named instead."""
-    why = last_error(log_file) if code > 0 else signal_name(-code)
+    why = last_error(log_file) if code > 0 else signal_name(-code) if code < 0 else None
     return f"{what} exited with code {code}{when}{f' ({why})' if why else ''}; see {log_file}"
 
 
@@ -615,7 +615,9 @@ def run_distributed(
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
                   external_modules=options.external_modules, world_gone=world_gone,
                   router_gone=router_link_gone(session, options.router) if options.router
-                  else child_gone(children, "router", "the secure router", log_dir),
+                  else first_reason(child_gone(children, "router", "the secure router", log_dir),
+                                    router_link_gone(session, "of --secure")) if options.secure
+                  else lambda: None,
                   silent=SilentChildren(session, robot))
         with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
             deadline = time.monotonic() + OWN_EXIT_WAIT_S
@@ -664,7 +666,7 @@ def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, col
 
 def child_gone(children: Children, name: str, what: str, log_dir: Path) -> Callable[[], str | None]:
     """How a process the launcher started itself (the world, the router of --secure) is
-    watched: by its exit. ``what`` names it in the reason; one never started is not gone."""
+    watched: by its exit. ``what`` names it in the reason."""
 
     def gone() -> str | None:
         proc = children.procs.get(name)
@@ -673,6 +675,11 @@ def child_gone(children: Children, name: str, what: str, log_dir: Path) -> Calla
         return exited(what, proc.returncode, log_dir / f"{name}.log")
 
     return gone
+
+
+def first_reason(*watches: Callable[[], str | None]) -> Callable[[], str | None]:
+    """A watch that says the first reason one of ``watches`` gives, or None."""
+    return lambda: next((why for watch in watches if (why := watch()) is not None), None)
 
 
 def router_link_gone(session: zenoh.Session, router: str) -> Callable[[], str | None]:
@@ -722,13 +729,14 @@ class WorldToken:
 
 HUNG_AFTER_S = 5.0
 """Wall seconds a process's liveliness token may be gone while the process runs before it is
-taken for hung (a process that ends closes its session first, and is gone well within this)."""
+taken for stopped (a process that ends closes its session first, and is gone well within this)."""
 
 
 class SilentChildren:
     """The launcher's own world and broadcaster, watched through their liveliness tokens: a
-    token that went while its process runs is a process stopped (SIGSTOP) or hung, which its
-    exit would never tell. Called, it names those silent for longer than HUNG_AFTER_S."""
+    token that went while its process runs is a process stopped (SIGSTOP) or frozen as a whole,
+    which its exit would never tell (a process hung in Python keeps its token: Zenoh's threads
+    still answer). Called, it names those silent for longer than HUNG_AFTER_S."""
 
     WATCHED = {"world": ("world", "the world process"), "reward": ("reward", "the reward broadcaster")}
     """Child name -> the role (and ident) of its token, and what it is called in messages."""
@@ -737,6 +745,8 @@ class SilentChildren:
         self._clock = clock
         self._lock = threading.Lock()
         self._gone_since: dict[str, float] = {}
+        self._restarted: set[str] = set()
+        """Children started again whose new process has not shown its token yet."""
         self._subscribers = [
             session.liveliness().declare_subscriber(keys.liveliness_key(robot, role, role),
                                                     functools.partial(self._on_token, name), history=True)
@@ -744,10 +754,11 @@ class SilentChildren:
 
     def _on_token(self, name: str, sample: zenoh.Sample) -> None:
         with self._lock:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                self._gone_since.setdefault(name, self._clock())
-            else:
+            if sample.kind != zenoh.SampleKind.DELETE:
                 self._gone_since.pop(name, None)
+                self._restarted.discard(name)
+            elif name not in self._restarted:  # else the former process's, late
+                self._gone_since.setdefault(name, self._clock())
 
     def __call__(self) -> list[str]:
         now = self._clock()
@@ -755,10 +766,11 @@ class SilentChildren:
             return sorted(name for name, since in self._gone_since.items() if now - since > HUNG_AFTER_S)
 
     def forget(self, name: str) -> None:
-        """A child started again: the token its former process took away is not the new one's,
-        which is up only once the new process has started."""
+        """A child started again: the token its former process took away (also one whose going
+        is heard only now) is not the new one's, watched from when it first shows."""
         with self._lock:
             self._gone_since.pop(name, None)
+            self._restarted.add(name)
 
 
 class NeverSilent:
@@ -798,17 +810,18 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
         next_check = now + CHECK_INTERVAL_S
         collector.flush_estimates()
         # Without the router the world cannot be heard either: the router is the one to blame.
-        why = router_gone() or (None if collector.finished_at is not None else world_gone())
+        router_why = router_gone()
+        why = router_why or (None if collector.finished_at is not None else world_gone())
         if why is None:
             gone_since = None  # back (or the world done): a later loss gets the whole grace again
         else:
             gone_since = now if gone_since is None else gone_since
             if now - gone_since > GONE_GRACE_S:
                 raise EngineError(f"before the run completed, {why}; {kept}")
-        for name in silent():
+        for name in silent() if router_why is None else ():  # without the router every token goes
             proc = children.procs.get(name)
             if proc is not None and proc.poll() is None and not (name == "world" and collector.finished_at is not None):
-                log.warning("%s stopped answering (its liveliness token went while it runs: stopped, or hung); "
+                log.warning("%s stopped answering (its liveliness token went while it runs: stopped, or frozen); "
                             "killing it", SilentChildren.WATCHED[name][1])
                 proc.kill()
                 proc.wait()

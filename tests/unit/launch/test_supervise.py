@@ -69,6 +69,8 @@ def test_a_world_that_crashed_is_reported_with_its_error_and_one_killed_without(
                       f"diverged); see {tmp_path / 'world.log'}")
     children.procs["world"] = FakeProcess(returncode=-9)  # a signal: the log's last error is not why
     assert gone() == f"the world process exited with code -9 (SIGKILL); see {tmp_path / 'world.log'}"
+    children.procs["world"] = FakeProcess(returncode=0)  # before the run's end
+    assert gone() == f"the world process exited with code 0; see {tmp_path / 'world.log'}"
     assert last_error(tmp_path / "no.log") is None
 
 
@@ -279,6 +281,21 @@ def test_a_silent_broadcaster_is_killed_and_restarted(tmp_path):
     assert [name for _, name, _ in recorder.events] == ["process_restarted"]
 
 
+def test_a_lost_router_is_blamed_and_the_children_whose_tokens_went_with_it_are_not_killed(tmp_path):
+    """A --secure router stopped: every token went with the launcher's link to it, and the
+    healthy world and broadcaster were killed, the broadcaster blamed."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs = {"world": KillableProcess(), "reward": KillableProcess()}
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    with pytest.raises(EngineError, match="the launcher lost its link to the router of --secure"):
+        supervise(children, collector, inbox, recorder, restart_failed=False, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False, world_gone=lambda: None,
+                  router_gone=lambda: "the launcher lost its link to the router of --secure",
+                  silent=Silent(clock, "reward", lambda now: True), clock=clock)
+    assert [p.returncode for p in children.procs.values()] == [None, None]
+
+
 def test_a_world_silent_after_it_finished_is_left_to_end(tmp_path):
     clock = FakeClock()
     children, inbox = FakeChildren(), BusyInbox(clock)
@@ -320,6 +337,12 @@ def test_a_token_gone_for_longer_than_a_process_takes_to_end_names_it_silent():
     assert silent() == ["world"]
     silent.forget("world")
     assert silent() == []
+    world(delete)  # the former process's token, its going heard late: not the new process's
+    clock.now_s += HUNG_AFTER_S + 1
+    assert silent() == []
+    world(put), world(delete)  # the new one's, gone
+    clock.now_s += HUNG_AFTER_S + 1
+    assert silent() == ["world"]
 
 
 def test_a_dead_broadcaster_not_restarted_ends_the_run(tmp_path):
