@@ -236,7 +236,11 @@ def make_learner(name: str, rng: np.random.Generator, spsa: SpsaConfig, theta: n
     """Build a learner of ``LEARNERS`` by name, starting at θ = 0.5 unless given."""
     if name not in LEARNERS:
         raise ValueError(f"learner must be one of {', '.join(LEARNERS)}, got {name!r}")
-    return LEARNERS[name](np.full(N_PARAMS, 0.5) if theta is None else theta, rng, spsa)
+    learner = LEARNERS[name](np.full(N_PARAMS, 0.5) if theta is None else theta, rng, spsa)
+    if learner.name != name:  # its checkpoints name it, and a restarted module rebuilds it by that name
+        raise ValueError(f"the learner {name!r} builds a learner named {learner.name!r}: its class's name must be "
+                         f"{name!r}")
+    return learner
 
 
 def check_scaled(name: str, value) -> None:
@@ -295,25 +299,36 @@ LEARNER_NAME = re.compile(r"[a-z][a-z0-9_-]{0,31}")
 def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | None = None) -> None:
     """Add to LEARNERS the learners that installed packages declare as entry points of the group
     LEARNER_ENTRY_POINTS (``entries``: those, by default): each entry's name is its --learner
-    choice, its object a factory as LEARNERS holds. One with a name that is no LEARNER_NAME or
-    is taken, or that cannot be loaded, is left out with a warning: a broken package must not
-    stop runs of the other learners."""
+    choice, its object a factory as LEARNERS holds, imported only when a learner of it is
+    first built (so a process imports no package of a learner it does not run, and a package
+    may import this module first). One whose name is no LEARNER_NAME or is taken is left out
+    with a warning: a broken package must not stop runs of the other learners."""
     for entry in importlib.metadata.entry_points(group=LEARNER_ENTRY_POINTS) if entries is None else entries:
-        where = f"the learner {entry.name!r} ({entry.value}) is left out"
         if not LEARNER_NAME.fullmatch(entry.name) or entry.name in LEARNERS:
             why = "the name is taken" if entry.name in LEARNERS else f"a name must match {LEARNER_NAME.pattern}"
-            logger.warning("%s: %s", where, why)
+            logger.warning("the learner %r (%s) is left out: %s", entry.name, entry.value, why)
             continue
-        try:
-            factory = entry.load()
-        except Exception as err:  # a package's import can fail in any way
-            logger.warning("%s: it cannot be loaded (%s: %s)", where, type(err).__name__, err)
-            continue
-        if not callable(factory):
-            logger.warning("%s: %r is no factory of learners", where, factory)
-            continue
-        LEARNERS[entry.name] = factory
+        LEARNERS[entry.name] = _loaded_when_used(entry)
 
 
-# At the end: an installed learner's module imports this one, all of it defined by now.
+def _loaded_when_used(entry: importlib.metadata.EntryPoint) -> Callable[[np.ndarray, np.random.Generator, SpsaConfig], Learner]:
+    """A factory that imports the entry's own at its first call; ValueError if it cannot."""
+    loaded = []
+
+    def factory(theta: np.ndarray, rng: np.random.Generator, spsa: SpsaConfig) -> Learner:
+        if not loaded:
+            try:
+                made = entry.load()
+            except Exception as err:  # a package's import can fail in any way
+                raise ValueError(f"the learner {entry.name!r} ({entry.value}) cannot be loaded: "
+                                 f"{type(err).__name__}: {err}") from None
+            if not callable(made):
+                raise ValueError(f"the learner {entry.name!r} ({entry.value}) is {made!r}, no factory of learners")
+            loaded.append(made)
+        return loaded[0](theta, rng, spsa)
+
+    return factory
+
+
+# Once LEARNERS is there: the installed learners join it as this module is imported.
 add_installed_learners()

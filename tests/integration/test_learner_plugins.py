@@ -86,3 +86,13 @@ def test_the_installed_learner_is_a_choice_of_run(plugin_env):
     shown = subprocess.run([sys.executable, "-m", "launch", "run", "--help"], env=plugin_env, capture_output=True,
                            text=True, timeout=60)
     assert "{spsa,random,frozen,hill}" in shown.stdout
+
+
+def test_a_learners_package_may_import_the_learners_first(plugin_env):
+    """Its own tests import it first: loaded as module_agent.learners was imported (by the
+    package's own import), the learner was left out, half imported."""
+    shown = subprocess.run([sys.executable, "-c", "import hill_plugin, numpy\n"
+                            "from module_agent.learners import SpsaConfig, make_learner\n"
+                            "print(make_learner('hill', numpy.random.default_rng(0), SpsaConfig()).name)"],
+                           env=plugin_env, capture_output=True, text=True, timeout=60)
+    assert shown.returncode == 0 and shown.stdout == "hill\n", shown.stderr

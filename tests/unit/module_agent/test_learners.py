@@ -340,28 +340,48 @@ def test_a_learner_added_to_learners_is_built_and_resumed_by_name(monkeypatch):
     assert (restored.kind, restored.base_reward) == (original.kind, original.base_reward)
 
 
-def test_installed_learners_join_and_broken_ones_are_left_out_with_a_warning(monkeypatch, caplog):
-    """A broken package must not stop runs of the other learners, nor take a learner's name."""
+def test_installed_learners_join_under_names_of_their_own_and_load_when_first_built(monkeypatch, caplog):
+    """A broken package must not stop runs of the other learners, nor take a learner's name; a
+    package is imported only for a learner of it that runs (a package may import this module
+    first: loaded as this module was imported, it was left out, half imported)."""
     monkeypatch.setattr(learners, "LEARNERS", dict(learners.LEARNERS))
     group = learners.LEARNER_ENTRY_POINTS
     entries = [EntryPoint(name, value, group) for name, value in [
-        ("still", "module_agent.learners:FrozenLearner"),
+        ("still", "tests.unit.module_agent.test_learners:make_still"),
         ("spsa", "module_agent.learners:RandomSearchLearner"),
-        ("Hill Climber", "module_agent.learners:FrozenLearner"),
+        ("Hill Climber", "tests.unit.module_agent.test_learners:make_still"),
         ("broken", "no_such_package_of_learners:make"),
         ("word", "module_agent.learners:LEARNER_ENTRY_POINTS"),
+        ("misnamed", "tests.unit.module_agent.test_learners:make_misnamed"),
     ]]
     with caplog.at_level(logging.WARNING, logger="module_agent.learners"):
         learners.add_installed_learners(entries)
-    assert learners.LEARNERS["still"] is learners.FrozenLearner
-    assert learners.LEARNERS["spsa"] is learners.SpsaLearner
-    assert set(learners.LEARNERS) == {"spsa", "random", "frozen", "still"}
     assert [record.getMessage() for record in caplog.records] == [
         "the learner 'spsa' (module_agent.learners:RandomSearchLearner) is left out: the name is taken",
-        "the learner 'Hill Climber' (module_agent.learners:FrozenLearner) is left out: a name must match "
-        f"{learners.LEARNER_NAME.pattern}",
-        "the learner 'broken' (no_such_package_of_learners:make) is left out: it cannot be loaded "
-        "(ModuleNotFoundError: No module named 'no_such_package_of_learners')",
-        "the learner 'word' (module_agent.learners:LEARNER_ENTRY_POINTS) is left out: 'roombots.learners' is no "
-        "factory of learners",
+        "the learner 'Hill Climber' (tests.unit.module_agent.test_learners:make_still) is left out: a name must "
+        f"match {learners.LEARNER_NAME.pattern}",
     ]
+    assert set(learners.LEARNERS) == {"spsa", "random", "frozen", "still", "broken", "word", "misnamed"}
+    assert learners.LEARNERS["spsa"] is SpsaLearner
+    rng = np.random.default_rng(0)
+    assert learners.make_learner("still", rng, SpsaConfig()).name == "still"
+    with pytest.raises(ValueError, match=r"the learner 'broken' \(no_such_package_of_learners:make\) cannot be "
+                                         "loaded: ModuleNotFoundError: No module named 'no_such_package_of_learners'"):
+        learners.make_learner("broken", rng, SpsaConfig())
+    with pytest.raises(ValueError, match="the learner 'word' .* is 'roombots.learners', no factory of learners"):
+        learners.make_learner("word", rng, SpsaConfig())
+    with pytest.raises(ValueError, match="the learner 'misnamed' builds a learner named 'frozen': its class's name "
+                                         "must be 'misnamed'"):
+        learners.make_learner("misnamed", rng, SpsaConfig())
+
+
+class StillLearner(FrozenLearner):
+    name = "still"
+
+
+def make_still(theta, rng, spsa):
+    return StillLearner(theta, rng)
+
+
+def make_misnamed(theta, rng, spsa):
+    return FrozenLearner(theta, rng)
