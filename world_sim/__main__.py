@@ -289,6 +289,7 @@ class WorldProcess:
             waited_s = 0.0
             while not self.stopped and self.attendance.late(self.modules, tick):
                 if waited_s > self.args.deadline:
+                    self._pump(0.0)  # what came in the step that went past the deadline is on time
                     for module_id in self.attendance.late(self.modules, tick):
                         self._fail(module_id, "module_unresponsive")
                     break
