@@ -231,8 +231,11 @@ def _unreadable_why(path: str | Path, started: bool, bad: Exception) -> str:
     got, and how the file begins, tell a damaged trace from a file that is none."""
     if started:
         return "its closing magic is damaged" if isinstance(bad, InvalidMagic) else "a record before its end is damaged"
-    with open(path, "rb") as stream:
-        begins = stream.read(len(MCAP_MAGIC))
+    try:
+        with open(path, "rb") as stream:
+            begins = stream.read(len(MCAP_MAGIC))
+    except OSError as err:  # gone or changed since it was read
+        return f"it cannot be read again ({err.strerror or err})"
     if begins == MCAP_MAGIC:
         return "it ends inside its header"
     return "it is empty" if not begins else "it is no MCAP file (it does not begin as one)"
