@@ -818,7 +818,9 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             gone_since = now if gone_since is None else gone_since
             if now - gone_since > GONE_GRACE_S:
                 raise EngineError(f"before the run completed, {why}; {kept}")
-        for name in silent() if router_why is None else ():  # without the router every token goes
+        silent_now = silent() if router_why is None else []  # without the router every token goes
+        # In peer mode the world links the others: the broadcaster's token may go with it.
+        for name in ["world"] if "world" in silent_now else silent_now:
             proc = children.procs.get(name)
             if proc is not None and proc.poll() is None and not (name == "world" and collector.finished_at is not None):
                 log.warning("%s stopped answering (its liveliness token went while it runs: stopped, or frozen); "

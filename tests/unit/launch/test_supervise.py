@@ -9,10 +9,10 @@ from types import SimpleNamespace
 import pytest
 import zenoh
 
-from launch.cli import EngineError
 from bus import keys
-from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, HUNG_AFTER_S, MAX_RESTARTS, Children, SilentChildren,
-                                child_gone, last_error, router_link_gone, supervise)
+from launch.cli import EngineError
+from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, HUNG_AFTER_S, MAX_RESTARTS, Children, NeverSilent,
+                                SilentChildren, child_gone, last_error, router_link_gone, supervise)
 from tests.shared import FakeClock
 
 
@@ -267,6 +267,26 @@ def test_a_silent_world_is_killed_and_its_death_ends_the_run(tmp_path):
                   world_gone=child_gone(children, "world", "the world process", tmp_path),
                   silent=Silent(clock, "world", lambda now: now >= silent_from_s), clock=clock)
     assert silent_from_s + GONE_GRACE_S < clock.now_s <= silent_from_s + GONE_GRACE_S + 2 * CHECK_INTERVAL_S
+
+
+def test_a_broadcaster_silent_with_the_world_is_not_killed_for_it(tmp_path):
+    """In peer mode the launcher may hear the broadcaster through the world only: its token
+    goes with a stopped world's, and killing it would blame it for the world."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs = {"world": KillableProcess(), "reward": KillableProcess()}
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    with pytest.raises(EngineError, match="the world process exited with code -9"):
+        supervise(children, collector, inbox, recorder, restart_failed=False, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False,
+                  world_gone=child_gone(children, "world", "the world process", tmp_path),
+                  silent=BothSilent(), clock=clock)
+    assert children.procs["reward"].returncode is None
+
+
+class BothSilent(NeverSilent):
+    def __call__(self) -> list[str]:
+        return ["reward", "world"]
 
 
 def test_a_silent_broadcaster_is_killed_and_restarted(tmp_path):
