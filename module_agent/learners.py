@@ -10,8 +10,8 @@ A new learner is a subclass of ``Learner`` with its own ``name`` (the --learner 
 methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as
 rewards.csv records them), and ``state``/``load_state`` for whatever it keeps beyond θ, the
 iteration and the random stream (a restarted module resumes from them). A factory of it in
-``LEARNERS`` makes it a choice of ``roombots run --learner`` in both engines. Every process of
-a run (the launcher, each module, on any host) builds ``LEARNERS`` on its own, so a learner of
+this module's ``LEARNERS`` makes it a choice of ``roombots run --learner`` in both engines. Every
+process of a run (the launcher, each module, on any host) builds ``LEARNERS`` on its own, so a learner of
 another package is declared as an entry point of the group ``roombots.learners`` in that
 package's pyproject.toml, ``hill = "my_package.hill:make_hill"``, where ``make_hill(theta, rng,
 spsa)`` returns the learner, and each process finds it wherever that package is installed
@@ -224,7 +224,11 @@ class RandomSearchLearner(Learner):
         self._current = np.array(state["current"], dtype=float)
 
 
-LEARNERS: dict[str, Callable[[np.ndarray, np.random.Generator, SpsaConfig], Learner]] = {
+LearnerFactory = Callable[[np.ndarray, np.random.Generator, SpsaConfig], Learner]
+"""How LEARNERS builds a learner from θ, its random stream and the SPSA gains."""
+
+
+LEARNERS: dict[str, LearnerFactory] = {
     SpsaLearner.name: SpsaLearner,
     RandomSearchLearner.name: lambda theta, rng, _spsa: RandomSearchLearner(theta, rng),
     FrozenLearner.name: lambda theta, rng, _spsa: FrozenLearner(theta, rng),
@@ -311,7 +315,7 @@ def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | No
         LEARNERS[entry.name] = _loaded_when_used(entry)
 
 
-def _loaded_when_used(entry: importlib.metadata.EntryPoint) -> Callable[[np.ndarray, np.random.Generator, SpsaConfig], Learner]:
+def _loaded_when_used(entry: importlib.metadata.EntryPoint) -> LearnerFactory:
     """A factory that imports the entry's own at its first call; ValueError if it cannot."""
     loaded = []
 
