@@ -269,24 +269,31 @@ def test_a_silent_world_is_killed_and_its_death_ends_the_run(tmp_path):
     assert silent_from_s + GONE_GRACE_S < clock.now_s <= silent_from_s + GONE_GRACE_S + 2 * CHECK_INTERVAL_S
 
 
-def test_a_broadcaster_silent_with_the_world_is_not_killed_for_it(tmp_path):
-    """In peer mode the launcher may hear the broadcaster through the world only: its token
-    goes with a stopped world's, and killing it would blame it for the world."""
+class BothSilent(NeverSilent):
+    def __call__(self) -> list[str]:
+        return ["reward", "world"]
+
+
+@pytest.mark.parametrize("lost, error, returncodes", [
+    ("world", "the world process exited with code -9", [-9, None]),
+    ("router", "the launcher lost its link to the router of --secure", [None, None]),
+])
+def test_a_child_whose_token_went_with_the_world_or_the_router_is_not_killed_for_it(tmp_path, lost, error,
+                                                                                     returncodes):
+    """In peer mode the launcher may hear the broadcaster through the world only, and without
+    its router it hears nobody: tokens that go with theirs say nothing of the children. A
+    stopped --secure router had the healthy world and broadcaster killed, the broadcaster blamed."""
     clock = FakeClock()
     children, inbox = FakeChildren(), BusyInbox(clock)
     children.procs = {"world": KillableProcess(), "reward": KillableProcess()}
     collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
-    with pytest.raises(EngineError, match="the world process exited with code -9"):
+    with pytest.raises(EngineError, match=error):
         supervise(children, collector, inbox, recorder, restart_failed=False, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False,
                   world_gone=child_gone(children, "world", "the world process", tmp_path),
+                  router_gone=(lambda: error) if lost == "router" else (lambda: None),
                   silent=BothSilent(), clock=clock)
-    assert children.procs["reward"].returncode is None
-
-
-class BothSilent(NeverSilent):
-    def __call__(self) -> list[str]:
-        return ["reward", "world"]
+    assert [p.returncode for p in children.procs.values()] == returncodes
 
 
 def test_a_silent_broadcaster_is_killed_and_restarted(tmp_path):
@@ -299,21 +306,6 @@ def test_a_silent_broadcaster_is_killed_and_restarted(tmp_path):
               silent=Silent(clock, "reward", lambda now: now >= 1.0), clock=clock)
     assert children.restarts == {"reward": 1}  # not the new process: the old one's token went
     assert [name for _, name, _ in recorder.events] == ["process_restarted"]
-
-
-def test_a_lost_router_is_blamed_and_the_children_whose_tokens_went_with_it_are_not_killed(tmp_path):
-    """A --secure router stopped: every token went with the launcher's link to it, and the
-    healthy world and broadcaster were killed, the broadcaster blamed."""
-    clock = FakeClock()
-    children, inbox = FakeChildren(), BusyInbox(clock)
-    children.procs = {"world": KillableProcess(), "reward": KillableProcess()}
-    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
-    with pytest.raises(EngineError, match="the launcher lost its link to the router of --secure"):
-        supervise(children, collector, inbox, recorder, restart_failed=False, log_dir=tmp_path,
-                  start_module=lambda module: None, external_modules=False, world_gone=lambda: None,
-                  router_gone=lambda: "the launcher lost its link to the router of --secure",
-                  silent=Silent(clock, "reward", lambda now: True), clock=clock)
-    assert [p.returncode for p in children.procs.values()] == [None, None]
 
 
 def test_a_world_silent_after_it_finished_is_left_to_end(tmp_path):
