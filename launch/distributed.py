@@ -578,9 +578,12 @@ def run_distributed(
         if session is None:
             session = net.launcher_session()
         serve_receipts(session, robot)
+        tokens = TokenWatch(session, robot)
         if options.external_world:
             wait_for_external_world(session, robot, spec_path)
-            world_gone = WorldToken(session, robot)
+
+            def world_gone() -> str | None:
+                return None if tokens.up("world") else "the world's liveliness token is gone"
         else:
             world_gone = child_gone(children, "world", "the world process", log_dir)
         for key in (keys.reward_key(robot), keys.all_status(robot), keys.event_key(robot)):
@@ -614,11 +617,10 @@ def run_distributed(
             start_module(module_id)
         supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
                   external_modules=options.external_modules, world_gone=world_gone,
-                  router_gone=router_link_gone(session, options.router) if options.router
-                  else first_reason(child_gone(children, "router", "the secure router", log_dir),
-                                    router_link_gone(session, "of --secure")) if options.secure
-                  else lambda: None,
-                  silent=SilentChildren(session, robot))
+                  router_gone=first_reason(child_gone(children, "router", "the secure router", log_dir),
+                                           router_link_gone(session, options.router or "of --secure"))
+                  if options.router or options.secure else lambda: None,
+                  silent=tokens)
         with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
             deadline = time.monotonic() + OWN_EXIT_WAIT_S
             for name, p in children.procs.items():
@@ -708,35 +710,17 @@ def wait_for_external_world(session: zenoh.Session, robot: str, spec_path: Path)
         raise EngineError(f"the world serves other settings than this run's; start it with --run-config {spec_path}")
 
 
-class WorldToken:
-    """A world started by hand, watched through its liveliness token: called, it says why the
-    world is gone, or None while its token is up."""
-
-    def __init__(self, session: zenoh.Session, robot: str):
-        self._up = threading.Event()
-        self._subscriber = session.liveliness().declare_subscriber(
-            keys.liveliness_key(robot, "world", "world"), self._on_token, history=True)
-
-    def _on_token(self, sample: zenoh.Sample) -> None:
-        if sample.kind == zenoh.SampleKind.DELETE:
-            self._up.clear()
-        else:
-            self._up.set()
-
-    def __call__(self) -> str | None:
-        return None if self._up.is_set() else "the world's liveliness token is gone"
-
-
 HUNG_AFTER_S = 5.0
 """Wall seconds a process's liveliness token may be gone while the process runs before it is
 taken for stopped (a process that ends closes its session first, and is gone well within this)."""
 
 
-class SilentChildren:
-    """The launcher's own world and broadcaster, watched through their liveliness tokens: a
-    token that went while its process runs is a process stopped (SIGSTOP) or frozen as a whole,
-    which its exit would never tell (a process hung in Python keeps its token: Zenoh's threads
-    still answer). Called, it names those silent for longer than HUNG_AFTER_S."""
+class TokenWatch:
+    """The world's and the broadcaster's liveliness tokens. ``up("world")`` is how a world
+    started by hand is watched. For the launcher's own processes, a token that went while its
+    process runs is a process stopped (SIGSTOP) or frozen as a whole, which its exit would
+    never tell (a process hung in Python keeps its token: Zenoh's threads still answer).
+    Called, it names those whose token has been gone for longer than HUNG_AFTER_S."""
 
     WATCHED = {"world": ("world", "the world process"), "reward": ("reward", "the reward broadcaster")}
     """Child name -> the role (and ident) of its token, and what it is called in messages."""
@@ -744,6 +728,7 @@ class SilentChildren:
     def __init__(self, session: zenoh.Session, robot: str, clock=time.monotonic):
         self._clock = clock
         self._lock = threading.Lock()
+        self._up: set[str] = set()
         self._gone_since: dict[str, float] = {}
         self._restarted: set[str] = set()
         """Children started again whose new process has not shown its token yet."""
@@ -755,10 +740,17 @@ class SilentChildren:
     def _on_token(self, name: str, sample: zenoh.Sample) -> None:
         with self._lock:
             if sample.kind != zenoh.SampleKind.DELETE:
+                self._up.add(name)
                 self._gone_since.pop(name, None)
                 self._restarted.discard(name)
             elif name not in self._restarted:  # else the former process's, late
+                self._up.discard(name)
                 self._gone_since.setdefault(name, self._clock())
+
+    def up(self, name: str) -> bool:
+        """Whether the token of ``name`` (world, reward) is up now."""
+        with self._lock:
+            return name in self._up
 
     def __call__(self) -> list[str]:
         now = self._clock()
@@ -774,7 +766,7 @@ class SilentChildren:
 
 
 class NeverSilent:
-    """No child watched through its token (SilentChildren's interface)."""
+    """No child watched through its token (TokenWatch's interface to supervise)."""
 
     def __call__(self) -> list[str]:
         return []
@@ -786,7 +778,7 @@ class NeverSilent:
 def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: RunRecorder,
               restart_failed: bool, log_dir: Path, start_module, external_modules: bool,
               world_gone: Callable[[], str | None], router_gone: Callable[[], str | None] = lambda: None,
-              silent: SilentChildren | NeverSilent = NeverSilent(), clock=time.monotonic) -> None:
+              silent: TokenWatch | NeverSilent = NeverSilent(), clock=time.monotonic) -> None:
     """Record what the processes report until the run is over; start attached modules
     (``start_module(id)``); restart or give up on processes that die. Modules started
     elsewhere (external_modules) are waited for as if they were running here; the run is
@@ -824,7 +816,7 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             proc = children.procs.get(name)
             if proc is not None and proc.poll() is None and not (name == "world" and collector.finished_at is not None):
                 log.warning("%s stopped answering (its liveliness token went while it runs: stopped, or frozen); "
-                            "killing it", SilentChildren.WATCHED[name][1])
+                            "killing it", TokenWatch.WATCHED[name][1])
                 proc.kill()
                 proc.wait()
         for name in children.exited_early():

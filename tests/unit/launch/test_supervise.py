@@ -12,7 +12,7 @@ import zenoh
 from bus import keys
 from launch.cli import EngineError
 from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, HUNG_AFTER_S, MAX_RESTARTS, Children, NeverSilent,
-                                SilentChildren, child_gone, last_error, router_link_gone, supervise)
+                                TokenWatch, child_gone, last_error, router_link_gone, supervise)
 from tests.shared import FakeClock
 
 
@@ -242,7 +242,7 @@ class KillableProcess(FakeProcess):
 
 
 class Silent:
-    """SilentChildren's interface: names ``name`` silent while ``when(now)``, until forgotten."""
+    """TokenWatch's interface: names ``name`` silent while ``when(now)``, until forgotten."""
 
     def __init__(self, clock: FakeClock, name: str, when):
         self.clock, self.name, self.when, self.forgotten = clock, name, when, False
@@ -333,15 +333,17 @@ class FakeLiveliness:
 def test_a_token_gone_for_longer_than_a_process_takes_to_end_names_it_silent():
     clock = FakeClock()
     liveliness = FakeLiveliness()
-    silent = SilentChildren(type("FakeSession", (), {"liveliness": lambda self: liveliness})(), "robot", clock)
+    silent = TokenWatch(type("FakeSession", (), {"liveliness": lambda self: liveliness})(), "robot", clock)
     world = liveliness.callbacks[keys.liveliness_key("robot", "world", "world")]
     reward = liveliness.callbacks[keys.liveliness_key("robot", "reward", "reward")]
     put, delete = (SimpleNamespace(kind=kind) for kind in (zenoh.SampleKind.PUT, zenoh.SampleKind.DELETE))
+    assert not silent.up("world")  # a world started by hand that has not shown its token is gone
     world(put), reward(put)
     reward(delete)
     clock.now_s += HUNG_AFTER_S - 0.1
-    assert silent() == []
+    assert silent() == [] and silent.up("world") and not silent.up("reward")
     world(delete)
+    assert not silent.up("world")
     clock.now_s += 0.2
     assert silent() == ["reward"]
     reward(put)  # a restarted one
