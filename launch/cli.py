@@ -550,8 +550,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         f"{summary['iterations']} iteration{'' if summary['iterations'] == 1 else 's'}, "
         f"{summary['realtime_factor']:.1f}x real time"
     )
-    for warning in closing_warnings(summary, out_dir, options.sync):
-        print(f"warning: {warning}", file=sys.stderr)
+    print_closing_warnings(summary, out_dir, options.sync)
     return 0
 
 
@@ -572,9 +571,13 @@ def stopped_with(out_dir: Path, sync: str, why: str) -> None:
         summary = json.loads((out_dir / "summary.json").read_text())
     except (OSError, ValueError):
         summary = {}
+    print_closing_warnings(summary, out_dir, sync)
+    print(why, file=sys.stderr)
+
+
+def print_closing_warnings(summary: dict, out_dir: Path, sync: str) -> None:
     for warning in closing_warnings(summary, out_dir, sync):
         print(f"warning: {warning}", file=sys.stderr)
-    print(why, file=sys.stderr)
 
 
 def closing_warnings(summary: dict, out_dir: Path, sync: str) -> list[str]:
