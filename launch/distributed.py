@@ -487,6 +487,14 @@ def by_hand_warning(options: DistributedOptions) -> str | None:
             f"on another host, put this host's address in place of {host}")
 
 
+def warn_of_reach(warning: str, out_dir: Path) -> None:
+    """Log by_hand_warning's line, and write it to DIR/BY_HAND_COMMANDS as a comment above the
+    commands it is about: whoever copies them from the file reads it too."""
+    with open(out_dir / BY_HAND_COMMANDS, "a") as stream:
+        stream.write(f"# {warning}\n")
+    log.warning("%s", warning)
+
+
 def print_for_starting_by_hand(what: str, argv: list[str], secure_listen: str | None, out_dir: Path) -> None:
     """Log the command that starts a process the launcher waits for (``python -m argv``, as
     ``started_elsewhere`` has it), and add it to DIR/BY_HAND_COMMANDS."""
@@ -551,7 +559,7 @@ def run_distributed(
     spec_path.write_text(json.dumps(world_spec(config, morphology), indent=2))
     net = plan_network(options, out_dir, morphology)
     if (warning := by_hand_warning(options)) is not None:
-        log.warning("%s", warning)
+        warn_of_reach(warning, out_dir)
     startup = ["--startup-timeout", str(int(EXTERNAL_START_S))] if options.external_modules else []
     verbose = ["-v"] if options.verbose else []
     children = Children()

@@ -96,8 +96,10 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
                 for argv in printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES), read)}
     assert any("the module commands below connect to this host's loopback port" in line for line in read)
     assert sorted(commands) == sorted(TYPE1_MODULES)
-    assert (out / "by-hand.txt").read_text().splitlines() == [f"python3 -m {shlex.join(argv)}"
-                                                              for argv in commands.values()]  # in printed order
+    assert (out / "by-hand.txt").read_text().splitlines() == [
+        "# the module commands below connect to this host's loopback port: for modules on other hosts, run with "
+        "--router, or --secure --secure-listen",
+        *(f"python3 -m {shlex.join(argv)}" for argv in commands.values())]  # in printed order
     assert {argv[argv.index("--deadline") + 1] for argv in commands.values()} == {"30.0"}, "half the world's"
     assert {argv[argv.index("--reward-wait") + 1] for argv in commands.values()} == {"45.0"}, "3/4 of the world's"
     started = [command_line(pid) for pid in launched_by(launcher.pid)]
