@@ -118,15 +118,15 @@ class Children:
     argv: dict[str, list[str]] = field(default_factory=dict)
     checkpoints: dict[str, Path] = field(default_factory=dict)
     restarts: dict[str, int] = field(default_factory=dict)
-    superseded: list[subprocess.Popen] = field(default_factory=list)
+    superseded: list[tuple[str, subprocess.Popen]] = field(default_factory=list)
     """Processes still running when their name was started again (a module detached and
-    attached again before its first process had ended): stopped with the others."""
+    attached again before its first process had ended), with that name: stopped with the others."""
 
     def start(self, name: str, argv: list[str], log_dir: Path, checkpoint: Path | None = None) -> None:
         """Start ``python -m argv``; checkpoint: the file it resumes from (--resume) when restarted."""
         env = {**os.environ, "ROOMBOTS_LAUNCHER_PID": str(os.getpid()), "PYTHONUNBUFFERED": "1"}
         if name in self.procs and self.procs[name].poll() is None:
-            self.superseded.append(self.procs[name])
+            self.superseded.append((name, self.procs[name]))
         with open(log_dir / f"{name}.log", "a") as stream:
             self.procs[name] = subprocess.Popen([sys.executable, "-m", *argv], stdout=stream,
                                                 stderr=subprocess.STDOUT, env=env, start_new_session=True)
@@ -150,15 +150,18 @@ class Children:
                 if name.startswith("module-") and p.poll() is None}
 
     def stop(self) -> None:
-        every = [*self.procs.values(), *self.superseded]
-        for p in every:
+        """SIGTERM to every process still running, and SIGKILL, with a warning that names it,
+        to any still running STOP_GRACE_S later (a hung or stopped process)."""
+        every = [*self.procs.items(), *self.superseded]
+        for _, p in every:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + STOP_GRACE_S
-        for p in every:
+        for name, p in every:
             try:
                 p.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
+                log.warning("%s did not end within %g s of its stop: killed", name, STOP_GRACE_S)
                 p.kill()
                 p.wait()
 

@@ -443,9 +443,9 @@ def test_a_launcher_that_cannot_reach_a_given_router_asks_whether_one_listens_th
                                                                       "there?" if hint else ""))
 
 
-def test_a_child_that_ignores_its_stop_is_killed_after_the_grace_time(monkeypatch):
-    """A hung or stopped process must not outlive the launcher's clean-up; one that obeys is
-    not killed."""
+def test_a_child_that_ignores_its_stop_is_killed_after_the_grace_time(monkeypatch, caplog):
+    """A hung or stopped process must not outlive the launcher's clean-up, and is named when
+    it is killed; one that obeys is not killed."""
     import signal
     import subprocess
     import sys
@@ -460,6 +460,8 @@ def test_a_child_that_ignores_its_stop_is_killed_after_the_grace_time(monkeypatc
         children.stop()
         assert children.procs["deaf"].returncode == -signal.SIGKILL
         assert children.procs["obeying"].returncode == -signal.SIGTERM
+        assert [r.getMessage() for r in caplog.records if "killed" in r.getMessage()] == [
+            "deaf did not end within 0.5 s of its stop: killed"]
     finally:
         for proc in children.procs.values():
             if proc.poll() is None:
