@@ -358,9 +358,13 @@ class Collector:
         copy of that reward comes from another process and may arrive after it."""
         if self.finished_at is None:
             return False
-        waiting = running_modules - set(self.final)
         all_rewards = len(self.recorder.rewards) >= self.config.n_windows
-        return (not waiting and all_rewards) or self.clock() - self.finished_at > FINAL_REPORT_WAIT_S
+        return ((not self.unfinished(running_modules) and all_rewards)
+                or self.clock() - self.finished_at > FINAL_REPORT_WAIT_S)
+
+    def unfinished(self, running_modules: set[str]) -> set[str]:
+        """The running modules whose final report is not in."""
+        return running_modules - set(self.final)
 
     def close(self) -> None:
         self.flush_estimates(everything=True)
@@ -626,27 +630,37 @@ def run_distributed(
 
         for module_id in morphology.module_ids:
             start_module(module_id)
-        supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
+        unfinished = supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
                   external_modules=options.external_modules, world_gone=world_gone,
                   router_gone=first_reason(child_gone(children, "router", "the secure router", log_dir),
                                            router_link_gone(session, options.router or "of --secure"))
                   if options.router or options.secure else lambda: None,
                   silent=tokens)
+        if unfinished:
+            log.warning("no final report from module %s within %g s of the world's end (hung, or stopped): the run "
+                        "is closed without it", ", ".join(sorted(unfinished)), FINAL_REPORT_WAIT_S)
         with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
-            deadline = time.monotonic() + OWN_EXIT_WAIT_S
-            for name, p in children.procs.items():
-                if name == "router":
-                    continue  # it serves the others until they are done, and ends only when stopped
-                try:
-                    p.wait(max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    break  # the clean-up stops what is left
+            let_children_end(children, unfinished)
     except EngineError as failed:
         gave_up = str(failed)[:MAX_REASON_CHARS]
         raise
     finally:
         with stop_signals_ignored():
             _clean_up(robot, children, session, tracer, inbox, collector, recorder, gave_up)
+
+
+def let_children_end(children: Children, unfinished: set[str], wait_s: float = OWN_EXIT_WAIT_S) -> None:
+    """Give the children of a complete run wait_s of wall time, all together, to end on their
+    own before the clean-up stops them: not the router (it serves the others until they are
+    done, and ends only when stopped), nor the unfinished modules (no final report: hung)."""
+    deadline = time.monotonic() + wait_s
+    for name, p in children.procs.items():
+        if name == "router" or name.removeprefix("module-") in unfinished:
+            continue
+        try:
+            p.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            break  # the clean-up stops what is left
 
 
 def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, collector: Collector,
@@ -789,8 +803,9 @@ class NeverSilent:
 def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: RunRecorder,
               restart_failed: bool, log_dir: Path, start_module, external_modules: bool,
               world_gone: Callable[[], str | None], router_gone: Callable[[], str | None] = lambda: None,
-              silent: TokenWatch | NeverSilent = NeverSilent(), clock=time.monotonic) -> None:
-    """Record what the processes report until the run is over; start attached modules
+              silent: TokenWatch | NeverSilent = NeverSilent(), clock=time.monotonic) -> set[str]:
+    """Record what the processes report until the run is over, and return the modules still
+    running whose final report did not come (Collector.done's wait); start attached modules
     (``start_module(id)``); restart or give up on processes that die. Modules started
     elsewhere (external_modules) are waited for as if they were running here; the run is
     given up on once ``router_gone()`` or ``world_gone()`` has said why for GONE_GRACE_S; a
@@ -846,3 +861,4 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             elif name == "reward":
                 raise EngineError(f"{exited('the reward broadcaster', code, log_file)}; without it no "
                                   f"window is measured (--restart-failed restarts it); {kept}")
+    return collector.unfinished(children.running_modules() | elsewhere)

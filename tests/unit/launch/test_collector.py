@@ -96,6 +96,9 @@ def test_a_module_silent_at_the_end_is_given_up_on_after_the_final_wait(tmp_path
     assert not collector.done({"spine"})
     clock.now_s = 1.1 * FINAL_REPORT_WAIT_S
     assert collector.done({"spine"})
+    assert collector.unfinished({"spine"}) == {"spine"}, "named, and not waited for to end on its own"
+    collector.on_status(Status("spine", config.n_windows, "plus", 2, THETA, THETA, True, 0))
+    assert collector.unfinished({"spine"}) == set()
 
 
 def test_a_module_whose_reports_lag_two_iterations_still_gets_its_rows_in_order(tmp_path):

@@ -12,7 +12,7 @@ import zenoh
 from bus import keys
 from launch.cli import EngineError
 from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, HUNG_AFTER_S, MAX_RESTARTS, Children, NeverSilent,
-                                TokenWatch, child_gone, last_error, router_link_gone, supervise)
+                                TokenWatch, child_gone, last_error, let_children_end, router_link_gone, supervise)
 from tests.shared import FakeClock
 
 
@@ -106,6 +106,9 @@ class FakeCollector:
 
     def flush_estimates(self) -> None:
         self.flushes += 1
+
+    def unfinished(self, modules) -> set[str]:
+        return set()
 
     def on_reward(self, reward) -> None:
         raise AssertionError("the inbox's reports do not decode")
@@ -467,6 +470,23 @@ def test_a_child_that_ignores_its_stop_is_killed_after_the_grace_time(monkeypatc
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+
+def test_a_complete_run_waits_for_its_children_to_end_but_not_for_a_hung_module_or_the_router():
+    """A module that sent no final report will not end on its own: waiting for it only
+    delayed the run's end by OWN_EXIT_WAIT_S (the clean-up stops it)."""
+    class Ending(FakeProcess):
+        def __init__(self):
+            super().__init__()
+            self.waited = False
+
+        def wait(self, timeout=None):
+            self.waited = True
+
+    children = Children()
+    children.procs = {name: Ending() for name in ("router", "world", "reward", "module-spine", "module-front")}
+    let_children_end(children, unfinished={"spine"}, wait_s=1.0)
+    assert {name for name, p in children.procs.items() if p.waited} == {"world", "reward", "module-front"}
 
 
 def test_a_process_still_running_when_its_name_is_started_again_is_stopped_too(tmp_path):
