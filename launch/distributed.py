@@ -594,8 +594,11 @@ def run_distributed(
             session = net.launcher_session()
         serve_receipts(session, robot)
         tokens = TokenWatch(session, robot)
+        router_gone = (first_reason(child_gone(children, "router", "the secure router", log_dir),
+                                    router_link_gone(session, options.router or "of --secure"))
+                       if options.router or options.secure else lambda: None)
         if options.external_world:
-            wait_for_external_world(session, robot, spec_path)
+            wait_for_external_world(session, robot, spec_path, router_gone)
 
             def world_gone() -> str | None:
                 return None if tokens.up("world") else "the world's liveliness token is gone"
@@ -632,10 +635,7 @@ def run_distributed(
             start_module(module_id)
         unfinished = supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
                   external_modules=options.external_modules, world_gone=world_gone,
-                  router_gone=first_reason(child_gone(children, "router", "the secure router", log_dir),
-                                           router_link_gone(session, options.router or "of --secure"))
-                  if options.router or options.secure else lambda: None,
-                  silent=tokens)
+                  router_gone=router_gone, silent=tokens)
         if unfinished:
             log.warning("no final report from module %s within %g s of the world's end (hung, or stopped): the run "
                         "is closed without it", ", ".join(sorted(unfinished)), FINAL_REPORT_WAIT_S)
@@ -709,6 +709,29 @@ def first_reason(*watches: Callable[[], str | None]) -> Callable[[], str | None]
     return lambda: next((why for watch in watches if (why := watch()) is not None), None)
 
 
+class Loss:
+    """A watch (a callable saying why something is gone, or None) and since when its loss has
+    held without a break, so that a link lost for a moment is forgiven and a later loss gets
+    the whole grace again."""
+
+    def __init__(self, watch: Callable[[], str | None], clock=time.monotonic):
+        self._watch, self._clock = watch, clock
+        self._since: float | None = None
+
+    def check(self) -> str | None:
+        """The watch's reason now (None: nothing is gone)."""
+        why = self._watch()
+        if why is None:
+            self._since = None
+        elif self._since is None:
+            self._since = self._clock()
+        return why
+
+    def lasting(self) -> bool:
+        """Whether the last check's loss has held for more than GONE_GRACE_S."""
+        return self._since is not None and self._clock() - self._since > GONE_GRACE_S
+
+
 def router_link_gone(session: zenoh.Session, router: str) -> Callable[[], str | None]:
     """How a router given by --router is watched: through the launcher's own link to it. Every
     process reaches the others through it, so without it the run cannot go on (and its
@@ -722,12 +745,18 @@ def router_link_gone(session: zenoh.Session, router: str) -> Callable[[], str | 
     return gone
 
 
-def wait_for_external_world(session: zenoh.Session, robot: str, spec_path: Path) -> None:
+def wait_for_external_world(session: zenoh.Session, robot: str, spec_path: Path,
+                            router_gone: Callable[[], str | None] = lambda: None) -> None:
     """Wait for a world started by hand to serve this run's settings; EngineError if it serves
-    others, or none answers within EXTERNAL_START_S."""
+    others, or none answers within EXTERNAL_START_S, or the router is gone for GONE_GRACE_S
+    meanwhile (no world could answer)."""
+    router = Loss(router_gone)
     try:
-        served = query(session, keys.settings_key(robot), Settings, EXTERNAL_START_S)
+        served = query(session, keys.settings_key(robot), Settings, EXTERNAL_START_S,
+                       stop=lambda: router.check() is not None and router.lasting())
     except TimeoutError:
+        if (why := router.check()) is not None:
+            raise EngineError(f"before a world answered, {why}") from None
         raise EngineError(f"no world answered within {EXTERNAL_START_S:.0f} s") from None
     except Unusable as err:  # a world of another version of the messages
         raise EngineError(str(err)) from None
@@ -813,7 +842,8 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
     The processes are checked every CHECK_INTERVAL_S of wall time (``clock``), however busy
     the inbox is."""
     kept = f"results up to then are kept in {recorder.out_dir}"
-    gone_since = None
+    router = Loss(router_gone, clock)
+    world = Loss(lambda: None if collector.finished_at is not None else world_gone(), clock)
     next_check = clock()
     elsewhere = collector.modules_at(collector.config.n_ticks) if external_modules else frozenset()
     while not collector.done(children.running_modules() | elsewhere):
@@ -827,15 +857,12 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             continue
         next_check = now + CHECK_INTERVAL_S
         collector.flush_estimates()
+        router_why, world_why = router.check(), world.check()
+        if router.lasting():
+            raise EngineError(f"before the run completed, {router_why}; {kept}")
         # Without the router the world cannot be heard either: the router is the one to blame.
-        router_why = router_gone()
-        why = router_why or (None if collector.finished_at is not None else world_gone())
-        if why is None:
-            gone_since = None  # back (or the world done): a later loss gets the whole grace again
-        else:
-            gone_since = now if gone_since is None else gone_since
-            if now - gone_since > GONE_GRACE_S:
-                raise EngineError(f"before the run completed, {why}; {kept}")
+        if router_why is None and world.lasting():
+            raise EngineError(f"before the run completed, {world_why}; {kept}")
         silent_now = silent() if router_why is None else []  # without the router every token goes
         # In peer mode the world links the others: the broadcaster's token may go with it.
         for name in ["world"] if "world" in silent_now else silent_now:

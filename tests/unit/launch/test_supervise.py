@@ -12,7 +12,8 @@ import zenoh
 from bus import keys
 from launch.cli import EngineError
 from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, HUNG_AFTER_S, MAX_RESTARTS, Children, NeverSilent,
-                                TokenWatch, child_gone, last_error, let_children_end, router_link_gone, supervise)
+                                TokenWatch, child_gone, last_error, let_children_end, router_link_gone, supervise,
+                                wait_for_external_world)
 from tests.shared import FakeClock
 
 
@@ -200,6 +201,43 @@ def test_a_lost_router_is_blamed_before_the_world_it_cut_off(tmp_path, world_fin
                   start_module=lambda module: None, external_modules=False, world_gone=world_gone,
                   router_gone=router_gone, clock=clock)
     assert lost_s + GONE_GRACE_S < clock.now_s <= lost_s + GONE_GRACE_S + 2 * CHECK_INTERVAL_S
+
+
+def test_a_router_lost_just_after_the_world_gets_its_own_grace_before_it_is_blamed(tmp_path):
+    """The two losses had one grace timer: a router lost 1.9 s after the world was blamed 0.1 s
+    later, before a link back within its grace could be seen."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs.pop("reward")
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    world_lost_s, router_lost_s = 1.0, 1.0 + 0.9 * GONE_GRACE_S
+
+    def router_gone():
+        return "the launcher lost its link to the router tcp/10.0.0.1:7447" if clock.now_s >= router_lost_s else None
+
+    def world_gone():
+        return "the world's liveliness token is gone" if clock.now_s >= world_lost_s else None
+
+    with pytest.raises(EngineError, match="before the run completed, the launcher lost its link to the router"):
+        supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False, world_gone=world_gone,
+                  router_gone=router_gone, clock=clock)
+    assert router_lost_s + GONE_GRACE_S < clock.now_s <= router_lost_s + GONE_GRACE_S + 2 * CHECK_INTERVAL_S
+
+
+def test_the_wait_for_a_world_started_by_hand_ends_once_the_router_is_gone(monkeypatch, tmp_path):
+    """With --router and --external-world, a router that died left the launcher waiting the
+    whole EXTERNAL_START_S for a world that could no longer answer."""
+    monkeypatch.setattr("launch.distributed.GONE_GRACE_S", 0.3)
+
+    class Unanswered:
+        def get(self, key, timeout):
+            return []
+
+    with pytest.raises(EngineError) as caught:
+        wait_for_external_world(Unanswered(), "robot", tmp_path / "world.json",
+                                router_gone=lambda: "the launcher lost its link to the router tcp/10.0.0.1:7447")
+    assert str(caught.value) == "before a world answered, the launcher lost its link to the router tcp/10.0.0.1:7447"
 
 
 class FakeSessionInfo:
