@@ -613,17 +613,20 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                         bar.update(1)
                     continue
                 waiting.remove(trial)
-                trial = resolve(trial, out_dir)
                 run_dir = out_dir / trial.rel_dir
-                if is_completed(run_dir):
-                    try:
+                try:  # known only now that its source has finished: a refusal stops this trial, the others go on
+                    trial = resolve(trial, out_dir)
+                    completed = is_completed(run_dir)
+                    if completed:
                         check_same_settings(run_dir, trial.config)
-                    except ExperimentError as err:  # known only now that its source has finished: the others go on
-                        log.error("%s", err)
-                        result.failed[trial.rel_dir] = str(err)
-                    else:
-                        finished.add(trial.rel_dir)
-                        result.skipped.append(trial.rel_dir)
+                except ExperimentError as err:
+                    log.error("%s", err)
+                    result.failed[trial.rel_dir] = str(err)
+                    bar.update(1)
+                    continue
+                if completed:
+                    finished.add(trial.rel_dir)
+                    result.skipped.append(trial.rel_dir)
                     bar.update(1)
                     continue
                 branch_from = None

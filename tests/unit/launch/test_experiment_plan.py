@@ -372,3 +372,23 @@ def test_the_trials_of_a_worker_that_died_run_again_and_one_that_dies_again_fail
                                              "pool was terminated abruptly)"}
     assert runs == {FIRST.rel_dir: 2, killer.rel_dir: ex.MAX_WORKER_DEATHS, other.rel_dir: 1, BRANCH.rel_dir: 1}
     assert FakeBar.last.n == 4
+
+
+def test_a_source_whose_theta_cannot_be_read_fails_its_dependant_only(tmp_path, sweep_in_threads, monkeypatch):
+    """A source's theta.csv damaged in a way its completion check does not see (a value that is
+    no number): the re-evaluation that reads it fails with the reason; the sweep goes on, and
+    its report gets written (the error went up out of run_trials)."""
+    reeval = ex.Trial("morphology", "reeval-type1-spsa", 0, RunConfig(learner="frozen"), source=FIRST.rel_dir)
+    other = ex.Trial("morphology", "type1-c1", 0, RunConfig())
+    why = f"{tmp_path / FIRST.rel_dir / 'theta.csv'} cannot be read (ValueError: could not convert string to float: 'x')"
+
+    def resolve(trial, out_dir):
+        if trial.source is not None:
+            raise ex.ExperimentError(why)
+        return trial
+
+    monkeypatch.setattr(ex, "resolve", resolve)
+    result = sweep_in_threads([FIRST, reeval, other], tmp_path, 1, lambda *_: {"status": "completed"})
+    assert sorted(result.completed) == sorted([FIRST.rel_dir, other.rel_dir])
+    assert result.failed == {reeval.rel_dir: why}
+    assert FakeBar.last.n == 3
