@@ -170,6 +170,11 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
             else:
                 condition.runs.append(run)
                 condition.rows.append(row)
+        for rel_dir, trial in planned.items():  # of a seed found elsewhere: not started, or its source failed
+            if rel_dir.rsplit("/", 1)[0] == rel and not (out_dir / rel_dir).is_dir():
+                waited = trial.source is not None and not ex.is_completed(out_dir / trial.source)
+                condition.uncounted.append((rel_dir, f"not run, as its source {trial.source} did not complete"
+                                            if waited else "not run"))
 
     if "morphology" in experiments:
         for robot, duration_s in ex.MORPHOLOGY_S.items():
@@ -471,7 +476,7 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
     uncounted = [(rel_dir, why) for c in conditions.values() for rel_dir, why in c.uncounted]
     if uncounted:
         lines += ["", "### Trials not counted", "",
-                  "Found, but not completed (a sweep into the directory runs them again) or run with other "
+                  "Not run, or found but not completed (a sweep into the directory runs them), or run with other "
                   "settings than the sweep's (it refuses them: remove them to have them run again).", ""]
         lines += [f"- `{rel_dir}`: {why}." for rel_dir, why in uncounted]
     lines += ["", "## Figures", ""]
