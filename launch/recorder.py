@@ -37,6 +37,9 @@ ONLINE_ITERATIONS = 100
 SWEEP_MANIFEST = "experiment.json"
 """The file that makes a directory a sweep's (launch.experiments.write_manifest), not a run's."""
 POSTURE_EVENTS = ("turned_over", "righted")
+STALE_ON_START = ("summary.json", "state.pkl", "learning.png")
+"""A run's files that only its end writes: removed when a run starts in the folder, so that a
+run killed before its end (SIGKILL) leaves none of an earlier run's beside its own rows."""
 MODULE_FAULT_EVENTS = ("module_lost", "module_unresponsive")
 """The world's events for a module process that died or hung (its joints locked meanwhile)."""
 FALL_SPILL_S = 1.0
@@ -231,6 +234,8 @@ class RunRecorder:
             raise OutDirBusy(f"another run is writing {self.out_dir}; wait for it to end or choose another --out")
         self.windows_per_iteration = windows_per_iteration
         self.measured_s = measured_s
+        for name in STALE_ON_START:  # a sweep runs a trial again in its folder: no old end beside the new rows
+            (self.out_dir / name).unlink(missing_ok=True)
         write_json_atomic(
             self.out_dir / "config.json",
             {**config, "versions": package_versions(), "command": sys.argv, "started_unix_s": time.time()},
@@ -265,21 +270,23 @@ class RunRecorder:
 
     def restore_files(self, files: dict[str, str]) -> None:
         """Start from another run's rewards.csv, theta.csv and events.jsonl (whole texts, with
-        headers): the rows of the run this one continues."""
-        for handle in (self._rewards_file, self._theta_file, self._events_file):
-            handle.replace(files[handle.path.name])
-        rows = list(csv.DictReader(io.StringIO(files["rewards.csv"])))
-        self.windows = [int(r["window"]) for r in rows]
-        self.rewards = [float(r["reward_m_s"]) for r in rows]
-        self.reward_end_s = [float(r["t_end_s"]) for r in rows]
-        self.kinds = [r["kind"] for r in rows]
-        self.theta_rows = files["theta.csv"].count("\n") - 1
-        self.sim_time_s = float(rows[-1]["t_end_s"]) if rows else 0.0
-        self.sim_time_at_start_s = self.sim_time_s
-        events = [json.loads(line) for line in files["events.jsonl"].splitlines() if line.strip()]
-        self.event_counts = Counter(e["event"] for e in events)
-        self.last_event_t_s = max((e["t_s"] for e in events), default=0.0)
-        self.posture_change_s = [e["t_s"] for e in events if e["event"] in POSTURE_EVENTS]
+        headers): the rows of the run this one continues. A stop meanwhile comes once every file
+        and count holds them: the summary of a run stopped half-way through counted none."""
+        with signals_deferred():
+            for handle in (self._rewards_file, self._theta_file, self._events_file):
+                handle.replace(files[handle.path.name])
+            rows = list(csv.DictReader(io.StringIO(files["rewards.csv"])))
+            self.windows = [int(r["window"]) for r in rows]
+            self.rewards = [float(r["reward_m_s"]) for r in rows]
+            self.reward_end_s = [float(r["t_end_s"]) for r in rows]
+            self.kinds = [r["kind"] for r in rows]
+            self.theta_rows = files["theta.csv"].count("\n") - 1
+            self.sim_time_s = float(rows[-1]["t_end_s"]) if rows else 0.0
+            self.sim_time_at_start_s = self.sim_time_s
+            events = [json.loads(line) for line in files["events.jsonl"].splitlines() if line.strip()]
+            self.event_counts = Counter(e["event"] for e in events)
+            self.last_event_t_s = max((e["t_s"] for e in events), default=0.0)
+            self.posture_change_s = [e["t_s"] for e in events if e["event"] in POSTURE_EVENTS]
 
     def reward(self, window: int, t_end_s: float, reward_m_s: float, kind: str) -> None:
         with signals_deferred():  # the row and its count in the summary, or neither

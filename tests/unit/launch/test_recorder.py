@@ -259,3 +259,47 @@ def test_a_stop_signal_between_two_parts_of_a_partial_write_tears_no_theta_row(t
     recorder.close(status="interrupted")
     rows = (tmp_path / "theta.csv").read_text().splitlines()
     assert len(calls) == 2 and [row.split(",")[2] for row in rows[1:]] == ["front", "hind", "spine"]
+
+
+def test_a_run_started_in_a_folder_of_an_earlier_one_removes_what_only_a_run_s_end_writes(tmp_path):
+    """A sweep runs a damaged or interrupted trial again in its folder: killed before its end,
+    the new run left the old run's summary.json ("completed") beside its own few rows."""
+    for name in ("summary.json", "state.pkl", "learning.png"):
+        (tmp_path / name).write_text("of the earlier run")
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith(".")) == [
+        "config.json", "events.jsonl", "rewards.csv", "theta.csv"]
+    recorder.close()
+
+
+def test_a_stop_while_a_branch_restores_its_rows_comes_once_they_are_all_in(tmp_path, monkeypatch):
+    """A stop between two of the files (or before the counts) gave a summary of 0 windows
+    beside a rewards.csv that held the continued run's rows."""
+    import signal
+
+    from launch import recorder as recorder_module
+
+    first = RunRecorder(tmp_path / "a", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    for window in range(4):
+        first.reward(window, 2.5 * (window + 1), 0.1, "plus")
+    first.close()
+    files = {name: (tmp_path / "a" / name).read_text() for name in ("rewards.csv", "theta.csv", "events.jsonl")}
+    branch = RunRecorder(tmp_path / "b", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    replace = recorder_module.LineFile.replace
+
+    def stopped_after_the_first_file(self, text):
+        replace(self, text)
+        if self.path.name == "rewards.csv":
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(recorder_module.LineFile, "replace", stopped_after_the_first_file)
+    before = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            branch.restore_files(files)
+    finally:
+        signal.signal(signal.SIGTERM, before)
+    assert branch.close(status="interrupted")["windows"] == 4
