@@ -358,8 +358,10 @@ class Collector:
         copy of that reward comes from another process and may arrive after it."""
         if self.finished_at is None:
             return False
-        all_rewards = len(self.recorder.rewards) >= self.config.n_windows
-        return ((not self.unfinished(running_modules) and all_rewards)
+        # Rewards come in window order (on_reward refuses one out of it): once the last window's
+        # is in, a window still missing was lost for good (the broadcaster restarted meanwhile).
+        last_reward_in = self.last_reward_window == self.config.n_windows - 1
+        return ((not self.unfinished(running_modules) and last_reward_in)
                 or self.clock() - self.finished_at > FINAL_REPORT_WAIT_S)
 
     def unfinished(self, running_modules: set[str]) -> set[str]:

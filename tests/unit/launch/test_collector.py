@@ -388,3 +388,19 @@ def test_the_launcher_remembers_only_a_modules_latest_reports(tmp_path):
     for window in range(3 * REPORTS_REMEMBERED):
         collector.on_status(Status("spine", window, "plus", window // 2, THETA, THETA, False, 0))
     assert len(collector.reported["spine"]) == REPORTS_REMEMBERED
+
+
+def test_a_window_lost_with_a_restarted_broadcaster_does_not_hold_the_end(tmp_path):
+    """Every final report and the last window's reward are in, but window 1's reward never
+    came (its broadcaster died in it): no later reward can bring it, so the run is done now,
+    not FINAL_REPORT_WAIT_S later."""
+    config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows of 2.5 s
+    collector = collector_for(tmp_path, config)
+    for window in (0, 2, 3):
+        collector.on_reward(Reward(window, config.reward.window_s * (window + 1), 0.1, 0))
+    collector.on_event(Event(10.0, "timing", json.dumps({"ticking_wall_s": 1.0})))
+    for module in TYPE1.module_ids:
+        collector.on_status(Status(module, config.n_windows, "plus", 2, THETA, THETA, True, 0))
+    assert collector.done(set(TYPE1.module_ids))
+    collector.close()
+    assert [line.split(",")[0] for line in (tmp_path / "rewards.csv").read_text().splitlines()[1:]] == ["0", "2", "3"]
