@@ -157,8 +157,10 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
     from world_sim.morphology import load_morphology, parse_morphology
 
     recorded = recorded_config(run_dir)
+    run = recorded["run"]
     try:
-        config = run_config_from_dict(recorded["run"])
+        # Replayed frozen whatever learned: a learner of a package not installed here is no reason to refuse.
+        config = run_config_from_dict({**run, "learner": "frozen"} if isinstance(run, dict) else run)
         # The robot as the run recorded it (its file may have changed or gone since); older
         # runs recorded only its name, and are rebuilt from --robot.
         document = recorded.get("morphology")

@@ -223,6 +223,18 @@ def test_a_run_that_did_not_record_its_robot_is_named_as_rebuilt_from_its_file(r
     assert replay.unrecorded == ("morphology",) and len(replay.morphology.modules) == 5
 
 
+def test_a_run_of_a_learner_not_installed_here_is_replayed(run_dir, tmp_path):
+    """The replay freezes every learner: one of another package (an entry point of
+    roombots.learners that this host lacks) made render refuse the run."""
+    other = tmp_path / "other-learner"
+    shutil.copytree(run_dir, other)
+    config = json.loads((other / "config.json").read_text())
+    config["run"]["learner"] = "hillclimb"
+    (other / "config.json").write_text(json.dumps(config))
+    replay = replay_of(other, None, seconds=1.0)
+    assert replay.config.learner == "frozen" and replay.gait.theta == replay_of(run_dir, None, seconds=1.0).gait.theta
+
+
 def test_a_directory_without_a_run_is_refused(tmp_path):
     done = roombots("render", str(tmp_path), "--out", str(tmp_path / "x.mp4"))
     assert done.returncode == 2 and "is not a run directory" in done.stderr
