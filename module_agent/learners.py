@@ -9,7 +9,8 @@ first tells it the window's index (``align``). All learners work on θ in
 A new learner is a subclass of ``Learner`` with its own ``name`` (the --learner choice), the
 methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as
 rewards.csv records them), and ``state``/``load_state`` for whatever it keeps beyond θ, the
-iteration and the random stream (a restarted module resumes from them). A factory of it in
+iteration and the random stream (a restarted module resumes from them; ``load_state`` gets
+them back from a file, and raises KeyError, TypeError or ValueError for what it cannot take). A factory of it in
 this module's ``LEARNERS`` makes it a choice of ``roombots run --learner`` in both engines. Every
 process of a run (the launcher, each module, on any host) builds ``LEARNERS`` on its own, so a learner of
 another package is declared as an entry point of the group ``roombots.learners`` in that
@@ -281,9 +282,14 @@ def check_learner_state(state) -> None:
 
 
 def restore_learner(state: dict, spsa: SpsaConfig) -> Learner:
-    """The learner that ``Learner.state()`` described, random stream included."""
+    """The learner that ``Learner.state()`` described, random stream included; ValueError for
+    a state its ``load_state`` cannot take (check_learner_state checks the fields of the
+    built-in learners only: a learner of another package reads its own)."""
     learner = make_learner(state["name"], np.random.default_rng(), spsa, np.array(state["theta"], dtype=float))
-    learner.load_state(state)
+    try:
+        learner.load_state(state)
+    except (KeyError, TypeError, ValueError, OverflowError) as err:
+        raise ValueError(f"its {state['name']} learner's state cannot be taken up ({type(err).__name__}: {err})") from None
     return learner
 
 

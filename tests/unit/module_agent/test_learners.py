@@ -340,6 +340,16 @@ def test_a_learner_added_to_learners_is_built_and_resumed_by_name(monkeypatch):
     assert (restored.kind, restored.base_reward) == (original.kind, original.base_reward)
 
 
+def test_a_state_a_learner_of_another_package_cannot_take_up_is_refused_naming_it(monkeypatch):
+    """check_learner_state knows the built-in learners' fields only: a checkpoint of another
+    learner that lacks one of its fields ended the module in a KeyError's traceback."""
+    monkeypatch.setitem(LEARNERS, "hill", lambda theta, rng, _spsa: HillClimber(theta, rng))
+    state = make_learner("hill", np.random.default_rng(7), SpsaConfig()).state()
+    del state["trial"]
+    with pytest.raises(ValueError, match=r"^its hill learner's state cannot be taken up \(KeyError: 'trial'\)$"):
+        restore_learner(state, SpsaConfig())
+
+
 def test_installed_learners_join_under_names_of_their_own_and_load_when_first_built(monkeypatch, caplog):
     """A broken package must not stop runs of the other learners, nor take a learner's name; a
     package is imported only for a learner of it that runs (a package may import this module
