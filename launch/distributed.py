@@ -636,8 +636,8 @@ def run_distributed(
         for module_id in morphology.module_ids:
             start_module(module_id)
         unfinished = supervise(children, collector, inbox, recorder, options.restart_failed, log_dir, start_module,
-                  external_modules=options.external_modules, world_gone=world_gone,
-                  router_gone=router_gone, silent=tokens)
+                               external_modules=options.external_modules, world_gone=world_gone,
+                               router_gone=router_gone, silent=tokens)
         if unfinished:
             log.warning("no final report from module %s within %g s of the world's end (hung, or stopped): the run "
                         "is closed without it", ", ".join(sorted(unfinished)), FINAL_REPORT_WAIT_S)
