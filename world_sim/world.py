@@ -634,6 +634,14 @@ class World:
         anchor = anchor_body(placement, module_id)
         spec = mujoco.MjSpec.from_string(self.model_xml)
         spec.delete(spec.body(body_name(*anchor)))  # with its subtree, servos, locks and exclusions
+        # An attached module's body came with copies of its fragment's meshes and default classes
+        # under its id ("x/..."), which a later attach of the same id would add again under the same
+        # names. Its defaults are one tree under "x/main": deleting that deletes them all (once no
+        # body refers to them: MuJoCo 4.0.1 crashes otherwise).
+        for mesh in [m for m in spec.meshes if m.name.startswith(f"{module_id}/")]:
+            spec.delete(mesh)
+        if (defaults := spec.find_default(f"{module_id}/main")) is not None:
+            spec.delete(defaults)
         self._rebuild(spec, morphology)
 
     def terrain_reach(self, morphology: Morphology) -> float:

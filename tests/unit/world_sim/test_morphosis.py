@@ -52,6 +52,13 @@ def by_name(model: mujoco.MjModel) -> dict:
     }
 
 
+def numbers(value) -> list:
+    """The numbers of a by_name value, in order; its names as they are."""
+    if isinstance(value, (tuple, list)):
+        return [n for item in value for n in numbers(item)]
+    return [value if isinstance(value, str) else float(value)]
+
+
 @pytest.fixture(scope="module")
 def attached():
     world = World(TYPE1)
@@ -139,6 +146,30 @@ def test_detaching_takes_the_module_away_and_keeps_the_rest():
     walk(world, 100, start=60)
     assert world.warnings() == {} and world.is_finite()
     assert np.abs(world.joint_angles("right")).max() < 0.02  # still locked, at its initial angles
+
+
+def test_a_module_attached_detached_and_attached_again_leaves_the_model_of_its_morphology():
+    """Its detach left the meshes its attach had copied in under its id: the second attach
+    then failed on their names ("repeated name 'extra/hemisphere_inner_a' in mesh")."""
+    world = World(TYPE1)
+    for _ in range(2):
+        world.attach(PLUS, "extra")
+        walk(world, 20)
+        world.detach(TYPE1, "extra")
+    world.attach(PLUS, "extra")
+    edited, fresh = by_name(world.model), by_name(World(PLUS).model)
+    # Each edit starts from the MJCF that MuJoCo wrote of the one before, whose numbers have 6
+    # significant digits: after the first edit, masses and inertias agree to those only.
+    assert edited.keys() == fresh.keys()
+    for part, elements in edited.items():
+        assert (sorted(elements) if isinstance(elements, set) else elements.keys()) == (
+            sorted(fresh[part]) if isinstance(elements, set) else fresh[part].keys()), part
+        if isinstance(elements, dict):
+            for name, value in elements.items():
+                assert numbers(value) == pytest.approx(numbers(fresh[part][name]), rel=1e-5, abs=1e-9), (part, name)
+    assert world.model.nmesh == 2 * World(TYPE1).model.nmesh, "one copy of its four hemispheres' meshes"
+    walk(world, 20)
+    assert world.warnings() == {} and world.is_finite()
 
 
 def test_a_morphology_that_is_not_one_module_more_or_less_is_refused():
