@@ -21,6 +21,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -124,22 +125,26 @@ class Children:
 
     def start(self, name: str, argv: list[str], log_dir: Path, checkpoint: Path | None = None) -> None:
         """Start ``python -m argv``; checkpoint: the file it resumes from (--resume) when restarted."""
+        self.argv[name] = argv
+        if checkpoint is not None:
+            self.checkpoints[name] = checkpoint
+        self._spawn(name, argv, log_dir)
+
+    def restart(self, name: str, log_dir: Path) -> None:
+        """Start a process again as it was last started, resuming from its checkpoint if it
+        has written one."""
+        checkpoint = self.checkpoints.get(name)
+        resume = ["--resume"] if checkpoint is not None and checkpoint.exists() else []
+        self.restarts[name] = self.restarts.get(name, 0) + 1
+        self._spawn(name, self.argv[name] + resume, log_dir)
+
+    def _spawn(self, name: str, argv: list[str], log_dir: Path) -> None:
         env = {**os.environ, "ROOMBOTS_LAUNCHER_PID": str(os.getpid()), "PYTHONUNBUFFERED": "1"}
         if name in self.procs and self.procs[name].poll() is None:
             self.superseded.append((name, self.procs[name]))
         with open(log_dir / f"{name}.log", "a") as stream:
             self.procs[name] = subprocess.Popen([sys.executable, "-m", *argv], stdout=stream,
                                                 stderr=subprocess.STDOUT, env=env, start_new_session=True)
-        self.argv.setdefault(name, argv)
-        if checkpoint is not None:
-            self.checkpoints[name] = checkpoint
-
-    def restart(self, name: str, log_dir: Path) -> None:
-        """Start a process again, resuming from its checkpoint if it has written one."""
-        checkpoint = self.checkpoints.get(name)
-        resume = ["--resume"] if checkpoint is not None and checkpoint.exists() else []
-        self.restarts[name] = self.restarts.get(name, 0) + 1
-        self.start(name, self.argv[name] + resume, log_dir)
 
     def exited_early(self) -> list[str]:
         """Processes that ended with an error (or a signal) before being told to stop."""
@@ -621,17 +626,23 @@ def run_distributed(
                                   *verbose, *net.credentials.get("reward", [])], log_dir)
         checkpoints = out_dir / "checkpoints"
         checkpoints.mkdir(exist_ok=True)
+        lives: Counter[str] = Counter()
 
         def start_module(module_id: str) -> None:
+            """Start a module, or print its command; a module attached again after its detach is a
+            new module, whose restart must not resume its former life's checkpoint."""
+            lives[module_id] += 1
+            life_dir = checkpoints if lives[module_id] == 1 else checkpoints / f"life{lives[module_id]}"
+            life_dir.mkdir(exist_ok=True)
             argv = ["module_agent", "--robot", robot, "--module", module_id, "--sync", options.sync,
-                    "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(checkpoints),
+                    "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(life_dir),
                     *verbose, "--deadline", str(options.step_deadline_s / 2),
                     "--reward-wait", str(options.step_deadline_s * 3 / 4),
                     *net.credentials.get(f"module-{module_id}", [])]
             if options.external_modules:
                 print_for_starting_by_hand(f"module {module_id}", argv, options.secure_listen, out_dir)
             else:
-                children.start(f"module-{module_id}", argv, log_dir, checkpoint=checkpoints / f"{module_id}.json")
+                children.start(f"module-{module_id}", argv, log_dir, checkpoint=life_dir / f"{module_id}.json")
 
         for module_id in morphology.module_ids:
             start_module(module_id)

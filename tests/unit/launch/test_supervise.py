@@ -443,18 +443,6 @@ def test_a_module_that_found_its_input_unusable_ends_the_run_even_with_restarts(
     assert children.restarts == {}
 
 
-def test_a_module_is_restarted_with_resume_only_once_it_has_a_checkpoint(tmp_path, monkeypatch):
-    started: list[list[str]] = []
-    monkeypatch.setattr(Children, "start", lambda self, name, argv, log_dir, checkpoint=None: started.append(argv))
-    children = Children(argv={"module-front": ["module_agent", "--module", "front"]},
-                        checkpoints={"module-front": tmp_path / "front.json"})
-    children.restart("module-front", tmp_path)  # died before its first checkpoint: --resume would fail
-    (tmp_path / "front.json").write_text("{}")
-    children.restart("module-front", tmp_path)
-    assert started == [["module_agent", "--module", "front"], ["module_agent", "--module", "front", "--resume"]]
-    assert children.restarts == {"module-front": 2}
-
-
 def test_the_process_of_a_module_detached_meanwhile_is_not_restarted(tmp_path):
     """The world would refuse it (the robot no longer has the module) and it would die again."""
     clock = FakeClock()
@@ -546,3 +534,28 @@ def test_a_process_still_running_when_its_name_is_started_again_is_stopped_too(t
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
+
+
+def test_a_restart_is_of_the_latest_start_and_resumes_its_own_checkpoint_only_once_there_is_one(tmp_path):
+    """A module attached again after its detach is a new module: its restart (--restart-failed)
+    resumed its former life's checkpoint, and θ from before the detach. One that died before its
+    first checkpoint is restarted without --resume, which would fail."""
+    children = Children()
+    first_life, second_life = tmp_path / "left.json", tmp_path / "life2" / "left.json"
+    first_life.write_text("{}")
+
+    def sleeper(life: str) -> list[str]:
+        return ["timeit", "-n", "1", "-r", "1", f"import time; time.sleep(60)  # {life}"]
+
+    try:
+        children.start("module-left", sleeper("first"), tmp_path, checkpoint=first_life)
+        children.start("module-left", sleeper("second"), tmp_path, checkpoint=second_life)
+        children.restart("module-left", tmp_path)
+        second_life.parent.mkdir()
+        second_life.write_text("{}")
+        children.restart("module-left", tmp_path)
+        assert [proc.args[2:] for proc in (*(p for _, p in children.superseded), children.procs["module-left"])] == [
+            sleeper("first"), sleeper("second"), sleeper("second"), [*sleeper("second"), "--resume"]]
+        assert children.restarts == {"module-left": 2}
+    finally:
+        children.stop()
