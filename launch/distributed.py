@@ -370,8 +370,9 @@ class Collector:
                 or self.clock() - self.finished_at > FINAL_REPORT_WAIT_S)
 
     def unfinished(self, running_modules: set[str]) -> set[str]:
-        """The running modules whose final report is not in."""
-        return running_modules - set(self.final)
+        """The running modules of the robot whose final report is not in (one detached
+        before the end sends none)."""
+        return running_modules - set(self.final) - self.detached
 
     def close(self) -> None:
         self.flush_estimates(everything=True)
@@ -653,7 +654,7 @@ def run_distributed(
             log.warning("no final report from module %s within %g s of the world's end (hung, or stopped): the run "
                         "is closed without it", ", ".join(sorted(unfinished)), FINAL_REPORT_WAIT_S)
         with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
-            let_children_end(children, unfinished)
+            let_children_end(children, unfinished | collector.detached)
     except EngineError as failed:
         gave_up = str(failed)[:MAX_REASON_CHARS]
         raise
@@ -662,13 +663,14 @@ def run_distributed(
             _clean_up(robot, children, session, tracer, inbox, collector, recorder, gave_up)
 
 
-def let_children_end(children: Children, unfinished: set[str], wait_s: float = OWN_EXIT_WAIT_S) -> None:
+def let_children_end(children: Children, not_awaited: set[str], wait_s: float = OWN_EXIT_WAIT_S) -> None:
     """Give the children of a complete run wait_s of wall time, all together, to end on their
     own before the clean-up stops them: not the router (it serves the others until they are
-    done, and ends only when stopped), nor the unfinished modules (no final report: hung)."""
+    done, and ends only when stopped), nor the modules not_awaited (no final report: hung; or
+    detached, whose process, if it still runs, is hung or about to end)."""
     deadline = time.monotonic() + wait_s
     for name, p in children.procs.items():
-        if name == "router" or name.removeprefix("module-") in unfinished:
+        if name == "router" or name.removeprefix("module-") in not_awaited:
             continue
         try:
             p.wait(max(0.0, deadline - time.monotonic()))

@@ -373,8 +373,12 @@ class WorldProcess:
             self._event(posture[0], **posture[1])
 
     def wait_for_modules_to_leave(self, timeout_s: float = 10.0) -> None:
+        """Serve the robot's modules (in peer mode they reach the others through this process)
+        until each has ended, at most timeout_s; a module detached before the end has no more
+        to say, and one that hung there would have held the end for all of timeout_s."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and alive(self.session, self.robot, "module"):
+        robot = set(self.world.module_ids)
+        while time.monotonic() < deadline and alive(self.session, self.robot, "module") & robot:
             time.sleep(0.1)
 
 

@@ -190,6 +190,22 @@ def test_the_collector_keeps_which_modules_are_detached(tmp_path):
     assert collector.detached == set() and collector.attached == ["left"]
 
 
+def test_a_module_detached_before_the_end_is_not_waited_for(tmp_path):
+    """Its process, hung (or slow to leave), still runs at the end: it sends no final report,
+    and the run waited FINAL_REPORT_WAIT_S for one, then warned of it as hung."""
+    config = RunConfig(robot="type1", duration_s=10.0, morphosis=(Morphosis("detach", "left", 5.0),))
+    collector = collector_for(tmp_path, config)
+    collector.on_event(Event(5.0, "module_detached", json.dumps({"module": "left", "tick": 250})))
+    for window in range(config.n_windows):
+        collector.on_reward(Reward(window, config.reward.window_s * (window + 1), 0.1, 0))
+    collector.on_event(Event(10.0, "timing", json.dumps({"ticking_wall_s": 1.0})))
+    staying = set(TYPE1.module_ids) - {"left"}
+    for module in staying:
+        collector.on_status(Status(module, config.n_windows, "plus", 2, THETA, THETA, True, 0))
+    assert collector.unfinished(set(TYPE1.module_ids)) == set()
+    assert collector.done(set(TYPE1.module_ids))
+
+
 def test_events_it_cannot_record_or_act_on_are_refused_and_change_nothing(tmp_path):
     """A world of someone else's making (README "Real modules"), or a stranger, may send any
     well-formed event; the launcher drops what it cannot record instead of crashing."""

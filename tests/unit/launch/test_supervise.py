@@ -511,7 +511,7 @@ def test_a_complete_run_waits_for_its_children_to_end_but_not_for_a_hung_module_
 
     children = Children()
     children.procs = {name: Ending() for name in ("router", "world", "reward", "module-spine", "module-front")}
-    let_children_end(children, unfinished={"spine"}, wait_s=1.0)
+    let_children_end(children, not_awaited={"spine"}, wait_s=1.0)
     assert {name for name, p in children.procs.items() if p.waited} == {"world", "reward", "module-front"}
 
 

@@ -271,3 +271,20 @@ def test_a_lockstep_module_silent_for_the_deadline_is_found_late(monkeypatch):
     WorldProcess._apply(world, 7, require_all=True)
     assert failed == ["hind"]
     assert 2.0 < clock.now_s <= 2.0 + 2 * world_main.LOCKSTEP_WAIT_STEP_S
+
+
+def test_at_the_end_the_world_waits_for_the_robots_modules_only(monkeypatch):
+    """A module detached before the end whose process still runs (hung) kept its token, and
+    held the world's end for the whole wait."""
+    import world_sim.__main__ as world_main
+
+    asked = []
+
+    def alive(session, robot, role):
+        asked.append(role)
+        return {"left"}  # its token stays for good
+
+    monkeypatch.setattr(world_main, "alive", alive)
+    world = SimpleNamespace(session=None, robot="robot", world=SimpleNamespace(module_ids=["spine", "front"]))
+    WorldProcess.wait_for_modules_to_leave(world, timeout_s=2.0)
+    assert asked == ["module"]
