@@ -611,7 +611,7 @@ def run_distributed(
             def world_gone() -> str | None:
                 return None if tokens.up("world") else "the world's liveliness token is gone"
         else:
-            world_gone = child_gone(children, "world", "the world process", log_dir)
+            world_gone = child_gone(children, "world", "the world process", log_dir, ended_well=WORLD_END_UNHEARD)
         for key in (keys.reward_key(robot), keys.all_status(robot), keys.event_key(robot)):
             inbox.subscribe(session, key)
         if options.trace:
@@ -706,15 +706,25 @@ def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, col
         recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
 
 
-def child_gone(children: Children, name: str, what: str, log_dir: Path) -> Callable[[], str | None]:
+WORLD_END_UNHEARD = ("the world process finished, but its last messages never reached the launcher (was the "
+                     "launcher stopped, or its host too busy to read them?); see {log}")
+"""Why the run failed when the world ended well (exit code 0) before the launcher heard its end."""
+
+
+def child_gone(children: Children, name: str, what: str, log_dir: Path,
+               ended_well: str | None = None) -> Callable[[], str | None]:
     """How a process the launcher started itself (the world, the router of --secure) is
-    watched: by its exit. ``what`` names it in the reason."""
+    watched: by its exit. ``what`` names it in the reason; ``ended_well``, with {log}, says
+    why instead for an exit with code 0."""
 
     def gone() -> str | None:
         proc = children.procs.get(name)
         if proc is None or proc.poll() is None:
             return None
-        return exited(what, proc.returncode, log_dir / f"{name}.log")
+        log_file = log_dir / f"{name}.log"
+        if proc.returncode == 0 and ended_well is not None:
+            return ended_well.format(log=log_file)
+        return exited(what, proc.returncode, log_file)
 
     return gone
 

@@ -11,9 +11,9 @@ import zenoh
 
 from bus import keys
 from launch.cli import EngineError
-from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, HUNG_AFTER_S, MAX_RESTARTS, Children, NeverSilent,
-                                TokenWatch, child_gone, last_error, let_children_end, router_link_gone, supervise,
-                                wait_for_external_world)
+from launch.distributed import (CHECK_INTERVAL_S, GONE_GRACE_S, HUNG_AFTER_S, MAX_RESTARTS, WORLD_END_UNHEARD, Children,
+                                NeverSilent, TokenWatch, child_gone, last_error, let_children_end, router_link_gone,
+                                supervise, wait_for_external_world)
 from tests.shared import FakeClock
 
 
@@ -72,6 +72,9 @@ def test_a_world_that_crashed_is_reported_with_its_error_and_one_killed_without(
     assert gone() == f"the world process exited with code -9 (SIGKILL); see {tmp_path / 'world.log'}"
     children.procs["world"] = FakeProcess(returncode=0)  # before the run's end
     assert gone() == f"the world process exited with code 0; see {tmp_path / 'world.log'}"
+    heard = child_gone(children, "world", "the world process", tmp_path, ended_well=WORLD_END_UNHEARD)
+    assert heard() == ("the world process finished, but its last messages never reached the launcher (was the "
+                       f"launcher stopped, or its host too busy to read them?); see {tmp_path / 'world.log'}")
     assert last_error(tmp_path / "no.log") is None
 
 
