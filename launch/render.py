@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from bus.runtime import make_directory, written_then_renamed
-from bus.validate import finite_number, missing_keys
+from bus.validate import Diverged, finite_number, missing_keys
 from launch.recorder import Gait, read_gait, run_in_progress, theta_damage
 from module_agent.cpg import GAIT_BUILD_UP_S, N_MOTORS
 
@@ -305,7 +305,10 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
         with written_whole(out) as clip:
             with contextlib.closing(imageio.get_writer(clip, fps=fps, codec="libx264", quality=8, macro_block_size=8,
                                                        format="FFMPEG")) as writer:
-                frames, stills = film(world, controllers, config.n_ticks, renderer, writer, frame_times)
+                try:
+                    frames, stills = film(world, controllers, config.n_ticks, renderer, writer, frame_times)
+                except Diverged as err:  # as the run did (--cpg gamma=1000, say): written_whole keeps no clip
+                    raise RenderError(f"{run_dir}: its gait cannot be replayed: {err}") from None
             if not mp4_is_whole(clip):  # ffmpeg's exit status is not passed on: a failed end raises nothing
                 raise RenderError(f"{out} cannot be written: ffmpeg left the clip unfinished (it says why above)")
     finally:

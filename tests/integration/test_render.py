@@ -235,6 +235,23 @@ def test_a_run_of_a_learner_not_installed_here_is_replayed(run_dir, tmp_path):
     assert replay.config.learner == "frozen" and replay.gait.theta == replay_of(run_dir, None, seconds=1.0).gait.theta
 
 
+def test_a_gait_that_diverges_as_its_run_did_is_refused_with_one_line(run_dir, tmp_path, capsys):
+    """Oscillators that diverge (a run of --cpg gamma=1000 ends so): the replay ended in a
+    traceback."""
+    diverging = tmp_path / "diverging"
+    shutil.copytree(run_dir, diverging)
+    config = json.loads((diverging / "config.json").read_text())
+    config["run"]["cpg"]["gamma"] = 1000.0
+    (diverging / "config.json").write_text(json.dumps(config))
+    out = tmp_path / "x.mp4"
+    code, err = roombots_here(capsys, "render", str(diverging), "--out", str(out), "--seconds", "1", "--fps", "10",
+                              "--width", "160", "--height", "120")
+    assert code == 2 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith(f"roombots render: error: {diverging}: its gait cannot be replayed: "
+                                                   "module ")
+    assert "oscillators diverged" in err and not out.exists()
+
+
 def test_a_directory_without_a_run_is_refused(tmp_path):
     done = roombots("render", str(tmp_path), "--out", str(tmp_path / "x.mp4"))
     assert done.returncode == 2 and "is not a run directory" in done.stderr
