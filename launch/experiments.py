@@ -564,6 +564,15 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
     deaths: dict[str, int] = {}
     shown_counts = ""
 
+    def show_counts() -> None:
+        """The bar's counts, where they changed. Queued: waiting for a worker, or for the trial
+        they continue from."""
+        nonlocal shown_counts
+        counts = f"running {len(running)}, queued {len(waiting)}, failed {len(result.failed)}"
+        if counts != shown_counts:
+            bar.set_postfix_str(counts)
+            shown_counts = counts
+
     def settle(future: Future) -> bool:
         """Record a trial that ended; whether its pool broke (a worker died)."""
         trial = running.pop(future)
@@ -641,11 +650,7 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                     waiting.insert(0, by_dir[trial.rel_dir])
                     pool = replace_pool(pool)
                     break
-            # Queued: waiting for a worker, or for the trial they continue from.
-            counts = f"running {len(running)}, queued {len(waiting)}, failed {len(result.failed)}"
-            if counts != shown_counts:
-                bar.set_postfix_str(counts)
-                shown_counts = counts
+            show_counts()
             if not running:
                 continue
             # Never wait without a timeout: a Ctrl-C or SIGTERM that lands in one of the pool's
@@ -653,6 +658,7 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
             done, _ = wait(running, timeout=SIGNAL_CHECK_S, return_when=FIRST_COMPLETED)
             if any([settle(future) for future in done]):  # a list: every one settled
                 pool = replace_pool(pool)
+        show_counts()  # the last trials' ends
     except KeyboardInterrupt:
         for future in running:
             future.cancel()

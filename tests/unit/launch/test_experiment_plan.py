@@ -327,6 +327,7 @@ def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_
     assert len(result.completed) == len(trials)
     shown = FakeBar.last.shown
     assert shown[0] == (0, "running 2, queued 3, failed 0")
+    assert shown[-1] == (len(trials), "running 0, queued 0, failed 0"), "the last trial's end is shown too"
     for done, text in shown:
         running, queued = (int(word) for word in re.findall(r"(?:running|queued) (\d+)", text))
         assert done + running + queued == len(trials), shown
@@ -391,4 +392,4 @@ def test_a_source_whose_theta_cannot_be_read_fails_its_dependant_only(tmp_path, 
     result = sweep_in_threads([FIRST, reeval, other], tmp_path, 1, lambda *_: {"status": "completed"})
     assert sorted(result.completed) == sorted([FIRST.rel_dir, other.rel_dir])
     assert result.failed == {reeval.rel_dir: why}
-    assert FakeBar.last.n == 3
+    assert FakeBar.last.n == 3 and FakeBar.last.shown[-1] == (3, "running 0, queued 0, failed 1")
