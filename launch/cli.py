@@ -614,7 +614,7 @@ def _cm_s(velocity: float | None) -> str:
 def plot_learning(out_dir: Path) -> None:
     """Draw the run's learning curve (DIR/learning.png). A run's files are its result: a plot
     that cannot be drawn is reported and the run keeps its exit status."""
-    from launch.figures import plot_run
+    from launch.figures import RunFileError, plot_run
 
     try:
         plot_run(out_dir)
@@ -781,7 +781,7 @@ def cmd_render(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
 
 def cmd_plot(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from launch.figures import plot_run
+    from launch.figures import RunFileError, plot_run
 
     run_dir = Path(args.run_dir)
     if not run_dir.is_dir():
@@ -791,10 +791,12 @@ def cmd_plot(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         refuse(parser, f"{run_dir} is not a run directory: no {', '.join(missing)}")
     try:
         print(plot_run(run_dir))
+    except RunFileError as err:
+        refuse(parser, str(err))
     except (KeyError, TypeError, ValueError) as err:  # json.JSONDecodeError is a ValueError
         refuse(parser, f"{run_dir}: its files cannot be read ({type(err).__name__}: {err})")
-    except OSError as err:  # a file it cannot read, or a learning.png it cannot write (or rename to: filename2)
-        print(f"error: {err.filename2 or err.filename or run_dir}: {err.strerror or err}", file=sys.stderr)
+    except OSError as err:  # a file it cannot read, or the learning.png it cannot write
+        print(f"{parser.prog}: error: {err.filename or run_dir}: {err.strerror or err}", file=sys.stderr)
         return 1
     return 0
 

@@ -3,6 +3,7 @@ with standard-deviation bands, Max (best-so-far) curves, the failure time marked
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from pathlib import Path
@@ -155,6 +156,19 @@ MODULE_EVENTS = {"module_failed": ("fails", "tab:red"), "module_attached": ("att
 """The events learning.png draws as vertical lines: what they say after the module's name, and their colour."""
 
 
+class RunFileError(ValueError):
+    """A file of a run holds what its learning curve cannot be drawn from; the message names it."""
+
+
+@contextlib.contextmanager
+def _reading(path: Path):
+    """Read ``path`` inside this block: what it holds out of shape raises RunFileError naming it."""
+    try:
+        yield
+    except (KeyError, TypeError, ValueError, AttributeError) as err:  # json.JSONDecodeError is a ValueError
+        raise RunFileError(f"{path} cannot be read ({type(err).__name__}: {err})") from None
+
+
 def plot_run(run_dir: Path) -> Path:
     """One run's learning curve, from its files as they are (also of an unfinished run): every
     window's reward, the velocity per iteration smoothed over SMOOTHING_ITERATIONS, the best
@@ -162,8 +176,12 @@ def plot_run(run_dir: Path) -> Path:
     lines, and falls as markers.
     Writes and returns run_dir / RUN_PLOT."""
     run_dir = Path(run_dir)
-    config = json.loads((run_dir / "config.json").read_text())["run"]
-    window, t, reward = read_rewards(run_dir)
+    with _reading(run_dir / "config.json"):
+        config = json.loads((run_dir / "config.json").read_text())["run"]
+        robot = Path(config["robot"]).stem
+        title = f"{robot}, {config['learner']}, seed {config['seed']}"
+    with _reading(run_dir / "rewards.csv"):
+        window, t, reward = read_rewards(run_dir)
     run = Run(run_dir.name, config, t, reward, {}, window=window)
     plt, fig, (ax,) = _figure(1)
     ax.plot(t, reward * 100, ".", color="0.6", markersize=2, label="window")
@@ -172,31 +190,34 @@ def plot_run(run_dir: Path) -> Path:
             label=f"per iteration, mean of {SMOOTHING_ITERATIONS}")
     ax.plot(t, np.maximum.accumulate(reward) * 100, color="tab:blue", linestyle="--",
             linewidth=1.2, label="best window so far")
-    events = read_events(run_dir)
-    labelled = set()  # one legend entry per module and kind: a module that hangs 300 times would bury the curve
-    for event in events:
-        if event["event"] in MODULE_EVENTS:
-            what, color = MODULE_EVENTS[event["event"]]
-            label = f"{event['module']} {what}"
-            ax.axvline(event["t_s"], color=color, linestyle=":", linewidth=1.2,
-                       label=None if label in labelled else label)
-            labelled.add(label)
-    falls = [e["t_s"] for e in events if e["event"] == "turned_over"]
+    with _reading(run_dir / "events.jsonl"):
+        events = read_events(run_dir)
+        labelled = set()  # one legend entry per module and kind: a module that hangs 300 times would bury the curve
+        for event in events:
+            if event["event"] in MODULE_EVENTS:
+                what, color = MODULE_EVENTS[event["event"]]
+                label = f"{event['module']} {what}"
+                ax.axvline(event["t_s"], color=color, linestyle=":", linewidth=1.2,
+                           label=None if label in labelled else label)
+                labelled.add(label)
+        falls = [e["t_s"] for e in events if e["event"] == "turned_over"]
     if falls:
         ax.plot(falls, np.zeros(len(falls)), "v", color="k", markersize=6, clip_on=False, label="turned over")
-    robot = Path(config["robot"]).stem
-    title = f"{robot}, {config['learner']}, seed {config['seed']}"
     summary_path = run_dir / "summary.json"
     if summary_path.exists():
-        summary = json.loads(summary_path.read_text())
-        if not isinstance(summary, dict):
-            raise TypeError(f"summary.json holds a {type(summary).__name__}, not an object")
-        online = summary.get("online_velocity_cm_s")
-        title += f": online {online:.1f} cm/s" if online is not None else ""
-        title += f" ({summary['status']})" if summary.get("status") else ""
+        with _reading(summary_path):
+            summary = json.loads(summary_path.read_text())
+            if not isinstance(summary, dict):
+                raise TypeError(f"it holds a {type(summary).__name__}, not an object")
+            online = summary.get("online_velocity_cm_s")
+            title += f": online {online:.1f} cm/s" if online is not None else ""
+            title += f" ({summary['status']})" if summary.get("status") else ""
     _finish(ax, title)
     path = run_dir / RUN_PLOT
-    _save(plt, fig, path)
+    try:
+        _save(plt, fig, path)
+    except OSError as err:  # it names the temporary file it writes first, or the file it is renamed to
+        raise OSError(err.errno, err.strerror, str(path)) from None
     return path
 
 

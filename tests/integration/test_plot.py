@@ -19,7 +19,25 @@ def test_a_run_leaves_its_learning_curve_and_plot_redraws_it(roombots, tmp_path)
     curve.unlink()
     curve.mkdir()  # where the plot cannot be written
     blocked = roombots.run("plot", str(out))
-    assert blocked.returncode == 1 and blocked.stderr.strip() == f"error: {curve}: Is a directory"
+    assert blocked.returncode == 1 and blocked.stderr.strip() == f"roombots plot: error: {curve}: Is a directory"
+
+
+def test_a_learning_curve_that_cannot_be_written_is_named_not_its_temporary_file(tmp_path, capsys, monkeypatch):
+    """In a read-only folder the error named .learning.<id>.partial.png, which the user never asked for."""
+    import errno
+
+    from launch import figures
+    from tests.in_process_cli import roombots_here
+
+    run = tmp_path / "run"
+    assert roombots_here(capsys, "run", "--engine", "inproc", "--duration", "5", "--no-progress", "--out", str(run))[0] == 0
+
+    def read_only(plt, fig, path):
+        raise OSError(errno.EROFS, "Read-only file system", str(run / ".learning.2f17.partial.png"))
+
+    monkeypatch.setattr(figures, "_save", read_only)
+    code, err = roombots_here(capsys, "plot", str(run))
+    assert code == 1 and err.strip() == f"roombots plot: error: {run / 'learning.png'}: Read-only file system"
 
 
 def test_plot_names_what_a_directory_lacks(roombots, tmp_path):
@@ -41,8 +59,14 @@ def test_plot_names_a_run_whose_files_it_cannot_read(roombots, tmp_path):
     (tmp_path / "config.json").write_text("{}")  # no "run" settings
     done = roombots.run("plot", str(tmp_path))
     assert done.returncode == 2
-    assert done.stderr.strip().splitlines()[-1] == (f"roombots plot: error: {tmp_path}: its files cannot be read "
+    assert done.stderr.strip().splitlines()[-1] == (f"roombots plot: error: {tmp_path / 'config.json'} cannot be read "
                                                     "(KeyError: 'run')")
+    (tmp_path / "config.json").write_text('{"run": {"robot": "type1", "learner": "spsa", "seed": 0}}')
+    (tmp_path / "events.jsonl").write_text("{bad\n")
+    done = roombots.run("plot", str(tmp_path))
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1].startswith(f"roombots plot: error: {tmp_path / 'events.jsonl'} cannot "
+                                                           "be read (JSONDecodeError: ")
 
 
 def test_plot_names_a_summary_that_is_no_object(tmp_path, capsys):
@@ -53,4 +77,5 @@ def test_plot_names_a_summary_that_is_no_object(tmp_path, capsys):
     assert roombots_here(capsys, "run", "--engine", "inproc", "--duration", "5", "--no-progress", "--out", str(run))[0] == 0
     (run / "summary.json").write_text("[]")
     code, err = roombots_here(capsys, "plot", str(run))
-    assert code == 2 and err.strip().splitlines()[-1].startswith(f"roombots plot: error: {run}: its files cannot be read")
+    assert code == 2 and err.strip().splitlines()[-1] == (f"roombots plot: error: {run / 'summary.json'} cannot be read "
+                                                          "(TypeError: it holds a list, not an object)")
