@@ -614,7 +614,7 @@ def _cm_s(velocity: float | None) -> str:
 def plot_learning(out_dir: Path) -> None:
     """Draw the run's learning curve (DIR/learning.png). A run's files are its result: a plot
     that cannot be drawn is reported and the run keeps its exit status."""
-    from launch.figures import RunFileError, plot_run
+    from launch.figures import plot_run
 
     try:
         plot_run(out_dir)
