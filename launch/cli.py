@@ -926,8 +926,8 @@ def build_parser() -> argparse.ArgumentParser:
     render.add_argument("--fps", type=_positive_int, default=25,
                         help="frames per second, a divisor of the control rate (50 at the default 20 ms): frames fall "
                              "on control ticks (default: %(default)s)")
-    render.add_argument("--width", type=_positive_int, default=640, help="frame width, at most 1280 (default: %(default)s)")
-    render.add_argument("--height", type=_positive_int, default=480, help="frame height, at most 720 (default: %(default)s)")
+    render.add_argument("--width", type=_positive_int, default=640, help="frame width, a multiple of 8, at most 1280 (default: %(default)s)")
+    render.add_argument("--height", type=_positive_int, default=480, help="frame height, a multiple of 8, at most 720 (default: %(default)s)")
     render.set_defaults(handler=cmd_render, parser=render)
 
     plot = add_command("plot", help="draw a run's learning curve (RUN_DIR/learning.png)",

@@ -262,6 +262,10 @@ def written_whole(out: Path):
         raise RenderError(f"{out} cannot be written: {err.strerror or err}") from None
 
 
+MACRO_BLOCK = 8
+"""Pixels: the frame's width and height must be multiples of it (H.264's macro blocks, as imageio writes them)."""
+
+
 def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: float = 10.0, fps: int = 25,
                width: int = 640, height: int = 480) -> dict:
     """Write out (MP4) and out with .png (a strip of still frames); returns what was rendered,
@@ -271,6 +275,9 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
         raise RenderError(f"seconds and fps must be > 0, got {seconds} and {fps}")
     if out.suffix.lower() != ".mp4" or out.is_dir():
         raise RenderError(f"--out must name an .mp4 file, got {out}")
+    if width % MACRO_BLOCK or height % MACRO_BLOCK:  # ffmpeg would resize the frames, with a warning of its own
+        raise RenderError(f"--width and --height must be multiples of {MACRO_BLOCK} (the video's macro block), "
+                          f"got {width}×{height}")
     headless_gl()
     import imageio.v2 as imageio
     import mujoco
@@ -303,7 +310,7 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
         with written_whole(out) as clip:
-            with contextlib.closing(imageio.get_writer(clip, fps=fps, codec="libx264", quality=8, macro_block_size=8,
+            with contextlib.closing(imageio.get_writer(clip, fps=fps, codec="libx264", quality=8, macro_block_size=MACRO_BLOCK,
                                                        format="FFMPEG")) as writer:
                 try:
                     frames, stills = film(world, controllers, config.n_ticks, renderer, writer, frame_times)

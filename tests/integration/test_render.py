@@ -268,6 +268,17 @@ def test_an_out_that_cannot_be_a_clip_is_refused_before_anything_is_rendered(run
     assert code == 2 and problem.format(tmp_path=tmp_path) in err.strip().splitlines()[-1]
 
 
+@pytest.mark.parametrize("size", [("641", "480"), ("640", "1")])
+def test_a_frame_size_the_video_would_change_is_refused(run_dir, tmp_path, capsys, size):
+    """ffmpeg resized 641×480 to 648×480 (and 640×1 to 640×8) with a warning of its own."""
+    code, err = roombots_here(capsys, "render", str(run_dir), "--out", str(tmp_path / "x.mp4"),
+                              "--width", size[0], "--height", size[1])
+    assert code == 2 and err.strip().splitlines()[-1] == (
+        f"roombots render: error: --width and --height must be multiples of 8 (the video's macro block), "
+        f"got {size[0]}×{size[1]}")
+    assert not (tmp_path / "x.mp4").exists()
+
+
 def test_a_frame_rate_whose_frames_miss_the_control_ticks_is_refused(run_dir, tmp_path, capsys):
     """At 30 fps frames would be 40, 40 and 20 ms of robot time apart, shown evenly."""
     code, err = roombots_here(capsys, "render", str(run_dir), "--out", str(tmp_path / "clips" / "x.mp4"), "--fps", "30")
