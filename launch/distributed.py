@@ -155,20 +155,24 @@ class Children:
                 if name.startswith("module-") and p.poll() is None}
 
     def stop(self) -> None:
-        """SIGTERM to every process still running, and SIGKILL, with a warning that names it,
-        to any still running STOP_GRACE_S later (a hung or stopped process)."""
+        """SIGTERM to every process still running, and SIGKILL to any still running
+        STOP_GRACE_S later (a hung or stopped process, or one whose last messages wait on a
+        router that is gone), with one warning that names them."""
         every = [*self.procs.items(), *self.superseded]
         for _, p in every:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
         deadline = time.monotonic() + STOP_GRACE_S
+        killed = []
         for name, p in every:
             try:
                 p.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
-                log.warning("%s did not end within %g s of its stop: killed", name, STOP_GRACE_S)
                 p.kill()
                 p.wait()
+                killed.append(name)
+        if killed:  # one line: all of them, where they wait on a router that is gone
+            log.warning("%s did not end within %g s of the stop: killed", ", ".join(killed), STOP_GRACE_S)
 
 
 def _wait_for_port(port: int, name: str, proc: subprocess.Popen | None, log_dir: Path, timeout_s: float = 30.0) -> None:

@@ -477,7 +477,8 @@ def test_a_launcher_that_cannot_reach_a_given_router_asks_whether_one_listens_th
 
 def test_a_child_that_ignores_its_stop_is_killed_after_the_grace_time(monkeypatch, caplog):
     """A hung or stopped process must not outlive the launcher's clean-up, and is named when
-    it is killed; one that obeys is not killed."""
+    it is killed, in one line for all (a stopped --secure router left each of eight waiting on
+    it, with a line each); one that obeys is not killed."""
     import signal
     import subprocess
     import sys
@@ -485,15 +486,17 @@ def test_a_child_that_ignores_its_stop_is_killed_after_the_grace_time(monkeypatc
     monkeypatch.setattr("launch.distributed.STOP_GRACE_S", 0.5)
     deaf = "import signal, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); print(flush=True); time.sleep(60)"
     children = Children()
-    children.procs["deaf"] = subprocess.Popen([sys.executable, "-c", deaf], stdout=subprocess.PIPE)
+    for name in ("deaf", "deaf-too"):
+        children.procs[name] = subprocess.Popen([sys.executable, "-c", deaf], stdout=subprocess.PIPE)
     children.procs["obeying"] = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
     try:
-        children.procs["deaf"].stdout.readline()  # its handler is in place
+        for name in ("deaf", "deaf-too"):
+            children.procs[name].stdout.readline()  # its handler is in place
         children.stop()
-        assert children.procs["deaf"].returncode == -signal.SIGKILL
+        assert children.procs["deaf"].returncode == children.procs["deaf-too"].returncode == -signal.SIGKILL
         assert children.procs["obeying"].returncode == -signal.SIGTERM
         assert [r.getMessage() for r in caplog.records if "killed" in r.getMessage()] == [
-            "deaf did not end within 0.5 s of its stop: killed"]
+            "deaf, deaf-too did not end within 0.5 s of the stop: killed"]
     finally:
         for proc in children.procs.values():
             if proc.poll() is None:
