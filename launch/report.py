@@ -139,6 +139,10 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
         older = f"; its config.json, of an older version, lacks {', '.join(lacking)}" if lacking else ""
         return f"run with other settings than the sweep's ({', '.join(differing)} differ{older})"
 
+    def run_seeds(experiment: str) -> set[int]:
+        """The seeds of which the experiment has a folder."""
+        return {int(p.name[4:]) for p in out_dir.glob(f"{experiment}/*/seed*") if p.name[4:].isdigit()}
+
     def seeds(rel: str) -> list[str]:
         folder = out_dir / rel
         if not folder.is_dir():
@@ -170,11 +174,11 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
             else:
                 condition.runs.append(run)
                 condition.rows.append(row)
-        for rel_dir, trial in planned.items():  # of a seed found elsewhere: not started, or its source failed
-            if rel_dir.rsplit("/", 1)[0] == rel and not (out_dir / rel_dir).is_dir():
-                waited = trial.source is not None and not ex.is_completed(out_dir / trial.source)
-                condition.uncounted.append((rel_dir, f"not run, as its source {trial.source} did not complete"
-                                            if waited else "not run"))
+        for rel_dir, trial in planned.items():  # a re-evaluation that never started: its source failed
+            if (rel_dir.rsplit("/", 1)[0] == rel and not (out_dir / rel_dir).is_dir() and trial.source is not None
+                    and trial.seed in run_seeds(trial.experiment) and (out_dir / trial.source).is_dir()
+                    and not ex.is_completed(out_dir / trial.source)):
+                condition.uncounted.append((rel_dir, f"not run, as its source {trial.source} did not complete"))
 
     if "morphology" in experiments:
         for robot, duration_s in ex.MORPHOLOGY_S.items():
@@ -473,10 +477,12 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
         lines += [f"- {r.quantity}: paper {r.paper_text}, ours {r.ours()} ({r.verdict()})." for r in disagreements]
     else:
         lines.append("- nowhere, within the tolerances above (or no trials yet).")
-    uncounted = [(rel_dir, why) for c in conditions.values() for rel_dir, why in c.uncounted]
+    # dict: once each, though a folder shared by two conditions (flat terrain's Type 1 SPSA) is in both
+    uncounted = list(dict.fromkeys((rel_dir, why) for c in conditions.values() for rel_dir, why in c.uncounted))
     if uncounted:
         lines += ["", "### Trials not counted", "",
-                  "Not run, or found but not completed (a sweep into the directory runs them), or run with other "
+                  "Found but not completed (a sweep into the directory runs them), not run as their source did not "
+                  "complete, or run with other "
                   "settings than the sweep's (it refuses them: remove them to have them run again).", ""]
         lines += [f"- `{rel_dir}`: {why}." for rel_dir, why in uncounted]
     lines += ["", "## Figures", ""]

@@ -308,8 +308,9 @@ def test_a_first_stop_signal_while_a_complete_runs_processes_end_on_their_own_is
     signalled = []
 
     def supervise_then_flag(*args, **kwargs):
-        supervise(*args, **kwargs)
+        unfinished = supervise(*args, **kwargs)
         signalled.append(False)
+        return unfinished
 
     def wait_with_a_signal(process, timeout=None):
         if signalled == [False]:  # the first wait for a child once the run is over

@@ -395,16 +395,22 @@ def test_a_gait_is_classed_on_the_robot_the_run_recorded_not_on_its_file_as_it_i
     assert gait_of("type1", theta, document_json=unreadable) == gait_of("type1", theta), "the file, as before"
 
 
-def test_a_planned_trial_that_never_ran_is_listed_with_why(tmp_path):
-    """A re-evaluation whose source failed has no folder: the report showed a smaller n and no
-    word of it (only the sweep's stderr, at the time, said why)."""
+def test_a_re_evaluation_whose_source_failed_is_listed_with_why(tmp_path):
+    """It has no folder: the report showed a smaller n and no word of it (only the sweep's
+    stderr, at the time, said why). Trials of seeds an experiment was not run for are not
+    listed (a terrain sweep of 3 trials into the folder of a morphology sweep of 10)."""
     import launch.experiments as ex
 
     source = tmp_path / "morphology" / "type1-random" / "seed0"
     source.mkdir(parents=True)  # it started, and did not complete
-    conditions = collect(tmp_path, ("morphology",), Scale())
+    (tmp_path / "morphology" / "type1-spsa" / "seed5").mkdir(parents=True)
+    conditions = collect(tmp_path, ("morphology", "terrain"), Scale())
     reeval = ex.random_reeval_condition("type1")
     assert conditions["morphology", reeval].uncounted == [
         (f"morphology/{reeval}/seed0", "not run, as its source morphology/type1-random/seed0 did not complete")]
-    assert conditions["morphology", "type1-spsa"].uncounted == [("morphology/type1-spsa/seed0", "not run")]
     assert [rel for rel, _ in conditions["morphology", "type1-random"].uncounted] == ["morphology/type1-random/seed0"]
+    assert [rel for rel, _ in conditions["morphology", "type1-spsa"].uncounted] == ["morphology/type1-spsa/seed5"]
+    assert not [c.uncounted for (experiment, _), c in conditions.items() if experiment == "terrain" and
+                any(not rel.startswith("morphology/type1-spsa/") for rel, _ in c.uncounted)]
+    report = render_report(tmp_path, conditions, Scale(), ("morphology", "terrain"))
+    assert report.count("`morphology/type1-spsa/seed5`") == 1, "once, though flat terrain's condition shares it"
