@@ -796,7 +796,8 @@ def cmd_plot(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except (KeyError, TypeError, ValueError) as err:  # json.JSONDecodeError is a ValueError
         refuse(parser, f"{run_dir}: its files cannot be read ({type(err).__name__}: {err})")
     except OSError as err:  # a file it cannot read, or the learning.png it cannot write
-        print(f"{parser.prog}: error: {err.filename or run_dir}: {err.strerror or err}", file=sys.stderr)
+        print(f"{parser.prog}: error: " + (f"{err.filename}: {err.strerror}" if err.filename else f"{run_dir}: {err}"),
+              file=sys.stderr)
         return 1
     return 0
 

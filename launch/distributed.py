@@ -111,6 +111,12 @@ def signal_name(number: int) -> str:
         return f"signal {number}"
 
 
+def module_of(process: str) -> str | None:
+    """The module a process of Children runs ("module-ID"), or None (the world, the
+    broadcaster, the router): a module may be named "world" too."""
+    return process.removeprefix("module-") if process.startswith("module-") else None
+
+
 @dataclass
 class Children:
     """The processes the launcher started, stopped together."""
@@ -126,6 +132,7 @@ class Children:
     def start(self, name: str, argv: list[str], log_dir: Path, checkpoint: Path | None = None) -> None:
         """Start ``python -m argv``; checkpoint: the file it resumes from (--resume) when restarted."""
         self.argv[name] = argv
+        self.restarts.pop(name, None)  # a module attached again is a new one: MAX_RESTARTS of its own
         if checkpoint is not None:
             self.checkpoints[name] = checkpoint
         self._spawn(name, argv, log_dir)
@@ -151,8 +158,7 @@ class Children:
         return [name for name, p in self.procs.items() if p.poll() not in (None, 0)]
 
     def running_modules(self) -> set[str]:
-        return {name.removeprefix("module-") for name, p in self.procs.items()
-                if name.startswith("module-") and p.poll() is None}
+        return {module for name, p in self.procs.items() if (module := module_of(name)) is not None and p.poll() is None}
 
     def stop(self) -> None:
         """SIGTERM to every process still running, and SIGKILL to any still running
@@ -172,7 +178,7 @@ class Children:
                 p.wait()
                 killed.append(name)
         if killed:  # one line: all of them, where they wait on a router that is gone
-            log.warning("%s did not end within %g s of the stop: killed", ", ".join(killed), STOP_GRACE_S)
+            log.warning("%s did not end within %g s of the stop: killed", ", ".join(dict.fromkeys(killed)), STOP_GRACE_S)
 
 
 def _wait_for_port(port: int, name: str, proc: subprocess.Popen | None, log_dir: Path, timeout_s: float = 30.0) -> None:
@@ -374,9 +380,9 @@ class Collector:
                 or self.clock() - self.finished_at > FINAL_REPORT_WAIT_S)
 
     def unfinished(self, running_modules: set[str]) -> set[str]:
-        """The running modules of the robot whose final report is not in (one detached
-        before the end sends none)."""
-        return running_modules - set(self.final) - self.detached
+        """The running modules of the robot at its end whose final report is not in (one
+        detached before the end sends none)."""
+        return (running_modules & self.modules_at(self.config.n_ticks)) - set(self.final)
 
     def close(self) -> None:
         self.flush_estimates(everything=True)
@@ -658,7 +664,7 @@ def run_distributed(
             log.warning("no final report from module %s within %g s of the world's end (hung, or stopped): the run "
                         "is closed without it", ", ".join(sorted(unfinished)), FINAL_REPORT_WAIT_S)
         with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
-            let_children_end(children, unfinished | collector.detached)
+            let_children_end(children, unfinished | (children.running_modules() - collector.modules_at(config.n_ticks)))
     except EngineError as failed:
         gave_up = str(failed)[:MAX_REASON_CHARS]
         raise
@@ -674,7 +680,7 @@ def let_children_end(children: Children, not_awaited: set[str], wait_s: float = 
     detached, whose process, if it still runs, is hung or about to end)."""
     deadline = time.monotonic() + wait_s
     for name, p in children.procs.items():
-        if name == "router" or name.removeprefix("module-") in not_awaited:
+        if name == "router" or module_of(name) in not_awaited:
             continue
         try:
             p.wait(max(0.0, deadline - time.monotonic()))
@@ -710,7 +716,7 @@ def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, col
         recorder.extra_summary["launcher_dropped_messages"] = inbox.dropped
 
 
-WORLD_END_UNHEARD = ("the world process finished, but its last messages never reached the launcher (was the "
+WORLD_END_UNHEARD = ("the world process finished, but the launcher did not get its last messages in time (was the "
                      "launcher stopped, or its host too busy to read them?); see {log}")
 """Why the run failed when the world ended well (exit code 0) before the launcher heard its end."""
 
@@ -760,6 +766,10 @@ class Loss:
         """Whether the last check's loss has held for more than GONE_GRACE_S."""
         return self._since is not None and self._clock() - self._since > GONE_GRACE_S
 
+    def forget(self) -> None:
+        """A loss that does not count (the watch cannot tell now): the next one gets the whole grace."""
+        self._since = None
+
 
 def router_link_gone(session: zenoh.Session, router: str) -> Callable[[], str | None]:
     """How a router given by --router is watched: through the launcher's own link to it. Every
@@ -783,12 +793,11 @@ def wait_for_external_world(session: zenoh.Session, robot: str, spec_path: Path,
     try:
         served = query(session, keys.settings_key(robot), Settings, EXTERNAL_START_S,
                        stop=lambda: router.check() is not None and router.lasting())
-    except TimeoutError:
+    except (TimeoutError, Unusable) as err:  # Unusable: only malformed answers (a world of another version)
         if (why := router.check()) is not None:
             raise EngineError(f"before a world answered, {why}") from None
-        raise EngineError(f"no world answered within {EXTERNAL_START_S:.0f} s") from None
-    except Unusable as err:  # a world of another version of the messages
-        raise EngineError(str(err)) from None
+        raise EngineError(str(err) if isinstance(err, Unusable) else
+                          f"no world answered within {EXTERNAL_START_S:.0f} s") from None
     if json.loads(served.json_text) != json.loads(spec_path.read_text())["serve"]:
         raise EngineError(f"the world serves other settings than this run's; start it with --run-config {spec_path}")
 
@@ -886,11 +895,12 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             continue
         next_check = now + CHECK_INTERVAL_S
         collector.flush_estimates()
-        router_why, world_why = router.check(), world.check()
+        router_why = router.check()
         if router.lasting():
             raise EngineError(f"before the run completed, {router_why}; {kept}")
-        # Without the router the world cannot be heard either: the router is the one to blame.
-        if router_why is None and world.lasting():
+        if router_why is not None:  # the world cannot be heard without it: its grace starts once the router is back
+            world.forget()
+        elif (world_why := world.check()) is not None and world.lasting():
             raise EngineError(f"before the run completed, {world_why}; {kept}")
         silent_now = silent() if router_why is None else []  # without the router every token goes
         # In peer mode the world links the others: the broadcaster's token may go with it.
@@ -902,7 +912,7 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
                 proc.kill()
                 proc.wait()
         for name in children.exited_early():
-            if name in ("world", "router") or name.removeprefix("module-") in collector.detached:
+            if name in ("world", "router") or module_of(name) in collector.detached:
                 continue  # watched above; a detached module's process the world would refuse
             code, log_file = children.procs[name].returncode, log_dir / f"{name}.log"
             if code == EXIT_UNUSABLE:  # what it was given, not the process: a restart would end alike

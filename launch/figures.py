@@ -217,7 +217,8 @@ def plot_run(run_dir: Path) -> Path:
     try:
         _save(plt, fig, path)
     except OSError as err:  # it names the temporary file it writes first, or the file it is renamed to
-        raise OSError(err.errno, err.strerror, str(path)) from None
+        raise (OSError(err.errno, err.strerror, str(path)) if err.errno is not None  # not the system's: its own words
+               else OSError(f"{RUN_PLOT} cannot be written: {err}")) from None
     return path
 
 

@@ -197,7 +197,7 @@ def replay_of(run_dir: Path, at_s: float | None, seconds: float) -> Replay:
         except ValueError as err:
             raise RenderError(f"{run_dir}: {err}, so it cannot be replayed") from None
     try:
-        frozen = dataclasses.replace(config, learner="frozen", duration_s=duration, failures=(), freeze_on_fail=False,
+        frozen = dataclasses.replace(config, duration_s=duration, failures=(), freeze_on_fail=False,
                                      initial_theta=theta or None, engine="inproc", morphosis=())
     except ValueError as err:  # a replay too long to run
         raise RenderError(f"--seconds {seconds:g}: too long to replay ({err})") from None

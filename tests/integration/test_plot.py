@@ -39,6 +39,14 @@ def test_a_learning_curve_that_cannot_be_written_is_named_not_its_temporary_file
     code, err = roombots_here(capsys, "plot", str(run))
     assert code == 1 and err.strip() == f"roombots plot: error: {run / 'learning.png'}: Read-only file system"
 
+    def encoder_error(plt, fig, path):  # PIL's own, with no errno: it was "[Errno None] None: ..."
+        raise OSError("encoder error -2 when writing image file")
+
+    monkeypatch.setattr(figures, "_save", encoder_error)
+    code, err = roombots_here(capsys, "plot", str(run))
+    assert code == 1 and err.strip() == (f"roombots plot: error: {run}: learning.png cannot be written: encoder error -2 "
+                                         "when writing image file")
+
 
 def test_plot_names_what_a_directory_lacks(roombots, tmp_path):
     (tmp_path / "config.json").write_text("{}")

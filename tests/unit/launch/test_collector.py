@@ -204,6 +204,8 @@ def test_a_module_detached_before_the_end_is_not_waited_for(tmp_path):
         collector.on_status(Status(module, config.n_windows, "plus", 2, THETA, THETA, True, 0))
     assert collector.unfinished(set(TYPE1.module_ids)) == set()
     assert collector.done(set(TYPE1.module_ids))
+    collector.detached.clear()  # as if its module_detached event had been lost: the robot at the end still decides
+    assert collector.unfinished(set(TYPE1.module_ids)) == set()
 
 
 def test_events_it_cannot_record_or_act_on_are_refused_and_change_nothing(tmp_path):

@@ -377,8 +377,9 @@ def test_the_trials_of_a_worker_that_died_run_again_and_one_that_dies_again_fail
 
 def test_a_source_whose_theta_cannot_be_read_fails_its_dependant_only(tmp_path, sweep_in_threads, monkeypatch):
     """A source's theta.csv damaged in a way its completion check does not see (a value that is
-    no number): the re-evaluation that reads it fails with the reason; the sweep goes on, and
-    its report gets written (the error went up out of run_trials)."""
+    no number): the re-evaluation that reads it fails with the reason, and the sweep goes on (the
+    error went up out of run_trials, and no later trial ran). Its report then stops at the
+    damaged run, naming it, as README says."""
     reeval = ex.Trial("morphology", "reeval-type1-spsa", 0, RunConfig(learner="frozen"), source=FIRST.rel_dir)
     other = ex.Trial("morphology", "type1-c1", 0, RunConfig())
     why = f"{tmp_path / FIRST.rel_dir / 'theta.csv'} cannot be read (ValueError: could not convert string to float: 'x')"

@@ -73,7 +73,7 @@ def test_a_world_that_crashed_is_reported_with_its_error_and_one_killed_without(
     children.procs["world"] = FakeProcess(returncode=0)  # before the run's end
     assert gone() == f"the world process exited with code 0; see {tmp_path / 'world.log'}"
     heard = child_gone(children, "world", "the world process", tmp_path, ended_well=WORLD_END_UNHEARD)
-    assert heard() == ("the world process finished, but its last messages never reached the launcher (was the "
+    assert heard() == ("the world process finished, but the launcher did not get its last messages in time (was the "
                        f"launcher stopped, or its host too busy to read them?); see {tmp_path / 'world.log'}")
     assert last_error(tmp_path / "no.log") is None
 
@@ -228,19 +228,41 @@ def test_a_router_lost_just_after_the_world_gets_its_own_grace_before_it_is_blam
     assert router_lost_s + GONE_GRACE_S < clock.now_s <= router_lost_s + GONE_GRACE_S + 2 * CHECK_INTERVAL_S
 
 
-def test_the_wait_for_a_world_started_by_hand_ends_once_the_router_is_gone(monkeypatch, tmp_path):
+@pytest.mark.parametrize("answer", [None, b"\xc1"])  # none, or only malformed ones
+def test_the_wait_for_a_world_started_by_hand_ends_once_the_router_is_gone(monkeypatch, tmp_path, answer):
     """With --router and --external-world, a router that died left the launcher waiting the
     whole EXTERNAL_START_S for a world that could no longer answer."""
     monkeypatch.setattr("launch.distributed.GONE_GRACE_S", 0.3)
 
     class Unanswered:
         def get(self, key, timeout):
-            return []
+            return [] if answer is None else [SimpleNamespace(ok=SimpleNamespace(payload=SimpleNamespace(
+                to_bytes=lambda: answer)), err=None)]
 
     with pytest.raises(EngineError) as caught:
         wait_for_external_world(Unanswered(), "robot", tmp_path / "world.json",
                                 router_gone=lambda: "the launcher lost its link to the router tcp/10.0.0.1:7447")
     assert str(caught.value) == "before a world answered, the launcher lost its link to the router tcp/10.0.0.1:7447"
+
+
+def test_a_world_unheard_while_the_router_was_gone_gets_its_whole_grace_once_it_is_back(tmp_path):
+    """Their tokens go together; the world's grace ran down with the router's, so a world
+    not yet back 0.1 s after a router's blip of 1.9 s was blamed."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs.pop("reward")
+    collector, recorder = FakeCollector(clock, ends_at_s=10.0), FakeRecorder(clock)
+
+    def router_gone():
+        return "the launcher lost its link to the router" if 1.0 <= clock.now_s < 1.0 + 0.95 * GONE_GRACE_S else None
+
+    def world_gone():
+        return "the world's liveliness token is gone" if 1.0 <= clock.now_s < 1.0 + 1.5 * GONE_GRACE_S else None
+
+    supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+              start_module=lambda module: None, external_modules=False, world_gone=world_gone,
+              router_gone=router_gone, clock=clock)
+    assert clock.now_s >= 10.0, "the run went on to its end"
 
 
 class FakeSessionInfo:
@@ -516,9 +538,9 @@ def test_a_complete_run_waits_for_its_children_to_end_but_not_for_a_hung_module_
             self.waited = True
 
     children = Children()
-    children.procs = {name: Ending() for name in ("router", "world", "reward", "module-spine", "module-front")}
-    let_children_end(children, not_awaited={"spine"}, wait_s=1.0)
-    assert {name for name, p in children.procs.items() if p.waited} == {"world", "reward", "module-front"}
+    children.procs = {name: Ending() for name in ("router", "world", "reward", "module-spine", "module-world")}
+    let_children_end(children, not_awaited={"spine", "world"}, wait_s=1.0)  # a module may be named "world"
+    assert {name for name, p in children.procs.items() if p.waited} == {"world", "reward"}
 
 
 def test_a_process_still_running_when_its_name_is_started_again_is_stopped_too(tmp_path):
@@ -555,13 +577,15 @@ def test_a_restart_is_of_the_latest_start_and_resumes_its_own_checkpoint_only_on
 
     try:
         children.start("module-left", sleeper("first"), tmp_path, checkpoint=first_life)
+        children.restart("module-left", tmp_path)
         children.start("module-left", sleeper("second"), tmp_path, checkpoint=second_life)
         children.restart("module-left", tmp_path)
         second_life.parent.mkdir()
         second_life.write_text("{}")
         children.restart("module-left", tmp_path)
         assert [proc.args[2:] for proc in (*(p for _, p in children.superseded), children.procs["module-left"])] == [
-            sleeper("first"), sleeper("second"), sleeper("second"), [*sleeper("second"), "--resume"]]
-        assert children.restarts == {"module-left": 2}
+            sleeper("first"), [*sleeper("first"), "--resume"], sleeper("second"), sleeper("second"),
+            [*sleeper("second"), "--resume"]]
+        assert children.restarts == {"module-left": 2}, "a life's restarts count towards its own MAX_RESTARTS"
     finally:
         children.stop()
