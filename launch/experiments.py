@@ -34,6 +34,7 @@ import multiprocessing
 import os
 import signal
 import sys
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
@@ -478,6 +479,12 @@ def _worker_init(sweep_pid: int | None = None) -> None:
     # workers with SIGTERM, which ends a running trial through execute_run's finally.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, _on_sigterm)
+    # A worker draws no progress bar, but tqdm would make a multiprocessing lock for it: a worker
+    # that ends with os._exit (see run_trial) leaves it to the resource tracker, which warns of
+    # "leaked semaphore objects" once the sweep ends. A thread lock serves one process as well.
+    import tqdm
+
+    tqdm.tqdm.set_lock(threading.RLock())
     if sweep_pid is not None:  # a sweep killed with SIGKILL stops no worker: its death does
         signal.signal(SWEEP_DEATH_SIGNAL, _on_sweep_death)
         exit_with(sweep_pid, SWEEP_DEATH_SIGNAL)

@@ -56,3 +56,30 @@ def test_a_worker_stopped_between_two_trials_runs_no_further_one(tmp_path):
                           timeout=120)
     assert done.returncode == 0 and done.stdout == "", done.stderr
     assert not (tmp_path / "trial").exists()
+
+
+SWEEP_OF_ONE_WORKER = """
+import multiprocessing, os
+from launch import experiments
+
+def trial_with_a_bar():
+    experiments._worker_init()
+    from launch.cli import ProgressBar
+    ProgressBar(10.0, False)  # a trial's, off in a worker, as execute_run makes it
+    os._exit(0)  # as run_trial ends a stopped worker
+
+if __name__ == "__main__":
+    worker = multiprocessing.get_context("spawn").Process(target=trial_with_a_bar)
+    worker.start()
+    worker.join()
+"""
+
+
+def test_a_stopped_worker_leaves_the_resource_tracker_nothing_to_warn_of(tmp_path):
+    """Every Ctrl-C of a sweep ended in "resource_tracker: There appear to be 2 leaked semaphore
+    objects": each worker's progress bar had made a multiprocessing lock that os._exit left."""
+    script = tmp_path / "sweep.py"
+    script.write_text(SWEEP_OF_ONE_WORKER)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "leaked semaphore" not in done.stderr, done.stderr
