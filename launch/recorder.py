@@ -188,10 +188,14 @@ class LineFile:
     """A file of whole lines, appended with one unbuffered write each: a write that fails
     part-way (a full disk) is cut off again, so the file always ends with a complete line."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, header: str = ""):
         self.path = path
+        self.header = header
+        """The first line(s), written now: kept by a replace that fails."""
         self._fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
         self._size = 0
+        if header:
+            self.append(header)
 
     def append(self, text: str) -> None:
         data = text.encode()
@@ -205,9 +209,16 @@ class LineFile:
         self._size += len(data)
 
     def replace(self, text: str) -> None:
+        """The file's text replaced by ``text`` (which begins with the header); a write that
+        fails leaves the header, in the room the old text made, so that the file stays valid."""
         os.ftruncate(self._fd, 0)
         self._size = 0
-        self.append(text)
+        try:
+            self.append(text)
+        except OSError:
+            with contextlib.suppress(OSError):
+                self.append(self.header)
+            raise
 
     def close(self) -> None:
         os.close(self._fd)
@@ -242,10 +253,8 @@ class RunRecorder:
         )
         # The headers go to disk now: a run that stops, or is saved, before its first row
         # must leave valid files.
-        self._rewards_file = LineFile(self.out_dir / "rewards.csv")
-        self._rewards_file.append(csv_lines([REWARD_COLUMNS]))
-        self._theta_file = LineFile(self.out_dir / "theta.csv")
-        self._theta_file.append(csv_lines([THETA_COLUMNS]))
+        self._rewards_file = LineFile(self.out_dir / "rewards.csv", csv_lines([REWARD_COLUMNS]))
+        self._theta_file = LineFile(self.out_dir / "theta.csv", csv_lines([THETA_COLUMNS]))
         self._events_file = LineFile(self.out_dir / "events.jsonl")
         self.windows: list[int] = []
         self.rewards: list[float] = []

@@ -60,10 +60,10 @@ def test_a_stop_while_the_run_writes_its_first_files_leaves_them_complete_with_a
 
     line_file = recorder.LineFile.__init__
 
-    def stopped_before_the_headers(self, path):
+    def stopped_before_the_headers(self, path, header=""):
         if path.name == "rewards.csv":  # the first file after config.json
             os.kill(os.getpid(), signal.SIGTERM)
-        line_file(self, path)
+        line_file(self, path, header)
 
     monkeypatch.setattr(recorder.LineFile, "__init__", stopped_before_the_headers)
     out = tmp_path / "run"

@@ -191,6 +191,27 @@ def test_a_write_cut_off_by_a_full_disk_leaves_whole_rows_only(tmp_path, monkeyp
     assert [row.split(",")[0] for row in rows[1:]] == ["1"] * 3 + ["3"] * 3
 
 
+def test_a_restore_cut_off_by_a_full_disk_leaves_the_files_header(tmp_path, monkeypatch):
+    """A branch's restore of the rows it continues: the file was emptied first, and a full disk
+    then left it without even its header."""
+    recorder = RunRecorder(tmp_path / "b", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    real_write = os.write
+
+    def full_but_for_small_writes(fd, data):
+        if len(data) > 100:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(fd, data)
+
+    rows = "".join(f"{w},{2.5 * (w + 1)!r},0.1,plus\n" for w in range(20))
+    monkeypatch.setattr(os, "write", full_but_for_small_writes)
+    with pytest.raises(OSError):
+        recorder.restore_files({"rewards.csv": ",".join(REWARD_COLUMNS) + "\n" + rows, "theta.csv": "",
+                                "events.jsonl": ""})
+    monkeypatch.setattr(os, "write", real_write)
+    assert (tmp_path / "b" / "rewards.csv").read_text() == ",".join(REWARD_COLUMNS) + "\n"
+    recorder.close()
+
+
 def test_a_second_recorder_in_a_directory_being_written_is_refused_and_touches_nothing(tmp_path):
     out = tmp_path / "run"
     first = RunRecorder(out, {"run": {"seed": 1}}, windows_per_iteration=2, measured_s=2.5)
