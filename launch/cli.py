@@ -842,7 +842,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "and waits), or drive real modules with a process that serves the same keys")
     run.add_argument("--secure", action="store_true",
                      help="zenoh engine: put the robot behind a router with user/password authentication and access "
-                          "control: each module may publish only its own set-points and outgoing clock links")
+                          "control: each module may publish only its own set-points, status and outgoing clock links")
     run.add_argument("--secure-listen", metavar="ENDPOINT", default=None, type=endpoint,
                      help="zenoh engine, with --secure: let the router listen here too, for modules on other hosts, "
                           "e.g. tcp/0.0.0.0:7448 (it always listens on 127.0.0.1)")
