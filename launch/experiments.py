@@ -528,6 +528,29 @@ class SweepResult:
     failed: dict[str, str]
 
 
+WORKER_STOP_S = 120.0
+"""Wall seconds a stopped worker's trial may take to close (its processes stopped, its files
+written) before the worker is killed."""
+
+
+def stop_workers(workers: list, stop_s: float = WORKER_STOP_S) -> None:
+    """SIGTERM to each worker process until it has ended, SIGKILL after stop_s. The running
+    trial closes its files with status "interrupted". One SIGTERM is not enough: a worker whose
+    trial is in its clean-up ignores it (stop_signals_ignored), then takes the next trial queued
+    or waits in the pool for one, and the sweep waited for it for ever once a stopped sibling's
+    exit had broken the pool."""
+    deadline = time.monotonic() + stop_s
+    while (alive := [w for w in workers if w.is_alive()]) and time.monotonic() < deadline:
+        for worker in alive:
+            worker.terminate()
+        for worker in alive:
+            worker.join(SIGNAL_CHECK_S / len(alive))
+    for worker in alive:
+        log.warning("a worker did not end within %g s of its stop: killed", stop_s)
+        worker.kill()
+        worker.join()
+
+
 MAX_WORKER_DEATHS = 2
 """A trial whose worker process died (killed, out of memory) is run again in a new pool, up to
 this many deaths in all: its pool's other trials die with it (the pool ends every worker), and
@@ -669,9 +692,7 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
     except KeyboardInterrupt:
         for future in running:
             future.cancel()
-        for process in list((getattr(pool, "_processes", None) or {}).values()):
-            if process.is_alive():
-                process.terminate()  # SIGTERM: the trial closes its files with status "interrupted"
+        stop_workers(list((getattr(pool, "_processes", None) or {}).values()))
         pool.shutdown(wait=True, cancel_futures=True)
         raise
     finally:

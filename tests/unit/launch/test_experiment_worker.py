@@ -83,3 +83,40 @@ def test_a_stopped_worker_leaves_the_resource_tracker_nothing_to_warn_of(tmp_pat
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "leaked semaphore" not in done.stderr, done.stderr
+
+
+A_SWEEP_STOPPED_IN_A_TRIALS_CLEAN_UP = """
+import multiprocessing, os, sys, time
+from concurrent.futures import ProcessPoolExecutor
+from launch import experiments
+from launch.cli import stop_signals_ignored
+
+def trial_in_its_clean_up(path):
+    with stop_signals_ignored():  # as execute_run ends a trial: the sweep's SIGTERM lands here
+        open(path, "w").close()
+        time.sleep(1.5)
+    return "completed"
+
+if __name__ == "__main__":
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=experiments._worker_init)
+    future = pool.submit(trial_in_its_clean_up, sys.argv[1])
+    while not os.path.exists(sys.argv[1]):
+        time.sleep(0.01)
+    workers = list(pool._processes.values())
+    experiments.stop_workers(workers, stop_s=60.0)
+    print([worker.exitcode for worker in workers], flush=True)
+    pool.shutdown(wait=True, cancel_futures=True)
+"""
+
+
+def test_a_worker_that_missed_the_sweeps_stop_in_its_trials_clean_up_is_stopped_once_idle(tmp_path):
+    """A Ctrl-C while a trial closed (SIGTERM ignored there) left its worker waiting in the pool,
+    or running the next trial whole; the sweep then hung at its exit until it was killed."""
+    script = tmp_path / "sweep.py"
+    script.write_text(A_SWEEP_STOPPED_IN_A_TRIALS_CLEAN_UP)
+    done = subprocess.run([sys.executable, str(script), str(tmp_path / "cleaning-up")], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    # Ended by a later SIGTERM once idle (sys.exit, or the default action of the next one while
+    # it exits), not killed after stop_s.
+    assert done.stdout.strip() in ("[0]", "[-15]"), done.stdout + done.stderr
