@@ -664,7 +664,7 @@ def run_distributed(
             log.warning("no final report from module %s within %g s of the world's end (hung, or stopped): the run "
                         "is closed without it", ", ".join(sorted(unfinished)), FINAL_REPORT_WAIT_S)
         with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
-            let_children_end(children, unfinished | (children.running_modules() - collector.modules_at(config.n_ticks)))
+            let_children_end(children, reported=set(collector.final))
     except EngineError as failed:
         gave_up = str(failed)[:MAX_REASON_CHARS]
         raise
@@ -673,14 +673,15 @@ def run_distributed(
             _clean_up(robot, children, session, tracer, inbox, collector, recorder, gave_up)
 
 
-def let_children_end(children: Children, not_awaited: set[str], wait_s: float = OWN_EXIT_WAIT_S) -> None:
+def let_children_end(children: Children, reported: set[str], wait_s: float = OWN_EXIT_WAIT_S) -> None:
     """Give the children of a complete run wait_s of wall time, all together, to end on their
     own before the clean-up stops them: not the router (it serves the others until they are
-    done, and ends only when stopped), nor the modules not_awaited (no final report: hung; or
-    detached, whose process, if it still runs, is hung or about to end)."""
+    done, and ends only when stopped), and of the modules only those ``reported`` (their final
+    report is in): one without it is hung, or was detached, and would not end on its own."""
     deadline = time.monotonic() + wait_s
     for name, p in children.procs.items():
-        if name == "router" or module_of(name) in not_awaited:
+        module = module_of(name)
+        if name == "router" or (module is not None and module not in reported):
             continue
         try:
             p.wait(max(0.0, deadline - time.monotonic()))

@@ -538,9 +538,10 @@ def test_a_complete_run_waits_for_its_children_to_end_but_not_for_a_hung_module_
             self.waited = True
 
     children = Children()
-    children.procs = {name: Ending() for name in ("router", "world", "reward", "module-spine", "module-world")}
-    let_children_end(children, not_awaited={"spine", "world"}, wait_s=1.0)  # a module may be named "world"
-    assert {name for name, p in children.procs.items() if p.waited} == {"world", "reward"}
+    children.procs = {name: Ending() for name in ("router", "world", "reward", "module-spine", "module-world",
+                                                  "module-front")}
+    let_children_end(children, reported={"front"}, wait_s=1.0)  # a module may be named "world"
+    assert {name for name, p in children.procs.items() if p.waited} == {"world", "reward", "module-front"}
 
 
 def test_a_process_still_running_when_its_name_is_started_again_is_stopped_too(tmp_path):
