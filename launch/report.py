@@ -119,7 +119,12 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
     at this scale would give them (the engine aside; a re-evaluation's initial θ is its
     source's final θ)."""
     conditions: dict[tuple[str, str], Condition] = {}
-    found = sorted({int(p.name[4:]) for p in out_dir.glob("*/*/seed*") if p.name[4:].isdigit()})
+    seeds_of: dict[str, set[int]] = {}
+    """Per experiment, the seeds it has a folder of."""
+    for folder in out_dir.glob("*/*/seed*"):
+        if folder.name[4:].isdigit():
+            seeds_of.setdefault(folder.parent.parent.name, set()).add(int(folder.name[4:]))
+    found = sorted(set().union(*seeds_of.values()))
     planned = {trial.rel_dir: trial for experiment in experiments
                for trial in ex.plan(experiment, found, scale, "inproc")}
 
@@ -138,10 +143,6 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
         lacking = [name for name in settings_missing_from(run.config) if name.split(".")[0] in differing]
         older = f"; its config.json, of an older version, lacks {', '.join(lacking)}" if lacking else ""
         return f"run with other settings than the sweep's ({', '.join(differing)} differ{older})"
-
-    def run_seeds(experiment: str) -> set[int]:
-        """The seeds of which the experiment has a folder."""
-        return {int(p.name[4:]) for p in out_dir.glob(f"{experiment}/*/seed*") if p.name[4:].isdigit()}
 
     def seeds(rel: str) -> list[str]:
         folder = out_dir / rel
@@ -176,7 +177,7 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
                 condition.rows.append(row)
         for rel_dir, trial in planned.items():  # a re-evaluation that never started: its source failed
             if (rel_dir.rsplit("/", 1)[0] == rel and not (out_dir / rel_dir).is_dir() and trial.source is not None
-                    and trial.seed in run_seeds(trial.experiment) and (out_dir / trial.source).is_dir()
+                    and trial.seed in seeds_of.get(trial.experiment, ()) and (out_dir / trial.source).is_dir()
                     and not ex.is_completed(out_dir / trial.source)):
                 condition.uncounted.append((rel_dir, f"not run, as its source {trial.source} did not complete"))
 
