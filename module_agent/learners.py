@@ -10,8 +10,9 @@ A new learner is a subclass of ``Learner`` with its own ``name`` (the --learner 
 methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as
 rewards.csv records them), and ``state``/``load_state`` for whatever it keeps beyond θ, the
 iteration and the random stream (a restarted module resumes from them; ``load_state`` gets
-them back from a file, and raises KeyError, TypeError or ValueError for what it cannot take). A factory of it in
-this module's ``LEARNERS`` makes it a choice of ``roombots run --learner`` in both engines. Every
+them back from a file, and raises KeyError, TypeError or ValueError for what it cannot take).
+A factory of it in this module's ``LEARNERS`` makes it a choice of ``roombots run --learner``
+in both engines. Every
 process of a run (the launcher, each module, on any host) builds ``LEARNERS`` on its own, so a learner of
 another package is declared as an entry point of the group ``roombots.learners`` in that
 package's pyproject.toml, ``hill = "my_package.hill:make_hill"``, where ``make_hill(theta, rng,
