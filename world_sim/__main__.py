@@ -232,7 +232,8 @@ class WorldProcess:
                     self.stopped = is_stop(payload)
                 elif kind == "alive":
                     module_id = keys.parse_key(key).ident
-                    if payload == GONE and module_id in self.modules:
+                    # After the stop, modules end on their own: that is no loss.
+                    if payload == GONE and module_id in self.modules and not self.stopped:
                         self._fail(module_id, "module_lost")
                 else:
                     message = SetPoints.decode(payload)

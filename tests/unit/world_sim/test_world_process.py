@@ -124,6 +124,24 @@ def test_set_points_for_a_tick_not_yet_released_are_dropped():
     assert world.attendance.latest["front"].tick == 3 and inbox.dropped == 2
 
 
+def test_a_module_that_ends_after_the_stop_is_not_lost_but_one_before_it_is():
+    """A stopped run's modules end on their own; a stop a user gave a run over a shared router
+    recorded them as module_lost faults when their ends came in just after it."""
+    from bus.runtime import GONE, Inbox
+    from bus.schema import STOP, Control
+
+    inbox = Inbox()
+    for key, payload in ((keys.liveliness_key("robot", "module", "front"), GONE),
+                         (keys.control_key("robot"), Control(STOP).encode()),
+                         (keys.liveliness_key("robot", "module", "hind"), GONE)):
+        inbox._queue.put((key, payload))
+    failed = []
+    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False,
+                            _fail=lambda module_id, why: failed.append((module_id, why)))
+    WorldProcess._pump(world, 0.0)
+    assert world.stopped and failed == [("front", "module_lost")]
+
+
 def test_a_failed_module_detached_and_plugged_in_again_is_a_fresh_one():
     """The world (World.detach) forgets its lock; the process must forget its --fail too, or
     the new module's process dying would leave it driven by its last set-points, unlocked."""
