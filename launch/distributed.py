@@ -161,24 +161,34 @@ class Children:
         return {module for name, p in self.procs.items() if (module := module_of(name)) is not None and p.poll() is None}
 
     def stop(self) -> None:
-        """SIGTERM to every process still running, and SIGKILL to any still running
-        STOP_GRACE_S later (a hung or stopped process, or one whose last messages wait on a
-        router that is gone), with one warning that names them."""
+        """Stop every process still running: the world first, then the others. Each gets
+        SIGTERM, and SIGKILL if still running STOP_GRACE_S later (a hung or stopped process,
+        or one whose last messages wait on a router that is gone), with one warning that
+        names them. The world goes first because it records a module whose process ends as
+        lost: the stop sent over a router could reach it after the modules' ends."""
         every = [*self.procs.items(), *self.superseded]
-        for _, p in every:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + STOP_GRACE_S
-        killed = []
-        for name, p in every:
-            try:
-                p.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
-                killed.append(name)
+        killed = [*_stop_together([(name, p) for name, p in every if name == "world"]),
+                  *_stop_together([(name, p) for name, p in every if name != "world"])]
         if killed:  # one line: all of them, where they wait on a router that is gone
             log.warning("%s did not end within %g s of the stop: killed", ", ".join(dict.fromkeys(killed)), STOP_GRACE_S)
+
+
+def _stop_together(procs: list[tuple[str, subprocess.Popen]]) -> list[str]:
+    """SIGTERM to each of ``procs`` still running, SIGKILL to any still running STOP_GRACE_S
+    later; the names of those killed."""
+    for _, p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + STOP_GRACE_S
+    killed = []
+    for name, p in procs:
+        try:
+            p.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+            killed.append(name)
+    return killed
 
 
 def _wait_for_port(port: int, name: str, proc: subprocess.Popen | None, log_dir: Path, timeout_s: float = 30.0) -> None:

@@ -526,6 +526,35 @@ def test_a_child_that_ignores_its_stop_is_killed_after_the_grace_time(monkeypatc
                 proc.wait()
 
 
+def test_the_world_has_ended_before_the_other_processes_are_stopped(tmp_path):
+    """The world records a module whose process ends as lost: stopped together, a run
+    stopped over a shared router recorded four module_lost faults now and then."""
+    import subprocess
+    import sys
+
+    # Each writes when its SIGTERM came; the world takes 0.3 s more to end.
+    script = ("import signal, sys, time\n"
+              "def end(*_):\n"
+              "    open(sys.argv[1], 'w').write(str(time.monotonic())); time.sleep(float(sys.argv[2])); sys.exit(0)\n"
+              "signal.signal(signal.SIGTERM, end); print(flush=True); time.sleep(60)\n")
+    children = Children()
+    for name, ending_s in (("module-front", 0.0), ("world", 0.3), ("reward", 0.0)):
+        children.procs[name] = subprocess.Popen([sys.executable, "-c", script, str(tmp_path / name), str(ending_s)],
+                                                stdout=subprocess.PIPE)
+    try:
+        for proc in children.procs.values():
+            proc.stdout.readline()  # its handler is in place
+        children.stop()
+        stopped_at_s = {name: float((tmp_path / name).read_text()) for name in children.procs}
+        assert stopped_at_s["world"] + 0.3 < min(stopped_at_s["module-front"], stopped_at_s["reward"])
+        assert {proc.returncode for proc in children.procs.values()} == {0}
+    finally:
+        for proc in children.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
 def test_a_complete_run_waits_for_its_children_to_end_but_not_for_a_hung_module_or_the_router():
     """A module that sent no final report will not end on its own: waiting for it only
     delayed the run's end by OWN_EXIT_WAIT_S (the clean-up stops it)."""
