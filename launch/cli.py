@@ -18,6 +18,8 @@ from collections import Counter
 from pathlib import Path
 from typing import NoReturn
 
+import numpy as np
+
 from bus.runtime import (STOP_SIGNALS, check_writable, log_debug_of_own_packages, make_directory, robot_name,
                          stop_signals_handled)
 from bus.session import endpoint, existing_file
@@ -26,7 +28,7 @@ from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Mor
 from launch.recorder import SWEEP_MANIFEST, OutDirBusy, RunRecorder, make_out_dir, run_in_progress, signals_deferred
 from launch.render import LEAD_IN_S
 from module_agent.cpg import CpgConfig
-from module_agent.learners import SpsaConfig
+from module_agent.learners import SpsaConfig, make_learner
 from module_agent.settings import sharing_a_stream
 from reward_broadcaster.core import RewardConfig
 from world_sim.model_builder import PhysicsConfig, build_robot, check_overlaps, place_bodies, reach_m
@@ -249,6 +251,8 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     refused = mujoco_refuses(morphology, config.world.terrain, config.world.physics)
     if refused:  # here, not once the run's files are written
         raise ValueError(f"MuJoCo cannot build the robot with these settings: {refused}")
+    # Here, not in every module process: a learner of another package that cannot be imported or built.
+    make_learner(config.learner, np.random.default_rng(), config.spsa)
     if (pair := sharing_a_stream({m for _, shape in shapes for m in shape.module_ids})) is not None:
         raise ValueError(f"modules {pair[0]!r} and {pair[1]!r} would draw the same random perturbations "
                          f"(their ids have the same CRC-32, which keys each module's random stream); rename one")

@@ -323,7 +323,8 @@ def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | No
 
 
 def _loaded_when_used(entry: importlib.metadata.EntryPoint) -> LearnerFactory:
-    """A factory that imports the entry's own at its first call; ValueError if it cannot."""
+    """A factory that imports the entry's own at its first call; ValueError if it cannot, or
+    if the entry's factory fails."""
     loaded = []
 
     def factory(theta: np.ndarray, rng: np.random.Generator, spsa: SpsaConfig) -> Learner:
@@ -336,7 +337,11 @@ def _loaded_when_used(entry: importlib.metadata.EntryPoint) -> LearnerFactory:
             if not callable(made):
                 raise ValueError(f"the learner {entry.name!r} ({entry.value}) is {made!r}, no factory of learners")
             loaded.append(made)
-        return loaded[0](theta, rng, spsa)
+        try:
+            return loaded[0](theta, rng, spsa)
+        except Exception as err:  # a package's own code can fail in any way
+            raise ValueError(f"the learner {entry.name!r} ({entry.value}) cannot be built: "
+                             f"{type(err).__name__}: {err}") from None
 
     return factory
 

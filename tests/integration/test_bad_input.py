@@ -146,6 +146,28 @@ def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path, c
     assert not out.exists()
 
 
+@pytest.mark.parametrize("value, message", [
+    ("no_such_package_of_learners:make", "the learner 'broken' (no_such_package_of_learners:make) cannot be loaded: "
+                                         "ModuleNotFoundError: No module named 'no_such_package_of_learners'"),
+    ("tests.unit.module_agent.test_learners:make_misnamed", "the learner 'broken' builds a learner named"),
+    ("module_agent.learners:RandomSearchLearner", "the learner 'broken' (module_agent.learners:RandomSearchLearner) "
+                                                  "cannot be built: TypeError:"),
+])
+def test_a_learner_of_another_package_that_cannot_be_built_is_refused_before_the_run(value, message, tmp_path, capsys,
+                                                                                      monkeypatch):
+    """It was first built in the run: a traceback, beside a run folder of 0 windows."""
+    from importlib.metadata import EntryPoint
+
+    from module_agent import learners
+
+    entry = EntryPoint("broken", value, learners.LEARNER_ENTRY_POINTS)
+    monkeypatch.setitem(learners.LEARNERS, "broken", learners._loaded_when_used(entry))
+    out = tmp_path / "out"
+    code, err = roombots_here(capsys, "run", "--learner", "broken", "--duration", "4", "--out", str(out))
+    assert code == 2 and err.strip().splitlines()[-1].startswith(f"roombots run: error: {message}"), err
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("command", [["run", "--robot", "type3"], ["bench", "--robots", "type3"],
                                      ["render", "nowhere", "--out", "x.mp4"], ["plot", "nowhere"],
                                      ["experiment", "all", "--report-only", "--out", "nowhere"]])
