@@ -265,6 +265,8 @@ class Collector:
         self.reported: dict[str, dict[tuple[int, bool], tuple]] = {}
         """module -> (window, final) -> what its latest REPORTS_REMEMBERED reports said: a second
         report of a window must say the same."""
+        self.reported_before_restart: dict[str, int] = {}
+        """module -> the last window its process had reported when the launcher restarted it."""
         self.finished_at: float | None = None
         """Wall time at which the world reported the end of the run."""
 
@@ -309,8 +311,10 @@ class Collector:
         said = (status.kind, status.iteration, status.theta, status.theta_run)
         reported = self.reported.setdefault(status.module, {})
         first = reported.setdefault((status.window, status.final), said)
-        if first is not said:  # a report again: a copy on the way, or a module restarted within its window
-            if first != said:
+        if first is not said:  # a report again: a copy on the way, or a restarted module's
+            # A restarted module resumes from its checkpoint and may miss rewards its former
+            # process had learnt from: its reports of those windows may differ; the first stand.
+            if first != said and status.window > self.reported_before_restart.get(status.module, -1):
                 raise MessageError(f"a second report of {status.module}'s window {status.window}, unlike the first: "
                                    f"do two processes run {status.module}? (start each module once)")
             return
@@ -334,6 +338,10 @@ class Collector:
             self.first_reported_at.setdefault(report, self.clock())
             self.flush_estimates()
         self._flush_rewards()
+
+    def restarted(self, module: str) -> None:
+        """The launcher restarted the module's process (see on_status)."""
+        self.reported_before_restart[module] = max((window for window, _ in self.reported.get(module, ())), default=-1)
 
     def flush_estimates(self, everything: bool = False) -> None:
         """Write the θ rows of the (tick, iteration) reports that are ready, in order (see the class)."""
@@ -934,6 +942,8 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
                 log.warning("%s; restarting it", exited(name, code, log_file))
                 children.restart(name, log_dir)
                 silent.forget(name)
+                if (module := module_of(name)) is not None:
+                    collector.restarted(module)
                 recorder.event(recorder.heard_until_s, "process_restarted", process=name)
             elif name == "reward":
                 raise EngineError(f"{exited('the reward broadcaster', code, log_file)}; without it no "

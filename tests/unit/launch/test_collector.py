@@ -397,6 +397,27 @@ def test_a_second_report_of_a_window_is_taken_once_and_one_unlike_the_first_is_r
 
 
 
+def test_a_restarted_module_may_report_a_window_its_former_process_reported_otherwise(tmp_path):
+    """Resumed from its checkpoint, it missed a reward its former process had learnt from: the
+    launcher took its report for a second process's, and counted it as dropped."""
+    import pytest
+
+    from bus.schema import MessageError
+
+    collector = collector_for(tmp_path, RunConfig(robot="type1", duration_s=20.0))
+    collector.on_status(report("spine", 1))
+    collector.restarted("spine")
+    resumed = Status("spine", WINDOWS_PER_ITERATION, "plus", 0, (0.3,) * 9, THETA, False, 0)
+    collector.on_status(resumed)
+    for module in ("front", "hind", "left", "right"):
+        collector.on_status(report(module, 1))
+    spine = next(line for line in (tmp_path / "theta.csv").read_text().splitlines() if ",spine," in line)
+    assert float(spine.split(",")[3]) == report("spine", 1).theta[0], "the first report's θ"
+    with pytest.raises(MessageError, match="a second report of spine's window 3, unlike the first"):
+        for theta in (0.4, 0.5):  # a later window, reported twice otherwise, is two processes again
+            collector.on_status(Status("spine", WINDOWS_PER_ITERATION + 1, "minus", 1, (theta,) * 9, THETA, False, 0))
+
+
 def test_the_launcher_remembers_only_a_modules_latest_reports(tmp_path):
     """A run of MAX_TICKS would otherwise hold some 4 GB of reports."""
     from launch.distributed import REPORTS_REMEMBERED

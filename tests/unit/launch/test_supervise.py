@@ -104,6 +104,10 @@ class FakeCollector:
         self.clock = clock
         self.ends_at_s = ends_at_s
         self.flushes = 0
+        self.restarted_modules: list[str] = []
+
+    def restarted(self, module: str) -> None:
+        self.restarted_modules.append(module)
 
     def done(self, modules) -> bool:
         return self.clock.now_s >= self.ends_at_s
@@ -140,6 +144,17 @@ def test_a_dead_broadcaster_is_restarted_while_reports_stream_in(tmp_path):
     assert recorder.events[0][0] <= CHECK_INTERVAL_S + 0.01
     assert inbox.dropped > 400
     assert collector.flushes >= 5.0 / CHECK_INTERVAL_S - 1
+
+
+def test_the_collector_is_told_of_a_restarted_module_but_not_of_the_broadcaster(tmp_path):
+    """Its reports of windows its former process reported may differ (Collector.restarted)."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs["module-world"] = FakeProcess(returncode=-9)  # a module may be named "world"
+    collector, recorder = FakeCollector(clock, ends_at_s=1.0), FakeRecorder(clock)
+    supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+              start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
+    assert children.restarts == {"reward": 1, "module-world": 1} and collector.restarted_modules == ["world"]
 
 
 def test_a_world_gone_before_the_end_stops_the_run_after_the_grace(tmp_path):
