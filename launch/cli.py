@@ -252,7 +252,12 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
     if refused:  # here, not once the run's files are written
         raise ValueError(f"MuJoCo cannot build the robot with these settings: {refused}")
     # Here, not in every module process: a learner of another package that cannot be imported or built.
-    make_learner(config.learner, np.random.default_rng(), config.spsa)
+    try:
+        make_learner(config.learner, np.random.default_rng(), config.spsa)
+    except ValueError:
+        raise
+    except Exception as err:  # a package's own code can fail in any way
+        raise ValueError(f"the learner {config.learner!r} cannot be built: {type(err).__name__}: {err}") from None
     if (pair := sharing_a_stream({m for _, shape in shapes for m in shape.module_ids})) is not None:
         raise ValueError(f"modules {pair[0]!r} and {pair[1]!r} would draw the same random perturbations "
                          f"(their ids have the same CRC-32, which keys each module's random stream); rename one")

@@ -243,6 +243,8 @@ def make_learner(name: str, rng: np.random.Generator, spsa: SpsaConfig, theta: n
     if name not in LEARNERS:
         raise ValueError(f"learner must be one of {', '.join(LEARNERS)}, got {name!r}")
     learner = LEARNERS[name](np.full(N_PARAMS, 0.5) if theta is None else theta, rng, spsa)
+    if not isinstance(learner, Learner):
+        raise ValueError(f"the learner {name!r} builds a {type(learner).__name__}, no Learner")
     if learner.name != name:  # its checkpoints name it, and a restarted module rebuilds it by that name
         raise ValueError(f"the learner {name!r} builds a learner named {learner.name!r}: its class's name must be "
                          f"{name!r}")
@@ -312,7 +314,7 @@ def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | No
     LEARNER_ENTRY_POINTS (``entries``: those, by default): each entry's name is its --learner
     choice, its object a factory as LEARNERS holds, imported only when a learner of it is
     first built (so a process imports no package of a learner it does not run, and a package
-    may import this module first). One whose name is no LEARNER_NAME or is taken is left out
+    may import this module first; `roombots run` builds the run's once before it starts). One whose name is no LEARNER_NAME or is taken is left out
     with a warning: a broken package must not stop runs of the other learners."""
     for entry in importlib.metadata.entry_points(group=LEARNER_ENTRY_POINTS) if entries is None else entries:
         if not LEARNER_NAME.fullmatch(entry.name) or entry.name in LEARNERS:
@@ -323,8 +325,7 @@ def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | No
 
 
 def _loaded_when_used(entry: importlib.metadata.EntryPoint) -> LearnerFactory:
-    """A factory that imports the entry's own at its first call; ValueError if it cannot, or
-    if the entry's factory fails."""
+    """A factory that imports the entry's own at its first call; ValueError if it cannot."""
     loaded = []
 
     def factory(theta: np.ndarray, rng: np.random.Generator, spsa: SpsaConfig) -> Learner:
@@ -337,11 +338,7 @@ def _loaded_when_used(entry: importlib.metadata.EntryPoint) -> LearnerFactory:
             if not callable(made):
                 raise ValueError(f"the learner {entry.name!r} ({entry.value}) is {made!r}, no factory of learners")
             loaded.append(made)
-        try:
-            return loaded[0](theta, rng, spsa)
-        except Exception as err:  # a package's own code can fail in any way
-            raise ValueError(f"the learner {entry.name!r} ({entry.value}) cannot be built: "
-                             f"{type(err).__name__}: {err}") from None
+        return loaded[0](theta, rng, spsa)
 
     return factory
 

@@ -150,8 +150,9 @@ def test_bad_options_stop_the_run_with_exit_code_2(options, message, tmp_path, c
     ("no_such_package_of_learners:make", "the learner 'broken' (no_such_package_of_learners:make) cannot be loaded: "
                                          "ModuleNotFoundError: No module named 'no_such_package_of_learners'"),
     ("tests.unit.module_agent.test_learners:make_misnamed", "the learner 'broken' builds a learner named"),
-    ("module_agent.learners:RandomSearchLearner", "the learner 'broken' (module_agent.learners:RandomSearchLearner) "
-                                                  "cannot be built: TypeError:"),
+    ("module_agent.learners:RandomSearchLearner", "the learner 'broken' cannot be built: TypeError: "
+                                                  "RandomSearchLearner.__init__() takes 3 positional arguments"),
+    ("builtins:slice", "the learner 'broken' builds a slice, no Learner"),  # a factory of something else
 ])
 def test_a_learner_of_another_package_that_cannot_be_built_is_refused_before_the_run(value, message, tmp_path, capsys,
                                                                                       monkeypatch):
