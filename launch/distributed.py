@@ -119,7 +119,7 @@ def module_of(process: str) -> str | None:
 
 @dataclass
 class Children:
-    """The processes the launcher started, stopped together."""
+    """The processes the launcher started, stopped together, the world first (see stop)."""
 
     procs: dict[str, subprocess.Popen] = field(default_factory=dict)
     argv: dict[str, list[str]] = field(default_factory=dict)
@@ -903,12 +903,16 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
     world = Loss(lambda: None if collector.finished_at is not None else world_gone(), clock)
     next_check = clock()
     elsewhere = collector.modules_at(collector.config.n_ticks) if external_modules else frozenset()
+
+    def take(item: tuple[str, bytes]) -> None:
+        _dispatch(collector, inbox, *item)
+        while collector.attached:
+            start_module(collector.attached.pop(0))
+
     while not collector.done(children.running_modules() | elsewhere):
         item = inbox.get(CHECK_INTERVAL_S)
         if item is not None:
-            _dispatch(collector, inbox, *item)
-            while collector.attached:
-                start_module(collector.attached.pop(0))
+            take(item)
         now = clock()
         if now < next_check:
             continue
@@ -943,6 +947,8 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
                 children.restart(name, log_dir)
                 silent.forget(name)
                 if (module := module_of(name)) is not None:
+                    for item in inbox.pending():  # the former process's last reports, if still queued
+                        take(item)
                     collector.restarted(module)
                 recorder.event(recorder.heard_until_s, "process_restarted", process=name)
             elif name == "reward":

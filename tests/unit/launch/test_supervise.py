@@ -92,6 +92,13 @@ class BusyInbox:
     def drop(self, key, error) -> None:
         self.dropped += 1
 
+    queued: list[tuple[str, bytes]] = []
+    """What pending() takes: nothing, unless a test queues it."""
+
+    def pending(self) -> list[tuple[str, bytes]]:
+        taken, self.queued = self.queued, []
+        return taken
+
 
 class FakeCollector:
     """A run that ends after a given wall time."""
@@ -104,10 +111,14 @@ class FakeCollector:
         self.clock = clock
         self.ends_at_s = ends_at_s
         self.flushes = 0
-        self.restarted_modules: list[str] = []
+        self.heard: list[str] = []
+        """The reports and restarts it was given, in order."""
 
     def restarted(self, module: str) -> None:
-        self.restarted_modules.append(module)
+        self.heard.append(f"restarted {module}")
+
+    def on_status(self, status) -> None:
+        self.heard.append(f"status of {status.module}'s window {status.window}")
 
     def done(self, modules) -> bool:
         return self.clock.now_s >= self.ends_at_s
@@ -146,15 +157,20 @@ def test_a_dead_broadcaster_is_restarted_while_reports_stream_in(tmp_path):
     assert collector.flushes >= 5.0 / CHECK_INTERVAL_S - 1
 
 
-def test_the_collector_is_told_of_a_restarted_module_but_not_of_the_broadcaster(tmp_path):
-    """Its reports of windows its former process reported may differ (Collector.restarted)."""
+def test_the_collector_is_told_of_a_restarted_module_after_its_former_process_reports(tmp_path):
+    """Its reports of windows its former process reported may differ (Collector.restarted):
+    a last report still queued must count among the former process's."""
+    from bus.schema import Status
+
     clock = FakeClock()
     children, inbox = FakeChildren(), BusyInbox(clock)
     children.procs["module-world"] = FakeProcess(returncode=-9)  # a module may be named "world"
+    inbox.queued = [(keys.status_key("robot", "world"), Status("world", 7, "minus", 3, (0.5,) * 9, (0.5,) * 9, False, 0).encode())]
     collector, recorder = FakeCollector(clock, ends_at_s=1.0), FakeRecorder(clock)
     supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
               start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
-    assert children.restarts == {"reward": 1, "module-world": 1} and collector.restarted_modules == ["world"]
+    assert children.restarts == {"reward": 1, "module-world": 1}
+    assert collector.heard == ["status of world's window 7", "restarted world"], "and none for the broadcaster"
 
 
 def test_a_world_gone_before_the_end_stops_the_run_after_the_grace(tmp_path):
