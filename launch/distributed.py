@@ -610,6 +610,7 @@ def run_distributed(
     session = tracer = None
     inbox = Inbox()
     gave_up = ""  # why, for the processes started by hand
+    external_world_up: Callable[[], bool] = lambda: False  # a world started by hand, once its token is watched
     try:
         if options.router:  # before anything starts: see session_of_a_free_name
             session = session_of_a_free_name(net, robot, options.router)
@@ -634,6 +635,7 @@ def run_distributed(
                                     router_link_gone(session, options.router or "of --secure"))
                        if options.router or options.secure else lambda: None)
         if options.external_world:
+            external_world_up = functools.partial(tokens.up, "world")
             wait_for_external_world(session, robot, spec_path, router_gone)
 
             def world_gone() -> str | None:
@@ -688,7 +690,7 @@ def run_distributed(
         raise
     finally:
         with stop_signals_ignored():
-            _clean_up(robot, children, session, tracer, inbox, collector, recorder, gave_up)
+            _clean_up(robot, children, session, tracer, inbox, collector, recorder, gave_up, external_world_up)
 
 
 def let_children_end(children: Children, reported: set[str], wait_s: float = OWN_EXIT_WAIT_S) -> None:
@@ -708,9 +710,11 @@ def let_children_end(children: Children, reported: set[str], wait_s: float = OWN
 
 
 def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, collector: Collector,
-              recorder: RunRecorder, gave_up: str = "") -> None:
+              recorder: RunRecorder, gave_up: str = "", external_world_up: Callable[[], bool] = lambda: False) -> None:
     """Stop every process (gave_up: why the run failed, "" if it did not), finish the trace
-    and write what the reports still hold."""
+    and write what the reports still hold. A world started by hand (``external_world_up()``:
+    its token is up) is given STOP_GRACE_S to end on the stop before the modules are stopped,
+    as Children.stop does with its own world."""
     if session is not None:
         stop = Control(STOP, gave_up).encode()
         try:
@@ -719,6 +723,9 @@ def _clean_up(robot: str, children: Children, session, tracer, inbox: Inbox, col
             pass
         if tracer is not None:
             tracer.record(keys.control_key(robot), time.time_ns(), stop)
+        deadline = time.monotonic() + STOP_GRACE_S
+        while external_world_up() and time.monotonic() < deadline:
+            time.sleep(0.05)
     children.stop()
     if tracer is not None:
         tracer.close()
