@@ -353,7 +353,7 @@ def test_a_sweep_stops_on_a_sigterm_that_lands_in_one_of_its_threads(tmp_path):
                                       text=True) as (sweep, trial_rewards):
         sigterm_a_thread_other_than_the_main_one(sweep.pid)  # the pool's
         _, err = sweep.communicate(timeout=30)
-    assert sweep.returncode != 0
+    assert sweep.returncode == 130 and "Traceback" not in err, err
     assert json.loads((trial_rewards.parent / "summary.json").read_text())["status"] == "interrupted", err
 
 

@@ -31,7 +31,10 @@ def hosts():
     names = {h: f"rb{h}{tag}" for h in "abc"}
     try:
         for name in names.values():
-            ip("netns", "add", name)
+            try:
+                ip("netns", "add", name)
+            except subprocess.CalledProcessError as err:  # root without CAP_SYS_ADMIN (a container)
+                pytest.skip(f"cannot make a network namespace: {err.stderr.decode().strip()}")
             ip("-n", name, "link", "set", "lo", "up")
         for host, (a_addr, h_addr) in LINKS.items():
             a_end, h_end = f"v{host}a{tag}", f"v{host}h{tag}"

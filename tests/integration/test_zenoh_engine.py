@@ -280,15 +280,17 @@ def test_a_first_stop_signal_during_the_clean_up_cannot_cut_it_short(tmp_path, c
     from tests.in_process_cli import roombots_here
 
     stop = distributed.Children.stop
+    signalled = []
 
     def stop_with_a_signal(children):
         os.kill(os.getpid(), signal.SIGTERM)
+        signalled.append(True)
         stop(children)
 
     monkeypatch.setattr(distributed.Children, "stop", stop_with_a_signal)
     out = tmp_path / "run"
     code, err = roombots_here(capsys, "run", "--duration", "5", "--trace", "--out", str(out), "--no-progress")
-    assert code == 0, err
+    assert code == 0 and signalled == [True], err
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "completed" and "launcher_dropped_messages" in summary
     assert (out / "trace.mcap").read_bytes().endswith(b"\x89MCAP0\r\n"), "the trace's footer is written"

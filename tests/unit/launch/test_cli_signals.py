@@ -85,7 +85,7 @@ def test_a_stop_before_the_run_starts_ends_with_one_line(monkeypatch, capsys):
     assert capsys.readouterr().err == "interrupted\n"
 
 
-def roombots_process(*args: str):
+def roombots_process(*args: str, env: dict[str, str] | None = None):
     """`python -m launch ARGS` in a process of its own, which dies with pytest."""
     import subprocess
     import sys
@@ -93,21 +93,23 @@ def roombots_process(*args: str):
     from tests.integration.conftest import dies_with_pytest
 
     return subprocess.Popen([sys.executable, "-m", "launch", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True, preexec_fn=dies_with_pytest)
+                            text=True, preexec_fn=dies_with_pytest, env=env)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_stop_signal_while_the_command_line_still_loads_ends_it_in_one_line(sig, tmp_path):
     """MuJoCo's and Numba's imports take a second or more, before launch.cli can handle a
-    signal: it used to print a traceback from deep inside one of them."""
-    from pathlib import Path
+    signal: it used to print a traceback from deep inside one of them. Here MuJoCo's import
+    never ends (a module of that name that waits), so the signal surely comes during it."""
+    import os
 
     from tests.integration.conftest import wait_until_it_catches_sigterm
 
+    (tmp_path / "mujoco.py").write_text("import time\nwhile True:\n    time.sleep(0.01)\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(tmp_path), os.environ.get("PYTHONPATH")]))}
     command = roombots_process("run", "--duration", "5", "--engine", "inproc", "--no-progress", "--out",
-                               str(tmp_path / "run"))
+                               str(tmp_path / "run"), env=env)
     wait_until_it_catches_sigterm(command.pid)
-    assert "mujoco" not in Path(f"/proc/{command.pid}/maps").read_text(), "launch.cli must still be loading"
     command.send_signal(sig)
     out, err = command.communicate(timeout=60)
     assert command.returncode == 130 and err == "interrupted\n", err
@@ -122,7 +124,10 @@ def test_a_stop_signal_once_the_run_has_ended_leaves_its_exit_code_alone(tmp_pat
     import time
 
     assert "online velocity" in command.stdout.readline()
-    time.sleep(0.05)  # the interpreter's exit takes some 0.3 s here, once it has flushed stdout
-    command.send_signal(signal.SIGTERM)
+    signals = 0
+    while command.poll() is None:  # until it has exited, which takes some 0.3 s once stdout is flushed
+        command.send_signal(signal.SIGTERM)
+        signals += 1
+        time.sleep(0.01)
     command.communicate(timeout=60)
-    assert command.returncode == 0
+    assert command.returncode == 0 and signals >= 1

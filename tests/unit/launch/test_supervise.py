@@ -586,26 +586,30 @@ def test_the_world_has_ended_before_the_other_processes_are_stopped(tmp_path):
                 proc.wait()
 
 
-@pytest.mark.parametrize("ends_after_s, waited", [(0.3, True), (60.0, False)])
-def test_the_clean_up_stops_the_modules_once_a_world_started_by_hand_has_ended(monkeypatch, ends_after_s, waited):
+@pytest.mark.parametrize("ends_after_s, stopped_after_s", [(0.3, 0.3), (60.0, 3.0)])
+def test_the_clean_up_stops_the_modules_once_a_world_started_by_hand_has_ended(monkeypatch, ends_after_s,
+                                                                                 stopped_after_s):
     """As with its own world (Children.stop): a world on another host recorded the modules as
     lost when their ends, at their SIGTERM, beat the stop to it. One that does not end within
-    STOP_GRACE_S is waited for no longer."""
-    import time
+    STOP_GRACE_S (3 s) is waited for no longer."""
+    import math
 
     from bus.runtime import Inbox
-    from launch.distributed import _clean_up
+    from launch.distributed import STOP_GRACE_S, _clean_up
 
-    monkeypatch.setattr("launch.distributed.STOP_GRACE_S", 1.0)
-    started_s = time.monotonic()
+    clock = FakeClock()
+
+    def sleep(seconds: float) -> None:
+        clock.now_s += seconds
+
+    monkeypatch.setattr("launch.distributed.time", SimpleNamespace(monotonic=clock, sleep=sleep, time_ns=lambda: 0))
     put, stopped_at_s = [], []
     session = SimpleNamespace(put=lambda key, payload: put.append(key), close=lambda: None)
-    children = SimpleNamespace(stop=lambda: stopped_at_s.append(time.monotonic() - started_s))
-    collector = SimpleNamespace(close=lambda: None)
-    _clean_up("robot", children, session, None, Inbox(), collector, SimpleNamespace(extra_summary={}),
-              external_world_up=lambda: time.monotonic() - started_s < ends_after_s)
-    assert put == [keys.control_key("robot")]
-    assert 0.3 <= stopped_at_s[0] < 0.9 if waited else 1.0 <= stopped_at_s[0] < 3.0
+    children = SimpleNamespace(stop=lambda: stopped_at_s.append(clock.now_s))
+    _clean_up("robot", children, session, None, Inbox(), SimpleNamespace(close=lambda: None),
+              SimpleNamespace(extra_summary={}), external_world_up=lambda: clock.now_s < ends_after_s)
+    assert put == [keys.control_key("robot")] and STOP_GRACE_S == 3.0
+    assert math.isclose(stopped_at_s[0], stopped_after_s, abs_tol=0.051), stopped_at_s
 
 
 def test_a_complete_run_waits_for_its_children_to_end_but_not_for_a_hung_module_or_the_router():
