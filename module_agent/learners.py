@@ -314,8 +314,9 @@ def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | No
     LEARNER_ENTRY_POINTS (``entries``: those, by default): each entry's name is its --learner
     choice, its object a factory as LEARNERS holds, imported only when a learner of it is
     first built (so a process imports no package of a learner it does not run, and a package
-    may import this module first; `roombots run` builds the run's once before it starts). One whose name is no LEARNER_NAME or is taken is left out
-    with a warning: a broken package must not stop runs of the other learners."""
+    may import this module first; `roombots run` builds the run's once before it starts).
+    One whose name is no LEARNER_NAME or is taken is left out with a warning: a broken
+    package must not stop runs of the other learners."""
     for entry in importlib.metadata.entry_points(group=LEARNER_ENTRY_POINTS) if entries is None else entries:
         if not LEARNER_NAME.fullmatch(entry.name) or entry.name in LEARNERS:
             why = "the name is taken" if entry.name in LEARNERS else f"a name must match {LEARNER_NAME.pattern}"
