@@ -917,9 +917,11 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             start_module(collector.attached.pop(0))
 
     while not collector.done(children.running_modules() | elsewhere):
-        item = inbox.get(CHECK_INTERVAL_S)
-        if item is not None:
-            take(item)
+        # A stop that landed between a report's taking from the inbox and its handling lost it.
+        with signals_deferred():
+            item = inbox.get(CHECK_INTERVAL_S)
+            if item is not None:
+                take(item)
         now = clock()
         if now < next_check:
             continue
