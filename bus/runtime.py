@@ -386,8 +386,11 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
         logger.error("%s", err)
         return EXIT_UNUSABLE
     finally:
-        session.close()
-    return 0
+        try:
+            session.close()
+        except Stop as sig:  # its work had ended (the launcher's stop, say) when the signal came
+            logger.info("stopping on %s", sig)
+    return stopped_exit_code()
 
 
 def make_directory(path: Path, option: str) -> None:

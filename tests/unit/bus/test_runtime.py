@@ -175,17 +175,54 @@ sys.exit(run_process(parser.parse_args(), body))
 """
 
 
-def process_whose_body_raises(error: str, *args: str):
-    """A process shell run in a process of its own, whose body raises ``error`` (Python source)
-    once its session is open; its CompletedProcess."""
+PROCESS_SIGNALLED_AS_ITS_SESSION_CLOSES = """
+import argparse, os, signal, sys, time
+import bus.session
+from bus.runtime import add_process_arguments, configure_logging, run_process
+
+class ClosedUnderASignal:
+    def __init__(self, session):
+        self._session = session
+
+    def __getattr__(self, name):
+        return getattr(self._session, name)
+
+    def close(self):
+        os.kill(os.getpid(), signal.SIGTERM)
+        time.sleep(0.5)
+        self._session.close()
+
+open_session = bus.session.open_session
+bus.session.open_session = lambda *args, **kwargs: ClosedUnderASignal(open_session(*args, **kwargs))
+parser = argparse.ArgumentParser()
+add_process_arguments(parser, "nothing")
+configure_logging("test", "", False)
+sys.exit(run_process(parser.parse_args(), lambda session: None))
+"""
+
+
+def process_running(source: str, *args: str):
+    """A process shell (Python ``source``) run in a process of its own; its CompletedProcess."""
     import subprocess
     import sys
 
     from bus.session import free_tcp_port, loopback_endpoint
 
-    return subprocess.run([sys.executable, "-c", PROCESS_WHOSE_BODY_RAISES.format(error=error), "--robot", "r",
-                           "--no-scouting", "--listen", loopback_endpoint(free_tcp_port()), *args],
-                          capture_output=True, text=True, timeout=60)
+    return subprocess.run([sys.executable, "-c", source, "--robot", "r", "--no-scouting", "--listen",
+                           loopback_endpoint(free_tcp_port()), *args], capture_output=True, text=True, timeout=60)
+
+
+def process_whose_body_raises(error: str, *args: str):
+    """A process shell whose body raises ``error`` (Python source) once its session is open."""
+    return process_running(PROCESS_WHOSE_BODY_RAISES.format(error=error), *args)
+
+
+def test_a_process_signalled_as_its_session_closes_ends_in_one_line_with_exit_code_130():
+    """A module that had ended on the launcher's stop was still closing its session when the
+    clean-up's SIGTERM came: a traceback, and exit code 1."""
+    done = process_running(PROCESS_SIGNALLED_AS_ITS_SESSION_CLOSES)
+    assert done.returncode == 130 and "Traceback" not in done.stderr, done.stderr
+    assert "stopping on SIGTERM" in done.stderr
 
 
 def test_an_input_found_unusable_after_the_session_opened_ends_the_process_with_exit_code_2():
