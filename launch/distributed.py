@@ -267,6 +267,9 @@ class Collector:
         report of a window must say the same."""
         self.reported_before_restart: dict[str, int] = {}
         """module -> the last window its process had reported when the launcher restarted it."""
+        self.rejoin_awaited: set[str] = set()
+        """Modules restarted whose new process has not rejoined the world yet: one still out at
+        the world's end (restarted near it) has run no window, so it sends no final report."""
         self.finished_at: float | None = None
         """Wall time at which the world reported the end of the run."""
 
@@ -297,6 +300,8 @@ class Collector:
             self.detached.discard(module)
         elif event.event == "module_detached":
             self.detached.add(module)
+        elif event.event == "module_rejoined":
+            self.rejoin_awaited.discard(module)
         self.recorder.event(event.sim_time_s, event.event, **fields)
 
     def on_status(self, status: Status) -> None:
@@ -340,8 +345,9 @@ class Collector:
         self._flush_rewards()
 
     def restarted(self, module: str) -> None:
-        """The launcher restarted the module's process (see on_status)."""
+        """The launcher restarted the module's process (see on_status and rejoin_awaited)."""
         self.reported_before_restart[module] = max((window for window, _ in self.reported.get(module, ())), default=-1)
+        self.rejoin_awaited.add(module)
 
     def flush_estimates(self, everything: bool = False) -> None:
         """Write the θ rows of the (tick, iteration) reports that are ready, in order (see the class)."""
@@ -399,8 +405,8 @@ class Collector:
 
     def unfinished(self, running_modules: set[str]) -> set[str]:
         """The running modules of the robot at its end whose final report is not in (one
-        detached before the end sends none)."""
-        return (running_modules & self.modules_at(self.config.n_ticks)) - set(self.final)
+        detached before the end sends none, nor one restarted that has not rejoined)."""
+        return (running_modules & self.modules_at(self.config.n_ticks)) - set(self.final) - self.rejoin_awaited
 
     def close(self) -> None:
         self.flush_estimates(everything=True)

@@ -418,6 +418,25 @@ def test_a_restarted_module_may_report_a_window_its_former_process_reported_othe
             collector.on_status(Status("spine", WINDOWS_PER_ITERATION + 1, "minus", 1, (theta,) * 9, THETA, False, 0))
 
 
+def test_a_module_restarted_too_late_to_rejoin_the_world_is_not_waited_for(tmp_path):
+    """Its new process came up after the world's end and waited for ticks: the launcher waited
+    FINAL_REPORT_WAIT_S for a final report that could not come. One that rejoined is waited for."""
+    config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows of 2.5 s
+    modules = set(TYPE1.module_ids)
+    for rejoined in (False, True):
+        collector = collector_for(tmp_path / str(rejoined), config)
+        collector.restarted("left")
+        if rejoined:
+            collector.on_event(Event(9.0, "module_rejoined", json.dumps({"module": "left"})))
+        for window in range(config.n_windows):
+            collector.on_reward(Reward(window, config.reward.window_s * (window + 1), 0.1, 0))
+        collector.on_event(Event(10.0, "timing", json.dumps({"ticking_wall_s": 1.0})))
+        for module in modules - {"left"}:
+            collector.on_status(Status(module, config.n_windows, "plus", 2, THETA, THETA, True, 0))
+        assert collector.done(modules) is not rejoined
+        assert collector.unfinished(modules) == ({"left"} if rejoined else set())
+
+
 def test_the_launcher_remembers_only_a_modules_latest_reports(tmp_path):
     """A run of MAX_TICKS would otherwise hold some 4 GB of reports."""
     from launch.distributed import REPORTS_REMEMBERED
