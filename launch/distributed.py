@@ -962,8 +962,9 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
                 children.restart(name, log_dir)
                 silent.forget(name)
                 if (module := module_of(name)) is not None:
-                    for item in inbox.pending():  # the former process's last reports, if still queued
-                        take(item)
+                    with signals_deferred():  # the former process's last reports, if still queued
+                        for item in inbox.pending():
+                            take(item)
                     collector.restarted(module)
                 recorder.event(recorder.heard_until_s, "process_restarted", process=name)
             elif name == "reward":
