@@ -173,7 +173,8 @@ def test_the_collector_is_told_of_a_restarted_module_after_its_former_process_re
     assert collector.heard == ["status of world's window 7", "restarted world"], "and none for the broadcaster"
 
 
-def test_a_report_taken_from_the_inbox_as_a_stop_lands_is_handled_before_the_stop(tmp_path):
+@pytest.mark.parametrize("handed_over_by", ["get", "pending"])  # the main loop's, or a restart's
+def test_a_report_taken_from_the_inbox_as_a_stop_lands_is_handled_before_the_stop(tmp_path, handed_over_by):
     """A Ctrl-C that came as the inbox handed a report over lost it: its module's θ row of that
     iteration was missing, though the report had come in."""
     import os
@@ -181,13 +182,22 @@ def test_a_report_taken_from_the_inbox_as_a_stop_lands_is_handled_before_the_sto
 
     from bus.schema import Status
 
+    left = keys.status_key("robot", "left"), Status("left", 6, "plus", 3, (0.5,) * 9, (0.5,) * 9, False, 0).encode()
+
     class InboxHandingOverAsTheStopLands(BusyInbox):
+        def hand_over(self):
+            os.kill(os.getpid(), signal.SIGINT)  # handled at the next bytecode: in the return, or just after
+            return left
+
         def get(self, timeout_s):
-            os.kill(os.getpid(), signal.SIGINT)  # handled at the next bytecode: in get's return, or just after
-            return keys.status_key("robot", "left"), Status("left", 6, "plus", 3, (0.5,) * 9, (0.5,) * 9, False, 0).encode()
+            return self.hand_over() if handed_over_by == "get" else super().get(timeout_s)
+
+        def pending(self):
+            return [self.hand_over()] if handed_over_by == "pending" else []
 
     clock = FakeClock()
     children, inbox = FakeChildren(), InboxHandingOverAsTheStopLands(clock)
+    children.procs["module-left"] = FakeProcess(returncode=-9)
     collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
@@ -196,7 +206,7 @@ def test_a_report_taken_from_the_inbox_as_a_stop_lands_is_handled_before_the_sto
                       start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
     finally:
         signal.signal(signal.SIGINT, previous)
-    assert collector.heard == ["status of left's window 6"]
+    assert collector.heard[0] == "status of left's window 6"
 
 
 def test_a_world_gone_before_the_end_stops_the_run_after_the_grace(tmp_path):
