@@ -554,12 +554,13 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except OSError as err:  # a full disk, say: the files hold what was written before
         stopped_with(out_dir, options.sync, f"error: {err}; results up to then are in {out_dir}")
         return 1
-    print(
-        f"{out_dir}: online velocity {_cm_s(summary['online_velocity_cm_s'])}, best {_cm_s(summary['best_velocity_cm_s'])}, "
-        f"{summary['iterations']} iteration{'' if summary['iterations'] == 1 else 's'}, "
-        f"{summary['realtime_factor']:.1f}x real time"
-    )
-    print_closing_warnings(summary, out_dir, options.sync)
+    with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
+        print(
+            f"{out_dir}: online velocity {_cm_s(summary['online_velocity_cm_s'])}, best "
+            f"{_cm_s(summary['best_velocity_cm_s'])}, {summary['iterations']} iteration"
+            f"{'' if summary['iterations'] == 1 else 's'}, {summary['realtime_factor']:.1f}x real time"
+        )
+        print_closing_warnings(summary, out_dir, options.sync)
     return 0
 
 

@@ -115,6 +115,30 @@ def test_a_stop_signal_while_the_command_line_still_loads_ends_it_in_one_line(si
     assert command.returncode == 130 and err == "interrupted\n", err
 
 
+def test_a_stop_signal_as_a_complete_run_prints_its_summary_is_ignored(tmp_path, capsys, monkeypatch):
+    """The run's files are whole by then: it exited 130, "interrupted", a completed run (a CI
+    run of the test below caught it there)."""
+    from launch import cli
+    from tests.in_process_cli import roombots_here
+
+    print_closing_warnings = cli.print_closing_warnings
+    signalled = []
+
+    def signalled_while_printing(*args):
+        os.kill(os.getpid(), signal.SIGTERM)
+        signalled.append(True)
+        print_closing_warnings(*args)
+
+    monkeypatch.setattr(cli, "print_closing_warnings", signalled_while_printing)
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        code, err = roombots_here(capsys, "run", "--duration", "5", "--engine", "inproc", "--no-progress", "--out",
+                                  str(tmp_path / "run"))
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert code == 0 and signalled == [True], err
+
+
 def test_a_stop_signal_once_the_run_has_ended_leaves_its_exit_code_alone(tmp_path):
     """The summary line reaches a pipe as the interpreter exits (stdout is buffered there), and
     the interpreter then resets Python's own signal handlers: a signal then killed a completed
