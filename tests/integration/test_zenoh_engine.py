@@ -109,9 +109,9 @@ def test_a_last_odd_window_has_theta_rows_of_its_own(roombots, tmp_path):
 
 
 def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
-    """Random search turns Type 2 over at 33 s with seed 2 (and rights it at 39.44 s)."""
-    runs = run_both_engines(roombots, tmp_path, "--robot", "type2", "--learner", "random", "--duration", "40",
-                            "--seed", "2")
+    """Random search turns Type 2 over at 17.08 s with seed 49, the earliest fall of seeds 0–59."""
+    runs = run_both_engines(roombots, tmp_path, "--robot", "type2", "--learner", "random", "--duration", "20",
+                            "--seed", "49")
     names = [e["event"] for e in events(runs["zenoh"])]
     assert "turned_over" in names
     assert json.loads((runs["zenoh"] / "summary.json").read_text())["times_turned_over"] == names.count("turned_over")
