@@ -230,8 +230,9 @@ def _csv_value(value):
 @dataclass
 class Row:
     """One number the paper's text reports, next to ours. kind: velocity (cm/s), snr, time (s),
-    p (a t-test's p-value; ``values`` holds the one p), gait (``values`` holds class names) or share
-    (``values`` holds one bool per trial)."""
+    p (a t-test of two groups; ``values`` holds its p and the mean difference of the first group
+    over the second, the one that the paper finds, or its reasoning expects, the faster), gait
+    (``values`` holds class names) or share (``values`` holds one bool per trial)."""
 
     section: str
     quantity: str
@@ -263,12 +264,15 @@ class Row:
 
     def verdict(self) -> str:
         if self.kind == "p":
-            p = self.values[0]
+            p, difference = self.values
             if math.isnan(p):
                 return "n/a"
+            ours = p < SIGNIFICANCE
+            if ours and difference < 0:
+                return "differs: significant the other way"
             if self.paper is None:
                 return "—"
-            ours, paper = p < SIGNIFICANCE, self.paper < SIGNIFICANCE
+            paper = self.paper < SIGNIFICANCE
             if ours == paper:
                 return "agrees (significant)" if ours else "agrees (not significant)"
             return "differs: significant here" if ours else "differs: not significant here"
@@ -308,14 +312,16 @@ def paper_rows(conditions: dict[tuple[str, str], Condition], scale: ex.Scale) ->
         return conditions.get((experiment, name), Condition(experiment, name))
 
     def p_row(section, quantity, paper, paper_text, a: list[float], b: list[float]) -> Row:
-        """Welch's test of two groups of separate runs."""
+        """Welch's test of two groups of separate runs, ``a`` the one expected faster."""
         counted = [sum(not math.isnan(v) for v in group) for group in (a, b)]  # as welch_p counts them
-        return Row(section, quantity, paper, paper_text, "p", [welch_p(a, b)], n=min(counted))
+        difference = mean_std(a)[0] - mean_std(b)[0]
+        return Row(section, quantity, paper, paper_text, "p", [welch_p(a, b), difference], n=min(counted))
 
     def paired_p_row(section, quantity, paper, paper_text, a: dict[int, float], b: dict[int, float]) -> Row:
-        """The paired t-test of two conditions whose trials of a seed continue one saved run."""
-        p, pairs = paired_p(a, b)
-        return Row(section, quantity, paper, paper_text, "p", [p], n=pairs)
+        """The paired t-test of two conditions whose trials of a seed continue one saved run,
+        ``a`` the one expected faster."""
+        p, pairs, difference = paired_p(a, b)
+        return Row(section, quantity, paper, paper_text, "p", [p, difference], n=pairs)
 
     rows: list[Row] = []
     if any(e == "morphology" for e, _ in conditions):
@@ -466,7 +472,9 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
         "approximate) or within two standard errors of our mean; otherwise *lower* or *higher*. "
         "P-values (two-sided; Welch's t-test, but the paired t-test for a failure's two conditions, whose "
         "trials of a seed continue one saved run) agree when both are or both are not below "
-        f"{SIGNIFICANCE}. "
+        f"{SIGNIFICANCE}; one of ours below it differs, whatever the paper's, when its difference runs the "
+        "other way than the paper's (or, where the paper gives no P, than its text expects: SPSA faster "
+        "than random search, the flat-terrain gaits faster than the rough terrain's own). "
         "Gait rows agree when every trial is classified as a trot.",
         "",
     ]

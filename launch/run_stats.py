@@ -177,15 +177,17 @@ def welch_p(a: list[float], b: list[float]) -> float:
     return float(stats.ttest_ind(a, b, equal_var=False).pvalue)
 
 
-def paired_p(a: dict[int, float], b: dict[int, float]) -> tuple[float, int]:
-    """Two-sided p-value of the paired t-test over the seeds both have a number for, and the
-    number of those pairs; nan with fewer than 2 pairs."""
+def paired_p(a: dict[int, float], b: dict[int, float]) -> tuple[float, int, float]:
+    """Two-sided p-value of the paired t-test over the seeds both have a number for, the
+    number of those pairs, and the mean of their differences a − b; the p is nan with fewer
+    than 2 pairs, the mean with none."""
     from scipy import stats
 
     seeds = sorted(seed for seed in a.keys() & b.keys() if not (math.isnan(a[seed]) or math.isnan(b[seed])))
+    difference = mean_std([a[s] - b[s] for s in seeds])[0]
     if len(seeds) < 2:
-        return math.nan, len(seeds)
-    return float(stats.ttest_rel([a[s] for s in seeds], [b[s] for s in seeds]).pvalue), len(seeds)
+        return math.nan, len(seeds), difference
+    return float(stats.ttest_rel([a[s] for s in seeds], [b[s] for s in seeds]).pvalue), len(seeds), difference
 
 
 @dataclass

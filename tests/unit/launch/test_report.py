@@ -11,7 +11,7 @@ import pytest
 from launch.gaits import classify_gait, gait_of, hip_phase_rad, leg_places
 from launch.recorder import FALL_SPILL_S
 from launch.report import Row, _settings_line, collect, paper_rows, render_report, versions_line
-from launch.experiments import Scale
+from launch.experiments import Scale, reeval_condition
 from launch.run_stats import (Condition, Run, best_upright_reward, best_window_turned, convergence_time, mean_std,
                               moving_average, welch_p)
 
@@ -134,11 +134,12 @@ def test_rows_format_ours_and_say_plainly_how_they_compare():
     assert Row("s", "q", 30.7, "30.7", "velocity", []).verdict() == "n/a"
     assert Row("s", "q", None, "—", "velocity", [3.0, 4.0]).verdict() == "—"
     assert Row("s", "q", 600.0, "≈ 600", "time", [850.0, 880.0]).verdict() == "agrees"  # 50 % for times
-    assert Row("s", "q", 4.88e-7, "4.88e-07", "p", [1e-5]).verdict() == "agrees (significant)"
-    assert Row("s", "q", 0.33, "0.33", "p", [0.01]).verdict() == "differs: significant here"
-    assert Row("s", "q", 0.00063, "0.00063", "p", [0.2]).verdict() == "differs: not significant here"
-    assert Row("s", "q", 0.33, "0.33", "p", [math.nan]).ours() == "n/a"
-    assert Row("s", "q", 0.33, "0.33", "p", [math.nan]).verdict() == "n/a"
+    assert Row("s", "q", 4.88e-7, "4.88e-07", "p", [1e-5, 8.0]).verdict() == "agrees (significant)"
+    assert Row("s", "q", 0.33, "0.33", "p", [0.01, 2.0]).verdict() == "differs: significant here"
+    assert Row("s", "q", 0.00063, "0.00063", "p", [0.2, 1.0]).verdict() == "differs: not significant here"
+    assert Row("s", "q", 0.33, "0.33", "p", [0.2, -1.0]).verdict() == "agrees (not significant)"
+    assert Row("s", "q", 0.33, "0.33", "p", [math.nan, math.nan]).ours() == "n/a"
+    assert Row("s", "q", 0.33, "0.33", "p", [math.nan, math.nan]).verdict() == "n/a"
     gaits = Row("s", "q", None, "all trot-like", "gait", ["trot", "pace"])
     assert gaits.ours() == "1/2 trot" and gaits.verdict() == "differs"
     assert Row("s", "q", None, "—", "share", [True, False, True]).ours() == "2/3"
@@ -331,8 +332,33 @@ def test_the_paired_test_pairs_by_seed_over_the_seeds_both_conditions_have():
 
     a = {0: 1.0, 1: 2.0, 2: 3.5, 3: 9.0, 5: math.nan}
     b = {2: 3.0, 0: 0.5, 1: 1.9, 4: 7.0, 5: 1.0}  # seed 3 and 4 have no partner, seed 5 no number
-    assert paired_p(a, b) == (stats.ttest_rel([1.0, 2.0, 3.5], [0.5, 1.9, 3.0]).pvalue, 3)
-    assert math.isnan(paired_p({0: 1.0}, {0: 2.0})[0])
+    p, pairs, difference = paired_p(a, b)
+    assert (p, pairs) == (stats.ttest_rel([1.0, 2.0, 3.5], [0.5, 1.9, 3.0]).pvalue, 3)
+    assert difference == pytest.approx((0.5 + 0.1 + 0.5) / 3)
+    p, pairs, difference = paired_p({0: 1.0}, {0: 2.0})
+    assert math.isnan(p) and (pairs, difference) == (1, -1.0)
+
+
+def test_a_significant_difference_the_other_way_than_the_papers_is_a_disagreement():
+    """Random search significantly faster than SPSA, or the flat-terrain gaits significantly
+    slower on rough terrain than its own gaits: both P are below 0.05, as the paper's are (or,
+    for the terrain, as its reasoning expects), but the difference runs the other way."""
+    spsa = Condition("morphology", "type1-spsa", rows=[{"online_cm_s": v, "gait": "trot"} for v in (5.0, 5.5, 6.0)])
+    random = Condition("morphology", "type1-random", rows=[
+        {"max_cm_s": v, "max_upright_cm_s": v, "gait": "trot"} for v in (15.0, 16.0, 14.0)])
+    own, flat = (Condition("terrain", name, rows=[{"reeval_cm_s": v, "snr": 5.0} for v in values])
+                 for name, values in ((reeval_condition(0.15, 0.15), (15.0, 16.0, 15.5)),
+                                                (reeval_condition(0.0, 0.15), (5.0, 5.5, 6.0))))
+    conditions = {("morphology", "type1-spsa"): spsa, ("morphology", "type1-random"): random,
+                  ("terrain", own.name): own, ("terrain", flat.name): flat}
+    rows = {row.quantity: row for row in paper_rows(conditions, Scale(1.0, 5.0))}
+    for quantity in ("Type 1 P, SPSA online vs random search maximum",
+                     "Type 1 P, SPSA online vs random search maximum without a fall (not in the paper)",
+                     "a = 0.15 m: P, flat-terrain gaits vs own gaits (not tested in the paper)"):
+        assert rows[quantity].verdict() == "differs: significant the other way", quantity
+    spsa.rows = [{"online_cm_s": v, "gait": "trot"} for v in (25.0, 26.0, 27.0)]
+    rows = {row.quantity: row for row in paper_rows(conditions, Scale(1.0, 5.0))}
+    assert rows["Type 1 P, SPSA online vs random search maximum"].verdict() == "agrees (significant)"
 
 
 def test_a_report_plans_only_the_experiments_it_reports():
