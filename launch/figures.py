@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -52,10 +53,10 @@ def _plot(ax, curve, label: str, color: str, dashed: bool = False) -> None:
     ax.fill_between(t, mean - std, mean + std, color=color, alpha=0.15 if dashed else 0.25, linewidth=0)
 
 
-def _finish(ax, title: str) -> None:
+def _finish(ax, title: str, ylabel: str = "velocity (cm/s), mean ± s.d. over trials") -> None:
     ax.set_title(title)
     ax.set_xlabel("time (s)")
-    ax.set_ylabel("velocity (cm/s)")
+    ax.set_ylabel(ylabel)
     ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
@@ -115,6 +116,41 @@ def plot_failure(path: Path, conditions, scale: ex.Scale) -> None:
     _save(plt, fig, path)
 
 
+REEVALUATION_BAR_WIDTH = 0.38
+"""The width of a bar of terrain.png's right panel, whose terrains stand 1 apart."""
+
+
+@dataclass(frozen=True)
+class ReevaluationBar:
+    """One bar of terrain.png's right panel: a condition's re-evaluated velocity (cm/s)."""
+
+    x: float
+    mean_cm_s: float
+    std_cm_s: float
+    snr: float
+    trials: int
+    label: str
+    color: str
+
+
+def reevaluation_bars(conditions) -> list[ReevaluationBar]:
+    """The bars of the re-evaluations found: at each terrain (x = its index) its own gait and,
+    on a rough terrain, the flat-terrain gait beside it; a terrain with one bar has it centred."""
+    bars = []
+    for i, a in enumerate(ex.TERRAINS_M):
+        found = []
+        for learned_on, label, color in ((a, "own gait", "tab:gray"), (0.0, "flat-terrain gait", "tab:olive")):
+            c = conditions.get(("terrain", ex.reeval_condition(learned_on, a)))
+            if c is not None and c.rows and not (label != "own gait" and learned_on == a):
+                found.append((c, label, color))
+        for k, (c, label, color) in enumerate(found):
+            mean, std, n = mean_std(c.values("reeval_cm_s"))
+            x = i + (k - (len(found) - 1) / 2) * REEVALUATION_BAR_WIDTH
+            bars.append(ReevaluationBar(x, mean, 0.0 if math.isnan(std) else std, mean_std(c.values("snr"))[0], n,
+                                        label, color))
+    return bars
+
+
 def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
     smoothing = scale.iterations(SMOOTHING_ITERATIONS)
     plt, fig, axes = _figure(2)
@@ -124,25 +160,19 @@ def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
         _plot(axes[0], _curves(c.runs, "online", smoothing), f"a = {a:g} m", colors[a])
     _finish(axes[0], f"(d) SPSA in three terrains, {_caption_n(group)} trials")
     ax = axes[1]
-    width = 0.38
     labelled: set[str] = set()  # each kind of bar named once, by whichever terrain has it first
-    for i, a in enumerate(ex.TERRAINS_M):
-        for offset, learned_on, label, color in ((-width / 2, a, "own gait", "tab:gray"),
-                                                  (width / 2, 0.0, "flat-terrain gait", "tab:olive")):
-            if learned_on == a and offset > 0:
-                continue
-            c = conditions.get(("terrain", ex.reeval_condition(learned_on, a)))
-            if c is None or not c.rows:
-                continue
-            mean, std, _ = mean_std(c.values("reeval_cm_s"))
-            snr = mean_std(c.values("snr"))[0]
-            ax.bar(i + offset, mean, width, yerr=0 if math.isnan(std) else std, color=color, capsize=3,
-                   label=None if label in labelled else label)
-            labelled.add(label)
-            ax.text(i + offset, mean / 2, f"SNR\n{snr:.1f}", ha="center", va="center", fontsize=7)
+    bars = reevaluation_bars(conditions)
+    for bar in bars:
+        ax.bar(bar.x, bar.mean_cm_s, REEVALUATION_BAR_WIDTH, yerr=bar.std_cm_s, color=bar.color, capsize=3,
+               label=None if bar.label in labelled else bar.label)
+        labelled.add(bar.label)
+        # Above the error bar, which would strike a label inside a short bar through.
+        ax.text(bar.x, bar.mean_cm_s + bar.std_cm_s, f"SNR\n{bar.snr:.1f}", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(range(len(ex.TERRAINS_M)), [f"a = {a:g} m" for a in ex.TERRAINS_M])
-    ax.set_ylabel("re-evaluated velocity (cm/s)")
-    ax.set_title("final gaits re-evaluated without adaptation")
+    ax.set_ylabel("re-evaluated velocity (cm/s), mean ± s.d.")
+    ax.set_ylim(top=ax.get_ylim()[1] * 1.12)  # room for the labels over the highest bar
+    trials = "/".join(str(n) for n in sorted({bar.trials for bar in bars}))
+    ax.set_title("final gaits re-evaluated without adaptation" + (f", n = {trials} trials" if bars else ""))
     ax.grid(alpha=0.3, axis="y")
     if labelled:
         ax.legend(fontsize=8)
@@ -212,7 +242,7 @@ def plot_run(run_dir: Path) -> Path:
             online = summary.get("online_velocity_cm_s")
             title += f": online {online:.1f} cm/s" if online is not None else ""
             title += f" ({summary['status']})" if summary.get("status") else ""
-    _finish(ax, title)
+    _finish(ax, title, ylabel="velocity (cm/s)")
     path = run_dir / RUN_PLOT
     try:
         _save(plt, fig, path)

@@ -114,6 +114,33 @@ def test_the_terrain_bars_are_named_whichever_terrains_have_them(tmp_path, drawn
     assert [text.get_text() for text in legend.get_texts()] == ["own gait", "flat-terrain gait"]
 
 
+def test_a_terrain_with_only_its_own_gait_has_its_bar_on_its_tick_and_every_label_clears_its_error_bar(tmp_path,
+                                                                                                      drawn):
+    """The flat terrain has no flat-terrain bar beside its own: it stood left of its tick, beside
+    an empty slot. The SNR labels stood inside the bars, where a short bar's error bar struck
+    them through."""
+    from launch import experiments as ex
+    from launch.run_stats import Condition
+
+    conditions = {}
+    for learned_on, evaluated_on, values in ((0.0, 0.0, (24.0, 20.0, 28.0)), (0.0, 0.15, (13.0, 9.0, 17.0)),
+                                             (0.15, 0.15, (3.7, 0.7, 6.7))):
+        name = ex.reeval_condition(learned_on, evaluated_on)
+        conditions["terrain", name] = Condition("terrain", name, rows=[{"reeval_cm_s": v, "snr": 4.0} for v in values])
+    bars = figures.reevaluation_bars(conditions)
+    flat, rough = ex.TERRAINS_M.index(0.0), ex.TERRAINS_M.index(0.15)
+    assert [(bar.x, bar.label) for bar in bars] == [
+        (flat, "own gait"), (rough - figures.REEVALUATION_BAR_WIDTH / 2, "own gait"),
+        (rough + figures.REEVALUATION_BAR_WIDTH / 2, "flat-terrain gait")]
+    assert [bar.trials for bar in bars] == [3, 3, 3]
+    figures.plot_terrain(tmp_path / "terrain.png", conditions, ex.Scale(1.0, 5.0))
+    ax = drawn[0].axes[1]
+    labels = [text for text in ax.texts if text.get_text().startswith("SNR")]
+    assert [label.get_position() for label in labels] == [(bar.x, bar.mean_cm_s + bar.std_cm_s) for bar in bars]
+    assert all(label.get_va() == "bottom" for label in labels)
+    assert ax.get_title().endswith("n = 3 trials")
+
+
 def test_the_curves_match_runs_by_time_when_one_misses_an_iteration():
     """Two runs alike but for a window lost in one: its later iterations are not shifted onto
     the other's earlier ones (the mean and spread stay those of identical runs)."""
