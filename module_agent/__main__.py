@@ -91,8 +91,6 @@ class ModuleProcess:
         self.broadcaster_up = True
         """False while the reward broadcaster's token is gone: then no reward is waited for."""
         self.stopped = False
-        self.warned_behind = False
-        """Whether it has warned of a tick far behind the last it ran (once is enough)."""
         self.unrewarded = 0
         """Windows it ran whole whose reward did not come in time (their update skipped)."""
         settings_msg = query(session, keys.settings_key(self.robot), Settings, args.startup_timeout)
@@ -330,11 +328,13 @@ class ModuleProcess:
                         break
                     self.step(tick)
                 newest = max(pending, key=lambda t: t.tick)
-                if not ahead and newest.tick < last - 1 and not self.warned_behind:
-                    self.warned_behind = True
-                    log.warning("tick %d after tick %d: the world is behind this module (restarted, or this module "
-                                "resumed a checkpoint of a later run); its ticks are not run until tick %d",
-                                newest.tick, last, last + 1)
+                if not ahead and newest.tick < last - 1:
+                    # Run on, it would send set-points and checkpoints again once that world
+                    # reached its tick, as a second process of this module in that run.
+                    raise Unusable(f"tick {newest.tick} after tick {last}: the world is not the one this process ran "
+                                   "with (a new run's, after its launcher was killed, or this module resumed a "
+                                   "checkpoint of a later run); start the module with the command of the run that "
+                                   "world serves")
 
 
 def neighbours_of(plugged: Neighbours, me: str) -> list[str]:

@@ -142,6 +142,9 @@ class WorldProcess:
         (their joints are locked where they were)."""
         self.scheduled: set[str] = set()
         """Modules failed by the run's --fail schedule (locked at their initial angles)."""
+        self.handshaken: set[str] = set()
+        """Modules this world has told who is plugged into them. Only these count as up: a module
+        process left running by an earlier run's world (its launcher killed) has a token too."""
         self.queryables = [
             session.declare_queryable(keys.settings_key(self.robot),
                                       lambda q: q.reply(keys.settings_key(self.robot), served)),
@@ -169,6 +172,7 @@ class WorldProcess:
         if module_id in morphology.module_ids:
             key = keys.neighbours_key(self.robot, module_id)
             query.reply(key, Neighbours(module_id, morphology.connectors_of(module_id)).encode())
+            self.handshaken.add(module_id)
         elif not any(change.kind == "attach" and change.module == module_id
                      for changes in self.changes.values() for change, _ in changes):
             ids = sorted(morphology.module_ids)
@@ -190,6 +194,7 @@ class WorldProcess:
             self.world.detach(shape, change.module)
             self.attendance.forget(change.module)
             self.scheduled.discard(change.module)  # plugged in again later, it is a fresh module
+            self.handshaken.discard(change.module)
             self._tell_neighbours(change.module, {}, attached=False)
         self.modules = shape.module_ids
         after = shape.neighbours()
@@ -214,7 +219,7 @@ class WorldProcess:
         """Wait for an attached module's process (the launcher starts it on the event); one
         that does not come up in time is treated as lost until it sends set-points."""
         deadline = time.monotonic() + self.args.startup_timeout
-        while module_id not in alive(self.session, self.robot, "module"):
+        while module_id not in self._modules_up():
             if self.stopped:
                 return
             if time.monotonic() > deadline:
@@ -268,10 +273,14 @@ class WorldProcess:
             log.info("%s rejoined", module_id)
             self._event("module_rejoined", module=module_id)
 
+    def _modules_up(self) -> set[str]:
+        """The modules whose process is up and has had its neighbours from this world."""
+        return alive(self.session, self.robot, "module") & self.handshaken
+
     def wait_for_processes(self) -> None:
         deadline = time.monotonic() + self.args.startup_timeout
         while True:
-            missing = set(self.modules) - alive(self.session, self.robot, "module")
+            missing = set(self.modules) - self._modules_up()
             if not alive(self.session, self.robot, "reward"):
                 missing.add("reward broadcaster")
             if not missing:

@@ -6,6 +6,8 @@ import json
 import signal
 
 from bus.session import free_tcp_port, loopback_endpoint
+from tests.integration.conftest import PATIENT, REFERENCE_RUN
+from tests.integration.test_external_world import TYPE1_MODULES, by_hand, printed_commands  # noqa: F401 (a fixture)
 from tests.integration.test_zenoh_engine import wait_for_rewards
 
 
@@ -47,3 +49,38 @@ def test_a_run_whose_router_dies_ends_with_the_router_named_and_what_ran_kept(ro
             f"are kept in {out}") in stderr
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "failed" and summary["iterations"] >= 1
+
+
+def test_modules_left_running_by_a_killed_launcher_stay_out_of_the_next_run(roombots, by_hand, reference_run,
+                                                                            tmp_path):
+    """Modules started by hand outlive their launcher (SIGKILL takes its world with it) and keep
+    their tokens on the router. The next run's world took them for its own modules, started at
+    once and locked all five at tick 0; once its ticks passed theirs, the old processes sent
+    set-points again and wrote their checkpoints into the new run's directory."""
+    endpoint = loopback_endpoint(free_tcp_port())
+    roombots.start("router", "--listen", endpoint)
+
+    def launch(out, *args):
+        launcher = roombots.start("run", "--engine", "zenoh", "--router", endpoint, "--external-modules",
+                                  "--out", str(out), "--no-progress", *args, *PATIENT)
+        commands = printed_commands(launcher, "python3 -m ", len(TYPE1_MODULES))
+        return launcher, {argv[argv.index("--module") + 1]: argv for argv in commands}
+
+    assert REFERENCE_RUN == ("--robot", "type1", "--duration", "10", "--seed", "5")
+    killed, commands = launch(tmp_path / "killed", "--robot", "type1", "--duration", "600", "--seed", "5")
+    stale = {module: by_hand(argv, tmp_path / f"stale-{module}.log") for module, argv in commands.items()}
+    wait_for_rewards(tmp_path / "killed", 2)
+    killed.kill()
+    out = tmp_path / "next"
+    launcher, commands = launch(out, *REFERENCE_RUN)
+    for module, argv in commands.items():
+        by_hand(argv, tmp_path / f"{module}.log")
+    _, err = launcher.communicate(timeout=240)
+    assert launcher.returncode == 0, err
+    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
+        assert (out / name).read_bytes() == (reference_run / name).read_bytes(), name
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_dropped_messages"] == summary["launcher_dropped_messages"] == 0
+    for module, process in stale.items():
+        assert process.wait(timeout=30) == 2, module
+        assert "the world is not the one this process ran with" in (tmp_path / f"stale-{module}.log").read_text()

@@ -135,7 +135,7 @@ def a_bare_process(sync: str = "lockstep") -> ModuleProcess:
     process = ModuleProcess.__new__(ModuleProcess)
     process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
                                                                             SpsaConfig()), TICKS, 0.02)
-    process.stopped, process.warned_behind = False, False
+    process.stopped = False
     process.args = SimpleNamespace(sync=sync, reward_wait=1.5, deadline=1.0)  # the module's defaults
     return process
 
@@ -329,16 +329,23 @@ def test_a_module_started_at_the_runs_end_stops_without_a_report(tmp_path):
     assert process.stopped and process.pub_status.sent == []
 
 
-def test_a_tick_far_behind_the_last_one_run_is_warned_of_once(tmp_path, caplog):
-    """The world restarted, or this module resumed a checkpoint ahead of it: the ticks it
-    skips would otherwise lock its joints without a word."""
+def test_a_tick_far_behind_the_last_one_run_ends_the_process_as_one_of_another_run(tmp_path):
+    """A world of a new run (this module's launcher was killed, and the module left running),
+    or this module resumed a checkpoint ahead of it. Waiting on, it sent set-points and
+    checkpoints into the new run once that world reached its tick, as a second process of
+    the module there."""
+    from bus.runtime import Unusable
 
     process = a_process_at_its_window_start(tmp_path)
     process.controller.on_tick(50, {}, None)
-    assert run_ticks(process, [[49], [3], [4]], step=process.step) == []
-    warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
-    assert warnings == ["tick 3 after tick 50: the world is behind this module (restarted, or this module resumed a "
-                        "checkpoint of a later run); its ticks are not run until tick 51"]
+    with pytest.raises(Unusable, match="tick 3 after tick 50: the world is not the one this process ran with"):
+        run_ticks(process, [[49], [3], [4]], step=process.step)
+
+
+def test_a_tick_one_behind_the_last_one_run_is_a_copy_on_the_way(tmp_path):
+    process = a_process_at_its_window_start(tmp_path)
+    process.controller.on_tick(50, {}, None)
+    assert run_ticks(process, [[49], [51]], step=lambda tick: process.controller.on_tick(tick.tick, {})) == [51]
 
 
 def test_a_world_that_goes_away_is_warned_of(tmp_path, caplog):

@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from types import SimpleNamespace
 
+import pytest
+
 from bus import keys
 from bus.schema import Neighbours, Refusal, SetPoints
 from tests.shared import FakeClock
@@ -29,9 +31,9 @@ class RecordingQuery:
         self.refusals.append(Refusal.decode(payload))
 
 
-def ask(module: str, changes: tuple[Change, ...] = ()) -> RecordingQuery:
-    world = SimpleNamespace(robot="robot", world=SimpleNamespace(morphology=load_morphology("type1")),
-                            changes=by_tick([(change, None) for change in changes]))
+def ask(module: str, changes: tuple[Change, ...] = (), world=None) -> RecordingQuery:
+    world = world or SimpleNamespace(robot="robot", world=SimpleNamespace(morphology=load_morphology("type1")),
+                                     changes=by_tick([(change, None) for change in changes]), handshaken=set())
     question = RecordingQuery(module)
     WorldProcess._answer_neighbours(world, question)
     return question
@@ -53,6 +55,28 @@ def test_a_module_the_robot_does_not_have_is_refused():
 def test_a_module_an_attach_brings_later_waits_for_it():
     question = ask("extra", (Change("attach", "extra", 2000, "spine.a.left"),))
     assert question.answers == [] and question.refusals == []
+
+
+def test_only_modules_that_had_their_neighbours_from_this_world_count_as_up(monkeypatch):
+    """A module process left running by an earlier run (its launcher killed, on a shared router)
+    keeps its token: counted up, it let the world start ticking before this run's modules came,
+    and they were all locked at tick 0."""
+    import world_sim.__main__ as world_main
+
+    modules = ("spine", "front", "hind", "left", "right")
+    monkeypatch.setattr(world_main, "alive", lambda session, robot, role: set(modules) if role == "module" else {"reward"})
+    world = SimpleNamespace(session=None, robot="robot", world=SimpleNamespace(morphology=load_morphology("type1")),
+                            changes={}, handshaken=set(), modules=modules, stopped=False,
+                            args=SimpleNamespace(startup_timeout=0.0))
+    world._modules_up = lambda: WorldProcess._modules_up(world)
+    world._pump = lambda timeout_s: None
+    for module in modules[:-1]:
+        ask(module, world=world)
+    ask("extra", world=world)  # refused: no module of the robot
+    with pytest.raises(TimeoutError, match="^not up after 0.0 s: right$"):
+        WorldProcess.wait_for_processes(world)
+    ask("right", world=world)
+    WorldProcess.wait_for_processes(world)
 
 
 def test_the_launcher_writes_every_key_a_world_checks_its_run_config_for():
@@ -144,15 +168,16 @@ def test_a_module_that_ends_after_the_stop_is_not_lost_but_one_before_it_is():
 
 def test_a_failed_module_detached_and_plugged_in_again_is_a_fresh_one():
     """The world (World.detach) forgets its lock; the process must forget its --fail too, or
-    the new module's process dying would leave it driven by its last set-points, unlocked."""
+    the new module's process dying would leave it driven by its last set-points, unlocked, and
+    its handshake, or the new process would count as up before it asked for its neighbours."""
     from world_sim.attendance import Attendance
 
     type1 = load_morphology("type1")
     world = SimpleNamespace(world=SimpleNamespace(morphology=type1, detach=lambda shape, module: None),
-                            attendance=Attendance(), scheduled={"left"}, _tell_neighbours=lambda *a, **k: None,
-                            _event=lambda event, **fields: None)
+                            attendance=Attendance(), scheduled={"left"}, handshaken={"left", "spine"},
+                            _tell_neighbours=lambda *a, **k: None, _event=lambda event, **fields: None)
     WorldProcess._change(world, Change("detach", "left", 250, None), type1.without("left"))
-    assert world.scheduled == set()
+    assert world.scheduled == set() and world.handshaken == {"spine"}
 
 
 class RecordingWorld:
