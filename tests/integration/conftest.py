@@ -154,6 +154,26 @@ def nothing_this_process_launched_outlives_the_test():
 
 
 @pytest.fixture
+def by_hand():
+    """Processes a test starts itself, killed at teardown."""
+    procs: list[subprocess.Popen] = []
+
+    def start(argv: list[str], log: Path) -> subprocess.Popen:
+        with open(log, "w") as stream:
+            procs.append(subprocess.Popen([sys.executable, "-m", *argv], stdout=stream, stderr=subprocess.STDOUT,
+                                          preexec_fn=dies_with_pytest))
+        return procs[-1]
+
+    try:
+        yield start
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+            proc.wait()
+
+
+@pytest.fixture
 def roombots():
     runner = Roombots()
     try:

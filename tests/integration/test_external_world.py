@@ -12,9 +12,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 
-from tests.integration.conftest import PATIENT, REFERENCE_RUN, dies_with_pytest, launched_by, wait_until_gone
+from tests.integration.conftest import PATIENT, REFERENCE_RUN, launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
 
 WAITING = "waiting for the world: python3 -m "
@@ -49,26 +48,6 @@ def start_launcher(roombots, out: Path, *args: str) -> tuple[subprocess.Popen, l
     """Start `roombots run --external-world`; return it and the world command it prints."""
     launcher = roombots.start("run", "--engine", "zenoh", "--external-world", "--out", str(out), "--no-progress", *args)
     return launcher, printed_commands(launcher, WAITING, 1)[0]
-
-
-@pytest.fixture
-def by_hand():
-    """Processes a test starts itself, killed at teardown."""
-    procs: list[subprocess.Popen] = []
-
-    def start(argv: list[str], log: Path) -> subprocess.Popen:
-        with open(log, "w") as stream:
-            procs.append(subprocess.Popen([sys.executable, "-m", *argv], stdout=stream, stderr=subprocess.STDOUT,
-                                          preexec_fn=dies_with_pytest))
-        return procs[-1]
-
-    try:
-        yield start
-    finally:
-        for proc in procs:
-            if proc.poll() is None:
-                proc.kill()
-            proc.wait()
 
 
 def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand, reference_run, tmp_path):

@@ -7,7 +7,7 @@ import signal
 
 from bus.session import free_tcp_port, loopback_endpoint
 from tests.integration.conftest import PATIENT, REFERENCE_RUN
-from tests.integration.test_external_world import TYPE1_MODULES, by_hand, printed_commands  # noqa: F401 (a fixture)
+from tests.integration.test_external_world import TYPE1_MODULES, printed_commands
 from tests.integration.test_zenoh_engine import wait_for_rewards
 
 
