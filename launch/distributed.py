@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import ipaddress
 import json
 import logging
 import os
@@ -520,17 +521,31 @@ def started_elsewhere(argv: list[str], secure_listen: str | None) -> list[str]:
 WILDCARD_HOSTS = ("0.0.0.0", "[::]")
 
 
+def _host_of(endpoint: str) -> str:
+    """The host part of a Zenoh endpoint (``tcp/HOST:PORT#options``), IPv6 in brackets."""
+    return endpoint.partition("/")[2].partition("#")[0].rpartition(":")[0]
+
+
+def _is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:  # a name
+        return host == "localhost"
+
+
 def by_hand_warning(options: DistributedOptions) -> str | None:
     """What to say before printing the commands of processes to start by hand that can reach
-    the run from this host only: module commands that connect to the loopback port, or
-    commands that connect to a wildcard --secure-listen address."""
+    the run from this host only: module commands that connect to the loopback port, commands
+    that connect to a --router at a loopback address, or to a wildcard --secure-listen address."""
     if options.external_modules and not (options.router or options.secure_listen):
         return ("the module commands below connect to this host's loopback port: for modules on other hosts, run "
                 "with --router, or --secure --secure-listen")
-    if not (options.external_modules or options.external_world) or options.secure_listen is None:
+    if not (options.external_modules or options.external_world):
         return None
-    host = options.secure_listen.partition("/")[2].partition("#")[0].rpartition(":")[0]
-    if host not in WILDCARD_HOSTS:
+    if options.router is not None and _is_loopback(host := _host_of(options.router)):
+        return (f"the commands below connect to the router at {options.router}, a loopback address, which reaches it "
+                f"from this host only: on another host, put this host's address in place of {host}")
+    if options.secure_listen is None or (host := _host_of(options.secure_listen)) not in WILDCARD_HOSTS:
         return None
     return (f"the commands below connect to {options.secure_listen}, which reaches the router from this host only: "
             f"on another host, put this host's address in place of {host}")
