@@ -605,6 +605,10 @@ def closing_warnings(summary: dict, out_dir: Path, sync: str) -> list[str]:
                "(realtime waits half a control period for a reward; a slow or stopped broadcaster")
         warnings.append(f"a window's reward came too late for {', '.join(f'{m} ({n})' for m, n in missed.items())}, "
                         f"who skipped that update, {why}; module_missed_rewards in summary.json)")
+    if lost := {m: n for m, n in summary.get("module_learning_lost", {}).items() if n}:
+        warnings.append(f"the learner of {', '.join(f'{m} ({n})' for m, n in lost.items())} went back to an earlier "
+                        "iteration: its process started again without its learning (a module restarted by hand takes "
+                        "--resume to continue from its checkpoint; module_learning_lost in summary.json)")
     dropped = {"world": summary.get("world_dropped_messages", 0), "launcher": summary.get("launcher_dropped_messages", 0),
                "broadcaster": summary.get("broadcaster_dropped_messages", 0),
                **{f"module {m}": n for m, n in summary.get("module_dropped_messages", {}).items()}}

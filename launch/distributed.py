@@ -271,6 +271,12 @@ class Collector:
         self.rejoin_awaited: set[str] = set()
         """Modules restarted whose new process has not rejoined the world yet: one still out at
         the world's end (restarted near it) has run no window, so it sends no final report."""
+        self.latest_iteration: dict[str, tuple[int, int]] = {}
+        """module -> (window, learner iteration) of its report of the latest window: a process
+        restarted without its checkpoint reports a lower iteration for a later window."""
+        self.learning_lost: dict[str, int] = {}
+        """module -> how often its learner went back to an earlier iteration (a process started
+        again without --resume, or without a checkpoint to resume)."""
         self.finished_at: float | None = None
         """Wall time at which the world reported the end of the run."""
 
@@ -301,6 +307,7 @@ class Collector:
             self.detached.discard(module)
         elif event.event == "module_detached":
             self.detached.add(module)
+            self.latest_iteration.pop(module, None)  # plugged in again, it is a fresh module
         elif event.event == "module_rejoined":
             self.rejoin_awaited.discard(module)
         self.recorder.event(event.sim_time_s, event.event, **fields)
@@ -326,6 +333,14 @@ class Collector:
             return
         if len(reported) > REPORTS_REMEMBERED:  # a run's worth would grow without bound
             del reported[min(reported)]
+        latest_window, latest = self.latest_iteration.get(status.module, (-1, 0))
+        if status.window > latest_window:  # not a report that was overtaken on the way
+            if status.iteration < latest:
+                self.learning_lost[status.module] = self.learning_lost.get(status.module, 0) + 1
+                log.warning("%s reports learner iteration %d after %d: its process started again without its "
+                            "learning (restart a module with --resume to continue from its checkpoint)",
+                            status.module, status.iteration, latest)
+            self.latest_iteration[status.module] = (status.window, status.iteration)
         self.module_dropped[status.module] = status.dropped
         self.module_unrewarded[status.module] = status.unrewarded
         if status.final:
@@ -415,6 +430,7 @@ class Collector:
         self.recorder.extra_summary["module_dropped_messages"] = dict(sorted(self.module_dropped.items()))
         self.recorder.extra_summary["module_missed_rewards"] = dict(sorted(self.module_unrewarded.items()))
         self.recorder.extra_summary["broadcaster_dropped_messages"] = self.broadcaster_dropped
+        self.recorder.extra_summary["module_learning_lost"] = dict(sorted(self.learning_lost.items()))
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ def test_a_run_of_one_iteration_says_one_iteration(tmp_path, capsys):
 
 ZENOH_SUMMARY = {"module_faults": 0, "module_missed_rewards": {"spine": 0, "front": 0}, "world_dropped_messages": 0,
                  "launcher_dropped_messages": 0, "broadcaster_dropped_messages": 0,
-                 "module_dropped_messages": {"spine": 0, "front": 0}}
+                 "module_dropped_messages": {"spine": 0, "front": 0}, "module_learning_lost": {}}
 
 
 def test_a_clean_run_ends_with_no_warning(tmp_path):
@@ -37,6 +37,14 @@ def test_dropped_messages_are_warned_of_at_the_end(tmp_path):
         "1278 malformed or unexpected message(s) were dropped (world 1263, launcher 12, module front 3: a process "
         "started twice, or another sender on the network?), so the run may differ from the one its seed gives; they "
         f"are logged, rate-limited (the launcher's above, the other processes' in {tmp_path / 'logs'})"]
+
+
+def test_a_learner_that_went_back_is_warned_of_at_the_end(tmp_path):
+    summary = {**ZENOH_SUMMARY, "module_learning_lost": {"left": 1, "spine": 2}}
+    assert closing_warnings(summary, tmp_path, "lockstep") == [
+        "the learner of left (1), spine (2) went back to an earlier iteration: its process started again without its "
+        "learning (a module restarted by hand takes --resume to continue from its checkpoint; module_learning_lost "
+        "in summary.json)"]
 
 
 def test_a_duration_that_is_no_whole_number_of_windows_is_noted_at_the_start(tmp_path, capsys):

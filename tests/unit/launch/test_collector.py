@@ -407,7 +407,7 @@ def test_a_restarted_module_may_report_a_window_its_former_process_reported_othe
     collector = collector_for(tmp_path, RunConfig(robot="type1", duration_s=20.0))
     collector.on_status(report("spine", 1))
     collector.restarted("spine")
-    resumed = Status("spine", WINDOWS_PER_ITERATION, "plus", 0, (0.3,) * 9, THETA, False, 0)
+    resumed = Status("spine", WINDOWS_PER_ITERATION, "plus", 1, (0.3,) * 9, THETA, False, 0)
     collector.on_status(resumed)
     for module in ("front", "hind", "left", "right"):
         collector.on_status(report(module, 1))
@@ -416,6 +416,28 @@ def test_a_restarted_module_may_report_a_window_its_former_process_reported_othe
     with pytest.raises(MessageError, match="a second report of spine's window 3, unlike the first"):
         for theta in (0.4, 0.5):  # a later window, reported twice otherwise, is two processes again
             collector.on_status(Status("spine", WINDOWS_PER_ITERATION + 1, "minus", 1, (theta,) * 9, THETA, False, 0))
+
+
+def test_a_module_whose_learner_goes_back_to_an_earlier_iteration_is_counted_and_warned_of(tmp_path, caplog):
+    """A module restarted by hand with the printed command, which has no --resume, starts at
+    θ = 0.5 again: the run went on and ended 'completed' with no word of the learning lost.
+    A module detached and plugged in again is a fresh one, and starts afresh rightly."""
+    config = RunConfig(robot="type1", duration_s=40.0, morphosis=(Morphosis("detach", "left", 15.0),
+                                                                   Morphosis("attach", "left", 20.0, "spine.b.left")))
+    collector = collector_for(tmp_path, config)
+    for iteration in (1, 2):
+        collector.on_status(report("spine", iteration))
+        collector.on_status(report("left", iteration))
+    collector.on_status(Status("spine", 3 * WINDOWS_PER_ITERATION, "plus", 0, THETA, THETA, False, 0))
+    collector.on_status(Status("spine", 3 * WINDOWS_PER_ITERATION + 1, "minus", 0, THETA, THETA, False, 0))
+    collector.on_status(Status("spine", 2 * WINDOWS_PER_ITERATION + 1, "minus", 2, THETA, THETA, False, 0))  # overtaken
+    collector.on_event(Event(15.0, "module_detached", json.dumps({"module": "left", "tick": 750})))
+    collector.on_status(Status("left", 4 * WINDOWS_PER_ITERATION, "plus", 0, THETA, THETA, False, 0))
+    collector.close()
+    assert collector.recorder.extra_summary["module_learning_lost"] == {"spine": 1}, "counted once, then from 0 on"
+    assert [r.getMessage() for r in caplog.records if r.levelname == "WARNING"] == [
+        "spine reports learner iteration 0 after 2: its process started again without its learning (restart a "
+        "module with --resume to continue from its checkpoint)"]
 
 
 def test_a_module_restarted_too_late_to_rejoin_the_world_is_not_waited_for(tmp_path):
