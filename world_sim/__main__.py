@@ -237,8 +237,9 @@ class WorldProcess:
                     self.stopped = is_stop(payload)
                 elif kind == "alive":
                     module_id = keys.parse_key(key).ident
-                    # After the stop, modules end on their own: that is no loss.
-                    if payload == GONE and module_id in self.modules and not self.stopped:
+                    # After the stop, modules end on their own: that is no loss. Before the
+                    # first tick, one that ends (restarted by hand) is only not up again yet.
+                    if payload == GONE and module_id in self.modules and not self.stopped and self.released >= 0:
                         self._fail(module_id, "module_lost")
                 else:
                     message = SetPoints.decode(payload)

@@ -160,10 +160,25 @@ def test_a_module_that_ends_after_the_stop_is_not_lost_but_one_before_it_is():
                          (keys.liveliness_key("robot", "module", "hind"), GONE)):
         inbox._queue.put((key, payload))
     failed = []
-    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False,
+    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False, released=12,
                             _fail=lambda module_id, why: failed.append((module_id, why)))
     WorldProcess._pump(world, 0.0)
     assert world.stopped and failed == [("front", "module_lost")]
+
+
+def test_a_module_that_ends_before_the_first_tick_is_not_lost():
+    """Restarted by hand while the run waited for another module, it was recorded as a fault
+    whose joints were locked (module_lost, then module_rejoined, at t = 0), though the run
+    equalled the in-process one: the world waits for it to come up again as for any other."""
+    from bus.runtime import GONE, Inbox
+
+    inbox = Inbox()
+    inbox._queue.put((keys.liveliness_key("robot", "module", "front"), GONE))
+    failed = []
+    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False, released=-1,
+                            _fail=lambda module_id, why: failed.append((module_id, why)))
+    WorldProcess._pump(world, 0.0)
+    assert failed == []
 
 
 def test_a_failed_module_detached_and_plugged_in_again_is_a_fresh_one():
