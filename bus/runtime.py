@@ -96,11 +96,13 @@ def exit_with(parent_pid: int, death_signal: int = signal.SIGTERM) -> None:
 
 def is_stop(payload: bytes) -> bool:
     """Whether a ``control`` payload is the launcher's stop (MessageError if it is no
-    Control). A stop that gives the run up is logged with the launcher's reason: a process
+    Control). A stop is logged, one that gives the run up with the launcher's reason: a process
     started by hand would otherwise just end."""
     control = Control.decode(payload)
     if control.command == STOP and control.reason:
         logger.error("the launcher gave the run up: %s", control.reason)
+    elif control.command == STOP:
+        logger.info("the launcher's stop: its run ended, or its user stopped it")
     return control.command == STOP
 
 

@@ -297,3 +297,17 @@ def test_only_a_process_the_launcher_started_ends_with_its_parent(tmp_path, star
     finally:
         if running(pid):
             os.kill(pid, signal.SIGKILL)
+
+
+def test_the_launchers_stop_is_logged_with_or_without_a_reason(caplog):
+    """A process started by hand that the launcher stopped ended without a word."""
+    import logging
+
+    from bus.runtime import is_stop
+    from bus.schema import STOP, Control
+
+    with caplog.at_level(logging.INFO, logger="bus.runtime"):
+        assert is_stop(Control(STOP).encode()) and is_stop(Control(STOP, "the world exited").encode())
+    assert [(r.levelname, r.getMessage()) for r in caplog.records] == [
+        ("INFO", "the launcher's stop: its run ended, or its user stopped it"),
+        ("ERROR", "the launcher gave the run up: the world exited")]
