@@ -13,11 +13,11 @@ import sys
 
 from bus import keys
 from bus.runtime import (GONE, add_launcher_wait_argument, add_process_arguments, await_launcher, Inbox,
-                         configure_logging, is_stop, query, reading, run_process)
+                         Unusable, configure_logging, is_stop, query, reading, run_process)
 from bus.schema import MessageError, Pose, Reward, Settings
 from bus.session import Sender
 from bus.validate import require_count
-from reward_broadcaster.core import RewardConfig, RewardMeter
+from reward_broadcaster.core import RewardConfig, RewardMeter, windows_disagree
 
 log = logging.getLogger("reward_broadcaster")
 
@@ -41,6 +41,9 @@ def run(args: argparse.Namespace, session) -> None:
         spec = json.loads(settings.json_text)
         meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
         require_count("n_ticks", spec["n_ticks"])
+        disagreement = windows_disagree(spec)
+    if disagreement:
+        raise Unusable(f"the world's settings: {disagreement}")
     publisher = Sender(session, keys.reward_key(args.robot))
     # A restarted broadcaster's first rewards must reach the launcher, which records them, not
     # only the modules, which learn from them; modules wait for rewards once its token is up.

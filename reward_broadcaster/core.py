@@ -41,6 +41,19 @@ def ticks_in(seconds: float, control_period_s: float, name: str) -> int:
     return ticks
 
 
+def windows_disagree(served: dict) -> str | None:
+    """Why the modules and the broadcaster would count windows otherwise under the settings a
+    world serves (its ``controller.ticks_per_window`` is not ``reward.window_s`` in its control
+    periods), or None. The launcher's world serves them alike; a world written by hand may not."""
+    controller, reward = served["controller"], RewardConfig(**served["reward"])
+    reward_ticks = window_ticks(reward, controller["control_period_s"])[0]
+    if controller["ticks_per_window"] != reward_ticks:
+        return (f"controller.ticks_per_window is {controller['ticks_per_window']!r}, but reward.window_s "
+                f"{reward.window_s:g} s is {reward_ticks} control periods of {controller['control_period_s']:g} s: "
+                "the modules would count windows otherwise than the broadcaster")
+    return None
+
+
 def window_ticks(config: RewardConfig, control_period_s: float) -> tuple[int, int]:
     """The window and its unmeasured start in control ticks; ValueError unless the window is
     at least one tick and the settle leaves at least one of it measured."""

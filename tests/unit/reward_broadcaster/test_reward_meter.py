@@ -146,3 +146,20 @@ def test_a_control_period_given_as_an_integer_still_ends_windows_at_a_float_time
     meter = RewardMeter(RewardConfig(window_s=2, settle_s=0), control_period_s=1)  # a hand-written world.json's
     [(_, reward)] = feed(meter, lambda t: (t, 0.0), 3)
     Reward(reward.window, reward.t_end_s, reward.reward_m_s, dropped=0).encode()
+
+
+def test_served_settings_whose_window_the_modules_would_count_otherwise_are_named():
+    """A world written by hand serves its own settings: a controller.ticks_per_window that is
+    not reward.window_s in control periods went unnoticed, and the modules' windows and the
+    broadcaster's rewards drifted apart."""
+    from launch.config import RunConfig
+    from launch.distributed import world_spec
+    from reward_broadcaster.core import windows_disagree
+    from world_sim.morphology import load_morphology
+
+    served = world_spec(RunConfig(duration_s=10.0), load_morphology("type1"))["serve"]
+    assert windows_disagree(served) is None
+    served["controller"]["ticks_per_window"] = 100
+    assert windows_disagree(served) == (
+        "controller.ticks_per_window is 100, but reward.window_s 2.5 s is 125 control periods of 0.02 s: the modules "
+        "would count windows otherwise than the broadcaster")
