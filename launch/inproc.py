@@ -1,7 +1,7 @@
 """The in-process engine: world, reward meter and every module controller in one loop.
 
 It runs the very objects the processes of the distributed engine run, in the order the
-lockstep protocol of DESIGN.md §2 defines, so both engines compute the same bits.
+lockstep protocol of docs/wire.md §9 defines, so both engines compute the same bits.
 
 A run can save its whole state at its end (``STATE_FILE``) and another run can continue
 from it (a *branch*): the branch computes the same bits as one run straight through, which

@@ -31,7 +31,7 @@ from module_agent.settings import ControllerSettings, build_controller
 log = logging.getLogger("module_agent")
 REALTIME_CLOCK_MAX_AGE_TICKS = 5
 """In realtime, a neighbour whose latest clock state is older than this many ticks (100 ms at
-the default 20 ms control period) counts as unplugged (DESIGN.md §2) rather than being held at
+the default 20 ms control period) counts as unplugged (docs/wire.md §8) rather than being held at
 that state: a hung neighbour's frozen phasor, pulling at w = 5 against ω = 5 rad/s, would all
 but stop this module's clock."""
 REALTIME_BURST_MAX_TICKS = 25

@@ -1,4 +1,4 @@
-"""Geometry of one Roombots module in its own frame (DESIGN.md §4).
+"""Geometry of one Roombots module in its own frame (README's "The robots").
 
 Module frame: x is the long axis from half A to half B, y is "left", z is "front".
 A module is two spheres of radius HALF_UNIT_M / 2 whose centres sit at x = ∓HALF_UNIT_M / 2.
