@@ -28,7 +28,7 @@ import zenoh
 
 from bus import keys
 from bus.runtime import (add_process_arguments, GONE, Inbox, Stop, configure_logging, exit_with_parent, is_stop,
-                         run_process, stop_raised_on_signals, stopped_exit_code)
+                         run_process, stop_raised_on_signals, stopped_exit_code, wait_until_read)
 from bus.schema import MAX_TICKS, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
 from bus.validate import count, missing_keys, positive_number, require_count
@@ -69,6 +69,8 @@ def alive(session: zenoh.Session, robot: str, role: str) -> set[str]:
     return found
 
 
+LAUNCHER_PROBE_S = 2.0
+"""How long a world whose processes did not come up asks whether its run's launcher answers (s)."""
 LOCKSTEP_WAIT_STEP_S = 0.01
 """Wall seconds of one step of the lockstep wait for a tick's set-points (between two reads of the inbox)."""
 LONGEST_WAIT_STEP_S = 0.1
@@ -287,7 +289,11 @@ class WorldProcess:
             if not missing:
                 return
             if time.monotonic() > deadline:
-                raise TimeoutError(f"not up after {self.args.startup_timeout} s: {', '.join(sorted(missing))}")
+                # A world started by hand again after its run's launcher gave the run up waits for
+                # processes that are gone with it.
+                gone = "" if wait_until_read(self.session, self.robot, LAUNCHER_PROBE_S) else (
+                    f" (no launcher of the robot {self.robot!r} answers: has its run ended?)")
+                raise TimeoutError(f"not up after {self.args.startup_timeout} s: {', '.join(sorted(missing))}{gone}")
             if self.stopped:
                 raise Stop("stop command")
             self._pump(0.2)

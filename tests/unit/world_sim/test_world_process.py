@@ -65,6 +65,7 @@ def test_only_modules_that_had_their_neighbours_from_this_world_count_as_up(monk
 
     modules = ("spine", "front", "hind", "left", "right")
     monkeypatch.setattr(world_main, "alive", lambda session, robot, role: set(modules) if role == "module" else {"reward"})
+    monkeypatch.setattr(world_main, "wait_until_read", lambda session, robot, timeout_s: True)  # its launcher is up
     world = SimpleNamespace(session=None, robot="robot", world=SimpleNamespace(morphology=load_morphology("type1")),
                             changes={}, handshaken=set(), modules=modules, stopped=False,
                             args=SimpleNamespace(startup_timeout=0.0))
@@ -77,6 +78,23 @@ def test_only_modules_that_had_their_neighbours_from_this_world_count_as_up(monk
         WorldProcess.wait_for_processes(world)
     ask("right", world=world)
     WorldProcess.wait_for_processes(world)
+
+
+def test_a_world_whose_processes_do_not_come_up_says_when_no_launcher_answers_either(monkeypatch):
+    """A world started by hand again after its run's launcher had given the run up waited the
+    whole start-up timeout, then named the robot's name as the likely cause."""
+    import world_sim.__main__ as world_main
+
+    monkeypatch.setattr(world_main, "alive", lambda session, robot, role: set())
+    probes = []
+    monkeypatch.setattr(world_main, "wait_until_read", lambda session, robot, timeout_s: probes.append(robot))
+    world = SimpleNamespace(session=None, robot="robot", handshaken=set(), modules=("spine",), stopped=False,
+                            args=SimpleNamespace(startup_timeout=0.0))
+    world._modules_up = lambda: WorldProcess._modules_up(world)
+    with pytest.raises(TimeoutError, match=r"^not up after 0.0 s: reward broadcaster, spine \(no launcher of the robot "
+                                           r"'robot' answers: has its run ended\?\)$"):
+        WorldProcess.wait_for_processes(world)
+    assert probes == ["robot"]
 
 
 def test_the_launcher_writes_every_key_a_world_checks_its_run_config_for():
