@@ -262,13 +262,21 @@ def reading(what: str):
         raise Unusable(f"{what} cannot be used by this version: {problem}") from None
 
 
+QUERY_SILENCE_SAID_S = 5.0
+"""After how long without an answer ``query`` logs that it is still asking (s)."""
+
+
 def query(session: zenoh.Session, key: str, message_type: type[M], timeout_s: float, stop: Callable[[], bool] = lambda: False) -> M:
     """Ask a queryable until it answers with a valid ``message_type`` or timeout_s passes; a
     Refusal raises QueryRefused with its reason. At the deadline: Unusable if every answer was
     malformed (a world of another schema version, say), else TimeoutError."""
-    deadline = time.monotonic() + timeout_s
+    start = time.monotonic()
+    deadline, silent_said = start + timeout_s, False
     malformed: MessageError | None = None
     while time.monotonic() < deadline and not stop():
+        if not silent_said and time.monotonic() - start >= QUERY_SILENCE_SAID_S:
+            silent_said = True  # a wrong endpoint or robot name would be silent until the deadline
+            logger.info("no answer on %s yet; asking again until %g s have passed", key, timeout_s)
         for reply in session.get(key, timeout=1.0):
             if reply.ok is None:
                 try:

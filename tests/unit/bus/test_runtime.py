@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import pytest
 
@@ -311,3 +312,19 @@ def test_the_launchers_stop_is_logged_with_or_without_a_reason(caplog):
     assert [(r.levelname, r.getMessage()) for r in caplog.records] == [
         ("INFO", "the launcher's stop: its run ended, or its user stopped it"),
         ("ERROR", "the launcher gave the run up: the world exited")]
+
+
+def test_a_query_that_goes_unanswered_says_it_is_still_asking_once(monkeypatch, caplog):
+    """A module given a wrong endpoint logged its session as open, then nothing for the whole
+    start-up timeout."""
+    import logging
+
+    import bus.runtime as runtime
+    from bus.schema import Settings
+
+    monkeypatch.setattr(runtime, "QUERY_SILENCE_SAID_S", 0.0)
+    session = SimpleNamespace(get=lambda key, timeout: [])
+    with caplog.at_level(logging.INFO, logger="bus.runtime"), pytest.raises(TimeoutError):
+        runtime.query(session, "roombots/robot/world/settings", Settings, timeout_s=0.35)
+    assert [r.getMessage() for r in caplog.records] == [
+        "no answer on roombots/robot/world/settings yet; asking again until 0.35 s have passed"]
