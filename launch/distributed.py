@@ -272,8 +272,10 @@ class Collector:
         """Modules restarted whose new process has not rejoined the world yet: one still out at
         the world's end (restarted near it) has run no window, so it sends no final report."""
         self.latest_iteration: dict[str, tuple[int, int]] = {}
-        """module -> (window, learner iteration) of its report of the latest window: a process
-        restarted without its checkpoint reports a lower iteration for a later window."""
+        """module -> (window, learner iteration) of its report of the latest window that starts
+        an iteration, where it checkpoints first: a process restarted without its checkpoint
+        reports a lower iteration at a later one. (Random search and frozen learners count
+        every window, so a resumed process may well report less within an iteration.)"""
         self.learning_lost: dict[str, int] = {}
         """module -> how often its learner went back to an earlier iteration (a process started
         again without --resume, or without a checkpoint to resume)."""
@@ -324,6 +326,8 @@ class Collector:
         said = (status.kind, status.iteration, status.theta, status.theta_run)
         reported = self.reported.setdefault(status.module, {})
         first = reported.setdefault((status.window, status.final), said)
+        if status.window > self.reported_before_restart.get(status.module, -1):
+            self.rejoin_awaited.discard(status.module)  # it runs again (restarted before tick 0: no rejoin event)
         if first is not said:  # a report again: a copy on the way, or a restarted module's
             # A restarted module resumes from its checkpoint and may miss rewards its former
             # process had learnt from: its reports of those windows may differ; the first stand.
@@ -334,7 +338,8 @@ class Collector:
         if len(reported) > REPORTS_REMEMBERED:  # a run's worth would grow without bound
             del reported[min(reported)]
         latest_window, latest = self.latest_iteration.get(status.module, (-1, 0))
-        if status.window > latest_window:  # not a report that was overtaken on the way
+        # status.window > latest_window: not a report that was overtaken on the way.
+        if not status.final and completed_iteration(status.window) is not None and status.window > latest_window:
             if status.iteration < latest:
                 self.learning_lost[status.module] = self.learning_lost.get(status.module, 0) + 1
                 log.warning("%s reports learner iteration %d after %d: its process started again without its "

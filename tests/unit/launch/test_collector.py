@@ -433,6 +433,13 @@ def test_a_module_whose_learner_goes_back_to_an_earlier_iteration_is_counted_and
     collector.on_status(Status("spine", 2 * WINDOWS_PER_ITERATION + 1, "minus", 2, THETA, THETA, False, 0))  # overtaken
     collector.on_event(Event(15.0, "module_detached", json.dumps({"module": "left", "tick": 750})))
     collector.on_status(Status("left", 4 * WINDOWS_PER_ITERATION, "plus", 0, THETA, THETA, False, 0))
+    # Random search counts every window. Killed in window 3 and resumed from its checkpoint at
+    # window 2 (iteration 2), hind runs window 3 only in part, unrewarded: it reports iteration
+    # 2 at window 4, less than its former process at window 3, but no less than at window 2.
+    for window, iteration in ((2, 2), (3, 3)):
+        collector.on_status(Status("hind", window, "random", iteration, THETA, THETA, False, 0))
+    collector.restarted("hind")
+    collector.on_status(Status("hind", 4, "random", 2, THETA, THETA, False, 0))
     collector.close()
     assert collector.recorder.extra_summary["module_learning_lost"] == {"spine": 1}, "counted once, then from 0 on"
     assert [r.getMessage() for r in caplog.records if r.levelname == "WARNING"] == [
@@ -445,17 +452,19 @@ def test_a_module_restarted_too_late_to_rejoin_the_world_is_not_waited_for(tmp_p
     FINAL_REPORT_WAIT_S for a final report that could not come. One that rejoined is waited for."""
     config = RunConfig(robot="type1", duration_s=10.0)  # 4 windows of 2.5 s
     modules = set(TYPE1.module_ids)
-    for rejoined in (False, True):
+    for rejoined in (False, "event", "report"):
         collector = collector_for(tmp_path / str(rejoined), config)
         collector.restarted("left")
-        if rejoined:
+        if rejoined == "event":
             collector.on_event(Event(9.0, "module_rejoined", json.dumps({"module": "left"})))
+        elif rejoined == "report":  # restarted before tick 0, where the world records no loss, so no rejoining
+            collector.on_status(Status("left", 0, "plus", 0, THETA, THETA, False, 0))
         for window in range(config.n_windows):
             collector.on_reward(Reward(window, config.reward.window_s * (window + 1), 0.1, 0))
         collector.on_event(Event(10.0, "timing", json.dumps({"ticking_wall_s": 1.0})))
         for module in modules - {"left"}:
             collector.on_status(Status(module, config.n_windows, "plus", 2, THETA, THETA, True, 0))
-        assert collector.done(modules) is not rejoined
+        assert collector.done(modules) is not bool(rejoined)
         assert collector.unfinished(modules) == ({"left"} if rejoined else set())
 
 
