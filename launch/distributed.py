@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import re
+import secrets
 import shlex
 import signal
 import socket
@@ -56,10 +57,11 @@ UNREPORTED = "unreported"
 """rewards.csv's kind of a window that no module reported the start of."""
 
 
-def world_spec(config: RunConfig, morphology: Morphology) -> dict:
+def world_spec(config: RunConfig, morphology: Morphology, run_id: str | None = None) -> dict:
     """The world's run config (DIR/world.json): everything the world process needs (the
     robot as its document, so a world on another host needs no morphology file), and the
-    settings it serves to the modules and the broadcaster."""
+    settings it serves to the modules and the broadcaster. ``run_id`` (served as ``run``):
+    what tells a module a world of its own run from the next run's (see new_run_id)."""
     return {
         "morphology": morphology.to_dict(),
         "world": config.to_dict()["world"],
@@ -70,8 +72,15 @@ def world_spec(config: RunConfig, morphology: Morphology) -> dict:
             "controller": config.controller_settings().to_dict(),
             "reward": config.to_dict()["reward"],
             "n_ticks": config.n_ticks,
+            "run": run_id,
         },
     }
+
+
+def new_run_id() -> str:
+    """A run's identity for world_spec: random, so that no two runs share one. A module left
+    running by a killed launcher knows the next run's world by it when that world comes up."""
+    return secrets.token_hex(8)
 
 
 LOG_RECORD = re.compile(r"\d{4}-\d\d-\d\d [\d:,]+ (?P<level>[A-Z]+) \S+ \S+: (?P<message>.*)")
@@ -641,7 +650,7 @@ def run_distributed(
     log_dir = out_dir / "logs"
     log_dir.mkdir(exist_ok=True)
     spec_path = out_dir / "world.json"
-    spec_path.write_text(json.dumps(world_spec(config, morphology), indent=2))
+    spec_path.write_text(json.dumps(world_spec(config, morphology, new_run_id()), indent=2))
     net = plan_network(options, out_dir, morphology)
     if (warning := by_hand_warning(options)) is not None:
         warn_of_reach(warning, out_dir)

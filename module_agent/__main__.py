@@ -98,6 +98,10 @@ class ModuleProcess:
             settings = json.loads(settings_msg.json_text)
             self.settings = ControllerSettings.from_dict(settings["controller"])
             self.n_ticks = require_count("n_ticks", settings["n_ticks"])
+        self.run_id = settings.get("run")
+        """The run the world serves (None from a world that names none)."""
+        self.world_gone = False
+        """Whether the world's token went (a world that comes up then may be another run's)."""
         plugged = query(session, keys.neighbours_key(self.robot, self.me), Neighbours, args.startup_timeout)
         try:
             self.neighbours = neighbours_of(plugged, self.me)
@@ -189,7 +193,11 @@ class ModuleProcess:
                     if payload == GONE and not self.stopped:
                         # Like the broadcaster: a world may come back (a flaky link to another
                         # host); one gone for good is the launcher's to give up on, and its stop ends this.
+                        self.world_gone = True
                         log.warning("the world's liveliness token is gone; waiting for its ticks (or the launcher's stop)")
+                    elif payload != GONE and self.world_gone:
+                        self.world_gone = False
+                        self._check_the_world_serves_this_run()
                 elif ident in self.neighbours:
                     (self.live.discard if payload == GONE else self.live.add)(ident)
             elif kind == "control":
@@ -199,6 +207,19 @@ class ModuleProcess:
                 self._rewire(Neighbours.decode(payload))
         except (MessageError, ValueError) as err:
             self.inbox.drop(key, err)
+
+    def _check_the_world_serves_this_run(self) -> None:
+        """A world came up after this module's had gone: the same one (a flaky link), or the
+        next run's, whose launcher this module's, killed, left it running. Unusable then: it
+        would otherwise run that world's ticks as its own once they passed its last one."""
+        served = query(self.session, keys.settings_key(self.robot), Settings, self.args.startup_timeout)
+        with reading("the world's settings"):
+            run_id = json.loads(served.json_text).get("run")
+        if run_id != self.run_id:
+            raise Unusable(f"the world that came up serves another run ({run_id}; this process ran in {self.run_id}): "
+                           "its launcher was killed, and this process is left over; start the module with the command "
+                           "of the run that world serves")
+        log.info("the world is back")
 
     def _pump(self, timeout_s: float) -> None:
         item = self.inbox.get(timeout_s)

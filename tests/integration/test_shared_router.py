@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import json
 import signal
+import time
+
+import pytest
 
 from bus.session import free_tcp_port, loopback_endpoint
 from tests.integration.conftest import PATIENT, REFERENCE_RUN
@@ -51,12 +54,21 @@ def test_a_run_whose_router_dies_ends_with_the_router_named_and_what_ran_kept(ro
     assert summary["status"] == "failed" and summary["iterations"] >= 1
 
 
+def wait_for_line(path, text: str, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not (path.exists() and text in path.read_text()):
+        assert time.monotonic() < deadline, f"no {text!r} in {path} within {timeout_s} s"
+        time.sleep(0.1)
+
+
+@pytest.mark.parametrize("ticked", [True, False], ids=["mid-run", "before-tick-0"])
 def test_modules_left_running_by_a_killed_launcher_stay_out_of_the_next_run(roombots, by_hand, reference_run,
-                                                                            tmp_path):
+                                                                            tmp_path, ticked):
     """Modules started by hand outlive their launcher (SIGKILL takes its world with it) and keep
     their tokens on the router. The next run's world took them for its own modules, started at
     once and locked all five at tick 0; once its ticks passed theirs, the old processes sent
-    set-points again and wrote their checkpoints into the new run's directory."""
+    set-points again and wrote their checkpoints into the new run's directory. (Ticks going
+    back tell them too, but only from tick 2 of their run on: the served settings' run does.)"""
     endpoint = loopback_endpoint(free_tcp_port())
     roombots.start("router", "--listen", endpoint)
 
@@ -68,8 +80,13 @@ def test_modules_left_running_by_a_killed_launcher_stay_out_of_the_next_run(room
 
     assert REFERENCE_RUN == ("--robot", "type1", "--duration", "10", "--seed", "5")
     killed, commands = launch(tmp_path / "killed", "--robot", "type1", "--duration", "600", "--seed", "5")
+    if not ticked:  # the world waits for right: the others have run no tick
+        del commands["right"]
     stale = {module: by_hand(argv, tmp_path / f"stale-{module}.log") for module, argv in commands.items()}
-    wait_for_rewards(tmp_path / "killed", 2)
+    if ticked:
+        wait_for_rewards(tmp_path / "killed", 2)
+    for module in stale:
+        wait_for_line(tmp_path / f"stale-{module}.log", "-> neighbours")
     killed.kill()
     out = tmp_path / "next"
     launcher, commands = launch(out, *REFERENCE_RUN)
@@ -83,4 +100,4 @@ def test_modules_left_running_by_a_killed_launcher_stay_out_of_the_next_run(room
     assert summary["world_dropped_messages"] == summary["launcher_dropped_messages"] == 0
     for module, process in stale.items():
         assert process.wait(timeout=30) == 2, module
-        assert "the world is not the one this process ran with" in (tmp_path / f"stale-{module}.log").read_text()
+        assert "the world that came up serves another run" in (tmp_path / f"stale-{module}.log").read_text()

@@ -288,9 +288,11 @@ def test_the_settings_example_is_what_the_world_serves():
     from world_sim.morphology import load_morphology
 
     text = numbered_section(6)
-    call = 'world_spec(RunConfig(robot="type1", duration_s=10.0, seed=0, engine="zenoh"), load_morphology("type1"))["serve"]'
+    call = ('world_spec(RunConfig(robot="type1", duration_s=10.0, seed=0, engine="zenoh"), load_morphology("type1"), '
+            '"5f0c9e1d2b3a4c6e")["serve"]')
     assert f"`{call}`" in text
-    served = world_spec(RunConfig(robot="type1", duration_s=10.0, seed=0, engine="zenoh"), load_morphology("type1"))
+    served = world_spec(RunConfig(robot="type1", duration_s=10.0, seed=0, engine="zenoh"), load_morphology("type1"),
+                        "5f0c9e1d2b3a4c6e")
     example = json.loads(code_block(text))
     assert example == served["serve"]
     assert json.dumps(example, indent=2) == code_block(text).strip()  # the same order, too

@@ -135,8 +135,8 @@ def a_bare_process(sync: str = "lockstep") -> ModuleProcess:
     process = ModuleProcess.__new__(ModuleProcess)
     process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
                                                                             SpsaConfig()), TICKS, 0.02)
-    process.stopped = False
-    process.args = SimpleNamespace(sync=sync, reward_wait=1.5, deadline=1.0)  # the module's defaults
+    process.stopped, process.world_gone, process.run_id = False, False, "run-a"
+    process.args = SimpleNamespace(sync=sync, reward_wait=1.5, deadline=1.0, startup_timeout=60.0)  # the module's defaults
     return process
 
 
@@ -358,6 +358,33 @@ def test_a_world_that_goes_away_is_warned_of(tmp_path, caplog):
     assert "world" not in caplog.text
     process._dispatch(world, GONE)
     assert "the world's liveliness token is gone; waiting for its ticks (or the launcher's stop)" in caplog.text
+
+
+def test_a_world_that_comes_up_again_is_asked_whether_it_serves_this_modules_run(tmp_path, monkeypatch, caplog):
+    """The next run's world, on a shared router after this module's launcher was killed: the
+    module, left running, waited for ticks and ran that world's as its own (before its tick 2,
+    no tick went back, which is the other sign of it)."""
+    import logging
+
+    import module_agent.__main__ as module_main
+    from bus.runtime import ALIVE, GONE, Unusable
+    from bus.schema import Settings
+
+    serving = []
+    monkeypatch.setattr(module_main, "query", lambda session, key, cls, timeout_s: Settings(json.dumps({"run": serving[-1]})))
+    process = a_process_at_its_window_start(tmp_path)
+    process.session, process.robot = None, "r"
+    world = keys.liveliness_key("r", "world", "world")
+    process._dispatch(world, ALIVE)  # this run's world, as it came up
+    serving.append("run-a")  # a flaky link: the same world again
+    process._dispatch(world, GONE)
+    with caplog.at_level(logging.INFO, logger="module_agent"):
+        process._dispatch(world, ALIVE)
+    assert "the world is back" in caplog.text
+    serving.append("run-b")
+    process._dispatch(world, GONE)
+    with pytest.raises(Unusable, match=r"^the world that came up serves another run \(run-b; this process ran in run-a\)"):
+        process._dispatch(world, ALIVE)
 
 
 def test_a_wait_ends_at_its_deadline_not_at_the_next_50_ms_poll(monkeypatch, caplog):
