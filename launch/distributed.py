@@ -572,9 +572,9 @@ def by_hand_warning(options: DistributedOptions) -> str | None:
                 "with --router, or --secure --secure-listen")
     if not (options.external_modules or options.external_world):
         return None
-    if options.router is not None and _is_loopback(host := _host_of(options.router)):
-        return (f"the commands below connect to the router at {options.router}, a loopback address, which reaches it "
-                f"from this host only: on another host, put this host's address in place of {host}")
+    if options.router is not None and ((host := _host_of(options.router)) in WILDCARD_HOSTS or _is_loopback(host)):
+        return (f"the commands below connect to the router at {options.router}, an address that reaches it from this "
+                f"host only: on another host, put this host's address in place of {host}")
     if options.secure_listen is None or (host := _host_of(options.secure_listen)) not in WILDCARD_HOSTS:
         return None
     return (f"the commands below connect to {options.secure_listen}, which reaches the router from this host only: "

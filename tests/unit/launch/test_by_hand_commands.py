@@ -42,13 +42,14 @@ def test_module_commands_on_the_loopback_port_are_warned_of():
 
 
 @pytest.mark.parametrize("router, host", [("tcp/127.0.0.1:7447", "127.0.0.1"), ("tcp/[::1]:7447", "[::1]"),
-                                          ("tcp/localhost:7447", "localhost"), ("tcp/127.0.1.1:7447", "127.0.1.1")])
-def test_commands_that_connect_to_a_router_at_a_loopback_address_are_warned_of(router, host):
+                                          ("tcp/localhost:7447", "localhost"), ("tcp/127.0.1.1:7447", "127.0.1.1"),
+                                          ("tcp/0.0.0.0:7447", "0.0.0.0")])
+def test_commands_that_connect_to_a_router_at_a_loopback_or_wildcard_address_are_warned_of(router, host):
     """README's several-hosts example runs the launcher with the router at 127.0.0.1: the
     commands it printed for the other hosts connected there, without a word."""
     for options in (DistributedOptions(router=router, external_modules=True),
                     DistributedOptions(router=router, external_world=True)):
         assert by_hand_warning(options) == (
-            f"the commands below connect to the router at {router}, a loopback address, which reaches it from this "
-            f"host only: on another host, put this host's address in place of {host}")
+            f"the commands below connect to the router at {router}, an address that reaches it from this host only: "
+            f"on another host, put this host's address in place of {host}")
     assert by_hand_warning(DistributedOptions(router=router)) is None  # nothing is started by hand

@@ -342,7 +342,7 @@ def test_a_tick_far_behind_the_last_one_run_ends_the_process_as_one_of_another_r
         run_ticks(process, [[49], [3], [4]], step=process.step)
 
 
-def test_a_tick_one_behind_the_last_one_run_is_a_copy_on_the_way(tmp_path):
+def test_a_tick_just_behind_the_last_one_run_is_only_not_run_again(tmp_path):
     process = a_process_at_its_window_start(tmp_path)
     process.controller.on_tick(50, {}, None)
     assert run_ticks(process, [[49], [51]], step=lambda tick: process.controller.on_tick(tick.tick, {})) == [51]
