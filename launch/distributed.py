@@ -348,7 +348,7 @@ class Collector:
             del reported[min(reported)]
         latest_window, latest = self.latest_iteration.get(status.module, (-1, 0))
         # status.window > latest_window: not a report that was overtaken on the way.
-        if not status.final and completed_iteration(status.window) is not None and status.window > latest_window:
+        if (status.final or completed_iteration(status.window) is not None) and status.window > latest_window:
             if status.iteration < latest:
                 self.learning_lost[status.module] = self.learning_lost.get(status.module, 0) + 1
                 log.warning("%s reports learner iteration %d after %d: its process started again without its "
@@ -566,7 +566,8 @@ def _is_loopback(host: str) -> bool:
 def by_hand_warning(options: DistributedOptions) -> str | None:
     """What to say before printing the commands of processes to start by hand that can reach
     the run from this host only: module commands that connect to the loopback port, commands
-    that connect to a --router at a loopback address, or to a wildcard --secure-listen address."""
+    that connect to a --router at a loopback or wildcard address, or to a wildcard
+    --secure-listen address."""
     if options.external_modules and not (options.router or options.secure_listen):
         return ("the module commands below connect to this host's loopback port: for modules on other hosts, run "
                 "with --router, or --secure --secure-listen")
@@ -650,7 +651,8 @@ def run_distributed(
     log_dir = out_dir / "logs"
     log_dir.mkdir(exist_ok=True)
     spec_path = out_dir / "world.json"
-    spec_path.write_text(json.dumps(world_spec(config, morphology, new_run_id()), indent=2))
+    run_id = new_run_id()
+    spec_path.write_text(json.dumps(world_spec(config, morphology, run_id), indent=2))
     net = plan_network(options, out_dir, morphology)
     if (warning := by_hand_warning(options)) is not None:
         warn_of_reach(warning, out_dir)
@@ -716,7 +718,7 @@ def run_distributed(
             lives[module_id] += 1
             life_dir = checkpoints if lives[module_id] == 1 else checkpoints / f"life{lives[module_id]}"
             life_dir.mkdir(exist_ok=True)
-            argv = ["module_agent", "--robot", robot, "--module", module_id, "--sync", options.sync,
+            argv = ["module_agent", "--robot", robot, "--module", module_id, "--run", run_id, "--sync", options.sync,
                     "--wait-for-launcher", *net.child_flags, "--checkpoint-dir", str(life_dir),
                     *verbose, "--deadline", str(options.step_deadline_s / 2),
                     "--reward-wait", str(options.step_deadline_s * 3 / 4),
@@ -875,8 +877,18 @@ def wait_for_external_world(session: zenoh.Session, robot: str, spec_path: Path,
             raise EngineError(f"before a world answered, {why}") from None
         raise EngineError(str(err) if isinstance(err, Unusable) else
                           f"no world answered within {EXTERNAL_START_S:.0f} s") from None
-    if json.loads(served.json_text) != json.loads(spec_path.read_text())["serve"]:
-        raise EngineError(f"the world serves other settings than this run's; start it with --run-config {spec_path}")
+    if differing := differing_keys(json.loads(served.json_text), json.loads(spec_path.read_text())["serve"]):
+        raise EngineError(f"the world serves other settings than this run's ({', '.join(differing)} differ); start it "
+                          f"with --run-config {spec_path}")
+
+
+def differing_keys(served: object, own: object, prefix: str = "") -> list[str]:
+    """The dotted keys at which two settings objects differ (the whole, "settings", if they are
+    not both objects), sorted."""
+    if not (isinstance(served, dict) and isinstance(own, dict)):
+        return [] if served == own else [prefix.rstrip(".") or "settings"]
+    return sorted(key for name in served.keys() | own.keys()
+                  for key in differing_keys(served.get(name), own.get(name), f"{prefix}{name}."))
 
 
 HUNG_AFTER_S = 5.0

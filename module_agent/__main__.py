@@ -42,6 +42,10 @@ module would learn from the window. A longer backlog means this module itself st
 hung): it skips to the newest, and does not learn from the window it missed ticks of."""
 
 
+RUN_CHECK_S = 5.0
+"""How long a module asks a world that came up again which run it serves (s)."""
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m module_agent",
@@ -50,6 +54,10 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--module", required=True, type=module_id,
                         help="this module's id, as the world's morphology names it")
+    parser.add_argument("--run", default=None, metavar="ID",
+                        help="the run this module is for, as the launcher's printed command gives it: a world that "
+                             "serves another run (one left from an earlier launch, or the next) is refused with exit "
+                             "code 2 (default: the run of whichever world answers first)")
     parser.add_argument("--sync", choices=("lockstep", "realtime"), default="lockstep",
                         help="lockstep: wait for neighbours' clocks and the reward every tick (deterministic); "
                              "realtime: use whatever has arrived (default: lockstep)")
@@ -100,6 +108,9 @@ class ModuleProcess:
             self.n_ticks = require_count("n_ticks", settings["n_ticks"])
         self.run_id = settings.get("run")
         """The run the world serves (None from a world that names none)."""
+        if args.run is not None and self.run_id != args.run:
+            raise Unusable(f"the world serves another run ({self.run_id}) than this module's command is for "
+                           f"({args.run}); start the module with the command of the run that world serves")
         self.world_gone = False
         """Whether the world's token went (a world that comes up then may be another run's)."""
         plugged = query(session, keys.neighbours_key(self.robot, self.me), Neighbours, args.startup_timeout)
@@ -212,7 +223,11 @@ class ModuleProcess:
         """A world came up after this module's had gone: the same one (a flaky link), or the
         next run's, whose launcher this module's, killed, left it running. Unusable then: it
         would otherwise run that world's ticks as its own once they passed its last one."""
-        served = query(self.session, keys.settings_key(self.robot), Settings, self.args.startup_timeout)
+        try:  # a world answers at once; one gone again meanwhile must not hold the ticks up
+            served = query(self.session, keys.settings_key(self.robot), Settings, RUN_CHECK_S)
+        except TimeoutError:
+            log.warning("the world that came up did not say which run it serves within %g s; going on", RUN_CHECK_S)
+            return
         with reading("the world's settings"):
             run_id = json.loads(served.json_text).get("run")
         if run_id != self.run_id:

@@ -43,11 +43,12 @@ def ticks_in(seconds: float, control_period_s: float, name: str) -> int:
 
 def windows_disagree(served: dict) -> str | None:
     """Why the modules and the broadcaster would count windows otherwise under the settings a
-    world serves (its ``controller.ticks_per_window`` is not ``reward.window_s`` in its control
-    periods), or None. The launcher's world serves them alike; a world written by hand may not."""
+    world serves (its ``controller.ticks_per_window``, where it gives one, is not
+    ``reward.window_s`` in its control periods), or None. The launcher's world serves them
+    alike; a world written by hand may not."""
     controller, reward = served["controller"], RewardConfig(**served["reward"])
     reward_ticks = window_ticks(reward, controller["control_period_s"])[0]
-    if controller["ticks_per_window"] != reward_ticks:
+    if "ticks_per_window" in controller and controller["ticks_per_window"] != reward_ticks:
         return (f"controller.ticks_per_window is {controller['ticks_per_window']!r}, but reward.window_s "
                 f"{reward.window_s:g} s is {reward_ticks} control periods of {controller['control_period_s']:g} s: "
                 "the modules would count windows otherwise than the broadcaster")

@@ -88,6 +88,13 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
                                "--startup-timeout", "30"], capture_output=True, text=True, timeout=60)
     assert stranger.returncode == 1
     assert "the robot has no module nosuch (modules: front, hind, left, right, spine)" in stranger.stderr
+    # A command of another run (an earlier launch's, still waiting) is refused by the run it names.
+    run = commands["front"][commands["front"].index("--run") + 1]
+    assert run == json.loads((out / "world.json").read_text())["serve"]["run"]
+    elsewhere = subprocess.run([sys.executable, "-m", *[("0123456789abcdef" if a == run else a) for a in commands["front"]]],
+                               capture_output=True, text=True, timeout=60)
+    assert elsewhere.returncode == 2
+    assert f"the world serves another run ({run}) than this module's command is for (0123456789abcdef)" in elsewhere.stderr
     for module, argv in commands.items():
         assert argv[0] == "module_agent"
         by_hand(argv, tmp_path / f"{module}.log")
@@ -127,13 +134,15 @@ def test_a_world_serving_other_settings_is_refused(roombots, by_hand, tmp_path):
     launcher, world_argv = start_launcher(roombots, out, "--duration", "20")
     other = json.loads((out / "world.json").read_text())
     other["n_ticks"] = other["serve"]["n_ticks"] = 10
+    other["serve"]["run"] = "0123456789abcdef"  # a world.json of another run
     other_path = tmp_path / "other.json"
     other_path.write_text(json.dumps(other))
     world = by_hand([str(other_path) if arg == str(out / "world.json") else arg for arg in world_argv],
                     tmp_path / "world.log")
     _, err = launcher.communicate(timeout=120)
     assert launcher.returncode == 1
-    refusal = f"the world serves other settings than this run's; start it with --run-config {out / 'world.json'}"
+    refusal = (f"the world serves other settings than this run's (n_ticks, run differ); start it with --run-config "
+               f"{out / 'world.json'}")
     assert refusal in err
     assert wait_until_gone(launcher.pid) == []
     world.wait(timeout=30)  # and the world says why, to whoever started it

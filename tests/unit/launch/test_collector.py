@@ -440,11 +440,20 @@ def test_a_module_whose_learner_goes_back_to_an_earlier_iteration_is_counted_and
         collector.on_status(Status("hind", window, "random", iteration, THETA, THETA, False, 0))
     collector.restarted("hind")
     collector.on_status(Status("hind", 4, "random", 2, THETA, THETA, False, 0))
+    # Restarted afresh in the last iteration, a module reports no window that starts one again:
+    # its final report tells.
+    assert config.n_windows == 16
+    collector.on_status(report("right", 7))  # window 14, the last iteration's first
+    collector.restarted("right")
+    collector.on_status(Status("right", 15, "minus", 0, THETA, THETA, False, 0))
+    collector.on_status(Status("right", config.n_windows, "minus", 0, THETA, THETA, True, 0))
     collector.close()
-    assert collector.recorder.extra_summary["module_learning_lost"] == {"spine": 1}, "counted once, then from 0 on"
+    assert collector.recorder.extra_summary["module_learning_lost"] == {"right": 1, "spine": 1}, \
+        "counted once, then from 0 on"
     assert [r.getMessage() for r in caplog.records if r.levelname == "WARNING"] == [
-        "spine reports learner iteration 0 after 2: its process started again without its learning (restart a "
-        "module with --resume to continue from its checkpoint)"]
+        f"{module} reports learner iteration 0 after {before}: its process started again without its learning "
+        "(restart a module with --resume to continue from its checkpoint)" for module, before in (("spine", 2),
+                                                                                                 ("right", 7))]
 
 
 def test_a_module_restarted_too_late_to_rejoin_the_world_is_not_waited_for(tmp_path):

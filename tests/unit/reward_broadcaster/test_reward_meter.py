@@ -159,6 +159,8 @@ def test_served_settings_whose_window_the_modules_would_count_otherwise_are_name
 
     served = world_spec(RunConfig(duration_s=10.0), load_morphology("type1"))["serve"]
     assert windows_disagree(served) is None
+    del served["controller"]["ticks_per_window"]  # the broadcaster needs none: a world serving it alone
+    assert windows_disagree(served) is None
     served["controller"]["ticks_per_window"] = 100
     assert windows_disagree(served) == (
         "controller.ticks_per_window is 100, but reward.window_s 2.5 s is 125 control periods of 0.02 s: the modules "
