@@ -53,3 +53,16 @@ def test_commands_that_connect_to_a_router_at_a_loopback_or_wildcard_address_are
             f"the commands below connect to the router at {router}, an address that reaches it from this host only: "
             f"on another host, put this host's address in place of {host}")
     assert by_hand_warning(DistributedOptions(router=router)) is None  # nothing is started by hand
+
+
+def test_a_world_refused_for_its_settings_is_told_which_differ():
+    """'the world serves other settings than this run's' named none: a world.json of an earlier
+    run (its run id) and a wrong duration read the same."""
+    from launch.distributed import differing_keys
+
+    own = {"controller": {"seed": 0, "cpg": {"gamma": 1.0}}, "n_ticks": 500, "run": "a"}
+    assert differing_keys(own, own) == []
+    assert differing_keys({**own, "run": "b", "n_ticks": 10}, own) == ["n_ticks", "run"]
+    assert differing_keys({**own, "controller": {"seed": 0, "cpg": {"gamma": 2.0}}, "extra": 1}, own) == [
+        "controller.cpg.gamma", "extra"]
+    assert differing_keys([], own) == ["settings"]
