@@ -877,9 +877,14 @@ def wait_for_external_world(session: zenoh.Session, robot: str, spec_path: Path,
             raise EngineError(f"before a world answered, {why}") from None
         raise EngineError(str(err) if isinstance(err, Unusable) else
                           f"no world answered within {EXTERNAL_START_S:.0f} s") from None
-    if differing := differing_keys(json.loads(served.json_text), json.loads(spec_path.read_text())["serve"]):
-        raise EngineError(f"the world serves other settings than this run's ({', '.join(differing)} differ); start it "
-                          f"with --run-config {spec_path}")
+    theirs, own = json.loads(served.json_text), json.loads(spec_path.read_text())["serve"]
+    if theirs != own:
+        raise EngineError(f"the world serves other settings than this run's ({', '.join(differing_keys(theirs, own))} "
+                          f"differ); start it with --run-config {spec_path}")
+
+
+_ABSENT = object()
+"""differing_keys' value of a key that one of the objects lacks (a null is a value)."""
 
 
 def differing_keys(served: object, own: object, prefix: str = "") -> list[str]:
@@ -888,7 +893,7 @@ def differing_keys(served: object, own: object, prefix: str = "") -> list[str]:
     if not (isinstance(served, dict) and isinstance(own, dict)):
         return [] if served == own else [prefix.rstrip(".") or "settings"]
     return sorted(key for name in served.keys() | own.keys()
-                  for key in differing_keys(served.get(name), own.get(name), f"{prefix}{name}."))
+                  for key in differing_keys(served.get(name, _ABSENT), own.get(name, _ABSENT), f"{prefix}{name}."))
 
 
 HUNG_AFTER_S = 5.0

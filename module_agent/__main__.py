@@ -113,6 +113,9 @@ class ModuleProcess:
                            f"({args.run}); start the module with the command of the run that world serves")
         self.world_gone = False
         """Whether the world's token went (a world that comes up then may be another run's)."""
+        self.run_unconfirmed = False
+        """Whether a world came up after the module's had gone and has not said yet which run it
+        serves: its ticks wait until it has."""
         plugged = query(session, keys.neighbours_key(self.robot, self.me), Neighbours, args.startup_timeout)
         try:
             self.neighbours = neighbours_of(plugged, self.me)
@@ -207,8 +210,7 @@ class ModuleProcess:
                         self.world_gone = True
                         log.warning("the world's liveliness token is gone; waiting for its ticks (or the launcher's stop)")
                     elif payload != GONE and self.world_gone:
-                        self.world_gone = False
-                        self._check_the_world_serves_this_run()
+                        self.world_gone, self.run_unconfirmed = False, True
                 elif ident in self.neighbours:
                     (self.live.discard if payload == GONE else self.live.add)(ident)
             elif kind == "control":
@@ -219,15 +221,17 @@ class ModuleProcess:
         except (MessageError, ValueError) as err:
             self.inbox.drop(key, err)
 
-    def _check_the_world_serves_this_run(self) -> None:
-        """A world came up after this module's had gone: the same one (a flaky link), or the
-        next run's, whose launcher this module's, killed, left it running. Unusable then: it
-        would otherwise run that world's ticks as its own once they passed its last one."""
-        try:  # a world answers at once; one gone again meanwhile must not hold the ticks up
+    def _run_confirmed(self) -> bool:
+        """Whether the world that came up after this module's had gone serves this module's run:
+        the same world (a flaky link), or the next run's, whose launcher this module's, killed,
+        left it running (Unusable then: it would run that world's ticks as its own). False while
+        it does not answer (asked again on the next round; its ticks wait)."""
+        try:
             served = query(self.session, keys.settings_key(self.robot), Settings, RUN_CHECK_S)
         except TimeoutError:
-            log.warning("the world that came up did not say which run it serves within %g s; going on", RUN_CHECK_S)
-            return
+            log.warning("the world that came up has not said which run it serves within %g s; its ticks wait",
+                        RUN_CHECK_S)
+            return False
         with reading("the world's settings"):
             run_id = json.loads(served.json_text).get("run")
         if run_id != self.run_id:
@@ -235,6 +239,8 @@ class ModuleProcess:
                            "its launcher was killed, and this process is left over; start the module with the command "
                            "of the run that world serves")
         log.info("the world is back")
+        self.run_unconfirmed = False
+        return True
 
     def _pump(self, timeout_s: float) -> None:
         item = self.inbox.get(timeout_s)
@@ -349,6 +355,8 @@ class ModuleProcess:
     def run(self) -> None:
         while not self.stopped:
             self._pump(0.5)
+            if self.run_unconfirmed and not self.stopped and not self._run_confirmed():
+                continue
             if self.ticks and not self.stopped:  # stopped: also when detached, with the next tick already in
                 pending, self.ticks = self.ticks, []
                 last = self.controller.last_tick

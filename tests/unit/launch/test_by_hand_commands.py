@@ -66,3 +66,4 @@ def test_a_world_refused_for_its_settings_is_told_which_differ():
     assert differing_keys({**own, "controller": {"seed": 0, "cpg": {"gamma": 2.0}}, "extra": 1}, own) == [
         "controller.cpg.gamma", "extra"]
     assert differing_keys([], own) == ["settings"]
+    assert differing_keys({**own, "extra": None}, own) == ["extra"], "a key with null is not a key left out"

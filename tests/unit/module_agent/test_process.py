@@ -135,7 +135,7 @@ def a_bare_process(sync: str = "lockstep") -> ModuleProcess:
     process = ModuleProcess.__new__(ModuleProcess)
     process.controller = ModuleController("m", [], CpgConfig(), SpsaLearner(np.full(9, 0.5), np.random.default_rng(0),
                                                                             SpsaConfig()), TICKS, 0.02)
-    process.stopped, process.world_gone, process.run_id = False, False, "run-a"
+    process.stopped, process.world_gone, process.run_unconfirmed, process.run_id = False, False, False, "run-a"
     process.args = SimpleNamespace(sync=sync, reward_wait=1.5, deadline=1.0, startup_timeout=60.0)  # the module's defaults
     return process
 
@@ -363,28 +363,41 @@ def test_a_world_that_goes_away_is_warned_of(tmp_path, caplog):
 def test_a_world_that_comes_up_again_is_asked_whether_it_serves_this_modules_run(tmp_path, monkeypatch, caplog):
     """The next run's world, on a shared router after this module's launcher was killed: the
     module, left running, waited for ticks and ran that world's as its own (before its tick 2,
-    no tick went back, which is the other sign of it)."""
+    no tick went back, which is the other sign of it). Its ticks wait until the world answers."""
     import logging
 
     import module_agent.__main__ as module_main
     from bus.runtime import ALIVE, GONE, Unusable
     from bus.schema import Settings
 
-    serving = []
-    monkeypatch.setattr(module_main, "query", lambda session, key, cls, timeout_s: Settings(json.dumps({"run": serving[-1]})))
+    answers: list[str | None] = []  # each query's answer: the run served, or None for none in time
+
+    def query(session, key, cls, timeout_s):
+        assert timeout_s == module_main.RUN_CHECK_S
+        if (answer := answers.pop(0)) is None:
+            raise TimeoutError("no answer")
+        return Settings(json.dumps({"run": answer}))
+
+    monkeypatch.setattr(module_main, "query", query)
     process = a_process_at_its_window_start(tmp_path)
     process.session, process.robot = None, "r"
     world = keys.liveliness_key("r", "world", "world")
     process._dispatch(world, ALIVE)  # this run's world, as it came up
-    serving.append("run-a")  # a flaky link: the same world again
+    assert not process.run_unconfirmed
     process._dispatch(world, GONE)
+    process._dispatch(world, ALIVE)
+    assert process.run_unconfirmed and answers == [], "asked from the loop, not the dispatch"
+    answers += [None, "run-a"]  # a flaky link: the same world again, slow to answer at first
     with caplog.at_level(logging.INFO, logger="module_agent"):
-        process._dispatch(world, ALIVE)
-    assert "the world is back" in caplog.text
-    serving.append("run-b")
+        assert run_ticks(process, [[0], [1], [2]]) == [1, 2], "no tick run before the world answered"
+    assert "has not said which run it serves within 5 s; its ticks wait" in caplog.text
+    assert "the world is back" in caplog.text and not process.run_unconfirmed
+    process.stopped = False  # as run_ticks left it
     process._dispatch(world, GONE)
+    process._dispatch(world, ALIVE)
+    answers.append("run-b")
     with pytest.raises(Unusable, match=r"^the world that came up serves another run \(run-b; this process ran in run-a\)"):
-        process._dispatch(world, ALIVE)
+        run_ticks(process, [[3]])
 
 
 def test_a_wait_ends_at_its_deadline_not_at_the_next_50_ms_poll(monkeypatch, caplog):
