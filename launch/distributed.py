@@ -33,7 +33,8 @@ import zenoh
 from bus import keys
 from bus.runtime import EXIT_UNUSABLE, Inbox, Unusable, query, serve_receipts, wait_until_read
 from bus.schema import MAX_REASON_CHARS, STOP, Control, Event, MessageError, Reward, Settings, Status
-from bus.session import CONNECT_FAILURE, free_tcp_port, loopback_endpoint, open_retrying, zenoh_config, zenoh_error_text
+from bus.session import (CONNECT_FAILURE, free_tcp_port, host_and_port, loopback_endpoint, open_retrying, zenoh_config,
+                         zenoh_error_text)
 from bus.validate import finite_number
 from launch.cli import BY_HAND_COMMANDS, EngineError, stop_signals_ignored
 from launch.config import RunConfig, completed_iteration
@@ -548,17 +549,25 @@ def started_elsewhere(argv: list[str], secure_listen: str | None) -> list[str]:
     return [*argv[:at], secure_listen, *argv[at + 1:]]
 
 
-WILDCARD_HOSTS = ("0.0.0.0", "[::]")
+WILDCARD_HOSTS = ("0.0.0.0", "::")
 
 
-def _host_of(endpoint: str) -> str:
-    """The host part of a Zenoh endpoint (``tcp/HOST:PORT#options``), IPv6 in brackets."""
-    return endpoint.partition("/")[2].partition("#")[0].rpartition(":")[0]
+def _reaching_this_host_only(endpoint: str, loopback: bool) -> str | None:
+    """The host of ``endpoint`` as the endpoint writes it (an IPv6 one in brackets) if it is a
+    wildcard address or, with ``loopback``, this host's loopback: an address that reaches
+    this host from this host only. None otherwise, also for an endpoint of no host."""
+    address = host_and_port(endpoint)
+    if address is None:
+        return None
+    host = address[1]
+    if host in WILDCARD_HOSTS or (loopback and _is_loopback(host)):
+        return f"[{host}]" if ":" in host else host
+    return None
 
 
 def _is_loopback(host: str) -> bool:
     try:
-        return ipaddress.ip_address(host.strip("[]")).is_loopback
+        return ipaddress.ip_address(host).is_loopback
     except ValueError:  # a name
         return host == "localhost"
 
@@ -573,10 +582,10 @@ def by_hand_warning(options: DistributedOptions) -> str | None:
                 "with --router, or --secure --secure-listen")
     if not (options.external_modules or options.external_world):
         return None
-    if options.router is not None and ((host := _host_of(options.router)) in WILDCARD_HOSTS or _is_loopback(host)):
+    if options.router is not None and (host := _reaching_this_host_only(options.router, loopback=True)):
         return (f"the commands below connect to the router at {options.router}, an address that reaches it from this "
                 f"host only: on another host, put this host's address in place of {host}")
-    if options.secure_listen is None or (host := _host_of(options.secure_listen)) not in WILDCARD_HOSTS:
+    if options.secure_listen is None or not (host := _reaching_this_host_only(options.secure_listen, loopback=False)):
         return None
     return (f"the commands below connect to {options.secure_listen}, which reaches the router from this host only: "
             f"on another host, put this host's address in place of {host}")
