@@ -17,7 +17,7 @@ from bus.runtime import (GONE, add_launcher_wait_argument, add_process_arguments
 from bus.schema import MessageError, Pose, Reward, Settings
 from bus.session import Sender
 from bus.validate import require_count
-from reward_broadcaster.core import RewardConfig, RewardMeter, windows_disagree
+from reward_broadcaster.core import RewardConfig, RewardMeter
 
 log = logging.getLogger("reward_broadcaster")
 
@@ -41,7 +41,7 @@ def run(args: argparse.Namespace, session) -> None:
         spec = json.loads(settings.json_text)
         meter = RewardMeter(RewardConfig(**spec["reward"]), spec["controller"]["control_period_s"])
         require_count("n_ticks", spec["n_ticks"])
-        disagreement = windows_disagree(spec)
+        disagreement = meter.windows_disagree(spec["controller"])
     if disagreement:
         raise Unusable(f"the world's settings: {disagreement}")
     publisher = Sender(session, keys.reward_key(args.robot))

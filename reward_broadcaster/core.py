@@ -41,20 +41,6 @@ def ticks_in(seconds: float, control_period_s: float, name: str) -> int:
     return ticks
 
 
-def windows_disagree(served: dict) -> str | None:
-    """Why the modules and the broadcaster would count windows otherwise under the settings a
-    world serves (its ``controller.ticks_per_window``, where it gives one, is not
-    ``reward.window_s`` in its control periods), or None. The launcher's world serves them
-    alike; a world written by hand may not."""
-    controller, reward = served["controller"], RewardConfig(**served["reward"])
-    reward_ticks = window_ticks(reward, controller["control_period_s"])[0]
-    if "ticks_per_window" in controller and controller["ticks_per_window"] != reward_ticks:
-        return (f"controller.ticks_per_window is {controller['ticks_per_window']!r}, but reward.window_s "
-                f"{reward.window_s:g} s is {reward_ticks} control periods of {controller['control_period_s']:g} s: "
-                "the modules would count windows otherwise than the broadcaster")
-    return None
-
-
 def window_ticks(config: RewardConfig, control_period_s: float) -> tuple[int, int]:
     """The window and its unmeasured start in control ticks; ValueError unless the window is
     at least one tick and the settle leaves at least one of it measured."""
@@ -87,6 +73,17 @@ class RewardMeter:
         self.control_period_s = float(control_period_s)  # settings may say 1 for 1.0 s: a window's end time is a float
         self.measured_s = (self.ticks_per_window - self.settle_ticks) * self.control_period_s
         self._start: dict[int, tuple[float, float]] = {}
+
+    def windows_disagree(self, controller: dict) -> str | None:
+        """Why the modules, under the ``controller`` settings a world serves beside this meter's,
+        would count windows otherwise than it (their ``ticks_per_window``, where they give
+        one, is not this window in control periods), or None. The launcher's world serves
+        them alike; a world written by hand may not."""
+        if "ticks_per_window" in controller and controller["ticks_per_window"] != self.ticks_per_window:
+            return (f"controller.ticks_per_window is {controller['ticks_per_window']!r}, but reward.window_s "
+                    f"{self.config.window_s:g} s is {self.ticks_per_window} control periods of "
+                    f"{self.control_period_s:g} s: the modules would count windows otherwise than the broadcaster")
+        return None
 
     def on_tick(self, tick: int, com_xy: tuple[float, float]) -> WindowReward | None:
         """Feed the centre of mass (m) at the start of a tick; returns the reward of the

@@ -154,14 +154,15 @@ def test_served_settings_whose_window_the_modules_would_count_otherwise_are_name
     broadcaster's rewards drifted apart."""
     from launch.config import RunConfig
     from launch.distributed import world_spec
-    from reward_broadcaster.core import windows_disagree
     from world_sim.morphology import load_morphology
 
     served = world_spec(RunConfig(duration_s=10.0), load_morphology("type1"))["serve"]
-    assert windows_disagree(served) is None
-    del served["controller"]["ticks_per_window"]  # the broadcaster needs none: a world serving it alone
-    assert windows_disagree(served) is None
-    served["controller"]["ticks_per_window"] = 100
-    assert windows_disagree(served) == (
+    controller = served["controller"]
+    meter = RewardMeter(RewardConfig(**served["reward"]), controller["control_period_s"])
+    assert meter.windows_disagree(controller) is None
+    del controller["ticks_per_window"]  # the broadcaster needs none: a world serving it alone
+    assert meter.windows_disagree(controller) is None
+    controller["ticks_per_window"] = 100
+    assert meter.windows_disagree(controller) == (
         "controller.ticks_per_window is 100, but reward.window_s 2.5 s is 125 control periods of 0.02 s: the modules "
         "would count windows otherwise than the broadcaster")
