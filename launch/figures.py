@@ -138,11 +138,9 @@ def reevaluation_bars(conditions) -> list[ReevaluationBar]:
     on a rough terrain, the flat-terrain gait beside it; a terrain with one bar has it centred."""
     bars = []
     for i, a in enumerate(ex.TERRAINS_M):
-        found = []
-        for learned_on, label, color in ((a, "own gait", "tab:gray"), (0.0, "flat-terrain gait", "tab:olive")):
-            c = conditions.get(("terrain", ex.reeval_condition(learned_on, a)))
-            if c is not None and c.rows and not (label != "own gait" and learned_on == a):
-                found.append((c, label, color))
+        kinds = [(a, "own gait", "tab:gray")] + ([(0.0, "flat-terrain gait", "tab:olive")] if a != 0.0 else [])
+        found = [(c, label, color) for learned_on, label, color in kinds
+                 if (c := conditions.get(("terrain", ex.reeval_condition(learned_on, a)))) is not None and c.rows]
         for k, (c, label, color) in enumerate(found):
             mean, std, n = mean_std(c.values("reeval_cm_s"))
             x = i + (k - (len(found) - 1) / 2) * REEVALUATION_BAR_WIDTH
