@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from launch.inproc import RECORDED_FILES
+
 
 class FakeClock:
     """A stand-in for time.monotonic or time.perf_counter: it reads now_s, which moves only when
@@ -23,3 +25,9 @@ def running(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def assert_same_run(run_dir: Path, reference_dir: Path, files: tuple[str, ...] = RECORDED_FILES) -> None:
+    """The recorded files of two runs are byte-identical (the same run, whatever ran it)."""
+    for name in files:
+        assert (run_dir / name).read_bytes() == (reference_dir / name).read_bytes(), name

@@ -27,6 +27,7 @@ from launch.recorder import FALL_SPILL_S, POSTURE_EVENTS
 from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import dies_with_pytest, sigterm_a_thread_other_than_the_main_one
 from tests.integration.test_zenoh_engine import events
+from tests.shared import assert_same_run
 
 SCALE = "0.004"  # iterations of 5 s: Type 1 10 s (2), Type 2 30 s (6), failure runs 15 s (3), failure at 10 s
 TRIALS = 2
@@ -316,8 +317,7 @@ def test_both_engines_start_a_trial_from_the_same_initial_theta(tmp_path):
         config = RunConfig(learner="frozen", duration_s=4.0, engine=engine, initial_theta=theta)
         summary = execute_run(config, load_morphology("type1"), tmp_path / engine, show_progress=False)
         assert summary["status"] == "completed"
-    for name in ("rewards.csv", "theta.csv"):
-        assert (tmp_path / "inproc" / name).read_bytes() == (tmp_path / "zenoh" / name).read_bytes(), name
+    assert_same_run(tmp_path / "inproc", tmp_path / "zenoh")
     with open(tmp_path / "zenoh" / "theta.csv") as f:
         for row in csv.DictReader(f):
             assert tuple(float(v) for k, v in row.items() if k not in ("iteration", "t_s", "module")) == theta[row["module"]]

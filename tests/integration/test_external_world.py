@@ -15,6 +15,7 @@ from pathlib import Path
 
 from tests.integration.conftest import PATIENT, REFERENCE_RUN, launched_by, wait_until_gone
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
+from tests.shared import assert_same_run
 
 WAITING = "waiting for the world: python3 -m "
 TYPE1_MODULES = ("spine", "front", "hind", "left", "right")
@@ -60,8 +61,7 @@ def test_a_world_started_by_hand_reproduces_the_in_process_run(roombots, by_hand
     _, err = launcher.communicate(timeout=240)
     assert launcher.returncode == 0, err + (tmp_path / "world.log").read_text()
     assert world.wait(timeout=30) == 0
-    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
-        assert (out / name).read_bytes() == (reference_run / name).read_bytes(), name
+    assert_same_run(out, reference_run)
     assert wait_until_gone(launcher.pid) == []
 
 
@@ -100,8 +100,7 @@ def test_modules_started_with_the_printed_commands_reproduce_the_in_process_run(
         by_hand(argv, tmp_path / f"{module}.log")
     _, err = launcher.communicate(timeout=240)
     assert launcher.returncode == 0, err
-    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
-        assert (out / name).read_bytes() == (reference_run / name).read_bytes(), name
+    assert_same_run(out, reference_run)
     assert sorted(path.stem for path in (out / "checkpoints").glob("*.json")) == sorted(TYPE1_MODULES)
     assert wait_until_gone(launcher.pid) == []
 
@@ -124,8 +123,7 @@ def test_secure_modules_started_with_the_printed_commands_connect_where_the_rout
     assert not any("connect to this host's loopback port" in line for line in read), "they connect elsewhere"
     _, err = launcher.communicate(timeout=240)
     assert launcher.returncode == 0, err
-    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
-        assert (out / name).read_bytes() == (reference_run / name).read_bytes(), name
+    assert_same_run(out, reference_run)
     assert wait_until_gone(launcher.pid) == []
 
 

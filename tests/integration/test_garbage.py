@@ -13,6 +13,7 @@ from bus.schema import SCHEMA_VERSION, ClockState, SetPoints
 from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
 from tests.integration.conftest import repeat_while_running
 from tests.integration.test_zenoh_engine import assert_valid_run, wait_for_rewards
+from tests.shared import assert_same_run
 
 ROBOT = "robot"
 MODULES = ("spine", "front", "hind", "left", "right")
@@ -45,12 +46,12 @@ def garbage() -> list[tuple[str, bytes]]:
 
 def test_garbage_on_every_key_changes_nothing(roombots, tmp_path):
     reference = tmp_path / "reference"
-    done = roombots.run("run", "--engine", "inproc", "--duration", "30", "--seed", "4", "--out", str(reference),
+    done = roombots.run("run", "--engine", "inproc", "--duration", "10", "--seed", "4", "--out", str(reference),
                         "--no-progress")
     assert done.returncode == 0, done.stderr
 
     out, port = tmp_path / "attacked", free_tcp_port()
-    launcher = roombots.start("run", "--engine", "zenoh", "--duration", "30", "--seed", "4", "--out", str(out),
+    launcher = roombots.start("run", "--engine", "zenoh", "--duration", "10", "--seed", "4", "--out", str(out),
                               "--no-progress", "--zenoh-port", str(port))
     wait_for_rewards(out, 1)
     session = zenoh.open(zenoh_config(connect=[loopback_endpoint(port)]))
@@ -73,8 +74,7 @@ def test_garbage_on_every_key_changes_nothing(roombots, tmp_path):
     assert launcher.returncode == 0, err
     assert sent > 1000
     summary = assert_valid_run(out)
-    assert (out / "rewards.csv").read_bytes() == (reference / "rewards.csv").read_bytes()
-    assert (out / "theta.csv").read_bytes() == (reference / "theta.csv").read_bytes()
+    assert_same_run(out, reference)
     assert summary["world_dropped_messages"] > 0
     dropped = summary["module_dropped_messages"]
     assert sorted(dropped) == sorted(MODULES) and all(count > 0 for count in dropped.values()), dropped

@@ -15,6 +15,7 @@ import pytest
 
 from module_agent.learners import LEARNER_ENTRY_POINTS
 from reward_broadcaster.core import RewardConfig
+from tests.shared import assert_same_run
 
 HILL = textwrap.dedent('''
     """A (1+1) hill climber: each window tries a Gaussian step from the best θ so far."""
@@ -78,8 +79,7 @@ def test_an_installed_learner_runs_alike_in_both_engines(roombots, tmp_path, plu
         runs[engine] = out
     rewards = (runs["inproc"] / "rewards.csv").read_text()
     assert [line.rsplit(",", 1)[1] for line in rewards.splitlines()[1:]] == ["hill"] * 4
-    for name in ("rewards.csv", "theta.csv"):
-        assert (runs["zenoh"] / name).read_bytes() == (runs["inproc"] / name).read_bytes(), name
+    assert_same_run(runs["zenoh"], runs["inproc"])
 
 
 def test_the_installed_learner_is_a_choice_of_run(plugin_env):

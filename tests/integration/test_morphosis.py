@@ -14,6 +14,7 @@ from mcap.reader import make_reader
 
 from bus import keys
 from bus.trace import check
+from tests.shared import assert_same_run
 
 ATTACH_S, DETACH_S, DURATION_S = 5.0, 15.0, 25.0
 CONTROL_PERIOD_S = 0.02
@@ -49,8 +50,7 @@ def trace_messages(path):
 
 @pytest.mark.slow
 def test_a_run_with_attach_and_detach_equals_the_inproc_run(runs):
-    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
-        assert (runs / "inproc" / name).read_bytes() == (runs / "zenoh" / name).read_bytes(), name
+    assert_same_run(runs / "inproc", runs / "zenoh")
     events = [json.loads(line) for line in (runs / "zenoh" / "events.jsonl").read_text().splitlines()]
     assert [(e["event"], e["module"], e["t_s"]) for e in events] == [
         ("module_attached", "extra", ATTACH_S), ("module_attached", "tail", ATTACH_S),

@@ -12,6 +12,7 @@ import sys
 import pytest
 
 from tests.integration.conftest import REFERENCE_RUN, dies_with_pytest
+from tests.shared import assert_same_run
 
 pytestmark = pytest.mark.skipif(os.geteuid() != 0 or shutil.which("ip") is None,
                                 reason="needs root and iproute2 to make network namespaces")
@@ -74,8 +75,7 @@ def test_modules_on_two_other_hosts_reproduce_the_in_process_run(hosts, referenc
                                      "--connect", f"tcp/{LINKS[host][0]}:7447", "--mode", "client"))
         output, _ = launcher.communicate(timeout=240)
         assert launcher.returncode == 0, output + (tmp_path / "hosts.log").read_text()
-        assert (out / "rewards.csv").read_bytes() == (reference_run / "rewards.csv").read_bytes()
-        assert (out / "theta.csv").read_bytes() == (reference_run / "theta.csv").read_bytes()
+        assert_same_run(out, reference_run)
     finally:
         for proc in procs:
             if proc.poll() is None:

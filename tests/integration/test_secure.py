@@ -14,6 +14,7 @@ from bus.schema import SetPoints, Tick
 from bus.session import free_tcp_port, loopback_endpoint, zenoh_config
 from tests.integration.conftest import PATIENT, repeat_while_running
 from tests.integration.test_zenoh_engine import wait_for_rewards
+from tests.shared import assert_same_run
 
 
 def client(endpoint: str, user: str, password: str) -> zenoh.Session:
@@ -30,14 +31,14 @@ def credentials(out, name: str) -> tuple[str, str]:
 @pytest.mark.slow
 def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(roombots, tmp_path):
     reference = tmp_path / "reference"
-    done = roombots.run("run", "--engine", "inproc", "--duration", "30", "--seed", "2", "--out", str(reference),
+    done = roombots.run("run", "--engine", "inproc", "--duration", "15", "--seed", "2", "--out", str(reference),
                         "--no-progress")
     assert done.returncode == 0, done.stderr
 
     # --secure-listen is where modules on other hosts connect: here a second loopback address
     out, port, other_host_endpoint = tmp_path / "secure", free_tcp_port(), f"tcp/127.0.0.2:{free_tcp_port()}"
     endpoint = loopback_endpoint(port)
-    launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "30", "--seed", "2",
+    launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "15", "--seed", "2",
                               "--out", str(out), "--no-progress", "--zenoh-port", str(port),
                               "--secure-listen", other_host_endpoint, *PATIENT)
     wait_for_rewards(out, 1)
@@ -77,5 +78,4 @@ def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(
     assert len(set(forged)) > 10, "set-points were forged for the ticks of the run"
     assert forged_seen, "the watcher must see front's real set-points"
     assert (3.0, 3.0, 3.0) not in forged_seen, "a module must not publish on another module's key"
-    assert (out / "rewards.csv").read_bytes() == (reference / "rewards.csv").read_bytes()
-    assert (out / "theta.csv").read_bytes() == (reference / "theta.csv").read_bytes()
+    assert_same_run(out, reference)

@@ -12,6 +12,7 @@ from bus.session import free_tcp_port, loopback_endpoint
 from tests.integration.conftest import PATIENT, REFERENCE_RUN
 from tests.integration.test_external_world import TYPE1_MODULES, printed_commands
 from tests.integration.test_zenoh_engine import wait_for_rewards
+from tests.shared import assert_same_run
 
 
 def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on(roombots, tmp_path):
@@ -94,8 +95,7 @@ def test_modules_left_running_by_a_killed_launcher_stay_out_of_the_next_run(room
         by_hand(argv, tmp_path / f"{module}.log")
     _, err = launcher.communicate(timeout=240)
     assert launcher.returncode == 0, err
-    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
-        assert (out / name).read_bytes() == (reference_run / name).read_bytes(), name
+    assert_same_run(out, reference_run)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["world_dropped_messages"] == summary["launcher_dropped_messages"] == 0
     for module, process in stale.items():

@@ -19,6 +19,7 @@ from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import (PATIENT, dies_with_pytest, launched_by, running,
                                         sigterm_a_thread_other_than_the_main_one, wait_until_gone)
+from tests.shared import assert_same_run
 
 WINDOW_S = RewardConfig.window_s
 
@@ -63,8 +64,7 @@ def run_both_engines(roombots, tmp_path, *args: str) -> dict:
         done = roombots.run("run", *args, "--engine", engine, "--out", str(out), "--no-progress", *extra)
         assert done.returncode == 0, done.stderr
         runs[engine] = out
-    for name in ("rewards.csv", "theta.csv", "events.jsonl"):
-        assert (runs["inproc"] / name).read_bytes() == (runs["zenoh"] / name).read_bytes(), name
+    assert_same_run(runs["inproc"], runs["zenoh"])
     assert json.loads((runs["zenoh"] / "summary.json").read_text())["engine"] == "zenoh"
     assert (runs["zenoh"] / "logs" / "world.log").exists(), "the processes ran"
     return runs

@@ -16,10 +16,10 @@ from launch.experiments import run_trial
 from launch.inproc import STATE_FILE, BranchError, load_branch
 from launch.recorder import RunRecorder
 from reward_broadcaster.core import RewardConfig
+from tests.shared import assert_same_run
 from world_sim.morphology import load_morphology
 
 PREFIX = RunConfig(robot="type1", learner="spsa", duration_s=10.0, seed=3)
-RECORDED = ("rewards.csv", "theta.csv", "events.jsonl")
 
 
 def run(config: RunConfig, out, **options) -> dict:
@@ -39,8 +39,7 @@ def test_a_branch_equals_the_run_straight_through(prefix, tmp_path, freeze):
     longer = dataclasses.replace(PREFIX, duration_s=20.0, failures=(Failure("left", 10.0),), freeze_on_fail=freeze)
     run(longer, tmp_path / "straight")
     summary = run(longer, tmp_path / "branch", branch_from=prefix)
-    for name in RECORDED:
-        assert (tmp_path / "branch" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name
+    assert_same_run(tmp_path / "branch", tmp_path / "straight")
     straight = json.loads((tmp_path / "straight" / "summary.json").read_text())
     assert summary["online_velocity_cm_s"] == straight["online_velocity_cm_s"]
     assert summary["windows"] == straight["windows"] == longer.n_windows == 8
@@ -98,8 +97,7 @@ def test_a_branch_names_the_failures_the_saved_run_had_already_locked(tmp_path):
     longer = dataclasses.replace(failed, duration_s=20.0, failures=(Failure("left", 5.0), Failure("right", 15.0)))
     run(longer, tmp_path / "straight")
     run(longer, tmp_path / "branch", branch_from=tmp_path / "prefix")
-    for name in RECORDED:
-        assert (tmp_path / "branch" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name
+    assert_same_run(tmp_path / "branch", tmp_path / "straight")
     for failures in ((), (Failure("right", 5.0),), (Failure("left", 2.5),)):
         with pytest.raises(BranchError, match=r"must be the saved run's \(left@5\)"):
             run(dataclasses.replace(longer, failures=failures), tmp_path / "refused", branch_from=tmp_path / "prefix")
@@ -142,8 +140,7 @@ def test_a_sweep_trial_whose_saved_state_is_stale_runs_from_the_start(prefix, tm
     summary = run_trial(longer, str(tmp_path / "trial"), branch_from=str(stale))
     run(longer, tmp_path / "straight")
     assert summary["status"] == "completed"
-    for name in RECORDED:
-        assert (tmp_path / "trial" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name
+    assert_same_run(tmp_path / "trial", tmp_path / "straight")
     assert "branch_of" not in json.loads((tmp_path / "trial" / "config.json").read_text())
 
 
@@ -155,5 +152,4 @@ def test_a_branch_of_a_run_saved_before_its_first_estimate_keeps_the_theta_heade
     longer = dataclasses.replace(PREFIX, duration_s=4 * RewardConfig.window_s)
     run(longer, tmp_path / "straight")
     run(longer, tmp_path / "branch", branch_from=tmp_path / "prefix")
-    for name in RECORDED:
-        assert (tmp_path / "branch" / name).read_bytes() == (tmp_path / "straight" / name).read_bytes(), name
+    assert_same_run(tmp_path / "branch", tmp_path / "straight")
