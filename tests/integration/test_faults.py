@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from bus import keys
-from bus.trace import scan
+from bus.trace import check, scan
 from launch.config import WINDOWS_PER_ITERATION
 from launch.distributed import LATE_REPORT_S
 from reward_broadcaster.core import RewardConfig
@@ -75,8 +75,7 @@ def test_a_killed_module_is_locked_and_the_others_keep_learning(roombots, tmp_pa
     after = [row for row, (_, t) in zip(spine, [(r[0], float(r[1])) for r in read_rows(out / "theta.csv")[1:]
                                                    if r[2] == "spine"]) if t > lost[0]["t_s"] + 4]
     assert len({tuple(row) for row in after}) > 1, "the living modules' θ must keep changing"
-    check = roombots.run("trace", "check", str(out / "trace.mcap"))
-    assert check.returncode == 0, check.stdout
+    assert check(out / "trace.mcap") == []
     assert wait_until_gone(launcher.pid) == []
 
 

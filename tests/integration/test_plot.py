@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from tests.in_process_cli import roombots_here
+
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -27,7 +29,6 @@ def test_a_learning_curve_that_cannot_be_written_is_named_not_its_temporary_file
     import errno
 
     from launch import figures
-    from tests.in_process_cli import roombots_here
 
     run = tmp_path / "run"
     assert roombots_here(capsys, "run", "--engine", "inproc", "--duration", "5", "--no-progress", "--out", str(run))[0] == 0
@@ -48,39 +49,37 @@ def test_a_learning_curve_that_cannot_be_written_is_named_not_its_temporary_file
                                          "when writing image file")
 
 
-def test_plot_names_what_a_directory_lacks(roombots, tmp_path):
+def test_plot_names_what_a_directory_lacks(tmp_path, capsys):
     (tmp_path / "config.json").write_text("{}")
-    done = roombots.run("plot", str(tmp_path))
-    assert done.returncode == 2
-    assert f"{tmp_path} is not a run directory: no rewards.csv, events.jsonl" in done.stderr
+    code, err = roombots_here(capsys, "plot", str(tmp_path))
+    assert code == 2
+    assert f"{tmp_path} is not a run directory: no rewards.csv, events.jsonl" in err
 
 
-def test_plot_names_a_run_directory_that_is_not_there(roombots, tmp_path):
-    done = roombots.run("plot", str(tmp_path / "nosuch"))
-    assert done.returncode == 2
-    assert done.stderr.strip().splitlines()[-1] == f"roombots plot: error: {tmp_path / 'nosuch'}: no such directory"
+def test_plot_names_a_run_directory_that_is_not_there(tmp_path, capsys):
+    code, err = roombots_here(capsys, "plot", str(tmp_path / "nosuch"))
+    assert code == 2
+    assert err.strip().splitlines()[-1] == f"roombots plot: error: {tmp_path / 'nosuch'}: no such directory"
 
 
-def test_plot_names_a_run_whose_files_it_cannot_read(roombots, tmp_path):
+def test_plot_names_a_run_whose_files_it_cannot_read(tmp_path, capsys):
     for name in ("rewards.csv", "events.jsonl"):
         (tmp_path / name).write_text("")
     (tmp_path / "config.json").write_text("{}")  # no "run" settings
-    done = roombots.run("plot", str(tmp_path))
-    assert done.returncode == 2
-    assert done.stderr.strip().splitlines()[-1] == (f"roombots plot: error: {tmp_path / 'config.json'} cannot be read "
-                                                    "(KeyError: 'run')")
+    code, err = roombots_here(capsys, "plot", str(tmp_path))
+    assert code == 2
+    assert err.strip().splitlines()[-1] == (f"roombots plot: error: {tmp_path / 'config.json'} cannot be read "
+                                            "(KeyError: 'run')")
     (tmp_path / "config.json").write_text('{"run": {"robot": "type1", "learner": "spsa", "seed": 0}}')
     (tmp_path / "events.jsonl").write_text("{bad\n")
-    done = roombots.run("plot", str(tmp_path))
-    assert done.returncode == 2
-    assert done.stderr.strip().splitlines()[-1].startswith(f"roombots plot: error: {tmp_path / 'events.jsonl'} cannot "
-                                                           "be read (JSONDecodeError: ")
+    code, err = roombots_here(capsys, "plot", str(tmp_path))
+    assert code == 2
+    assert err.strip().splitlines()[-1].startswith(f"roombots plot: error: {tmp_path / 'events.jsonl'} cannot "
+                                                   "be read (JSONDecodeError: ")
 
 
 def test_plot_names_a_summary_that_is_no_object(tmp_path, capsys):
     """It was a traceback: AttributeError: 'list' object has no attribute 'get'."""
-    from tests.in_process_cli import roombots_here
-
     run = tmp_path / "run"
     assert roombots_here(capsys, "run", "--engine", "inproc", "--duration", "5", "--no-progress", "--out", str(run))[0] == 0
     (run / "summary.json").write_text("[]")

@@ -190,16 +190,16 @@ def test_a_module_whose_process_died_is_replayed_locked_where_the_run_locked_it(
     np.testing.assert_allclose(held["left"], 0.0, atol=0.02)
 
 
-def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path):
+def test_settings_the_run_did_not_record_are_named(run_dir, tmp_path, capsys):
     old_run = tmp_path / "old-run"
     shutil.copytree(run_dir, old_run)
     config = json.loads((old_run / "config.json").read_text())
     del config["run"]["world"]["physics"]["contact_dampratio"]  # as a config.json written before it existed
     (old_run / "config.json").write_text(json.dumps(config))
-    done = roombots("render", str(old_run), "--out", str(tmp_path / "x.mp4"), "--seconds", "0.1", "--fps", "10",
-                    "--width", "160", "--height", "120")
-    assert done.returncode == 0, done.stderr
-    assert "has no world.physics.contact_dampratio" in done.stderr and "this version's defaults" in done.stderr
+    code, err = roombots_here(capsys, "render", str(old_run), "--out", str(tmp_path / "x.mp4"), "--seconds", "0.1",
+                              "--fps", "10", "--width", "160", "--height", "120")
+    assert code == 0, err
+    assert "has no world.physics.contact_dampratio" in err and "this version's defaults" in err
 
 
 def test_a_run_that_did_not_record_whole_sections_of_settings_takes_their_defaults(run_dir, tmp_path):
@@ -252,9 +252,9 @@ def test_a_gait_that_diverges_as_its_run_did_is_refused_with_one_line(run_dir, t
     assert "oscillators diverged" in err and not out.exists()
 
 
-def test_a_directory_without_a_run_is_refused(tmp_path):
-    done = roombots("render", str(tmp_path), "--out", str(tmp_path / "x.mp4"))
-    assert done.returncode == 2 and "is not a run directory" in done.stderr
+def test_a_directory_without_a_run_is_refused(tmp_path, capsys):
+    code, err = roombots_here(capsys, "render", str(tmp_path), "--out", str(tmp_path / "x.mp4"))
+    assert code == 2 and "is not a run directory" in err
 
 
 @pytest.mark.parametrize("out, problem", [

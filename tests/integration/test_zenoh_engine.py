@@ -15,6 +15,7 @@ from bus import keys
 from bus.schema import ClockState
 from bus.session import free_tcp_port, loopback_endpoint
 from bus.trace import TraceWriter
+from launch.cli import main
 from launch.config import WINDOWS_PER_ITERATION
 from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import (PATIENT, dies_with_pytest, launched_by, running,
@@ -56,13 +57,15 @@ def assert_valid_run(out):
     return summary
 
 
-def run_both_engines(roombots, tmp_path, *args: str) -> dict:
-    """Run ``roombots run ARGS`` in process and over Zenoh; their run files must be identical."""
+def run_both_engines(roombots, tmp_path, *args: str, zenoh_options: tuple[str, ...] = ()) -> dict:
+    """Run ``roombots run ARGS`` in process and over Zenoh (with ``zenoh_options`` too); their
+    run files must be identical."""
     runs = {}
-    for engine, extra in (("inproc", ()), ("zenoh", PATIENT)):
+    for engine, extra in (("inproc", ()), ("zenoh", (*PATIENT, *zenoh_options))):
         out = tmp_path / engine
         done = roombots.run("run", *args, "--engine", engine, "--out", str(out), "--no-progress", *extra)
         assert done.returncode == 0, done.stderr
+        assert "matplotlib" not in done.stderr, "the launcher's lines (and with -v its processes'), no other library's"
         runs[engine] = out
     assert_same_run(runs["inproc"], runs["zenoh"])
     assert json.loads((runs["zenoh"] / "summary.json").read_text())["engine"] == "zenoh"
@@ -71,13 +74,32 @@ def run_both_engines(roombots, tmp_path, *args: str) -> dict:
 
 
 @pytest.mark.slow
-def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path):
-    runs = run_both_engines(roombots, tmp_path, "--robot", "type1", "--duration", "30", "--seed", "7")
+def test_zenoh_lockstep_equals_inproc_bit_for_bit(roombots, tmp_path, capsys):
+    """Also with a trace, a --name and -v, which change no bit: the trace passes `trace check`
+    and `trace summary` counts its messages; --name gives every process the robot's name, the
+    prefix of every key; -v gives the processes' debug lines."""
+    runs = run_both_engines(roombots, tmp_path, "--robot", "type1", "--duration", "30", "--seed", "7",
+                            zenoh_options=("-v", "--trace", "--name", "alpha"))
     windows = int(30 / WINDOW_S)
     assert len(read_rows(runs["zenoh"] / "rewards.csv")) == 1 + windows
     assert len(read_rows(runs["zenoh"] / "theta.csv")) == 1 + (windows // WINDOWS_PER_ITERATION) * 5
     summary = json.loads((runs["zenoh"] / "summary.json").read_text())
     assert summary["module_missed_rewards"] == dict.fromkeys(["front", "hind", "left", "right", "spine"], 0)
+
+    assert "DEBUG module[spine] module_agent: window 1: reward" in (runs["zenoh"] / "logs" / "module-spine.log").read_text()
+    trace = str(runs["zenoh"] / "trace.mcap")
+    assert main(["trace", "check", trace]) == 0, capsys.readouterr().out
+    capsys.readouterr()
+    assert main(["trace", "summary", trace]) == 0
+    table = capsys.readouterr().out
+    ticks = windows * WINDOW_S / 0.02
+    counts = {row.split()[0]: row.split()[1] for row in table.splitlines()[2:] if not row.startswith("-")}
+    assert counts[keys.clock_link_key("alpha", "spine", "front")] == f"{ticks:.0f}"
+    assert counts[keys.tick_key("alpha")] == f"{ticks + 1:.0f}"  # the last one announces the end
+    assert counts[keys.control_key("alpha")] == "1"  # the launcher's stop
+    assert counts[keys.reward_key("alpha")] == f"{windows}"
+    assert keys.clock_link_key("alpha", "front", "hind") not in table
+    assert all(key.startswith("roombots/alpha/") for key in counts if key != "total")
 
 
 def test_both_engines_agree_with_a_failure_a_freeze_a_terrain_and_settings_of_their_own(roombots, tmp_path):
@@ -115,29 +137,6 @@ def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
     names = [e["event"] for e in events(runs["zenoh"])]
     assert "turned_over" in names
     assert json.loads((runs["zenoh"] / "summary.json").read_text())["times_turned_over"] == names.count("turned_over")
-
-
-def test_trace_check_passes_on_a_real_run_and_the_cli_reports_counts(roombots, tmp_path):
-    """Also: --name gives every process the robot's name, the prefix of every key; -v gives
-    the processes' debug lines, and not other libraries' (Matplotlib's, drawing the curve)."""
-    out = tmp_path / "traced"
-    done = roombots.run("-v", "run", "--engine", "zenoh", "--duration", "6", "--trace", "--name", "alpha",
-                        "--out", str(out), "--no-progress")
-    assert done.returncode == 0, done.stderr
-    assert "DEBUG module[spine] module_agent: window 1: reward" in (out / "logs" / "module-spine.log").read_text()
-    assert "matplotlib" not in done.stderr
-    check = roombots.run("trace", "check", str(out / "trace.mcap"))
-    assert check.returncode == 0, check.stdout + check.stderr
-    summary = roombots.run("trace", "summary", str(out / "trace.mcap"))
-    assert summary.returncode == 0
-    ticks = int(6 / WINDOW_S) * WINDOW_S / 0.02  # the run is rounded down to whole windows
-    counts = {row.split()[0]: row.split()[1] for row in summary.stdout.splitlines()[2:] if not row.startswith("-")}
-    assert counts[keys.clock_link_key("alpha", "spine", "front")] == f"{ticks:.0f}"
-    assert counts[keys.tick_key("alpha")] == f"{ticks + 1:.0f}"  # the last one announces the end
-    assert counts[keys.control_key("alpha")] == "1"  # the launcher's stop
-    assert counts[keys.reward_key("alpha")] == f"{int(6 / WINDOW_S)}"
-    assert keys.clock_link_key("alpha", "front", "hind") not in summary.stdout
-    assert all(key.startswith("roombots/alpha/") for key in counts if key != "total")
 
 
 def test_trace_check_fails_on_a_clock_message_between_non_neighbours(roombots, tmp_path):
