@@ -24,7 +24,7 @@ import zenoh
 from bus import keys
 from bus.queues import take_waiting
 from bus.schema import STOP, Control, Message, MessageError, Refusal
-from bus.validate import Diverged, positive_number
+from bus.validate import RunCannotGoOn, positive_number
 
 logger = logging.getLogger(__name__)
 M = TypeVar("M", bound=Message)
@@ -347,7 +347,8 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
     waited for never came (or refused it) or the session cannot open (an endpoint that does
     not answer, or a --zenoh-config whose content Zenoh refuses only then), 2 for a
     --zenoh-config that is no Zenoh configuration or another input the body found Unusable,
-    or physics or oscillators that Diverged."""
+    or a run that cannot go on (RunCannotGoOn: physics or oscillators that diverged, a learner
+    that failed)."""
     from bus.session import CONNECT_FAILURE, open_session, zenoh_error_text
 
     exit_with_parent()
@@ -392,7 +393,7 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
                 ", and is its world up and reachable where --connect says?" if args.connect else "?")
         logger.error("%s%s", err, cause)
         return 1
-    except (Unusable, Diverged) as err:  # Diverged: the settings, not this process; a restart would diverge again
+    except (Unusable, RunCannotGoOn) as err:  # the settings or a learner, not this process: a restart ends alike
         logger.error("%s", err)
         return EXIT_UNUSABLE
     finally:

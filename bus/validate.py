@@ -7,7 +7,12 @@ import math
 from collections.abc import Callable
 
 
-class Diverged(RuntimeError):
+class RunCannotGoOn(RuntimeError):
+    """The run's own settings or code stop it wherever it runs, so a restart would end alike:
+    Diverged, or a learner that failed (module_agent.controller.LearnerFailed)."""
+
+
+class Diverged(RunCannotGoOn):
     """The physics or a module's oscillators reached NaN or infinity: the run cannot go on
     (world_sim.world.SimulationDiverged, module_agent.controller.OscillatorsDiverged)."""
 

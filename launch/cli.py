@@ -23,7 +23,7 @@ import numpy as np
 from bus.runtime import (STOP_SIGNALS, check_writable, log_debug_of_own_packages, make_directory, robot_name,
                          stop_signals_handled)
 from bus.session import endpoint, existing_file
-from bus.validate import Diverged, missing_keys, non_negative, number_argument, positive_number
+from bus.validate import RunCannotGoOn, missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
 from launch.recorder import SWEEP_MANIFEST, OutDirBusy, RunRecorder, make_out_dir, run_in_progress, signals_deferred
 from launch.render import LEAD_IN_S
@@ -548,7 +548,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     except EngineError as err:
         stopped_with(out_dir, options.sync, f"error: {err}")
         return 1
-    except Diverged as err:  # the physics, or a module's oscillators
+    except RunCannotGoOn as err:  # the physics, a module's oscillators or its learner
         stopped_with(out_dir, options.sync, f"error: {err}; results up to then are kept in {out_dir}")
         return 1
     except OSError as err:  # a full disk, say: the files hold what was written before
@@ -717,7 +717,7 @@ def _bench(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         else:
             run_bench(robots=robots, duration_s=args.duration, trace_duration_s=args.trace_duration,
                       out_root=Path(args.out), rows=rows)
-    except (KeyboardInterrupt, BenchError, EngineError, Diverged, OSError, OutDirBusy) as err:
+    except (KeyboardInterrupt, BenchError, EngineError, RunCannotGoOn, OSError, OutDirBusy) as err:
         if rows:  # what was measured before the stop
             print(table(header, rows))
         stopped = "interrupted" if isinstance(err, KeyboardInterrupt) else f"error: {err}"

@@ -11,14 +11,19 @@ The same object runs inside a module process and inside the in-process engine.
 from __future__ import annotations
 
 import math
+import traceback
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
 from bus.schema import MESSAGE_COUNT_LIMIT, WINDOW_KIND
-from bus.validate import Diverged, finite_number, missing_keys, require_count
+from bus.validate import Diverged, RunCannotGoOn, finite_number, missing_keys, require_count
 from module_agent.cpg import AMPLITUDE_RANGE_RAD, N_MOTORS, CpgConfig, ModuleCpg, unscale
-from module_agent.learners import Learner, SpsaConfig, check_learner_state, check_scaled, freeze, restore_learner
+from module_agent.learners import (Learner, SpsaConfig, check_learner_state, check_scaled, checked_theta, freeze,
+                                  restore_learner)
 
 
 @dataclass(frozen=True)
@@ -80,6 +85,44 @@ class OscillatorsDiverged(Diverged):
     """A module's oscillators reached NaN or infinity (settings too stiff for the integrator's step)."""
 
 
+class LearnerFailed(RunCannotGoOn):
+    """A learner raised, or broke its contract (a window kind that is no WINDOW_KIND, θ not
+    in [0, 1]^9): a learner package's bug, which both engines end the run with alike."""
+
+
+Returned = TypeVar("Returned")
+
+
+def _checked_window(learner: Learner, window: int, returned) -> tuple[np.ndarray, str]:
+    """What ``learner.window_params()`` returned for the window, as the controller runs it:
+    (θ to run, kind). LearnerFailed unless it is such a pair and the learner's estimate is a θ
+    too (checked here, so that both engines refuse a learner's bug alike)."""
+    def failed(what: str) -> LearnerFailed:
+        return LearnerFailed(f"learner {learner.name!r}, window {window}: {what}")
+
+    if not (isinstance(returned, tuple) and len(returned) == 2):
+        raise failed(f"window_params returned {returned!r}, not a pair (θ, kind)")
+    theta_run, kind = returned
+    if not (isinstance(kind, str) and WINDOW_KIND.fullmatch(kind)):
+        raise failed(f"it calls the window {kind!r}; a window kind must match {WINDOW_KIND.pattern}")
+    try:
+        checked_theta(learner.theta, "its estimate θ")
+        return checked_theta(theta_run, "the θ it runs"), kind
+    except (ValueError, TypeError) as err:
+        raise failed(str(err)) from None
+
+
+def _from_learner(learner: Learner, method: str, call: Callable[[], Returned]) -> Returned:
+    """What ``call`` (the learner's ``method``) returns; LearnerFailed, naming where in the
+    learner's code, for any exception it raises."""
+    try:
+        return call()
+    except Exception as err:
+        frame = traceback.extract_tb(err.__traceback__)[-1]
+        raise LearnerFailed(f"learner {learner.name!r} failed in {method} ({Path(frame.filename).name}:{frame.lineno}): "
+                            f"{type(err).__name__}: {err}") from err
+
+
 class ModuleController:
     """neighbours: ids of the modules physically plugged into this one. Coupling terms are
     summed in sorted id order so that every engine computes the same bits."""
@@ -130,16 +173,14 @@ class ModuleController:
         """Close the previous window with its reward (None: no reward arrived, no update)
         and start the window that this tick belongs to. A reward is only learnt from if
         this controller ran the whole of the window it measures."""
-        if reward_m_s is not None and self.ran_window_before(tick):
-            self.learner.observe(reward_m_s)
+        self.finish(tick, reward_m_s)
         self.window, self.window_from_start = tick // self.ticks_per_window, tick % self.ticks_per_window == 0
         if self.freeze_at_window is not None and self.window >= self.freeze_at_window and self.learner.name != "frozen":
             self.learner = freeze(self.learner)
-        self.learner.align(self.window)
-        theta_run, self.kind = self.learner.window_params()
-        if not WINDOW_KIND.fullmatch(self.kind):  # checked here, so that both engines refuse it alike
-            raise ValueError(f"learner {self.learner.name!r} calls a window {self.kind!r}; a window kind must "
-                             f"match {WINDOW_KIND.pattern}")
+        learner = self.learner
+        _from_learner(learner, "align", lambda: learner.align(self.window))
+        theta_run, self.kind = _checked_window(learner, self.window,
+                                               _from_learner(learner, "window_params", learner.window_params))
         self.cpg.set_params(unscale(theta_run))
         self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
         return self.last_window
@@ -178,11 +219,12 @@ class ModuleController:
         self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
 
     def finish(self, tick: int, reward_m_s: float | None) -> None:
-        """Deliver the reward of the final window, which ends before ``tick`` (the run's
-        number of ticks), so the last iteration completes (if this controller ran the whole
-        window, like ``begin_window``)."""
+        """Deliver the reward of the window that ends before ``tick`` to the learner, if this
+        controller ran the whole of that window: each window's start does (``begin_window``),
+        and the shells at the run's end (``tick``: its number of ticks), so that the last
+        iteration completes."""
         if reward_m_s is not None and self.ran_window_before(tick):
-            self.learner.observe(reward_m_s)
+            _from_learner(self.learner, "observe", lambda: self.learner.observe(reward_m_s))
 
     def on_tick(self, tick: int, neighbour_clocks: dict[str, tuple[float, float]], reward_m_s: float | None = None) -> TickOutput:
         """One control tick; reward_m_s is the reward of the window that ended where this tick's

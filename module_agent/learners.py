@@ -11,7 +11,8 @@ methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as
 rewards.csv records them), and ``state``/``load_state`` for whatever it keeps beyond θ, the
 iteration and the random stream (a restarted module resumes from them; ``load_state`` gets
 them back from a file, and raises KeyError, TypeError or ValueError for what it cannot take).
-A factory of it in this module's ``LEARNERS`` makes it a choice of ``roombots run --learner``
+A learner that raises in a window, or gives a kind or θ outside these, ends the run
+(module_agent.controller.LearnerFailed). A factory of it in this module's ``LEARNERS`` makes it a choice of ``roombots run --learner``
 in both engines. Every
 process of a run (the launcher, each module, on any host) builds ``LEARNERS`` on its own, so a learner of
 another package is declared as an entry point of the group ``roombots.learners`` in that
@@ -72,12 +73,14 @@ class SpsaConfig:
             raise ValueError(f"perturbation_c must be < 0.5, got {self.perturbation_c}")
 
 
-def _check_theta(theta: np.ndarray) -> np.ndarray:
+def checked_theta(theta, name: str = "theta") -> np.ndarray:
+    """θ as a new float array; ValueError (TypeError for what is no numbers) naming it ``name``
+    unless it is N_PARAMS numbers in [0, 1]."""
     theta = np.array(theta, dtype=float)
     if theta.shape != (N_PARAMS,):
-        raise ValueError(f"theta must have shape ({N_PARAMS},), got {theta.shape}")
+        raise ValueError(f"{name} must have shape ({N_PARAMS},), got {theta.shape}")
     if not np.all((theta >= 0.0) & (theta <= 1.0)):
-        raise ValueError(f"theta must lie in [0, 1], got {theta.tolist()}")
+        raise ValueError(f"{name} must lie in [0, 1], got {theta.tolist()}")
     return theta
 
 
@@ -90,7 +93,7 @@ class Learner:
     name = "learner"
 
     def __init__(self, theta: np.ndarray, rng: np.random.Generator):
-        self.theta = _check_theta(theta)
+        self.theta = checked_theta(theta)
         self.rng = rng
         self.iteration = 0
 

@@ -6,6 +6,7 @@ the run's settings."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -52,6 +53,21 @@ HILL = textwrap.dedent('''
 
     def make_hill(theta, rng, spsa):
         return Hill(theta, rng)
+
+
+    class Stumbling(Hill):
+        """A learner with a bug: it fails on its second reward."""
+
+        name = "stumbling"
+
+        def observe(self, reward_m_s):
+            super().observe(reward_m_s)
+            if self.iteration == 2:
+                raise KeyError("best")
+
+
+    def make_stumbling(theta, rng, spsa):
+        return Stumbling(theta, rng)
 ''')
 
 
@@ -63,7 +79,7 @@ def plugin_env(tmp_path):
     (site / "hill_plugin.py").write_text(HILL)
     (site / "hill_plugin-0.1.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: hill-plugin\nVersion: 0.1\n")
     (site / "hill_plugin-0.1.dist-info" / "entry_points.txt").write_text(
-        f"[{LEARNER_ENTRY_POINTS}]\nhill = hill_plugin:make_hill\n")
+        f"[{LEARNER_ENTRY_POINTS}]\nhill = hill_plugin:make_hill\nstumbling = hill_plugin:make_stumbling\n")
     return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")]))}
 
 
@@ -82,10 +98,24 @@ def test_an_installed_learner_runs_alike_in_both_engines(roombots, tmp_path, plu
     assert_same_run(runs["zenoh"], runs["inproc"])
 
 
+def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_path, plugin_env):
+    """In the zenoh engine every module process died of it, each was locked as a fault, and the
+    run ended `completed`, its rewards unreported; in the in-process one it was a traceback."""
+    problem = "learner 'stumbling' failed in observe (hill_plugin.py:46): KeyError: 'best'"
+    for engine in ("inproc", "zenoh"):
+        out = tmp_path / engine
+        run = roombots.start("run", "--engine", engine, "--learner", "stumbling", "--duration",
+                             str(4 * RewardConfig.window_s), "--no-progress", "--out", str(out), env=plugin_env)
+        _, stderr = run.communicate(timeout=180)
+        assert run.returncode == 1 and problem in stderr and "Traceback" not in stderr, stderr
+        assert json.loads((out / "summary.json").read_text())["status"] == "failed"
+        assert len((out / "rewards.csv").read_text().splitlines()) >= 3, "the windows before are kept"
+
+
 def test_the_installed_learner_is_a_choice_of_run(plugin_env):
     shown = subprocess.run([sys.executable, "-m", "launch", "run", "--help"], env=plugin_env, capture_output=True,
                            text=True, timeout=60)
-    assert "{spsa,random,frozen,hill}" in shown.stdout
+    assert "{spsa,random,frozen,hill,stumbling}" in shown.stdout
 
 
 def test_a_learners_package_may_import_the_learners_first(plugin_env):

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from module_agent.controller import CHECKPOINT_KEYS, ModuleController
+from module_agent.controller import CHECKPOINT_KEYS, LearnerFailed, ModuleController
 from module_agent.cpg import N_PARAMS, CpgConfig, ModuleCpg, unscale
 from module_agent.learners import FrozenLearner, RandomSearchLearner, SpsaConfig, SpsaLearner
 from module_agent.settings import ControllerSettings, build_controller, module_rng, sharing_a_stream
@@ -277,14 +277,45 @@ def test_a_checkpoint_whose_last_tick_is_outside_its_window_is_refused():
         build_controller("m", [], settings).restore(checkpoint, settings.spsa)
 
 
-def test_a_window_kind_that_no_status_message_could_carry_is_refused_in_any_engine():
-    class Shouting(FrozenLearner):
-        def window_params(self):
-            return self.theta.copy(), "FROZEN!"
+class Shouting(FrozenLearner):
+    def window_params(self):
+        return self.theta.copy(), "FROZEN!"
 
-    controller = ModuleController("m", [], CpgConfig(), Shouting(START, np.random.default_rng(0)), TICKS, DT)
-    with pytest.raises(ValueError, match="calls a window 'FROZEN!'; a window kind must match"):
-        controller.on_tick(0, {}, None)
+
+class RunningWild(FrozenLearner):
+    def window_params(self):
+        return self.theta + 2.0, "frozen"
+
+
+class WanderingOff(FrozenLearner):
+    def observe(self, reward_m_s):
+        self.theta = self.theta - 1.0
+
+
+class Tripping(FrozenLearner):
+    def observe(self, reward_m_s):
+        raise ZeroDivisionError("division by zero")
+
+
+class Unpaired(FrozenLearner):
+    def window_params(self):
+        return self.theta.copy()
+
+
+@pytest.mark.parametrize("learner, problem", [
+    (Shouting, r"learner 'frozen', window 0: it calls the window 'FROZEN!'; a window kind must match"),
+    (RunningWild, r"learner 'frozen', window 0: the θ it runs must lie in \[0, 1\], got \[2.5, "),
+    (WanderingOff, r"learner 'frozen', window 1: its estimate θ must lie in \[0, 1\], got \[-0.5, "),
+    (Tripping, r"learner 'frozen' failed in observe \(test_controller.py:\d+\): ZeroDivisionError: division by zero"),
+    (Unpaired, r"learner 'frozen', window 0: window_params returned array\(\[0.5, .*not a pair \(θ, kind\)"),
+])
+def test_a_learner_that_breaks_its_contract_fails_alike_in_any_engine(learner, problem):
+    """A window kind that no status message could carry, parameters out of Table 2's ranges (a
+    plugin's bug the oscillators would have run), an exception: one error naming the learner."""
+    controller = ModuleController("m", [], CpgConfig(), learner(START, np.random.default_rng(0)), TICKS, DT)
+    with pytest.raises(LearnerFailed, match=problem):
+        for tick in range(TICKS + 1):
+            controller.on_tick(tick, {}, 0.1 if tick == TICKS else None)
 
 
 def a_checkpoint(learner) -> dict:
