@@ -179,7 +179,7 @@ def plot_terrain(path: Path, conditions, scale: ex.Scale) -> None:
 
 RUN_PLOT = "learning.png"
 MODULE_EVENTS = {"module_failed": ("fails", "tab:red"), "module_attached": ("attached", "tab:green"),
-                 "module_detached": ("detached", "tab:green"), "module_lost": ("process lost", "tab:orange"),
+                 "module_detached": ("detached", "tab:purple"), "module_lost": ("process lost", "tab:orange"),
                  "module_unresponsive": ("process hung", "tab:orange"), "module_rejoined": ("rejoined", "tab:olive")}
 """The events learning.png draws as vertical lines: what they say after the module's name, and their colour."""
 
@@ -212,11 +212,13 @@ def plot_run(run_dir: Path) -> Path:
         window, t, reward = read_rewards(run_dir)
     run = Run(run_dir.name, config, t, reward, {}, window=window)
     plt, fig, (ax,) = _figure(1)
-    ax.plot(t, reward * 100, ".", color="0.6", markersize=2, label="window")
+    # Dots that a few windows' curve shows plainly and a long run's does not bury its lines under.
+    ax.plot(t, reward * 100, ".", color="0.5", markersize=float(np.clip(60 / math.sqrt(max(len(t), 1)), 2, 6)),
+            label="window")
     t_it, v_it = per_iteration(run)
     ax.plot(t_it, moving_average(v_it, SMOOTHING_ITERATIONS) * 100, color="tab:blue", linewidth=1.4,
             label=f"per iteration, mean of {SMOOTHING_ITERATIONS}")
-    ax.plot(t, np.maximum.accumulate(reward) * 100, color="tab:blue", linestyle="--",
+    ax.plot(t, np.maximum.accumulate(reward) * 100, color="tab:blue", linestyle="--", drawstyle="steps-post",
             linewidth=1.2, label="best window so far")
     with _reading(run_dir / "events.jsonl"):
         events = read_events(run_dir)

@@ -172,3 +172,10 @@ def test_a_curve_that_cannot_be_written_whole_leaves_no_torn_file_and_the_earlie
         figures.plot_run(run_dir)
     assert (run_dir / figures.RUN_PLOT).read_bytes() == earlier
     assert sorted(p.name for p in run_dir.iterdir() if "partial" in p.name) == []
+
+
+def test_the_learning_curve_tells_a_plugged_module_from_an_unplugged_one():
+    """Both were green dotted lines: "extra attached" and "left detached" looked alike."""
+    lines = figures.MODULE_EVENTS
+    assert lines["module_attached"][1] != lines["module_detached"][1]
+    assert lines["module_failed"][1] not in (lines["module_attached"][1], lines["module_detached"][1])
