@@ -532,9 +532,10 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
     gait_rows = []
     for condition in conditions.values():
         for row in condition.rows:
-            if row.get("gait") and row["gait"] != "n/a" and row["learner"] != "frozen":
-                gait_rows.append([condition.experiment, condition.name, row["seed"], row["gait"],
-                                  *(f"{row.get(f'hip_phase_{p}_rad', math.nan):+.2f}" for p in ("fr", "hl", "hr"))])
+            if row.get("gait") and row["learner"] != "frozen":
+                phases = (["—"] * 3 if row["gait"] == "n/a"  # a leg failed: its locked hip has no phase
+                          else [f"{row.get(f'hip_phase_{p}_rad', math.nan):+.2f}" for p in ("fr", "hl", "hr")])
+                gait_rows.append([condition.experiment, condition.name, row["seed"], row["gait"], *phases])
     lines += _md_table(["experiment", "condition", "seed", "gait", "ψ_FR − ψ_FL", "ψ_HL − ψ_FL", "ψ_HR − ψ_FL"], gait_rows)
     lines += ["", "## Definitions", "",
               f"- Velocity per iteration: the mean reward of its two {scale.iteration_s / WINDOWS_PER_ITERATION:g} s "

@@ -104,10 +104,12 @@ def test_every_trial_and_output_is_written(sweep):
     learned = [r for r in rows if r["learner"] != "frozen"]
     assert {r["gait"] for r in learned if r["failed_module"] != "left"} <= {"trot", "pace", "bound", "other"}
     assert {r["gait"] for r in learned if r["failed_module"] == "left"} == {"n/a"}, "a locked leg does not swing"
-    classified = sorted((r["condition"], r["seed"], r["gait"]) for r in rows
-                        if r["learner"] != "frozen" and r["gait"] not in ("", "n/a"))
+    # Every learned gait, a failed leg's n/a too: the table left those out, which its text names.
+    classified = sorted((r["condition"], r["seed"], r["gait"]) for r in rows if r["learner"] != "frozen" and r["gait"])
     assert classified and sorted((condition.strip(), seed.strip(), gait.strip())
                                  for _, condition, seed, gait, *_ in gait_table) == classified
+    assert {tuple(cell.strip() for cell in phases) for _, _, _, gait, *phases in gait_table if gait.strip() == "n/a"} \
+        == {("—", "—", "—")}
 
 
 @pytest.mark.slow
