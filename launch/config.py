@@ -163,7 +163,7 @@ class RunConfig:
         for change in changes:
             first = earlier.setdefault((change.module, change.tick), change)
             if first is not change:
-                raise ValueError(f"{first.kind} and {change.kind} of {change.module} both take effect at "
+                raise ValueError(f"--{first.kind} {change.module} and --{change.kind} {change.module} both take effect at "
                                  f"{change.tick * self.control_period_s:g} s, the same iteration start; "
                                  f"give them times in different iterations")
         for change in changes:

@@ -18,6 +18,7 @@ connector's normal in 90° steps. Connections must form a tree (one piece, no lo
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections import deque
 from dataclasses import dataclass
@@ -101,8 +102,9 @@ class Morphology:
         data["modules"].append({"id": module_id, "pose": [0, 0, 0]})
         data["connections"].append({"connectors": [parent, f"{module_id}.{connector}"], "rotation": rotation})
         source = f"{self.source}, attaching {module_id} to {parent}"
-        try:
-            return parse_morphology(data, source)
+        try:  # the robot it gives is named as it is, so that a later change's error reads as one
+            return dataclasses.replace(parse_morphology(data, source),
+                                       source=f"{self.source} with {module_id} attached to {parent}")
         except MorphologyError as err:
             # The new entries are the attachment itself, not lines of the robot's file: name no index.
             message = str(err)
@@ -125,7 +127,7 @@ class Morphology:
         data["modules"] = [m for m in data["modules"] if m["id"] != module_id]
         data["connections"] = [c for c in data["connections"]
                                if module_id not in (c["connectors"][0].split(".")[0], c["connectors"][1].split(".")[0])]
-        return parse_morphology(data, where)
+        return dataclasses.replace(parse_morphology(data, where), source=f"{self.source} without {module_id}")
 
     def tree(self) -> list[tuple[str, Connection | None]]:
         """Modules in breadth-first order from the root, each with the connection to its parent."""
@@ -155,8 +157,8 @@ def _parse_ref(source: str, where: str, ref: object, ids: set[str]) -> tuple[str
         raise _fail(source, where, f"unknown module {module_id!r}")
     try:
         parse_connector(connector)
-    except ValueError as err:
-        raise _fail(source, where, str(err)) from None
+    except ValueError as err:  # it names the connector alone: name the reference as written
+        raise _fail(source, where, str(err).replace(repr(connector), repr(ref), 1)) from None
     return module_id, connector
 
 

@@ -22,7 +22,8 @@ def variant(**changes):
 
 
 BAD_FILES = {
-    "unknown connector": (variant(connections=[{"connectors": ["spine.b.top", "leg.a.end"]}]), "unknown connector"),
+    "unknown connector": (variant(connections=[{"connectors": ["spine.b.top", "leg.a.end"]}]),
+                          "unknown connector 'spine.b.top'"),
     "module attached twice": (variant(connections=[{"connectors": ["spine.b.end", "leg.a.end"]},
                                                    {"connectors": ["spine.a.end", "leg.b.end"]}]), "attached twice"),
     "connector used twice": (variant(modules=[{"id": "spine"}, {"id": "leg"}, {"id": "leg2"}],
@@ -114,7 +115,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--attach", "extra:spine.a.left@9"], "not before the run ends"),
     (["--duration", "20", "--detach", "spine@1"], "the root module carries the robot"),
     (["--duration", "20", "--attach", "extra:spine.a.left@4", "--detach", "extra@5"],
-     "attach and detach of extra both take effect at 5 s, the same iteration start"),
+     "--attach extra and --detach extra both take effect at 5 s, the same iteration start"),
     (["--duration", "20", "--detach", "ghost@1"], "detaching ghost: no such module"),
     (["--robot", "legged:2", "--duration", "60", "--attach", "extra:leg0b.a.left@40"], "overlap"),
     (["--settle", "0.01"], "--settle must be a multiple of the control period 0.02 s, got 0.01"),

@@ -29,7 +29,7 @@ GOOD = [("spine.a.end", "l1.a.end"), ("spine.b.end", "l2.a.end"), ("spine.b.left
 BROKEN = {
     "unknown_connector": (
         spine_with_legs(GOOD[0], GOOD[1], ("spine.b.top", "l3.a.end")),
-        ["connections[2]", "'b.top'"],
+        ["connections[2]", "unknown connector 'spine.b.top'"],
     ),
     "unknown_module": (
         spine_with_legs(GOOD[0], ("spine.b.end", "nobody.a.end"), GOOD[2]),

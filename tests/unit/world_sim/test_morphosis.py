@@ -183,10 +183,14 @@ def test_a_morphology_that_is_not_one_module_more_or_less_is_refused():
 @pytest.mark.parametrize("edit, message", [
     (lambda: TYPE1.with_attached("left", "spine.a.left"), r"^type1, attaching left to spine\.a\.left: duplicate module id 'left'$"),
     (lambda: TYPE1.with_attached("extra", "spine.b.left"), r"^type1, attaching extra to spine\.b\.left: connector spine\.b\.left is already used by connections\[\d\] \(module 'left'\)$"),
-    (lambda: TYPE1.with_attached("extra", "spine.a.top"), r"^type1, attaching extra to spine\.a\.top: unknown connector 'a\.top'"),
+    (lambda: TYPE1.with_attached("extra", "spine.a.top"), r"^type1, attaching extra to spine\.a\.top: unknown connector 'spine\.a\.top'"),
     (lambda: TYPE1.with_attached("extra", "ghost.a.end"), r"^type1, attaching extra to ghost\.a\.end: unknown module 'ghost'$"),
     (lambda: TYPE1.without("spine"), "the root module carries the robot"),
     (lambda: TYPE1.without("ghost"), "detaching ghost: no such module"),
+    # A change after another names the robot as the first left it (it read "type1, detaching left, detaching left").
+    (lambda: TYPE1.without("left").without("left"), r"^type1 without left, detaching left: no such module$"),
+    (lambda: TYPE1.with_attached("extra", "spine.a.left").with_attached("extra", "spine.b.front"),
+     r"^type1 with extra attached to spine\.a\.left, attaching extra to spine\.b\.front: duplicate module id 'extra'$"),
     (lambda: load_morphology("chain:3").without("m1"), "only a module with one connection"),
 ])
 def test_impossible_edits_say_why(edit, message):
