@@ -323,8 +323,9 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     strip = out.with_suffix(".png")
     try:
         with written_whole(strip) as partial_strip:
-            write_strip(partial_strip, stills, f"{run_dir.name}: θ after iteration {gait.iteration} "
-                        f"(t = {gait.t_s:g} s)" + (f", {', '.join(failed)} failed" if failed else ""))
+            # Two parts of the path: a sweep's trial directories are all named seedN.
+            write_strip(partial_strip, stills, f"{'/'.join(Path(run_dir).resolve().parts[-2:])}: θ after iteration "
+                        f"{gait.iteration}, at {gait.t_s:g} s of the run" + (f", {', '.join(failed)} failed" if failed else ""))
     except RenderError as err:
         raise RenderError(f"{err}; the clip is in {out}") from None
     return {"video": str(out), "stills": str(strip), "frames": frames, "fps": fps, "iteration": gait.iteration,
@@ -377,7 +378,7 @@ def write_strip(path: Path, stills: list[tuple[float, np.ndarray]], title: str) 
     fig, axes = plt.subplots(1, len(stills), figsize=(3 * len(stills), 2.6), squeeze=False)
     for ax, (t, image) in zip(axes[0], stills):
         ax.imshow(image)
-        ax.set_title(f"t = {t:.2f} s", fontsize=9)
+        ax.set_title(f"replay at {t:.2f} s", fontsize=9)
         ax.axis("off")
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()

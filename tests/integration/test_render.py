@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import launch.render
+from launch.cli import main
 from launch.render import RenderError, gait_at, replay_of
 from module_agent.cpg import CpgConfig
 from world_sim.terrain import Terrain
@@ -31,12 +32,18 @@ def run_dir(tmp_path_factory):
     return out
 
 
-def test_clip_has_its_frames_and_they_move(run_dir, tmp_path):
-    video = tmp_path / "clip.mp4"
-    done = roombots("render", str(run_dir), "--out", str(video), "--seconds", "1", "--fps", "10",
-                    "--width", "320", "--height", "240")
-    assert done.returncode == 0, done.stderr
-    assert "θ after iteration 2" in done.stdout and "warning" not in done.stderr
+def test_clip_has_its_frames_and_they_move(run_dir, tmp_path, capsys, monkeypatch):
+    video, titles = tmp_path / "clip.mp4", []
+    write_strip = launch.render.write_strip
+    monkeypatch.setattr(launch.render, "write_strip",
+                        lambda path, stills, title: (titles.append(title), write_strip(path, stills, title)))
+    code = main(["render", str(run_dir), "--out", str(video), "--seconds", "1", "--fps", "10",
+                 "--width", "320", "--height", "240"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "θ after iteration 2" in out and "warning" not in err
+    # The run's directory and the one above: a sweep's trials are all named seedN.
+    assert titles == [f"{run_dir.parent.name}/run: θ after iteration 2, at 8 s of the run, left failed"]
     frames = [np.asarray(f, dtype=np.int16) for f in imageio.get_reader(video)]
     assert len(frames) == 10
     assert frames[0].shape == (240, 320, 3)
