@@ -170,13 +170,18 @@ def test_rewards_that_came_too_late_for_their_update_are_counted_and_warned_of(r
     wait_for_rewards(out, 1)
     pid = process_of(launcher.pid, "reward_broadcaster")
     os.kill(pid, signal.SIGSTOP)
-    time.sleep(2 * RewardConfig().window_s)
+    modules = ["front", "hind", "left", "right", "spine"]
+    deadline = time.monotonic() + 60
+    while not all("gave up waiting for the reward of window" in (out / "logs" / f"module-{m}.log").read_text()
+                  for m in modules):
+        assert time.monotonic() < deadline, "the modules must give up on a reward while the broadcaster is stopped"
+        time.sleep(0.2)
     os.kill(pid, signal.SIGCONT)
     _, err = launcher.communicate(timeout=120)
     assert launcher.returncode == 0, err
     summary = assert_valid_run(out)
     missed = summary["module_missed_rewards"]
-    assert sorted(missed) == ["front", "hind", "left", "right", "spine"] and min(missed.values()) >= 1, missed
+    assert sorted(missed) == modules and min(missed.values()) >= 1, missed
     assert "a window's reward came too late for front (" in err and why in err
 
 

@@ -89,10 +89,11 @@ def rewards_of_run(spec: str, learner: str, duration_s: int, out_dir) -> np.ndar
 @pytest.mark.parametrize("spec", ["chain:2", "chain:5", "legged:2"])
 def test_generated_robots_learn_with_the_default_settings(spec, tmp_path):
     """Over its last 50 s of 200 s of SPSA the robot walks faster than its initial gait
-    (θ = 0.5) kept frozen, measured over the last 50 s of 130 s. (At seed 1 the learned gaits
-    are 2.0, 1.5 and 4.7 times as fast; 3.1, 2.2 and 6.7 times after 400 s.)"""
+    (θ = 0.5) kept frozen, measured over the last 50 s of 80 s, where it is steady (its means
+    over 30–80 s and 80–130 s differ by 2 % at most). (At seed 1 the learned gaits are about
+    2.0, 1.5 and 4.7 times as fast; 3.1, 2.2 and 6.7 times after 400 s.)"""
     learned = rewards_of_run(spec, "spsa", 200, tmp_path / "spsa")
-    initial = rewards_of_run(spec, "frozen", 130, tmp_path / "frozen")
+    initial = rewards_of_run(spec, "frozen", 80, tmp_path / "frozen")
     last_50_s = len(learned) // 4
     assert len(initial) > last_50_s
     assert learned[-last_50_s:].mean() > initial[-last_50_s:].mean()
