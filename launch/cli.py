@@ -295,14 +295,14 @@ class ProgressBar:
 
         self.bar = tqdm(total=whole_seconds(total_s), unit="s", desc="sim", disable=not enabled, dynamic_ncols=True,
                         bar_format="{desc} {n_fmt}/{total_fmt} s |{bar}| {elapsed}<{remaining} {postfix}")
-        self.best = float("-inf")
 
     def __call__(self, recorder: RunRecorder) -> None:
-        latest = recorder.rewards[-1]
-        self.best = max(self.best, latest)
+        """Show the recorder's latest reward; the best is the run's, a branch's continued rows
+        too, as summary.json's best_velocity_cm_s."""
         rtf = recorder.live_realtime_factor
         self.bar.set_postfix_str(
-            f"it {recorder.iterations} latest {latest * 100:5.1f} cm/s best {self.best * 100:5.1f} cm/s "
+            f"it {recorder.iterations} latest {recorder.rewards[-1] * 100:5.1f} cm/s "
+            f"best {max(recorder.rewards) * 100:5.1f} cm/s "
             + (f"RTF {rtf:5.1f}x" if rtf is not None else "RTF     -"), refresh=False)
         self.bar.update(whole_seconds(recorder.sim_time_s) - self.bar.n)
 

@@ -7,7 +7,8 @@ import re
 import subprocess
 import sys
 
-from launch.cli import whole_seconds
+from launch.cli import ProgressBar, whole_seconds
+from launch.recorder import REWARD_COLUMNS, THETA_COLUMNS, RunRecorder
 from reward_broadcaster.core import RewardConfig
 
 LOGS_DURING_THE_RUN = """
@@ -41,3 +42,14 @@ def test_the_bar_counts_the_simulated_seconds_reached():
     """round() showed the window ends 2.5, 5, 7.5, 10, 12.5 s as 2, 5, 8, 10, 12."""
     assert [whole_seconds(2.5 * k) for k in range(1, 6)] == [2, 5, 7, 10, 12]
     assert whole_seconds(0.1 + 0.2 + 0.7 - 1e-15) == 1
+
+
+def test_a_branch_s_bar_shows_the_best_of_the_run_it_continues_as_its_summary_does(tmp_path):
+    recorder = RunRecorder(tmp_path, {"run": {}}, windows_per_iteration=2, measured_s=2.5)
+    recorder.restore_files({"rewards.csv": ",".join(REWARD_COLUMNS) + "\n0,2.5,0.3,plus\n1,5.0,0.2,minus\n",
+                            "theta.csv": ",".join(THETA_COLUMNS) + "\n", "events.jsonl": ""})
+    bar = ProgressBar(10.0, enabled=False)
+    recorder.reward(2, 7.5, 0.1, "plus")
+    bar(recorder)
+    assert "latest  10.0 cm/s best  30.0 cm/s" in bar.bar.postfix
+    assert recorder.close()["best_velocity_cm_s"] == 30.0
