@@ -233,6 +233,12 @@ def test_a_router_that_cannot_listen_says_so_in_one_line():
     assert done.stderr.strip().splitlines() == [done.stderr.strip()] and "cannot start the router" in done.stderr
 
 
+def test_a_router_told_nowhere_to_listen_is_refused(capsys):
+    code, err = roombots_here(capsys, "router")
+    assert code == 2
+    assert "give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints" in err.strip().splitlines()[-1]
+
+
 def test_a_router_given_a_broken_config_file_is_refused_without_zenohs_place_in_its_source(tmp_path):
     broken = tmp_path / "router.json5"
     broken.write_text("{ nonsense")
