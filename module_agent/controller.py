@@ -11,6 +11,7 @@ The same object runs inside a module process and inside the in-process engine.
 from __future__ import annotations
 
 import math
+import sys
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -93,23 +94,49 @@ class LearnerFailed(RunCannotGoOn):
 Returned = TypeVar("Returned")
 
 
+def _failed(learner: Learner, window: int, what: str) -> LearnerFailed:
+    return LearnerFailed(f"learner {learner.name!r}, window {window}: {what}")
+
+
+def _check_estimate(learner: Learner, window: int, after: str) -> None:
+    """LearnerFailed unless the learner's estimate is a θ after its method ``after``; it is
+    kept as the array checked, so that a learner's list reaches checkpoints and status
+    messages as an array."""
+    try:
+        learner.theta = checked_theta(learner.theta, f"its estimate θ after {after}")
+    except (ValueError, TypeError) as err:
+        raise _failed(learner, window, str(err)) from None
+
+
 def _checked_window(learner: Learner, window: int, returned) -> tuple[np.ndarray, str]:
     """What ``learner.window_params()`` returned for the window, as the controller runs it:
     (θ to run, kind). LearnerFailed unless it is such a pair and the learner's estimate is a θ
     too (checked here, so that both engines refuse a learner's bug alike)."""
-    def failed(what: str) -> LearnerFailed:
-        return LearnerFailed(f"learner {learner.name!r}, window {window}: {what}")
-
     if not (isinstance(returned, tuple) and len(returned) == 2):
-        raise failed(f"window_params returned {returned!r}, not a pair (θ, kind)")
+        raise _failed(learner, window, f"window_params returned {returned!r}, not a pair (θ, kind)")
     theta_run, kind = returned
     if not (isinstance(kind, str) and WINDOW_KIND.fullmatch(kind)):
-        raise failed(f"it calls the window {kind!r}; a window kind must match {WINDOW_KIND.pattern}")
+        raise _failed(learner, window, f"it calls the window {kind!r}; a window kind must match {WINDOW_KIND.pattern}")
+    _check_estimate(learner, window, "window_params")
     try:
-        checked_theta(learner.theta, "its estimate θ")
         return checked_theta(theta_run, "the θ it runs"), kind
     except (ValueError, TypeError) as err:
-        raise failed(str(err)) from None
+        raise _failed(learner, window, str(err)) from None
+
+
+def _learners_own_frame(learner: Learner, tb) -> traceback.FrameSummary:
+    """The innermost frame of a traceback in the learner's own code: its module's file, or
+    the folders of the package that module is part of; the innermost frame if none is."""
+    module = type(learner).__module__
+    top = sys.modules.get(module.partition(".")[0])
+    own = [Path(folder).resolve() for folder in getattr(top, "__path__", ())]
+    own += [Path(file).resolve() for file in [getattr(sys.modules.get(module), "__file__", None)] if file]
+    frames = traceback.extract_tb(tb)
+    for frame in reversed(frames):
+        path = Path(frame.filename).resolve()
+        if any(path == place or place in path.parents for place in own):
+            return frame
+    return frames[-1]
 
 
 def _from_learner(learner: Learner, method: str, call: Callable[[], Returned]) -> Returned:
@@ -118,7 +145,7 @@ def _from_learner(learner: Learner, method: str, call: Callable[[], Returned]) -
     try:
         return call()
     except Exception as err:
-        frame = traceback.extract_tb(err.__traceback__)[-1]
+        frame = _learners_own_frame(learner, err.__traceback__)
         raise LearnerFailed(f"learner {learner.name!r} failed in {method} ({Path(frame.filename).name}:{frame.lineno}): "
                             f"{type(err).__name__}: {err}") from err
 
@@ -225,6 +252,7 @@ class ModuleController:
         iteration completes."""
         if reward_m_s is not None and self.ran_window_before(tick):
             _from_learner(self.learner, "observe", lambda: self.learner.observe(reward_m_s))
+            _check_estimate(self.learner, self.window, "observe")
 
     def on_tick(self, tick: int, neighbour_clocks: dict[str, tuple[float, float]], reward_m_s: float | None = None) -> TickOutput:
         """One control tick; reward_m_s is the reward of the window that ended where this tick's

@@ -68,6 +68,21 @@ HILL = textwrap.dedent('''
 
     def make_stumbling(theta, rng, spsa):
         return Stumbling(theta, rng)
+
+
+    class Wandering(Hill):
+        """A learner with a bug: its estimate leaves [0, 1] on its second reward."""
+
+        name = "wandering"
+
+        def observe(self, reward_m_s):
+            super().observe(reward_m_s)
+            if self.iteration == 2:
+                self.theta = self.theta + 1.0
+
+
+    def make_wandering(theta, rng, spsa):
+        return Wandering(theta, rng)
 ''')
 
 
@@ -79,7 +94,8 @@ def plugin_env(tmp_path):
     (site / "hill_plugin.py").write_text(HILL)
     (site / "hill_plugin-0.1.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: hill-plugin\nVersion: 0.1\n")
     (site / "hill_plugin-0.1.dist-info" / "entry_points.txt").write_text(
-        f"[{LEARNER_ENTRY_POINTS}]\nhill = hill_plugin:make_hill\nstumbling = hill_plugin:make_stumbling\n")
+        f"[{LEARNER_ENTRY_POINTS}]\nhill = hill_plugin:make_hill\nstumbling = hill_plugin:make_stumbling\n"
+        "wandering = hill_plugin:make_wandering\n")
     return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")]))}
 
 
@@ -98,14 +114,19 @@ def test_an_installed_learner_runs_alike_in_both_engines(roombots, tmp_path, plu
     assert_same_run(runs["zenoh"], runs["inproc"])
 
 
-def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_path, plugin_env):
+@pytest.mark.parametrize("learner, windows, problem", [
+    ("stumbling", 4, "learner 'stumbling' failed in observe (hill_plugin.py:46): KeyError: 'best'"),
+    ("wandering", 2, "learner 'wandering', window 1: its estimate θ after observe must lie in [0, 1]"),
+])
+def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_path, plugin_env, learner, windows,
+                                                                  problem):
     """In the zenoh engine every module process died of it, each was locked as a fault, and the
-    run ended `completed`, its rewards unreported; in the in-process one it was a traceback."""
-    problem = "learner 'stumbling' failed in observe (hill_plugin.py:46): KeyError: 'best'"
+    run ended `completed`, its rewards unreported; in the in-process one it was a traceback.
+    The wandering learner fails on the run's last reward, which no next window checked."""
     for engine in ("inproc", "zenoh"):
         out = tmp_path / engine
-        run = roombots.start("run", "--engine", engine, "--learner", "stumbling", "--duration",
-                             str(4 * RewardConfig.window_s), "--no-progress", "--out", str(out), env=plugin_env)
+        run = roombots.start("run", "--engine", engine, "--learner", learner, "--duration",
+                             str(windows * RewardConfig.window_s), "--no-progress", "--out", str(out), env=plugin_env)
         _, stderr = run.communicate(timeout=180)
         assert run.returncode == 1 and problem in stderr and "Traceback" not in stderr, stderr
         assert json.loads((out / "summary.json").read_text())["status"] == "failed"
@@ -115,7 +136,7 @@ def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_p
 def test_the_installed_learner_is_a_choice_of_run(plugin_env):
     shown = subprocess.run([sys.executable, "-m", "launch", "run", "--help"], env=plugin_env, capture_output=True,
                            text=True, timeout=60)
-    assert "{spsa,random,frozen,hill,stumbling}" in shown.stdout
+    assert "{spsa,random,frozen,hill,stumbling,wandering}" in shown.stdout
 
 
 def test_a_learners_package_may_import_the_learners_first(plugin_env):

@@ -297,6 +297,16 @@ class Tripping(FrozenLearner):
         raise ZeroDivisionError("division by zero")
 
 
+class Singular(FrozenLearner):
+    def observe(self, reward_m_s):
+        np.linalg.inv(np.zeros((2, 2)))
+
+
+class Listed(FrozenLearner):
+    def observe(self, reward_m_s):
+        self.theta = [0.4] * 9
+
+
 class Unpaired(FrozenLearner):
     def window_params(self):
         return self.theta.copy()
@@ -305,8 +315,9 @@ class Unpaired(FrozenLearner):
 @pytest.mark.parametrize("learner, problem", [
     (Shouting, r"learner 'frozen', window 0: it calls the window 'FROZEN!'; a window kind must match"),
     (RunningWild, r"learner 'frozen', window 0: the θ it runs must lie in \[0, 1\], got \[2.5, "),
-    (WanderingOff, r"learner 'frozen', window 1: its estimate θ must lie in \[0, 1\], got \[-0.5, "),
+    (WanderingOff, r"learner 'frozen', window 0: its estimate θ after observe must lie in \[0, 1\], got \[-0.5, "),
     (Tripping, r"learner 'frozen' failed in observe \(test_controller.py:\d+\): ZeroDivisionError: division by zero"),
+    (Singular, r"learner 'frozen' failed in observe \(test_controller.py:\d+\): LinAlgError: Singular matrix"),
     (Unpaired, r"learner 'frozen', window 0: window_params returned array\(\[0.5, .*not a pair \(θ, kind\)"),
 ])
 def test_a_learner_that_breaks_its_contract_fails_alike_in_any_engine(learner, problem):
@@ -316,6 +327,29 @@ def test_a_learner_that_breaks_its_contract_fails_alike_in_any_engine(learner, p
     with pytest.raises(LearnerFailed, match=problem):
         for tick in range(TICKS + 1):
             controller.on_tick(tick, {}, 0.1 if tick == TICKS else None)
+
+
+@pytest.mark.parametrize("freeze_at_window", [None, 1])
+def test_the_estimate_of_the_last_window_is_checked_also_where_the_learner_is_frozen_next(freeze_at_window):
+    """The run's end delivers the last reward with finish(), and --freeze-on-fail froze the
+    learner before the next window's check: neither checked what observe left."""
+    controller = ModuleController("m", [], CpgConfig(), WanderingOff(START, np.random.default_rng(0)), TICKS, DT,
+                                  freeze_at_window=freeze_at_window)
+    for tick in range(TICKS):
+        controller.on_tick(tick, {}, None)
+    with pytest.raises(LearnerFailed, match=r"learner 'frozen', window 0: its estimate θ after observe must lie"):
+        if freeze_at_window is None:
+            controller.finish(TICKS, 0.1)
+        else:
+            controller.on_tick(TICKS, {}, 0.1)
+
+
+def test_an_estimate_a_learner_gives_as_a_list_is_checkpointed_as_an_array_is():
+    controller = ModuleController("m", [], CpgConfig(), Listed(START, np.random.default_rng(0)), TICKS, DT)
+    for tick in range(TICKS + 1):
+        controller.on_tick(tick, {}, 0.1 if tick == TICKS else None)
+    assert controller.last_window.theta_estimate.tolist() == [0.4] * 9
+    assert controller.checkpoint()["learner"]["theta"] == [0.4] * 9
 
 
 def a_checkpoint(learner) -> dict:
