@@ -168,8 +168,9 @@ class RunConfig:
                                  f"give them times in different iterations")
         for change in changes:
             if change.tick >= self.n_ticks:
-                raise ValueError(f"{change.kind} of {change.module} takes effect at "
-                                 f"{change.tick * self.control_period_s} s, not before the run ends")
+                raise ValueError(f"--{change.kind} {change.module} takes effect at "
+                                 f"{change.tick * self.control_period_s:g} s, not before the run ends at "
+                                 f"{self.n_ticks * self.control_period_s:g} s")
         return list(zip(changes, morphologies(morphology, changes)))
 
     def differences(self, recorded: dict, ignore: frozenset[str] = frozenset()) -> list[str]:

@@ -26,7 +26,7 @@ from importlib import resources
 from pathlib import Path
 
 from bus.keys import ID_PATTERN
-from world_sim.module_geometry import parse_connector
+from world_sim.module_geometry import CONNECTORS
 
 SHIPPED = ("type1", "type2", "type2star")
 
@@ -155,10 +155,8 @@ def _parse_ref(source: str, where: str, ref: object, ids: set[str]) -> tuple[str
     module_id, connector = ref.split(".", 1)
     if module_id not in ids:
         raise _fail(source, where, f"unknown module {module_id!r}")
-    try:
-        parse_connector(connector)
-    except ValueError as err:  # it names the connector alone: name the reference as written
-        raise _fail(source, where, str(err).replace(repr(connector), repr(ref), 1)) from None
+    if connector not in CONNECTORS:
+        raise _fail(source, where, f"unknown connector {ref!r}; connectors are {', '.join(CONNECTORS)}")
     return module_id, connector
 
 
