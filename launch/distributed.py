@@ -993,6 +993,16 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
         while collector.attached:
             start_module(collector.attached.pop(0))
 
+    def fallen() -> list[str]:
+        """The processes that ended with an error, less the world and router (watched apart) and
+        a detached module's (the world would refuse it); EngineError if one could not go on."""
+        names = [name for name in children.exited_early()
+                 if name not in ("world", "router") and module_of(name) not in collector.detached]
+        for name in names:
+            if (code := children.procs[name].returncode) == EXIT_UNUSABLE:  # what it was given: a restart ends alike
+                raise EngineError(f"{exited(name, code, log_dir / f'{name}.log')}; {kept}")
+        return names
+
     while not collector.done(children.running_modules() | elsewhere):
         # A stop that landed between a report's taking from the inbox and its handling lost it.
         with signals_deferred():
@@ -1020,12 +1030,8 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
                             "killing it", TokenWatch.WATCHED[name][1])
                 proc.kill()
                 proc.wait()
-        for name in children.exited_early():
-            if name in ("world", "router") or module_of(name) in collector.detached:
-                continue  # watched above; a detached module's process the world would refuse
+        for name in fallen():
             code, log_file = children.procs[name].returncode, log_dir / f"{name}.log"
-            if code == EXIT_UNUSABLE:  # what it was given, not the process: a restart would end alike
-                raise EngineError(f"{exited(name, code, log_file)}; {kept}")
             if restart_failed:
                 if children.restarts.get(name, 0) >= MAX_RESTARTS:
                     raise EngineError(f"{exited(name, code, log_file, f' after {MAX_RESTARTS} restarts')}; {kept}")
@@ -1041,4 +1047,5 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             elif name == "reward":
                 raise EngineError(f"{exited('the reward broadcaster', code, log_file)}; without it no "
                                   f"window is measured (--restart-failed restarts it); {kept}")
+    fallen()  # a module whose learner failed on the run's last reward ends with no final report to wait for
     return collector.unfinished(children.running_modules() | elsewhere)

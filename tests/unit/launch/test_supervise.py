@@ -518,13 +518,16 @@ def test_a_process_that_keeps_dying_is_given_up_after_its_restarts(tmp_path):
 
 
 @pytest.mark.parametrize("restart_failed", [False, True])
-def test_a_module_that_found_its_input_unusable_ends_the_run_even_with_restarts(tmp_path, restart_failed):
+@pytest.mark.parametrize("ends_at_s", [60.0, 0.0])
+def test_a_module_that_found_its_input_unusable_ends_the_run_even_with_restarts(tmp_path, restart_failed, ends_at_s):
     """Exit code 2: its settings or checkpoint, not the process, failed (oscillators that
-    diverge, say); a restart would end alike, and without one the robot would run on limp."""
+    diverge, say); a restart would end alike, and without one the robot would run on limp.
+    At the run's end (ends_at_s 0: the run is over before any check) its learner may have
+    failed on the last reward, and the other modules' final reports made the run done."""
     clock = FakeClock()
     children, inbox = FakeChildren(), BusyInbox(clock)
     children.procs = {"world": FakeProcess(), "reward": FakeProcess(), "module-front": FakeProcess(returncode=2)}
-    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    collector, recorder = FakeCollector(clock, ends_at_s=ends_at_s), FakeRecorder(clock)
     (tmp_path / "module-front.log").write_text(f"{INFO}\n2026-12-24 04:10:00,000 ERROR module bus.runtime: module "
                                                "front's oscillators diverged (NaN/Inf) at tick 2\n")
     with pytest.raises(EngineError, match=r"^module-front exited with code 2 \(module front's oscillators diverged "
