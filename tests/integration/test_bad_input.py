@@ -234,7 +234,14 @@ def test_a_router_that_cannot_listen_says_so_in_one_line():
     assert done.stderr.strip().splitlines() == [done.stderr.strip()] and "cannot start the router" in done.stderr
 
 
-def test_a_router_told_nowhere_to_listen_is_refused(capsys):
+def test_a_router_told_nowhere_to_listen_is_refused(capsys, monkeypatch):
+    """Zenoh's default would listen on every interface's port 7447."""
+    import zenoh
+
+    def opened(config):
+        raise AssertionError("a router was opened")
+
+    monkeypatch.setattr(zenoh, "open", opened)
     code, err = roombots_here(capsys, "router")
     assert code == 2
     assert "give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints" in err.strip().splitlines()[-1]
