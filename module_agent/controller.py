@@ -99,12 +99,15 @@ def _failed(learner: Learner, window: int, what: str) -> LearnerFailed:
 
 
 def _check_estimate(learner: Learner, window: int, after: str) -> None:
-    """LearnerFailed unless the learner's estimate is a θ after its method ``after``; it is
-    kept as the array checked, so that a learner's list reaches checkpoints and status
-    messages as an array."""
+    """LearnerFailed unless the learner's estimate is a θ after its method ``after``, as the
+    Learner base class keeps it: a float array (checkpoints and status messages take it so)."""
+    theta = learner.theta
+    if not (isinstance(theta, np.ndarray) and theta.dtype == np.float64):
+        what = f"an array of {theta.dtype}" if isinstance(theta, np.ndarray) else f"a {type(theta).__name__}"
+        raise _failed(learner, window, f"its estimate θ after {after} is {what}, not an array of float64")
     try:
-        learner.theta = checked_theta(learner.theta, f"its estimate θ after {after}")
-    except (ValueError, TypeError) as err:
+        checked_theta(theta, f"its estimate θ after {after}")
+    except ValueError as err:
         raise _failed(learner, window, str(err)) from None
 
 
@@ -127,7 +130,7 @@ def _checked_window(learner: Learner, window: int, returned) -> tuple[np.ndarray
 def _learners_own_frame(learner: Learner, tb) -> traceback.FrameSummary:
     """The innermost frame of a traceback in the learner's own code: its module's file, or
     the folders of the package that module is part of; the innermost frame if none is."""
-    module = type(learner).__module__
+    module = str(type(learner).__module__)
     top = sys.modules.get(module.partition(".")[0])
     own = [Path(folder).resolve() for folder in getattr(top, "__path__", ())]
     own += [Path(file).resolve() for file in [getattr(sys.modules.get(module), "__file__", None)] if file]

@@ -85,7 +85,8 @@ def checked_theta(theta, name: str = "theta") -> np.ndarray:
 
 
 class Learner:
-    """Common interface; ``theta`` is the current estimate, ``iteration`` counts the rewards
+    """Common interface; ``theta`` is the current estimate (a float64 array of N_PARAMS values
+    in [0, 1], as ``checked_theta`` makes it), ``iteration`` counts the rewards
     learnt from: SPSA's updates (one per pair of windows), the other learners' windows (a
     frozen learner made by ``freeze`` goes on from SPSA's count). The run's files count
     iterations from the windows instead (launch.config.completed_iteration)."""

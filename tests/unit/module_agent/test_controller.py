@@ -317,6 +317,7 @@ class Unpaired(FrozenLearner):
     (RunningWild, r"learner 'frozen', window 0: the θ it runs must lie in \[0, 1\], got \[2.5, "),
     (WanderingOff, r"learner 'frozen', window 0: its estimate θ after observe must lie in \[0, 1\], got \[-0.5, "),
     (Tripping, r"learner 'frozen' failed in observe \(test_controller.py:\d+\): ZeroDivisionError: division by zero"),
+    (Listed, r"learner 'frozen', window 0: its estimate θ after observe is a list, not an array of float64"),
     (Singular, r"learner 'frozen' failed in observe \(test_controller.py:\d+\): LinAlgError: Singular matrix"),
     (Unpaired, r"learner 'frozen', window 0: window_params returned array\(\[0.5, .*not a pair \(θ, kind\)"),
 ])
@@ -342,14 +343,6 @@ def test_the_estimate_of_the_last_window_is_checked_also_where_the_learner_is_fr
             controller.finish(TICKS, 0.1)
         else:
             controller.on_tick(TICKS, {}, 0.1)
-
-
-def test_an_estimate_a_learner_gives_as_a_list_is_checkpointed_as_an_array_is():
-    controller = ModuleController("m", [], CpgConfig(), Listed(START, np.random.default_rng(0)), TICKS, DT)
-    for tick in range(TICKS + 1):
-        controller.on_tick(tick, {}, 0.1 if tick == TICKS else None)
-    assert controller.last_window.theta_estimate.tolist() == [0.4] * 9
-    assert controller.checkpoint()["learner"]["theta"] == [0.4] * 9
 
 
 def a_checkpoint(learner) -> dict:
