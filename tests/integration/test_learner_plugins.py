@@ -56,29 +56,30 @@ HILL = textwrap.dedent('''
 
 
     class Stumbling(Hill):
-        """A learner with a bug: it fails on its second reward."""
+        """A learner with a bug that shows on its second reward: it raises."""
 
         name = "stumbling"
 
         def observe(self, reward_m_s):
             super().observe(reward_m_s)
             if self.iteration == 2:
-                raise KeyError("best")
+                self.stumble()
+
+        def stumble(self):
+            raise KeyError("best")
+
+
+    class Wandering(Stumbling):
+        """Its bug: the estimate leaves [0, 1]."""
+
+        name = "wandering"
+
+        def stumble(self):
+            self.theta = self.theta + 1.0
 
 
     def make_stumbling(theta, rng, spsa):
         return Stumbling(theta, rng)
-
-
-    class Wandering(Hill):
-        """A learner with a bug: its estimate leaves [0, 1] on its second reward."""
-
-        name = "wandering"
-
-        def observe(self, reward_m_s):
-            super().observe(reward_m_s)
-            if self.iteration == 2:
-                self.theta = self.theta + 1.0
 
 
     def make_wandering(theta, rng, spsa):
@@ -115,7 +116,7 @@ def test_an_installed_learner_runs_alike_in_both_engines(roombots, tmp_path, plu
 
 
 @pytest.mark.parametrize("learner, windows, problem", [
-    ("stumbling", 4, "learner 'stumbling' failed in observe (hill_plugin.py:46): KeyError: 'best'"),
+    ("stumbling", 4, "learner 'stumbling' failed in observe (hill_plugin.py:49): KeyError: 'best'"),
     ("wandering", 2, "learner 'wandering', window 1: its estimate θ after observe must lie in [0, 1]"),
 ])
 def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_path, plugin_env, learner, windows,
