@@ -93,6 +93,16 @@ def status_key(robot: str, module: str) -> str:
     return _key(robot, "module", check_id("module", module), "status")
 
 
+def halt_key(robot: str, module: str) -> str:
+    """Module -> launcher: the run cannot go on (a Halt), before the module leaves."""
+    return _key(robot, "module", check_id("module", module), "halt")
+
+
+def all_halts(robot: str) -> str:
+    """Wildcard matching every module's halt key."""
+    return _key(robot, "module", "*", "halt")
+
+
 def settings_key(robot: str) -> str:
     """Queryable of the world answering with the run's controller settings."""
     return _key(robot, "world", "settings")
@@ -176,6 +186,8 @@ def parse_key(key: str) -> ParsedKey:
             return ParsedKey(robot, "setpoints", module=module)
         case ["module", module, "status"]:
             return ParsedKey(robot, "status", module=module)
+        case ["module", module, "halt"]:
+            return ParsedKey(robot, "halt", module=module)
         case ["module", module, "rewire"]:
             return ParsedKey(robot, "rewire", module=module)
         case ["world", "settings"]:

@@ -354,6 +354,18 @@ class Status(Message):
 
 
 @dataclass(frozen=True)
+class Halt(Message):
+    """Module -> launcher: the run cannot go on at ``tick``, for ``reason`` (the module's
+    oscillators diverged, or its learner failed; the in-process engine's error). The module
+    keeps its liveliness token until the launcher's stop, so that the world records no loss."""
+
+    TYPE: ClassVar[str] = "halt"
+    module: str = _field("m", _module_id)
+    tick: int = _field("k", _count)
+    reason: str = _field("r", _reason)
+
+
+@dataclass(frozen=True)
 class Settings(Message):
     """World's reply to a settings query: the run's controller settings as JSON text."""
 
@@ -382,7 +394,8 @@ class Refusal(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.TYPE: cls for cls in (Tick, Pose, ClockState, SetPoints, Reward, Neighbours, Control, Status, Settings, Event)
+    cls.TYPE: cls for cls in (Tick, Pose, ClockState, SetPoints, Reward, Neighbours, Control, Status, Halt, Settings,
+                              Event)
 }
 """Message class per key kind (see ``bus.keys.parse_key``); a Refusal travels on the key of the
 query it refuses."""

@@ -32,7 +32,7 @@ import zenoh
 
 from bus import keys
 from bus.runtime import EXIT_UNUSABLE, Inbox, Unusable, query, serve_receipts, wait_until_read
-from bus.schema import MAX_REASON_CHARS, STOP, Control, Event, MessageError, Reward, Settings, Status
+from bus.schema import MAX_REASON_CHARS, STOP, Control, Event, Halt, MessageError, Reward, Settings, Status
 from bus.session import (CONNECT_FAILURE, free_tcp_port, host_and_port, loopback_endpoint, open_retrying, zenoh_config,
                          zenoh_error_text)
 from bus.validate import finite_number
@@ -217,6 +217,9 @@ def _wait_for_port(port: int, name: str, proc: subprocess.Popen | None, log_dir:
     raise EngineError(f"the {name} did not listen on port {port} within {timeout_s} s")
 
 
+HALT_GRACE_S = 1.0
+"""After a module's Halt, how long the launcher waits for the other modules' of that tick (wall
+s), to name the one the in-process engine would."""
 LATE_REPORT_S = 10.0
 """Wall seconds an iteration's θ rows wait for a module that has not reported it: longer than
 any live module's report lags behind the others', so only a dead or hung module's is given up on."""
@@ -249,8 +252,10 @@ class Collector:
     def __init__(self, config: RunConfig, morphology: Morphology, recorder: RunRecorder, progress,
                  clock=time.monotonic):
         self.config, self.recorder, self.progress, self.clock = config, recorder, progress, clock
-        self.shapes = [(frozenset(morphology.module_ids), 0)] + [
-            (frozenset(shape.module_ids), change.tick) for change, shape in config.changes(morphology)]
+        self.ordered_shapes = [(tuple(morphology.module_ids), 0)] + [
+            (tuple(shape.module_ids), change.tick) for change, shape in config.changes(morphology)]
+        """(the robot's modules in the in-process engine's order, the tick they count from)."""
+        self.shapes = [(frozenset(modules), since) for modules, since in self.ordered_shapes]
         self.changing = frozenset(change.module for change, _ in config.changes(morphology))
         """The modules the run attaches or detaches."""
         self.every_module = frozenset().union(*(modules for modules, _ in self.shapes))
@@ -291,6 +296,33 @@ class Collector:
         again without --resume, or without a checkpoint to resume)."""
         self.finished_at: float | None = None
         """Wall time at which the world reported the end of the run."""
+        self.halts: dict[str, Halt] = {}
+        """module -> the Halt it sent: the run cannot go on."""
+        self.first_halt_at: float | None = None
+        """Wall time of the first Halt."""
+
+    def on_halt(self, halt: Halt) -> None:
+        """A module says the run cannot go on (its oscillators diverged, its learner failed)."""
+        if halt.module not in self.every_module:
+            raise MessageError(f"halt of {halt.module!r}, which the robot never has")
+        self.halts.setdefault(halt.module, halt)
+        if self.first_halt_at is None:
+            self.first_halt_at = self.clock()
+
+    def halted(self) -> str | None:
+        """Why the run cannot go on, once a module has said so: the reason of the Halt the
+        in-process engine would have stopped at (the earliest tick, then the first module in its
+        order), when every module of that tick has halted or HALT_GRACE_S has passed since the
+        first Halt; None before."""
+        if self.first_halt_at is None:
+            return None
+        tick = min(halt.tick for halt in self.halts.values())
+        order = next(modules for modules, since in reversed(self.ordered_shapes) if since <= tick)
+        if not (set(order) <= self.halts.keys() or self.clock() >= self.first_halt_at + HALT_GRACE_S):
+            return None
+        first = min((h for h in self.halts.values() if h.tick == tick),
+                    key=lambda h: order.index(h.module) if h.module in order else len(order))
+        return first.reason
 
     def modules_at(self, tick: int) -> frozenset[str]:
         """The robot's modules at a control tick (a change at a tick counts from that tick on)."""
@@ -618,6 +650,11 @@ def _dispatch(collector: Collector, inbox: Inbox, key: str, payload: bytes) -> N
             if status.module != parsed.module:  # under --secure a module may publish on its own key only
                 raise MessageError(f"status of {status.module!r} on {key}")
             collector.on_status(status)
+        elif parsed.kind == "halt":
+            halt = Halt.decode(payload)
+            if halt.module != parsed.module:
+                raise MessageError(f"halt of {halt.module!r} on {key}")
+            collector.on_halt(halt)
         elif parsed.kind == "event":
             collector.on_event(Event.decode(payload))
     except (MessageError, ValueError) as err:
@@ -704,7 +741,7 @@ def run_distributed(
                 return None if tokens.up("world") else "the world's liveliness token is gone"
         else:
             world_gone = child_gone(children, "world", "the world process", log_dir, ended_well=WORLD_END_UNHEARD)
-        for key in (keys.reward_key(robot), keys.all_status(robot), keys.event_key(robot)):
+        for key in (keys.reward_key(robot), keys.all_status(robot), keys.all_halts(robot), keys.event_key(robot)):
             inbox.subscribe(session, key)
         if options.trace:
             from bus.trace import TraceWriter
@@ -1013,6 +1050,8 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
         if now < next_check:
             continue
         next_check = now + CHECK_INTERVAL_S
+        if (why := collector.halted()) is not None:
+            raise EngineError(f"{why}; {kept}")
         collector.flush_estimates()
         router_why = router.check()
         if router.lasting():

@@ -1,5 +1,5 @@
 """Secure mode: every process authenticates to a Zenoh router, whose access control lets
-each module publish only its own set-points, status and outgoing clock links, and
+each module publish only its own set-points, status, halt and outgoing clock links, and
 subscribe only to what a module needs. World, broadcaster and launcher are trusted.
 
 `write_secure_configs` writes, into a private folder of the run directory, the router's
@@ -36,6 +36,7 @@ def module_rules(robot: str, module: str, neighbours: list[str]) -> list[dict]:
     r = f"m-{module}"
     return [
         _rule(f"{r}-publish", "ingress", ["put"], [keys.setpoints_key(robot, module), keys.status_key(robot, module),
+                                                   keys.halt_key(robot, module),
                                                    *(keys.clock_link_key(robot, module, n) for n in neighbours)]),
         _rule(f"{r}-subscribe", "ingress", ["declare_subscriber"],
               [keys.tick_key(robot), keys.reward_key(robot), keys.control_key(robot),

@@ -21,9 +21,10 @@ from bus import keys
 from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, GONE, Inbox,
                          Unusable, configure_logging, is_stop, make_directory, query, reading, run_process,
                          write_json_atomic)
-from bus.schema import ClockState, MessageError, Neighbours, Reward, SetPoints, Settings, Status, Tick
+from bus.schema import (MAX_REASON_CHARS, ClockState, Halt, MessageError, Neighbours, Reward, SetPoints, Settings,
+                        Status, Tick)
 from bus.session import Sender
-from bus.validate import missing_keys, positive_number, require_count
+from bus.validate import RunCannotGoOn, missing_keys, positive_number, require_count
 from module_agent.controller import CHECKPOINT_KEYS, check_checkpoint
 from module_agent.learners import starts_iteration
 from module_agent.settings import ControllerSettings, build_controller
@@ -44,6 +45,8 @@ hung): it skips to the newest, and does not learn from the window it missed tick
 
 RUN_CHECK_S = 5.0
 """How long a module asks a world that came up again which run it serves (s)."""
+HALT_WAIT_S = 30.0
+"""How long a module whose run cannot go on waits for the launcher's stop before it leaves (s)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -315,6 +318,15 @@ class ModuleProcess:
                                    learner.iteration, tuple(learner.theta.tolist()) if final else tuple(start.theta_estimate.tolist()),
                                    tuple(start.theta_run.tolist()), final, self.inbox.dropped, self.unrewarded).encode())
 
+    def _halt(self, tick: int, err: RunCannotGoOn) -> None:
+        """Tell the launcher that the run cannot go on, then keep this module's token until its
+        stop (or HALT_WAIT_S): a module whose token went would be recorded as lost, where the
+        in-process engine ends the run with the error alone."""
+        log.error("%s; waiting for the launcher's stop", err)
+        halt = Halt(self.me, tick, str(err)[:MAX_REASON_CHARS])
+        Sender(self.session, keys.halt_key(self.robot, self.me)).put(halt.encode())
+        self._wait_for(lambda: self.stopped, "the launcher's stop", HALT_WAIT_S)
+
     def _start_window(self) -> None:
         """Checkpoint (at each iteration's start), then report the window: a module killed
         between the two must not have told the launcher of an iteration it would resume before."""
@@ -370,7 +382,11 @@ class ModuleProcess:
                 for tick in ahead if burst else ahead[-1:]:
                     if self.stopped:
                         break
-                    self.step(tick)
+                    try:
+                        self.step(tick)
+                    except RunCannotGoOn as err:
+                        self._halt(tick.tick, err)
+                        raise
                 newest = max(pending, key=lambda t: t.tick)
                 if not ahead and newest.tick < last - 1:
                     # Run on, it would send set-points and checkpoints again once that world

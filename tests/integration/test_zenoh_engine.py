@@ -139,6 +139,23 @@ def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
     assert json.loads((runs["zenoh"] / "summary.json").read_text())["times_turned_over"] == names.count("turned_over")
 
 
+def test_oscillators_that_diverge_end_the_run_alike_in_both_engines(roombots, tmp_path):
+    """γ far too stiff for the control period: in the zenoh engine each module process exited
+    with it, the world locked each as lost (a warning of five faults), and the error named
+    another module at a later tick, the world having ticked on without the first."""
+    last_lines = {}
+    for engine in ("inproc", "zenoh"):
+        out = tmp_path / engine
+        done = roombots.run("run", "--duration", "5", "--cpg", "gamma=140", "--learner", "random", "--engine", engine,
+                            "--out", str(out), "--no-progress")
+        assert done.returncode == 1 and "warning" not in done.stderr, done.stderr
+        last_lines[engine] = done.stderr.strip().splitlines()[-1].replace(str(out), "DIR")
+        assert json.loads((out / "summary.json").read_text())["module_faults"] == 0
+    assert last_lines["zenoh"] == last_lines["inproc"]
+    assert last_lines["inproc"].startswith("error: module front's oscillators diverged (NaN/Inf) at tick 2"), last_lines
+    assert_same_run(tmp_path / "zenoh", tmp_path / "inproc")
+
+
 def test_trace_check_fails_on_a_clock_message_between_non_neighbours(roombots, tmp_path):
     path = tmp_path / "bad.mcap"
     graph = {"spine": ["front", "hind"], "front": ["spine"], "hind": ["spine"]}

@@ -21,6 +21,7 @@ from bus.schema import (
     Neighbours,
     Reward,
     Event,
+    Halt,
     Pose,
     SetPoints,
     Settings,
@@ -45,6 +46,7 @@ messages = st.one_of(
     st.builds(Control, st.just("stop"), st.text(max_size=200)),
     st.builds(Status, ids, counts, st.sampled_from(["plus", "minus", "random", "frozen", "trial"]), counts,
               st.tuples(*[finite] * 9), st.tuples(*[finite] * 9), st.booleans(), counts),
+    st.builds(Halt, ids, counts, st.text(max_size=200)),
     st.builds(Settings, st.dictionaries(ids, finite, max_size=4).map(json.dumps)),
     st.builds(Event, times, st.just("module_failed"), st.dictionaries(ids, ids, max_size=3).map(json.dumps)),
 )
@@ -58,6 +60,7 @@ SAMPLES = {
     Neighbours: Neighbours("leg_fl", {"a.end": "hip_l", "b.left": "leg_hl"}),
     Control: Control("stop"),
     Status: Status("leg_fl", 4, "plus", 2, (0.5,) * 9, (0.525,) * 9, False, 0),
+    Halt: Halt("leg_fl", 2, "module leg_fl's oscillators diverged (NaN/Inf) at tick 2"),
     Settings: Settings('{"learner": "spsa"}'),
     Event: Event(12.5, "module_failed", '{"module": "leg_fl"}'),
 }
@@ -70,6 +73,7 @@ KEYS = {
     Neighbours: keys.neighbours_key("r", "leg_fl"),
     Control: keys.control_key("r"),
     Status: keys.status_key("r", "leg_fl"),
+    Halt: keys.halt_key("r", "leg_fl"),
     Settings: keys.settings_key("r"),
     Event: keys.event_key("r"),
 }

@@ -198,6 +198,7 @@ MESSAGE_KEYS = {
     "neighbours": [keys.neighbours_key("R0B0T", "M0D"), keys.rewire_key("R0B0T", "M0D")],
     "control": [keys.control_key("R0B0T")],
     "status": [keys.status_key("R0B0T", "M0D")],
+    "halt": [keys.halt_key("R0B0T", "M0D")],
     "settings": [keys.settings_key("R0B0T")],
     "event": [keys.event_key("R0B0T")],
     "refusal": [],

@@ -3,9 +3,9 @@ and it writes θ rows in iteration order whatever order the modules' reports arr
 
 import json
 
-from bus.schema import Event, Reward, Status
+from bus.schema import Event, Halt, Reward, Status
 from launch.config import WINDOWS_PER_ITERATION, Morphosis, RunConfig
-from launch.distributed import FINAL_REPORT_WAIT_S, LATE_REPORT_S, UNREPORTED, Collector
+from launch.distributed import FINAL_REPORT_WAIT_S, HALT_GRACE_S, LATE_REPORT_S, UNREPORTED, Collector
 from launch.recorder import RunRecorder
 from tests.shared import FakeClock
 from world_sim.morphology import load_morphology
@@ -502,3 +502,42 @@ def test_a_window_lost_with_a_restarted_broadcaster_does_not_hold_the_end(tmp_pa
     assert collector.done(set(TYPE1.module_ids))
     collector.close()
     assert [line.split(",")[0] for line in (tmp_path / "rewards.csv").read_text().splitlines()[1:]] == ["0", "2", "3"]
+
+
+def test_the_halt_named_is_the_one_the_in_process_engine_stops_at(tmp_path):
+    """The earliest tick's, from the module first in the robot's order (the in-process engine
+    runs the controllers so, and stops at the first that raises); it waits for the others of
+    that tick up to HALT_GRACE_S, since they may arrive in any order."""
+    clock = FakeClock()
+    collector = collector_for(tmp_path, RunConfig(robot="type1", duration_s=10.0), clock)
+    assert collector.halted() is None
+    collector.on_halt(Halt("left", 3, "left at 3"))
+    collector.on_halt(Halt("right", 2, "right at 2"))
+    assert collector.halted() is None, "front, hind and spine may still halt at tick 2"
+    collector.on_halt(Halt("hind", 2, "hind at 2"))
+    clock.now_s += HALT_GRACE_S
+    assert collector.halted() == "hind at 2"
+    for module in ("spine", "front"):
+        collector.on_halt(Halt(module, 2, f"{module} at 2"))
+    assert collector.halted() == "spine at 2", "type1's order: spine, front, hind, left, right"
+
+
+def test_every_module_halted_ends_the_wait_at_once(tmp_path):
+    collector = collector_for(tmp_path, RunConfig(robot="type1", duration_s=10.0))
+    for module in reversed(TYPE1.module_ids):
+        collector.on_halt(Halt(module, 0, f"{module} at 0"))
+    assert collector.halted() == f"{TYPE1.module_ids[0]} at 0"
+
+
+def test_a_halt_on_another_modules_key_or_of_a_stranger_is_dropped(tmp_path):
+    from bus import keys
+    from bus.runtime import Inbox
+    from launch.distributed import _dispatch
+
+    collector = collector_for(tmp_path, RunConfig(robot="type1", duration_s=10.0))
+    inbox = Inbox()
+    _dispatch(collector, inbox, keys.halt_key("robot", "spine"), Halt("front", 0, "forged").encode())
+    _dispatch(collector, inbox, keys.halt_key("robot", "ghost"), Halt("ghost", 0, "a stranger").encode())
+    assert inbox.dropped == 2 and collector.halts == {}
+    _dispatch(collector, inbox, keys.halt_key("robot", "front"), Halt("front", 0, "front at 0").encode())
+    assert inbox.dropped == 2 and set(collector.halts) == {"front"}

@@ -126,6 +126,9 @@ class FakeCollector:
     def flush_estimates(self) -> None:
         self.flushes += 1
 
+    def halted(self) -> str | None:
+        return None
+
     def unfinished(self, modules) -> set[str]:
         return set()
 
@@ -536,6 +539,21 @@ def test_a_module_that_found_its_input_unusable_ends_the_run_even_with_restarts(
         supervise(children, collector, inbox, recorder, restart_failed=restart_failed, log_dir=tmp_path,
                   start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
     assert children.restarts == {}
+
+
+def test_a_module_that_halted_ends_the_run_with_its_reason_as_the_in_process_engine_does(tmp_path):
+    """Its process waits for the stop, its token up: no exit code says it, and the world
+    records no loss."""
+    clock = FakeClock()
+    children, inbox = FakeChildren(), BusyInbox(clock)
+    children.procs = {"world": FakeProcess(), "reward": FakeProcess(), "module-front": FakeProcess()}
+    collector, recorder = FakeCollector(clock, ends_at_s=60.0), FakeRecorder(clock)
+    collector.halted = lambda: "learner 'x' failed in observe (x.py:3): KeyError: 'best'"
+    with pytest.raises(EngineError, match=r"^learner 'x' failed in observe \(x.py:3\): KeyError: 'best'; results up to "
+                                          r"then are kept in /runs/this-run$"):
+        supervise(children, collector, inbox, recorder, restart_failed=True, log_dir=tmp_path,
+                  start_module=lambda module: None, external_modules=False, world_gone=lambda: None, clock=clock)
+    assert children.restarts == {} and clock.now_s <= 2 * CHECK_INTERVAL_S
 
 
 def test_the_process_of_a_module_detached_meanwhile_is_not_restarted(tmp_path):
