@@ -51,7 +51,9 @@ def start(roombots, out: Path, duration: str, *extra: str):
 def stop_and_check(launcher, out: Path) -> None:
     """Stop a run with SIGTERM: every process must be gone and the run's files whole."""
     launcher.send_signal(signal.SIGTERM)
-    launcher.communicate(timeout=10)
+    # The world, then the others, get 3 s each before they are killed, and learning.png is drawn
+    # after: on a machine loaded with a second test run that took longer than 10 s.
+    launcher.communicate(timeout=30)
     assert launcher.returncode == 130, "README: a run stopped by a signal exits with code 130"
     assert wait_until_gone(launcher.pid) == []
     assert_valid_run(out)
