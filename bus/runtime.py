@@ -27,6 +27,9 @@ from bus.schema import STOP, Control, Message, MessageError, Refusal
 from bus.validate import RunCannotGoOn, positive_number
 
 logger = logging.getLogger(__name__)
+HALT_WAIT_S = 30.0
+"""How long a module that sent a Halt (the run cannot go on), and the world that heard one,
+wait for the launcher's stop before they leave (s)."""
 M = TypeVar("M", bound=Message)
 DROP_LOG_INTERVAL_S = 5.0
 RECEIPT_TIMEOUT_S = 30.0

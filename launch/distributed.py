@@ -1086,5 +1086,5 @@ def supervise(children: Children, collector: Collector, inbox: Inbox, recorder: 
             elif name == "reward":
                 raise EngineError(f"{exited('the reward broadcaster', code, log_file)}; without it no "
                                   f"window is measured (--restart-failed restarts it); {kept}")
-    fallen()  # a module whose learner failed on the run's last reward ends with no final report to wait for
+    fallen()  # a module that could not go on and sent no Halt (of another make) ends with no final report
     return collector.unfinished(children.running_modules() | elsewhere)

@@ -18,7 +18,8 @@ import time
 from pathlib import Path
 
 from bus import keys
-from bus.runtime import (add_launcher_wait_argument, add_process_arguments, await_launcher, module_id, GONE, Inbox,
+from bus.runtime import (HALT_WAIT_S, add_launcher_wait_argument, add_process_arguments, await_launcher, module_id,
+                         GONE, Inbox,
                          Unusable, configure_logging, is_stop, make_directory, query, reading, run_process,
                          write_json_atomic)
 from bus.schema import (MAX_REASON_CHARS, ClockState, Halt, MessageError, Neighbours, Reward, SetPoints, Settings,
@@ -45,8 +46,6 @@ hung): it skips to the newest, and does not learn from the window it missed tick
 
 RUN_CHECK_S = 5.0
 """How long a module asks a world that came up again which run it serves (s)."""
-HALT_WAIT_S = 30.0
-"""How long a module whose run cannot go on waits for the launcher's stop before it leaves (s)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -319,10 +318,10 @@ class ModuleProcess:
                                    tuple(start.theta_run.tolist()), final, self.inbox.dropped, self.unrewarded).encode())
 
     def _halt(self, tick: int, err: RunCannotGoOn) -> None:
-        """Tell the launcher that the run cannot go on, then keep this module's token until its
-        stop (or HALT_WAIT_S): a module whose token went would be recorded as lost, where the
-        in-process engine ends the run with the error alone."""
-        log.error("%s; waiting for the launcher's stop", err)
+        """Tell the launcher and the world that the run cannot go on, then keep this module's
+        token until the launcher's stop (or a detach, or HALT_WAIT_S): a module whose token went
+        would be recorded as lost, where the in-process engine ends the run with the error alone."""
+        log.error("the run cannot go on (told the launcher; waiting for its stop): %s", err)
         halt = Halt(self.me, tick, str(err)[:MAX_REASON_CHARS])
         Sender(self.session, keys.halt_key(self.robot, self.me)).put(halt.encode())
         self._wait_for(lambda: self.stopped, "the launcher's stop", HALT_WAIT_S)

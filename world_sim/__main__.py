@@ -27,9 +27,9 @@ import numpy as np
 import zenoh
 
 from bus import keys
-from bus.runtime import (add_process_arguments, GONE, Inbox, Stop, configure_logging, exit_with_parent, is_stop,
-                         run_process, stop_raised_on_signals, stopped_exit_code, wait_until_read)
-from bus.schema import MAX_TICKS, Event, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
+from bus.runtime import (HALT_WAIT_S, add_process_arguments, GONE, Inbox, Stop, configure_logging, exit_with_parent,
+                         is_stop, run_process, stop_raised_on_signals, stopped_exit_code, wait_until_read)
+from bus.schema import MAX_TICKS, Event, Halt, MessageError, Neighbours, Pose, Refusal, SetPoints, Settings, Tick
 from bus.session import Sender
 from bus.validate import count, missing_keys, positive_number, require_count
 from world_sim.attendance import Attendance
@@ -137,6 +137,7 @@ class WorldProcess:
         self.modules = self.morphology.module_ids
         self.inbox = Inbox()
         self.inbox.subscribe(session, keys.all_setpoints(self.robot))
+        self.inbox.subscribe(session, keys.all_halts(self.robot))
         self.inbox.subscribe(session, keys.control_key(self.robot))
         self.inbox.subscribe_liveliness(session, keys.liveliness_prefix(self.robot, "module"))
         self.attendance = Attendance()
@@ -156,6 +157,9 @@ class WorldProcess:
         self.pub_pose = Sender(session, keys.pose_key(self.robot))
         self.pub_event = Sender(session, keys.event_key(self.robot))
         self.stopped = False
+        self.halted_by: str | None = None
+        """The first module that said the run cannot go on (a Halt): no tick follows, and no
+        module is locked, until the launcher's stop."""
         self.released = -1
         """The latest tick published to the modules (-1: none yet)."""
         self.released_at_s = np.zeros(self.n_ticks + 1)
@@ -237,11 +241,21 @@ class WorldProcess:
                 kind = keys.parse_key(key).kind
                 if kind == "control":
                     self.stopped = is_stop(payload)
+                elif kind == "halt":
+                    halt = Halt.decode(payload)
+                    if keys.halt_key(self.robot, halt.module) != key or halt.module not in self.modules:
+                        raise MessageError(f"halt of {halt.module!r} on {key}")
+                    if self.halted_by is None:
+                        log.info("module %s says the run cannot go on at tick %d; waiting for the launcher's stop",
+                                 halt.module, halt.tick)
+                        self.halted_by = halt.module
                 elif kind == "alive":
                     module_id = keys.parse_key(key).ident
                     # After the stop, modules end on their own: that is no loss. Before the
                     # first tick, one that ends (restarted by hand) is only not up again yet.
-                    if payload == GONE and module_id in self.modules and not self.stopped and self.released >= 0:
+                    # After a halt the run is over: one that ends then is no loss either.
+                    if (payload == GONE and module_id in self.modules and not self.stopped and self.released >= 0
+                            and self.halted_by is None):
                         self._fail(module_id, "module_lost")
                 else:
                     message = SetPoints.decode(payload)
@@ -304,7 +318,7 @@ class WorldProcess:
     def _apply(self, tick: int, require_all: bool) -> None:
         if require_all:
             waited_s = 0.0
-            while not self.stopped and self.attendance.late(self.modules, tick):
+            while not self.stopped and self.halted_by is None and self.attendance.late(self.modules, tick):
                 if waited_s > self.args.deadline:
                     self._pump(0.0)  # what came in the step that went past the deadline is on time
                     for module_id in self.attendance.late(self.modules, tick):
@@ -326,8 +340,9 @@ class WorldProcess:
             # not from a module's last message: after a stall of the world itself, the modules,
             # which had answered every tick, are not overdue.
             self._pump(0.0)
-            for module_id in self.attendance.overdue(self.modules, self.released_at_s, self.released,
-                                                     time.monotonic(), self.args.deadline):
+            overdue = self.attendance.overdue(self.modules, self.released_at_s, self.released, time.monotonic(),
+                                              self.args.deadline)
+            for module_id in overdue if self.halted_by is None else ():
                 self._fail(module_id, "module_unresponsive")
         self._rejoin(tick)
         for module_id, angles_rad in self.attendance.targets().items():
@@ -359,6 +374,9 @@ class WorldProcess:
                 while time.monotonic() < wake:
                     self._pump(max(0.0, min(0.005, wake - time.monotonic())))
                 self._apply(tick, require_all=False)
+            if self.halted_by is not None:
+                self._wait_for_stop()
+                return
             if tick + 1 in self.changes:  # the change needs the physics done: no pipelining this tick
                 self._step_physics()
                 changing = time.monotonic()
@@ -374,6 +392,14 @@ class WorldProcess:
             tick_wall_s[tick] = now - previous
             previous = now
         self._event("timing", **tick_timing(tick_wall_s), world_dropped_messages=self.inbox.dropped)
+
+    def _wait_for_stop(self) -> None:
+        """After a module's Halt: read the inbox until the launcher's stop, at most HALT_WAIT_S."""
+        deadline = time.monotonic() + HALT_WAIT_S
+        while not self.stopped and time.monotonic() < deadline:
+            self._pump(0.1)
+        if not self.stopped:
+            log.warning("no stop came within %g s of module %s's halt; ending", HALT_WAIT_S, self.halted_by)
 
     def _release(self, tick: int) -> None:
         """Publish ``tick``: the modules may now compute its set-points."""

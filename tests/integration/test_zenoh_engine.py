@@ -142,12 +142,14 @@ def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
 def test_oscillators_that_diverge_end_the_run_alike_in_both_engines(roombots, tmp_path):
     """γ far too stiff for the control period: in the zenoh engine each module process exited
     with it, the world locked each as lost (a warning of five faults), and the error named
-    another module at a later tick, the world having ticked on without the first."""
+    another module at a later tick, the world having ticked on without the first. The world's
+    step deadline is shorter than the launcher's wait for other modules' halts (front halts at
+    tick 2, the others do not): it must not lock the module that halted meanwhile."""
     last_lines = {}
-    for engine in ("inproc", "zenoh"):
+    for engine, extra in (("inproc", ()), ("zenoh", ("--step-deadline", "0.8"))):
         out = tmp_path / engine
         done = roombots.run("run", "--duration", "5", "--cpg", "gamma=140", "--learner", "random", "--engine", engine,
-                            "--out", str(out), "--no-progress")
+                            "--out", str(out), "--no-progress", *extra)
         assert done.returncode == 1 and "warning" not in done.stderr, done.stderr
         last_lines[engine] = done.stderr.strip().splitlines()[-1].replace(str(out), "DIR")
         assert json.loads((out / "summary.json").read_text())["module_faults"] == 0
