@@ -136,7 +136,8 @@ def test_in_realtime_the_ticks_after_an_attachments_wait_keep_to_the_period(monk
 
     world = SimpleNamespace(
         args=SimpleNamespace(sync="realtime"), n_ticks=12, config=SimpleNamespace(control_period_s=period_s),
-        stopped=False, failures=[], scheduled=set(), changes={attach_tick: ["attach"]}, released_at_s=[0.0] * 13,
+        stopped=False, halted_by=None, failures=[], scheduled=set(), changes={attach_tick: ["attach"]},
+        released_at_s=[0.0] * 13,
         world=SimpleNamespace(com_xy=lambda: (0.0, 0.0)), inbox=SimpleNamespace(dropped=0),
         pub_pose=SimpleNamespace(put=lambda payload: None),
         pub_tick=SimpleNamespace(put=lambda payload: released_at_s.setdefault(
@@ -179,7 +180,7 @@ def test_a_module_that_ends_after_the_stop_is_not_lost_but_one_before_it_is():
         inbox._queue.put((key, payload))
     failed = []
     world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False, released=12,
-                            _fail=lambda module_id, why: failed.append((module_id, why)))
+                            halted_by=None, _fail=lambda module_id, why: failed.append((module_id, why)))
     WorldProcess._pump(world, 0.0)
     assert world.stopped and failed == [("front", "module_lost")]
 
@@ -269,7 +270,7 @@ def test_a_realtime_world_behind_the_wall_clock_reads_its_inbox_before_it_finds_
         inbox._queue.put((keys.setpoints_key("robot", module), SetPoints(module, 7, (0.1, 0.0, 0.0)).encode()))
     failed = []
     world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), released=7, stopped=False,
-                            attendance=Attendance(), args=SimpleNamespace(deadline=2.0),
+                            halted_by=None, attendance=Attendance(), args=SimpleNamespace(deadline=2.0),
                             released_at_s=[clock.now_s] * 8, scheduled=set(), world=RecordingWorld(),
                             _fail=lambda module, event: failed.append(module), _event=lambda event, **fields: None)
     world._pump = lambda timeout_s: WorldProcess._pump(world, timeout_s)
@@ -302,7 +303,8 @@ def waiting_world(monkeypatch, pump_step) -> tuple[SimpleNamespace, FakeClock, l
     monkeypatch.setattr(world_main.time, "monotonic", clock)
     failed: list[str] = []
     world = SimpleNamespace(robot="robot", inbox=Inbox(), modules=("front", "hind"), released=7, stopped=False,
-                            attendance=Attendance(), args=SimpleNamespace(deadline=2.0), scheduled=set(),
+                            halted_by=None, attendance=Attendance(), args=SimpleNamespace(deadline=2.0),
+                            scheduled=set(),
                             world=RecordingWorld(), _fail=lambda module, event: failed.append(module),
                             _event=lambda event, **fields: None)
     world._pump = lambda timeout_s: pump_step(world, clock, timeout_s)
@@ -347,6 +349,40 @@ def test_a_lockstep_module_silent_for_the_deadline_is_found_late(monkeypatch):
     WorldProcess._apply(world, 7, require_all=True)
     assert failed == ["hind"]
     assert 2.0 < clock.now_s <= 2.0 + 2 * world_main.LOCKSTEP_WAIT_STEP_S
+
+
+def test_a_lockstep_world_finds_no_module_late_once_one_has_halted(monkeypatch):
+    """The module that halted sends no set-points for the tick; the launcher's stop comes only
+    after it has waited for the other modules' halts, which may take longer than the deadline."""
+    from bus.schema import Halt
+
+    def pump_step(world, clock, timeout_s: float) -> None:
+        clock.now_s += timeout_s
+        WorldProcess._pump(world, timeout_s)
+
+    world, clock, failed = waiting_world(monkeypatch, pump_step)
+    send_setpoints(world, "front")
+    world.inbox._queue.put((keys.halt_key("robot", "hind"), Halt("hind", 7, "hind's oscillators diverged").encode()))
+    WorldProcess._apply(world, 7, require_all=True)
+    assert failed == [] and world.halted_by == "hind"
+    assert clock.now_s < 1.0, "it stopped waiting for hind"
+
+
+def test_a_module_that_ends_after_a_halt_is_not_lost_and_a_forged_halt_is_dropped():
+    from bus.runtime import GONE, Inbox
+    from bus.schema import Halt
+
+    inbox = Inbox()
+    for key, payload in ((keys.halt_key("robot", "hind"), Halt("front", 3, "forged").encode()),
+                         (keys.halt_key("robot", "ghost"), Halt("ghost", 3, "a stranger's").encode()),
+                         (keys.halt_key("robot", "front"), Halt("front", 3, "front's learner failed").encode()),
+                         (keys.liveliness_key("robot", "module", "hind"), GONE)):
+        inbox._queue.put((key, payload))
+    failed = []
+    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False, released=3,
+                            halted_by=None, _fail=lambda module_id, why: failed.append((module_id, why)))
+    WorldProcess._pump(world, 0.0)
+    assert world.halted_by == "front" and failed == [] and inbox.dropped == 2
 
 
 def test_at_the_end_the_world_waits_for_the_robots_modules_only(monkeypatch):
