@@ -226,7 +226,7 @@ class WorldProcess:
         that does not come up in time is treated as lost until it sends set-points."""
         deadline = time.monotonic() + self.args.startup_timeout
         while module_id not in self._modules_up():
-            if self.stopped:
+            if self.stopped or self.halted_by is not None:
                 return
             if time.monotonic() > deadline:
                 self._fail(module_id, "module_lost")
@@ -245,6 +245,9 @@ class WorldProcess:
                     halt = Halt.decode(payload)
                     if keys.halt_key(self.robot, halt.module) != key or halt.module not in self.modules:
                         raise MessageError(f"halt of {halt.module!r} on {key}")
+                    if halt.tick > self.released:  # another run's module, of a later tick
+                        raise MessageError(f"halt of {halt.module} at tick {halt.tick}, which is not released yet "
+                                           f"(tick {self.released} is)")
                     if self.halted_by is None:
                         log.info("module %s says the run cannot go on at tick %d; waiting for the launcher's stop",
                                  halt.module, halt.tick)
@@ -321,7 +324,7 @@ class WorldProcess:
             while not self.stopped and self.halted_by is None and self.attendance.late(self.modules, tick):
                 if waited_s > self.args.deadline:
                     self._pump(0.0)  # what came in the step that went past the deadline is on time
-                    for module_id in self.attendance.late(self.modules, tick):
+                    for module_id in self.attendance.late(self.modules, tick) if self.halted_by is None else ():
                         self._fail(module_id, "module_unresponsive")
                     break
                 before = time.monotonic()
@@ -381,6 +384,9 @@ class WorldProcess:
                 self._step_physics()
                 changing = time.monotonic()
                 self._changes(tick + 1)
+                if self.halted_by is not None:  # heard while it waited for an attached module
+                    self._wait_for_stop()
+                    return
                 # Realtime: the schedule goes on from the end of the change (an attachment waits
                 # for its module's process) rather than racing through the ticks it fell behind.
                 started += time.monotonic() - changing
@@ -394,12 +400,13 @@ class WorldProcess:
         self._event("timing", **tick_timing(tick_wall_s), world_dropped_messages=self.inbox.dropped)
 
     def _wait_for_stop(self) -> None:
-        """After a module's Halt: read the inbox until the launcher's stop, at most HALT_WAIT_S."""
+        """After a module's Halt: read the inbox until the launcher's stop; TimeoutError after
+        HALT_WAIT_S without one (exit 1: no launcher took the Halt)."""
         deadline = time.monotonic() + HALT_WAIT_S
-        while not self.stopped and time.monotonic() < deadline:
+        while not self.stopped:
+            if time.monotonic() >= deadline:
+                raise TimeoutError(f"no stop came within {HALT_WAIT_S:g} s of module {self.halted_by}'s halt")
             self._pump(0.1)
-        if not self.stopped:
-            log.warning("no stop came within %g s of module %s's halt; ending", HALT_WAIT_S, self.halted_by)
 
     def _release(self, tick: int) -> None:
         """Publish ``tick``: the modules may now compute its set-points."""

@@ -368,12 +368,28 @@ def test_a_lockstep_world_finds_no_module_late_once_one_has_halted(monkeypatch):
     assert clock.now_s < 1.0, "it stopped waiting for hind"
 
 
-def test_a_module_that_ends_after_a_halt_is_not_lost_and_a_forged_halt_is_dropped():
+def test_a_halt_read_as_the_lockstep_deadline_passes_locks_nothing(monkeypatch):
+    from bus.schema import Halt
+
+    def pump_step(world, clock, timeout_s: float) -> None:
+        clock.now_s += timeout_s
+        if timeout_s == 0.0:  # the read of what came in the step past the deadline
+            world.inbox._queue.put((keys.halt_key("robot", "hind"), Halt("hind", 7, "diverged").encode()))
+        WorldProcess._pump(world, timeout_s)
+
+    world, clock, failed = waiting_world(monkeypatch, pump_step)
+    send_setpoints(world, "front")
+    WorldProcess._apply(world, 7, require_all=True)
+    assert failed == [] and world.halted_by == "hind" and clock.now_s > 2.0
+
+
+def test_a_module_that_ends_after_a_halt_is_not_lost_and_a_forged_or_unreleased_halt_is_dropped():
     from bus.runtime import GONE, Inbox
     from bus.schema import Halt
 
     inbox = Inbox()
     for key, payload in ((keys.halt_key("robot", "hind"), Halt("front", 3, "forged").encode()),
+                         (keys.halt_key("robot", "hind"), Halt("hind", 99, "a later run's").encode()),
                          (keys.halt_key("robot", "ghost"), Halt("ghost", 3, "a stranger's").encode()),
                          (keys.halt_key("robot", "front"), Halt("front", 3, "front's learner failed").encode()),
                          (keys.liveliness_key("robot", "module", "hind"), GONE)):
@@ -382,7 +398,7 @@ def test_a_module_that_ends_after_a_halt_is_not_lost_and_a_forged_halt_is_droppe
     world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False, released=3,
                             halted_by=None, _fail=lambda module_id, why: failed.append((module_id, why)))
     WorldProcess._pump(world, 0.0)
-    assert world.halted_by == "front" and failed == [] and inbox.dropped == 2
+    assert world.halted_by == "front" and failed == [] and inbox.dropped == 3
 
 
 def test_at_the_end_the_world_waits_for_the_robots_modules_only(monkeypatch):
