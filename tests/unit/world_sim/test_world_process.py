@@ -167,21 +167,30 @@ def test_set_points_for_a_tick_not_yet_released_are_dropped():
     assert world.attendance.latest["front"].tick == 3 and inbox.dropped == 2
 
 
+def pumped(messages: list[tuple[str, bytes]], released: int) -> tuple[SimpleNamespace, list[tuple[str, str]]]:
+    """A world of modules front and hind, tick ``released`` out, after it has read ``messages``
+    (key, payload); and the modules it failed, with why."""
+    from bus.runtime import Inbox
+
+    inbox = Inbox()
+    for message in messages:
+        inbox._queue.put(message)
+    failed = []
+    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False, released=released,
+                            halted_by=None, _fail=lambda module_id, why: failed.append((module_id, why)))
+    WorldProcess._pump(world, 0.0)
+    return world, failed
+
+
 def test_a_module_that_ends_after_the_stop_is_not_lost_but_one_before_it_is():
     """A stopped run's modules end on their own; a stop a user gave a run over a shared router
     recorded them as module_lost faults when their ends came in just after it."""
-    from bus.runtime import GONE, Inbox
+    from bus.runtime import GONE
     from bus.schema import STOP, Control
 
-    inbox = Inbox()
-    for key, payload in ((keys.liveliness_key("robot", "module", "front"), GONE),
-                         (keys.control_key("robot"), Control(STOP).encode()),
-                         (keys.liveliness_key("robot", "module", "hind"), GONE)):
-        inbox._queue.put((key, payload))
-    failed = []
-    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False, released=12,
-                            halted_by=None, _fail=lambda module_id, why: failed.append((module_id, why)))
-    WorldProcess._pump(world, 0.0)
+    world, failed = pumped([(keys.liveliness_key("robot", "module", "front"), GONE),
+                            (keys.control_key("robot"), Control(STOP).encode()),
+                            (keys.liveliness_key("robot", "module", "hind"), GONE)], released=12)
     assert world.stopped and failed == [("front", "module_lost")]
 
 
@@ -189,14 +198,9 @@ def test_a_module_that_ends_before_the_first_tick_is_not_lost():
     """Restarted by hand while the run waited for another module, it was recorded as a fault
     whose joints were locked (module_lost, then module_rejoined, at t = 0), though the run
     equalled the in-process one: the world waits for it to come up again as for any other."""
-    from bus.runtime import GONE, Inbox
+    from bus.runtime import GONE
 
-    inbox = Inbox()
-    inbox._queue.put((keys.liveliness_key("robot", "module", "front"), GONE))
-    failed = []
-    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False, released=-1,
-                            _fail=lambda module_id, why: failed.append((module_id, why)))
-    WorldProcess._pump(world, 0.0)
+    _, failed = pumped([(keys.liveliness_key("robot", "module", "front"), GONE)], released=-1)
     assert failed == []
 
 
@@ -384,21 +388,15 @@ def test_a_halt_read_as_the_lockstep_deadline_passes_locks_nothing(monkeypatch):
 
 
 def test_a_module_that_ends_after_a_halt_is_not_lost_and_a_forged_or_unreleased_halt_is_dropped():
-    from bus.runtime import GONE, Inbox
+    from bus.runtime import GONE
     from bus.schema import Halt
 
-    inbox = Inbox()
-    for key, payload in ((keys.halt_key("robot", "hind"), Halt("front", 3, "forged").encode()),
-                         (keys.halt_key("robot", "hind"), Halt("hind", 99, "a later run's").encode()),
-                         (keys.halt_key("robot", "ghost"), Halt("ghost", 3, "a stranger's").encode()),
-                         (keys.halt_key("robot", "front"), Halt("front", 3, "front's learner failed").encode()),
-                         (keys.liveliness_key("robot", "module", "hind"), GONE)):
-        inbox._queue.put((key, payload))
-    failed = []
-    world = SimpleNamespace(robot="robot", inbox=inbox, modules=("front", "hind"), stopped=False, released=3,
-                            halted_by=None, _fail=lambda module_id, why: failed.append((module_id, why)))
-    WorldProcess._pump(world, 0.0)
-    assert world.halted_by == "front" and failed == [] and inbox.dropped == 3
+    world, failed = pumped([(keys.halt_key("robot", "hind"), Halt("front", 3, "forged").encode()),
+                            (keys.halt_key("robot", "hind"), Halt("hind", 99, "a later run's").encode()),
+                            (keys.halt_key("robot", "ghost"), Halt("ghost", 3, "a stranger's").encode()),
+                            (keys.halt_key("robot", "front"), Halt("front", 3, "front's learner failed").encode()),
+                            (keys.liveliness_key("robot", "module", "hind"), GONE)], released=3)
+    assert world.halted_by == "front" and failed == [] and world.inbox.dropped == 3
 
 
 def test_at_the_end_the_world_waits_for_the_robots_modules_only(monkeypatch):
