@@ -94,7 +94,7 @@ def status_key(robot: str, module: str) -> str:
 
 
 def halt_key(robot: str, module: str) -> str:
-    """Module -> launcher: the run cannot go on (a Halt), before the module leaves."""
+    """Module -> launcher and world: the run cannot go on (a Halt), before the module leaves."""
     return _key(robot, "module", check_id("module", module), "halt")
 
 

@@ -355,9 +355,10 @@ class Status(Message):
 
 @dataclass(frozen=True)
 class Halt(Message):
-    """Module -> launcher: the run cannot go on at ``tick``, for ``reason`` (the module's
-    oscillators diverged, or its learner failed; the in-process engine's error). The module
-    keeps its liveliness token until the launcher's stop, so that the world records no loss."""
+    """Module -> launcher and world: the run cannot go on at ``tick``, for ``reason`` (the
+    module's oscillators diverged, or its learner failed; the in-process engine's error). The
+    module keeps its liveliness token until the launcher's stop, and the world releases no
+    further tick, so that no module is locked."""
 
     TYPE: ClassVar[str] = "halt"
     module: str = _field("m", _module_id)

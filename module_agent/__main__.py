@@ -19,9 +19,8 @@ from pathlib import Path
 
 from bus import keys
 from bus.runtime import (HALT_WAIT_S, add_launcher_wait_argument, add_process_arguments, await_launcher, module_id,
-                         GONE, Inbox,
-                         Unusable, configure_logging, is_stop, make_directory, query, reading, run_process,
-                         write_json_atomic)
+                         GONE, Inbox, Unusable, configure_logging, is_stop, make_directory, query, reading,
+                         run_process, write_json_atomic)
 from bus.schema import (MAX_REASON_CHARS, ClockState, Halt, MessageError, Neighbours, Reward, SetPoints, Settings,
                         Status, Tick)
 from bus.session import Sender
