@@ -46,12 +46,12 @@ def garbage() -> list[tuple[str, bytes]]:
 
 def test_garbage_on_every_key_changes_nothing(roombots, tmp_path):
     reference = tmp_path / "reference"
-    done = roombots.run("run", "--engine", "inproc", "--duration", "10", "--seed", "4", "--out", str(reference),
+    done = roombots.run("run", "--engine", "inproc", "--duration", "30", "--seed", "4", "--out", str(reference),
                         "--no-progress")
     assert done.returncode == 0, done.stderr
 
     out, port = tmp_path / "attacked", free_tcp_port()
-    launcher = roombots.start("run", "--engine", "zenoh", "--duration", "10", "--seed", "4", "--out", str(out),
+    launcher = roombots.start("run", "--engine", "zenoh", "--duration", "30", "--seed", "4", "--out", str(out),
                               "--no-progress", "--zenoh-port", str(port))
     wait_for_rewards(out, 1)
     session = zenoh.open(zenoh_config(connect=[loopback_endpoint(port)]))

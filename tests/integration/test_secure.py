@@ -31,14 +31,14 @@ def credentials(out, name: str) -> tuple[str, str]:
 @pytest.mark.slow
 def test_secure_run_refuses_strangers_and_forged_set_points_and_changes_nothing(roombots, tmp_path):
     reference = tmp_path / "reference"
-    done = roombots.run("run", "--engine", "inproc", "--duration", "15", "--seed", "2", "--out", str(reference),
+    done = roombots.run("run", "--engine", "inproc", "--duration", "30", "--seed", "2", "--out", str(reference),
                         "--no-progress")
     assert done.returncode == 0, done.stderr
 
     # --secure-listen is where modules on other hosts connect: here a second loopback address
     out, port, other_host_endpoint = tmp_path / "secure", free_tcp_port(), f"tcp/127.0.0.2:{free_tcp_port()}"
     endpoint = loopback_endpoint(port)
-    launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "15", "--seed", "2",
+    launcher = roombots.start("run", "--engine", "zenoh", "--secure", "--duration", "30", "--seed", "2",
                               "--out", str(out), "--no-progress", "--zenoh-port", str(port),
                               "--secure-listen", other_host_endpoint, *PATIENT)
     wait_for_rewards(out, 1)
