@@ -16,6 +16,7 @@ import pytest
 
 from module_agent.learners import LEARNER_ENTRY_POINTS
 from reward_broadcaster.core import RewardConfig
+from tests.integration.conftest import PATIENT
 from tests.shared import assert_same_run
 
 HILL = textwrap.dedent('''
@@ -130,7 +131,8 @@ def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_p
     for engine in ("inproc", "zenoh"):
         out = tmp_path / engine
         run = roombots.start("run", "--engine", engine, "--learner", learner, "--duration",
-                             str(windows * RewardConfig.window_s), "--no-progress", "--out", str(out), env=plugin_env)
+                             str(windows * RewardConfig.window_s), "--no-progress", "--out", str(out),
+                             *(PATIENT if engine == "zenoh" else ()), env=plugin_env)
         _, stderr = run.communicate(timeout=180)
         assert run.returncode == 1 and problem in stderr and "Traceback" not in stderr, stderr
         assert "warning" not in stderr, "no module process died or hung"
