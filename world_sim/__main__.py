@@ -324,8 +324,9 @@ class WorldProcess:
             while not self.stopped and self.halted_by is None and self.attendance.late(self.modules, tick):
                 if waited_s > self.args.deadline:
                     self._pump(0.0)  # what came in the step that went past the deadline is on time
-                    for module_id in self.attendance.late(self.modules, tick) if self.halted_by is None else ():
-                        self._fail(module_id, "module_unresponsive")
+                    if self.halted_by is None:
+                        for module_id in self.attendance.late(self.modules, tick):
+                            self._fail(module_id, "module_unresponsive")
                     break
                 before = time.monotonic()
                 self._pump(LOCKSTEP_WAIT_STEP_S)
@@ -343,10 +344,10 @@ class WorldProcess:
             # not from a module's last message: after a stall of the world itself, the modules,
             # which had answered every tick, are not overdue.
             self._pump(0.0)
-            overdue = self.attendance.overdue(self.modules, self.released_at_s, self.released, time.monotonic(),
-                                              self.args.deadline)
-            for module_id in overdue if self.halted_by is None else ():
-                self._fail(module_id, "module_unresponsive")
+            if self.halted_by is None:
+                for module_id in self.attendance.overdue(self.modules, self.released_at_s, self.released,
+                                                         time.monotonic(), self.args.deadline):
+                    self._fail(module_id, "module_unresponsive")
         self._rejoin(tick)
         for module_id, angles_rad in self.attendance.targets().items():
             self.world.set_targets(module_id, angles_rad)
