@@ -6,7 +6,6 @@ the run's settings."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -17,6 +16,7 @@ import pytest
 from module_agent.learners import LEARNER_ENTRY_POINTS
 from reward_broadcaster.core import RewardConfig
 from tests.integration.conftest import PATIENT
+from tests.integration.test_zenoh_engine import fail_alike_in_both_engines
 from tests.shared import assert_same_run
 
 HILL = textwrap.dedent('''
@@ -124,24 +124,14 @@ def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_p
                                                                   problem):
     """In the zenoh engine every module process died of it, each was locked as a fault, and the
     run ended `completed`, its rewards unreported; in the in-process one it was a traceback.
-    Then each module process exited with it, the world locked each as lost, and the launcher
-    named the first module in its own order. The wandering learner fails on the run's last
-    reward, which no next window checked."""
-    last_lines = {}
-    for engine in ("inproc", "zenoh"):
-        out = tmp_path / engine
-        run = roombots.start("run", "--engine", engine, "--learner", learner, "--duration",
-                             str(windows * RewardConfig.window_s), "--no-progress", "--out", str(out),
-                             *(PATIENT if engine == "zenoh" else ()), env=plugin_env)
-        _, stderr = run.communicate(timeout=180)
-        assert run.returncode == 1 and problem in stderr and "Traceback" not in stderr, stderr
-        assert "warning" not in stderr, "no module process died or hung"
-        last_lines[engine] = stderr.strip().splitlines()[-1].replace(str(out), "DIR")
-        summary = json.loads((out / "summary.json").read_text())
-        assert summary["status"] == "failed" and summary["module_faults"] == 0
-        assert len((out / "rewards.csv").read_text().splitlines()) >= 3, "the windows before are kept"
-    assert last_lines["zenoh"] == last_lines["inproc"]
-    assert_same_run(tmp_path / "zenoh", tmp_path / "inproc")
+    Before the Halt message, each module process exited with it, the world locked each as lost,
+    and the launcher named the first module in its own order. The wandering learner fails on
+    the run's last reward, which no next window checked."""
+    stderrs = fail_alike_in_both_engines(roombots, tmp_path, "--learner", learner, "--duration",
+                                         str(windows * RewardConfig.window_s), zenoh_options=PATIENT, env=plugin_env)
+    for engine, stderr in stderrs.items():
+        assert problem in stderr and "Traceback" not in stderr, stderr
+        assert len((tmp_path / engine / "rewards.csv").read_text().splitlines()) >= 3, "the windows before are kept"
 
 
 def test_the_installed_learner_is_a_choice_of_run(plugin_env):

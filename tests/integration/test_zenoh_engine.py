@@ -139,23 +139,35 @@ def test_both_engines_record_a_fall_at_the_same_tick(roombots, tmp_path):
     assert json.loads((runs["zenoh"] / "summary.json").read_text())["times_turned_over"] == names.count("turned_over")
 
 
+def fail_alike_in_both_engines(roombots, tmp_path, *args: str, zenoh_options: tuple[str, ...],
+                               env: dict | None = None) -> dict[str, str]:
+    """Run ``roombots run ARGS`` in process and over Zenoh (with ``zenoh_options`` too): both
+    must fail with exit code 1 and the same last line, lock no module (no warning, no
+    module_faults) and leave identical run files. Returns each engine's stderr."""
+    stderrs, last_lines = {}, {}
+    for engine, extra in (("inproc", ()), ("zenoh", zenoh_options)):
+        out = tmp_path / engine
+        run = roombots.start("run", *args, "--engine", engine, "--out", str(out), "--no-progress", *extra, env=env)
+        _, stderrs[engine] = run.communicate(timeout=180)
+        assert run.returncode == 1 and "warning" not in stderrs[engine], stderrs[engine]
+        last_lines[engine] = stderrs[engine].strip().splitlines()[-1].replace(str(out), "DIR")
+        summary = json.loads((out / "summary.json").read_text())
+        assert summary["status"] == "failed" and summary["module_faults"] == 0
+    assert last_lines["zenoh"] == last_lines["inproc"]
+    assert_same_run(tmp_path / "zenoh", tmp_path / "inproc")
+    return stderrs
+
+
 def test_oscillators_that_diverge_end_the_run_alike_in_both_engines(roombots, tmp_path):
     """γ far too stiff for the control period: in the zenoh engine each module process exited
     with it, the world locked each as lost (a warning of five faults), and the error named
     another module at a later tick, the world having ticked on without the first. The world's
     step deadline is shorter than the launcher's wait for other modules' halts (front halts at
     tick 2, the others do not): it must not lock the module that halted meanwhile."""
-    last_lines = {}
-    for engine, extra in (("inproc", ()), ("zenoh", ("--step-deadline", "0.8"))):
-        out = tmp_path / engine
-        done = roombots.run("run", "--duration", "5", "--cpg", "gamma=140", "--learner", "random", "--engine", engine,
-                            "--out", str(out), "--no-progress", *extra)
-        assert done.returncode == 1 and "warning" not in done.stderr, done.stderr
-        last_lines[engine] = done.stderr.strip().splitlines()[-1].replace(str(out), "DIR")
-        assert json.loads((out / "summary.json").read_text())["module_faults"] == 0
-    assert last_lines["zenoh"] == last_lines["inproc"]
-    assert last_lines["inproc"].startswith("error: module front's oscillators diverged (NaN/Inf) at tick 2"), last_lines
-    assert_same_run(tmp_path / "zenoh", tmp_path / "inproc")
+    stderrs = fail_alike_in_both_engines(roombots, tmp_path, "--duration", "5", "--cpg", "gamma=140", "--learner",
+                                         "random", zenoh_options=("--step-deadline", "0.8"))
+    last_line = stderrs["inproc"].strip().splitlines()[-1]
+    assert last_line.startswith("error: module front's oscillators diverged (NaN/Inf) at tick 2"), last_line
 
 
 def test_trace_check_fails_on_a_clock_message_between_non_neighbours(roombots, tmp_path):
