@@ -332,7 +332,7 @@ def paper_rows(conditions: dict[tuple[str, str], Condition], scale: ex.Scale) ->
             spsa, rand = cond("morphology", f"{robot}-spsa"), cond("morphology", f"{robot}-random")
             rand_reeval = cond("morphology", ex.random_reeval_condition(robot))
             # Type 2 runs until it has converged, longer than the paper's ≈ 30 min: its rows say how long.
-            period = (f"{interval_label(scale, type1_s - online_s, type1_s, '1600–2000 s')}, the paper's it. 400–500"
+            period = (f"{interval_label(scale, type1_s - online_s, type1_s, '1600–2000 s')}, the paper's iterations 400–500"
                       if robot == "type1" else f"last {online_s:g} s of {type2_s:g} s")
             run_length = "" if robot == "type1" else f" in {type2_s:g} s"
             rows += [

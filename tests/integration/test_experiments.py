@@ -181,7 +181,7 @@ def test_report_numbers_equal_those_recomputed_from_the_runs(sweep):
     for robot, label, end in (("type1", "Type 1", 10.0), ("type2", "Type 2", 30.0)):
         online = cm(mean_in(s, end - 5.0, end) for s in trials(f"morphology/{robot}-spsa"))
         best = cm(max(r for _, r in s) for s in trials(f"morphology/{robot}-random"))
-        period = "5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500" if robot == "type1" else f"last 5 s of {end:g} s"
+        period = "5–10 s, for the paper's 1600–2000 s, the paper's iterations 400–500" if robot == "type1" else f"last 5 s of {end:g} s"
         check(f"{label} SPSA online velocity, {period} (cm/s)", online)
         check(f"{label} random search maximum velocity{'' if robot == 'type1' else f' in {end:g} s'} (cm/s)", best)
         p = stats.ttest_ind(online, best, equal_var=False).pvalue
@@ -227,7 +227,7 @@ def test_verdicts_say_plainly_where_we_disagree(sweep):
     report = (out / "report.md").read_text()
     assert "The verdicts compare these shortened runs with the paper's full-length ones" in report
     rows = table(report)
-    assert rows["Type 1 SPSA online velocity, 5–10 s, for the paper's 1600–2000 s, the paper's it. 400–500 (cm/s)"]["paper"] == "30.7"
+    assert rows["Type 1 SPSA online velocity, 5–10 s, for the paper's 1600–2000 s, the paper's iterations 400–500 (cm/s)"]["paper"] == "30.7"
     assert rows["Back (spine) failure: P, adaptation vs no adaptation (paired by seed)"]["paper"] == "0.00063"
     for row in rows.values():
         assert re.fullmatch(r"agrees.*|lower|higher|differs.*|n/a|—", row["verdict"]), row

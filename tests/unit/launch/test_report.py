@@ -228,10 +228,10 @@ def test_the_rows_name_the_intervals_they_were_measured_over():
     conditions = {("morphology", "type1-spsa"): Condition("morphology", "type1-spsa"),
                   ("failure", "spine-adapt"): Condition("failure", "spine-adapt")}
     full = {row.quantity for row in paper_rows(conditions, Scale(1.0, 5.0))}
-    assert "Type 1 SPSA online velocity, 1600–2000 s, the paper's it. 400–500 (cm/s)" in full
+    assert "Type 1 SPSA online velocity, 1600–2000 s, the paper's iterations 400–500 (cm/s)" in full
     assert "Back (spine) failure: after, 3000–4000 s, adaptation (cm/s)" in full
     scaled = {row.quantity for row in paper_rows(conditions, Scale(0.01, 5.0))}
-    assert "Type 1 SPSA online velocity, 15–20 s, for the paper's 1600–2000 s, the paper's it. 400–500 (cm/s)" in scaled
+    assert "Type 1 SPSA online velocity, 15–20 s, for the paper's 1600–2000 s, the paper's iterations 400–500 (cm/s)" in scaled
     assert "Back (spine) failure: before, 15–20 s, for the paper's 1600–2000 s (cm/s)" in scaled
     assert "Back (spine) failure: after, 30–40 s, for the paper's 3000–4000 s, adaptation (cm/s)" in scaled
 
