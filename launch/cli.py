@@ -663,13 +663,19 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
     exit_with_parent()  # the router of a --secure run goes with its launcher
     try:
-        session = zenoh.open(zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config))
+        config = zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config)
     except ValueError as err:  # a bad config file
         refuse(parser, str(err))
+    listen = config.get_json("listen/endpoints")
+    if listen == zenoh.Config().get_json("listen/endpoints"):
+        refuse(parser, f"{args.zenoh_config} sets no listen/endpoints, and Zenoh's default would listen on every "
+                       "interface's port 7447: give --listen ENDPOINT, or set listen/endpoints in the file")
+    try:
+        session = zenoh.open(config)
     except zenoh.ZError as err:  # an endpoint taken, or not of this host
         print(f"error: cannot start the router: {zenoh_error_text(err)}", file=sys.stderr)
         return 1
-    where = ", ".join(args.listen) if args.listen else f"where {args.zenoh_config} says"
+    where = ", ".join(args.listen) if args.listen else f"{listen} (from {args.zenoh_config})"
     print(f"Zenoh router {session.zid()} up, listening on {where}; Ctrl-C stops it", file=sys.stderr)
     try:
         os.read(stop_signalled, 1)
@@ -878,7 +884,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="endpoint to listen on, e.g. tcp/0.0.0.0:7447 (repeatable)")
     router.add_argument("--zenoh-config", type=existing_file, default=None, metavar="FILE",
                         help="Zenoh JSON5 configuration to start from (authentication, access control, ...); its "
-                             "mode is router and its multicast scouting off, whatever the file says")
+                             "mode is router and its multicast scouting off, whatever the file says; without --listen it "
+                             "must set listen/endpoints")
     router.set_defaults(handler=cmd_router, parser=router)
 
     trace = add_command("trace", help="inspect a trace.mcap written by `run --trace`",

@@ -247,6 +247,21 @@ def test_a_router_told_nowhere_to_listen_is_refused(capsys, monkeypatch):
     assert "give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints" in err.strip().splitlines()[-1]
 
 
+def test_a_router_whose_config_file_sets_no_endpoints_is_refused(tmp_path, capsys, monkeypatch):
+    """Zenoh's default, which the file would leave, listens on every interface's port 7447."""
+    import zenoh
+
+    def opened(config):
+        raise AssertionError("a router was opened")
+
+    monkeypatch.setattr(zenoh, "open", opened)
+    config = tmp_path / "router.json5"
+    config.write_text("{ scouting: { multicast: { enabled: false } } }")
+    code, err = roombots_here(capsys, "router", "--zenoh-config", str(config))
+    assert code == 2
+    assert f"{config} sets no listen/endpoints, and Zenoh's default would listen on every interface" in err
+
+
 def test_a_router_given_a_broken_config_file_is_refused_without_zenohs_place_in_its_source(tmp_path):
     broken = tmp_path / "router.json5"
     broken.write_text("{ nonsense")
