@@ -89,8 +89,16 @@ def read_rewards(run_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def read_events(run_dir: Path) -> list[dict]:
-    """The events of run_dir's events.jsonl, in order."""
-    return [json.loads(line) for line in (run_dir / "events.jsonl").read_text().splitlines() if line.strip()]
+    """The events of run_dir's events.jsonl, in order; ValueError naming the file's line of one
+    that is no JSON (json's own message counts the lines of that one line only)."""
+    events = []
+    for number, line in enumerate((run_dir / "events.jsonl").read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                events.append(json.loads(line))
+            except json.JSONDecodeError as err:
+                raise ValueError(f"line {number}, column {err.colno}: {err.msg}") from None
+    return events
 
 
 def per_iteration(run: Run) -> tuple[np.ndarray, np.ndarray]:
