@@ -17,7 +17,7 @@ from launch import experiments as ex
 from launch.config import WINDOWS_PER_ITERATION, settings_missing_from
 from launch.figures import PLOTS, SMOOTHING_ITERATIONS
 from launch.gaits import gait_of, leg_places
-from launch.run_stats import (CONVERGENCE_FRACTION, Condition, Run, best_so_far, best_upright_reward,
+from launch.run_stats import (CONVERGENCE_FRACTION, Condition, DamagedRun, Run, best_so_far, best_upright_reward,
                               best_window_turned, convergence_time, interval_mean, load_run, mean_std, per_iteration,
                               paired_p, welch_p)
 
@@ -161,9 +161,12 @@ def collect(out_dir: Path, experiments: tuple[str, ...], scale: ex.Scale) -> dic
             try:
                 run = load_run(out_dir, rel_dir)
                 row = None if run is None else make_row(run)  # reads the config's settings too
-            except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # damaged by hand, or by a disk
-                # A sweep runs again only a trial it finds missing or unfinished (experiments.damage
-                # checks the files a run is cut in, not every value of every file).
+            except DamagedRun as err:
+                raise ex.ExperimentError(f"{out_dir / rel_dir} was damaged since it completed ({err}); a sweep "
+                                         "into the directory runs it again") from None
+            except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:  # edited by hand, say
+                # A sweep runs again only a trial it finds missing, unfinished or damaged
+                # (experiments.damage checks the files a run is cut in, not every value of every file).
                 raise ex.ExperimentError(f"{out_dir / rel_dir} cannot be read ({type(err).__name__}: {err}); remove "
                                          "it (a sweep into the directory then runs it again)") from None
             if run is not None:

@@ -55,16 +55,21 @@ class Run:
         return len(self.whole_iteration_rows()) // WINDOWS_PER_ITERATION
 
 
+class DamagedRun(ValueError):
+    """A completed run whose files were damaged since (experiments.damage): a sweep runs it again."""
+
+
 def load_run(out_dir: Path, rel_dir: str) -> Run | None:
-    """A completed run, or None (missing, unfinished, interrupted or failed); ValueError for
-    one whose files were damaged since it completed (experiments.damage)."""
+    """A completed run, or None (missing, unfinished, interrupted or failed); DamagedRun for
+    one whose files were damaged since it completed, ValueError (and others) for files that
+    are whole but hold what no run writes."""
     path = out_dir / rel_dir
     summary = ex.finished_summary(path)
     if summary is None:
         return None
     damaged = ex.damage(path, summary)
     if damaged:
-        raise ValueError(damaged)
+        raise DamagedRun(damaged)
     recorded = json.loads((path / "config.json").read_text())
     config = recorded["run"]
     window, t, r = read_rewards(path)

@@ -278,11 +278,17 @@ def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
     else:
         with open(trial / "rewards.csv", "a") as rewards:
             rewards.write("garbage,row\n")
-    with pytest.raises(ExperimentError, match=f"{trial} cannot be read") as refused:
+    with pytest.raises(ExperimentError) as refused:
         collect(tmp_path, ("morphology",), Scale())
-    # Its advice must work: a sweep runs a trial that is gone again, but skips one it finds
-    # completed (experiments.damage does not read every value).
-    assert str(refused.value).endswith("; remove it (a sweep into the directory then runs it again)")
+    # Its advice must work: a sweep runs a trial that is gone or damaged (experiments.damage)
+    # again, but skips one it finds completed (experiments.damage does not read every value).
+    if damage in ("a row that is no row", "a rewards.csv cut on a line boundary"):
+        rows = 3 if damage == "a row that is no row" else 1
+        assert str(refused.value) == (f"{trial} was damaged since it completed (rewards.csv holds {rows} whole rows, "
+                                      "where its summary.json counts 2 windows); a sweep into the directory runs it again")
+    else:
+        assert str(refused.value).startswith(f"{trial} cannot be read")
+        assert str(refused.value).endswith("; remove it (a sweep into the directory then runs it again)")
 
 
 def test_trials_found_that_did_not_complete_or_ran_other_settings_are_listed_and_not_counted(tmp_path):
