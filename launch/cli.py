@@ -287,6 +287,16 @@ def whole_seconds(time_s: float) -> int:
     return math.floor(time_s + 1e-9)
 
 
+LOG_BAR_INTERVAL_S = 30.0
+"""How often a progress bar is redrawn into a stderr that is no terminal (a log file, a pipe,
+CI): there each redraw adds a line's worth of text, where a terminal draws over the last."""
+
+
+def bar_interval_s() -> float:
+    """The least time between two redraws of a progress bar on stderr (tqdm's mininterval)."""
+    return 0.1 if sys.stderr.isatty() else LOG_BAR_INTERVAL_S
+
+
 class ProgressBar:
     """tqdm bar over simulated seconds with the learner's figures."""
 
@@ -294,6 +304,7 @@ class ProgressBar:
         from tqdm import tqdm
 
         self.bar = tqdm(total=whole_seconds(total_s), unit="s", desc="sim", disable=not enabled, dynamic_ncols=True,
+                        mininterval=bar_interval_s(),
                         bar_format="{desc} {n_fmt}/{total_fmt} s |{bar}| {elapsed}<{remaining} {postfix}")
 
     def __call__(self, recorder: RunRecorder) -> None:

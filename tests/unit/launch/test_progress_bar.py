@@ -3,11 +3,12 @@ commands it prints for processes to start by hand: each line must stand on a lin
 
 from __future__ import annotations
 
+import io
 import re
 import subprocess
 import sys
 
-from launch.cli import ProgressBar, whole_seconds
+from launch.cli import LOG_BAR_INTERVAL_S, ProgressBar, whole_seconds
 from launch.recorder import REWARD_COLUMNS, THETA_COLUMNS, RunRecorder
 from reward_broadcaster.core import RewardConfig
 
@@ -53,3 +54,16 @@ def test_a_branch_s_bar_shows_the_best_of_the_run_it_continues_as_its_summary_do
     bar(recorder)
     assert "latest  10.0 cm/s best  30.0 cm/s" in bar.bar.postfix
     assert recorder.close()["best_velocity_cm_s"] == 30.0
+
+
+class Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+def test_the_bar_is_redrawn_every_30_s_only_into_a_log_file_or_pipe(monkeypatch):
+    """Each redraw there adds a line's worth of text: thousands of characters a minute."""
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    assert ProgressBar(10.0, enabled=True).bar.mininterval == LOG_BAR_INTERVAL_S == 30.0
+    monkeypatch.setattr(sys, "stderr", Terminal())
+    assert ProgressBar(10.0, enabled=True).bar.mininterval == 0.1
