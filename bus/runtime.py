@@ -410,8 +410,8 @@ def run_process(args, body: Callable[[zenoh.Session], None]) -> int:
 def make_directory(path: Path, option: str) -> None:
     """Make the directory that ``option`` (e.g. --out) names; ValueError naming the option if
     it cannot be one."""
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"{option} {path} is a file, not a directory")
+    if path.exists() and not path.is_dir():  # a device or socket is no file either
+        raise ValueError(f"{option} {path} is {'a file, not' if path.is_file() else 'not'} a directory")
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as err:

@@ -273,8 +273,10 @@ def render_run(run_dir: Path, out: Path, at_s: float | None = None, seconds: flo
     run_dir, out = Path(run_dir), Path(out)
     if not (seconds > 0 and fps > 0):
         raise RenderError(f"seconds and fps must be > 0, got {seconds} and {fps}")
-    if out.suffix.lower() != ".mp4" or out.is_dir():
+    if out.suffix.lower() != ".mp4":
         raise RenderError(f"--out must name an .mp4 file, got {out}")
+    if out.is_dir():
+        raise RenderError(f"--out {out} is a directory: name an .mp4 file")
     if width % MACRO_BLOCK or height % MACRO_BLOCK:  # ffmpeg would resize the frames, with a warning of its own
         raise RenderError(f"--width and --height must be multiples of {MACRO_BLOCK} (the video's macro block), "
                           f"got {width}×{height}")

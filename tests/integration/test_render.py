@@ -268,9 +268,11 @@ def test_a_directory_without_a_run_is_refused(tmp_path, capsys):
     ("clip", "--out must name an .mp4 file"),
     ("clip.png", "--out must name an .mp4 file"),
     ("a-file/clip.mp4", "--out's directory {tmp_path}/a-file is a file, not a directory"),
+    ("folder.mp4", "--out {tmp_path}/folder.mp4 is a directory: name an .mp4 file"),
 ])
 def test_an_out_that_cannot_be_a_clip_is_refused_before_anything_is_rendered(run_dir, tmp_path, capsys, out, problem):
     (tmp_path / "a-file").write_text("")
+    (tmp_path / "folder.mp4").mkdir()
     code, err = roombots_here(capsys, "render", str(run_dir), "--out", str(tmp_path / out))
     assert code == 2 and problem.format(tmp_path=tmp_path) in err.strip().splitlines()[-1]
 

@@ -109,6 +109,8 @@ def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path, capsys):
         2, f"roombots run: error: --out {a_file} is a file, not a directory")
     code, error = exit_code_and_error(capsys, *RUN, "--out", str(a_file / "run"))
     assert code == 2 and error.endswith("cannot make the directory: Not a directory")
+    assert exit_code_and_error(capsys, *RUN, "--out", "/dev/null") == (
+        2, "roombots run: error: --out /dev/null is not a directory")
 
 
 def test_an_earlier_run_in_the_working_directory_is_set_aside(tmp_path, monkeypatch, capsys):
