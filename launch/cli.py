@@ -901,7 +901,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     trace = add_command("trace", help="inspect a trace.mcap written by `run --trace`",
                         description="Inspect a trace written by `roombots run --engine zenoh --trace`.")
-    trace.add_argument("action", choices=("summary", "check"),
+    trace.add_argument("action", choices=("summary", "check"), metavar="{summary,check}",
                        help="summary: per-key message counts, rates (per second of wall clock between the trace's "
                             "first and last message: a lockstep run outpaces real time) and bytes; check: exit 1 unless every clock "
                             "message went to a physical neighbour and every module exchanged clocks with all its neighbours")

@@ -23,6 +23,15 @@ def test_every_command_explains_itself(command, capsys):
     assert capsys.readouterr().out.startswith(f"usage: roombots {command}")
 
 
+def test_a_trace_without_its_arguments_names_them_as_its_usage_line_does(capsys):
+    """argparse named the first by its dest, "action", which the usage line does not show."""
+    with pytest.raises(SystemExit):
+        main(["trace"])
+    usage, error = capsys.readouterr().err.strip().splitlines()
+    assert usage == "usage: roombots trace [-h] [-v] {summary,check} file"
+    assert error == "roombots trace: error: the following arguments are required: {summary,check}, file"
+
+
 COMMAND_LINES = {"run": [], "router": [], "trace": ["check", "run.mcap"], "bench": [], "experiment": ["all"],
                  "render": ["runs/demo", "--out", "gait.mp4"], "plot": ["runs/demo"]}
 """The least each command parses."""
