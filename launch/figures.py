@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,6 +185,23 @@ MODULE_EVENTS = {"module_failed": ("fails", "tab:red"), "module_attached": ("att
 """The events learning.png draws as vertical lines: what they say after the module's name, and their colour."""
 
 
+SHARED_DASH = 3.0
+"""Length of each event line's dash (points, per line width) where several lines share a time."""
+
+
+def event_line_styles(times_s: list[float]) -> list:
+    """The line style of each event line at these times: dotted, but where n lines share a time
+    each is a dash in turn, one in n, so that the last drawn does not hide the others."""
+    sharing = Counter(times_s)
+    drawn: Counter[float] = Counter()
+    styles = []
+    for t_s in times_s:
+        turn, n = drawn[t_s], sharing[t_s]
+        drawn[t_s] += 1
+        styles.append(":" if n == 1 else (turn * SHARED_DASH, (SHARED_DASH, (n - 1) * SHARED_DASH)))
+    return styles
+
+
 class RunFileError(ValueError):
     """A file of a run holds what its learning curve cannot be drawn from; the message names it."""
 
@@ -223,13 +241,13 @@ def plot_run(run_dir: Path) -> Path:
     with _reading(run_dir / "events.jsonl"):
         events = read_events(run_dir)
         labelled = set()  # one legend entry per module and kind: a module that hangs 300 times would bury the curve
-        for event in events:
-            if event["event"] in MODULE_EVENTS:
-                what, color = MODULE_EVENTS[event["event"]]
-                label = f"{event['module']} {what}"
-                ax.axvline(event["t_s"], color=color, linestyle=":", linewidth=1.2,
-                           label=None if label in labelled else label)
-                labelled.add(label)
+        lined = [event for event in events if event["event"] in MODULE_EVENTS]
+        for event, style in zip(lined, event_line_styles([event["t_s"] for event in lined])):
+            what, color = MODULE_EVENTS[event["event"]]
+            label = f"{event['module']} {what}"
+            ax.axvline(event["t_s"], color=color, linestyle=style, linewidth=1.2,
+                       label=None if label in labelled else label)
+            labelled.add(label)
         falls = [e["t_s"] for e in events if e["event"] == "turned_over"]
     if falls:
         ax.plot(falls, np.zeros(len(falls)), "v", color="k", markersize=6, clip_on=False, label="turned over")

@@ -75,14 +75,28 @@ def test_the_curve_shows_every_window_the_iterations_the_best_and_the_events(tmp
 
 def test_a_module_that_hangs_again_and_again_gets_a_line_each_time_and_one_legend_entry(tmp_path, drawn):
     """Its 300 lost and rejoined events had 600 legend entries, which covered the curve."""
-    events = [(1.0 + i, kind, {"module": "front"}) for i in range(300)
-              for kind in ("module_lost", "module_rejoined")]
+    events = [(1.0 + i + back_s, kind, {"module": "front"}) for i in range(300)
+              for kind, back_s in (("module_lost", 0.0), ("module_rejoined", 0.5))]
     figures.plot_run(recorded_run(tmp_path, np.full(8, 0.1), events))
     (fig,) = drawn
     ax = fig.axes[0]
     _, labels = ax.get_legend_handles_labels()
     assert labels.count("front process lost") == 1 and labels.count("front rejoined") == 1
     assert sum(1 for line in ax.get_lines() if line.get_linestyle() == ":") == 600
+
+
+def test_lines_of_events_at_one_time_take_turns_in_dashes_so_that_none_hides_another(tmp_path, drawn):
+    """A failure and an attachment at 5 s: the failure's red line covered the attachment's green."""
+    figures.plot_run(recorded_run(tmp_path, np.full(8, 0.1), [
+        (5.0, "module_failed", {"module": "right", "locked_at": "initial"}),
+        (5.0, "module_attached", {"module": "extra", "tick": 250, "neighbours": {}}),
+        (10.0, "module_lost", {"module": "front", "locked_at": "current"})]))
+    (fig,) = drawn
+    lines = lines_by_label(fig)
+    dash = figures.SHARED_DASH
+    assert lines["right fails"]._unscaled_dash_pattern == (0.0, (dash, dash))
+    assert lines["extra attached"]._unscaled_dash_pattern == (dash, (dash, dash))  # in the failure's gaps
+    assert lines["front process lost"].get_linestyle() == ":"
 
 
 def test_an_unfinished_run_with_an_odd_window_is_drawn(tmp_path, drawn):
