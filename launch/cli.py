@@ -662,6 +662,13 @@ def stop_signal_pipe() -> int:
     return read_end
 
 
+def router_endpoints(config) -> list[str]:
+    """The endpoints a router of this Zenoh config listens on: listen/endpoints, a list or one
+    per mode."""
+    endpoints = json.loads(config.get_json("listen/endpoints"))
+    return endpoints.get("router", []) if isinstance(endpoints, dict) else endpoints
+
+
 def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     import zenoh
 
@@ -669,25 +676,27 @@ def cmd_router(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int
 
     if not args.listen and not args.zenoh_config:
         parser.error("give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints")
+    try:
+        config = zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config)
+    except ValueError as err:  # a bad config file
+        refuse(parser, str(err))
+    listen = router_endpoints(config)
+    if not args.listen and listen == router_endpoints(zenoh.Config()):  # --listen may name them: that is a choice
+        refuse(parser, f"{args.zenoh_config} leaves listen/endpoints at Zenoh's default, every interface's port "
+                       "7447: give --listen ENDPOINT, or set the endpoints in the file")
+    if not listen:
+        refuse(parser, f"{args.zenoh_config} gives a router no listen/endpoints: give --listen ENDPOINT, or set "
+                       "them in the file")
     stop_signalled = stop_signal_pipe()  # before exit_with_parent: a signal from now on is kept
     from bus.runtime import exit_with_parent
 
     exit_with_parent()  # the router of a --secure run goes with its launcher
     try:
-        config = zenoh_config(listen=args.listen, mode="router", config_file=args.zenoh_config)
-    except ValueError as err:  # a bad config file
-        refuse(parser, str(err))
-    listen = config.get_json("listen/endpoints")
-    if listen == zenoh.Config().get_json("listen/endpoints"):
-        refuse(parser, f"{args.zenoh_config} sets no listen/endpoints, and Zenoh's default would listen on every "
-                       "interface's port 7447: give --listen ENDPOINT, or set listen/endpoints in the file")
-    try:
         session = zenoh.open(config)
     except zenoh.ZError as err:  # an endpoint taken, or not of this host
         print(f"error: cannot start the router: {zenoh_error_text(err)}", file=sys.stderr)
         return 1
-    where = ", ".join(args.listen) if args.listen else f"{listen} (from {args.zenoh_config})"
-    print(f"Zenoh router {session.zid()} up, listening on {where}; Ctrl-C stops it", file=sys.stderr)
+    print(f"Zenoh router {session.zid()} up, listening on {', '.join(listen)}; Ctrl-C stops it", file=sys.stderr)
     try:
         os.read(stop_signalled, 1)
     finally:

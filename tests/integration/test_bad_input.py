@@ -5,12 +5,14 @@ the many cases of options go through its entry point in this process."""
 from __future__ import annotations
 
 import json
+import signal
 import socket
 import subprocess
 import sys
 
 import pytest
 
+from bus.session import free_tcp_port
 from tests.in_process_cli import roombots_here
 
 SPINE_AND_LEG = {"root": "spine", "modules": [{"id": "spine"}, {"id": "leg", "pose": [-1, 0, 0]}],
@@ -247,8 +249,15 @@ def test_a_router_told_nowhere_to_listen_is_refused(capsys, monkeypatch):
     assert "give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints" in err.strip().splitlines()[-1]
 
 
-def test_a_router_whose_config_file_sets_no_endpoints_is_refused(tmp_path, capsys, monkeypatch):
-    """Zenoh's default, which the file would leave, listens on every interface's port 7447."""
+@pytest.mark.parametrize("listen, problem", [
+    ("", "leaves listen/endpoints at Zenoh's default, every interface's port 7447"),
+    ('listen: { endpoints: ["tcp/[::]:7447"] },', "leaves listen/endpoints at Zenoh's default, every interface's port 7447"),
+    ("listen: { endpoints: [] },", "gives a router no listen/endpoints"),
+    ('listen: { endpoints: { peer: ["tcp/127.0.0.1:0"] } },', "gives a router no listen/endpoints"),
+])
+def test_a_router_whose_config_file_sets_it_no_endpoints_is_refused(tmp_path, capsys, monkeypatch, listen, problem):
+    """Zenoh's default listens on every interface's port 7447; no endpoint at all, nowhere. The
+    refusal comes before the router takes the signals, which would stay taken in this process."""
     import zenoh
 
     def opened(config):
@@ -256,10 +265,27 @@ def test_a_router_whose_config_file_sets_no_endpoints_is_refused(tmp_path, capsy
 
     monkeypatch.setattr(zenoh, "open", opened)
     config = tmp_path / "router.json5"
-    config.write_text("{ scouting: { multicast: { enabled: false } } }")
+    config.write_text(f"{{ {listen} scouting: {{ multicast: {{ enabled: false }} }} }}")
+    handler = signal.getsignal(signal.SIGINT)
     code, err = roombots_here(capsys, "router", "--zenoh-config", str(config))
     assert code == 2
-    assert f"{config} sets no listen/endpoints, and Zenoh's default would listen on every interface" in err
+    assert f"{config} {problem}" in err.strip().splitlines()[-1]
+    assert signal.getsignal(signal.SIGINT) is handler
+
+
+@pytest.mark.parametrize("listen", ['["tcp/127.0.0.1:{port}"]', '{{ router: ["tcp/127.0.0.1:{port}"] }}'])
+def test_a_router_says_the_endpoints_its_config_file_gives_it(tmp_path, listen):
+    port = free_tcp_port()
+    config = tmp_path / "router.json5"
+    config.write_text(f"{{ listen: {{ endpoints: {listen.format(port=port)} }} }}")
+    with subprocess.Popen([sys.executable, "-m", "launch", "router", "--zenoh-config", str(config)],
+                          stderr=subprocess.PIPE, text=True) as router:
+        try:
+            line = router.stderr.readline()
+        finally:
+            router.send_signal(signal.SIGINT)
+            router.wait(timeout=30)
+    assert line.endswith(f"up, listening on tcp/127.0.0.1:{port}; Ctrl-C stops it\n"), line
 
 
 def test_a_router_given_a_broken_config_file_is_refused_without_zenohs_place_in_its_source(tmp_path):
