@@ -292,9 +292,12 @@ LOG_BAR_INTERVAL_S = 30.0
 CI): there each redraw adds a line's worth of text, where a terminal draws over the last."""
 
 
-def bar_interval_s() -> float:
-    """The least time between two redraws of a progress bar on stderr (tqdm's mininterval)."""
-    return 0.1 if sys.stderr.isatty() else LOG_BAR_INTERVAL_S
+def bar_intervals() -> dict[str, float]:
+    """tqdm's redraw intervals for a progress bar on stderr (s): at least mininterval apart, and
+    maxinterval, after which its monitor thread redraws the bar anyway (tqdm's defaults on a
+    terminal)."""
+    return ({"mininterval": 0.1, "maxinterval": 10.0} if sys.stderr.isatty()
+            else {"mininterval": LOG_BAR_INTERVAL_S, "maxinterval": LOG_BAR_INTERVAL_S})
 
 
 class ProgressBar:
@@ -304,8 +307,8 @@ class ProgressBar:
         from tqdm import tqdm
 
         self.bar = tqdm(total=whole_seconds(total_s), unit="s", desc="sim", disable=not enabled, dynamic_ncols=True,
-                        mininterval=bar_interval_s(),
-                        bar_format="{desc} {n_fmt}/{total_fmt} s |{bar}| {elapsed}<{remaining} {postfix}")
+                        bar_format="{desc} {n_fmt}/{total_fmt} s |{bar}| {elapsed}<{remaining} {postfix}",
+                        **bar_intervals())
 
     def __call__(self, recorder: RunRecorder) -> None:
         """Show the recorder's latest reward; the best is the run's, a branch's continued rows

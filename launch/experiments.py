@@ -563,7 +563,7 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
     worker that died are run again (MAX_WORKER_DEATHS)."""
     from tqdm import tqdm
 
-    from launch.cli import bar_interval_s
+    from launch.cli import bar_intervals
 
     result = SweepResult([], [], {})
     by_dir = {t.rel_dir: t for t in trials}
@@ -582,7 +582,7 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
             finished.add(trial.source)
 
     bar = tqdm(total=len(trials), initial=len(result.skipped), unit="trial", desc="trials",
-               disable=not show_progress, dynamic_ncols=True, mininterval=bar_interval_s())
+               disable=not show_progress, dynamic_ncols=True, **bar_intervals())
     jobs = max(1, jobs)
 
     def new_pool() -> ProcessPoolExecutor:

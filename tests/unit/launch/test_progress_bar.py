@@ -64,6 +64,8 @@ class Terminal(io.StringIO):
 def test_the_bar_is_redrawn_every_30_s_only_into_a_log_file_or_pipe(monkeypatch):
     """Each redraw there adds a line's worth of text: thousands of characters a minute."""
     monkeypatch.setattr(sys, "stderr", io.StringIO())
-    assert ProgressBar(10.0, enabled=True).bar.mininterval == LOG_BAR_INTERVAL_S == 30.0
+    bar = ProgressBar(10.0, enabled=True).bar
+    assert (bar.mininterval, bar.maxinterval) == (LOG_BAR_INTERVAL_S, LOG_BAR_INTERVAL_S) == (30.0, 30.0)
     monkeypatch.setattr(sys, "stderr", Terminal())
-    assert ProgressBar(10.0, enabled=True).bar.mininterval == 0.1
+    bar = ProgressBar(10.0, enabled=True).bar
+    assert (bar.mininterval, bar.maxinterval) == (0.1, 10.0)  # tqdm's own
