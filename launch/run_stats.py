@@ -102,7 +102,7 @@ def read_events(run_dir: Path) -> list[dict]:
             try:
                 events.append(json.loads(line))
             except json.JSONDecodeError as err:
-                raise ValueError(f"line {number}, column {err.colno}: {err.msg}") from None
+                raise ValueError(f"events.jsonl line {number}, column {err.colno}: {err.msg}") from None
     return events
 
 

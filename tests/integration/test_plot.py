@@ -75,7 +75,7 @@ def test_plot_names_a_run_whose_files_it_cannot_read(tmp_path, capsys):
     code, err = roombots_here(capsys, "plot", str(tmp_path))
     assert code == 2
     assert err.strip().splitlines()[-1] == (f"roombots plot: error: {tmp_path / 'events.jsonl'} cannot be read "
-                                            "(ValueError: line 3, column 14: Unterminated string starting at)")
+                                            "(ValueError: events.jsonl line 3, column 14: Unterminated string starting at)")
 
 
 def test_plot_names_a_summary_that_is_no_object(tmp_path, capsys):

@@ -262,7 +262,7 @@ def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
     """Leaving it out would report fewer trials than ran, without a word."""
     from launch.cli import execute_run
     from launch.config import RunConfig
-    from launch.experiments import ExperimentError
+    from launch.experiments import ExperimentError, is_completed
     from world_sim.morphology import load_morphology
 
     trial = tmp_path / "morphology" / "type1-spsa" / "seed0"
@@ -282,7 +282,9 @@ def test_a_damaged_trial_is_named_and_stops_the_report(tmp_path, damage):
         collect(tmp_path, ("morphology",), Scale())
     # Its advice must work: a sweep runs a trial that is gone or damaged (experiments.damage)
     # again, but skips one it finds completed (experiments.damage does not read every value).
-    if damage in ("a row that is no row", "a rewards.csv cut on a line boundary"):
+    run_again = damage in ("a row that is no row", "a rewards.csv cut on a line boundary")
+    assert is_completed(trial) != run_again
+    if run_again:
         rows = 3 if damage == "a row that is no row" else 1
         assert str(refused.value) == (f"{trial} was damaged since it completed (rewards.csv holds {rows} whole rows, "
                                       "where its summary.json counts 2 windows); a sweep into the directory runs it again")
