@@ -9,10 +9,12 @@ cd "$(dirname "$0")"
 python3 - <<'PYTHON'
 import os, sys, sysconfig
 marker = os.path.join(sysconfig.get_path("stdlib"), "EXTERNALLY-MANAGED")
-if sys.prefix == sys.base_prefix and os.path.exists(marker) and not os.environ.get("PIP_BREAK_SYSTEM_PACKAGES"):
+overridden = os.environ.get("PIP_BREAK_SYSTEM_PACKAGES", "").lower() in ("1", "y", "yes", "t", "true", "on")  # as pip reads it
+if sys.prefix == sys.base_prefix and os.path.exists(marker) and not overridden:
     sys.exit(f"setup.sh: {sys.executable} is the system's Python, which takes no pip installs ({marker});\n"
              "make a virtual environment (on Debian: apt install python3-venv) and run setup.sh in it:\n"
-             "  python3 -m venv ~/.venvs/roombots && . ~/.venvs/roombots/bin/activate && ./setup.sh")
+             "  python3 -m venv ~/.venvs/roombots && . ~/.venvs/roombots/bin/activate && ./setup.sh\n"
+             "(or, at your Python's risk, PIP_BREAK_SYSTEM_PACKAGES=1 ./setup.sh)")
 PYTHON
 packages=(libegl1 libegl-mesa0 libgl1-mesa-dri iproute2)
 missing=()
