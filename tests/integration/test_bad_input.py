@@ -236,14 +236,19 @@ def test_a_router_that_cannot_listen_says_so_in_one_line():
     assert done.stderr.strip().splitlines() == [done.stderr.strip()] and "cannot start the router" in done.stderr
 
 
-def test_a_router_told_nowhere_to_listen_is_refused(capsys, monkeypatch):
-    """Zenoh's default would listen on every interface's port 7447."""
+@pytest.fixture
+def no_router_opens(monkeypatch):
+    """A refused router fails at once here, where an opened one would listen."""
     import zenoh
 
     def opened(config):
         raise AssertionError("a router was opened")
 
     monkeypatch.setattr(zenoh, "open", opened)
+
+
+def test_a_router_told_nowhere_to_listen_is_refused(capsys, no_router_opens):
+    """Zenoh's default would listen on every interface's port 7447."""
     code, err = roombots_here(capsys, "router")
     assert code == 2
     assert "give --listen ENDPOINT or a --zenoh-config FILE that sets listen/endpoints" in err.strip().splitlines()[-1]
@@ -255,15 +260,10 @@ def test_a_router_told_nowhere_to_listen_is_refused(capsys, monkeypatch):
     ("listen: { endpoints: [] },", "gives a router no listen/endpoints"),
     ('listen: { endpoints: { peer: ["tcp/127.0.0.1:0"] } },', "gives a router no listen/endpoints"),
 ])
-def test_a_router_whose_config_file_sets_it_no_endpoints_is_refused(tmp_path, capsys, monkeypatch, listen, problem):
+def test_a_router_whose_config_file_sets_it_no_endpoints_is_refused(tmp_path, capsys, no_router_opens, listen,
+                                                                       problem):
     """Zenoh's default listens on every interface's port 7447; no endpoint at all, nowhere. The
     refusal comes before the router takes the signals, which would stay taken in this process."""
-    import zenoh
-
-    def opened(config):
-        raise AssertionError("a router was opened")
-
-    monkeypatch.setattr(zenoh, "open", opened)
     config = tmp_path / "router.json5"
     config.write_text(f"{{ {listen} scouting: {{ multicast: {{ enabled: false }} }} }}")
     handler = signal.getsignal(signal.SIGINT)
