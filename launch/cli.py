@@ -533,7 +533,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         config, morphology = config_from_args(args)
     except (ValueError, MorphologyError) as err:
         refuse(parser, str(err))
-    from launch.distributed import DistributedOptions
+    from launch.distributed import DistributedOptions, router_refusal
 
     options = DistributedOptions(sync=args.sync or DistributedOptions.sync, trace=args.trace,
                                  restart_failed=args.restart_failed, port=args.zenoh_port, router=args.router,
@@ -542,6 +542,8 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                                  secure_listen=args.secure_listen, verbose=args.verbose,
                                  step_deadline_s=args.step_deadline or DistributedOptions.step_deadline_s)
     if (why := options.refusal(config)) is not None:
+        refuse(parser, why)
+    if options.router and (why := router_refusal(options)) is not None:  # before --out's earlier run is set aside
         refuse(parser, why)
     # Absolute: the directory a run names "." may be set aside, and the process's working directory with it.
     out_dir = (Path(args.out) if args.out is not None else default_out_dir(config)).absolute()

@@ -554,11 +554,16 @@ class Network:
             raise EngineError(f"cannot open a Zenoh session to {self.endpoint}: {zenoh_error_text(err)}{nobody}") from None
 
 
+def router_network(router: str) -> Network:
+    """Every process a client of the Zenoh router at this endpoint (`run --router`)."""
+    flags = ["--connect", router, "--mode", "client", "--no-scouting"]
+    return Network(router, None, flags, flags)
+
+
 def plan_network(options: DistributedOptions, out_dir: Path, morphology: Morphology) -> Network:
-    client = ["--mode", "client", "--no-scouting"]
     if options.router:
-        flags = ["--connect", options.router, *client]
-        return Network(options.router, None, flags, flags)
+        return router_network(options.router)
+    client = ["--mode", "client", "--no-scouting"]
     port = options.with_port().port
     endpoint = loopback_endpoint(port)
     if options.secure:
@@ -677,6 +682,17 @@ def session_of_a_free_name(net: Network, robot: str, router: str) -> zenoh.Sessi
         raise EngineError(f"a robot named {robot!r} already runs on the router {router} (its launcher answers there): "
                           "give this run a --name of its own")
     return session
+
+
+def router_refusal(options: DistributedOptions) -> str | None:
+    """Why a `--router` run cannot start there (the router does not answer, or a launcher of its
+    robot's name does), or None: asked before the run's directory is touched. run_distributed
+    asks again once it is up (two runs of one name started at one moment)."""
+    try:
+        session_of_a_free_name(router_network(options.router), options.robot_name, options.router).close()
+    except EngineError as err:
+        return str(err)
+    return None
 
 
 def run_distributed(

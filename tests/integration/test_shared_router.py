@@ -8,15 +8,19 @@ import time
 
 import pytest
 
+import launch.distributed
 from bus.session import free_tcp_port, loopback_endpoint
 from tests.integration.conftest import PATIENT, REFERENCE_RUN
 from tests.integration.test_external_world import TYPE1_MODULES, printed_commands
+from tests.in_process_cli import roombots_here
 from tests.integration.test_zenoh_engine import wait_for_rewards
 from tests.shared import assert_same_run
 
 
-def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on(roombots, tmp_path):
-    """Both ran, took each other's messages for their own, and ended 'completed'."""
+def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on(roombots, tmp_path, capsys,
+                                                                                  monkeypatch):
+    """Both ran, took each other's messages for their own, and ended 'completed'. Refused, the
+    second had set aside the earlier run in its --out and left a failed run there."""
     endpoint = loopback_endpoint(free_tcp_port())
     roombots.start("router", "--listen", endpoint)
     first_out = tmp_path / "first"
@@ -25,10 +29,17 @@ def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on
     wait_for_rewards(first_out, 1)
     second = roombots.run("run", "--engine", "zenoh", "--router", endpoint, "--duration", "10", "--no-progress",
                           "--out", str(tmp_path / "second"), timeout_s=120)
-    assert second.returncode == 1, second.stderr
-    assert (f"a robot named 'robot' already runs on the router {endpoint} (its launcher answers there): give this "
-            "run a --name of its own") in second.stderr
-    assert not (tmp_path / "second" / "logs" / "world.log").exists()  # nothing of it started
+    assert second.returncode == 2, second.stderr
+    assert second.stderr.strip().splitlines()[-1] == (
+        f"roombots run: error: a robot named 'robot' already runs on the router {endpoint} (its launcher answers "
+        "there): give this run a --name of its own")
+    assert not (tmp_path / "second").exists()  # nothing of it started, nor was its --out made
+    # One started at the moment the first did gets past that check: the launcher asks again once up.
+    monkeypatch.setattr(launch.distributed, "router_refusal", lambda options: None)
+    code, err = roombots_here(capsys, "run", "--engine", "zenoh", "--router", endpoint, "--duration", "10",
+                              "--no-progress", "--out", str(tmp_path / "third"))
+    assert code == 1 and "error: a robot named 'robot' already runs on the router" in err, err
+    assert not (tmp_path / "third" / "logs" / "world.log").exists()
     assert first.poll() is None  # the refused run's stop did not reach it
     first.send_signal(signal.SIGTERM)
     first.communicate(timeout=60)
