@@ -85,6 +85,20 @@ def test_a_module_that_hangs_again_and_again_gets_a_line_each_time_and_one_legen
     assert sum(1 for line in ax.get_lines() if line.get_linestyle() == ":") == 600
 
 
+def test_a_run_s_lines_being_written_as_it_is_drawn_wait_for_the_next_drawing(tmp_path, drawn):
+    """`plot` during a run: the half of a row written so far read as a row (a reward of 0.01
+    for 0.0123) or as no JSON at all (the plot refused)."""
+    run_dir = recorded_run(tmp_path, [0.01, 0.02, 0.03], [(4.0, "module_lost", {"module": "front"})], close=False)
+    with open(run_dir / "rewards.csv", "a") as rewards:
+        rewards.write("3,10.0,0.01")
+    with open(run_dir / "events.jsonl", "a") as events:
+        events.write('{"t_s": 9.0, "event": "module_fa')
+    figures.plot_run(run_dir)
+    (fig,) = drawn
+    np.testing.assert_allclose(lines_by_label(fig)["window"].get_ydata(), [1.0, 2.0, 3.0])
+    assert "front process lost" in lines_by_label(fig)
+
+
 def test_lines_of_events_at_one_time_take_turns_in_dashes_so_that_none_hides_another(tmp_path, drawn):
     """A failure and an attachment at 5 s: the failure's red line covered the attachment's green."""
     figures.plot_run(recorded_run(tmp_path, np.full(8, 0.1), [
