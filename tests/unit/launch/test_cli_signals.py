@@ -142,10 +142,15 @@ def test_a_stop_signal_as_a_complete_run_prints_its_summary_is_ignored(tmp_path,
 def test_a_stop_signal_once_the_run_has_ended_leaves_its_exit_code_alone(tmp_path):
     """The summary line reaches a pipe as the interpreter exits (stdout is buffered there), and
     the interpreter then resets Python's own signal handlers: a signal then killed a completed
-    run."""
-    command = roombots_process("run", "--duration", "5", "--engine", "inproc", "--no-progress",
-                               "--out", str(tmp_path / "run"))
+    run. Under PYTHONUNBUFFERED the line comes at once, and the signals with it, before the run
+    has returned from the stretch in which it ignores them (microseconds that a loaded machine
+    can stretch): that is not the case tested here."""
+    import os
     import time
+
+    buffered = {name: value for name, value in os.environ.items() if name != "PYTHONUNBUFFERED"}
+    command = roombots_process("run", "--duration", "5", "--engine", "inproc", "--no-progress",
+                               "--out", str(tmp_path / "run"), env=buffered)
 
     assert "online velocity" in command.stdout.readline()
     signals = 0
