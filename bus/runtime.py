@@ -124,11 +124,26 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """Ctrl-C and the SIGTERM of a launcher, a sweep or a system shutting down."""
 
 
+_ignored_until_exit: list[bool] = []
+"""Holds True once ignore_stop_signals_until_exit was called."""
+
+
+def ignore_stop_signals_until_exit() -> None:
+    """Ignore STOP_SIGNALS from now until the process exits, also after the stop_signals_handled
+    blocks it is in, which restore no handler then: for a command whose work is done, whose
+    exit code a signal must no longer turn into a stop's (not for a command run in a process
+    that goes on after it, a test's)."""
+    _ignored_until_exit.append(True)
+    for sig in STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+
+
 @contextlib.contextmanager
 def stop_signals_handled(handler):
     """Within, STOP_SIGNALS go to ``handler`` (a function of the signal and frame, or
-    signal.SIG_IGN); the handlers before are restored after. Outside the main thread, which
-    cannot set handlers, nothing changes."""
+    signal.SIG_IGN); the handlers before are restored after, unless the block called
+    ignore_stop_signals_until_exit. Outside the main thread, which cannot set handlers,
+    nothing changes."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -136,8 +151,9 @@ def stop_signals_handled(handler):
     try:
         yield
     finally:
-        for sig, before in previous.items():
-            signal.signal(sig, before)
+        if not _ignored_until_exit:
+            for sig, before in previous.items():
+                signal.signal(sig, before)
 
 
 def _raise_stop(signum, _frame) -> None:

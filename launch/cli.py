@@ -20,8 +20,8 @@ from typing import NoReturn
 
 import numpy as np
 
-from bus.runtime import (STOP_SIGNALS, check_writable, log_debug_of_own_packages, make_directory, robot_name,
-                         stop_signals_handled)
+from bus.runtime import (STOP_SIGNALS, check_writable, ignore_stop_signals_until_exit, log_debug_of_own_packages,
+                         make_directory, robot_name, stop_signals_handled)
 from bus.session import endpoint, existing_file
 from bus.validate import RunCannotGoOn, missing_keys, non_negative, number_argument, positive_number
 from launch.config import ENGINES, LEARNERS, WINDOWS_PER_ITERATION, Failure, Morphosis, RunConfig, default_perturbation_c
@@ -571,6 +571,8 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         stopped_with(out_dir, options.sync, f"error: {err}; results up to then are in {out_dir}")
         return 1
     with stop_signals_ignored():  # the run is complete: a signal now would only mark it interrupted
+        if args.own_process:  # also once this block and cmd_run's have ended, until the process exits
+            ignore_stop_signals_until_exit()
         print(
             f"{out_dir}: online velocity {_cm_s(summary['online_velocity_cm_s'])}, best "
             f"{_cm_s(summary['best_velocity_cm_s'])}, {summary['iterations']} iteration"
@@ -991,11 +993,14 @@ def _interrupt(signum, _frame):
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, own_process: bool = False) -> int:
+    """The command line; ``own_process``: the process ends when it returns (launch.entry), so
+    that a completed run can ignore signals from its summary line to the process's exit."""
     # SIGTERM takes the same path as Ctrl-C: results flushed, children stopped.
     signal.signal(signal.SIGTERM, _interrupt)
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.own_process = own_process
     if args.command is None:  # argparse would only say that one is required, not which there are
         parser.print_help(sys.stderr)
         return 2

@@ -25,7 +25,7 @@ def main() -> int:
     from launch.cli import main as command_line
 
     signal.signal(signal.SIGINT, signal.default_int_handler)  # launch.cli sets SIGTERM's own
-    code = command_line()
+    code = command_line(own_process=True)
     # Done: a signal now must not kill the process and turn its exit code into the signal's
     # (the interpreter resets Python-level handlers as it exits; it leaves SIG_IGN alone).
     for sig in STOP_SIGNALS:

@@ -139,18 +139,44 @@ def test_a_stop_signal_as_a_complete_run_prints_its_summary_is_ignored(tmp_path,
     assert code == 0 and signalled == [True], err
 
 
+SIGNALLED_AS_THE_RUN_RETURNS = """
+import os, signal, sys
+from launch import cli
+from launch.entry import main
+
+real_run = cli._run
+
+def run_then_signalled(args, parser):
+    code = real_run(args, parser)
+    os.kill(os.getpid(), signal.SIGTERM)  # past the block that ignores signals, before the process ends
+    return code
+
+cli._run = run_then_signalled
+sys.exit(main())
+"""
+
+
+def test_a_stop_signal_between_a_complete_run_and_the_process_s_exit_is_ignored(tmp_path):
+    """The blocks around the summary line restored the stop handlers as they ended: a signal
+    then exited a completed run 130, "interrupted" (stdout unbuffered, the summary line came
+    first, and signals sent on seeing it came there)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", SIGNALLED_AS_THE_RUN_RETURNS, "run", "--duration", "5", "--engine",
+                           "inproc", "--no-progress", "--out", str(tmp_path / "run")],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0 and "interrupted" not in done.stderr, done.stderr
+    assert "online velocity" in done.stdout
+
+
 def test_a_stop_signal_once_the_run_has_ended_leaves_its_exit_code_alone(tmp_path):
     """The summary line reaches a pipe as the interpreter exits (stdout is buffered there), and
     the interpreter then resets Python's own signal handlers: a signal then killed a completed
-    run. Under PYTHONUNBUFFERED the line comes at once, and the signals with it, before the run
-    has returned from the stretch in which it ignores them (microseconds that a loaded machine
-    can stretch): that is not the case tested here."""
-    import os
-    import time
-
-    buffered = {name: value for name, value in os.environ.items() if name != "PYTHONUNBUFFERED"}
+    run."""
     command = roombots_process("run", "--duration", "5", "--engine", "inproc", "--no-progress",
-                               "--out", str(tmp_path / "run"), env=buffered)
+                               "--out", str(tmp_path / "run"))
+    import time
 
     assert "online velocity" in command.stdout.readline()
     signals = 0
