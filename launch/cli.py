@@ -543,8 +543,14 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                                  step_deadline_s=args.step_deadline or DistributedOptions.step_deadline_s)
     if (why := options.refusal(config)) is not None:
         refuse(parser, why)
-    if options.router and (why := router_refusal(options)) is not None:  # before --out's earlier run is set aside
-        refuse(parser, why)
+    if options.router:  # before --out's earlier run is set aside
+        try:
+            why = router_refusal(options)
+        except EngineError as err:  # no router answers: nothing ran, and --out is left as it was
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+        if why is not None:
+            refuse(parser, why)
     # Absolute: the directory a run names "." may be set aside, and the process's working directory with it.
     out_dir = (Path(args.out) if args.out is not None else default_out_dir(config)).absolute()
     try:

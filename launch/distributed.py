@@ -670,27 +670,31 @@ NAME_CHECK_S = 2.0
 """Wall seconds a run on a shared router waits for another launcher of its robot's name to answer."""
 
 
+class NameTaken(EngineError):
+    """Another launcher on the router runs a robot of this run's name."""
+
+
 def session_of_a_free_name(net: Network, robot: str, router: str) -> zenoh.Session:
     """The launcher's session on a shared router, once no other launcher there runs a robot of
-    this name; EngineError if one does. Two robots of one name would take each other's
+    this name; NameTaken if one does, EngineError if the router does not answer. Two robots of one name would take each other's
     messages for their own, and both runs would end 'completed' with a mixed-up robot. The
     refused run's clean-up must not reach the other robot (its stop on the robot's control
     key), so the session is closed before it."""
     session = net.launcher_session()
     if wait_until_read(session, robot, NAME_CHECK_S):
         session.close()
-        raise EngineError(f"a robot named {robot!r} already runs on the router {router} (its launcher answers there): "
-                          "give this run a --name of its own")
+        raise NameTaken(f"a robot named {robot!r} already runs on the router {router} (its launcher answers there): "
+                        "give this run a --name of its own")
     return session
 
 
 def router_refusal(options: DistributedOptions) -> str | None:
-    """Why a `--router` run cannot start there (the router does not answer, or a launcher of its
-    robot's name does), or None: asked before the run's directory is touched. run_distributed
-    asks again once it is up (two runs of one name started at one moment)."""
+    """Why a `--router` run cannot start there (a launcher of its robot's name answers), or None;
+    EngineError if the router does not answer. Asked before the run's directory is touched;
+    run_distributed asks again once it is up (two runs of one name started at one moment)."""
     try:
         session_of_a_free_name(router_network(options.router), options.robot_name, options.router).close()
-    except EngineError as err:
+    except NameTaken as err:
         return str(err)
     return None
 

@@ -48,6 +48,21 @@ def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on
     assert set(summary["module_dropped_messages"].values()) == {0}
 
 
+def test_a_run_whose_router_does_not_answer_ends_before_its_out_dir_is_made(tmp_path, capsys, monkeypatch):
+    """Its launcher retries for 30 s (a router started a moment later), 1 s here."""
+    import functools
+
+    from bus.session import open_retrying
+
+    monkeypatch.setattr(launch.distributed, "open_retrying", functools.partial(open_retrying, retry_s=1.0))
+    endpoint = loopback_endpoint(free_tcp_port())
+    code, err = roombots_here(capsys, "run", "--engine", "zenoh", "--router", endpoint, "--duration", "10",
+                              "--no-progress", "--out", str(tmp_path / "run"))
+    assert code == 1
+    assert err.strip().splitlines()[-1].startswith(f"error: cannot open a Zenoh session to {endpoint}: "), err
+    assert "is a Zenoh router (roombots router) listening there?" in err and not (tmp_path / "run").exists()
+
+
 def test_a_run_whose_router_dies_ends_with_the_router_named_and_what_ran_kept(roombots, tmp_path):
     """Every process waited for ever: the world, cut off, locked every module as lost and
     waited for messages that could not come, and the launcher with it."""
