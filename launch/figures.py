@@ -226,8 +226,9 @@ def plot_run(run_dir: Path) -> Path:
         config = json.loads((run_dir / "config.json").read_text())["run"]
         robot = Path(config["robot"]).stem
         title = f"{robot}, {config['learner']}, seed {config['seed']}"
+    growing = not (run_dir / "summary.json").exists()  # read after: the files of a run ending meanwhile are whole
     with _reading(run_dir / "rewards.csv"):
-        window, t, reward = read_rewards(run_dir)
+        window, t, reward = read_rewards(run_dir, growing)
     run = Run(run_dir.name, config, t, reward, {}, window=window)
     plt, fig, (ax,) = _figure(1)
     # Dots that a few windows' curve shows plainly and a long run's does not bury its lines under.
@@ -239,7 +240,7 @@ def plot_run(run_dir: Path) -> Path:
     ax.plot(t, np.maximum.accumulate(reward) * 100, color="tab:blue", linestyle="--", drawstyle="steps-post",
             linewidth=1.2, label="best window so far")
     with _reading(run_dir / "events.jsonl"):
-        events = read_events(run_dir)
+        events = read_events(run_dir, growing)
         labelled = set()  # one legend entry per module and kind: a module that hangs 300 times would bury the curve
         lined = [event for event in events if event["event"] in MODULE_EVENTS]
         for event, style in zip(lined, event_line_styles([event["t_s"] for event in lined])):

@@ -83,28 +83,31 @@ def load_run(out_dir: Path, rel_dir: str) -> Run | None:
                json.dumps(document, sort_keys=True) if isinstance(document, dict) else None)
 
 
-def whole_lines(path: Path) -> str:
-    """The text of a file that a run appends to, up to its last newline: a line being written as
-    it is read (`plot` during a run) is left for the next read, not taken as a cut row."""
+def run_file_text(path: Path, growing: bool) -> str:
+    """The text of a file that a run appends to; of a run still ``growing`` up to its last
+    newline only: a line being written as it is read (`plot` during a run) is left for the
+    next read, not taken as a cut row."""
     text = path.read_text()
-    return text[:text.rfind("\n") + 1]
+    return text[:text.rfind("\n") + 1] if growing else text
 
 
-def read_rewards(run_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(window number, window end time s, reward m/s) of every window in run_dir's rewards.csv."""
+def read_rewards(run_dir: Path, growing: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(window number, window end time s, reward m/s) of every window in run_dir's rewards.csv
+    (``growing``: see run_file_text)."""
     window, t, r = [], [], []
-    for row in csv.DictReader(io.StringIO(whole_lines(run_dir / "rewards.csv"), newline="")):
+    for row in csv.DictReader(io.StringIO(run_file_text(run_dir / "rewards.csv", growing), newline="")):
         window.append(int(row["window"]))
         t.append(float(row["t_end_s"]))
         r.append(float(row["reward_m_s"]))
     return np.array(window, dtype=np.int64), np.array(t), np.array(r)
 
 
-def read_events(run_dir: Path) -> list[dict]:
-    """The events of run_dir's events.jsonl, in order; ValueError naming the file's line of one
-    that is no JSON (json's own message counts the lines of that one line only)."""
+def read_events(run_dir: Path, growing: bool = False) -> list[dict]:
+    """The events of run_dir's events.jsonl, in order (``growing``: see run_file_text);
+    ValueError naming the file's line of one that is no JSON (json's own message counts the
+    lines of that one line only)."""
     events = []
-    for number, line in enumerate(whole_lines(run_dir / "events.jsonl").splitlines(), 1):
+    for number, line in enumerate(run_file_text(run_dir / "events.jsonl", growing).splitlines(), 1):
         if line.strip():
             try:
                 events.append(json.loads(line))

@@ -71,7 +71,8 @@ def test_plot_names_a_run_whose_files_it_cannot_read(tmp_path, capsys):
     assert err.strip().splitlines()[-1] == (f"roombots plot: error: {tmp_path / 'config.json'} cannot be read "
                                             "(KeyError: 'run')")
     (tmp_path / "config.json").write_text('{"run": {"robot": "type1", "learner": "spsa", "seed": 0}}')
-    (tmp_path / "events.jsonl").write_text('{"t_s": 0.0, "event": "run_started"}\n\n{"t_s": 1.0, "ev\n')  # line 3
+    (tmp_path / "events.jsonl").write_text('{"t_s": 0.0, "event": "run_started"}\n\n{"t_s": 1.0, "ev')  # line 3
+    (tmp_path / "summary.json").write_text("{}")  # a run that ended: its files are whole, or damaged
     code, err = roombots_here(capsys, "plot", str(tmp_path))
     assert code == 2
     assert err.strip().splitlines()[-1] == (f"roombots plot: error: {tmp_path / 'events.jsonl'} cannot be read "

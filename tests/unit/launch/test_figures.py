@@ -99,6 +99,18 @@ def test_a_run_s_lines_being_written_as_it_is_drawn_wait_for_the_next_drawing(tm
     assert "front process lost" in lines_by_label(fig)
 
 
+def test_a_finished_run_s_last_line_without_its_newline_is_read_all_the_same(tmp_path):
+    """Only a run still going writes a line as it is read: a finished run's last event, its
+    newline lost to an editor, must still count (report's falls, render's lost modules)."""
+    from launch.run_stats import read_events
+
+    run_dir = recorded_run(tmp_path, [0.01, 0.02], [(4.0, "turned_over", {"up_z": -0.9})])
+    events = run_dir / "events.jsonl"
+    events.write_text(events.read_text().rstrip("\n"))
+    assert read_events(run_dir)[-1]["event"] == "turned_over"
+    assert read_events(run_dir, growing=True) == read_events(run_dir)[:-1]
+
+
 def test_lines_of_events_at_one_time_take_turns_in_dashes_so_that_none_hides_another(tmp_path, drawn):
     """A failure and an attachment at 5 s: the failure's red line covered the attachment's green."""
     figures.plot_run(recorded_run(tmp_path, np.full(8, 0.1), [
