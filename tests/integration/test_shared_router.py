@@ -27,13 +27,17 @@ def test_a_second_robot_of_one_name_on_a_router_is_refused_and_the_first_goes_on
     first = roombots.start("run", "--engine", "zenoh", "--router", endpoint, "--duration", "600", "--no-progress",
                            "--out", str(first_out))
     wait_for_rewards(first_out, 1)
+    earlier = tmp_path / "second"
+    earlier.mkdir()
+    (earlier / "config.json").write_text(json.dumps({"run": {}, "versions": {}}))  # an earlier run's, as far as --out goes
     second = roombots.run("run", "--engine", "zenoh", "--router", endpoint, "--duration", "10", "--no-progress",
-                          "--out", str(tmp_path / "second"), timeout_s=120)
+                          "--out", str(earlier), timeout_s=120)
     assert second.returncode == 2, second.stderr
     assert second.stderr.strip().splitlines()[-1] == (
         f"roombots run: error: a robot named 'robot' already runs on the router {endpoint} (its launcher answers "
         "there): give this run a --name of its own")
-    assert not (tmp_path / "second").exists()  # nothing of it started, nor was its --out made
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["first", "second"]  # nothing set aside
+    assert [p.name for p in earlier.iterdir()] == ["config.json"]  # nothing of it started there
     # One started at the moment the first did gets past that check: the launcher asks again once up.
     monkeypatch.setattr(launch.distributed, "router_refusal", lambda options: None)
     code, err = roombots_here(capsys, "run", "--engine", "zenoh", "--router", endpoint, "--duration", "10",
