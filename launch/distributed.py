@@ -676,10 +676,10 @@ class NameTaken(EngineError):
 
 def session_of_a_free_name(net: Network, robot: str, router: str) -> zenoh.Session:
     """The launcher's session on a shared router, once no other launcher there runs a robot of
-    this name; NameTaken if one does, EngineError if the router does not answer. Two robots of one name would take each other's
-    messages for their own, and both runs would end 'completed' with a mixed-up robot. The
-    refused run's clean-up must not reach the other robot (its stop on the robot's control
-    key), so the session is closed before it."""
+    this name; NameTaken if one does, EngineError if the router does not answer. Two robots
+    of one name would take each other's messages for their own, and both runs would end
+    'completed' with a mixed-up robot. The refused run's clean-up must not reach the other
+    robot (its stop on the robot's control key), so the session is closed before it."""
     session = net.launcher_session()
     if wait_until_read(session, robot, NAME_CHECK_S):
         session.close()
