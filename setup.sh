@@ -27,6 +27,5 @@ if [ ${#missing[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}"
 fi
 python3 -m pip install -q -e '.[test]'
-command -v roombots > /dev/null || echo "setup.sh: roombots is installed, but not on your PATH: add pip's scripts" \
-  "directory to it ($(python3 -c 'import sysconfig; print(sysconfig.get_path("scripts", sysconfig.get_preferred_scheme("user")))')" \
-  "for a user install), or use python3 -m launch" >&2
+command -v roombots > /dev/null || echo "setup.sh: roombots is installed but not on your PATH: add pip's" \
+  "scripts directory to it ($(python3 -m site --user-base)/bin for a user install), or use python3 -m launch" >&2
