@@ -14,6 +14,7 @@ import pytest
 
 from bus.session import free_tcp_port
 from tests.in_process_cli import roombots_here
+from tests.integration.conftest import Roombots
 
 SPINE_AND_LEG = {"root": "spine", "modules": [{"id": "spine"}, {"id": "leg", "pose": [-1, 0, 0]}],
                  "connections": [{"connectors": ["spine.b.end", "leg.a.end"]}]}
@@ -278,13 +279,11 @@ def test_a_router_says_the_endpoints_its_config_file_gives_it(tmp_path, listen):
     port = free_tcp_port()
     config = tmp_path / "router.json5"
     config.write_text(f"{{ listen: {{ endpoints: {listen.format(port=port)} }} }}")
-    with subprocess.Popen([sys.executable, "-m", "launch", "router", "--zenoh-config", str(config)],
-                          stderr=subprocess.PIPE, text=True) as router:
-        try:
-            line = router.stderr.readline()
-        finally:
-            router.send_signal(signal.SIGINT)
-            router.wait(timeout=30)
+    runner = Roombots()  # this file's roombots() runs a command to its end
+    try:
+        line = runner.start("router", "--zenoh-config", str(config)).stderr.readline()
+    finally:
+        runner.cleanup()
     assert line.endswith(f"up, listening on tcp/127.0.0.1:{port}; Ctrl-C stops it\n"), line
 
 
