@@ -15,7 +15,7 @@ from module_agent.learners import LEARNERS, WINDOWS_PER_ITERATION, SpsaConfig, s
 from module_agent.settings import ControllerSettings
 from reward_broadcaster.core import RewardConfig, ticks_in, window_ticks
 from world_sim.morphology import Morphology
-from world_sim.morphosis import Change, morphologies
+from world_sim.morphosis import Change, first_repeat, morphologies
 from world_sim.world import WorldConfig
 
 ENGINES = ("inproc", "zenoh")
@@ -156,16 +156,15 @@ class RunConfig:
         return max(1, math.ceil(change.time_s / self.control_period_s / per_iteration - 1e-9)) * per_iteration
 
     def changes(self, morphology: Morphology) -> list[tuple[Change, Morphology]]:
-        """Every change at its tick with the morphology after it, in order; ValueError or
+        """Every change at its tick with the morphology after it, in tick order; ValueError or
         MorphologyError if one cannot be made or falls after the run's end."""
-        changes = [Change(c.kind, c.module, self.morphosis_tick(c), c.parent) for c in self.morphosis]
-        earlier: dict[tuple[str, int], Change] = {}
-        for change in changes:
-            first = earlier.setdefault((change.module, change.tick), change)
-            if first is not change:
-                raise ValueError(f"--{first.kind} {change.module} and --{change.kind} {change.module} both take effect at "
-                                 f"{change.tick * self.control_period_s:g} s, the same iteration start; "
-                                 f"give them times in different iterations")
+        changes = sorted((Change(c.kind, c.module, self.morphosis_tick(c), c.parent) for c in self.morphosis),
+                         key=lambda change: change.tick)
+        if repeat := first_repeat(changes):
+            first, change = repeat
+            raise ValueError(f"--{first.kind} {change.module} and --{change.kind} {change.module} both take effect at "
+                             f"{change.tick * self.control_period_s:g} s, the same iteration start; "
+                             f"give them times in different iterations")
         for change in changes:
             if change.tick >= self.n_ticks:
                 raise ValueError(f"--{change.kind} {change.module} takes effect at "

@@ -34,7 +34,7 @@ from bus.session import Sender
 from bus.validate import count, missing_keys, positive_number, require_count
 from world_sim.attendance import Attendance
 from world_sim.morphology import Morphology, MorphologyError, morphology_from
-from world_sim.morphosis import Change, by_tick, change_event, morphologies
+from world_sim.morphosis import Change, by_tick, change_event, first_repeat, morphologies
 from world_sim.world import World, WorldConfig, tick_timing
 
 log = logging.getLogger("world_sim")
@@ -100,6 +100,13 @@ class Schedule:
             if not (count(change.tick) and 1 <= change.tick < n_ticks):
                 raise ValueError(f"morphosis: the {change.kind} of {change.module} at tick {change.tick!r} is not "
                                  f"in ticks 1 to {n_ticks - 1}")
+        # In the order they are made; those of one tick in the file's order (a module can attach to
+        # one that attaches before it).
+        changes.sort(key=lambda change: change.tick)
+        if repeat := first_repeat(changes):
+            first, second = repeat
+            raise ValueError(f"morphosis: the {first.kind} and the {second.kind} of {first.module} are both at tick "
+                             f"{first.tick}; give them ticks of different iterations")
         shapes = list(zip(changes, morphologies(morphology, changes)))
         failures = []
         for entry in spec.get("failures", []):

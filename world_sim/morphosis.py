@@ -50,6 +50,16 @@ def morphologies(morphology: Morphology, changes: list[Change]) -> list[Morpholo
     return shapes
 
 
+def first_repeat(changes: list[Change]) -> tuple[Change, Change] | None:
+    """The first two changes of one module at one tick, which could be made in either order."""
+    earlier: dict[tuple[str, int], Change] = {}
+    for change in changes:
+        first = earlier.setdefault((change.module, change.tick), change)
+        if first is not change:
+            return first, change
+    return None
+
+
 def by_tick(changes: list[tuple[Change, Morphology]]) -> dict[int, list[tuple[Change, Morphology]]]:
     """(change, robot after it) grouped by tick, in order: several changes can share an iteration start."""
     grouped: dict[int, list[tuple[Change, Morphology]]] = {}

@@ -357,6 +357,9 @@ def a_world_json(**changes) -> dict:
      "morphosis: the attach of extra at tick 0 is not in ticks 1 to 999"),
     ({"morphosis": [{"kind": "detach", "module": "left", "tick": 250}], "failures": [{"module": "left", "tick": 500}]},
      "failures: left at tick 500: the robot has no such module then"),
+    ({"morphosis": [{"kind": "detach", "module": "left", "tick": 500}, {"kind": "attach", "module": "left", "tick": 500,
+                                                                        "parent": "spine.a.left"}]},
+     "morphosis: the detach and the attach of left are both at tick 500; give them ticks of different iterations"),
     ({"n_ticks": 10 ** 30}, "n_ticks must be below 100000001, got 1000000000000000000000000000000"),
     # Built in the settings query's callback, it failed there on every query, with no answer.
     ({"serve": ["not", "an", "object"]}, "serve must be an object whose n_ticks is the run's 1000"),
@@ -376,6 +379,26 @@ def test_a_world_json_whose_schedule_cannot_run_stops_at_once(changes, message, 
     path.write_text(json.dumps(a_world_json(**changes)))
     assert world_main(["--run-config", str(path)]) == 2
     assert capsys.readouterr().err.strip() == f"error: {path}: {message}"
+
+
+def test_a_world_json_makes_its_morphosis_in_tick_order_whatever_the_order_of_its_entries():
+    """The world makes the changes by tick, so it must build the robot after each in that order:
+    listed later, an earlier attach was built onto a robot that had lost its left leg already,
+    and the world stopped with a ValueError's traceback at the attach's tick."""
+    from world_sim.__main__ import Schedule
+    from world_sim.morphology import load_morphology
+
+    spec = a_world_json(failures=[], morphosis=[
+        {"kind": "detach", "module": "left", "tick": 500},
+        {"kind": "attach", "module": "extra", "tick": 250, "parent": "spine.a.left"},
+        {"kind": "attach", "module": "tail", "tick": 250, "parent": "extra.b.end"},
+    ])
+    schedule = Schedule.of(spec, load_morphology("type1"))
+    assert [(tick, [(change.kind, change.module) for change, _ in made]) for tick, made in schedule.changes.items()] \
+        == [(250, [("attach", "extra"), ("attach", "tail")]), (500, [("detach", "left")])]
+    after = {tick: [sorted(shape.module_ids) for _, shape in made] for tick, made in schedule.changes.items()}
+    assert after[250][-1] == sorted(["spine", "front", "hind", "left", "right", "extra", "tail"])
+    assert after[500] == [sorted(["spine", "front", "hind", "right", "extra", "tail"])]
 
 
 A_CHECKPOINT = {"module": "front", "seed": 0, "window": 0, "last_tick": 0, "kind": "plus", "theta_run": [0.5] * 9,

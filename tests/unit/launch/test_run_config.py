@@ -60,3 +60,15 @@ def test_learning_freezes_from_the_first_window_at_or_after_the_failures_tick(ti
     config = RunConfig(duration_s=20.0, failures=(Failure("left", time_s),), freeze_on_fail=True)
     assert config.freeze_at_window == window
     assert window * config.ticks_per_window >= config.failure_tick(config.failures[0])
+
+
+def test_changes_are_made_in_the_order_of_their_times_whatever_the_order_they_are_given_in():
+    """A RunConfig built in code need not list its morphosis by time (the command line sorts its
+    options): the robot after each change must be built in the order the changes are made."""
+    from world_sim.morphology import load_morphology
+
+    config = RunConfig(duration_s=30.0, morphosis=(Morphosis("detach", "left", 20.0),
+                                                   Morphosis("attach", "extra", 10.0, "spine.a.left")))
+    made = config.changes(load_morphology("type1"))
+    assert [(change.kind, change.module) for change, _ in made] == [("attach", "extra"), ("detach", "left")]
+    assert "left" in made[0][1].module_ids and "left" not in made[1][1].module_ids
