@@ -126,6 +126,9 @@ def _flag(value: object) -> bool:
 
 WINDOW_KIND = re.compile(r"[a-z][a-z_]{0,31}")
 """A learner's word for a window (plus, minus, random, frozen, …), as Status carries it."""
+UNREPORTED = "unreported"
+"""rewards.csv's kind of a window that no module reported the start of (the zenoh engine's),
+so no learner's."""
 _kind = _matching(WINDOW_KIND.pattern)
 
 

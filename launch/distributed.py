@@ -32,7 +32,8 @@ import zenoh
 
 from bus import keys
 from bus.runtime import EXIT_UNUSABLE, Inbox, Unusable, query, serve_receipts, wait_until_read
-from bus.schema import MAX_REASON_CHARS, STOP, Control, Event, Halt, MessageError, Reward, Settings, Status
+from bus.schema import (MAX_REASON_CHARS, STOP, UNREPORTED, Control, Event, Halt, MessageError, Reward, Settings,
+                        Status)
 from bus.session import (CONNECT_FAILURE, free_tcp_port, host_and_port, loopback_endpoint, open_retrying, zenoh_config,
                          zenoh_error_text)
 from bus.validate import finite_number
@@ -54,8 +55,6 @@ OWN_EXIT_WAIT_S = 10.0
 """Wall seconds, all together, that the children of a complete run get to end on their own."""
 MAX_RESTARTS = 5
 """With --restart-failed, restarts of one process before the run is given up (one that cannot run)."""
-UNREPORTED = "unreported"
-"""rewards.csv's kind of a window that no module reported the start of."""
 
 
 def world_spec(config: RunConfig, morphology: Morphology, run_id: str | None = None) -> dict:

@@ -31,7 +31,7 @@ from world_sim.world import World, tick_timing
 Progress = Callable[[RunRecorder], None]
 STATE_FILE = "state.pkl"
 """A run's whole in-process state at its end, before the last window's reward is used (pickle)."""
-STATE_VERSION = 19
+STATE_VERSION = 20
 """Bumped whenever a pickled object changes its attributes or the bits it computes (2: the world's
 speed limiter and the oscillators cache constants; 3: the oscillator state is one array, the
 limiter has work space; 4: the physics loop compiled whole, the limiter's own solve; 5: the
@@ -44,7 +44,8 @@ torque at top speed; 10: braked steps integrate the positions again from the ste
 from windows it ran from their first tick; 14: each hemisphere has a solid hemisphere's inertia;
 15: SPSA remembers the window it was last aligned to; 16: the controller keeps its last tick;
 17: the world keeps how far its robot reaches; 18: a failing module's servos drive it to its
-lock, World.locking).
+lock, World.locking; 19: the robot model drops its joint list and spawn height; 20: the
+controller keeps its learner's state of the iteration's start).
 tests/unit/launch/test_state_layout.py fails on a change of attributes without a bump."""
 BRANCH_MAY_CHANGE = frozenset({"duration_s", "failures", "freeze_on_fail", "engine"})
 """RunConfig fields a branch may set differently from the run it continues."""

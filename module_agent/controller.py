@@ -10,6 +10,7 @@ The same object runs inside a module process and inside the in-process engine.
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 import traceback
@@ -20,11 +21,11 @@ from typing import TypeVar
 
 import numpy as np
 
-from bus.schema import MESSAGE_COUNT_LIMIT, WINDOW_KIND
+from bus.schema import MESSAGE_COUNT_LIMIT, UNREPORTED, WINDOW_KIND
 from bus.validate import Diverged, RunCannotGoOn, finite_number, missing_keys, require_count
 from module_agent.cpg import AMPLITUDE_RANGE_RAD, N_MOTORS, CpgConfig, ModuleCpg, unscale
 from module_agent.learners import (Learner, SpsaConfig, check_learner_state, check_scaled, checked_theta, freeze,
-                                  restore_learner)
+                                  restore_learner, starts_iteration)
 
 
 @dataclass(frozen=True)
@@ -120,6 +121,9 @@ def _checked_window(learner: Learner, window: int, returned) -> tuple[np.ndarray
     theta_run, kind = returned
     if not (isinstance(kind, str) and WINDOW_KIND.fullmatch(kind)):
         raise _failed(learner, window, f"it calls the window {kind!r}; a window kind must match {WINDOW_KIND.pattern}")
+    if kind == UNREPORTED:
+        raise _failed(learner, window, f"it calls the window {kind!r}, rewards.csv's word for a window no module "
+                                       "reported")
     _check_estimate(learner, window, "window_params")
     try:
         return checked_theta(theta_run, "the θ it runs"), kind
@@ -153,6 +157,17 @@ def _from_learner(learner: Learner, method: str, call: Callable[[], Returned]) -
                             f"{type(err).__name__}: {err}") from err
 
 
+def _checked_state(learner: Learner, window: int) -> dict:
+    """``learner.state()``; LearnerFailed unless it is plain JSON, as a checkpoint is written
+    (a NumPy array or integer in it would stop a module process at its first checkpoint)."""
+    state = _from_learner(learner, "state", learner.state)
+    try:
+        json.dumps(state, sort_keys=True)
+    except (TypeError, ValueError) as err:
+        raise _failed(learner, window, f"its state() is no plain JSON, as a checkpoint needs: {err}") from None
+    return state
+
+
 class ModuleController:
     """neighbours: ids of the modules physically plugged into this one. Coupling terms are
     summed in sorted id order so that every engine computes the same bits."""
@@ -183,6 +198,9 @@ class ModuleController:
         """The last tick run (None: none yet)."""
         self.cpg = ModuleCpg(cpg_config, unscale(learner.theta))
         self.last_window: WindowStart | None = None
+        self.iteration_start_state: dict | None = None
+        """The learner's ``state()`` at the start of the current iteration, what a checkpoint holds:
+        taken in both engines, so that a learner whose state is no JSON fails in either alike."""
 
     def set_neighbours(self, neighbours: list[str]) -> None:
         """A module was plugged into or unplugged from this one."""
@@ -212,13 +230,16 @@ class ModuleController:
         theta_run, self.kind = _checked_window(learner, self.window,
                                                _from_learner(learner, "window_params", learner.window_params))
         self.cpg.set_params(unscale(theta_run))
+        if starts_iteration(self.window):
+            self.iteration_start_state = _checked_state(learner, self.window)
         self.last_window = WindowStart(self.window, self.kind, theta_run, self.learner.theta.copy(), self.learner.iteration)
         return self.last_window
 
     def checkpoint(self) -> dict:
-        """The controller's state as plain JSON-able values (see ``restore``), CHECKPOINT_KEYS."""
+        """The controller's state as plain JSON-able values (see ``restore``), CHECKPOINT_KEYS, at
+        an iteration's start (where module_agent writes it)."""
         return {"window": self.window, "last_tick": self.last_tick, "kind": self.kind,
-                "theta_run": self.last_window.theta_run.tolist(), "learner": self.learner.state(),
+                "theta_run": self.last_window.theta_run.tolist(), "learner": self.iteration_start_state,
                 "cpg": self.cpg.snapshot()}
 
     def restore(self, checkpoint: dict, spsa: SpsaConfig) -> None:

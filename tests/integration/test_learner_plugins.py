@@ -79,12 +79,26 @@ HILL = textwrap.dedent('''
             self.theta = self.theta + 1.0
 
 
+    class Hoarding(Hill):
+        """Its bug: from its first update on, its state holds a NumPy integer, which no
+        checkpoint's JSON can hold (the in-process engine writes none)."""
+
+        name = "hoarding"
+
+        def state(self):
+            return {**super().state(), "best_at": np.int64(self.iteration)} if self.iteration else super().state()
+
+
     def make_stumbling(theta, rng, spsa):
         return Stumbling(theta, rng)
 
 
     def make_wandering(theta, rng, spsa):
         return Wandering(theta, rng)
+
+
+    def make_hoarding(theta, rng, spsa):
+        return Hoarding(theta, rng)
 ''')
 
 
@@ -97,7 +111,7 @@ def plugin_env(tmp_path):
     (site / "hill_plugin-0.1.dist-info" / "METADATA").write_text("Metadata-Version: 2.1\nName: hill-plugin\nVersion: 0.1\n")
     (site / "hill_plugin-0.1.dist-info" / "entry_points.txt").write_text(
         f"[{LEARNER_ENTRY_POINTS}]\nhill = hill_plugin:make_hill\nstumbling = hill_plugin:make_stumbling\n"
-        "wandering = hill_plugin:make_wandering\n")
+        "wandering = hill_plugin:make_wandering\nhoarding = hill_plugin:make_hoarding\n")
     return {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(site), os.environ.get("PYTHONPATH")]))}
 
 
@@ -119,6 +133,8 @@ def test_an_installed_learner_runs_alike_in_both_engines(roombots, tmp_path, plu
 @pytest.mark.parametrize("learner, windows, problem", [
     ("stumbling", 4, "learner 'stumbling' failed in observe (hill_plugin.py:49): KeyError: 'best'"),
     ("wandering", 2, "learner 'wandering', window 1: its estimate θ after observe must lie in [0, 1]"),
+    ("hoarding", 4, "learner 'hoarding', window 2: its state() is no plain JSON, as a checkpoint needs: "
+                    "Object of type int64 is not JSON serializable"),
 ])
 def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_path, plugin_env, learner, windows,
                                                                   problem):
@@ -126,7 +142,8 @@ def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_p
     run ended `completed`, its rewards unreported; in the in-process one it was a traceback.
     Before the Halt message, each module process exited with it, the world locked each as lost,
     and the launcher named the first module in its own order. The wandering learner fails on
-    the run's last reward, which no next window checked."""
+    the run's last reward, which no next window checked. The hoarding one stopped every module
+    process at its checkpoint, and the run ended `completed`."""
     stderrs = fail_alike_in_both_engines(roombots, tmp_path, "--learner", learner, "--duration",
                                          str(windows * RewardConfig.window_s), zenoh_options=PATIENT, env=plugin_env)
     for engine, stderr in stderrs.items():
@@ -137,7 +154,7 @@ def test_a_learner_that_fails_ends_the_run_alike_in_both_engines(roombots, tmp_p
 def test_the_installed_learner_is_a_choice_of_run(plugin_env):
     shown = subprocess.run([sys.executable, "-m", "launch", "run", "--help"], env=plugin_env, capture_output=True,
                            text=True, timeout=60)
-    assert "{spsa,random,frozen,hill,stumbling,wandering}" in shown.stdout
+    assert "{spsa,random,frozen,hill,stumbling,wandering,hoarding}" in shown.stdout
 
 
 def test_a_learners_package_may_import_the_learners_first(plugin_env):

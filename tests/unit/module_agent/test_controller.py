@@ -282,6 +282,11 @@ class Shouting(FrozenLearner):
         return self.theta.copy(), "FROZEN!"
 
 
+class Unheard(FrozenLearner):
+    def window_params(self):
+        return self.theta.copy(), "unreported"
+
+
 class RunningWild(FrozenLearner):
     def window_params(self):
         return self.theta + 2.0, "frozen"
@@ -312,18 +317,34 @@ class Unpaired(FrozenLearner):
         return self.theta.copy()
 
 
+class Hoarding(FrozenLearner):
+    def state(self):
+        return {**super().state(), "kept": np.ones(2)}
+
+
+class Forgetful(FrozenLearner):
+    def state(self):
+        raise RuntimeError("nothing kept")
+
+
 @pytest.mark.parametrize("learner, problem", [
     (Shouting, r"learner 'frozen', window 0: it calls the window 'FROZEN!'; a window kind must match"),
+    (Unheard, r"learner 'frozen', window 0: it calls the window 'unreported', rewards.csv's word for a window no "
+              r"module reported"),
     (RunningWild, r"learner 'frozen', window 0: the θ it runs must lie in \[0, 1\], got \[2.5, "),
     (WanderingOff, r"learner 'frozen', window 0: its estimate θ after observe must lie in \[0, 1\], got \[-0.5, "),
     (Tripping, r"learner 'frozen' failed in observe \(test_controller.py:\d+\): ZeroDivisionError: division by zero"),
     (Listed, r"learner 'frozen', window 0: its estimate θ after observe is a list, not an array of float64"),
     (Singular, r"learner 'frozen' failed in observe \(test_controller.py:\d+\): LinAlgError: Singular matrix"),
     (Unpaired, r"learner 'frozen', window 0: window_params returned array\(\[0.5, .*not a pair \(θ, kind\)"),
+    (Hoarding, r"learner 'frozen', window 0: its state\(\) is no plain JSON, as a checkpoint needs: "
+               r"Object of type ndarray is not JSON serializable"),
+    (Forgetful, r"learner 'frozen' failed in state \(test_controller.py:\d+\): RuntimeError: nothing kept"),
 ])
 def test_a_learner_that_breaks_its_contract_fails_alike_in_any_engine(learner, problem):
     """A window kind that no status message could carry, parameters out of Table 2's ranges (a
-    plugin's bug the oscillators would have run), an exception: one error naming the learner."""
+    plugin's bug the oscillators would have run), a state no checkpoint can hold, an exception:
+    one error naming the learner."""
     controller = ModuleController("m", [], CpgConfig(), learner(START, np.random.default_rng(0)), TICKS, DT)
     with pytest.raises(LearnerFailed, match=problem):
         for tick in range(TICKS + 1):
