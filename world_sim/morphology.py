@@ -167,17 +167,34 @@ def _refuse_unknown_fields(source: str, where: str, entry: dict, known: set[str]
         raise _fail(source, where, f"unknown field(s) {sorted(unknown)} (known: {', '.join(sorted(known))})")
 
 
-class _RepeatedField(Exception):
-    """A JSON object of the file names a field twice (its repr is the message)."""
+class _Fields(dict):
+    """A JSON object of the file, with the first field it names twice (None: none)."""
+
+    repeated: str | None = None
 
 
-def _without_repeated_fields(pairs: list[tuple[str, object]]) -> dict:
-    fields: dict = {}
+def _fields(pairs: list[tuple[str, object]]) -> _Fields:
+    fields = _Fields()
     for key, value in pairs:
-        if key in fields:
-            raise _RepeatedField(repr(key))
+        if key in fields and fields.repeated is None:
+            fields.repeated = key
         fields[key] = value
     return fields
+
+
+def _first_repeated_field(data: object) -> tuple[str, str] | None:
+    """(where, field) of the first object, in the file's order, that names a field twice."""
+    unvisited = [("top level", data)]
+    while unvisited:
+        where, value = unvisited.pop()
+        if isinstance(value, _Fields) and value.repeated is not None:
+            return where, value.repeated
+        if isinstance(value, dict):
+            inner = [(key if where == "top level" else f"{where}.{key}", item) for key, item in value.items()]
+        else:
+            inner = [(f"{where}[{i}]", item) for i, item in enumerate(value)] if isinstance(value, list) else []
+        unvisited += reversed(inner)
+    return None
 
 
 def parse_morphology(data: object, source: str = "<memory>") -> Morphology:
@@ -299,13 +316,14 @@ def load_morphology(spec: str) -> Morphology:
         except OSError as err:
             raise MorphologyError(f"{source}: cannot be read: {err.strerror or err}") from None
     try:
-        data = json.loads(text, object_pairs_hook=_without_repeated_fields)
-    except _RepeatedField as err:  # the last one would win silently, and build another robot
-        raise MorphologyError(f"{source}: the field {err} appears twice in one object") from None
+        data = json.loads(text, object_pairs_hook=_fields)
     except json.JSONDecodeError as err:
         raise MorphologyError(f"{source}: not valid JSON: {err}") from None
     except RecursionError:
         raise MorphologyError(f"{source}: not a morphology: its JSON nests too deep to read") from None
+    if repeated := _first_repeated_field(data):  # the last one would win silently, and build another robot
+        where, field = repeated
+        raise _fail(source, where, f"the field {field!r} appears twice in one object")
     return parse_morphology(data, source)
 
 

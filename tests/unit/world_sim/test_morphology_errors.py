@@ -166,11 +166,19 @@ def test_overlapping_modules(tmp_path):
         assert "l1" in message and "l2" in message and "overlap" in message
 
 
-def test_a_field_named_twice_in_one_object_is_refused(tmp_path):
-    """json.loads keeps the last, so the file would build another robot than it seems to say."""
+@pytest.mark.parametrize("text, where, field", [
+    ('{"modules": [{"id": "a"}, {"id": "b", "id": "c"}], "connections": []}', "modules[1]", "id"),
+    ('{"modules": [{"id": "a"}], "modules": [{"id": "b"}]}', "top level", "modules"),
+    ('{"modules": [{"id": "a"}, {"id": "b"}], "connections": [{"connectors": ["a.b.end", "b.a.end"], "rotation": 0, '
+     '"rotation": 1}]}', "connections[0]", "rotation"),
+    ('{"name": {"x": 1, "x": 2}, "modules": [{"id": "a", "id": "b"}]}', "name", "x"),  # the first in the file
+])
+def test_a_field_named_twice_in_one_object_is_refused_naming_the_entry(text, where, field, tmp_path):
+    """json.loads keeps the last, so the file would build another robot than it seems to say.
+    The message named no entry, where every other one of a file does."""
     path = tmp_path / "twice.json"
-    path.write_text('{"modules": [{"id": "a"}, {"id": "b", "id": "c"}], "connections": []}')
-    with pytest.raises(MorphologyError, match=re.escape(f"{path}: the field 'id' appears twice in one object")):
+    path.write_text(text)
+    with pytest.raises(MorphologyError, match=re.escape(f"{path}: {where}: the field {field!r} appears twice in one object")):
         load_morphology(str(path))
 
 
