@@ -70,7 +70,10 @@ def test_invalid_json_is_named(tmp_path):
     (["--settle", "2.4999999999"],  # shorter than the window, as long in ticks: no reward would ever come
      "--settle (2.4999999999) leaves no tick of the 2.5 s window measured at a control period of 0.02 s"),
     (["--duration", "1"], "--duration must hold at least one 2.5 s window, got 1.0"),
-    (["--control-period", "0.003"], "--control-period must be a whole number of physics steps"),
+    (["--control-period", "0.003"], "--control-period (0.003 s) must be a whole number of physics steps, "
+                                    "--physics-step (0.002 s)"),
+    (["--physics-step", "0.003"], "--control-period (0.02 s) must be a whole number of physics steps, "
+                                  "--physics-step (0.003 s)"),
     (["--duration", "20", "--fail", "ghost@1"], "--fail names module 'ghost', which type1 does not have"),
     (["--duration", "20", "--fail", "spine@5", "--fail", "spine@10"], "--fail names module 'spine' more than once"),
     (["--freeze-on-fail"], "--freeze-on-fail: only with --fail (without a failure nothing is frozen)"),
@@ -89,7 +92,7 @@ def test_invalid_json_is_named(tmp_path):
     (["--duration", "inf"], "--duration: must be a number > 0, got 'inf'"),
     (["--window", "1e-10"], "--window must be at least one control period (0.02 s), got 1e-10"),
     (["--duration", "1e12"], "--duration must be at most 2e+06 s (1e+08 control ticks), got 1e+12"),
-    (["--physics-step", "0.03"], "--physics contact_timeconst_s must be >= 2 * --physics-step, got 0.01"),
+    (["--physics-step", "0.03"], "--physics contact_timeconst_s (0.01 s) must be at least 2 * --physics-step (0.03 s)"),
     (["--physics-step", "1e-300"], "--physics-step 1e-300 s makes 2e+298 physics steps per control period"),
     (["--seed", "1.5"], "--seed: must be an integer >= 0, got '1.5'"),
     (["--servo-velocity-gain", "0"], "--servo-velocity-gain: must be a number > 0, got '0'"),

@@ -123,9 +123,9 @@ def test_connectors_of_type1_spine():
 def test_physics_config_rejects_bad_values():
     for kwargs in ({"timestep_s": 0.0}, {"restitution": 1.0}, {"friction": -1.0}, {"contact_timeconst_s": 0.001}):
         [name] = kwargs
-        with pytest.raises(ValueError, match=f"^{name} must"):
+        with pytest.raises(ValueError, match=rf"^{name} (\([^)]*\) )?must"):
             PhysicsConfig(**kwargs)
-    with pytest.raises(ValueError, match="^control_period_s must be a whole number of physics steps"):
+    with pytest.raises(ValueError, match=r"^control_period_s \(0.003 s\) must be a whole number of physics steps, timestep_s \(0.002 s\)$"):
         WorldConfig(control_period_s=0.003)  # not a whole number of 2 ms steps
     for settle_s in (float("nan"), float("inf"), 1e300, -1.0):  # 1e300: years of physics before tick 0
         with pytest.raises(ValueError, match=r"settle_s must be in \[0, 600\] s"):
