@@ -328,6 +328,19 @@ def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | No
             logger.warning("the learner %r (%s) is left out: %s", entry.name, entry.value, why)
             continue
         LEARNERS[entry.name] = _loaded_when_used(entry)
+        if (dist := getattr(entry, "dist", None)) is not None:  # None for an EntryPoint made by hand
+            _PACKAGE_OF_LEARNER[entry.name] = (dist.name, dist.version)
+
+
+_PACKAGE_OF_LEARNER: dict[str, tuple[str, str]] = {}
+"""An installed learner's distribution and its version, by learner name."""
+
+
+def learner_package(name: str) -> tuple[str, str] | None:
+    """(distribution, version) of the installed package that gives the learner ``name``, whose
+    code decides a run's bits as this project's does; None for a learner of this project, or of
+    none that importlib knows."""
+    return _PACKAGE_OF_LEARNER.get(name)
 
 
 def _loaded_when_used(entry: importlib.metadata.EntryPoint) -> LearnerFactory:
