@@ -254,6 +254,7 @@ class ModuleController:
         if checkpoint["learner"]["name"] != expected:
             raise ValueError(f"it holds a {checkpoint['learner']['name']} learner, where this run's module runs {expected}")
         self.learner = restore_learner(checkpoint["learner"], spsa)
+        self.iteration_start_state = checkpoint["learner"]
         self.window, self.kind = int(checkpoint["window"]), checkpoint["kind"]
         last_tick = int(checkpoint["last_tick"])
         if last_tick // self.ticks_per_window != self.window:

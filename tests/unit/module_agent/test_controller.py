@@ -252,6 +252,18 @@ def test_a_restarted_module_goes_on_from_its_checkpoint_but_not_from_the_window_
     assert resumed.learner.theta.tolist() == twin.learner.theta.tolist()
 
 
+@pytest.mark.parametrize("learner", ["spsa", "random", "frozen"])
+def test_a_controller_restored_from_a_checkpoint_gives_that_checkpoint_again(learner):
+    settings = ControllerSettings(learner, 1, 10, 0.02)
+    original = build_controller("m", [], settings)
+    for tick in range(41):
+        original.on_tick(tick, {}, reward_at(tick))
+    checkpoint = json.loads(json.dumps(original.checkpoint()))
+    resumed = build_controller("m", [], settings)
+    resumed.restore(checkpoint, settings.spsa)
+    assert json.loads(json.dumps(resumed.checkpoint())) == checkpoint
+
+
 def test_a_checkpoint_written_after_missed_ticks_resumes_the_oscillators_at_robot_time():
     """A module that missed the first ticks of an even window checkpoints at the first tick it
     ran; resumed from it, its oscillators must run on from that tick, not from the window's
