@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from module_agent.cpg import N_PARAMS, CpgConfig, ModuleCpg, MotorParams, unscale
+from module_agent.cpg import MAX_SUBSTEPS, N_PARAMS, CpgConfig, ModuleCpg, MotorParams, unscale
 
 DT = 0.02  # control period (s)
 PI = math.pi
@@ -124,6 +124,35 @@ def test_coupled_clocks_synchronise():
     assert math.hypot(*a.clock_state) == pytest.approx(1.0, rel=0.01)
 
 
+@pytest.mark.parametrize("phi", [1.0, -0.5])
+def test_a_clock_with_a_clock_clock_phase_settles_that_far_behind_its_neighbour(phi):
+    """Eq. 3 pulls oscillator i to θ_i = θ_j − φ_ij: with φ_cc = φ on one module and −φ on its
+    neighbour (one consistent phase offset), the first clock lags the second by φ. A sign
+    slip would make it lead instead, and every robot run with a nonzero φ_cc would differ."""
+    params = unscale(np.full(N_PARAMS, 0.5))
+    a = ModuleCpg(CpgConfig(phase_clock_clock_rad=phi), params, initial_phase_rad=0.0)
+    b = ModuleCpg(CpgConfig(phase_clock_clock_rad=-phi), params, initial_phase_rad=2.0)
+    for _ in range(round(20.0 / DT)):
+        state_a, state_b = a.clock_state, b.clock_state  # states of the previous tick, as in a robot
+        a.step(DT, [state_b])
+        b.step(DT, [state_a])
+    phase_a, phase_b = (math.atan2(y, x) for x, y in (a.clock_state, b.clock_state))
+    assert wrap(phase_a - phase_b) == pytest.approx(-phi, abs=0.02)
+
+
+@pytest.mark.parametrize("substeps", [2, 7])
+def test_more_substeps_per_period_integrate_the_same_oscillators(substeps):
+    """substeps refines the integrator's step within one control period; it must not change
+    the period each step covers (at 0.8 Hz the trajectory is the one of a single RK4 step)."""
+    params = unscale(np.array([0.5, 0.3, 0.9, 0.6, 0.7, 0.1, 0.4, 0.5, 0.8]))
+    coarse = ModuleCpg(CpgConfig(), params, initial_phase_rad=0.3)
+    fine = ModuleCpg(CpgConfig(substeps=substeps), params, initial_phase_rad=0.3)
+    for _ in range(round(20.0 / DT)):
+        coarse.step(DT, [(0.5, 0.5)])
+        fine.step(DT, [(0.5, 0.5)])
+        np.testing.assert_allclose(fine.state, coarse.state, atol=1e-3)
+
+
 def test_amplitude_zero_is_safe():
     offsets = (0.3, -0.2, 0.0)
     params = MotorParams((0.0, 0.0, 0.0), (0.5, -3.0, PI), offsets)
@@ -187,9 +216,15 @@ def test_unscale_rejects_wrong_shape(shape):
 
 @pytest.mark.parametrize(
     "kwargs", [{"frequency_hz": 0.0}, {"gamma": -1.0}, {"clock_radius": 0.0}, {"w_clock_motor": -0.1}, {"substeps": 0},
-               {"clock_radius": 1e200}, {"frequency_hz": 1e308}]  # μ = 1e400 or ω = 6e308 overflow
+               {"substeps": MAX_SUBSTEPS + 1}, {"clock_radius": 1e200}, {"frequency_hz": 1e308}]  # μ = 1e400 or ω = 6e308 overflow
 )
 def test_cpg_config_rejects_bad_values(kwargs):
     [name] = kwargs
     with pytest.raises(ValueError, match=f"^{name} must"):
         CpgConfig(**kwargs)
+
+
+def test_cpg_config_takes_up_to_max_substeps():
+    """The documented bound (1 to 1000 RK4 steps per period) is inclusive: --cpg substeps=1000 runs."""
+    assert MAX_SUBSTEPS == 1000
+    assert CpgConfig(substeps=MAX_SUBSTEPS).substeps == 1000
