@@ -405,8 +405,13 @@ def a_checkpoint(learner) -> dict:
     (("learner", "rng"), {"bit_generator": "MT19937"}, "learner.rng must be the state of a PCG64 random stream"),
     (("learner", "rng", "has_uint32"), 10 ** 400, "learner.rng must be the state of a PCG64 random stream"),
     (("learner", "delta"), [0.5] * 9, "learner.delta must be 9 values of ±1"),
+    (("learner", "delta"), [1.0] * 8 + [0.0], "learner.delta must be 9 values of ±1"),  # ĝ would divide by 0
     (("learner", "reward_plus"), float("inf"), "learner.reward_plus must be a finite number or null"),
     (("learner", "kind"), "frozen", "learner.kind must be plus or minus"),
+    # A random search's: a best reward of +inf no window could ever beat, a θ to run outside the box.
+    (("learner", "best_reward"), float("inf"), "learner.best_reward must be a finite number or -Infinity"),
+    (("learner", "current"), [0.5] * 8 + [1.5], "learner.current must be 9 numbers in [0, 1]"),
+    (("learner", "current"), [-0.1] + [0.5] * 8, "learner.current must be 9 numbers in [0, 1]"),
 ])
 def test_a_checkpoint_out_of_shape_or_range_is_refused_naming_the_field(field, value, problem):
     """Read back from a file it could hold anything: a cpg state of 3 values would reach the
@@ -414,7 +419,10 @@ def test_a_checkpoint_out_of_shape_or_range_is_refused_naming_the_field(field, v
     set-points."""
     from module_agent.controller import check_checkpoint
 
-    checkpoint = a_checkpoint(SpsaLearner(START, np.random.default_rng(2), SpsaConfig()))
+    random_search_field = field[:1] == ("learner",) and field[-1] in ("best_reward", "current")
+    learner = (RandomSearchLearner(START, np.random.default_rng(2)) if random_search_field
+               else SpsaLearner(START, np.random.default_rng(2), SpsaConfig()))
+    checkpoint = a_checkpoint(learner)
     check_checkpoint(checkpoint)
     target = checkpoint
     for key in field[:-1]:

@@ -183,6 +183,19 @@ def test_random_search_best_so_far_and_fresh_windows():
     assert sum(r == max(rewards[: i + 1]) for i, r in enumerate(rewards)) >= 3
 
 
+def test_random_search_keeps_the_first_theta_of_a_tied_best_reward():
+    """The estimate is the best θ seen *so far*: a later window that only equals the best
+    reward (a robot that does not move scores 0.0 again and again) must not replace it."""
+    learner = RandomSearchLearner(MID, np.random.default_rng(7))
+    first, _ = learner.window_params()
+    learner.observe(0.2)
+    tied, _ = learner.window_params()
+    learner.observe(0.2)
+    assert not np.array_equal(first, tied)
+    np.testing.assert_array_equal(learner.theta, first)
+    assert learner.best_reward == 0.2
+
+
 def aligned_window(learner: SpsaLearner, window: int, reward: float | None) -> str:
     """Run one robot window as a controller does; reward None: it never arrived."""
     learner.align(window)
