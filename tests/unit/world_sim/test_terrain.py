@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from world_sim.model_builder import PhysicsConfig
+from world_sim.module_geometry import SPHERE_RADIUS_M
 from world_sim.morphology import load_morphology
 from world_sim.world import World, WorldConfig
 from world_sim.terrain import Terrain
@@ -117,6 +118,21 @@ def test_flat_terrain_never_recentres():
     assert world.data.qpos[0] > 49.0
     np.testing.assert_array_equal(world.offset_xy, [0.0, 0.0])
     assert world.com_xy()[0] > 49.0
+
+
+@pytest.mark.parametrize("radius_m", [SPHERE_RADIUS_M, 0.2])
+def test_max_height_near_is_the_highest_ground_within_the_radius(radius_m):
+    """The world lifts a robot so that no sphere of it starts in the ground: the height it
+    uses must be the disc's highest point (to the grid's step times the steepest slope), not
+    one of a few points, an average, nor a higher point outside the disc."""
+    terrain = Terrain(amplitude_m=0.15)
+    tolerance = terrain.steepest_slope * radius_m / 10  # the slope over one step of the 21-point grid
+    radii = radius_m * np.sqrt(np.linspace(0.0, 1.0, 200))  # dense and uniform over the disc
+    angles = np.linspace(0.0, 2 * math.pi, 721)
+    rr, aa = np.meshgrid(radii, angles)
+    for x, y in np.random.default_rng(1).uniform(-2.5, 2.5, (30, 2)):
+        dense_max = float(terrain.height(x + rr * np.cos(aa), y + rr * np.sin(aa)).max())
+        assert dense_max - tolerance <= terrain.max_height_near(x, y, radius_m) <= dense_max + tolerance, (x, y)
 
 
 def test_robot_spawns_above_rough_ground(rough_world):
