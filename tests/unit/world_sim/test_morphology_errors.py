@@ -63,6 +63,18 @@ BROKEN = {
         {"modules": [{"id": "a"}, {"id": "b", "pose": [0, 7, 0]}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
         ["modules[1]", "pose"],
     ),
+    "pose_past_three": (
+        {"modules": [{"id": "a"}, {"id": "b", "pose": [0, 0, 4]}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
+        ["modules[1] (b)", "pose must be three integers in [-3, 3], got [0, 0, 4]"],
+    ),
+    "pose_below_minus_three": (
+        {"modules": [{"id": "a"}, {"id": "b", "pose": [-4, 0, 0]}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
+        ["modules[1] (b)", "pose must be three integers in [-3, 3], got [-4, 0, 0]"],
+    ),
+    "module_without_id": (
+        {"modules": [{"id": "a"}, {"pose": [0, 1, 0]}], "connections": []},
+        ["modules[1]", "must be an object with an 'id'"],
+    ),
     "pose_of_booleans": (
         {"modules": [{"id": "a"}, {"id": "b", "pose": [0, True, 0]}], "connections": [{"connectors": ["a.a.end", "b.a.end"]}]},
         ["modules[1]", "pose"],
@@ -80,6 +92,10 @@ BROKEN = {
             ]
         },
         ["connections[1]", "rotation"],
+    ),
+    "rotation_past_three": (
+        {"modules": [{"id": "a"}, {"id": "b"}], "connections": [{"connectors": ["a.a.end", "b.a.end"], "rotation": 4}]},
+        ["connections[0]", "rotation must be an integer 0-3, got 4"],
     ),
     "unknown_root": (
         spine_with_legs(*GOOD) | {"root": "tail"},
@@ -140,6 +156,25 @@ def test_good_document_parses():
     assert morphology.module_ids == ("spine", "l1", "l2", "l3")
     assert morphology.neighbours()["spine"] == ["l1", "l2", "l3"]
     build_robot(morphology, Terrain())  # no overlap either
+
+
+def test_a_document_without_a_root_is_rooted_at_its_first_module():
+    """The root anchors the robot (and cannot be detached): a file that names none gets the
+    module it lists first, whatever the order of its connections."""
+    document = spine_with_legs(*GOOD)
+    del document["root"]
+    assert parse_morphology(document, "rootless.json").root == "spine"
+    document["modules"].reverse()
+    assert parse_morphology(document, "rootless.json").root == "l3"
+
+
+def test_poses_of_plus_or_minus_three_steps_and_rotation_three_are_accepted():
+    """The ends of the documented ranges, pose [-3, 3] and rotation 0-3, are valid values."""
+    document = {"modules": [{"id": "a", "pose": [3, -3, 3]}, {"id": "b", "pose": [-3, 3, -3]}],
+                "connections": [{"connectors": ["a.a.end", "b.a.end"], "rotation": 3}]}
+    morphology = parse_morphology(document, "ends.json")
+    assert [m.pose for m in morphology.modules] == [(3, -3, 3), (-3, 3, -3)]
+    assert morphology.connections[0].rotation == 3
 
 
 OVERLAPPING = {
