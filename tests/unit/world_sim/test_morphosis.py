@@ -9,7 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from world_sim.morphology import MorphologyError, load_morphology
+from world_sim.morphology import MorphologyError, load_morphology, parse_morphology
+from world_sim.morphosis import Change, change_event
 from world_sim.terrain import Terrain
 from world_sim.world import LIFT_TOLERANCE_M, World, WorldConfig
 
@@ -196,3 +197,35 @@ def test_a_morphology_that_is_not_one_module_more_or_less_is_refused():
 def test_impossible_edits_say_why(edit, message):
     with pytest.raises(MorphologyError, match=message):
         edit()
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda: Change("atach", "extra", 100, "spine.a.left"), r"^a change's kind must be one of attach, detach, got 'atach'$"),
+    (lambda: Change("detach", "left", 100, "spine.a.left"), "an attachment needs a parent connector and a detachment none"),
+    (lambda: Change("attach", "extra", 100), "an attachment needs a parent connector and a detachment none"),
+], ids=["misspelt-kind", "detach-with-parent", "attach-without-parent"])
+def test_a_change_of_an_unknown_kind_or_with_the_wrong_parent_is_refused(change, message):
+    """A misspelt kind would otherwise be taken for a detachment (apply's else), and a
+    parent given to a detachment would be silently dropped: the command was not what was meant."""
+    with pytest.raises(ValueError, match=message):
+        change()
+
+
+def test_an_attached_module_plugs_in_unrotated_as_a_file_with_rotation_0_would_have_it():
+    """--attach gives no rotation: the robot it makes is the one a morphology file describes
+    with that connection written with rotation 0, so a run can be reproduced from a file."""
+    attached = Change("attach", "extra", 100, "spine.a.left").apply(TYPE1)
+    document = TYPE1.to_dict()
+    document["modules"].append({"id": "extra", "pose": [0, 0, 0]})
+    document["connections"].append({"connectors": ["spine.a.left", "extra.a.end"], "rotation": 0})
+    assert attached.to_dict() == parse_morphology(document, "type1_plus_extra.json").to_dict()
+
+
+def test_an_attachments_event_names_its_parent_and_a_detachments_none():
+    """events.jsonl's module_attached has module, tick, neighbours and parent; module_detached
+    has no parent field (docs/wire.md): a reader tells the two apart by it."""
+    attach = Change("attach", "extra", 100, "spine.a.left")
+    assert change_event(attach, PLUS) == {"module": "extra", "tick": 100, "neighbours": PLUS.neighbours(),
+                                          "parent": "spine.a.left"}
+    detach = Change("detach", "extra", 200)
+    assert change_event(detach, TYPE1) == {"module": "extra", "tick": 200, "neighbours": TYPE1.neighbours()}
