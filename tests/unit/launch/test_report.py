@@ -106,6 +106,7 @@ def test_convergence_time_with_noise_and_a_flat_series():
     t = np.arange(1, 301) * 4.0
     v = np.ones(300)
     assert convergence_time(t, v, 100) == t[99]  # a flat series has converged once the window is full
+    assert convergence_time(t, np.zeros(300), 100) == t[99]  # also at 0: a robot that never moved
     rng = np.random.default_rng(0)
     ramp = np.minimum(np.arange(300) / 100, 1.0) + rng.normal(0, 0.01, 300)
     assert 4.0 * 150 <= convergence_time(t, ramp, 100) <= 4.0 * 200
@@ -123,6 +124,24 @@ def test_statistics_need_two_trials():
     assert mean_std([])[2] == 0
     assert math.isnan(welch_p([1.0], [2.0, 3.0]))
     assert welch_p([1.0, 1.1, 0.9], [5.0, 5.2, 4.8]) < 0.001
+
+
+def test_welch_p_does_not_pool_the_variances_of_groups_of_unequal_size_and_spread():
+    """The report's P-values compare conditions of different spreads (random search's best
+    gaits against SPSA's): Welch's test, whose degrees of freedom come from each group's own
+    variance. The value is computed here by the Welch–Satterthwaite formula; pooling the
+    variances (Student's test) would give 0.14 for these groups instead of 0.052."""
+    from scipy import stats
+
+    a = [1.0, 1.4, 0.7, 1.2, 0.9]
+    b = [2.1, 0.3, 3.5, 1.8, -0.4, 2.9, 1.1, 2.6, 3.8, 2.4]
+    va, vb = np.var(a, ddof=1) / len(a), np.var(b, ddof=1) / len(b)
+    t = (np.mean(a) - np.mean(b)) / math.sqrt(va + vb)
+    df = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    expected = 2 * stats.t.sf(abs(t), df)
+    assert welch_p(a, b) == pytest.approx(expected, rel=1e-9)
+    assert welch_p(a + [math.nan], b) == pytest.approx(expected, rel=1e-9)  # a trial without the number
+    assert 0.05 < expected < 0.06
 
 
 def test_rows_format_ours_and_say_plainly_how_they_compare():
