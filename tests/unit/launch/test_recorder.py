@@ -1,6 +1,7 @@
 """RunRecorder: summary.json's timing (the real-time factor counts from tick 0, start-up apart) and its files."""
 
 import errno
+import itertools
 import json
 import os
 import time
@@ -8,7 +9,8 @@ import time
 import numpy as np
 import pytest
 
-from launch.recorder import FALL_SPILL_S, REWARD_COLUMNS, THETA_COLUMNS, OutDirBusy, RunRecorder, run_in_progress
+from launch.recorder import (FALL_SPILL_S, REWARD_COLUMNS, THETA_COLUMNS, OutDirBusy, RunRecorder, run_in_progress,
+                             windows_with_posture_change)
 from world_sim.world import tick_timing
 
 
@@ -69,6 +71,9 @@ def test_the_robot_time_heard_until_is_the_latest_reward_or_event(tmp_path):
     assert recorder.heard_until_s == 3.14
     recorder.reward(1, 5.0, 0.1, "minus")
     assert recorder.heard_until_s == 5.0
+    recorder.event(7.0, "module_lost", module="left")
+    recorder.event(6.0, "module_unresponsive", module="hind")  # recorded late, of an earlier time
+    assert recorder.heard_until_s == 7.0, "what was heard until does not roll back"
 
 
 def test_an_events_time_is_written_without_the_float_noise_of_tick_times_control_period(tmp_path):
@@ -126,16 +131,29 @@ def test_the_best_upright_window_leaves_out_windows_that_score_a_fall(tmp_path):
 
 
 def test_the_online_velocity_is_the_mean_of_the_last_100_whole_iterations(tmp_path):
-    """201 windows are 100 iterations and a lone window, which is no iteration and not counted;
-    one window alone is none."""
+    """261 windows are 130 iterations and a lone window, which is no iteration and not counted:
+    the mean is over iterations 30-129 (the paper's online velocity: 100 iterations, 400 to
+    500), 50 of 0.1 m/s and 50 of 0.3 m/s, none of the first 30's 0.9. One window alone is none."""
     recorder = RunRecorder(tmp_path / "a", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
-    for window in range(201):
-        recorder.reward(window, 2.5 * (window + 1), 0.1 if window < 200 else 0.5, "plus")
+    for window in range(261):
+        iteration = window // 2
+        reward = 0.5 if window == 260 else 0.9 if iteration < 30 else 0.1 if iteration < 80 else 0.3
+        recorder.reward(window, 2.5 * (window + 1), reward, "plus")
     summary = recorder.close()
-    assert summary["iterations"] == 100 and summary["online_velocity_cm_s"] == pytest.approx(10.0)
+    assert summary["iterations"] == 130 and summary["online_velocity_cm_s"] == pytest.approx(20.0)
     lone = RunRecorder(tmp_path / "b", {"run": {}}, windows_per_iteration=2, measured_s=2.5)
     lone.reward(0, 2.5, 0.1, "plus")
     assert lone.close()["online_velocity_cm_s"] is None
+
+
+@pytest.mark.parametrize("changes_s", list(itertools.permutations([1.0, 9.0, 14.0])))
+def test_the_windows_that_score_a_fall_do_not_depend_on_the_order_the_falls_came_in(changes_s):
+    """Falls are scored from the times the recorder was given, which need not be in time
+    order (events of several processes, a branch's restored ones): each window (measured 2.5 s, ending every 2.5 s) scores the falls in its measured
+    part or within FALL_SPILL_S after it, whatever the order of the list."""
+    t_end_s = [2.5, 5.0, 7.5, 10.0, 12.5, 15.0]
+    expected = [True, False, False, True, False, True]  # 1.0 in window 0, 9.0 in 3, 14.0 in 5
+    assert windows_with_posture_change(t_end_s, 2.5, list(changes_s)).tolist() == expected
 
 
 def test_an_iteration_with_a_window_missing_is_no_iteration_and_pairs_no_others(tmp_path):
