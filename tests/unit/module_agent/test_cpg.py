@@ -228,3 +228,12 @@ def test_cpg_config_takes_up_to_max_substeps():
     """The documented bound (1 to 1000 RK4 steps per period) is inclusive: --cpg substeps=1000 runs."""
     assert MAX_SUBSTEPS == 1000
     assert CpgConfig(substeps=MAX_SUBSTEPS).substeps == 1000
+
+
+def test_cpg_config_defaults_are_table_1():
+    """A run without --cpg runs the paper's oscillators (Table 1a; README, "Reading the paper
+    as a specification"): 0.8 Hz, γ = 1, clock-clock coupling 5 at φ = 0, clock→motor 5,
+    motor→clock 1.5; and this project's choices, a clock of radius 1 and one RK4 step per
+    control period."""
+    assert CpgConfig() == CpgConfig(frequency_hz=0.8, gamma=1.0, clock_radius=1.0, w_clock_clock=5.0,
+                                    w_clock_motor=5.0, w_motor_clock=1.5, phase_clock_clock_rad=0.0, substeps=1)

@@ -143,6 +143,13 @@ def test_spsa_same_seed_same_sequence_different_seed_different_delta():
     assert len({tuple(d) for d in deltas_a}) > 1
 
 
+def test_spsa_config_defaults_are_the_documented_gains():
+    """Table 1b's c = 0.025 (Type 1's) and ε = 5 % of the range, and a = 0.03 per (m/s): the
+    paper's a = 0.00015 names no unit, and 0.03 is this project's measured choice (README,
+    "Reading the paper as a specification"; docs/tuning.md)."""
+    assert SpsaConfig() == SpsaConfig(gain_a=0.03, perturbation_c=0.025, max_step=0.05)
+
+
 def test_spsa_config_rejects_bad_values():
     for kwargs in ({"gain_a": 0.0}, {"perturbation_c": -0.1}, {"max_step": 0.0}, {"perturbation_c": 0.5}):
         [name] = kwargs
