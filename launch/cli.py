@@ -226,8 +226,7 @@ def _config_from_args(args: argparse.Namespace) -> tuple[RunConfig, Morphology]:
         raise ValueError(f"--fail names module {twice[0]!r} more than once")
     if args.freeze_on_fail and not failures:
         raise ValueError("--freeze-on-fail: only with --fail (without a failure nothing is frozen)")
-    morphosis = tuple(sorted((*map(Morphosis.parse_attach, args.attach), *map(Morphosis.parse_detach, args.detach)),
-                             key=lambda change: change.time_s))
+    morphosis = (*map(Morphosis.parse_attach, args.attach), *map(Morphosis.parse_detach, args.detach))
     c = args.spsa_c if args.spsa_c is not None else default_perturbation_c(len(morphology.modules))
     physics = PhysicsConfig(timestep_s=args.physics_step, position_gain_1_s=args.servo_position_gain,
                             velocity_gain_nm_s=args.servo_velocity_gain, **dict(args.physics))

@@ -102,9 +102,12 @@ class RunConfig:
     initial_theta: dict[str, tuple[float, ...]] | None = None
     """Scaled θ to start each named module's learner at (default: 0.5 everywhere)."""
     morphosis: tuple[Morphosis, ...] = ()
-    """Modules attached and detached while the robot runs, in time order."""
+    """Modules attached and detached while the robot runs, kept in the order they are made: of
+    their times, attachments first at equal times (so a module can plug into one attached then)."""
 
     def __post_init__(self) -> None:
+        made_in_order = sorted(self.morphosis, key=lambda change: (change.time_s, change.kind != "attach"))
+        object.__setattr__(self, "morphosis", tuple(made_in_order))
         if self.learner not in LEARNERS:
             raise ValueError(f"learner must be one of {', '.join(LEARNERS)}, got {self.learner!r}")
         if self.engine not in ENGINES:
@@ -156,10 +159,9 @@ class RunConfig:
         return max(1, math.ceil(change.time_s / self.control_period_s / per_iteration - 1e-9)) * per_iteration
 
     def changes(self, morphology: Morphology) -> list[tuple[Change, Morphology]]:
-        """Every change at its tick with the morphology after it, in tick order; ValueError or
+        """Every change at its tick with the morphology after it, in order; ValueError or
         MorphologyError if one cannot be made or falls after the run's end."""
-        changes = sorted((Change(c.kind, c.module, self.morphosis_tick(c), c.parent) for c in self.morphosis),
-                         key=lambda change: change.tick)
+        changes = [Change(c.kind, c.module, self.morphosis_tick(c), c.parent) for c in self.morphosis]
         if repeat := first_repeat(changes):
             first, change = repeat
             raise ValueError(f"--{first.kind} {change.module} and --{change.kind} {change.module} both take effect at "

@@ -79,8 +79,8 @@ class PhysicsConfig:
                     f"in [0, torque_limit_nm = {self.torque_limit_nm}]")
         require(self, ("restitution",), lambda restitution: 0 <= restitution < 1, "in [0, 1)")
         if self.contact_timeconst_s < 2 * self.timestep_s:
-            raise ValueError(f"contact_timeconst_s ({self.contact_timeconst_s:g} s) must be at least 2 * timestep_s "
-                             f"({self.timestep_s:g} s)")
+            raise ValueError(f"contact_timeconst_s ({self.contact_timeconst_s} s) must be at least 2 * timestep_s "
+                             f"({self.timestep_s} s)")
 
     @property
     def drive_torque_at_max_speed_nm(self) -> float:

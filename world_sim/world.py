@@ -71,8 +71,8 @@ class WorldConfig:
         object.__setattr__(self, "settle_s", float(self.settle_s))
         ratio = self.control_period_s / self.physics.timestep_s
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-            raise ValueError(f"control_period_s ({self.control_period_s:g} s) must be a whole number of physics steps, "
-                             f"timestep_s ({self.physics.timestep_s:g} s)")
+            raise ValueError(f"control_period_s ({self.control_period_s} s) must be a whole number of physics steps, "
+                             f"timestep_s ({self.physics.timestep_s} s)")
         if round(ratio) > MAX_PHYSICS_STEPS_PER_TICK:
             raise ValueError(f"timestep_s {self.physics.timestep_s:g} s makes {ratio:.3g} physics steps per control "
                              f"period (control_period_s {self.control_period_s:g} s); at most {MAX_PHYSICS_STEPS_PER_TICK}")

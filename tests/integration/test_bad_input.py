@@ -74,6 +74,8 @@ def test_invalid_json_is_named(tmp_path):
                                     "--physics-step (0.002 s)"),
     (["--physics-step", "0.003"], "--control-period (0.02 s) must be a whole number of physics steps, "
                                   "--physics-step (0.003 s)"),
+    (["--control-period", "0.0200000001"], "--control-period (0.0200000001 s) must be a whole number of physics "
+                                           "steps, --physics-step (0.002 s)"),  # not rounded to look whole
     (["--duration", "20", "--fail", "ghost@1"], "--fail names module 'ghost', which type1 does not have"),
     (["--duration", "20", "--fail", "spine@5", "--fail", "spine@10"], "--fail names module 'spine' more than once"),
     (["--freeze-on-fail"], "--freeze-on-fail: only with --fail (without a failure nothing is frozen)"),

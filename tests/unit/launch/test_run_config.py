@@ -68,7 +68,13 @@ def test_changes_are_made_in_the_order_of_their_times_whatever_the_order_they_ar
     from world_sim.morphology import load_morphology
 
     config = RunConfig(duration_s=30.0, morphosis=(Morphosis("detach", "left", 20.0),
-                                                   Morphosis("attach", "extra", 10.0, "spine.a.left")))
+                                                   Morphosis("attach", "tail", 9.5, "extra.b.end"),
+                                                   Morphosis("attach", "extra", 9.0, "spine.a.left")))
     made = config.changes(load_morphology("type1"))
-    assert [(change.kind, change.module) for change, _ in made] == [("attach", "extra"), ("detach", "left")]
-    assert "left" in made[0][1].module_ids and "left" not in made[1][1].module_ids
+    # tail and extra take effect at one iteration start, in the order of their times (README)
+    assert [(change.kind, change.module, change.tick) for change, _ in made] \
+        == [("attach", "extra", 500), ("attach", "tail", 500), ("detach", "left", 1000)]
+    assert "left" in made[1][1].module_ids and "left" not in made[2][1].module_ids
+    at_once = RunConfig(duration_s=30.0, morphosis=(Morphosis("detach", "left", 10.0),
+                                                    Morphosis("attach", "extra", 10.0, "spine.a.left")))
+    assert [change.kind for change in at_once.morphosis] == ["attach", "detach"]  # attachments first at equal times
