@@ -79,18 +79,13 @@ def whole_iteration_rows(windows, windows_per_iteration: int) -> np.ndarray:
     return np.flatnonzero(np.bincount(iteration)[iteration] == windows_per_iteration)
 
 
-def package_versions(learner: str | None) -> dict[str, str]:
-    """The versions of Python and of the packages that decide a run's bits, the package of the
-    run's ``learner`` among them if another package gives it."""
+def package_versions() -> dict[str, str]:
     versions = {"python": platform.python_version()}
     for dist in ("roombots-gait", "mujoco", "eclipse-zenoh", "numpy", "numba", "msgpack"):
         try:
             versions[dist] = metadata.version(dist)
         except metadata.PackageNotFoundError:
             versions[dist] = "not installed"
-    if learner is not None and (package := learner_package(learner)):
-        dist, version = package
-        versions[dist] = version
     return versions
 
 
@@ -239,8 +234,8 @@ def csv_lines(rows) -> str:
 
 class RunRecorder:
     """Writes one run's output files into ``out_dir`` as the run proceeds. config: what
-    config.json holds besides the versions (whose learner's package is that of its run.learner);
-    measured_s: the measured part of each reward window (s; RewardConfig.measured_s)."""
+    config.json holds besides the versions, the learner's package (that of its run.learner) and
+    the command; measured_s: the measured part of each reward window (s; RewardConfig.measured_s)."""
 
     def __init__(self, out_dir: Path, config: dict, windows_per_iteration: int, measured_s: float):
         self.out_dir = Path(out_dir)
@@ -256,7 +251,8 @@ class RunRecorder:
             (self.out_dir / name).unlink(missing_ok=True)
         write_json_atomic(
             self.out_dir / "config.json",
-            {**config, "versions": package_versions(config.get("run", {}).get("learner")), "command": sys.argv,
+            {**config, "versions": package_versions(),
+             "learner_package": learner_package(config.get("run", {}).get("learner")), "command": sys.argv,
              "started_unix_s": time.time()},
         )
         # The headers go to disk now: a run that stops, or is saved, before its first row

@@ -328,18 +328,19 @@ def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | No
             logger.warning("the learner %r (%s) is left out: %s", entry.name, entry.value, why)
             continue
         LEARNERS[entry.name] = _loaded_when_used(entry)
-        if (dist := getattr(entry, "dist", None)) is not None:  # None for an EntryPoint made by hand
-            _PACKAGE_OF_LEARNER[entry.name] = (dist.name, dist.version)
+        dist = getattr(entry, "dist", None)  # None for an EntryPoint made by hand
+        if dist is not None and dist.name:  # no name: a METADATA without one
+            _PACKAGE_OF_LEARNER[entry.name] = {"name": dist.name, "version": dist.version}
 
 
-_PACKAGE_OF_LEARNER: dict[str, tuple[str, str]] = {}
-"""An installed learner's distribution and its version, by learner name."""
+_PACKAGE_OF_LEARNER: dict[str, dict[str, str]] = {}
+"""An installed learner's distribution, its name and version, by learner name."""
 
 
-def learner_package(name: str) -> tuple[str, str] | None:
-    """(distribution, version) of the installed package that gives the learner ``name``, whose
+def learner_package(name: str | None) -> dict[str, str] | None:
+    """The name and version of the installed package that gives the learner ``name``, whose
     code decides a run's bits as this project's does; None for a learner of this project, or of
-    none that importlib knows."""
+    a package that importlib cannot name."""
     return _PACKAGE_OF_LEARNER.get(name)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import importlib.metadata
 from importlib.metadata import EntryPoint
 
 import numpy as np
@@ -415,3 +416,22 @@ def make_still(theta, rng, spsa):
 
 def make_misnamed(theta, rng, spsa):
     return FrozenLearner(theta, rng)
+
+
+@pytest.mark.parametrize("metadata, package", [
+    ("Metadata-Version: 2.1\nName: hill-plugin\nVersion: 0.2\n", {"name": "hill-plugin", "version": "0.2"}),
+    ("Metadata-Version: 2.1\nVersion: 0.2\n", None),  # no Name: importlib cannot name it (was a key None in the JSON)
+])
+def test_an_installed_learner_is_known_by_its_package_name_and_version(metadata, package, monkeypatch, tmp_path):
+    """config.json records them (learner_package): the package's code decides the run's bits."""
+    monkeypatch.setattr(learners, "LEARNERS", dict(learners.LEARNERS))
+    monkeypatch.setattr(learners, "_PACKAGE_OF_LEARNER", {})
+    info = tmp_path / "hill_plugin-0.2.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(metadata)
+    (info / "entry_points.txt").write_text(
+        f"[{learners.LEARNER_ENTRY_POINTS}]\nstill = tests.unit.module_agent.test_learners:make_still\n")
+    [dist] = importlib.metadata.distributions(path=[str(tmp_path)])
+    learners.add_installed_learners(dist.entry_points)
+    assert learners.learner_package("still") == package
+    assert learners.learner_package("spsa") is None
