@@ -189,10 +189,11 @@ def _first_repeated_field(data: object) -> tuple[str, str] | None:
         where, value = unvisited.pop()
         if isinstance(value, _Fields) and value.repeated is not None:
             return where, value.repeated
+        path = "" if where == "top level" else where
         if isinstance(value, dict):
-            inner = [(key if where == "top level" else f"{where}.{key}", item) for key, item in value.items()]
+            inner = [(f"{path}.{key}" if path else key, item) for key, item in value.items()]
         else:
-            inner = [(f"{where}[{i}]", item) for i, item in enumerate(value)] if isinstance(value, list) else []
+            inner = [(f"{path}[{i}]", item) for i, item in enumerate(value)] if isinstance(value, list) else []
         unvisited += reversed(inner)
     return None
 

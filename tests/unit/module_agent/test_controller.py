@@ -334,6 +334,11 @@ class Hoarding(FrozenLearner):
         return {**super().state(), "kept": np.ones(2)}
 
 
+class Renumbering(FrozenLearner):
+    def state(self):
+        return {**super().state(), "best_by_window": {3: 0.1}}
+
+
 class Forgetful(FrozenLearner):
     def state(self):
         raise RuntimeError("nothing kept")
@@ -351,6 +356,8 @@ class Forgetful(FrozenLearner):
     (Unpaired, r"learner 'frozen', window 0: window_params returned array\(\[0.5, .*not a pair \(θ, kind\)"),
     (Hoarding, r"learner 'frozen', window 0: its state\(\) is no plain JSON, as a checkpoint needs: "
                r"Object of type ndarray is not JSON serializable"),
+    (Renumbering, r"learner 'frozen', window 0: its state\(\) is no plain JSON, as a checkpoint needs: read back, "
+                  r"it is another"),
     (Forgetful, r"learner 'frozen' failed in state \(test_controller.py:\d+\): RuntimeError: nothing kept"),
 ])
 def test_a_learner_that_breaks_its_contract_fails_alike_in_any_engine(learner, problem):

@@ -160,7 +160,7 @@ def test_good_document_parses():
 
 def test_a_document_without_a_root_is_rooted_at_its_first_module():
     """The root anchors the robot (and cannot be detached): a file that names none gets the
-    module it lists first, whatever the order of its connections."""
+    module it lists first, whichever that is."""
     document = spine_with_legs(*GOOD)
     del document["root"]
     assert parse_morphology(document, "rootless.json").root == "spine"
@@ -207,6 +207,7 @@ def test_overlapping_modules(tmp_path):
     ('{"modules": [{"id": "a"}, {"id": "b"}], "connections": [{"connectors": ["a.b.end", "b.a.end"], "rotation": 0, '
      '"rotation": 1}]}', "connections[0]", "rotation"),
     ('{"name": {"x": 1, "x": 2}, "modules": [{"id": "a", "id": "b"}]}', "name", "x"),  # the first in the file
+    ('[{"id": "a", "id": "b"}]', "[0]", "id"),
 ])
 def test_a_field_named_twice_in_one_object_is_refused_naming_the_entry(text, where, field, tmp_path):
     """json.loads keeps the last, so the file would build another robot than it seems to say.
