@@ -28,6 +28,8 @@ AFTER_FAILURE_S = 1000.0
 """After a failure: the paper's interval 3000–4000 s, the last 1000 s of the run."""
 SIGNIFICANCE = 0.05
 VELOCITY_TOLERANCE = 0.10
+MIN_TRIALS_TO_COMPARE = 3
+"""Fewer trials give no verdict: two values' spread, and a test of two pairs, say next to nothing."""
 TIME_TOLERANCE = 0.50
 
 # ----------------------------------------------------------------------------- per-trial numbers
@@ -270,6 +272,8 @@ class Row:
             p, difference = self.values
             if math.isnan(p):
                 return "n/a"
+            if self.n is not None and self.n < MIN_TRIALS_TO_COMPARE:
+                return "too few trials"
             ours = p < SIGNIFICANCE
             if ours and difference < 0:
                 return "differs: significant the other way"
@@ -290,6 +294,8 @@ class Row:
             return "n/a"
         if self.paper is None:
             return "—"
+        if n < MIN_TRIALS_TO_COMPARE:
+            return "too few trials"
         tolerance = (TIME_TOLERANCE if self.kind == "time" else VELOCITY_TOLERANCE) * abs(self.paper)
         if n > 1:
             tolerance = max(tolerance, 2 * std / math.sqrt(n))
@@ -478,7 +484,8 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
         f"{SIGNIFICANCE}; one of ours below it differs, whatever the paper's, when its difference runs the "
         "other way than the paper's (or, where the paper gives no P, than its text expects: SPSA faster "
         "than random search, the flat-terrain gaits faster than the rough terrain's own). "
-        "Gait rows agree when every trial is classified as a trot.",
+        "Gait rows agree when every trial is classified as a trot. With fewer than "
+        f"{MIN_TRIALS_TO_COMPARE} trials a number or P gets no verdict (*too few trials*).",
         "",
     ]
     lines += _md_table(["§", "quantity", "paper", "ours", "n", "verdict"],
@@ -489,6 +496,8 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
         lines += [f"- {r.quantity}: paper {r.paper_text}, ours {r.ours()} ({r.verdict()})." for r in disagreements]
     else:
         lines.append("- nowhere, within the tolerances above (or no trials yet).")
+    if undecided := sum(r.verdict() == "too few trials" for r in rows):
+        lines.append(f"- {undecided} rows have too few trials for a verdict (fewer than {MIN_TRIALS_TO_COMPARE}).")
     # dict: once each, though a folder shared by two conditions (flat terrain's Type 1 SPSA) is in both
     uncounted = list(dict.fromkeys((rel_dir, why) for c in conditions.values() for rel_dir, why in c.uncounted))
     if uncounted:

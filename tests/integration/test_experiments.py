@@ -230,11 +230,17 @@ def test_verdicts_say_plainly_where_we_disagree(sweep):
     assert rows["Type 1 SPSA online velocity, 5–10 s, for the paper's 1600–2000 s, the paper's iterations 400–500 (cm/s)"]["paper"] == "30.7"
     assert rows["Back (spine) failure: P, adaptation vs no adaptation (paired by seed)"]["paper"] == "0.00063"
     for row in rows.values():
-        assert re.fullmatch(r"agrees.*|lower|higher|differs.*|n/a|—", row["verdict"]), row
-    disagreeing = [r["quantity"] for r in rows.values() if r["verdict"] in ("lower", "higher")]
+        assert re.fullmatch(r"agrees.*|lower|higher|differs.*|too few trials|n/a|—", row["verdict"]), row
+    # Two trials give a number no verdict: 22 ± 18 'agreed' with the paper's 23.1 so.
+    assert rows["Type 1 SPSA online velocity, 5–10 s, for the paper's 1600–2000 s, the paper's iterations 400–500 "
+                "(cm/s)"]["verdict"] == "too few trials"
+    undecided = sum(r["verdict"] == "too few trials" for r in rows.values())
+    disagreeing = [r["quantity"] for r in rows.values() if r["verdict"] in ("lower", "higher")
+                   or r["verdict"].startswith("differs")]
     section = report.split("### Where we disagree with the paper")[1].split("## Figures")[0]
     for quantity in disagreeing:
         assert quantity in section
+    assert f"- {undecided} rows have too few trials for a verdict (fewer than 3)." in section
 
 
 @pytest.mark.slow

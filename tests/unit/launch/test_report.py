@@ -145,14 +145,18 @@ def test_welch_p_does_not_pool_the_variances_of_groups_of_unequal_size_and_sprea
 
 
 def test_rows_format_ours_and_say_plainly_how_they_compare():
-    assert Row("s", "q", 30.7, "30.7", "velocity", [30.0, 31.0]).verdict() == "agrees"
-    low = Row("s", "q", 30.7, "30.7", "velocity", [10.0, 11.0])
-    assert low.ours() == "10.50 ± 0.71" and low.verdict() == "lower"
+    assert Row("s", "q", 30.7, "30.7", "velocity", [30.0, 31.0, 30.5]).verdict() == "agrees"
+    low = Row("s", "q", 30.7, "30.7", "velocity", [10.0, 11.0, 10.5])
+    assert low.ours() == "10.50 ± 0.50" and low.verdict() == "lower"
     assert Row("s", "q", 20.0, "20", "velocity", [30.0, 31.0, 29.0]).verdict() == "higher"
     assert Row("s", "q", 30.7, "30.7", "velocity", [12.0]).ours() == "12.00"
     assert Row("s", "q", 30.7, "30.7", "velocity", []).verdict() == "n/a"
     assert Row("s", "q", None, "—", "velocity", [3.0, 4.0]).verdict() == "—"
-    assert Row("s", "q", 600.0, "≈ 600", "time", [850.0, 880.0]).verdict() == "agrees"  # 50 % for times
+    assert Row("s", "q", 600.0, "≈ 600", "time", [850.0, 880.0, 870.0]).verdict() == "agrees"  # 50 % for times
+    # Two trials' spread is no standard error: 22 ± 18 "agreed" with 23.1 at --trials 2.
+    assert Row("s", "q", 23.1, "23.1", "snr", [9.6, 34.6]).verdict() == "too few trials"
+    assert Row("s", "q", 0.33, "0.33", "p", [0.4, 1.0], n=2).verdict() == "too few trials"
+    assert Row("s", "q", 0.33, "0.33", "p", [0.4, 1.0], n=3).verdict() == "agrees (not significant)"
     assert Row("s", "q", 4.88e-7, "4.88e-07", "p", [1e-5, 8.0]).verdict() == "agrees (significant)"
     assert Row("s", "q", 0.33, "0.33", "p", [0.01, 2.0]).verdict() == "differs: significant here"
     assert Row("s", "q", 0.00063, "0.00063", "p", [0.2, 1.0]).verdict() == "differs: not significant here"
