@@ -463,6 +463,22 @@ def _leg_text(conditions) -> str:
     return ("Here " + "; ".join(parts) + ".") if parts else ""
 
 
+def _branch_text(conditions) -> str:
+    """How the failure trials reached their failure: from their seed's saved state, or run from
+    the start (the zenoh engine saves none; a state missing or of another version is not used)."""
+    runs = [run for c in conditions.values() if c.experiment == "failure" for run in c.runs]
+    branched = sum(run.branch_of is not None for run in runs)
+    shared = ("its saved state at the failure time (`branch_of` in its config.json; the same bits as running it "
+              "again)")
+    if branched == len(runs):
+        return (f"Each failure trial continues the Type 1 SPSA trial of its seed from {shared}, so a seed's four "
+                "failure conditions share their pre-failure run.")
+    if branched == 0:
+        return "Each failure trial ran from the start (none found a saved state of its seed's Type 1 SPSA trial)."
+    return (f"{branched} of the {len(runs)} failure trials continue the Type 1 SPSA trial of their seed from "
+            f"{shared}; the others ran from the start (they found no saved state of it).")
+
+
 def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple[str, ...]) -> str:
     rows = paper_rows(conditions, scale)
     lines = [
@@ -562,9 +578,7 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
               f"- Failure at {scale.seconds(ex.FAILURE_AT_S):g} s; before = the {scale.seconds(ONLINE_S):g} s before "
               f"it, after = the last {scale.seconds(AFTER_FAILURE_S):g} s (the paper's 3000–4000 s, also used for the "
               "leg failure, for which the paper names no interval). No adaptation: every learner frozen at θ_k from "
-              "the first window after the failure. With the inproc engine each failure trial continues the Type 1 SPSA "
-              "trial of its seed from its saved state at the failure time (`branch_of` in its config.json; the "
-              "same bits as running it again), so a seed's four failure conditions share their pre-failure run.",
+              f"the first window after the failure. {_branch_text(conditions)}",
               f"- Re-evaluation: the final θ of every module, learners frozen, in a fresh world; "
               f"{scale.reeval_s():g} s of which the first {scale.reeval_warmup_s():g} s (oscillators and robot "
               "starting from rest) are not counted. Re-evaluated velocity = mean window reward; SNR = that mean "

@@ -41,6 +41,8 @@ class Run:
     morphology_json: str | None = None
     """The robot's morphology document that config.json recorded, as JSON text; None for a run
     recorded before runs recorded it."""
+    branch_of: str | None = None
+    """The run whose saved state this one continues (config.json's ``branch_of``); None: from the start."""
 
     @property
     def robot(self) -> str:
@@ -80,7 +82,7 @@ def load_run(out_dir: Path, rel_dir: str) -> Run | None:
         turns = np.array([e["t_s"] for e in read_events(path) if e["event"] in POSTURE_EVENTS])
     document = recorded.get("morphology")
     return Run(rel_dir, config, t, r, theta, turns, recorded.get("versions", {}), window,
-               json.dumps(document, sort_keys=True) if isinstance(document, dict) else None)
+               json.dumps(document, sort_keys=True) if isinstance(document, dict) else None, recorded.get("branch_of"))
 
 
 def run_file_text(path: Path, growing: bool) -> str:

@@ -471,3 +471,18 @@ def test_a_re_evaluation_whose_source_failed_is_listed_with_why(tmp_path):
                 any(not rel.startswith("morphology/type1-spsa/") for rel, _ in c.uncounted)]
     report = render_report(tmp_path, conditions, Scale(), ("morphology", "terrain"))
     assert report.count("`morphology/type1-spsa/seed5`") == 1, "once, though flat terrain's condition shares it"
+
+
+@pytest.mark.parametrize("sources, says", [
+    (["morphology/type1-spsa/seed0"] * 2, "Each failure trial continues the Type 1 SPSA trial of its seed from its saved"),
+    ([None, None], "Each failure trial ran from the start (none found a saved state"),
+    (["morphology/type1-spsa/seed0", None], "1 of the 2 failure trials continue the Type 1 SPSA trial of their seed"),
+])
+def test_the_definitions_say_how_the_failure_trials_reached_their_failure(sources, says):
+    """A failure trial whose source saved no state (the zenoh engine's, or a state.pkl gone) runs
+    from the start: the report said every one continued a saved state."""
+    from launch.report import _branch_text
+
+    runs = [Run(f"failure/spine-adapt/seed{i}", {"robot": "type1"}, np.array([2.5]), np.array([0.1]), {},
+                branch_of=source) for i, source in enumerate(sources)]
+    assert says in _branch_text({("failure", "spine-adapt"): Condition("failure", "spine-adapt", runs=runs)})
