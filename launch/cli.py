@@ -802,7 +802,11 @@ def cmd_experiment(args: argparse.Namespace, parser: argparse.ArgumentParser) ->
     except ExperimentError as err:
         refuse(parser, str(err))
     except KeyboardInterrupt:
-        print(f"interrupted; finished trials are kept in {args.out}, re-run the command to continue", file=sys.stderr)
+        if Path(args.out).is_dir():
+            print(f"interrupted; finished trials are kept in {args.out}, re-run the command to continue",
+                  file=sys.stderr)
+        else:  # stopped while it planned the trials
+            print(f"interrupted before any trial ran; {args.out} was not made", file=sys.stderr)
         return 130
     if args.report_only:
         print(f"report rebuilt from the trials in {args.out} (none run): {report}")

@@ -85,6 +85,24 @@ def test_a_stop_before_the_run_starts_ends_with_one_line(monkeypatch, capsys):
     assert capsys.readouterr().err == "interrupted\n"
 
 
+@pytest.mark.parametrize("made", [True, False])
+def test_a_sweep_stopped_says_where_its_trials_are_only_if_it_made_the_directory(made, monkeypatch, capsys, tmp_path):
+    """Stopped while it planned a large sweep, it pointed at a directory it never made."""
+    import launch.experiments
+    from launch import cli
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "sweep"
+    if made:
+        out.mkdir()
+    monkeypatch.setattr(launch.experiments, "run_experiment", interrupted)
+    assert cli.main(["experiment", "morphology", "--no-progress", "--out", str(out)]) == 130
+    assert capsys.readouterr().err == (f"interrupted; finished trials are kept in {out}, re-run the command to continue\n"
+                                       if made else f"interrupted before any trial ran; {out} was not made\n")
+
+
 def roombots_process(*args: str, env: dict[str, str] | None = None):
     """`python -m launch ARGS` in a process of its own, which dies with pytest."""
     import subprocess
