@@ -596,14 +596,19 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
     deaths: dict[str, int] = {}
     shown_counts = ""
 
-    def show_counts() -> None:
+    def show_counts(refresh: bool = True) -> None:
         """The bar's counts, where they changed. Queued: waiting for a worker, or for the trial
         they continue from."""
         nonlocal shown_counts
         counts = f"running {len(running)}, queued {len(waiting)}, failed {len(result.failed)}"
         if counts != shown_counts:
-            bar.set_postfix_str(counts)
+            bar.set_postfix_str(counts, refresh=refresh)
             shown_counts = counts
+
+    def count_done() -> None:
+        """One more trial done, drawn with the counts it leaves (the trial no longer among them)."""
+        show_counts(refresh=False)
+        bar.update(1)
 
     def settle(future: Future) -> bool:
         """Record a trial that ended; whether its pool broke (a worker died)."""
@@ -627,7 +632,7 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
             result.completed.append(trial.rel_dir)
         else:
             result.failed[trial.rel_dir] = f"status {status}"
-        bar.update(1)
+        count_done()
         return died
 
     def replace_pool(broken: ProcessPoolExecutor) -> ProcessPoolExecutor:
@@ -651,7 +656,7 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                     if trial.source in result.failed or (trial.source not in by_dir and not is_completed(out_dir / trial.source)):
                         waiting.remove(trial)
                         result.failed[trial.rel_dir] = f"its source {trial.source} did not complete"
-                        bar.update(1)
+                        count_done()
                     continue
                 waiting.remove(trial)
                 run_dir = out_dir / trial.rel_dir
@@ -663,12 +668,12 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
                 except ExperimentError as err:
                     log.error("%s", err)
                     result.failed[trial.rel_dir] = str(err)
-                    bar.update(1)
+                    count_done()
                     continue
                 if completed:
                     finished.add(trial.rel_dir)
                     result.skipped.append(trial.rel_dir)
-                    bar.update(1)
+                    count_done()
                     continue
                 branch_from = None
                 if trial.branch_of is not None and (out_dir / trial.branch_of / STATE_FILE).exists():

@@ -259,20 +259,25 @@ def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path):
 
 
 class FakeBar:
-    """tqdm as run_trials uses it; shown: (trials done, counts) each time the counts are set."""
+    """tqdm as run_trials uses it; shown: (trials done, counts) each time the bar is drawn, as
+    tqdm draws it: at each update, and as the counts are set unless without a refresh."""
 
     last: FakeBar | None = None
     """The bar the latest sweep drew."""
 
     def __init__(self, total, initial, **_):
-        self.total, self.n, self.shown = total, initial, []
+        self.total, self.n, self.shown, self.counts = total, initial, [], None
         FakeBar.last = self
 
     def update(self, n):
         self.n += n
+        if self.counts is not None:
+            self.shown.append((self.n, self.counts))
 
     def set_postfix_str(self, text, refresh=True):
-        self.shown.append((self.n, text))
+        self.counts = text
+        if refresh:
+            self.shown.append((self.n, text))
 
     def close(self):
         pass
@@ -302,8 +307,10 @@ BRANCH = ex.Trial("failure", "left-adapt", 0, RunConfig(), branch_of=FIRST.rel_d
 
 
 def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_path, sweep_in_threads):
-    """done + running + queued = all trials, each time the counts change: they are shown after
-    the new trials are handed to the pool, and count those waiting for the trial they continue."""
+    """done + running + queued = all trials, each time the bar is drawn: the counts are shown
+    after the new trials are handed to the pool, count those waiting for the trial they
+    continue, and leave out a trial that ends as the bar counts it done (the bar showed
+    "6/12, running 1, queued 6" for a moment)."""
     import threading
     import time
 
