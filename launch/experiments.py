@@ -606,9 +606,10 @@ def run_trials(trials: list[Trial], out_dir: Path, jobs: int, show_progress: boo
             shown_counts = counts
 
     def count_done() -> None:
-        """One more trial done, drawn with the counts it leaves (the trial no longer among them)."""
+        """One more trial done, drawn at once with the counts it leaves (the trial no longer
+        among them): tqdm's update draws only once its interval has passed."""
         show_counts(refresh=False)
-        bar.update(1)
+        bar.update(1) or bar.refresh()
 
     def settle(future: Future) -> bool:
         """Record a trial that ended; whether its pool broke (a worker died)."""

@@ -259,11 +259,13 @@ def test_an_out_dir_that_cannot_be_a_directory_is_refused(tmp_path):
 
 
 class FakeBar:
-    """tqdm as run_trials uses it; shown: (trials done, counts) each time the bar is drawn, as
-    tqdm draws it: at each update, and as the counts are set unless without a refresh."""
+    """tqdm as run_trials uses it; shown: (trials done, counts) each time the bar is drawn: on
+    a refresh, as the counts are set unless without one, and on an update if its interval
+    has passed (``draws_on_update``: always, or never)."""
 
     last: FakeBar | None = None
     """The bar the latest sweep drew."""
+    draws_on_update = True
 
     def __init__(self, total, initial, **_):
         self.total, self.n, self.shown, self.counts = total, initial, [], None
@@ -271,13 +273,18 @@ class FakeBar:
 
     def update(self, n):
         self.n += n
+        if self.draws_on_update:
+            self.refresh()
+        return self.draws_on_update  # tqdm's: whether it drew
+
+    def refresh(self):
         if self.counts is not None:
             self.shown.append((self.n, self.counts))
 
     def set_postfix_str(self, text, refresh=True):
         self.counts = text
         if refresh:
-            self.shown.append((self.n, text))
+            self.refresh()
 
     def close(self):
         pass
@@ -306,11 +313,15 @@ FIRST = ex.Trial("morphology", "type1-spsa", 0, RunConfig())
 BRANCH = ex.Trial("failure", "left-adapt", 0, RunConfig(), branch_of=FIRST.rel_dir)
 
 
-def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_path, sweep_in_threads):
+@pytest.mark.parametrize("draws_on_update", [True, False], ids=["interval-passed", "within-interval"])
+def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(draws_on_update, tmp_path, sweep_in_threads,
+                                                                              monkeypatch):
     """done + running + queued = all trials, each time the bar is drawn: the counts are shown
     after the new trials are handed to the pool, count those waiting for the trial they
     continue, and leave out a trial that ends as the bar counts it done (the bar showed
-    "6/12, running 1, queued 6" for a moment)."""
+    "6/12, running 1, queued 6" for a moment); a trial's end is drawn at once, also within
+    tqdm's interval (or the bar shows the old counts until its next draw)."""
+    monkeypatch.setattr(FakeBar, "draws_on_update", draws_on_update)
     import threading
     import time
 
@@ -335,6 +346,7 @@ def test_the_progress_bar_accounts_for_every_trial_when_it_shows_its_counts(tmp_
     shown = FakeBar.last.shown
     assert shown[0] == (0, "running 2, queued 3, failed 0")
     assert shown[-1] == (len(trials), "running 0, queued 0, failed 0"), "the last trial's end is shown too"
+    assert {done for done, _ in shown} >= set(range(1, len(trials) + 1)), "each trial's end is drawn"
     for done, text in shown:
         running, queued = (int(word) for word in re.findall(r"(?:running|queued) (\d+)", text))
         assert done + running + queued == len(trials), shown
