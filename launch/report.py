@@ -297,8 +297,7 @@ class Row:
         if n < MIN_TRIALS_TO_COMPARE:
             return "too few trials"
         tolerance = (TIME_TOLERANCE if self.kind == "time" else VELOCITY_TOLERANCE) * abs(self.paper)
-        if n > 1:
-            tolerance = max(tolerance, 2 * std / math.sqrt(n))
+        tolerance = max(tolerance, 2 * std / math.sqrt(n))
         if abs(mean - self.paper) <= tolerance:
             return "agrees"
         return "lower" if mean < self.paper else "higher"
@@ -467,6 +466,8 @@ def _branch_text(conditions) -> str:
     """How the failure trials reached their failure: from their seed's saved state, or run from
     the start (the zenoh engine saves none; a state missing or of another version is not used)."""
     runs = [run for c in conditions.values() if c.experiment == "failure" for run in c.runs]
+    if not runs:
+        return ""
     branched = sum(run.branch_of is not None for run in runs)
     shared = ("its saved state at the failure time (`branch_of` in its config.json; the same bits as running it "
               "again)")
@@ -513,7 +514,8 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
     else:
         lines.append("- nowhere, within the tolerances above (or no trials yet).")
     if undecided := sum(r.verdict() == "too few trials" for r in rows):
-        lines.append(f"- {undecided} rows have too few trials for a verdict (fewer than {MIN_TRIALS_TO_COMPARE}).")
+        rows_have = "1 row has" if undecided == 1 else f"{undecided} rows have"
+        lines.append(f"- {rows_have} too few trials for a verdict (fewer than {MIN_TRIALS_TO_COMPARE}).")
     # dict: once each, though a folder shared by two conditions (flat terrain's Type 1 SPSA) is in both
     uncounted = list(dict.fromkeys((rel_dir, why) for c in conditions.values() for rel_dir, why in c.uncounted))
     if uncounted:
@@ -578,7 +580,7 @@ def render_report(out_dir: Path, conditions, scale: ex.Scale, experiments: tuple
               f"- Failure at {scale.seconds(ex.FAILURE_AT_S):g} s; before = the {scale.seconds(ONLINE_S):g} s before "
               f"it, after = the last {scale.seconds(AFTER_FAILURE_S):g} s (the paper's 3000–4000 s, also used for the "
               "leg failure, for which the paper names no interval). No adaptation: every learner frozen at θ_k from "
-              f"the first window after the failure. {_branch_text(conditions)}",
+              f"the first window after the failure. {_branch_text(conditions)}".rstrip(),
               f"- Re-evaluation: the final θ of every module, learners frozen, in a fresh world; "
               f"{scale.reeval_s():g} s of which the first {scale.reeval_warmup_s():g} s (oscillators and robot "
               "starting from rest) are not counted. Re-evaluated velocity = mean window reward; SNR = that mean "

@@ -160,7 +160,7 @@ def _from_learner(learner: Learner, method: str, call: Callable[[], Returned]) -
 def _checked_state(learner: Learner, window: int) -> dict:
     """``learner.state()``; LearnerFailed unless it is plain JSON, as a checkpoint is written
     (a NumPy array or integer in it would stop a module process at its first checkpoint) and
-    read back (a tuple would come back a list, a key 1 the string "1")."""
+    read back (a tuple would come back a list, a key 1 the string "1", and NaN is no JSON)."""
     state = _from_learner(learner, "state", learner.state)
     try:
         text = json.dumps(state, sort_keys=True)
@@ -168,7 +168,7 @@ def _checked_state(learner: Learner, window: int) -> dict:
         raise _failed(learner, window, f"its state() is no plain JSON, as a checkpoint needs: {err}") from None
     if json.loads(text) != state:
         raise _failed(learner, window, "its state() is no plain JSON, as a checkpoint needs: read back, it is "
-                                       "another (a tuple for a list, a key that is no string?)")
+                                       "another (a tuple for a list, a key that is no string, a NaN?)")
     return state
 
 

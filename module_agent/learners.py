@@ -329,8 +329,8 @@ def add_installed_learners(entries: Iterable[importlib.metadata.EntryPoint] | No
             continue
         LEARNERS[entry.name] = _loaded_when_used(entry)
         dist = getattr(entry, "dist", None)  # None for an EntryPoint made by hand
-        if dist is not None and dist.name:  # no name: a METADATA without one
-            _PACKAGE_OF_LEARNER[entry.name] = {"name": dist.name, "version": dist.version}
+        if dist is not None and (name := dist.metadata.get("Name")):  # None: a METADATA without one
+            _PACKAGE_OF_LEARNER[entry.name] = {"name": name, "version": dist.version}
 
 
 _PACKAGE_OF_LEARNER: dict[str, dict[str, str]] = {}

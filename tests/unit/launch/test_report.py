@@ -486,3 +486,11 @@ def test_the_definitions_say_how_the_failure_trials_reached_their_failure(source
     runs = [Run(f"failure/spine-adapt/seed{i}", {"robot": "type1"}, np.array([2.5]), np.array([0.1]), {},
                 branch_of=source) for i, source in enumerate(sources)]
     assert says in _branch_text({("failure", "spine-adapt"): Condition("failure", "spine-adapt", runs=runs)})
+
+
+def test_a_report_without_failure_trials_says_nothing_of_how_they_ran():
+    """A morphology sweep's, or a zenoh sweep's before its failure trials ended: none continued
+    a saved state, and none ran from the start either."""
+    from launch.report import _branch_text
+
+    assert _branch_text({("failure", "spine-adapt"): Condition("failure", "spine-adapt")}) == ""

@@ -357,7 +357,7 @@ class Forgetful(FrozenLearner):
     (Hoarding, r"learner 'frozen', window 0: its state\(\) is no plain JSON, as a checkpoint needs: "
                r"Object of type ndarray is not JSON serializable"),
     (Renumbering, r"learner 'frozen', window 0: its state\(\) is no plain JSON, as a checkpoint needs: read back, "
-                  r"it is another"),
+                  r"it is another \(a tuple for a list, a key that is no string, a NaN\?\)"),
     (Forgetful, r"learner 'frozen' failed in state \(test_controller.py:\d+\): RuntimeError: nothing kept"),
 ])
 def test_a_learner_that_breaks_its_contract_fails_alike_in_any_engine(learner, problem):
