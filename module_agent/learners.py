@@ -7,9 +7,9 @@ first tells it the window's index (``align``). All learners work on θ in
 [0, 1]^9 and keep their own random generator, so that nothing but the reward is shared.
 
 A new learner is a subclass of ``Learner`` with its own ``name`` (the --learner choice), the
-methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as
-rewards.csv records them, but not bus.schema.UNREPORTED), and ``state``/``load_state`` for whatever it keeps beyond θ, the
-iteration and the random stream (a restarted module resumes from them; ``state`` gives plain
+methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as rewards.csv
+records them, but not bus.schema.UNREPORTED), and ``state``/``load_state`` for whatever it
+keeps beyond θ, the iteration and the random stream (a restarted module resumes from them; ``state`` gives plain
 JSON values, ``load_state`` gets them back from a file, and raises KeyError, TypeError or
 ValueError for what it cannot take). A learner that raises in a window, or gives a kind, θ or
 state outside these, ends the run

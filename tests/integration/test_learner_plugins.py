@@ -130,7 +130,8 @@ def test_an_installed_learner_runs_alike_in_both_engines(roombots, tmp_path, plu
     assert [line.rsplit(",", 1)[1] for line in rewards.splitlines()[1:]] == ["hill"] * 4
     assert_same_run(runs["zenoh"], runs["inproc"])
     for out in runs.values():  # its code decides the bits as this project's does
-        assert json.loads((out / "config.json").read_text())["learner_package"] == {"name": "hill-plugin", "version": "0.1"}
+        recorded = json.loads((out / "config.json").read_text())
+        assert recorded["learner_package"] == {"name": "hill-plugin", "version": "0.1"}
 
 
 @pytest.mark.parametrize("learner, windows, problem", [

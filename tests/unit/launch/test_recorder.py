@@ -149,8 +149,9 @@ def test_the_online_velocity_is_the_mean_of_the_last_100_whole_iterations(tmp_pa
 @pytest.mark.parametrize("changes_s", list(itertools.permutations([1.0, 9.0, 14.0])))
 def test_the_windows_that_score_a_fall_do_not_depend_on_the_order_the_falls_came_in(changes_s):
     """Falls are scored from the times the recorder was given, which need not be in time
-    order (events of several processes, a branch's restored ones): each window (measured 2.5 s, ending every 2.5 s) scores the falls in its measured
-    part or within FALL_SPILL_S after it, whatever the order of the list."""
+    order (events of several processes, a branch's restored ones): each window (measured
+    2.5 s, ending every 2.5 s) scores the falls in its measured part or within FALL_SPILL_S
+    after it, whatever the order of the list."""
     t_end_s = [2.5, 5.0, 7.5, 10.0, 12.5, 15.0]
     expected = [True, False, False, True, False, True]  # 1.0 in window 0, 9.0 in 3, 14.0 in 5
     assert windows_with_posture_change(t_end_s, 2.5, list(changes_s)).tolist() == expected
