@@ -9,16 +9,16 @@ first tells it the window's index (``align``). All learners work on θ in
 A new learner is a subclass of ``Learner`` with its own ``name`` (the --learner choice), the
 methods above (its window kinds are lower-case words, bus.schema.WINDOW_KIND, as rewards.csv
 records them, but not bus.schema.UNREPORTED), and ``state``/``load_state`` for whatever it
-keeps beyond θ, the iteration and the random stream (a restarted module resumes from them; ``state`` gives plain
-JSON values, ``load_state`` gets them back from a file, and raises KeyError, TypeError or
-ValueError for what it cannot take). A learner that raises in a window, or gives a kind, θ or
-state outside these, ends the run
-(module_agent.controller.LearnerFailed). A factory of it in this module's ``LEARNERS`` makes it a choice of ``roombots run --learner``
-in both engines. Every
-process of a run (the launcher, each module, on any host) builds ``LEARNERS`` on its own, so a learner of
-another package is declared as an entry point of the group ``roombots.learners`` in that
-package's pyproject.toml, ``hill = "my_package.hill:make_hill"``, where ``make_hill(theta, rng,
-spsa)`` returns the learner, and each process finds it wherever that package is installed
+keeps beyond θ, the iteration and the random stream (a restarted module resumes from them;
+``state`` gives plain JSON values, ``load_state`` gets them back from a file, and raises
+KeyError, TypeError or ValueError for what it cannot take). A learner that raises in a window,
+or gives a kind, θ or state outside these, ends the run
+(module_agent.controller.LearnerFailed). A factory of it in this module's ``LEARNERS`` makes it
+a choice of ``roombots run --learner`` in both engines. Every process of a run (the launcher,
+each module, on any host) builds ``LEARNERS`` on its own, so a learner of another package is
+declared as an entry point of the group ``roombots.learners`` in that package's pyproject.toml,
+``hill = "my_package.hill:make_hill"``, where ``make_hill(theta, rng, spsa)`` returns the
+learner, and each process finds it wherever that package is installed
 (``add_installed_learners``). A factory put into ``LEARNERS`` by hand reaches the in-process
 engine only.
 """
