@@ -28,6 +28,7 @@ def main() -> int:
     code = command_line(own_process=True)
     # Done: a signal now must not kill the process and turn its exit code into the signal's
     # (the interpreter resets Python-level handlers as it exits; it leaves SIG_IGN alone).
-    for sig in STOP_SIGNALS:
-        signal.signal(sig, signal.SIG_IGN)
+    from bus.runtime import ignore_stop_signals_until_exit  # imported by launch.cli already
+
+    ignore_stop_signals_until_exit()
     return code
